@@ -1,0 +1,1 @@
+"""pongbot appliance: supervisor, API, 3-D scene, CLI."""

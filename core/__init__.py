@@ -1,0 +1,1 @@
+"""pongbot core: the real-time visual-control library (no web, no viser)."""

@@ -1,0 +1,333 @@
+"""The rig configuration: validated pydantic models loaded from ``configs/*.toml``.
+
+``load_config(path)`` parses a TOML file and validates it; any problem raises
+``ConfigError`` whose message names the dotted key and the reason, e.g.
+``rig.toml: camera.rate_hz: Input should be greater than 0``. Unknown keys are refused
+(a typo must not silently fall back to a default).
+
+Sections (all SI units unless the name says otherwise):
+    camera      the camera model (intrinsics, distortion, CCD rotation, latency) + source
+    table, paddle, workspace, ball
+    robot       robot dynamics (the simulator's plant and the controller-side model)
+    tracer      vision thresholds, seed defaults, expressed in *seed pixels* (see TracerConfig)
+    predictor   filter / predictor tuning
+    control     tracking PD, robot PID, hit timing
+    can         python-can interface, channel, bitrate, DBC path, timing
+    sim         the simulator's ground truth: ball physics, camera effects, launcher
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CONFIG_DIR = REPO_ROOT / "configs"
+DEFAULT_CONFIG = CONFIG_DIR / "rig.toml"
+
+#: The seed's image distance (px); seed pixel thresholds scale by image_distance_px / this.
+SEED_IMAGE_DISTANCE_PX = 366.0
+
+
+class ConfigError(ValueError):
+    """A configuration file or value was refused; the message names the key and reason."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+Pos = Annotated[float, Field(gt=0)]
+NonNeg = Annotated[float, Field(ge=0)]
+Prob = Annotated[float, Field(ge=0, le=1)]
+
+
+# --------------------------------------------------------------------------- camera sources
+class SimSource(_Model):
+    type: Literal["sim"] = "sim"
+
+
+class OpenCVSource(_Model):
+    type: Literal["opencv"]
+    device: Annotated[int, Field(ge=0)] = 0
+
+
+class FileSource(_Model):
+    type: Literal["file"]
+    path: str
+    loop: bool = True
+
+
+class StreamSource(_Model):
+    type: Literal["stream"]
+    url: str
+
+
+CameraSource = Annotated[
+    SimSource | OpenCVSource | FileSource | StreamSource, Field(discriminator="type")
+]
+
+
+class CameraConfig(_Model):
+    """Camera model. Image distance lambda_p in pixels; for a horizontal angle of view alpha,
+    lambda_p = (width/2) / tan(alpha/2) (640 px, 40 deg -> 879.3 px).
+
+    kappa: first-order radial distortion in *normalised* coordinates (x = u / lambda_p):
+    x_u = x_d (1 + kappa (x_d^2 + y_d^2)); kappa > 0 is barrel distortion (the seed's model).
+    ccd_rot_z_deg / ccd_rot_x_deg: the CCD's rotation about the robot Z / X axes, which moves
+    the optical-axis pixel to (u_n, v_n) ~ lambda_p (tan rz, tan rx) from the image centre.
+    lens_offset_m: lens centre minus paddle centre, robot frame.
+    latency_s: capture -> delivery to the software (on top of the robot's own delay).
+    """
+
+    source: CameraSource = Field(default_factory=SimSource)
+    width_px: Annotated[int, Field(ge=32, le=8192)] = 640
+    height_px: Annotated[int, Field(ge=32, le=8192)] = 480
+    rate_hz: Annotated[float, Field(gt=0, le=2000)] = 50.0
+    image_distance_px: Annotated[float, Field(gt=10, le=100_000)] = 879.3
+    kappa: Annotated[float, Field(ge=-1.0, le=1.0)] = 0.08
+    ccd_rot_z_deg: Annotated[float, Field(ge=-20, le=20)] = 2.7
+    ccd_rot_x_deg: Annotated[float, Field(ge=-20, le=20)] = 4.9
+    lens_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.12)
+    latency_s: Annotated[float, Field(ge=0, le=2.0)] = 0.135
+    max_frame_age_s: Annotated[float, Field(gt=0)] = 0.5
+
+    @property
+    def frame_period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def horizontal_fov_deg(self) -> float:
+        return math.degrees(2 * math.atan(self.width_px / 2 / self.image_distance_px))
+
+    @property
+    def seed_scale(self) -> float:
+        """Factor that converts seed pixel lengths to this camera's pixels."""
+        return self.image_distance_px / SEED_IMAGE_DISTANCE_PX
+
+
+class TableConfig(_Model):
+    z_surface_m: float = -0.15
+    near_edge_y_m: float = 0.25
+    length_m: Pos = 2.74
+    width_m: Pos = 1.525
+    net_height_m: Pos = 0.1525
+
+    @property
+    def net_y_m(self) -> float:
+        return self.near_edge_y_m + self.length_m / 2
+
+    @property
+    def far_edge_y_m(self) -> float:
+        return self.near_edge_y_m + self.length_m
+
+
+class PaddleConfig(_Model):
+    size_m: Pos = 0.20
+
+    @property
+    def half_size_m(self) -> float:
+        return self.size_m / 2
+
+
+class WorkspaceConfig(_Model):
+    """Where the paddle centre may go, and how fast (robot frame)."""
+
+    x_min_m: float = -0.75
+    x_max_m: float = 0.75
+    y_min_m: float = -0.05
+    y_max_m: float = 0.25
+    z_min_m: float = -0.10
+    z_max_m: float = 0.60
+    v_max_mps: Pos = 4.0
+    a_max_mps2: Pos = 40.0
+    park_xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.20)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> WorkspaceConfig:
+        for ax in "xyz":
+            lo, hi = getattr(self, f"{ax}_min_m"), getattr(self, f"{ax}_max_m")
+            if not lo < hi:
+                raise ValueError(f"{ax}_min_m ({lo}) must be below {ax}_max_m ({hi})")
+        px, py, pz = self.park_xyz_m
+        if not (self.x_min_m <= px <= self.x_max_m and self.y_min_m <= py <= self.y_max_m
+                and self.z_min_m <= pz <= self.z_max_m):
+            raise ValueError(f"park_xyz_m {self.park_xyz_m} lies outside the workspace")
+        return self
+
+
+class BallConfig(_Model):
+    radius_m: Pos = 0.020
+    mass_kg: Pos = 0.0027
+
+
+class RobotConfig(_Model):
+    """Robot dynamics. The plant H_robot (setpoint u -> paddle position r) per axis is
+    second order (plant_wn_hz, plant_zeta) with a pure delay plant_delay_s and a zero-order
+    hold at cycle_s. The camera sits on a rod: c = r through a resonance at rod_resonance_hz.
+    The hit stroke is a pre-programmed move along +Y started by a hit command.
+    """
+
+    cycle_s: Pos = 0.014
+    plant_wn_hz: Pos = 1.5
+    plant_zeta: Pos = 0.7
+    plant_delay_s: NonNeg = 0.035
+    rod_resonance_hz: Pos = 7.5
+    rod_zeta: Pos = 0.05
+    stroke_latency_s: NonNeg = 0.060
+    stroke_duration_s: Pos = 0.20
+    stroke_depth_m: Pos = 0.10
+    watchdog_s: Pos = 0.100
+    feedback_period_s: Pos = 0.014
+
+
+class TracerConfig(_Model):
+    """Tracer / single-set thresholds with the seed's defaults, **in seed pixels** (the seed's
+    camera has lambda_p = 366 px). Lengths are multiplied by CameraConfig.seed_scale and areas
+    by its square at run time (``core.vision.tracer`` does this), so the same numbers work
+    for any camera. Every field can be changed while running.
+    """
+
+    min_m00_seed_px2: NonNeg = 15.0
+    min_fill: Annotated[float, Field(ge=0, le=2)] = 0.75
+    min_trace_length: Annotated[int, Field(ge=2, le=50)] = 4
+    max_vert_accel_seed_px: float = -0.001
+    max_trace_age_s: Pos = 0.600
+    max_step_u_seed_px: Pos = 50.0
+    max_step_v_seed_px: Pos = 50.0
+    max_chi2: Pos = 2.5
+    roi_half_size_seed_px: Pos = 40.0
+    max_missed_frames: Annotated[int, Field(ge=0, le=100)] = 3
+
+
+class KalmanConfig(_Model):
+    meas_var_m2: Pos = 2.5e-3
+    q_pos_m2: Pos = 2.5e-3
+    q_vel_m2ps2: Pos = 0.25
+    bounce_accel_mps2: Pos = 30.0
+
+
+class PredictorConfig(_Model):
+    """Predictor tuning. camera_robot_delay_s: the camera-vs-robot feedback delay difference
+    (seed: 135 ms, used as 7 camera intervals = 140 ms); the robot position at capture time is
+    looked up this far back. gate_sigma: innovation gate (outlier rejection) in std devs."""
+
+    camera_robot_delay_s: NonNeg = 0.140
+    gate_sigma: Pos = 4.0
+    min_measurements: Annotated[int, Field(ge=2, le=50)] = 3
+    kalman: KalmanConfig = Field(default_factory=KalmanConfig)
+
+
+class ControlConfig(_Model):
+    """Tracking PD (camera error; P, D corner in Hz) and robot-position PID (P, I and D
+    corners in Hz), seed section 5 / appendix C."""
+
+    tracking_p_x: Pos = 0.57
+    tracking_d_hz_x: Pos = 0.50
+    tracking_p_z: Pos = 0.43
+    tracking_d_hz_z: Pos = 0.45
+    pid_p: Pos = 1.0
+    pid_i_hz: Pos = 0.45
+    pid_d_hz: Pos = 0.75
+
+
+class CanConfig(_Model):
+    interface: str = "virtual"
+    channel: str = "pongbot"
+    bitrate: Annotated[int, Field(gt=0)] = 1_000_000
+    dbc_path: str = "robot.dbc"
+    heartbeat_period_s: Pos = 0.020
+    receive_own_messages: bool = False
+
+    def dbc_file(self) -> Path:
+        p = Path(self.dbc_path)
+        return p if p.is_absolute() else CONFIG_DIR / p
+
+
+class BallPhysicsConfig(_Model):
+    """The simulator's ground-truth physics (never read by the predictors).
+
+    Drag: F_d = -1/2 rho C_d A |v| v. Magnus: F_m = 1/2 rho C_l A r (omega x v) / ... (see
+    core.sim.ball for the exact form). Bounce: restitution e on the normal velocity, Coulomb
+    slip friction mu on the tangential contact velocity (changes spin)."""
+
+    air_density_kgpm3: Pos = 1.2
+    drag_coefficient: NonNeg = 0.40
+    lift_coefficient: NonNeg = 0.20
+    restitution: Annotated[float, Field(gt=0, le=1)] = 0.88
+    friction: NonNeg = 0.25
+    dt_s: Annotated[float, Field(gt=0, le=0.001)] = 0.0005
+
+
+class CameraEffectsConfig(_Model):
+    noise_sigma: NonNeg = 3.0
+    flicker_amplitude: Prob = 0.05
+    motion_blur: bool = True
+    occlusion_rate: Prob = 0.02
+    distractor_rate: Prob = 0.05
+    render_background: bool = True
+
+
+class LauncherConfig(_Model):
+    speed_min_mps: Pos = 3.0
+    speed_max_mps: Pos = 13.0
+    spin_max_rps: NonNeg = 60.0
+    sample_rate_hz: Annotated[float, Field(ge=100)] = 200.0
+
+
+class SimConfig(_Model):
+    seed: int = 0
+    ball: BallPhysicsConfig = Field(default_factory=BallPhysicsConfig)
+    camera: CameraEffectsConfig = Field(default_factory=CameraEffectsConfig)
+    launcher: LauncherConfig = Field(default_factory=LauncherConfig)
+
+
+class RigConfig(_Model):
+    name: str = "seed-faithful"
+    camera: CameraConfig = Field(default_factory=CameraConfig)
+    table: TableConfig = Field(default_factory=TableConfig)
+    paddle: PaddleConfig = Field(default_factory=PaddleConfig)
+    workspace: WorkspaceConfig = Field(default_factory=WorkspaceConfig)
+    ball: BallConfig = Field(default_factory=BallConfig)
+    robot: RobotConfig = Field(default_factory=RobotConfig)
+    tracer: TracerConfig = Field(default_factory=TracerConfig)
+    predictor: PredictorConfig = Field(default_factory=PredictorConfig)
+    control: ControlConfig = Field(default_factory=ControlConfig)
+    can: CanConfig = Field(default_factory=CanConfig)
+    sim: SimConfig = Field(default_factory=SimConfig)
+
+
+def format_validation_error(err: ValidationError, source: str = "") -> str:
+    """One line per problem: ``source: dotted.key: reason``."""
+    lines = []
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"]) or "<root>"
+        prefix = f"{source}: " if source else ""
+        lines.append(f"{prefix}{key}: {e['msg']}")
+    return "; ".join(lines)
+
+
+def parse_config(data: dict, source: str = "<config>") -> RigConfig:
+    """Validate a parsed mapping; raise ConfigError naming the key and reason."""
+    try:
+        return RigConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, source)) from None
+
+
+def load_config(path: str | Path | None = None) -> RigConfig:
+    """Load and validate a TOML rig file (default: ``configs/rig.toml``)."""
+    p = Path(path) if path is not None else DEFAULT_CONFIG
+    if not p.is_file():
+        raise ConfigError(f"{p}: no such config file")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{p.name}: not valid TOML: {err}") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{p.name}: not UTF-8 text: {err}") from None
+    return parse_config(data, p.name)

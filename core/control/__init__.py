@@ -1,0 +1,1 @@
+"""Controllers: tracking PD, robot PID, workspace limits, hit timing."""

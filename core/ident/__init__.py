@@ -1,0 +1,1 @@
+"""Frequency-response identification (SPEC section 7)."""

@@ -1,0 +1,1 @@
+"""Devices and files: cameras, CAN link, track files, recorder."""

@@ -1,0 +1,1 @@
+"""Ball-trajectory estimators and impact predictors (SPEC section 4)."""

@@ -1,0 +1,1 @@
+"""The simulated rig: ball physics, rendered camera, robot dynamics."""

@@ -1,0 +1,1 @@
+"""Vision sensor: classification, blobs, features, tracer (SPEC section 3)."""

@@ -1,0 +1,71 @@
+"""The rig configuration: defaults load, bad files are refused with key and reason."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from core.config import CONFIG_DIR, ConfigError, RigConfig, load_config, parse_config
+
+
+def test_default_and_modern_rigs_load():
+    seed = load_config()
+    modern = load_config(CONFIG_DIR / "rig_modern.toml")
+    assert seed.camera.rate_hz == 50 and modern.camera.rate_hz == 120
+    assert math.isclose(seed.camera.horizontal_fov_deg, 40.0, abs_tol=0.05)
+    assert seed.tracer.max_chi2 == 2.5 and seed.tracer.max_trace_age_s == 0.6
+
+
+def test_toml_file_matches_model_defaults():
+    # The file documents the defaults; a drift between them is a bug.
+    assert load_config().model_dump() == RigConfig().model_dump()
+
+
+def test_bad_value_names_key(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("[camera]\nrate_hz = -5\n")
+    with pytest.raises(ConfigError, match=r"bad.toml: camera.rate_hz: .*greater than 0"):
+        load_config(p)
+
+
+def test_unknown_key_refused(tmp_path):
+    p = tmp_path / "typo.toml"
+    p.write_text("[tracer]\nmax_chi = 3\n")
+    with pytest.raises(ConfigError, match=r"tracer.max_chi: Extra inputs are not permitted"):
+        load_config(p)
+
+
+def test_not_toml_and_missing(tmp_path):
+    p = tmp_path / "x.toml"
+    p.write_text("[camera\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(p)
+    with pytest.raises(ConfigError, match="no such config file"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_workspace_order_and_park_checked():
+    with pytest.raises(ConfigError, match="x_min_m"):
+        parse_config({"workspace": {"x_min_m": 1.0, "x_max_m": 0.5}})
+    with pytest.raises(ConfigError, match="park_xyz_m"):
+        parse_config({"workspace": {"park_xyz_m": [5.0, 0.0, 0.0]}})
+
+
+def test_camera_source_discriminated_union():
+    cfg = parse_config({"camera": {"source": {"type": "opencv", "device": 2}}})
+    assert cfg.camera.source.type == "opencv" and cfg.camera.source.device == 2
+    with pytest.raises(ConfigError, match="camera.source"):
+        parse_config({"camera": {"source": {"type": "webcam"}}})
+
+
+@given(st.floats(allow_nan=True, allow_infinity=True))
+def test_rate_validation_never_crashes(rate):
+    try:
+        cfg = parse_config({"camera": {"rate_hz": rate}})
+    except ConfigError as err:
+        assert "camera.rate_hz" in str(err)
+    else:
+        assert 0 < cfg.camera.rate_hz <= 2000
