@@ -57,7 +57,7 @@ def test_workspace_order_and_park_checked():
 def test_camera_source_discriminated_union():
     cfg = parse_config({"camera": {"source": {"type": "opencv", "device": 2}}})
     assert cfg.camera.source.type == "opencv" and cfg.camera.source.device == 2
-    with pytest.raises(ConfigError, match="camera.source"):
+    with pytest.raises(ConfigError, match=r"camera\.source"):
         parse_config({"camera": {"source": {"type": "webcam"}}})
 
 
