@@ -1,0 +1,145 @@
+"""The one schema shared by the loop, the API, the 3-D scene and the web UI.
+
+The loop process emits ``Telemetry`` records (one per camera frame, "latest wins" on the
+way out) and ``HitEvent`` records (one per ball, when its true-or-estimated crossing is
+scored). Commands flow the other way as ``Command`` records. Everything is a small pydantic
+model so it serialises to JSON for the WebSocket and validates on the way in.
+
+Units: SI, robot frame (see ``core.frames``); pixels only in ``ball_px``.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Mode(StrEnum):
+    """Operator modes (SPEC section 5)."""
+
+    IDLE = "idle"  # parked, setpoints held at the park position
+    TRACKING = "tracking"  # PD on the camera error
+    KALMAN = "kalman"  # prediction / Kalman filter + discrete predictor
+    POLY = "poly"  # prediction / polynomial fit + continuous predictor
+    EKF = "ekf"  # prediction / drag- and spin-aware extended Kalman filter
+    IDENTIFICATION = "identification"  # white-noise experiment (SPEC section 7)
+
+
+PREDICTION_MODES = frozenset({Mode.KALMAN, Mode.POLY, Mode.EKF})
+
+Vec3 = tuple[float, float, float]
+
+
+class _Rec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ImpactRec(_Rec):
+    x_m: float
+    z_m: float
+    t_s: float
+    sigma_x_m: float | None = None
+    sigma_z_m: float | None = None
+
+
+class Telemetry(_Rec):
+    """One camera frame's worth of state, as the loop saw it."""
+
+    kind: Literal["telemetry"] = "telemetry"
+    seq: int
+    t_s: float  # loop clock when this frame was processed
+    t_capture_s: float | None = None
+    mode: Mode
+    focus: bool = False
+    trace_id: int | None = None
+    ball_px: tuple[float, float] | None = None  # (col, row) of the focus centroid
+    ball_xyz_robot: Vec3 | None = None
+    impact: ImpactRec | None = None
+    predicted_path: list[Vec3] = Field(default_factory=list)  # sampled until Y = 0
+    bounces: list[Vec3] = Field(default_factory=list)
+    robot_xyz: Vec3 | None = None
+    setpoint_xyz: Vec3 | None = None
+    lens_xyz: Vec3 | None = None
+    timings_ms: dict[str, float] = Field(default_factory=dict)  # per stage, this frame
+    faults: list[str] = Field(default_factory=list)
+
+
+class HitEvent(_Rec):
+    """The score of one ball (SPEC section 2) or, on a real rig, the robot's best estimate."""
+
+    kind: Literal["hit"] = "hit"
+    ball_id: int
+    t_cross_s: float
+    hit: bool
+    dx_m: float
+    dz_m: float
+    hit_timing_error_s: float | None = None
+    reachable: bool = True
+    mode: Mode
+
+
+class StageStats(_Rec):
+    last_ms: float = 0.0
+    mean_ms: float = 0.0
+    p95_ms: float = 0.0
+    worst_ms: float = 0.0
+
+
+class LoopStatus(_Rec):
+    """The loop's health, reported about once a second."""
+
+    kind: Literal["status"] = "status"
+    t_s: float
+    mode: Mode
+    fps: float = 0.0
+    frames: int = 0
+    overruns: int = 0
+    e2e_latency_ms: float | None = None  # capture -> setpoint on the bus
+    stages: dict[str, StageStats] = Field(default_factory=dict)
+    camera_state: str = "unknown"  # ok | dropout | disconnected
+    can_state: str = "unknown"  # ok | fault | disconnected
+    robot_status: str = "unknown"
+    faults: list[str] = Field(default_factory=list)
+    balls: int = 0
+    hits: int = 0
+    rss_mb: float | None = None
+
+
+# ------------------------------------------------------------------------------- commands
+class SetMode(_Rec):
+    cmd: Literal["set_mode"] = "set_mode"
+    mode: Mode
+
+
+class SetTracer(_Rec):
+    """New tracer thresholds (a full ``TracerConfig`` dump); take effect on the next frame."""
+
+    cmd: Literal["set_tracer"] = "set_tracer"
+    tracer: dict[str, Any]
+
+
+class ApplyConfig(_Rec):
+    """Replace the running rig configuration (a full, already validated ``RigConfig`` dump)."""
+
+    cmd: Literal["apply_config"] = "apply_config"
+    config: dict[str, Any]
+
+
+class EStop(_Rec):
+    cmd: Literal["estop"] = "estop"
+
+
+class ResetFault(_Rec):
+    cmd: Literal["reset_fault"] = "reset_fault"
+
+
+class Shutdown(_Rec):
+    cmd: Literal["shutdown"] = "shutdown"
+
+
+Command = Annotated[
+    SetMode | SetTracer | ApplyConfig | EStop | ResetFault | Shutdown,
+    Field(discriminator="cmd"),
+]
