@@ -6,7 +6,9 @@
 (a typo must not silently fall back to a default).
 
 Sections (all SI units unless the name says otherwise):
-    camera      the camera model (intrinsics, distortion, CCD rotation, latency) + source
+    camera      the physical camera (intrinsics, distortion, CCD rotation, latency) + source;
+                on the sim rig this is the renderer's ground truth
+    calibration what the product believes about the camera (vision/pose use only this)
     table, paddle, workspace, ball
     robot       robot dynamics (the simulator's plant and the controller-side model)
     tracer      vision thresholds, seed defaults, expressed in *seed pixels* (see TracerConfig)
@@ -103,6 +105,32 @@ class CameraConfig(_Model):
     @property
     def horizontal_fov_deg(self) -> float:
         return math.degrees(2 * math.atan(self.width_px / 2 / self.image_distance_px))
+
+    @property
+    def seed_scale(self) -> float:
+        """Factor that converts seed pixel lengths to this camera's pixels."""
+        return self.image_distance_px / SEED_IMAGE_DISTANCE_PX
+
+
+class CalibrationConfig(_Model):
+    """What the *product* believes about its camera (the calibrated values). The ``camera``
+    section describes the physical camera (on the sim rig: the renderer's ground truth);
+    vision and pose use only these. Defaults are what calibration finds on the default
+    simulated camera.
+
+    image_distance_px: lambda_p. kappa: radial distortion about the image centre, normalised
+    coordinates (see CameraConfig). optical_axis_px: offset (col, row) of the optical-axis
+    pixel (u_n, v_n) from the image centre (the seed's (19, 34) px on its camera).
+    lens_offset_m: lens centre minus paddle centre, robot frame. table_z_m: table surface.
+    """
+
+    version: Annotated[int, Field(ge=0)] = 0
+    created: str = "factory default"
+    image_distance_px: Annotated[float, Field(gt=10, le=100_000)] = 879.3
+    kappa: Annotated[float, Field(ge=-1.0, le=1.0)] = 0.08
+    optical_axis_px: tuple[float, float] = (41.5, 75.4)
+    lens_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.12)
+    table_z_m: float = -0.15
 
     @property
     def seed_scale(self) -> float:
@@ -289,6 +317,7 @@ class SimConfig(_Model):
 class RigConfig(_Model):
     name: str = "seed-faithful"
     camera: CameraConfig = Field(default_factory=CameraConfig)
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     table: TableConfig = Field(default_factory=TableConfig)
     paddle: PaddleConfig = Field(default_factory=PaddleConfig)
     workspace: WorkspaceConfig = Field(default_factory=WorkspaceConfig)
