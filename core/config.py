@@ -12,6 +12,7 @@ Sections (all SI units unless the name says otherwise):
     table, paddle, workspace, ball
     robot       robot dynamics (the simulator's plant and the controller-side model)
     tracer      vision thresholds, seed defaults, expressed in *seed pixels* (see TracerConfig)
+    vision      classifier file, HSV fallback, search/ROI, chi-square noise, pose corrections
     predictor   filter / predictor tuning
     control     tracking PD, robot PID, hit timing
     can         python-can interface, channel, bitrate, DBC path, timing
@@ -232,22 +233,113 @@ class TracerConfig(_Model):
     max_missed_frames: Annotated[int, Field(ge=0, le=100)] = 3
 
 
+class VisionConfig(_Model):
+    """Vision pipeline settings beyond the seed's tracer thresholds (``core.vision``).
+
+    classifier_path: trained colour look-up table (.npz, ``pongbot train-colour``), relative
+    to ``data_dir`` (itself relative to the repository root unless absolute); "" = use the
+    HSV thresholds below (OpenCV HSV: H 0-180, S and V 0-255).
+    search_decimation: the full-frame search classifies every n-th pixel (blobs are then
+    refined at full resolution around each candidate). max_blob_fraction: blobs larger than
+    this fraction of the image are refused (no usable ball is that close). max_candidates:
+    per frame, the largest candidates kept. fit_window: points of a trace segment used for
+    the quadratic fit. chi2_sigma_seed_px (+ chi2_sigma_rel x blob diameter): the assumed
+    centroid noise that normalises the chi-square. focus_keep_factor: the current focus
+    wins unless another trace's chi-square is below this factor times its own. roi: search
+    around the predicted position once focused. pose_*: the appendix-A/B corrections.
+    """
+
+    data_dir: str = "data"
+    classifier_path: str = ""
+    hsv_lo: tuple[int, int, int] = (3, 110, 70)
+    hsv_hi: tuple[int, int, int] = (24, 255, 255)
+    search_decimation: Annotated[int, Field(ge=1, le=8)] = 2
+    max_blob_fraction: Annotated[float, Field(gt=0, le=1)] = 0.25
+    max_candidates: Annotated[int, Field(ge=1, le=64)] = 8
+    fit_window: Annotated[int, Field(ge=4, le=50)] = 8
+    chi2_sigma_seed_px: Pos = 0.5
+    chi2_sigma_rel: NonNeg = 0.02
+    focus_keep_factor: Annotated[float, Field(gt=0, le=1)] = 0.5
+    roi: bool = True
+    pose_correct_off_axis: bool = True
+    pose_correct_border: bool = True
+    pose_correct_ccd_rotation: bool = True
+    pose_correct_sphere: bool = True
+
+
 class KalmanConfig(_Model):
+    """The seed's Kalman filter (SPEC section 4): measurement variance R and model (process)
+    variances Q per axis, applied once per camera interval as the seed does. predict_step_s:
+    step of the discrete predictor (the seed iterates at the camera rate; finer is allowed)."""
+
     meas_var_m2: Pos = 2.5e-3
     q_pos_m2: Pos = 2.5e-3
     q_vel_m2ps2: Pos = 0.25
-    bounce_accel_mps2: Pos = 30.0
+    predict_step_s: Annotated[float, Field(gt=0, le=0.05)] = 0.005
+
+
+class EkfConfig(_Model):
+    """Drag- and spin-aware EKF (``core.predict.ekf``). Priors and bounds come from the
+    literature for a 40 mm, 2.7 g ball -- never from the simulator's own ``sim.ball``.
+
+    Drag a_d = -k_d |v| v with k_d = rho C_d A / (2 m); C_d is estimated inside
+    [drag_coefficient_min, drag_coefficient_max] around the prior (literature 0.4-0.5).
+    Lift a_l = s x v: s (1/s) is estimated; s = k_l omega with k_l = rho C_l A r / (2 m)
+    converts it to spin omega for the bounce (lift_coefficient: literature-order prior).
+    Bounce: restitution on the normal velocity (literature 0.85-0.93), Coulomb friction
+    (0.1-0.3) on the contact-point velocity, limited by rolling (hollow sphere, I = 2/3 m r^2).
+    q_*: process-noise spectral densities (white acceleration / parameter random walk).
+    """
+
+    air_density_kgpm3: Pos = 1.2
+    drag_coefficient_prior: Pos = 0.45
+    drag_coefficient_sigma: Pos = 0.06
+    drag_coefficient_min: NonNeg = 0.30
+    drag_coefficient_max: Pos = 0.60
+    lift_coefficient_prior: Pos = 0.25
+    lift_sigma_prior_ps: Pos = 0.35
+    lift_max_ps: Pos = 1.0
+    restitution_prior: Annotated[float, Field(gt=0, le=1)] = 0.90
+    restitution_sigma: NonNeg = 0.03
+    friction_prior: NonNeg = 0.20
+    friction_sigma: NonNeg = 0.07
+    q_accel_m2ps3: NonNeg = 0.5
+    q_drag_ps: NonNeg = 1e-4
+    q_lift_ps3: NonNeg = 0.05
+    init_vel_sigma_mps: Pos = 3.0
+    integrate_step_s: Annotated[float, Field(gt=0, le=0.05)] = 0.02
+    horizon_s: Pos = 2.0
 
 
 class PredictorConfig(_Model):
     """Predictor tuning. camera_robot_delay_s: the camera-vs-robot feedback delay difference
     (seed: 135 ms, used as 7 camera intervals = 140 ms); the robot position at capture time is
-    looked up this far back. gate_sigma: innovation gate (outlier rejection) in std devs."""
+    looked up this far back. gate_sigma: innovation gate (outlier rejection), Mahalanobis
+    distance of the 3-D innovation; max_consecutive_rejections rejected in a row re-initialise
+    the filter (a new ball); so does a gap of new_ball_gap_s without an observation.
+
+    Monocular noise model (core.predict.measurements): sigma along the optical axis
+    sigma_Y = max(meas_sigma_floor_m, meas_sigma_rel_y * Y_camera) (Y from sqrt(m00):
+    sigma_Y / Y = 1/2 sigma_m00 / m00); lateral (X, Z) = meas_lateral_ratio * sigma_Y.
+    The seed's Kalman keeps its fixed R (kalman.meas_var_m2); poly gating and the EKF use this.
+
+    Bounce detector (seed eq. 18, Kalman and poly): Z'' = (Z_i - 2 Z_{i-1} + Z_{i-2}) Fs^2 >
+    bounce_accel_mps2 while the ball is within bounce_band_m above the table (ball centre).
+    """
 
     camera_robot_delay_s: NonNeg = 0.140
     gate_sigma: Pos = 4.0
+    gate_enabled: bool = True
+    max_consecutive_rejections: Annotated[int, Field(ge=1, le=50)] = 3
+    new_ball_gap_s: Pos = 0.30
     min_measurements: Annotated[int, Field(ge=2, le=50)] = 3
+    meas_sigma_rel_y: Pos = 0.015
+    meas_sigma_floor_m: Pos = 0.003
+    meas_lateral_ratio: Pos = 0.3
+    bounce_accel_mps2: Pos = 60.0
+    bounce_band_m: Pos = 0.15
     kalman: KalmanConfig = Field(default_factory=KalmanConfig)
+    ekf: EkfConfig = Field(default_factory=EkfConfig)
 
 
 class ControlConfig(_Model):
@@ -324,6 +416,7 @@ class RigConfig(_Model):
     ball: BallConfig = Field(default_factory=BallConfig)
     robot: RobotConfig = Field(default_factory=RobotConfig)
     tracer: TracerConfig = Field(default_factory=TracerConfig)
+    vision: VisionConfig = Field(default_factory=VisionConfig)
     predictor: PredictorConfig = Field(default_factory=PredictorConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
     can: CanConfig = Field(default_factory=CanConfig)
