@@ -212,6 +212,18 @@ class RobotConfig(_Model):
     stroke_depth_m: Pos = 0.10
     watchdog_s: Pos = 0.100
     feedback_period_s: Pos = 0.014
+    # core.sim.robot: the actuator lags the reported intermediate setpoint by motor_lag_s;
+    # the planner saturates at these actuator limits (above the setpoint limits).
+    motor_lag_s: NonNeg = 0.007
+    actuator_v_max_mps: Pos = 6.0
+    actuator_a_max_mps2: Pos = 80.0
+
+    @model_validator(mode="after")
+    def _stroke_timing(self) -> RobotConfig:
+        if not self.stroke_latency_s < self.stroke_duration_s:
+            raise ValueError(f"stroke_latency_s ({self.stroke_latency_s}) must be below "
+                             f"stroke_duration_s ({self.stroke_duration_s})")
+        return self
 
 
 class TracerConfig(_Model):
@@ -384,9 +396,19 @@ class BallPhysicsConfig(_Model):
 
 
 class CameraEffectsConfig(_Model):
+    """Simulated camera effects (core.sim.camera). noise_sigma: sensor noise std (grey
+    levels). flicker: global gain 1 + A sin(2 pi flicker_hz t + phi). motion_blur: integrate
+    the ball over exposure_s using its velocity relative to the lens. occlusion_rate:
+    probability per frame that a foreground object starts covering part of the ball (2-5
+    frames). distractor_rate: share of 1-s windows in which an orange distractor (cap,
+    shirt, poster, second ball) is present, fixed in the world. render_background: room,
+    table and people (off: plain grey)."""
+
     noise_sigma: NonNeg = 3.0
     flicker_amplitude: Prob = 0.05
+    flicker_hz: Annotated[float, Field(ge=0, le=1000)] = 100.3
     motion_blur: bool = True
+    exposure_s: Annotated[float, Field(ge=0, le=0.05)] = 0.004
     occlusion_rate: Prob = 0.02
     distractor_rate: Prob = 0.05
     render_background: bool = True
