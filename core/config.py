@@ -362,6 +362,10 @@ class ControlConfig(_Model):
     tracking_d_hz_x: Pos = 0.50
     tracking_p_z: Pos = 0.43
     tracking_d_hz_z: Pos = 0.45
+    # The seed's P acts in its own units; this maps it onto a metre-per-metre setpoint
+    # increment per frame so the closed loop matches the seed's step response (~90 % in
+    # ~0.3-0.4 s incl. delay, modest overshoot). u = r + scale * P (e + T_d de/dt).
+    tracking_scale: Pos = 0.28
     pid_p: Pos = 1.0
     pid_i_hz: Pos = 0.45
     pid_d_hz: Pos = 0.75

@@ -1,0 +1,175 @@
+"""The mode-dependent controller: what setpoint (and hit command) to send this frame.
+
+Modes (SPEC section 5):
+    idle            setpoint = the park position.
+    tracking        PD on the camera error (``core.control.tracking``), a setpoint per
+                    camera frame with a ball in focus; hold the last one otherwise, park when
+                    the ball has been gone for ``lost_park_s``. No hit command (no prediction).
+    kalman/poly/ekf setpoint = the predicted impact (x, z) on the plane Y = 0, clamped to the
+                    workspace and refreshed whenever the estimate improves; the robot's own
+                    PID position loop moves the paddle there. The hit command is timed from
+                    the predicted impact time and the stroke latency (``core.control.hit``).
+                    After the predicted impact has passed the paddle returns to park.
+    identification  an injected experiment (``set_identification``) supplies the setpoint
+                    (the white-noise experiment of SPEC section 7); without one, park.
+
+Every setpoint passes the ``SetpointLimiter`` of ``core.control.limits`` when one is given
+(workspace clamp, velocity and acceleration limits: the one place for safety); the target
+itself is clamped to the workspace here so the telemetry shows what is commanded.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.config import RigConfig, WorkspaceConfig
+from core.control.hit import HitTimer
+from core.control.tracking import TrackingPD
+from core.frames import HitCommand, Impact
+from core.telemetry import PREDICTION_MODES, Mode
+
+#: hook(now_s, robot_xyz | None, camera_err_xz | None) -> setpoint xyz (identification)
+IdentificationHook = Callable[[float, np.ndarray | None, np.ndarray | None], np.ndarray]
+
+
+def clamp_to_workspace(xyz: np.ndarray, ws: WorkspaceConfig) -> np.ndarray:
+    """The nearest point of the workspace box (robot frame, m); NaN is refused."""
+    p = np.asarray(xyz, dtype=np.float64)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ValueError(f"setpoint must be 3 finite numbers, got {xyz!r}")
+    lo = np.array([ws.x_min_m, ws.y_min_m, ws.z_min_m])
+    hi = np.array([ws.x_max_m, ws.y_max_m, ws.z_max_m])
+    return np.minimum(np.maximum(p, lo), hi)
+
+
+def in_workspace_xz(x_m: float, z_m: float, ws: WorkspaceConfig) -> bool:
+    """Whether an impact point (x, z) lies inside the workspace."""
+    return ws.x_min_m <= x_m <= ws.x_max_m and ws.z_min_m <= z_m <= ws.z_max_m
+
+
+@dataclass(frozen=True, slots=True)
+class ControlInput:
+    """What the controller sees on one step.
+
+    camera_err_xz_m: ball minus paddle centre in X and Z from this frame's measurement
+    (tracking), or None. impact: the predictor's current estimate, or None. new_ball: the
+    loop decided this observation starts a new ball (re-arms the hit command).
+    """
+
+    now_s: float
+    robot_xyz: np.ndarray | None = None
+    impact: Impact | None = None
+    camera_err_xz_m: np.ndarray | None = None
+    t_capture_s: float | None = None
+    new_ball: bool = False
+    ball_seen: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class ControlOutput:
+    target_xyz: np.ndarray  # what the mode asks for, clamped to the workspace
+    setpoint_xyz: np.ndarray  # after the limiter: what goes on the bus
+    hit: HitCommand | None = None
+
+
+class Controller:
+    """Mode switch + tracking PD + impact setpoint + hit timing (+ identification hook)."""
+
+    def __init__(self, cfg: RigConfig, limiter=None, lost_park_s: float = 0.5,
+                 return_after_s: float = 0.25) -> None:
+        self.cfg = cfg
+        self.ws = cfg.workspace
+        self.park = clamp_to_workspace(np.array(cfg.workspace.park_xyz_m), self.ws)
+        self.limiter = limiter
+        self.lost_park_s = float(lost_park_s)
+        self.return_after_s = float(return_after_s)
+        self.pd = TrackingPD(cfg.control, y_hold_m=float(self.park[1]))
+        self.hit_timer = HitTimer(cfg.robot.stroke_latency_s, cfg.camera.frame_period_s)
+        self._mode = Mode.IDLE
+        self._target = self.park.copy()
+        self._last_seen_s: float | None = None
+        self._last_impact: Impact | None = None
+        self._ident: IdentificationHook | None = None
+
+    # ------------------------------------------------------------------ mode handling
+    @property
+    def mode(self) -> Mode:
+        return self._mode
+
+    def set_mode(self, mode: Mode) -> None:
+        """Switch mode; every mode starts from a clean state (no stale impact or D term)."""
+        self._mode = Mode(mode)
+        self.pd.reset()
+        self.hit_timer.reset()
+        self._last_impact = None
+        self._last_seen_s = None
+
+    def set_identification(self, hook: IdentificationHook | None) -> None:
+        """Attach (or detach) the identification experiment used in identification mode."""
+        self._ident = hook
+
+    @property
+    def target_xyz(self) -> np.ndarray:
+        return self._target.copy()
+
+    # ------------------------------------------------------------------------- step
+    def step(self, inp: ControlInput) -> ControlOutput:
+        hit = None
+        if inp.new_ball:
+            self.hit_timer.reset()
+            self.pd.reset()
+            self._last_impact = None
+        if inp.ball_seen:
+            self._last_seen_s = inp.now_s
+        mode = self._mode
+        if mode == Mode.IDLE:
+            target = self.park
+        elif mode == Mode.TRACKING:
+            target = self._tracking(inp)
+        elif mode in PREDICTION_MODES:
+            target, hit = self._prediction(inp)
+        elif mode == Mode.IDENTIFICATION:
+            target = self.park if self._ident is None else np.asarray(
+                self._ident(inp.now_s, inp.robot_xyz, inp.camera_err_xz_m), dtype=np.float64)
+        else:  # pragma: no cover - Mode is closed
+            target = self.park
+        target = clamp_to_workspace(target, self.ws)
+        self._target = target
+        setpoint = target if self.limiter is None else self._limit(target, inp.now_s)
+        return ControlOutput(target_xyz=target, setpoint_xyz=setpoint, hit=hit)
+
+    def _limit(self, target: np.ndarray, now_s: float) -> np.ndarray:
+        out = self.limiter.limit(target, now_s)
+        return np.asarray(out, dtype=np.float64)
+
+    def _lost_for(self, now_s: float) -> float:
+        return np.inf if self._last_seen_s is None else now_s - self._last_seen_s
+
+    def _tracking(self, inp: ControlInput) -> np.ndarray:
+        if inp.camera_err_xz_m is not None and inp.robot_xyz is not None:
+            t = inp.t_capture_s if inp.t_capture_s is not None else inp.now_s
+            return self.pd.step(inp.camera_err_xz_m, inp.robot_xyz, t)
+        if self._lost_for(inp.now_s) > self.lost_park_s:
+            self.pd.reset()
+            return self.park
+        return self._target  # hold
+
+    def _prediction(self, inp: ControlInput) -> tuple[np.ndarray, HitCommand | None]:
+        imp = inp.impact
+        if imp is not None and np.isfinite([imp.x_m, imp.z_m, imp.t_s]).all():
+            self._last_impact = imp
+        last = self._last_impact
+        if last is None:
+            return self.park, None
+        if inp.now_s > last.t_s + self.return_after_s:
+            # the ball has passed: back to the ready position, re-arm for the next one
+            self._last_impact = None
+            self.hit_timer.reset()
+            return self.park, None
+        # setpoint = predicted impact (x, z) on the impact plane (y = park depth, ~0)
+        target = np.array([last.x_m, self.park[1], last.z_m])
+        hit = self.hit_timer.update(last, inp.now_s)
+        return target, hit

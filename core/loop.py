@@ -1,0 +1,315 @@
+"""The visual-control loop as a pure step function over (frame, robot state, clock).
+
+One ``ControlLoop.step(frame, robot, now_s)`` per delivered camera frame (or with
+``frame=None`` when only the robot state moved on):
+
+    frame --vision--> focus features --pose--> ball rel. lens (camera frame)
+          --robot frame--> ball in the robot frame (lens position at capture time)
+          --predict--> impact (x, z, t) --control--> setpoint (+ hit command)
+
+The same code runs in real time for the booth and on simulated time for tests and the
+evaluation: nothing here reads a clock, sleeps, or touches a device. Each stage is timed
+(``timings_ms`` in the telemetry: vision, pose, predict, control, total). Garbage in (a
+frame of the wrong shape or type, a stale frame, an exception in a stage) never raises:
+the step reports a fault string in the telemetry and keeps the previous good state.
+
+Mode switches and tracer updates are queued and take effect at the start of the next step
+(that is, on the next frame). A new ball is declared (predictor reset, hit re-armed) when
+the ball was not observed for ``new_ball_gap_s``, when the previous predicted impact is
+more than ``return_after_s`` in the past, or when the ball jumps back up the table by more
+than ``new_ball_jump_m`` (the next launcher shot).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.config import RigConfig, TracerConfig
+from core.control.controller import ControlInput, Controller
+from core.frames import (
+    BallObservation,
+    Frame,
+    HitCommand,
+    Impact,
+    RobotState,
+    Setpoint,
+)
+from core.telemetry import PREDICTION_MODES, ImpactRec, Mode, Telemetry
+
+STAGES = ("vision", "pose", "predict", "control")
+
+
+@dataclass(frozen=True, slots=True)
+class StepOutput:
+    setpoint: Setpoint | None
+    hit: HitCommand | None
+    telemetry: Telemetry
+    observation: BallObservation | None = None
+    impact: Impact | None = None
+
+
+def _vec(a) -> tuple[float, float, float]:
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+@dataclass
+class _BallState:
+    last_obs: BallObservation | None = None
+    last_obs_s: float | None = None
+    impact: Impact | None = None
+    n_obs: int = 0
+    new_pending: bool = False
+    extra: dict = field(default_factory=dict)
+
+
+def _default_limiter(cfg: RigConfig):
+    try:
+        from core.control.limits import SetpointLimiter
+    except ImportError:  # pragma: no cover - limits.py is part of the package
+        return None
+    return SetpointLimiter(cfg.workspace)
+
+
+class ControlLoop:
+    """vision -> pose -> robot frame -> predictor -> controller, one step per frame."""
+
+    def __init__(self, cfg: RigConfig, mode: Mode = Mode.IDLE, *, limiter=None,
+                 perf_counter: Callable[[], float] = time.perf_counter,
+                 new_ball_gap_s: float = 0.25, new_ball_jump_m: float = 0.5,
+                 return_after_s: float = 0.25, path_samples: int = 30) -> None:
+        self.cfg = cfg
+        self._pc = perf_counter
+        self.new_ball_gap_s = float(new_ball_gap_s)
+        self.new_ball_jump_m = float(new_ball_jump_m)
+        self.return_after_s = float(return_after_s)
+        self.path_samples = int(path_samples)
+        self._build(cfg, limiter)
+        self._mode = Mode.IDLE
+        self._pending_mode: Mode | None = Mode(mode)
+        self._pending_tracer: TracerConfig | None = None
+        self._ball = _BallState()
+        self._seq = -1
+        self._last_setpoint: Setpoint | None = None
+        self._apply_pending()
+
+    def _build(self, cfg: RigConfig, limiter) -> None:
+        from core.pose.monocular import PoseEstimator
+        from core.predict.measurements import RobotHistory
+        from core.vision.pipeline import VisionPipeline
+
+        self.vision = VisionPipeline(cfg)
+        self.pose = PoseEstimator(cfg)
+        self.history = RobotHistory()
+        self.controller = Controller(
+            cfg, limiter=limiter if limiter is not None else _default_limiter(cfg),
+            return_after_s=self.return_after_s)
+        self.predictor = None
+
+    # ------------------------------------------------------------------ commands
+    @property
+    def mode(self) -> Mode:
+        return self._mode
+
+    def set_mode(self, mode: Mode) -> None:
+        """Queue a mode switch; it takes effect at the start of the next step."""
+        self._pending_mode = Mode(mode)
+
+    def set_tracer(self, tracer: TracerConfig) -> None:
+        """Queue new tracer thresholds; they take effect on the next frame."""
+        if not isinstance(tracer, TracerConfig):
+            tracer = TracerConfig.model_validate(tracer)
+        self._pending_tracer = tracer
+
+    def _apply_pending(self) -> None:
+        if self._pending_tracer is not None:
+            self.vision.set_tracer(self._pending_tracer)
+            self.cfg = self.cfg.model_copy(update={"tracer": self._pending_tracer})
+            self._pending_tracer = None
+        if self._pending_mode is not None:
+            mode, self._pending_mode = self._pending_mode, None
+            self._mode = mode
+            self.controller.set_mode(mode)
+            self.predictor = self._make_predictor(mode)
+            self._ball = _BallState()
+
+    def _make_predictor(self, mode: Mode):
+        if mode not in PREDICTION_MODES:
+            return None
+        from core.predict.base import make_predictor
+
+        return make_predictor(mode.value, self.cfg)
+
+    # ---------------------------------------------------------------------- step
+    def step(self, frame: Frame | None, robot: RobotState | None, now_s: float) -> StepOutput:
+        """Process one frame (or none) with the newest robot state at loop time ``now_s``."""
+        self._apply_pending()
+        pc = self._pc
+        t_start = pc()
+        faults: list[str] = []
+        timings = dict.fromkeys(STAGES, 0.0)
+        robot_xyz = None
+        if robot is not None:
+            robot_xyz = np.asarray(robot.xyz_robot, dtype=np.float64)
+            if robot_xyz.shape == (3,) and np.all(np.isfinite(robot_xyz)):
+                self.history.add(robot)
+            else:
+                faults.append("robot: non-finite position feedback ignored")
+                robot_xyz = None
+
+        tel = dict(t_s=float(now_s), mode=self._mode, seq=self._seq)
+        obs = None
+        cam_err = None
+        t_capture = None
+        ball_seen = False
+        if frame is not None:
+            ok, why = self._check_frame(frame, now_s)
+            if not ok:
+                faults.append(why)
+            else:
+                self._seq = int(frame.seq)
+                tel["seq"] = self._seq
+                t_capture = float(frame.t_capture_s)
+                tel["t_capture_s"] = t_capture
+                obs, cam_err = self._perceive(frame, now_s, tel, timings, faults)
+                ball_seen = obs is not None or cam_err is not None
+
+        # ----------------------------------------------------------- predict
+        t0 = pc()
+        new_ball = False
+        impact = self._ball.impact
+        if obs is not None:
+            new_ball = self._is_new_ball(obs, now_s)
+            if new_ball:
+                self._ball = _BallState()
+                if self.predictor is not None:
+                    self.predictor.reset()
+            self._ball.last_obs, self._ball.last_obs_s = obs, now_s
+            self._ball.n_obs += 1
+            if self.predictor is not None:
+                try:
+                    imp = self.predictor.update(obs)
+                except Exception as err:  # a predictor must never take the loop down
+                    faults.append(f"predict: {type(err).__name__}: {err}")
+                    imp = None
+                if imp is not None and np.isfinite([imp.x_m, imp.z_m, imp.t_s]).all():
+                    self._ball.impact = imp
+            impact = self._ball.impact
+        timings["predict"] = (pc() - t0) * 1e3
+
+        # ----------------------------------------------------------- control
+        t0 = pc()
+        out = self.controller.step(ControlInput(
+            now_s=float(now_s), robot_xyz=robot_xyz, impact=impact if obs is not None else None,
+            camera_err_xz_m=cam_err, t_capture_s=t_capture, new_ball=new_ball,
+            ball_seen=ball_seen))
+        sp = out.setpoint_xyz
+        setpoint = Setpoint(float(sp[0]), float(sp[1]), float(sp[2]), t_s=float(now_s))
+        self._last_setpoint = setpoint
+        timings["control"] = (pc() - t0) * 1e3
+        timings["total"] = (pc() - t_start) * 1e3
+
+        if impact is not None:
+            cov = impact.covariance
+            sx = sz = None
+            if cov is not None:
+                c = np.asarray(cov, dtype=np.float64)
+                if c.shape == (2, 2) and np.all(np.isfinite(c)):
+                    sx, sz = float(np.sqrt(max(c[0, 0], 0))), float(np.sqrt(max(c[1, 1], 0)))
+            tel["impact"] = ImpactRec(x_m=float(impact.x_m), z_m=float(impact.z_m),
+                                      t_s=float(impact.t_s), sigma_x_m=sx, sigma_z_m=sz)
+            tel["bounces"] = [(float(b[1]), float(b[2]), float(b[3])) for b in impact.bounces]
+            if obs is not None and self.predictor is not None:
+                tel["predicted_path"] = self._path()
+        if robot_xyz is not None:
+            tel["robot_xyz"] = _vec(robot_xyz)
+            lo = self.cfg.calibration.lens_offset_m
+            tel["lens_xyz"] = _vec(robot_xyz + np.asarray(lo))
+        tel["setpoint_xyz"] = _vec(sp)
+        tel["timings_ms"] = timings
+        tel["faults"] = faults
+        telemetry = Telemetry(**tel)
+        return StepOutput(setpoint=setpoint, hit=out.hit, telemetry=telemetry,
+                          observation=obs, impact=impact)
+
+    # ----------------------------------------------------------------- helpers
+    def _check_frame(self, frame: Frame, now_s: float) -> tuple[bool, str]:
+        img = getattr(frame, "image", None)
+        if not isinstance(img, np.ndarray):
+            return False, f"frame: image is {type(img).__name__}, not an array"
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            return False, f"frame: image must be HxWx3 uint8, got {img.shape} {img.dtype}"
+        cam = self.cfg.camera
+        if img.shape[0] != cam.height_px or img.shape[1] != cam.width_px:
+            return False, (f"frame: image is {img.shape[1]}x{img.shape[0]}, "
+                           f"configured {cam.width_px}x{cam.height_px}")
+        t = frame.t_capture_s
+        if not isinstance(t, (int, float)) or not np.isfinite(t):
+            return False, f"frame: capture time {t!r} is not a finite number"
+        if now_s - t > cam.max_frame_age_s:
+            return False, f"frame: stale ({(now_s - t) * 1e3:.0f} ms old)"
+        if t > now_s + 1e-6:
+            return False, "frame: captured in the future"
+        return True, ""
+
+    def _perceive(self, frame: Frame, now_s: float, tel: dict, timings: dict,
+                  faults: list[str]):
+        pc = self._pc
+        t0 = pc()
+        try:
+            focus = self.vision.process(frame)
+        except Exception as err:  # garbage frame: report, keep the previous state
+            faults.append(f"vision: {type(err).__name__}: {err}")
+            focus = None
+        timings["vision"] = (pc() - t0) * 1e3
+        if focus is None:
+            return None, None
+        feats = focus.features
+        tel["focus"] = True
+        tel["trace_id"] = getattr(focus, "trace_id", None)
+        tel["ball_px"] = (float(feats.col_c), float(feats.row_c))
+        t0 = pc()
+        obs = cam_err = None
+        try:
+            meas = self.pose.estimate(feats, frame.t_capture_s)
+            xyz_cam = np.asarray(meas.xyz_camera, dtype=np.float64)
+            if not np.all(np.isfinite(xyz_cam)):
+                raise ValueError("non-finite pose")
+            lo = np.asarray(self.cfg.calibration.lens_offset_m)
+            cam_err = np.array([xyz_cam[0] + lo[0], xyz_cam[2] + lo[2]])
+            from core.predict.measurements import to_robot_frame
+
+            t_deliv = frame.t_delivered_s if frame.t_delivered_s is not None else now_s
+            obs = to_robot_frame(meas, self.history, self.cfg, t_deliv)
+            if obs is not None:
+                tel["ball_xyz_robot"] = _vec(obs.xyz_robot)
+        except Exception as err:
+            faults.append(f"pose: {type(err).__name__}: {err}")
+        timings["pose"] = (pc() - t0) * 1e3
+        return obs, cam_err
+
+    def _is_new_ball(self, obs: BallObservation, now_s: float) -> bool:
+        b = self._ball
+        if b.last_obs is None or b.last_obs_s is None:
+            return True
+        if now_s - b.last_obs_s > self.new_ball_gap_s:
+            return True
+        if b.impact is not None and now_s > b.impact.t_s + self.return_after_s:
+            return True
+        dy = float(obs.xyz_robot[1] - b.last_obs.xyz_robot[1])
+        return dy > self.new_ball_jump_m
+
+    def _path(self) -> list[tuple[float, float, float]]:
+        try:
+            pts = self.predictor.predicted_path(self.path_samples)
+        except Exception:
+            return []
+        out = []
+        for p in pts or []:
+            a = np.asarray(p, dtype=np.float64).ravel()
+            if a.size >= 3 and np.all(np.isfinite(a[-3:])):
+                out.append(_vec(a[-3:]))
+        return out

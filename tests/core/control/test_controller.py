@@ -1,0 +1,88 @@
+"""Mode-dependent controller: park, tracking, impact setpoints, hit command, clamping."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.config import RigConfig
+from core.control.controller import (
+    ControlInput,
+    Controller,
+    clamp_to_workspace,
+    in_workspace_xz,
+)
+from core.frames import Impact
+from core.telemetry import Mode
+
+
+def test_idle_parks(rig):
+    c = Controller(rig)
+    out = c.step(ControlInput(now_s=0.0, impact=Impact(0.5, 0.3, 1.0)))
+    assert np.allclose(out.target_xyz, rig.workspace.park_xyz_m)
+    assert out.hit is None
+
+
+def test_prediction_goes_to_the_clamped_impact_and_fires_once(rig):
+    c = Controller(rig)
+    c.set_mode(Mode.KALMAN)
+    out = c.step(ControlInput(now_s=0.2, impact=Impact(0.3, 0.1, 1.0)))
+    assert np.allclose(out.target_xyz, [0.3, 0.0, 0.1])
+    out = c.step(ControlInput(now_s=0.4, impact=Impact(1.3, -0.5, 1.0)))  # outside
+    assert np.allclose(out.target_xyz, [rig.workspace.x_max_m, 0.0, rig.workspace.z_min_m])
+    # no new estimate: hold the last one
+    out = c.step(ControlInput(now_s=0.5))
+    assert out.target_xyz[0] == rig.workspace.x_max_m
+    hits = [c.step(ControlInput(now_s=t)).hit for t in np.arange(0.6, 1.0, 0.02)]
+    fired = [h for h in hits if h is not None]
+    assert len(fired) == 1
+    assert fired[0].t_start_s == pytest.approx(1.0 - rig.robot.stroke_latency_s)
+    # after the impact has passed: back to park
+    out = c.step(ControlInput(now_s=1.5))
+    assert np.allclose(out.target_xyz, rig.workspace.park_xyz_m)
+
+
+def test_tracking_holds_then_parks_when_the_ball_is_lost(rig):
+    c = Controller(rig)
+    c.set_mode(Mode.TRACKING)
+    r = np.array([0.0, 0.0, 0.2])
+    out = c.step(ControlInput(now_s=0.0, robot_xyz=r, camera_err_xz_m=np.array([0.1, 0.0]),
+                              t_capture_s=0.0, ball_seen=True))
+    x1 = rig.control.tracking_scale * 0.57 * 0.1
+    assert out.target_xyz[0] == pytest.approx(x1)
+    held = c.step(ControlInput(now_s=0.1, robot_xyz=r))
+    assert held.target_xyz[0] == pytest.approx(x1)
+    parked = c.step(ControlInput(now_s=1.0, robot_xyz=r))
+    assert np.allclose(parked.target_xyz, rig.workspace.park_xyz_m)
+
+
+def test_identification_hook(rig):
+    c = Controller(rig)
+    c.set_mode(Mode.IDENTIFICATION)
+    assert np.allclose(c.step(ControlInput(now_s=0)).target_xyz, rig.workspace.park_xyz_m)
+    c.set_identification(lambda t, r, e: np.array([0.1, 0.0, 0.3]))
+    assert np.allclose(c.step(ControlInput(now_s=0)).target_xyz, [0.1, 0.0, 0.3])
+
+
+def test_nan_target_is_refused(rig):
+    with pytest.raises(ValueError, match="finite"):
+        clamp_to_workspace(np.array([np.nan, 0, 0]), rig.workspace)
+
+
+finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
+_WS = RigConfig().workspace
+
+
+@settings(max_examples=200, deadline=None)
+@given(x=finite, z=finite, t=st.floats(0.1, 5.0))
+def test_clamped_setpoint_never_leaves_the_workspace(x, z, t):
+    c = Controller(RigConfig())
+    c.set_mode(Mode.EKF)
+    out = c.step(ControlInput(now_s=0.0, impact=Impact(x, z, t)))
+    for p in (out.target_xyz, out.setpoint_xyz):
+        assert _WS.x_min_m <= p[0] <= _WS.x_max_m
+        assert _WS.y_min_m <= p[1] <= _WS.y_max_m
+        assert _WS.z_min_m <= p[2] <= _WS.z_max_m
+    assert in_workspace_xz(out.target_xyz[0], out.target_xyz[2], _WS)
