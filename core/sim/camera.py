@@ -1,0 +1,617 @@
+"""The eye-in-hand camera: the truth forward model and the image renderer.
+
+Geometry (ground truth = ``CameraConfig``; the product only ever sees ``CalibrationConfig``)
+
+1. A point ``p = (X, Y, Z)`` relative to the lens, robot-parallel axes (``xyz_camera``), is
+   turned into sensor coordinates by the CCD rotation ``M``::
+
+       p_s = M p,   M = Rz(-rz) Rx(-rx)      (rz = ccd_rot_z_deg, rx = ccd_rot_x_deg)
+
+   so a ray along robot +Y lands at ``x_s / y_s = tan(rz)`` and
+   ``-z_s / y_s = tan(rx) / cos(rz)``: the optical-axis pixel sits at about
+   ``(W/2 + lambda_p tan rz, H/2 + lambda_p tan rx)`` (``optical_axis_pixel`` gives it
+   exactly; (+41.5, +75.4) px for the defaults).
+2. Pinhole, normalised undistorted coordinates about the image centre (the principal point
+   ``(W/2, H/2)``)::
+
+       x_u = x_s / y_s,   y_u = -z_s / y_s          (y grows downward, like rows)
+
+3. Barrel distortion, the seed's single-coefficient model about the image centre::
+
+       x_u = x_d (1 + kappa r_d^2),   r_d^2 = x_d^2 + y_d^2
+
+   The renderer applies the *inverse* (solve ``kappa r_d^3 + r_d - r_u = 0`` by Newton) so
+   that the product's correction of the forward model is exact.
+4. Pixels: ``col = W/2 + lambda_p x_d``, ``row = H/2 + lambda_p y_d`` (integer col/row are
+   pixel centres, as in OpenCV moments).
+
+The ball is rendered as the true perspective image of a sphere: every pixel's ray (through
+the inverse of steps 1-4, precomputed once) is intersected with the sphere, so the
+off-axis stretch (appendix A), partial visibility at the border and distortion are all in the
+picture without a formula for them. ``RenderTruth`` reports what was drawn (tests and
+benchmarks only; the product never reads it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from core.config import CameraConfig, RigConfig
+
+#: Ball albedo, BGR (orange).
+BALL_BGR = np.array([20.0, 110.0, 240.0], dtype=np.float32)
+#: Background colour when ``sim.camera.render_background`` is off.
+PLAIN_BACKGROUND_BGR = (60, 60, 60)
+#: Direction toward the (ceiling) light, robot frame.
+LIGHT_DIR = np.array([-0.25, -0.45, 0.86], dtype=np.float32) / np.float32(
+    np.linalg.norm([-0.25, -0.45, 0.86])
+)
+_NEAR_M = 0.02  # near clipping distance along the sensor axis
+_MASK64 = (1 << 64) - 1
+
+
+# --------------------------------------------------------------------------- geometry
+def ccd_rotation(cam: CameraConfig) -> np.ndarray:
+    """M (3x3): robot-parallel lens coordinates -> sensor coordinates, ``p_s = M p``."""
+    rz = -math.radians(cam.ccd_rot_z_deg)
+    rx = -math.radians(cam.ccd_rot_x_deg)
+    cz, sz, cx, sx = math.cos(rz), math.sin(rz), math.cos(rx), math.sin(rx)
+    rot_z = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+    rot_x = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+    return rot_z @ rot_x
+
+
+def image_centre(cam: CameraConfig) -> tuple[float, float]:
+    """The principal point / distortion centre (W/2, H/2) in (col, row)."""
+    return cam.width_px / 2.0, cam.height_px / 2.0
+
+
+def distort_radius(r_u: np.ndarray, kappa: float) -> np.ndarray:
+    """Solve ``r_u = r_d (1 + kappa r_d^2)`` for r_d (Newton, vectorised).
+
+    For kappa < 0 the forward map peaks at r = 1/sqrt(-3 kappa); radii beyond are clamped
+    there (they lie far outside any sensible field of view)."""
+    r_u = np.asarray(r_u, dtype=np.float64)
+    if kappa == 0.0:
+        return r_u.copy()
+    r_d = r_u / (1.0 + kappa * r_u * r_u)
+    if kappa < 0:
+        r_max = 1.0 / math.sqrt(-3.0 * kappa)
+        r_u = np.minimum(r_u, r_max * (1.0 + kappa * r_max * r_max))
+        r_d = np.minimum(r_d, r_max)
+    for _ in range(8):
+        # f(r) = kappa r^3 + r - r_u ;  f'(r) = 3 kappa r^2 + 1
+        f = kappa * r_d**3 + r_d - r_u
+        r_d = r_d - f / (3.0 * kappa * r_d * r_d + 1.0)
+    return r_d
+
+
+def project_points(xyz_camera: np.ndarray, cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Project (N, 3) lens-relative robot-parallel points. Returns ((N, 2) col/row, (N,) bool
+    in front of the lens). Points behind the lens get NaN pixels."""
+    p = np.atleast_2d(np.asarray(xyz_camera, dtype=np.float64))
+    ps = p @ ccd_rotation(cam).T
+    front = ps[:, 1] > 1e-9
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # x_u = x_s / y_s ; y_u = -z_s / y_s
+        xu = np.where(front, ps[:, 0] / ps[:, 1], np.nan)
+        yu = np.where(front, -ps[:, 2] / ps[:, 1], np.nan)
+        r_u = np.hypot(xu, yu)
+        r_d = distort_radius(np.nan_to_num(r_u), cam.kappa)
+        scale = np.where(r_u > 1e-12, r_d / np.where(r_u > 1e-12, r_u, 1.0), 1.0)
+    c0, r0 = image_centre(cam)
+    lam = cam.image_distance_px
+    px = np.stack([c0 + lam * xu * scale, r0 + lam * yu * scale], axis=1)
+    return px, front
+
+
+def project_point(xyz_camera: np.ndarray, cam: CameraConfig) -> tuple[float, float]:
+    """(col, row) of one lens-relative robot-parallel point; raises if behind the lens."""
+    px, front = project_points(np.asarray(xyz_camera, dtype=np.float64).reshape(1, 3), cam)
+    if not front[0]:
+        raise ValueError(f"point {tuple(xyz_camera)} is not in front of the lens")
+    return float(px[0, 0]), float(px[0, 1])
+
+
+def optical_axis_pixel(cam: CameraConfig) -> tuple[float, float]:
+    """Pixel (col, row) hit by the ray through the lens parallel to robot +Y."""
+    return project_point(np.array([0.0, 1.0, 0.0]), cam)
+
+
+def pixel_rays(cols: np.ndarray, rows: np.ndarray, cam: CameraConfig) -> np.ndarray:
+    """Unit ray directions (..., 3), robot-parallel axes, for (sub-)pixel positions."""
+    c0, r0 = image_centre(cam)
+    lam = cam.image_distance_px
+    xd = (np.asarray(cols, dtype=np.float64) - c0) / lam
+    yd = (np.asarray(rows, dtype=np.float64) - r0) / lam
+    # x_u = x_d (1 + kappa r_d^2)
+    k = 1.0 + cam.kappa * (xd * xd + yd * yd)
+    xu, yu = xd * k, yd * k
+    s = np.stack([xu, np.ones_like(xu), -yu], axis=-1)  # sensor-frame direction
+    d = s @ ccd_rotation(cam)  # M^T s, row-vector form
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+# --------------------------------------------------------------------------- randomness
+def _splitmix(x: int) -> int:
+    x = (x + 0x9E3779B97F4A7C15) & _MASK64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return x ^ (x >> 31)
+
+
+def hash_u01(*keys: int) -> float:
+    """A deterministic uniform in [0, 1) from integer keys (counter-based randomness, so a
+    frame's effects depend only on (seed, frame index), not on the call history)."""
+    h = 0x1234567
+    for k in keys:
+        h = _splitmix(h ^ (k & _MASK64))
+    return (h >> 11) / float(1 << 53)
+
+
+# --------------------------------------------------------------------------- truth
+@dataclass
+class RenderTruth:
+    """What the renderer drew (tests/benchmarks only; the product never reads it).
+
+    centre_px: projection of the ball centre (None when behind the lens / no ball).
+    area_px: ball area inside the image (anti-aliased coverage sum), before occlusion and
+    blur. occluded_fraction: share of that area covered by a foreground object.
+    distractors_px: (col, row, radius_px) of orange distractors in view.
+    """
+
+    visible: bool = False
+    fully_in_view: bool = False
+    centre_px: tuple[float, float] | None = None
+    area_px: float = 0.0
+    occluded_fraction: float = 0.0
+    distractors_px: list[tuple[float, float, float]] = field(default_factory=list)
+    flicker_gain: float = 1.0
+    blur_px: float = 0.0
+
+
+# --------------------------------------------------------------------------- the world
+@dataclass
+class _Poly:
+    pts_robot: np.ndarray  # (N, 3), edges already subdivided
+    bgr: tuple[int, int, int]
+    alpha: float = 1.0  # < 1: see-through (the net)
+
+
+@dataclass
+class _Blob:
+    """A world-fixed ellipse facing the camera (people, caps, posters, a second ball)."""
+
+    xyz_robot: np.ndarray
+    half_w_m: float
+    half_h_m: float
+    bgr: tuple[int, int, int]
+    orange: bool = False
+
+
+def _subdivide(corners: list[tuple[float, float, float]], n: int = 12) -> np.ndarray:
+    pts = []
+    c = np.asarray(corners, dtype=np.float64)
+    for i in range(len(c)):
+        a, b = c[i], c[(i + 1) % len(c)]
+        for j in range(n):
+            pts.append(a + (b - a) * (j / n))
+    return np.asarray(pts)
+
+
+def _rect_y(x0: float, x1: float, y0: float, y1: float, z: float) -> list:
+    return [(x0, y0, z), (x1, y0, z), (x1, y1, z), (x0, y1, z)]
+
+
+class _World:
+    """Room, table, net, spectators and distractor candidates, robot frame."""
+
+    def __init__(self, cfg: RigConfig, rng: np.random.Generator) -> None:
+        t = cfg.table
+        zt = t.z_surface_m
+        hw = t.width_m / 2
+        y0, y1, yn = t.near_edge_y_m, t.far_edge_y_m, t.net_y_m
+        zf = zt - 0.76  # floor
+        zc = zf + 3.0  # ceiling
+        # side walls, near end of the modelled room (ahead of any lens position, so the
+        # near-plane clipping stays a fallback), far wall
+        xw, yb, yw = 4.0, 0.6, y1 + 5.0
+        polys: list[_Poly] = []
+
+        def add(corners: list, bgr: tuple[int, int, int]) -> None:
+            polys.append(_Poly(_subdivide(corners), bgr))
+
+        # room: far wall, side walls, floor, ceiling
+        add([(-xw, yw, zf), (xw, yw, zf), (xw, yw, zc), (-xw, yw, zc)], (170, 180, 185))
+        add([(-xw, yb, zf), (-xw, yw, zf), (-xw, yw, zc), (-xw, yb, zc)], (150, 165, 175))
+        add([(xw, yb, zf), (xw, yw, zf), (xw, yw, zc), (xw, yb, zc)], (145, 160, 170))
+        add(_rect_y(-xw, xw, yb, yw, zf), (70, 85, 100))
+        add(_rect_y(-xw, xw, yb, yw, zc), (200, 205, 205))
+        # structure on the far wall: windows/doors/banners (no orange)
+        for _ in range(5):
+            cx, w, zb, h = rng.uniform(-3.5, 3.0), rng.uniform(0.5, 1.4), rng.uniform(
+                zf + 0.3, zf + 1.2), rng.uniform(0.4, 1.4)
+            col = tuple(int(v) for v in rng.choice(
+                [(120, 90, 60), (200, 200, 190), (90, 110, 70), (60, 60, 60), (150, 120, 120)]))
+            add([(cx, yw - 0.01, zb), (cx + w, yw - 0.01, zb), (cx + w, yw - 0.01, zb + h),
+                 (cx, yw - 0.01, zb + h)], col)
+        # barriers around the play area (dark)
+        for x in (-2.2, 2.2):
+            add([(x, 0.5, zf), (x, y1 + 2.0, zf), (x, y1 + 2.0, zf + 0.7),
+                 (x, 0.5, zf + 0.7)], (50, 45, 40))
+        self.room = polys
+        self.people: list[_Blob] = []
+        palette = [(140, 60, 30), (40, 120, 40), (90, 90, 90), (120, 40, 100), (30, 30, 140),
+                   (180, 170, 160), (60, 40, 30)]
+        for _ in range(6):
+            x, y = rng.uniform(-3.0, 3.0), rng.uniform(y1 + 1.2, yw - 0.5)
+            torso = tuple(int(v) for v in palette[int(rng.integers(len(palette)))])
+            self.people.append(_Blob(np.array([x, y, zf + 1.2]), 0.22, 0.35, torso))
+            self.people.append(_Blob(np.array([x, y, zf + 0.45]), 0.16, 0.45, (60, 50, 45)))
+            self.people.append(_Blob(np.array([x, y, zf + 1.68]), 0.10, 0.12, (95, 120, 160)))
+        # table: apron, top (dark blue-green), white lines, net
+        tab: list[_Poly] = []
+
+        def addt(corners: list, bgr: tuple[int, int, int], alpha: float = 1.0) -> None:
+            tab.append(_Poly(_subdivide(corners), bgr, alpha))
+
+        addt([(-hw, y0, zt - 0.03), (hw, y0, zt - 0.03), (hw, y0, zt), (-hw, y0, zt)],
+             (40, 35, 25))
+        for xs in (-hw, hw):
+            addt([(xs, y0, zf), (xs, y0, zt), (xs, y1, zt), (xs, y1, zf)], (35, 30, 25))
+        addt(_rect_y(-hw, hw, y0, y1, zt), (235, 235, 235))
+        e = 0.02
+        addt(_rect_y(-hw + e, hw - e, y0 + e, y1 - e, zt), (80, 60, 15))
+        addt(_rect_y(-0.0015, 0.0015, y0, y1, zt), (235, 235, 235))
+        ov = 0.1525
+        addt([(-hw - ov, yn, zt), (hw + ov, yn, zt), (hw + ov, yn, zt + t.net_height_m),
+              (-hw - ov, yn, zt + t.net_height_m)], (45, 45, 45), 0.55)
+        addt([(-hw - ov, yn, zt + t.net_height_m - 0.015), (hw + ov, yn, zt + t.net_height_m
+              - 0.015), (hw + ov, yn, zt + t.net_height_m), (-hw - ov, yn, zt + t.net_height_m)],
+             (230, 230, 230))
+        self.table = tab
+        # orange distractor candidates (chosen per time window)
+        r = cfg.ball.radius_m
+        self.distractors: list[_Blob] = [
+            _Blob(np.array([rng.uniform(-1.5, 1.5), y1 + 2.0, zf + 1.75]), 0.11, 0.07,
+                  (25, 100, 235), orange=True),  # cap
+            _Blob(np.array([rng.uniform(-2.0, 2.0), y1 + 2.5, zf + 1.2]), 0.18, 0.25,
+                  (30, 115, 240), orange=True),  # shirt patch
+            _Blob(np.array([rng.uniform(-0.6, 0.6), rng.uniform(yn + 0.2, y1 - 0.1), zt + r]),
+                  r, r, (20, 110, 240), orange=True),  # second ball on the table
+            _Blob(np.array([rng.uniform(-1.5, 1.5), rng.uniform(1.5, 3.0), zf + r]), r, r,
+                  (20, 110, 240), orange=True),  # ball on the floor
+            _Blob(np.array([rng.uniform(-2.5, 2.5), yw - 0.02, zf + 1.6]), 0.4, 0.3,
+                  (20, 120, 245), orange=True),  # poster
+        ]
+
+
+# --------------------------------------------------------------------------- renderer
+class CameraRenderer:
+    """Render the BGR image of the eye-in-hand camera (ground truth: ``cfg.camera`` and
+    ``cfg.sim.camera``); deterministic from ``seed`` and the capture time."""
+
+    #: Distractors are drawn per window of this length (s); fixed in the world inside one.
+    DISTRACTOR_WINDOW_S = 1.0
+    #: Exposure sub-samples at most (motion blur).
+    MAX_BLUR_SAMPLES = 8
+
+    def __init__(self, cfg: RigConfig, seed: int = 0) -> None:
+        self.cfg = cfg
+        self.cam = cfg.camera
+        self.fx = cfg.sim.camera
+        self.seed = int(seed)
+        self.h, self.w = self.cam.height_px, self.cam.width_px
+        self._m = ccd_rotation(self.cam)
+        cols, rows = np.meshgrid(np.arange(self.w), np.arange(self.h))
+        rays = pixel_rays(cols, rows, self.cam).astype(np.float32)
+        self._rx = np.ascontiguousarray(rays[..., 0])
+        self._ry = np.ascontiguousarray(rays[..., 1])
+        self._rz = np.ascontiguousarray(rays[..., 2])
+        # angle between neighbouring pixel rays near the centre (rad per px)
+        c, r = self.w // 2, self.h // 2
+        self._rad_per_px = float(np.arccos(np.clip(np.dot(rays[r, c], rays[r, c + 1]), -1, 1)))
+        rng = np.random.default_rng(self.seed)
+        self._world = _World(cfg, rng)
+        self._plain = np.empty((self.h, self.w, 3), np.uint8)
+        self._plain[:] = PLAIN_BACKGROUND_BGR
+        self._wall = np.empty((self.h, self.w, 3), np.uint8)
+        self._wall[:] = (160, 170, 175)
+        w = self._world
+        allp = [p.pts_robot for p in (*w.room, *w.table)]
+        ends = np.cumsum([len(p) for p in allp])
+        self._poly_slices = list(zip([0, *ends[:-1]], ends, strict=True))
+        blobs = [b.xyz_robot for b in (*w.people, *w.distractors)]
+        self._n_blobs = len(blobs)
+        self._world_pts = np.vstack([*allp, np.asarray(blobs)])
+        pad = 32
+        sigma = self.fx.noise_sigma
+        noise = rng.normal(0.0, sigma, size=(self.h + pad, self.w + pad, 3)) if sigma > 0 else \
+            np.zeros((self.h + pad, self.w + pad, 3))
+        noise = np.clip(np.rint(noise), -255, 255)
+        self._noise_pos = np.clip(noise, 0, 255).astype(np.uint8)
+        self._noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
+        self._pad = pad
+        self._flicker_phase = rng.uniform(0, 2 * math.pi)
+
+    # ------------------------------------------------------------------ helpers
+    def _frame_index(self, t_s: float) -> int:
+        return math.floor(t_s * self.cam.rate_hz + 0.5)
+
+    def _project_world(self, lens: np.ndarray) -> tuple[list, np.ndarray, np.ndarray]:
+        """Project every world polygon and blob centre in one batch.
+
+        Returns (per-polygon pixel arrays or None, blob pixel centres (B, 2), blob depth
+        along the sensor axis (B,)). Polygons reaching behind the near plane are clipped."""
+        ps = (self._world_pts - lens) @ self._m.T
+        px, _ = project_points(ps @ self._m, self.cam)
+        px = np.clip(np.nan_to_num(px, nan=-4000.0), -4000, 4000)
+        polys: list[np.ndarray | None] = []
+        for i0, i1 in self._poly_slices:
+            y = ps[i0:i1, 1]
+            if y.min() >= _NEAR_M:
+                polys.append(px[i0:i1])
+            elif y.max() < _NEAR_M:
+                polys.append(None)
+            else:
+                cl = _clip_near(ps[i0:i1], _NEAR_M)
+                if len(cl) < 3:
+                    polys.append(None)
+                else:
+                    q, _ = project_points(cl @ self._m, self.cam)
+                    polys.append(np.clip(q, -4000, 4000))
+        nb = self._n_blobs
+        return polys, px[-nb:], ps[-nb:, 1]
+
+    def _fill(self, img: np.ndarray, poly: _Poly, px: np.ndarray | None) -> None:
+        if px is None:
+            return
+        pts = [np.rint(px * 16).astype(np.int32)]
+        if poly.alpha >= 1.0:
+            cv2.fillPoly(img, pts, poly.bgr, cv2.LINE_AA, 4)
+            return
+        r0 = max(int(px[:, 1].min()) - 1, 0)
+        r1 = min(int(px[:, 1].max()) + 2, self.h)
+        if r0 >= r1:
+            return
+        band = img[r0:r1]
+        over = band.copy()
+        cv2.fillPoly(over, [pts[0] - np.int32([0, r0 * 16])], poly.bgr, cv2.LINE_AA, 4)
+        cv2.addWeighted(over, poly.alpha, band, 1.0 - poly.alpha, 0.0, dst=band)
+
+    def _blob(self, img: np.ndarray, b: _Blob, px: np.ndarray, depth: float) -> tuple | None:
+        if depth < 0.1:
+            return None
+        col, row = float(px[0]), float(px[1])
+        ax = self.cam.image_distance_px * b.half_w_m / depth
+        ay = self.cam.image_distance_px * b.half_h_m / depth
+        if not (-ax < col < self.w + ax and -ay < row < self.h + ay):
+            return None
+        cv2.ellipse(img, (round(col * 16), round(row * 16)),
+                    (max(1, round(ax * 16)), max(1, round(ay * 16))), 0, 0, 360,
+                    b.bgr, -1, cv2.LINE_AA, 4)
+        return col, row, float(max(ax, ay))
+
+    def _background(self, lens: np.ndarray, k: int, truth: RenderTruth) -> np.ndarray:
+        if not self.fx.render_background:
+            return self._plain.copy()
+        img = self._wall.copy()
+        w = self._world
+        polys, bpx, bdepth = self._project_world(lens)
+        nroom, npeople = len(w.room), len(w.people)
+        for i, p in enumerate(w.room):
+            self._fill(img, p, polys[i])
+        for j, b in enumerate(w.people):
+            self._blob(img, b, bpx[j], bdepth[j])
+        di = self._distractor(k)
+        on_table = di is not None and w.distractors[di].xyz_robot[2] <= \
+            self.cfg.table.z_surface_m + 0.1
+        if di is not None and not on_table:
+            self._draw_distractor(img, w.distractors[di], bpx[npeople + di],
+                                  bdepth[npeople + di], truth)
+        for i, p in enumerate(w.table):
+            self._fill(img, p, polys[nroom + i])
+        if di is not None and on_table:
+            self._draw_distractor(img, w.distractors[di], bpx[npeople + di],
+                                  bdepth[npeople + di], truth)
+        return img
+
+    def _draw_distractor(self, img: np.ndarray, b: _Blob, px: np.ndarray, depth: float,
+                         truth: RenderTruth) -> None:
+        got = self._blob(img, b, px, depth)
+        if got is not None and -got[2] < got[0] < self.w + got[2] and \
+                -got[2] < got[1] < self.h + got[2]:
+            truth.distractors_px.append(got)
+
+    def _distractor(self, k: int) -> int | None:
+        """The orange distractor present in this time window, if any: each window of
+        DISTRACTOR_WINDOW_S holds one with probability ``distractor_rate``."""
+        rate = self.fx.distractor_rate
+        if rate <= 0:
+            return None
+        win = math.floor(k / self.cam.rate_hz / self.DISTRACTOR_WINDOW_S)
+        if hash_u01(self.seed, win, 11) >= rate:
+            return None
+        n = len(self._world.distractors)
+        return int(hash_u01(self.seed, win, 12) * n) % n
+
+    def _occlusion(self, k: int) -> tuple[float, float, float] | None:
+        """Active occluder (angle, depth, size as fractions of the ball radius) when an
+        occlusion event started within the last 2-5 frames (start probability per frame
+        ``occlusion_rate``)."""
+        rate = self.fx.occlusion_rate
+        if rate <= 0:
+            return None
+        for j in range(k, k - 6, -1):
+            if hash_u01(self.seed, j, 21) < rate:
+                dur = 2 + int(hash_u01(self.seed, j, 22) * 4)
+                if k - j < dur:
+                    return (hash_u01(self.seed, j, 23) * 2 * math.pi,
+                            0.2 + 0.6 * hash_u01(self.seed, j, 24),
+                            0.6 + 0.8 * hash_u01(self.seed, j, 25))
+                return None
+        return None
+
+    # ------------------------------------------------------------------ ball
+    def _ball(self, img: np.ndarray, c_cam: np.ndarray, v_rel: np.ndarray | None, k: int,
+              truth: RenderTruth) -> None:
+        r = self.cfg.ball.radius_m
+        dist = float(np.linalg.norm(c_cam))
+        if dist <= r * 1.0001:
+            return  # the lens is inside the ball: nothing sensible to draw
+        ps = self._m @ c_cam
+        if ps[1] > 1e-6:
+            px, _ = project_points(c_cam.reshape(1, 3), self.cam)
+            col, row = px[0]
+            truth.centre_px = (float(col), float(row))
+        # exposure sub-positions for motion blur
+        centres = [c_cam]
+        if self.fx.motion_blur and v_rel is not None and self.fx.exposure_s > 0:
+            travel = np.asarray(v_rel, dtype=np.float64) * self.fx.exposure_s
+            blur_px = float(np.linalg.norm(travel)) / max(ps[1], r) * self.cam.image_distance_px
+            n = int(min(self.MAX_BLUR_SAMPLES, max(1, math.ceil(blur_px / 2.0))))
+            truth.blur_px = blur_px
+            if n > 1:
+                centres = [c_cam + travel * (i / (n - 1) - 0.5) for i in range(n)]
+        box = self._roi(centres, r)
+        if box is None:
+            return
+        c0, c1, r0, r1 = box
+        dx, dy, dz = self._rx[r0:r1, c0:c1], self._ry[r0:r1, c0:c1], self._rz[r0:r1, c0:c1]
+        acc_a = np.zeros(dx.shape, np.float32)
+        acc_s = np.zeros(dx.shape, np.float32)
+        lx, ly, lz = (float(v) for v in LIGHT_DIR)
+        r2 = np.float32(r * r)
+        for idx, cc in enumerate(centres):
+            cx, cy, cz = (np.float32(v) for v in cc)
+            dn2 = float(cc @ cc)
+            # t_c = d . c : distance along the unit ray d to the closest approach to c
+            tc = dx * cx + dy * cy + dz * cz
+            # perpendicular distance^2 of the ray from the centre: |c|^2 - t_c^2
+            perp2 = np.maximum(np.float32(dn2) - tc * tc, 0)
+            # coverage: the silhouette edge is at perp = r; one pixel there spans
+            # |c| cos(beta_edge) * rad_per_px metres of perp
+            edge_m = math.sqrt(max(dn2 - r * r, 1e-12)) * self._rad_per_px
+            a = np.clip((r - np.sqrt(perp2)) * np.float32(1.0 / edge_m) + 0.5, 0, 1)
+            a[tc <= 0] = 0
+            # shading: hit point t = t_c - sqrt(r^2 - perp^2), normal n = (t d - c) / r,
+            # Lambert: ambient + diffuse max(0, n . l)
+            th = tc - np.sqrt(np.maximum(r2 - perp2, 0))
+            lam = (th * (dx * lx + dy * ly + dz * lz) - np.float32(cx * lx + cy * ly + cz * lz)
+                   ) * np.float32(1.0 / r)
+            shade = 0.62 + 0.38 * np.maximum(lam, 0)
+            acc_a += a
+            acc_s += a * shade
+            if idx == len(centres) // 2:
+                truth.area_px = float(a.sum())  # the ROI holds every sub-position
+        n = np.float32(len(centres))
+        alpha = acc_a / n
+        shade = np.where(acc_a > 1e-6, acc_s / np.maximum(acc_a, 1e-6), 0)
+        if not (alpha > 0.5 / 255).any():
+            return
+        truth.visible = truth.area_px > 0.5 or bool((alpha > 0.5).any())
+        # fully in view: the ball's coverage does not touch the image border
+        truth.fully_in_view = truth.visible and not _touches_border(box, alpha, self.w, self.h)
+        # occlusion by a foreground object (drawn over the ball)
+        occ = self._occlusion(k)
+        roi = img[r0:r1, c0:c1].astype(np.float32)
+        ball_rgb = shade[..., None] * BALL_BGR[None, None, :]
+        roi = roi * (1 - alpha[..., None]) + ball_rgb * alpha[..., None]
+        if occ is not None and truth.centre_px is not None and truth.area_px > 1:
+            ang, depth, size = occ
+            rad = math.sqrt(truth.area_px / math.pi)
+            ocx = truth.centre_px[0] + math.cos(ang) * rad * (1 + size - 2 * depth) - c0
+            ocy = truth.centre_px[1] + math.sin(ang) * rad * (1 + size - 2 * depth) - r0
+            mask = np.zeros(alpha.shape, np.uint8)
+            cv2.circle(mask, (round(ocx * 16), round(ocy * 16)),
+                       max(1, round(size * rad * 16)), 255, -1, cv2.LINE_AA, 4)
+            m = mask.astype(np.float32) / 255.0
+            truth.occluded_fraction = float((m * alpha).sum() / max(alpha.sum(), 1e-6))
+            roi = roi * (1 - m[..., None]) + np.float32([55, 70, 95]) * m[..., None]
+        img[r0:r1, c0:c1] = np.clip(roi, 0, 255).astype(np.uint8)
+
+    def _roi(self, centres: list[np.ndarray], r: float) -> tuple[int, int, int, int] | None:
+        """Pixel box (c0, c1, r0, r1) that contains the ball at all sub-positions."""
+        cc = np.asarray(centres)
+        ps = cc @ self._m.T
+        dn = np.linalg.norm(cc, axis=1)
+        if (ps[:, 1] <= r * 1.05).any() or (dn <= r).any():
+            return 0, self.w, 0, self.h  # very close / beside the lens: whole image
+        px, _ = project_points(cc, self.cam)
+        cos_t = ps[:, 1] / dn
+        rads = self.cam.image_distance_px * r / np.sqrt(dn * dn - r * r) / cos_t**2 * 1.15 + 3
+        cols, rows = px[:, 0], px[:, 1]
+        rad = max(rads)
+        c0 = math.floor(min(cols) - rad)
+        c1 = math.ceil(max(cols) + rad) + 1
+        r0 = math.floor(min(rows) - rad)
+        r1 = math.ceil(max(rows) + rad) + 1
+        c0, c1, r0, r1 = max(c0, 0), min(c1, self.w), max(r0, 0), min(r1, self.h)
+        if c0 >= c1 or r0 >= r1:
+            return None
+        return c0, c1, r0, r1
+
+    # ------------------------------------------------------------------ public
+    def render(self, ball_xyz_robot: np.ndarray | None, lens_xyz_robot: np.ndarray, t_s: float,
+               ball_vel_robot: np.ndarray | None = None,
+               lens_vel_robot: np.ndarray | None = None) -> tuple[np.ndarray, RenderTruth]:
+        """One 480x640x3 uint8 BGR frame captured at ``t_s`` (mid-exposure) with the lens at
+        ``lens_xyz_robot`` and the ball centre at ``ball_xyz_robot`` (None: no ball)."""
+        lens = np.asarray(lens_xyz_robot, dtype=np.float64)
+        k = self._frame_index(t_s)
+        truth = RenderTruth()
+        img = self._background(lens, k, truth)
+        if ball_xyz_robot is not None:
+            c_cam = np.asarray(ball_xyz_robot, dtype=np.float64) - lens
+            v_rel = None
+            if ball_vel_robot is not None:
+                v_rel = np.asarray(ball_vel_robot, dtype=np.float64)
+                if lens_vel_robot is not None:
+                    v_rel = v_rel - np.asarray(lens_vel_robot, dtype=np.float64)
+            self._ball(img, c_cam, v_rel, k, truth)
+        # illumination flicker: gain g = 1 + A sin(2 pi f t + phi) (mains not locked to the
+        # camera clock, so the phase drifts from frame to frame)
+        amp = self.fx.flicker_amplitude
+        if amp > 0:
+            g = 1.0 + amp * math.sin(2 * math.pi * self.fx.flicker_hz * t_s + self._flicker_phase)
+            truth.flicker_gain = g
+            cv2.convertScaleAbs(img, dst=img, alpha=g)
+        if self.fx.noise_sigma > 0:
+            ox = int(hash_u01(self.seed, k, 31) * self._pad)
+            oy = int(hash_u01(self.seed, k, 32) * self._pad)
+            cv2.add(img, self._noise_pos[oy:oy + self.h, ox:ox + self.w], dst=img)
+            cv2.subtract(img, self._noise_neg[oy:oy + self.h, ox:ox + self.w], dst=img)
+        return img, truth
+
+
+def _touches_border(box: tuple[int, int, int, int], alpha: np.ndarray, w: int, h: int) -> bool:
+    c0, c1, r0, r1 = box
+    edges = []
+    if c0 == 0:
+        edges.append(alpha[:, 0])
+    if c1 == w:
+        edges.append(alpha[:, -1])
+    if r0 == 0:
+        edges.append(alpha[0, :])
+    if r1 == h:
+        edges.append(alpha[-1, :])
+    return any(bool((e > 0.02).any()) for e in edges)
+
+
+def _clip_near(ps: np.ndarray, near: float) -> np.ndarray:
+    """Sutherland-Hodgman clip of a polygon (sensor coordinates) to y_s >= near."""
+    out = []
+    n = len(ps)
+    for i in range(n):
+        a, b = ps[i], ps[(i + 1) % n]
+        ina, inb = a[1] >= near, b[1] >= near
+        if ina:
+            out.append(a)
+        if ina != inb:
+            t = (near - a[1]) / (b[1] - a[1])
+            out.append(a + t * (b - a))
+    return np.asarray(out)
