@@ -5,10 +5,13 @@ Modes (SPEC section 5):
     tracking        PD on the camera error (``core.control.tracking``), a setpoint per
                     camera frame with a ball in focus; hold the last one otherwise, park when
                     the ball has been gone for ``lost_park_s``. No hit command (no prediction).
-    kalman/poly/ekf setpoint = the predicted impact (x, z) on the plane Y = 0, clamped to the
-                    workspace and refreshed whenever the estimate improves; the robot's own
-                    PID position loop moves the paddle there. The hit command is timed from
-                    the predicted impact time and the stroke latency (``core.control.hit``).
+    kalman/poly/ekf target = the predicted impact (x, z) on the plane Y = 0, clamped to the
+                    workspace and refreshed whenever the estimate improves; the robot
+                    position PID (``core.control.robot_pid``, seed P = 1, I = 0.45 Hz,
+                    D = 0.75 Hz, run at the camera rate on the fed-back position) turns the
+                    target into the setpoint sent (idle's park target goes the same way).
+                    The hit command is timed from the predicted impact time and the stroke
+                    latency (``core.control.hit``).
                     After the predicted impact has passed the paddle returns to park.
     identification  an injected experiment (``set_identification``) supplies the setpoint
                     (the white-noise experiment of SPEC section 7); without one, park.
@@ -27,6 +30,7 @@ import numpy as np
 
 from core.config import RigConfig, WorkspaceConfig
 from core.control.hit import HitTimer
+from core.control.robot_pid import RobotPID
 from core.control.tracking import TrackingPD
 from core.frames import HitCommand, Impact
 from core.telemetry import PREDICTION_MODES, Mode
@@ -88,6 +92,8 @@ class Controller:
         self.return_after_s = float(return_after_s)
         self.pd = TrackingPD(cfg.control, y_hold_m=float(self.park[1]))
         self.hit_timer = HitTimer(cfg.robot.stroke_latency_s, cfg.camera.frame_period_s)
+        self.pid = RobotPID(cfg.control, cfg.camera.frame_period_s, ws=cfg.workspace)
+        self._pid_fresh = True
         self._mode = Mode.IDLE
         self._target = self.park.copy()
         self._last_seen_s: float | None = None
@@ -102,6 +108,7 @@ class Controller:
     def set_mode(self, mode: Mode) -> None:
         """Switch mode; every mode starts from a clean state (no stale impact or D term)."""
         self._mode = Mode(mode)
+        self._pid_fresh = True
         self.pd.reset()
         self.hit_timer.reset()
         self._last_impact = None
@@ -138,8 +145,22 @@ class Controller:
             target = self.park
         target = clamp_to_workspace(target, self.ws)
         self._target = target
-        setpoint = target if self.limiter is None else self._limit(target, inp.now_s)
+        setpoint = target
+        if mode == Mode.IDLE or mode in PREDICTION_MODES:
+            setpoint = self._pid(target, inp.robot_xyz)
+        setpoint = clamp_to_workspace(setpoint, self.ws)
+        if self.limiter is not None:
+            setpoint = self._limit(setpoint, inp.now_s)
         return ControlOutput(target_xyz=target, setpoint_xyz=setpoint, hit=hit)
+
+    def _pid(self, target: np.ndarray, robot_xyz: np.ndarray | None) -> np.ndarray:
+        """Robot position PID on the fed-back position (bumpless after a mode switch)."""
+        if robot_xyz is None:
+            return target  # no feedback yet: nothing to close the loop on
+        if self._pid_fresh:
+            self.pid.reset(robot_xyz)
+            self._pid_fresh = False
+        return self.pid.step(target, robot_xyz)
 
     def _limit(self, target: np.ndarray, now_s: float) -> np.ndarray:
         out = self.limiter.limit(target, now_s)

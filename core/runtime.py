@@ -1,0 +1,450 @@
+"""Assemble and run a rig: camera, robot link (+ the simulated robot node), the loop.
+
+``RigRuntime(cfg)`` builds what ``cfg`` describes:
+
+* camera: ``core.io.cameras.open_camera(cfg, scene)``; on the simulated rig the scene is a
+  ``core.sim.world.World`` (balls from the launcher every few seconds, or given tracks)
+  whose camera pose comes from the simulated robot;
+* robot: ``core.io.can_link.RobotLink`` over python-can. When ``can.interface`` is
+  ``virtual`` the robot is ``core.sim.robot_node.SimRobotNode`` on the same virtual bus —
+  the real CAN node of the simulated rig, not a shortcut;
+* the loop: ``core.loop.ControlLoop`` (a pure step function).
+
+Two ways to run it:
+
+* simulated time (``realtime=False``): the clock is a ``SimClock``; ``advance(t)`` moves it
+  over the camera-delivery grid and calls ``tick()`` at each delivery, stepping the robot
+  node to the same instant first — deterministic for a given seed, as fast as the CPU goes;
+* real time (``run(stop, on_record)``): ``tick()`` on absolute deadlines
+  (``due += period``, never drifting with the work done), the robot node in its own thread.
+
+``tick()`` does what is due now: robot state in, newest frames through the loop, setpoint and
+hit command out over CAN, heartbeat, truth scoring of passed balls (simulated rig), and a
+``LoopStatus`` about once a second. It returns the records (Telemetry, HitEvent, LoopStatus).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+from pydantic import BaseModel, ValidationError
+
+from core.clock import MonotonicClock, SimClock
+from core.config import RigConfig, TracerConfig, format_validation_error
+from core.frames import Frame, RobotState, Setpoint
+from core.loop import STAGES, ControlLoop
+from core.sim.world import World
+from core.telemetry import (
+    ApplyConfig,
+    EStop,
+    HitEvent,
+    LoopStatus,
+    Mode,
+    ResetFault,
+    SetMode,
+    SetTracer,
+    Shutdown,
+    StageStats,
+)
+
+_channel_ids = itertools.count()
+
+
+def _rss_mb() -> float | None:
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+        import os
+
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class _Stats:
+    """Rolling per-stage timings (last, mean, p95, worst over the last n frames)."""
+
+    def __init__(self, n: int = 500) -> None:
+        self.n = n
+        self._d: dict[str, deque[float]] = {}
+        self.worst: dict[str, float] = {}
+
+    def add(self, timings: dict[str, float]) -> None:
+        for k, v in timings.items():
+            self._d.setdefault(k, deque(maxlen=self.n)).append(float(v))
+            self.worst[k] = max(self.worst.get(k, 0.0), float(v))
+
+    def snapshot(self) -> dict[str, StageStats]:
+        out = {}
+        for k, d in self._d.items():
+            a = np.fromiter(d, dtype=np.float64)
+            out[k] = StageStats(last_ms=float(a[-1]), mean_ms=float(a.mean()),
+                                p95_ms=float(np.percentile(a, 95)),
+                                worst_ms=float(self.worst.get(k, a.max())))
+        return out
+
+
+def launcher_feed(cfg: RigConfig, seed: int) -> Callable[[int], list]:
+    """feed(n) -> n new launcher tracks (an endless, seeded stream of shots)."""
+    from core.sim.launcher import Launcher
+
+    launcher = Launcher(cfg, seed)
+
+    def feed(n: int) -> list:
+        return list(launcher.tracks(n))
+
+    return feed
+
+
+class RigRuntime:
+    """One rig: camera + robot link (+ sim node) + loop; see the module docstring."""
+
+    def __init__(self, cfg: RigConfig, *, realtime: bool = True, seed: int = 0, clock=None,
+                 world: World | None = None, mode: Mode = Mode.IDLE,
+                 status_period_s: float = 1.0) -> None:
+        self.cfg = cfg
+        self.realtime = bool(realtime)
+        self.seed = int(seed)
+        self.clock = clock if clock is not None else (
+            MonotonicClock() if realtime else SimClock())
+        self.world = world
+        self.status_period_s = float(status_period_s)
+        self.loop = ControlLoop(cfg, mode=mode)
+        self.camera = None
+        self.link = None
+        self.node = None
+        self.sim_robot = cfg.can.interface == "virtual"
+        self._buses: list = []
+        self._started = False
+        self._stats = _Stats()
+        self._frames = 0
+        self._overruns = 0
+        self._fps_t: deque[float] = deque(maxlen=100)
+        self._last_status_s = -math.inf
+        self._last_heartbeat_s = -math.inf
+        self._faults: deque[str] = deque(maxlen=20)
+        self._state: RobotState | None = None
+        self._e2e_ms: float | None = None
+        self._balls = 0
+        self._hits = 0
+        self._last_frame: Frame | None = None
+        self._last_tel = None
+        self._estopped = False
+        self.shutdown_requested = False
+        self.hit_events: list[HitEvent] = []
+        self.sent_hits: list = []
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Connect the camera and the robot link (+ the simulated robot node)."""
+        if self._started:
+            return
+        import can
+
+        from core.io.cameras import open_camera
+        from core.io.can_link import RobotLink
+
+        cfg = self.cfg
+        link_bus = None
+        if self.sim_robot:
+            from core.sim.robot_node import SimRobotNode
+
+            channel = f"{cfg.can.channel}-{next(_channel_ids)}-{id(self):x}"
+            node_bus = can.Bus(interface="virtual", channel=channel)
+            link_bus = can.Bus(interface="virtual", channel=channel)
+            self._buses = [node_bus, link_bus]
+            self.node = SimRobotNode(cfg, bus=node_bus, clock=self.clock)
+            if self.world is None and cfg.camera.source.type == "sim":
+                self.world = World(cfg, feed=launcher_feed(cfg, self.seed))
+            if self.world is not None:
+                self.world.attach_robot(self.node.model)
+            if self.realtime:
+                self.node.start()
+        self.link = RobotLink(cfg, bus=link_bus, clock=self.clock)
+        self.link.connect()
+        scene = self.world
+        self.camera = open_camera(cfg, scene) if scene is not None else open_camera(cfg, None)
+        if hasattr(self.camera, "connect") and not getattr(self.camera, "is_connected", True):
+            self.camera.connect()
+        self._started = True
+
+    def stop(self) -> None:
+        """Park the robot and disconnect (safe to call twice)."""
+        if not self._started:
+            return
+        self._started = False
+        try:
+            if self.link is not None and not self._estopped:
+                p = self.cfg.workspace.park_xyz_m
+                self.link.send_setpoint(Setpoint(p[0], p[1], p[2], t_s=self.clock.now()))
+                if not self.realtime and self.node is not None:
+                    self.node.run_until(self.clock.now())
+        except Exception as err:  # parking is best effort; the robot's watchdog parks too
+            self._faults.append(f"stop: could not park: {err}")
+        for obj, names in ((self.camera, ("disconnect", "close")),
+                           (self.link, ("disconnect", "close")),
+                           (self.node, ("stop",))):
+            if obj is None:
+                continue
+            for n in names:
+                fn = getattr(obj, n, None)
+                if fn is not None:
+                    try:
+                        fn()
+                    except Exception as err:
+                        self._faults.append(f"stop: {type(obj).__name__}.{n}: {err}")
+                    break
+        for b in self._buses:
+            with contextlib.suppress(Exception):
+                b.shutdown()
+        self._buses = []
+
+    def __enter__(self) -> RigRuntime:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------- commands
+    def handle(self, cmd) -> None:
+        """Apply one command (``core.telemetry``); ValueError(reason) on refusal, state
+        unchanged."""
+        if isinstance(cmd, dict):
+            from pydantic import TypeAdapter
+
+            from core.telemetry import Command
+
+            try:
+                cmd = TypeAdapter(Command).validate_python(cmd)
+            except ValidationError as err:
+                raise ValueError(format_validation_error(err, "command")) from None
+        if isinstance(cmd, SetMode):
+            if self._estopped and cmd.mode != Mode.IDLE:
+                raise ValueError("emergency stop active: reset the fault before changing mode")
+            self.loop.set_mode(cmd.mode)
+        elif isinstance(cmd, SetTracer):
+            try:
+                tracer = TracerConfig.model_validate(cmd.tracer)
+            except ValidationError as err:
+                raise ValueError(format_validation_error(err, "tracer")) from None
+            self.loop.set_tracer(tracer)
+        elif isinstance(cmd, ApplyConfig):
+            try:
+                new = RigConfig.model_validate(cmd.config)
+            except ValidationError as err:
+                raise ValueError(format_validation_error(err, "config")) from None
+            self._apply_config(new)
+        elif isinstance(cmd, EStop):
+            self._estopped = True
+            self.loop.set_mode(Mode.IDLE)
+            if self.link is not None:
+                self.link.estop()
+        elif isinstance(cmd, ResetFault):
+            if self.link is not None:
+                self.link.reset_fault()
+            self._estopped = False
+        elif isinstance(cmd, Shutdown):
+            self.shutdown_requested = True
+        else:
+            raise ValueError(f"unknown command {cmd!r}")
+
+    def _apply_config(self, new: RigConfig) -> None:
+        """Hot-swap what can change while running: the loop's tuning (tracer, predictor,
+        control, calibration). Camera, CAN and robot changes need a restart."""
+        cur = self.cfg
+        for sec in ("camera", "can", "robot", "sim", "workspace"):
+            if getattr(new, sec) != getattr(cur, sec):
+                raise ValueError(f"config.{sec} changes need a restart of the loop process")
+        mode = self.loop.mode
+        loop = ControlLoop(new, mode=mode)  # build first: a failure leaves the old one
+        loop.history = self.loop.history
+        self.cfg = new
+        self.loop = loop
+
+    # ---------------------------------------------------------------------- ticking
+    def tick(self) -> list[BaseModel]:
+        """Process what is due now; return the records produced."""
+        if not self._started:
+            raise RuntimeError("RigRuntime.tick() before start()")
+        now = self.clock.now()
+        out: list[BaseModel] = []
+        if self.node is not None and not self.realtime:
+            self.node.run_until(now)
+        try:
+            st = self.link.state()
+        except Exception as err:
+            self._faults.append(f"can: {err}")
+            st = None
+        if st is not None:
+            self._state = st
+        try:
+            frames = self.camera.poll(now) if hasattr(self.camera, "poll") else []
+        except Exception as err:
+            self._faults.append(f"camera: {err}")
+            frames = []
+        for frame in frames:
+            out.append(self._process(frame, now))
+        if now - self._last_heartbeat_s >= self.cfg.can.heartbeat_period_s:
+            self._last_heartbeat_s = now
+            try:
+                self.link.heartbeat()
+            except Exception as err:
+                self._faults.append(f"can: heartbeat: {err}")
+        if self.world is not None:
+            for s in self.world.due_scores(now):
+                ev = self._hit_event(s)
+                self.hit_events.append(ev)
+                out.append(ev)
+        if now - self._last_status_s >= self.status_period_s:
+            self._last_status_s = now
+            out.append(self.status())
+        return out
+
+    def _process(self, frame: Frame, now: float):
+        t0 = time.perf_counter()
+        step = self.loop.step(frame, self._state, now)
+        faults = list(step.telemetry.faults)
+        if step.setpoint is not None and not self._estopped:
+            try:
+                self.link.send_setpoint(step.setpoint)
+            except Exception as err:
+                faults.append(f"can: setpoint: {err}")
+        if step.hit is not None and not self._estopped:
+            try:
+                self.link.send_hit(step.hit)
+                self.sent_hits.append(step.hit)
+            except Exception as err:
+                faults.append(f"can: hit: {err}")
+        wall_ms = (time.perf_counter() - t0) * 1e3
+        timings = dict(step.telemetry.timings_ms)
+        timings["send"] = max(0.0, wall_ms - timings.get("total", 0.0))
+        timings["frame_to_can"] = wall_ms
+        self._stats.add(timings)
+        self._frames += 1
+        self._fps_t.append(now)
+        if self.realtime and frame.t_delivered_s is not None:
+            self._e2e_ms = (now - frame.t_capture_s) * 1e3 + wall_ms
+        self._last_frame = frame
+        for f in faults:
+            self._faults.append(f)
+        tel = step.telemetry.model_copy(update={"timings_ms": timings, "faults": faults})
+        self._last_tel = tel
+        return tel
+
+    def _hit_event(self, s) -> HitEvent:
+        self._balls += int(s.reachable)
+        self._hits += int(s.hit and s.reachable)
+        t_err = None
+        lat = self.cfg.robot.stroke_latency_s
+        sent = [h for h in self.sent_hits if abs(h.t_start_s + lat - s.crossing.t_s) < 0.5]
+        if sent:
+            t_err = float(sent[-1].t_start_s + lat - s.crossing.t_s)
+        return HitEvent(ball_id=s.ball_id, t_cross_s=s.crossing.t_s, hit=bool(s.hit),
+                        dx_m=s.dx_m, dz_m=s.dz_m, hit_timing_error_s=t_err,
+                        reachable=bool(s.reachable), mode=self.loop.mode)
+
+    # ------------------------------------------------------------- simulated time
+    def delivery_phase_s(self) -> float:
+        """Offset of the camera-delivery grid: frames captured at k/rate arrive at
+        k/rate + latency."""
+        cam = self.cfg.camera
+        return math.fmod(cam.latency_s, cam.frame_period_s)
+
+    def advance(self, t_end_s: float, on_record: Callable[[BaseModel], None] | None = None
+                ) -> list[BaseModel]:
+        """Simulated time only: tick at every camera delivery up to ``t_end_s``."""
+        if self.realtime:
+            raise RuntimeError("advance() is for simulated time; use run() in real time")
+        period = self.cfg.camera.frame_period_s
+        phase = self.delivery_phase_s() + 1e-6
+        recs: list[BaseModel] = []
+        now = self.clock.now()
+        k = math.floor((now - phase) / period) + 1
+        while True:
+            t = k * period + phase
+            if t > t_end_s + 1e-12:
+                break
+            self.clock.set(t)
+            for r in self.tick():
+                recs.append(r)
+                if on_record is not None:
+                    on_record(r)
+            k += 1
+        return recs
+
+    # ----------------------------------------------------------------- real time
+    def run(self, stop: threading.Event, on_record: Callable[[BaseModel], None],
+            on_preview: Callable[[np.ndarray], None] | None = None,
+            preview_period_s: float = 0.1) -> None:
+        """Real time: tick on absolute deadlines (due += period) until ``stop`` is set."""
+        if not self._started:
+            self.start()
+        period = self.cfg.camera.frame_period_s / 4
+        due = time.monotonic()
+        last_preview = -math.inf
+        while not stop.is_set() and not self.shutdown_requested:
+            for r in self.tick():
+                on_record(r)
+            if on_preview is not None and time.monotonic() - last_preview >= preview_period_s:
+                last_preview = time.monotonic()
+                img = self.preview()
+                if img is not None:
+                    on_preview(img)
+            due += period
+            delay = due - time.monotonic()
+            if delay > 0:
+                stop.wait(delay)
+            else:
+                self._overruns += 1
+                if delay < -10 * period:  # far behind (debugger, suspend): resynchronise
+                    due = time.monotonic()
+            if self.world is not None:
+                self.world.prune(self.clock.now() - 5.0)
+                if len(self.sent_hits) > 100:
+                    del self.sent_hits[:50]
+
+    # ---------------------------------------------------------------------- status
+    def status(self) -> LoopStatus:
+        now = self.clock.now()
+        fps = 0.0
+        if len(self._fps_t) >= 2 and self._fps_t[-1] > self._fps_t[0]:
+            fps = (len(self._fps_t) - 1) / (self._fps_t[-1] - self._fps_t[0])
+        cam_state = "disconnected" if self.camera is None else "ok"
+        if self.camera is not None and self._fps_t and now - self._fps_t[-1] > \
+                self.cfg.camera.max_frame_age_s + self.cfg.camera.latency_s:
+            cam_state = "dropout"
+        can_state = "disconnected" if self.link is None else "ok"
+        st = self._state
+        robot_status = "unknown" if st is None else str(st.status)
+        if st is not None and st.status in ("fault", "estop"):
+            can_state = "fault" if st.status == "fault" else can_state
+        if self._estopped:
+            robot_status = "estop"
+        return LoopStatus(t_s=now, mode=self.loop.mode, fps=fps, frames=self._frames,
+                          overruns=self._overruns, e2e_latency_ms=self._e2e_ms,
+                          stages=self._stats.snapshot(), camera_state=cam_state,
+                          can_state=can_state, robot_status=robot_status,
+                          faults=list(self._faults)[-5:], balls=self._balls, hits=self._hits,
+                          rss_mb=_rss_mb())
+
+    def preview(self) -> np.ndarray | None:
+        """The newest frame with the vision overlays (BGR), or None before the first."""
+        f = self._last_frame
+        if f is None:
+            return None
+        try:
+            ov = self.loop.vision.last_overlay()
+        except Exception:
+            ov = None
+        return ov if ov is not None else f.image
+
+
+__all__ = ["STAGES", "RigRuntime", "launcher_feed"]

@@ -1,0 +1,88 @@
+"""The simulated world: ball schedule, SceneSource look-ups, truth scoring."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.io.tracks import Track
+from core.sim.world import Ball, World, first_crossing
+
+
+def _line_track(tid=0, x=0.1, z=0.2, vy=-5.0, y0=2.0, n=200, rate=200.0):
+    t = np.arange(n) / rate
+    xyz = np.column_stack([np.full(n, x), y0 + vy * t, np.full(n, z)])
+    return Track(tid, t, xyz)
+
+
+class _FakeRobot:
+    """A robot that stands still at a known place (the world only reads its history)."""
+
+    def __init__(self, paddle):
+        self.p = np.asarray(paddle, dtype=float)
+
+    def paddle_at(self, t):
+        return self.p
+
+    def lens_at(self, t):
+        return self.p + np.array([0, 0, 0.12])
+
+    def lens_vel_at(self, t):
+        return np.zeros(3)
+
+
+def test_first_crossing_interpolates():
+    t = np.array([0.0, 1.0])
+    c = first_crossing(t, np.array([[0, 1.0, 0], [1.0, -1.0, 2.0]]))
+    assert c.t_s == pytest.approx(0.5) and c.x_m == pytest.approx(0.5)
+    assert first_crossing(t, np.array([[0, 1.0, 0], [0, 2.0, 0]])) is None
+
+
+def test_schedule_and_scene_source(rig):
+    w = World(rig, gap_s=1.0)
+    b0 = w.add_track(_line_track(7))
+    b1 = w.add_track(_line_track(8, x=-0.3))
+    assert b0.t_start_s == pytest.approx(1.0)
+    assert b1.t_start_s == pytest.approx(b0.t_end_s + 1.0)
+    assert w.ball_at(0.5) is None
+    pos, vel = w.ball_at(1.1)
+    assert pos == pytest.approx([0.1, 2.0 - 0.5, 0.2])
+    assert vel == pytest.approx([0.0, -5.0, 0.0])
+    assert w.ball_at(b1.t_start_s + 0.01)[0][0] == pytest.approx(-0.3)
+    # without a robot the camera sits at the park position
+    assert w.lens_at(0.0) == pytest.approx(np.add(rig.workspace.park_xyz_m, [0, 0, 0.12]))
+    assert b0.crossing.t_s == pytest.approx(1.4, abs=1e-6)
+    assert b0.source_id == 7
+
+
+def test_scoring_hit_miss_unreachable(rig):
+    w = World(rig, robot=_FakeRobot([0.1, 0.0, 0.25]), gap_s=0.0)
+    w.add_track(_line_track(0, x=0.1, z=0.2))  # within 5 cm: hit
+    w.add_track(_line_track(1, x=0.3, z=0.2))  # 20 cm off: miss
+    w.add_track(_line_track(2, x=0.9, z=0.2))  # outside the workspace
+    scores = w.due_scores(100.0)
+    assert [s.hit for s in scores] == [True, False, False]
+    assert [s.reachable for s in scores] == [True, True, False]
+    assert scores[0].dz_m == pytest.approx(0.05)
+    assert w.due_scores(200.0) == []  # each ball once
+
+
+def test_feed_keeps_serving_balls(rig):
+    calls = []
+
+    def feed(n):
+        calls.append(n)
+        return [_line_track(len(calls))]
+
+    w = World(rig, feed=feed, gap_s=0.5, horizon_s=3.0)
+    assert w.ball_at(0.0) is None
+    assert len(w.balls) >= 3
+    later = w.active_ball(20.0)
+    assert later is not None or w.balls[-1].t_end_s > 20.0
+    w.prune(15.0)
+    assert all(b.t_end_s >= 15.0 for b in w.balls)
+
+
+def test_bad_samples_refused():
+    with pytest.raises(ValueError, match="increasing"):
+        Ball(0, np.array([0.0, 0.0]), np.zeros((2, 3)), 0.0)
