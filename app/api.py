@@ -1,0 +1,135 @@
+"""The FastAPI application: REST, WebSocket telemetry, MJPEG preview, the operator page.
+
+``create_app(settings, cfg)`` builds the app; its ``lifespan`` creates the resources and
+keeps them on ``app.state``:
+
+    settings      app.settings.Settings (already ``resolved``: dev mode + token decided)
+    calib_store   app.calib_store.CalibrationStore (its active version overrides the rig
+                  file's calibration at start)
+    supervisor    app.supervisor.Supervisor (the loop process)
+    hub           app.hub.TelemetryHub (WebSocket fan-out)
+    mjpeg         app.preview.MjpegEncoder (shared JPEG of the newest preview frame)
+    scene         app.scene.Scene or None (viser, its own port)
+
+Exactly one worker: the process owns the loop process, a camera and a bus.
+Validation errors are answered 422 with ``detail`` = "location.field: reason; ...".
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from app.calib_store import CalibrationStore
+from app.hub import TelemetryHub
+from app.loop_process import DEFAULT_RUNTIME
+from app.preview import MjpegEncoder
+from app.routes import (
+    calibration,
+    config,
+    mode,
+    preview,
+    safety,
+    stats,
+    status,
+    telemetry,
+    tracer,
+)
+from app.settings import Settings
+from app.supervisor import Supervisor
+from core.config import RigConfig
+
+STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
+ROUTERS = [status.router, mode.router, tracer.router, calibration.router, config.router,
+           safety.router, stats.router, telemetry.router, preview.router]
+
+
+def _format_errors(errors) -> str:
+    parts = []
+    for e in errors:
+        loc = ".".join(str(p) for p in e.get("loc", ())) or "body"
+        parts.append(f"{loc}: {e.get('msg', 'invalid')}")
+    return "; ".join(parts)
+
+
+def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAULT_RUNTIME,
+               seed: int = 0) -> FastAPI:
+    """``settings`` must be ``Settings.resolved(cfg)`` (dev mode and token decided)."""
+    if settings.dev_mode is None or not settings.operator_token:
+        raise ValueError("create_app needs resolved settings (Settings.resolved(cfg))")
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        store = CalibrationStore(settings.data_dir, cfg.calibration)
+        run_cfg = cfg
+        if store.active_version != 0:
+            run_cfg = cfg.model_copy(update={"calibration": store.active()})
+        sup = Supervisor(run_cfg, runtime_path=runtime_path, preview_hz=settings.preview_hz,
+                         command_timeout_s=settings.command_timeout_s, seed=seed)
+        hub = TelemetryHub(max_hz=settings.telemetry_hz)
+        hub.bind(asyncio.get_running_loop())
+        sup.subscribe(lambda kind, raw, _rec: hub.publish(kind, raw))
+        scene = None
+        if settings.scene:
+            from app.scene import Scene
+
+            scene = Scene(run_cfg, host=settings.host, port=settings.viser_port)
+            sup.subscribe(scene.on_message)
+        app.state.settings = settings
+        app.state.calib_store = store
+        app.state.supervisor = sup
+        app.state.hub = hub
+        app.state.mjpeg = MjpegEncoder(sup.ring)
+        app.state.scene = scene
+        sup.start()
+
+        async def appliance_status() -> None:  # process-level status, even when the loop is down
+            while True:
+                await asyncio.sleep(0.5)
+                if hub.clients:
+                    hub._fanout("appliance", telemetry.appliance_message(
+                        status.status_dict(app.state)))
+
+        task = asyncio.create_task(appliance_status())
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            await asyncio.to_thread(sup.close)  # parks the robot, ends the loop process
+            if scene is not None:
+                scene.close()
+
+    app = FastAPI(
+        title="pongbot appliance",
+        version="0.1.0",
+        description="Operate the ping pong robot: status, modes, tracer thresholds, "
+                    "calibration, configuration, e-stop, live telemetry and preview. "
+                    "Watching is open; changing state needs the X-Operator-Token header.",
+        lifespan=lifespan,
+    )
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        errs = exc.errors()
+        return JSONResponse(status_code=422, content={
+            "detail": _format_errors(errs),
+            "errors": [{"loc": list(e.get("loc", ())), "msg": e.get("msg")} for e in errs]})
+
+    for r in ROUTERS:
+        app.include_router(r)
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(STATIC_DIR / "index.html", headers={"Cache-Control": "no-store"})
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    return app

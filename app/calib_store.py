@@ -1,0 +1,162 @@
+"""Versioned, validated, atomically written calibration storage with roll-back.
+
+Layout under ``<data_dir>/calibration/``:
+    v0001.json, v0002.json, ...   one ``CalibrationConfig`` per version (never rewritten)
+    active.json                   {"active": N, "history": [..., N]} (0 = the rig file's own)
+
+Every write goes to a temporary file in the same directory, is fsync'ed and then renamed
+over the target (``os.replace`` is atomic on POSIX), so a crash leaves either the old or
+the new state, never a torn file. A version that fails validation is refused with the
+field and the reason and nothing on disk changes. Roll-back re-activates the version that
+was active before the current one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import threading
+from datetime import UTC, datetime
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from core.config import CalibrationConfig, format_validation_error
+
+
+class CalibrationError(ValueError):
+    """A calibration was refused or a version does not exist; the message says why."""
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (temp file + fsync + rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+class CalibrationStore:
+    """Versions of ``CalibrationConfig``. Version 0 is the rig file's calibration (``base``)."""
+
+    def __init__(self, root: Path, base: CalibrationConfig):
+        self.dir = Path(root) / "calibration"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.base = base.model_copy(update={"version": 0})
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ reading
+    def _pointer(self) -> dict:
+        p = self.dir / "active.json"
+        if not p.is_file():
+            return {"active": 0, "history": [0]}
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+            return {"active": int(data["active"]), "history": [int(v) for v in data["history"]]}
+        except (ValueError, KeyError, TypeError) as err:
+            raise CalibrationError(f"{p}: unreadable pointer file: {err}") from None
+
+    def _path(self, version: int) -> Path:
+        return self.dir / f"v{version:04d}.json"
+
+    def versions(self) -> list[int]:
+        out = [0]
+        for p in sorted(self.dir.glob("v[0-9][0-9][0-9][0-9].json")):
+            out.append(int(p.stem[1:]))
+        return out
+
+    def get(self, version: int) -> CalibrationConfig:
+        if version == 0:
+            return self.base
+        p = self._path(version)
+        if not p.is_file():
+            raise CalibrationError(f"calibration version {version} does not exist")
+        try:
+            return CalibrationConfig.model_validate_json(p.read_text(encoding="utf-8"))
+        except ValidationError as err:
+            raise CalibrationError(format_validation_error(err, p.name)) from None
+
+    @property
+    def active_version(self) -> int:
+        return self._pointer()["active"]
+
+    def active(self) -> CalibrationConfig:
+        return self.get(self.active_version)
+
+    def listing(self) -> list[dict]:
+        act = self.active_version
+        rows = []
+        for v in self.versions():
+            c = self.get(v)
+            rows.append({"version": v, "created": c.created, "active": v == act})
+        return rows
+
+    # ------------------------------------------------------------------ writing
+    def validate(self, data: dict) -> CalibrationConfig:
+        """Validate a calibration body (``version``/``created`` are assigned here)."""
+        body = {k: v for k, v in data.items() if k not in ("version", "created")}
+        try:
+            return CalibrationConfig.model_validate({**body, "version": 0, "created": "new"})
+        except ValidationError as err:
+            raise CalibrationError(format_validation_error(err, "calibration")) from None
+
+    def next_version(self) -> int:
+        return max(self.versions()) + 1
+
+    def save(self, calib: CalibrationConfig, note: str = "") -> CalibrationConfig:
+        """Store ``calib`` as a new version and make it active; returns the stored record."""
+        with self._lock:
+            v = self.next_version()
+            stamp = datetime.now(UTC).isoformat(timespec="seconds")
+            rec = calib.model_copy(update={"version": v,
+                                           "created": f"{stamp} {note}".strip()})
+            CalibrationConfig.model_validate(rec.model_dump())  # re-check the final record
+            atomic_write_text(self._path(v), rec.model_dump_json(indent=2))
+            self._activate_locked(v)
+            return rec
+
+    def _activate_locked(self, version: int) -> None:
+        ptr = self._pointer()
+        hist = [*ptr["history"], version][-100:]
+        atomic_write_text(self.dir / "active.json",
+                          json.dumps({"active": version, "history": hist}))
+
+    def activate(self, version: int) -> CalibrationConfig:
+        with self._lock:
+            calib = self.get(version)
+            self._activate_locked(version)
+            return calib
+
+    def previous(self) -> int:
+        """The version a roll-back would activate."""
+        hist = self._pointer()["history"]
+        if len(hist) < 2:
+            raise CalibrationError("nothing to roll back to: no earlier calibration was active")
+        return hist[-2]
+
+    def rollback(self) -> CalibrationConfig:
+        with self._lock:
+            ptr = self._pointer()
+            hist = ptr["history"]
+            if len(hist) < 2:
+                raise CalibrationError("nothing to roll back to: no earlier calibration was "
+                                       "active")
+            hist = hist[:-1]
+            calib = self.get(hist[-1])
+            atomic_write_text(self.dir / "active.json",
+                              json.dumps({"active": hist[-1], "history": hist}))
+            return calib

@@ -1,0 +1,69 @@
+"""``pongbot serve``: the appliance - loop process, FastAPI (one worker), Viser scene.
+
+Starts on the simulated rig by default (``configs/rig.toml``), prints the URLs and, in
+development mode, the operator token (random per start unless PONGBOT_OPERATOR_TOKEN is
+set). Ctrl-C or SIGTERM: uvicorn stops serving, the app's lifespan ends, the supervisor
+tells the loop to shut down (its runtime parks the robot) and the process exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from app.settings import Settings, SettingsError
+from core.config import load_config
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default=None, help="listen address (PONGBOT_HOST, 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="HTTP port (PONGBOT_PORT, 8000)")
+    p.add_argument("--viser-port", type=int, default=None,
+                   help="3-D scene port (PONGBOT_VISER_PORT, 8080)")
+    p.add_argument("--data-dir", default=None, help="calibration store etc. (PONGBOT_DATA_DIR)")
+    p.add_argument("--no-scene", action="store_true", help="do not start the Viser scene")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed")
+
+
+def build_settings(args: argparse.Namespace) -> Settings:
+    over = {}
+    for key in ("host", "port", "viser_port", "data_dir"):
+        v = getattr(args, key, None)
+        if v is not None:
+            over[key] = v
+    if getattr(args, "no_scene", False):
+        over["scene"] = False
+    return Settings(**over)
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.api import create_app
+
+    settings = build_settings(args)
+    cfg_path = args.config or (str(settings.config_path) if settings.config_path else None)
+    cfg = load_config(cfg_path)
+    try:
+        settings = settings.resolved(cfg)
+    except SettingsError as err:
+        print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
+        return 2
+    app = create_app(settings, cfg, seed=args.seed)
+    shown_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+    base = f"http://{shown_host}:{settings.port}"
+    mode = "development" if settings.dev_mode else "production"
+    print(f"pongbot appliance ({mode} mode) on rig '{cfg.name}'")
+    print(f"  operator page : {base}/")
+    print(f"  API docs      : {base}/docs")
+    if settings.scene:
+        print(f"  3-D scene     : http://{shown_host}:{settings.viser_port}/")
+    if settings.dev_mode and not os.environ.get("PONGBOT_OPERATOR_TOKEN"):
+        print(f"  operator token: {settings.operator_token}   (generated for this run)")
+        print(f"  operator link : {base}/#token={settings.operator_token}")
+    print("Ctrl-C parks the robot and stops.", flush=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="warning",
+                ws_ping_interval=10, timeout_graceful_shutdown=3)
+    print("pongbot serve: stopped (robot parked).")
+    return 0

@@ -1,0 +1,250 @@
+"""The loop process entry point (started by ``app.supervisor`` with the ``spawn`` context).
+
+It builds the real-time runtime (``core.runtime.RigRuntime`` unless the supervisor names
+another class with the same contract) and drives it, one ``tick()`` per camera frame. It
+never waits for the web side:
+
+* **records out** go into an ``Outbox``: a bounded deque for telemetry (``maxlen`` small,
+  the oldest record is dropped: "latest wins") and a larger one for events (hit events,
+  status, command replies), emptied by a sender thread that does the JSON encoding and the
+  pipe writes. The tick thread only appends.
+* **commands in** arrive on a pipe; a reader thread puts them in an inbox which the tick
+  thread drains *between* ticks (``CommandGate``: the ``stop`` event given to
+  ``runtime.run``), so a command takes effect on the next frame and the runtime is only
+  ever touched by one thread. Each command is answered (ok / the
+  runtime's ``ValueError`` reason) through the outbox.
+* **preview frames** (the runtime's newest BGR frame with overlays, handed out by
+  ``runtime.run`` every ``1/preview_hz``) are copied into the shared-memory ``FrameRing``
+  only while somebody watches
+  (the supervisor stamps ``preview_wanted`` with the time of the last request).
+
+Wire format loop -> supervisor: one JSON text per message,
+``{"type": <kind>, "t_post": <time.monotonic() at post>, "data": <record>}`` with kind
+telemetry | hit | status | reply | channel | fault.
+"""
+
+from __future__ import annotations
+
+import collections
+import importlib
+import json
+import os
+import queue
+import signal
+import threading
+import time
+import traceback
+from multiprocessing.connection import Connection
+from typing import Any
+
+from pydantic import BaseModel, TypeAdapter
+
+from core.config import RigConfig
+from core.telemetry import Command, EStop, Shutdown
+
+COMMAND_ADAPTER: TypeAdapter = TypeAdapter(Command)
+DEFAULT_RUNTIME = "core.runtime:RigRuntime"
+
+
+def rss_mb() -> float | None:
+    """Resident set size of this process (Linux /proc), MiB."""
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class Outbox:
+    """Bounded, never-blocking outgoing channel (see module docstring)."""
+
+    def __init__(self, conn: Connection, telemetry_slots: int = 4, event_slots: int = 512):
+        self._conn = conn
+        self._tel: collections.deque = collections.deque(maxlen=telemetry_slots)
+        self._ev: collections.deque = collections.deque(maxlen=event_slots)
+        self._wake = threading.Event()
+        self._stop = False
+        self.posted = 0
+        self.dropped = 0
+        self.sent = 0
+        self._thread = threading.Thread(target=self._run, name="outbox", daemon=True)
+        self._thread.start()
+
+    def post(self, kind: str, payload: BaseModel | dict) -> None:
+        """Queue one record; drops the oldest of its kind when full. Never blocks."""
+        box = self._tel if kind == "telemetry" else self._ev
+        if len(box) == box.maxlen:
+            self.dropped += 1
+        box.append((kind, time.monotonic(), payload))
+        self.posted += 1
+        self._wake.set()
+
+    def _encode(self, kind: str, t_post: float, payload: Any) -> bytes:
+        data = payload.model_dump_json() if isinstance(payload, BaseModel) else json.dumps(
+            payload, default=str)
+        return f'{{"type":"{kind}","t_post":{t_post!r},"data":{data}}}'.encode()
+
+    def _run(self) -> None:
+        while not self._stop:
+            self._wake.wait(0.1)
+            self._wake.clear()
+            while True:
+                if self._ev:
+                    item = self._ev.popleft()
+                elif self._tel:
+                    item = self._tel.popleft()
+                else:
+                    break
+                try:
+                    self._conn.send_bytes(self._encode(*item))
+                    self.sent += 1
+                except (OSError, EOFError, BrokenPipeError):
+                    return  # the supervisor is gone; the tick loop notices via the stop flag
+
+    def flush(self, timeout_s: float = 1.0) -> None:
+        end = time.monotonic() + timeout_s
+        while (self._ev or self._tel) and time.monotonic() < end:
+            self._wake.set()
+            time.sleep(0.005)
+
+    def close(self) -> None:
+        self.flush()
+        self._stop = True
+        self._wake.set()
+        self._thread.join(timeout=1.0)
+
+
+def _command_reader(conn: Connection, inbox: queue.Queue, stop: threading.Event) -> None:
+    while not threading.Event.is_set(stop):
+        try:
+            raw = conn.recv_bytes()
+        except (EOFError, OSError):
+            # The supervisor went away: park and stop.
+            inbox.put((None, Shutdown()))
+            return
+        try:
+            msg = json.loads(raw)
+            cmd = COMMAND_ADAPTER.validate_python(msg["cmd"])
+            inbox.put((msg.get("id"), cmd))
+        except Exception as err:  # a malformed command is refused, never fatal
+            inbox.put((None, ValueError(f"malformed command: {err}")))
+
+
+def load_runtime_class(path: str):
+    mod, _, name = path.partition(":")
+    return getattr(importlib.import_module(mod), name)
+
+
+class CommandGate(threading.Event):
+    """The ``stop`` event handed to ``runtime.run``, which only calls ``is_set()`` between
+    ticks and ``wait(delay)`` to pace. Both apply pending commands *on the loop thread*, so
+    a command lands between two ticks, at once, and the pacing is kept (``wait`` returns
+    after the full delay unless shutdown is requested)."""
+
+    def __init__(self, runtime, inbox: queue.Queue, outbox: Outbox):
+        super().__init__()
+        self.runtime = runtime
+        self.inbox = inbox
+        self.outbox = outbox
+        self.channel_period_s = 1.0
+        self._next_channel = 0.0
+
+    def _apply(self, cid, cmd) -> None:
+        if isinstance(cmd, Exception):
+            self.outbox.post("reply", {"id": cid, "ok": False, "error": str(cmd)})
+            return
+        if isinstance(cmd, Shutdown):
+            self.set()
+            self.outbox.post("reply", {"id": cid, "ok": True, "error": None})
+            return
+        try:
+            self.runtime.handle(cmd)
+            self.outbox.post("reply", {"id": cid, "ok": True, "error": None})
+        except ValueError as err:
+            self.outbox.post("reply", {"id": cid, "ok": False, "error": str(err)})
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                cid, cmd = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            self._apply(cid, cmd)
+        now = time.monotonic()
+        if now >= self._next_channel:
+            self._next_channel = now + self.channel_period_s
+            ob = self.outbox
+            ob.post("channel", {"posted": ob.posted, "dropped": ob.dropped, "sent": ob.sent,
+                                "rss_mb": rss_mb()})
+
+    def is_set(self) -> bool:
+        self._drain()
+        return super().is_set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        end = None if timeout is None else time.monotonic() + timeout
+        self._drain()
+        while not super().is_set():
+            left = None if end is None else end - time.monotonic()
+            if left is not None and left <= 0:
+                break
+            try:
+                cid, cmd = self.inbox.get(timeout=left if left is not None else 0.1)
+            except queue.Empty:
+                continue
+            self._apply(cid, cmd)
+        return super().is_set()
+
+
+def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: str | None,
+         preview_wanted, runtime_path: str = DEFAULT_RUNTIME, preview_hz: float = 15.0,
+         seed: int = 0, start_estopped: bool = False) -> int:
+    """Process entry. Returns when told to shut down (the runtime's ``stop()`` parks)."""
+    # Ctrl-C in a terminal reaches the whole process group: the supervisor decides.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    outbox = Outbox(out_conn)
+    inbox: queue.Queue = queue.Queue()
+    ring = None
+    runtime = None
+    gate = None
+    try:
+        from app.preview import FrameRing
+
+        cfg = RigConfig.model_validate_json(cfg_json)
+        if ring_name:
+            ring = FrameRing.attach(ring_name)
+        runtime = load_runtime_class(runtime_path)(cfg, realtime=True, seed=seed)
+        runtime.start()
+        if start_estopped:
+            runtime.handle(EStop())
+        gate = CommandGate(runtime, inbox, outbox)
+        threading.Thread(target=_command_reader, args=(cmd_conn, inbox, gate),
+                         name="commands", daemon=True).start()
+
+        def on_record(rec: BaseModel) -> None:
+            outbox.post(getattr(rec, "kind", "telemetry"), rec)
+
+        def on_preview(img) -> None:
+            # only while somebody watches (the supervisor stamps the last request)
+            if ring is not None and time.monotonic() - preview_wanted.value < 3.0:
+                ring.write(img, time.monotonic())
+
+        runtime.run(gate, on_record, on_preview, preview_period_s=1.0 / preview_hz)
+        return 0
+    except Exception as err:
+        outbox.post("fault", {"error": f"{type(err).__name__}: {err}",
+                              "traceback": traceback.format_exc(limit=8)})
+        outbox.flush()
+        raise
+    finally:
+        if gate is not None:
+            threading.Event.set(gate)
+        if runtime is not None:
+            try:
+                runtime.stop()  # parks the robot
+            except Exception:
+                traceback.print_exc()
+        if ring is not None:
+            ring.close()
+        outbox.close()

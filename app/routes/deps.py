@@ -1,0 +1,71 @@
+"""Shared dependencies as ``Annotated`` aliases (resources live on ``app.state``)."""
+
+from __future__ import annotations
+
+import secrets
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, Security, status
+from fastapi.security import APIKeyHeader
+
+from app.calib_store import CalibrationStore
+from app.hub import TelemetryHub
+from app.settings import Settings
+from app.supervisor import CommandRefused, LoopUnavailable, Supervisor
+
+operator_key = APIKeyHeader(
+    name="X-Operator-Token", auto_error=False, scheme_name="OperatorToken",
+    description="The operator token (printed by `pongbot serve` in development mode).")
+
+
+def get_supervisor(request: Request) -> Supervisor:
+    return request.app.state.supervisor
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_store(request: Request) -> CalibrationStore:
+    return request.app.state.calib_store
+
+
+def get_hub(request: Request) -> TelemetryHub:
+    return request.app.state.hub
+
+
+SupervisorDep = Annotated[Supervisor, Depends(get_supervisor)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+StoreDep = Annotated[CalibrationStore, Depends(get_store)]
+HubDep = Annotated[TelemetryHub, Depends(get_hub)]
+
+
+def require_operator(settings: SettingsDep,
+                     token: Annotated[str | None, Security(operator_key)] = None) -> str:
+    """401 without a token, 403 with a wrong one."""
+    if not token:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED,
+                            detail="X-Operator-Token header missing: operator token required",
+                            headers={"WWW-Authenticate": "APIKey"})
+    if not secrets.compare_digest(token.encode(), settings.operator_token.encode()):
+        raise HTTPException(status.HTTP_403_FORBIDDEN,
+                            detail="X-Operator-Token: wrong operator token")
+    return token
+
+
+Operator = Annotated[str, Depends(require_operator)]
+
+#: responses documented on every operator route
+AUTH_RESPONSES = {401: {"description": "operator token missing"},
+                  403: {"description": "operator token wrong"}}
+
+
+def loop_call(fn, *args):
+    """Run a supervisor command; map the loop's refusal to 409 and absence to 503."""
+    try:
+        return fn(*args)
+    except CommandRefused as err:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"refused by the loop: {err}")\
+            from None
+    except LoopUnavailable as err:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail=str(err)) from None

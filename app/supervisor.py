@@ -1,0 +1,392 @@
+"""Starts, watches and restarts the loop process; the web side's only door to the loop.
+
+* The loop runs in its own process (``multiprocessing`` **spawn** context; entry
+  ``app.loop_process.main``). Commands go in on a pipe and are answered; records come out on
+  another pipe (the loop side never blocks, see ``app.loop_process.Outbox``). A reader
+  thread here keeps the **latest** telemetry, the latest status and the hit statistics, and
+  fans each message out to subscribers (the WebSocket hub, the 3-D scene) with callbacks
+  that must not block.
+* **Crash -> restart with back-off** (0.5 s, doubling to 10 s; reset after 30 s of healthy
+  running). Meanwhile the robot parks on its own: it stops receiving setpoints and
+  heartbeats and its watchdog (``robot.watchdog_s``) takes it to the park position. The
+  restarted loop comes up idle (parked); a latched e-stop is re-applied before anything
+  else.
+* ``status()`` aggregates the loop's own ``LoopStatus`` with the process state, restarts,
+  channel drops and hit statistics for the API.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import itertools
+import json
+import multiprocessing as mp
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pydantic import BaseModel, TypeAdapter
+
+from app.loop_process import DEFAULT_RUNTIME
+from app.loop_process import main as loop_main
+from app.preview import FrameRing
+from core.config import RigConfig
+from core.telemetry import (
+    ApplyConfig,
+    EStop,
+    HitEvent,
+    LoopStatus,
+    Mode,
+    ResetFault,
+    SetMode,
+    SetTracer,
+    Shutdown,
+    Telemetry,
+)
+
+BACKOFF_START_S = 0.5
+BACKOFF_MAX_S = 10.0
+HEALTHY_AFTER_S = 30.0
+
+_STATUS = TypeAdapter(LoopStatus)
+_TELEMETRY = TypeAdapter(Telemetry)
+_HIT = TypeAdapter(HitEvent)
+
+
+class LoopUnavailable(RuntimeError):
+    """The loop process is not running (starting, restarting or stopped) or did not answer."""
+
+
+class CommandRefused(ValueError):
+    """The loop refused a command; the message is the loop's reason."""
+
+
+@dataclass
+class HitStats:
+    """Hit statistics over all balls and the last ``window`` balls."""
+
+    window: int = 20
+    balls: int = 0
+    hits: int = 0
+    reachable: int = 0
+    recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
+
+    def add(self, ev: HitEvent) -> None:
+        self.balls += 1
+        self.hits += int(ev.hit)
+        self.reachable += int(ev.reachable)
+        self.recent.append(ev)
+
+    def summary(self) -> dict[str, Any]:
+        last = list(self.recent)[-self.window:]
+        return {
+            "balls": self.balls,
+            "hits": self.hits,
+            "reachable": self.reachable,
+            "hit_rate": self.hits / self.balls if self.balls else None,
+            "window": self.window,
+            "hit_rate_window": (sum(e.hit for e in last) / len(last)) if last else None,
+            "recent": [e.model_dump(mode="json") for e in list(self.recent)[-50:]],
+        }
+
+
+@dataclass
+class ChannelStats:
+    telemetry_received: int = 0
+    loop_posted: int = 0
+    loop_dropped: int = 0
+    loop_rss_mb: float | None = None
+
+
+class Supervisor:
+    """Owns the loop process. Thread-safe; ``start()``/``stop()`` from the app lifespan."""
+
+    def __init__(self, cfg: RigConfig, *, runtime_path: str = DEFAULT_RUNTIME,
+                 preview_hz: float = 15.0, command_timeout_s: float = 2.0, seed: int = 0,
+                 restart: bool = True):
+        self._cfg = cfg
+        self.runtime_path = runtime_path
+        self.preview_hz = preview_hz
+        self.command_timeout_s = command_timeout_s
+        self.seed = seed
+        self.restart_enabled = restart
+        self._ctx = mp.get_context("spawn")
+        self._lock = threading.RLock()
+        self._cmd_lock = threading.Lock()
+        self._ids = itertools.count(1)
+        self._pending: dict[int, tuple[threading.Event, list]] = {}
+        self._proc = None
+        self._cmd_conn = None
+        self._out_conn = None
+        self._threads: list[threading.Thread] = []
+        self._stopping = threading.Event()
+        self.ring = FrameRing.create(cfg.camera.height_px, cfg.camera.width_px, n_slots=3)
+        self.preview_wanted = self._ctx.Value("d", 0.0, lock=False)
+        self.state = "stopped"  # starting | running | restarting | stopped | failed
+        self.restarts = 0
+        self.last_exit: str | None = None
+        self.last_fault: str | None = None
+        self.estop_latched = False
+        self.started_at: float | None = None
+        self.latest_telemetry: Telemetry | None = None
+        self.latest_telemetry_json: str | None = None
+        self.latest_status: LoopStatus | None = None
+        self.hits = HitStats()
+        self.channel = ChannelStats()
+        self.mode: Mode = Mode.IDLE
+        self._subscribers: list[Callable[[str, str, Any], None]] = []
+
+    # ----------------------------------------------------------------- configuration
+    @property
+    def config(self) -> RigConfig:
+        """The configuration the loop runs (and will be restarted with)."""
+        return self._cfg
+
+    def subscribe(self, fn: Callable[[str, str, Any], None]) -> None:
+        """``fn(kind, raw_json, record)`` for every message; called on the reader thread."""
+        self._subscribers.append(fn)
+
+    def unsubscribe(self, fn: Callable[[str, str, Any], None]) -> None:
+        with contextlib.suppress(ValueError):
+            self._subscribers.remove(fn)
+
+    # ----------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        with self._lock:
+            self._stopping.clear()
+            self._spawn()
+            t = threading.Thread(target=self._watch, name="supervisor-watch", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def _spawn(self) -> None:
+        self.state = "starting" if self.restarts == 0 else "restarting"
+        cmd_parent, cmd_child = self._ctx.Pipe(duplex=False)  # (recv, send)
+        out_parent, out_child = self._ctx.Pipe(duplex=False)
+        proc = self._ctx.Process(
+            target=loop_main, name="pongbot-loop", daemon=True,
+            args=(self._cfg.model_dump_json(), cmd_parent, out_child, self.ring.name,
+                  self.preview_wanted),
+            kwargs={"runtime_path": self.runtime_path, "preview_hz": self.preview_hz,
+                    "seed": self.seed, "start_estopped": self.estop_latched})
+        proc.start()
+        cmd_parent.close()
+        out_child.close()
+        self._proc, self._cmd_conn, self._out_conn = proc, cmd_child, out_parent
+        self.started_at = time.monotonic()
+        self.mode = Mode.IDLE
+        t = threading.Thread(target=self._read, args=(out_parent, proc), name="supervisor-read",
+                             daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _watch(self) -> None:
+        backoff = BACKOFF_START_S
+        while not self._stopping.is_set():
+            proc = self._proc
+            if proc is None:
+                return
+            proc.join(timeout=0.1)
+            if proc.is_alive() or self._stopping.is_set():
+                if (self.started_at and time.monotonic() - self.started_at > HEALTHY_AFTER_S):
+                    backoff = BACKOFF_START_S
+                continue
+            code = proc.exitcode
+            self.last_exit = f"loop process exited with code {code}"
+            self._fail_pending(LoopUnavailable(self.last_exit))
+            if not self.restart_enabled:
+                self.state = "failed"
+                return
+            self.state = "restarting"
+            self.last_fault = f"{self.last_exit}; restarting in {backoff:.1f} s (robot parked)"
+            if self._stopping.wait(backoff):
+                return
+            backoff = min(backoff * 2, BACKOFF_MAX_S)
+            with self._lock:
+                if self._stopping.is_set():
+                    return
+                self.restarts += 1
+                self._spawn()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Ask the loop to shut down (its runtime parks the robot), then end the process."""
+        self._stopping.set()
+        with self._lock:
+            proc = self._proc
+            if proc is not None and proc.is_alive():
+                with contextlib.suppress(Exception):
+                    self._send_nowait(Shutdown())
+                proc.join(timeout_s)
+                if proc.is_alive():
+                    proc.terminate()
+                    proc.join(2.0)
+                if proc.is_alive():
+                    proc.kill()
+                    proc.join(1.0)
+            for conn in (self._cmd_conn, self._out_conn):
+                if conn is not None:
+                    with contextlib.suppress(OSError):
+                        conn.close()
+            self.state = "stopped"
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads.clear()
+
+    def close(self) -> None:
+        self.stop()
+        self.ring.close()
+
+    # ----------------------------------------------------------------- records
+    def _read(self, conn, proc) -> None:
+        while True:
+            try:
+                raw = conn.recv_bytes()
+            except (EOFError, OSError):
+                return
+            try:
+                msg = json.loads(raw)
+                self._dispatch(msg, raw.decode())
+            except Exception as err:  # a bad record must not kill the reader
+                self.last_fault = f"bad record from loop: {err}"
+
+    def _dispatch(self, msg: dict, raw: str) -> None:
+        kind, data = msg["type"], msg["data"]
+        rec: Any = data
+        if kind == "telemetry":
+            rec = _TELEMETRY.validate_python(data)
+            self.latest_telemetry, self.latest_telemetry_json = rec, raw
+            self.channel.telemetry_received += 1
+            self.mode = rec.mode
+            if self.state in ("starting", "restarting"):
+                self.state = "running"
+        elif kind == "status":
+            rec = _STATUS.validate_python(data)
+            self.latest_status = rec
+            self.mode = rec.mode
+            if self.state in ("starting", "restarting"):
+                self.state = "running"
+        elif kind == "hit":
+            rec = _HIT.validate_python(data)
+            self.hits.add(rec)
+        elif kind == "reply":
+            pending = self._pending.pop(data.get("id"), None)
+            if pending is not None:
+                pending[1].append(data)
+                pending[0].set()
+            return
+        elif kind == "channel":
+            self.channel.loop_posted = data["posted"]
+            self.channel.loop_dropped = data["dropped"]
+            self.channel.loop_rss_mb = data.get("rss_mb")
+        elif kind == "fault":
+            self.last_fault = data.get("error")
+        for fn in list(self._subscribers):
+            try:
+                fn(kind, raw, rec)
+            except Exception as err:
+                self.last_fault = f"subscriber {getattr(fn, '__name__', fn)}: {err}"
+
+    # ----------------------------------------------------------------- commands
+    def _send_nowait(self, cmd: BaseModel) -> int:
+        cid = next(self._ids)
+        conn = self._cmd_conn
+        if conn is None:
+            raise LoopUnavailable("loop process not started")
+        conn.send_bytes(json.dumps({"id": cid, "cmd": cmd.model_dump(mode="json")}).encode())
+        return cid
+
+    def command(self, cmd: BaseModel, timeout_s: float | None = None) -> None:
+        """Send one command and wait for the loop's answer.
+
+        Raises CommandRefused(reason) when the runtime refuses it, LoopUnavailable when the
+        loop is not running or does not answer in time."""
+        timeout_s = self.command_timeout_s if timeout_s is None else timeout_s
+        if self._proc is None or not self._proc.is_alive():
+            raise LoopUnavailable(f"loop process is {self.state}")
+        ev: threading.Event = threading.Event()
+        box: list = []
+        with self._cmd_lock:
+            cid = next(self._ids)
+            self._pending[cid] = (ev, box)
+            try:
+                self._cmd_conn.send_bytes(
+                    json.dumps({"id": cid, "cmd": cmd.model_dump(mode="json")}).encode())
+            except (OSError, AttributeError) as err:
+                self._pending.pop(cid, None)
+                raise LoopUnavailable(f"loop process is {self.state}: {err}") from None
+        if not ev.wait(timeout_s):
+            self._pending.pop(cid, None)
+            raise LoopUnavailable(f"loop did not answer {cmd.cmd!r} within {timeout_s:.1f} s")
+        reply = box[0]
+        if isinstance(reply, Exception):
+            raise reply
+        if not reply["ok"]:
+            raise CommandRefused(reply["error"] or "refused")
+
+    def _fail_pending(self, err: Exception) -> None:
+        for _cid, (ev, box) in list(self._pending.items()):
+            box.append(err)
+            ev.set()
+        self._pending.clear()
+
+    # High-level operations (the API calls these) ---------------------------------
+    def set_mode(self, mode: Mode) -> None:
+        self.command(SetMode(mode=mode))
+        self.mode = mode
+
+    def set_tracer(self, tracer: dict) -> None:
+        self.command(SetTracer(tracer=tracer))
+        self._cfg = self._cfg.model_copy(update={"tracer": type(self._cfg.tracer)(**tracer)})
+
+    def apply_config(self, cfg: RigConfig) -> None:
+        """Replace the running configuration; kept for restarts only once the loop took it."""
+        self.command(ApplyConfig(config=cfg.model_dump(mode="json")))
+        self._cfg = cfg
+
+    def estop(self) -> bool:
+        """Latch the e-stop. Returns True if the loop confirmed it; False if the loop is down
+        (then the robot's own watchdog has it parked and the restart re-applies the e-stop).
+        """
+        self.estop_latched = True
+        try:
+            self.command(EStop(), timeout_s=1.0)
+            return True
+        except LoopUnavailable:
+            return False
+
+    def reset_fault(self) -> None:
+        self.command(ResetFault())
+        self.estop_latched = False
+        self.last_fault = None
+
+    # ----------------------------------------------------------------- status
+    def want_preview(self) -> None:
+        self.preview_wanted.value = time.monotonic()
+
+    def status(self) -> dict[str, Any]:
+        proc = self._proc
+        st = self.latest_status
+        return {
+            "process": {
+                "state": self.state,
+                "pid": proc.pid if proc is not None else None,
+                "alive": bool(proc is not None and proc.is_alive()),
+                "restarts": self.restarts,
+                "last_exit": self.last_exit,
+                "uptime_s": (time.monotonic() - self.started_at) if self.started_at else None,
+            },
+            "mode": self.mode.value,
+            "estop_latched": self.estop_latched,
+            "fault": self.last_fault,
+            "loop": st.model_dump(mode="json") if st is not None else None,
+            "channel": {
+                "telemetry_received": self.channel.telemetry_received,
+                "loop_posted": self.channel.loop_posted,
+                "loop_dropped": self.channel.loop_dropped,
+                "loop_rss_mb": self.channel.loop_rss_mb,
+            },
+            "hits": {k: v for k, v in self.hits.summary().items() if k != "recent"},
+        }
