@@ -154,8 +154,11 @@ class ControlLoop:
         robot_xyz = None
         if robot is not None:
             robot_xyz = np.asarray(robot.xyz_robot, dtype=np.float64)
-            if robot_xyz.shape == (3,) and np.all(np.isfinite(robot_xyz)):
-                self.history.add(robot)
+            if robot_xyz.shape == (3,) and np.all(np.isfinite(robot_xyz)) \
+                    and np.isfinite(robot.t_s):
+                last = self.history.span
+                if last is None or robot.t_s >= last[1]:
+                    self.history.add(float(robot.t_s), robot_xyz)
             else:
                 faults.append("robot: non-finite position feedback ignored")
                 robot_xyz = None

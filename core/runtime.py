@@ -68,6 +68,17 @@ def _rss_mb() -> float | None:
         return None
 
 
+class RunClock:
+    """Monotonic wall time since construction (s): the simulated robot and world start at 0
+    in real time too."""
+
+    def __init__(self) -> None:
+        self._t0 = MonotonicClock().now()
+
+    def now(self) -> float:
+        return MonotonicClock().now() - self._t0
+
+
 class _Stats:
     """Rolling per-stage timings (last, mean, p95, worst over the last n frames)."""
 
@@ -108,13 +119,14 @@ class RigRuntime:
 
     def __init__(self, cfg: RigConfig, *, realtime: bool = True, seed: int = 0, clock=None,
                  world: World | None = None, mode: Mode = Mode.IDLE,
-                 status_period_s: float = 1.0) -> None:
+                 status_period_s: float = 1.0, renderer=None) -> None:
         self.cfg = cfg
         self.realtime = bool(realtime)
         self.seed = int(seed)
         self.clock = clock if clock is not None else (
-            MonotonicClock() if realtime else SimClock())
+            RunClock() if realtime else SimClock())
         self.world = world
+        self.renderer = renderer
         self.status_period_s = float(status_period_s)
         self.loop = ControlLoop(cfg, mode=mode)
         self.camera = None
@@ -146,34 +158,60 @@ class RigRuntime:
         """Connect the camera and the robot link (+ the simulated robot node)."""
         if self._started:
             return
-        import can
-
-        from core.io.cameras import open_camera
-        from core.io.can_link import RobotLink
-
         cfg = self.cfg
-        link_bus = None
         if self.sim_robot:
-            from core.sim.robot_node import SimRobotNode
-
-            channel = f"{cfg.can.channel}-{next(_channel_ids)}-{id(self):x}"
-            node_bus = can.Bus(interface="virtual", channel=channel)
-            link_bus = can.Bus(interface="virtual", channel=channel)
-            self._buses = [node_bus, link_bus]
-            self.node = SimRobotNode(cfg, bus=node_bus, clock=self.clock)
+            self.link, self.node = self._sim_robot()
             if self.world is None and cfg.camera.source.type == "sim":
                 self.world = World(cfg, feed=launcher_feed(cfg, self.seed))
             if self.world is not None:
                 self.world.attach_robot(self.node.model)
-            if self.realtime:
+            if self.realtime and hasattr(self.node, "start"):
                 self.node.start()
-        self.link = RobotLink(cfg, bus=link_bus, clock=self.clock)
+        else:
+            from core.io.can_link import RobotLink
+
+            self.link = RobotLink(cfg, bus=None, clock=self.clock)
         self.link.connect()
-        scene = self.world
-        self.camera = open_camera(cfg, scene) if scene is not None else open_camera(cfg, None)
+        self.camera = self._open_camera()
         if hasattr(self.camera, "connect") and not getattr(self.camera, "is_connected", True):
             self.camera.connect()
         self._started = True
+
+    def _sim_robot(self):
+        """The simulated robot: the CAN node on a private virtual bus + the link to it.
+        Falls back to an in-process link while the CAN modules are not installed."""
+        cfg = self.cfg
+        try:
+            import can
+
+            from core.io.can_link import RobotLink
+            from core.sim.robot_node import SimRobotNode
+        except ImportError as err:
+            self._faults.append(f"can: simulated robot without CAN ({err.name} missing)")
+            link = DirectRobotLink(cfg, clock=self.clock)
+            return link, link
+        channel = f"{cfg.can.channel}-{next(_channel_ids)}-{id(self):x}"
+        node_bus = can.Bus(interface="virtual", channel=channel)
+        link_bus = can.Bus(interface="virtual", channel=channel)
+        self._buses = [node_bus, link_bus]
+        node = SimRobotNode(cfg, bus=node_bus, clock=self.clock)
+        return RobotLink(cfg, bus=link_bus, clock=self.clock), node
+
+    def _open_camera(self):
+        scene = self.world
+        try:
+            from core.io.cameras import open_camera
+        except ImportError:
+            open_camera = None
+        sim = self.cfg.camera.source.type == "sim"
+        if sim and (open_camera is None or self.renderer is not None):
+            if scene is None:
+                raise ValueError("the simulated camera needs a world to render")
+            return RenderedCamera(self.cfg, scene, seed=self.seed, renderer=self.renderer)
+        if open_camera is None:
+            raise ValueError(f"camera source {self.cfg.camera.source.type!r} needs "
+                             "core.io.cameras, which is not installed")
+        return open_camera(self.cfg, scene)
 
     def stop(self) -> None:
         """Park the robot and disconnect (safe to call twice)."""
@@ -276,7 +314,8 @@ class RigRuntime:
             raise RuntimeError("RigRuntime.tick() before start()")
         now = self.clock.now()
         out: list[BaseModel] = []
-        if self.node is not None and not self.realtime:
+        if self.node is not None and (not self.realtime or isinstance(self.node,
+                                                                      DirectRobotLink)):
             self.node.run_until(now)
         try:
             st = self.link.state()
@@ -447,4 +486,93 @@ class RigRuntime:
         return ov if ov is not None else f.image
 
 
-__all__ = ["STAGES", "RigRuntime", "launcher_feed"]
+class RenderedCamera:
+    """The simulated camera: frames captured at k / rate, rendered from the scene at capture
+    time with ``core.sim.camera.CameraRenderer``, delivered ``camera.latency_s`` later.
+    ``poll(now)`` returns the frames delivered by ``now`` that were not returned before."""
+
+    def __init__(self, cfg: RigConfig, scene, seed: int = 0, renderer=None) -> None:
+        from core.sim.camera import CameraRenderer
+
+        self.cfg = cfg
+        self.scene = scene
+        self.renderer = renderer if renderer is not None else CameraRenderer(cfg, seed=seed)
+        self.period = cfg.camera.frame_period_s
+        self.latency = cfg.camera.latency_s
+        self._k_next: int | None = None
+        self.is_connected = True
+
+    def poll(self, now_s: float) -> list[Frame]:
+        k_last = math.floor((now_s - self.latency) / self.period + 1e-9)
+        if self._k_next is None:
+            self._k_next = max(0, k_last)
+        out = []
+        # newest frame wins: a loop that fell behind skips to the latest image
+        k0 = max(self._k_next, k_last)
+        for k in range(k0, k_last + 1):
+            tc = k * self.period
+            st = self.scene.ball_at(tc)
+            lens = self.scene.lens_at(tc)
+            lens_v = self.scene.lens_vel_at(tc)
+            if st is None:
+                img, _ = self.renderer.render(None, lens, tc, None, lens_v)
+            else:
+                img, _ = self.renderer.render(st[0], lens, tc, st[1], lens_v)
+            out.append(Frame(image=img, t_capture_s=tc, seq=k, t_delivered_s=tc + self.latency))
+        self._k_next = max(self._k_next, k_last + 1)
+        return out
+
+    def disconnect(self) -> None:
+        self.is_connected = False
+
+
+class DirectRobotLink:
+    """An in-process stand-in for link + CAN node around ``RobotModel`` (used only when the
+    CAN modules are absent): same model, same commands, no bus."""
+
+    def __init__(self, cfg: RigConfig, clock) -> None:
+        from core.sim.robot import RobotModel
+
+        self.cfg = cfg
+        self.clock = clock
+        self.model = RobotModel(cfg)
+        self._estop = False
+
+    def connect(self) -> None:
+        pass
+
+    def run_until(self, t_s: float) -> None:
+        self.model.advance(t_s)
+
+    def state(self) -> RobotState:
+        from core.frames import RobotStatus
+
+        t = self.model.t_s
+        st = RobotStatus.ESTOP if self._estop else RobotStatus.OK
+        return RobotState(t_s=t, xyz_robot=self.model.feedback_xyz, status=st,
+                          stroke_active=self.model.stroke_active)
+
+    def send_setpoint(self, sp: Setpoint) -> Setpoint:
+        if self._estop:
+            raise ValueError("emergency stop active: setpoint refused")
+        self.model.command(sp.as_array(), self.clock.now())
+        return sp
+
+    def send_hit(self, cmd) -> None:
+        if not self._estop:
+            self.model.start_stroke(max(cmd.t_start_s, self.clock.now()))
+
+    def heartbeat(self) -> None:
+        pass
+
+    def estop(self) -> None:
+        self._estop = True
+
+    def reset_fault(self) -> None:
+        self._estop = False
+
+    def start(self) -> None:  # real time: advanced by the runtime's tick instead
+        pass
+
+
+__all__ = ["STAGES", "DirectRobotLink", "RenderedCamera", "RigRuntime", "launcher_feed"]

@@ -1,0 +1,443 @@
+"""Replay track files through the full chain on simulated time and score them (SPEC 2, 9).
+
+For every track and mode: the track is placed on the world clock (``core.sim.world``), the
+camera images are rendered from its ground-truth positions with the camera model (noise,
+blur, flicker, occlusion, distractors, distortion, latency as configured), and the whole rig
+runs on simulated time (``core.runtime.RigRuntime``): vision -> pose -> robot frame ->
+predictor -> controller -> CAN setpoints on a virtual bus -> the simulated robot node. The
+score uses the truth only:
+
+* hit: at the true crossing time t*, the *actual* paddle centre is within the paddle square:
+  max(|dx|, |dz|) <= half the paddle size (SPEC section 2);
+* unreachable: the true crossing lies outside the workspace (kept out of the hit rate);
+* hit-command timing error: t_hit - t*, t_hit = stroke start + stroke latency;
+* impact-prediction error against the time before impact, t* - t (t = loop time of the
+  prediction).
+
+The **oracle** is the ceiling any predictor is measured against: a robot with the same
+dynamics (same ``RobotModel``, the same controller with its robot PID and limits) that is
+told the true impact (x*, z*, t*) from the moment the vision first focuses on the ball (the
+delivery time of the first focused frame, camera parked), and moves there. The oracle
+reachability is the fraction of reachable tracks it hits.
+
+Hit rates carry a 95 % Wilson score interval:
+
+    p_hat = k / n,  centre = (p_hat + z^2 / 2n) / (1 + z^2 / n),
+    half  = z / (1 + z^2 / n) * sqrt(p_hat (1 - p_hat) / n + z^2 / 4n^2),   z = 1.96
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from core.config import RigConfig
+from core.control.controller import ControlInput, Controller, in_workspace_xz
+from core.frames import Impact
+from core.sim.world import TrueCrossing, World
+from core.telemetry import HitEvent, Mode, Telemetry
+
+#: World time at which the ball starts (the camera runs and the robot is parked before).
+LEAD_IN_S = 0.4
+#: Simulated time after the crossing (so the hit is scored and the robot is seen returning).
+TAIL_S = 0.1
+#: Prediction-error figure of merit: the newest prediction made this long before impact.
+PRED_HORIZON_S = 0.2
+
+EVAL_MODES = (Mode.KALMAN, Mode.POLY, Mode.EKF, Mode.TRACKING)
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial proportion k / n ((0, 1) for n = 0)."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z / den * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def track_seed(seed: int, track_id: int) -> int:
+    """Per-track render seed: deterministic, independent of --jobs and track order."""
+    return (int(seed) * 1_000_003 + int(track_id) * 7919 + 17) % (2**31 - 1)
+
+
+@dataclass
+class TrackResult:
+    """One track through the chain in one mode (times on the world clock)."""
+
+    track_id: int
+    mode: str
+    has_crossing: bool
+    reachable: bool
+    hit: bool = False
+    dx_m: float | None = None
+    dz_m: float | None = None
+    t_cross_s: float | None = None
+    x_cross_m: float | None = None
+    z_cross_m: float | None = None
+    hit_timing_error_s: float | None = None
+    first_focus_s: float | None = None
+    n_frames: int = 0
+    n_focus: int = 0
+    n_faults: int = 0
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+    # (t* - t, x_hat - x*, z_hat - z*, t_hat - t*) per frame with a prediction
+    pred_errors: list[tuple[float, float, float, float]] = field(default_factory=list)
+    # (t, x_ball, y_ball, z_ball) estimated positions (for the example plots)
+    ball_track: list[tuple[float, float, float, float]] = field(default_factory=list)
+
+
+@dataclass
+class OracleResult:
+    track_id: int
+    reachable: bool
+    reached: bool
+    t_focus_s: float | None
+    dx_m: float | None = None
+    dz_m: float | None = None
+
+
+# ----------------------------------------------------------------------- one track
+class _Worker:
+    """Per-process state reused across tracks: the camera renderer is expensive to build
+    (ray tables, noise tiles); its per-frame randomness is re-seeded per track."""
+
+    def __init__(self, cfg: RigConfig) -> None:
+        self.cfg = cfg
+        self._renderer = None
+
+    def renderer(self, seed: int):
+        from core.sim.camera import CameraRenderer
+
+        if self._renderer is None:
+            self._renderer = CameraRenderer(self.cfg, seed=seed)
+        self._renderer.seed = int(seed)
+        return self._renderer
+
+    def runtime(self, world: World, mode: Mode, seed: int):
+        from core.runtime import RigRuntime
+
+        return RigRuntime(self.cfg, realtime=False, seed=seed, world=world, mode=mode,
+                          renderer=self.renderer(seed))
+
+
+def _world_for(cfg: RigConfig, track) -> tuple[World, TrueCrossing | None, float]:
+    w = World(cfg, gap_s=0.0)
+    b = w.add_track(track, t_start_s=LEAD_IN_S)
+    t_end = b.t_end_s if b.crossing is None else min(b.t_end_s, b.crossing.t_s + TAIL_S)
+    return w, b.crossing, max(t_end, LEAD_IN_S + 0.1)
+
+
+def run_track(cfg: RigConfig, track, mode: Mode, seed: int = 0,
+              worker: _Worker | None = None) -> TrackResult:
+    """Run one track through the full chain in ``mode`` and score it."""
+    worker = worker or _Worker(cfg)
+    mode = Mode(mode)
+    world, cross, t_end = _world_for(cfg, track)
+    tseed = track_seed(seed, track.track_id)
+    res = TrackResult(track_id=int(track.track_id), mode=mode.value,
+                      has_crossing=cross is not None,
+                      reachable=cross is not None and in_workspace_xz(cross.x_m, cross.z_m,
+                                                                      cfg.workspace))
+    if cross is not None:
+        res.t_cross_s, res.x_cross_m, res.z_cross_m = cross.t_s, cross.x_m, cross.z_m
+    t0 = time.perf_counter()
+    rt = worker.runtime(world, mode, tseed)
+    rt.start()
+    try:
+        recs = rt.advance(t_end)
+    finally:
+        rt.stop()
+    res.wall_s = time.perf_counter() - t0
+    res.sim_s = t_end
+    for r in recs:
+        if isinstance(r, Telemetry):
+            res.n_frames += 1
+            res.n_faults += len(r.faults)
+            if r.focus:
+                res.n_focus += 1
+                if res.first_focus_s is None:
+                    res.first_focus_s = r.t_s
+            if r.ball_xyz_robot is not None:
+                res.ball_track.append((r.t_s, *r.ball_xyz_robot))
+            if r.impact is not None and cross is not None and r.t_s <= cross.t_s:
+                res.pred_errors.append((cross.t_s - r.t_s, r.impact.x_m - cross.x_m,
+                                        r.impact.z_m - cross.z_m, r.impact.t_s - cross.t_s))
+        elif isinstance(r, HitEvent):
+            res.hit = bool(r.hit)
+            res.dx_m, res.dz_m = r.dx_m, r.dz_m
+            res.hit_timing_error_s = r.hit_timing_error_s
+    return res
+
+
+def first_focus_time(cfg: RigConfig, track, seed: int = 0,
+                     worker: _Worker | None = None) -> float | None:
+    """Delivery time of the first focused frame with the robot parked (idle mode)."""
+    worker = worker or _Worker(cfg)
+    world, _cross, t_end = _world_for(cfg, track)
+    rt = worker.runtime(world, Mode.IDLE, track_seed(seed, track.track_id))
+    rt.start()
+    try:
+        period = cfg.camera.frame_period_s
+        t = rt.clock.now()
+        while t < t_end:
+            t = min(t + period, t_end)
+            for r in rt.advance(t):
+                if isinstance(r, Telemetry) and r.focus:
+                    return r.t_s
+    finally:
+        rt.stop()
+    return None
+
+
+def oracle_track(cfg: RigConfig, track, seed: int = 0,
+                 worker: _Worker | None = None) -> OracleResult:
+    """Could the robot reach the true impact, knowing it from the first focused image?"""
+    from core.sim.robot import RobotModel
+
+    _world, cross, _ = _world_for(cfg, track)
+    reachable = cross is not None and in_workspace_xz(cross.x_m, cross.z_m, cfg.workspace)
+    if cross is None:
+        return OracleResult(int(track.track_id), False, False, None)
+    t_focus = first_focus_time(cfg, track, seed, worker)
+    out = OracleResult(int(track.track_id), reachable, False, t_focus)
+    if t_focus is None or not reachable:
+        return out
+    model = RobotModel(cfg)
+    ctl = Controller(cfg, limiter=_limiter(cfg))
+    ctl.set_mode(Mode.EKF)
+    period = cfg.camera.frame_period_s
+    truth = Impact(cross.x_m, cross.z_m, cross.t_s)
+    k = math.ceil(t_focus / period - 1e-9)
+    while k * period < cross.t_s:
+        t = k * period
+        model.advance(t)
+        o = ctl.step(ControlInput(now_s=t, robot_xyz=model.feedback_xyz, impact=truth,
+                                  ball_seen=True))
+        model.command(o.setpoint_xyz, t)
+        k += 1
+    model.advance(cross.t_s)
+    p = model.paddle_at(cross.t_s)
+    out.dx_m, out.dz_m = float(p[0] - cross.x_m), float(p[2] - cross.z_m)
+    out.reached = max(abs(out.dx_m), abs(out.dz_m)) <= cfg.paddle.half_size_m
+    return out
+
+
+def _limiter(cfg: RigConfig):
+    from core.loop import _default_limiter
+
+    return _default_limiter(cfg)
+
+
+# ------------------------------------------------------------------ many tracks
+_W: _Worker | None = None
+
+
+def _job(args) -> tuple[str, int, object]:
+    global _W
+    cfg, track, mode, seed = args
+    if _W is None or _W.cfg is not cfg:
+        _W = _Worker(cfg)
+    if mode == "oracle":
+        return mode, track.track_id, oracle_track(cfg, track, seed, _W)
+    return mode, track.track_id, run_track(cfg, track, Mode(mode), seed, _W)
+
+
+def _init_worker(cfg: RigConfig) -> None:
+    global _W
+    _W = _Worker(cfg)
+
+
+def _job_pool(args) -> tuple[str, int, object]:
+    _cfg, track, mode, seed = args
+    if mode == "oracle":
+        return mode, track.track_id, oracle_track(_W.cfg, track, seed, _W)
+    return mode, track.track_id, run_track(_W.cfg, track, Mode(mode), seed, _W)
+
+
+@dataclass
+class EvalReport:
+    modes: list[str]
+    results: dict[str, list[TrackResult]]
+    oracle: list[OracleResult]
+    wall_s: float
+    jobs: int
+
+
+def evaluate(cfg: RigConfig, tracks: Sequence, modes: Sequence[Mode | str], seed: int = 0,
+             jobs: int = 1, progress: Callable[[int, int, str], None] | None = None
+             ) -> EvalReport:
+    """Every track through every mode, plus the oracle; deterministic for a seed (each
+    track's randomness comes from (seed, track_id) alone, whatever ``jobs`` is)."""
+    mode_names = [Mode(m).value for m in modes]
+    tasks = [(cfg, tr, "oracle", seed) for tr in tracks]
+    tasks += [(cfg, tr, m, seed) for m in mode_names for tr in tracks]
+    results: dict[str, dict[int, TrackResult]] = {m: {} for m in mode_names}
+    oracle: dict[int, OracleResult] = {}
+    t0 = time.perf_counter()
+    done = 0
+
+    def collect(item) -> None:
+        nonlocal done
+        mode, tid, r = item
+        if mode == "oracle":
+            oracle[tid] = r
+        else:
+            results[mode][tid] = r
+        done += 1
+        if progress is not None:
+            progress(done, len(tasks), mode)
+
+    if jobs <= 1:
+        for t in tasks:
+            collect(_job(t))
+    else:
+        import multiprocessing as mp
+
+        light = [(None, tr, m, s) for (_c, tr, m, s) in tasks]
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
+                                 initializer=_init_worker, initargs=(cfg,)) as ex:
+            for item in ex.map(_job_pool, light, chunksize=max(1, len(light) // (8 * jobs))):
+                collect(item)
+    order = [int(tr.track_id) for tr in tracks]
+    return EvalReport(modes=mode_names,
+                      results={m: [results[m][i] for i in order] for m in mode_names},
+                      oracle=[oracle[i] for i in order],
+                      wall_s=time.perf_counter() - t0, jobs=int(jobs))
+
+
+# ---------------------------------------------------------------------- summary
+def _median(a) -> float | None:
+    a = [x for x in a if x is not None]
+    return float(np.median(a)) if a else None
+
+
+def prediction_error_at(res: TrackResult, horizon_s: float = PRED_HORIZON_S) -> float | None:
+    """|(dx, dz)| of the newest prediction made at least ``horizon_s`` before impact."""
+    cands = [e for e in res.pred_errors if e[0] >= horizon_s]
+    if not cands:
+        return None
+    e = min(cands, key=lambda e: e[0])
+    return float(math.hypot(e[1], e[2]))
+
+
+def summarize(rep: EvalReport) -> dict:
+    """Per-mode figures + the oracle, as a JSON-able dict."""
+    reach_ids = {o.track_id for o in rep.oracle if o.reachable}
+    n_reach = len(reach_ids)
+    n_or = sum(o.reached for o in rep.oracle if o.reachable)
+    oracle_rate = n_or / n_reach if n_reach else 0.0
+    out = {"tracks": len(rep.oracle), "reachable": n_reach,
+           "unreachable": sum(1 for o in rep.oracle if not o.reachable),
+           "oracle": {"hits": n_or, "rate": oracle_rate,
+                      "ci95": wilson_interval(n_or, n_reach)},
+           "modes": {}, "wall_s": rep.wall_s, "jobs": rep.jobs}
+    sim_total = wall_total = 0.0
+    for m in rep.modes:
+        rs = rep.results[m]
+        rr = [r for r in rs if r.reachable]
+        k = sum(r.hit for r in rr)
+        rate = k / len(rr) if rr else 0.0
+        tim = [r.hit_timing_error_s for r in rr if r.hit_timing_error_s is not None]
+        pe = [prediction_error_at(r) for r in rr]
+        pe = [p for p in pe if p is not None]
+        sim = sum(r.sim_s for r in rs)
+        wall = sum(r.wall_s for r in rs)
+        sim_total += sim
+        wall_total += wall
+        out["modes"][m] = {
+            "hits": k, "reachable": len(rr), "rate": rate,
+            "ci95": wilson_interval(k, len(rr)),
+            "vs_oracle": rate / oracle_rate if oracle_rate > 0 else None,
+            "median_abs_dx_m": _median([abs(r.dx_m) for r in rr if r.dx_m is not None]),
+            "median_abs_dz_m": _median([abs(r.dz_m) for r in rr if r.dz_m is not None]),
+            "hit_commands": len(tim),
+            "median_hit_timing_error_s": _median(tim),
+            "p90_abs_hit_timing_error_s": (float(np.percentile(np.abs(tim), 90))
+                                           if tim else None),
+            "median_pred_error_200ms_m": _median(pe),
+            "pred_error_200ms_n": len(pe),
+            "no_focus": sum(1 for r in rs if r.n_focus == 0),
+            "faults": sum(r.n_faults for r in rs),
+            "sim_s": sim, "wall_s": wall,
+            "speed_x": sim / wall if wall > 0 else None,
+            "wall_per_track_s": wall / len(rs) if rs else None,
+        }
+    out["speed_x"] = sim_total / wall_total if wall_total > 0 else None
+    return out
+
+
+def format_summary(s: dict) -> str:
+    """The summary table the command prints."""
+    lines = []
+    o = s["oracle"]
+    lines.append(f"tracks: {s['tracks']}  reachable: {s['reachable']}  "
+                 f"unreachable (crossing outside the workspace): {s['unreachable']}")
+    hdr = (f"{'mode':<10}{'hits':>9}{'rate':>7}  {'95% CI':<13}{'/oracle':>8}"
+           f"{'|dx| med':>10}{'|dz| med':>10}{'t_hit-t* med':>14}{'err@200ms':>11}"
+           f"{'sim/wall':>10}{'wall/track':>11}")
+    lines.append(hdr)
+    lines.append("-" * len(hdr))
+    lo, hi = o["ci95"]
+    lines.append(f"{'oracle':<10}{o['hits']:>4}/{s['reachable']:<4}{o['rate']:>7.3f}  "
+                 f"[{lo:.3f},{hi:.3f}]")
+
+    def f(v, fmt):
+        return format(v, fmt) if v is not None else "-"
+
+    for m, d in s["modes"].items():
+        lo, hi = d["ci95"]
+        lines.append(
+            f"{m:<10}{d['hits']:>4}/{d['reachable']:<4}{d['rate']:>7.3f}  "
+            f"[{lo:.3f},{hi:.3f}]{f(d['vs_oracle'], '.3f'):>8}"
+            f"{f(d['median_abs_dx_m'], '.3f'):>10}{f(d['median_abs_dz_m'], '.3f'):>10}"
+            f"{f(d['median_hit_timing_error_s'], '+.3f'):>14}"
+            f"{f(d['median_pred_error_200ms_m'], '.3f'):>11}"
+            f"{f(d['speed_x'], '.2f'):>9}x{f(d['wall_per_track_s'], '.3f'):>10}s")
+    lines.append(f"wall time {s['wall_s']:.1f} s with {s['jobs']} job(s); "
+                 f"simulated-to-wall speed per core {f(s['speed_x'], '.2f')}x")
+    return "\n".join(lines)
+
+
+def report_json(rep: EvalReport) -> dict:
+    return {"summary": summarize(rep),
+            "oracle": [asdict(o) for o in rep.oracle],
+            "tracks": {m: [{k: v for k, v in asdict(r).items() if k != "ball_track"}
+                           for r in rs] for m, rs in rep.results.items()}}
+
+
+def progress_bar(stream=None) -> Callable[[int, int, str], None]:
+    """A one-line progress bar on stderr."""
+    stream = stream or sys.stderr
+    t0 = time.perf_counter()
+    tty = hasattr(stream, "isatty") and stream.isatty()
+
+    def cb(done: int, total: int, mode: str) -> None:
+        if not tty and done not in (total,) and done % max(1, total // 20):
+            return
+        w = 30
+        n = int(w * done / max(total, 1))
+        el = time.perf_counter() - t0
+        eta = el / done * (total - done) if done else 0.0
+        stream.write(f"\r[{'#' * n}{'.' * (w - n)}] {done}/{total} {mode:<8} "
+                     f"{el:6.1f}s eta {eta:5.0f}s" + ("" if tty else "\n"))
+        if done == total and tty:
+            stream.write("\n")
+        stream.flush()
+
+    return cb
+
+
+def cpu_count() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
