@@ -1,0 +1,316 @@
+"""The simulated 3-axis Cartesian robot: setpoint -> paddle, feedback and camera-lens motion.
+
+Signal chain per axis (SPEC section 1, seed section 5 / appendix C), all on simulated time::
+
+    u (setpoint, CAN) --ZOH @ cycle_s--> u_l --transport delay d_t--> planner (2nd order,
+    wn = plant_wn_hz, zeta = plant_zeta, |v| <= v_act, |a| <= a_act) --> r (intermediate
+    setpoint = what the robot *reports*) --motor lag tau_m--> m (actuator) --+stroke(t)-->
+    p (paddle centre) --rod resonance (rod_resonance_hz, rod_zeta)--> c (camera) ;
+    lens = c + camera.lens_offset_m
+
+Planner (continuous form, integrated exactly on 1 ms sub-steps with a zero-order-held input,
+then saturated):
+
+    r'' = wn^2 (u_l(t - d_t) - r) - 2 zeta wn r'         (then |r'| <= v_act, |r''| <= a_act)
+
+Motor loop (first order):            tau_m m' = r - m
+Rod (base-driven 2nd order):         c'' = wr^2 (p - c) - 2 zeta_r wr c'
+
+Delays. ``plant_delay_s`` is the delay identification finds on H_robot (u -> reported r,
+both sampled by the vision loop): the command waits on average half a cycle for the next
+14 ms latch, and the 14 ms feedback is on average half a cycle old when the loop reads it,
+so the pure transport delay inside is ``d_t = plant_delay_s - cycle_s`` (21 ms by default).
+The actuator lags the reported intermediate setpoint by ``motor_lag_s`` (half a cycle): the
+robot reports a slightly *future* position, which cancels the feedback's own age (the seed:
+"because of the delay in feedback the error introduced by sending a future position is
+neglectable"). So u -> actual paddle is also ~35 ms, and u -> camera seen in an image
+captured 135 ms before it is delivered is ~170 ms (SPEC section 1).
+
+Hit stroke (pre-programmed Y move, robot planner; not subject to the setpoint limits).
+With L = stroke_latency_s, D = stroke_duration_s, depth = stroke_depth_m,
+T = (D - L) / 2 and w = depth L / (2 T), the Y offset at tau = t - t_start is::
+
+    0 <= tau < L       : -w sin(pi tau / L)                 backswing, back to 0
+    L <= tau < L + T   : depth sin(pi/2 (tau - L) / T)      forward through contact
+    L+T <= tau < D     : depth (1 + cos(pi (tau - L - T) / T)) / 2    return
+    otherwise          : 0
+
+so the paddle passes its setpoint Y (contact-ready) exactly at t_start + L, moving forward
+at its peak speed depth pi / (2 T) (2.2 m/s by default), with continuous velocity
+throughout. A hit controller therefore starts the stroke at t_impact - stroke_latency_s.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from collections import deque
+
+import numpy as np
+
+from core.config import RigConfig
+
+#: Integration sub-step upper bound (s); the actual sub-step divides the robot cycle.
+MAX_SUBSTEP_S = 0.001
+#: How much motion history the lookups keep (s).
+HISTORY_S = 3.0
+
+
+def _c2d_second_order(wn: float, zeta: float, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretisation of x' = A x + B u, A = [[0, 1], [-wn^2, -2 zeta wn]],
+    B = [0, wn^2]: returns (Ad, Bd) with x_{k+1} = Ad x_k + Bd u_k."""
+    from scipy.linalg import expm
+
+    a = np.array([[0.0, 1.0, 0.0], [-wn * wn, -2 * zeta * wn, wn * wn], [0.0, 0.0, 0.0]])
+    m = expm(a * h)
+    return m[:2, :2].copy(), m[:2, 2].copy()
+
+
+class RobotModel:
+    """Three independent axes stepped on injected (simulated) time; deterministic.
+
+    Attributes (all robot frame, m; arrays of shape (3,)):
+        t_s          time the model has been advanced to (s)
+        paddle_xyz   actual paddle centre (incl. the stroke's +Y move)
+        lens_xyz     camera lens centre (actuator + rod deflection + lens offset)
+        feedback_xyz what the robot reports: the planner's intermediate setpoint (+ stroke)
+        stroke_active whether a hit stroke is in progress at t_s
+    """
+
+    def __init__(self, cfg: RigConfig, xyz0: np.ndarray | None = None) -> None:
+        rc = cfg.robot
+        self.cfg = cfg
+        self.cycle_s = rc.cycle_s
+        n_sub = max(1, math.ceil(rc.cycle_s / MAX_SUBSTEP_S - 1e-9))
+        self.h_s = rc.cycle_s / n_sub
+        self._n_sub = n_sub
+        self.transport_delay_s = max(0.0, rc.plant_delay_s - rc.cycle_s)
+        self.lens_offset = np.asarray(cfg.camera.lens_offset_m, dtype=np.float64)
+        self.v_act = rc.actuator_v_max_mps
+        self.a_act = rc.actuator_a_max_mps2
+        wn = 2 * math.pi * rc.plant_wn_hz
+        self._ad, self._bd = _c2d_second_order(wn, rc.plant_zeta, self.h_s)
+        wr = 2 * math.pi * rc.rod_resonance_hz
+        self._rod_ad, self._rod_bd = _c2d_second_order(wr, rc.rod_zeta, self.h_s)
+        self._motor_alpha = (
+            1.0 - math.exp(-self.h_s / rc.motor_lag_s) if rc.motor_lag_s > 0 else 1.0
+        )
+        p0 = np.asarray(
+            cfg.workspace.park_xyz_m if xyz0 is None else xyz0, dtype=np.float64
+        ).copy()
+        # State on the sub-step grid k * h_s.
+        self._k = 0
+        self._r = p0.copy()          # planner position (reported)
+        self._v = np.zeros(3)        # planner velocity
+        self._m = p0.copy()          # actuator position (motor lag)
+        self._c = p0.copy()          # camera (rod tip) position, without lens offset
+        self._cv = np.zeros(3)       # camera velocity
+        # Commands: pending (t_cmd, xyz) not yet latched; latched history (t_latch, xyz).
+        self._pending: deque[tuple[float, np.ndarray]] = deque()
+        self._latch_t: list[float] = [-math.inf]
+        self._latch_u: list[np.ndarray] = [p0.copy()]
+        self._stroke_t0: float | None = None
+        self._stroke_starts: list[float] = []
+        # History ring (for lookups at arbitrary times).
+        n_hist = round(HISTORY_S / self.h_s) + 2
+        self._hist_n = n_hist
+        self._hist_t = np.full(n_hist, -math.inf)
+        self._hist_paddle = np.zeros((n_hist, 3))
+        self._hist_lens = np.zeros((n_hist, 3))
+        self._hist_lens_v = np.zeros((n_hist, 3))
+        self._hist_fb = np.zeros((n_hist, 3))
+        self._ys = 0.0
+        self._record()
+        self._t_req = 0.0
+
+    # ------------------------------------------------------------------ inputs
+    def command(self, setpoint_xyz: np.ndarray, t_s: float) -> None:
+        """Receive a position setpoint at ``t_s``; it is latched at the first robot cycle
+        boundary k * cycle_s >= t_s (zero-order hold) and applied after the transport
+        delay. Non-finite values are refused with ValueError (the robot side's own check)."""
+        sp = np.asarray(setpoint_xyz, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(sp)):
+            raise ValueError(f"setpoint {sp.tolist()} is not finite (NaN/inf)")
+        if self._pending and t_s < self._pending[-1][0]:
+            raise ValueError(f"command time {t_s} goes backwards")
+        self._pending.append((float(t_s), sp.copy()))
+
+    def start_stroke(self, t_s: float) -> None:
+        """Start the pre-programmed hit stroke at ``t_s`` (contact-ready at
+        t_s + stroke_latency_s). A stroke already in progress at t_s is not restarted."""
+        if self._stroke_starts and t_s < self._stroke_starts[-1]:
+            raise ValueError(f"stroke start {t_s} goes backwards")
+        self._stroke_starts.append(float(t_s))
+
+    # ------------------------------------------------------------------ stroke profile
+    def stroke_offset(self, tau_s: float) -> tuple[float, float]:
+        """(y offset, y velocity) of the stroke at ``tau_s`` after its start (see module)."""
+        rc = self.cfg.robot
+        lat, dur, depth = rc.stroke_latency_s, rc.stroke_duration_s, rc.stroke_depth_m
+        half = max((dur - lat) / 2, 1e-6)
+        if tau_s < 0 or tau_s >= dur:
+            return 0.0, 0.0
+        if tau_s < lat:
+            w = depth * lat / (2 * half)
+            return (-w * math.sin(math.pi * tau_s / lat),
+                    -w * math.pi / lat * math.cos(math.pi * tau_s / lat))
+        if tau_s < lat + half:
+            s = (tau_s - lat) / half
+            return (depth * math.sin(math.pi / 2 * s),
+                    depth * math.pi / (2 * half) * math.cos(math.pi / 2 * s))
+        s = (tau_s - lat - half) / half
+        return (depth * (1 + math.cos(math.pi * s)) / 2,
+                -depth * math.pi / (2 * half) * math.sin(math.pi * s))
+
+    def _stroke_at(self, t: float) -> tuple[float, float]:
+        dur = self.cfg.robot.stroke_duration_s
+        # Begin a new stroke only when none is running.
+        while self._stroke_starts and self._stroke_starts[0] <= t + 1e-12:
+            t0 = self._stroke_starts.pop(0)
+            if self._stroke_t0 is None or t0 >= self._stroke_t0 + dur:
+                self._stroke_t0 = t0
+        if self._stroke_t0 is None:
+            return 0.0, 0.0
+        tau = t - self._stroke_t0
+        if tau >= dur:
+            self._stroke_t0 = None
+            return 0.0, 0.0
+        return self.stroke_offset(tau)
+
+    # ------------------------------------------------------------------ integration
+    def _latched_at(self, t: float) -> np.ndarray:
+        i = bisect_right(self._latch_t, t + 1e-12) - 1
+        return self._latch_u[i]
+
+    def _latch(self, t_cycle: float) -> None:
+        """At a cycle boundary: latch the newest pending command received by then."""
+        newest = None
+        while self._pending and self._pending[0][0] <= t_cycle + 1e-12:
+            newest = self._pending.popleft()[1]
+        if newest is not None:
+            self._latch_t.append(t_cycle)
+            self._latch_u.append(newest)
+            # Keep the latch history short (only the delay window is ever looked up).
+            if len(self._latch_t) > 64:
+                del self._latch_t[:32]
+                del self._latch_u[:32]
+
+    def _substep(self) -> None:
+        h = self.h_s
+        t = self._k * h
+        if self._k % self._n_sub == 0:
+            self._latch(t)
+        u = self._latched_at(t - self.transport_delay_s)
+        # Planner: exact linear step, then actuator saturation.
+        r0, v0 = self._r, self._v
+        r1 = self._ad[0, 0] * r0 + self._ad[0, 1] * v0 + self._bd[0] * u
+        v_lin = self._ad[1, 0] * r0 + self._ad[1, 1] * v0 + self._bd[1] * u
+        dv_max = self.a_act * h
+        v1 = np.clip(np.clip(v_lin, v0 - dv_max, v0 + dv_max), -self.v_act, self.v_act)
+        if not np.array_equal(v1, v_lin):
+            # Saturated axes: integrate the limited velocity instead.
+            r1 = np.where(v1 != v_lin, r0 + 0.5 * (v0 + v1) * h, r1)
+        self._r, self._v = r1, v1
+        # Motor lag.
+        m0 = self._m
+        self._m = m0 + self._motor_alpha * (r1 - m0)
+        self._k += 1
+        t1 = self._k * h
+        ys, _ = self._stroke_at(t1)
+        p_mid = 0.5 * (m0 + self._m)
+        p_mid = p_mid + np.array([0.0, ys, 0.0])
+        # Rod: driven by the paddle/actuator position (mid-step value as ZOH input).
+        c0, cv0 = self._c, self._cv
+        self._c = self._rod_ad[0, 0] * c0 + self._rod_ad[0, 1] * cv0 + self._rod_bd[0] * p_mid
+        self._cv = self._rod_ad[1, 0] * c0 + self._rod_ad[1, 1] * cv0 + self._rod_bd[1] * p_mid
+        self._ys = ys
+        self._record()
+
+    def _record(self) -> None:
+        i = self._k % self._hist_n
+        ys = self._ys
+        self._hist_t[i] = self._k * self.h_s
+        paddle = self._m.copy()
+        paddle[1] += ys
+        fb = self._r.copy()
+        fb[1] += ys
+        self._hist_paddle[i] = paddle
+        self._hist_lens[i] = self._c + self.lens_offset
+        self._hist_lens_v[i] = self._cv
+        self._hist_fb[i] = fb
+
+    def advance(self, t_s: float) -> None:
+        """Integrate up to ``t_s`` on the fixed sub-step grid (the grid point at or just
+        after t_s; the state queried at t_s is interpolated). Never goes backwards."""
+        if t_s < self._t_req - 1e-12:
+            raise ValueError(f"RobotModel cannot go backwards ({t_s} < {self._t_req})")
+        self._t_req = max(self._t_req, float(t_s))
+        k_target = math.ceil(t_s / self.h_s - 1e-9)
+        while self._k < k_target:
+            self._substep()
+
+    # ------------------------------------------------------------------ outputs
+    @property
+    def t_s(self) -> float:
+        return self._t_req
+
+    def _interp(self, arr: np.ndarray, t_s: float) -> np.ndarray:
+        h = self.h_s
+        k_newest = self._k
+        k_oldest = max(0, self._k - self._hist_n + 1)
+        kf = t_s / h
+        if kf > k_newest + 1e-6:
+            raise ValueError(f"t={t_s:.4f} s is ahead of the model (advanced to "
+                             f"{k_newest * h:.4f} s)")
+        if kf < k_oldest - 1e-6:
+            raise ValueError(f"t={t_s:.4f} s is older than the kept history "
+                             f"({k_oldest * h:.4f} s)")
+        k0 = min(max(math.floor(kf), k_oldest), k_newest)
+        k1 = min(k0 + 1, k_newest)
+        a0 = arr[k0 % self._hist_n]
+        if k1 == k0:
+            return a0.copy()
+        w = kf - k0
+        return (1 - w) * a0 + w * arr[k1 % self._hist_n]
+
+    @property
+    def paddle_xyz(self) -> np.ndarray:
+        return self._interp(self._hist_paddle, self._t_req)
+
+    @property
+    def lens_xyz(self) -> np.ndarray:
+        return self._interp(self._hist_lens, self._t_req)
+
+    @property
+    def feedback_xyz(self) -> np.ndarray:
+        return self._interp(self._hist_fb, self._t_req)
+
+    @property
+    def velocity_xyz(self) -> np.ndarray:
+        """Planner velocity at the newest grid point (m/s)."""
+        return self._v.copy()
+
+    @property
+    def stroke_active(self) -> bool:
+        return self._stroke_t0 is not None
+
+    @property
+    def latched_setpoint(self) -> np.ndarray:
+        """The setpoint latched most recently (before the transport delay)."""
+        return self._latch_u[-1].copy()
+
+    def paddle_at(self, t_s: float) -> np.ndarray:
+        """Actual paddle centre at ``t_s`` (within the last ~3 s; linear interpolation)."""
+        return self._interp(self._hist_paddle, t_s)
+
+    def lens_at(self, t_s: float) -> np.ndarray:
+        """Camera lens centre at ``t_s`` (within the last ~3 s)."""
+        return self._interp(self._hist_lens, t_s)
+
+    def lens_vel_at(self, t_s: float) -> np.ndarray:
+        """Camera lens velocity at ``t_s`` (m/s, within the last ~3 s)."""
+        return self._interp(self._hist_lens_v, t_s)
+
+    def feedback_at(self, t_s: float) -> np.ndarray:
+        """The reported position at ``t_s`` (within the last ~3 s)."""
+        return self._interp(self._hist_fb, t_s)

@@ -1,0 +1,153 @@
+"""The simulated robot: ZOH at 14 ms, the 35 ms plant delay, stroke timing, rod, limits."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from core.config import RigConfig
+from core.sim.robot import RobotModel
+
+
+def second_order_step(t: np.ndarray, wn: float, zeta: float, delay: float) -> np.ndarray:
+    """Step response of wn^2 / (s^2 + 2 zeta wn s + wn^2) e^(-s delay)."""
+    tt = np.clip(t - delay, 0.0, None)
+    zeta = zeta if abs(zeta - 1) > 1e-6 else 1 + 1e-6
+    wd = wn * np.sqrt(complex(1 - zeta * zeta))
+    y = 1 - np.exp(-zeta * wn * tt) * (np.cos(wd * tt) + zeta * wn / wd * np.sin(wd * tt))
+    return np.real(y)
+
+
+def test_setpoint_latched_at_next_cycle_then_transport_delay(rig):
+    m = RobotModel(rig, xyz0=np.zeros(3))
+    d_t = rig.robot.plant_delay_s - rig.robot.cycle_s
+    m.command(np.array([0.1, 0.0, 0.0]), 0.020)     # latched at 0.028 (2 x 14 ms)
+    m.advance(0.028 + d_t - 1e-4)
+    assert m.feedback_xyz[0] == 0.0                  # nothing moves before latch + delay
+    m.advance(0.028 + d_t + 0.003)
+    assert m.feedback_xyz[0] > 0.0
+    assert m.latched_setpoint[0] == 0.1
+
+
+def test_zero_order_hold_only_last_command_of_a_cycle_counts(rig):
+    a = RobotModel(rig, xyz0=np.zeros(3))
+    b = RobotModel(rig, xyz0=np.zeros(3))
+    a.command(np.array([0.3, 0, 0]), 0.015)          # superseded before the 0.028 latch
+    a.command(np.array([0.1, 0, 0]), 0.020)
+    b.command(np.array([0.1, 0, 0]), 0.027)
+    a.advance(0.5)
+    b.advance(0.5)
+    np.testing.assert_array_equal(a.feedback_xyz, b.feedback_xyz)
+
+
+def _open_loop_mean_step(cfg: RigConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Setpoint step -> feedback as the loop sees it (newest 14 ms frame), mean over the
+    phase of the step against the robot cycle."""
+    cyc = cfg.robot.cycle_s
+    t = np.arange(0.0, 1.0, 0.001)
+    ys = []
+    for ph in np.arange(0.0, cyc, 0.001):
+        m = RobotModel(cfg, xyz0=np.zeros(3))
+        t0 = 0.1 + ph
+        m.command(np.array([0.05, 0.0, 0.0]), t0)
+        m.advance(t0 + 1.0)
+        ys.append([m.feedback_at(math.floor((t0 + tk) / cyc + 1e-9) * cyc)[0] / 0.05
+                   for tk in t])
+    return t, np.mean(ys, axis=0)
+
+
+def test_identified_plant_delay_is_35_ms(rig):
+    t, y = _open_loop_mean_step(rig)
+    wn = 2 * math.pi * rig.robot.plant_wn_hz
+
+    def res(p):
+        return second_order_step(t, wn, rig.robot.plant_zeta, p[0]) - y
+
+    delay = least_squares(res, [0.02], bounds=([0.0], [0.1])).x[0]
+    assert delay == pytest.approx(rig.robot.plant_delay_s, rel=0.10)
+
+
+def test_deterministic(rig):
+    def run():
+        m = RobotModel(rig)
+        for k in range(50):
+            m.command(np.array([0.3 * math.sin(k / 7), 0.0, 0.2]), k * 0.02)
+            m.advance(k * 0.02 + 0.013)
+        return m.paddle_xyz, m.lens_xyz
+
+    (p1, l1), (p2, l2) = run(), run()
+    np.testing.assert_array_equal(p1, p2)
+    np.testing.assert_array_equal(l1, l2)
+
+
+def test_stroke_contact_ready_at_latency(rig):
+    m = RobotModel(rig, xyz0=np.zeros(3))
+    t_hit = 0.1
+    m.start_stroke(t_hit)
+    lat = rig.robot.stroke_latency_s
+    m.advance(t_hit + lat - 0.010)
+    assert m.stroke_active and m.paddle_xyz[1] < 0    # backswing
+    m.advance(t_hit + lat)
+    assert m.paddle_xyz[1] == pytest.approx(0.0, abs=2e-3)
+    # forward at peak speed through the contact position
+    y0 = m.paddle_at(t_hit + lat - 0.001)[1]
+    assert (m.paddle_xyz[1] - y0) / 0.001 > 1.5
+    m.advance(t_hit + rig.robot.stroke_duration_s + 0.01)
+    assert not m.stroke_active
+    assert abs(m.paddle_xyz[1]) < 1e-3
+    # peak depth reached in between
+    ys = [m.paddle_at(t_hit + k * 0.002)[1] for k in range(100)]
+    assert max(ys) == pytest.approx(rig.robot.stroke_depth_m, rel=0.05)
+
+
+def test_stroke_profile_velocity_continuous(rig):
+    m = RobotModel(rig)
+    taus = np.arange(0.0, rig.robot.stroke_duration_s, 1e-4)
+    vel = np.array([m.stroke_offset(t)[1] for t in taus])
+    pos = np.array([m.stroke_offset(t)[0] for t in taus])
+    assert np.max(np.abs(np.diff(vel))) < 0.1          # no velocity jumps
+    np.testing.assert_allclose(np.gradient(pos, taus)[5:-5], vel[5:-5], atol=0.05)
+
+
+def test_rod_resonance_rings_at_7_5_hz(rig):
+    m = RobotModel(rig, xyz0=np.zeros(3))
+    m.command(np.array([0.3, 0.0, 0.0]), 0.0)
+    m.advance(2.0)
+    t = np.arange(0.5, 2.0, 0.001)
+    defl = np.array([m.lens_at(tk)[0] - m.paddle_at(tk)[0] for tk in t])
+    defl -= defl.mean()
+    spec = np.abs(np.fft.rfft(defl * np.hanning(len(defl))))
+    f = np.fft.rfftfreq(len(defl), 0.001)
+    assert f[np.argmax(spec[1:]) + 1] == pytest.approx(rig.robot.rod_resonance_hz, abs=0.7)
+    # the lens sits at the configured offset above the paddle at rest
+    m2 = RobotModel(rig, xyz0=np.zeros(3))
+    m2.advance(0.1)
+    np.testing.assert_allclose(m2.lens_xyz, rig.camera.lens_offset_m, atol=1e-9)
+
+
+def test_actuator_saturation(rig):
+    m = RobotModel(rig, xyz0=np.array([-0.7, 0.0, 0.2]))
+    m.command(np.array([0.7, 0.0, 0.2]), 0.0)
+    t = np.arange(0.05, 1.0, 0.001)
+    m.advance(1.0)
+    x = np.array([m.feedback_at(tk)[0] for tk in t])
+    v = np.diff(x) / 0.001
+    assert v.max() <= rig.robot.actuator_v_max_mps * 1.001
+    assert np.max(np.abs(np.diff(v))) / 0.001 <= rig.robot.actuator_a_max_mps2 * 1.01
+
+
+def test_history_and_errors(rig):
+    m = RobotModel(rig)
+    m.advance(4.0)
+    with pytest.raises(ValueError, match="older"):
+        m.paddle_at(0.1)
+    with pytest.raises(ValueError, match="ahead"):
+        m.lens_at(5.0)
+    with pytest.raises(ValueError, match="backwards"):
+        m.advance(3.0)
+    with pytest.raises(ValueError, match="not finite"):
+        m.command(np.array([np.nan, 0, 0]), 4.0)
+    assert m.lens_vel_at(3.5).shape == (3,)
