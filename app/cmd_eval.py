@@ -4,6 +4,7 @@ chain on simulated time, score the hits and print the summary (``core.eval``).""
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -48,8 +49,82 @@ def run(args: argparse.Namespace) -> int:
         Path(args.json_out).write_text(json.dumps(report_json(rep), indent=1))
         print(f"results written to {args.json_out}")
     if args.plots:
-        from core.eval_plots import write_plots
-
-        for p in write_plots(rep, cfg, args.plots):
+        for p in write_plots(rep, args.plots):
             print(f"plot: {p}")
     return 0
+
+
+def write_plots(rep, out_dir: str | Path, n_examples: int = 4) -> list[Path]:
+    """PNGs: prediction error against time to impact per mode, and example tracks with
+    their predicted impacts (matplotlib, Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    edges = np.arange(0.0, 0.72, 0.04)
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for m in rep.modes:
+        errs = [e for r in rep.results[m] if r.reachable for e in r.pred_errors]
+        if not errs:
+            continue
+        a = np.array(errs)
+        tti, err = a[:, 0], np.hypot(a[:, 1], a[:, 2])
+        mid, med, q1, q3 = [], [], [], []
+        for lo, hi in itertools.pairwise(edges):
+            sel = err[(tti >= lo) & (tti < hi)]
+            if sel.size >= 3:
+                mid.append((lo + hi) / 2)
+                med.append(np.median(sel))
+                q1.append(np.percentile(sel, 25))
+                q3.append(np.percentile(sel, 75))
+        if mid:
+            ax.plot(mid, med, marker="o", label=m)
+            ax.fill_between(mid, q1, q3, alpha=0.15)
+    ax.axhline(0.10, color="k", ls=":", lw=1, label="paddle half-size")
+    ax.set_xlabel("time before impact t* - t (s)")
+    ax.set_ylabel("impact-point error |(dx, dz)| (m), median and IQR")
+    ax.set_yscale("log")
+    ax.invert_xaxis()
+    ax.legend()
+    ax.set_title("Impact-prediction error against time to impact")
+    p = out / "prediction_error_vs_time.png"
+    fig.savefig(p, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    paths.append(p)
+
+    first = rep.modes[0]
+    ex = [r for r in rep.results[first] if r.reachable and r.pred_errors][:n_examples]
+    if ex:
+        fig, axes = plt.subplots(len(ex), 2, figsize=(11, 3.2 * len(ex)), squeeze=False)
+        for row, r0 in zip(axes, ex, strict=True):
+            for m in rep.modes:
+                r = next(x for x in rep.results[m] if x.track_id == r0.track_id)
+                if r.pred_errors:
+                    a = np.array(r.pred_errors)
+                    row[0].plot(r.x_cross_m + a[:, 1], r.z_cross_m + a[:, 2], marker=".",
+                                label=f"{m} ({'hit' if r.hit else 'miss'})")
+                    row[1].plot(a[:, 0], np.hypot(a[:, 1], a[:, 2]), marker=".", label=m)
+            row[0].plot([r0.x_cross_m], [r0.z_cross_m], "k*", ms=14, label="true impact")
+            h = 0.1
+            row[0].add_patch(plt.Rectangle((r0.x_cross_m - h, r0.z_cross_m - h), 2 * h, 2 * h,
+                                           fill=False, ls="--", color="k"))
+            row[0].set_title(f"track {r0.track_id}: predicted impacts (x, z)")
+            row[0].set_xlabel("x (m)")
+            row[0].set_ylabel("z (m)")
+            row[0].legend(fontsize=7)
+            row[1].set_title("error vs time to impact")
+            row[1].set_xlabel("t* - t (s)")
+            row[1].set_ylabel("|error| (m)")
+            row[1].invert_xaxis()
+            row[1].set_yscale("log")
+        fig.tight_layout()
+        p = out / "example_tracks.png"
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        paths.append(p)
+    return paths

@@ -150,6 +150,8 @@ class Controller:
             setpoint = self._pid(target, inp.robot_xyz)
         setpoint = clamp_to_workspace(setpoint, self.ws)
         if self.limiter is not None:
+            if self.limiter.position is None and inp.robot_xyz is not None:
+                self.limiter.reset(inp.robot_xyz, inp.now_s)  # bumpless first setpoint
             setpoint = self._limit(setpoint, inp.now_s)
         return ControlOutput(target_xyz=target, setpoint_xyz=setpoint, hit=hit)
 
@@ -163,7 +165,7 @@ class Controller:
         return self.pid.step(target, robot_xyz)
 
     def _limit(self, target: np.ndarray, now_s: float) -> np.ndarray:
-        out = self.limiter.limit(target, now_s)
+        out = self.limiter.apply(target, now_s)
         return np.asarray(out, dtype=np.float64)
 
     def _lost_for(self, now_s: float) -> float:
