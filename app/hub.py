@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass, field
 
 
-@dataclass
+@dataclass(eq=False)
 class Client:
     queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(maxsize=8))
     last_telemetry: float = 0.0

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from core.config import CalibrationConfig, TracerConfig
 from core.telemetry import Mode
@@ -23,22 +23,18 @@ class ModeResponse(_Body):
     modes: list[Mode] = Field(default_factory=lambda: list(Mode))
 
 
-class TracerPatch(_Body):
-    """Any subset of the tracer thresholds; the merged result is validated by TracerConfig."""
+def _optional_fields(model: type[BaseModel]) -> dict[str, Any]:
+    return {name: (f.annotation | None, None) for name, f in model.model_fields.items()}
 
-    min_m00_seed_px2: float | None = None
-    min_fill: float | None = None
-    min_trace_length: int | None = None
-    max_vert_accel_seed_px: float | None = None
-    max_trace_age_s: float | None = None
-    max_step_u_seed_px: float | None = None
-    max_step_v_seed_px: float | None = None
-    max_chi2: float | None = None
-    roi_half_size_seed_px: float | None = None
-    max_missed_frames: int | None = None
+
+#: Any subset of the tracer thresholds (every field of TracerConfig, all optional); the
+#: merged result is validated by TracerConfig and the operator ranges.
+TracerPatch = create_model("TracerPatch", __config__=ConfigDict(extra="forbid"),
+                           **_optional_fields(TracerConfig))
 
 
 class SliderRange(_Body):
+    kind: Literal["float", "int", "bool"] = "float"
     min: float
     max: float
     step: float

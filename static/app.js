@@ -200,27 +200,32 @@ async function initSliders() {
   for (const [name, r] of Object.entries(t.ranges)) {
     const div = document.createElement("div");
     div.className = "slider";
-    div.innerHTML = `<label for="sl-${name}">${name}</label>
-      <input type="range" id="sl-${name}" min="${r.min}" max="${r.max}" step="${r.step}">
-      <output id="out-${name}"></output>`;
+    const isBool = r.kind === "bool";
+    div.innerHTML = isBool
+      ? `<label for="sl-${name}">${name}</label>
+         <input type="checkbox" id="sl-${name}"><output id="out-${name}"></output>`
+      : `<label for="sl-${name}">${name}</label>
+         <input type="range" id="sl-${name}" min="${r.min}" max="${r.max}" step="${r.step}">
+         <output id="out-${name}"></output>`;
     box.appendChild(div);
     const input = div.querySelector("input");
-    input.value = t.tracer[name];
     const out = div.querySelector("output");
-    out.textContent = t.tracer[name];
-    input.addEventListener("input", () => { out.textContent = input.value; });
+    const show = (v) => {
+      if (isBool) input.checked = !!v; else input.value = v;
+      out.textContent = String(v);
+    };
+    show(t.tracer[name]);
+    input.addEventListener("input", () => { out.textContent = isBool ? input.checked : input.value; });
     input.addEventListener("change", async () => {
-      const v = Number(input.value);
+      const v = isBool ? input.checked : Number(input.value);
       try {
         const res = await api("PATCH", "/api/tracer", { [name]: v });
-        input.value = res.tracer[name];
-        out.textContent = res.tracer[name];
+        show(res.tracer[name]);
         flash(`${name} = ${res.tracer[name]}`, false);
       } catch (e) {
         flash(`${name}: ${e.message}`);
         const cur = await api("GET", "/api/tracer", undefined, false);
-        input.value = cur.tracer[name];
-        out.textContent = cur.tracer[name];
+        show(cur.tracer[name]);
       }
     });
     state.sliders[name] = input;

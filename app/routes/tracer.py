@@ -12,23 +12,47 @@ from pydantic import ValidationError
 
 from app.routes.deps import AUTH_RESPONSES, Operator, SupervisorDep, loop_call
 from app.schemas import SliderRange, TracerPatch, TracerResponse
-from core.config import TracerConfig, format_validation_error
+from core.config import TracerConfig
 
 router = APIRouter(prefix="/api/tracer", tags=["tracer"])
 
-RANGES: dict[str, SliderRange] = {
+#: The operator's slider ranges (seed pixels); fields not listed get a range from their
+#: TracerConfig limits (see ``_derived_range``).
+KNOWN_RANGES: dict[str, SliderRange] = {
     "min_m00_seed_px2": SliderRange(min=0, max=200, step=1),
     "min_fill": SliderRange(min=0, max=2, step=0.01),
-    "min_trace_length": SliderRange(min=2, max=50, step=1),
+    "min_trace_length": SliderRange(kind="int", min=2, max=50, step=1),
     "max_vert_accel_seed_px": SliderRange(min=-2, max=0.5, step=0.001),
     "max_trace_age_s": SliderRange(min=0.05, max=3, step=0.01),
     "max_step_u_seed_px": SliderRange(min=1, max=300, step=1),
     "max_step_v_seed_px": SliderRange(min=1, max=300, step=1),
     "max_chi2": SliderRange(min=0.1, max=50, step=0.1),
     "roi_half_size_seed_px": SliderRange(min=5, max=200, step=1),
-    "max_missed_frames": SliderRange(min=0, max=100, step=1),
+    "max_missed_frames": SliderRange(kind="int", min=0, max=100, step=1),
 }
-assert set(RANGES) == set(TracerConfig.model_fields), "every tracer field needs a range"
+
+
+def _derived_range(name: str, field) -> SliderRange:
+    """A slider range from a field's own limits: [ge|gt|0, le|lt|10 x default]."""
+    if field.annotation is bool:
+        return SliderRange(kind="bool", min=0, max=1, step=1)
+    lo = hi = None
+    for m in field.metadata:
+        lo = getattr(m, "ge", None) if getattr(m, "ge", None) is not None else lo
+        lo = getattr(m, "gt", None) if getattr(m, "gt", None) is not None else lo
+        hi = getattr(m, "le", None) if getattr(m, "le", None) is not None else hi
+        hi = getattr(m, "lt", None) if getattr(m, "lt", None) is not None else hi
+    default = field.default if isinstance(field.default, int | float) else 1.0
+    lo = float(lo) if lo is not None else min(0.0, 10 * default)
+    hi = float(hi) if hi is not None else max(10 * abs(default), lo + 1.0)
+    if field.annotation is int:
+        return SliderRange(kind="int", min=lo, max=hi, step=1)
+    return SliderRange(min=lo, max=hi, step=(hi - lo) / 1000)
+
+
+RANGES: dict[str, SliderRange] = {
+    name: KNOWN_RANGES.get(name) or _derived_range(name, f)
+    for name, f in TracerConfig.model_fields.items()}
 
 _ERR = {**AUTH_RESPONSES, 422: {"description": "a threshold out of range (names the field)"},
         409: {"description": "refused by the loop"}, 503: {"description": "loop not running"}}
@@ -38,10 +62,12 @@ def validate_tracer(values: dict) -> TracerConfig:
     try:
         cfg = TracerConfig.model_validate(values)
     except ValidationError as err:
-        raise HTTPException(422, detail=format_validation_error(err, "tracer")) from None
+        detail = "; ".join(
+            f"tracer.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in err.errors())
+        raise HTTPException(422, detail=detail) from None
     for name, r in RANGES.items():
         v = getattr(cfg, name)
-        if not r.min <= v <= r.max:
+        if r.kind != "bool" and not r.min <= v <= r.max:
             raise HTTPException(422, detail=f"tracer.{name}: {v} is outside the allowed "
                                             f"range [{r.min}, {r.max}]")
     return cfg

@@ -1,0 +1,328 @@
+"""``pongbot bench vision [--quick]``: speed against OpenCV baselines, and accuracy on
+rendered rallies.
+
+Speed: a fixed set of 640x480 frames rendered by the simulator (launcher shots, lens at
+home, all camera effects on) is timed, in the same run, through
+  * ours, full frame: classification -> blobs -> features -> tracer -> pose, every frame
+    searched from scratch (ROI off);
+  * ours, ROI: the same frames in sequence with the ROI on (frames where the ROI was used);
+  * baselines: cv2.SimpleBlobDetector (defaults + bright-blob/area filters) and
+    cv2.HoughCircles on the grey image, and the practical floor cv2.inRange +
+    cv2.findContours. Medians, p99 and ratios ours / baseline are printed.
+
+Accuracy: ``n`` rallies (300; --quick: 40), each a launcher shot seen by the camera at
+the home position, with noise, blur, flicker, occlusions and distractors on (distractor
+rate raised to at least ``DISTRACTOR_RATE`` per second so that they actually appear).
+Per rally: the first image where the ball is fully in view, unoccluded and large enough
+for the seed's m00 criterion; the image where the focus is first on the ball; per frame:
+focus on a distractor / off the ball; the 3-D error of the pose against the simulator's
+truth, relative to the distance, with every correction combination (ablation).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from core.config import RigConfig
+from core.frames import Frame
+from core.pose.monocular import PoseEstimator
+from core.sim.camera import CameraRenderer
+from core.sim.launcher import Launcher
+from core.vision.pipeline import VisionPipeline
+
+#: The accuracy run raises the distractor rate to at least this (windows with one / all).
+DISTRACTOR_RATE = 0.5
+#: The rallies' lens position (home: paddle centre + lens offset), robot frame.
+HOME_LENS = (0.0, 0.0, 0.12)
+#: A rally ends when the ball is this close to the lens plane (m).
+END_Y_M = 0.12
+
+CORRECTIONS = ("pose_correct_off_axis", "pose_correct_sphere", "pose_correct_ccd_rotation")
+
+
+@dataclass
+class RenderedFrame:
+    image: np.ndarray
+    t_s: float
+    xyz_camera: np.ndarray
+    truth: object  # core.sim.camera.RenderTruth
+    rally: int
+    k: int
+
+
+def bench_config(cfg: RigConfig) -> RigConfig:
+    c = cfg.model_copy(deep=True)
+    c.sim.camera.distractor_rate = max(c.sim.camera.distractor_rate, DISTRACTOR_RATE)
+    return c
+
+
+def rally_frames(cfg: RigConfig, n: int, seed: int = 0):
+    """Yield (rally index, list of RenderedFrame) for ``n`` launcher shots."""
+    launcher = Launcher(cfg, seed)
+    lens = np.array(HOME_LENS, dtype=np.float64)
+    dt = cfg.camera.frame_period_s
+    rng = np.random.default_rng(seed + 7)
+    renderer = None
+    for i, shot in enumerate(launcher.shots(n)):
+        if renderer is None or i % 10 == 0:  # a new room/distractor layout every 10 rallies
+            renderer = CameraRenderer(cfg, seed=seed * 1000 + i)
+        traj = launcher.trajectory(shot)
+        t = float(traj.t_s[0]) + rng.uniform(0, dt)
+        frames = []
+        k = 0
+        while t <= float(traj.t_s[-1]):
+            st = traj.state_at(t)
+            rel = st.pos_m - lens
+            if rel[1] < END_Y_M:
+                break
+            img, truth = renderer.render(st.pos_m, lens, t, st.vel_mps)
+            frames.append(RenderedFrame(img, t, rel, truth, i, k))
+            k += 1
+            t += dt
+        yield i, frames
+
+
+def _radius_px(truth) -> float:
+    return math.sqrt(max(truth.area_px, 1.0) / math.pi)
+
+
+def on_ball(features, truth) -> bool:
+    if truth.centre_px is None or not truth.visible:
+        return False
+    d = math.hypot(features.col_c - truth.centre_px[0], features.row_c - truth.centre_px[1])
+    return d < max(4.0, 0.6 * _radius_px(truth))
+
+
+def on_distractor(features, truth) -> bool:
+    return any(math.hypot(features.col_c - c, features.row_c - r) < rad + 3
+               for c, r, rad in truth.distractors_px)
+
+
+def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, max_delay: int = 4) -> dict:
+    """Accuracy figures over ``n`` rendered rallies (see the module docstring)."""
+    cfg = bench_config(cfg)
+    min_m00 = cfg.tracer.min_m00_seed_px2 * cfg.calibration.seed_scale**2
+    pipe = VisionPipeline(cfg)
+    poses = {}
+    for combo in range(2 ** len(CORRECTIONS)):
+        c = cfg.model_copy(deep=True)
+        for j, name in enumerate(CORRECTIONS):
+            setattr(c.vision, name, bool(combo >> j & 1))
+        poses[combo] = PoseEstimator(c)
+    delays, n_frames, n_focus, n_distr, n_off, n_distr_present = [], 0, 0, 0, 0, 0
+    errs = {combo: [] for combo in poses}
+    err_noborder, err_border, err_border_raw = [], [], []
+    never = 0
+    for _i, frames in rally_frames(cfg, n, seed):
+        pipe.reset()
+        k_full = k_focus = None
+        for fr in frames:
+            tr = fr.truth
+            res = pipe.process(Frame(fr.image, fr.t_s, fr.k))
+            n_frames += 1
+            if tr.distractors_px:
+                n_distr_present += 1
+            if (k_full is None and tr.fully_in_view and tr.occluded_fraction == 0
+                    and tr.area_px > min_m00):
+                k_full = fr.k
+            if res is None:
+                continue
+            n_focus += 1
+            if on_distractor(res.raw_features, tr) and not on_ball(res.raw_features, tr):
+                n_distr += 1
+            if not on_ball(res.raw_features, tr):
+                n_off += 1
+                continue
+            if k_focus is None:
+                k_focus = fr.k
+            dist = float(np.linalg.norm(fr.xyz_camera))
+            for combo, pe in poses.items():
+                m = pe.estimate(res.features, fr.t_s)
+                errs[combo].append(float(np.linalg.norm(m.xyz_camera - fr.xyz_camera)) / dist)
+            full = poses[2 ** len(CORRECTIONS) - 1]
+            e = float(np.linalg.norm(full.estimate(res.features, fr.t_s).xyz_camera
+                                     - fr.xyz_camera)) / dist
+            if res.truncated:
+                err_border.append(e)
+                e_raw = float(np.linalg.norm(full.estimate(res.raw_features, fr.t_s).xyz_camera
+                                             - fr.xyz_camera)) / dist
+                err_border_raw.append(e_raw)
+            else:
+                err_noborder.append(e)
+        if k_full is not None:
+            if k_focus is None:
+                never += 1
+                delays.append(10**6)
+            else:
+                delays.append(k_focus - k_full)
+    d = np.array(delays) if delays else np.zeros(0)
+    all_on = 2 ** len(CORRECTIONS) - 1
+
+    def stats(a: list[float]) -> dict:
+        if not a:
+            return {"n": 0}
+        x = np.asarray(a)
+        return {"n": len(x), "median": float(np.median(x)), "p95": float(np.percentile(x, 95)),
+                "max": float(x.max())}
+
+    out = {
+        "rallies": n,
+        "rallies_with_ball_in_view": len(delays),
+        "frames": n_frames,
+        "frames_with_focus": n_focus,
+        "frames_with_distractor_in_view": n_distr_present,
+        "focus_within_3": float((d <= 3).mean()) if len(d) else float("nan"),
+        f"focus_within_{max_delay}": float((d <= max_delay).mean()) if len(d) else float("nan"),
+        "focus_never": never,
+        "focus_delay_median": float(np.median(d)) if len(d) else float("nan"),
+        "distractor_focus_frame_rate": n_distr / max(n_frames, 1),
+        "off_ball_focus_frame_rate": n_off / max(n_frames, 1),
+        "pose_error_rel": stats(errs[all_on]),
+        "pose_error_rel_seed": stats(errs[0]),
+        "ablation": {
+            "+".join(nm.removeprefix("pose_correct_") for j, nm in enumerate(CORRECTIONS)
+                     if combo >> j & 1) or "seed": stats(v)
+            for combo, v in errs.items()
+        },
+        "border_truncated": {"corrected": stats(err_border), "raw_m00": stats(err_border_raw)},
+        "not_truncated": stats(err_noborder),
+    }
+    return out
+
+
+# ------------------------------------------------------------------------ timing
+def _time(fn, frames: list[np.ndarray], reps: int) -> np.ndarray:
+    ts = []
+    for _ in range(reps):
+        for img in frames:
+            t0 = time.perf_counter()
+            fn(img)
+            ts.append(time.perf_counter() - t0)
+    return np.array(ts) * 1e3
+
+
+def _sbd() -> cv2.SimpleBlobDetector:
+    p = cv2.SimpleBlobDetector_Params()
+    p.filterByColor = True
+    p.blobColor = 255
+    p.filterByArea = True
+    p.minArea = 20
+    p.maxArea = 50000
+    return cv2.SimpleBlobDetector_create(p)
+
+
+def time_pipelines(cfg: RigConfig, frames: list[RenderedFrame], reps: int) -> dict:
+    imgs = [f.image for f in frames]
+    c_full = cfg.model_copy(deep=True)
+    c_full.vision.roi = False
+    full = VisionPipeline(c_full)
+    pose = PoseEstimator(cfg)
+
+    def ours_full(img: np.ndarray) -> None:
+        full.reset()  # every frame searched from scratch
+        r = full.process(Frame(img, 0.0, 0))
+        if r is not None:
+            pose.estimate(r.features, 0.0)
+
+    # the full pipeline on an independent tracer needs trace history to focus: feed the
+    # same sequence once so the timing includes focus + pose where the ball is
+    seq_full = VisionPipeline(c_full)
+
+    def ours_full_seq(fr: RenderedFrame) -> None:
+        r = seq_full.process(Frame(fr.image, fr.t_s, fr.k))
+        if r is not None:
+            pose.estimate(r.features, fr.t_s)
+
+    roi = VisionPipeline(cfg)
+    roi_times: list[float] = []
+    full_seq_times: list[float] = []
+    for _ in range(reps):
+        for pipe, store, fn in ((roi, roi_times, None), (seq_full, full_seq_times, ours_full_seq)):
+            pipe.reset()
+            last_rally = -1
+            for fr in frames:
+                if fr.rally != last_rally:
+                    pipe.reset()
+                    last_rally = fr.rally
+                t0 = time.perf_counter()
+                if fn is None:
+                    r = pipe.process(Frame(fr.image, fr.t_s, fr.k))
+                    if r is not None:
+                        pose.estimate(r.features, fr.t_s)
+                    if r is not None and r.roi_used:
+                        store.append(time.perf_counter() - t0)
+                else:
+                    fn(fr)
+                    store.append(time.perf_counter() - t0)
+    det = _sbd()
+    lo, hi = np.array([0, 60, 120], np.uint8), np.array([90, 170, 255], np.uint8)
+    results = {
+        "ours_full_frame": np.array(full_seq_times) * 1e3,
+        "ours_full_frame_reset": _time(ours_full, imgs, reps),
+        "ours_roi": np.array(roi_times) * 1e3,
+        "simple_blob_detector": _time(lambda im: det.detect(im), imgs, reps),
+        "hough_circles": _time(lambda im: cv2.HoughCircles(
+            cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), cv2.HOUGH_GRADIENT, 1.5, 30,
+            param1=100, param2=30, minRadius=4, maxRadius=120), imgs, reps),
+        "inrange_findcontours": _time(lambda im: cv2.findContours(
+            cv2.inRange(im, lo, hi), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE), imgs, reps),
+    }
+    out = {k: {"n": len(v), "median_ms": float(np.median(v)) if len(v) else float("nan"),
+               "p99_ms": float(np.percentile(v, 99)) if len(v) else float("nan")}
+           for k, v in results.items()}
+    sbd = out["simple_blob_detector"]["median_ms"]
+    out["ratio_full_vs_sbd"] = out["ours_full_frame"]["median_ms"] / sbd
+    out["ratio_roi_vs_sbd"] = out["ours_roi"]["median_ms"] / sbd
+    out["ratio_full_vs_hough"] = out["ours_full_frame"]["median_ms"] / out["hough_circles"][
+        "median_ms"]
+    out["ratio_full_vs_floor"] = out["ours_full_frame"]["median_ms"] / out[
+        "inrange_findcontours"]["median_ms"]
+    return out
+
+
+def run(cfg: RigConfig, quick: bool = False) -> dict:
+    n_speed = 4 if quick else 12
+    frames: list[RenderedFrame] = []
+    for _i, fr in rally_frames(bench_config(cfg), n_speed, seed=123):
+        frames.extend(fr)
+    speed = time_pipelines(cfg, frames, reps=1 if quick else 3)
+    print(f"speed: {len(frames)} frames 640x480 from {n_speed} rallies")
+    for k in ("ours_full_frame", "ours_full_frame_reset", "ours_roi", "simple_blob_detector",
+              "hough_circles", "inrange_findcontours"):
+        s = speed[k]
+        print(f"  {k:24s} median {s['median_ms']:7.3f} ms   p99 {s['p99_ms']:7.3f} ms"
+              f"   (n={s['n']})")
+    print(f"  ratio full/SimpleBlobDetector {speed['ratio_full_vs_sbd']:.3f} (target <= 0.5)")
+    print(f"  ratio ROI/SimpleBlobDetector  {speed['ratio_roi_vs_sbd']:.3f} (target <= 0.1)")
+    print(f"  ratio full/HoughCircles       {speed['ratio_full_vs_hough']:.3f}")
+    print(f"  ratio full/inRange+findContours (floor) {speed['ratio_full_vs_floor']:.3f}")
+    print(f"  full-pipeline p99 {speed['ours_full_frame']['p99_ms']:.3f} ms (target < 2 ms)")
+    n = 40 if quick else 300
+    t0 = time.perf_counter()
+    acc = evaluate_rallies(cfg, n, seed=1)
+    print(f"accuracy: {n} rallies, {acc['frames']} frames ({time.perf_counter() - t0:.0f} s),"
+          f" distractor in view in {acc['frames_with_distractor_in_view']} frames")
+    print(f"  focus within 3 images of full view: {100 * acc['focus_within_3']:.1f} %;"
+          f" within 4: {100 * acc['focus_within_4']:.1f} % (target >= 99 %);"
+          f" never: {acc['focus_never']}")
+    print(f"  focus on a distractor: {100 * acc['distractor_focus_frame_rate']:.3f} % of frames"
+          f" (target <= 0.5 %); off the ball: {100 * acc['off_ball_focus_frame_rate']:.3f} %")
+    pe = acc["pose_error_rel"]
+    print(f"  3-D error / distance: median {100 * pe['median']:.2f} % (target <= 2 %),"
+          f" p95 {100 * pe['p95']:.2f} % (target <= 5 %), n={pe['n']}")
+    for name, s in acc["ablation"].items():
+        if s["n"]:
+            print(f"    pose corrections {name:28s} median {100 * s['median']:.2f} %"
+                  f"  p95 {100 * s['p95']:.2f} %")
+    b = acc["border_truncated"]
+    if b["corrected"]["n"]:
+        print(f"    ball cut by the border (n={b['corrected']['n']}): circle fit median"
+              f" {100 * b['corrected']['median']:.2f} % p95 {100 * b['corrected']['p95']:.2f} %"
+              f"; raw m00 median {100 * b['raw_m00']['median']:.2f} %"
+              f" p95 {100 * b['raw_m00']['p95']:.2f} %")
+    return {"speed": speed, "accuracy": acc}

@@ -1,0 +1,251 @@
+"""Every route of app/api.py through TestClient, including the refusals: missing/wrong
+token (401/403), out-of-range thresholds, unknown mode, malformed JSON - each a 4xx whose
+message names the field - with the running state unchanged."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from app_helpers import wait_for
+
+BAD = {"X-Operator-Token": "not-the-token-xxxxxx"}
+
+
+def test_status_reports_loop_process_and_health(client):
+    s = client.get("/api/status").json()
+    assert s["process"]["state"] == "running" and s["process"]["alive"]
+    assert s["dev_mode"] is True
+    wait_for(lambda: client.get("/api/status").json()["loop"] is not None)
+    loop = client.get("/api/status").json()["loop"]
+    assert loop["fps"] > 0 and loop["camera_state"] == "ok"
+    assert client.get("/api/status/health").json() == {"ok": True, "state": "running"}
+
+
+# ------------------------------------------------------------------------------ access
+OPERATOR_ROUTES = [
+    ("PUT", "/api/mode", {"mode": "tracking"}),
+    ("PATCH", "/api/tracer", {"min_fill": 0.7}),
+    ("PUT", "/api/config", None),
+    ("POST", "/api/calibration", {"image_distance_px": 880.0, "kappa": 0.08,
+                                  "optical_axis_px": [41.5, 75.4],
+                                  "lens_offset_m": [0, 0, 0.12], "table_z_m": -0.15}),
+    ("POST", "/api/calibration/rollback", None),
+    ("POST", "/api/calibration/activate/0", None),
+    ("POST", "/api/fault/reset", None),
+]
+
+
+@pytest.mark.parametrize(("method", "path", "body"), OPERATOR_ROUTES)
+def test_state_changes_need_the_operator_token(client, method, path, body):
+    if path == "/api/config":
+        body = client.get("/api/config").json()
+    before = client.get("/api/status").json()["mode"]
+    r = client.request(method, path, json=body)
+    assert r.status_code == 401 and "X-Operator-Token" in r.json()["detail"]
+    r = client.request(method, path, json=body, headers=BAD)
+    assert r.status_code == 403 and "wrong operator token" in r.json()["detail"]
+    assert client.get("/api/status").json()["mode"] == before
+
+
+def test_openapi_declares_the_api_key_scheme(client):
+    spec = client.get("/openapi.json").json()
+    scheme = spec["components"]["securitySchemes"]["OperatorToken"]
+    assert scheme == {"type": "apiKey", "in": "header", "name": "X-Operator-Token",
+                      "description": scheme["description"]}
+    assert spec["paths"]["/api/mode"]["put"]["security"] == [{"OperatorToken": []}]
+    assert "security" not in spec["paths"]["/api/estop"]["post"]
+    assert client.get("/docs").status_code == 200
+
+
+# -------------------------------------------------------------------------------- mode
+def test_mode_switch_round_trip(client, auth):
+    r = client.put("/api/mode", json={"mode": "kalman"}, headers=auth)
+    assert r.status_code == 200 and r.json()["mode"] == "kalman"
+    assert client.get("/api/mode").json()["mode"] == "kalman"
+    # the loop itself reports it on the next frames
+    sup = client.app.state.supervisor
+    wait_for(lambda: sup.latest_telemetry.mode == "kalman", 5)
+    client.put("/api/mode", json={"mode": "idle"}, headers=auth)
+
+
+def test_unknown_mode_is_refused_naming_the_field(client, auth):
+    before = client.get("/api/mode").json()["mode"]
+    r = client.put("/api/mode", json={"mode": "warp-speed"}, headers=auth)
+    assert r.status_code == 422
+    assert r.json()["detail"].startswith("body.mode:")
+    assert client.get("/api/mode").json()["mode"] == before
+
+
+@pytest.mark.parametrize("raw", ['{"mode": "kalman"', "not json", '["kalman"]', ""])
+def test_malformed_json_is_a_4xx_naming_the_body(client, auth, raw):
+    before = client.get("/api/mode").json()["mode"]
+    r = client.put("/api/mode", content=raw,
+                   headers={**auth, "Content-Type": "application/json"})
+    assert r.status_code == 422
+    assert r.json()["detail"].startswith("body")
+    assert client.get("/api/mode").json()["mode"] == before
+
+
+def test_extra_fields_are_refused(client, auth):
+    r = client.put("/api/mode", json={"mode": "idle", "turbo": True}, headers=auth)
+    assert r.status_code == 422 and "body.turbo" in r.json()["detail"]
+
+
+# ------------------------------------------------------------------------------ tracer
+def test_tracer_threshold_change_reads_back_and_reaches_the_loop(client, auth):
+    g = client.get("/api/tracer").json()
+    assert set(g["ranges"]) == set(g["tracer"])
+    r = client.patch("/api/tracer", json={"max_chi2": 3.5}, headers=auth)
+    assert r.status_code == 200, r.text
+    assert r.json()["tracer"]["max_chi2"] == 3.5
+    assert client.get("/api/tracer").json()["tracer"]["max_chi2"] == 3.5
+    assert client.get("/api/config").json()["tracer"]["max_chi2"] == 3.5
+
+
+@pytest.mark.parametrize(("field", "value", "needle"), [
+    ("min_fill", 5.0, "tracer.min_fill"),            # TracerConfig: le=2
+    ("min_trace_length", 1, "tracer.min_trace_length"),  # TracerConfig: ge=2
+    ("max_chi2", 1000.0, "tracer.max_chi2"),          # operator range: <= 50
+    ("max_missed_frames", -1, "tracer.max_missed_frames"),
+])
+def test_out_of_range_thresholds_are_refused(client, auth, field, value, needle):
+    before = client.get("/api/tracer").json()["tracer"]
+    r = client.patch("/api/tracer", json={field: value}, headers=auth)
+    assert r.status_code == 422
+    assert needle in r.json()["detail"]
+    assert client.get("/api/tracer").json()["tracer"] == before
+
+
+def test_tracer_wrong_type_and_unknown_field(client, auth):
+    r = client.patch("/api/tracer", json={"min_fill": "lots"}, headers=auth)
+    assert r.status_code == 422 and "body.min_fill" in r.json()["detail"]
+    r = client.patch("/api/tracer", json={"min_fil": 0.5}, headers=auth)
+    assert r.status_code == 422 and "body.min_fil" in r.json()["detail"]
+
+
+def test_tracer_put_replaces_all(client, auth):
+    full = client.get("/api/tracer").json()["tracer"]
+    full["min_m00_seed_px2"] = 20.0
+    r = client.put("/api/tracer", json=full, headers=auth)
+    assert r.status_code == 200 and r.json()["tracer"] == full
+
+
+# ------------------------------------------------------------------------------ config
+def test_config_get_put_and_refusal(client, auth):
+    cfg = client.get("/api/config").json()
+    assert cfg["camera"]["rate_hz"] > 0
+    cfg["predictor"]["gate_sigma"] = 3.0
+    r = client.put("/api/config", json=cfg, headers=auth)
+    assert r.status_code == 200 and r.json()["predictor"]["gate_sigma"] == 3.0
+    bad = json.loads(json.dumps(cfg))
+    bad["camera"]["rate_hz"] = -5
+    r = client.put("/api/config", json=bad, headers=auth)
+    assert r.status_code == 422 and "body.camera.rate_hz" in r.json()["detail"]
+    bad = json.loads(json.dumps(cfg))
+    bad["camera"]["rate_hzz"] = 50
+    r = client.put("/api/config", json=bad, headers=auth)
+    assert r.status_code == 422 and "rate_hzz" in r.json()["detail"]
+    assert client.get("/api/config").json() == cfg
+
+
+# ------------------------------------------------------------------------- calibration
+CAL = {"image_distance_px": 900.0, "kappa": 0.07, "optical_axis_px": [40.0, 70.0],
+       "lens_offset_m": [0.0, 0.0, 0.12], "table_z_m": -0.15, "note": "test"}
+
+
+def test_calibration_versions_activate_and_roll_back(client, auth):
+    c = client.get("/api/calibration").json()
+    assert c["active"]["version"] == 0
+    r = client.post("/api/calibration", json=CAL, headers=auth)
+    assert r.status_code == 201, r.text
+    body = r.json()
+    v = body["active"]["version"]
+    assert v >= 1 and body["active"]["image_distance_px"] == 900.0
+    assert client.get("/api/config").json()["calibration"]["image_distance_px"] == 900.0
+    r = client.post("/api/calibration/rollback", headers=auth)
+    assert r.status_code == 200 and r.json()["active"]["version"] == 0
+    assert client.get("/api/config").json()["calibration"]["version"] == 0
+    r = client.post(f"/api/calibration/activate/{v}", headers=auth)
+    assert r.status_code == 200 and r.json()["active"]["version"] == v
+    assert [x["version"] for x in r.json()["versions"]][:2] == [0, 1]
+    r = client.post("/api/calibration/activate/999", headers=auth)
+    assert r.status_code == 404 and "999" in r.json()["detail"]
+
+
+def test_bad_calibration_is_refused_and_nothing_changes(client, auth):
+    before = client.get("/api/calibration").json()
+    r = client.post("/api/calibration", json={**CAL, "kappa": 5.0}, headers=auth)
+    assert r.status_code == 422 and "body.kappa" in r.json()["detail"]
+    r = client.post("/api/calibration", json={**CAL, "lens_offset_m": [0, 0]}, headers=auth)
+    assert r.status_code == 422 and "lens_offset_m" in r.json()["detail"]
+    assert client.get("/api/calibration").json() == before
+
+
+# ------------------------------------------------------------------------------ safety
+def test_estop_needs_no_token_and_blocks_until_reset(client, auth):
+    r = client.post("/api/estop")
+    assert r.status_code == 200
+    assert r.json()["estop"] is True and r.json()["confirmed_by_loop"] is True
+    assert client.get("/api/status").json()["estop_latched"] is True
+    r = client.put("/api/mode", json={"mode": "kalman"}, headers=auth)
+    assert r.status_code == 409 and "refused by the loop" in r.json()["detail"]
+    assert client.get("/api/mode").json()["mode"] == "idle"
+    assert client.post("/api/fault/reset").status_code == 401
+    r = client.post("/api/fault/reset", headers=auth)
+    assert r.status_code == 200
+    assert client.get("/api/status").json()["estop_latched"] is False
+    r = client.put("/api/mode", json={"mode": "kalman"}, headers=auth)
+    assert r.status_code == 200
+    client.put("/api/mode", json={"mode": "idle"}, headers=auth)
+
+
+# ------------------------------------------------------------------- stats, telemetry
+def test_hit_statistics(client):
+    wait_for(lambda: client.get("/api/stats/hits").json()["balls"] >= 2)
+    h = client.get("/api/stats/hits").json()
+    assert 0 <= h["hits"] <= h["balls"]
+    assert h["hit_rate"] == pytest.approx(h["hits"] / h["balls"])
+    assert h["recent"] and h["recent"][-1]["kind"] == "hit"
+
+
+def test_latest_telemetry(client):
+    r = client.get("/api/telemetry")
+    assert r.status_code == 200
+    msg = r.json()
+    assert msg["type"] == "telemetry" and msg["data"]["seq"] > 0
+
+
+def test_websocket_streams_telemetry_at_frame_rate(client):
+    import time
+
+    with client.websocket_connect("/ws/telemetry") as ws:
+        t0 = time.monotonic()
+        seqs, types = [], set()
+        while time.monotonic() - t0 < 1.0:
+            msg = json.loads(ws.receive_text())
+            types.add(msg["type"])
+            if msg["type"] == "telemetry":
+                seqs.append(msg["data"]["seq"])
+        assert len(seqs) >= 25  # >= 25 Hz
+        assert seqs == sorted(seqs)
+        assert "appliance" in types
+    assert wait_for(lambda: len(client.app.state.hub.clients) == 0, 5) is True
+
+
+# ------------------------------------------------------------------------------ preview
+def test_preview_snapshot_and_mjpeg(client):
+    r = client.get("/api/preview.jpg")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
+    assert r.content[:2] == b"\xff\xd8"
+    wait_for(lambda: int(client.get("/api/preview.jpg").headers["x-frame-seq"]) >= 0, 10)
+    with client.stream("GET", "/api/preview.mjpg?max_frames=2") as s:
+        assert s.headers["content-type"].startswith("multipart/x-mixed-replace")
+        data = b"".join(s.iter_bytes())
+    assert data.count(b"--frame\r\n") == 2 and data.count(b"\xff\xd8") >= 2
+
+
+def test_operator_page_is_served(client):
+    r = client.get("/")
+    assert r.status_code == 200 and "E-STOP" in r.text
+    assert client.get("/static/app.js").status_code == 200
