@@ -74,8 +74,13 @@ def plot_axis(res, model: dict, out: Path) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     from core.config import load_config
     from core.ident.experiment import ExperimentSettings, run_simulated
-    from core.ident.report import analyse_axis, build_report, model_responses, summary_text
-    from core.ident.report import write_report
+    from core.ident.report import (
+        analyse_axis,
+        build_report,
+        model_responses,
+        summary_text,
+        write_report,
+    )
 
     cfg = load_config(args.config)
     if args.plain_background:

@@ -1,0 +1,1 @@
+"""Calibration procedures: recorded data in -> a validated ``CalibrationResult`` out."""

@@ -1,0 +1,89 @@
+"""The optical-axis pixel (u_n, v_n) from a forward move of the end effector, and the CCD
+rotations it implies (seed section 4, appendix B).
+
+The pure geometry (focus of expansion of undistorted point pairs; rz = atan(x_n),
+rx = atan(y_n cos rz)) is ``core.pose.optical_axis``; this module finds the point pairs
+(checkerboard corners in the image before and after the move, or given pixel pairs),
+measures how well the motions agree on one common point (rms distance of the
+undistorted motion lines from it, px) and validates the result.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from core.calib.result import CalibrationError, CalibrationResult, judge
+from core.pose.distortion import undistort
+from core.pose.optical_axis import (
+    ccd_rotations_deg,
+    focus_of_expansion,
+    optical_axis_from_forward_move,
+)
+
+
+def find_corners(image: np.ndarray, pattern: tuple[int, int]) -> np.ndarray:
+    """(N, 2) sub-pixel checkerboard inner corners (cols, rows), OpenCV's order."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    ok, corners = cv2.findChessboardCorners(
+        grey, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not ok:
+        raise CalibrationError(f"no {pattern[0]}x{pattern[1]} checkerboard found in the image")
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
+    corners = cv2.cornerSubPix(grey, corners, (5, 5), (-1, -1), crit)
+    return corners.reshape(-1, 2).astype(np.float64)
+
+
+def optical_axis(before_px: np.ndarray, after_px: np.ndarray, width: int, height: int,
+                 image_distance_px: float, kappa: float, *, max_rms_px: float = 1.5,
+                 min_motion_px: float = 2.0) -> CalibrationResult:
+    """Validated (u_n, v_n) from pixel pairs of the same scene points before/after."""
+    p = np.asarray(before_px, dtype=np.float64)
+    q = np.asarray(after_px, dtype=np.float64)
+    if p.shape != q.shape or p.ndim != 2 or p.shape[1] != 2:
+        raise CalibrationError(f"point sets differ in shape: {p.shape} vs {q.shape}")
+    if len(p) < 4:
+        raise CalibrationError(f"need at least 4 point pairs, got {len(p)}")
+    motion = np.linalg.norm(q - p, axis=1)
+    if np.median(motion) < min_motion_px:
+        raise CalibrationError(
+            f"the points moved only {np.median(motion):.2f} px (median): move the end "
+            "effector further forward")
+    try:
+        un, vn = optical_axis_from_forward_move(p, q, width, height, image_distance_px, kappa)
+    except ValueError as err:
+        raise CalibrationError(str(err)) from None
+    # residual: distance of each undistorted motion line from the common point, in px
+    c0, r0 = width / 2.0, height / 2.0
+    lam = image_distance_px
+
+    def und(px: np.ndarray) -> np.ndarray:
+        xu, yu = undistort((px[:, 0] - c0) / lam, (px[:, 1] - r0) / lam, kappa)
+        return lam * np.column_stack([xu, yu])
+
+    pu, qu = und(p), und(q)
+    foe = np.array(focus_of_expansion(pu, qu))
+    d = qu - pu
+    n = np.column_stack([-d[:, 1], d[:, 0]]) / np.maximum(np.linalg.norm(d, axis=1), 1e-12)[
+        :, None]
+    res = np.einsum("ij,ij->i", n, foe - pu)
+    rms = float(np.sqrt(np.mean(res**2)))
+    rz, rx = ccd_rotations_deg(un, vn, lam, kappa)
+    half = 0.5 * math.hypot(width, height)
+    return judge("optical_axis_px", (un, vn), rms, quality_unit="px rms", max_quality=max_rms_px,
+                 bounds=(-half, half),
+                 details={"ccd_rot_z_deg": rz, "ccd_rot_x_deg": rx, "n_points": len(p),
+                          "median_motion_px": float(np.median(motion))},
+                 summary=f"optical axis ({un:.1f}, {vn:.1f}) px from the centre: CCD "
+                         f"rotated {rz:.2f} deg about Z, {rx:.2f} deg about X")
+
+
+def optical_axis_from_images(before: np.ndarray, after: np.ndarray, pattern: tuple[int, int],
+                             image_distance_px: float, kappa: float) -> CalibrationResult:
+    """Checkerboard images before/after the forward move -> validated (u_n, v_n)."""
+    p = find_corners(before, pattern)
+    q = find_corners(after, pattern)
+    h, w = before.shape[:2]
+    return optical_axis(p, q, w, h, image_distance_px, kappa)

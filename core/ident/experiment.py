@@ -1,0 +1,312 @@
+"""The white-noise identification experiment (SPEC section 7, seed appendix C.1).
+
+A ball is fixed in space in front of the camera. Per axis (X and Z, identified together
+with independent noise sequences) a P controller keeps it in the middle of the image while
+Box-Muller white noise is added to the controller output:
+
+    e = m                   ball position relative to the lens, measured by the camera
+    c = -m                  "camera position" relative to the ball (the seed's c)
+    w = sigma sqrt(-2 ln U1) cos(2 pi U2)                           (seed eq. 49)
+    z = C e + w             controller output with the noise, C = 0.25
+    u = r + z               position setpoint: robot feedback + increment (the integrator
+                            that gives H_tot its -1 slope)
+
+Recorded once per camera period: w, z, u, r (robot feedback) and c, per axis. Then
+(``analyse`` in ``core.ident.report``) S = S_wz/S_ww, H_tot = (1 - S)/(C S),
+H_robot = S_wr/S_wu, H_camera = S_wc/S_wu.
+
+The experiment is step driven: ``step()`` advances one camera period, so the same object
+runs faster than real time on the simulator (``run()``, simulated time) and in real time
+on a robot (the driver calls ``step()`` per delivered frame; ``progress`` for a progress
+bar, ``stop()`` to end early with what was recorded). The rig behind it is an ``IdentRig``:
+``SimIdentRig`` here renders frames and runs the product's vision + pose chain on them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from core.config import RigConfig
+
+AXES = {"x": 0, "z": 2}
+
+
+class IdentRig(Protocol):
+    """What the experiment needs from a rig (simulated or real)."""
+
+    def measure(self, t_s: float) -> np.ndarray | None:
+        """Newest ball measurement (lens-relative xyz, m) delivered by ``t_s``, None if
+        no new one arrived since the last call."""
+
+    def feedback(self, t_s: float) -> np.ndarray:
+        """Robot position feedback at ``t_s`` (robot frame, m)."""
+
+    def command(self, setpoint_xyz: np.ndarray, t_s: float) -> None:
+        """Send a position setpoint."""
+
+    def advance(self, t_s: float) -> None:
+        """Let the rig run until ``t_s`` (simulator: integrate; real robot: no-op)."""
+
+
+@dataclass(frozen=True)
+class ExperimentSettings:
+    duration_s: float = 240.0
+    rate_hz: float = 50.0
+    p_gain: float = 0.25
+    noise_sigma_m: float = 0.02
+    axes: tuple[str, ...] = ("x", "z")
+    seed: int = 0
+    settle_s: float = 2.0  # P loop only, not recorded
+    gate_m: float = 0.05  # a measurement jumping further than this is an outlier (dropout)
+
+    def __post_init__(self) -> None:
+        if not self.duration_s > 0 or not self.rate_hz > 0:
+            raise ValueError("duration_s and rate_hz must be positive")
+        if not 0 < self.p_gain < 2:
+            raise ValueError(f"p_gain {self.p_gain} outside (0, 2)")
+        if not self.noise_sigma_m > 0:
+            raise ValueError("noise_sigma_m must be positive")
+        bad = [a for a in self.axes if a not in AXES]
+        if bad or not self.axes:
+            raise ValueError(f"axes must be a non-empty subset of {sorted(AXES)}, got "
+                             f"{self.axes}")
+
+
+@dataclass
+class Recording:
+    """The recorded signals per axis (arrays of equal length, one sample per period)."""
+
+    rate_hz: float
+    p_gain: float
+    t_s: list[float] = field(default_factory=list)
+    signals: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+    dropouts: int = 0
+    outliers: int = 0
+    clamped: int = 0
+
+    def arrays(self, axis: str) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in self.signals[axis].items()}
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+
+def box_muller(rng: np.random.Generator, sigma: float) -> float:
+    """w = sigma sqrt(-2 ln U1) cos(2 pi U2), U1 in (0, 1], U2 in [0, 1)  (seed eq. 49)."""
+    u1 = 1.0 - rng.random()
+    u2 = rng.random()
+    return sigma * math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
+class WhiteNoiseExperiment:
+    """Step-driven white-noise experiment (see module docstring)."""
+
+    def __init__(self, rig: IdentRig, settings: ExperimentSettings, cfg: RigConfig,
+                 t0_s: float = 0.0) -> None:
+        self.rig = rig
+        self.st = settings
+        self.cfg = cfg
+        self.period_s = 1.0 / settings.rate_hz
+        self.n_settle = round(settings.settle_s * settings.rate_hz)
+        self.n_total = self.n_settle + round(settings.duration_s * settings.rate_hz)
+        self.k = 0
+        self.t0_s = t0_s
+        self.stopped = False
+        self._rngs = {a: np.random.default_rng([settings.seed, i])
+                      for i, a in enumerate(settings.axes)}
+        self._last_m: np.ndarray | None = None
+        self.home = np.asarray(rig.feedback(t0_s), dtype=np.float64).copy()
+        ws = cfg.workspace
+        self._lo = np.array([ws.x_min_m, ws.y_min_m, ws.z_min_m])
+        self._hi = np.array([ws.x_max_m, ws.y_max_m, ws.z_max_m])
+        self.rec = Recording(rate_hz=settings.rate_hz, p_gain=settings.p_gain,
+                             signals={a: {s: [] for s in "wzurc"} for a in settings.axes})
+
+    @property
+    def progress(self) -> float:
+        """Fraction done, 0..1."""
+        return min(1.0, self.k / self.n_total)
+
+    @property
+    def done(self) -> bool:
+        return self.stopped or self.k >= self.n_total
+
+    def stop(self) -> None:
+        """End early; ``rec`` keeps what was recorded."""
+        self.stopped = True
+
+    def step(self) -> bool:
+        """One camera period. Returns False once the experiment is done."""
+        if self.done:
+            return False
+        t = self.t0_s + self.k * self.period_s
+        self.rig.advance(t)
+        m = self.rig.measure(t)
+        recording = self.k >= self.n_settle
+        if (m is not None and self._last_m is not None
+                and float(np.max(np.abs(np.asarray(m) - self._last_m))) > self.st.gate_m):
+            m = None  # outlier (a distractor, a partly hidden ball): hold the last value
+            if recording:
+                self.rec.outliers += 1
+        if m is None:
+            if self._last_m is None:
+                if recording:
+                    raise RuntimeError("the ball is not in view: place it in front of the "
+                                       "camera before starting the identification")
+                m = np.zeros(3)  # nothing delivered yet (latency): hold position
+            else:
+                # no information this period: no correction (holding the stale error
+                # would make the u = r + z integrator run away)
+                m = np.zeros(3)
+                if recording:
+                    self.rec.dropouts += 1
+        else:
+            self._last_m = np.asarray(m, dtype=np.float64)
+        m = np.asarray(m, dtype=np.float64)
+        # the recorded camera signal holds the last good measurement over a dropout
+        held = self._last_m if self._last_m is not None else np.zeros(3)
+        r = np.asarray(self.rig.feedback(t), dtype=np.float64)
+        u = self.home.copy()
+        vals = {}
+        for a in self.st.axes:
+            i = AXES[a]
+            w = box_muller(self._rngs[a], self.st.noise_sigma_m) if recording else 0.0
+            e = float(m[i])
+            z = self.st.p_gain * e + w
+            u[i] = r[i] + z
+            vals[a] = (w, z, r[i], -float(held[i]))
+        uc = np.clip(u, self._lo, self._hi)
+        if recording and not np.array_equal(uc, u):
+            self.rec.clamped += 1
+        self.rig.command(uc, t)
+        if recording:
+            self.rec.t_s.append(t)
+            for a, (w, z, ri, c) in vals.items():
+                s = self.rec.signals[a]
+                s["w"].append(w)
+                s["z"].append(z)
+                s["u"].append(float(uc[AXES[a]]))
+                s["r"].append(float(ri))
+                s["c"].append(c)
+        self.k += 1
+        return not self.done
+
+    def run(self) -> Recording:
+        """Run to the end as fast as the rig allows (simulator: on simulated time)."""
+        while self.step():
+            pass
+        return self.rec
+
+
+class SimIdentRig:
+    """The simulated rig for identification: ``RobotModel`` + ``CameraRenderer`` + the
+    product's vision and pose chain (colour classification -> 8-connected blobs -> single-
+    set criteria -> features -> ``PoseEstimator``) on every rendered frame.
+
+    A frame is captured at each camera period k T (lens position at that instant) and
+    delivered ``camera.latency_s`` later; ``measure(t)`` returns the newest measurement
+    delivered by t. The ball is searched in a window around its previous position (the
+    whole image when lost). The tracer is not used: it looks for ballistic traces, and
+    this ball hangs still.
+    """
+
+    def __init__(self, cfg: RigConfig, ball_xyz_robot: np.ndarray | None = None,
+                 seed: int = 0) -> None:
+        from core.pose.monocular import PoseEstimator
+        from core.sim.camera import CameraRenderer
+        from core.sim.robot import RobotModel
+        from core.vision.classify import HsvThreshold
+
+        self.cfg = cfg
+        self.robot = RobotModel(cfg)
+        self.renderer = CameraRenderer(cfg, seed)
+        self.classifier = HsvThreshold(tuple(cfg.vision.hsv_lo), tuple(cfg.vision.hsv_hi))
+        self.pose = PoseEstimator(cfg)
+        lens0 = self.robot.lens_xyz
+        self.ball = (np.asarray(ball_xyz_robot, dtype=np.float64) if ball_xyz_robot is not None
+                     else lens0 + np.array([0.0, 1.0, 0.0]))
+        self.period_s = cfg.camera.frame_period_s
+        self.latency_s = cfg.camera.latency_s
+        self._next_capture_k = 0
+        self._pending: list[tuple[float, np.ndarray | None]] = []  # (t_delivery, m)
+        self._roi_centre: tuple[float, float] | None = None
+        self._last_m00: float | None = None
+        self._lost = 0
+        s = cfg.camera.seed_scale
+        self._min_m00 = cfg.tracer.min_m00_seed_px2 * s * s
+        self._min_fill = cfg.tracer.min_fill
+        self.frames = 0
+
+    def _process(self, image: np.ndarray, t_capture: float) -> np.ndarray | None:
+        from core.vision.blobs import find_blobs
+        from core.vision.features import blob_features, single_set_ok
+
+        h, w = image.shape[:2]
+        off = (0, 0)
+        sub = image
+        if self._roi_centre is not None:
+            half = 80
+            c0 = max(0, int(self._roi_centre[0]) - half)
+            r0 = max(0, int(self._roi_centre[1]) - half)
+            sub = image[r0:min(h, r0 + 2 * half), c0:min(w, c0 + 2 * half)]
+            off = (c0, r0)
+        blobs = find_blobs(self.classifier.classify(np.ascontiguousarray(sub)), offset=off)
+        good = [b for b in blobs
+                if single_set_ok(b, self._min_m00, self._min_fill) and not b.touches_border(w, h)]
+        if self._last_m00 is not None:
+            # the same ball at about the same size: a distractor or a partly occluded ball
+            # is not the ball we hold still
+            good = [b for b in good if abs(b.m00 / self._last_m00 - 1.0) < 0.5]
+        if good:
+            if self._roi_centre is not None:
+                rc = self._roi_centre
+                good.sort(key=lambda b: (b.col_c - rc[0]) ** 2 + (b.row_c - rc[1]) ** 2)
+            b = good[0]
+            self._roi_centre = (b.col_c, b.row_c)
+            self._last_m00 = b.m00
+            self._lost = 0
+            return self.pose.estimate(blob_features(b), t_capture).xyz_camera
+        self._lost += 1
+        if self._lost > 25:  # lost for half a second: search the whole image again
+            self._roi_centre = None
+            self._last_m00 = None
+        return None
+
+    def advance(self, t_s: float) -> None:
+        # capture (render + process) every frame whose exposure time has been reached
+        while self._next_capture_k * self.period_s <= t_s + 1e-9:
+            tc = self._next_capture_k * self.period_s
+            self.robot.advance(tc)
+            img, _ = self.renderer.render(self.ball, self.robot.lens_at(tc), tc)
+            self._pending.append((tc + self.latency_s, self._process(img, tc)))
+            self.frames += 1
+            self._next_capture_k += 1
+        self.robot.advance(t_s)
+
+    def measure(self, t_s: float) -> np.ndarray | None:
+        newest = None
+        while self._pending and self._pending[0][0] <= t_s + 1e-9:
+            _, m = self._pending.pop(0)
+            if m is not None:
+                newest = m
+        return newest
+
+    def feedback(self, t_s: float) -> np.ndarray:
+        return self.robot.feedback_at(t_s)
+
+    def command(self, setpoint_xyz: np.ndarray, t_s: float) -> None:
+        self.robot.command(setpoint_xyz, t_s)
+
+
+def run_simulated(cfg: RigConfig, settings: ExperimentSettings,
+                  ball_distance_m: float = 1.0) -> tuple[Recording, SimIdentRig]:
+    """The whole experiment on the simulator (faster than real time): the ball hangs
+    ``ball_distance_m`` in front of the lens at the robot's start position."""
+    rig = SimIdentRig(cfg, seed=settings.seed)
+    rig.ball = rig.robot.lens_xyz + np.array([0.0, ball_distance_m, 0.0])
+    exp = WhiteNoiseExperiment(rig, settings, cfg)
+    return exp.run(), rig

@@ -1,0 +1,232 @@
+"""Analysis of a white-noise recording and its report (SPEC section 7, seed appendix C).
+
+Per identified axis:
+
+    S        = S_wz / S_ww                     sensitivity of the P = C loop (seed eq. 50)
+    H_tot    = (1 - S) / (C S)                 the plant seen by the tracking controller (51)
+    H_robot  = S_wr / S_wu                     setpoint -> robot feedback (52)
+    H_camera = S_wc / S_wu                     setpoint -> camera position (55)
+
+Fits: H_robot and H_camera (below the rod resonance) by second order + delay; the rod
+resonance as the peak of |H_camera / H_robot|; the camera-vs-robot delay as the difference
+of the two fitted delays. Closed loops: the tracking PD (config ``control``) on H_tot and
+the robot PID on H_robot, H_cl = H C / (1 + H C), each fitted by second order + delay over
+its low-frequency band, with the open-loop margins of H C.
+
+``model_responses`` gives the same quantities for the configured robot model (the nominal
+plant: what the simulator runs), drawn on the Bode plots for comparison.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from core.config import RigConfig
+from core.ident.experiment import Recording
+from core.ident.fits import (
+    closed_loop,
+    find_resonance,
+    fit_second_order,
+    pd_controller,
+    pid_controller,
+    second_order_response,
+)
+from core.ident.margins import loop_margins
+from core.ident.spectra import FrequencyResponse, SpectralSettings, frequency_response
+
+#: The band the seed's coherence plots show as coherent, used for the fits and checks.
+FIT_BAND_HZ = (0.1, 3.0)
+RESONANCE_BAND_HZ = (4.0, 12.0)
+CLOSED_LOOP_BAND_HZ = (0.05, 2.0)
+
+
+@dataclass
+class AxisResult:
+    axis: str
+    responses: dict[str, FrequencyResponse]
+    numbers: dict = field(default_factory=dict)
+
+
+def model_responses(cfg: RigConfig, f_hz: np.ndarray) -> dict[str, np.ndarray]:
+    """H_robot, H_camera, H_tot of the configured (nominal) robot + camera model."""
+    rc = cfg.robot
+    s = 2j * np.pi * f_hz
+    h_r = second_order_response(f_hz, rc.plant_wn_hz, rc.plant_zeta, rc.plant_delay_s)
+    wr = 2 * np.pi * rc.rod_resonance_hz
+    rod = wr**2 / (s**2 + 2 * rc.rod_zeta * wr * s + wr**2)
+    h_c = h_r * rod * np.exp(-s * cfg.camera.latency_s)
+    return {"H_robot": h_r, "H_camera": h_c, "H_tot": h_c / (1.0 - h_r)}
+
+
+def _coh_stats(fr: FrequencyResponse, band: tuple[float, float]) -> dict:
+    m = fr.band(*band)
+    g = fr.coherence[m]
+    return {"band_hz": list(band), "min": float(g.min()), "mean": float(g.mean()),
+            "fraction_above_0.9": float(np.mean(g > 0.9))}
+
+
+def closed_loop_numbers(f: np.ndarray, h: np.ndarray, c: np.ndarray, name: str,
+                        band: tuple[float, float] = CLOSED_LOOP_BAND_HZ) -> dict:
+    cl = closed_loop(h, c)
+    fr = FrequencyResponse(name, f, cl, np.ones_like(f))
+    fit = fit_second_order(fr, band)
+    out = {"fit": fit.as_dict()}
+    try:
+        out["margins"] = loop_margins(f, h * c).as_dict()
+    except ValueError as err:
+        out["margins"] = {"error": str(err)}
+    return out
+
+
+def analyse_axis(rec: Recording, axis: str, cfg: RigConfig,
+                 st: SpectralSettings | None = None) -> AxisResult:
+    st = st or SpectralSettings(fs_hz=rec.rate_hz)
+    d = rec.arrays(axis)
+    w, z, u, r, c = d["w"], d["z"], d["u"], d["r"], d["c"]
+    sens = frequency_response(w, w, z, st, "S")
+    cg = rec.p_gain
+    h_tot = FrequencyResponse("H_tot", sens.f_hz, (1.0 - sens.h) / (cg * sens.h),
+                              sens.coherence)
+    h_rob = frequency_response(w, u, r, st, "H_robot")
+    h_cam = frequency_response(w, u, c, st, "H_camera")
+    f = h_rob.f_hz
+    num: dict = {"n_samples": len(w), "resolution_hz": st.resolution_hz,
+                 "coherence": {k: _coh_stats(v, FIT_BAND_HZ)
+                               for k, v in (("S", sens), ("H_robot", h_rob),
+                                            ("H_camera", h_cam))}}
+    fr_fit = fit_second_order(h_rob, FIT_BAND_HZ)
+    fc_fit = fit_second_order(h_cam, FIT_BAND_HZ)
+    num["H_robot"] = fr_fit.as_dict()
+    num["H_camera"] = fc_fit.as_dict()
+    try:
+        num["rod_resonance"] = find_resonance(h_cam, RESONANCE_BAND_HZ,
+                                              reference=h_rob.h).as_dict()
+    except ValueError as err:
+        num["rod_resonance"] = {"error": str(err)}
+    num["camera_robot_delay_s"] = fc_fit.delay_s - fr_fit.delay_s
+    ctl = cfg.control
+    p, dh = ((ctl.tracking_p_x, ctl.tracking_d_hz_x) if axis == "x"
+             else (ctl.tracking_p_z, ctl.tracking_d_hz_z))
+    # closed loops on the coherent part of the identified responses
+    m = (f <= 10.0)
+    num["tracking_loop"] = closed_loop_numbers(f[m], h_tot.h[m], pd_controller(f[m], p, dh),
+                                               "tracking")
+    num["tracking_loop"]["controller"] = {"P": p, "D_hz": dh}
+    num["robot_loop"] = closed_loop_numbers(
+        f[m], h_rob.h[m], pid_controller(f[m], ctl.pid_p, ctl.pid_i_hz, ctl.pid_d_hz),
+        "robot PID")
+    return AxisResult(axis, {"S": sens, "H_tot": h_tot, "H_robot": h_rob,
+                             "H_camera": h_cam}, num)
+
+
+def model_numbers(cfg: RigConfig, axis: str, f: np.ndarray) -> dict:
+    """The closed-loop fits of the nominal model (what identification should find)."""
+    mr = model_responses(cfg, f)
+    ctl = cfg.control
+    p, dh = ((ctl.tracking_p_x, ctl.tracking_d_hz_x) if axis == "x"
+             else (ctl.tracking_p_z, ctl.tracking_d_hz_z))
+    m = f <= 10.0
+    return {
+        "tracking_loop": closed_loop_numbers(f[m], mr["H_tot"][m],
+                                             pd_controller(f[m], p, dh), "tracking model"),
+        "robot_loop": closed_loop_numbers(
+            f[m], mr["H_robot"][m],
+            pid_controller(f[m], ctl.pid_p, ctl.pid_i_hz, ctl.pid_d_hz), "robot model"),
+        "H_robot": {"wn_hz": cfg.robot.plant_wn_hz, "zeta": cfg.robot.plant_zeta,
+                    "delay_s": cfg.robot.plant_delay_s},
+        "rod_resonance_hz": cfg.robot.rod_resonance_hz,
+        "camera_path_delay_s": cfg.robot.plant_delay_s + cfg.camera.latency_s,
+    }
+
+
+def _clean(o):
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, (np.floating, float)):
+        v = float(o)
+        return v if math.isfinite(v) else str(v)
+    if isinstance(o, np.integer):
+        return int(o)
+    return o
+
+
+def build_report(rec: Recording, results: list[AxisResult], cfg: RigConfig) -> dict:
+    f = results[0].responses["H_robot"].f_hz if results else np.array([])
+    return _clean({
+        "experiment": {"rate_hz": rec.rate_hz, "p_gain": rec.p_gain, "samples": len(rec),
+                       "duration_s": len(rec) / rec.rate_hz, "dropouts": rec.dropouts,
+                       "outliers": rec.outliers, "clamped": rec.clamped,
+                       "fit_band_hz": list(FIT_BAND_HZ)},
+        "axes": {r.axis: r.numbers for r in results},
+        "model": {r.axis: model_numbers(cfg, r.axis, f) for r in results},
+    })
+
+
+def summary_text(report: dict) -> str:
+    e = report["experiment"]
+    lines = [f"White-noise identification: {e['samples']} samples at {e['rate_hz']:g} Hz "
+             f"({e['duration_s']:.0f} s), P = {e['p_gain']:g}; dropouts {e['dropouts']}, "
+             f"outliers {e['outliers']}, clamped {e['clamped']}",
+             f"fits over {e['fit_band_hz'][0]:g}-{e['fit_band_hz'][1]:g} Hz"]
+    for ax, n in report["axes"].items():
+        mod = report["model"][ax]
+        hr, hc = n["H_robot"], n["H_camera"]
+        res = n["rod_resonance"]
+        coh = n["coherence"]
+        tl, rl = n["tracking_loop"], n["robot_loop"]
+        lines += [
+            f"[{ax.upper()}]",
+            f"  H_robot : wn {hr['wn_hz']:.2f} Hz, zeta {hr['zeta']:.2f}, delay "
+            f"{hr['delay_s'] * 1000:.1f} ms   (model {mod['H_robot']['wn_hz']:g} Hz, "
+            f"{mod['H_robot']['zeta']:g}, {mod['H_robot']['delay_s'] * 1000:.0f} ms)",
+            f"  H_camera: wn {hc['wn_hz']:.2f} Hz, zeta {hc['zeta']:.2f}, delay "
+            f"{hc['delay_s'] * 1000:.1f} ms   (model {mod['camera_path_delay_s'] * 1000:.0f} ms)",
+            "  rod resonance: " + (f"{res['f_hz']:.2f} Hz, {res['peak_db']:.1f} dB"
+                                   if "f_hz" in res else res.get("error", "?"))
+            + f"   (model {mod['rod_resonance_hz']:g} Hz)",
+            f"  camera-robot delay: {n['camera_robot_delay_s'] * 1000:.1f} ms",
+            "  coherence (min/mean, share > 0.9): " + ", ".join(
+                f"{k} {v['min']:.2f}/{v['mean']:.2f}/{v['fraction_above_0.9']:.0%}"
+                for k, v in coh.items()),
+            f"  tracking loop PD P={tl['controller']['P']:g} D={tl['controller']['D_hz']:g} Hz:"
+            f" closed loop wn {tl['fit']['wn_hz']:.2f} Hz, zeta {tl['fit']['zeta']:.2f}, "
+            f"delay {tl['fit']['delay_s'] * 1000:.0f} ms (model wn "
+            f"{mod['tracking_loop']['fit']['wn_hz']:.2f} Hz)",
+            "    margins: " + _margins_text(tl["margins"]),
+            f"  robot PID loop: closed loop wn {rl['fit']['wn_hz']:.2f} Hz, zeta "
+            f"{rl['fit']['zeta']:.2f}, delay {rl['fit']['delay_s'] * 1000:.0f} ms (model wn "
+            f"{mod['robot_loop']['fit']['wn_hz']:.2f} Hz)",
+            "    margins: " + _margins_text(rl["margins"]),
+        ]
+    return "\n".join(lines)
+
+
+def _margins_text(m: dict) -> str:
+    if "error" in m:
+        return m["error"]
+    def g(k: str) -> str:
+        v = m[k]
+        return f"{v:.2f}" if isinstance(v, float) else str(v)
+
+    return (f"crossover {g('crossover_hz')} Hz, PM {g('phase_margin_deg')} deg, GM "
+            f"{g('gain_margin_db')} dB, modulus margin {g('modulus_margin')} "
+            f"(Ms {g('sensitivity_peak_db')} dB)")
+
+
+def write_report(report: dict, out_dir: str | Path) -> tuple[Path, Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    pj = out / "report.json"
+    ps = out / "summary.txt"
+    tmp = pj.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(report, indent=2), encoding="utf-8")
+    tmp.replace(pj)
+    ps.write_text(summary_text(report) + "\n", encoding="utf-8")
+    return pj, ps
