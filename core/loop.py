@@ -94,7 +94,7 @@ class ControlLoop:
         self._ball = _BallState()
         self._seq = -1
         self._last_setpoint: Setpoint | None = None
-        self._apply_pending()
+        self.apply_pending()
 
     def _build(self, cfg: RigConfig, limiter) -> None:
         from core.pose.monocular import PoseEstimator
@@ -124,7 +124,8 @@ class ControlLoop:
             tracer = TracerConfig.model_validate(tracer)
         self._pending_tracer = tracer
 
-    def _apply_pending(self) -> None:
+    def apply_pending(self) -> None:
+        """Apply queued mode/tracer changes now (``step`` does this first)."""
         if self._pending_tracer is not None:
             self.vision.set_tracer(self._pending_tracer)
             self.cfg = self.cfg.model_copy(update={"tracer": self._pending_tracer})
@@ -146,7 +147,7 @@ class ControlLoop:
     # ---------------------------------------------------------------------- step
     def step(self, frame: Frame | None, robot: RobotState | None, now_s: float) -> StepOutput:
         """Process one frame (or none) with the newest robot state at loop time ``now_s``."""
-        self._apply_pending()
+        self.apply_pending()
         pc = self._pc
         t_start = pc()
         faults: list[str] = []

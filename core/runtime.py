@@ -314,6 +314,7 @@ class RigRuntime:
             raise RuntimeError("RigRuntime.tick() before start()")
         now = self.clock.now()
         out: list[BaseModel] = []
+        self.loop.apply_pending()  # commands take effect before the next frame
         if self.node is not None and (not self.realtime or isinstance(self.node,
                                                                       DirectRobotLink)):
             self.node.run_until(now)

@@ -1,0 +1,95 @@
+"""The loop as a pure step function: stages, garbage frames, mode/tracer switches, a ball."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.config import TracerConfig
+from core.frames import Frame, RobotState
+from core.loop import STAGES, ControlLoop
+from core.sim.camera import CameraRenderer
+from core.sim.launcher import Launcher
+from core.sim.world import World
+from core.telemetry import Mode
+
+
+def _park_state(rig, t):
+    return RobotState(t_s=t, xyz_robot=np.array(rig.workspace.park_xyz_m))
+
+
+def _blank(rig, t, seq=0):
+    img = np.zeros((rig.camera.height_px, rig.camera.width_px, 3), np.uint8)
+    return Frame(image=img, t_capture_s=t, seq=seq, t_delivered_s=t)
+
+
+@pytest.mark.parametrize("bad, why", [
+    (lambda rig: Frame(np.zeros((10, 10, 3), np.uint8), 0.9, 1), "image is 10x10"),
+    (lambda rig: Frame(np.zeros((480, 640, 3), np.float32), 0.9, 1), "uint8"),
+    (lambda rig: Frame(None, 0.9, 1), "not an array"),
+    (lambda rig: Frame(np.zeros((480, 640, 3), np.uint8), float("nan"), 1), "finite"),
+    (lambda rig: Frame(np.zeros((480, 640, 3), np.uint8), 0.0, 1), "stale"),
+])
+def test_garbage_frames_give_a_fault_not_an_exception(rig, bad, why):
+    loop = ControlLoop(rig, mode=Mode.KALMAN)
+    out = loop.step(bad(rig), _park_state(rig, 1.0), 1.0)
+    assert any(why in f for f in out.telemetry.faults), out.telemetry.faults
+    assert out.setpoint is not None  # the loop keeps commanding the (parked) robot
+    assert not out.telemetry.focus
+
+
+def test_nan_robot_feedback_is_ignored(rig):
+    loop = ControlLoop(rig)
+    out = loop.step(None, RobotState(t_s=0.1, xyz_robot=np.array([np.nan, 0, 0])), 0.1)
+    assert any("robot" in f for f in out.telemetry.faults)
+
+
+def test_mode_and_tracer_take_effect_on_the_next_step(rig):
+    loop = ControlLoop(rig)
+    loop.set_mode(Mode.TRACKING)
+    assert loop.mode == Mode.IDLE
+    new = TracerConfig(max_chi2=1.0)
+    loop.set_tracer(new)
+    assert loop.vision.tracer_config.max_chi2 == rig.tracer.max_chi2
+    out = loop.step(_blank(rig, 0.02, 1), _park_state(rig, 0.02), 0.02)
+    assert out.telemetry.mode == Mode.TRACKING
+    assert loop.vision.tracer_config.max_chi2 == 1.0
+
+
+def test_stage_timings_reported(rig):
+    loop = ControlLoop(rig, mode=Mode.EKF)
+    out = loop.step(_blank(rig, 0.02, 1), _park_state(rig, 0.02), 0.02)
+    assert set(STAGES) <= set(out.telemetry.timings_ms)
+    assert out.telemetry.timings_ms["total"] >= out.telemetry.timings_ms["vision"]
+
+
+def test_a_rendered_ball_is_focused_and_its_impact_predicted(rig):
+    """Parked robot, one launcher shot rendered frame by frame, delivered 135 ms late."""
+    track = Launcher(rig, 3).tracks(1)[0]
+    world = World(rig)
+    ball = world.add_track(track, t_start_s=0.2)
+    ren = CameraRenderer(rig, seed=5)
+    loop = ControlLoop(rig, mode=Mode.EKF)
+    period, lat = rig.camera.frame_period_s, rig.camera.latency_s
+    focus = 0
+    last = None
+    k = 0
+    while k * period + lat < ball.crossing.t_s:
+        tc, td = k * period, k * period + lat
+        st = world.ball_at(tc)
+        img, _ = ren.render(None if st is None else st[0], world.lens_at(tc), tc,
+                            None if st is None else st[1], world.lens_vel_at(tc))
+        out = loop.step(Frame(img, tc, k, td), _park_state(rig, td), td)
+        focus += out.telemetry.focus
+        if out.impact is not None and out.observation is not None:
+            last = out
+        k += 1
+    assert focus >= 4
+    assert last is not None
+    c = ball.crossing
+    err = max(abs(last.impact.x_m - c.x_m), abs(last.impact.z_m - c.z_m))
+    assert err < 0.15
+    assert abs(last.impact.t_s - c.t_s) < 0.08
+    tel = last.telemetry
+    assert tel.ball_xyz_robot is not None and tel.impact is not None
+    assert tel.setpoint_xyz is not None

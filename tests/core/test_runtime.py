@@ -1,0 +1,113 @@
+"""RigRuntime: assembly on the simulated rig, simulated time, commands, real time."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from core.runtime import RigRuntime
+from core.sim.launcher import Launcher
+from core.sim.world import World
+from core.telemetry import (
+    EStop,
+    HitEvent,
+    LoopStatus,
+    Mode,
+    ResetFault,
+    SetMode,
+    SetTracer,
+    Telemetry,
+)
+
+
+@pytest.fixture(scope="module")
+def shot(request):
+    from core.config import load_config
+
+    return Launcher(load_config(), 11).tracks(1)[0]
+
+
+def _world(rig, track):
+    w = World(rig, gap_s=0.0)
+    w.add_track(track, t_start_s=0.3)
+    return w
+
+
+def _run(rig, track, mode, seed=3):
+    world = _world(rig, track)
+    rt = RigRuntime(rig, realtime=False, seed=seed, world=world, mode=mode)
+    with rt:
+        recs = rt.advance(world.balls[0].crossing.t_s + 0.1)
+    return rt, recs
+
+
+def test_sim_time_run_produces_telemetry_hit_and_status(rig, shot):
+    rt, recs = _run(rig, shot, Mode.EKF)
+    tels = [r for r in recs if isinstance(r, Telemetry)]
+    hits = [r for r in recs if isinstance(r, HitEvent)]
+    stats = [r for r in recs if isinstance(r, LoopStatus)]
+    assert len(tels) >= 30 and stats
+    assert len(hits) == 1
+    assert any(t.focus for t in tels)
+    assert any(t.impact is not None for t in tels)
+    # the paddle moved from park toward the predicted impact
+    last = tels[-1]
+    assert last.robot_xyz is not None
+    c = rt.world.balls[0].crossing
+    park = np.array(rig.workspace.park_xyz_m)
+    moved = np.hypot(last.robot_xyz[0] - park[0], last.robot_xyz[2] - park[2])
+    assert moved > 0.5 * np.hypot(c.x_m - park[0], c.z_m - park[2]) - 0.02
+    assert rt.sent_hits  # the hit command went out
+
+
+def test_sim_time_is_deterministic_for_a_seed(rig, shot):
+    _, a = _run(rig, shot, Mode.KALMAN, seed=4)
+    _, b = _run(rig, shot, Mode.KALMAN, seed=4)
+    pa = [r.ball_xyz_robot for r in a if isinstance(r, Telemetry)]
+    pb = [r.ball_xyz_robot for r in b if isinstance(r, Telemetry)]
+    assert pa == pb
+    ha = [r.model_dump() for r in a if isinstance(r, HitEvent)]
+    hb = [r.model_dump() for r in b if isinstance(r, HitEvent)]
+    assert ha == hb
+
+
+def test_commands_and_refusals(rig, shot):
+    rt = RigRuntime(rig, realtime=False, world=_world(rig, shot))
+    with rt:
+        rt.handle(SetMode(mode=Mode.POLY))
+        rt.advance(0.05)
+        assert rt.status().mode == Mode.POLY
+        with pytest.raises(ValueError, match="max_chi2"):
+            rt.handle(SetTracer(tracer={"max_chi2": -1}))
+        assert rt.loop.vision.tracer_config.max_chi2 == rig.tracer.max_chi2
+        with pytest.raises(ValueError, match="mode"):
+            rt.handle({"cmd": "set_mode", "mode": "warp"})
+        rt.handle(EStop())
+        with pytest.raises(ValueError, match="emergency stop"):
+            rt.handle(SetMode(mode=Mode.KALMAN))
+        rt.advance(0.1)
+        assert rt.status().mode == Mode.IDLE
+        rt.handle(ResetFault())
+        rt.handle(SetMode(mode=Mode.KALMAN))
+        rt.advance(0.15)
+        assert rt.status().mode == Mode.KALMAN
+
+
+def test_real_time_run_serves_balls_and_stops(rig):
+    rt = RigRuntime(rig, realtime=True, seed=1, mode=Mode.EKF)
+    got = []
+    stop = threading.Event()
+    timer = threading.Timer(1.0, stop.set)
+    timer.start()
+    try:
+        rt.run(stop, got.append)
+    finally:
+        timer.cancel()
+        rt.stop()
+    tels = [r for r in got if isinstance(r, Telemetry)]
+    assert len(tels) >= 20  # ~50 Hz frames for about a second (slack for a busy machine)
+    assert any(isinstance(r, LoopStatus) for r in got)
+    assert rt.world is not None and rt.world.balls  # the launcher keeps serving
+    assert rt.preview() is not None
