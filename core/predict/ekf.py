@@ -1,0 +1,380 @@
+"""Drag- and spin-aware extended Kalman filter + integrating predictor (SPEC section 8).
+
+State (10): x = [p (3), v (3), k_d, s (3)], robot frame. Flight model (continuous time):
+
+    p' = v
+    v' = -g z_hat - k_d |v| v + s x v        (gravity, quadratic drag, Magnus lift)
+    k_d' = 0, s' = 0                          (random walks through the process noise)
+
+k_d = rho C_d A / (2 m) starts at the literature prior (C_d ~ 0.45) and is kept inside
+[C_d,min, C_d,max]; the lift vector s = k_l omega (k_l = rho C_l A r / (2 m)) is estimated from
+the curvature of the track (the component along v is unobservable and stays at its prior).
+Nothing here reads ``cfg.sim``: the priors and bounds are ``predictor.ekf``.
+
+Between images the state is integrated with RK4 (one step per image interval); a crossing of
+Z_table (ball centre) inside a step is located by cubic Hermite interpolation and the bounce
+model of ``core.predict.bounce.table_bounce`` is applied there (restitution e, Coulomb
+friction mu on the contact-point velocity; spin omega = s / k_l). Covariance:
+
+    P = Phi P Phi^T + Q,  Phi = I + A dt + A^2 dt^2 / 2,  A = df/dx at the prior state
+
+(with the bounce Jacobian -e on z and v_z, and the e, mu uncertainty added as velocity noise).
+Measurement: z = H x = p, R = sigma_eps^2 c c^T + sigma_lat^2 diag(1, 0, 1) (monocular,
+distance-dependent; see ``core.predict.measurements``). The update is filterpy's
+ExtendedKalmanFilter.update.
+
+Outliers: the gate tests the model's prediction and, near the table, the other bounce
+decision (bounced / not bounced) as a second hypothesis, so that a bounce a few centimetres
+off the model's timing is not mistaken for an outlier.
+
+Impact: integrate from the current state with ``integrate_step_s`` (coarse) steps until Y
+crosses 0, then locate the crossing inside the step (Hermite + one exact RK4 step). The
+impact covariance is a linearised map of P: positions move by dp + tau dv + tau^2 / 2 da, and
+a Y error becomes a time error converted with v_x / v_y, v_z / v_y at impact.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from core.config import RigConfig
+from core.frames import GRAVITY_MPS2, BallObservation, Impact
+from core.predict.base import Hypothesis, Predictor
+from core.predict.bounce import table_bounce
+from core.predict.measurements import measurement_cov
+
+G = GRAVITY_MPS2
+_H = np.hstack([np.eye(3), np.zeros((3, 7))])
+
+
+def _accel(vx, vy, vz, kd, sx, sy, sz):
+    """a = -g z - k_d |v| v + s x v (floats)."""
+    sp = math.sqrt(vx * vx + vy * vy + vz * vz)
+    return (-kd * sp * vx + sy * vz - sz * vy,
+            -kd * sp * vy + sz * vx - sx * vz,
+            -G - kd * sp * vz + sx * vy - sy * vx)
+
+
+def _rk4(p, v, h, kd, s):
+    """One RK4 step of (p, v) over h with constant k_d, s (tuples of floats)."""
+    sx, sy, sz = s
+    a1 = _accel(*v, kd, sx, sy, sz)
+    v2 = (v[0] + 0.5 * h * a1[0], v[1] + 0.5 * h * a1[1], v[2] + 0.5 * h * a1[2])
+    a2 = _accel(*v2, kd, sx, sy, sz)
+    v3 = (v[0] + 0.5 * h * a2[0], v[1] + 0.5 * h * a2[1], v[2] + 0.5 * h * a2[2])
+    a3 = _accel(*v3, kd, sx, sy, sz)
+    v4 = (v[0] + h * a3[0], v[1] + h * a3[1], v[2] + h * a3[2])
+    a4 = _accel(*v4, kd, sx, sy, sz)
+    h6 = h / 6.0
+    pn = tuple(p[i] + h6 * (v[i] + 2 * v2[i] + 2 * v3[i] + v4[i]) for i in range(3))
+    vn = tuple(v[i] + h6 * (a1[i] + 2 * a2[i] + 2 * a3[i] + a4[i]) for i in range(3))
+    return pn, vn
+
+
+def _hermite_root(q0, q1, d0, d1, level):
+    """Fraction tau in [0, 1] where the cubic Hermite through (q0, d0), (q1, d1) (d = slope
+    times the step) reaches ``level``; Newton from the linear guess."""
+    tau = (q0 - level) / (q0 - q1) if q0 != q1 else 0.5
+    tau = min(max(tau, 0.0), 1.0)
+    for _ in range(4):
+        t2, t3 = tau * tau, tau * tau * tau
+        h00, h10, h01, h11 = 2 * t3 - 3 * t2 + 1, t3 - 2 * t2 + tau, -2 * t3 + 3 * t2, t3 - t2
+        f = h00 * q0 + h10 * d0 + h01 * q1 + h11 * d1 - level
+        df = (6 * t2 - 6 * tau) * q0 + (3 * t2 - 4 * tau + 1) * d0 + \
+            (-6 * t2 + 6 * tau) * q1 + (3 * t2 - 2 * tau) * d1
+        if abs(df) < 1e-12:
+            break
+        tau = min(max(tau - f / df, 0.0), 1.0)
+    return tau
+
+
+class BallModel:
+    """Flight + bounce integration with the EKF's parameters (literature priors)."""
+
+    def __init__(self, cfg: RigConfig, z_table_m: float) -> None:
+        e = cfg.predictor.ekf
+        area = math.pi * cfg.ball.radius_m ** 2
+        self.radius_m = cfg.ball.radius_m
+        self.kd_per_cd = e.air_density_kgpm3 * area / (2 * cfg.ball.mass_kg)
+        self.k_lift = e.air_density_kgpm3 * e.lift_coefficient_prior * area * \
+            cfg.ball.radius_m / (2 * cfg.ball.mass_kg)
+        self.restitution = e.restitution_prior
+        self.friction = e.friction_prior
+        self.z_table_m = z_table_m
+
+    def bounce(self, v, s):
+        """(v', s') after a table bounce; spin omega = s / k_l."""
+        omega = np.asarray(s, dtype=np.float64) / self.k_lift
+        v2, w2 = table_bounce(v, omega, self.restitution, self.friction, self.radius_m)
+        return tuple(float(q) for q in v2), tuple(float(q) for q in w2 * self.k_lift)
+
+    def step(self, p, v, h, kd, s, bounce: bool = True, stop_y0: bool = False):
+        """Integrate one step h with events. Returns (p, v, s, h_done, event) where event is
+        None, ("bounce", dt_into_step, p, v_pre) or ("impact", dt_into_step)."""
+        zt = self.z_table_m
+        if bounce and p[2] < zt and v[2] < 0:  # already under the table: bounce now
+            v_pre = v
+            v, s = self.bounce(v, s)
+            p = (p[0], p[1], zt)
+            return p, v, s, 0.0, ("bounce", 0.0, p, v_pre)
+        pn, vn = _rk4(p, v, h, kd, s)
+        tau_b = tau_y = None
+        if bounce and pn[2] < zt <= p[2] and vn[2] < 0:
+            tau_b = _hermite_root(p[2], pn[2], v[2] * h, vn[2] * h, zt)
+        if stop_y0 and pn[1] < 0 <= p[1]:
+            tau_y = _hermite_root(p[1], pn[1], v[1] * h, vn[1] * h, 0.0)
+        if tau_y is not None and (tau_b is None or tau_y <= tau_b):
+            hy = tau_y * h
+            pe, ve = _rk4(p, v, hy, kd, s)
+            return pe, ve, s, hy, ("impact", hy)
+        if tau_b is not None:
+            hb = tau_b * h
+            pe, ve = _rk4(p, v, hb, kd, s) if hb > 0 else (p, v)
+            v_pre = ve
+            ve, s = self.bounce(ve, s)
+            pe = (pe[0], pe[1], zt)
+            return pe, ve, s, hb, ("bounce", hb, pe, v_pre)
+        return pn, vn, s, h, None
+
+
+class EkfPredictor(Predictor):
+    """EKF over position, velocity, drag factor and lift vector; impact by RK4 integration."""
+
+    name = "ekf"
+
+    def __init__(self, cfg: RigConfig) -> None:
+        e = cfg.predictor.ekf
+        self._ecfg = e
+        self._model = BallModel(cfg, cfg.calibration.table_z_m + cfg.ball.radius_m)
+        kpc = self._model.kd_per_cd
+        self._kd0 = kpc * e.drag_coefficient_prior
+        self._kd_lo = kpc * e.drag_coefficient_min
+        self._kd_hi = kpc * e.drag_coefficient_max
+        self._kd_sig = kpc * e.drag_coefficient_sigma
+        super().__init__(cfg)
+
+    # ------------------------------------------------------------------ filter
+    def _restart(self) -> None:
+        self._ekf: ExtendedKalmanFilter | None = None
+        self._t_state: float | None = None
+        self._first: BallObservation | None = None
+        self._cand: dict = {}
+        self.bounces_seen = 0
+
+    def _jacobian(self, x: np.ndarray) -> np.ndarray:
+        """A = df/dx of the flight model at x (10x10)."""
+        v = x[3:6]
+        kd = x[6]
+        s = x[7:10]
+        sp = float(np.linalg.norm(v)) + 1e-9
+        a = np.zeros((10, 10))
+        a[0:3, 3:6] = np.eye(3)
+        sx = np.array([[0, -s[2], s[1]], [s[2], 0, -s[0]], [-s[1], s[0], 0]])
+        vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+        a[3:6, 3:6] = -kd * (sp * np.eye(3) + np.outer(v, v) / sp) + sx
+        a[3:6, 6] = -sp * v
+        a[3:6, 7:10] = -vx
+        return a
+
+    def _q(self, dt: float) -> np.ndarray:
+        e = self._ecfg
+        q = np.zeros((10, 10))
+        qa = e.q_accel_m2ps3
+        for i in range(3):
+            q[i, i] = qa * dt ** 3 / 3
+            q[i, i + 3] = q[i + 3, i] = qa * dt ** 2 / 2
+            q[i + 3, i + 3] = qa * dt
+        q[6, 6] = e.q_drag_ps * dt * self._kd0 ** 2  # relative random walk
+        q[7:10, 7:10] = np.eye(3) * e.q_lift_ps3 * dt
+        return q
+
+    def _propagate(self, x, p_cov, dt, mode="auto", t_force=0.0):
+        """Prior (x, P, bounced) after dt. mode: "auto" (bounce when the model crosses the
+        table), "off" (no bounce), "force" (bounce after t_force, snapped to the table)."""
+        m = self._model
+        pos, vel = tuple(x[0:3]), tuple(x[3:6])
+        kd, s = float(x[6]), tuple(x[7:10])
+        t_done = 0.0
+        bounced = None
+        if mode == "force":
+            if t_force > 0:
+                pos, vel = _rk4(pos, vel, t_force, kd, s)
+            v_pre = vel
+            vel, s = m.bounce(vel, s)
+            pos = (pos[0], pos[1], m.z_table_m)
+            bounced = v_pre
+            t_done = t_force
+        guard = 0
+        while dt - t_done > 1e-9 and guard < 8:
+            guard += 1
+            pos, vel, s, h, ev = m.step(pos, vel, dt - t_done, kd, s,
+                                        bounce=(mode == "auto" and bounced is None))
+            t_done += h
+            if ev is not None and ev[0] == "bounce":
+                bounced = ev[3]
+        xn = np.array([*pos, *vel, kd, *s])
+        a = self._jacobian(x)
+        phi = np.eye(10) + a * dt + (a @ a) * (0.5 * dt * dt)
+        pn = phi @ p_cov @ phi.T + self._q(dt)
+        if bounced is not None:
+            e = self._ecfg
+            b = np.eye(10)
+            b[2, 2] = -m.restitution
+            b[5, 5] = -m.restitution
+            pn = b @ pn @ b.T
+            vz = abs(bounced[2])
+            tang = (e.friction_sigma * (1 + m.restitution) * vz) ** 2
+            pn[5, 5] += (e.restitution_sigma * vz) ** 2
+            pn[3, 3] += tang
+            pn[4, 4] += tang
+            pn[7:10, 7:10] += np.eye(3) * tang * (1.5 * m.k_lift / m.radius_m) ** 2
+        return xn, 0.5 * (pn + pn.T), bounced is not None
+
+    def _hypotheses(self, obs: BallObservation) -> list[Hypothesis]:
+        self._cand = {}
+        if self._ekf is None:
+            return []
+        x, p_cov = self._ekf.x.reshape(-1), self._ekf.P
+        dt = obs.t_capture_s - self._t_state
+        r = measurement_cov(obs, self.cfg)
+        xa, pa, bounced = self._propagate(x, p_cov, dt, "auto")
+        hyps = [Hypothesis(xa[0:3], pa[0:3, 0:3] + r, "auto")]
+        self._cand["auto"] = (xa, pa, bounced)
+        zt = self._model.z_table_m
+        near = min(x[2], xa[2]) < zt + self.cfg.predictor.bounce_band_m
+        if near and bounced:
+            xo, po, _ = self._propagate(x, p_cov, dt, "off")
+            hyps.append(Hypothesis(xo[0:3], po[0:3, 0:3] + r, "off"))
+            self._cand["off"] = (xo, po, False)
+        elif near and x[5] < 0 and obs.xyz_robot[2] > xa[2]:
+            vz = abs(x[5]) + 1e-6
+            e = self._model.restitution
+            back = (obs.xyz_robot[2] - xa[2]) / ((1 + e) * vz)
+            t_force = min(max(dt - back, 0.0), dt)
+            xf, pf, _ = self._propagate(x, p_cov, dt, "force", t_force)
+            hyps.append(Hypothesis(xf[0:3], pf[0:3, 0:3] + r, "force"))
+            self._cand["force"] = (xf, pf, True)
+        return hyps
+
+    def _init_filter(self, o1: BallObservation, o2: BallObservation) -> None:
+        e = self._ecfg
+        dt = o2.t_capture_s - o1.t_capture_s
+        r1, r2 = measurement_cov(o1, self.cfg), measurement_cov(o2, self.cfg)
+        v = (o2.xyz_robot - o1.xyz_robot) / dt
+        v[2] -= 0.5 * G * dt  # the chord slope is the velocity at mid-interval
+        x = np.concatenate([o2.xyz_robot, v, [self._kd0], np.zeros(3)])
+        p_cov = np.zeros((10, 10))
+        p_cov[0:3, 0:3] = r2
+        pv = (r1 + r2) / dt ** 2  # covariance of the two-point velocity
+        w, vec = np.linalg.eigh(pv)
+        if w.max() > e.init_vel_sigma_mps ** 2:  # cap it (keeps it positive definite)
+            p_cov[3:6, 3:6] = (vec * np.minimum(w, e.init_vel_sigma_mps ** 2)) @ vec.T
+        else:
+            p_cov[3:6, 3:6] = pv
+            p_cov[0:3, 3:6] = p_cov[3:6, 0:3] = r2 / dt
+        p_cov[6, 6] = self._kd_sig ** 2
+        p_cov[7:10, 7:10] = np.eye(3) * e.lift_sigma_prior_ps ** 2
+        ekf = ExtendedKalmanFilter(dim_x=10, dim_z=3)
+        ekf.x = x.reshape(10, 1)
+        ekf.P = p_cov
+        self._ekf = ekf
+        self._t_state = o2.t_capture_s
+
+    def _ingest(self, obs: BallObservation, tag: object) -> None:
+        if self._ekf is None:
+            if self._first is None:
+                self._first = obs
+            else:
+                self._init_filter(self._first, obs)
+            return
+        xn, pn, bounced = self._cand.get(tag or "auto") or self._propagate(
+            self._ekf.x.reshape(-1), self._ekf.P, obs.t_capture_s - self._t_state, "auto")
+        if bounced:
+            self.bounces_seen += 1
+        ekf = self._ekf
+        ekf.x = xn.reshape(10, 1)
+        ekf.P = pn
+        ekf.x_prior, ekf.P_prior = ekf.x.copy(), pn.copy()
+        r = measurement_cov(obs, self.cfg)
+        ekf.update(obs.xyz_robot.reshape(3, 1), lambda _x: _H, lambda xx: _H @ xx, R=r)
+        x = ekf.x.reshape(-1)
+        x[6] = min(max(x[6], self._kd_lo), self._kd_hi)
+        sn = float(np.linalg.norm(x[7:10]))
+        if sn > self._ecfg.lift_max_ps:
+            x[7:10] *= self._ecfg.lift_max_ps / sn
+        ekf.x = x.reshape(10, 1)
+        ekf.P = 0.5 * (ekf.P + ekf.P.T)
+        self._t_state = obs.t_capture_s
+        self._cand = {}
+
+    # ------------------------------------------------------------------ prediction
+    def state(self) -> np.ndarray | None:
+        """Current state [p, v, k_d, s] (copy) or None."""
+        return None if self._ekf is None else self._ekf.x.reshape(-1).copy()
+
+    def drag_coefficient(self) -> float | None:
+        """Estimated C_d (k_d / (rho A / 2 m))."""
+        x = self.state()
+        return None if x is None else float(x[6] / self._model.kd_per_cd)
+
+    def _integrate(self, record: list | None = None):
+        """From the state to the Y = 0 crossing: (t, p, v, bounces) or None."""
+        x = self._ekf.x.reshape(-1)
+        pos, vel = tuple(x[0:3]), tuple(x[3:6])
+        kd, s = float(x[6]), tuple(x[7:10])
+        if vel[1] >= 0 or pos[1] <= 0:
+            return None
+        t = self._t_state
+        t_end = t + self._ecfg.horizon_s
+        h = self._ecfg.integrate_step_s
+        bounces = []
+        m = self._model
+        while t < t_end:
+            pos, vel, s, hd, ev = m.step(pos, vel, h, kd, s, bounce=True, stop_y0=True)
+            t += hd
+            if record is not None:
+                record.append((t, pos))
+            if ev is not None:
+                if ev[0] == "impact":
+                    return t, pos, vel, bounces, x
+                bounces.append((t, pos, ev[3]))
+            if vel[1] >= 0:
+                return None
+        return None
+
+    def _predict_impact(self) -> Impact | None:
+        if self._ekf is None:
+            return None
+        res = self._integrate()
+        if res is None:
+            return None
+        t_i, p_i, v_i, bounces, x = res
+        tau = t_i - self._t_state
+        a = self._jacobian(x)
+        mm = np.zeros((3, 10))
+        mm[:, 0:3] = np.eye(3)
+        mm[:, 3:6] = tau * np.eye(3)
+        mm[:, 6:10] = 0.5 * tau * tau * a[3:6, 6:10]
+        vy = v_i[1] if abs(v_i[1]) > 1e-6 else -1e-6
+        j = np.vstack([mm[0] - v_i[0] / vy * mm[1], mm[2] - v_i[2] / vy * mm[1]])
+        cov = j @ self._ekf.P @ j.T
+        e = self._ecfg
+        for tb, _pb, vpre in bounces:
+            after = t_i - tb
+            vz = abs(vpre[2])
+            cov[1, 1] += (e.restitution_sigma * vz * after) ** 2
+            cov[0, 0] += (e.friction_sigma * (1 + self._model.restitution) * vz * after) ** 2
+        cov = 0.5 * (cov + cov.T)
+        return Impact(x_m=float(p_i[0]), z_m=float(p_i[2]), t_s=float(t_i), covariance=cov,
+                      bounces=tuple((float(tb), float(pb[0]), float(pb[1]), float(pb[2]))
+                                    for tb, pb, _ in bounces))
+
+    def _trajectory(self, ts: np.ndarray) -> np.ndarray:
+        rec: list = [(self._t_state, tuple(self._ekf.x.reshape(-1)[0:3]))]
+        self._integrate(rec)
+        tr = np.array([r[0] for r in rec])
+        pr = np.array([r[1] for r in rec])
+        return np.column_stack([np.interp(ts, tr, pr[:, i]) for i in range(3)])

@@ -1,0 +1,149 @@
+"""Ball measurements in the robot frame (SPEC section 4): camera measurement + lens position at
+capture time, and the monocular measurement-noise model.
+
+The camera measures the ball relative to the lens. The lens rides on the paddle, so
+
+    xyz_robot = xyz_camera + r(t_capture) + lens_offset
+
+with r(t) the paddle position reported by the robot. The product does not know the capture
+time on the robot clock: it knows when the image was *delivered*, and the calibrated
+camera-vs-robot feedback delay difference d (seed: 135 ms, used as 7 camera intervals =
+140 ms, ``predictor.camera_robot_delay_s``). The capture time is estimated as
+
+    t_capture ~= t_delivered - d
+
+and the robot position is looked up there in a short history (linear interpolation). That
+same estimate is the observation's time stamp for the filters.
+
+Noise: the pose is c = (u, lambda_p, -v) sqrt(pi) r / sqrt(m00), so an error in the area
+m00 scales the whole camera-frame vector c: c (1 + eps), sigma_eps = 1/2 sigma_m00 / m00 =
+sigma_Y / Y, with sigma_Y = max(floor, rel_y * Y_camera) growing with distance; the centroid
+error adds sigma_lat = centroid_px * Y / lambda_p across the optical axis. Hence
+
+    R = sigma_eps^2 c c^T + sigma_lat^2 diag(1, 0, 1)
+
+``BallObservation.sigma_m`` carries sigma_Y; ``to_robot_frame`` returns a ``RayObservation``
+that also carries the lens position, so the filters know c = xyz_robot - lens (without it
+c is approximated by (0, Y, 0), i.e. R = diag(sigma_lat^2, sigma_Y^2, sigma_lat^2)).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.config import RigConfig
+from core.frames import BallMeasurement, BallObservation
+
+
+@dataclass(frozen=True, slots=True)
+class RayObservation(BallObservation):
+    """A BallObservation that also knows the lens position at capture (robot frame)."""
+
+    lens_xyz_robot: np.ndarray | None = None
+
+
+class RobotHistory:
+    """The last ``maxlen_s`` seconds of reported paddle positions, robot frame."""
+
+    def __init__(self, maxlen_s: float = 3.0) -> None:
+        if not maxlen_s > 0:
+            raise ValueError(f"RobotHistory: maxlen_s must be > 0, got {maxlen_s}")
+        self.maxlen_s = float(maxlen_s)
+        self._t: deque[float] = deque()
+        self._xyz: deque[np.ndarray] = deque()
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def clear(self) -> None:
+        self._t.clear()
+        self._xyz.clear()
+
+    def add(self, t_s: float, xyz_robot) -> None:
+        """Append a report; reports must come in time order (an older one is refused)."""
+        xyz = np.asarray(xyz_robot, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(xyz)) or not np.isfinite(t_s):
+            raise ValueError(f"RobotHistory.add: non-finite report t={t_s} xyz={xyz}")
+        if self._t and t_s < self._t[-1]:
+            raise ValueError(
+                f"RobotHistory.add: report at t={t_s:.4f} s is older than the last "
+                f"({self._t[-1]:.4f} s)")
+        if self._t and t_s == self._t[-1]:
+            self._xyz[-1] = xyz
+            return
+        self._t.append(float(t_s))
+        self._xyz.append(xyz)
+        while self._t and self._t[0] < t_s - self.maxlen_s:
+            self._t.popleft()
+            self._xyz.popleft()
+
+    @property
+    def span(self) -> tuple[float, float] | None:
+        return (self._t[0], self._t[-1]) if self._t else None
+
+    def at(self, t_s: float) -> np.ndarray | None:
+        """Paddle position at ``t_s`` by linear interpolation; None outside the kept span."""
+        if not self._t or t_s < self._t[0] or t_s > self._t[-1]:
+            return None
+        ts = np.fromiter(self._t, dtype=np.float64, count=len(self._t))
+        i = int(np.searchsorted(ts, t_s, side="right"))
+        if i >= len(ts):
+            return self._xyz[-1].copy()
+        t0, t1 = ts[i - 1], ts[i]
+        w = (t_s - t0) / (t1 - t0)
+        return (1.0 - w) * self._xyz[i - 1] + w * self._xyz[i]
+
+
+def sigma_along_axis_m(y_camera_m: float, cfg: RigConfig) -> float:
+    """sigma_Y = max(floor, rel_y * Y): the monocular depth error grows with distance."""
+    p = cfg.predictor
+    return max(p.meas_sigma_floor_m, p.meas_sigma_rel_y * abs(float(y_camera_m)))
+
+
+def measurement_cov(obs: BallObservation, cfg: RigConfig) -> np.ndarray:
+    """3x3 R = sigma_eps^2 c c^T + sigma_lat^2 diag(1, 0, 1) (robot frame; the camera axes are
+    parallel to the robot's). c = xyz_robot - lens when the observation carries the lens,
+    else (0, sigma_m / rel, 0) (the optical axis)."""
+    p = cfg.predictor
+    sig_y = float(obs.sigma_m)
+    lens = getattr(obs, "lens_xyz_robot", None)
+    if lens is not None:
+        c = np.asarray(obs.xyz_robot, dtype=np.float64) - np.asarray(lens, dtype=np.float64)
+        y = max(abs(float(c[1])), 1e-3)
+    else:
+        y = max(sig_y / p.meas_sigma_rel_y, 1e-3)
+        c = np.array([0.0, y, 0.0])
+    eps = sig_y / y
+    lat = p.meas_centroid_sigma_px * y / cfg.calibration.image_distance_px
+    r = (eps * eps) * np.outer(c, c)
+    r[0, 0] += lat * lat
+    r[2, 2] += lat * lat
+    r[1, 1] += 1e-12
+    return r
+
+
+def capture_time_estimate(meas: BallMeasurement, cfg: RigConfig,
+                          t_delivered_s: float | None) -> float:
+    """t_capture ~= t_delivered - camera_robot_delay_s, or meas.t_capture_s if not given."""
+    if t_delivered_s is None:
+        return float(meas.t_capture_s)
+    return float(t_delivered_s) - cfg.predictor.camera_robot_delay_s
+
+
+def to_robot_frame(meas: BallMeasurement, history: RobotHistory, cfg: RigConfig,
+                   t_delivered_s: float | None = None) -> BallObservation | None:
+    """xyz_robot = xyz_camera + r(t_capture_est) + lens_offset; None when the robot position
+    at that time is not in the history (or the measurement is not finite)."""
+    xyz_cam = np.asarray(meas.xyz_camera, dtype=np.float64).reshape(3)
+    if not np.all(np.isfinite(xyz_cam)):
+        return None
+    t_cap = capture_time_estimate(meas, cfg, t_delivered_s)
+    r = history.at(t_cap)
+    if r is None:
+        return None
+    lens = r + np.asarray(cfg.calibration.lens_offset_m, dtype=np.float64)
+    return RayObservation(t_capture_s=t_cap, xyz_robot=xyz_cam + lens,
+                          sigma_m=sigma_along_axis_m(xyz_cam[1], cfg), lens_xyz_robot=lens)
