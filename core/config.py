@@ -300,7 +300,8 @@ class EkfConfig(_Model):
     converts it to spin omega for the bounce (lift_coefficient: literature-order prior).
     Bounce: restitution on the normal velocity (literature 0.85-0.93), Coulomb friction
     (0.1-0.3) on the contact-point velocity, limited by rolling (hollow sphere, I = 2/3 m r^2).
-    q_*: process-noise spectral densities (white acceleration / parameter random walk).
+    q_*: process-noise spectral densities (white acceleration / parameter random walk;
+    q_drag_ps is relative: var(k_d) grows by q_drag_ps k_d0^2 per second).
     """
 
     air_density_kgpm3: Pos = 1.2
@@ -316,7 +317,7 @@ class EkfConfig(_Model):
     friction_prior: NonNeg = 0.20
     friction_sigma: NonNeg = 0.07
     q_accel_m2ps3: NonNeg = 0.5
-    q_drag_ps: NonNeg = 1e-4
+    q_drag_ps: NonNeg = 0.01
     q_lift_ps3: NonNeg = 0.05
     init_vel_sigma_mps: Pos = 3.0
     integrate_step_s: Annotated[float, Field(gt=0, le=0.05)] = 0.02
@@ -331,8 +332,10 @@ class PredictorConfig(_Model):
     the filter (a new ball); so does a gap of new_ball_gap_s without an observation.
 
     Monocular noise model (core.predict.measurements): sigma along the optical axis
-    sigma_Y = max(meas_sigma_floor_m, meas_sigma_rel_y * Y_camera) (Y from sqrt(m00):
-    sigma_Y / Y = 1/2 sigma_m00 / m00); lateral (X, Z) = meas_lateral_ratio * sigma_Y.
+    the pose scales the whole camera-frame vector c by 1/sqrt(m00), so an area error gives
+    c (1 + eps) with sigma_eps = sigma_Y / Y = max(meas_sigma_floor_m / Y, meas_sigma_rel_y)
+    (= 1/2 sigma_m00 / m00), and the centroid error adds meas_centroid_sigma_px * Y / lambda_p
+    across the optical axis (X, Z).
     The seed's Kalman keeps its fixed R (kalman.meas_var_m2); poly gating and the EKF use this.
 
     Bounce detector (seed eq. 18, Kalman and poly): Z'' = (Z_i - 2 Z_{i-1} + Z_{i-2}) Fs^2 >
@@ -347,7 +350,7 @@ class PredictorConfig(_Model):
     min_measurements: Annotated[int, Field(ge=2, le=50)] = 3
     meas_sigma_rel_y: Pos = 0.015
     meas_sigma_floor_m: Pos = 0.003
-    meas_lateral_ratio: Pos = 0.3
+    meas_centroid_sigma_px: Pos = 0.3
     bounce_accel_mps2: Pos = 60.0
     bounce_band_m: Pos = 0.15
     kalman: KalmanConfig = Field(default_factory=KalmanConfig)
