@@ -21,7 +21,7 @@ from core.sim.scene_objects import (
 
 def test_bar_gives_image_distance(rig: RigConfig) -> None:
     length, dist = 0.5, 1.5
-    view = render_bar(rig, length, dist, supersample=2)
+    view = render_bar(rig, length, dist, supersample=4)
     img = view.image[..., 0].astype(float)
     # the bar is centred on the sensor axis = the image centre row
     cov = (img[240] - DARK) / (BRIGHT - DARK)
@@ -33,7 +33,7 @@ def test_bar_gives_image_distance(rig: RigConfig) -> None:
     assert np.linalg.norm(view.features_px[1] - view.features_px[0]) == pytest.approx(l_px, abs=0.3)
     # without distortion it is exact
     rig.camera.kappa = 0.0
-    img = render_bar(rig, length, dist, supersample=2).image[..., 0].astype(float)
+    img = render_bar(rig, length, dist, supersample=4).image[..., 0].astype(float)
     lam0 = float(((img[240] - DARK) / (BRIGHT - DARK)).sum()) * dist / length
     assert lam0 == pytest.approx(rig.camera.image_distance_px, rel=0.001)
 
