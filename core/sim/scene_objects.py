@@ -55,19 +55,32 @@ def _to_u8(img: np.ndarray) -> np.ndarray:
 
 def render_plane(cfg: RigConfig, origin_camera: np.ndarray, e1: np.ndarray, e2: np.ndarray,
                  pattern: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                 background: float = DARK, supersample: int = 3) -> np.ndarray:
+                 background: float = DARK, supersample: int = 3,
+                 outline_camera: np.ndarray | None = None) -> np.ndarray:
     """Grey image of a plane through ``origin_camera`` (lens-relative, robot-parallel, m)
     spanned by unit vectors e1, e2, with ``pattern(a, b)`` -> grey level (NaN = not on the
-    object) at plane coordinates (a, b) = ((q - origin) . e1, (q - origin) . e2)."""
+    object) at plane coordinates (a, b) = ((q - origin) . e1, (q - origin) . e2).
+    outline_camera: (N, 3) points bounding the object; when given (and all in front of the
+    lens) only their pixel bounding box (+ a margin) is ray-traced."""
     cam = cfg.camera
     h, w = cam.height_px, cam.width_px
     o = np.asarray(origin_camera, float)
     e1, e2 = np.asarray(e1, float), np.asarray(e2, float)
     n = np.cross(e1, e2)
-    acc = np.zeros((h, w))
+    c0, c1, r0, r1 = 0, w, 0, h
+    if outline_camera is not None:
+        px, front = project_points(np.asarray(outline_camera, float), cam)
+        if front.all():
+            m = 8  # distortion bends straight edges by a few pixels
+            c0, r0 = (max(int(v) - m, 0) for v in px.min(axis=0))
+            c1, r1 = min(int(px[:, 0].max()) + m, w), min(int(px[:, 1].max()) + m, h)
+    out = np.full((h, w), float(background))
+    if c0 >= c1 or r0 >= r1:
+        return out
+    acc = np.zeros((r1 - r0, c1 - c0))
     s = int(supersample)
     offs = (np.arange(s) + 0.5) / s - 0.5
-    rows, cols = np.mgrid[0:h, 0:w].astype(float)
+    rows, cols = np.mgrid[r0:r1, c0:c1].astype(float)
     for dy in offs:
         for dx in offs:
             d = pixel_rays(cols + dx, rows + dy, cam)
@@ -80,7 +93,8 @@ def render_plane(cfg: RigConfig, origin_camera: np.ndarray, e1: np.ndarray, e2: 
             val = pattern(a, b)
             val = np.where((t > 0) & np.isfinite(val), val, background)
             acc += val
-    return acc / (s * s)
+    out[r0:r1, c0:c1] = acc / (s * s)
+    return out
 
 
 def ccd_axes(cfg: RigConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -105,7 +119,9 @@ def render_bar(cfg: RigConfig, length_m: float, distance_m: float, width_m: floa
     def bar(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.where((np.abs(a) <= half_l) & (np.abs(b) <= half_w), BRIGHT, np.nan)
 
-    grey = render_plane(cfg, centre, e1, e2, bar, supersample=supersample)
+    outline = [centre + e1 * i * half_l + e2 * j * half_w for i in (-1, 1) for j in (-1, 1)]
+    grey = render_plane(cfg, centre, e1, e2, bar, supersample=supersample,
+                        outline_camera=np.array(outline))
     ends = np.array([centre - e1 * half_l, centre + e1 * half_l])
     px, _ = project_points(ends, cfg.camera)
     obj = np.array([[-half_l, 0, 0], [half_l, 0, 0]])
@@ -152,7 +168,10 @@ def render_checkerboard(cfg: RigConfig, centre_camera: np.ndarray,
         sq = np.where(((i + j) % 2) == 0, DARK, BRIGHT)
         return np.where(inside, sq, np.where(margin, BRIGHT, np.nan))
 
-    grey = render_plane(cfg, c, e1, e2, board, background=120.0, supersample=supersample)
+    ma, mb = half_a + square_m, half_b + square_m
+    outline = np.array([c + e1 * i * ma + e2 * j * mb for i in (-1, 1) for j in (-1, 1)])
+    grey = render_plane(cfg, c, e1, e2, board, background=120.0, supersample=supersample,
+                        outline_camera=outline)
     jj, ii = np.mgrid[1:ny + 1, 1:nx + 1]
     obj = np.stack([ii.ravel() * square_m, jj.ravel() * square_m, np.zeros(nx * ny)], 1)
     xyz = c + (obj[:, :1] - half_a) * e1 + (obj[:, 1:2] - half_b) * e2
