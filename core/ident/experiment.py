@@ -119,6 +119,7 @@ class WhiteNoiseExperiment:
         self._rngs = {a: np.random.default_rng([settings.seed, i])
                       for i, a in enumerate(settings.axes)}
         self._last_m: np.ndarray | None = None
+        self._n_gated = 0
         self.home = np.asarray(rig.feedback(t0_s), dtype=np.float64).copy()
         ws = cfg.workspace
         self._lo = np.array([ws.x_min_m, ws.y_min_m, ws.z_min_m])
@@ -147,11 +148,14 @@ class WhiteNoiseExperiment:
         self.rig.advance(t)
         m = self.rig.measure(t)
         recording = self.k >= self.n_settle
-        if (m is not None and self._last_m is not None
+        if (m is not None and self._last_m is not None and self._n_gated < 5
                 and float(np.max(np.abs(np.asarray(m) - self._last_m))) > self.st.gate_m):
             m = None  # outlier (a distractor, a partly hidden ball): hold the last value
+            self._n_gated += 1
             if recording:
                 self.rec.outliers += 1
+        elif m is not None:
+            self._n_gated = 0  # five in a row agree with each other, not the old value
         if m is None:
             if self._last_m is None:
                 if recording:

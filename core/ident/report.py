@@ -43,6 +43,8 @@ from core.ident.spectra import FrequencyResponse, SpectralSettings, frequency_re
 FIT_BAND_HZ = (0.1, 3.0)
 RESONANCE_BAND_HZ = (4.0, 12.0)
 CLOSED_LOOP_BAND_HZ = (0.05, 2.0)
+#: The robot PID loop is faster (seed: wn 3.3 Hz): fitted up to 6 Hz.
+ROBOT_LOOP_BAND_HZ = (0.05, 6.0)
 
 
 @dataclass
@@ -119,7 +121,7 @@ def analyse_axis(rec: Recording, axis: str, cfg: RigConfig,
     num["tracking_loop"]["controller"] = {"P": p, "D_hz": dh}
     num["robot_loop"] = closed_loop_numbers(
         f[m], h_rob.h[m], pid_controller(f[m], ctl.pid_p, ctl.pid_i_hz, ctl.pid_d_hz),
-        "robot PID")
+        "robot PID", ROBOT_LOOP_BAND_HZ)
     return AxisResult(axis, {"S": sens, "H_tot": h_tot, "H_robot": h_rob,
                              "H_camera": h_cam}, num)
 
@@ -136,7 +138,8 @@ def model_numbers(cfg: RigConfig, axis: str, f: np.ndarray) -> dict:
                                              pd_controller(f[m], p, dh), "tracking model"),
         "robot_loop": closed_loop_numbers(
             f[m], mr["H_robot"][m],
-            pid_controller(f[m], ctl.pid_p, ctl.pid_i_hz, ctl.pid_d_hz), "robot model"),
+            pid_controller(f[m], ctl.pid_p, ctl.pid_i_hz, ctl.pid_d_hz), "robot model",
+            ROBOT_LOOP_BAND_HZ),
         "H_robot": {"wn_hz": cfg.robot.plant_wn_hz, "zeta": cfg.robot.plant_zeta,
                     "delay_s": cfg.robot.plant_delay_s},
         "rod_resonance_hz": cfg.robot.rod_resonance_hz,

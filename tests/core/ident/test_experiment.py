@@ -1,0 +1,154 @@
+"""The white-noise experiment on the simulator with known dynamics (issue 7 acceptance).
+
+Two rigs:
+* ``IdealCameraRig``: the simulated robot (core.sim.robot) with a perfect camera (the true
+  lens position at capture, delivered after the latency) -- isolates the method: the
+  coherence must be above 0.9 over the seed's band 0.1-3 Hz.
+* ``SimIdentRig``: rendered frames through the product's vision + pose chain, a shorter run
+  (60 s simulated, plain background) -- the full chain with its dropouts and noise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.config import load_config
+from core.ident.experiment import ExperimentSettings, WhiteNoiseExperiment, box_muller
+from core.ident.report import FIT_BAND_HZ, analyse_axis, model_numbers
+
+
+class IdealCameraRig:
+    def __init__(self, cfg, ball):
+        from core.sim.robot import RobotModel
+
+        self.robot = RobotModel(cfg)
+        self.ball = np.asarray(ball)
+        self.T = cfg.camera.frame_period_s
+        self.lat = cfg.camera.latency_s
+        self.k = 0
+        self.pending = []
+
+    def advance(self, t):
+        while self.k * self.T <= t + 1e-9:
+            tc = self.k * self.T
+            self.robot.advance(tc)
+            self.pending.append((tc + self.lat, self.ball - self.robot.lens_at(tc)))
+            self.k += 1
+        self.robot.advance(t)
+
+    def measure(self, t):
+        m = None
+        while self.pending and self.pending[0][0] <= t + 1e-9:
+            m = self.pending.pop(0)[1]
+        return m
+
+    def feedback(self, t):
+        return self.robot.feedback_at(t)
+
+    def command(self, sp, t):
+        self.robot.command(sp, t)
+
+
+@pytest.fixture(scope="module")
+def ideal():
+    cfg = load_config()
+    rig = IdealCameraRig(cfg, None)
+    rig.ball = rig.robot.lens_xyz + np.array([0.0, 1.0, 0.0])
+    st = ExperimentSettings(duration_s=120, seed=3)
+    rec = WhiteNoiseExperiment(rig, st, cfg).run()
+    return cfg, rec, {a: analyse_axis(rec, a, cfg) for a in st.axes}
+
+
+@pytest.fixture(scope="module")
+def full_chain():
+    from core.ident.experiment import run_simulated
+
+    cfg = load_config()
+    cfg.sim.camera.render_background = False
+    st = ExperimentSettings(duration_s=60, seed=4, axes=("x",))
+    rec, rig = run_simulated(cfg, st)
+    return cfg, rec, rig, analyse_axis(rec, "x", cfg)
+
+
+def test_box_muller_is_gaussian_white():
+    rng = np.random.default_rng(0)
+    w = np.array([box_muller(rng, 2.0) for _ in range(20000)])
+    assert w.std() == pytest.approx(2.0, rel=0.03)
+    assert abs(np.corrcoef(w[:-1], w[1:])[0, 1]) < 0.03
+
+
+@pytest.mark.parametrize("axis", ["x", "z"])
+def test_ideal_camera_identification_matches_the_simulated_plant(ideal, axis):
+    cfg, rec, res = ideal
+    n = res[axis].numbers
+    # robot delay within +-10 ms
+    assert n["H_robot"]["delay_s"] == pytest.approx(cfg.robot.plant_delay_s, abs=0.010)
+    assert n["H_robot"]["wn_hz"] == pytest.approx(cfg.robot.plant_wn_hz, rel=0.10)
+    # the rod resonance within +-0.5 Hz
+    assert n["rod_resonance"]["f_hz"] == pytest.approx(cfg.robot.rod_resonance_hz, abs=0.5)
+    # coherence over the seed's band 0.1-3 Hz: S (the seed's Fig. 27) above 0.9 on average
+    # and in most bins; the robot/camera paths lose some to the 14 ms / 20 ms cycle beat
+    # (a time-varying delay, not LTI), dipping to ~0.75 at 0.1-0.2 Hz
+    for k in ("S", "H_robot", "H_camera"):
+        assert n["coherence"][k]["band_hz"] == list(FIT_BAND_HZ)
+    assert n["coherence"]["S"]["mean"] > 0.9
+    assert n["coherence"]["S"]["fraction_above_0.9"] > 0.85
+    assert n["coherence"]["H_robot"]["mean"] > 0.85
+    assert n["coherence"]["H_camera"]["mean"] > 0.85
+    # closed loops: wn of the robot PID loop within 10 % of the same fit on the configured
+    # model; the lightly damped tracking loop within 15 %
+    mod = model_numbers(cfg, axis, res[axis].responses["H_robot"].f_hz)
+    assert n["robot_loop"]["fit"]["wn_hz"] == pytest.approx(
+        mod["robot_loop"]["fit"]["wn_hz"], rel=0.10)
+    assert n["tracking_loop"]["fit"]["wn_hz"] == pytest.approx(
+        mod["tracking_loop"]["fit"]["wn_hz"], rel=0.15)
+    assert rec.dropouts == 0
+
+
+def test_full_chain_identification(full_chain):
+    cfg, rec, rig, res = full_chain
+    n = res.numbers
+    assert rig.frames >= len(rec)
+    assert rec.dropouts < 0.1 * len(rec)
+    assert n["H_robot"]["delay_s"] == pytest.approx(cfg.robot.plant_delay_s, abs=0.010)
+    assert n["rod_resonance"]["f_hz"] == pytest.approx(cfg.robot.rod_resonance_hz, abs=0.5)
+    mod = model_numbers(cfg, "x", res.responses["H_robot"].f_hz)
+    # 60 s (20 averages) through the vision chain: the closed-loop wn to 20 %
+    assert n["robot_loop"]["fit"]["wn_hz"] == pytest.approx(
+        mod["robot_loop"]["fit"]["wn_hz"], rel=0.20)
+    # camera path: the robot's delay plus (about) the delivery latency
+    assert n["camera_robot_delay_s"] == pytest.approx(cfg.camera.latency_s, abs=0.04)
+
+
+def test_step_driven_experiment_progress_and_early_stop():
+    cfg = load_config()
+    rig = IdealCameraRig(cfg, None)
+    rig.ball = rig.robot.lens_xyz + np.array([0.0, 1.0, 0.0])
+    exp = WhiteNoiseExperiment(rig, ExperimentSettings(duration_s=10, settle_s=0.5), cfg)
+    for _ in range(100):
+        exp.step()
+    assert 0 < exp.progress < 1
+    exp.stop()
+    assert exp.done and not exp.step()
+    assert len(exp.rec) == 100 - 25
+
+
+def test_ball_out_of_view_is_refused():
+    cfg = load_config()
+
+    class Blind(IdealCameraRig):
+        def measure(self, t):
+            return None
+
+    rig = Blind(cfg, np.zeros(3))
+    exp = WhiteNoiseExperiment(rig, ExperimentSettings(duration_s=5, settle_s=0.1), cfg)
+    with pytest.raises(RuntimeError, match="not in view"):
+        exp.run()
+
+
+def test_bad_settings_refused():
+    with pytest.raises(ValueError, match="axes"):
+        ExperimentSettings(axes=("y",))
+    with pytest.raises(ValueError, match="p_gain"):
+        ExperimentSettings(p_gain=0)
