@@ -77,9 +77,13 @@ class RobotModel:
         stroke_active whether a hit stroke is in progress at t_s
     """
 
-    def __init__(self, cfg: RigConfig, xyz0: np.ndarray | None = None) -> None:
+    def __init__(self, cfg: RigConfig, xyz0: np.ndarray | None = None,
+                 t0_s: float = 0.0) -> None:
         rc = cfg.robot
         self.cfg = cfg
+        #: Model time origin: cycles and sub-steps fall on t0_s + k h (all public times
+        #: are absolute clock times).
+        self.t0_s = float(t0_s)
         self.cycle_s = rc.cycle_s
         n_sub = max(1, math.ceil(rc.cycle_s / MAX_SUBSTEP_S - 1e-9))
         self.h_s = rc.cycle_s / n_sub
@@ -120,8 +124,11 @@ class RobotModel:
         self._hist_lens_v = np.zeros((n_hist, 3))
         self._hist_fb = np.zeros((n_hist, 3))
         self._ys = 0.0
+        self._braking = False
+        self._hold_t: float | None = None
+        self._hold_u = p0.copy()
         self._record()
-        self._t_req = 0.0
+        self._t_req = 0.0     # local time (t - t0_s) the model was advanced to
 
     # ------------------------------------------------------------------ inputs
     def command(self, setpoint_xyz: np.ndarray, t_s: float) -> None:
@@ -129,6 +136,7 @@ class RobotModel:
         boundary k * cycle_s >= t_s (zero-order hold) and applied after the transport
         delay. Non-finite values are refused with ValueError (the robot side's own check)."""
         sp = np.asarray(setpoint_xyz, dtype=np.float64).reshape(3)
+        t_s = t_s - self.t0_s
         if not np.all(np.isfinite(sp)):
             raise ValueError(f"setpoint {sp.tolist()} is not finite (NaN/inf)")
         if self._pending and t_s < self._pending[-1][0]:
@@ -138,9 +146,23 @@ class RobotModel:
     def start_stroke(self, t_s: float) -> None:
         """Start the pre-programmed hit stroke at ``t_s`` (contact-ready at
         t_s + stroke_latency_s). A stroke already in progress at t_s is not restarted."""
+        t_s = t_s - self.t0_s
         if self._stroke_starts and t_s < self._stroke_starts[-1]:
             raise ValueError(f"stroke start {t_s} goes backwards")
         self._stroke_starts.append(float(t_s))
+
+    def stop(self, t_s: float) -> None:
+        """Controlled stop at ``t_s`` (now or later): pending setpoints are dropped, the
+        planner brakes every axis at the actuator's a_max to rest and then holds there
+        (the point of rest becomes the latched setpoint)."""
+        t_loc = max(t_s - self.t0_s, self._k * self.h_s)
+        self.advance(t_loc + self.t0_s)
+        self._pending.clear()
+        self._braking = True
+
+    @property
+    def braking(self) -> bool:
+        return self._braking
 
     # ------------------------------------------------------------------ stroke profile
     def stroke_offset(self, tau_s: float) -> tuple[float, float]:
@@ -200,9 +222,24 @@ class RobotModel:
         t = self._k * h
         if self._k % self._n_sub == 0:
             self._latch(t)
-        u = self._latched_at(t - self.transport_delay_s)
-        # Planner: exact linear step, then actuator saturation.
+        if self._hold_t is not None and t - self.transport_delay_s < self._hold_t:
+            u = self._hold_u               # after a stop: the hold point, not older commands
+        else:
+            u = self._latched_at(t - self.transport_delay_s)
         r0, v0 = self._r, self._v
+        if self._braking:
+            # Controlled stop: |v| decreases at a_act; normal dynamics resume at rest.
+            dv = self.a_act * h
+            v1 = np.where(np.abs(v0) <= dv, 0.0, v0 - np.sign(v0) * dv)
+            self._r, self._v = r0 + 0.5 * (v0 + v1) * h, v1
+            if not np.any(v1):
+                self._braking = False
+                self._hold_t, self._hold_u = t, self._r.copy()
+                self._latch_t.append(t)
+                self._latch_u.append(self._r.copy())
+            self._finish_substep(h)
+            return
+        # Planner: exact linear step, then actuator saturation.
         r1 = self._ad[0, 0] * r0 + self._ad[0, 1] * v0 + self._bd[0] * u
         v_lin = self._ad[1, 0] * r0 + self._ad[1, 1] * v0 + self._bd[1] * u
         dv_max = self.a_act * h
@@ -211,6 +248,10 @@ class RobotModel:
             # Saturated axes: integrate the limited velocity instead.
             r1 = np.where(v1 != v_lin, r0 + 0.5 * (v0 + v1) * h, r1)
         self._r, self._v = r1, v1
+        self._finish_substep(h)
+
+    def _finish_substep(self, h: float) -> None:
+        r1 = self._r
         # Motor lag.
         m0 = self._m
         self._m = m0 + self._motor_alpha * (r1 - m0)
@@ -242,8 +283,10 @@ class RobotModel:
     def advance(self, t_s: float) -> None:
         """Integrate up to ``t_s`` on the fixed sub-step grid (the grid point at or just
         after t_s; the state queried at t_s is interpolated). Never goes backwards."""
+        t_s = t_s - self.t0_s
         if t_s < self._t_req - 1e-12:
-            raise ValueError(f"RobotModel cannot go backwards ({t_s} < {self._t_req})")
+            raise ValueError(f"RobotModel cannot go backwards ({t_s + self.t0_s} < "
+                             f"{self.t_s})")
         self._t_req = max(self._t_req, float(t_s))
         k_target = math.ceil(t_s / self.h_s - 1e-9)
         while self._k < k_target:
@@ -252,19 +295,20 @@ class RobotModel:
     # ------------------------------------------------------------------ outputs
     @property
     def t_s(self) -> float:
-        return self._t_req
+        return self._t_req + self.t0_s
 
     def _interp(self, arr: np.ndarray, t_s: float) -> np.ndarray:
         h = self.h_s
+        t_s = t_s - self.t0_s
         k_newest = self._k
         k_oldest = max(0, self._k - self._hist_n + 1)
         kf = t_s / h
         if kf > k_newest + 1e-6:
-            raise ValueError(f"t={t_s:.4f} s is ahead of the model (advanced to "
-                             f"{k_newest * h:.4f} s)")
+            raise ValueError(f"t={t_s + self.t0_s:.4f} s is ahead of the model (advanced "
+                             f"to {k_newest * h + self.t0_s:.4f} s)")
         if kf < k_oldest - 1e-6:
-            raise ValueError(f"t={t_s:.4f} s is older than the kept history "
-                             f"({k_oldest * h:.4f} s)")
+            raise ValueError(f"t={t_s + self.t0_s:.4f} s is older than the kept history "
+                             f"({k_oldest * h + self.t0_s:.4f} s)")
         k0 = min(max(math.floor(kf), k_oldest), k_newest)
         k1 = min(k0 + 1, k_newest)
         a0 = arr[k0 % self._hist_n]
@@ -275,15 +319,15 @@ class RobotModel:
 
     @property
     def paddle_xyz(self) -> np.ndarray:
-        return self._interp(self._hist_paddle, self._t_req)
+        return self._interp(self._hist_paddle, self.t_s)
 
     @property
     def lens_xyz(self) -> np.ndarray:
-        return self._interp(self._hist_lens, self._t_req)
+        return self._interp(self._hist_lens, self.t_s)
 
     @property
     def feedback_xyz(self) -> np.ndarray:
-        return self._interp(self._hist_fb, self._t_req)
+        return self._interp(self._hist_fb, self.t_s)
 
     @property
     def velocity_xyz(self) -> np.ndarray:

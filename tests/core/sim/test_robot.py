@@ -151,3 +151,30 @@ def test_history_and_errors(rig):
     with pytest.raises(ValueError, match="not finite"):
         m.command(np.array([np.nan, 0, 0]), 4.0)
     assert m.lens_vel_at(3.5).shape == (3,)
+
+
+def test_time_origin_shifts_everything(rig):
+    a = RobotModel(rig, xyz0=np.zeros(3))
+    b = RobotModel(rig, xyz0=np.zeros(3), t0_s=1000.0)
+    a.command(np.array([0.1, 0.0, 0.0]), 0.02)
+    b.command(np.array([0.1, 0.0, 0.0]), 1000.02)
+    a.advance(0.3)
+    b.advance(1000.3)
+    np.testing.assert_allclose(a.paddle_xyz, b.paddle_xyz, atol=1e-12)
+    assert b.t_s == pytest.approx(1000.3)
+    np.testing.assert_allclose(a.lens_at(0.2), b.lens_at(1000.2), atol=1e-12)
+
+
+def test_controlled_stop_brakes_at_actuator_limit_and_holds(rig):
+    m = RobotModel(rig, xyz0=np.array([-0.7, 0.0, 0.2]))
+    m.command(np.array([0.7, 0.0, 0.2]), 0.0)
+    m.advance(0.08)
+    v0 = m.velocity_xyz[0]
+    assert v0 > 1.0
+    m.stop(0.08)
+    x0 = m.feedback_xyz[0]
+    m.advance(1.5)
+    assert abs(m.velocity_xyz[0]) < 1e-9
+    braking = v0**2 / (2 * rig.robot.actuator_a_max_mps2)
+    assert m.feedback_xyz[0] == pytest.approx(x0 + braking, abs=0.01)
+    assert m.feedback_xyz[0] < 0.0

@@ -1,0 +1,437 @@
+"""``RobotLink``: the host side of the robot CAN protocol on python-can.
+
+Lifecycle (lerobot-style): ``connect()`` / ``disconnect()`` / ``is_connected`` / context
+manager; calls on a link that is not connected raise :class:`LinkOperationError`.
+
+* The bus comes from ``cfg.can`` (``interface``, ``channel``, ``bitrate``): ``virtual`` by
+  default, any other python-can interface (``socketcan``, ``pcan``, ``kvaser``, ...) with no
+  code change — or pass a ready ``bus``.
+* Receiving: a python-can ``Notifier`` thread feeds ``_Receiver`` (threaded=True, real time),
+  or ``poll()`` drains the bus in the caller's thread (threaded=False: deterministic
+  simulated time; ``state()`` polls first). Bad frames are counted by kind and ignored.
+* Sending: ``send_setpoint`` owns the policy and validates ONCE (``core.control.limits``:
+  NaN/inf refused with ValueError, workspace clamp, velocity/acceleration limits with a
+  stopping margin), then encodes (``core.io.can_protocol``, cantools, strict).
+* Bus errors (send failure, bus-off, the receiver thread dying) never raise into the control
+  loop: the link goes to the fault state (``fault``, ``link_state == "fault"``), counts them
+  in ``stats`` and reconnects with exponential back-off on the next call (owned buses only).
+* Time: ``clock`` (core.clock) stamps everything; with a virtual bus that preserves sender
+  timestamps (the buses ``open_bus`` makes) a feedback frame keeps the robot's publication
+  time, so simulated time stays exact.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextlib
+import functools
+import math
+import threading
+from collections import Counter
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from core.clock import Clock, MonotonicClock
+from core.config import CanConfig, RigConfig
+from core.control.limits import SetpointLimiter
+from core.frames import HitCommand, RobotState, RobotStatus, Setpoint
+from core.io.can_protocol import (
+    EstopFrame,
+    FaultCode,
+    FaultResetFrame,
+    FeedbackFrame,
+    FrameError,
+    HitFrame,
+    HostHeartbeatFrame,
+    NodeState,
+    Protocol,
+    RobotHeartbeatFrame,
+    SetpointFrame,
+    StatusFrame,
+    load_protocol,
+)
+
+
+class RobotLinkError(Exception):
+    """Base of the link's errors (like python-can's CanError)."""
+
+
+class LinkInitializationError(RobotLinkError):
+    """The bus could not be opened (bad interface/channel, driver missing, ...)."""
+
+
+class LinkOperationError(RobotLinkError):
+    """An operation was refused (e.g. the link is not connected)."""
+
+
+class LinkTimeoutError(RobotLinkError):
+    """Waiting for the robot timed out."""
+
+
+MAX_HIT_DELAY_S = 6.5535
+BACKOFF_START_S = 0.05
+BACKOFF_MAX_S = 2.0
+
+_STATUS_MAP = {
+    NodeState.IDLE: RobotStatus.PARKED,
+    NodeState.ACTIVE: RobotStatus.OK,
+    NodeState.FAULT: RobotStatus.FAULT,
+    NodeState.ESTOP: RobotStatus.ESTOP,
+}
+
+
+def open_bus(can_cfg: CanConfig, channel: str | None = None) -> can.BusABC:
+    """Open the configured python-can bus; LinkInitializationError naming the problem.
+    Virtual buses preserve sender timestamps (simulated time survives the bus)."""
+    kwargs: dict = {"interface": can_cfg.interface, "channel": channel or can_cfg.channel,
+                    "receive_own_messages": can_cfg.receive_own_messages}
+    if can_cfg.interface == "virtual":
+        kwargs["preserve_timestamps"] = True
+    else:
+        kwargs["bitrate"] = can_cfg.bitrate
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as err:
+        raise LinkInitializationError(
+            f"cannot open CAN bus interface={can_cfg.interface!r} "
+            f"channel={kwargs['channel']!r}: {err}") from err
+
+
+def bus_preserves_timestamps(bus: can.BusABC) -> bool:
+    return bool(getattr(bus, "preserve_timestamps", False))
+
+
+@dataclass
+class LinkStats:
+    """Counters since construction."""
+
+    frames_sent: int = 0
+    frames_received: int = 0
+    bad_frames: Counter = field(default_factory=Counter)   # kind -> count
+    send_errors: int = 0
+    receive_errors: int = 0
+    reconnects: int = 0
+    setpoints_clamped: int = 0
+    last_error: str = ""
+
+    def as_dict(self) -> dict:
+        return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
+                "bad_frames": dict(self.bad_frames), "send_errors": self.send_errors,
+                "receive_errors": self.receive_errors, "reconnects": self.reconnects,
+                "setpoints_clamped": self.setpoints_clamped, "last_error": self.last_error}
+
+
+def _requires_connection(fn):
+    @functools.wraps(fn)
+    def wrapper(self: RobotLink, *args, **kwargs):
+        if not self._connected:
+            raise LinkOperationError(f"RobotLink.{fn.__name__}: not connected (call connect())")
+        return fn(self, *args, **kwargs)
+
+    return wrapper
+
+
+class _Receiver(can.Listener):
+    """Notifier callback: decode, count, keep the newest of each kind."""
+
+    def __init__(self, link: RobotLink) -> None:
+        self.link = link
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.link._on_frame(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self.link._on_receive_error(exc)
+
+
+class RobotLink:
+    """Host side of the robot protocol. See the module docstring."""
+
+    def __init__(self, cfg: RigConfig, bus: can.BusABC | None = None,
+                 clock: Clock | None = None, threaded: bool = True,
+                 protocol: Protocol | None = None) -> None:
+        self.cfg = cfg
+        self.clock = clock or MonotonicClock()
+        self.threaded = threaded
+        self.protocol = protocol or load_protocol(cfg.can.dbc_file())
+        self.limiter = SetpointLimiter(cfg.workspace)
+        self._injected_bus = bus
+        self._bus: can.BusABC | None = None
+        self._notifier: can.Notifier | None = None
+        self._connected = False
+        self._lock = threading.Lock()
+        self.stats = LinkStats()
+        self.fault: str | None = None
+        self._backoff_s = BACKOFF_START_S
+        self._next_attempt_s = 0.0
+        self._last_reconnect_s = -math.inf
+        self._sender_stamps = False
+        self._feedback: tuple[float, FeedbackFrame] | None = None
+        self._status: tuple[float, StatusFrame] | None = None
+        self._robot_hb: tuple[float, RobotHeartbeatFrame] | None = None
+        self._hb_counter = 0
+        self._sp_seq = 0
+        self._hit_seq = 0
+        self._last_sent: Setpoint | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def connect(self) -> RobotLink:
+        if self._connected:
+            return self
+        self._open()
+        self._connected = True
+        return self
+
+    def _open(self) -> None:
+        self._bus = self._injected_bus if self._injected_bus is not None else open_bus(self.cfg.can)
+        self._sender_stamps = bus_preserves_timestamps(self._bus)
+        if self.threaded:
+            self._notifier = can.Notifier(self._bus, [_Receiver(self)], timeout=0.05)
+
+    def _close(self) -> None:
+        if self._notifier is not None:
+            try:
+                self._notifier.stop(timeout=1.0)
+            except Exception:  # a dead notifier must not block the teardown
+                pass
+            self._notifier = None
+        if self._bus is not None and self._injected_bus is None:
+            with contextlib.suppress(Exception):
+                self._bus.shutdown()
+        self._bus = None
+
+    def disconnect(self) -> None:
+        if not self._connected:
+            return
+        self._close()
+        self._connected = False
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    def __enter__(self) -> RobotLink:
+        return self.connect()
+
+    def __exit__(self, *exc) -> None:
+        self.disconnect()
+
+    @property
+    def link_state(self) -> str:
+        """``ok`` | ``fault`` | ``disconnected`` (telemetry's LoopStatus.can_state)."""
+        if not self._connected:
+            return "disconnected"
+        return "fault" if self.fault else "ok"
+
+    # ------------------------------------------------------------------ faults
+    def _set_fault(self, reason: str) -> None:
+        with self._lock:
+            if self.fault is None:
+                now = self.clock.now()
+                if now - self._last_reconnect_s < 1.0:   # flapping: back off further
+                    self._backoff_s = min(self._backoff_s * 2, BACKOFF_MAX_S)
+                else:
+                    self._backoff_s = BACKOFF_START_S
+                self._next_attempt_s = now + self._backoff_s
+            self.fault = reason
+            self.stats.last_error = reason
+
+    def _on_receive_error(self, exc: Exception) -> None:
+        self.stats.receive_errors += 1
+        self._set_fault(f"receive failed: {exc}")
+        # The notifier keeps calling recv on a dead bus; do not spin while we wait.
+        threading.Event().wait(0.02)
+
+    def maintain(self) -> None:
+        """Detect a dead receiver and reconnect with back-off (called by every operation;
+        call it from the loop if it only reads)."""
+        if not self._connected:
+            return
+        if (self.fault is None and self._notifier is not None
+                and not all(t.is_alive() for t in self._notifier._readers
+                            if isinstance(t, threading.Thread))):
+            self._set_fault("receiver thread died")
+        if self.fault is None or self.clock.now() < self._next_attempt_s:
+            return
+        if self._injected_bus is not None and self._bus is not None:
+            # Cannot reopen a bus we were given: probe it by restarting the receiver.
+            self._close_notifier_only()
+        else:
+            self._close()
+        try:
+            self._open()
+        except LinkInitializationError as err:
+            self._backoff_s = min(self._backoff_s * 2, BACKOFF_MAX_S)
+            self._next_attempt_s = self.clock.now() + self._backoff_s
+            self.stats.last_error = str(err)
+            return
+        self.stats.reconnects += 1
+        self.fault = None
+        self._last_reconnect_s = self.clock.now()
+
+    def _close_notifier_only(self) -> None:
+        if self._notifier is not None:
+            with contextlib.suppress(Exception):
+                self._notifier.stop(timeout=1.0)
+            self._notifier = None
+
+    # ------------------------------------------------------------------ receive
+    def _on_frame(self, msg: can.Message) -> None:
+        try:
+            payload = self.protocol.decode(msg)
+        except FrameError as err:
+            with self._lock:
+                self.stats.bad_frames[err.kind] += 1
+                self.stats.last_error = str(err)
+            return
+        t = msg.timestamp if self._sender_stamps else self.clock.now()
+        with self._lock:
+            self.stats.frames_received += 1
+            if isinstance(payload, FeedbackFrame):
+                self._feedback = (t, payload)
+            elif isinstance(payload, StatusFrame):
+                self._status = (t, payload)
+            elif isinstance(payload, RobotHeartbeatFrame):
+                self._robot_hb = (t, payload)
+            # host-side frames seen on the bus (another host?) are valid but not ours
+
+    @_requires_connection
+    def poll(self) -> int:
+        """Drain every frame waiting on the bus in this thread (threaded=False mode)."""
+        if self.threaded:
+            return 0
+        self.maintain()
+        n = 0
+        while self._bus is not None:
+            try:
+                msg = self._bus.recv(timeout=0.0)
+            except can.CanError as err:
+                self.stats.receive_errors += 1
+                self._set_fault(f"receive failed: {err}")
+                break
+            if msg is None:
+                break
+            self._on_frame(msg)
+            n += 1
+        return n
+
+    @_requires_connection
+    def state(self) -> RobotState | None:
+        """The newest robot feedback (t_s = its publication time on our clock) with the
+        newest status and fault code; None before the first feedback frame."""
+        if not self.threaded:
+            self.poll()
+        else:
+            self.maintain()
+        with self._lock:
+            fb, st = self._feedback, self._status
+        if fb is None:
+            return None
+        t, f = fb
+        status = RobotStatus.PARKED if st is None else _STATUS_MAP[st[1].state]
+        code = 0 if st is None else int(st[1].fault_code)
+        return RobotState(t_s=t, xyz_robot=np.array([f.x_m, f.y_m, f.z_m]), status=status,
+                          fault_code=code, stroke_active=f.stroke)
+
+    def status(self) -> StatusFrame | None:
+        """The newest STATUS frame (state, fault code, estop, reset result)."""
+        with self._lock:
+            return None if self._status is None else self._status[1]
+
+    def robot_heartbeat(self) -> RobotHeartbeatFrame | None:
+        with self._lock:
+            return None if self._robot_hb is None else self._robot_hb[1]
+
+    def wait_for_state(self, timeout_s: float = 1.0) -> RobotState:
+        """Block (real time) until a feedback frame arrived; LinkTimeoutError otherwise."""
+        ev = threading.Event()
+        deadline = MonotonicClock().now() + timeout_s
+        while MonotonicClock().now() < deadline:
+            s = self.state()
+            if s is not None:
+                return s
+            ev.wait(0.005)
+        raise LinkTimeoutError(f"no robot feedback within {timeout_s} s")
+
+    # ------------------------------------------------------------------ send
+    def _send(self, payload) -> bool:
+        self.maintain()
+        if self.fault is not None or self._bus is None:
+            return False
+        msg = self.protocol.encode(payload, timestamp=self.clock.now())
+        try:
+            self._bus.send(msg, timeout=0.01)
+        except (can.CanError, OSError, ValueError) as err:
+            self.stats.send_errors += 1
+            self._set_fault(f"send failed: {err}")
+            return False
+        self.stats.frames_sent += 1
+        return True
+
+    @_requires_connection
+    def send_setpoint(self, sp: Setpoint) -> Setpoint:
+        """Validate once (NaN/inf -> ValueError; workspace; v/a limits with a stopping
+        margin), encode, send. Returns the setpoint that was sent (limited, t_s = now when
+        sp.t_s is 0). On a bus error the link faults and the return value is what would
+        have been sent."""
+        xyz = self.limiter.validate(sp.as_array())
+        t = sp.t_s if sp.t_s > 0 else self.clock.now()
+        last = self._last_sent
+        if (last is None or t - last.t_s > self.cfg.robot.watchdog_s
+                or self.limiter.position is None):
+            # (Re)start from where the robot is (it held still while we were silent).
+            st = self.state()
+            start = st.xyz_robot if st is not None else xyz
+            self.limiter.reset(start, t)
+        out = self.limiter.apply(xyz, t)
+        if not np.allclose(out, xyz, atol=1e-9):
+            self.stats.setpoints_clamped += 1
+        self._sp_seq = (self._sp_seq + 1) & 0xFF
+        sent = Setpoint(float(out[0]), float(out[1]), float(out[2]), t)
+        self._send(SetpointFrame(sent.x_m, sent.y_m, sent.z_m, self._sp_seq))
+        self._last_sent = sent
+        return sent
+
+    @_requires_connection
+    def send_hit(self, cmd: HitCommand) -> float:
+        """Start the stroke at cmd.t_start_s (our clock); in the past or now -> immediate.
+        Returns the delay sent (s)."""
+        if not math.isfinite(cmd.t_start_s):
+            raise ValueError(f"hit start time is not finite ({cmd.t_start_s})")
+        delay = cmd.t_start_s - self.clock.now()
+        if delay > MAX_HIT_DELAY_S:
+            raise ValueError(f"hit start {delay:.3f} s ahead exceeds the protocol's "
+                             f"{MAX_HIT_DELAY_S} s")
+        self._hit_seq = (self._hit_seq + 1) & 0xFF
+        immediate = delay <= 0
+        delay = 0.0 if immediate else round(delay, 4)
+        self._send(HitFrame(delay, immediate, self._hit_seq))
+        return delay
+
+    @_requires_connection
+    def heartbeat(self) -> int:
+        """Send the next heartbeat counter (call once per control-loop step)."""
+        self._hb_counter = (self._hb_counter + 1) & 0xFF
+        self._send(HostHeartbeatFrame(self._hb_counter))
+        return self._hb_counter
+
+    @_requires_connection
+    def estop(self, engage: bool = True) -> bool:
+        """Engage (or release, engage=False) the robot's emergency stop."""
+        return self._send(EstopFrame(engage))
+
+    def release_estop(self) -> bool:
+        return self.estop(False)
+
+    @_requires_connection
+    def reset_fault(self) -> bool:
+        """Ask the robot to clear its latched fault (it refuses while the cause persists:
+        see status().reset_result)."""
+        return self._send(FaultResetFrame())
+
+    # ------------------------------------------------------------------ helpers
+    def robot_fault(self) -> FaultCode:
+        st = self.status()
+        return FaultCode.NONE if st is None else st.fault_code

@@ -1,0 +1,241 @@
+"""The robot CAN protocol (``configs/robot.dbc``), encoded and decoded with cantools, strictly.
+
+Messages (11-bit IDs; lower ID = higher bus priority):
+
+    0x010 ESTOP           host -> robot  engage (1 stop / 0 release)
+    0x020 FAULT_RESET     host -> robot  request (must be 1)
+    0x100 HIT_COMMAND     host -> robot  delay s (0.1 ms), immediate, sequence
+    0x110 SETPOINT        host -> robot  x, y, z (m, 0.1 mm, signed 16 bit), sequence
+    0x180 FEEDBACK        robot -> host  x, y, z (m), counter, stroke (every 14 ms cycle)
+    0x190 STATUS          robot -> host  state, estop_engaged, cause_active, fault_code,
+                                         reset_result, bad_frames
+    0x700 HOST_HEARTBEAT  host -> robot  counter (driven by the control loop)
+    0x701 ROBOT_HEARTBEAT robot -> host  counter, echo (last host counter seen)
+
+Encoding uses ``strict=True`` (every signal present, every value inside the DBC range).
+Decoding is just as strict and never lets a bad frame through: an unknown ID, a DLC other
+than the DBC length, a remote/error/extended frame, or any decoded value outside its DBC
+range raises :class:`FrameError` whose ``kind`` names the problem (``unknown_id``,
+``wrong_dlc``, ``out_of_range``, ``decode_error``) — the receivers count them by kind and
+ignore the frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+from functools import lru_cache
+from pathlib import Path
+
+import can
+import cantools
+
+from core.config import CONFIG_DIR
+
+DEFAULT_DBC = CONFIG_DIR / "robot.dbc"
+
+
+class NodeState(IntEnum):
+    IDLE = 0      # holding position, no setpoint received yet (or after a reset)
+    ACTIVE = 1    # following setpoints
+    FAULT = 2     # latched fault: controlled stop, setpoints refused
+    ESTOP = 3     # emergency stop: controlled stop, setpoints refused
+
+
+class FaultCode(IntEnum):
+    NONE = 0
+    STALE_SETPOINT = 1
+    HEARTBEAT_LOSS = 2
+    LIMIT_VIOLATION = 3
+    BUS_ERROR = 4
+    ESTOP = 5
+
+
+class ResetResult(IntEnum):
+    NONE = 0
+    ACCEPTED = 1
+    REFUSED = 2
+
+
+class FrameError(ValueError):
+    """A received frame was refused; ``kind`` is one of FRAME_ERROR_KINDS."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+FRAME_ERROR_KINDS = ("unknown_id", "wrong_dlc", "out_of_range", "decode_error")
+
+
+# ----------------------------------------------------------------------------- payloads
+@dataclass(frozen=True, slots=True)
+class EstopFrame:
+    engage: bool
+
+
+@dataclass(frozen=True, slots=True)
+class FaultResetFrame:
+    pass
+
+
+@dataclass(frozen=True, slots=True)
+class HitFrame:
+    delay_s: float
+    immediate: bool
+    sequence: int
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointFrame:
+    x_m: float
+    y_m: float
+    z_m: float
+    sequence: int
+
+
+@dataclass(frozen=True, slots=True)
+class FeedbackFrame:
+    x_m: float
+    y_m: float
+    z_m: float
+    counter: int
+    stroke: bool
+
+
+@dataclass(frozen=True, slots=True)
+class StatusFrame:
+    state: NodeState
+    estop_engaged: bool
+    cause_active: bool
+    fault_code: FaultCode
+    reset_result: ResetResult
+    bad_frames: int
+
+
+@dataclass(frozen=True, slots=True)
+class HostHeartbeatFrame:
+    counter: int
+
+
+@dataclass(frozen=True, slots=True)
+class RobotHeartbeatFrame:
+    counter: int
+    echo: int
+
+
+Payload = (EstopFrame | FaultResetFrame | HitFrame | SetpointFrame | FeedbackFrame
+           | StatusFrame | HostHeartbeatFrame | RobotHeartbeatFrame)
+
+_NAMES: dict[type, str] = {
+    EstopFrame: "ESTOP", FaultResetFrame: "FAULT_RESET", HitFrame: "HIT_COMMAND",
+    SetpointFrame: "SETPOINT", FeedbackFrame: "FEEDBACK", StatusFrame: "STATUS",
+    HostHeartbeatFrame: "HOST_HEARTBEAT", RobotHeartbeatFrame: "ROBOT_HEARTBEAT",
+}
+
+
+def _to_signals(p: Payload) -> dict[str, float | int]:
+    match p:
+        case EstopFrame(engage=e):
+            return {"engage": int(e)}
+        case FaultResetFrame():
+            return {"request": 1}
+        case HitFrame(delay_s=d, immediate=i, sequence=s):
+            return {"delay": d, "immediate": int(i), "sequence": s & 0xFF}
+        case SetpointFrame(x_m=x, y_m=y, z_m=z, sequence=s):
+            return {"x": x, "y": y, "z": z, "sequence": s & 0xFF}
+        case FeedbackFrame(x_m=x, y_m=y, z_m=z, counter=c, stroke=st):
+            return {"x": x, "y": y, "z": z, "counter": c & 0xFF, "stroke": int(st)}
+        case StatusFrame():
+            return {"state": int(p.state), "estop_engaged": int(p.estop_engaged),
+                    "cause_active": int(p.cause_active), "fault_code": int(p.fault_code),
+                    "reset_result": int(p.reset_result), "bad_frames": min(p.bad_frames, 255)}
+        case HostHeartbeatFrame(counter=c):
+            return {"counter": c & 0xFF}
+        case RobotHeartbeatFrame(counter=c, echo=e):
+            return {"counter": c & 0xFF, "echo": e & 0xFF}
+    raise TypeError(f"not a protocol payload: {p!r}")
+
+
+def _from_signals(name: str, s: dict) -> Payload:
+    if name == "ESTOP":
+        return EstopFrame(bool(s["engage"]))
+    if name == "FAULT_RESET":
+        return FaultResetFrame()
+    if name == "HIT_COMMAND":
+        return HitFrame(float(s["delay"]), bool(s["immediate"]), int(s["sequence"]))
+    if name == "SETPOINT":
+        return SetpointFrame(float(s["x"]), float(s["y"]), float(s["z"]), int(s["sequence"]))
+    if name == "FEEDBACK":
+        return FeedbackFrame(float(s["x"]), float(s["y"]), float(s["z"]), int(s["counter"]),
+                             bool(s["stroke"]))
+    if name == "STATUS":
+        return StatusFrame(NodeState(int(s["state"])), bool(s["estop_engaged"]),
+                           bool(s["cause_active"]), FaultCode(int(s["fault_code"])),
+                           ResetResult(int(s["reset_result"])), int(s["bad_frames"]))
+    if name == "HOST_HEARTBEAT":
+        return HostHeartbeatFrame(int(s["counter"]))
+    if name == "ROBOT_HEARTBEAT":
+        return RobotHeartbeatFrame(int(s["counter"]), int(s["echo"]))
+    raise FrameError("unknown_id", f"no payload type for message {name}")
+
+
+class Protocol:
+    """The DBC database plus typed encode/decode."""
+
+    def __init__(self, dbc_path: str | Path = DEFAULT_DBC) -> None:
+        self.path = Path(dbc_path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"CAN database {self.path} not found")
+        self.db = cantools.database.load_file(str(self.path), strict=True)
+        self._by_name = {m.name: m for m in self.db.messages}
+        self._by_id = {m.frame_id: m for m in self.db.messages}
+        missing = set(_NAMES.values()) - set(self._by_name)
+        if missing:
+            raise ValueError(f"{self.path.name}: messages missing: {sorted(missing)}")
+        # (signal name, min, max, half LSB) per message, for the strict decode range check.
+        self._ranges = {
+            m.frame_id: [(s.name, s.minimum, s.maximum, abs(s.scale) / 2) for s in m.signals]
+            for m in self.db.messages
+        }
+
+    def frame_id(self, name: str) -> int:
+        return self._by_name[name].frame_id
+
+    def encode(self, payload: Payload, timestamp: float = 0.0) -> can.Message:
+        """Payload -> can.Message (strict: raises cantools EncodeError when out of range)."""
+        m = self._by_name[_NAMES[type(payload)]]
+        data = m.encode(_to_signals(payload), strict=True)
+        return can.Message(arbitration_id=m.frame_id, data=data, is_extended_id=False,
+                           timestamp=timestamp)
+
+    def decode(self, msg: can.Message) -> Payload:
+        """can.Message -> payload; FrameError(kind) for anything not exactly per the DBC."""
+        if msg.is_error_frame or msg.is_remote_frame:
+            raise FrameError("decode_error", f"{'error' if msg.is_error_frame else 'remote'} "
+                             f"frame id=0x{msg.arbitration_id:X}")
+        m = self._by_id.get(msg.arbitration_id)
+        if m is None or msg.is_extended_id:
+            raise FrameError("unknown_id", f"unknown frame id=0x{msg.arbitration_id:X}")
+        if msg.dlc != m.length or len(msg.data) != m.length:
+            raise FrameError("wrong_dlc", f"{m.name}: DLC {msg.dlc}, expected {m.length}")
+        try:
+            sig = m.decode(bytes(msg.data), decode_choices=False, scaling=True,
+                           allow_truncated=False, allow_excess=False)
+        except Exception as err:  # cantools raises several types
+            raise FrameError("decode_error", f"{m.name}: {err}") from None
+        for name, lo, hi, half_lsb in self._ranges[m.frame_id]:
+            v = sig[name]
+            if (lo is not None and v < lo - half_lsb) or (hi is not None and v > hi + half_lsb):
+                raise FrameError("out_of_range",
+                                 f"{m.name}.{name} = {v} outside [{lo}, {hi}]")
+        try:
+            return _from_signals(m.name, sig)
+        except ValueError as err:
+            raise FrameError("out_of_range", f"{m.name}: {err}") from None
+
+
+@lru_cache(maxsize=8)
+def load_protocol(dbc_path: str | Path = DEFAULT_DBC) -> Protocol:
+    """The protocol for a DBC file (cached per path)."""
+    return Protocol(dbc_path)

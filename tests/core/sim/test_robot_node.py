@@ -1,0 +1,273 @@
+"""The simulated robot node on the virtual bus, on simulated time: cycle, watchdog, faults."""
+
+from __future__ import annotations
+
+import itertools
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from core.clock import MonotonicClock, SimClock
+from core.config import RigConfig
+from core.io.can_link import open_bus
+from core.io.can_protocol import (
+    EstopFrame,
+    FaultCode,
+    FaultResetFrame,
+    FeedbackFrame,
+    HitFrame,
+    HostHeartbeatFrame,
+    NodeState,
+    ResetResult,
+    SetpointFrame,
+    StatusFrame,
+    load_protocol,
+)
+from core.sim.robot_node import SimRobotNode
+
+PROTO = load_protocol()
+
+
+class Host:
+    """A bare host on the bus: sends encoded frames stamped with the sim clock."""
+
+    def __init__(self, cfg: RigConfig, clock: SimClock) -> None:
+        self.bus = open_bus(cfg.can)
+        self.clock = clock
+        self.hb = 0
+
+    def send(self, payload) -> None:
+        self.bus.send(PROTO.encode(payload, timestamp=self.clock.now()))
+
+    def raw(self, arb_id: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False,
+                                  timestamp=self.clock.now()))
+
+    def heartbeat(self) -> None:
+        self.hb = (self.hb + 1) & 0xFF
+        self.send(HostHeartbeatFrame(self.hb))
+
+    def frames(self) -> list:
+        out = []
+        while (m := self.bus.recv(0.0)) is not None:
+            out.append((m.timestamp, PROTO.decode(m)))
+        return out
+
+
+@pytest.fixture
+def sim():
+    cfg = RigConfig()
+    cfg.can.channel = f"node-{uuid.uuid4().hex[:8]}"
+    clock = SimClock()
+    node = SimRobotNode(cfg, clock=clock)
+    host = Host(cfg, clock)
+    yield cfg, clock, node, host
+    node.close()
+    host.bus.shutdown()
+
+
+def drive(clock, node, host, t_end, sp=None, hb=True, dt=0.02):
+    """The host's loop at 50 Hz: heartbeat (+ setpoint), node runs to each frame time."""
+    while clock.now() < t_end - 1e-9:
+        clock.advance(dt)
+        node.run_until(clock.now())
+        if hb:
+            host.heartbeat()
+        if sp is not None:
+            host.send(SetpointFrame(*sp, sequence=0))
+
+
+def test_feedback_every_cycle_with_counter(sim):
+    cfg, clock, node, host = sim
+    drive(clock, node, host, 0.7)
+    fbs = [(t, f) for t, f in host.frames() if isinstance(f, FeedbackFrame)]
+    ts = np.array([t for t, _ in fbs])
+    np.testing.assert_allclose(np.diff(ts), cfg.robot.cycle_s, atol=1e-9)
+    counters = [f.counter for _, f in fbs]
+    assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(counters))
+    assert node.state == NodeState.IDLE
+
+
+def test_setpoint_moves_robot_and_goes_active(sim):
+    _cfg, clock, node, host = sim
+    drive(clock, node, host, 1.5, sp=(0.3, 0.0, 0.3))
+    assert node.state == NodeState.ACTIVE
+    np.testing.assert_allclose(node.model.feedback_xyz, [0.3, 0.0, 0.3], atol=0.01)
+    last_fb = [f for _, f in host.frames() if isinstance(f, FeedbackFrame)][-1]
+    assert last_fb.x_m == pytest.approx(0.3, abs=0.01)
+
+
+def test_heartbeat_loss_stops_and_latches(sim):
+    cfg, clock, node, host = sim
+    drive(clock, node, host, 0.06, sp=(0.7, 0.0, 0.2))          # start a long move
+    t_last = clock.now()
+    drive(clock, node, host, 0.8, sp=(0.7, 0.0, 0.2), hb=False)  # loop alive, heartbeat gone
+    assert node.state == NodeState.FAULT and node.fault_code == FaultCode.HEARTBEAT_LOSS
+    t_fault = node.fault_log[0][0]
+    assert t_fault - t_last <= cfg.robot.watchdog_s + cfg.robot.cycle_s + 1e-9
+    # controlled stop: it held near where it was at the fault, far short of the target
+    x_fault = node.model.feedback_at(t_fault)[0]
+    node.run_until(clock.now() + 0.5)
+    assert abs(node.model.velocity_xyz[0]) < 1e-2
+    assert node.model.feedback_xyz[0] < 0.5
+    assert node.model.feedback_xyz[0] == pytest.approx(x_fault, abs=0.15)
+
+
+def test_stuck_heartbeat_counter_does_not_count(sim):
+    _cfg, clock, node, host = sim
+    for _ in range(15):
+        clock.advance(0.02)
+        node.run_until(clock.now())
+        host.send(HostHeartbeatFrame(7))       # same counter every time
+    assert node.fault_code == FaultCode.HEARTBEAT_LOSS
+
+
+def test_stale_setpoints_fault(sim):
+    _cfg, clock, node, host = sim
+    drive(clock, node, host, 0.2, sp=(0.1, 0.0, 0.2))
+    drive(clock, node, host, 0.5)                 # heartbeats continue, setpoints stop
+    assert node.fault_code == FaultCode.STALE_SETPOINT
+
+
+def test_reset_refused_while_cause_persists_then_accepted(sim):
+    _cfg, clock, node, host = sim
+    drive(clock, node, host, 0.2, sp=(0.1, 0.0, 0.2))
+    drive(clock, node, host, 0.5, sp=(0.1, 0.0, 0.2), hb=False)
+    assert node.fault_code == FaultCode.HEARTBEAT_LOSS
+    host.send(FaultResetFrame())                  # heartbeat still missing
+    drive(clock, node, host, 0.54, hb=False)
+    assert node.reset_result == ResetResult.REFUSED and node.state == NodeState.FAULT
+    drive(clock, node, host, 0.6)                 # heartbeat back
+    host.send(FaultResetFrame())
+    drive(clock, node, host, 0.64)
+    assert node.reset_result == ResetResult.ACCEPTED and node.state == NodeState.IDLE
+    status = [f for _, f in host.frames() if isinstance(f, StatusFrame)][-1]
+    assert status.reset_result == ResetResult.ACCEPTED and status.fault_code == FaultCode.NONE
+
+
+def test_setpoints_refused_while_faulted(sim):
+    cfg, clock, node, host = sim
+    host.send(EstopFrame(True))
+    drive(clock, node, host, 0.3, sp=(0.5, 0.0, 0.2))
+    assert node.state == NodeState.ESTOP and node.refused_setpoints > 0
+    np.testing.assert_allclose(node.model.feedback_xyz, cfg.workspace.park_xyz_m, atol=1e-9)
+
+
+def test_estop_during_motion_and_reset_needs_release(sim):
+    cfg, clock, node, host = sim
+    drive(clock, node, host, 0.08, sp=(-0.7, 0.0, 0.2))
+    v = node.model.velocity_xyz[0]
+    assert v < -0.5                                             # moving fast
+    host.send(EstopFrame(True))
+    x_cmd = node.model.feedback_xyz[0]
+    drive(clock, node, host, 0.1, sp=(-0.7, 0.0, 0.2))
+    assert node.state == NodeState.ESTOP and node.fault_code == FaultCode.ESTOP
+    drive(clock, node, host, 1.0, sp=(-0.7, 0.0, 0.2))
+    assert node.model.velocity_xyz[0] == 0.0
+    assert node.model.feedback_xyz[0] > -0.5                    # stopped well short
+    # braking distance from the e-stop: at most v^2 / (2 a) plus one cycle of travel
+    a = cfg.robot.actuator_a_max_mps2
+    assert abs(node.model.feedback_xyz[0] - x_cmd) < (4 * v * v / (2 * a)) + abs(v) * 0.03
+    host.send(FaultResetFrame())
+    drive(clock, node, host, 1.04, sp=(-0.7, 0.0, 0.2))
+    assert node.reset_result == ResetResult.REFUSED              # still engaged
+    host.send(EstopFrame(False))
+    host.send(FaultResetFrame())
+    drive(clock, node, host, 1.08, sp=(-0.7, 0.0, 0.2))
+    assert node.reset_result == ResetResult.ACCEPTED
+
+
+def test_limit_violation_latches(sim):
+    _cfg, clock, node, host = sim
+    drive(clock, node, host, 0.1, sp=(0.1, 0.0, 0.2))
+    drive(clock, node, host, 0.14, sp=(1.5, 0.0, 0.2))    # inside the DBC range, outside ws
+    assert node.fault_code == FaultCode.LIMIT_VIOLATION
+    host.send(FaultResetFrame())
+    drive(clock, node, host, 0.18, sp=(1.5, 0.0, 0.2))
+    assert node.reset_result == ResetResult.REFUSED
+    drive(clock, node, host, 0.22, sp=(0.1, 0.0, 0.2))
+    host.send(FaultResetFrame())
+    drive(clock, node, host, 0.26, sp=(0.1, 0.0, 0.2))
+    assert node.reset_result == ResetResult.ACCEPTED
+
+
+def test_corrupted_frames_counted_and_ignored(sim):
+    cfg, clock, node, host = sim
+    sp_id = PROTO.frame_id("SETPOINT")
+    host.raw(sp_id, bytes(5))                               # wrong DLC
+    host.raw(0x555, bytes(8))                               # unknown ID
+    host.raw(sp_id, bytes([0xFF, 0x7F, 0, 0, 0, 0, 0, 0]))  # x = 3.2767 m > 2 m
+    drive(clock, node, host, 0.1)
+    assert node.bad_frames == {"wrong_dlc": 1, "unknown_id": 1, "out_of_range": 1}
+    assert node.state == NodeState.IDLE                     # nothing applied
+    np.testing.assert_allclose(node.model.feedback_xyz, cfg.workspace.park_xyz_m, atol=1e-9)
+
+
+def test_scheduled_hit_starts_at_requested_time(sim):
+    cfg, clock, node, host = sim
+    drive(clock, node, host, 0.1, sp=(0.0, 0.0, 0.2))
+    t_send = clock.now()
+    host.send(HitFrame(0.0831, False, 1))
+    drive(clock, node, host, 0.5, sp=(0.0, 0.0, 0.2))
+    t_contact = t_send + 0.0831 + cfg.robot.stroke_latency_s
+    assert node.model.paddle_at(t_contact)[1] == pytest.approx(0.0, abs=3e-3)
+    assert node.model.paddle_at(t_contact - 0.02)[1] < -0.01
+
+
+def test_bus_error_latches_and_clears(sim):
+    _cfg, clock, node, host = sim
+    drive(clock, node, host, 0.1)
+    node.break_bus(True)
+    drive(clock, node, host, 0.2)
+    assert node.fault_code == FaultCode.BUS_ERROR
+    host.send(FaultResetFrame())
+    drive(clock, node, host, 0.24)
+    assert node.reset_result == ResetResult.REFUSED
+    node.break_bus(False)
+    drive(clock, node, host, 0.3)
+    host.send(FaultResetFrame())
+    drive(clock, node, host, 0.34)
+    assert node.reset_result == ResetResult.ACCEPTED
+
+
+def test_deterministic_replay(sim):
+    def run(channel):
+        cfg = RigConfig()
+        cfg.can.channel = channel
+        clock = SimClock()
+        node = SimRobotNode(cfg, clock=clock)
+        host = Host(cfg, clock)
+        for k in range(60):
+            clock.advance(0.02)
+            node.run_until(clock.now())
+            host.heartbeat()
+            host.send(SetpointFrame(0.3 * np.sin(k / 9), 0.0, 0.2, sequence=k))
+        out = node.model.paddle_xyz
+        node.close()
+        host.bus.shutdown()
+        return out
+
+    a = run(f"det-{uuid.uuid4().hex[:6]}")
+    b = run(f"det-{uuid.uuid4().hex[:6]}")
+    np.testing.assert_array_equal(a, b)
+
+
+def test_real_time_thread_publishes_at_cycle():
+    cfg = RigConfig()
+    cfg.can.channel = f"rt-{uuid.uuid4().hex[:8]}"
+    clock = MonotonicClock()
+    host_bus = open_bus(cfg.can)
+    with SimRobotNode(cfg, clock=clock) as node:
+        node.start()
+        t_end = clock.now() + 0.5
+        n = 0
+        while clock.now() < t_end:
+            m = host_bus.recv(0.1)
+            if m is not None and isinstance(PROTO.decode(m), FeedbackFrame):
+                n += 1
+        assert node.running
+    host_bus.shutdown()
+    # 0.5 s / 14 ms = 35.7 cycles; generous bounds for a busy machine
+    assert 20 <= n <= 40
