@@ -2,7 +2,8 @@
 
 ``RigRuntime(cfg)`` builds what ``cfg`` describes:
 
-* camera: ``core.io.cameras.open_camera(cfg, scene)``; on the simulated rig the scene is a
+* camera: ``core.io.cameras.open_camera(cfg, scene)``; on the simulated rig a
+  ``SimCamera`` seeded with the runtime's seed, whose scene is a
   ``core.sim.world.World`` (balls from the launcher every few seconds, or given tracks)
   whose camera pose comes from the simulated robot;
 * robot: ``core.io.can_link.RobotLink`` over python-can. When ``can.interface`` is
@@ -119,7 +120,10 @@ class RigRuntime:
 
     def __init__(self, cfg: RigConfig, *, realtime: bool = True, seed: int = 0, clock=None,
                  world: World | None = None, mode: Mode = Mode.IDLE,
-                 status_period_s: float = 1.0, renderer=None) -> None:
+                 status_period_s: float = 1.0, renderer=None, robot: str = "can") -> None:
+        if robot not in ("can", "direct"):
+            raise ValueError(f"robot must be 'can' or 'direct', got {robot!r}")
+        self.robot_backend = robot
         self.cfg = cfg
         self.realtime = bool(realtime)
         self.seed = int(seed)
@@ -162,7 +166,7 @@ class RigRuntime:
         if self.sim_robot:
             self.link, self.node = self._sim_robot()
             if self.world is None and cfg.camera.source.type == "sim":
-                self.world = World(cfg, feed=launcher_feed(cfg, self.seed))
+                self.world = self._launcher_world()
             if self.world is not None:
                 self.world.attach_robot(self.node.model)
             if self.realtime and hasattr(self.node, "start"):
@@ -177,47 +181,75 @@ class RigRuntime:
             self.camera.connect()
         self._started = True
 
-    def _sim_robot(self):
-        """The simulated robot: the CAN node on a private virtual bus + the link to it.
-        Falls back to an in-process link while the CAN modules are not installed."""
-        cfg = self.cfg
-        try:
-            import can
+    def _launcher_world(self) -> World:
+        """The booth's world: a launcher shot every few seconds, forever. On simulated time
+        the world asks the launcher itself (deterministic); in real time a feeder thread
+        keeps a few shots ahead so solving shots never stalls the loop."""
+        feed = launcher_feed(self.cfg, self.seed)
+        if not self.realtime:
+            return World(self.cfg, feed=feed)
+        world = World(self.cfg)
+        for tr in feed(4):
+            world.add_track(tr)
+        self._feeder_stop = threading.Event()
 
-            from core.io.can_link import RobotLink
-            from core.sim.robot_node import SimRobotNode
-        except ImportError as err:
-            self._faults.append(f"can: simulated robot without CAN ({err.name} missing)")
+        def keep_serving() -> None:
+            while not self._feeder_stop.wait(0.5):
+                if world.balls and world.balls[-1].t_end_s > self.clock.now() + 8.0:
+                    continue
+                try:
+                    for tr in feed(3):
+                        world.add_track(tr, not_before_s=self.clock.now() + 0.5)
+                except Exception as err:  # the launcher must never take the loop down
+                    self._faults.append(f"launcher: {err}")
+
+        self._feeder = threading.Thread(target=keep_serving, name="launcher-feed",
+                                        daemon=True)
+        self._feeder.start()
+        return world
+
+    def _sim_robot(self):
+        """The simulated robot: the CAN node (``SimRobotNode``) on a private virtual bus and
+        the link to it (``robot="can"``, the default), or the in-process ``DirectRobotLink``
+        (``robot="direct"``: the same model without the bus)."""
+        cfg = self.cfg
+        if self.robot_backend == "direct":
             link = DirectRobotLink(cfg, clock=self.clock)
             return link, link
+        from core.io.can_link import RobotLink, open_bus
+        from core.sim.robot_node import SimRobotNode
+
         channel = f"{cfg.can.channel}-{next(_channel_ids)}-{id(self):x}"
-        node_bus = can.Bus(interface="virtual", channel=channel)
-        link_bus = can.Bus(interface="virtual", channel=channel)
+        node_bus = open_bus(cfg.can, channel=channel)
+        link_bus = open_bus(cfg.can, channel=channel)
         self._buses = [node_bus, link_bus]
         node = SimRobotNode(cfg, bus=node_bus, clock=self.clock)
-        return RobotLink(cfg, bus=link_bus, clock=self.clock), node
+        # simulated time: the link drains the bus in this thread (deterministic)
+        link = RobotLink(cfg, bus=link_bus, clock=self.clock, threaded=self.realtime)
+        return link, node
 
     def _open_camera(self):
-        scene = self.world
-        try:
-            from core.io.cameras import open_camera
-        except ImportError:
-            open_camera = None
-        sim = self.cfg.camera.source.type == "sim"
-        if sim and (open_camera is None or self.renderer is not None):
-            if scene is None:
-                raise ValueError("the simulated camera needs a world to render")
-            return RenderedCamera(self.cfg, scene, seed=self.seed, renderer=self.renderer)
-        if open_camera is None:
-            raise ValueError(f"camera source {self.cfg.camera.source.type!r} needs "
-                             "core.io.cameras, which is not installed")
-        return open_camera(self.cfg, scene)
+        from core.io.cameras import SimCamera, open_camera
+
+        if self.cfg.camera.source.type != "sim":
+            return open_camera(self.cfg, self.world)
+        if self.world is None:
+            raise ValueError("the simulated camera needs a world to render")
+        cam = SimCamera(self.cfg, self.world, seed=self.seed)
+        if self.renderer is not None:
+            # the evaluation reuses one renderer per process (its ray tables and noise tiles
+            # take ~0.2 s to build); its per-frame randomness follows ``renderer.seed``
+            self.renderer.seed = self.seed
+            cam._renderer = self.renderer
+        return cam
 
     def stop(self) -> None:
         """Park the robot and disconnect (safe to call twice)."""
         if not self._started:
             return
         self._started = False
+        if getattr(self, "_feeder_stop", None) is not None:
+            self._feeder_stop.set()
         try:
             if self.link is not None and not self._estopped:
                 p = self.cfg.workspace.park_xyz_m
@@ -287,6 +319,8 @@ class RigRuntime:
                 self.link.estop()
         elif isinstance(cmd, ResetFault):
             if self.link is not None:
+                if self._estopped and hasattr(self.link, "release_estop"):
+                    self.link.release_estop()
                 self.link.reset_fault()
             self._estopped = False
         elif isinstance(cmd, Shutdown):
@@ -407,7 +441,7 @@ class RigRuntime:
         phase = self.delivery_phase_s() + 1e-6
         recs: list[BaseModel] = []
         now = self.clock.now()
-        k = math.floor((now - phase) / period) + 1
+        k = math.floor((now - phase) / period + 1e-9) + 1  # the next delivery after now
         while True:
             t = k * period + phase
             if t > t_end_s + 1e-12:
@@ -446,7 +480,7 @@ class RigRuntime:
                 self._overruns += 1
                 if delay < -10 * period:  # far behind (debugger, suspend): resynchronise
                     due = time.monotonic()
-            if self.world is not None:
+            if self.world is not None and len(self.world.balls) > 12:
                 self.world.prune(self.clock.now() - 5.0)
                 if len(self.sent_hits) > 100:
                     del self.sent_hits[:50]
@@ -485,46 +519,6 @@ class RigRuntime:
         except Exception:
             ov = None
         return ov if ov is not None else f.image
-
-
-class RenderedCamera:
-    """The simulated camera: frames captured at k / rate, rendered from the scene at capture
-    time with ``core.sim.camera.CameraRenderer``, delivered ``camera.latency_s`` later.
-    ``poll(now)`` returns the frames delivered by ``now`` that were not returned before."""
-
-    def __init__(self, cfg: RigConfig, scene, seed: int = 0, renderer=None) -> None:
-        from core.sim.camera import CameraRenderer
-
-        self.cfg = cfg
-        self.scene = scene
-        self.renderer = renderer if renderer is not None else CameraRenderer(cfg, seed=seed)
-        self.period = cfg.camera.frame_period_s
-        self.latency = cfg.camera.latency_s
-        self._k_next: int | None = None
-        self.is_connected = True
-
-    def poll(self, now_s: float) -> list[Frame]:
-        k_last = math.floor((now_s - self.latency) / self.period + 1e-9)
-        if self._k_next is None:
-            self._k_next = max(0, k_last)
-        out = []
-        # newest frame wins: a loop that fell behind skips to the latest image
-        k0 = max(self._k_next, k_last)
-        for k in range(k0, k_last + 1):
-            tc = k * self.period
-            st = self.scene.ball_at(tc)
-            lens = self.scene.lens_at(tc)
-            lens_v = self.scene.lens_vel_at(tc)
-            if st is None:
-                img, _ = self.renderer.render(None, lens, tc, None, lens_v)
-            else:
-                img, _ = self.renderer.render(st[0], lens, tc, st[1], lens_v)
-            out.append(Frame(image=img, t_capture_s=tc, seq=k, t_delivered_s=tc + self.latency))
-        self._k_next = max(self._k_next, k_last + 1)
-        return out
-
-    def disconnect(self) -> None:
-        self.is_connected = False
 
 
 class DirectRobotLink:
@@ -576,4 +570,4 @@ class DirectRobotLink:
         pass
 
 
-__all__ = ["STAGES", "DirectRobotLink", "RenderedCamera", "RigRuntime", "launcher_feed"]
+__all__ = ["STAGES", "DirectRobotLink", "RigRuntime", "launcher_feed"]

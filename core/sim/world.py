@@ -21,6 +21,7 @@ counter do.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -135,6 +136,7 @@ class World:
         self.gap_s = float(gap_s)
         self.horizon_s = float(horizon_s)
         self._next_id = 0
+        self._lock = threading.Lock()
         self._scored: set[int] = set()
         self._cursor = 0
         self._park = np.asarray(cfg.workspace.park_xyz_m, dtype=np.float64)
@@ -144,13 +146,17 @@ class World:
         self.robot = robot
 
     # ---------------------------------------------------------------- the balls
-    def add_track(self, track, t_start_s: float | None = None) -> Ball:
-        """Schedule a track; by default ``gap_s`` after the previous ball ends."""
-        if t_start_s is None:
-            t_start_s = (self.balls[-1].t_end_s + self.gap_s) if self.balls else self.gap_s
-        b = Ball.from_track(track, t_start_s, ball_id=self._next_id)
-        self._next_id += 1
-        self.balls.append(b)
+    def add_track(self, track, t_start_s: float | None = None,
+                  not_before_s: float = 0.0) -> Ball:
+        """Schedule a track; by default ``gap_s`` after the previous ball ends (and not
+        before ``not_before_s``). Thread-safe against ``prune``."""
+        with self._lock:
+            if t_start_s is None:
+                t_start_s = (self.balls[-1].t_end_s + self.gap_s) if self.balls else self.gap_s
+                t_start_s = max(t_start_s, float(not_before_s))
+            b = Ball.from_track(track, t_start_s, ball_id=self._next_id)
+            self._next_id += 1
+            self.balls.append(b)
         return b
 
     def _top_up(self, t_s: float) -> None:
@@ -225,6 +231,7 @@ class World:
 
     def prune(self, before_s: float) -> None:
         """Forget balls that ended before ``before_s`` (long real-time runs)."""
-        keep = [b for b in self.balls if b.t_end_s >= before_s]
-        self._cursor = 0
-        self.balls = keep
+        with self._lock:
+            keep = [b for b in self.balls if b.t_end_s >= before_s]
+            self._cursor = 0
+            self.balls = keep

@@ -97,6 +97,7 @@ def test_commands_and_refusals(rig, shot):
 
 def test_real_time_run_serves_balls_and_stops(rig):
     rt = RigRuntime(rig, realtime=True, seed=1, mode=Mode.EKF)
+    rt.start()
     got = []
     stop = threading.Event()
     timer = threading.Timer(1.0, stop.set)
