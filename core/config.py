@@ -388,18 +388,20 @@ class CanConfig(_Model):
 
 
 class BallPhysicsConfig(_Model):
-    """The simulator's ground-truth physics (never read by the predictors).
+    """The simulator's ground-truth physics (never read by the predictors); core.sim.ball.
 
-    Drag: F_d = -1/2 rho C_d A |v| v. Magnus: F_m = 1/2 rho C_l A r (omega x v) / ... (see
-    core.sim.ball for the exact form). Bounce: restitution e on the normal velocity, Coulomb
-    slip friction mu on the tangential contact velocity (changes spin)."""
+    Drag: F_d = -1/2 rho C_d A |v| v. Magnus: F_m = 1/2 rho C_l A r (omega x v), i.e. a lift
+    coefficient C_l * S growing linearly with the spin parameter S = r|omega|/|v| (C_l = 0.6:
+    0.12 at S = 0.2, 0.36 at S = 0.6, the range measured on table-tennis balls). Bounce:
+    restitution e on the normal velocity, Coulomb slip friction mu on the contact point's
+    tangential velocity until it rolls (changes spin). dt_s: RK4 step (<= 1 ms)."""
 
     air_density_kgpm3: Pos = 1.2
     drag_coefficient: NonNeg = 0.40
-    lift_coefficient: NonNeg = 0.20
+    lift_coefficient: NonNeg = 0.60
     restitution: Annotated[float, Field(gt=0, le=1)] = 0.88
     friction: NonNeg = 0.25
-    dt_s: Annotated[float, Field(gt=0, le=0.001)] = 0.0005
+    dt_s: Annotated[float, Field(gt=0, le=0.001)] = 0.001
 
 
 class CameraEffectsConfig(_Model):
@@ -422,6 +424,9 @@ class CameraEffectsConfig(_Model):
 
 
 class LauncherConfig(_Model):
+    """The simulated opponent (core.sim.launcher): launch speed range, largest spin
+    magnitude (rev/s) and the rate tracks are sampled at."""
+
     speed_min_mps: Pos = 3.0
     speed_max_mps: Pos = 13.0
     spin_max_rps: NonNeg = 60.0
