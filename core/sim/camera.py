@@ -50,6 +50,8 @@ PLAIN_BACKGROUND_BGR = (60, 60, 60)
 LIGHT_DIR = np.array([-0.25, -0.45, 0.86], dtype=np.float32) / np.float32(
     np.linalg.norm([-0.25, -0.45, 0.86])
 )
+#: Foreground occluder colour, BGR (a dark sleeve / hand in shadow).
+OCCLUDER_BGR = (55, 70, 95)
 _NEAR_M = 0.02  # near clipping distance along the sensor axis
 _MASK64 = (1 << 64) - 1
 
@@ -299,6 +301,8 @@ class CameraRenderer:
     DISTRACTOR_WINDOW_S = 1.0
     #: Exposure sub-samples at most (motion blur).
     MAX_BLUR_SAMPLES = 8
+    #: Pixel-samples (box pixels x blur sub-positions) per frame at most (cost bound).
+    PIXEL_SAMPLE_BUDGET = 60_000
 
     def __init__(self, cfg: RigConfig, seed: int = 0) -> None:
         self.cfg = cfg
@@ -459,6 +463,12 @@ class CameraRenderer:
     # ------------------------------------------------------------------ ball
     def _ball(self, img: np.ndarray, c_cam: np.ndarray, v_rel: np.ndarray | None, k: int,
               truth: RenderTruth) -> None:
+        """Ray-cast the ball into its pixel box and composite it (alpha = coverage).
+
+        Motion blur: the coverage and shading are averaged over n sub-positions
+        c + v_rel * exposure * (i / (n - 1) - 1/2). Cost control: at most
+        PIXEL_SAMPLE_BUDGET pixel-samples per frame — a big (close) ball is ray-cast on a
+        2x / 4x coarser grid (then resized) and with fewer blur samples."""
         r = self.cfg.ball.radius_m
         dist = float(np.linalg.norm(c_cam))
         if dist <= r * 1.0001:
@@ -466,26 +476,32 @@ class CameraRenderer:
         ps = self._m @ c_cam
         if ps[1] > 1e-6:
             px, _ = project_points(c_cam.reshape(1, 3), self.cam)
-            col, row = px[0]
-            truth.centre_px = (float(col), float(row))
-        # exposure sub-positions for motion blur
-        centres = [c_cam]
+            truth.centre_px = (float(px[0, 0]), float(px[0, 1]))
+        travel = np.zeros(3)
         if self.fx.motion_blur and v_rel is not None and self.fx.exposure_s > 0:
             travel = np.asarray(v_rel, dtype=np.float64) * self.fx.exposure_s
-            blur_px = float(np.linalg.norm(travel)) / max(ps[1], r) * self.cam.image_distance_px
-            n = int(min(self.MAX_BLUR_SAMPLES, max(1, math.ceil(blur_px / 2.0))))
-            truth.blur_px = blur_px
-            if n > 1:
-                centres = [c_cam + travel * (i / (n - 1) - 0.5) for i in range(n)]
-        box = self._roi(centres, r)
+            truth.blur_px = float(np.linalg.norm(travel) / max(ps[1], r)
+                                  * self.cam.image_distance_px)
+        box = self._roi([c_cam - travel / 2, c_cam + travel / 2], r)
         if box is None:
             return
         c0, c1, r0, r1 = box
-        dx, dy, dz = self._rx[r0:r1, c0:c1], self._ry[r0:r1, c0:c1], self._rz[r0:r1, c0:c1]
+        n_px = (c1 - c0) * (r1 - r0)
+        step = 1 if n_px <= self.PIXEL_SAMPLE_BUDGET // 2 else (
+            2 if n_px <= 2 * self.PIXEL_SAMPLE_BUDGET else 4)
+        n_coarse = n_px // (step * step)
+        n = min(self.MAX_BLUR_SAMPLES, max(1, math.ceil(truth.blur_px / 2.0)),
+                max(1, self.PIXEL_SAMPLE_BUDGET // max(n_coarse, 1)))
+        centres = [c_cam] if n == 1 else [c_cam + travel * (i / (n - 1) - 0.5)
+                                           for i in range(n)]
+        sl = (slice(r0, r1, step), slice(c0, c1, step))
+        dx, dy, dz = self._rx[sl], self._ry[sl], self._rz[sl]
         acc_a = np.zeros(dx.shape, np.float32)
         acc_s = np.zeros(dx.shape, np.float32)
         lx, ly, lz = (float(v) for v in LIGHT_DIR)
+        dl = dx * np.float32(lx) + dy * np.float32(ly) + dz * np.float32(lz)
         r2 = np.float32(r * r)
+        area = 0.0
         for idx, cc in enumerate(centres):
             cx, cy, cz = (np.float32(v) for v in cc)
             dn2 = float(cc @ cc)
@@ -495,44 +511,50 @@ class CameraRenderer:
             perp2 = np.maximum(np.float32(dn2) - tc * tc, 0)
             # coverage: the silhouette edge is at perp = r; one pixel there spans
             # |c| cos(beta_edge) * rad_per_px metres of perp
-            edge_m = math.sqrt(max(dn2 - r * r, 1e-12)) * self._rad_per_px
+            edge_m = math.sqrt(max(dn2 - r * r, 1e-12)) * self._rad_per_px * step
             a = np.clip((r - np.sqrt(perp2)) * np.float32(1.0 / edge_m) + 0.5, 0, 1)
             a[tc <= 0] = 0
             # shading: hit point t = t_c - sqrt(r^2 - perp^2), normal n = (t d - c) / r,
             # Lambert: ambient + diffuse max(0, n . l)
             th = tc - np.sqrt(np.maximum(r2 - perp2, 0))
-            lam = (th * (dx * lx + dy * ly + dz * lz) - np.float32(cx * lx + cy * ly + cz * lz)
-                   ) * np.float32(1.0 / r)
+            lam = (th * dl - np.float32(cx * lx + cy * ly + cz * lz)) * np.float32(1.0 / r)
             shade = 0.62 + 0.38 * np.maximum(lam, 0)
             acc_a += a
             acc_s += a * shade
             if idx == len(centres) // 2:
-                truth.area_px = float(a.sum())  # the ROI holds every sub-position
-        n = np.float32(len(centres))
-        alpha = acc_a / n
-        shade = np.where(acc_a > 1e-6, acc_s / np.maximum(acc_a, 1e-6), 0)
+                area = float(a.sum()) * step * step  # the box holds every sub-position
+        alpha = acc_a / np.float32(len(centres))
+        shade = np.where(acc_a > 1e-6, acc_s / np.maximum(acc_a, 1e-6), 0).astype(np.float32)
+        if step > 1:
+            size = (c1 - c0, r1 - r0)
+            alpha = cv2.resize(alpha, size, interpolation=cv2.INTER_LINEAR)
+            shade = cv2.resize(shade, size, interpolation=cv2.INTER_LINEAR)
+        truth.area_px = area
         if not (alpha > 0.5 / 255).any():
             return
-        truth.visible = truth.area_px > 0.5 or bool((alpha > 0.5).any())
+        truth.visible = area > 0.5 or bool((alpha > 0.5).any())
         # fully in view: the ball's coverage does not touch the image border
         truth.fully_in_view = truth.visible and not _touches_border(box, alpha, self.w, self.h)
-        # occlusion by a foreground object (drawn over the ball)
-        occ = self._occlusion(k)
         roi = img[r0:r1, c0:c1].astype(np.float32)
         ball_rgb = shade[..., None] * BALL_BGR[None, None, :]
         roi = roi * (1 - alpha[..., None]) + ball_rgb * alpha[..., None]
-        if occ is not None and truth.centre_px is not None and truth.area_px > 1:
-            ang, depth, size = occ
-            rad = math.sqrt(truth.area_px / math.pi)
-            ocx = truth.centre_px[0] + math.cos(ang) * rad * (1 + size - 2 * depth) - c0
-            ocy = truth.centre_px[1] + math.sin(ang) * rad * (1 + size - 2 * depth) - r0
+        img[r0:r1, c0:c1] = np.clip(roi, 0, 255).astype(np.uint8)
+        # occlusion: a foreground object (a hand, a bat, a spectator's arm) over the ball
+        occ = self._occlusion(k)
+        if occ is not None and truth.centre_px is not None and area > 1:
+            ang, depth, size_f = occ
+            rad = math.sqrt(area / math.pi)
+            reach = rad * (1 + size_f - 2 * depth)
+            ocx = truth.centre_px[0] + math.cos(ang) * reach
+            ocy = truth.centre_px[1] + math.sin(ang) * reach
+            centre16 = (round(ocx * 16), round(ocy * 16))
+            rad16 = max(1, round(size_f * rad * 16))
             mask = np.zeros(alpha.shape, np.uint8)
-            cv2.circle(mask, (round(ocx * 16), round(ocy * 16)),
-                       max(1, round(size * rad * 16)), 255, -1, cv2.LINE_AA, 4)
+            cv2.circle(mask, (centre16[0] - c0 * 16, centre16[1] - r0 * 16), rad16, 255, -1,
+                       cv2.LINE_AA, 4)
             m = mask.astype(np.float32) / 255.0
             truth.occluded_fraction = float((m * alpha).sum() / max(alpha.sum(), 1e-6))
-            roi = roi * (1 - m[..., None]) + np.float32([55, 70, 95]) * m[..., None]
-        img[r0:r1, c0:c1] = np.clip(roi, 0, 255).astype(np.uint8)
+            cv2.circle(img, centre16, rad16, OCCLUDER_BGR, -1, cv2.LINE_AA, 4)
 
     def _roi(self, centres: list[np.ndarray], r: float) -> tuple[int, int, int, int] | None:
         """Pixel box (c0, c1, r0, r1) that contains the ball at all sub-positions."""
