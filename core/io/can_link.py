@@ -23,7 +23,6 @@ manager; calls on a link that is not connected raise :class:`LinkOperationError`
 from __future__ import annotations
 
 import contextlib
-import contextlib
 import functools
 import math
 import threading
@@ -191,12 +190,7 @@ class RobotLink:
             self._notifier = can.Notifier(self._bus, [_Receiver(self)], timeout=0.05)
 
     def _close(self) -> None:
-        if self._notifier is not None:
-            try:
-                self._notifier.stop(timeout=1.0)
-            except Exception:  # a dead notifier must not block the teardown
-                pass
-            self._notifier = None
+        self._close_notifier_only()
         if self._bus is not None and self._injected_bus is None:
             with contextlib.suppress(Exception):
                 self._bus.shutdown()

@@ -1,0 +1,338 @@
+"""RobotLink <-> SimRobotNode back to back on the virtual bus (and on a real vcan0 when
+PONGBOT_VCAN=1: ``sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0``).
+
+Simulated-time tests are deterministic (threaded=False link, node.run_until); the real-time
+ones run the node thread and the Notifier with generous timeouts.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import uuid
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.clock import MonotonicClock, SimClock
+from core.config import RigConfig
+from core.frames import HitCommand, RobotStatus, Setpoint
+from core.io.can_link import (
+    LinkInitializationError,
+    LinkOperationError,
+    LinkTimeoutError,
+    RobotLink,
+    RobotLinkError,
+    open_bus,
+)
+from core.io.can_protocol import (
+    FaultCode,
+    NodeState,
+    ResetResult,
+    SetpointFrame,
+    load_protocol,
+)
+from core.sim.robot_node import SimRobotNode
+
+PROTO = load_protocol()
+VCAN = os.environ.get("PONGBOT_VCAN") == "1"
+
+
+def make_cfg(backend: str = "virtual") -> RigConfig:
+    cfg = RigConfig()
+    if backend == "virtual":
+        cfg.can.channel = f"link-{uuid.uuid4().hex[:8]}"
+    else:
+        cfg.can.interface, cfg.can.channel = "socketcan", backend
+    return cfg
+
+
+BACKENDS = [
+    "virtual",
+    pytest.param("vcan0", marks=[pytest.mark.vcan, pytest.mark.skipif(
+        not VCAN, reason="real vcan0 back-to-back runs only with PONGBOT_VCAN=1 "
+                         "(needs a vcan0 interface; CI runs the virtual bus)")]),
+]
+
+
+# ------------------------------------------------------------------ simulated time
+@pytest.fixture
+def simpair():
+    cfg = make_cfg()
+    clock = SimClock()
+    node = SimRobotNode(cfg, clock=clock)
+    link = RobotLink(cfg, clock=clock, threaded=False).connect()
+    yield cfg, clock, node, link
+    link.disconnect()
+    node.close()
+
+
+def loop(clock, node, link, t_end, target=None, hb=True, dt=0.02):
+    """The control loop's CAN side at 50 Hz on simulated time."""
+    while clock.now() < t_end - 1e-9:
+        clock.advance(dt)
+        node.run_until(clock.now())
+        link.state()
+        if hb:
+            link.heartbeat()
+        if target is not None:
+            link.send_setpoint(Setpoint(*target, t_s=clock.now()))
+
+
+def test_round_trip_on_simulated_time(simpair):
+    cfg, clock, node, link = simpair
+    assert link.state() is None
+    loop(clock, node, link, 1.5, target=(0.3, 0.0, 0.35))
+    s = link.state()
+    assert s.status == RobotStatus.OK and s.fault_code == 0
+    np.testing.assert_allclose(s.xyz_robot, [0.3, 0.0, 0.35], atol=0.005)
+    # the state carries the robot's publication time (a cycle boundary) on our clock
+    assert s.t_s <= clock.now()
+    assert s.t_s / cfg.robot.cycle_s == pytest.approx(round(s.t_s / cfg.robot.cycle_s),
+                                                        abs=1e-6)
+    assert link.stats.bad_frames == {} and link.stats.frames_received > 100
+
+
+def test_nan_refused_before_anything_is_sent(simpair):
+    _cfg, clock, node, link = simpair
+    n = link.stats.frames_sent
+    with pytest.raises(ValueError, match="setpoint x is NaN"):
+        link.send_setpoint(Setpoint(float("nan"), 0.0, 0.0, 0.1))
+    with pytest.raises(ValueError, match="infinite"):
+        link.send_setpoint(Setpoint(0.0, 0.0, float("inf"), 0.1))
+    assert link.stats.frames_sent == n
+
+
+def test_workspace_clamped_and_rate_limited(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.1, target=(0.0, 0.0, 0.2))
+    sent = link.send_setpoint(Setpoint(5.0, 0.0, 0.2, clock.now() + 0.02))
+    assert sent.x_m < cfg.workspace.x_max_m                       # rate-limited first step
+    assert sent.x_m <= 0.0 + cfg.workspace.v_max_mps * 0.02 + 1e-9
+    assert link.stats.setpoints_clamped >= 1
+
+
+def test_hit_command_timed_through_the_link(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.2, target=(0.0, 0.0, 0.2))
+    t_start = clock.now() + 0.1234
+    link.send_hit(HitCommand(t_start))
+    loop(clock, node, link, 0.8, target=(0.0, 0.0, 0.2))
+    t_contact = t_start + cfg.robot.stroke_latency_s
+    assert node.model.paddle_at(t_contact)[1] == pytest.approx(0.0, abs=3e-3)
+    assert node.model.paddle_at(t_contact + 0.05)[1] > 0.05
+    with pytest.raises(ValueError, match="exceeds"):
+        link.send_hit(HitCommand(clock.now() + 10.0))
+
+
+def test_heartbeats_stop_robot_stops_and_latches(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.06, target=(0.7, 0.0, 0.2))
+    t_last = clock.now()
+    loop(clock, node, link, 0.6, target=(0.7, 0.0, 0.2), hb=False)
+    s = link.state()
+    assert s.status == RobotStatus.FAULT and s.fault_code == FaultCode.HEARTBEAT_LOSS
+    assert node.fault_log[0][0] - t_last <= cfg.robot.watchdog_s + cfg.robot.cycle_s + 1e-9
+    assert s.xyz_robot[0] < 0.6                                    # stopped short
+
+
+def test_estop_during_motion_then_reset(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.3, target=(-0.6, 0.0, 0.2))
+    link.estop()
+    loop(clock, node, link, 0.36, target=(-0.6, 0.0, 0.2))
+    assert link.state().status == RobotStatus.ESTOP
+    x = link.state().xyz_robot[0]
+    loop(clock, node, link, 1.0, target=(0.6, 0.0, 0.2))           # refused
+    assert link.state().xyz_robot[0] == pytest.approx(x, abs=0.1)
+    link.reset_fault()
+    loop(clock, node, link, 1.1, target=(0.6, 0.0, 0.2))
+    assert link.status().reset_result == ResetResult.REFUSED       # e-stop still engaged
+    link.release_estop()
+    link.reset_fault()
+    loop(clock, node, link, 1.2, target=(0.6, 0.0, 0.2))
+    assert link.status().reset_result == ResetResult.ACCEPTED
+    loop(clock, node, link, 2.5, target=(0.6, 0.0, 0.2))
+    assert link.state().xyz_robot[0] == pytest.approx(0.6, abs=0.01)
+
+
+def test_corrupted_frames_counted_and_ignored(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.2)
+    good = link.state()
+    rogue = open_bus(cfg.can)
+    fb_id = PROTO.frame_id("FEEDBACK")
+    for arb, data in [(fb_id, bytes(3)),                                   # wrong DLC
+                      (0x321, bytes(8)),                                   # unknown ID
+                      (fb_id, bytes([0xFF, 0x7F, 0, 0, 0, 0, 0, 0]))]:     # x out of range
+        rogue.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False,
+                               timestamp=clock.now() + 0.001))
+    rogue.shutdown()
+    assert link.state().t_s == good.t_s                # nothing new accepted
+    assert dict(link.stats.bad_frames) == {"wrong_dlc": 1, "unknown_id": 1, "out_of_range": 1}
+    loop(clock, node, link, 0.3)
+    assert link.state().t_s > good.t_s                 # and good frames still flow
+
+
+def test_bus_goes_away_and_comes_back(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.2, target=(0.1, 0.0, 0.2))
+    link._bus.shutdown()                               # the adapter vanishes under us
+    loop(clock, node, link, 0.3, target=(0.1, 0.0, 0.2))   # the loop keeps running
+    assert link.stats.send_errors + link.stats.receive_errors >= 1
+    assert link.stats.reconnects >= 1                  # back-off elapsed: reconnected
+    assert link.link_state == "ok"
+    loop(clock, node, link, 0.5, target=(0.1, 0.0, 0.2))
+    assert link.state().t_s > 0.45
+    assert link.state().status == RobotStatus.OK
+
+
+def test_long_outage_faults_robot_and_recovers_with_reset(simpair, monkeypatch):
+    cfg, clock, node, link = simpair
+    import core.io.can_link as cl
+
+    loop(clock, node, link, 0.2, target=(0.1, 0.0, 0.2))
+    real_open = cl.open_bus
+
+    def adapter_gone(*_a, **_k):
+        raise LinkInitializationError("adapter unplugged")
+
+    def dead(*_a, **_k):
+        raise can.CanOperationError("bus-off")
+
+    monkeypatch.setattr(cl, "open_bus", adapter_gone)
+    link._bus.send = dead
+    loop(clock, node, link, 0.6, target=(0.1, 0.0, 0.2))   # loop keeps running, no raise
+    assert link.link_state == "fault" and "adapter unplugged" in link.stats.last_error
+    assert node.fault_code == FaultCode.HEARTBEAT_LOSS    # the robot's own watchdog
+    monkeypatch.setattr(cl, "open_bus", real_open)          # adapter back
+    loop(clock, node, link, 3.0, target=(0.1, 0.0, 0.2))   # back-off <= 2 s
+    assert link.link_state == "ok" and link.stats.reconnects == 1
+    link.reset_fault()
+    loop(clock, node, link, 3.1, target=(0.1, 0.0, 0.2))
+    assert link.status().reset_result == ResetResult.ACCEPTED
+    assert link.status().state == NodeState.ACTIVE
+
+
+def test_lifecycle_errors():
+    cfg = make_cfg()
+    link = RobotLink(cfg)
+    with pytest.raises(LinkOperationError, match="not connected"):
+        link.heartbeat()
+    assert link.link_state == "disconnected"
+    bad = make_cfg()
+    bad.can.interface = "no-such-interface"
+    with pytest.raises(LinkInitializationError, match="no-such-interface"):
+        RobotLink(bad).connect()
+    assert issubclass(LinkTimeoutError, RobotLinkError)
+    with RobotLink(cfg) as link2, pytest.raises(LinkTimeoutError):
+        link2.wait_for_state(timeout_s=0.1)
+    assert not link2.is_connected
+
+
+# ------------------------------------------------------------------ property
+coord = st.floats(min_value=-3.0, max_value=3.0, allow_nan=False)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(coord, coord, coord, st.floats(0.002, 0.08)), min_size=2,
+                max_size=40))
+def test_property_sent_setpoints_respect_limits(seq):
+    cfg = make_cfg()
+    clock = SimClock(1.0)
+    sniff = open_bus(cfg.can)
+    ws = cfg.workspace
+    with RobotLink(cfg, clock=clock, threaded=False) as link:
+        returned = []
+        for x, y, z, dt in seq:
+            clock.advance(dt)
+            returned.append(link.send_setpoint(Setpoint(x, y, z, t_s=clock.now())))
+    frames = []
+    while (m := sniff.recv(0.0)) is not None:
+        p = PROTO.decode(m)
+        if isinstance(p, SetpointFrame):
+            frames.append((m.timestamp, np.array([p.x_m, p.y_m, p.z_m])))
+    sniff.shutdown()
+    assert len(frames) == len(returned)
+    lo = np.array([ws.x_min_m, ws.y_min_m, ws.z_min_m])
+    hi = np.array([ws.x_max_m, ws.y_max_m, ws.z_max_m])
+    v_prev, prev = np.zeros(3), None
+    for (t, xyz), sp in zip(frames, returned, strict=True):
+        np.testing.assert_allclose(xyz, sp.as_array(), atol=0.6e-4)   # 0.1 mm quantum
+        assert np.all(xyz >= lo - 1e-9) and np.all(xyz <= hi + 1e-9)
+        a = sp.as_array()
+        if prev is not None:
+            dt = sp.t_s - prev.t_s
+            v = (a - prev.as_array()) / dt
+            assert np.all(np.abs(v) <= ws.v_max_mps + 1e-6)
+            assert np.all(np.abs(v - v_prev) / dt <= ws.a_max_mps2 * (1 + 1e-6) + 1e-6)
+            v_prev = v
+        prev = sp
+
+
+# ------------------------------------------------------------------ real time
+@pytest.fixture(params=BACKENDS)
+def rtpair(request):
+    cfg = make_cfg(request.param)
+    clock = MonotonicClock()
+    node = SimRobotNode(cfg, clock=clock).start()
+    link = RobotLink(cfg, clock=clock).connect()
+    yield cfg, clock, node, link
+    link.disconnect()
+    node.close()
+
+
+def rt_loop(link, seconds, target=None, hb=True):
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        if hb:
+            link.heartbeat()
+        if target is not None:
+            link.send_setpoint(Setpoint(*target))
+        time.sleep(0.02)
+
+
+def test_real_time_back_to_back(rtpair):
+    cfg, clock, node, link = rtpair
+    s0 = link.wait_for_state(timeout_s=2.0)
+    n0 = link.stats.frames_received
+    t0 = time.monotonic()
+    rt_loop(link, 1.0, target=(0.2, 0.0, 0.3))
+    rate = (link.stats.frames_received - n0) / (time.monotonic() - t0)
+    s = link.state()
+    assert s.t_s > s0.t_s and s.status == RobotStatus.OK
+    np.testing.assert_allclose(s.xyz_robot, [0.2, 0.0, 0.3], atol=0.03)
+    assert rate > 0.5 / cfg.robot.cycle_s             # ~71 feedback/s (+ status); generous
+
+
+def test_real_time_heartbeat_loss(rtpair):
+    cfg, clock, node, link = rtpair
+    link.wait_for_state(timeout_s=2.0)
+    rt_loop(link, 0.3, target=(0.1, 0.0, 0.2))
+    t_last = time.monotonic()
+    rt_loop(link, 0.6, target=(0.1, 0.0, 0.2), hb=False)
+    s = link.state()
+    assert s.status == RobotStatus.FAULT and s.fault_code == FaultCode.HEARTBEAT_LOSS
+    assert node.fault_log[0][0] - t_last <= cfg.robot.watchdog_s + 0.1   # busy machine margin
+
+
+def test_real_time_receiver_death_reconnects(rtpair):
+    cfg, clock, node, link = rtpair
+    if cfg.can.interface != "virtual":
+        pytest.skip("closing the adapter under the link is simulated on the virtual bus")
+    link.wait_for_state(timeout_s=2.0)
+    link._bus.shutdown()                      # recv in the Notifier thread now raises
+    deadline = time.monotonic() + 3.0
+    while link.stats.reconnects == 0 and time.monotonic() < deadline:
+        link.heartbeat()
+        time.sleep(0.02)
+    assert link.stats.receive_errors + link.stats.send_errors >= 1
+    assert link.stats.reconnects >= 1 and link.link_state == "ok"
+    t = link.state().t_s
+    rt_loop(link, 0.2)
+    assert link.state().t_s > t
+    assert math.isfinite(t)
