@@ -98,7 +98,7 @@ def test_round_trip_on_simulated_time(simpair):
 
 
 def test_nan_refused_before_anything_is_sent(simpair):
-    _cfg, clock, node, link = simpair
+    _cfg, _clock, _node, link = simpair
     n = link.stats.frames_sent
     with pytest.raises(ValueError, match="setpoint x is NaN"):
         link.send_setpoint(Setpoint(float("nan"), 0.0, 0.0, 0.1))
@@ -141,7 +141,7 @@ def test_heartbeats_stop_robot_stops_and_latches(simpair):
 
 
 def test_estop_during_motion_then_reset(simpair):
-    cfg, clock, node, link = simpair
+    _cfg, clock, node, link = simpair
     loop(clock, node, link, 0.3, target=(-0.6, 0.0, 0.2))
     link.estop()
     loop(clock, node, link, 0.36, target=(-0.6, 0.0, 0.2))
@@ -179,7 +179,7 @@ def test_corrupted_frames_counted_and_ignored(simpair):
 
 
 def test_bus_goes_away_and_comes_back(simpair):
-    cfg, clock, node, link = simpair
+    _cfg, clock, node, link = simpair
     loop(clock, node, link, 0.2, target=(0.1, 0.0, 0.2))
     link._bus.shutdown()                               # the adapter vanishes under us
     loop(clock, node, link, 0.3, target=(0.1, 0.0, 0.2))   # the loop keeps running
@@ -192,7 +192,7 @@ def test_bus_goes_away_and_comes_back(simpair):
 
 
 def test_long_outage_faults_robot_and_recovers_with_reset(simpair, monkeypatch):
-    cfg, clock, node, link = simpair
+    _cfg, clock, node, link = simpair
     import core.io.can_link as cl
 
     loop(clock, node, link, 0.2, target=(0.1, 0.0, 0.2))
@@ -261,7 +261,7 @@ def test_property_sent_setpoints_respect_limits(seq):
     lo = np.array([ws.x_min_m, ws.y_min_m, ws.z_min_m])
     hi = np.array([ws.x_max_m, ws.y_max_m, ws.z_max_m])
     v_prev, prev = np.zeros(3), None
-    for (t, xyz), sp in zip(frames, returned, strict=True):
+    for (_t, xyz), sp in zip(frames, returned, strict=True):
         np.testing.assert_allclose(xyz, sp.as_array(), atol=0.6e-4)   # 0.1 mm quantum
         assert np.all(xyz >= lo - 1e-9) and np.all(xyz <= hi + 1e-9)
         a = sp.as_array()
@@ -297,7 +297,7 @@ def rt_loop(link, seconds, target=None, hb=True):
 
 
 def test_real_time_back_to_back(rtpair):
-    cfg, clock, node, link = rtpair
+    cfg, _clock, _node, link = rtpair
     s0 = link.wait_for_state(timeout_s=2.0)
     n0 = link.stats.frames_received
     t0 = time.monotonic()
@@ -310,7 +310,7 @@ def test_real_time_back_to_back(rtpair):
 
 
 def test_real_time_heartbeat_loss(rtpair):
-    cfg, clock, node, link = rtpair
+    cfg, _clock, node, link = rtpair
     link.wait_for_state(timeout_s=2.0)
     rt_loop(link, 0.3, target=(0.1, 0.0, 0.2))
     t_last = time.monotonic()
@@ -321,7 +321,7 @@ def test_real_time_heartbeat_loss(rtpair):
 
 
 def test_real_time_receiver_death_reconnects(rtpair):
-    cfg, clock, node, link = rtpair
+    cfg, _clock, _node, link = rtpair
     if cfg.can.interface != "virtual":
         pytest.skip("closing the adapter under the link is simulated on the virtual bus")
     link.wait_for_state(timeout_s=2.0)
