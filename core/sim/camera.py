@@ -525,10 +525,12 @@ class CameraRenderer:
                 area = float(a.sum()) * step * step  # the box holds every sub-position
         alpha = acc_a / np.float32(len(centres))
         shade = np.where(acc_a > 1e-6, acc_s / np.maximum(acc_a, 1e-6), 0).astype(np.float32)
-        if step > 1:
+        if step > 1:  # back to full resolution: fine pixel x samples coarse x / step
             size = (c1 - c0, r1 - r0)
-            alpha = cv2.resize(alpha, size, interpolation=cv2.INTER_LINEAR)
-            shade = cv2.resize(shade, size, interpolation=cv2.INTER_LINEAR)
+            up = np.float32([[1.0 / step, 0, 0], [0, 1.0 / step, 0]])
+            flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+            alpha = cv2.warpAffine(alpha, up, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+            shade = cv2.warpAffine(shade, up, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
         truth.area_px = area
         if not (alpha > 0.5 / 255).any():
             return

@@ -349,3 +349,42 @@ def test_scene_moves_with_the_lens(rig: RigConfig) -> None:
     expect = rig.camera.image_distance_px * (0.22 - 0.1) / rig.table.net_y_m
     assert tape_row(hi) - tape_row(lo) == pytest.approx(expect, abs=4)
     assert z_tape < 0.1
+
+
+@pytest.mark.parametrize("y", [0.15, 0.09])
+def test_close_ball_on_the_coarse_grid_keeps_its_area(rig: RigConfig, y: float) -> None:
+    """A close ball (tens of thousands of pixels) is ray-cast on a coarser grid to bound
+    the cost; area and centroid match the full-resolution cast, and the area follows the
+    exact cone pi lambda^2 r^2 / (Y^2 - r^2) (within the off-axis stretch)."""
+    ren = CameraRenderer(quiet(rig), seed=0)
+    fine = CameraRenderer(rig, seed=0)
+    fine.PIXEL_SAMPLE_BUDGET = 10**9
+    r, lam = rig.ball.radius_m, rig.camera.image_distance_px
+    ball = LENS + np.array([0.0, y, 0.0])
+    a, a_fine = coverage(ren, ball), coverage(fine, ball)
+    _, truth = ren.render(ball, LENS, 0.0)
+    assert a.sum() == pytest.approx(a_fine.sum(), rel=0.005)
+    _, uc, vc = moments(a)
+    _, uf, vf = moments(a_fine)
+    assert math.hypot(uc - uf, vc - vf) < 0.2
+    expect = math.pi * lam**2 * r**2 / (y * y - r * r)
+    if truth.fully_in_view:
+        assert a.sum() == pytest.approx(expect, rel=0.03)
+    else:
+        assert a.sum() < expect
+    assert truth.area_px == pytest.approx(a.sum(), rel=0.02)
+
+
+def test_renders_from_anywhere_in_the_workspace(rig: RigConfig) -> None:
+    """Lens positions over the workspace and the stroke (the table's near edge then lies
+    below/behind the lens: near-plane clipping) all give valid frames."""
+    ren = CameraRenderer(rig, seed=3)
+    ws = rig.workspace
+    for x in (ws.x_min_m, 0.0, ws.x_max_m):
+        for y in (ws.y_min_m, ws.y_max_m + rig.robot.stroke_depth_m):
+            for z in (ws.z_min_m, ws.z_max_m):
+                lens = np.array([x, y, z]) + np.array(rig.camera.lens_offset_m)
+                img, truth = ren.render(lens + np.array([0.05, 0.8, 0.02]), lens, 0.3)
+                assert img.shape == (480, 640, 3)
+                assert truth.visible and truth.fully_in_view
+                assert 40 < img.mean() < 230
