@@ -69,17 +69,6 @@ def _rss_mb() -> float | None:
         return None
 
 
-class RunClock:
-    """Monotonic wall time since construction (s): the simulated robot and world start at 0
-    in real time too."""
-
-    def __init__(self) -> None:
-        self._t0 = MonotonicClock().now()
-
-    def now(self) -> float:
-        return MonotonicClock().now() - self._t0
-
-
 class _Stats:
     """Rolling per-stage timings (last, mean, p95, worst over the last n frames)."""
 
@@ -128,7 +117,7 @@ class RigRuntime:
         self.realtime = bool(realtime)
         self.seed = int(seed)
         self.clock = clock if clock is not None else (
-            RunClock() if realtime else SimClock())
+            MonotonicClock() if realtime else SimClock())
         self.world = world
         self.renderer = renderer
         self.status_period_s = float(status_period_s)
@@ -153,6 +142,7 @@ class RigRuntime:
         self._last_frame: Frame | None = None
         self._last_tel = None
         self._estopped = False
+        self._camera_state = "unknown"
         self.shutdown_requested = False
         self.hit_events: list[HitEvent] = []
         self.sent_hits: list = []
@@ -190,7 +180,7 @@ class RigRuntime:
             return World(self.cfg, feed=feed)
         world = World(self.cfg)
         for tr in feed(4):
-            world.add_track(tr)
+            world.add_track(tr, not_before_s=self.clock.now() + 1.0)
         self._feeder_stop = threading.Event()
 
         def keep_serving() -> None:
@@ -359,11 +349,7 @@ class RigRuntime:
             st = None
         if st is not None:
             self._state = st
-        try:
-            frames = self.camera.poll(now) if hasattr(self.camera, "poll") else []
-        except Exception as err:
-            self._faults.append(f"camera: {err}")
-            frames = []
+        frames = self._frames_due(now)
         for frame in frames:
             out.append(self._process(frame, now))
         if now - self._last_heartbeat_s >= self.cfg.can.heartbeat_period_s:
@@ -373,7 +359,11 @@ class RigRuntime:
             except Exception as err:
                 self._faults.append(f"can: heartbeat: {err}")
         if self.world is not None:
-            for s in self.world.due_scores(now):
+            t_truth = now
+            model = getattr(self.node, "model", None)
+            if model is not None:  # the robot thread may be a cycle behind the clock
+                t_truth = min(now, model.t_s)
+            for s in self.world.due_scores(t_truth):
                 ev = self._hit_event(s)
                 self.hit_events.append(ev)
                 out.append(ev)
@@ -381,6 +371,40 @@ class RigRuntime:
             self._last_status_s = now
             out.append(self.status())
         return out
+
+    def _frames_due(self, now: float) -> list[Frame]:
+        """Simulated time: every frame delivered by now (one per tick on the delivery grid).
+        Real time: only the newest (a loop that fell behind skips to the latest image). A
+        camera dropout parks the robot."""
+        from core.io.cameras import CameraDropoutError
+
+        try:
+            if self.realtime or not hasattr(self.camera, "poll"):
+                f = self.camera.read(now)
+                frames = [] if f is None else [f]
+            else:
+                frames = self.camera.poll(now)
+            self._camera_state = "ok"
+            return frames
+        except CameraDropoutError as err:
+            if self._camera_state != "dropout":
+                self._faults.append(f"camera: {err}")
+            self._camera_state = "dropout"
+            self._park_now(now)
+        except Exception as err:
+            self._faults.append(f"camera: {type(err).__name__}: {err}")
+            self._camera_state = "fault"
+            self._park_now(now)
+        return []
+
+    def _park_now(self, now: float) -> None:
+        if self._estopped or self.link is None:
+            return
+        p = self.cfg.workspace.park_xyz_m
+        try:
+            self.link.send_setpoint(Setpoint(p[0], p[1], p[2], t_s=now))
+        except Exception as err:
+            self._faults.append(f"can: park: {err}")
 
     def _process(self, frame: Frame, now: float):
         t0 = time.perf_counter()
@@ -491,11 +515,9 @@ class RigRuntime:
         fps = 0.0
         if len(self._fps_t) >= 2 and self._fps_t[-1] > self._fps_t[0]:
             fps = (len(self._fps_t) - 1) / (self._fps_t[-1] - self._fps_t[0])
-        cam_state = "disconnected" if self.camera is None else "ok"
-        if self.camera is not None and self._fps_t and now - self._fps_t[-1] > \
-                self.cfg.camera.max_frame_age_s + self.cfg.camera.latency_s:
-            cam_state = "dropout"
-        can_state = "disconnected" if self.link is None else "ok"
+        cam_state = "disconnected" if self.camera is None else self._camera_state
+        can_state = "disconnected" if self.link is None else getattr(self.link, "link_state",
+                                                                      "ok")
         st = self._state
         robot_status = "unknown" if st is None else str(st.status)
         if st is not None and st.status in ("fault", "estop"):
