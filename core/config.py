@@ -297,7 +297,9 @@ class EkfConfig(_Model):
     Drag a_d = -k_d |v| v with k_d = rho C_d A / (2 m); C_d is estimated inside
     [drag_coefficient_min, drag_coefficient_max] around the prior (literature 0.4-0.5).
     Lift a_l = s x v: s (1/s) is estimated; s = k_l omega with k_l = rho C_l A r / (2 m)
-    converts it to spin omega for the bounce (lift_coefficient: literature-order prior).
+    converts it to spin omega for the bounce; C_l is the slope of the lift coefficient in the
+    spin parameter S = r |omega| / |v| (low-S fits for spinning spheres give C_L ~ 0.5-0.7 S;
+    the prior takes the low end, only the bounce's spin estimate depends on it).
     Bounce: restitution on the normal velocity (literature 0.85-0.93), Coulomb friction
     (0.1-0.3) on the contact-point velocity, limited by rolling (hollow sphere, I = 2/3 m r^2).
     q_*: process-noise spectral densities (white acceleration / parameter random walk;
@@ -309,9 +311,9 @@ class EkfConfig(_Model):
     drag_coefficient_sigma: Pos = 0.06
     drag_coefficient_min: NonNeg = 0.30
     drag_coefficient_max: Pos = 0.60
-    lift_coefficient_prior: Pos = 0.25
-    lift_sigma_prior_ps: Pos = 0.35
-    lift_max_ps: Pos = 1.0
+    lift_coefficient_prior: Pos = 0.5
+    lift_sigma_prior_ps: Pos = 0.5
+    lift_max_ps: Pos = 2.0
     restitution_prior: Annotated[float, Field(gt=0, le=1)] = 0.90
     restitution_sigma: NonNeg = 0.03
     friction_prior: NonNeg = 0.20

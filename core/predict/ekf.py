@@ -50,28 +50,40 @@ G = GRAVITY_MPS2
 _H = np.hstack([np.eye(3), np.zeros((3, 7))])
 
 
-def _accel(vx, vy, vz, kd, sx, sy, sz):
-    """a = -g z - k_d |v| v + s x v (floats)."""
-    sp = math.sqrt(vx * vx + vy * vy + vz * vz)
-    return (-kd * sp * vx + sy * vz - sz * vy,
-            -kd * sp * vy + sz * vx - sx * vz,
-            -G - kd * sp * vz + sx * vy - sy * vx)
-
-
 def _rk4(p, v, h, kd, s):
-    """One RK4 step of (p, v) over h with constant k_d, s (tuples of floats)."""
+    """One RK4 step of (p, v) over h with constant k_d, s (tuples of floats); the
+    acceleration a(v) = -g z - k_d |v| v + s x v is inlined for speed."""
     sx, sy, sz = s
-    a1 = _accel(*v, kd, sx, sy, sz)
-    v2 = (v[0] + 0.5 * h * a1[0], v[1] + 0.5 * h * a1[1], v[2] + 0.5 * h * a1[2])
-    a2 = _accel(*v2, kd, sx, sy, sz)
-    v3 = (v[0] + 0.5 * h * a2[0], v[1] + 0.5 * h * a2[1], v[2] + 0.5 * h * a2[2])
-    a3 = _accel(*v3, kd, sx, sy, sz)
-    v4 = (v[0] + h * a3[0], v[1] + h * a3[1], v[2] + h * a3[2])
-    a4 = _accel(*v4, kd, sx, sy, sz)
+    vx, vy, vz = v
+    sqrt = math.sqrt
+    sp = sqrt(vx * vx + vy * vy + vz * vz)
+    a1x = -kd * sp * vx + sy * vz - sz * vy
+    a1y = -kd * sp * vy + sz * vx - sx * vz
+    a1z = -G - kd * sp * vz + sx * vy - sy * vx
+    hh = 0.5 * h
+    v2x, v2y, v2z = vx + hh * a1x, vy + hh * a1y, vz + hh * a1z
+    sp = sqrt(v2x * v2x + v2y * v2y + v2z * v2z)
+    a2x = -kd * sp * v2x + sy * v2z - sz * v2y
+    a2y = -kd * sp * v2y + sz * v2x - sx * v2z
+    a2z = -G - kd * sp * v2z + sx * v2y - sy * v2x
+    v3x, v3y, v3z = vx + hh * a2x, vy + hh * a2y, vz + hh * a2z
+    sp = sqrt(v3x * v3x + v3y * v3y + v3z * v3z)
+    a3x = -kd * sp * v3x + sy * v3z - sz * v3y
+    a3y = -kd * sp * v3y + sz * v3x - sx * v3z
+    a3z = -G - kd * sp * v3z + sx * v3y - sy * v3x
+    v4x, v4y, v4z = vx + h * a3x, vy + h * a3y, vz + h * a3z
+    sp = sqrt(v4x * v4x + v4y * v4y + v4z * v4z)
+    a4x = -kd * sp * v4x + sy * v4z - sz * v4y
+    a4y = -kd * sp * v4y + sz * v4x - sx * v4z
+    a4z = -G - kd * sp * v4z + sx * v4y - sy * v4x
     h6 = h / 6.0
-    pn = tuple(p[i] + h6 * (v[i] + 2 * v2[i] + 2 * v3[i] + v4[i]) for i in range(3))
-    vn = tuple(v[i] + h6 * (a1[i] + 2 * a2[i] + 2 * a3[i] + a4[i]) for i in range(3))
-    return pn, vn
+    # p' = p + h/6 (v1 + 2 v2 + 2 v3 + v4);  v' = v + h/6 (a1 + 2 a2 + 2 a3 + a4)
+    return ((p[0] + h6 * (vx + 2 * v2x + 2 * v3x + v4x),
+             p[1] + h6 * (vy + 2 * v2y + 2 * v3y + v4y),
+             p[2] + h6 * (vz + 2 * v2z + 2 * v3z + v4z)),
+            (vx + h6 * (a1x + 2 * a2x + 2 * a3x + a4x),
+             vy + h6 * (a1y + 2 * a2y + 2 * a3y + a4y),
+             vz + h6 * (a1z + 2 * a2z + 2 * a3z + a4z)))
 
 
 def _hermite_root(q0, q1, d0, d1, level):

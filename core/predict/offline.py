@@ -89,7 +89,7 @@ class TrackResult:
     n_obs: int
     n_outliers_injected: int
     rejected: int
-    update_s: list[float] = field(default_factory=list)
+    update_s: list[float] = field(default_factory=list)  # CPU time per update()
 
 
 def _in_view(c: np.ndarray, cfg: RigConfig, min_range_m: float) -> bool:
@@ -103,12 +103,12 @@ def _in_view(c: np.ndarray, cfg: RigConfig, min_range_m: float) -> bool:
 def evaluate_on_track(track: Track, predictor: Predictor, cfg: RigConfig,
                       rate_hz: float | None = None, noise: NoiseModel = NoiseModel(),
                       seed: int = 0, latency_s: float = 0.0, min_range_m: float = 0.15,
-                      obs_hook: Callable[[int, np.ndarray], np.ndarray] | None = None,
+                      obs_hook: Callable[[int, float, np.ndarray], np.ndarray] | None = None,
                       ) -> TrackResult:
     """Feed one track through ``predictor`` (reset first) and score every prediction.
 
-    rate_hz: camera rate (default cfg.camera.rate_hz). obs_hook(k, xyz_robot) may alter the
-    k-th observation (tests inject outliers with it). Tracks without a crossing give no
+    rate_hz: camera rate (default cfg.camera.rate_hz). obs_hook(k, t_capture_s, xyz_robot) may
+    alter the k-th observation (tests inject outliers with it). Tracks without a crossing give no
     records.
     """
     rate = float(rate_hz or cfg.camera.rate_hz)
@@ -128,13 +128,13 @@ def evaluate_on_track(track: Track, predictor: Predictor, cfg: RigConfig,
             c_meas, bad = noise.apply(c.copy(), rng, cfg.calibration.image_distance_px)
             xyz = c_meas + lens
             if obs_hook is not None:
-                xyz = obs_hook(k, xyz)
+                xyz = obs_hook(k, t, xyz)
             obs = RayObservation(t_capture_s=t, xyz_robot=xyz,
                                  sigma_m=sigma_along_axis_m(xyz[1] - lens[1], cfg),
                                  lens_xyz_robot=lens)
-            t0 = time.perf_counter()
+            t0 = time.process_time()  # CPU time: robust to other processes on the cores
             imp = predictor.update(obs)
-            res.update_s.append(time.perf_counter() - t0)
+            res.update_s.append(time.process_time() - t0)
             res.n_obs += 1
             res.n_outliers_injected += int(bad)
             k += 1

@@ -1,0 +1,159 @@
+"""The drag- and spin-aware EKF: beats the seed's predictors on drag + spin flights, never
+reads the simulator's coefficients, stays sane on the recorded tracks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from predict_helpers import feed
+
+from core.config import RigConfig
+from core.io.tracks import read_tracks
+from core.predict.base import make_predictor
+from core.predict.ekf import EkfPredictor
+from core.predict.offline import NOISELESS, NoiseModel, error_at, evaluate_on_track
+from core.sim.ball import BallPhysics, BallState
+from core.sim.launcher import shot_track
+
+RECORDED = Path(__file__).resolve().parents[4] / "shared" / "data" / "launcher_tracks.csv"
+
+# (position, velocity, spin rad/s): topspin, backspin, sidespin, fast top/side, lob, no spin
+SHOTS = [
+    ((0.2, 3.1, 0.15), (-0.1, -7.5, 1.2), (250, 0, 0)),
+    ((-0.2, 3.1, 0.10), (0.2, -6.0, 2.2), (-200, 0, 0)),
+    ((0.0, 3.1, 0.12), (-0.4, -6.5, 1.5), (60, 0, 300)),
+    ((0.3, 3.1, 0.2), (-0.4, -9.0, 1.0), (300, 0, -100)),
+    ((-0.3, 3.1, 0.2), (0.3, -5.0, 2.0), (-100, 0, 150)),
+    ((0.1, 3.1, 0.1), (0.0, -8.0, 0.8), (0, 0, 0)),
+]
+
+
+@pytest.fixture(scope="module")
+def sim_tracks():
+    """Ground truth from the simulator's physics (drag, Magnus, bounce with friction)."""
+    cfg = RigConfig()
+    phys = BallPhysics(cfg.sim.ball, cfg.ball, cfg.table)
+    out = []
+    for i, (p, v, w) in enumerate(SHOTS):
+        tr = phys.simulate(BallState(0.0, np.array(p), np.array(v), np.array(w)), 3.0, 0.005)
+        out.append(shot_track(i, tr))
+    assert all(t.crossing() is not None for t in out)
+    return out
+
+
+def _errors_at(tracks, mode, cfg, tau=0.2, seed=3):
+    pred = make_predictor(mode, cfg)
+    errs = []
+    for tr in tracks:
+        r = evaluate_on_track(tr, pred, cfg, noise=NoiseModel(outlier_rate=0.0), seed=seed)
+        e = error_at(r.records, tau)
+        assert e is not None
+        errs.append(e)
+    return errs
+
+
+def test_ekf_beats_kalman_and_poly_200ms_before_impact(rig, sim_tracks):
+    med = {m: float(np.median([e.error_xz_m for e in _errors_at(sim_tracks, m, rig)]))
+           for m in ("kalman", "poly", "ekf")}
+    assert med["ekf"] < 0.05
+    assert med["ekf"] < 0.5 * med["kalman"] and med["ekf"] < 0.5 * med["poly"]
+    t_ekf = np.median([abs(e.error_t_s) for e in _errors_at(sim_tracks, "ekf", rig)])
+    t_kal = np.median([abs(e.error_t_s) for e in _errors_at(sim_tracks, "kalman", rig)])
+    assert t_ekf < 0.5 * t_kal  # drag makes the seed's constant-velocity Y late
+
+
+def test_ekf_never_reads_the_simulator_coefficients(rig, sim_tracks):
+    other = rig.model_copy(deep=True)
+    other.sim.ball.drag_coefficient = 0.1
+    other.sim.ball.lift_coefficient = 2.0
+    other.sim.ball.restitution = 0.5
+    other.sim.ball.friction = 0.9
+    a = _errors_at(sim_tracks[:2], "ekf", rig)
+    b = _errors_at(sim_tracks[:2], "ekf", other)
+    assert [e.error_xz_m for e in a] == [e.error_xz_m for e in b]
+
+
+def test_drag_estimate_stays_within_its_bounds(rig, sim_tracks):
+    ek = EkfPredictor(rig)
+    evaluate_on_track(sim_tracks[5], ek, rig, noise=NoiseModel(outlier_rate=0.0), seed=1)
+    cd = ek.drag_coefficient()
+    e = rig.predictor.ekf
+    assert e.drag_coefficient_min <= cd <= e.drag_coefficient_max
+
+
+def test_outlier_moves_the_impact_less_than_2cm_with_gating(rig, sim_tracks):
+    tr = sim_tracks[0]
+    cross = tr.crossing()
+    lens = np.asarray(rig.calibration.lens_offset_m)
+
+    def occlude(k, t, xyz):  # one image ~0.27 s before impact: the ball looks 40 % farther
+        return lens + (xyz - lens) * 1.4 if 0.26 < cross.t_s - t <= 0.28 else xyz
+
+    def run(cfg, hook):
+        ek = EkfPredictor(cfg)
+        r = evaluate_on_track(tr, ek, cfg, rate_hz=50.0, noise=NOISELESS, seed=5,
+                              obs_hook=hook)
+        return error_at(r.records, 0.2), ek.rejected
+
+    ref, _ = run(rig, None)
+    on, rejected = run(rig, occlude)
+    off_cfg = rig.model_copy(deep=True)
+    off_cfg.predictor.gate_enabled = False
+    off, _ = run(off_cfg, occlude)
+    d_on = np.hypot(on.error_x_m - ref.error_x_m, on.error_z_m - ref.error_z_m)
+    d_off = np.hypot(off.error_x_m - ref.error_x_m, off.error_z_m - ref.error_z_m)
+    assert rejected == 1 and d_on < 0.02
+    assert d_off > 0.02 and d_off > 5 * d_on
+
+
+@pytest.mark.skipif(not RECORDED.is_file(), reason="shared recorded tracks not present")
+def test_ekf_does_not_blow_up_on_recorded_tracks(rig):
+    tracks = read_tracks(RECORDED)
+    ek = EkfPredictor(rig)
+    worst = 0.0
+    for tr in tracks:
+        r = evaluate_on_track(tr, ek, rig, noise=NoiseModel(), seed=2)
+        assert r.records, f"track {tr.track_id}: no prediction"
+        for rec in r.records:
+            assert np.isfinite([rec.error_x_m, rec.error_z_m, rec.error_t_s]).all()
+        e = error_at(r.records, 0.2)
+        worst = max(worst, e.error_xz_m)
+        x = ek.state()
+        assert np.all(np.isfinite(x)) and np.all(np.linalg.eigvalsh(ek._ekf.P) > 0)
+    assert worst < 0.15
+
+
+def test_predicted_path_runs_to_the_impact_plane(rig, sim_tracks):
+    ek = EkfPredictor(rig)
+    tr = sim_tracks[0]
+    ts = np.arange(0.0, 0.3, 0.02)
+    feed(ek, ts, [tr.position_at(t) for t in ts], sigma=0.02)
+    path = ek.predicted_path(20)
+    assert len(path) == 20
+    assert np.allclose(path[0], ek.state()[0:3], atol=1e-6)
+    assert abs(path[-1][1]) < 0.02 and abs(path[-1][0] - ek.impact.x_m) < 0.02
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), rel=st.floats(0.002, 0.08), vz=st.floats(-1.0, 3.0),
+       wx=st.floats(-300, 300), n=st.integers(3, 40))
+def test_covariance_stays_symmetric_positive_definite(seed, rel, vz, wx, n):
+    cfg = RigConfig()
+    phys = BallPhysics(cfg.sim.ball, cfg.ball, cfg.table)
+    tr = phys.simulate(BallState(0.0, np.array([0.0, 3.0, 0.15]), np.array([0.2, -6.5, vz]),
+                                 np.array([wx, 0.0, 0.0])), 1.0, 0.02)
+    ek = EkfPredictor(cfg)
+    rng = np.random.default_rng(seed)
+    for t, p in list(zip(tr.t_s, tr.pos_m, strict=True))[:n]:
+        y = max(p[1], 0.2)
+        feed(ek, [t], [p + rng.normal(0.0, rel * y, 3)], sigma=max(0.003, rel * y))
+        if ek._ekf is not None:
+            pm = ek._ekf.P
+            assert np.allclose(pm, pm.T, atol=1e-12)
+            assert np.all(np.linalg.eigvalsh(pm) > 0)
+    if ek.impact is not None:
+        assert np.all(np.linalg.eigvalsh(ek.impact.covariance) >= 0)

@@ -1,0 +1,85 @@
+"""Robot-frame conversion with the delayed robot position, the history, the noise model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.frames import BallMeasurement
+from core.predict.measurements import (
+    RayObservation,
+    RobotHistory,
+    measurement_cov,
+    sigma_along_axis_m,
+    to_robot_frame,
+)
+
+
+def _moving_history(v=(0.5, 0.0, -0.2), t_end=2.0, dt=0.014):
+    h = RobotHistory(maxlen_s=3.0)
+    for t in np.arange(0.0, t_end, dt):
+        h.add(t, np.asarray(v) * t)
+    return h
+
+
+def test_history_interpolates_and_refuses_outside_its_span():
+    h = _moving_history()
+    assert np.allclose(h.at(1.0), [0.5, 0.0, -0.2])
+    assert np.allclose(h.at(0.507), np.array([0.5, 0.0, -0.2]) * 0.507)
+    assert h.at(-0.01) is None and h.at(5.0) is None
+    with pytest.raises(ValueError, match="older than the last"):
+        h.add(0.5, [0, 0, 0])
+    with pytest.raises(ValueError, match="non-finite"):
+        h.add(9.0, [np.nan, 0, 0])
+
+
+def test_history_keeps_only_maxlen():
+    h = RobotHistory(maxlen_s=0.5)
+    for t in np.arange(0.0, 2.0, 0.01):
+        h.add(t, [t, 0, 0])
+    lo, hi = h.span
+    assert hi - lo <= 0.5 + 1e-9 and h.at(1.0) is None
+
+
+def test_conversion_uses_the_delayed_robot_position(rig):
+    h = _moving_history()
+    cam = np.array([0.1, 1.5, 0.05])
+    meas = BallMeasurement(t_capture_s=1.8, xyz_camera=cam)  # camera-clock stamp, unused
+    t_delivered = 1.7
+    obs = to_robot_frame(meas, h, rig, t_delivered_s=t_delivered)
+    t_cap = t_delivered - rig.predictor.camera_robot_delay_s  # 1.56 s
+    lens = np.asarray(rig.calibration.lens_offset_m)
+    expected = cam + np.array([0.5, 0.0, -0.2]) * t_cap + lens
+    assert obs.t_capture_s == pytest.approx(t_cap)
+    assert np.allclose(obs.xyz_robot, expected)
+    # the robot moved 7 cm in X during the delay: using "now" would be that wrong
+    now = cam + np.array([0.5, 0.0, -0.2]) * t_delivered + lens
+    assert abs(now[0] - obs.xyz_robot[0]) == pytest.approx(0.5 * 0.14)
+    assert isinstance(obs, RayObservation) and np.allclose(obs.xyz_robot - obs.lens_xyz_robot,
+                                                           cam)
+
+
+def test_conversion_falls_back_to_capture_stamp_and_refuses_gaps(rig):
+    h = _moving_history()
+    meas = BallMeasurement(t_capture_s=1.0, xyz_camera=np.array([0.0, 2.0, 0.0]))
+    obs = to_robot_frame(meas, h, rig)
+    assert obs.t_capture_s == 1.0 and np.isclose(obs.xyz_robot[0], 0.5)
+    late = BallMeasurement(t_capture_s=9.0, xyz_camera=np.array([0.0, 2.0, 0.0]))
+    assert to_robot_frame(late, h, rig) is None
+    bad = BallMeasurement(t_capture_s=1.0, xyz_camera=np.array([np.nan, 2.0, 0.0]))
+    assert to_robot_frame(bad, h, rig) is None
+
+
+def test_noise_grows_with_distance_and_lies_along_the_ray(rig):
+    assert sigma_along_axis_m(3.0, rig) == pytest.approx(3 * sigma_along_axis_m(1.0, rig))
+    assert sigma_along_axis_m(0.01, rig) == rig.predictor.meas_sigma_floor_m
+    lens = np.array([0.3, 0.0, 0.12])
+    c = np.array([0.6, 2.0, 0.3])
+    obs = RayObservation(0.0, lens + c, sigma_along_axis_m(c[1], rig), lens_xyz_robot=lens)
+    r = measurement_cov(obs, rig)
+    assert np.allclose(r, r.T) and np.all(np.linalg.eigvalsh(r) > 0)
+    w, v = np.linalg.eigh(r)
+    ray = c / np.linalg.norm(c)
+    assert abs(abs(v[:, -1] @ ray) - 1) < 1e-3  # the largest error is along the ray
+    assert np.sqrt(w[-1]) == pytest.approx(rig.predictor.meas_sigma_rel_y * np.linalg.norm(c),
+                                           rel=0.01)
