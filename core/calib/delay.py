@@ -85,14 +85,14 @@ def delay_from_tracks(tracks: Sequence[TrackRecord],
     contrast = float((np.median(cost) - cost[k]) / max(cost[k], 1e-12))
     details = {"rms_m": rms, "contrast": contrast, "n_tracks": len(usable),
                "cost_min": float(cost[k]), "at_edge": k in (0, cand.size - 1)}
-    if k in (0, cand.size - 1):
-        return CalibrationResult("camera_robot_delay_s", est, rms, False,
-                                 "best delay at the edge of the scanned range "
-                                 f"({cand[0]:g}-{cand[-1]:g} s)", "m rms", details)
     if contrast < 0.5:
         return CalibrationResult("camera_robot_delay_s", est, rms, False,
                                  "delay not observable: the fit barely depends on it (move "
                                  "the robot during the recorded tracks)", "m rms", details)
+    if k in (0, cand.size - 1):
+        return CalibrationResult("camera_robot_delay_s", est, rms, False,
+                                 "best delay at the edge of the scanned range "
+                                 f"({cand[0]:g}-{cand[-1]:g} s)", "m rms", details)
     return judge("camera_robot_delay_s", est, rms, quality_unit="m rms", max_quality=0.05,
                  bounds=DELAY_BOUNDS_S, details=details,
                  summary=f"camera-robot delay {est * 1000:.1f} ms from {len(usable)} tracks")

@@ -87,3 +87,49 @@ def optical_axis_from_images(before: np.ndarray, after: np.ndarray, pattern: tup
     q = find_corners(after, pattern)
     h, w = before.shape[:2]
     return optical_axis(p, q, w, h, image_distance_px, kappa)
+
+
+def find_markers(image: np.ndarray, min_area_px: int = 4) -> np.ndarray:
+    """(N, 2) intensity-weighted centroids of bright blobs (Otsu threshold)."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if float(grey.std()) < 3.0:
+        raise CalibrationError("marker image has no contrast (no markers visible)")
+    _, mask = cv2.threshold(grey, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    g = grey.astype(np.float64) - float(np.median(grey))
+    pts = []
+    for i in range(1, n):
+        if stats[i, cv2.CC_STAT_AREA] < min_area_px:
+            continue
+        x, y, w, h = stats[i, :4]
+        if x == 0 or y == 0 or x + w >= grey.shape[1] or y + h >= grey.shape[0]:
+            continue  # cut by the border: centroid biased
+        rr, cc = np.nonzero(lab[y:y + h, x:x + w] == i)
+        wgt = np.maximum(g[y + rr, x + cc], 0)
+        pts.append((float(np.sum(wgt * (cc + x)) / wgt.sum()),
+                    float(np.sum(wgt * (rr + y)) / wgt.sum())))
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+
+
+def match_markers(before: np.ndarray, after: np.ndarray, max_px: float = 60.0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Mutual nearest-neighbour pairs closer than ``max_px``."""
+    if len(before) == 0 or len(after) == 0:
+        raise CalibrationError("no markers found in one of the images")
+    d = np.linalg.norm(before[:, None, :] - after[None, :, :], axis=2)
+    i_best = np.argmin(d, axis=1)
+    j_best = np.argmin(d, axis=0)
+    pairs = [(i, j) for i, j in enumerate(i_best) if j_best[j] == i and d[i, j] < max_px]
+    if not pairs:
+        raise CalibrationError("markers could not be matched between the two images")
+    ii, jj = zip(*pairs, strict=True)
+    return before[list(ii)], after[list(jj)]
+
+
+def optical_axis_from_marker_images(before: np.ndarray, after: np.ndarray,
+                                    image_distance_px: float, kappa: float
+                                    ) -> CalibrationResult:
+    """Images of fixed bright markers before/after the forward move -> (u_n, v_n)."""
+    p, q = match_markers(find_markers(before), find_markers(after))
+    h, w = before.shape[:2]
+    return optical_axis(p, q, w, h, image_distance_px, kappa)

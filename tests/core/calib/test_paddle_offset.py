@@ -1,0 +1,48 @@
+"""Camera-to-paddle offset: a ball at a surveyed point, several robot poses, measured
+through the simulator's renderer + the product's pose estimator (truth: lens_offset_m)."""
+
+import numpy as np
+import pytest
+
+from core.calib.paddle_offset import paddle_offset
+from core.calib.result import CalibrationError
+
+
+def _measure(cfg, ball, lens):
+    from core.pose.monocular import PoseEstimator
+    from core.sim.camera import CameraRenderer
+    from core.vision.blobs import find_blobs
+    from core.vision.classify import HsvThreshold
+    from core.vision.features import blob_features
+
+    cfg.sim.camera.render_background = False
+    cfg.sim.camera.occlusion_rate = 0.0
+    cfg.sim.camera.distractor_rate = 0.0
+    img, _ = CameraRenderer(cfg, 0).render(ball, lens, 0.0)
+    b = find_blobs(HsvThreshold().classify(img))[0]
+    return PoseEstimator(cfg).estimate(blob_features(b), 0.0).xyz_camera
+
+
+def test_offset_recovered_from_rendered_views(rig):
+    ball = np.array([0.05, 1.1, 0.30])
+    off = np.array(rig.camera.lens_offset_m)
+    poses = np.array([[0.0, 0.0, 0.2], [0.1, 0.0, 0.15], [-0.1, 0.0, 0.25], [0.05, 0.0, 0.1],
+                      [-0.05, 0.0, 0.2]])
+    meas = np.array([_measure(rig, ball, p + off) for p in poses])
+    res = paddle_offset(ball, poses, meas)
+    assert res.accepted, res.reason
+    err = np.abs(np.array(res.value) - off)
+    # X, Z from the image position: 5 mm; Y from the monocular range (the pose estimator's
+    # ~2 % depth error at 1.1 m): 3 cm
+    assert err[0] < 0.005 and err[2] < 0.005
+    assert err[1] < 0.03
+
+
+def test_too_few_poses_and_scatter_refused():
+    with pytest.raises(CalibrationError, match="at least 3"):
+        paddle_offset([0, 1, 0], np.zeros((2, 3)), np.zeros((2, 3)))
+    rng = np.random.default_rng(0)
+    r = rng.normal(0, 0.1, (5, 3))
+    m = np.array([0, 1.0, 0.1]) + rng.normal(0, 0.1, (5, 3))  # unrelated to the poses
+    res = paddle_offset([0, 1, 0.3], r, m)
+    assert not res.accepted and "poor quality" in res.reason

@@ -1,0 +1,64 @@
+"""Z_table from bounces (truth: table.z_surface_m of the simulator; the recorded tracks)."""
+
+import numpy as np
+import pytest
+
+from core.calib.result import CalibrationError
+from core.calib.table_height import table_height, tracks_from_csv
+from core.sim.launcher import Launcher
+
+DATA = "/work/shared/data/launcher_tracks.csv"
+
+
+@pytest.fixture(scope="module")
+def sim_tracks():
+    from core.config import load_config
+
+    cfg = load_config()
+    rng = np.random.default_rng(0)
+    out = []
+    for tr in Launcher(cfg, seed=5).tracks(12):
+        t, z = tr.t_s[::4], tr.xyz_m[::4, 2]  # 200 Hz -> 50 Hz camera rate
+        out.append((t, z + rng.normal(0, 0.003, z.shape)))  # 3 mm measurement noise
+    return cfg, out
+
+
+def test_simulated_bounces_give_the_table_within_1_cm(sim_tracks):
+    cfg, tracks = sim_tracks
+    res = table_height(tracks, cfg.ball.radius_m)
+    assert res.accepted, res.reason
+    assert res.value == pytest.approx(cfg.table.z_surface_m, abs=0.01)
+    assert res.details["n_bounces"] >= 5
+
+
+@pytest.mark.skipif(not __import__("os").path.exists(DATA), reason="recorded tracks absent")
+def test_recorded_tracks_give_the_documented_table_height():
+    res = table_height(tracks_from_csv(DATA), 0.020)
+    assert res.accepted, res.reason
+    assert res.value == pytest.approx(-0.15, abs=0.01)
+
+
+def test_no_bounces_refused():
+    t = np.linspace(0, 0.5, 30)
+    z = 0.3 - 4.9 * t**2  # falling, never bouncing
+    with pytest.raises(CalibrationError, match="bounce"):
+        table_height([(t, z)], 0.02)
+
+
+def test_scattered_bounces_refused():
+    rng = np.random.default_rng(1)
+    tracks = []
+    for _ in range(6):
+        zt = rng.uniform(-0.4, 0.1)  # the "table" moves: no consistent height
+        t = np.linspace(0, 0.6, 31)
+        tb = 0.3
+        z = np.where(t < tb, zt + 0.02 + 3.0 * (tb - t) - 4.9 * (tb - t) ** 2 * 0,
+                     zt + 0.02 + 2.5 * (t - tb) - 4.9 * (t - tb) ** 2)
+        tracks.append((t, z))
+    res = table_height(tracks, 0.02)
+    assert not res.accepted and "poor quality" in res.reason
+
+
+def test_bad_track_arrays_refused():
+    with pytest.raises(CalibrationError, match="increase"):
+        table_height([(np.array([0, 1, 1, 2, 3.0]), np.zeros(5))], 0.02)
