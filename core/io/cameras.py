@@ -215,6 +215,7 @@ class SimCamera(Camera):
         self._dropouts: list[tuple[float, float]] = []
         self._truth: deque = deque(maxlen=self.TRUTH_HISTORY)
         self._now_last = -math.inf
+        self._target: Callable[[float, np.ndarray], np.ndarray] | None = None
 
     def __repr__(self) -> str:
         return f"SimCamera(rate={self.cfg.camera.rate_hz} Hz, seed={self.seed})"
@@ -237,6 +238,12 @@ class SimCamera(Camera):
         if not t1_s > t0_s:
             raise ValueError(f"dropout window must have t1 > t0 (got {t0_s}, {t1_s})")
         self._dropouts.append((float(t0_s), float(t1_s)))
+
+    def set_target(self, render_fn: Callable[[float, np.ndarray], np.ndarray] | None) -> None:
+        """Show a calibration object instead of the rally scene: while set, each frame is
+        ``render_fn(t_capture_s, lens_xyz_robot)`` (an HxWx3 uint8 image, e.g. from
+        core.sim.scene_objects); None returns to the normal scene."""
+        self._target = render_fn
 
     def truth_for(self, seq: int):
         """RenderTruth of a recent frame (tests/benchmarks only), or None."""
@@ -275,6 +282,10 @@ class SimCamera(Camera):
         lens_vel = None
         if hasattr(self.scene, "lens_vel_at"):
             lens_vel = self.scene.lens_vel_at(t_cap)
+        if self._target is not None:
+            img = self._target(t_cap, lens)
+            return Frame(image=img, t_capture_s=t_cap, seq=k,
+                         t_delivered_s=t_cap + self.cfg.camera.latency_s)
         if ball is None:
             img, truth = self._renderer.render(None, lens, t_cap)
         else:

@@ -244,3 +244,23 @@ def test_opencv_bad_sources_refused_clearly(rig: RigConfig, tmp_path: Path) -> N
     cam = OpenCVCamera(rig)
     with pytest.raises(CameraConnectionError, match="not connected"):
         cam.read()
+
+
+def test_sim_calibration_target_replaces_the_scene(rig: RigConfig) -> None:
+    from core.sim.camera import optical_axis_pixel
+    from core.sim.scene_objects import render_markers
+
+    scene = FlyingBall()
+    cam = SimCamera(rig, scene)
+    marker = scene.lens + np.array([0.0, 2.0, 0.0])  # straight ahead of the lens
+    cam.set_target(lambda t, lens: render_markers(rig, marker[None, :], lens)[0])
+    with cam:
+        f = cam.read(0.3)
+        g = np.maximum(f.image[..., 0].astype(float) - 40, 0)
+        rows, cols = np.indices(g.shape)
+        col, row = optical_axis_pixel(rig.camera)
+        assert (g * cols).sum() / g.sum() == pytest.approx(col, abs=0.2)
+        assert (g * rows).sum() / g.sum() == pytest.approx(row, abs=0.2)
+        cam.set_target(None)
+        f2 = cam.read(0.4)
+        assert f2.image.std() > 10  # the room is back
