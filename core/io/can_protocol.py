@@ -157,18 +157,22 @@ def _to_signals(p: Payload) -> dict[str, float | int]:
     raise TypeError(f"not a protocol payload: {p!r}")
 
 
+def _xyz(s: dict) -> tuple[float, float, float]:
+    # values are multiples of the 0.1 mm quantum; rounding removes the float residue
+    return round(float(s["x"]), 4), round(float(s["y"]), 4), round(float(s["z"]), 4)
+
+
 def _from_signals(name: str, s: dict) -> Payload:
     if name == "ESTOP":
         return EstopFrame(bool(s["engage"]))
     if name == "FAULT_RESET":
         return FaultResetFrame()
     if name == "HIT_COMMAND":
-        return HitFrame(float(s["delay"]), bool(s["immediate"]), int(s["sequence"]))
+        return HitFrame(round(float(s["delay"]), 4), bool(s["immediate"]), int(s["sequence"]))
     if name == "SETPOINT":
-        return SetpointFrame(float(s["x"]), float(s["y"]), float(s["z"]), int(s["sequence"]))
+        return SetpointFrame(*_xyz(s), int(s["sequence"]))
     if name == "FEEDBACK":
-        return FeedbackFrame(float(s["x"]), float(s["y"]), float(s["z"]), int(s["counter"]),
-                             bool(s["stroke"]))
+        return FeedbackFrame(*_xyz(s), int(s["counter"]), bool(s["stroke"]))
     if name == "STATUS":
         return StatusFrame(NodeState(int(s["state"])), bool(s["estop_engaged"]),
                            bool(s["cause_active"]), FaultCode(int(s["fault_code"])),

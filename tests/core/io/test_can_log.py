@@ -1,0 +1,100 @@
+"""Record a session's CAN traffic (ASC / BLF via python-can) and replay it."""
+
+from __future__ import annotations
+
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from core.clock import SimClock
+from core.config import RigConfig
+from core.frames import Setpoint
+from core.io.can_link import RobotLink, open_bus
+from core.io.can_log import CanRecorder, decode_log, read_log, replay
+from core.io.can_protocol import FeedbackFrame, HostHeartbeatFrame, SetpointFrame
+from core.sim.robot_node import SimRobotNode
+
+
+def session(cfg: RigConfig, path, seconds: float = 0.5) -> CanRecorder:
+    clock = SimClock()
+    rec = CanRecorder(open_bus(cfg.can), path, threaded=False)
+    node = SimRobotNode(cfg, clock=clock)
+    with RobotLink(cfg, clock=clock, threaded=False) as link:
+        while clock.now() < seconds:
+            clock.advance(0.02)
+            node.run_until(clock.now())
+            link.state()
+            link.heartbeat()
+            link.send_setpoint(Setpoint(0.2, 0.0, 0.3, clock.now()))
+            rec.poll()
+    node.close()
+    rec.stop()
+    rec.bus.shutdown()
+    return rec
+
+
+@pytest.fixture
+def cfg():
+    c = RigConfig()
+    c.can.channel = f"log-{uuid.uuid4().hex[:8]}"
+    return c
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+def test_record_and_decode_both_directions(cfg, tmp_path, suffix):
+    path = tmp_path / f"session{suffix}"
+    rec = session(cfg, path)
+    frames, bad = decode_log(path)
+    assert len(frames) == rec.count > 0 and not bad
+    kinds = {type(p) for _, p in frames}
+    assert {FeedbackFrame, SetpointFrame, HostHeartbeatFrame} <= kinds
+    fb = [(t, p) for t, p in frames if isinstance(p, FeedbackFrame)]
+    ts = np.array([t for t, _ in fb])
+    # the 14 ms feedback cadence survives the file (timestamps may be re-based)
+    np.testing.assert_allclose(np.diff(ts), cfg.robot.cycle_s, atol=2e-4)
+    assert fb[-1][1].x_m > 0.1
+
+
+def test_replay_onto_a_bus(cfg, tmp_path):
+    path = tmp_path / "session.blf"
+    rec = session(cfg, path, seconds=0.3)
+    replay_cfg = RigConfig()
+    replay_cfg.can.channel = f"replay-{uuid.uuid4().hex[:8]}"
+    src, dst = open_bus(replay_cfg.can), open_bus(replay_cfg.can)
+    t0 = time.monotonic()
+    n = replay(path, src, realtime=True)
+    elapsed = time.monotonic() - t0
+    got = []
+    while (m := dst.recv(0.0)) is not None:
+        got.append(m)
+    src.shutdown()
+    dst.shutdown()
+    assert n == rec.count == len(got)
+    original = list(read_log(path))
+    assert [m.arbitration_id for m in got] == [m.arbitration_id for m in original]
+    assert [bytes(m.data) for m in got] == [bytes(m.data) for m in original]
+    assert elapsed > 0.15                 # paced by the recorded timestamps (0.3 s session)
+
+
+def test_replay_fast_keeps_timestamps(cfg, tmp_path):
+    path = tmp_path / "s.asc"
+    session(cfg, path, seconds=0.2)
+    other = RigConfig()
+    other.can.channel = f"fast-{uuid.uuid4().hex[:8]}"
+    src, dst = open_bus(other.can), open_bus(other.can)
+    replay(path, src, realtime=False)
+    got = []
+    while (m := dst.recv(0.0)) is not None:
+        got.append(m.timestamp)
+    src.shutdown()
+    dst.shutdown()
+    assert got == [m.timestamp for m in read_log(path)]
+
+
+def test_bad_log_path_and_format(tmp_path):
+    with pytest.raises(ValueError, match="unsupported CAN log format"):
+        list(read_log(tmp_path / "x.mp4"))
+    with pytest.raises(FileNotFoundError):
+        list(read_log(tmp_path / "missing.asc"))

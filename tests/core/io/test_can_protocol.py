@@ -1,0 +1,102 @@
+"""The DBC protocol: strict encode/decode round trips and refusal of bad frames by kind."""
+
+from __future__ import annotations
+
+import can
+import pytest
+from cantools.database.errors import EncodeError
+from hypothesis import given
+from hypothesis import strategies as st
+
+from core.io.can_protocol import (
+    EstopFrame,
+    FaultCode,
+    FaultResetFrame,
+    FeedbackFrame,
+    FrameError,
+    HitFrame,
+    HostHeartbeatFrame,
+    NodeState,
+    Protocol,
+    ResetResult,
+    RobotHeartbeatFrame,
+    SetpointFrame,
+    StatusFrame,
+    load_protocol,
+)
+
+P = load_protocol()
+pos = st.floats(min_value=-2.0, max_value=2.0, allow_nan=False)
+byte = st.integers(0, 255)
+
+
+def roundtrip(payload):
+    return P.decode(P.encode(payload))
+
+
+@given(pos, pos, pos, byte)
+def test_setpoint_roundtrip_at_0_1_mm(x, y, z, seq):
+    out = roundtrip(SetpointFrame(x, y, z, seq))
+    assert abs(out.x_m - x) <= 0.5e-4 + 1e-12 and abs(out.z_m - z) <= 0.5e-4 + 1e-12
+    assert out.sequence == seq
+
+
+@given(pos, pos, pos, byte, st.booleans())
+def test_feedback_roundtrip(x, y, z, c, stroke):
+    out = roundtrip(FeedbackFrame(x, y, z, c, stroke))
+    assert abs(out.y_m - y) <= 0.5e-4 + 1e-12 and out.counter == c and out.stroke == stroke
+
+
+def test_all_other_messages_roundtrip():
+    for p in [EstopFrame(True), EstopFrame(False), FaultResetFrame(),
+              HitFrame(0.1234, False, 7), HitFrame(0.0, True, 255),
+              StatusFrame(NodeState.FAULT, True, False, FaultCode.HEARTBEAT_LOSS,
+                          ResetResult.REFUSED, 12),
+              HostHeartbeatFrame(200), RobotHeartbeatFrame(3, 200)]:
+        assert roundtrip(p) == p
+
+
+def test_strict_encode_refuses_out_of_range():
+    with pytest.raises(EncodeError, match="x"):
+        P.encode(SetpointFrame(2.5, 0.0, 0.0, 0))
+    with pytest.raises(EncodeError):
+        P.encode(HitFrame(7.0, False, 0))
+
+
+def msg(arb, data, **kw):
+    return can.Message(arbitration_id=arb, data=data, is_extended_id=kw.pop("ext", False), **kw)
+
+
+@pytest.mark.parametrize(("frame", "kind"), [
+    (msg(0x110, bytes(7)), "wrong_dlc"),
+    (msg(0x180, bytes(8)), None),
+    (msg(0x7FF, bytes(8)), "unknown_id"),
+    (msg(0x110, bytes(8), ext=True), "unknown_id"),
+    (msg(0x110, bytes([0xFF, 0x7F, 0, 0, 0, 0, 0, 0])), "out_of_range"),   # x = 3.2767 m
+    (msg(0x190, bytes([0x0F, 0, 0, 0])), "out_of_range"),                  # state 15
+    (msg(0x190, bytes([0, 9, 0, 0])), "out_of_range"),                     # fault code 9
+    (msg(0x010, bytes([0x02])), "out_of_range"),                           # engage = 2
+    (msg(0x020, bytes([0x00])), "out_of_range"),                           # request must be 1
+    (can.Message(arbitration_id=0x110, is_remote_frame=True, dlc=8, is_extended_id=False),
+     "decode_error"),
+    (can.Message(is_error_frame=True), "decode_error"),
+])
+def test_bad_frames_refused_by_kind(frame, kind):
+    if kind is None:
+        P.decode(frame)          # a well-formed all-zero feedback frame is fine
+        return
+    with pytest.raises(FrameError) as err:
+        P.decode(frame)
+    assert err.value.kind == kind
+
+
+def test_ids_priorities_and_missing_dbc(tmp_path):
+    assert P.frame_id("ESTOP") < P.frame_id("FAULT_RESET") < P.frame_id("HIT_COMMAND") \
+        < P.frame_id("SETPOINT") < P.frame_id("FEEDBACK")
+    with pytest.raises(FileNotFoundError, match="not found"):
+        Protocol(tmp_path / "nope.dbc")
+    bad = tmp_path / "partial.dbc"
+    bad.write_text('VERSION ""\n\nBU_: HOST\n\nBO_ 16 ESTOP: 1 HOST\n'
+                   ' SG_ engage : 0|8@1+ (1,0) [0|1] "" HOST\n')
+    with pytest.raises(ValueError, match="messages missing"):
+        Protocol(bad)
