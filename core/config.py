@@ -243,6 +243,13 @@ class TracerConfig(_Model):
     max_chi2: Pos = 2.5
     roi_half_size_seed_px: Pos = 40.0
     max_missed_frames: Annotated[int, Field(ge=0, le=100)] = 3
+    # beyond the seed: the fitted vertical acceleration must also reach this fraction of
+    # what gravity gives at the blob's distance (g dt^2 sqrt(m00) / (sqrt(pi) r) px/frame^2);
+    # 0 = only the seed's sign test. Rejects static look-alikes whose fit is flat.
+    min_vert_accel_g: Annotated[float, Field(ge=0, le=2)] = 0.25
+    # beyond the seed: before fitting, rescale each v by Y_i / Y_now (Y from a straight-line
+    # fit of 1/sqrt(m00)) so the approach (v ~ Z / Y) does not bend the parabola.
+    approach_compensation: bool = True
 
 
 class VisionConfig(_Model):

@@ -1,0 +1,253 @@
+"""Pixel classification (SPEC section 3 step 2): is this BGR value a ball pixel?
+
+Two classifiers with one interface, ``classify(image_bgr) -> mask`` (uint8, 255 = ball):
+
+``ColourLUT`` — the seed's supervised segmentation of RGB values. The colour cube is cut
+into ``2^bits`` bins per channel; from labelled ball and background pixels we count the
+class histograms ``H_b``, ``H_g``, smooth them (Gaussian, ``smooth_bins``) and keep, per bin,
+the naive-Bayes likelihood ratio test
+
+    p(c | ball) / p(c | background) > threshold,   p(c | k) = (H_k(c) + eps) / (N_k + eps n)
+
+so a bin never seen in either class stays background. Applying it is one table look-up per
+pixel: ``lut[(b >> s) << 2 bits | (g >> s) << bits | (r >> s)]`` (vectorised numpy).
+
+``HsvThreshold`` — plain ``cv2.inRange`` in OpenCV HSV (H 0-180): the fallback and the
+default when no classifier has been trained.
+
+``ColourLUT.save`` writes an ``.npz`` (the table + JSON metadata) atomically (temporary
+file + ``os.replace``); ``load_classifier`` refuses malformed files with a clear error.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+FORMAT = "pongbot-colour-lut"
+FORMAT_VERSION = 1
+
+
+def check_image(image: np.ndarray) -> None:
+    """Raise ValueError unless ``image`` is an HxWx3 uint8 array."""
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"image must be uint8 BGR, got dtype {image.dtype}")
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image must be HxWx3 BGR, got shape {image.shape}")
+
+
+def _check_pixels(px: np.ndarray, name: str) -> np.ndarray:
+    px = np.asarray(px)
+    if px.ndim != 2 or px.shape[1] != 3:
+        raise ValueError(f"{name} must be an (N, 3) array of BGR values, got shape {px.shape}")
+    if px.size and (np.issubdtype(px.dtype, np.floating) and not np.isfinite(px).all()):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    if px.size and (px.min() < 0 or px.max() > 255):
+        raise ValueError(f"{name} values must lie in 0..255")
+    return px.astype(np.uint8)
+
+
+@dataclass
+class HsvThreshold:
+    """Fallback classifier: lo <= HSV(pixel) <= hi (OpenCV HSV ranges, inclusive)."""
+
+    lo: tuple[int, int, int] = (3, 110, 70)
+    hi: tuple[int, int, int] = (24, 255, 255)
+    kind: str = field(default="hsv", init=False)
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
+        if lo.shape != (3,) or hi.shape != (3,) or (lo > hi).any() or lo.min() < 0:
+            raise ValueError(f"HSV thresholds must be 3 values with lo <= hi: {self.lo} {self.hi}")
+        self._lo = lo.astype(np.uint8)
+        self._hi = hi.astype(np.uint8)
+
+    def classify(self, image_bgr: np.ndarray) -> np.ndarray:
+        """uint8 mask, 255 where the pixel lies inside the HSV box."""
+        hsv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV)
+        return cv2.inRange(hsv, self._lo, self._hi)
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, "lo": list(self.lo), "hi": list(self.hi)}
+
+
+class ColourLUT:
+    """A trained 3-D colour look-up table. ``lut`` has 2^(3 bits) entries, 0 or 255."""
+
+    kind = "lut"
+
+    def __init__(self, lut: np.ndarray, bits: int, meta: dict | None = None):
+        if not 3 <= bits <= 7:
+            raise ValueError(f"bits per channel must be 3..7, got {bits}")
+        lut = np.asarray(lut)
+        n = 1 << (3 * bits)
+        if lut.shape == (1 << bits,) * 3:
+            lut = lut.reshape(-1)
+        if lut.shape != (n,):
+            raise ValueError(
+                f"look-up table must have {n} entries for {bits} bits, got {lut.shape}")
+        self.bits = bits
+        self.shift = 8 - bits
+        self.lut = np.where(lut > 0, 255, 0).astype(np.uint8)
+        self.meta = dict(meta or {})
+
+    # ------------------------------------------------------------------ training
+    @classmethod
+    def train_from_pixels(
+        cls,
+        ball_bgr: np.ndarray,
+        background_bgr: np.ndarray,
+        bits: int = 5,
+        smooth_bins: float = 0.7,
+        threshold: float = 1.0,
+        prior_ball: float | None = 0.5,
+        meta: dict | None = None,
+    ) -> ColourLUT:
+        """Learn the table from labelled BGR values (N x 3 ball, M x 3 background).
+
+        Ball where p(c | ball) P(ball) > threshold p(c | bg) P(bg). ``prior_ball`` None uses
+        the labelled frequencies (P(ball) = N / (N + M): the Bayes rule that minimises the
+        pixel error on the training images -- right for truth masks, whose edge pixels are
+        labelled by coverage); 0.5 weighs the two classes equally (right for a handful of
+        clicked pixels).
+        """
+        ball = _check_pixels(ball_bgr, "ball_bgr")
+        bg = _check_pixels(background_bgr, "background_bgr")
+        if len(ball) < 10:
+            raise ValueError(f"need at least 10 ball pixels to train, got {len(ball)}")
+        if len(bg) < 10:
+            raise ValueError(f"need at least 10 background pixels to train, got {len(bg)}")
+        if prior_ball is None:
+            prior_ball = len(ball) / (len(ball) + len(bg))
+        if not 0 < prior_ball < 1:
+            raise ValueError(f"prior_ball must lie in (0, 1), got {prior_ball}")
+        nb = 1 << bits
+        shape = (nb, nb, nb)
+
+        def hist(px: np.ndarray) -> np.ndarray:
+            q = (px >> (8 - bits)).astype(np.int64)
+            idx = (q[:, 0] << (2 * bits)) | (q[:, 1] << bits) | q[:, 2]
+            h = np.bincount(idx, minlength=nb**3).astype(np.float64).reshape(shape)
+            if smooth_bins > 0:
+                h = gaussian_filter(h, smooth_bins, mode="constant")
+            return h
+
+        hb, hg = hist(ball), hist(bg)
+        eps = 1e-3
+        # p(c | k) = (H_k(c) + eps) / (N_k + eps * n_bins)
+        pb = (hb + eps) / (hb.sum() + eps * hb.size)
+        pg = (hg + eps) / (hg.sum() + eps * hg.size)
+        # decide ball where p(c|ball) P(ball) > threshold * p(c|bg) P(bg), and the bin was
+        # actually populated by ball samples (an unseen colour stays background)
+        ratio_needed = threshold * (1 - prior_ball) / prior_ball
+        lut = (pb > ratio_needed * pg) & (hb > 0.05)
+        info = {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            "n_ball": len(ball),
+            "n_background": len(bg),
+            "bits": bits,
+            "smooth_bins": smooth_bins,
+            "threshold": threshold,
+            "prior_ball": prior_ball,
+            "ball_bins": int(lut.sum()),
+        }
+        info.update(meta or {})
+        return cls(lut.reshape(-1), bits, info)
+
+    @classmethod
+    def train_from_images(
+        cls,
+        images: list[np.ndarray],
+        masks: list[np.ndarray],
+        max_background_per_image: int | None = 200_000,
+        seed: int = 0,
+        exclude_edge: bool = True,
+        **kwargs,
+    ) -> ColourLUT:
+        """Train from images and ball masks (non-zero = ball). With ``exclude_edge`` a
+        2-pixel band around each ball is left out of both classes (hand-drawn masks are
+        unsure there); without it every pixel counts (exact truth masks)."""
+        if len(images) != len(masks) or not images:
+            raise ValueError(f"need as many masks as images (>0): {len(images)} vs {len(masks)}")
+        rng = np.random.default_rng(seed)
+        balls, bgs = [], []
+        k = np.ones((5, 5), np.uint8)
+        for i, (img, m) in enumerate(zip(images, masks, strict=True)):
+            check_image(img)
+            m = np.asarray(m)
+            if m.ndim == 3:
+                m = m[..., 0]
+            if m.shape != img.shape[:2]:
+                raise ValueError(f"mask {i} has shape {m.shape}, image {img.shape[:2]}")
+            ball_m = (m > 0).astype(np.uint8)
+            inner = cv2.erode(ball_m, np.ones((3, 3), np.uint8)) if exclude_edge else ball_m
+            outer = cv2.dilate(ball_m, k) if exclude_edge else ball_m
+            balls.append(img[inner > 0])
+            bg = img[outer == 0]
+            if max_background_per_image is not None and len(bg) > max_background_per_image:
+                bg = bg[rng.choice(len(bg), max_background_per_image, replace=False)]
+            bgs.append(bg)
+        return cls.train_from_pixels(np.concatenate(balls), np.concatenate(bgs), **kwargs)
+
+    # ------------------------------------------------------------------ applying
+    def classify(self, image_bgr: np.ndarray) -> np.ndarray:
+        """uint8 mask (255 = ball), one table look-up per pixel."""
+        q = image_bgr.astype(np.uint16 if self.bits <= 5 else np.uint32) >> self.shift
+        idx = (q[..., 0] << (2 * self.bits)) | (q[..., 1] << self.bits) | q[..., 2]
+        return np.take(self.lut, idx)
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, "bits": self.bits, **self.meta}
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | Path) -> Path:
+        """Write ``path`` (.npz) atomically: a half-written file never replaces a good one."""
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez_compressed(
+                    fh,
+                    lut=(self.lut > 0).astype(np.uint8),
+                    bits=np.int64(self.bits),
+                    meta=np.array(json.dumps(self.meta)),
+                )
+            os.replace(tmp, p)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return p
+
+
+Classifier = ColourLUT | HsvThreshold
+
+
+def load_classifier(path: str | Path) -> ColourLUT:
+    """Load a ``ColourLUT`` written by ``save``; ValueError naming the file on any problem."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such classifier file")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            lut, bits, meta = z["lut"], int(z["bits"]), json.loads(str(z["meta"]))
+    except (OSError, KeyError, ValueError, json.JSONDecodeError) as err:
+        raise ValueError(f"{p}: not a colour classifier file ({err})") from None
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{p}: not a colour classifier file (format {meta.get('format')!r})")
+    try:
+        return ColourLUT(lut, bits, meta)
+    except ValueError as err:
+        raise ValueError(f"{p}: {err}") from None

@@ -1,0 +1,137 @@
+"""Feature extraction and single-set elimination (SPEC section 3 steps 4-5).
+
+Seed eqs. 1-4 per pixel set: m00, centroid (uc, vc) = (m10/m00, m01/m00), bounding box
+w_bb = |Umax - Umin|, h_bb = |Vmax - Vmin|. Single-set criteria (seed section 3, in seed
+pixels, scaled here by s = lambda_p / 366):
+
+    m00 > min_m00_seed_px2 * s^2                 (smaller sets are inaccurate in shape)
+    m00 > (min_fill * max(w_bb, h_bb))^2         (the bounding box is filled enough)
+
+Also the optional second-moment ellipse (seed eqs. 3.9-3.12: a = 2 sqrt(l1/m00),
+b = 2 sqrt(l2/m00)) and, for a ball cut by the image border, a least-squares circle
+through the *visible* part of its outline (the border pixels excluded), which gives the
+centre and radius the truncated m00/centroid cannot (appendix A, partial visibility).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from core.frames import BallFeatures
+from core.vision.blobs import Blob
+
+
+def single_set_ok(blob: Blob, min_m00_px2: float, min_fill: float) -> bool:
+    """The seed's two single-set criteria (thresholds already in this camera's pixels)."""
+    side = max(blob.w_bb_px, blob.h_bb_px)
+    return blob.m00 > min_m00_px2 and blob.m00 > (min_fill * side) ** 2
+
+
+def blob_features(blob: Blob) -> BallFeatures:
+    """The BallFeatures of a blob (raises ValueError on non-finite values)."""
+    f = BallFeatures(m00=blob.m00, col_c=blob.col_c, row_c=blob.row_c,
+                     w_bb_px=blob.w_bb_px, h_bb_px=blob.h_bb_px)
+    check_features(f)
+    return f
+
+
+def check_features(f: BallFeatures) -> None:
+    vals = (f.m00, f.col_c, f.row_c, f.w_bb_px, f.h_bb_px)
+    if not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"non-finite ball features: {f}")
+    if f.m00 <= 0:
+        raise ValueError(f"ball features need m00 > 0, got {f.m00}")
+
+
+@dataclass(frozen=True, slots=True)
+class Ellipse:
+    """Second-moment ellipse: semi-axes a >= b (px), orientation of a (rad, from +col)."""
+
+    col_c: float
+    row_c: float
+    a_px: float
+    b_px: float
+    angle_rad: float
+
+
+def moment_ellipse(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> Ellipse | None:
+    """Ellipse with the mask's second moments, or None for an empty/degenerate set."""
+    m = cv2.moments(mask, binaryImage=True)
+    if m["m00"] <= 0:
+        return None
+    mu20, mu02, mu11 = m["mu20"] / m["m00"], m["mu02"] / m["m00"], m["mu11"] / m["m00"]
+    # eigenvalues of the (normalised) inertia matrix [[mu20, mu11], [mu11, mu02]]
+    tr, det = mu20 + mu02, mu20 * mu02 - mu11 * mu11
+    disc = math.sqrt(max(tr * tr / 4 - det, 0.0))
+    l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 0.0)
+    # a = 2 sqrt(lambda1 / m00) with lambda from the un-normalised moments
+    return Ellipse(
+        col_c=offset[0] + m["m10"] / m["m00"],
+        row_c=offset[1] + m["m01"] / m["m00"],
+        a_px=2 * math.sqrt(l1),
+        b_px=2 * math.sqrt(l2),
+        angle_rad=0.5 * math.atan2(2 * mu11, mu20 - mu02),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class Circle:
+    col_c: float
+    row_c: float
+    radius_px: float
+    n_points: int
+
+
+def fit_circle(points: np.ndarray) -> Circle | None:
+    """Algebraic (Kasa) least-squares circle through (N, 2) points (col, row).
+
+    x^2 + y^2 + D x + E y + F = 0 solved linearly; centre (-D/2, -E/2),
+    radius sqrt(D^2/4 + E^2/4 - F).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 5:
+        return None
+    x, y = pts[:, 0], pts[:, 1]
+    mx, my = x.mean(), y.mean()
+    x, y = x - mx, y - my
+    a = np.column_stack([x, y, np.ones_like(x)])
+    b = -(x * x + y * y)
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    d, e, f = sol
+    r2 = d * d / 4 + e * e / 4 - f
+    if not np.isfinite(r2) or r2 <= 0:
+        return None
+    return Circle(col_c=float(mx - d / 2), row_c=float(my - e / 2),
+                  radius_px=float(math.sqrt(r2)), n_points=len(pts))
+
+
+def visible_outline_circle(
+    blob_mask: np.ndarray, offset: tuple[int, int], width: int, height: int
+) -> Circle | None:
+    """Circle through the outline of a blob cut by the image border.
+
+    ``blob_mask``: uint8 mask of this blob only (a window of the image at ``offset``).
+    Outline points on the image border are dropped (they are the cut, not the ball's
+    edge); the rest (pixel centres of the boundary, moved out by half a pixel on average,
+    hence the + 0.5 on the radius) are fitted with ``fit_circle``. None when fewer than
+    a quarter of the outline is visible.
+    """
+    contours, _ = cv2.findContours(blob_mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    pts = max(contours, key=len).reshape(-1, 2).astype(np.float64)
+    pts[:, 0] += offset[0]
+    pts[:, 1] += offset[1]
+    inner = ((pts[:, 0] > 0) & (pts[:, 0] < width - 1)
+             & (pts[:, 1] > 0) & (pts[:, 1] < height - 1))
+    vis = pts[inner]
+    if len(vis) < max(8, len(pts) // 4):
+        return None
+    c = fit_circle(vis)
+    if c is None:
+        return None
+    return Circle(c.col_c, c.row_c, c.radius_px + 0.5, c.n_points)

@@ -1,0 +1,283 @@
+"""The vision sensor, frame -> focused ball features (SPEC section 3 steps 2-5).
+
+Per image:
+1. search: once a trace is focused, a window (ROI) of half-size roi_half_size_seed_px s
+   (+ the ball's radius) around the trace's predicted position is classified at full
+   resolution; otherwise the whole frame, decimated by ``search_decimation`` (every n-th
+   pixel), and each coarse blob is refined at full resolution in its padded bounding box;
+2. single-set criteria on each full-resolution blob (``core.vision.features``); a blob cut
+   by the image border is judged on the circle through its visible outline (and, with
+   ``pose_correct_border``, that circle replaces its m00/centroid in the focus features);
+3. the tracer links candidates into traces and names the focus.
+
+When the focus is lost for more than max_missed_frames the next image is searched full
+frame. Garbage (wrong dtype/shape) raises ValueError naming the problem; an all-black or
+all-orange image simply gives no focus.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from core.config import REPO_ROOT, CalibrationConfig, RigConfig, TracerConfig, VisionConfig
+from core.frames import BallFeatures, Frame
+from core.vision.blobs import Blob, find_blobs, label_mask
+from core.vision.classify import ColourLUT, HsvThreshold, check_image, load_classifier
+from core.vision.features import (
+    Circle,
+    blob_features,
+    single_set_ok,
+    visible_outline_circle,
+)
+from core.vision.tracer import Candidate, Tracer, TracerResult
+
+
+@dataclass
+class FocusResult:
+    """The focused ball in one image. features: distorted pixel coordinates (border-corrected
+    when ``truncated``); raw_features: the blob as measured."""
+
+    features: BallFeatures
+    trace_id: int
+    chi2: float
+    n_images: int
+    roi_used: bool
+    t_capture_s: float
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    raw_features: BallFeatures | None = None
+    truncated: bool = False
+    seq: int = -1
+
+
+@dataclass(frozen=True)
+class _Ref:
+    """What the pipeline remembers about a candidate (for the focus features/overlay)."""
+
+    blob: Blob
+    circle: Circle | None
+
+
+def resolve_classifier(vcfg: VisionConfig) -> ColourLUT | HsvThreshold:
+    """The configured classifier: the trained LUT file if set, else the HSV thresholds."""
+    if vcfg.classifier_path:
+        p = Path(vcfg.classifier_path)
+        if not p.is_absolute():
+            d = Path(vcfg.data_dir)
+            p = (d if d.is_absolute() else REPO_ROOT / d) / p
+        return load_classifier(p)
+    return HsvThreshold(vcfg.hsv_lo, vcfg.hsv_hi)
+
+
+class VisionPipeline:
+    """Stateful per-camera vision sensor (one instance per image stream)."""
+
+    def __init__(self, cfg: RigConfig):
+        self.width = cfg.camera.width_px
+        self.height = cfg.camera.height_px
+        self.frame_period_s = cfg.camera.frame_period_s
+        self.radius_m = cfg.ball.radius_m
+        self.vcfg = cfg.vision
+        self.cal = cfg.calibration
+        self.scale = self.cal.seed_scale
+        self.classifier: ColourLUT | HsvThreshold = resolve_classifier(self.vcfg)
+        self.tracer = Tracer(cfg.tracer, self.vcfg, self.scale, self.frame_period_s,
+                             self.radius_m)
+        self._overlay: np.ndarray | None = None
+        self._last: TracerResult | None = None
+        self._cfg = cfg
+        self._pose = None
+        self._last_mask: tuple[np.ndarray, tuple[int, int], int] | None = None
+
+    # ------------------------------------------------------------------ operator controls
+    @property
+    def tracer_config(self) -> TracerConfig:
+        return self.tracer.tcfg
+
+    def set_tracer(self, t: TracerConfig | dict) -> None:
+        """New tracer thresholds from the next image on (validated; ValueError keeps the old)."""
+        data = t.model_dump() if isinstance(t, TracerConfig) else dict(t)
+        try:
+            new = TracerConfig.model_validate(data)
+        except Exception as err:
+            raise ValueError(f"tracer settings refused: {err}") from None
+        self.tracer.set_config(new)
+
+    def set_classifier(self, c: ColourLUT | HsvThreshold | str | Path | None) -> None:
+        """A trained LUT (object or .npz path), HSV thresholds, or None = config default."""
+        if c is None:
+            c = resolve_classifier(self.vcfg)
+        elif isinstance(c, str | Path):
+            c = load_classifier(c)
+        elif not isinstance(c, ColourLUT | HsvThreshold):
+            raise ValueError(f"not a classifier: {type(c).__name__}")
+        self.classifier = c
+
+    def set_calibration(self, cal: CalibrationConfig) -> None:
+        self.cal = CalibrationConfig.model_validate(cal.model_dump())
+        self.scale = self.cal.seed_scale
+        self.tracer.scale = self.scale
+
+    def reset(self) -> None:
+        self.tracer.reset()
+        self._overlay = None
+        self._last = None
+
+    def last_overlay(self) -> np.ndarray | None:
+        return self._overlay
+
+    # ------------------------------------------------------------------ search
+    def _thresholds(self) -> tuple[float, float, float]:
+        tc = self.tracer.tcfg
+        return tc.min_m00_seed_px2 * self.scale**2, tc.min_fill, \
+            self.vcfg.max_blob_fraction * self.width * self.height
+
+    def _window_candidates(self, img: np.ndarray, box: tuple[int, int, int, int],
+                           near: tuple[float, float] | None = None) -> list[Candidate]:
+        """Classify img[r0:r1, c0:c1] at full resolution; candidates passing the single-set
+        criteria. ``near``: keep only the blob closest to this point (coarse refinement)."""
+        c0, c1, r0, r1 = box
+        mask = self.classifier.classify(img[r0:r1, c0:c1])
+        n, labels, stats, cents = label_mask(mask)
+        self._last_mask = (mask, (c0, r0), 1)
+        if n <= 1:
+            return []
+        min_m00, min_fill, max_m00 = self._thresholds()
+        labs = range(1, n)
+        if near is not None:
+            d2 = (cents[1:, 0] + c0 - near[0]) ** 2 + (cents[1:, 1] + r0 - near[1]) ** 2
+            d2 = d2 - 1e-3 * stats[1:, cv2.CC_STAT_AREA]  # ties: the larger
+            labs = [int(np.argmin(d2)) + 1]
+        out = []
+        for lab in labs:
+            a = int(stats[lab, cv2.CC_STAT_AREA])
+            if a <= min_m00 or a > max_m00:
+                continue
+            x, y, w, h = (int(v) for v in stats[lab, :4])
+            cx, cy = cents[lab]
+            blob = Blob(float(a), float(c0 + cx), float(r0 + cy), c0 + x, c0 + x + w - 1,
+                        r0 + y, r0 + y + h - 1, lab)
+            circle = None
+            if blob.touches_border(self.width, self.height):
+                bm = (labels[y:y + h, x:x + w] == lab).astype(np.uint8)
+                circle = visible_outline_circle(bm, (c0 + x, r0 + y), self.width, self.height)
+                if circle is None or not self._truncated_ok(blob, circle, min_fill):
+                    continue
+            elif not single_set_ok(blob, min_m00, min_fill):
+                continue
+            out.append(Candidate(blob.col_c, blob.row_c, blob.m00, _Ref(blob, circle)))
+        return out
+
+    def _truncated_ok(self, blob: Blob, c: Circle, min_fill: float) -> bool:
+        """Fill criterion for a blob cut by the border: its pixels cover enough of the part
+        of the fitted circle that lies inside the image (pi R^2 clipped, by rasterising)."""
+        if not (0.5 < c.radius_px < max(self.width, self.height)):
+            return False
+        pad = 2
+        x0 = max(int(c.col_c - c.radius_px) - pad, 0)
+        x1 = min(int(c.col_c + c.radius_px) + pad + 1, self.width)
+        y0 = max(int(c.row_c - c.radius_px) - pad, 0)
+        y1 = min(int(c.row_c + c.radius_px) + pad + 1, self.height)
+        if x0 >= x1 or y0 >= y1:
+            return False
+        m = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.circle(m, (round((c.col_c - x0) * 16), round((c.row_c - y0) * 16)),
+                   round(c.radius_px * 16), 1, -1, cv2.LINE_8, 4)
+        inside = float(m.sum())
+        # seed: m00 > (0.75 w)^2 for a full disc is m00 > 0.716 pi R^2; same share here
+        return inside > 0 and blob.m00 > (min_fill**2 * 4 / math.pi) * inside \
+            and blob.m00 < 1.3 * inside
+
+    def _full_candidates(self, img: np.ndarray) -> list[Candidate]:
+        d = self.vcfg.search_decimation
+        small = img[::d, ::d] if d > 1 else img
+        mask = self.classifier.classify(np.ascontiguousarray(small))
+        self._last_mask = (mask, (0, 0), d)
+        if d == 1:
+            return self._window_candidates(img, (0, self.width, 0, self.height))
+        min_m00, _fill, max_m00 = self._thresholds()
+        coarse = find_blobs(mask, step=d, min_pixels=max(1, int(0.4 * min_m00 / d / d)))
+        coarse = [b for b in coarse if b.m00 <= max_m00][: self.vcfg.max_candidates]
+        out: list[Candidate] = []
+        seen: set[tuple[int, int]] = set()
+        for b in coarse:
+            pad = 2 * d + 1
+            box = (max(b.col_min - pad, 0), min(b.col_max + pad + 1, self.width),
+                   max(b.row_min - pad, 0), min(b.row_max + pad + 1, self.height))
+            for c in self._window_candidates(img, box, near=(b.col_c, b.row_c)):
+                key = (round(c.col), round(c.row))
+                if key not in seen:
+                    seen.add(key)
+                    out.append(c)
+        self._last_mask = (mask, (0, 0), d)
+        return out
+
+    def _roi_box(self, t_s: float) -> tuple[int, int, int, int] | None:
+        f = self.tracer.focus_trace()
+        if f is None or not self.vcfg.roi:
+            return None
+        pc, pr = self.tracer.predict(f, t_s)
+        rad = math.sqrt(max(f.last.m00, 1.0) / math.pi)
+        half = self.tracer.tcfg.roi_half_size_seed_px * self.scale + 1.5 * rad
+        box = (max(int(pc - half), 0), min(int(pc + half) + 1, self.width),
+               max(int(pr - half), 0), min(int(pr + half) + 1, self.height))
+        if box[0] >= box[1] or box[2] >= box[3]:
+            return None
+        return box
+
+    # ------------------------------------------------------------------ per image
+    def process(self, frame: Frame, debug: bool = False) -> FocusResult | None:
+        """Find the focused ball in ``frame``; None = no focus in this image."""
+        t_start = time.perf_counter()
+        img = frame.image
+        check_image(img)
+        if img.shape[:2] != (self.height, self.width):
+            raise ValueError(f"image is {img.shape[1]}x{img.shape[0]}, the camera is "
+                             f"{self.width}x{self.height}")
+        t_s = float(frame.t_capture_s)
+        if not math.isfinite(t_s):
+            raise ValueError(f"t_capture_s must be finite, got {frame.t_capture_s}")
+        box = self._roi_box(t_s)
+        roi_used = box is not None
+        cands = self._window_candidates(img, box) if roi_used else self._full_candidates(img)
+        t_search = time.perf_counter()
+        res = self.tracer.update(t_s, cands)
+        self._last = res
+        t_trace = time.perf_counter()
+        out = None
+        if res.focus is not None and res.point is not None:
+            ref: _Ref = res.point.ref
+            raw = blob_features(ref.blob)
+            feats, truncated = raw, False
+            if ref.circle is not None and self.vcfg.pose_correct_border:
+                c = ref.circle
+                feats = BallFeatures(m00=math.pi * c.radius_px**2, col_c=c.col_c,
+                                     row_c=c.row_c, w_bb_px=2 * c.radius_px,
+                                     h_bb_px=2 * c.radius_px)
+                truncated = True
+            out = FocusResult(
+                features=feats, trace_id=res.focus.id, chi2=res.focus.chi2,
+                n_images=len(res.focus.points), roi_used=roi_used, t_capture_s=t_s,
+                raw_features=raw, truncated=truncated, seq=frame.seq)
+        t_end = time.perf_counter()
+        if out is not None:
+            out.timings_ms = {"search": 1e3 * (t_search - t_start),
+                              "tracer": 1e3 * (t_trace - t_search),
+                              "total": 1e3 * (t_end - t_start)}
+        if debug:
+            from core.pose.monocular import PoseEstimator
+            from core.vision.overlay import draw_overlay
+
+            xyz = None
+            if out is not None:
+                if self._pose is None:
+                    self._pose = PoseEstimator(self._cfg)
+                self._pose.set_calibration(self.cal)
+                xyz = self._pose.estimate(out.features, t_s).xyz_camera
+            self._overlay = draw_overlay(img, self._last_mask, cands, res, out, box, xyz)
+        return out

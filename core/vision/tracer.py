@@ -1,0 +1,293 @@
+"""The tracer (SPEC section 3 step 5): pixel sets linked across images into traces, the
+focus on the trace that looks most like a ball in flight.
+
+Every image, the candidates (pixel sets that passed the single-set criteria) are assigned
+greedily, nearest to the prediction first, to the live traces within the step gates;
+the rest start new traces. A trace missing for more than ``max_missed_frames`` images is
+dropped. Several traces live side by side, so a static orange look-alike is traced too but
+does not take the focus from the ball.
+
+Criteria (TracerConfig; seed pixels scaled by s = lambda_p / 366 at run time):
+
+* steps:   |u_i - u_{i-1}| < max_step_u_seed_px s,  |v_i - v_{i-1}| < max_step_v_seed_px s
+           (times the number of images since the trace was last seen);
+* length:  the current segment has >= min_trace_length points (seed: "length > 3");
+* age:     only points younger than max_trace_age_s (seed: 600 ms) take part in the fit.
+           The seed kills a trace that old; our launcher's slow serves fly longer than
+           600 ms, so here the age bounds a sliding window instead;
+* shape:   a least-squares quadratic v(k) = a + b k + c k^2 over the last ``fit_window``
+           points of the segment (k = time in nominal frame periods), and
+               chi2 = sum_i ((v_i - v_fit(k_i)) / sigma_i)^2 / (n - 3),
+               sigma_i = chi2_sigma_seed_px s + chi2_sigma_rel d_i    (d_i blob diameter)
+           i.e. the residual variance over the assumed centroid noise (reduced chi-square,
+           so ~1 for a perfect parabola seen with that noise); eligible when < max_chi2;
+* acceleration: the seed's v_i - 2 v_{i-1} + v_{i-2} < -0.001 is written for the seed's
+           upward-positive v on the inverted CCD; with our v growing DOWNWARD the falling
+           ball has a positive second difference. We test the fitted 2c (the second
+           difference of the fitted parabola, px/frame^2, less noisy than a raw triple):
+               -(2c) / s < max_vert_accel_seed_px            (seed's sign, translated)
+               2c > min_vert_accel_g * g dt^2 sqrt(m00) / (sqrt(pi) r)   (beyond the seed)
+           the second: gravity's image acceleration at the blob's distance
+           Y = sqrt(pi) r lambda_p / sqrt(m00) is lambda_p g dt^2 / Y px/frame^2;
+* approach: with an eye-in-hand camera v = -lambda_p Z / Y also bends as Y shrinks; with
+           ``approach_compensation`` each v_i is first rescaled to the current distance,
+           v_i Y_i / Y_now, with Y_i from a straight-line fit of 1/sqrt(m00_i) ~ Y_i, which
+           removes that bend (the criteria stay loose on purpose for the camera's own
+           motion);
+* bounce:  at the table the vertical velocity flips, the parabola breaks. A new point that
+           lies more than ``BOUNCE_SIGMA`` sigma ABOVE the segment's prediction (smaller
+           row) starts a new quadratic segment of the same trace; while that segment is
+           shorter than min_trace_length the trace keeps a focus it had (bounce hold),
+           judged by the step gates only.
+
+Focus: among eligible traces the lowest chi2 wins; the current focus keeps it unless
+another trace's chi2 is below ``focus_keep_factor`` times its own (no flicker).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.config import TracerConfig, VisionConfig
+from core.frames import GRAVITY_MPS2
+
+#: a new point this many sigma above the segment's prediction starts a new segment (bounce)
+BOUNCE_SIGMA = 4.0
+#: at most this many traces are kept (the oldest-missed are dropped first)
+MAX_TRACES = 24
+
+
+@dataclass(frozen=True, slots=True)
+class Candidate:
+    """One pixel set offered to the tracer (full-image pixels). ``ref`` is opaque."""
+
+    col: float
+    row: float
+    m00: float
+    ref: object = None
+
+
+@dataclass(slots=True)
+class TracePoint:
+    t_s: float
+    col: float
+    row: float
+    m00: float
+    ref: object = None
+
+
+@dataclass
+class Trace:
+    """A sequence of pixel sets believed to be one object. ``seg_start`` indexes the first
+    point of the current quadratic segment (a bounce starts a new one)."""
+
+    id: int
+    points: list[TracePoint] = field(default_factory=list)
+    seg_start: int = 0
+    missed: int = 0
+    chi2: float = math.inf
+    accel_px: float = 0.0
+    eligible: bool = False
+    bounces: int = 0
+    hit_this_frame: bool = False
+
+    @property
+    def last(self) -> TracePoint:
+        return self.points[-1]
+
+    def segment(self) -> list[TracePoint]:
+        return self.points[self.seg_start:]
+
+
+@dataclass(frozen=True)
+class TracerResult:
+    """focus: the focused trace (None = no ball); point: its newest point when it was seen
+    in this image (None while it is coasting)."""
+
+    focus: Trace | None
+    point: TracePoint | None
+    traces: tuple[Trace, ...]
+
+
+def _fit_quadratic(k: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted least squares y ~ p0 + p1 k + p2 k^2; returns (p0, p1, p2)."""
+    a = np.column_stack([np.ones_like(k), k, k * k]) * w[:, None]
+    sol, *_ = np.linalg.lstsq(a, y * w, rcond=None)
+    return sol
+
+
+class Tracer:
+    """Stateful tracer over a stream of images. Thresholds: ``TracerConfig`` (seed px) and
+    ``VisionConfig``; ``scale`` = lambda_p / 366; ``ball_radius_m`` for the gravity test."""
+
+    def __init__(self, tcfg: TracerConfig, vcfg: VisionConfig, scale: float,
+                 frame_period_s: float, ball_radius_m: float = 0.02):
+        if not (scale > 0 and frame_period_s > 0 and ball_radius_m > 0):
+            raise ValueError("scale, frame_period_s and ball_radius_m must be positive")
+        self.tcfg = tcfg
+        self.vcfg = vcfg
+        self.scale = scale
+        self.dt = frame_period_s
+        self.r = ball_radius_m
+        self.traces: list[Trace] = []
+        self.focus_id: int | None = None
+        self._next_id = 1
+
+    # ------------------------------------------------------------------ config / state
+    def set_config(self, tcfg: TracerConfig) -> None:
+        self.tcfg = TracerConfig.model_validate(tcfg.model_dump())
+
+    def reset(self) -> None:
+        self.traces.clear()
+        self.focus_id = None
+
+    def focus_trace(self) -> Trace | None:
+        return next((t for t in self.traces if t.id == self.focus_id), None)
+
+    # ------------------------------------------------------------------ prediction
+    def predict(self, trace: Trace, t_s: float) -> tuple[float, float]:
+        """Image position (col, row) of ``trace`` at ``t_s``: quadratic (row) / linear (col)
+        extrapolation of the current segment's last points."""
+        seg = trace.segment()[-self.vcfg.fit_window:]
+        if len(seg) < 2:
+            p = trace.last
+            return p.col, p.row
+        k = np.array([(p.t_s - t_s) / self.dt for p in seg])
+        cols = np.array([p.col for p in seg])
+        rows = np.array([p.row for p in seg])
+        w = np.ones_like(k)
+        if len(seg) >= 3:
+            row0 = _fit_quadratic(k, rows, w)[0]
+        else:
+            row0 = rows[-1] - k[-1] * (rows[-1] - rows[-2]) / (k[-1] - k[-2])
+        a = np.column_stack([np.ones_like(k), k])
+        col0 = np.linalg.lstsq(a[-4:], cols[-4:], rcond=None)[0][0]
+        return float(col0), float(row0)
+
+    # ------------------------------------------------------------------ per image
+    def update(self, t_s: float, candidates: list[Candidate]) -> TracerResult:
+        """Feed one image's candidates (captured at ``t_s``); returns the focus."""
+        tc, s = self.tcfg, self.scale
+        for tr in self.traces:
+            tr.hit_this_frame = False
+        # --- association: greedy on the distance to each trace's prediction
+        pairs = []
+        for ti, tr in enumerate(self.traces):
+            pc, pr = self.predict(tr, t_s)
+            gap = tr.missed + 1
+            gu, gv = tc.max_step_u_seed_px * s * gap, tc.max_step_v_seed_px * s * gap
+            for ci, c in enumerate(candidates):
+                if abs(c.col - tr.last.col) < gu and abs(c.row - tr.last.row) < gv:
+                    pairs.append((math.hypot(c.col - pc, c.row - pr), ti, ci))
+        pairs.sort(key=lambda x: x[0])
+        used_t, used_c = set(), set()
+        for _d, ti, ci in pairs:
+            if ti in used_t or ci in used_c:
+                continue
+            used_t.add(ti)
+            used_c.add(ci)
+            self._extend(self.traces[ti], t_s, candidates[ci])
+        # --- unseen traces coast, then die
+        for ti, tr in enumerate(self.traces):
+            if ti not in used_t:
+                tr.missed += 1
+        self.traces = [tr for tr in self.traces if tr.missed <= tc.max_missed_frames]
+        # --- new traces for unclaimed candidates
+        for ci, c in enumerate(candidates):
+            if ci not in used_c:
+                tr = Trace(id=self._next_id, points=[TracePoint(t_s, c.col, c.row, c.m00, c.ref)])
+                tr.hit_this_frame = True
+                self._next_id += 1
+                self.traces.append(tr)
+        if len(self.traces) > MAX_TRACES:
+            self.traces.sort(key=lambda t: (t.id != self.focus_id, t.missed, -len(t.points)))
+            del self.traces[MAX_TRACES:]
+        # --- evaluate and focus
+        for tr in self.traces:
+            self._evaluate(tr, t_s)
+        self._choose_focus()
+        f = self.focus_trace()
+        point = f.last if (f is not None and f.hit_this_frame) else None
+        return TracerResult(focus=f, point=point, traces=tuple(self.traces))
+
+    def _sigma(self, m00: np.ndarray) -> np.ndarray:
+        d = 2 * np.sqrt(np.maximum(m00, 0) / math.pi)
+        return self.vcfg.chi2_sigma_seed_px * self.scale + self.vcfg.chi2_sigma_rel * d
+
+    def _extend(self, tr: Trace, t_s: float, c: Candidate) -> None:
+        seg = tr.segment()
+        if len(seg) >= 3:
+            _pc, pr = self.predict(tr, t_s)
+            sig = float(self._sigma(np.array([c.m00]))[0])
+            if c.row < pr - BOUNCE_SIGMA * sig:
+                # bounce: the ball is above where the falling parabola puts it
+                tr.seg_start = len(tr.points)
+                tr.bounces += 1
+        tr.points.append(TracePoint(t_s, c.col, c.row, c.m00, c.ref))
+        tr.missed = 0
+        tr.hit_this_frame = True
+        # keep memory bounded: the fit never needs more than fit_window + a few points
+        keep = max(self.vcfg.fit_window, self.tcfg.min_trace_length) + 4
+        if tr.seg_start > 0 and len(tr.points) > keep:
+            drop = min(tr.seg_start, len(tr.points) - keep)
+            del tr.points[:drop]
+            tr.seg_start -= drop
+        elif tr.seg_start == 0 and len(tr.points) > 4 * keep:
+            del tr.points[: len(tr.points) - keep]
+
+    def _window(self, tr: Trace, t_s: float) -> list[TracePoint]:
+        seg = tr.segment()[-self.vcfg.fit_window:]
+        return [p for p in seg if t_s - p.t_s < self.tcfg.max_trace_age_s]
+
+    def _evaluate(self, tr: Trace, t_s: float) -> None:
+        """chi2 of the quadratic fit of the (approach-compensated) rows + the criteria."""
+        tc = self.tcfg
+        pts = self._window(tr, t_s)
+        tr.eligible = False
+        tr.chi2 = math.inf
+        if len(pts) < max(tc.min_trace_length, 4):
+            return
+        k = np.array([(p.t_s - pts[-1].t_s) / self.dt for p in pts])
+        rows = np.array([p.row for p in pts])
+        m00 = np.array([p.m00 for p in pts])
+        sig = self._sigma(m00)
+        ratio = np.ones_like(k)
+        if tc.approach_compensation:
+            # 1/sqrt(m00) ~ Y: a straight line through it gives a smooth Y_i / Y_now
+            inv = 1.0 / np.sqrt(m00)
+            line = np.polyfit(k, inv, 1)
+            yfit = np.polyval(line, k)
+            ynow = yfit[-1]
+            if ynow > 0 and (yfit > 0).all():
+                ratio = yfit / ynow
+        v = rows * ratio
+        sig = sig * ratio
+        p = _fit_quadratic(k, v, 1.0 / sig)
+        res = (v - (p[0] + p[1] * k + p[2] * k * k)) / sig
+        tr.chi2 = float(res @ res / (len(pts) - 3))
+        tr.accel_px = float(2 * p[2])
+        # seed: v_i - 2 v_{i-1} + v_{i-2} < -0.001 in its upward-positive v (see docstring)
+        seed_ok = -tr.accel_px / self.scale < tc.max_vert_accel_seed_px
+        g_img = GRAVITY_MPS2 * self.dt**2 * math.sqrt(m00[-1]) / (math.sqrt(math.pi) * self.r)
+        grav_ok = tr.accel_px >= tc.min_vert_accel_g * g_img
+        tr.eligible = bool(seed_ok and grav_ok and tr.chi2 < tc.max_chi2)
+
+    def _in_bounce_hold(self, tr: Trace) -> bool:
+        return (tr.bounces > 0 and len(tr.segment()) < max(self.tcfg.min_trace_length, 4)
+                and tr.missed == 0)
+
+    def _choose_focus(self) -> None:
+        cur = self.focus_trace()
+        elig = [t for t in self.traces if t.eligible]
+        best = min(elig, key=lambda t: t.chi2) if elig else None
+        if cur is not None and (cur.eligible or self._in_bounce_hold(cur)):
+            if (best is not None and best.id != cur.id and cur.eligible
+                    and best.chi2 < self.vcfg.focus_keep_factor * cur.chi2):
+                self.focus_id = best.id
+            return
+        if cur is not None and cur.missed > 0 and best is None:
+            return  # coasting through a short dropout (it dies after max_missed_frames)
+        self.focus_id = best.id if best is not None else None

@@ -1,0 +1,119 @@
+"""Colour classification: LUT training/apply/persist, HSV fallback, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.vision.classify import ColourLUT, HsvThreshold, check_image, load_classifier
+
+ORANGE = (20, 110, 240)
+GREY = (120, 120, 120)
+BLUE = (200, 80, 30)
+
+
+def _pixels(colour, n, rng, sigma=6):
+    return np.clip(np.array(colour) + rng.normal(0, sigma, (n, 3)), 0, 255).astype(np.uint8)
+
+
+@pytest.fixture
+def lut() -> ColourLUT:
+    rng = np.random.default_rng(0)
+    bg = np.concatenate([_pixels(GREY, 3000, rng), _pixels(BLUE, 3000, rng)])
+    return ColourLUT.train_from_pixels(_pixels(ORANGE, 2000, rng), bg)
+
+
+def test_lut_separates_trained_colours(lut):
+    img = np.zeros((4, 6, 3), np.uint8)
+    img[:2] = ORANGE
+    img[2:, :3] = GREY
+    img[2:, 3:] = BLUE
+    m = lut.classify(img)
+    assert m.dtype == np.uint8 and m.shape == (4, 6)
+    assert (m[:2] == 255).all() and (m[2:] == 0).all()
+
+
+def test_unseen_colour_is_background(lut):
+    img = np.full((2, 2, 3), (0, 255, 0), np.uint8)  # pure green: never labelled
+    assert (lut.classify(img) == 0).all()
+
+
+def test_lut_matches_per_pixel_lookup(lut):
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
+    m = lut.classify(img)
+    q = img.astype(int) >> lut.shift
+    idx = (q[..., 0] << 10) | (q[..., 1] << 5) | q[..., 2]
+    assert np.array_equal(m, lut.lut[idx])
+
+
+def test_six_bit_table_indexes_without_overflow():
+    rng = np.random.default_rng(2)
+    lut6 = ColourLUT.train_from_pixels(_pixels((250, 250, 250), 500, rng),
+                                       _pixels(GREY, 500, rng), bits=6)
+    img = np.full((2, 2, 3), 250, np.uint8)
+    assert (lut6.classify(img) == 255).all()
+
+
+def test_train_from_images_and_masks():
+    img = np.full((40, 40, 3), GREY, np.uint8)
+    img[10:20, 10:20] = ORANGE
+    mask = np.zeros((40, 40), np.uint8)
+    mask[10:20, 10:20] = 255
+    lut = ColourLUT.train_from_images([img], [mask])
+    out = lut.classify(img)
+    assert out[15, 15] == 255 and out[30, 30] == 0
+    with pytest.raises(ValueError, match="mask 0 has shape"):
+        ColourLUT.train_from_images([img], [mask[:10]])
+
+
+def test_save_load_roundtrip_atomic(tmp_path, lut):
+    p = lut.save(tmp_path / "sub" / "lut.npz")
+    back = load_classifier(p)
+    assert np.array_equal(back.lut, lut.lut) and back.bits == lut.bits
+    assert back.meta["n_ball"] == 2000
+    assert [f.name for f in p.parent.iterdir()] == ["lut.npz"]  # no temp file left
+
+
+def test_load_refuses_garbage(tmp_path):
+    p = tmp_path / "bad.npz"
+    p.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a colour classifier"):
+        load_classifier(p)
+    with pytest.raises(ValueError, match="no such classifier"):
+        load_classifier(tmp_path / "missing.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(ValueError, match="not a colour classifier"):
+        load_classifier(tmp_path / "other.npz")
+
+
+def test_training_input_validated():
+    good = np.zeros((20, 3), np.uint8)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        ColourLUT.train_from_pixels(np.zeros((20, 2)), good)
+    with pytest.raises(ValueError, match="at least 10 ball"):
+        ColourLUT.train_from_pixels(good[:3], good)
+    with pytest.raises(ValueError, match=r"0\.\.255"):
+        ColourLUT.train_from_pixels(np.full((20, 3), 300), good)
+    with pytest.raises(ValueError, match="NaN"):
+        ColourLUT.train_from_pixels(np.full((20, 3), np.nan), good)
+
+
+def test_hsv_threshold_fallback():
+    hsv = HsvThreshold((3, 110, 70), (24, 255, 255))
+    img = np.zeros((2, 2, 3), np.uint8)
+    img[0] = ORANGE
+    img[1] = GREY
+    m = hsv.classify(img)
+    assert (m[0] == 255).all() and (m[1] == 0).all()
+    with pytest.raises(ValueError, match="lo <= hi"):
+        HsvThreshold((30, 0, 0), (10, 255, 255))
+
+
+def test_check_image_refuses_wrong_input():
+    with pytest.raises(ValueError, match="uint8"):
+        check_image(np.zeros((4, 4, 3), np.float32))
+    with pytest.raises(ValueError, match="HxWx3"):
+        check_image(np.zeros((4, 4), np.uint8))
+    with pytest.raises(ValueError, match="numpy array"):
+        check_image([[1, 2, 3]])
