@@ -332,15 +332,20 @@ class CameraRenderer:
         blobs = [b.xyz_robot for b in (*w.people, *w.distractors)]
         self._n_blobs = len(blobs)
         self._world_pts = np.vstack([*allp, np.asarray(blobs)])
-        pad = 32
-        sigma = self.fx.noise_sigma
-        noise = rng.normal(0.0, sigma, size=(self.h + pad, self.w + pad, 3)) if sigma > 0 else \
-            np.zeros((self.h + pad, self.w + pad, 3))
-        noise = np.clip(np.rint(noise), -255, 255)
+        self._pad = 32
+        self._flicker_phase = rng.uniform(0, 2 * math.pi)
+        self._make_noise(self.fx.noise_sigma)
+
+    def _make_noise(self, sigma: float) -> None:
+        """Precomputed Gaussian noise tile (split into + and - parts for saturating uint8
+        add/subtract); each frame uses it at a pseudo-random offset."""
+        rng = np.random.default_rng([self.seed, 7])
+        shape = (self.h + self._pad, self.w + self._pad, 3)
+        noise = np.clip(np.rint(rng.normal(0.0, sigma, size=shape)), -255, 255) if sigma > 0 \
+            else np.zeros(shape)
         self._noise_pos = np.clip(noise, 0, 255).astype(np.uint8)
         self._noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
-        self._pad = pad
-        self._flicker_phase = rng.uniform(0, 2 * math.pi)
+        self._noise_sigma = sigma
 
     # ------------------------------------------------------------------ helpers
     def _frame_index(self, t_s: float) -> int:
@@ -604,6 +609,8 @@ class CameraRenderer:
             g = 1.0 + amp * math.sin(2 * math.pi * self.fx.flicker_hz * t_s + self._flicker_phase)
             truth.flicker_gain = g
             cv2.convertScaleAbs(img, dst=img, alpha=g)
+        if self.fx.noise_sigma != self._noise_sigma:
+            self._make_noise(self.fx.noise_sigma)
         if self.fx.noise_sigma > 0:
             ox = int(hash_u01(self.seed, k, 31) * self._pad)
             oy = int(hash_u01(self.seed, k, 32) * self._pad)
