@@ -61,6 +61,9 @@ INERTIA_FACTOR = 2.0 / 3.0
 NET_OVERHANG_M = 0.1525
 #: The floor lies this far below the table surface (ITTF table height 76 cm).
 FLOOR_BELOW_TABLE_M = 0.76
+#: simulate_many integrates batches larger than this as arrays (a numpy step costs about as
+#: much as 30-50 single-ball float steps).
+VECTORISE_MIN = 40
 #: Fraction of the Y velocity the net gives back when it stops the ball (``step`` only).
 NET_REBOUND = 0.05
 
@@ -365,15 +368,18 @@ class BallPhysics:
 
     # ---------------------------------------------------------------- many balls (arrays)
     def simulate_many(self, states0: list[BallState], t_end_s: float, sample_dt_s: float,
-                      y_stop_m: float = -0.5, max_bounces: int | None = None
+                      y_stop_m: float = -0.5, vectorise: bool | None = None
                       ) -> list[Trajectory]:
         """``simulate`` for a batch of balls at once (vectorised over balls; same physics,
         same stop rules). Each ball starts at its own ``t_s`` and is sampled on its own
-        grid; ``t_end_s`` is absolute, as in ``simulate``. ``max_bounces``: stop a ball
-        at the first sample after that many bounces (None: no limit)."""
+        grid; ``t_end_s`` is absolute, as in ``simulate``. vectorise: integrate the batch as
+        numpy arrays (None: when there are more than ``VECTORISE_MIN`` balls; below that
+        the per-ball float loop of ``simulate`` is faster)."""
         K = len(states0)
         if K == 0:
             return []
+        if not (K > VECTORISE_MIN if vectorise is None else vectorise):
+            return [self.simulate(s, t_end_s, sample_dt_s, y_stop_m) for s in states0]
         if sample_dt_s <= 0:
             raise ValueError(f"sample_dt_s must be > 0, got {sample_dt_s}")
         n_sub, h = self._substeps(sample_dt_s)
@@ -386,7 +392,6 @@ class BallPhysics:
         buf[0] = S
         n_rec = np.ones(K, dtype=int)
         net_sample: dict[int, tuple[float, np.ndarray]] = {}
-        n_bounce = np.zeros(K, dtype=int)
         bounces: list[list] = [[] for _ in range(K)]
         v_in: list[list] = [[] for _ in range(K)]
         hit = np.zeros(K, dtype=bool)
@@ -424,7 +429,6 @@ class BallPhysics:
                                 (out[0][m], out[1][m], out[2][m]),
                                 (out[3][m], out[4][m], out[5][m])))
                             v_in[o].append((cv[0][m], cv[1][m], cv[2][m]))
-                            n_bounce[o] += 1
                 cross = ((py > ny) != (N[1] > ny)) & ~done_net
                 if cross.any():
                     i = np.flatnonzero(cross)
@@ -448,8 +452,6 @@ class BallPhysics:
             n_rec[ids[live]] = k + 2
             stop = (done_net | (S[1] < y_stop_m) | (S[2] < self.z_floor)
                     | (tk >= t_end_s - 1e-12))
-            if max_bounces is not None:
-                stop |= n_bounce[ids] >= max_bounces
             if stop.any():
                 keep = ~stop
                 S, ids = S[:, keep], ids[keep]
@@ -478,6 +480,15 @@ class BallPhysics:
         kd, km, g, sq = self.kd, self.km, self.g, np.sqrt
         zc, h = self.z_contact, (self.dt_max if dt_s is None else dt_s)
         K = pos0.shape[1]
+        if K <= VECTORISE_MIN:
+            xy = np.full((2, K), np.nan)
+            tl = np.full(K, np.nan)
+            for i in range(K):
+                r = self._land1(*map(float, pos0[:, i]), *map(float, vel0[:, i]),
+                                *map(float, spin[:, i]), h, t_max_s)
+                if r is not None:
+                    xy[0, i], xy[1, i], tl[i] = r
+            return xy, tl
         S = np.vstack([pos0, vel0]).astype(np.float64)
         W = np.asarray(spin, dtype=np.float64)
         ids = np.arange(K)
@@ -503,3 +514,17 @@ class BallPhysics:
             else:
                 S = N
         return xy, tl
+
+    def _land1(self, px, py, pz, vx, vy, vz, wx, wy, wz, h, t_max_s):
+        """``land_many`` for one ball on floats: (x, y, t) of the landing or None."""
+        kd, km, g, sq = self.kd, self.km, self.g, math.sqrt
+        zc = self.z_contact
+        for k in range(math.ceil(t_max_s / h)):
+            n = _rk4(px, py, pz, vx, vy, vz, wx, wy, wz, h, kd, km, g, sq)
+            if pz >= zc > n[2]:
+                az = _accel(vx, vy, vz, wx, wy, wz, kd, km, g, sq)[2]
+                tau = _contact_time(pz - zc, vz, az, h, sq)
+                c = _rk4(px, py, pz, vx, vy, vz, wx, wy, wz, tau, kd, km, g, sq)
+                return c[0], c[1], k * h + tau
+            px, py, pz, vx, vy, vz = n
+        return None

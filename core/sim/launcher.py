@@ -43,7 +43,7 @@ TRACK_END_Y_M = -0.3
 #: RK4 step of the aiming flights (s); the kept shot is re-simulated at sim.ball.dt_s.
 NEWTON_DT_S = 0.002
 #: Candidates solved together at least (more per batch is nearly free: it is vectorised).
-MIN_BATCH = 32
+MIN_BATCH = 4
 #: Flight-time limit for one shot (s).
 MAX_FLIGHT_S = 4.0
 
@@ -53,7 +53,9 @@ class ShotKind:
     """Ranges one kind of shot is drawn from (uniformly). Spins in rev/s: top (+ topspin,
     - backspin) and side (about Z, random sign). height: launch height above the table
     surface. depth: bounce target as a fraction of the robot's half, 0 = near edge,
-    1 = net. high_arc: aim with the high (lob) solution."""
+    1 = net. high_arc: aim with the high (lob) solution. elev_deg: when set, the launch
+    elevation is drawn from this range and the *speed* is solved for (it must then fall in
+    speed_mps), which makes short balls slow, as pushes are."""
 
     name: str
     weight: float
@@ -63,17 +65,18 @@ class ShotKind:
     height_m: tuple[float, float]
     depth: tuple[float, float]
     high_arc: bool = False
+    elev_deg: tuple[float, float] | None = None
 
 
 KINDS: tuple[ShotKind, ...] = (
     ShotKind("drive", 0.25, (7.0, 11.0), (10.0, 35.0), (0.0, 10.0), (0.15, 0.45), (0.1, 0.7)),
     ShotKind("topspin", 0.20, (6.0, 10.0), (35.0, 60.0), (0.0, 10.0), (0.10, 0.50), (0.1, 0.7)),
-    ShotKind("backspin", 0.20, (4.0, 7.0), (-50.0, -10.0), (0.0, 10.0), (0.05, 0.30),
-             (0.2, 0.9)),
+    ShotKind("backspin", 0.20, (3.0, 8.0), (-50.0, -10.0), (0.0, 10.0), (0.05, 0.30),
+             (0.2, 0.95), elev_deg=(8.0, 35.0)),
     ShotKind("sidespin", 0.15, (5.0, 9.0), (-15.0, 25.0), (20.0, 50.0), (0.10, 0.40),
              (0.1, 0.8)),
-    ShotKind("lob", 0.10, (5.0, 8.0), (10.0, 40.0), (0.0, 10.0), (0.30, 1.00), (0.05, 0.5),
-             high_arc=True),
+    ShotKind("lob", 0.10, (5.0, 10.0), (10.0, 40.0), (0.0, 10.0), (0.30, 1.00),
+             (0.05, 0.5), high_arc=True, elev_deg=(45.0, 65.0)),
     ShotKind("smash", 0.10, (10.0, 13.0), (0.0, 20.0), (0.0, 5.0), (0.60, 1.10), (0.1, 0.6)),
 )
 KIND_NAMES = tuple(k.name for k in KINDS)
@@ -104,6 +107,8 @@ class _Candidate:
     target: tuple[float, float]
     theta0: float
     phi0: float
+    by_speed: bool = False
+    speed_range: tuple[float, float] = (0.0, math.inf)
 
 
 class Launcher:
@@ -162,8 +167,9 @@ class Launcher:
         rng = np.random.default_rng([self.seed, index])
         lc, tb = self.lcfg, self.cfg.table
         kind = KINDS[int(rng.choice(len(KINDS), p=self._kind_p))]
-        speed = float(rng.uniform(*self._range(kind.speed_mps, lc.speed_min_mps,
-                                               lc.speed_max_mps)))
+        speed_range = self._range(kind.speed_mps, lc.speed_min_mps, lc.speed_max_mps)
+        speed = float(rng.uniform(*speed_range))
+        elev = math.radians(float(rng.uniform(*kind.elev_deg))) if kind.elev_deg else None
         top = float(rng.uniform(*kind.top_rps))
         side = float(rng.uniform(*kind.side_rps)) * (1.0 if rng.random() < 0.5 else -1.0)
         tilt = rng.normal(0.0, 0.15, size=2)  # rad, random axis tilt
@@ -189,10 +195,13 @@ class Launcher:
             w *= lc.spin_max_rps / mag
         elif lc.spin_max_rps == 0:
             w = np.zeros(3)
-        theta = _parabola_elevation(speed, math.hypot(xb - x0, y0 - yb),
-                                    z0 - self.physics.z_contact, kind.high_arc)
+        dist, drop = math.hypot(xb - x0, y0 - yb), z0 - self.physics.z_contact
+        if elev is None:
+            theta = _parabola_elevation(speed, dist, drop, kind.high_arc)
+        else:
+            theta, speed = elev, _parabola_speed(elev, dist, drop)
         return _Candidate(index, kind, speed, 2 * math.pi * w, np.array([x0, y0, z0]),
-                          (xb, yb), theta, phi)
+                          (xb, yb), theta, phi, elev is not None, speed_range)
 
     def _reject(self, why: str) -> None:
         self.rejected[why] = self.rejected.get(why, 0) + 1
@@ -200,21 +209,23 @@ class Launcher:
     def _solve(self, cands: list[_Candidate]) -> list[Shot]:
         """Shoot all candidates onto their targets, verify the full flights, keep the good."""
         self.candidates_tried += len(cands)
-        ok = [c for c in cands if math.isfinite(c.theta0)]
+        ok = [c for c in cands if math.isfinite(c.theta0) and math.isfinite(c.speed)]
         for _ in range(len(cands) - len(ok)):
             self._reject("too slow to reach")
         if not ok:
             return []
-        theta = np.array([c.theta0 for c in ok])
-        phi = np.array([c.phi0 for c in ok])
-        theta, phi, conv = self._newton(ok, theta, phi)
+        theta, speed, phi, conv = self._newton(ok)
         states, keep = [], []
-        for c, th, ph, cv in zip(ok, theta, phi, conv, strict=True):
+        for c, th, sp, ph, cv in zip(ok, theta, speed, phi, conv, strict=True):
             if not cv:
                 self._reject("no aim found")
                 continue
-            v0 = c.speed * np.array([math.sin(ph) * math.cos(th), -math.cos(ph) * math.cos(th),
-                                     math.sin(th)])
+            if not c.speed_range[0] <= sp <= c.speed_range[1]:
+                self._reject("speed out of range")
+                continue
+            c.speed = float(sp)
+            v0 = sp * np.array([math.sin(ph) * math.cos(th), -math.cos(ph) * math.cos(th),
+                                math.sin(th)])
             states.append(BallState(0.0, c.pos0, v0, c.spin_radps))
             keep.append(c)
         trajs = self.physics.simulate_many(states, MAX_FLIGHT_S, self.sample_dt_s,
@@ -229,33 +240,46 @@ class Launcher:
                               c.index, tr))
         return shots
 
-    def _newton(self, cands: list[_Candidate], theta: np.ndarray, phi: np.ndarray,
-                tol_m: float = 1e-3, max_iter: int = 8):
-        """Damped Newton on landing(theta, phi) = target for all candidates at once: the
-        step delta = -J^-1 r (J by forward differences) is scaled by a per-candidate factor
-        lam that halves whenever the miss grows (the step is then retried) and doubles back
-        toward 1 after a success."""
+    def _newton(self, cands: list[_Candidate], tol_m: float = 1e-3, max_iter: int = 8):
+        """Damped Newton on landing(q, phi) = target for all candidates at once, where q is
+        the elevation theta (speed fixed) or, for ``by_speed`` candidates, the speed
+        (elevation fixed). The step delta = -J^-1 r (J by forward differences) is scaled by
+        a per-candidate factor lam that halves whenever the miss grows (the step is then
+        retried from the best point) and doubles back toward 1 after a success.
+        Returns (theta, speed, phi, converged)."""
         K = len(cands)
         pos0 = np.array([c.pos0 for c in cands]).T
         spin = np.array([c.spin_radps for c in cands]).T
-        speed = np.array([c.speed for c in cands])
         target = np.array([c.target for c in cands]).T
+        by_speed = np.array([c.by_speed for c in cands])
+        theta = np.array([c.theta0 for c in cands])
+        speed = np.array([c.speed for c in cands])
+        # the unknowns: q (theta or speed) and phi
+        q = np.where(by_speed, speed, theta)
+        phi = np.array([c.phi0 for c in cands])
+        eps = np.where(by_speed, 1e-3, 1e-4)
+        q_step = np.where(by_speed, 1.5, 0.15)
+        q_lo, q_hi = np.where(by_speed, 0.5, -0.8), np.where(by_speed, 25.0, 1.45)
         active = np.ones(K, dtype=bool)
         conv = np.zeros(K, dtype=bool)
         best_err = np.full(K, np.inf)
-        best = np.vstack([theta, phi])
+        best = np.vstack([q, phi])
         step = np.zeros((2, K))
         lam = np.ones(K)
-        eps = 1e-4
+
+        def velocity(idx, qq, pp):
+            th = np.where(by_speed[idx], theta[idx], qq)
+            sp = np.where(by_speed[idx], qq, speed[idx])
+            return sp * np.array([np.sin(pp) * np.cos(th), -np.cos(pp) * np.cos(th), np.sin(th)])
+
         for _ in range(max_iter):
             i = np.flatnonzero(active)
             if len(i) == 0:
                 break
-            th = np.concatenate([theta[i], theta[i] + eps, theta[i]])
-            ph = np.concatenate([phi[i], phi[i], phi[i] + eps])
-            sp = np.tile(speed[i], 3)
-            v = sp * np.array([np.sin(ph) * np.cos(th), -np.cos(ph) * np.cos(th), np.sin(th)])
-            xy, _tl = self.physics.land_many(np.tile(pos0[:, i], 3), v, np.tile(spin[:, i], 3),
+            i3 = np.tile(i, 3)
+            qq = np.concatenate([q[i], q[i] + eps[i], q[i]])
+            pp = np.concatenate([phi[i], phi[i], phi[i] + eps[i]])
+            xy, _tl = self.physics.land_many(pos0[:, i3], velocity(i3, qq, pp), spin[:, i3],
                                              t_max_s=MAX_FLIGHT_S, dt_s=NEWTON_DT_S)
             n = len(i)
             f0, f1, f2 = xy[:, :n], xy[:, n:2 * n], xy[:, 2 * n:]
@@ -265,7 +289,7 @@ class Launcher:
             err = np.where(finite, err, np.inf)
             done = err < tol_m
             conv[i[done]] = True
-            best[:, i[done]] = theta[i[done]], phi[i[done]]
+            best[:, i[done]] = q[i[done]], phi[i[done]]
             active[i[done]] = False
             lost = ~finite & np.isinf(best_err[i])  # the first guess does not even land
             active[i[lost]] = False
@@ -273,7 +297,7 @@ class Launcher:
             # a worse point: go back to the best one with half the step
             wi = i[worse]
             lam[wi] *= 0.5
-            theta[wi] = best[0, wi] + lam[wi] * step[0, wi]
+            q[wi] = best[0, wi] + lam[wi] * step[0, wi]
             phi[wi] = best[1, wi] + lam[wi] * step[1, wi]
             active[wi[lam[wi] < 1e-3]] = False
             go = ~done & ~worse & finite
@@ -281,21 +305,24 @@ class Launcher:
                 continue
             g = i[go]
             best_err[g] = err[go]
-            best[:, g] = theta[g], phi[g]
+            best[:, g] = q[g], phi[g]
             lam[g] = np.minimum(1.0, 2.0 * lam[g])
-            # J = d(landing xy)/d(theta, phi); Newton step  delta = -J^-1 r
-            j11, j21 = (f1[0] - f0[0]) / eps, (f1[1] - f0[1]) / eps
-            j12, j22 = (f2[0] - f0[0]) / eps, (f2[1] - f0[1]) / eps
+            # J = d(landing xy)/d(q, phi); Newton step  delta = -J^-1 r
+            e = eps[i]
+            j11, j21 = (f1[0] - f0[0]) / e, (f1[1] - f0[1]) / e
+            j12, j22 = (f2[0] - f0[0]) / e, (f2[1] - f0[1]) / e
             det = j11 * j22 - j12 * j21
-            det = np.where(np.abs(det) > 1e-9, det, np.nan)
-            dth = -(j22 * r[0] - j12 * r[1]) / det
+            det = np.where(np.abs(det) > 1e-12, det, np.nan)
+            dq = -(j22 * r[0] - j12 * r[1]) / det
             dph = -(-j21 * r[0] + j11 * r[1]) / det
-            step[0, g] = np.clip(dth[go], -0.15, 0.15)
+            step[0, g] = np.clip(dq[go], -q_step[g], q_step[g])
             step[1, g] = np.clip(dph[go], -0.10, 0.10)
-            theta[g] = np.clip(best[0, g] + lam[g] * step[0, g], -0.8, 1.45)
+            q[g] = np.clip(best[0, g] + lam[g] * step[0, g], q_lo[g], q_hi[g])
             phi[g] = best[1, g] + lam[g] * step[1, g]
-            active[g[~np.isfinite(theta[g] + phi[g])]] = False
-        return best[0], best[1], conv
+            active[g[~np.isfinite(q[g] + phi[g])]] = False
+        theta_out = np.where(by_speed, theta, best[0])
+        speed_out = np.where(by_speed, best[0], speed)
+        return theta_out, speed_out, best[1], conv
 
     def _check(self, c: _Candidate, tr: Trajectory) -> str:
         """Why a flight is not a valid shot ('' when it is)."""
@@ -333,6 +360,13 @@ def _parabola_elevation(v: float, dist_m: float, drop_m: float, high: bool) -> f
         return math.nan
     root = (dist_m + math.sqrt(disc)) if high else (dist_m - math.sqrt(disc))
     return math.atan(root / (2 * a))
+
+
+def _parabola_speed(theta: float, dist_m: float, drop_m: float) -> float:
+    """Drag-free launch speed at elevation ``theta`` that lands ``dist_m`` away and
+    ``drop_m`` lower: v^2 = g d^2 / (2 cos^2(theta) (d tan(theta) + drop)); NaN if none."""
+    den = 2 * math.cos(theta) ** 2 * (dist_m * math.tan(theta) + drop_m)
+    return math.sqrt(9.81 * dist_m * dist_m / den) if den > 0 else math.nan
 
 
 def shot_track(track_id: int, tr: Trajectory, end_y_m: float = TRACK_END_Y_M) -> Track:

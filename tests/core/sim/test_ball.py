@@ -188,7 +188,7 @@ CASES = [
 
 def test_batched_and_scalar_integrators_agree(rig):
     p = physics(rig)
-    many = p.simulate_many(CASES, 2.0, 0.005)
+    many = p.simulate_many(CASES, 2.0, 0.005, vectorise=True)
     for s0, b in zip(CASES, many, strict=True):
         a = p.simulate(s0, 2.0, 0.005)
         assert a.hit_net == b.hit_net
@@ -231,3 +231,26 @@ def test_state_at_interpolates_and_splits_at_the_bounce(rig):
     assert coarse.state_at(tb + 1e-4).vel_mps[2] > 0 > coarse.state_at(tb - 1e-4).vel_mps[2]
     with pytest.raises(ValueError):
         coarse.state_at(coarse.t_s[-1] + 0.01)
+
+
+def test_landing_search_scalar_and_vectorised_agree(rig):
+    p = physics(rig)
+    rng = np.random.default_rng(0)
+    K = 50  # > VECTORISE_MIN: the array path; each column again alone: the float path
+    pos = np.stack([rng.uniform(-0.5, 0.5, K), rng.uniform(2.9, 3.4, K),
+                    rng.uniform(0.0, 0.5, K)])
+    vel = np.stack([rng.uniform(-1, 1, K), rng.uniform(-10, -4, K), rng.uniform(-1, 3, K)])
+    spin = rng.uniform(-300, 300, (3, K))
+    xy, tl = p.land_many(pos, vel, spin, dt_s=0.002)
+    for i in range(0, K, 7):
+        xy1, tl1 = p.land_many(pos[:, i:i + 1], vel[:, i:i + 1], spin[:, i:i + 1], dt_s=0.002)
+        np.testing.assert_allclose(xy1[:, 0], xy[:, i], atol=1e-9)
+        assert tl1[0] == pytest.approx(tl[i], abs=1e-12)
+    # the landing is where the full simulation first reaches the contact height (the same
+    # flight moved 5 m to the side, where there is no table: the forces ignore position)
+    s0 = state(pos[:, 0] + [5.0, 0, 0], vel[:, 0], spin[:, 0])
+    tr = p.simulate(s0, 3.0, 0.001, y_stop_m=-10)
+    zc = rig.table.z_surface_m + rig.ball.radius_m
+    k = np.flatnonzero(tr.pos_m[:, 2] < zc)[0]
+    assert tr.t_s[k - 1] <= tl[0] <= tr.t_s[k]
+    np.testing.assert_allclose(tr.state_at(tl[0]).pos_m[:2], xy[:, 0] + [5.0, 0], atol=1e-6)
