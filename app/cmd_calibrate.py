@@ -1,0 +1,220 @@
+"""``pongbot calibrate PROCEDURE ...``: run one calibration procedure (``core.calib``) on
+given files or, by default, on data the simulator renders for it, print the result and
+whether it was accepted (exit 0) or refused with the reason (exit 3). ``--save DIR`` stores
+an accepted result as a new calibration version (``app.calib_store``) under DIR.
+
+Procedures: image-distance, distortion, optical-axis, table-height, delay, colour, offset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+PROCS = ("image-distance", "distortion", "optical-axis", "table-height", "delay", "colour",
+         "offset")
+#: CalibrationConfig fields a procedure's result may be saved into.
+STORABLE = {"image_distance_px", "kappa", "optical_axis_px", "lens_offset_m", "table_z_m"}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("procedure", choices=PROCS)
+    p.add_argument("--image", help="image file (image-distance, colour)")
+    p.add_argument("--images", nargs="+", help="checkerboard image files (distortion)")
+    p.add_argument("--before", help="image before the forward move (optical-axis)")
+    p.add_argument("--after", help="image after the forward move (optical-axis)")
+    p.add_argument("--length", type=float, default=0.60, help="bar length Lc (m)")
+    p.add_argument("--distance", type=float, default=0.90, help="bar distance Yc (m)")
+    p.add_argument("--pattern", default="9x6", help="checkerboard inner corners CxR")
+    p.add_argument("--square", type=float, default=0.025, help="checkerboard square (m)")
+    p.add_argument("--tracks", help="track CSV (table-height)")
+    p.add_argument("--report", help="identification report.json (delay)")
+    p.add_argument("--ball", nargs="+", default=[], help="ball clicks col,row (colour)")
+    p.add_argument("--background", nargs="+", default=[],
+                   help="background clicks col,row (colour)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save", help="calibration data dir: store an accepted result")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def _read_image(path: str) -> np.ndarray:
+    import cv2
+
+    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    if img is None:
+        raise FileNotFoundError(f"{path}: not a readable image")
+    return img
+
+
+def _pairs(items: list[str], what: str) -> np.ndarray:
+    try:
+        return np.array([[float(v) for v in s.split(",")] for s in items]).reshape(-1, 2)
+    except ValueError:
+        raise ValueError(f"{what}: give clicks as col,row (e.g. 320,240)") from None
+
+
+def _image_distance(cfg, a):
+    from core.calib.image_distance import image_distance_from_image
+    from core.sim.scene_objects import render_bar
+
+    img = (_read_image(a.image) if a.image else
+           render_bar(cfg, a.length, a.distance, width_m=0.02, noise_sigma=2.0,
+                      seed=a.seed).image)
+    cal = cfg.calibration
+    return image_distance_from_image(img, a.length, a.distance, kappa=cal.kappa,
+                                     lambda_guess_px=cal.image_distance_px)
+
+
+def _pattern(a) -> tuple[int, int]:
+    try:
+        c, r = (int(v) for v in a.pattern.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--pattern must look like 9x6, got {a.pattern!r}") from None
+    return c, r
+
+
+def _distortion(cfg, a):
+    from core.calib.distortion import distortion_from_images
+    from core.sim.camera import pixel_rays
+    from core.sim.scene_objects import board_rotation, render_checkerboard
+
+    pat = _pattern(a)
+    if a.images:
+        imgs = [_read_image(p) for p in a.images]
+    else:
+        poses = [((320, 240), 0.8, (0, 0, 0)), ((190, 150), 0.8, (25, -20, 10)),
+                 ((450, 330), 0.8, (-25, 20, -10)), ((450, 150), 0.85, (15, 25, 0)),
+                 ((190, 330), 0.85, (-20, -25, 20))]
+        imgs = []
+        for (col, row), depth, (tx, tz, rr) in poses:
+            d = pixel_rays(np.array([col]), np.array([row]), cfg.camera)[0]
+            imgs.append(render_checkerboard(cfg, d / d[1] * depth, board_rotation(tx, tz, rr),
+                                            inner_corners=pat, square_m=a.square,
+                                            supersample=2, noise_sigma=2.0,
+                                            seed=a.seed).image)
+    return distortion_from_images(imgs, pat, a.square, cfg.calibration.image_distance_px)
+
+
+def _optical_axis(cfg, a):
+    from core.calib.optical_axis import optical_axis_from_marker_images
+    from core.sim.scene_objects import render_markers
+
+    if a.before and a.after:
+        b, f = _read_image(a.before), _read_image(a.after)
+    else:
+        lens0 = np.array([0.0, 0.0, 0.32])
+        xs, zs = np.meshgrid([-0.5, -0.2, 0.2, 0.5], [-0.35, 0.0, 0.35])
+        mk = np.stack([xs.ravel(), np.full(xs.size, 2.5), lens0[2] + zs.ravel()], 1)
+        b, _ = render_markers(cfg, mk, lens0, noise_sigma=2.0, seed=a.seed)
+        f, _ = render_markers(cfg, mk, lens0 + np.array([0, 0.4, 0]), noise_sigma=2.0,
+                              seed=a.seed + 1)
+    cal = cfg.calibration
+    return optical_axis_from_marker_images(b, f, cal.image_distance_px, cal.kappa)
+
+
+def _table_height(cfg, a):
+    from core.calib.table_height import table_height, tracks_from_csv
+    from core.sim.launcher import Launcher
+
+    if a.tracks:
+        tracks = tracks_from_csv(a.tracks)
+    else:
+        rng = np.random.default_rng(a.seed)
+        step = max(1, round(cfg.sim.launcher.sample_rate_hz / cfg.camera.rate_hz))
+        tracks = [(tr.t_s[::step], tr.xyz_m[::step, 2] + rng.normal(0, 0.003,
+                                                                    tr.t_s[::step].shape))
+                  for tr in Launcher(cfg, seed=a.seed).tracks(12)]
+    return table_height(tracks, cfg.ball.radius_m)
+
+
+def _delay(cfg, a):
+    from core.calib.delay import delay_from_identification
+
+    if not a.report:
+        raise ValueError("delay: give --report DIR/report.json from `pongbot identify` "
+                         "(the simulated identification measures it)")
+    rep = json.loads(Path(a.report).read_text(encoding="utf-8"))
+    try:
+        ax = next(iter(rep["axes"].values()))
+        cam, rob = ax["H_camera"]["delay_s"], ax["H_robot"]["delay_s"]
+    except (KeyError, StopIteration, TypeError):
+        raise ValueError(f"{a.report}: not an identification report") from None
+    return delay_from_identification(cam, rob)
+
+
+def _colour(cfg, a):
+    from core.calib.colour import pixels_at, train_colour
+    from core.sim.camera import CameraRenderer
+
+    if a.image:
+        img = _read_image(a.image)
+        ball, bg = _pairs(a.ball, "--ball"), _pairs(a.background, "--background")
+    else:
+        img, truth = CameraRenderer(cfg, a.seed).render(np.array([0.0, 1.0, 0.3]),
+                                                        np.array([0.0, 0.0, 0.32]), 0.0)
+        c, r = truth.centre_px
+        ball = np.array([(c, r), (c - 4, r), (c + 4, r), (c, r - 4), (c, r + 4)])
+        g = np.random.default_rng(a.seed).uniform([0, 0], [639, 479], (80, 2))
+        bg = g[np.hypot(g[:, 0] - c, g[:, 1] - r) > 40]
+    res, _lut = train_colour(pixels_at(img, ball), pixels_at(img, bg))
+    return res
+
+
+def _offset(cfg, a):
+    from core.calib.paddle_offset import paddle_offset
+    from core.pose.monocular import PoseEstimator
+    from core.sim.camera import CameraRenderer
+    from core.vision.blobs import find_blobs
+    from core.vision.classify import HsvThreshold
+    from core.vision.features import blob_features
+
+    ball = np.array([0.05, 1.1, 0.30])
+    off = np.array(cfg.camera.lens_offset_m)  # the simulator's physical camera
+    poses = np.array([[0.0, 0.0, 0.2], [0.1, 0.0, 0.15], [-0.1, 0.0, 0.25],
+                      [0.05, 0.0, 0.1], [-0.05, 0.0, 0.2]])
+    cfg.sim.camera.occlusion_rate = 0.0
+    cfg.sim.camera.distractor_rate = 0.0
+    ren, pose, cls = CameraRenderer(cfg, a.seed), PoseEstimator(cfg), HsvThreshold()
+    meas = []
+    for i, p in enumerate(poses):
+        img, _ = ren.render(ball, p + off, i * cfg.camera.frame_period_s)
+        blobs = find_blobs(cls.classify(img))
+        meas.append(pose.estimate(blob_features(blobs[0]), 0.0).xyz_camera if blobs
+                    else np.full(3, np.nan))
+    return paddle_offset(ball, poses, np.array(meas))
+
+
+RUNNERS = {"image-distance": _image_distance, "distortion": _distortion,
+           "optical-axis": _optical_axis, "table-height": _table_height, "delay": _delay,
+           "colour": _colour, "offset": _offset}
+
+
+def run(args: argparse.Namespace) -> int:
+    from core.calib.result import CalibrationError, CalibrationResult
+    from core.config import load_config
+
+    cfg = load_config(args.config)
+    try:
+        res = RUNNERS[args.procedure](cfg, args)
+    except CalibrationError as err:
+        res = CalibrationResult(args.procedure, None, float("nan"), False, str(err))
+    if args.json:
+        print(json.dumps(res.as_dict(), default=float))
+    else:
+        print(res.summary())
+        for k, v in res.details.items():
+            print(f"  {k}: {v}")
+    if res.accepted and args.save:
+        if res.parameter not in STORABLE:
+            print(f"(not saved: {res.parameter} is not part of the calibration section)")
+        else:
+            from app.calib_store import CalibrationStore
+
+            store = CalibrationStore(Path(args.save), cfg.calibration)
+            cal = store.active().model_copy(update={res.parameter: res.value})
+            saved = store.save(cal, note=f"pongbot calibrate {args.procedure}")
+            print(f"saved as calibration version {saved.version}")
+    return 0 if res.accepted else 3

@@ -1,0 +1,27 @@
+"""``pongbot identify``: a short run writes the report, the summary and the Bode PNGs."""
+
+import json
+
+from app.cli import main
+
+
+def test_identify_writes_report_summary_and_plots(tmp_path, capsys):
+    out = tmp_path / "ident"
+    rc = main(["identify", "--duration", "25", "--axes", "x", "--plain-background",
+               "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "H_robot" in text and "rod resonance" in text
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["experiment"]["samples"] == 25 * 50
+    assert 0.02 < rep["axes"]["x"]["H_robot"]["delay_s"] < 0.06
+    assert (out / "summary.txt").read_text().startswith("White-noise identification")
+    for name in ("S", "H_tot", "H_robot", "H_camera"):
+        png = out / f"bode_x_{name}.png"
+        assert png.stat().st_size > 10_000
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_axes_refused(tmp_path, capsys):
+    assert main(["identify", "--duration", "25", "--axes", "y", "--out", str(tmp_path)]) == 1
+    assert "--axes" in capsys.readouterr().err
