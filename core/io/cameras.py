@@ -233,6 +233,11 @@ class SimCamera(Camera):
     def disconnect(self) -> None:
         self._renderer = None
 
+    @property
+    def renderer(self):
+        """The CameraRenderer (None until connected)."""
+        return self._renderer
+
     def inject_dropout(self, t0_s: float, t1_s: float) -> None:
         """Frames captured in [t0_s, t1_s) are lost (cable pulled, driver hiccup)."""
         if not t1_s > t0_s:

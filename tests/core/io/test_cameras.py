@@ -264,3 +264,22 @@ def test_sim_calibration_target_replaces_the_scene(rig: RigConfig) -> None:
         cam.set_target(None)
         f2 = cam.read(0.4)
         assert f2.image.std() > 10  # the room is back
+
+
+def test_opencv_stream_that_fails_is_reopened(rig: RigConfig, tmp_path: Path) -> None:
+    """A stream whose reads fail (here: a file opened as a stream URL reaching its end) is
+    released and reopened with back-off; frames flow again."""
+    path = tmp_path / "stream.avi"
+    write_video(path, 3)
+    rig.camera.source = StreamSource(type="stream", url=str(path))
+    cam = OpenCVCamera(rig)
+    with cam:
+        t0, seqs = time.monotonic(), []
+        while time.monotonic() - t0 < 2.0 and cam.stats.reconnects < 2:
+            f = cam.read()
+            if f is not None:
+                seqs.append(f.seq)
+            time.sleep(0.005)
+        assert cam.stats.reconnects >= 2
+        assert "reconnecting" in (cam.stats.last_error or "")
+    assert len(seqs) >= 2 and seqs == sorted(set(seqs))
