@@ -15,7 +15,7 @@ def test_sim_tracks_writes_a_readable_file_and_a_summary(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "wrote 5 tracks" in text
     for word in ("kinds:", "launch speed", "spin rev/s", "bounce x", "bounce y",
-                 "crossing x", "crossing z", "inside the workspace", "s wall"):
+                 "crossing x", "crossing z", "inside the workspace", "s wall", "physics:"):
         assert word in text
     # the same seed gives the same file
     again = tmp_path / "again.csv"
