@@ -34,6 +34,7 @@ benchmarks only; the product never reads it).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -136,6 +137,37 @@ def pixel_rays(cols: np.ndarray, rows: np.ndarray, cam: CameraConfig) -> np.ndar
     s = np.stack([xu, np.ones_like(xu), -yu], axis=-1)  # sensor-frame direction
     d = s @ ccd_rotation(cam)  # M^T s, row-vector form
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+@functools.lru_cache(maxsize=8)
+def _ray_lut(w: int, h: int, lam: float, kappa: float, rz: float, rx: float
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Per-pixel unit rays (x, y, z planes, float32, read-only; shared by every renderer of
+    the same camera) and the angle between neighbouring rays at the centre (rad/px)."""
+    cam = CameraConfig(width_px=w, height_px=h, image_distance_px=lam, kappa=kappa,
+                       ccd_rot_z_deg=rz, ccd_rot_x_deg=rx)
+    cols, rows = np.meshgrid(np.arange(w), np.arange(h))
+    rays = pixel_rays(cols, rows, cam).astype(np.float32)
+    planes = tuple(np.ascontiguousarray(rays[..., i]) for i in range(3))
+    for p in planes:
+        p.flags.writeable = False
+    c, r = w // 2, h // 2
+    rad_per_px = float(np.arccos(np.clip(np.dot(rays[r, c], rays[r, c + 1]), -1, 1)))
+    return planes[0], planes[1], planes[2], rad_per_px
+
+
+@functools.lru_cache(maxsize=4)
+def _noise_tiles(h: int, w: int, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """A precomputed Gaussian noise tile split into its + and - parts (for saturating uint8
+    add/subtract); each frame uses it at a pseudo-random offset (read-only, shared)."""
+    rng = np.random.default_rng(7)
+    noise = np.clip(np.rint(rng.normal(0.0, sigma, size=(h, w, 3))), -255, 255) if sigma > 0 \
+        else np.zeros((h, w, 3))
+    pos = np.clip(noise, 0, 255).astype(np.uint8)
+    neg = np.clip(-noise, 0, 255).astype(np.uint8)
+    pos.flags.writeable = False
+    neg.flags.writeable = False
+    return pos, neg
 
 
 # --------------------------------------------------------------------------- randomness
@@ -311,14 +343,9 @@ class CameraRenderer:
         self.seed = int(seed)
         self.h, self.w = self.cam.height_px, self.cam.width_px
         self._m = ccd_rotation(self.cam)
-        cols, rows = np.meshgrid(np.arange(self.w), np.arange(self.h))
-        rays = pixel_rays(cols, rows, self.cam).astype(np.float32)
-        self._rx = np.ascontiguousarray(rays[..., 0])
-        self._ry = np.ascontiguousarray(rays[..., 1])
-        self._rz = np.ascontiguousarray(rays[..., 2])
-        # angle between neighbouring pixel rays near the centre (rad per px)
-        c, r = self.w // 2, self.h // 2
-        self._rad_per_px = float(np.arccos(np.clip(np.dot(rays[r, c], rays[r, c + 1]), -1, 1)))
+        self._rx, self._ry, self._rz, self._rad_per_px = _ray_lut(
+            self.w, self.h, self.cam.image_distance_px, self.cam.kappa,
+            self.cam.ccd_rot_z_deg, self.cam.ccd_rot_x_deg)
         rng = np.random.default_rng(self.seed)
         self._world = _World(cfg, rng)
         self._plain = np.empty((self.h, self.w, 3), np.uint8)
@@ -337,14 +364,8 @@ class CameraRenderer:
         self._make_noise(self.fx.noise_sigma)
 
     def _make_noise(self, sigma: float) -> None:
-        """Precomputed Gaussian noise tile (split into + and - parts for saturating uint8
-        add/subtract); each frame uses it at a pseudo-random offset."""
-        rng = np.random.default_rng([self.seed, 7])
-        shape = (self.h + self._pad, self.w + self._pad, 3)
-        noise = np.clip(np.rint(rng.normal(0.0, sigma, size=shape)), -255, 255) if sigma > 0 \
-            else np.zeros(shape)
-        self._noise_pos = np.clip(noise, 0, 255).astype(np.uint8)
-        self._noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
+        self._noise_pos, self._noise_neg = _noise_tiles(self.h + self._pad,
+                                                        self.w + self._pad, float(sigma))
         self._noise_sigma = sigma
 
     # ------------------------------------------------------------------ helpers
