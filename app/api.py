@@ -24,8 +24,10 @@ from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.calib_store import CalibrationStore
 from app.hub import TelemetryHub
@@ -42,6 +44,7 @@ from app.routes import (
     telemetry,
     tracer,
 )
+from app.schemas import ErrorResponse
 from app.settings import Settings
 from app.supervisor import Supervisor
 from core.config import RigConfig
@@ -115,6 +118,9 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
                     "calibration, configuration, e-stop, live telemetry and preview. "
                     "Watching is open; changing state needs the X-Operator-Token header.",
         lifespan=lifespan,
+        responses={400: {"model": ErrorResponse, "description": "body not decodable"},
+                   422: {"model": ErrorResponse,
+                         "description": "invalid request; detail names the field"}},
     )
 
     @app.exception_handler(RequestValidationError)
@@ -124,8 +130,54 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
             "detail": _format_errors(errs),
             "errors": [{"loc": list(e.get("loc", ())), "msg": e.get("msg")} for e in errs]})
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # Allow: every method of every route on this path
+            methods = set()
+            for router in ROUTERS:
+                for route in router.routes:
+                    regex = getattr(route, "path_regex", None)
+                    if regex is not None and regex.match(request.url.path):
+                        methods |= set(getattr(route, "methods", ()) or ())
+            if methods:
+                headers["Allow"] = ", ".join(sorted(methods))
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code,
+                            headers=headers)
+
     for r in ROUTERS:
         app.include_router(r)
+
+    def openapi() -> dict:
+        """The generated document, with discriminator tags marked required in every variant
+        (pydantic leaves a defaulted tag optional, but the discriminated union needs it)."""
+        if app.openapi_schema is None:
+            spec = get_openapi(title=app.title, version=app.version,
+                               description=app.description, routes=app.routes)
+            comps = spec.get("components", {}).get("schemas", {})
+
+            def walk(node) -> None:
+                if isinstance(node, dict):
+                    disc = node.get("discriminator")
+                    if isinstance(disc, dict):
+                        tag = disc.get("propertyName")
+                        for ref in (disc.get("mapping") or {}).values():
+                            target = comps.get(ref.rsplit("/", 1)[-1])
+                            if target is not None and tag:
+                                req = target.setdefault("required", [])
+                                if tag not in req:
+                                    req.append(tag)
+                    for v in node.values():
+                        walk(v)
+                elif isinstance(node, list):
+                    for v in node:
+                        walk(v)
+
+            walk(spec)
+            app.openapi_schema = spec
+        return app.openapi_schema
+
+    app.openapi = openapi
 
     @app.get("/", include_in_schema=False)
     def index() -> FileResponse:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictStr
 
 from core.config import CalibrationConfig, TracerConfig
 from core.telemetry import Mode
@@ -23,16 +23,6 @@ class ModeResponse(_Body):
     modes: list[Mode] = Field(default_factory=lambda: list(Mode))
 
 
-def _optional_fields(model: type[BaseModel]) -> dict[str, Any]:
-    return {name: (f.annotation | None, None) for name, f in model.model_fields.items()}
-
-
-#: Any subset of the tracer thresholds (every field of TracerConfig, all optional); the
-#: merged result is validated by TracerConfig and the operator ranges.
-TracerPatch = create_model("TracerPatch", __config__=ConfigDict(extra="forbid"),
-                           **_optional_fields(TracerConfig))
-
-
 class SliderRange(_Body):
     kind: Literal["float", "int", "bool"] = "float"
     min: float
@@ -48,12 +38,12 @@ class TracerResponse(_Body):
 class CalibrationIn(_Body):
     """A new calibration. ``version``/``created`` are assigned by the store."""
 
-    image_distance_px: float = Field(gt=10, le=100_000)
-    kappa: float = Field(ge=-1.0, le=1.0)
-    optical_axis_px: tuple[float, float]
-    lens_offset_m: tuple[float, float, float]
-    table_z_m: float
-    note: str = Field("", max_length=200)
+    image_distance_px: StrictFloat = Field(gt=10, le=100_000)
+    kappa: StrictFloat = Field(ge=-1.0, le=1.0)
+    optical_axis_px: tuple[StrictFloat, StrictFloat]
+    lens_offset_m: tuple[StrictFloat, StrictFloat, StrictFloat]
+    table_z_m: StrictFloat
+    note: StrictStr = Field("", max_length=200)
 
 
 class CalibrationVersion(_Body):
@@ -100,3 +90,12 @@ class StatusResponse(_Body):
     dev_mode: bool
     viser_port: int | None
     calibration_version: int
+
+
+class ErrorResponse(BaseModel):
+    """Every 4xx/5xx body: ``detail`` names the field and the reason, e.g.
+    "body.mode: Input should be 'idle', ..." or "tracer.min_fill: ... outside ...";
+    ``errors`` lists request-validation problems one by one."""
+
+    detail: str
+    errors: list[dict[str, Any]] | None = None

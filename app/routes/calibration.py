@@ -12,13 +12,15 @@ from fastapi import APIRouter, HTTPException
 
 from app.calib_store import CalibrationError
 from app.routes.deps import AUTH_RESPONSES, Operator, StoreDep, SupervisorDep, loop_call
-from app.schemas import CalibrationIn, CalibrationResponse
+from app.schemas import CalibrationIn, CalibrationResponse, ErrorResponse
 from core.config import CalibrationConfig
 
 router = APIRouter(prefix="/api/calibration", tags=["calibration"])
 
-_ERR = {**AUTH_RESPONSES, 404: {"description": "no such version"},
-        409: {"description": "refused (loop or store)"}, 503: {"description": "loop down"}}
+_ERR = {**AUTH_RESPONSES,
+        404: {"description": "no such version", "model": ErrorResponse},
+        409: {"description": "refused (loop or store)", "model": ErrorResponse},
+        503: {"description": "loop down", "model": ErrorResponse}}
 
 
 def _respond(store) -> CalibrationResponse:

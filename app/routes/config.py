@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+import asyncio
+
+from fastapi import APIRouter, HTTPException, Request
+from pydantic import ValidationError
 
 from app.routes.deps import AUTH_RESPONSES, Operator, SupervisorDep, loop_call
+from app.schemas import ErrorResponse
 from core.config import RigConfig
 
 router = APIRouter(prefix="/api/config", tags=["config"])
@@ -16,11 +20,23 @@ def get_config(sup: SupervisorDep) -> RigConfig:
 
 
 @router.put("", response_model=RigConfig,
-            responses={**AUTH_RESPONSES, 422: {"description": "invalid (names the key)"},
-                       409: {"description": "refused by the loop"},
-                       503: {"description": "loop not running"}})
-def put_config(body: RigConfig, sup: SupervisorDep, _op: Operator) -> RigConfig:
-    """Replace the running configuration (validated; unknown keys refused). The loop takes
-    it on the next frame; it is also what a restarted loop starts with."""
-    loop_call(sup.apply_config, body)
+            openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
+                "schema": {"$ref": "#/components/schemas/RigConfig"}}}}},
+            responses={**AUTH_RESPONSES,
+                       422: {"description": "invalid (names the key)", "model": ErrorResponse},
+                       409: {"description": "refused by the loop", "model": ErrorResponse},
+                       503: {"description": "loop not running", "model": ErrorResponse}})
+async def put_config(request: Request, sup: SupervisorDep, _op: Operator) -> RigConfig:
+    """Replace the running configuration: a full RigConfig, validated strictly (unknown keys
+    refused, no type coercion). The loop takes it on the next frame (or refuses, 409, e.g.
+    camera/CAN changes that need a restart); it is also what a restarted loop starts with."""
+    raw = await request.body()
+    try:
+        body = RigConfig.model_validate_json(raw, strict=True)
+    except ValidationError as err:
+        detail = "; ".join(
+            f"body.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" if e["loc"]
+            else f"body: {e['msg']}" for e in err.errors())
+        raise HTTPException(422, detail=detail) from None
+    await asyncio.to_thread(loop_call, sup.apply_config, body)
     return sup.config

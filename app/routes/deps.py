@@ -10,6 +10,7 @@ from fastapi.security import APIKeyHeader
 
 from app.calib_store import CalibrationStore
 from app.hub import TelemetryHub
+from app.schemas import ErrorResponse
 from app.settings import Settings
 from app.supervisor import CommandRefused, LoopUnavailable, Supervisor
 
@@ -56,8 +57,8 @@ def require_operator(settings: SettingsDep,
 Operator = Annotated[str, Depends(require_operator)]
 
 #: responses documented on every operator route
-AUTH_RESPONSES = {401: {"description": "operator token missing"},
-                  403: {"description": "operator token wrong"}}
+AUTH_RESPONSES = {401: {"description": "operator token missing", "model": ErrorResponse},
+                  403: {"description": "operator token wrong", "model": ErrorResponse}}
 
 
 def loop_call(fn, *args):

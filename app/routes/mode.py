@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from app.routes.deps import AUTH_RESPONSES, Operator, SupervisorDep, loop_call
-from app.schemas import ModeRequest, ModeResponse
+from app.schemas import ErrorResponse, ModeRequest, ModeResponse
 
 router = APIRouter(prefix="/api/mode", tags=["mode"])
 
@@ -16,8 +16,9 @@ def get_mode(sup: SupervisorDep) -> ModeResponse:
 
 
 @router.put("", response_model=ModeResponse,
-            responses={**AUTH_RESPONSES, 409: {"description": "refused by the loop"},
-                       503: {"description": "loop not running"}})
+            responses={**AUTH_RESPONSES,
+                       409: {"description": "refused by the loop", "model": ErrorResponse},
+                       503: {"description": "loop not running", "model": ErrorResponse}})
 def put_mode(body: ModeRequest, sup: SupervisorDep, _op: Operator) -> ModeResponse:
     """Switch mode; takes effect on the next frame. Refused (409) e.g. while e-stopped."""
     loop_call(sup.set_mode, body.mode)

@@ -6,7 +6,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from app.routes.deps import AUTH_RESPONSES, Operator, SupervisorDep, loop_call
-from app.schemas import EStopResponse, OkResponse
+from app.schemas import ErrorResponse, EStopResponse, OkResponse
 
 router = APIRouter(prefix="/api", tags=["safety"])
 
@@ -23,8 +23,9 @@ def estop(sup: SupervisorDep) -> EStopResponse:
 
 
 @router.post("/fault/reset", response_model=OkResponse,
-             responses={**AUTH_RESPONSES, 409: {"description": "refused by the loop"},
-                        503: {"description": "loop not running"}})
+             responses={**AUTH_RESPONSES,
+                        409: {"description": "refused by the loop", "model": ErrorResponse},
+                        503: {"description": "loop not running", "model": ErrorResponse}})
 def reset_fault(sup: SupervisorDep, _op: Operator) -> OkResponse:
     """Clear the e-stop / faults; the loop comes back idle (parked)."""
     loop_call(sup.reset_fault)

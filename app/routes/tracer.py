@@ -7,11 +7,21 @@ refused change names the field and leaves the running thresholds unchanged.
 
 from __future__ import annotations
 
+import math
+from typing import Annotated
+
 from fastapi import APIRouter, HTTPException
-from pydantic import ValidationError
+from pydantic import (
+    ConfigDict,
+    Field,
+    StrictBool,
+    ValidationError,
+    create_model,
+    field_validator,
+)
 
 from app.routes.deps import AUTH_RESPONSES, Operator, SupervisorDep, loop_call
-from app.schemas import SliderRange, TracerPatch, TracerResponse
+from app.schemas import ErrorResponse, SliderRange, TracerResponse
 from core.config import TracerConfig
 
 router = APIRouter(prefix="/api/tracer", tags=["tracer"])
@@ -54,8 +64,57 @@ RANGES: dict[str, SliderRange] = {
     name: KNOWN_RANGES.get(name) or _derived_range(name, f)
     for name, f in TracerConfig.model_fields.items()}
 
-_ERR = {**AUTH_RESPONSES, 422: {"description": "a threshold out of range (names the field)"},
-        409: {"description": "refused by the loop"}, 503: {"description": "loop not running"}}
+_ERR = {**AUTH_RESPONSES,
+        422: {"description": "a threshold out of range (names the field)",
+              "model": ErrorResponse},
+        409: {"description": "refused by the loop", "model": ErrorResponse},
+        503: {"description": "loop not running", "model": ErrorResponse}}
+
+
+def _json_number(v):
+    """Numbers only: a JSON true/false or "12" is not a threshold."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ValueError("must be a number")
+    return v
+
+
+def _request_field(name: str, field, optional: bool):
+    """The request-side type of one threshold: TracerConfig's own constraints plus the
+    operator range; strict types (0/1 are not booleans, false is not a number)."""
+    r = RANGES[name]
+    if field.annotation is bool:
+        ann = StrictBool
+    else:
+        kw: dict = {"ge": r.min, "le": r.max}
+        for m in field.metadata:  # TracerConfig's own limits, where tighter
+            for k in ("gt", "ge", "lt", "le"):
+                v = getattr(m, k, None)
+                if v is None:
+                    continue
+                if k in ("gt", "ge") and v >= kw.get("ge", -math.inf):
+                    kw[k] = v
+                    if k == "gt":
+                        kw.pop("ge", None) if v >= r.min else kw.pop("gt")
+                elif k in ("lt", "le") and v <= kw.get("le", math.inf):
+                    kw[k] = v
+                    if k == "lt":
+                        kw.pop("le", None)
+        ann = Annotated[field.annotation, Field(**kw)]
+    if optional:
+        return (ann | None, None)
+    return (ann, field.default)
+
+
+_CFG = ConfigDict(extra="forbid")
+#: PUT body: every threshold (defaults = the seed's)
+_NUMBERS = [n for n, f in TracerConfig.model_fields.items() if f.annotation is not bool]
+_VALIDATORS = {"numbers_only": field_validator(*_NUMBERS, mode="before")(
+    lambda v: v if v is None else _json_number(v))}
+TracerIn = create_model("TracerIn", __config__=_CFG, __validators__=_VALIDATORS, **{
+    n: _request_field(n, f, False) for n, f in TracerConfig.model_fields.items()})
+#: PATCH body: any subset of the thresholds
+TracerPatch = create_model("TracerPatch", __config__=_CFG, __validators__=_VALIDATORS, **{
+    n: _request_field(n, f, True) for n, f in TracerConfig.model_fields.items()})
 
 
 def validate_tracer(values: dict) -> TracerConfig:
@@ -92,7 +151,7 @@ def patch_tracer(body: TracerPatch, sup: SupervisorDep, _op: Operator) -> Tracer
 
 
 @router.put("", response_model=TracerResponse, responses=_ERR)
-def put_tracer(body: TracerConfig, sup: SupervisorDep, _op: Operator) -> TracerResponse:
+def put_tracer(body: TracerIn, sup: SupervisorDep, _op: Operator) -> TracerResponse:
     """Replace all thresholds."""
     cfg = validate_tracer(body.model_dump())
     loop_call(sup.set_tracer, cfg.model_dump())

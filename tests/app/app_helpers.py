@@ -28,3 +28,36 @@ def make_settings(tmp_path, **kw) -> Settings:
     cfg = load_config()
     base = {"operator_token": TOKEN, "data_dir": tmp_path, "scene": False, "dev_mode": True}
     return Settings(**{**base, **kw}).resolved(cfg)
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServedApp:
+    """uvicorn serving ``app`` on 127.0.0.1:<free port> in a thread (lifespan included)."""
+
+    def __init__(self, app, port: int | None = None):
+        import threading
+
+        import uvicorn
+
+        self.app = app
+        self.port = port or free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port,
+                                                    log_level="warning", ws_ping_interval=None))
+        self.thread = threading.Thread(target=self.server.run, name="uvicorn", daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        wait_for(lambda: self.server.started, 30)
+        return self
+
+    def __exit__(self, *exc):
+        self.server.should_exit = True
+        self.thread.join(15)

@@ -104,10 +104,10 @@ def test_tracer_threshold_change_reads_back_and_reaches_the_loop(client, auth):
 
 
 @pytest.mark.parametrize(("field", "value", "needle"), [
-    ("min_fill", 5.0, "tracer.min_fill"),            # TracerConfig: le=2
-    ("min_trace_length", 1, "tracer.min_trace_length"),  # TracerConfig: ge=2
-    ("max_chi2", 1000.0, "tracer.max_chi2"),          # operator range: <= 50
-    ("max_missed_frames", -1, "tracer.max_missed_frames"),
+    ("min_fill", 5.0, "min_fill"),            # TracerConfig: le=2
+    ("min_trace_length", 1, "min_trace_length"),  # TracerConfig: ge=2
+    ("max_chi2", 1000.0, "max_chi2"),          # operator range: <= 50
+    ("max_missed_frames", -1, "max_missed_frames"),
 ])
 def test_out_of_range_thresholds_are_refused(client, auth, field, value, needle):
     before = client.get("/api/tracer").json()["tracer"]
