@@ -109,6 +109,7 @@ class LinkStats:
     frames_sent: int = 0
     frames_received: int = 0
     bad_frames: Counter = field(default_factory=Counter)   # kind -> count
+    by_type: Counter = field(default_factory=Counter)      # payload type name -> count
     send_errors: int = 0
     receive_errors: int = 0
     reconnects: int = 0
@@ -117,7 +118,8 @@ class LinkStats:
 
     def as_dict(self) -> dict:
         return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
-                "bad_frames": dict(self.bad_frames), "send_errors": self.send_errors,
+                "bad_frames": dict(self.bad_frames), "by_type": dict(self.by_type),
+                "send_errors": self.send_errors,
                 "receive_errors": self.receive_errors, "reconnects": self.reconnects,
                 "setpoints_clamped": self.setpoints_clamped, "last_error": self.last_error}
 
@@ -283,6 +285,7 @@ class RobotLink:
         t = msg.timestamp if self._sender_stamps else self.clock.now()
         with self._lock:
             self.stats.frames_received += 1
+            self.stats.by_type[type(payload).__name__] += 1
             if isinstance(payload, FeedbackFrame):
                 self._feedback = (t, payload)
             elif isinstance(payload, StatusFrame):
