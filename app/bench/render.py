@@ -4,7 +4,7 @@ Ours: ``CameraRenderer.render`` of a full 640x480 frame with every effect on (ro
 people, an orange distractor, flicker, sensor noise, motion blur of a 10 m/s ball
 approaching along a shot, the lens moving). Baseline, measured in the same run: the
 cheapest conceivable frame — fill a 640x480 image, draw the ball with ``cv2.circle`` and add
-a precomputed noise tile. Printed: median / p99 wall-clock ms of both (and the median
+a precomputed noise tile. Printed: median / p99 wall-clock ms of both (and the mean
 thread CPU time, which a busy machine disturbs less), ours/baseline and ours/frame-period
 (the renderer must stay well under the camera's frame period).
 """
@@ -46,28 +46,28 @@ def run(cfg: RigConfig, quick: bool = False) -> dict:
     lens_vel = np.zeros(3)
     for i in range(5):  # warm-up
         ren.render(balls[i], lens[i], ts[i], vel, lens_vel)
-    ours, ours_cpu, visible = [], [], 0
+    ours, visible = [], 0
+    c0 = time.thread_time()
     for i in range(n):
-        c0, t0 = time.thread_time(), time.perf_counter()
+        t0 = time.perf_counter()
         _, truth = ren.render(balls[i], lens[i], ts[i], vel, lens_vel)
         ours.append(time.perf_counter() - t0)
-        ours_cpu.append(time.thread_time() - c0)
         visible += truth.visible
+    cmed = (time.thread_time() - c0) / n * 1e3
     noise = np.random.default_rng(0).integers(0, 6, size=(h + 16, w + 16, 3), dtype=np.uint8)
-    base, base_cpu = [], []
+    base = []
+    c0 = time.thread_time()
     for i in range(n):
-        c0, t0 = time.thread_time(), time.perf_counter()
+        t0 = time.perf_counter()
         img = np.empty((h, w, 3), np.uint8)
         img[:] = (160, 170, 175)
         cv2.circle(img, (320 + i % 50, 240), 12, (20, 110, 240), -1, cv2.LINE_AA)
         o = i % 16
         cv2.add(img, noise[o:o + h, o:o + w], dst=img)
         base.append(time.perf_counter() - t0)
-        base_cpu.append(time.thread_time() - c0)
+    bcmed = (time.thread_time() - c0) / n * 1e3
     med, p99 = _stats(ours)
     bmed, bp99 = _stats(base)
-    cmed, _ = _stats(ours_cpu)
-    bcmed, _ = _stats(base_cpu)
     period_ms = cfg.camera.frame_period_s * 1e3
     res = {
         "frames": n,
@@ -80,14 +80,14 @@ def run(cfg: RigConfig, quick: bool = False) -> dict:
         "ratio_median_vs_frame_period": med / period_ms,
         "ratio_p99_vs_frame_period": p99 / period_ms,
         "frame_period_ms": period_ms,
-        "render_cpu_median_ms": cmed,
-        "baseline_cpu_median_ms": bcmed,
+        "render_cpu_mean_ms": cmed,
+        "baseline_cpu_mean_ms": bcmed,
     }
     print(f"render: {n} frames ({visible} with the ball in view), all effects on")
     print(f"  ours      median {med:6.2f} ms   p99 {p99:6.2f} ms")
     print(f"  baseline  median {bmed:6.2f} ms   p99 {bp99:6.2f} ms   (fill + circle + noise)")
-    print(f"  thread CPU time (less sensitive to a busy machine): ours {cmed:.2f} ms, "
-          f"baseline {bcmed:.2f} ms")
+    print(f"  mean thread CPU time per frame (less sensitive to a busy machine): "
+          f"ours {cmed:.2f} ms, baseline {bcmed:.2f} ms")
     print(f"  ours/baseline {res['ratio_median_vs_baseline']:.1f}x   ours/frame period "
           f"({period_ms:.1f} ms): median {res['ratio_median_vs_frame_period']:.3f}, "
           f"p99 {res['ratio_p99_vs_frame_period']:.3f}")

@@ -629,7 +629,8 @@ class CameraRenderer:
         if amp > 0:
             g = 1.0 + amp * math.sin(2 * math.pi * self.fx.flicker_hz * t_s + self._flicker_phase)
             truth.flicker_gain = g
-            cv2.convertScaleAbs(img, dst=img, alpha=g)
+            lut = np.clip(np.arange(256, dtype=np.float32) * np.float32(g) + 0.5, 0, 255)
+            cv2.LUT(img, lut.astype(np.uint8), dst=img)
         if self.fx.noise_sigma != self._noise_sigma:
             self._make_noise(self.fx.noise_sigma)
         if self.fx.noise_sigma > 0:
