@@ -401,12 +401,13 @@ class BallPhysicsConfig(_Model):
 
     Drag: F_d = -1/2 rho C_d A |v| v. Magnus: F_m = 1/2 rho C_l A r (omega x v), i.e. a lift
     coefficient C_l * S growing linearly with the spin parameter S = r|omega|/|v| (C_l = 0.6:
-    0.12 at S = 0.2, 0.36 at S = 0.6, the range measured on table-tennis balls). Bounce:
+    0.12 at S = 0.2, 0.36 at S = 0.6, the range measured on table-tennis balls). C_d = 0.5
+    fits the recorded launcher tracks best (pre-bounce RMS about 2 mm with fitted spin). Bounce:
     restitution e on the normal velocity, Coulomb slip friction mu on the contact point's
     tangential velocity until it rolls (changes spin). dt_s: RK4 step (<= 1 ms)."""
 
     air_density_kgpm3: Pos = 1.2
-    drag_coefficient: NonNeg = 0.40
+    drag_coefficient: NonNeg = 0.50
     lift_coefficient: NonNeg = 0.60
     restitution: Annotated[float, Field(gt=0, le=1)] = 0.88
     friction: NonNeg = 0.25

@@ -4,13 +4,16 @@ energy and friction, the net, and agreement of the scalar and batched integrator
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.optimize import least_squares
 
 from core.config import BallPhysicsConfig, RigConfig
+from core.io.tracks import read_tracks
 from core.sim.ball import INERTIA_FACTOR, BallPhysics, BallState, _bounce
 
 TWO_PI = 2 * math.pi
@@ -39,10 +42,10 @@ def test_drag_free_spin_free_ball_follows_the_parabola(rig):
 
 
 def test_quadratic_drag_slows_a_10_mps_ball_by_the_closed_form(rig):
-    p = physics(rig)
+    p = physics(rig, drag_coefficient=0.4)
     p.g = 0.0  # 1-D: dv/dt = -k_d v^2  ->  v = v0 / (1 + k_d v0 t), x = ln(1 + k_d v0 t) / k_d
     r, m = rig.ball.radius_m, rig.ball.mass_kg
-    kd = 0.5 * 1.2 * 0.40 * math.pi * r * r / m
+    kd = 0.5 * rig.sim.ball.air_density_kgpm3 * 0.4 * math.pi * r * r / m
     assert p.kd == pytest.approx(kd)
     s0 = state((3.0, 5.0, 2.0), (0.0, -10.0, 0.0))
     tr = p.simulate(s0, 0.5, 0.05, y_stop_m=-10)
@@ -254,3 +257,40 @@ def test_landing_search_scalar_and_vectorised_agree(rig):
     k = np.flatnonzero(tr.pos_m[:, 2] < zc)[0]
     assert tr.t_s[k - 1] <= tl[0] <= tr.t_s[k]
     np.testing.assert_allclose(tr.state_at(tl[0]).pos_m[:2], xy[:, 0] + [5.0, 0], atol=1e-6)
+
+
+RECORDED = Path("/work/shared/data/launcher_tracks.csv")
+
+
+def _fit_flight(p: BallPhysics, t: np.ndarray, xyz: np.ndarray):
+    """Least-squares launch state and spin that make the model fly through the samples."""
+    def resid(q):
+        tr = p.simulate(state(q[0:3], q[3:6], q[6:9]), t[-1] + 1e-9, 0.001, y_stop_m=-10)
+        return (np.array([tr.state_at(ti).pos_m for ti in t]) - xyz).ravel()
+    q0 = np.r_[xyz[0], (xyz[3] - xyz[0]) / (t[3] - t[0]), np.zeros(3)]
+    r = least_squares(resid, q0, x_scale=np.r_[[0.01] * 3, [0.1] * 3, [50.0] * 3],
+                      max_nfev=40)
+    return float(np.sqrt(np.mean(r.fun**2))), r.x[6:9]
+
+
+@pytest.mark.skipif(not RECORDED.is_file(), reason="shared data not present")
+def test_the_model_reproduces_measured_flights(rig):
+    """Pre-bounce parts of recorded launcher shots: with a fitted launch state and spin the
+    default physics passes within a few mm of the tracker's samples (its noise level); the
+    same fit without drag misses by centimetres. The recording's topspin and backspin shots
+    come out with opposite spin about X (topspin for a -Y ball is +X)."""
+    tracks = read_tracks(RECORDED)
+    p = physics(rig)
+    no_drag = physics(rig, drag_coefficient=0.0)
+    spins = []
+    for idx in (0, 9):
+        tr = tracks[idx]
+        n = int(np.argmin(tr.xyz_m[:, 2])) - 1   # samples before the bounce
+        t, xyz = tr.t_s[:n] - tr.t_s[0], tr.xyz_m[:n]
+        rms, w = _fit_flight(p, t, xyz)
+        assert rms < 5e-3, (idx, rms)
+        spins.append(w[0])
+        if idx == 0:
+            assert _fit_flight(no_drag, t, xyz)[0] > 2 * rms
+    assert spins[0] * spins[1] < 0
+    assert min(abs(w) for w in spins) > 2 * math.pi * 5
