@@ -18,6 +18,7 @@ BENCHES: dict[str, str] = {
     "can": "app.bench.can",
     "loop": "app.bench.loop",
     "telemetry": "app.bench.telemetry",
+    "predict": "app.bench.predict",
 }
 
 

@@ -12,9 +12,10 @@ the curvature of the track (the component along v is unobservable and stays at i
 Nothing here reads ``cfg.sim``: the priors and bounds are ``predictor.ekf``.
 
 Between images the state is integrated with RK4 (one step per image interval); a crossing of
-Z_table (ball centre) inside a step is located by cubic Hermite interpolation and the bounce
-model of ``core.predict.bounce.table_bounce`` is applied there (restitution e, Coulomb
-friction mu on the contact-point velocity; spin omega = s / k_l). Covariance:
+Z_table (ball centre) inside a step, between the table's side lines and short of its far end
+(``cfg.table``), is located by cubic Hermite interpolation and the bounce model of
+``core.predict.bounce.table_bounce`` is applied there (restitution e, Coulomb friction mu on
+the contact-point velocity; spin omega = s / k_l). Covariance:
 
     P = Phi P Phi^T + Q,  Phi = I + A dt + A^2 dt^2 / 2,  A = df/dx at the prior state
 
@@ -116,6 +117,14 @@ class BallModel:
         self.restitution = e.restitution_prior
         self.friction = e.friction_prior
         self.z_table_m = z_table_m
+        # the table's side lines and far end (rig geometry, cfg.table); the near end is not
+        # applied: a ball at table height in the last 25 cm before the paddle is below the
+        # workspace anyway, and recorded tracks (table position in Y unknown) bounce there
+        self.x_half_m = cfg.table.width_m / 2
+        self.y_far_m = cfg.table.far_edge_y_m
+
+    def on_table(self, p) -> bool:
+        return abs(p[0]) <= self.x_half_m and p[1] <= self.y_far_m
 
     def bounce(self, v, s):
         """(v', s') after a table bounce; spin omega = s / k_l."""
@@ -127,7 +136,7 @@ class BallModel:
         """Integrate one step h with events. Returns (p, v, s, h_done, event) where event is
         None, ("bounce", dt_into_step, p, v_pre) or ("impact", dt_into_step)."""
         zt = self.z_table_m
-        if bounce and p[2] < zt and v[2] < 0:  # already under the table: bounce now
+        if bounce and p[2] < zt and v[2] < 0 and self.on_table(p):  # under the table: bounce
             v_pre = v
             v, s = self.bounce(v, s)
             p = (p[0], p[1], zt)
@@ -145,6 +154,8 @@ class BallModel:
         if tau_b is not None:
             hb = tau_b * h
             pe, ve = _rk4(p, v, hb, kd, s) if hb > 0 else (p, v)
+            if not self.on_table(pe):  # past the side lines: the ball falls by the table
+                return pn, vn, s, h, None
             v_pre = ve
             ve, s = self.bounce(ve, s)
             pe = (pe[0], pe[1], zt)
