@@ -378,6 +378,9 @@ class ControlConfig(_Model):
     # increment per frame so the closed loop matches the seed's step response (~90 % in
     # ~0.3-0.4 s incl. delay, modest overshoot). u = r + scale * P (e + T_d de/dt).
     tracking_scale: Pos = 0.28
+    # prediction modes: the impact target goes through the robot position PID (the seed's
+    # loop, default) or straight to the robot's planner as its setpoint (false)
+    impact_through_pid: bool = True
     pid_p: Pos = 1.0
     pid_i_hz: Pos = 0.45
     pid_d_hz: Pos = 0.75

@@ -104,9 +104,9 @@ class ControlLoop:
         self.vision = VisionPipeline(cfg)
         self.pose = PoseEstimator(cfg)
         self.history = RobotHistory()
-        self.controller = Controller(
-            cfg, limiter=limiter if limiter is not None else _default_limiter(cfg),
-            return_after_s=self.return_after_s)
+        # no limiter by default: the robot link applies ``core.control.limits`` to every
+        # setpoint it sends (safety lives in one place); the controller clamps its target
+        self.controller = Controller(cfg, limiter=limiter, return_after_s=self.return_after_s)
         self.predictor = None
 
     # ------------------------------------------------------------------ commands

@@ -548,11 +548,13 @@ class DirectRobotLink:
     CAN modules are absent): same model, same commands, no bus."""
 
     def __init__(self, cfg: RigConfig, clock) -> None:
+        from core.control.limits import SetpointLimiter
         from core.sim.robot import RobotModel
 
         self.cfg = cfg
         self.clock = clock
-        self.model = RobotModel(cfg)
+        self.model = RobotModel(cfg, t0_s=clock.now())
+        self.limiter = SetpointLimiter(cfg.workspace)  # as RobotLink: safety on every send
         self._estop = False
 
     def connect(self) -> None:
@@ -572,8 +574,12 @@ class DirectRobotLink:
     def send_setpoint(self, sp: Setpoint) -> Setpoint:
         if self._estop:
             raise ValueError("emergency stop active: setpoint refused")
-        self.model.command(sp.as_array(), self.clock.now())
-        return sp
+        now = self.clock.now()
+        if self.limiter.position is None:
+            self.limiter.reset(self.model.feedback_xyz, now)
+        xyz = self.limiter.apply(self.limiter.validate(sp.as_array()), now)
+        self.model.command(xyz, now)
+        return Setpoint(float(xyz[0]), float(xyz[1]), float(xyz[2]), now)
 
     def send_hit(self, cmd) -> None:
         if not self._estop:

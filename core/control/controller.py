@@ -146,7 +146,7 @@ class Controller:
         target = clamp_to_workspace(target, self.ws)
         self._target = target
         setpoint = target
-        if mode == Mode.IDLE or mode in PREDICTION_MODES:
+        if (mode == Mode.IDLE or mode in PREDICTION_MODES) and self.cfg.control.impact_through_pid:
             setpoint = self._pid(target, inp.robot_xyz)
         setpoint = clamp_to_workspace(setpoint, self.ws)
         if self.limiter is not None:

@@ -1,0 +1,91 @@
+"""The evaluation: Wilson intervals, tracks through the full chain, oracle, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.config import load_config
+from core.eval import (
+    _Worker,
+    evaluate,
+    format_summary,
+    oracle_track,
+    run_track,
+    summarize,
+    wilson_interval,
+)
+from core.io.tracks import Track
+from core.sim.launcher import Launcher
+from core.telemetry import Mode
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config()
+
+
+@pytest.fixture(scope="module")
+def tracks(cfg):
+    # four reachable launcher shots (seeded, not chosen by their results)
+    out = []
+    for tr in Launcher(cfg, 1).tracks(12):
+        c = tr.crossing()
+        if c is not None and abs(c.x_m) < 0.5 and 0.0 < c.z_m < 0.4:
+            out.append(tr)
+        if len(out) == 4:
+            break
+    return out
+
+
+@pytest.fixture(scope="module")
+def report(cfg, tracks):
+    return evaluate(cfg, tracks, [Mode.EKF, Mode.TRACKING], seed=2)
+
+
+def test_chain_hits_reachable_tracks_and_oracle_bounds_it(report):
+    s = summarize(report)
+    assert s["reachable"] == 4
+    assert s["oracle"]["hits"] >= 2  # a robot told the truth reaches most central shots
+    ekf = s["modes"]["ekf"]
+    assert ekf["hits"] >= 1
+    assert ekf["hit_commands"] >= 2
+    assert ekf["median_hit_timing_error_s"] is not None
+    assert abs(ekf["median_hit_timing_error_s"]) < 0.1
+    assert ekf["median_pred_error_200ms_m"] is not None
+    text = format_summary(s)
+    assert "oracle" in text and "ekf" in text and "95% CI" in text
+
+
+def test_tracking_mode_cannot_follow_the_ball(report):
+    """SPEC: the tracking loop (PD on the camera error, 170 ms camera path) lags the ball:
+    at the crossing the paddle is far from it, where the predictor gets there."""
+    trk = report.results["tracking"]
+    ekf = report.results["ekf"]
+    err_t = np.median([max(abs(r.dx_m), abs(r.dz_m)) for r in trk])
+    err_e = np.median([max(abs(r.dx_m), abs(r.dz_m)) for r in ekf])
+    assert err_t > 0.10
+    assert err_t > err_e
+    assert sum(r.hit for r in trk) <= sum(r.hit for r in ekf)
+
+
+def test_deterministic_with_the_seed(cfg, tracks, report):
+    again = run_track(cfg, tracks[0], Mode.EKF, seed=2, worker=_Worker(cfg))
+    first = report.results["ekf"][0]
+    assert again.dx_m == first.dx_m and again.dz_m == first.dz_m
+    assert again.pred_errors == first.pred_errors
+
+
+def test_unreachable_track_is_excluded(cfg):
+    t = np.arange(0, 0.6, 0.005)
+    xyz = np.column_stack([np.full_like(t, 1.2), 2.5 - 5 * t, np.full_like(t, 0.2)])
+    o = oracle_track(cfg, Track(99, t, xyz), seed=0)
+    assert not o.reachable and not o.reached
