@@ -4,15 +4,18 @@ Each candidate shot is drawn from its own random stream ``default_rng([seed, ind
 the sequence is reproducible from the seed and does not depend on how it is batched:
 
 1. a *kind* (drive, topspin, backspin, sidespin, lob, smash; ``KINDS`` gives weights and
-   ranges) -> launch speed |v0|, spin (rev/s, magnitude and axis), launch point (behind or
-   just above the far end, Y in [2.9, 3.4] m, a kind-dependent height above the table) and a
-   bounce target (x, y) on the robot's half, at least ``MARGIN_M`` inside the edges, the
-   side lines and the net;
+   ranges, intersected with the sim.launcher speed range and capped at its spin_max_rps)
+   -> launch speed |v0|, spin (rev/s, magnitude and axis), launch point (behind or just
+   above the far end, Y in [2.9, 3.4] m, X in [-0.6, 0.6] m, a kind-dependent height above
+   the table) and a bounce target (x, y) on the robot's half, at least ``MARGIN_M`` inside
+   the edges, the side lines and the net, on the line toward an aim point |x| <= 0.8 m on
+   the impact plane;
 2. the launch direction (elevation theta, azimuth phi from -Y toward +X) that makes the
    free flight land on the target is found by shooting: damped Newton iterations on the
-   simulated landing point, Jacobian by finite differences, all candidates integrated at
-   once (``BallPhysics.land_many``); the first guess is the drag-free parabola (the high arc
-   for lobs, the low arc otherwise);
+   simulated landing point, Jacobian by finite differences, all candidates integrated
+   together (``BallPhysics.land_many``); the first guess is the drag-free parabola. Kinds
+   with ``elev_deg`` (pushes/chops, lobs) fix the elevation and solve for the speed
+   instead, so a short push comes out slow and a long one faster;
 3. the full flight (table, net) is simulated and the shot is kept only if it clears the net,
    its first bounce is the target on the robot's half, it does not bounce again before the
    impact plane and it crosses Y = 0 moving toward -Y. Otherwise the candidate is dropped
