@@ -84,11 +84,16 @@ def run(args: argparse.Namespace) -> int:
         lo, med, hi = s[key]
         print(f"  {label:<20} min {lo:7.3f}  median {med:7.3f}  max {hi:7.3f}")
     # physics speed on one rally (the single-ball float path the live simulator uses)
-    t1 = time.perf_counter()
-    rally = launcher.physics.simulate(shots[0].state0, 4.0, launcher.sample_dt_s)
-    sim_speed = rally.duration_s / max(time.perf_counter() - t1, 1e-9)
+    # (median of 5 runs: one run takes a few ms and a busy machine makes it noisy)
+    walls = []
+    for _ in range(5):
+        t1 = time.perf_counter()
+        rally = launcher.physics.simulate(shots[0].state0, 4.0, launcher.sample_dt_s)
+        walls.append(time.perf_counter() - t1)
+    sim_speed = rally.duration_s / max(float(np.median(walls)), 1e-9)
     print(f"  physics: {sim_speed:.0f} simulated s per wall s on one rally "
-          f"({rally.duration_s:.2f} s flight, RK4 at {launcher.physics.dt_max * 1e3:g} ms)")
+          f"({rally.duration_s:.2f} s flight, RK4 at {launcher.physics.dt_max * 1e3:g} ms, "
+          "median of 5)")
     ws = cfg.workspace
     print(f"  crossings inside the workspace X [{ws.x_min_m:g}, {ws.x_max_m:g}], "
           f"Z [{ws.z_min_m:g}, {ws.z_max_m:g}]: {100 * s['inside_workspace']:.1f} % "
