@@ -127,6 +127,7 @@ class Supervisor:
         self.preview_wanted = self._ctx.Value("d", 0.0, lock=False)
         self.state = "stopped"  # starting | running | restarting | stopped | failed
         self.restarts = 0
+        self.next_backoff_s = BACKOFF_START_S
         self.last_exit: str | None = None
         self.last_fault: str | None = None
         self.estop_latched = False
@@ -192,7 +193,7 @@ class Supervisor:
             proc.join(timeout=0.1)
             if proc.is_alive() or self._stopping.is_set():
                 if (self.started_at and time.monotonic() - self.started_at > HEALTHY_AFTER_S):
-                    backoff = BACKOFF_START_S
+                    backoff = self.next_backoff_s = BACKOFF_START_S
                 continue
             code = proc.exitcode
             self.last_exit = f"loop process exited with code {code}"
@@ -205,6 +206,7 @@ class Supervisor:
             if self._stopping.wait(backoff):
                 return
             backoff = min(backoff * 2, BACKOFF_MAX_S)
+            self.next_backoff_s = backoff
             with self._lock:
                 if self._stopping.is_set():
                     return
@@ -353,6 +355,7 @@ class Supervisor:
         self.estop_latched = True
         try:
             self.command(EStop(), timeout_s=1.0)
+            self.mode = Mode.IDLE
             return True
         except LoopUnavailable:
             return False

@@ -1,0 +1,76 @@
+"""app/loop_process.py: the never-blocking outbox and the command gate."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import queue
+import threading
+import time
+
+from app.loop_process import CommandGate, Outbox
+from core.telemetry import EStop, Mode, SetMode, Shutdown, Telemetry
+
+
+def tel(i: int) -> Telemetry:
+    return Telemetry(seq=i, t_s=i * 0.02, mode=Mode.IDLE)
+
+
+def test_outbox_never_blocks_and_drops_the_oldest_telemetry():
+    recv, send = mp.Pipe(duplex=False)
+    box = Outbox(send, telemetry_slots=4)
+    t0 = time.perf_counter()
+    for i in range(20000):  # nobody reads: the OS pipe fills, the sender thread blocks
+        box.post("telemetry", tel(i))
+    box.post("hit", {"ball": 1})
+    dt = time.perf_counter() - t0
+    assert dt < 5.0  # 20k appends; a blocking channel would hang here forever
+    assert box.dropped > 0 and box.posted == 20001
+    # what arrives is in order, the event is not lost, and the newest telemetry is there
+    seqs, kinds = [], set()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and recv.poll(0.5):
+        msg = json.loads(recv.recv_bytes())
+        kinds.add(msg["type"])
+        if msg["type"] == "telemetry":
+            seqs.append(msg["data"]["seq"])
+        if seqs and seqs[-1] == 19999 and "hit" in kinds:
+            break
+    assert "hit" in kinds and seqs[-1] == 19999 and seqs == sorted(seqs)
+    assert len(seqs) < 20000
+    box.close()
+
+
+class Recorder:
+    def __init__(self):
+        self.calls: list[tuple[str, object]] = []
+
+    def handle(self, cmd):
+        self.calls.append((threading.current_thread().name, cmd))
+        if isinstance(cmd, SetMode) and cmd.mode == Mode.EKF:
+            raise ValueError("ekf refused for the test")
+
+
+def test_command_gate_applies_commands_on_the_waiting_thread_and_keeps_pace():
+    recv, send = mp.Pipe(duplex=False)
+    inbox: queue.Queue = queue.Queue()
+    rt = Recorder()
+    gate = CommandGate(rt, inbox, Outbox(send))
+    inbox.put((1, SetMode(mode=Mode.KALMAN)))
+    inbox.put((2, SetMode(mode=Mode.EKF)))
+    threading.Timer(0.05, lambda: inbox.put((3, EStop()))).start()
+    t0 = time.monotonic()
+    assert gate.wait(0.2) is False
+    assert time.monotonic() - t0 >= 0.19  # pacing kept although commands arrived
+    assert [c for _, c in rt.calls] == [SetMode(mode=Mode.KALMAN), SetMode(mode=Mode.EKF),
+                                        EStop()]
+    assert {name for name, _ in rt.calls} == {threading.current_thread().name}
+    replies = []
+    while recv.poll(1.0) and len(replies) < 3:
+        msg = json.loads(recv.recv_bytes())
+        if msg["type"] == "reply":
+            replies.append(msg["data"])
+    assert [r["ok"] for r in replies] == [True, False, True]
+    assert "ekf refused" in replies[1]["error"]
+    inbox.put((4, Shutdown()))
+    assert gate.is_set() is True

@@ -1,0 +1,76 @@
+"""app/supervisor.py with a real spawned loop process (runtime test double): commands and
+refusals, restart after a crash with the e-stop re-applied, back-off, clean stop."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import pytest
+from app_helpers import FAKE_RUNTIME, wait_for
+
+from app.supervisor import CommandRefused, LoopUnavailable, Supervisor
+from core.config import load_config
+from core.telemetry import Mode
+
+
+@pytest.fixture
+def sup():
+    s = Supervisor(load_config(), runtime_path=FAKE_RUNTIME)
+    s.start()
+    wait_for(lambda: s.latest_telemetry is not None)
+    yield s
+    s.close()
+
+
+def test_commands_reach_the_loop_and_refusals_come_back(sup):
+    sup.set_mode(Mode.POLY)
+    wait_for(lambda: sup.latest_telemetry.mode == Mode.POLY, 5)
+    assert sup.estop() is True
+    with pytest.raises(CommandRefused, match="reset the fault"):
+        sup.set_mode(Mode.KALMAN)
+    assert sup.mode == Mode.IDLE
+    sup.reset_fault()
+    sup.set_mode(Mode.KALMAN)
+
+
+def test_crash_restarts_with_the_estop_reapplied(sup):
+    sup.estop()
+    pid = sup.status()["process"]["pid"]
+    os.kill(pid, signal.SIGKILL)
+    wait_for(lambda: sup.state == "restarting", 5)
+    with pytest.raises(LoopUnavailable):
+        sup.set_mode(Mode.KALMAN)
+    assert "-9" in sup.last_exit
+    wait_for(lambda: sup.state == "running" and sup.restarts == 1, 20)
+    assert sup.status()["process"]["pid"] != pid
+    wait_for(lambda: sup.latest_status is not None and "estop" in sup.latest_status.faults, 10)
+    with pytest.raises(CommandRefused):
+        sup.set_mode(Mode.KALMAN)  # still e-stopped after the restart
+
+
+def test_a_loop_that_keeps_crashing_backs_off(monkeypatch):
+    monkeypatch.setenv("FAKE_RUNTIME_CRASH_ON_START", "1")
+    s = Supervisor(load_config(), runtime_path=FAKE_RUNTIME)
+    s.start()
+    try:
+        wait_for(lambda: s.restarts >= 2, 30)
+        assert s.state in ("restarting", "starting")
+        assert "code 1" in s.last_exit
+        assert "robot parked" in s.last_fault
+        assert s.next_backoff_s >= 2.0  # 0.5 s, 1 s, 2 s, ...
+        assert s.status()["process"]["alive"] in (True, False)
+    finally:
+        s.close()
+    assert s.state == "stopped"
+
+
+def test_stop_ends_the_process_cleanly():
+    s = Supervisor(load_config(), runtime_path=FAKE_RUNTIME)
+    s.start()
+    wait_for(lambda: s.latest_telemetry is not None)
+    proc = s._proc
+    s.close()
+    assert not proc.is_alive() and proc.exitcode == 0
+    with pytest.raises(LoopUnavailable):
+        s.set_mode(Mode.IDLE)
