@@ -378,9 +378,11 @@ class ControlConfig(_Model):
     # increment per frame so the closed loop matches the seed's step response (~90 % in
     # ~0.3-0.4 s incl. delay, modest overshoot). u = r + scale * P (e + T_d de/dt).
     tracking_scale: Pos = 0.28
-    # prediction modes: the impact target goes through the robot position PID (the seed's
-    # loop, default) or straight to the robot's planner as its setpoint (false)
-    impact_through_pid: bool = True
+    # prediction modes: the impact is the robot's setpoint (SPEC 4; the robot's planner is
+    # its own position loop), or (true) it is the target of the vision-side robot PID
+    # (core.control.robot_pid). With the safety limiter on the setpoints the vision-side PID
+    # winds up (~45 % overshoot on a 0.25 m step), so the direct setpoint is the default.
+    impact_through_pid: bool = False
     pid_p: Pos = 1.0
     pid_i_hz: Pos = 0.45
     pid_d_hz: Pos = 0.75

@@ -90,6 +90,8 @@ class TrackResult:
     n_outliers_injected: int
     rejected: int
     update_s: list[float] = field(default_factory=list)  # CPU time per update()
+    outliers_caught: int = 0  # injected outliers the predictor rejected
+    good_rejected: int = 0  # clean observations it rejected
 
 
 def _in_view(c: np.ndarray, cfg: RigConfig, min_range_m: float) -> bool:
@@ -132,9 +134,13 @@ def evaluate_on_track(track: Track, predictor: Predictor, cfg: RigConfig,
             obs = RayObservation(t_capture_s=t, xyz_robot=xyz,
                                  sigma_m=sigma_along_axis_m(xyz[1] - lens[1], cfg),
                                  lens_xyz_robot=lens)
+            rej0 = predictor.rejected
             t0 = time.process_time()  # CPU time: robust to other processes on the cores
             imp = predictor.update(obs)
             res.update_s.append(time.process_time() - t0)
+            if predictor.rejected > rej0:
+                res.outliers_caught += int(bad)
+                res.good_rejected += int(not bad)
             res.n_obs += 1
             res.n_outliers_injected += int(bad)
             k += 1
@@ -170,14 +176,16 @@ class ModeSummary:
     mean_update_us: float
     rejected: int
     outliers_injected: int
+    outliers_caught: int = 0
+    good_rejected: int = 0
 
     def line(self) -> str:
         return (f"{self.mode:7s} n={self.n_scored:3d}/{self.n_tracks:<3d} "
                 f"median |e_xz| {100 * self.median_err_xz_m:6.2f} cm  "
                 f"(x {100 * self.median_err_x_m:5.2f}, z {100 * self.median_err_z_m:5.2f} cm, "
                 f"t {1000 * self.median_err_t_s:5.1f} ms)  p90 {100 * self.p90_err_xz_m:6.2f} cm"
-                f"  update {self.mean_update_us:6.1f} us  rejected {self.rejected}"
-                f"/{self.outliers_injected} injected")
+                f"  update {self.mean_update_us:5.0f} us  outliers caught {self.outliers_caught}"
+                f"/{self.outliers_injected}, clean rejected {self.good_rejected}")
 
 
 def compare(tracks: Sequence[Track], cfg: RigConfig, modes: Sequence[str] = ("kalman", "poly",
@@ -187,12 +195,14 @@ def compare(tracks: Sequence[Track], cfg: RigConfig, modes: Sequence[str] = ("ka
     out = {}
     for mode in modes:
         pred = make_predictor(mode, cfg)
-        errs, ups, rej, inj = [], [], 0, 0
+        errs, ups, rej, inj, caught, good = [], [], 0, 0, 0, 0
         for tr in tracks:
             r = evaluate_on_track(tr, pred, cfg, rate_hz, noise, seed, latency_s)
             ups.extend(r.update_s)
             rej += r.rejected
             inj += r.n_outliers_injected
+            caught += r.outliers_caught
+            good += r.good_rejected
             e = error_at(r.records, tau_s)
             if e is not None:
                 errs.append(e)
@@ -203,7 +213,7 @@ def compare(tracks: Sequence[Track], cfg: RigConfig, modes: Sequence[str] = ("ka
             float(np.median([abs(e.error_z_m) for e in errs])) if errs else math.nan,
             float(np.median([abs(e.error_t_s) for e in errs])) if errs else math.nan,
             float(np.percentile(xz, 90)), 1e6 * float(np.mean(ups)) if ups else math.nan,
-            rej, inj)
+            rej, inj, caught, good)
     return out
 
 
