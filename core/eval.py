@@ -307,7 +307,7 @@ def evaluate(cfg: RigConfig, tracks: Sequence, modes: Sequence[Mode | str], seed
         light = [(None, tr, m, s) for (_c, tr, m, s) in tasks]
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
                                  initializer=_init_worker, initargs=(cfg,)) as ex:
-            for item in ex.map(_job_pool, light, chunksize=max(1, len(light) // (8 * jobs))):
+            for item in ex.map(_job_pool, light, chunksize=4):
                 collect(item)
     order = [int(tr.track_id) for tr in tracks]
     return EvalReport(modes=mode_names,

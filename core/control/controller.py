@@ -6,10 +6,15 @@ Modes (SPEC section 5):
                     camera frame with a ball in focus; hold the last one otherwise, park when
                     the ball has been gone for ``lost_park_s``. No hit command (no prediction).
     kalman/poly/ekf target = the predicted impact (x, z) on the plane Y = 0, clamped to the
-                    workspace and refreshed whenever the estimate improves; the robot
+                    workspace and refreshed whenever the estimate improves. By default it is
+                    the setpoint itself (SPEC 4: the robot's own planner/position loop moves
+                    there); with ``control.impact_through_pid`` the vision-side robot
                     position PID (``core.control.robot_pid``, seed P = 1, I = 0.45 Hz,
-                    D = 0.75 Hz, run at the camera rate on the fed-back position) turns the
-                    target into the setpoint sent (idle's park target goes the same way).
+                    D = 0.75 Hz, at the camera rate on the fed-back position) turns the
+                    target into the setpoint (idle's park target goes the same way). Measured
+                    with the same robot model and limiter, 60 random targets with 0.2-0.7 s
+                    to go: 77 % reached within the paddle square directly, 42 % through the
+                    PID (it winds up against the limiter's acceleration bound).
                     The hit command is timed from the predicted impact time and the stroke
                     latency (``core.control.hit``).
                     After the predicted impact has passed the paddle returns to park.
