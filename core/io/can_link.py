@@ -25,12 +25,15 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import queue
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 
 import can
 import numpy as np
+from can.interfaces.virtual import VirtualBus
 
 from core.clock import Clock, MonotonicClock
 from core.config import CanConfig, RigConfig
@@ -81,15 +84,44 @@ _STATUS_MAP = {
 }
 
 
+class SimVirtualBus(VirtualBus):
+    """python-can's virtual bus (same channels: interoperates with any ``VirtualBus``),
+    sending a plain field copy of each frame instead of ``copy.deepcopy`` (about 10x cheaper;
+    the simulated rig sends ~150 frames per simulated second). Sender timestamps are kept."""
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
+        ts = msg.timestamp if self.preserve_timestamps else time.time()
+        data = bytes(msg.data)
+        all_sent = True
+        for q in self.channel:
+            if q is self.queue and not self.receive_own_messages:
+                continue
+            m = can.Message(timestamp=ts, arbitration_id=msg.arbitration_id,
+                            is_extended_id=msg.is_extended_id,
+                            is_remote_frame=msg.is_remote_frame,
+                            is_error_frame=msg.is_error_frame, channel=self.channel_id,
+                            dlc=msg.dlc, data=data, is_fd=msg.is_fd,
+                            is_rx=q is not self.queue, bitrate_switch=msg.bitrate_switch,
+                            error_state_indicator=msg.error_state_indicator)
+            try:
+                q.put(m, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+
 def open_bus(can_cfg: CanConfig, channel: str | None = None) -> can.BusABC:
     """Open the configured python-can bus; LinkInitializationError naming the problem.
-    Virtual buses preserve sender timestamps (simulated time survives the bus)."""
+    ``virtual`` gives a :class:`SimVirtualBus` that preserves sender timestamps (simulated
+    time survives the bus); anything else goes through ``can.Bus(interface=...)``."""
     kwargs: dict = {"interface": can_cfg.interface, "channel": channel or can_cfg.channel,
                     "receive_own_messages": can_cfg.receive_own_messages}
     if can_cfg.interface == "virtual":
-        kwargs["preserve_timestamps"] = True
-    else:
-        kwargs["bitrate"] = can_cfg.bitrate
+        kwargs.pop("interface")
+        return SimVirtualBus(preserve_timestamps=True, **kwargs)
+    kwargs["bitrate"] = can_cfg.bitrate
     try:
         return can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as err:

@@ -99,6 +99,26 @@ class RobotModel:
         self._motor_alpha = (
             1.0 - math.exp(-self.h_s / rc.motor_lag_s) if rc.motor_lag_s > 0 else 1.0
         )
+        # The unsaturated sub-step as one linear map of the stacked state
+        # S = [r, v, m, c, c'] (5 x 3 axes) and input W = [u, stroke y] (2 x 3):
+        # S1 = M S0 + N W  (same equations as the step-by-step path below, composed).
+        al, (a00, a01), (a10, a11), (b0, b1) = (self._motor_alpha, self._ad[0], self._ad[1],
+                                                 self._bd)
+        (q00, q01), (q10, q11), (qb0, qb1) = self._rod_ad[0], self._rod_ad[1], self._rod_bd
+        pm = np.array([0.5 * al * a00, 0.5 * al * a01, 0.5 * (2 - al), 0.0, 0.0])  # p_mid
+        pm_u = 0.5 * al * b0
+        self._M = np.array([
+            [a00, a01, 0.0, 0.0, 0.0],
+            [a10, a11, 0.0, 0.0, 0.0],
+            [al * a00, al * a01, 1 - al, 0.0, 0.0],
+            qb0 * pm + np.array([0, 0, 0, q00, q01]),
+            qb1 * pm + np.array([0, 0, 0, q10, q11]),
+        ])
+        self._N = np.array([[b0, 0.0], [b1, 0.0], [al * b0, 0.0],
+                            [qb0 * pm_u, qb0], [qb1 * pm_u, qb1]])
+        self._W = np.zeros((2, 3))
+        self._S: np.ndarray | None = None
+        self._S_r: np.ndarray | None = None
         p0 = np.asarray(
             cfg.workspace.park_xyz_m if xyz0 is None else xyz0, dtype=np.float64
         ).copy()
@@ -227,6 +247,8 @@ class RobotModel:
         else:
             u = self._latched_at(t - self.transport_delay_s)
         r0, v0 = self._r, self._v
+        if not self._braking and self._fast_step(u, v0):
+            return
         if self._braking:
             # Controlled stop: |v| decreases at a_act; normal dynamics resume at rest.
             dv = self.a_act * h
@@ -250,6 +272,30 @@ class RobotModel:
         self._r, self._v = r1, v1
         self._finish_substep(h)
 
+    def _fast_step(self, u: np.ndarray, v0: np.ndarray) -> bool:
+        """The linear sub-step (no saturation): S1 = M S0 + N W. False (nothing changed)
+        when an actuator limit would be reached; the step-by-step path handles that."""
+        t1 = (self._k + 1) * self.h_s
+        ys, _ = self._stroke_at(t1)
+        w = self._W
+        w[0] = u
+        w[1, 1] = ys
+        s0 = self._S
+        if s0 is None or self._S_r is not self._r:   # state changed by the slow path
+            s0 = np.stack((self._r, v0, self._m, self._c, self._cv))
+        s1 = self._M @ s0 + self._N @ w
+        v1 = s1[1]
+        if (np.abs(v1).max() >= self.v_act
+                or np.abs(v1 - v0).max() >= self.a_act * self.h_s):
+            return False
+        self._S = s1
+        self._r, self._v, self._m, self._c, self._cv = s1   # row views of s1
+        self._S_r = self._r
+        self._k += 1
+        self._ys = ys
+        self._record()
+        return True
+
     def _finish_substep(self, h: float) -> None:
         r1 = self._r
         # Motor lag.
@@ -271,14 +317,12 @@ class RobotModel:
         i = self._k % self._hist_n
         ys = self._ys
         self._hist_t[i] = self._k * self.h_s
-        paddle = self._m.copy()
-        paddle[1] += ys
-        fb = self._r.copy()
-        fb[1] += ys
-        self._hist_paddle[i] = paddle
-        self._hist_lens[i] = self._c + self.lens_offset
+        self._hist_paddle[i] = self._m
+        self._hist_paddle[i, 1] += ys
+        self._hist_fb[i] = self._r
+        self._hist_fb[i, 1] += ys
+        np.add(self._c, self.lens_offset, out=self._hist_lens[i])
         self._hist_lens_v[i] = self._cv
-        self._hist_fb[i] = fb
 
     def advance(self, t_s: float) -> None:
         """Integrate up to ``t_s`` on the fixed sub-step grid (the grid point at or just

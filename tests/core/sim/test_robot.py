@@ -178,3 +178,17 @@ def test_controlled_stop_brakes_at_actuator_limit_and_holds(rig):
     braking = v0**2 / (2 * rig.robot.actuator_a_max_mps2)
     assert m.feedback_xyz[0] == pytest.approx(x0 + braking, abs=0.01)
     assert m.feedback_xyz[0] < 0.0
+
+
+def test_linear_fast_path_equals_step_by_step_path(rig):
+    def run(fast: bool):
+        m = RobotModel(rig)
+        if not fast:
+            m._fast_step = lambda u, v0: False
+        m.start_stroke(0.3)
+        for k in range(1, 60):
+            m.command(np.array([0.5 * math.sin(k / 5), 0.02 * k % 0.2, 0.2]), k * 0.02)
+            m.advance(k * 0.02)
+        return np.array([[*m.paddle_at(t), *m.lens_at(t)] for t in np.arange(0, 1.18, 0.01)])
+
+    np.testing.assert_allclose(run(True), run(False), atol=1e-12)
