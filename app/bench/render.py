@@ -26,6 +26,17 @@ def _stats(ts: list[float]) -> tuple[float, float]:
 
 
 def run(cfg: RigConfig, quick: bool = False) -> dict:
+    # one OpenCV thread while measuring: thread CPU time then holds the whole cost, and a
+    # busy 2-core machine does not make the frame wait for a worker thread
+    prev_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        return _run(cfg, quick)
+    finally:
+        cv2.setNumThreads(prev_threads)
+
+
+def _run(cfg: RigConfig, quick: bool) -> dict:
     cfg = cfg.model_copy(deep=True)
     fx = cfg.sim.camera
     fx.distractor_rate = 1.0
@@ -83,7 +94,8 @@ def run(cfg: RigConfig, quick: bool = False) -> dict:
         "render_cpu_mean_ms": cmed,
         "baseline_cpu_mean_ms": bcmed,
     }
-    print(f"render: {n} frames ({visible} with the ball in view), all effects on")
+    print(f"render: {n} frames ({visible} with the ball in view), all effects on, "
+          "1 OpenCV thread")
     print(f"  ours      median {med:6.2f} ms   p99 {p99:6.2f} ms")
     print(f"  baseline  median {bmed:6.2f} ms   p99 {bp99:6.2f} ms   (fill + circle + noise)")
     print(f"  mean thread CPU time per frame (less sensitive to a busy machine): "
