@@ -257,7 +257,8 @@ class VisionConfig(_Model):
 
     classifier_path: trained colour look-up table (.npz, ``pongbot train-colour``), relative
     to ``data_dir`` (itself relative to the repository root unless absolute); "" = use the
-    HSV thresholds below (OpenCV HSV: H 0-180, S and V 0-255).
+    HSV thresholds below (OpenCV HSV: H 0-180, S and V 0-255). The default file is the LUT
+    trained on simulator renders (``pongbot train-colour --from-sim 300 --bits 6 --seed 3``).
     search_decimation: the full-frame search classifies every n-th pixel (blobs are then
     refined at full resolution around each candidate). max_blob_fraction: blobs larger than
     this fraction of the image are refused (no usable ball is that close). max_candidates:
@@ -269,7 +270,7 @@ class VisionConfig(_Model):
     """
 
     data_dir: str = "data"
-    classifier_path: str = ""
+    classifier_path: str = "colour_lut_sim.npz"
     hsv_lo: tuple[int, int, int] = (3, 110, 70)
     hsv_hi: tuple[int, int, int] = (24, 255, 255)
     search_decimation: Annotated[int, Field(ge=1, le=8)] = 2

@@ -135,3 +135,24 @@ def visible_outline_circle(
     if c is None:
         return None
     return Circle(c.col_c, c.row_c, c.radius_px + 0.5, c.n_points)
+
+
+def hull_circle(blob_mask: np.ndarray, offset: tuple[int, int]) -> Circle | None:
+    """Circle through the convex hull of a blob's outline.
+
+    A ball partly hidden behind a foreground object keeps its own outline where it is
+    visible; the hull bridges the hidden part with a straight chord whose two end points
+    are the only hull vertices there, so a circle through the hull vertices recovers the
+    ball (appendix A partial visibility, the occlusion case)."""
+    contours, _ = cv2.findContours(blob_mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    hull = cv2.convexHull(max(contours, key=len)).reshape(-1, 2).astype(np.float64)
+    if len(hull) < 6:
+        return None
+    hull[:, 0] += offset[0]
+    hull[:, 1] += offset[1]
+    c = fit_circle(hull)
+    if c is None:
+        return None
+    return Circle(c.col_c, c.row_c, c.radius_px + 0.5, c.n_points)

@@ -8,6 +8,8 @@ Per image:
 2. single-set criteria on each full-resolution blob (``core.vision.features``); a blob cut
    by the image border is judged on the circle through its visible outline (and, with
    ``pose_correct_border``, that circle replaces its m00/centroid in the focus features);
+   likewise a focus blob that fills less than OCCLUDED_FILL of the circle through its
+   convex hull (partly hidden by a foreground object) is measured by that circle;
 3. the tracer links candidates into traces and names the focus.
 
 When the focus is lost for more than max_missed_frames the next image is searched full
@@ -32,6 +34,7 @@ from core.vision.classify import ColourLUT, HsvThreshold, check_image, load_clas
 from core.vision.features import (
     Circle,
     blob_features,
+    hull_circle,
     single_set_ok,
     visible_outline_circle,
 )
@@ -55,12 +58,34 @@ class FocusResult:
     seq: int = -1
 
 
+#: a blob filling less than this share of the circle through its hull is taken as partly
+#: hidden (occluded) and measured by that circle
+OCCLUDED_FILL = 0.85
+
+
 @dataclass(frozen=True)
 class _Ref:
-    """What the pipeline remembers about a candidate (for the focus features/overlay)."""
+    """What the pipeline remembers about a candidate (for the focus features/overlay):
+    the blob, the circle through its visible outline when cut by the border, and its
+    label window (for the occlusion check on the focus only)."""
 
     blob: Blob
     circle: Circle | None
+    labels: np.ndarray | None = None
+    label: int = 0
+    origin: tuple[int, int] = (0, 0)
+
+    def occluded_circle(self) -> Circle | None:
+        if self.labels is None:
+            return None
+        c = hull_circle((self.labels == self.label).astype(np.uint8), self.origin)
+        b = self.blob
+        if c is None or not b.m00 < OCCLUDED_FILL * math.pi * c.radius_px**2:
+            return None
+        # the circle must stay close to the blob: its diameter at most ~2x the visible extent
+        if 2 * c.radius_px > 2.2 * (max(b.w_bb_px, b.h_bb_px) + 1):
+            return None
+        return c
 
 
 def resolve_classifier(vcfg: VisionConfig) -> ColourLUT | HsvThreshold:
@@ -170,7 +195,9 @@ class VisionPipeline:
                     continue
             elif not single_set_ok(blob, min_m00, min_fill):
                 continue
-            out.append(Candidate(blob.col_c, blob.row_c, blob.m00, _Ref(blob, circle)))
+            win = labels[y:y + h, x:x + w] if circle is None else None
+            out.append(Candidate(blob.col_c, blob.row_c, blob.m00,
+                                 _Ref(blob, circle, win, lab, (c0 + x, r0 + y))))
         return out
 
     def _truncated_ok(self, blob: Blob, c: Circle, min_fill: float) -> bool:
@@ -195,8 +222,10 @@ class VisionPipeline:
 
     def _full_candidates(self, img: np.ndarray) -> list[Candidate]:
         d = self.vcfg.search_decimation
-        small = img[::d, ::d] if d > 1 else img
-        mask = self.classifier.classify(np.ascontiguousarray(small))
+        # every d-th pixel (nearest-neighbour resize = img[::d, ::d], faster than a copy)
+        small = cv2.resize(img, (self.width // d, self.height // d),
+                           interpolation=cv2.INTER_NEAREST) if d > 1 else img
+        mask = self.classifier.classify(small)
         self._last_mask = (mask, (0, 0), d)
         if d == 1:
             return self._window_candidates(img, (0, self.width, 0, self.height))
@@ -254,8 +283,10 @@ class VisionPipeline:
             ref: _Ref = res.point.ref
             raw = blob_features(ref.blob)
             feats, truncated = raw, False
-            if ref.circle is not None and self.vcfg.pose_correct_border:
-                c = ref.circle
+            c = None
+            if self.vcfg.pose_correct_border:
+                c = ref.circle if ref.circle is not None else ref.occluded_circle()
+            if c is not None:
                 feats = BallFeatures(m00=math.pi * c.radius_px**2, col_c=c.col_c,
                                      row_c=c.row_c, w_bb_px=2 * c.radius_px,
                                      h_bb_px=2 * c.radius_px)

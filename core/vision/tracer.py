@@ -10,7 +10,8 @@ does not take the focus from the ball.
 Criteria (TracerConfig; seed pixels scaled by s = lambda_p / 366 at run time):
 
 * steps:   |u_i - u_{i-1}| < max_step_u_seed_px s,  |v_i - v_{i-1}| < max_step_v_seed_px s
-           (times the number of images since the trace was last seen);
+           (times the number of images since the trace was last seen), and (beyond the
+           seed) the area within MIN_AREA_RATIO..MAX_AREA_RATIO of the last one;
 * length:  the current segment has >= min_trace_length points (seed: "length > 3");
 * age:     only points younger than max_trace_age_s (seed: 600 ms) take part in the fit.
            The seed kills a trace that old; our launcher's slow serves fly longer than
@@ -36,7 +37,8 @@ Criteria (TracerConfig; seed pixels scaled by s = lambda_p / 366 at run time):
            motion);
 * bounce:  at the table the vertical velocity flips, the parabola breaks. A new point that
            lies more than ``BOUNCE_SIGMA`` sigma ABOVE the segment's prediction (smaller
-           row) starts a new quadratic segment of the same trace; while that segment is
+           row), on its horizontal course and of the same size, starts a new quadratic
+           segment of the same trace; while that segment is
            shorter than min_trace_length the trace keeps a focus it had (bounce hold),
            judged by the step gates only.
 
@@ -56,6 +58,11 @@ from core.frames import GRAVITY_MPS2
 
 #: a new point this many sigma above the segment's prediction starts a new segment (bounce)
 BOUNCE_SIGMA = 4.0
+#: ... and only when the new point keeps the size within these factors of the last one
+BOUNCE_AREA_RATIO = (0.6, 1.8)
+#: association size gate per image: a ball's area changes by less than these factors
+#: between images (an approaching ball at 13 m/s grows ~2x per image at 0.6 m)
+MIN_AREA_RATIO, MAX_AREA_RATIO = 0.5, 2.5
 #: at most this many traces are kept (the oldest-missed are dropped first)
 MAX_TRACES = 24
 
@@ -180,7 +187,9 @@ class Tracer:
             gap = tr.missed + 1
             gu, gv = tc.max_step_u_seed_px * s * gap, tc.max_step_v_seed_px * s * gap
             for ci, c in enumerate(candidates):
-                if abs(c.col - tr.last.col) < gu and abs(c.row - tr.last.row) < gv:
+                ratio = c.m00 / max(tr.last.m00, 1e-9)
+                if (abs(c.col - tr.last.col) < gu and abs(c.row - tr.last.row) < gv
+                        and MIN_AREA_RATIO**gap < ratio < MAX_AREA_RATIO**gap):
                     pairs.append((math.hypot(c.col - pc, c.row - pr), ti, ci))
         pairs.sort(key=lambda x: x[0])
         used_t, used_c = set(), set()
@@ -220,10 +229,14 @@ class Tracer:
     def _extend(self, tr: Trace, t_s: float, c: Candidate) -> None:
         seg = tr.segment()
         if len(seg) >= 3:
-            _pc, pr = self.predict(tr, t_s)
+            pc, pr = self.predict(tr, t_s)
             sig = float(self._sigma(np.array([c.m00]))[0])
-            if c.row < pr - BOUNCE_SIGMA * sig:
-                # bounce: the ball is above where the falling parabola puts it
+            last = tr.last
+            # bounce: the ball is above where the falling parabola puts it, while it keeps
+            # its horizontal course and its size (a look-alike elsewhere does not)
+            if (c.row < pr - BOUNCE_SIGMA * sig
+                    and abs(c.col - pc) < BOUNCE_SIGMA * sig + 0.25 * abs(pc - last.col) + 2
+                    and BOUNCE_AREA_RATIO[0] < c.m00 / last.m00 < BOUNCE_AREA_RATIO[1]):
                 tr.seg_start = len(tr.points)
                 tr.bounces += 1
         tr.points.append(TracePoint(t_s, c.col, c.row, c.m00, c.ref))

@@ -1,0 +1,159 @@
+"""The vision pipeline on synthetic drawn frames: focus, ROI, garbage input, live settings."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from core.config import load_config
+from core.frames import Frame
+from core.vision.classify import ColourLUT, HsvThreshold
+from core.vision.pipeline import VisionPipeline
+
+ORANGE = (20, 110, 240)
+DT = 0.02
+
+
+@pytest.fixture
+def cfg():
+    c = load_config()
+    c.vision.classifier_path = ""  # plain HSV thresholds: independent of the shipped LUT
+    return c
+
+
+def ball_frame(k: int, with_ball: bool = True, distractor: bool = False) -> np.ndarray:
+    img = np.full((480, 640, 3), (90, 100, 105), np.uint8)
+    if distractor:
+        cv2.circle(img, (100, 100), 12, ORANGE, -1)
+    if with_ball:
+        col = 300 + 5 * k
+        row = 120 + 4 * k + 0.5 * 1.7 * k * k  # gravity's image acceleration at ~2 m
+        cv2.circle(img, (round(col * 16), round(row * 16)), 9 * 16, ORANGE, -1, cv2.LINE_8, 4)
+    return img
+
+
+def run(pipe, frames):
+    return [pipe.process(Frame(f, k * DT, k)) for k, f in enumerate(frames)]
+
+
+def test_focus_after_four_images_then_roi(cfg):
+    pipe = VisionPipeline(cfg)
+    res = run(pipe, [ball_frame(k) for k in range(10)])
+    assert [r is None for r in res[:3]] == [True, True, True]
+    assert all(r is not None for r in res[3:])
+    assert not res[3].roi_used and all(r.roi_used for r in res[5:])
+    f = res[-1].features
+    drawn = np.all(ball_frame(9) == ORANGE, axis=2)  # known moments of the drawn disc
+    rows, cols = np.nonzero(drawn)
+    assert f.m00 == drawn.sum()
+    assert (f.col_c, f.row_c) == pytest.approx((cols.mean(), rows.mean()), abs=1e-9)
+    assert f.w_bb_px == cols.max() - cols.min()
+    assert res[-1].n_images == 10 and res[-1].t_capture_s == pytest.approx(9 * DT)
+    assert set(res[-1].timings_ms) >= {"search", "tracer", "total"}
+
+
+def test_static_distractor_does_not_take_focus(cfg):
+    pipe = VisionPipeline(cfg)
+    res = run(pipe, [ball_frame(k, distractor=True) for k in range(10)])
+    assert all(r is not None and r.features.col_c > 250 for r in res[3:])
+    pipe.reset()
+    assert all(r is None for r in run(pipe, [ball_frame(k, False, True) for k in range(10)]))
+
+
+def test_lost_ball_falls_back_to_full_frame(cfg):
+    pipe = VisionPipeline(cfg)
+    frames = [ball_frame(k) for k in range(6)] + [ball_frame(0, with_ball=False)] * 5
+    res = run(pipe, frames)
+    assert all(r is None for r in res[6:])
+    assert pipe._roi_box(11 * DT) is None  # focus dropped after max_missed_frames
+
+
+@pytest.mark.parametrize("fill", [(0, 0, 0), ORANGE, (255, 255, 255)])
+def test_uniform_frames_give_no_ball(cfg, fill):
+    pipe = VisionPipeline(cfg)
+    img = np.full((480, 640, 3), fill, np.uint8)
+    assert all(r is None for r in run(pipe, [img] * 8))
+
+
+def test_garbage_frames_raise_clear_errors(cfg):
+    pipe = VisionPipeline(cfg)
+    with pytest.raises(ValueError, match="uint8"):
+        pipe.process(Frame(np.zeros((480, 640, 3), np.float32), 0.0, 0))
+    with pytest.raises(ValueError, match="HxWx3"):
+        pipe.process(Frame(np.zeros((480, 640), np.uint8), 0.0, 0))
+    with pytest.raises(ValueError, match="camera is 640x480"):
+        pipe.process(Frame(np.zeros((240, 320, 3), np.uint8), 0.0, 0))
+    with pytest.raises(ValueError, match="finite"):
+        pipe.process(Frame(np.zeros((480, 640, 3), np.uint8), float("nan"), 0))
+    # still working afterwards
+    assert run(pipe, [ball_frame(k) for k in range(5)])[-1] is not None
+
+
+def test_noise_speckle_and_thin_lines_rejected(cfg):
+    rng = np.random.default_rng(0)
+    img = np.full((480, 640, 3), (90, 100, 105), np.uint8)
+    ys, xs = rng.integers(0, 480, 3000), rng.integers(0, 640, 3000)
+    img[ys, xs] = ORANGE  # single-pixel speckle: m00 criterion
+    img[200:203, 50:600] = ORANGE  # a thin line: fill criterion
+    pipe = VisionPipeline(cfg)
+    pipe.process(Frame(img, 0.0, 0))
+    assert pipe.tracer.traces == []
+
+
+def test_set_tracer_validates_and_applies(cfg):
+    pipe = VisionPipeline(cfg)
+    with pytest.raises(ValueError, match="tracer settings refused"):
+        pipe.set_tracer({"max_chi2": -1})
+    assert pipe.tracer_config.max_chi2 == 2.5
+    pipe.set_tracer({**cfg.tracer.model_dump(), "min_trace_length": 6})
+    res = run(pipe, [ball_frame(k) for k in range(8)])
+    assert res[4] is None and res[5] is not None
+
+
+def test_set_classifier(cfg, tmp_path):
+    pipe = VisionPipeline(cfg)
+    assert isinstance(pipe.classifier, HsvThreshold)
+    rng = np.random.default_rng(0)
+    ball = np.clip(np.array(ORANGE) + rng.normal(0, 4, (500, 3)), 0, 255)
+    bg = np.clip(np.array((90, 100, 105)) + rng.normal(0, 4, (500, 3)), 0, 255)
+    lut = ColourLUT.train_from_pixels(ball, bg)
+    p = lut.save(tmp_path / "l.npz")
+    pipe.set_classifier(p)
+    assert isinstance(pipe.classifier, ColourLUT)
+    assert run(pipe, [ball_frame(k) for k in range(6)])[-1] is not None
+    with pytest.raises(ValueError, match="no such classifier"):
+        pipe.set_classifier(tmp_path / "missing.npz")
+    assert isinstance(pipe.classifier, ColourLUT)  # the previous one stays
+    with pytest.raises(ValueError, match="not a classifier"):
+        pipe.set_classifier(42)
+
+
+def test_ball_cut_by_the_border_is_kept_and_corrected(cfg):
+    pipe = VisionPipeline(cfg)
+    frames = []
+    for k in range(8):
+        img = np.full((480, 640, 3), (90, 100, 105), np.uint8)
+        col, row = 8 - 2 * k, 150 + 3 * k + 0.85 * k * k  # moving out of the left edge
+        cv2.circle(img, (round(col * 16), round(row * 16)), 20 * 16, ORANGE, -1,
+                   cv2.LINE_8, 4)
+        frames.append(img)
+    res = run(pipe, frames)
+    last = res[-1]
+    assert last is not None and last.truncated
+    assert last.raw_features.m00 < 0.75 * math.pi * 400
+    assert last.features.m00 == pytest.approx(math.pi * 400, rel=0.05)
+    assert last.features.col_c == pytest.approx(8 - 14, abs=1.0)
+
+
+def test_debug_overlay(cfg):
+    pipe = VisionPipeline(cfg)
+    frames = [ball_frame(k) for k in range(6)]
+    for k, f in enumerate(frames):
+        pipe.process(Frame(f, k * DT, k), debug=True)
+    ov = pipe.last_overlay()
+    assert ov.shape == frames[-1].shape and ov.dtype == np.uint8
+    assert not np.array_equal(ov, frames[-1])
+    assert np.array_equal(frames[-1], ball_frame(5))  # the input is untouched

@@ -1,0 +1,138 @@
+"""The tracer: traces that must and must not pass each criterion (synthetic candidates)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from core.config import TracerConfig, VisionConfig
+from core.vision.tracer import Candidate, Tracer
+
+DT = 0.02
+SCALE = 879.3 / 366
+# a ball at Y = 2 m: m00 = pi (lambda r / Y)^2, gravity's image acceleration lambda g dt^2 / Y
+M00 = math.pi * (879.3 * 0.02 / 2.0) ** 2
+G_IMG = 879.3 * 9.81 * DT**2 / 2.0
+
+
+def tracer(**kw) -> Tracer:
+    return Tracer(TracerConfig(**kw), VisionConfig(), SCALE, DT, 0.02)
+
+
+def falling(k: int, a: float = G_IMG, row0: float = 150.0) -> Candidate:
+    return Candidate(300.0 + 4 * k, row0 + 3 * k + 0.5 * a * k * k, M00)
+
+
+def feed(tr: Tracer, cands_per_frame):
+    out = []
+    for k, cands in enumerate(cands_per_frame):
+        out.append(tr.update(k * DT, cands))
+    return out
+
+
+def test_falling_ball_focused_on_fourth_image():
+    res = feed(tracer(), [[falling(k)] for k in range(8)])
+    assert [r.focus is not None for r in res[:3]] == [False, False, False]  # length > 3
+    assert all(r.focus is not None for r in res[3:])
+    f = res[-1].focus
+    assert f.chi2 < 2.5 and f.accel_px == pytest.approx(G_IMG, rel=1e-6)
+
+
+def test_upward_acceleration_fails_the_sign_criterion():
+    # v-down convention: a NEGATIVE second difference is an upward acceleration
+    res = feed(tracer(), [[falling(k, a=-G_IMG)] for k in range(8)])
+    assert all(r.focus is None for r in res)
+    # with only the seed's test and a tiny positive curvature, it passes
+    res = feed(tracer(min_vert_accel_g=0.0), [[falling(k, a=0.01)] for k in range(8)])
+    assert res[-1].focus is not None
+
+
+def test_static_distractor_never_focused_and_ball_wins():
+    rng = np.random.default_rng(0)
+    frames = [[Candidate(100 + rng.normal(0, .05), 100 + rng.normal(0, .05), 400.0), falling(k)]
+              for k in range(10)]
+    res = feed(tracer(), frames)
+    assert all(r.focus is not None and r.focus.last.col > 250 for r in res[3:])
+    res = feed(tracer(), [[c[0]] for c in frames])
+    assert all(r.focus is None for r in res)
+
+
+def test_step_criterion_breaks_trace():
+    big = 51 * SCALE
+    frames = [[falling(k)] for k in range(3)] + [[Candidate(300 + 12 + big, 160, M00)]]
+    tr = tracer()
+    feed(tr, frames)
+    assert len(tr.traces) == 2  # the jump started a new trace
+
+
+def test_age_window():
+    # 4 images span 60 ms: with a 50 ms age window the fit never has 4 points
+    res = feed(tracer(max_trace_age_s=0.05), [[falling(k)] for k in range(8)])
+    assert all(r.focus is None for r in res)
+
+
+def test_chi2_threshold_and_live_change():
+    # +-4 px zig-zag on the parabola: reduced chi2 ~ (4 / sigma)^2 n / (n - 3) >> 2.5
+    frames = [[Candidate(c.col, c.row + (4.0 if k % 2 else -4.0), c.m00)]
+              for k, c in enumerate(falling(k) for k in range(10))]
+    tr = tracer()
+    res = feed(tr, frames)
+    assert all(r.focus is None for r in res)
+    assert tr.traces[0].chi2 > 2.5
+    tr2 = tracer()
+    tr2.set_config(TracerConfig(max_chi2=1e6))
+    assert feed(tr2, frames)[-1].focus is not None
+
+
+def test_bounce_starts_new_segment_and_keeps_focus():
+    # fall for 8 images, bounce at the table (row 300), rise with the same curvature
+    rows = []
+    v, row = 12.0, 200.0
+    for _k in range(16):
+        rows.append(row)
+        row += v + 0.5 * G_IMG
+        v += G_IMG
+        if row > 300:
+            row = 300 - (row - 300)
+            v = -0.8 * v
+    frames = [[Candidate(300.0 + 4 * k, r, M00)] for k, r in enumerate(rows)]
+    tr = tracer()
+    res = feed(tr, frames)
+    ids = {r.focus.id for r in res[4:] if r.focus is not None}
+    assert len(ids) == 1 and res[-1].focus.bounces == 1
+    assert sum(r.focus is not None for r in res[4:]) >= len(res[4:]) - 1
+
+
+def test_missed_frames_then_dropped():
+    tr = tracer(max_missed_frames=2)
+    feed(tr, [[falling(k)] for k in range(6)])
+    fid = tr.focus_id
+    tr.update(6 * DT, [])
+    tr.update(7 * DT, [])
+    assert tr.focus_trace() is not None and tr.focus_id == fid  # coasting
+    tr.update(8 * DT, [falling(8)])
+    assert tr.focus_id == fid  # re-found within the step gate x missed images
+    for k in range(9, 12):
+        tr.update(k * DT, [])
+    assert tr.focus_trace() is None and tr.traces == []
+
+
+def test_prediction_follows_the_parabola():
+    tr = tracer()
+    feed(tr, [[falling(k)] for k in range(6)])
+    col, row = tr.predict(tr.focus_trace(), 6 * DT)
+    exp = falling(6)
+    assert col == pytest.approx(exp.col, abs=1e-6) and row == pytest.approx(exp.row, abs=1e-6)
+
+
+def test_approach_compensation_keeps_an_approaching_ball_above_the_lens():
+    # ball 0.3 m above the lens flying toward it at 12 m/s: v = -lambda Z / Y bends upward
+    lam, frames = 879.3, []
+    for k in range(12):
+        t = k * DT
+        y, z = 3.0 - 12.0 * t, 0.3 + 1.0 * t - 4.905 * t * t
+        frames.append([Candidate(320.0, 240 - lam * z / y, math.pi * (lam * 0.02 / y) ** 2)])
+    assert feed(tracer(), frames)[-1].focus is not None
+    assert all(r.focus is None for r in feed(tracer(approach_compensation=False), frames))
