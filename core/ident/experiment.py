@@ -212,10 +212,11 @@ class SimIdentRig:
     set criteria -> features -> ``PoseEstimator``) on every rendered frame.
 
     A frame is captured at each camera period k T (lens position at that instant) and
-    delivered ``camera.latency_s`` later; ``measure(t)`` returns the newest measurement
-    delivered by t. The ball is searched in a window around its previous position (the
-    whole image when lost). The tracer is not used: it looks for ballistic traces, and
-    this ball hangs still.
+    delivered ``camera.latency_s`` later; the robot feedback is the newest periodic report
+    (``robot.feedback_period_s``), as it arrives over CAN; ``measure(t)`` returns the
+    newest measurement delivered by t. The ball is searched in a window around its
+    previous position (the whole image when lost). The tracer is not used: it looks for
+    ballistic traces, and this ball hangs still.
     """
 
     def __init__(self, cfg: RigConfig, ball_xyz_robot: np.ndarray | None = None,
@@ -300,7 +301,10 @@ class SimIdentRig:
         return newest
 
     def feedback(self, t_s: float) -> np.ndarray:
-        return self.robot.feedback_at(t_s)
+        # the newest report the robot has sent by t_s (one every feedback_period_s, as the
+        # CAN feedback frames arrive), not the continuous internal value
+        fp = self.cfg.robot.feedback_period_s
+        return self.robot.feedback_at(math.floor(t_s / fp + 1e-9) * fp)
 
     def command(self, setpoint_xyz: np.ndarray, t_s: float) -> None:
         self.robot.command(setpoint_xyz, t_s)

@@ -33,6 +33,9 @@ class SecondOrderFit:
     gain: float
     rms: float
     band_hz: tuple[float, float]
+    #: a parameter ended on its search bound (e.g. zeta -> 20: an overdamped, first-order-like
+    #: response): the numbers do not describe a second-order system
+    degenerate: bool = False
 
     def response(self, f_hz: np.ndarray) -> np.ndarray:
         return second_order_response(f_hz, self.wn_hz, self.zeta, self.delay_s, self.gain)
@@ -159,8 +162,10 @@ def fit_second_order(fr: FrequencyResponse, band_hz: tuple[float, float], *,
         raise ValueError(f"{fr.name}: second-order fit did not converge")
     wn, zeta, dt, k = unpack(best.x)
     rms = float(np.sqrt(np.mean(best.fun**2)))
-    return SecondOrderFit(wn_hz=wn, zeta=zeta, delay_s=dt, gain=k, rms=rms,
-                          band_hz=(float(band_hz[0]), float(band_hz[1])))
+    degenerate = not (0.0105 < wn < 199.0 and 0.0051 < zeta < 19.9)
+    return SecondOrderFit(wn_hz=wn, zeta=zeta, delay_s=float(dt), gain=k, rms=rms,
+                          band_hz=(float(band_hz[0]), float(band_hz[1])),
+                          degenerate=degenerate)
 
 
 def find_resonance(fr: FrequencyResponse, band_hz: tuple[float, float], *,
@@ -212,6 +217,15 @@ def closed_loop(h_plant: np.ndarray, c: np.ndarray) -> np.ndarray:
 def pd_controller(f_hz: np.ndarray, p: float, d_hz: float) -> np.ndarray:
     """C(j w) = P (1 + j w / (2 pi D)), D the derivative corner in Hz (seed's P, D [Hz])."""
     return p * (1.0 + 1j * np.asarray(f_hz) / d_hz)
+
+
+def pd_controller_discrete(f_hz: np.ndarray, p: float, d_hz: float, period_s: float
+                           ) -> np.ndarray:
+    """The tracking PD as implemented per camera frame (core.control.tracking), backward
+    difference: C = P (1 + T_d (1 - e^(-j w T)) / T), T_d = 1 / (2 pi D)."""
+    td = 1.0 / (2 * np.pi * d_hz)
+    zi = np.exp(-2j * np.pi * np.asarray(f_hz, dtype=np.float64) * period_s)
+    return p * (1.0 + td * (1.0 - zi) / period_s)
 
 
 def pid_controller(f_hz: np.ndarray, p: float, i_hz: float, d_hz: float) -> np.ndarray:

@@ -8,8 +8,10 @@ Per identified axis:
     H_camera = S_wc / S_wu                     setpoint -> camera position (55)
 
 Fits: H_robot and H_camera (below the rod resonance) by second order + delay; the rod
-resonance as the peak of |H_camera / H_robot|; the camera-vs-robot delay as the difference
-of the two fitted delays. Closed loops: the tracking PD (config ``control``) on H_tot and
+resonance as the peak of |H_camera / H_robot|; the camera-vs-robot delay from the phase
+slope of H_camera / H_robot (and, for comparison, the difference of the two fitted delays).
+Closed loops: the tracking PD as the loop runs it (config ``control``: P scaled by
+``tracking_scale``, backward-difference derivative at the camera rate) on H_tot and
 the robot PID on H_robot, H_cl = H C / (1 + H C), each fitted by second order + delay over
 its low-frequency band, with the open-loop margins of H C.
 
@@ -31,8 +33,9 @@ from core.ident.experiment import Recording
 from core.ident.fits import (
     closed_loop,
     find_resonance,
+    fit_delay,
     fit_second_order,
-    pd_controller,
+    pd_controller_discrete,
     pid_controller,
     second_order_response,
 )
@@ -55,10 +58,14 @@ class AxisResult:
 
 
 def model_responses(cfg: RigConfig, f_hz: np.ndarray) -> dict[str, np.ndarray]:
-    """H_robot, H_camera, H_tot of the configured (nominal) robot + camera model."""
+    """H_robot, H_camera, H_tot of the configured (nominal) robot + camera model, as the
+    experiment sees it: the setpoint is held for a camera period, which adds the hold's
+    half-period delay, ZOH(f) = sinc(f T) e^(-j pi f T), to the configured plant delay."""
     rc = cfg.robot
     s = 2j * np.pi * f_hz
+    t_cam = cfg.camera.frame_period_s
     h_r = second_order_response(f_hz, rc.plant_wn_hz, rc.plant_zeta, rc.plant_delay_s)
+    h_r = h_r * np.sinc(f_hz * t_cam) * np.exp(-1j * np.pi * f_hz * t_cam)
     wr = 2 * np.pi * rc.rod_resonance_hz
     rod = wr**2 / (s**2 + 2 * rc.rod_zeta * wr * s + wr**2)
     h_c = h_r * rod * np.exp(-s * cfg.camera.latency_s)
@@ -110,14 +117,20 @@ def analyse_axis(rec: Recording, axis: str, cfg: RigConfig,
                                               reference=h_rob.h).as_dict()
     except ValueError as err:
         num["rod_resonance"] = {"error": str(err)}
-    num["camera_robot_delay_s"] = fc_fit.delay_s - fr_fit.delay_s
+    num["camera_robot_delay_fits_s"] = fc_fit.delay_s - fr_fit.delay_s
+    # the extra delay of the camera path directly: the phase slope of H_camera / H_robot
+    # (the robot dynamics cancel; below the rod resonance only a pure delay remains)
+    ratio = FrequencyResponse("H_camera/H_robot", f, h_cam.h / h_rob.h,
+                              np.minimum(h_cam.coherence, h_rob.coherence))
+    dfit = fit_delay(ratio, FIT_BAND_HZ)
+    num["camera_robot_delay_s"] = dfit.delay_s
+    num["camera_robot_delay_fit"] = dfit.as_dict()
     ctl = cfg.control
-    p, dh = ((ctl.tracking_p_x, ctl.tracking_d_hz_x) if axis == "x"
-             else (ctl.tracking_p_z, ctl.tracking_d_hz_z))
+    p, dh = _tracking_gains(cfg, axis)
     # closed loops on the coherent part of the identified responses
     m = (f <= 10.0)
-    num["tracking_loop"] = closed_loop_numbers(f[m], h_tot.h[m], pd_controller(f[m], p, dh),
-                                               "tracking")
+    num["tracking_loop"] = closed_loop_numbers(
+        f[m], h_tot.h[m], pd_controller_discrete(f[m], p, dh, 1.0 / rec.rate_hz), "tracking")
     num["tracking_loop"]["controller"] = {"P": p, "D_hz": dh}
     num["robot_loop"] = closed_loop_numbers(
         f[m], h_rob.h[m], pid_controller(f[m], ctl.pid_p, ctl.pid_i_hz, ctl.pid_d_hz),
@@ -126,16 +139,25 @@ def analyse_axis(rec: Recording, axis: str, cfg: RigConfig,
                              "H_camera": h_cam}, num)
 
 
+def _tracking_gains(cfg: RigConfig, axis: str) -> tuple[float, float]:
+    """(effective P = tracking_scale * P, D corner) of the tracking PD for ``axis``."""
+    ctl = cfg.control
+    p, dh = ((ctl.tracking_p_x, ctl.tracking_d_hz_x) if axis == "x"
+             else (ctl.tracking_p_z, ctl.tracking_d_hz_z))
+    return ctl.tracking_scale * p, dh
+
+
 def model_numbers(cfg: RigConfig, axis: str, f: np.ndarray) -> dict:
     """The closed-loop fits of the nominal model (what identification should find)."""
     mr = model_responses(cfg, f)
     ctl = cfg.control
-    p, dh = ((ctl.tracking_p_x, ctl.tracking_d_hz_x) if axis == "x"
-             else (ctl.tracking_p_z, ctl.tracking_d_hz_z))
+    p, dh = _tracking_gains(cfg, axis)
     m = f <= 10.0
     return {
-        "tracking_loop": closed_loop_numbers(f[m], mr["H_tot"][m],
-                                             pd_controller(f[m], p, dh), "tracking model"),
+        "tracking_loop": closed_loop_numbers(
+            f[m], mr["H_tot"][m], pd_controller_discrete(f[m], p, dh,
+                                                         cfg.camera.frame_period_s),
+            "tracking model"),
         "robot_loop": closed_loop_numbers(
             f[m], mr["H_robot"][m],
             pid_controller(f[m], ctl.pid_p, ctl.pid_i_hz, ctl.pid_d_hz), "robot model",
@@ -194,21 +216,26 @@ def summary_text(report: dict) -> str:
             "  rod resonance: " + (f"{res['f_hz']:.2f} Hz, {res['peak_db']:.1f} dB"
                                    if "f_hz" in res else res.get("error", "?"))
             + f"   (model {mod['rod_resonance_hz']:g} Hz)",
-            f"  camera-robot delay: {n['camera_robot_delay_s'] * 1000:.1f} ms",
+            f"  camera-robot delay: {n['camera_robot_delay_s'] * 1000:.1f} ms (phase slope of "
+            f"H_camera/H_robot; difference of the fits "
+            f"{n['camera_robot_delay_fits_s'] * 1000:.1f} ms)",
             "  coherence (min/mean, share > 0.9): " + ", ".join(
                 f"{k} {v['min']:.2f}/{v['mean']:.2f}/{v['fraction_above_0.9']:.0%}"
                 for k, v in coh.items()),
-            f"  tracking loop PD P={tl['controller']['P']:g} D={tl['controller']['D_hz']:g} Hz:"
-            f" closed loop wn {tl['fit']['wn_hz']:.2f} Hz, zeta {tl['fit']['zeta']:.2f}, "
-            f"delay {tl['fit']['delay_s'] * 1000:.0f} ms (model wn "
-            f"{mod['tracking_loop']['fit']['wn_hz']:.2f} Hz)",
+            f"  tracking loop PD P={tl['controller']['P']:.3g} D={tl['controller']['D_hz']:g} "
+            "Hz: closed loop " + _fit_text(tl["fit"], mod["tracking_loop"]["fit"]),
             "    margins: " + _margins_text(tl["margins"]),
-            f"  robot PID loop: closed loop wn {rl['fit']['wn_hz']:.2f} Hz, zeta "
-            f"{rl['fit']['zeta']:.2f}, delay {rl['fit']['delay_s'] * 1000:.0f} ms (model wn "
-            f"{mod['robot_loop']['fit']['wn_hz']:.2f} Hz)",
+            "  robot PID loop: closed loop " + _fit_text(rl["fit"], mod["robot_loop"]["fit"]),
             "    margins: " + _margins_text(rl["margins"]),
         ]
     return "\n".join(lines)
+
+
+def _fit_text(fit: dict, model: dict) -> str:
+    if fit.get("degenerate"):
+        return "not second order (overdamped / first-order-like); see the margins"
+    return (f"wn {fit['wn_hz']:.2f} Hz, zeta {fit['zeta']:.2f}, delay "
+            f"{fit['delay_s'] * 1000:.0f} ms (model wn {model['wn_hz']:.2f} Hz)")
 
 
 def _margins_text(m: dict) -> str:

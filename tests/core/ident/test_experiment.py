@@ -10,12 +10,21 @@ Two rigs:
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from core.config import load_config
 from core.ident.experiment import ExperimentSettings, WhiteNoiseExperiment, box_muller
 from core.ident.report import FIT_BAND_HZ, analyse_axis, model_numbers
+
+
+def expected_camera_robot_delay(cfg) -> float:
+    t = cfg.camera.frame_period_s
+    # frame quantisation of the latency + actuator lag behind the report - the report's age
+    return (math.ceil(cfg.camera.latency_s / t - 1e-9) * t + cfg.robot.motor_lag_s
+            - cfg.robot.feedback_period_s / 2)
 
 
 class IdealCameraRig:
@@ -44,7 +53,8 @@ class IdealCameraRig:
         return m
 
     def feedback(self, t):
-        return self.robot.feedback_at(t)
+        fp = self.robot.cfg.robot.feedback_period_s  # the newest periodic (CAN) report
+        return self.robot.feedback_at(math.floor(t / fp + 1e-9) * fp)
 
     def command(self, sp, t):
         self.robot.command(sp, t)
@@ -96,13 +106,20 @@ def test_ideal_camera_identification_matches_the_simulated_plant(ideal, axis):
     assert n["coherence"]["S"]["fraction_above_0.9"] > 0.85
     assert n["coherence"]["H_robot"]["mean"] > 0.85
     assert n["coherence"]["H_camera"]["mean"] > 0.85
-    # closed loops: wn of the robot PID loop within 10 % of the same fit on the configured
-    # model; the lightly damped tracking loop within 15 %
+    # closed loops: wn of the robot PID loop (second order, the seed's 3.3 Hz loop) within
+    # 10 % of the same fit on the configured model
     mod = model_numbers(cfg, axis, res[axis].responses["H_robot"].f_hz)
+    assert not n["robot_loop"]["fit"]["degenerate"]
     assert n["robot_loop"]["fit"]["wn_hz"] == pytest.approx(
         mod["robot_loop"]["fit"]["wn_hz"], rel=0.10)
-    assert n["tracking_loop"]["fit"]["wn_hz"] == pytest.approx(
-        mod["tracking_loop"]["fit"]["wn_hz"], rel=0.15)
+    # the tracking loop with the configured (scaled) PD is overdamped, not second order:
+    # compare its margins instead
+    tm, mm = n["tracking_loop"]["margins"], mod["tracking_loop"]["margins"]
+    assert tm["gain_margin_db"] == pytest.approx(mm["gain_margin_db"], abs=1.5)
+    assert tm["phase_margin_deg"] == pytest.approx(mm["phase_margin_deg"], abs=10)
+    assert tm["phase_crossover_hz"] == pytest.approx(mm["phase_crossover_hz"], rel=0.1)
+    assert n["camera_robot_delay_s"] == pytest.approx(expected_camera_robot_delay(cfg),
+                                                      abs=0.010)
     assert rec.dropouts == 0
 
 
@@ -117,8 +134,11 @@ def test_full_chain_identification(full_chain):
     # 60 s (20 averages) through the vision chain: the closed-loop wn to 20 %
     assert n["robot_loop"]["fit"]["wn_hz"] == pytest.approx(
         mod["robot_loop"]["fit"]["wn_hz"], rel=0.20)
-    # camera path: the robot's delay plus (about) the delivery latency
-    assert n["camera_robot_delay_s"] == pytest.approx(cfg.camera.latency_s, abs=0.04)
+    # camera vs robot: the delivery latency rounded up to whole frames (the newest frame
+    # delivered by a step was captured 7 periods = 140 ms earlier) + the actuator's lag
+    # behind the reported position - the age of the periodic report
+    assert n["camera_robot_delay_s"] == pytest.approx(expected_camera_robot_delay(cfg),
+                                                      abs=0.010)
 
 
 def test_step_driven_experiment_progress_and_early_stop():
