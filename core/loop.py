@@ -94,6 +94,7 @@ class ControlLoop:
         self._ball = _BallState()
         self._seq = -1
         self._last_setpoint: Setpoint | None = None
+        self._overlay_wanted = False
         self.apply_pending()
 
     def _build(self, cfg: RigConfig, limiter) -> None:
@@ -117,6 +118,10 @@ class ControlLoop:
     def set_mode(self, mode: Mode) -> None:
         """Queue a mode switch; it takes effect at the start of the next step."""
         self._pending_mode = Mode(mode)
+
+    def request_overlay(self) -> None:
+        """Draw the vision overlay on the next frame (``vision.last_overlay()``)."""
+        self._overlay_wanted = True
 
     def set_tracer(self, tracer: TracerConfig) -> None:
         """Queue new tracer thresholds; they take effect on the next frame."""
@@ -264,7 +269,8 @@ class ControlLoop:
         pc = self._pc
         t0 = pc()
         try:
-            focus = self.vision.process(frame)
+            debug, self._overlay_wanted = self._overlay_wanted, False
+            focus = self.vision.process(frame, debug=debug)
         except Exception as err:  # garbage frame: report, keep the previous state
             faults.append(f"vision: {type(err).__name__}: {err}")
             focus = None

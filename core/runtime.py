@@ -488,11 +488,19 @@ class RigRuntime:
         period = self.cfg.camera.frame_period_s / 4
         due = time.monotonic()
         last_preview = -math.inf
+        overlay_asked = False
         while not stop.is_set() and not self.shutdown_requested:
+            preview_due = (on_preview is not None
+                           and time.monotonic() - last_preview >= preview_period_s)
+            if preview_due and not overlay_asked:
+                self.loop.request_overlay()  # drawn on the next frame only
+                overlay_asked = True
+            n_frames = self._frames
             for r in self.tick():
                 on_record(r)
-            if on_preview is not None and time.monotonic() - last_preview >= preview_period_s:
+            if preview_due and self._frames > n_frames:
                 last_preview = time.monotonic()
+                overlay_asked = False
                 img = self.preview()
                 if img is not None:
                     on_preview(img)

@@ -1,0 +1,53 @@
+"""``pongbot eval``: bad track files refused with line and reason; a small run's outputs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from app.cli import main
+from core.config import load_config
+from core.io.tracks import write_tracks
+from core.sim.launcher import Launcher
+
+
+def test_malformed_track_file_names_the_line(tmp_path, capsys):
+    p = tmp_path / "bad.csv"
+    rows = ["track_id,t,x,y,z"] + [f"0,{i * 0.005:.3f},0.0,{2 - i * 0.03:.3f},0.1"
+                                   for i in range(20)]
+    rows[3] = "0,0.010,0.0,abc,0.1"
+    p.write_text("\n".join(rows) + "\n")
+    assert main(["eval", str(p), "--mode", "ekf", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "bad.csv:4:" in err and "abc" in err
+
+
+def test_empty_track_file_says_so(tmp_path, capsys):
+    p = tmp_path / "empty.csv"
+    p.write_text("")
+    assert main(["eval", str(p), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "empty.csv" in err and "empty" in err.lower()
+
+
+def test_small_run_prints_summary_and_writes_json_and_plots(tmp_path, capsys):
+    cfg = load_config()
+    tracks = Launcher(cfg, 5).tracks(2)
+    p = tmp_path / "two.csv"
+    write_tracks(p, tracks)
+    out_json = tmp_path / "res.json"
+    plots = tmp_path / "plots"
+    rc = main(["eval", str(p), "--mode", "ekf", "--seed", "3", "--json", str(out_json),
+               "--plots", str(plots), "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "oracle" in text and "ekf" in text and "sim/wall" in text
+    data = json.loads(out_json.read_text())
+    s = data["summary"]
+    assert s["tracks"] == 2
+    assert set(s["modes"]) == {"ekf"}
+    assert 0.0 <= s["modes"]["ekf"]["rate"] <= 1.0
+    assert len(data["tracks"]["ekf"]) == 2
+    assert np.isfinite(s["modes"]["ekf"]["speed_x"])
+    assert (plots / "prediction_error_vs_time.png").stat().st_size > 1000
