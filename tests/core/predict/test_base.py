@@ -66,3 +66,18 @@ def test_predicted_path_ends_on_the_impact_plane(rig, shot, mode):
     assert abs(path[-1][1]) < 0.03
     assert abs(path[-1][0] - imp.x_m) < 0.02 and abs(path[-1][2] - imp.z_m) < 0.02
     assert all(p[2] >= z_table_centre_m(rig) - 1e-6 for p in path)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_any_camera_rate(mode, shot):
+    from predict_helpers import analytic_crossing
+
+    from core.config import CONFIG_DIR, load_config
+
+    cfg = load_config(CONFIG_DIR / "rig_modern.toml")  # 120 Hz camera
+    p0, v0 = shot
+    ts = np.arange(30) / cfg.camera.rate_hz
+    imp = feed(make_predictor(mode, cfg), ts, parabola(p0, v0, ts))[-1]
+    t, x, z = analytic_crossing(p0, v0)
+    tol = 0.05 if mode == "ekf" else 0.003  # the EKF assumes drag (not in this flight)
+    assert abs(imp.x_m - x) < tol and abs(imp.z_m - z) < tol and abs(imp.t_s - t) < 0.03

@@ -83,3 +83,33 @@ def test_noise_grows_with_distance_and_lies_along_the_ray(rig):
     assert abs(abs(v[:, -1] @ ray) - 1) < 1e-3  # the largest error is along the ray
     assert np.sqrt(w[-1]) == pytest.approx(rig.predictor.meas_sigma_rel_y * np.linalg.norm(c),
                                            rel=0.01)
+
+
+def test_moving_camera_with_delayed_delivery_gives_the_parked_answer(rig):
+    """The camera rides on a moving paddle and images arrive 140 ms late: with the delayed
+    robot position the predictor sees the true flight; with the position at delivery it
+    does not."""
+    from predict_helpers import analytic_crossing, parabola
+
+    from core.predict.polyfit import PolyPredictor
+
+    p0, v0 = np.array([0.1, 2.5, 0.25]), np.array([0.3, -6.0, 2.0])
+    delay = rig.predictor.camera_robot_delay_s
+    lens_off = np.asarray(rig.calibration.lens_offset_m)
+    robot_v = np.array([1.0, 0.0, 0.5])
+    hist = RobotHistory()
+    for t in np.arange(-0.5, 1.0, 0.014):
+        hist.add(t, robot_v * (t + 0.5))
+    good, naive = PolyPredictor(rig), PolyPredictor(rig)
+    for t in np.arange(15) / 50.0:
+        ball = parabola(p0, v0, [t])[0]
+        lens = robot_v * (t + 0.5) + lens_off
+        meas = BallMeasurement(t_capture_s=t, xyz_camera=ball - lens)
+        obs = to_robot_frame(meas, hist, rig, t_delivered_s=t + delay)
+        good.update(obs)
+        wrong = hist.at(min(t + delay, 0.98)) + lens_off + meas.xyz_camera
+        naive.update(RayObservation(t, wrong, obs.sigma_m))
+    t_star, x_star, z_star = analytic_crossing(p0, v0)
+    assert abs(good.impact.t_s - t_star) < 1e-6
+    assert abs(good.impact.x_m - x_star) < 1e-6 and abs(good.impact.z_m - z_star) < 1e-6
+    assert abs(naive.impact.x_m - x_star) > 0.1
