@@ -34,7 +34,6 @@ from core.io.can_protocol import (
     SetpointFrame,
     load_protocol,
 )
-from core.sim.robot import RobotModel
 from core.sim.robot_node import SimRobotNode
 
 Q = 1e-4  # 0.1 mm
@@ -156,20 +155,22 @@ def _protocol_rtt(n: int) -> list[float]:
 
 
 def _sim_time(seconds: float) -> dict:
+    """Node + link on simulated time; the robot model's own time is measured inside the
+    same run (its ``advance`` is timed) and subtracted, leaving the CAN side's cost."""
     cfg = RigConfig()
     cfg.can.channel = f"bench-{uuid.uuid4().hex[:8]}"
     dt = cfg.camera.frame_period_s
-    # bare model, the same setpoint sequence
-    model = RobotModel(cfg)
-    t0 = time.perf_counter()
-    t = 0.0
-    while t < seconds:
-        t += dt
-        model.command(np.array([0.3 * np.sin(t), 0.0, 0.2]), t)
-        model.advance(t)
-    model_s = time.perf_counter() - t0
     clock = SimClock()
     node = SimRobotNode(cfg, clock=clock)
+    model_s = [0.0]
+    advance = node.model.advance
+
+    def timed_advance(t_s: float) -> None:
+        t0 = time.perf_counter()
+        advance(t_s)
+        model_s[0] += time.perf_counter() - t0
+
+    node.model.advance = timed_advance  # type: ignore[method-assign]
     with RobotLink(cfg, clock=clock, threaded=False) as link:
         t0 = time.perf_counter()
         while clock.now() < seconds:
@@ -181,12 +182,14 @@ def _sim_time(seconds: float) -> dict:
         total_s = time.perf_counter() - t0
     node.close()
     cycles = seconds / cfg.robot.cycle_s
+    can_s = total_s - model_s[0]
     return {
         "sim_speed_x": seconds / total_s,
-        "model_only_speed_x": seconds / model_s,
-        "can_cost_per_cycle_us": max(total_s - model_s, 0.0) / cycles * 1e6,
-        "total_cost_per_cycle_us": total_s / cycles * 1e6,
-        "can_share_of_1ms": max(total_s - model_s, 0.0) / cycles / 1e-3,
+        "model_only_speed_x": seconds / model_s[0],
+        "can_cost_per_cycle_us": can_s / cycles * 1e6,
+        "model_cost_per_cycle_us": model_s[0] / cycles * 1e6,
+        "can_share_of_1ms": can_s / cycles / 1e-3,
+        "can_over_model": can_s / model_s[0],
     }
 
 
@@ -218,7 +221,8 @@ def run(cfg: RigConfig, quick: bool = False) -> dict:
           f"p99 {p['p99']:.2f} ms  (robot cycle {p['robot_cycle_ms']:.0f} ms: ~half expected)")
     res["sim_time"] = _sim_time(1.0 if quick else 4.0)
     s = res["sim_time"]
-    print(f"simulated time: node+link+model {s['sim_speed_x']:.1f}x real time "
-          f"(model alone {s['model_only_speed_x']:.1f}x); CAN cost per 14 ms cycle "
-          f"{s['can_cost_per_cycle_us']:.0f} us = {s['can_share_of_1ms']:.2f} of a 1 ms budget")
+    print(f"simulated time: node+link+model {s['sim_speed_x']:.1f}x real time; per 14 ms "
+          f"cycle CAN side {s['can_cost_per_cycle_us']:.0f} us ({s['can_share_of_1ms']:.2f} of "
+          f"1 ms) vs robot model {s['model_cost_per_cycle_us']:.0f} us "
+          f"(ratio {s['can_over_model']:.2f})")
     return res

@@ -43,6 +43,7 @@ class SetpointLimiter:
         self.ws = ws
         self.lo = np.array([ws.x_min_m, ws.y_min_m, ws.z_min_m], dtype=np.float64)
         self.hi = np.array([ws.x_max_m, ws.y_max_m, ws.z_max_m], dtype=np.float64)
+        self._lo_l, self._hi_l = self.lo.tolist(), self.hi.tolist()
         self.v_max = float(ws.v_max_mps)
         self.a_max = float(ws.a_max_mps2)
         self._x: np.ndarray | None = None
@@ -56,10 +57,10 @@ class SetpointLimiter:
         a = np.asarray(xyz, dtype=np.float64)
         if a.shape != (3,):
             raise ValueError(f"setpoint must have 3 components (x, y, z), got shape {a.shape}")
-        for i, v in enumerate(a):
-            if math.isnan(v):
+        for i, v in enumerate(a.tolist()):
+            if v != v:
                 raise ValueError(f"setpoint {AXES[i]} is NaN")
-            if math.isinf(v):
+            if v in (math.inf, -math.inf):
                 raise ValueError(f"setpoint {AXES[i]} is infinite ({v})")
         return a
 
@@ -68,36 +69,43 @@ class SetpointLimiter:
         return np.clip(self.validate(xyz), self.lo, self.hi)
 
     def inside(self, xyz: np.ndarray, tol_m: float = 1e-9) -> bool:
-        a = np.asarray(xyz, dtype=np.float64)
-        return bool(np.all(a >= self.lo - tol_m) and np.all(a <= self.hi + tol_m))
+        return all(lo - tol_m <= v <= hi + tol_m
+                   for v, lo, hi in zip(np.asarray(xyz, dtype=np.float64).tolist(),
+                                        self._lo_l, self._hi_l, strict=True))
 
     # ------------------------------------------------------------------ limiting
-    def _margin_bounds(self, x0: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def _axis(self, x0: float, v0: float, target: float, lo: float, hi: float,
+              dt: float) -> float:
+        """One axis of the limited step (module docstring); returns x1. Plain floats: this
+        runs for every setpoint sent and numpy's per-call overhead dominates 3-vectors."""
         a = self.a_max
-        room_hi = np.maximum(self.hi - x0, 0.0)
-        room_lo = np.maximum(x0 - self.lo, 0.0)
-        # v1 <= a (-dt + sqrt(dt^2 + 2 room / a))
-        v_hi = a * (-dt + np.sqrt(dt * dt + 2 * room_hi / a))
-        v_lo = -a * (-dt + np.sqrt(dt * dt + 2 * room_lo / a))
-        return v_lo, v_hi
+        x0 = min(max(x0, lo), hi)
+        target = min(max(target, lo), hi)
+        v1 = (target - x0) / dt                                   # v_des
+        v1 = min(max(v1, v0 - a * dt), v0 + a * dt)               # acceleration
+        v1 = min(max(v1, -self.v_max), self.v_max)                # velocity
+        # stopping margin: v1 <= a (-dt + sqrt(dt^2 + 2 (hi - x0) / a)), mirrored for lo
+        v_hi = a * (-dt + math.sqrt(dt * dt + 2 * max(hi - x0, 0.0) / a))
+        v_lo = -a * (-dt + math.sqrt(dt * dt + 2 * max(x0 - lo, 0.0) / a))
+        v1 = min(max(v1, v_lo), v_hi)
+        return min(max(x0 + v1 * dt, lo), hi)
 
     def limit_with_velocity(self, prev_xyz: np.ndarray, prev_vel: np.ndarray,
                             target_xyz: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         """One limited step; returns (x1, v1). See the module docstring for the equations."""
-        target = self.clamp_position(target_xyz)
+        target = self.validate(target_xyz).tolist()
         x0 = np.clip(self.validate(prev_xyz), self.lo, self.hi)
         v0 = self.validate(prev_vel)
         if not dt_s > 0 or not math.isfinite(dt_s):
             return x0.copy(), v0.copy()       # no time elapsed: no movement
-        dt = float(dt_s)
-        v_des = (target - x0) / dt
-        dv = self.a_max * dt
-        v1 = np.clip(v_des, v0 - dv, v0 + dv)
-        v1 = np.clip(v1, -self.v_max, self.v_max)
-        v_lo, v_hi = self._margin_bounds(x0, dt)
-        v1 = np.clip(v1, v_lo, v_hi)
-        x1 = np.clip(x0 + v1 * dt, self.lo, self.hi)
-        return x1, (x1 - x0) / dt
+        x1l, v1l = self._step(x0.tolist(), v0.tolist(), target, float(dt_s))
+        return np.array(x1l), np.array(v1l)
+
+    def _step(self, x0: list[float], v0: list[float], target: list[float],
+              dt: float) -> tuple[list[float], list[float]]:
+        x1 = [self._axis(x0[i], v0[i], target[i], self._lo_l[i], self._hi_l[i], dt)
+              for i in range(3)]
+        return x1, [(x1[i] - x0[i]) / dt for i in range(3)]
 
     def limit(self, prev_xyz: np.ndarray, prev_vel: np.ndarray, target_xyz: np.ndarray,
               dt_s: float) -> np.ndarray:
@@ -132,6 +140,7 @@ class SetpointLimiter:
         dt = 0.0 if self._t is None else t_s - self._t
         if dt <= 0:
             return self._x.copy()            # same instant: no movement allowed
-        self._x, self._v = self.limit_with_velocity(self._x, self._v, target, dt)
+        x1, v1 = self._step(self._x.tolist(), self._v.tolist(), target.tolist(), dt)
+        self._x, self._v = np.array(x1), np.array(v1)
         self._t = t_s
         return self._x.copy()

@@ -415,7 +415,7 @@ class RobotLink:
             start = st.xyz_robot if st is not None else xyz
             self.limiter.reset(start, t)
         out = self.limiter.apply(xyz, t)
-        if not np.allclose(out, xyz, atol=1e-9):
+        if float(np.max(np.abs(out - xyz))) > 1e-9:
             self.stats.setpoints_clamped += 1
         self._sp_seq = (self._sp_seq + 1) & 0xFF
         sent = Setpoint(float(out[0]), float(out[1]), float(out[2]), t)
