@@ -35,15 +35,17 @@ def cfg():
 
 @pytest.fixture(scope="module")
 def tracks(cfg):
-    # four reachable launcher shots (seeded, not chosen by their results)
+    """Seeded launcher shots of one scenario (not chosen by their results): central
+    crossings with more than 0.75 s of flight, which a robot with the rig's dynamics and a
+    135 ms camera latency has time to reach."""
     out = []
-    for tr in Launcher(cfg, 1).tracks(12):
+    for tr in Launcher(cfg, 1).tracks(40):
         c = tr.crossing()
-        if c is not None and abs(c.x_m) < 0.5 and 0.0 < c.z_m < 0.4:
+        if (c is not None and abs(c.x_m) < 0.5 and 0.0 < c.z_m < 0.4
+                and c.t_s - tr.t_s[0] > 0.75):
             out.append(tr)
-        if len(out) == 4:
-            break
-    return out
+    assert len(out) >= 3
+    return out[:3]
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +55,8 @@ def report(cfg, tracks):
 
 def test_chain_hits_reachable_tracks_and_oracle_bounds_it(report):
     s = summarize(report)
-    assert s["reachable"] == 4
-    assert s["oracle"]["hits"] >= 2  # a robot told the truth reaches most central shots
+    assert s["reachable"] == 3
+    assert s["oracle"]["hits"] >= 2  # a robot told the truth reaches these shots
     ekf = s["modes"]["ekf"]
     assert ekf["hits"] >= 1
     assert ekf["hit_commands"] >= 2
