@@ -134,7 +134,9 @@ class _Worker:
 def _world_for(cfg: RigConfig, track) -> tuple[World, TrueCrossing | None, float]:
     w = World(cfg, gap_s=0.0)
     b = w.add_track(track, t_start_s=LEAD_IN_S)
-    t_end = b.t_end_s if b.crossing is None else min(b.t_end_s, b.crossing.t_s + TAIL_S)
+    # run until just after the crossing (the score needs the paddle at t*; a recording may
+    # stop right after it, the ball then simply leaves the scene)
+    t_end = b.t_end_s if b.crossing is None else b.crossing.t_s + TAIL_S
     return w, b.crossing, max(t_end, LEAD_IN_S + 0.1)
 
 
@@ -177,6 +179,9 @@ def run_track(cfg: RigConfig, track, mode: Mode, seed: int = 0,
             res.hit = bool(r.hit)
             res.dx_m, res.dz_m = r.dx_m, r.dz_m
             res.hit_timing_error_s = r.hit_timing_error_s
+    if cross is not None and res.dx_m is None:
+        raise RuntimeError(f"track {track.track_id}: the crossing at {cross.t_s:.3f} s was "
+                           f"not scored (simulated up to {t_end:.3f} s)")
     return res
 
 
