@@ -45,7 +45,7 @@ from core.sim.world import TrueCrossing, World
 from core.telemetry import HitEvent, Mode, Telemetry
 
 #: World time at which the ball starts (the camera runs and the robot is parked before).
-LEAD_IN_S = 0.4
+LEAD_IN_S = 0.2
 #: Simulated time after the crossing (so the hit is scored and the robot is seen returning).
 TAIL_S = 0.1
 #: Prediction-error figure of merit: the newest prediction made this long before impact.
