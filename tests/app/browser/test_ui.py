@@ -1,0 +1,106 @@
+"""The operator page in Debian's Chromium (Playwright), against a served appliance on the
+real runtime (simulated rig): the preview and the telemetry update, a mode switch, a
+threshold slider read back through the API, the e-stop and its fault banner. A screenshot
+goes to test-output/."""
+
+from __future__ import annotations
+
+import json
+import sys
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/app helpers
+
+from app_helpers import ServedApp, free_port, make_settings, wait_for
+
+from app.api import create_app
+from core.config import load_config
+
+pytestmark = pytest.mark.browser
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run"]
+OUT = Path(__file__).resolve().parents[3] / "test-output"
+
+
+def api(url: str, path: str) -> dict:
+    with urllib.request.urlopen(url + path, timeout=10) as r:
+        return json.loads(r.read())
+
+
+@pytest.fixture(scope="module")
+def appliance(tmp_path_factory):
+    settings = make_settings(tmp_path_factory.mktemp("ui"), scene=True, viser_port=free_port())
+    app = create_app(settings, load_config())  # the real core.runtime.RigRuntime
+    with ServedApp(app) as served:
+        wait_for(lambda: app.state.supervisor.latest_telemetry is not None, 60)
+        yield served, settings
+
+
+@pytest.fixture(scope="module")
+def page(appliance):
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} missing: the README's test command installs it")
+    from playwright.sync_api import sync_playwright
+
+    served, settings = appliance
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        pg = browser.new_page(viewport={"width": 1280, "height": 900})
+        pg.goto(f"{served.url}/#token={settings.operator_token}")
+        yield pg
+        browser.close()
+
+
+def test_operator_page_end_to_end(appliance, page):
+    served, _settings = appliance
+    # the live preview shows frames (MJPEG decoded by the browser)
+    page.wait_for_function(
+        "document.getElementById('preview').naturalWidth >= 320", timeout=30000)
+    # the telemetry updates
+    page.wait_for_function("Number(document.getElementById('fps').dataset.seq) > 0",
+                           timeout=20000)
+    s1 = int(page.get_attribute("#fps", "data-seq"))
+    page.wait_for_function(f"Number(document.getElementById('fps').dataset.seq) > {s1 + 5}",
+                           timeout=10000)
+    # the 3-D scene iframe points at the viser port
+    page.wait_for_function("document.getElementById('scene').src.length > 0", timeout=10000)
+    assert f":{served.app.state.scene.port}/" in page.get_attribute("#scene", "src")
+
+    # switch mode
+    page.click("button[data-mode=kalman]")
+    page.wait_for_function("document.getElementById('mode').textContent === 'kalman'",
+                           timeout=10000)
+    assert api(served.url, "/api/mode")["mode"] == "kalman"
+    assert page.locator("button[data-mode=kalman]").get_attribute("class") == "active"
+
+    # move a threshold slider; read the new value back through the API
+    page.wait_for_selector("#sl-max_chi2")
+    page.eval_on_selector("#sl-max_chi2", """el => { el.value = '7.5';
+        el.dispatchEvent(new Event('input')); el.dispatchEvent(new Event('change')); }""")
+    page.wait_for_function("document.getElementById('msg').textContent.includes('max_chi2')",
+                           timeout=10000)
+    wait_for(lambda: api(served.url, "/api/tracer")["tracer"]["max_chi2"] == 7.5, 10)
+    assert page.text_content("#out-max_chi2") == "7.5"
+
+    # e-stop: no token needed, the fault banner appears
+    page.click("#estop")
+    page.wait_for_selector("#fault:not(.hidden)", timeout=10000)
+    assert "EMERGENCY STOP" in page.text_content("#fault-text")
+    assert api(served.url, "/api/status")["estop_latched"] is True
+    OUT.mkdir(exist_ok=True)
+    page.screenshot(path=str(OUT / "operator_page.png"), full_page=True)
+    assert (OUT / "operator_page.png").stat().st_size > 10_000
+
+    # a mode change is refused while e-stopped, the page says why
+    page.click("button[data-mode=poly]")
+    page.wait_for_function("document.getElementById('msg').textContent.includes('409')",
+                           timeout=10000)
+    assert api(served.url, "/api/mode")["mode"] == "idle"
+    # reset with the token clears the banner
+    page.click("#reset")
+    page.wait_for_selector("#fault.hidden", state="attached", timeout=10000)
+    assert api(served.url, "/api/status")["estop_latched"] is False
