@@ -44,6 +44,8 @@ from core.ident.spectra import FrequencyResponse, SpectralSettings, frequency_re
 
 #: The band the seed's coherence plots show as coherent, used for the fits and checks.
 FIT_BAND_HZ = (0.1, 3.0)
+#: H_robot (no rod in it) is fitted over a wider band: its delay and wn trade off less.
+ROBOT_FIT_BAND_HZ = (0.1, 6.0)
 RESONANCE_BAND_HZ = (4.0, 12.0)
 CLOSED_LOOP_BAND_HZ = (0.05, 2.0)
 #: The robot PID loop is faster (seed: wn 3.3 Hz): fitted up to 6 Hz.
@@ -108,7 +110,7 @@ def analyse_axis(rec: Recording, axis: str, cfg: RigConfig,
                  "coherence": {k: _coh_stats(v, FIT_BAND_HZ)
                                for k, v in (("S", sens), ("H_robot", h_rob),
                                             ("H_camera", h_cam))}}
-    fr_fit = fit_second_order(h_rob, FIT_BAND_HZ)
+    fr_fit = fit_second_order(h_rob, ROBOT_FIT_BAND_HZ)
     fc_fit = fit_second_order(h_cam, FIT_BAND_HZ)
     num["H_robot"] = fr_fit.as_dict()
     num["H_camera"] = fc_fit.as_dict()
@@ -124,6 +126,9 @@ def analyse_axis(rec: Recording, axis: str, cfg: RigConfig,
                               np.minimum(h_cam.coherence, h_rob.coherence))
     dfit = fit_delay(ratio, FIT_BAND_HZ)
     num["camera_robot_delay_s"] = dfit.delay_s
+    # the whole camera path: robot delay + the extra (the H_camera second-order fit is
+    # pulled by the rod resonance; this is the more robust figure)
+    num["camera_path_delay_s"] = fr_fit.delay_s + dfit.delay_s
     num["camera_robot_delay_fit"] = dfit.as_dict()
     ctl = cfg.control
     p, dh = _tracking_gains(cfg, axis)
@@ -199,7 +204,8 @@ def summary_text(report: dict) -> str:
     lines = [f"White-noise identification: {e['samples']} samples at {e['rate_hz']:g} Hz "
              f"({e['duration_s']:.0f} s), P = {e['p_gain']:g}; dropouts {e['dropouts']}, "
              f"outliers {e['outliers']}, clamped {e['clamped']}",
-             f"fits over {e['fit_band_hz'][0]:g}-{e['fit_band_hz'][1]:g} Hz"]
+             f"fits over {e['fit_band_hz'][0]:g}-{e['fit_band_hz'][1]:g} Hz (H_robot "
+             f"{ROBOT_FIT_BAND_HZ[0]:g}-{ROBOT_FIT_BAND_HZ[1]:g} Hz)"]
     for ax, n in report["axes"].items():
         mod = report["model"][ax]
         hr, hc = n["H_robot"], n["H_camera"]
@@ -211,8 +217,9 @@ def summary_text(report: dict) -> str:
             f"  H_robot : wn {hr['wn_hz']:.2f} Hz, zeta {hr['zeta']:.2f}, delay "
             f"{hr['delay_s'] * 1000:.1f} ms   (model {mod['H_robot']['wn_hz']:g} Hz, "
             f"{mod['H_robot']['zeta']:g}, {mod['H_robot']['delay_s'] * 1000:.0f} ms)",
-            f"  H_camera: wn {hc['wn_hz']:.2f} Hz, zeta {hc['zeta']:.2f}, delay "
-            f"{hc['delay_s'] * 1000:.1f} ms   (model {mod['camera_path_delay_s'] * 1000:.0f} ms)",
+            f"  H_camera: camera-path delay {n['camera_path_delay_s'] * 1000:.1f} ms (model "
+            f"{mod['camera_path_delay_s'] * 1000:.0f} ms); second-order fit wn "
+            f"{hc['wn_hz']:.2f} Hz, zeta {hc['zeta']:.2f}, delay {hc['delay_s'] * 1000:.1f} ms",
             "  rod resonance: " + (f"{res['f_hz']:.2f} Hz, {res['peak_db']:.1f} dB"
                                    if "f_hz" in res else res.get("error", "?"))
             + f"   (model {mod['rod_resonance_hz']:g} Hz)",

@@ -92,8 +92,11 @@ def test_box_muller_is_gaussian_white():
 def test_ideal_camera_identification_matches_the_simulated_plant(ideal, axis):
     cfg, rec, res = ideal
     n = res[axis].numbers
-    # robot delay within +-10 ms
+    # robot delay within +-10 ms of the configured plant delay, and of the delay the
+    # experiment should see (plus its own half-period setpoint hold)
     assert n["H_robot"]["delay_s"] == pytest.approx(cfg.robot.plant_delay_s, abs=0.010)
+    assert n["H_robot"]["delay_s"] == pytest.approx(
+        cfg.robot.plant_delay_s + cfg.camera.frame_period_s / 2, abs=0.010)
     assert n["H_robot"]["wn_hz"] == pytest.approx(cfg.robot.plant_wn_hz, rel=0.10)
     # the rod resonance within +-0.5 Hz
     assert n["rod_resonance"]["f_hz"] == pytest.approx(cfg.robot.rod_resonance_hz, abs=0.5)
