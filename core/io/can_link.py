@@ -111,6 +111,15 @@ class SimVirtualBus(VirtualBus):
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
 
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if timeout == 0:                      # polling (simulated time): no Condition wait
+            self._check_if_open()
+            try:
+                return self.queue.get_nowait(), False
+            except queue.Empty:
+                return None, False
+        return super()._recv_internal(timeout)
+
 
 def open_bus(can_cfg: CanConfig, channel: str | None = None) -> can.BusABC:
     """Open the configured python-can bus; LinkInitializationError naming the problem.
@@ -200,6 +209,7 @@ class RobotLink:
         self._backoff_s = BACKOFF_START_S
         self._next_attempt_s = 0.0
         self._last_reconnect_s = -math.inf
+        self._reseed = False
         self._sender_stamps = False
         self._feedback: tuple[float, FeedbackFrame] | None = None
         self._status: tuple[float, StatusFrame] | None = None
@@ -409,8 +419,11 @@ class RobotLink:
         t = sp.t_s if sp.t_s > 0 else self.clock.now()
         last = self._last_sent
         if (last is None or t - last.t_s > self.cfg.robot.watchdog_s
-                or self.limiter.position is None):
-            # (Re)start from where the robot is (it held still while we were silent).
+                or self.limiter.position is None or self.fault is not None
+                or self._reseed):
+            # (Re)start from where the robot is: it held still while we were silent, or it
+            # never got what we meant to send while the bus was down.
+            self._reseed = self.fault is not None
             st = self.state()
             start = st.xyz_robot if st is not None else xyz
             self.limiter.reset(start, t)

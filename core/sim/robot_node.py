@@ -26,6 +26,9 @@ STALE_SETPOINT; a setpoint outside the workspace -> LIMIT_VIOLATION (not applied
 that fails -> BUS_ERROR; ESTOP engage -> ESTOP. FAULT_RESET is accepted (-> IDLE) only when
 no cause persists (heartbeat fresh, setpoints fresh if the fault was STALE_SETPOINT, last
 setpoint inside the workspace, last send succeeded, e-stop released); otherwise REFUSED.
+A controlled stop brakes X, Y and Z at the actuator limit and holds; a hit stroke already in
+progress completes its pre-programmed 200 ms profile, which ends where it started (cutting
+it off would leave the paddle forward); new hit commands are refused while faulted.
 """
 
 from __future__ import annotations
