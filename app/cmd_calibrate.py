@@ -192,15 +192,31 @@ RUNNERS = {"image-distance": _image_distance, "distortion": _distortion,
            "colour": _colour, "offset": _offset}
 
 
-def run(args: argparse.Namespace) -> int:
+def default_args(procedure: str, **overrides) -> argparse.Namespace:
+    """The CLI's defaults for ``procedure`` as a namespace (used by the REST endpoints)."""
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    ns = p.parse_args([procedure])
+    for k, v in overrides.items():
+        setattr(ns, k, v)
+    return ns
+
+
+def run_procedure(cfg, args: argparse.Namespace):
+    """Run one procedure; a CalibrationError becomes a refused result with the reason."""
     from core.calib.result import CalibrationError, CalibrationResult
+
+    try:
+        return RUNNERS[args.procedure](cfg, args)
+    except CalibrationError as err:
+        return CalibrationResult(args.procedure, None, float("nan"), False, str(err))
+
+
+def run(args: argparse.Namespace) -> int:
     from core.config import load_config
 
     cfg = load_config(args.config)
-    try:
-        res = RUNNERS[args.procedure](cfg, args)
-    except CalibrationError as err:
-        res = CalibrationResult(args.procedure, None, float("nan"), False, str(err))
+    res = run_procedure(cfg, args)
     if args.json:
         print(json.dumps(res.as_dict(), default=float))
     else:

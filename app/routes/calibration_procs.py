@@ -1,0 +1,218 @@
+"""/api/procedures and /api/identify: run the calibration procedures and the white-noise
+identification (``core.calib``, ``core.ident``) from the browser.
+
+* ``GET  /api/procedures``                the procedures and what each calibrates
+* ``POST /api/procedures/{name}``          run one on simulator-rendered data (the CLI's
+  defaults, ``app.cmd_calibrate``); ``save: true`` stores an accepted result as a new
+  calibration version (applied to the loop first, like ``POST /api/calibration``); a
+  refused result changes nothing and says why
+* ``POST /api/identify``                   start the experiment on the simulated rig in a
+  background thread (faster than real time); ``GET /api/identify`` progress/state/summary;
+  ``POST /api/identify/stop`` ends it early (the analysis uses what was recorded);
+  ``GET /api/identify/report`` the JSON report; ``GET /api/identify/bode/{axis}/{system}``
+  the Bode data (frequency, magnitude, phase, coherence, fitted model) for the page's
+  interactive plots.
+
+Mounted by adding ``calibration_procs.router`` to ``app.api.ROUTERS``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Request
+from pydantic import BaseModel, Field
+
+from app.routes.deps import AUTH_RESPONSES, Operator, StoreDep, SupervisorDep, loop_call
+
+router = APIRouter(tags=["calibration procedures"])
+
+PROCEDURES = {
+    "image-distance": "image_distance_px (and the angle of view) from a bar of known length",
+    "distortion": "kappa from checkerboard views (OpenCV, single-coefficient fallback)",
+    "optical-axis": "optical_axis_px (and the CCD rotations) from a forward move",
+    "table-height": "table_z_m from the bounces of tracks",
+    "colour": "the colour classifier from clicked ball/background pixels",
+    "offset": "lens_offset_m from a ball at a known position and several robot poses",
+}
+
+
+class ProcedureIn(BaseModel):
+    seed: Annotated[int, Field(ge=0, le=2**31)] = 0
+    save: bool = False
+
+
+class IdentifyIn(BaseModel):
+    duration_s: Annotated[float, Field(ge=25, le=3600)] = 120.0
+    axes: Literal["x", "z", "xz"] = "xz"
+    noise_sigma_m: Annotated[float, Field(gt=0, le=0.1)] = 0.02
+    seed: Annotated[int, Field(ge=0, le=2**31)] = 0
+
+
+def _finite(o):
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, (float, np.floating)):
+        return float(o) if math.isfinite(o) else None
+    if isinstance(o, np.integer):
+        return int(o)
+    return o
+
+
+@router.get("/api/procedures")
+def list_procedures() -> dict:
+    return {"procedures": [{"name": k, "calibrates": v} for k, v in PROCEDURES.items()]}
+
+
+@router.post("/api/procedures/{name}", responses={
+    **AUTH_RESPONSES, 404: {"description": "no such procedure"}})
+def run_procedure(name: str, body: ProcedureIn, store: StoreDep, sup: SupervisorDep,
+                  _op: Operator) -> dict:
+    from app.cmd_calibrate import STORABLE, default_args
+    from app.cmd_calibrate import run_procedure as run_proc
+
+    if name not in PROCEDURES:
+        raise HTTPException(404, detail=f"no procedure {name!r}; one of {sorted(PROCEDURES)}")
+    cfg = sup.config.model_copy(deep=True)
+    res = run_proc(cfg, default_args(name, seed=body.seed))
+    out = _finite(res.as_dict())
+    out["saved_version"] = None
+    if body.save and res.accepted and res.parameter in STORABLE:
+        cal = store.active().model_copy(update={res.parameter: res.value})
+        cal = store.validate(cal.model_dump())
+        provisional = cal.model_copy(update={"version": store.next_version()})
+        loop_call(sup.apply_config, sup.config.model_copy(update={"calibration": provisional}))
+        try:
+            saved = store.save(cal, note=f"procedure {name}")
+        except OSError as err:
+            loop_call(sup.apply_config, sup.config.model_copy(
+                update={"calibration": store.active()}))
+            raise HTTPException(409, detail=f"calibration not stored: {err}") from None
+        out["saved_version"] = saved.version
+    return out
+
+
+class _IdentJob:
+    """One identification run in a background thread."""
+
+    def __init__(self, cfg, body: IdentifyIn) -> None:
+        from core.ident.experiment import (
+            ExperimentSettings,
+            SimIdentRig,
+            WhiteNoiseExperiment,
+        )
+
+        self.cfg = cfg
+        st = ExperimentSettings(duration_s=body.duration_s, rate_hz=cfg.camera.rate_hz,
+                                noise_sigma_m=body.noise_sigma_m, axes=tuple(body.axes),
+                                seed=body.seed)
+        rig = SimIdentRig(cfg, seed=body.seed)
+        rig.ball = rig.robot.lens_xyz + np.array([0.0, 1.0, 0.0])
+        self.exp = WhiteNoiseExperiment(rig, st, cfg)
+        self.state = "running"
+        self.error: str | None = None
+        self.report: dict | None = None
+        self.summary: str | None = None
+        self.results = []
+        self.thread = threading.Thread(target=self._run, name="identify", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        from core.ident.report import analyse_axis, build_report, summary_text
+
+        try:
+            while self.exp.step():
+                pass
+            rec = self.exp.rec
+            if len(rec) < 1024:
+                raise ValueError(f"only {len(rec)} samples recorded (stopped too early); "
+                                 "need at least 1024 for one spectral window")
+            self.results = [analyse_axis(rec, a, self.cfg) for a in self.exp.st.axes]
+            self.report = build_report(rec, self.results, self.cfg)
+            self.summary = summary_text(self.report)
+            self.state = "stopped" if self.exp.stopped else "done"
+        except (ValueError, RuntimeError) as err:
+            self.state, self.error = "failed", str(err)
+
+    def status(self) -> dict:
+        return {"state": self.state, "progress": self.exp.progress,
+                "samples": len(self.exp.rec), "error": self.error, "summary": self.summary}
+
+
+def _job(request: Request) -> _IdentJob | None:
+    return getattr(request.app.state, "identify_job", None)
+
+
+@router.post("/api/identify", status_code=202, responses={
+    **AUTH_RESPONSES, 409: {"description": "an identification is already running"}})
+def start_identify(body: IdentifyIn, request: Request, sup: SupervisorDep,
+                   _op: Operator) -> dict:
+    job = _job(request)
+    if job is not None and job.state == "running":
+        raise HTTPException(409, detail="an identification is already running; stop it first")
+    cfg = sup.config.model_copy(deep=True)
+    request.app.state.identify_job = _IdentJob(cfg, body)
+    return request.app.state.identify_job.status()
+
+
+@router.get("/api/identify")
+def identify_status(request: Request) -> dict:
+    job = _job(request)
+    if job is None:
+        return {"state": "idle", "progress": 0.0, "samples": 0, "error": None,
+                "summary": None}
+    return job.status()
+
+
+@router.post("/api/identify/stop", responses=AUTH_RESPONSES)
+def stop_identify(request: Request, _op: Operator) -> dict:
+    job = _job(request)
+    if job is None or job.state != "running":
+        raise HTTPException(409, detail="no identification is running")
+    job.exp.stop()
+    job.thread.join(timeout=30)
+    return job.status()
+
+
+@router.get("/api/identify/report", responses={404: {"description": "no report yet"}})
+def identify_report(request: Request) -> dict:
+    job = _job(request)
+    if job is None or job.report is None:
+        raise HTTPException(404, detail="no identification report yet")
+    return job.report
+
+
+@router.get("/api/identify/bode/{axis}/{system}",
+            responses={404: {"description": "no such response"}})
+def identify_bode(axis: Literal["x", "z"], system: Literal["S", "H_tot", "H_robot",
+                                                          "H_camera"],
+                  request: Request) -> dict:
+    from core.ident.fits import second_order_response
+    from core.ident.report import model_responses
+
+    job = _job(request)
+    res = None if job is None else next((r for r in job.results if r.axis == axis), None)
+    if res is None:
+        raise HTTPException(404, detail=f"no identified {axis.upper()} axis yet")
+    fr = res.responses[system]
+    out = {"axis": axis, "system": system, "f_hz": fr.f_hz.tolist(),
+           "magnitude_db": fr.magnitude_db.tolist(), "phase_deg": fr.phase_deg.tolist(),
+           "coherence": fr.coherence.tolist(), "fit": None, "model": None}
+    fit = res.numbers.get(system) if system in ("H_robot", "H_camera") else None
+    if fit is not None:
+        h = second_order_response(fr.f_hz, fit["wn_hz"], fit["zeta"], fit["delay_s"],
+                                  fit["gain"])
+        out["fit"] = {"params": _finite(fit),
+                      "magnitude_db": (20 * np.log10(np.abs(h))).tolist(),
+                      "phase_deg": np.degrees(np.unwrap(np.angle(h))).tolist()}
+    mod = model_responses(job.cfg, fr.f_hz)
+    if system in mod:
+        h = mod[system]
+        out["model"] = {"magnitude_db": (20 * np.log10(np.abs(h))).tolist(),
+                        "phase_deg": np.degrees(np.unwrap(np.angle(h))).tolist()}
+    return _finite(out)
