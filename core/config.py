@@ -250,6 +250,11 @@ class TracerConfig(_Model):
     # beyond the seed: before fitting, rescale each v by Y_i / Y_now (Y from a straight-line
     # fit of 1/sqrt(m00)) so the approach (v ~ Z / Y) does not bend the parabola.
     approach_compensation: bool = True
+    # beyond the seed: a ball comes toward the robot; its distance Y = sqrt(pi) r lambda /
+    # sqrt(m00) must shrink at >= this speed (straight-line fit over the window) once the
+    # window is full (fit_window points); shorter traces that approach are preferred.
+    # Rejects static look-alikes that the moving eye-in-hand camera makes "fall". 0 = off.
+    min_approach_mps: NonNeg = 1.0
 
 
 class VisionConfig(_Model):

@@ -12,7 +12,8 @@ home, all camera effects on) is timed, in the same run, through
 
 Accuracy: ``n`` rallies (300; --quick: 40), each a launcher shot seen by the camera at
 the home position, with noise, blur, flicker, occlusions and distractors on (distractor
-rate raised to at least ``DISTRACTOR_RATE`` per second so that they actually appear).
+rate raised to at least ``DISTRACTOR_RATE`` per second so that they actually appear);
+then 60 (--quick: 10) more with the eye-in-hand camera swaying (``lens_motion``).
 Per rally: the first image where the ball is fully in view, unoccluded and large enough
 for the seed's m00 criterion; the image where the focus is first on the ball; per frame:
 focus on a distractor / off the ball; the 3-D error of the pose against the simulator's
@@ -61,10 +62,26 @@ def bench_config(cfg: RigConfig) -> RigConfig:
     return c
 
 
-def rally_frames(cfg: RigConfig, n: int, seed: int = 0):
+def lens_motion(kind: str, t: float, phase: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lens position and velocity (robot frame): "home" stays put; "sway" moves the eye-in-
+    hand camera like a slow tracking loop would: X 0.15 m at 0.8 Hz, Z 0.08 m at 1.1 Hz
+    (peak accelerations ~3.8 m/s^2, i.e. the ball's apparent fall varies by +-0.4 g)."""
+    home = np.array(HOME_LENS, dtype=np.float64)
+    if kind == "home":
+        return home, np.zeros(3)
+    if kind != "sway":
+        raise ValueError(f"unknown camera motion {kind!r}")
+    wx, wz = 2 * math.pi * 0.8, 2 * math.pi * 1.1
+    pos = home + np.array([0.15 * math.sin(wx * t + phase), 0.0,
+                           0.08 * math.sin(wz * t + 2 * phase)])
+    vel = np.array([0.15 * wx * math.cos(wx * t + phase), 0.0,
+                    0.08 * wz * math.cos(wz * t + 2 * phase)])
+    return pos, vel
+
+
+def rally_frames(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home"):
     """Yield (rally index, list of RenderedFrame) for ``n`` launcher shots."""
     launcher = Launcher(cfg, seed)
-    lens = np.array(HOME_LENS, dtype=np.float64)
     dt = cfg.camera.frame_period_s
     rng = np.random.default_rng(seed + 7)
     renderer = None
@@ -73,14 +90,16 @@ def rally_frames(cfg: RigConfig, n: int, seed: int = 0):
             renderer = CameraRenderer(cfg, seed=seed * 1000 + i)
         traj = launcher.trajectory(shot)
         t = float(traj.t_s[0]) + rng.uniform(0, dt)
+        phase = rng.uniform(0, 2 * math.pi)
         frames = []
         k = 0
         while t <= float(traj.t_s[-1]):
             st = traj.state_at(t)
+            lens, lens_vel = lens_motion(motion, t, phase)
             rel = st.pos_m - lens
             if rel[1] < END_Y_M:
                 break
-            img, truth = renderer.render(st.pos_m, lens, t, st.vel_mps)
+            img, truth = renderer.render(st.pos_m, lens, t, st.vel_mps, lens_vel)
             frames.append(RenderedFrame(img, t, rel, truth, i, k))
             k += 1
             t += dt
@@ -103,7 +122,8 @@ def on_distractor(features, truth) -> bool:
                for c, r, rad in truth.distractors_px)
 
 
-def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, max_delay: int = 4) -> dict:
+def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, max_delay: int = 4,
+                     motion: str = "home") -> dict:
     """Accuracy figures over ``n`` rendered rallies (see the module docstring)."""
     cfg = bench_config(cfg)
     min_m00 = cfg.tracer.min_m00_seed_px2 * cfg.calibration.seed_scale**2
@@ -118,7 +138,7 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, max_delay: int = 4) 
     errs = {combo: [] for combo in poses}
     err_noborder, err_border, err_border_raw = [], [], []
     never = 0
-    for _i, frames in rally_frames(cfg, n, seed):
+    for _i, frames in rally_frames(cfg, n, seed, motion):
         pipe.reset()
         k_full = k_focus = None
         for fr in frames:
@@ -319,10 +339,17 @@ def run(cfg: RigConfig, quick: bool = False) -> dict:
         if s["n"]:
             print(f"    pose corrections {name:28s} median {100 * s['median']:.2f} %"
                   f"  p95 {100 * s['p95']:.2f} %")
+    n_sway = 10 if quick else 60
+    sway = evaluate_rallies(cfg, n_sway, seed=2, motion="sway")
+    ps = sway["pose_error_rel"]
+    print(f"  moving camera (sway, {n_sway} rallies): focus within 4 images"
+          f" {100 * sway['focus_within_4']:.1f} %, on a distractor"
+          f" {100 * sway['distractor_focus_frame_rate']:.3f} % of frames, 3-D error median"
+          f" {100 * ps['median']:.2f} % p95 {100 * ps['p95']:.2f} %")
     b = acc["border_truncated"]
     if b["corrected"]["n"]:
         print(f"    ball cut by the border (n={b['corrected']['n']}): circle fit median"
               f" {100 * b['corrected']['median']:.2f} % p95 {100 * b['corrected']['p95']:.2f} %"
               f"; raw m00 median {100 * b['raw_m00']['median']:.2f} %"
               f" p95 {100 * b['raw_m00']['p95']:.2f} %")
-    return {"speed": speed, "accuracy": acc}
+    return {"speed": speed, "accuracy": acc, "accuracy_moving_camera": sway}

@@ -1,7 +1,8 @@
 """The vision sensor, frame -> focused ball features (SPEC section 3 steps 2-5).
 
 Per image:
-1. search: once a trace is focused, a window (ROI) of half-size roi_half_size_seed_px s
+1. search: once a focus is confirmed (``Trace.confirmed``), a window (ROI) of half-size
+   roi_half_size_seed_px s
    (+ the ball's radius) around the trace's predicted position is classified at full
    resolution; otherwise the whole frame, decimated by ``search_decimation`` (every n-th
    pixel), and each coarse blob is refined at full resolution in its padded bounding box;
@@ -112,7 +113,7 @@ class VisionPipeline:
         self.scale = self.cal.seed_scale
         self.classifier: ColourLUT | HsvThreshold = resolve_classifier(self.vcfg)
         self.tracer = Tracer(cfg.tracer, self.vcfg, self.scale, self.frame_period_s,
-                             self.radius_m)
+                             self.radius_m, self.height / 2 + self.cal.optical_axis_px[1])
         self._overlay: np.ndarray | None = None
         self._last: TracerResult | None = None
         self._cfg = cfg
@@ -147,6 +148,7 @@ class VisionPipeline:
         self.cal = CalibrationConfig.model_validate(cal.model_dump())
         self.scale = self.cal.seed_scale
         self.tracer.scale = self.scale
+        self.tracer.axis_row_px = self.height / 2 + self.cal.optical_axis_px[1]
 
     def reset(self) -> None:
         self.tracer.reset()
@@ -248,7 +250,7 @@ class VisionPipeline:
 
     def _roi_box(self, t_s: float) -> tuple[int, int, int, int] | None:
         f = self.tracer.focus_trace()
-        if f is None or not self.vcfg.roi:
+        if f is None or not self.vcfg.roi or not f.confirmed:
             return None
         pc, pr = self.tracer.predict(f, t_s)
         rad = math.sqrt(max(f.last.m00, 1.0) / math.pi)

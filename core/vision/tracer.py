@@ -42,8 +42,18 @@ Criteria (TracerConfig; seed pixels scaled by s = lambda_p / 366 at run time):
            shorter than min_trace_length the trace keeps a focus it had (bounce hold),
            judged by the step gates only.
 
-Focus: among eligible traces the lowest chi2 wins; the current focus keeps it unless
-another trace's chi2 is below ``focus_keep_factor`` times its own (no flicker).
+* approach (beyond the seed): the ball comes toward the robot, so its distance
+           Y_i = sqrt(pi) r lambda_p / sqrt(m00_i) shrinks; the straight-line fit of Y_i over
+           the window gives the approach speed, which must reach min_approach_mps once the
+           window is full (fit_window points), and be within two standard errors of it
+           before (short windows are noisy). A static orange look-alike seen by the
+           swaying eye-in-hand camera can "fall" in the image; it never approaches.
+
+Focus: among eligible traces, approaching ones first, then the lowest chi2; the current
+focus keeps it unless another trace approaches and it does not, or (both alike) the
+other's chi2 is below ``focus_keep_factor`` times its own (no flicker). ``confirmed``:
+eligible with a full, approaching window (the pipeline only narrows its search to the ROI
+around a confirmed focus, so a wrong early focus cannot blind it to the real ball).
 """
 
 from __future__ import annotations
@@ -53,7 +63,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.config import TracerConfig, VisionConfig
+from core.config import SEED_IMAGE_DISTANCE_PX, TracerConfig, VisionConfig
 from core.frames import GRAVITY_MPS2
 
 #: a new point this many sigma above the segment's prediction starts a new segment (bounce)
@@ -100,6 +110,9 @@ class Trace:
     eligible: bool = False
     bounces: int = 0
     hit_this_frame: bool = False
+    approach_mps: float = 0.0
+    approaching: bool = False
+    confirmed: bool = False
 
     @property
     def last(self) -> TracePoint:
@@ -128,10 +141,13 @@ def _fit_quadratic(k: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 class Tracer:
     """Stateful tracer over a stream of images. Thresholds: ``TracerConfig`` (seed px) and
-    ``VisionConfig``; ``scale`` = lambda_p / 366; ``ball_radius_m`` for the gravity test."""
+    ``VisionConfig``; ``scale`` = lambda_p / 366; ``ball_radius_m`` for the gravity and
+    approach tests; ``axis_row_px``: row of the optical-axis pixel (about which the
+    approach compensation rescales v)."""
 
     def __init__(self, tcfg: TracerConfig, vcfg: VisionConfig, scale: float,
-                 frame_period_s: float, ball_radius_m: float = 0.02):
+                 frame_period_s: float, ball_radius_m: float = 0.02,
+                 axis_row_px: float = 240.0):
         if not (scale > 0 and frame_period_s > 0 and ball_radius_m > 0):
             raise ValueError("scale, frame_period_s and ball_radius_m must be positive")
         self.tcfg = tcfg
@@ -139,6 +155,7 @@ class Tracer:
         self.scale = scale
         self.dt = frame_period_s
         self.r = ball_radius_m
+        self.axis_row_px = float(axis_row_px)  # row of the optical-axis pixel (Z = 0)
         self.traces: list[Trace] = []
         self.focus_id: int | None = None
         self._next_id = 1
@@ -276,7 +293,8 @@ class Tracer:
             ynow = yfit[-1]
             if ynow > 0 and (yfit > 0).all():
                 ratio = yfit / ynow
-        v = rows * ratio
+        # v about the optical-axis row: v = -lambda Z / Y, so v Y_i / Y_now ~ Z_i
+        v = (rows - self.axis_row_px) * ratio
         sig = sig * ratio
         p = _fit_quadratic(k, v, 1.0 / sig)
         res = (v - (p[0] + p[1] * k + p[2] * k * k)) / sig
@@ -286,7 +304,22 @@ class Tracer:
         seed_ok = -tr.accel_px / self.scale < tc.max_vert_accel_seed_px
         g_img = GRAVITY_MPS2 * self.dt**2 * math.sqrt(m00[-1]) / (math.sqrt(math.pi) * self.r)
         grav_ok = tr.accel_px >= tc.min_vert_accel_g * g_img
-        tr.eligible = bool(seed_ok and grav_ok and tr.chi2 < tc.max_chi2)
+        # approach: Y_i = sqrt(pi) r lambda / sqrt(m00_i), straight line in time
+        lam = self.scale * SEED_IMAGE_DISTANCE_PX
+        y_m = math.sqrt(math.pi) * self.r * lam / np.sqrt(m00)
+        tt = k * self.dt
+        line = np.polyfit(tt, y_m, 1)
+        tr.approach_mps = float(-line[0])
+        # standard error of that slope: sqrt(s^2 / sum (t - tbar)^2), s^2 = residual var.
+        res_y = y_m - np.polyval(line, tt)
+        se = math.sqrt(float(res_y @ res_y) / (len(tt) - 2) / float(((tt - tt.mean()) ** 2).sum()))
+        tr.approaching = tc.min_approach_mps <= 0 or tr.approach_mps >= tc.min_approach_mps
+        full = len(pts) >= self.vcfg.fit_window
+        # a short window only has to be compatible with approaching (2 standard errors)
+        maybe = tc.min_approach_mps <= 0 or tr.approach_mps + 2 * se >= tc.min_approach_mps
+        tr.eligible = bool(seed_ok and grav_ok and tr.chi2 < tc.max_chi2
+                           and (tr.approaching if full else maybe))
+        tr.confirmed = tr.eligible and full and tr.approaching
 
     def _in_bounce_hold(self, tr: Trace) -> bool:
         return (tr.bounces > 0 and len(tr.segment()) < max(self.tcfg.min_trace_length, 4)
@@ -295,10 +328,13 @@ class Tracer:
     def _choose_focus(self) -> None:
         cur = self.focus_trace()
         elig = [t for t in self.traces if t.eligible]
-        best = min(elig, key=lambda t: t.chi2) if elig else None
+        # approaching traces first, then the lowest chi2
+        best = min(elig, key=lambda t: (not t.approaching, t.chi2)) if elig else None
         if cur is not None and (cur.eligible or self._in_bounce_hold(cur)):
             if (best is not None and best.id != cur.id and cur.eligible
-                    and best.chi2 < self.vcfg.focus_keep_factor * cur.chi2):
+                    and ((best.approaching and not cur.approaching)
+                         or (best.approaching == cur.approaching
+                             and best.chi2 < self.vcfg.focus_keep_factor * cur.chi2))):
                 self.focus_id = best.id
             return
         if cur is not None and cur.missed > 0 and best is None:

@@ -25,13 +25,19 @@ def cfg():
 
 
 def ball_frame(k: int, with_ball: bool = True, distractor: bool = False) -> np.ndarray:
+    """A ball flying toward the camera (5 m/s from 2 m) under gravity, projected with the
+    default calibration (lambda 879.3, optical-axis row 240 + 75.4)."""
     img = np.full((480, 640, 3), (90, 100, 105), np.uint8)
     if distractor:
         cv2.circle(img, (100, 100), 12, ORANGE, -1)
     if with_ball:
-        col = 300 + 5 * k
-        row = 120 + 4 * k + 0.5 * 1.7 * k * k  # gravity's image acceleration at ~2 m
-        cv2.circle(img, (round(col * 16), round(row * 16)), 9 * 16, ORANGE, -1, cv2.LINE_8, 4)
+        t = k * DT
+        x, y, z = -0.1 + 0.5 * t, 2.0 - 5.0 * t, 0.05 + 0.5 * t - 4.905 * t * t
+        col = 320 + 41.5 + 879.3 * x / y
+        row = 240 + 75.4 - 879.3 * z / y
+        rad = 879.3 * 0.02 / y
+        cv2.circle(img, (round(col * 16), round(row * 16)), round(rad * 16), ORANGE, -1,
+                   cv2.LINE_8, 4)
     return img
 
 
@@ -41,17 +47,18 @@ def run(pipe, frames):
 
 def test_focus_after_four_images_then_roi(cfg):
     pipe = VisionPipeline(cfg)
-    res = run(pipe, [ball_frame(k) for k in range(10)])
+    res = run(pipe, [ball_frame(k) for k in range(11)])
     assert [r is None for r in res[:3]] == [True, True, True]
     assert all(r is not None for r in res[3:])
-    assert not res[3].roi_used and all(r.roi_used for r in res[5:])
+    # the ROI is used once the focus is confirmed (a full, approaching fit window)
+    assert not any(r.roi_used for r in res[3:7]) and all(r.roi_used for r in res[8:])
     f = res[-1].features
-    drawn = np.all(ball_frame(9) == ORANGE, axis=2)  # known moments of the drawn disc
+    drawn = np.all(ball_frame(10) == ORANGE, axis=2)  # known moments of the drawn disc
     rows, cols = np.nonzero(drawn)
     assert f.m00 == drawn.sum()
     assert (f.col_c, f.row_c) == pytest.approx((cols.mean(), rows.mean()), abs=1e-9)
     assert f.w_bb_px == cols.max() - cols.min()
-    assert res[-1].n_images == 10 and res[-1].t_capture_s == pytest.approx(9 * DT)
+    assert res[-1].n_images == 11 and res[-1].t_capture_s == pytest.approx(10 * DT)
     assert set(res[-1].timings_ms) >= {"search", "tracer", "total"}
 
 
@@ -133,19 +140,27 @@ def test_set_classifier(cfg, tmp_path):
 
 def test_ball_cut_by_the_border_is_kept_and_corrected(cfg):
     pipe = VisionPipeline(cfg)
+
+    def at(k):  # approaching at 3 m/s along the ray through the left edge (col ~ 1)
+        t = k * DT
+        y = 1.2 - 3.0 * t
+        x, z = -0.41 * y, 0.3 * t - 4.905 * t * t
+        return 361.5 + 879.3 * x / y, 315.4 - 879.3 * z / y, 879.3 * 0.02 / y
+
     frames = []
     for k in range(8):
         img = np.full((480, 640, 3), (90, 100, 105), np.uint8)
-        col, row = 8 - 2 * k, 150 + 3 * k + 0.85 * k * k  # moving out of the left edge
-        cv2.circle(img, (round(col * 16), round(row * 16)), 20 * 16, ORANGE, -1,
+        col, row, rad = at(k)
+        cv2.circle(img, (round(col * 16), round(row * 16)), round(rad * 16), ORANGE, -1,
                    cv2.LINE_8, 4)
         frames.append(img)
     res = run(pipe, frames)
     last = res[-1]
-    assert last is not None and last.truncated
-    assert last.raw_features.m00 < 0.75 * math.pi * 400
-    assert last.features.m00 == pytest.approx(math.pi * 400, rel=0.05)
-    assert last.features.col_c == pytest.approx(8 - 14, abs=1.0)
+    col, row, rad = at(7)
+    assert col < 2 and last is not None and last.truncated
+    assert last.raw_features.m00 < 0.75 * math.pi * rad**2
+    assert last.features.m00 == pytest.approx(math.pi * rad**2, rel=0.05)
+    assert last.features.col_c == pytest.approx(col, abs=1.0)
 
 
 def test_debug_overlay(cfg):

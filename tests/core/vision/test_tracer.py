@@ -18,11 +18,20 @@ G_IMG = 879.3 * 9.81 * DT**2 / 2.0
 
 
 def tracer(**kw) -> Tracer:
-    return Tracer(TracerConfig(**kw), VisionConfig(), SCALE, DT, 0.02)
+    # rows below are v about the optical-axis row (axis_row_px = 0). The synthetic image
+    # parabolas are not projections of 3-D flights, so the approach compensation is off
+    # unless a test asks for it (the physical case is tested on its own and in the pipeline)
+    kw.setdefault("approach_compensation", False)
+    return Tracer(TracerConfig(**kw), VisionConfig(), SCALE, DT, 0.02, axis_row_px=0.0)
+
+
+def m00_at(k: int) -> float:
+    """The ball approaches at 5 m/s from Y = 2 m (0.1 m per image)."""
+    return math.pi * (879.3 * 0.02 / (2.0 - 0.1 * k)) ** 2
 
 
 def falling(k: int, a: float = G_IMG, row0: float = 150.0) -> Candidate:
-    return Candidate(300.0 + 4 * k, row0 + 3 * k + 0.5 * a * k * k, M00)
+    return Candidate(300.0 + 4 * k, row0 + 3 * k + 0.5 * a * k * k, m00_at(k))
 
 
 def feed(tr: Tracer, cands_per_frame):
@@ -61,7 +70,7 @@ def test_static_distractor_never_focused_and_ball_wins():
 
 def test_step_criterion_breaks_trace():
     big = 51 * SCALE
-    frames = [[falling(k)] for k in range(3)] + [[Candidate(300 + 12 + big, 160, M00)]]
+    frames = [[falling(k)] for k in range(3)] + [[Candidate(300 + 12 + big, 160, m00_at(3))]]
     tr = tracer()
     feed(tr, frames)
     assert len(tr.traces) == 2  # the jump started a new trace
@@ -74,15 +83,16 @@ def test_age_window():
 
 
 def test_chi2_threshold_and_live_change():
-    # +-4 px zig-zag on the parabola: reduced chi2 ~ (4 / sigma)^2 n / (n - 3) >> 2.5
-    frames = [[Candidate(c.col, c.row + (4.0 if k % 2 else -4.0), c.m00)]
+    # +-2.5 px zig-zag on the parabola: reduced chi2 ~ (2.5 / sigma)^2 n / (n - 3) > 2.5
+    # (and below the 4 sigma that would read as a bounce)
+    frames = [[Candidate(c.col, c.row + (2.5 if k % 2 else -2.5), c.m00)]
               for k, c in enumerate(falling(k) for k in range(10))]
     tr = tracer()
     res = feed(tr, frames)
     assert all(r.focus is None for r in res)
     assert tr.traces[0].chi2 > 2.5
     tr2 = tracer()
-    tr2.set_config(TracerConfig(max_chi2=1e6))
+    tr2.set_config(TracerConfig(max_chi2=1e6, approach_compensation=False))
     assert feed(tr2, frames)[-1].focus is not None
 
 
@@ -97,7 +107,7 @@ def test_bounce_starts_new_segment_and_keeps_focus():
         if row > 300:
             row = 300 - (row - 300)
             v = -0.8 * v
-    frames = [[Candidate(300.0 + 4 * k, r, M00)] for k, r in enumerate(rows)]
+    frames = [[Candidate(300.0 + 4 * k, r, M00 * (1 + 0.04 * k))] for k, r in enumerate(rows)]
     tr = tracer()
     res = feed(tr, frames)
     ids = {r.focus.id for r in res[4:] if r.focus is not None}
@@ -133,6 +143,31 @@ def test_approach_compensation_keeps_an_approaching_ball_above_the_lens():
     for k in range(12):
         t = k * DT
         y, z = 3.0 - 12.0 * t, 0.3 + 1.0 * t - 4.905 * t * t
-        frames.append([Candidate(320.0, 240 - lam * z / y, math.pi * (lam * 0.02 / y) ** 2)])
-    assert feed(tracer(), frames)[-1].focus is not None
+        frames.append([Candidate(320.0, -lam * z / y, math.pi * (lam * 0.02 / y) ** 2)])
+    assert feed(tracer(approach_compensation=True), frames)[-1].focus is not None
     assert all(r.focus is None for r in feed(tracer(approach_compensation=False), frames))
+
+
+def test_a_trace_that_does_not_approach_is_not_focused():
+    still = [[Candidate(c.col, c.row, M00)] for c in (falling(k) for k in range(12))]
+    # a steady size: not approaching, and (no scatter) not even possibly so
+    assert all(r.focus is None for r in feed(tracer(), still))
+    assert feed(tracer(min_approach_mps=0.0), still)[-1].focus is not None
+    # a scattered size: possibly approaching while the window is short, refused when full
+    noisy = [[Candidate(c.col, c.row, M00 * (1.15 if k % 2 else 0.87))]
+             for k, c in enumerate(falling(k) for k in range(12))]
+    res = feed(tracer(), noisy)
+    assert res[3].focus is not None and all(r.focus is None for r in res[8:])
+    res = feed(tracer(), [[falling(k)] for k in range(12)])
+    assert res[-1].focus.confirmed and res[-1].focus.approach_mps == pytest.approx(5, rel=0.1)
+
+
+def test_approaching_ball_takes_focus_from_a_falling_look_alike():
+    # a look-alike that "falls" (camera motion) with a scattered size, focused first
+    frames = []
+    for k in range(12):
+        fake = Candidate(100.0, 100 + 0.5 * G_IMG * k * k, M00 * (1.15 if k % 2 else 0.87))
+        frames.append([fake] + ([falling(k - 2)] if k >= 2 else []))
+    res = feed(tracer(), frames)
+    assert res[3].focus.last.col == 100.0
+    assert res[-1].focus.last.col > 250
