@@ -99,12 +99,16 @@ class TrackResult:
 
 @dataclass
 class OracleResult:
+    """The oracle's score of one track; ``parked_hit``: the robot standing still at the park
+    position would already be within the paddle square at t* (the do-nothing baseline)."""
+
     track_id: int
     reachable: bool
     reached: bool
     t_focus_s: float | None
     dx_m: float | None = None
     dz_m: float | None = None
+    parked_hit: bool = False
 
 
 # ----------------------------------------------------------------------- one track
@@ -215,7 +219,9 @@ def oracle_track(cfg: RigConfig, track, seed: int = 0,
     if cross is None:
         return OracleResult(int(track.track_id), False, False, None)
     t_focus = first_focus_time(cfg, track, seed, worker)
-    out = OracleResult(int(track.track_id), reachable, False, t_focus)
+    park = cfg.workspace.park_xyz_m
+    parked = max(abs(cross.x_m - park[0]), abs(cross.z_m - park[2])) <= cfg.paddle.half_size_m
+    out = OracleResult(int(track.track_id), reachable, False, t_focus, parked_hit=parked)
     if t_focus is None or not reachable:
         return out
     model = RobotModel(cfg)
@@ -346,6 +352,8 @@ def summarize(rep: EvalReport) -> dict:
            "unreachable": sum(1 for o in rep.oracle if not o.reachable),
            "oracle": {"hits": n_or, "rate": oracle_rate,
                       "ci95": wilson_interval(n_or, n_reach)},
+           "parked": {"hits": (n_pk := sum(o.parked_hit for o in rep.oracle if o.reachable)),
+                      "rate": n_pk / n_reach if n_reach else 0.0},
            "modes": {}, "wall_s": rep.wall_s, "jobs": rep.jobs}
     sim_total = wall_total = 0.0
     for m in rep.modes:
@@ -396,6 +404,10 @@ def format_summary(s: dict) -> str:
     lo, hi = o["ci95"]
     lines.append(f"{'oracle':<10}{o['hits']:>4}/{s['reachable']:<4}{o['rate']:>7.3f}  "
                  f"[{lo:.3f},{hi:.3f}]")
+    pk = s.get("parked")
+    if pk is not None:
+        lines.append(f"{'parked':<10}{pk['hits']:>4}/{s['reachable']:<4}{pk['rate']:>7.3f}  "
+                     "(robot left at the park position: the do-nothing baseline)")
 
     def f(v, fmt):
         return format(v, fmt) if v is not None else "-"
