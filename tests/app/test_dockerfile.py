@@ -1,0 +1,107 @@
+"""The Dockerfile: slim Python 3.11, non-root, the README's install steps, a healthcheck on
+a real status route, the ports, documented device passthrough, and a CMD that runs here."""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from app.settings import Settings
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def instructions() -> list[tuple[str, str]]:
+    """(INSTRUCTION, argument) with line continuations joined and comments dropped."""
+    out, buf = [], ""
+    for line in (ROOT / "Dockerfile").read_text().splitlines():
+        s = line.strip()
+        if not buf and (not s or s.startswith("#")):
+            continue
+        if s.startswith("#"):
+            continue
+        buf += " " + s.rstrip("\\").strip() if buf else s.rstrip("\\").strip()
+        if not s.endswith("\\"):
+            word, _, arg = buf.partition(" ")
+            out.append((word.upper(), arg.strip()))
+            buf = ""
+    return out
+
+
+def readme_run_command() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    m = re.search(r"^\s+(python3\.11 -m venv \.venv && .*pongbot serve)\s*$", text, re.M)
+    assert m, "README's run command not found"
+    return [step.strip() for step in m.group(1).split("&&")]
+
+
+def exec_form(arg: str) -> list[str]:
+    return json.loads(arg) if arg.startswith("[") else shlex.split(arg)
+
+
+def test_base_image_and_user():
+    ins = instructions()
+    assert ins[0][0] == "FROM" and re.fullmatch(r"python:3\.11-slim(-\w+)?", ins[0][1])
+    users = [a for w, a in ins if w == "USER"]
+    assert users and users[-1] not in ("root", "0")
+    # the install runs as that user, not as root
+    i_user = next(i for i, (w, _) in enumerate(ins) if w == "USER")
+    i_install = next(i for i, (w, a) in enumerate(ins) if w == "RUN" and "pip install" in a)
+    assert i_user < i_install
+
+
+def test_install_steps_and_cmd_match_the_readme():
+    steps = readme_run_command()
+    install, serve = steps[:-1], steps[-1]
+    runs = " && ".join(a for w, a in instructions() if w == "RUN")
+    for step in install:
+        assert step in runs, f"README step {step!r} missing from the Dockerfile's RUN steps"
+    cmd = [a for w, a in instructions() if w == "CMD"][-1]
+    assert exec_form(cmd) == shlex.split(serve)
+
+
+def test_healthcheck_hits_an_existing_get_route():
+    from app.api import create_app
+    from core.config import load_config
+
+    hc = [a for w, a in instructions() if w == "HEALTHCHECK"]
+    assert hc, "no HEALTHCHECK"
+    m = re.search(r"http://127\.0\.0\.1:(\d+)(/[\w/.-]*)", hc[0])
+    assert m, hc[0]
+    port, path = int(m.group(1)), m.group(2)
+    env = " ".join(a for w, a in instructions() if w == "ENV")
+    assert f"PONGBOT_PORT={port}" in env
+    settings = Settings(operator_token="docker-test-token-123").resolved(load_config())
+    app = create_app(settings, load_config())
+    spec = app.openapi()
+    assert path in spec["paths"] and "get" in spec["paths"][path]
+
+
+def test_ports_and_device_passthrough_are_documented():
+    exposed = {int(p) for w, a in instructions() if w == "EXPOSE" for p in a.split()}
+    env = " ".join(a for w, a in instructions() if w == "ENV")
+    http = int(re.search(r"PONGBOT_PORT=(\d+)", env).group(1))
+    viser = int(re.search(r"PONGBOT_VISER_PORT=(\d+)", env).group(1))
+    assert {http, viser} <= exposed
+    assert "PONGBOT_HOST=0.0.0.0" in env
+    text = (ROOT / "Dockerfile").read_text()
+    assert "--device /dev/video0" in text and "--network host" in text
+    assert "PONGBOT_OPERATOR_TOKEN" in text
+    ignore = (ROOT / ".dockerignore").read_text().split()
+    assert ".venv" in ignore and ".git" in ignore
+
+
+def test_cmd_runs_help_in_this_venv():
+    cmd = exec_form([a for w, a in instructions() if w == "CMD"][-1])
+    exe = ROOT / cmd[0]
+    if not exe.exists():
+        pytest.fail(f"{exe} missing: install the package as the README says")
+    r = subprocess.run([str(exe), *cmd[1:], "--help"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "usage: pongbot serve" in r.stdout and "--viser-port" in r.stdout
