@@ -31,7 +31,9 @@ With the seed's gains, run at the camera rate (50 Hz) on the latest 14 ms feedba
 fits a second order with wn = 3.29 Hz, zeta = 0.63, 8.5 % overshoot, fitted delay 42 ms
 (tests/core/control/test_robot_pid.py; SPEC section 1 asks 3.3 Hz, 0.6, 20 ms: a 20 ms
 time-domain delay is below the plant's own dead time of latch + transport ~ 28 ms, so the
-seed's 20 ms can only be a frequency-domain low-frequency fit).
+seed's 20 ms can only be a frequency-domain low-frequency fit). With plant_delay_s = 0.025
+(the value at which a 50 Hz identification finds SPEC's 35 ms) and plant_zeta = 0.5 the same
+fit gives wn = 3.18 Hz, zeta = 0.60, 31 ms, 9.7 % overshoot.
 """
 
 from __future__ import annotations

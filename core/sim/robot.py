@@ -16,10 +16,15 @@ then saturated):
 Motor loop (first order):            tau_m m' = r - m
 Rod (base-driven 2nd order):         c'' = wr^2 (p - c) - 2 zeta_r wr c'
 
-Delays. ``plant_delay_s`` is the delay identification finds on H_robot (u -> reported r,
-both sampled by the vision loop): the command waits on average half a cycle for the next
-14 ms latch, and the 14 ms feedback is on average half a cycle old when the loop reads it,
-so the pure transport delay inside is ``d_t = plant_delay_s - cycle_s`` (21 ms by default).
+Delays. ``plant_delay_s`` is the mean delay from a setpoint to the reported r as the loop
+reads it (what a step test finds, tests/core/sim/test_robot.py): the command waits on
+average half a cycle for the next 14 ms latch, and the 14 ms feedback is on average half a
+cycle old when the loop reads it, so the pure transport delay inside is
+``d_t = plant_delay_s - cycle_s`` (21 ms by default). A sampled-data identification at the
+loop rate adds its own half-period setpoint hold on top (core.ident.report does the same:
+~45 ms at 50 Hz). NB: SPEC section 1 wants identification to *find* 35 ms (H_robot) and
+170 ms (camera path); that corresponds to ``plant_delay_s = 0.025`` here (a config value; the
+robot PID fit at that value is in core/control/robot_pid.py).
 The actuator lags the reported intermediate setpoint by ``motor_lag_s`` (half a cycle): the
 robot reports a slightly *future* position, which cancels the feedback's own age (the seed:
 "because of the delay in feedback the error introduced by sending a future position is
