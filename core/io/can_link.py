@@ -374,6 +374,13 @@ class RobotLink:
         return RobotState(t_s=t, xyz_robot=np.array([f.x_m, f.y_m, f.z_m]), status=status,
                           fault_code=code, stroke_active=f.stroke)
 
+    def feedback_age_s(self) -> float:
+        """Seconds since the newest feedback was published (inf before the first one): a
+        silent robot shows here, not as a bus fault."""
+        with self._lock:
+            fb = self._feedback
+        return math.inf if fb is None else self.clock.now() - fb[0]
+
     def status(self) -> StatusFrame | None:
         """The newest STATUS frame (state, fault code, estop, reset result)."""
         with self._lock:

@@ -338,3 +338,43 @@ def test_real_time_receiver_death_reconnects(rtpair):
     rt_loop(link, 0.2)
     assert link.state().t_s > t
     assert math.isfinite(t)
+
+
+def test_injected_buses_and_feedback_age():
+    # the runtime's way: one bus object each for node and link, simulated time
+    cfg = make_cfg()
+    clock = SimClock()
+    nb, lb = open_bus(cfg.can), open_bus(cfg.can)
+    node = SimRobotNode(cfg, bus=nb, clock=clock)
+    with RobotLink(cfg, bus=lb, clock=clock, threaded=False) as link:
+        assert link.feedback_age_s() == math.inf
+        loop(clock, node, link, 0.2)
+        assert 0.0 <= link.feedback_age_s() < cfg.robot.cycle_s + 1e-9
+        clock.advance(0.5)                       # robot silent (not run)
+        assert link.feedback_age_s() > 0.5 and link.link_state == "ok"
+    assert not lb._is_shutdown                   # an injected bus is not ours to close
+    nb.shutdown()
+    lb.shutdown()
+
+
+def test_limiter_reseeded_from_robot_after_bus_fault(simpair):
+    _cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.5, target=(0.0, 0.0, 0.2))
+    real = link._bus.send
+
+    def dead(*_a, **_k):
+        raise can.CanOperationError("bus-off")
+
+    link._bus.send = dead
+    # while the bus is down the limiter would walk toward the far target...
+    for _ in range(2):
+        clock.advance(0.02)
+        link.send_setpoint(Setpoint(0.7, 0.0, 0.2, clock.now()))
+    assert link.link_state == "fault"
+    link._bus.send = real
+    clock.advance(0.2)                           # back-off elapses; reconnect on next call
+    node.run_until(clock.now())
+    sent = link.send_setpoint(Setpoint(0.7, 0.0, 0.2, clock.now()))
+    # ...but the first setpoint after recovery starts again from where the robot is
+    robot_x = link.state().xyz_robot[0]
+    assert abs(sent.x_m - robot_x) <= link.cfg.workspace.v_max_mps * 0.2 + 1e-9

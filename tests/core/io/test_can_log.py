@@ -98,3 +98,16 @@ def test_bad_log_path_and_format(tmp_path):
         list(read_log(tmp_path / "x.mp4"))
     with pytest.raises(FileNotFoundError):
         list(read_log(tmp_path / "missing.asc"))
+
+
+def test_threaded_recorder_in_real_time(cfg, tmp_path):
+    path = tmp_path / "rt.asc"
+    from core.clock import MonotonicClock
+
+    with CanRecorder(open_bus(cfg.can), path) as rec:
+        node = SimRobotNode(cfg, clock=MonotonicClock()).start()
+        time.sleep(0.3)
+        node.close()
+    rec.bus.shutdown()
+    frames, bad = decode_log(path)
+    assert not bad and sum(isinstance(p, FeedbackFrame) for _, p in frames) >= 10
