@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 
 from app.settings import Settings, SettingsError
@@ -63,6 +64,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"  operator token: {settings.operator_token}   (generated for this run)")
         print(f"  operator link : {base}/#token={settings.operator_token}")
     print("Ctrl-C parks the robot and stops.", flush=True)
+    # uvicorn handles SIGINT/SIGTERM (graceful shutdown -> lifespan end -> the loop parks)
+    # and re-raises the signal afterwards with the handler it found: make that a no-op so
+    # the process ends with status 0 after the clean shutdown.
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: None)
     uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="warning",
                 ws_ping_interval=10, timeout_graceful_shutdown=3)
     print("pongbot serve: stopped (robot parked).")

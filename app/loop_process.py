@@ -31,6 +31,7 @@ import json
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -243,6 +244,8 @@ def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: s
         if runtime is not None:
             try:
                 runtime.stop()  # parks the robot
+                print(f"pongbot loop (pid {os.getpid()}): stopped, robot parked",
+                      file=sys.stderr, flush=True)
             except Exception:
                 traceback.print_exc()
         if ring is not None:

@@ -1,0 +1,77 @@
+"""``pongbot serve`` as the README runs it: starts on the simulated rig (real runtime),
+prints the URLs and the development token, serves, and on SIGTERM parks the robot and
+exits cleanly."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+from app_helpers import free_port, wait_for
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_serve_prints_urls_serves_and_stops_cleanly_on_sigterm(tmp_path):
+    port, vport = free_port(), free_port()
+    env = {**os.environ, "PONGBOT_DATA_DIR": str(tmp_path), "PYTHONUNBUFFERED": "1"}
+    env.pop("PONGBOT_OPERATOR_TOKEN", None)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--viser-port",
+         str(vport)], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True)
+    lines: list[str] = []
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 30:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if line.startswith("Ctrl-C"):
+                break
+        out = "".join(lines)
+        assert "development mode" in out
+        assert f"http://127.0.0.1:{port}/" in out and f"http://127.0.0.1:{vport}/" in out
+        token = next(ln.split(":", 1)[1].split()[0] for ln in lines
+                     if "operator token:" in ln)
+        assert len(token) >= 12
+
+        def status():
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/status",
+                                            timeout=5) as r:
+                    return json.loads(r.read())
+            except OSError:
+                return None
+
+        wait_for(lambda: (s := status()) and s["loop"] is not None, 60, 0.25)
+        req = urllib.request.Request(f"http://127.0.0.1:{port}/api/mode", method="PUT",
+                                     data=b'{"mode":"tracking"}',
+                                     headers={"Content-Type": "application/json",
+                                              "X-Operator-Token": token})
+        assert json.loads(urllib.request.urlopen(req, timeout=10).read())["mode"] == "tracking"
+        loop_pid = status()["process"]["pid"]
+        proc.send_signal(signal.SIGTERM)
+        rest, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 0, rest
+    assert f"pongbot loop (pid {loop_pid}): stopped, robot parked" in rest
+    assert "pongbot serve: stopped (robot parked)." in rest
+    assert not Path(f"/proc/{loop_pid}").exists()
+
+
+def test_serve_refuses_to_start_without_a_real_token_outside_dev_mode(tmp_path):
+    env = {**os.environ, "PONGBOT_DATA_DIR": str(tmp_path), "PONGBOT_DEV_MODE": "false",
+           "PONGBOT_OPERATOR_TOKEN": "changeme"}
+    r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port", str(free_port())],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "refusing to start" in r.stderr and "PONGBOT_OPERATOR_TOKEN" in r.stderr
