@@ -187,9 +187,30 @@ def _clean(o):
     return o
 
 
+def proposals(results: list[AxisResult], cfg: RigConfig) -> dict:
+    """Config values the identification suggests (mean over the identified axes), for the
+    operator to confirm: the predictor's camera-vs-robot delay and the robot model. The
+    camera-robot delay is also given rounded to whole camera intervals (the seed: 135 ms ->
+    7 intervals = 140 ms)."""
+    if not results:
+        return {}
+    t = cfg.camera.frame_period_s
+    d = float(np.mean([r.numbers["camera_robot_delay_s"] for r in results]))
+    hr = [r.numbers["H_robot"] for r in results]
+    return {
+        "predictor.camera_robot_delay_s": d,
+        "predictor.camera_robot_delay_intervals": round(d / t),
+        "robot.plant_wn_hz": float(np.mean([h["wn_hz"] for h in hr])),
+        "robot.plant_zeta": float(np.mean([h["zeta"] for h in hr])),
+        # the identified delay includes the experiment's own half-period setpoint hold
+        "robot.plant_delay_s": float(np.mean([h["delay_s"] for h in hr])) - t / 2,
+    }
+
+
 def build_report(rec: Recording, results: list[AxisResult], cfg: RigConfig) -> dict:
     f = results[0].responses["H_robot"].f_hz if results else np.array([])
     return _clean({
+        "proposals": proposals(results, cfg),
         "experiment": {"rate_hz": rec.rate_hz, "p_gain": rec.p_gain, "samples": len(rec),
                        "duration_s": len(rec) / rec.rate_hz, "dropouts": rec.dropouts,
                        "outliers": rec.outliers, "clamped": rec.clamped,
@@ -235,6 +256,11 @@ def summary_text(report: dict) -> str:
             "  robot PID loop: closed loop " + _fit_text(rl["fit"], mod["robot_loop"]["fit"]),
             "    margins: " + _margins_text(rl["margins"]),
         ]
+    prop = report.get("proposals") or {}
+    if prop:
+        lines.append("proposed config (apply on confirmation): " + ", ".join(
+            f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
+            for k, v in prop.items()))
     return "\n".join(lines)
 
 
