@@ -19,7 +19,9 @@ the contact-point velocity; spin omega = s / k_l). Covariance:
 
     P = Phi P Phi^T + Q,  Phi = I + A dt + A^2 dt^2 / 2,  A = df/dx at the prior state
 
-(with the bounce Jacobian -e on z and v_z, and the e, mu uncertainty added as velocity noise).
+(through a bounce: the bounce map's Jacobian d(v', s') / d(v, s), which couples the rebound
+velocity to the spin -- an observed rebound corrects the spin estimate -- and -e on z; the
+e, mu uncertainty is added as velocity noise).
 Measurement: z = H x = p, R = sigma_eps^2 c c^T + sigma_lat^2 diag(1, 0, 1) (monocular,
 distance-dependent; see ``core.predict.measurements``). The update is filterpy's
 ExtendedKalmanFilter.update.
@@ -132,6 +134,22 @@ class BallModel:
         v2, w2 = table_bounce(v, omega, self.restitution, self.friction, self.radius_m)
         return tuple(float(q) for q in v2), tuple(float(q) for q in w2 * self.k_lift)
 
+    def bounce_jacobian(self, v, s) -> np.ndarray:
+        """d(v', s') / d(v, s) of the bounce map (6x6, central differences): the post-bounce
+        velocity depends on the spin through the contact-point velocity, so an observed
+        rebound updates the spin estimate through this coupling."""
+        x0 = np.array([*v, *s], dtype=np.float64)
+        jac = np.empty((6, 6))
+        for i in range(6):
+            d = 1e-4 * max(1.0, abs(x0[i]))
+            xp, xm = x0.copy(), x0.copy()
+            xp[i] += d
+            xm[i] -= d
+            vp, sp = self.bounce(tuple(xp[:3]), tuple(xp[3:]))
+            vm, sm = self.bounce(tuple(xm[:3]), tuple(xm[3:]))
+            jac[:, i] = (np.array([*vp, *sp]) - np.array([*vm, *sm])) / (2 * d)
+        return jac
+
     def step(self, p, v, h, kd, s, bounce: bool = True, stop_y0: bool = False):
         """Integrate one step h with events. Returns (p, v, s, h_done, event) where event is
         None, ("bounce", dt_into_step, p, v_pre) or ("impact", dt_into_step)."""
@@ -222,6 +240,7 @@ class EkfPredictor(Predictor):
         kd, s = float(x[6]), tuple(x[7:10])
         t_done = 0.0
         bounced = None
+        s_pre = s
         if mode == "force":
             if t_force > 0:
                 pos, vel = _rk4(pos, vel, t_force, kd, s)
@@ -246,7 +265,9 @@ class EkfPredictor(Predictor):
             e = self._ecfg
             b = np.eye(10)
             b[2, 2] = -m.restitution
-            b[5, 5] = -m.restitution
+            jb = m.bounce_jacobian(bounced, s_pre)  # (v, s) -> (v', s'), spin coupling
+            idx = [3, 4, 5, 7, 8, 9]
+            b[np.ix_(idx, idx)] = jb
             pn = b @ pn @ b.T
             vz = abs(bounced[2])
             tang = (e.friction_sigma * (1 + m.restitution) * vz) ** 2

@@ -157,3 +157,16 @@ def test_covariance_stays_symmetric_positive_definite(seed, rel, vz, wx, n):
             assert np.all(np.linalg.eigvalsh(pm) > 0)
     if ek.impact is not None:
         assert np.all(np.linalg.eigvalsh(ek.impact.covariance) >= 0)
+
+
+def test_bounce_jacobian_couples_rebound_velocity_to_spin(rig):
+    from core.predict.ekf import BallModel
+
+    m = BallModel(rig, -0.13)
+    m.friction = 0.9  # force the rolling regime: v_y' = v_y - 2/5 (v_y + r w_x)
+    v, s = (0.0, -1.0, -3.0), (0.05, 0.0, 0.0)
+    jac = m.bounce_jacobian(v, s)
+    # d v_y' / d s_x = -2/5 r / k_l ;  d v_z' / d v_z = -e
+    assert jac[1, 3] == pytest.approx(-0.4 * m.radius_m / m.k_lift, rel=1e-4)
+    assert jac[2, 2] == pytest.approx(-m.restitution, rel=1e-6)
+    assert jac[1, 1] == pytest.approx(0.6, rel=1e-4)
