@@ -9,7 +9,9 @@ ratios predictor / baseline and predictor / camera frame period (the budget).
 
 Accuracy: median |impact error| (x, z) of the prediction in force 200 ms before impact, per
 predictor, on those launcher tracks and on ``../shared/data/launcher_tracks.csv`` when
-present (SPEC section 8 target for the drag/spin-aware estimator: <= 3 cm).
+present (SPEC section 8 target for the drag/spin-aware estimator: <= 3 cm); and once more with
+the time to impact counted from the image's delivery (camera.latency_s after capture), which is
+how ``pongbot eval`` counts it.
 """
 
 from __future__ import annotations
@@ -88,6 +90,14 @@ def run(cfg: RigConfig, quick: bool) -> dict:
                       for m, s in acc.items()}
         for s in acc.values():
             print(f"  {label:8s} {s.line()}")
+    lat = cfg.camera.latency_s
+    acc = compare(tracks, cfg, MODES, tau_s=0.2, noise=noise, seed=1, latency_s=lat)
+    res["launcher_delivered"] = {m: {"median_err_xz_m": s.median_err_xz_m, "n": s.n_scored}
+                                 for m, s in acc.items()}
+    print(f"the same, 200 ms before impact counted from delivery ({lat * 1000:.0f} ms after "
+          "capture, as pongbot eval counts it):")
+    for s in acc.values():
+        print(f"  launcher {s.line()}")
     ekf = res["launcher"]["ekf"]["median_err_xz_m"]
     print(f"target: ekf median <= 3 cm on launcher tracks: {100 * ekf:.2f} cm "
           f"({'met' if ekf <= 0.03 else 'NOT met'})")

@@ -234,6 +234,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--outlier-rate", type=float, default=0.02)
     ap.add_argument("--rel-y", type=float, default=0.015)
     ap.add_argument("--centroid-px", type=float, default=0.3)
+    ap.add_argument("--latency", type=float, default=0.0,
+                    help="count time-to-impact from delivery: capture + this (s); the "
+                         "seed-faithful camera delivers 0.135 s after capture")
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
     if args.sim:
@@ -249,8 +252,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                        outlier_rate=args.outlier_rate)
     print(f"{src}: {cfg.name}, camera {cfg.camera.rate_hz:g} Hz, noise rel_y {noise.rel_y}, "
           f"outliers {noise.outlier_rate}; prediction in force {args.tau * 1000:.0f} ms before "
-          "impact")
-    for s in compare(tracks, cfg, tau_s=args.tau, noise=noise, seed=args.seed).values():
+          f"impact (delivery latency {args.latency * 1000:.0f} ms)")
+    for s in compare(tracks, cfg, tau_s=args.tau, noise=noise, seed=args.seed,
+                     latency_s=args.latency).values():
         print("  " + s.line())
     return 0
 
