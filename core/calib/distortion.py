@@ -2,12 +2,13 @@
 
 Primary: OpenCV's camera calibration (``cv2.calibrateCamera``) with the principal point
 fixed at the image centre (the renderer's and the seed's distortion centre), square
-pixels, no tangential terms and one radial coefficient k1. OpenCV's model maps undistorted
-to distorted normalised coordinates, x_d = x_u (1 + k1 r_u^2); the seed's maps back,
-x_u = x_d (1 + kappa r_d^2). kappa is fitted so that the two agree over the field of view
-(least squares over r_d up to the image corner):
+pixels, no tangential terms and two radial coefficients k1, k2. OpenCV's model maps
+undistorted to distorted normalised coordinates, x_d = x_u (1 + k1 r_u^2 + k2 r_u^4); the
+seed's maps back, x_u = x_d (1 + kappa r_d^2) (whose inverse needs the r^4 term:
+x_d = x_u (1 - kappa r_u^2 + 3 kappa^2 r_u^4 ...)). kappa is fitted so that the two agree
+over the field of view (least squares over r_d up to the image corner):
 
-    kappa = sum (r_u - r_d) r_d^3 / sum r_d^6,   r_d = r_u (1 + k1 r_u^2)
+    kappa = sum (r_u - r_d) r_d^3 / sum r_d^6,   r_d = r_u (1 + k1 r_u^2 + k2 r_u^4)
 
 (to first order kappa = -k1). The focal length fx it finds is a cross-check of lambda_p.
 
@@ -33,10 +34,10 @@ from core.calib.result import CalibrationError, CalibrationResult, judge
 KAPPA_BOUNDS = (-0.5, 0.5)
 
 
-def kappa_from_k1(k1: float, r_max: float) -> float:
-    """Least-squares seed kappa equivalent to OpenCV's k1 over r_u in [0, r_max]."""
+def kappa_from_k1(k1: float, r_max: float, k2: float = 0.0) -> float:
+    """Least-squares seed kappa equivalent to OpenCV's k1 (and k2) over r_u in [0, r_max]."""
     r_u = np.linspace(0.0, r_max, 200)
-    r_d = r_u * (1.0 + k1 * r_u * r_u)
+    r_d = r_u * (1.0 + k1 * r_u**2 + k2 * r_u**4)
     return float(np.sum((r_u - r_d) * r_d**3) / np.sum(r_d**6))
 
 
@@ -72,18 +73,18 @@ def distortion_opencv(images: Sequence[np.ndarray], pattern: tuple[int, int],
     k0 = np.array([[lambda_guess_px, 0, w / 2.0], [0, lambda_guess_px, h / 2.0], [0, 0, 1]])
     flags = (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_PRINCIPAL_POINT
              | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST
-             | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3)
+             | cv2.CALIB_FIX_K3)
     rms, k, dist, _, _ = cv2.calibrateCamera(
         [obj] * len(corners), [c.astype(np.float32) for c in corners], (w, h), k0,
         np.zeros(5), flags=flags)
     fx = float(k[0, 0])
-    k1 = float(np.ravel(dist)[0])
+    k1, k2 = (float(v) for v in np.ravel(dist)[:2])
     r_max = math.hypot(w / 2, h / 2) / fx
-    kappa = kappa_from_k1(k1, r_max)
+    kappa = kappa_from_k1(k1, r_max, k2)
     return judge("kappa", kappa, float(rms), quality_unit="px rms reprojection",
                  max_quality=max_rms_px, bounds=KAPPA_BOUNDS,
-                 details={"method": "opencv", "k1": k1, "fx_px": fx, "views": len(corners),
-                          "skipped_views": skipped},
+                 details={"method": "opencv", "k1": k1, "k2": k2, "fx_px": fx,
+                          "views": len(corners), "skipped_views": skipped},
                  summary=f"kappa {kappa:.4f} (OpenCV k1 {k1:.4f}, fx {fx:.1f} px) from "
                          f"{len(corners)} views")
 

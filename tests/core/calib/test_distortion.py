@@ -41,7 +41,7 @@ def test_opencv_calibration_recovers_kappa(boards):
     cfg, imgs = boards
     res = distortion_opencv(imgs, (9, 6), 0.025, cfg.calibration.image_distance_px)
     assert res.accepted, res.reason
-    assert res.value == pytest.approx(cfg.camera.kappa, abs=0.01)
+    assert res.value == pytest.approx(cfg.camera.kappa, abs=0.005)
     assert res.details["fx_px"] == pytest.approx(cfg.camera.image_distance_px, rel=0.01)
 
 
@@ -51,7 +51,7 @@ def test_single_coefficient_fallback_recovers_kappa(boards):
     res = distortion_single_coefficient(corners, (9, 6), 640, 480,
                                         cfg.calibration.image_distance_px)
     assert res.accepted, res.reason
-    assert res.value == pytest.approx(cfg.camera.kappa, abs=0.015)
+    assert res.value == pytest.approx(cfg.camera.kappa, abs=0.003)
     assert res.details["rms_at_zero_px"] > res.quality
 
 
