@@ -89,6 +89,7 @@ class TrackResult:
     n_frames: int = 0
     n_focus: int = 0
     n_faults: int = 0
+    timed_out: bool = False
     wall_s: float = 0.0
     sim_s: float = 0.0
     # (t* - t, x_hat - x*, z_hat - z*, t_hat - t*) per frame with a prediction
@@ -254,14 +255,55 @@ def _limiter(cfg: RigConfig):
 _W: _Worker | None = None
 
 
+#: Wall-clock limit per track and mode (s): a stage that never returns must not hang the
+#: whole evaluation; the track is then reported as failed (``timed_out``).
+TRACK_TIMEOUT_S = 120.0
+
+
+class _TrackTimeout(Exception):
+    pass
+
+
+def _guarded(cfg: RigConfig, track, mode: str, seed: int, worker: _Worker):
+    """Run one task under a wall-clock alarm (main thread of this process only)."""
+    import signal
+    import threading
+
+    use_alarm = threading.current_thread() is threading.main_thread()
+
+    def on_alarm(_sig, _frm):
+        raise _TrackTimeout
+
+    if use_alarm:
+        prev = signal.signal(signal.SIGALRM, on_alarm)
+        signal.setitimer(signal.ITIMER_REAL, TRACK_TIMEOUT_S)
+    try:
+        if mode == "oracle":
+            return oracle_track(cfg, track, seed, worker)
+        return run_track(cfg, track, Mode(mode), seed, worker)
+    except (_TrackTimeout, Exception) as err:
+        why = (f"exceeded {TRACK_TIMEOUT_S:.0f} s of wall time" if isinstance(err, _TrackTimeout)
+               else f"{type(err).__name__}: {err}")
+        print(f"\neval: track {track.track_id} ({mode}) {why}: reported as failed",
+              file=sys.stderr)
+        if mode == "oracle":
+            return OracleResult(int(track.track_id), False, False, None)
+        c = track.crossing()
+        reach = c is not None and in_workspace_xz(c.x_m, c.z_m, cfg.workspace)
+        return TrackResult(int(track.track_id), mode, c is not None, reach, timed_out=True,
+                           n_faults=1)
+    finally:
+        if use_alarm:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, prev)
+
+
 def _job(args) -> tuple[str, int, object]:
     global _W
     cfg, track, mode, seed = args
     if _W is None or _W.cfg is not cfg:
         _W = _Worker(cfg)
-    if mode == "oracle":
-        return mode, track.track_id, oracle_track(cfg, track, seed, _W)
-    return mode, track.track_id, run_track(cfg, track, Mode(mode), seed, _W)
+    return mode, track.track_id, _guarded(cfg, track, mode, seed, _W)
 
 
 def _init_worker(cfg: RigConfig) -> None:
@@ -271,9 +313,7 @@ def _init_worker(cfg: RigConfig) -> None:
 
 def _job_pool(args) -> tuple[str, int, object]:
     _cfg, track, mode, seed = args
-    if mode == "oracle":
-        return mode, track.track_id, oracle_track(_W.cfg, track, seed, _W)
-    return mode, track.track_id, run_track(_W.cfg, track, Mode(mode), seed, _W)
+    return mode, track.track_id, _guarded(_W.cfg, track, mode, seed, _W)
 
 
 @dataclass
@@ -381,6 +421,7 @@ def summarize(rep: EvalReport) -> dict:
             "median_pred_error_200ms_m": _median(pe),
             "pred_error_200ms_n": len(pe),
             "no_focus": sum(1 for r in rs if r.n_focus == 0),
+            "timed_out": sum(1 for r in rs if r.timed_out),
             "faults": sum(r.n_faults for r in rs),
             "sim_s": sim, "wall_s": wall,
             "speed_x": sim / wall if wall > 0 else None,
