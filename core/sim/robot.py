@@ -122,6 +122,13 @@ class RobotModel:
         self._N = np.array([[b0, 0.0], [b1, 0.0], [al * b0, 0.0],
                             [qb0 * pm_u, qb0], [qb1 * pm_u, qb1]])
         self._W = np.zeros((2, 3))
+        # Batches of up to one cycle of sub-steps with a constant input:
+        # S_{k+j} = M^j S_k + (sum_{i<j} M^i) N W,  j = 1..n_sub.
+        mp, gp = [self._M], [self._N]
+        for _ in range(n_sub - 1):
+            gp.append(gp[-1] + mp[-1] @ self._N)
+            mp.append(mp[-1] @ self._M)
+        self._Mp, self._Gp = np.array(mp), np.array(gp)
         self._S: np.ndarray | None = None
         self._S_r: np.ndarray | None = None
         p0 = np.asarray(
@@ -339,7 +346,61 @@ class RobotModel:
         self._t_req = max(self._t_req, float(t_s))
         k_target = math.ceil(t_s / self.h_s - 1e-9)
         while self._k < k_target:
-            self._substep()
+            if not self._batch(k_target):
+                self._substep()
+
+    def _batch(self, k_target: int) -> bool:
+        """Run the sub-steps from k up to the next event (cycle boundary, change of the
+        delayed input, k_target) as one linear batch, exactly as the step-by-step path would:
+        only when not braking, no stroke runs or starts in it, and no actuator limit is
+        reached (else False: nothing changed)."""
+        h, k, n = self.h_s, self._k, self._n_sub
+        if self._braking or self._stroke_t0 is not None:
+            return False
+        t = k * h
+        if k % n == 0:
+            self._latch(t)
+        k_end = min(k_target, (k // n + 1) * n)
+        if self._stroke_starts and self._stroke_starts[0] <= k_end * h + 1e-12:
+            return False
+        d = self.transport_delay_s
+        if self._hold_t is not None and t - d < self._hold_t:
+            u = self._hold_u
+            k_end = min(k_end, math.ceil((self._hold_t + d) / h - 1e-9))
+        else:
+            i = bisect_right(self._latch_t, t - d + 1e-12)
+            u = self._latch_u[i - 1]
+            if i < len(self._latch_t):   # a newer latch reaches the planner inside?
+                k_end = min(k_end, math.ceil((self._latch_t[i] + d) / h - 1e-9))
+        n_steps = k_end - k
+        if n_steps < 2:
+            return False
+        v0 = self._v
+        s0 = self._S
+        if s0 is None or self._S_r is not self._r:
+            s0 = np.stack((self._r, v0, self._m, self._c, self._cv))
+        w = self._W
+        w[0] = u
+        w[1, 1] = 0.0
+        seq = self._Mp[:n_steps] @ s0 + self._Gp[:n_steps] @ w          # (n, 5, 3)
+        vel = seq[:, 1, :]
+        if (np.abs(vel).max() >= self.v_act
+                or np.abs(np.diff(vel, axis=0, prepend=v0[None])).max()
+                >= self.a_act * h):
+            return False
+        ks = np.arange(k + 1, k_end + 1)
+        idx = ks % self._hist_n
+        self._hist_t[idx] = ks * h
+        self._hist_fb[idx] = seq[:, 0]
+        self._hist_paddle[idx] = seq[:, 2]
+        self._hist_lens[idx] = seq[:, 3] + self.lens_offset
+        self._hist_lens_v[idx] = seq[:, 4]
+        self._S = seq[-1].copy()
+        self._r, self._v, self._m, self._c, self._cv = self._S
+        self._S_r = self._r
+        self._k = k_end
+        self._ys = 0.0
+        return True
 
     # ------------------------------------------------------------------ outputs
     @property

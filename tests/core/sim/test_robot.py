@@ -180,15 +180,20 @@ def test_controlled_stop_brakes_at_actuator_limit_and_holds(rig):
     assert m.feedback_xyz[0] < 0.0
 
 
-def test_linear_fast_path_equals_step_by_step_path(rig):
+def test_linear_fast_paths_equal_step_by_step_path(rig):
     def run(fast: bool):
         m = RobotModel(rig)
-        if not fast:
+        if not fast:   # force the step-by-step path (no linear batch, no linear step)
             m._fast_step = lambda u, v0: False
+            m._batch = lambda k_target: False
         m.start_stroke(0.3)
         for k in range(1, 60):
-            m.command(np.array([0.5 * math.sin(k / 5), 0.02 * k % 0.2, 0.2]), k * 0.02)
-            m.advance(k * 0.02)
-        return np.array([[*m.paddle_at(t), *m.lens_at(t)] for t in np.arange(0, 1.18, 0.01)])
+            x = 0.5 * math.sin(k / 5) if k < 30 else (-0.7 if k < 40 else 0.7)  # saturates
+            m.command(np.array([x, 0.02 * k % 0.2, 0.2]), k * 0.02)
+            if k == 45:
+                m.stop(k * 0.02 + 0.003)                                      # braking
+            m.advance(k * 0.02 + 0.0123)
+        return np.array([[*m.paddle_at(t), *m.lens_at(t), *m.feedback_at(t)]
+                         for t in np.arange(0, 1.19, 0.001)])
 
     np.testing.assert_allclose(run(True), run(False), atol=1e-12)

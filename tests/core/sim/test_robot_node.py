@@ -165,7 +165,7 @@ def test_estop_during_motion_and_reset_needs_release(sim):
     drive(clock, node, host, 0.1, sp=(-0.7, 0.0, 0.2))
     assert node.state == NodeState.ESTOP and node.fault_code == FaultCode.ESTOP
     drive(clock, node, host, 1.0, sp=(-0.7, 0.0, 0.2))
-    assert node.model.velocity_xyz[0] == 0.0
+    assert abs(node.model.velocity_xyz[0]) < 1e-9
     assert node.model.feedback_xyz[0] > -0.5                    # stopped well short
     # braking distance from the e-stop: at most v^2 / (2 a) plus one cycle of travel
     a = cfg.robot.actuator_a_max_mps2
