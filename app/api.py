@@ -35,6 +35,7 @@ from app.loop_process import DEFAULT_RUNTIME
 from app.preview import MjpegEncoder
 from app.routes import (
     calibration,
+    calibration_procs,
     config,
     mode,
     preview,
@@ -50,8 +51,9 @@ from app.supervisor import Supervisor
 from core.config import RigConfig
 
 STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
-ROUTERS = [status.router, mode.router, tracer.router, calibration.router, config.router,
-           safety.router, stats.router, telemetry.router, preview.router]
+ROUTERS = [status.router, mode.router, tracer.router, calibration.router,
+           calibration_procs.router, config.router, safety.router, stats.router,
+           telemetry.router, preview.router]
 
 
 def _format_errors(errors) -> str:

@@ -257,28 +257,59 @@ async function refreshCalibration() {
   } catch (e) { $("calib-msg").textContent = e.message; }
 }
 
+async function initWizard() {
+  const box = $("wizard");
+  let list;
+  try { list = await api("GET", "/api/procedures", undefined, false); }
+  catch (e) { box.textContent = `calibration procedures unavailable: ${e.message}`; return; }
+  box.innerHTML = "";
+  for (const p of list.procedures) {
+    const b = document.createElement("button");
+    b.textContent = p.name;
+    b.title = p.calibrates;
+    b.dataset.proc = p.name;
+    b.onclick = () => runProcedure(p.name);
+    box.appendChild(b);
+  }
+}
+
 async function runProcedure(name) {
   const bar = $("progress");
   const msg = $("calib-msg");
+  bar.removeAttribute("value");  // indeterminate while the procedure runs
+  bar.classList.remove("hidden");
+  msg.textContent = `${name}: running…`;
   try {
-    await api("POST", `/api/calibration/procedures/${name}`, {});
+    const r = await api("POST", `/api/procedures/${name}`, { save: $("calib-save").checked });
+    const val = Array.isArray(r.value) ? r.value.map((v) => fmt(v, 3)).join(", ") : fmt(r.value, 4);
+    msg.textContent = `${name}: ${r.accepted ? "accepted" : "refused"} ${r.parameter ?? ""} = ${val}` +
+      (r.saved_version ? ` — stored as v${r.saved_version}` : "") + (r.reason ? ` (${r.reason})` : "");
   } catch (e) {
-    msg.textContent = e.message.startsWith("404")
-      ? `procedure "${name}" is not installed on this appliance` : `${name}: ${e.message}`;
-    return;
+    msg.textContent = `${name}: ${e.message}`;
   }
+  bar.classList.add("hidden");
+  bar.value = 0;
+  refreshCalibration();
+}
+
+async function runIdentification() {
+  const bar = $("progress");
+  const msg = $("calib-msg");
+  try { await api("POST", "/api/identify", {}); }
+  catch (e) { msg.textContent = `identification: ${e.message}`; return; }
+  bar.value = 0;
   bar.classList.remove("hidden");
   for (;;) {
     await new Promise((r) => setTimeout(r, 500));
     let job;
-    try { job = await api("GET", `/api/calibration/procedures/${name}`, undefined, false); }
+    try { job = await api("GET", "/api/identify", undefined, false); }
     catch (e) { msg.textContent = e.message; break; }
     bar.value = job.progress ?? 0;
-    msg.textContent = `${name}: ${job.state} ${job.message ?? ""}`;
+    msg.textContent = `identification: ${job.state} ${(100 * (job.progress ?? 0)).toFixed(0)} %` +
+      (job.error ? ` — ${job.error}` : "") + (job.summary ? ` — ${job.summary}` : "");
     if (job.state !== "running") break;
   }
   bar.classList.add("hidden");
-  refreshCalibration();
 }
 
 // ------------------------------------------------------------------ plots
@@ -338,14 +369,16 @@ window.addEventListener("load", async () => {
     catch (e) { flash(`roll back: ${e.message}`); }
     refreshCalibration();
   };
-  for (const b of document.querySelectorAll(".wizard button")) {
-    b.onclick = () => runProcedure(b.dataset.proc);
-  }
+  $("identify").onclick = runIdentification;
+  $("identify-stop").onclick = async () => {
+    try { await api("POST", "/api/identify/stop"); } catch (e) { flash(`stop: ${e.message}`); }
+  };
   connect();
   drawHits(); drawErr();
   await pollStatus();
   try { await initModes(); await initSliders(); } catch (e) { flash(e.message); }
   refreshCalibration();
+  initWizard();
   // the MJPEG stream reconnects if the loop restarted
   $("preview").onerror = () => setTimeout(() => {
     $("preview").src = `/api/preview.mjpg?r=${Date.now()}`;

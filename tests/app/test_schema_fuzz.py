@@ -46,8 +46,11 @@ def _fuzz(n: int):
 # latency below its duration, ...) cannot be written in JSON Schema, so some schema-valid
 # bodies are rightly refused with a 422 naming the field.
 EXCLUDED = [positive_data_acceptance]
-# PUT /api/config (the whole RigConfig) is costly to generate: fewer examples, own test
-light = schema.exclude(path="/api/config", method="PUT")
+# PUT /api/config (the whole RigConfig) is costly to generate: fewer examples, own test.
+# The procedure/identification runs (app/routes/calibration_procs.py, tested there) are
+# seconds of CPU each: fuzzed here without the token only (they must refuse, never 5xx).
+light = schema.exclude(path="/api/config", method="PUT").exclude(
+    path_regex="^/api/(procedures|identify)", method="POST")
 config_put = schema.include(path="/api/config", method="PUT")
 
 
@@ -65,7 +68,7 @@ def test_config_put_fuzz(case, served):
                            excluded_checks=EXCLUDED)
 
 
-@light.parametrize()
+@schema.parametrize()
 @_fuzz(3)
 def test_no_server_errors_without_token(case, served):
     case.call_and_validate(base_url=served.url, checks=[not_a_server_error])

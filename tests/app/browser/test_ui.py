@@ -70,6 +70,9 @@ def test_operator_page_end_to_end(appliance, page):
     page.wait_for_function("document.getElementById('scene').src.length > 0", timeout=10000)
     assert f":{served.app.state.scene.port}/" in page.get_attribute("#scene", "src")
 
+    # the calibration wizard lists the procedures the appliance has
+    page.wait_for_selector("#wizard button[data-proc=optical-axis]", timeout=10000)
+
     # switch mode
     page.click("button[data-mode=kalman]")
     page.wait_for_function("document.getElementById('mode').textContent === 'kalman'",
