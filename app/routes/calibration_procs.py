@@ -37,6 +37,7 @@ PROCEDURES = {
     "table-height": "table_z_m from the bounces of tracks",
     "colour": "the colour classifier from clicked ball/background pixels",
     "offset": "lens_offset_m from a ball at a known position and several robot poses",
+    "delay": "predictor.camera_robot_delay_s from the last identification (run it first)",
 }
 
 
@@ -71,15 +72,18 @@ def list_procedures() -> dict:
 
 @router.post("/api/procedures/{name}", responses={
     **AUTH_RESPONSES, 404: {"description": "no such procedure"}})
-def run_procedure(name: str, body: ProcedureIn, store: StoreDep, sup: SupervisorDep,
-                  _op: Operator) -> dict:
+def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDep,
+                  sup: SupervisorDep, _op: Operator) -> dict:
     from app.cmd_calibrate import STORABLE, default_args
     from app.cmd_calibrate import run_procedure as run_proc
 
     if name not in PROCEDURES:
         raise HTTPException(404, detail=f"no procedure {name!r}; one of {sorted(PROCEDURES)}")
     cfg = sup.config.model_copy(deep=True)
-    res = run_proc(cfg, default_args(name, seed=body.seed))
+    if name == "delay":
+        res = _delay_from_last_identification(request)
+    else:
+        res = run_proc(cfg, default_args(name, seed=body.seed))
     out = _finite(res.as_dict())
     out["saved_version"] = None
     if body.save and res.accepted and res.parameter in STORABLE:
@@ -95,6 +99,20 @@ def run_procedure(name: str, body: ProcedureIn, store: StoreDep, sup: Supervisor
             raise HTTPException(409, detail=f"calibration not stored: {err}") from None
         out["saved_version"] = saved.version
     return out
+
+
+def _delay_from_last_identification(request: Request):
+    from core.calib.delay import delay_from_identification
+    from core.calib.result import CalibrationResult
+
+    job = _job(request)
+    if job is None or job.report is None:
+        return CalibrationResult("camera_robot_delay_s", None, float("nan"), False,
+                                 "no identification report yet: run the identification first")
+    axes = list(job.report["axes"].values())
+    cam = float(np.mean([a["camera_path_delay_s"] for a in axes]))
+    rob = float(np.mean([a["H_robot"]["delay_s"] for a in axes]))
+    return delay_from_identification(cam, rob)
 
 
 class _IdentJob:

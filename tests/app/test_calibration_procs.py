@@ -96,6 +96,14 @@ def test_identification_runs_in_the_background_and_serves_bode_data(client):
     assert len(b["f_hz"]) == len(b["magnitude_db"]) == len(b["coherence"])
     assert b["fit"] is not None and b["model"] is not None
     assert client.get("/api/identify/bode/z/H_robot").status_code == 404
+    # the delay procedure takes the identified camera-vs-robot delay
+    d = client.post("/api/procedures/delay", json={}, headers=H).json()
+    assert d["accepted"] and 0.12 < d["value"] < 0.17
+
+
+def test_delay_without_identification_refused(client):
+    d = client.post("/api/procedures/delay", json={}, headers=H).json()
+    assert not d["accepted"] and "identification first" in d["reason"]
 
 
 def test_early_stop_with_too_little_data_fails_with_a_reason(client):
