@@ -52,6 +52,8 @@ TAIL_S = 0.1
 PRED_HORIZON_S = 0.2
 
 EVAL_MODES = (Mode.KALMAN, Mode.POLY, Mode.EKF, Mode.TRACKING)
+#: Seed of the rendered hall shared by all tracks (see ``_Worker.renderer``).
+SCENE_SEED = 0
 
 
 def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -122,10 +124,14 @@ class _Worker:
         self._renderer = None
 
     def renderer(self, seed: int):
+        """The shared renderer: its scene (room, people, distractor places, noise tiles) is
+        built once from a fixed seed — the same hall for every track in every process, so
+        results do not depend on which process ran which track — and its per-frame
+        randomness (noise offsets, occlusions, distractor appearances) follows ``seed``."""
         from core.sim.camera import CameraRenderer
 
         if self._renderer is None:
-            self._renderer = CameraRenderer(self.cfg, seed=seed)
+            self._renderer = CameraRenderer(self.cfg, seed=SCENE_SEED)
         self._renderer.seed = int(seed)
         return self._renderer
 
@@ -260,7 +266,7 @@ _W: _Worker | None = None
 TRACK_TIMEOUT_S = 120.0
 
 
-class _TrackTimeout(Exception):
+class _TrackTimeout(BaseException):  # not swallowed by the loop's fault handling
     pass
 
 
