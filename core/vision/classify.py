@@ -208,6 +208,16 @@ class ColourLUT:
         idx = (q[..., 0] << (2 * self.bits)) | (q[..., 1] << self.bits) | q[..., 2]
         return np.take(self.lut, idx)
 
+    def coarsened(self, bits: int) -> ColourLUT:
+        """The same table at ``bits`` < self.bits per channel: a coarse bin is ball when any
+        of the fine bins it holds is (max-pooling; for a liberal first pass)."""
+        if not 3 <= bits <= self.bits:
+            raise ValueError(f"can only coarsen to 3..{self.bits} bits, got {bits}")
+        n, f = 1 << bits, 1 << (self.bits - bits)
+        cube = self.lut.reshape((n, f, n, f, n, f))
+        return ColourLUT(cube.max(axis=(1, 3, 5)).reshape(-1), bits,
+                         {**self.meta, "coarsened_from_bits": self.bits})
+
     def describe(self) -> dict:
         return {"kind": self.kind, "bits": self.bits, **self.meta}
 

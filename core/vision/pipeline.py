@@ -1,11 +1,11 @@
 """The vision sensor, frame -> focused ball features (SPEC section 3 steps 2-5).
 
 Per image:
-1. search: once a focus is confirmed (``Trace.confirmed``), a window (ROI) of half-size
-   roi_half_size_seed_px s
-   (+ the ball's radius) around the trace's predicted position is classified at full
-   resolution; otherwise the whole frame, decimated by ``search_decimation`` (every n-th
-   pixel), and each coarse blob is refined at full resolution in its padded bounding box;
+1. search: once a focus is confirmed (``Trace.confirmed``), only a window (ROI) of
+   half-size roi_half_size_seed_px s (+ the ball's radius) around the trace's predicted
+   position, otherwise the whole frame; either is classified decimated by
+   ``search_decimation`` (every n-th pixel, with the table pooled to 5 bits) and each
+   coarse blob is refined at full resolution (full table) in its padded bounding box;
 2. single-set criteria on each full-resolution blob (``core.vision.features``); a blob cut
    by the image border is judged on the circle through its visible outline (and, with
    ``pose_correct_border``, that circle replaces its m00/centroid in the focus features);
@@ -100,6 +100,12 @@ def resolve_classifier(vcfg: VisionConfig) -> ColourLUT | HsvThreshold:
     return HsvThreshold(vcfg.hsv_lo, vcfg.hsv_hi)
 
 
+def _coarse_of(c: ColourLUT | HsvThreshold) -> ColourLUT | HsvThreshold:
+    """The classifier for the decimated search: a LUT above 5 bits is pooled to 5 bits (a
+    coarse bin is ball if any of its fine bins is; 16-bit indices are cheaper)."""
+    return c.coarsened(5) if isinstance(c, ColourLUT) and c.bits > 5 else c
+
+
 class VisionPipeline:
     """Stateful per-camera vision sensor (one instance per image stream)."""
 
@@ -112,6 +118,7 @@ class VisionPipeline:
         self.cal = cfg.calibration
         self.scale = self.cal.seed_scale
         self.classifier: ColourLUT | HsvThreshold = resolve_classifier(self.vcfg)
+        self._coarse = _coarse_of(self.classifier)
         self.tracer = Tracer(cfg.tracer, self.vcfg, self.scale, self.frame_period_s,
                              self.radius_m, self.height / 2 + self.cal.optical_axis_px[1])
         self._overlay: np.ndarray | None = None
@@ -142,6 +149,7 @@ class VisionPipeline:
             c = load_classifier(c)
         elif not isinstance(c, ColourLUT | HsvThreshold):
             raise ValueError(f"not a classifier: {type(c).__name__}")
+        self._coarse = _coarse_of(c)
         self.classifier = c
 
     def set_calibration(self, cal: CalibrationConfig) -> None:
@@ -222,30 +230,35 @@ class VisionPipeline:
         return inside > 0 and blob.m00 > (min_fill**2 * 4 / math.pi) * inside \
             and blob.m00 < 1.3 * inside
 
-    def _full_candidates(self, img: np.ndarray) -> list[Candidate]:
+    def _full_candidates(self, img: np.ndarray,
+                         box: tuple[int, int, int, int] | None = None) -> list[Candidate]:
+        """Coarse-to-fine search of the whole image (or of ``box``): every d-th pixel is
+        classified with the coarse table, each coarse blob refined at full resolution."""
         d = self.vcfg.search_decimation
-        # every d-th pixel (nearest-neighbour resize = img[::d, ::d], faster than a copy)
-        small = cv2.resize(img, (self.width // d, self.height // d),
-                           interpolation=cv2.INTER_NEAREST) if d > 1 else img
-        mask = self.classifier.classify(small)
-        self._last_mask = (mask, (0, 0), d)
-        if d == 1:
-            return self._window_candidates(img, (0, self.width, 0, self.height))
+        c0, c1, r0, r1 = box if box is not None else (0, self.width, 0, self.height)
+        if d == 1 or (c1 - c0) < 8 * d or (r1 - r0) < 8 * d:
+            return self._window_candidates(img, (c0, c1, r0, r1))
+        sub = img[r0:r1, c0:c1]
+        # every d-th pixel (nearest-neighbour resize = sub[::d, ::d], faster than a copy)
+        small = cv2.resize(sub, ((c1 - c0) // d, (r1 - r0) // d),
+                           interpolation=cv2.INTER_NEAREST)
+        mask = self._coarse.classify(small)
         min_m00, _fill, max_m00 = self._thresholds()
-        coarse = find_blobs(mask, step=d, min_pixels=max(1, int(0.4 * min_m00 / d / d)))
+        coarse = find_blobs(mask, offset=(c0, r0), step=d,
+                            min_pixels=max(1, int(0.4 * min_m00 / d / d)))
         coarse = [b for b in coarse if b.m00 <= max_m00][: self.vcfg.max_candidates]
         out: list[Candidate] = []
         seen: set[tuple[int, int]] = set()
         for b in coarse:
             pad = 2 * d + 1
-            box = (max(b.col_min - pad, 0), min(b.col_max + pad + 1, self.width),
-                   max(b.row_min - pad, 0), min(b.row_max + pad + 1, self.height))
-            for c in self._window_candidates(img, box, near=(b.col_c, b.row_c)):
+            wbox = (max(b.col_min - pad, 0), min(b.col_max + pad + 1, self.width),
+                    max(b.row_min - pad, 0), min(b.row_max + pad + 1, self.height))
+            for c in self._window_candidates(img, wbox, near=(b.col_c, b.row_c)):
                 key = (round(c.col), round(c.row))
                 if key not in seen:
                     seen.add(key)
                     out.append(c)
-        self._last_mask = (mask, (0, 0), d)
+        self._last_mask = (mask, (c0, r0), d)
         return out
 
     def _roi_box(self, t_s: float) -> tuple[int, int, int, int] | None:
@@ -275,7 +288,7 @@ class VisionPipeline:
             raise ValueError(f"t_capture_s must be finite, got {frame.t_capture_s}")
         box = self._roi_box(t_s)
         roi_used = box is not None
-        cands = self._window_candidates(img, box) if roi_used else self._full_candidates(img)
+        cands = self._full_candidates(img, box)
         t_search = time.perf_counter()
         res = self.tracer.update(t_s, cands)
         self._last = res

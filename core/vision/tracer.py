@@ -73,6 +73,9 @@ BOUNCE_AREA_RATIO = (0.6, 1.8)
 #: association size gate per image: a ball's area changes by less than these factors
 #: between images (an approaching ball at 13 m/s grows ~2x per image at 0.6 m)
 MIN_AREA_RATIO, MAX_AREA_RATIO = 0.5, 2.5
+#: relative distance noise of a blob, sigma_Y / Y ~ Y_NOISE / sqrt(m00) (pixel counting
+#: on blurred, noisy edges); the floor of the approach speed's standard error
+Y_NOISE = 0.5
 #: at most this many traces are kept (the oldest-missed are dropped first)
 MAX_TRACES = 24
 
@@ -133,10 +136,26 @@ class TracerResult:
 
 
 def _fit_quadratic(k: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Weighted least squares y ~ p0 + p1 k + p2 k^2; returns (p0, p1, p2)."""
-    a = np.column_stack([np.ones_like(k), k, k * k]) * w[:, None]
-    sol, *_ = np.linalg.lstsq(a, y * w, rcond=None)
-    return sol
+    """Weighted least squares y ~ p0 + p1 k + p2 k^2; returns (p0, p1, p2).
+
+    Normal equations (A^T W^2 A) p = A^T W^2 y on the 3x3 system (a few points: this is
+    several times cheaper than a general least-squares call)."""
+    w2 = w * w
+    k2 = k * k
+    s0, s1, s2 = w2.sum(), (w2 * k).sum(), (w2 * k2).sum()
+    s3, s4 = (w2 * k2 * k).sum(), (w2 * k2 * k2).sum()
+    m = np.array([[s0, s1, s2], [s1, s2, s3], [s2, s3, s4]])
+    b = np.array([(w2 * y).sum(), (w2 * k * y).sum(), (w2 * k2 * y).sum()])
+    return np.linalg.solve(m, b)
+
+
+def _fit_line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Ordinary least squares y ~ a + b x; returns (a, b)."""
+    xm, ym = x.mean(), y.mean()
+    dx = x - xm
+    sxx = float(dx @ dx)
+    b = float(dx @ (y - ym)) / sxx if sxx > 0 else 0.0
+    return float(ym - b * xm), b
 
 
 class Tracer:
@@ -187,8 +206,7 @@ class Tracer:
             row0 = _fit_quadratic(k, rows, w)[0]
         else:
             row0 = rows[-1] - k[-1] * (rows[-1] - rows[-2]) / (k[-1] - k[-2])
-        a = np.column_stack([np.ones_like(k), k])
-        col0 = np.linalg.lstsq(a[-4:], cols[-4:], rcond=None)[0][0]
+        col0 = _fit_line(k[-4:], cols[-4:])[0]
         return float(col0), float(row0)
 
     # ------------------------------------------------------------------ per image
@@ -284,15 +302,24 @@ class Tracer:
         rows = np.array([p.row for p in pts])
         m00 = np.array([p.m00 for p in pts])
         sig = self._sigma(m00)
+        # approach: Y_i = sqrt(pi) r lambda / sqrt(m00_i), straight line in time
+        lam = self.scale * SEED_IMAGE_DISTANCE_PX
+        y_m = math.sqrt(math.pi) * self.r * lam / np.sqrt(m00)
+        tt = k * self.dt
+        a1, b1 = _fit_line(tt, y_m)
+        tr.approach_mps = -b1
+        # standard error of that slope, sqrt(s^2 / sum (t - tbar)^2), with s at least the
+        # pixel-count noise of m00 (sigma_Y / Y ~ Y_NOISE / sqrt(m00)): 4 points say little
+        res_y = y_m - (a1 + b1 * tt)
+        s2_fit = float(res_y @ res_y) / (len(tt) - 2)
+        s2_floor = float(np.mean((Y_NOISE * y_m / np.sqrt(m00)) ** 2))
+        se = math.sqrt(max(s2_fit, s2_floor) / float(((tt - tt.mean()) ** 2).sum()))
         ratio = np.ones_like(k)
-        if tc.approach_compensation:
-            # 1/sqrt(m00) ~ Y: a straight line through it gives a smooth Y_i / Y_now
-            inv = 1.0 / np.sqrt(m00)
-            line = np.polyfit(k, inv, 1)
-            yfit = np.polyval(line, k)
-            ynow = yfit[-1]
-            if ynow > 0 and (yfit > 0).all():
-                ratio = yfit / ynow
+        if tc.approach_compensation and tr.approach_mps > 2 * se:
+            # only a confidently approaching trace is compensated (noise would bend it)
+            yfit = a1 + b1 * tt
+            if (yfit > 0).all():
+                ratio = yfit / yfit[-1]
         # v about the optical-axis row: v = -lambda Z / Y, so v Y_i / Y_now ~ Z_i
         v = (rows - self.axis_row_px) * ratio
         sig = sig * ratio
@@ -304,15 +331,6 @@ class Tracer:
         seed_ok = -tr.accel_px / self.scale < tc.max_vert_accel_seed_px
         g_img = GRAVITY_MPS2 * self.dt**2 * math.sqrt(m00[-1]) / (math.sqrt(math.pi) * self.r)
         grav_ok = tr.accel_px >= tc.min_vert_accel_g * g_img
-        # approach: Y_i = sqrt(pi) r lambda / sqrt(m00_i), straight line in time
-        lam = self.scale * SEED_IMAGE_DISTANCE_PX
-        y_m = math.sqrt(math.pi) * self.r * lam / np.sqrt(m00)
-        tt = k * self.dt
-        line = np.polyfit(tt, y_m, 1)
-        tr.approach_mps = float(-line[0])
-        # standard error of that slope: sqrt(s^2 / sum (t - tbar)^2), s^2 = residual var.
-        res_y = y_m - np.polyval(line, tt)
-        se = math.sqrt(float(res_y @ res_y) / (len(tt) - 2) / float(((tt - tt.mean()) ** 2).sum()))
         tr.approaching = tc.min_approach_mps <= 0 or tr.approach_mps >= tc.min_approach_mps
         full = len(pts) >= self.vcfg.fit_window
         # a short window only has to be compatible with approaching (2 standard errors)

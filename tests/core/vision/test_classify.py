@@ -117,3 +117,16 @@ def test_check_image_refuses_wrong_input():
         check_image(np.zeros((4, 4), np.uint8))
     with pytest.raises(ValueError, match="numpy array"):
         check_image([[1, 2, 3]])
+
+
+def test_coarsened_table_is_a_liberal_superset():
+    rng = np.random.default_rng(3)
+    fine = ColourLUT.train_from_pixels(_pixels(ORANGE, 800, rng), _pixels(GREY, 800, rng),
+                                       bits=6)
+    coarse = fine.coarsened(5)
+    img = rng.integers(0, 256, (60, 60, 3), dtype=np.uint8)
+    img[:20] = ORANGE
+    f, c = fine.classify(img) > 0, coarse.classify(img) > 0
+    assert coarse.bits == 5 and f.any() and (c | ~f).all()  # fine ball => coarse ball
+    with pytest.raises(ValueError, match="coarsen"):
+        fine.coarsened(7)

@@ -148,16 +148,13 @@ def test_approach_compensation_keeps_an_approaching_ball_above_the_lens():
     assert all(r.focus is None for r in feed(tracer(approach_compensation=False), frames))
 
 
-def test_a_trace_that_does_not_approach_is_not_focused():
+def test_a_trace_that_does_not_approach_is_refused_once_its_window_is_full():
     still = [[Candidate(c.col, c.row, M00)] for c in (falling(k) for k in range(12))]
-    # a steady size: not approaching, and (no scatter) not even possibly so
-    assert all(r.focus is None for r in feed(tracer(), still))
+    res = feed(tracer(), still)
+    # 4 points cannot tell (the pixel-count noise floor of the approach speed's error)
+    assert res[3].focus is not None
+    assert all(r.focus is None for r in res[8:])  # fit_window = 8 points: judged
     assert feed(tracer(min_approach_mps=0.0), still)[-1].focus is not None
-    # a scattered size: possibly approaching while the window is short, refused when full
-    noisy = [[Candidate(c.col, c.row, M00 * (1.15 if k % 2 else 0.87))]
-             for k, c in enumerate(falling(k) for k in range(12))]
-    res = feed(tracer(), noisy)
-    assert res[3].focus is not None and all(r.focus is None for r in res[8:])
     res = feed(tracer(), [[falling(k)] for k in range(12)])
     assert res[-1].focus.confirmed and res[-1].focus.approach_mps == pytest.approx(5, rel=0.1)
 
