@@ -134,9 +134,10 @@ def test_full_chain_identification(full_chain):
     assert n["H_robot"]["delay_s"] == pytest.approx(cfg.robot.plant_delay_s, abs=0.010)
     assert n["rod_resonance"]["f_hz"] == pytest.approx(cfg.robot.rod_resonance_hz, abs=0.5)
     mod = model_numbers(cfg, "x", res.responses["H_robot"].f_hz)
-    # 60 s (20 averages) through the vision chain: the closed-loop wn to 20 %
+    # 60 s (20 averages) through the vision chain: the closed-loop wn within 10 %
+    # (seeds 0-5 give 1-6 %)
     assert n["robot_loop"]["fit"]["wn_hz"] == pytest.approx(
-        mod["robot_loop"]["fit"]["wn_hz"], rel=0.20)
+        mod["robot_loop"]["fit"]["wn_hz"], rel=0.10)
     # camera vs robot: the delivery latency rounded up to whole frames (the newest frame
     # delivered by a step was captured 7 periods = 140 ms earlier) + the actuator's lag
     # behind the reported position - the age of the periodic report
