@@ -91,3 +91,13 @@ def test_unreachable_track_is_excluded(cfg):
     xyz = np.column_stack([np.full_like(t, 1.2), 2.5 - 5 * t, np.full_like(t, 0.2)])
     o = oracle_track(cfg, Track(99, t, xyz), seed=0)
     assert not o.reachable and not o.reached
+
+
+def test_same_results_whatever_the_number_of_processes(cfg, tracks):
+    """Each track's randomness comes from (seed, track id) and the shared hall is fixed, so
+    --jobs cannot change a result."""
+    one = evaluate(cfg, tracks[:2], [Mode.POLY], seed=5, jobs=1)
+    two = evaluate(cfg, list(reversed(tracks[:2])), [Mode.POLY], seed=5, jobs=2)
+    a = {r.track_id: (r.dx_m, r.dz_m, r.pred_errors) for r in one.results["poly"]}
+    b = {r.track_id: (r.dx_m, r.dz_m, r.pred_errors) for r in two.results["poly"]}
+    assert a == b
