@@ -125,3 +125,36 @@ def test_set_calibration_validates_and_keeps_old():
         object.__setattr__(bad, "image_distance_px", -5.0)
         pe.set_calibration(bad)
     assert pe.cal == old
+
+
+@pytest.fixture(scope="module")
+def rays():
+    cfg = load_config()
+    cols, rows = np.meshgrid(np.arange(640), np.arange(480))
+    return cfg, pixel_rays(cols, rows, cfg.camera).astype(np.float32)
+
+
+def test_project_then_estimate_round_trip(rays):
+    """Property: for balls anywhere fully in view at 0.5-3.5 m, the estimate from the exact
+    coverage mask is within 1.5 % of the distance (4 % beyond 2.5 m, where the ball is
+    < 7 px in radius and counting pixels on its rim dominates)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    cfg, r = rays
+    pe = PoseEstimator(cfg)
+
+    @settings(max_examples=25, deadline=None)
+    @given(st.floats(0.5, 3.5), st.floats(-0.3, 0.3), st.floats(-0.22, 0.22))
+    def check(y, ax, az):
+        rel = np.array([ax * y, y, az * y])
+        mask = ball_truth_mask(cfg, rel, None, r)
+        blobs = find_blobs(mask)
+        if not blobs or blobs[0].touches_border(640, 480):
+            return
+        b = blobs[0]
+        est = pe.estimate(BallFeatures(b.m00, b.col_c, b.row_c, b.w_bb_px, b.h_bb_px), 0.0)
+        tol = 0.015 if y < 2.5 else 0.04
+        assert np.linalg.norm(est.xyz_camera - rel) / np.linalg.norm(rel) < tol
+
+    check()
