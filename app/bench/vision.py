@@ -216,14 +216,30 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, max_delay: int = 4,
 
 
 # ------------------------------------------------------------------------ timing
-def _time(fn, frames: list[np.ndarray], reps: int) -> np.ndarray:
-    ts = []
-    for _ in range(reps):
-        for img in frames:
-            t0 = time.perf_counter()
-            fn(img)
-            ts.append(time.perf_counter() - t0)
-    return np.array(ts) * 1e3
+class _Timer:
+    """Wall-clock (perf_counter) and process CPU time (process_time, all threads) per call:
+    on a shared, busy machine the wall-clock tail is mostly other processes; the CPU time
+    is what the code itself costs."""
+
+    def __init__(self) -> None:
+        self.wall: list[float] = []
+        self.cpu: list[float] = []
+
+    def __call__(self, fn, *args):
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = fn(*args)
+        self.cpu.append(time.process_time() - c0)
+        self.wall.append(time.perf_counter() - w0)
+        return out
+
+    def summary(self) -> dict:
+        if not self.wall:
+            return {"n": 0, "median_ms": float("nan"), "p99_ms": float("nan"),
+                    "cpu_median_ms": float("nan"), "cpu_p99_ms": float("nan")}
+        w, c = np.array(self.wall) * 1e3, np.array(self.cpu) * 1e3
+        return {"n": len(w), "median_ms": float(np.median(w)),
+                "p99_ms": float(np.percentile(w, 99)), "cpu_median_ms": float(np.median(c)),
+                "cpu_p99_ms": float(np.percentile(c, 99))}
 
 
 def _sbd() -> cv2.SimpleBlobDetector:
@@ -237,64 +253,69 @@ def _sbd() -> cv2.SimpleBlobDetector:
 
 
 def time_pipelines(cfg: RigConfig, frames: list[RenderedFrame], reps: int) -> dict:
-    imgs = [f.image for f in frames]
+    """Per-frame timings (one OpenCV thread for every method) of ours and the baselines."""
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        return _time_pipelines(cfg, frames, reps)
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _time_pipelines(cfg: RigConfig, frames: list[RenderedFrame], reps: int) -> dict:
     c_full = cfg.model_copy(deep=True)
     c_full.vision.roi = False
-    full = VisionPipeline(c_full)
     pose = PoseEstimator(cfg)
 
-    def ours_full(img: np.ndarray) -> None:
-        full.reset()  # every frame searched from scratch
-        r = full.process(Frame(img, 0.0, 0))
-        if r is not None:
-            pose.estimate(r.features, 0.0)
-
-    # the full pipeline on an independent tracer needs trace history to focus: feed the
-    # same sequence once so the timing includes focus + pose where the ball is
-    seq_full = VisionPipeline(c_full)
-
-    def ours_full_seq(fr: RenderedFrame) -> None:
-        r = seq_full.process(Frame(fr.image, fr.t_s, fr.k))
+    def ours(pipe: VisionPipeline, fr: RenderedFrame):
+        r = pipe.process(Frame(fr.image, fr.t_s, fr.k))
         if r is not None:
             pose.estimate(r.features, fr.t_s)
+        return r
 
-    roi = VisionPipeline(cfg)
-    roi_times: list[float] = []
-    full_seq_times: list[float] = []
-    for _ in range(reps):
-        for pipe, store, fn in ((roi, roi_times, None), (seq_full, full_seq_times, ours_full_seq)):
-            pipe.reset()
-            last_rally = -1
-            for fr in frames:
-                if fr.rally != last_rally:
-                    pipe.reset()
-                    last_rally = fr.rally
-                t0 = time.perf_counter()
-                if fn is None:
-                    r = pipe.process(Frame(fr.image, fr.t_s, fr.k))
-                    if r is not None:
-                        pose.estimate(r.features, fr.t_s)
-                    if r is not None and r.roi_used:
-                        store.append(time.perf_counter() - t0)
-                else:
-                    fn(fr)
-                    store.append(time.perf_counter() - t0)
+    def from_scratch(pipe: VisionPipeline, fr: RenderedFrame):
+        pipe.reset()
+        return ours(pipe, fr)
+
+    timers = {k: _Timer() for k in ("ours_full_frame", "ours_full_frame_reset", "ours_roi",
+                                    "simple_blob_detector", "hough_circles",
+                                    "inrange_findcontours")}
     det = _sbd()
     lo, hi = np.array([0, 60, 120], np.uint8), np.array([90, 170, 255], np.uint8)
-    results = {
-        "ours_full_frame": np.array(full_seq_times) * 1e3,
-        "ours_full_frame_reset": _time(ours_full, imgs, reps),
-        "ours_roi": np.array(roi_times) * 1e3,
-        "simple_blob_detector": _time(lambda im: det.detect(im), imgs, reps),
-        "hough_circles": _time(lambda im: cv2.HoughCircles(
-            cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), cv2.HOUGH_GRADIENT, 1.5, 30,
-            param1=100, param2=30, minRadius=4, maxRadius=120), imgs, reps),
-        "inrange_findcontours": _time(lambda im: cv2.findContours(
-            cv2.inRange(im, lo, hi), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE), imgs, reps),
-    }
-    out = {k: {"n": len(v), "median_ms": float(np.median(v)) if len(v) else float("nan"),
-               "p99_ms": float(np.percentile(v, 99)) if len(v) else float("nan")}
-           for k, v in results.items()}
+
+    def hough(im: np.ndarray):
+        return cv2.HoughCircles(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), cv2.HOUGH_GRADIENT, 1.5,
+                                30, param1=100, param2=30, minRadius=4, maxRadius=120)
+
+    def floor(im: np.ndarray):
+        return cv2.findContours(cv2.inRange(im, lo, hi), cv2.RETR_EXTERNAL,
+                                cv2.CHAIN_APPROX_SIMPLE)
+
+    for _ in range(reps):
+        # full frame in sequence (the tracer's history, focus and pose included), ROI mode
+        # in sequence (only frames where the ROI was used are kept), full frame from scratch
+        for name, pipe in (("ours_full_frame", VisionPipeline(c_full)),
+                           ("ours_roi", VisionPipeline(cfg))):
+            last = -1
+            for fr in frames:
+                if fr.rally != last:
+                    pipe.reset()
+                    last = fr.rally
+                if name == "ours_roi":
+                    t = _Timer()
+                    r = t(ours, pipe, fr)
+                    if r is not None and r.roi_used:
+                        timers[name].wall += t.wall
+                        timers[name].cpu += t.cpu
+                else:
+                    timers[name](ours, pipe, fr)
+        scratch = VisionPipeline(c_full)
+        for fr in frames:
+            timers["ours_full_frame_reset"](from_scratch, scratch, fr)
+            timers["simple_blob_detector"](det.detect, fr.image)
+            timers["hough_circles"](hough, fr.image)
+            timers["inrange_findcontours"](floor, fr.image)
+    out = {k: t.summary() for k, t in timers.items()}
     sbd = out["simple_blob_detector"]["median_ms"]
     out["ratio_full_vs_sbd"] = out["ours_full_frame"]["median_ms"] / sbd
     out["ratio_roi_vs_sbd"] = out["ours_roi"]["median_ms"] / sbd
@@ -312,16 +333,18 @@ def run(cfg: RigConfig, quick: bool = False) -> dict:
         frames.extend(fr)
     speed = time_pipelines(cfg, frames, reps=1 if quick else 3)
     print(f"speed: {len(frames)} frames 640x480 from {n_speed} rallies")
+    print("  (wall clock; in brackets the process CPU time, one OpenCV thread each)")
     for k in ("ours_full_frame", "ours_full_frame_reset", "ours_roi", "simple_blob_detector",
               "hough_circles", "inrange_findcontours"):
         s = speed[k]
-        print(f"  {k:24s} median {s['median_ms']:7.3f} ms   p99 {s['p99_ms']:7.3f} ms"
-              f"   (n={s['n']})")
+        print(f"  {k:24s} median {s['median_ms']:7.3f} ms [{s['cpu_median_ms']:6.3f}]"
+              f"   p99 {s['p99_ms']:7.3f} ms [{s['cpu_p99_ms']:6.3f}]   (n={s['n']})")
     print(f"  ratio full/SimpleBlobDetector {speed['ratio_full_vs_sbd']:.3f} (target <= 0.5)")
     print(f"  ratio ROI/SimpleBlobDetector  {speed['ratio_roi_vs_sbd']:.3f} (target <= 0.1)")
     print(f"  ratio full/HoughCircles       {speed['ratio_full_vs_hough']:.3f}")
     print(f"  ratio full/inRange+findContours (floor) {speed['ratio_full_vs_floor']:.3f}")
-    print(f"  full-pipeline p99 {speed['ours_full_frame']['p99_ms']:.3f} ms (target < 2 ms)")
+    print(f"  full-pipeline p99 {speed['ours_full_frame']['p99_ms']:.3f} ms wall,"
+          f" {speed['ours_full_frame']['cpu_p99_ms']:.3f} ms CPU (target < 2 ms)")
     n = 40 if quick else 300
     t0 = time.perf_counter()
     acc = evaluate_rallies(cfg, n, seed=1)
