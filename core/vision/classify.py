@@ -261,3 +261,14 @@ def load_classifier(path: str | Path) -> ColourLUT:
         return ColourLUT(lut, bits, meta)
     except ValueError as err:
         raise ValueError(f"{p}: {err}") from None
+
+
+def train_from_pixels(ball_bgr: np.ndarray, background_bgr: np.ndarray, **kwargs) -> ColourLUT:
+    """A LUT from operator-clicked pixels (N x 3 ball, M x 3 background BGR values);
+    keyword arguments as ``ColourLUT.train_from_pixels`` (bits, smooth_bins, threshold)."""
+    return ColourLUT.train_from_pixels(ball_bgr, background_bgr, **kwargs)
+
+
+def train_from_image(image_bgr: np.ndarray, ball_mask: np.ndarray, **kwargs) -> ColourLUT:
+    """A LUT from one labelled image (mask non-zero = ball); see ``train_from_images``."""
+    return ColourLUT.train_from_images([image_bgr], [ball_mask], **kwargs)

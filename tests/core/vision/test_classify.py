@@ -130,3 +130,17 @@ def test_coarsened_table_is_a_liberal_superset():
     assert coarse.bits == 5 and f.any() and (c | ~f).all()  # fine ball => coarse ball
     with pytest.raises(ValueError, match="coarsen"):
         fine.coarsened(7)
+
+
+def test_module_level_training_helpers():
+    from core.vision.classify import train_from_image, train_from_pixels
+
+    rng = np.random.default_rng(4)
+    # a handful of clicked pixels is enough for clearly different colours
+    lut = train_from_pixels(_pixels(ORANGE, 15, rng), _pixels(GREY, 25, rng))
+    assert lut.classify(np.full((1, 1, 3), ORANGE, np.uint8))[0, 0] == 255
+    img = np.full((30, 30, 3), GREY, np.uint8)
+    img[5:15, 5:15] = ORANGE
+    m = np.zeros((30, 30), np.uint8)
+    m[5:15, 5:15] = 1
+    assert train_from_image(img, m).classify(img)[10, 10] == 255
