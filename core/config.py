@@ -315,6 +315,8 @@ class EkfConfig(_Model):
     the prior takes the low end, only the bounce's spin estimate depends on it).
     Bounce: restitution on the normal velocity (literature 0.85-0.93), Coulomb friction
     (0.1-0.3) on the contact-point velocity, limited by rolling (hollow sphere, I = 2/3 m r^2).
+    learn_bounce: estimate e and mu from observed rebounds (running means over the session,
+    the prior counted bounce_prior_weight times, clamped to [*_min, *_max]).
     q_*: process-noise spectral densities (white acceleration / parameter random walk;
     q_drag_ps is relative: var(k_d) grows by q_drag_ps k_d0^2 per second).
     """
@@ -331,6 +333,13 @@ class EkfConfig(_Model):
     restitution_sigma: NonNeg = 0.03
     friction_prior: NonNeg = 0.20
     friction_sigma: NonNeg = 0.07
+    learn_bounce: bool = True
+    learn_after_s: Pos = 0.1
+    bounce_prior_weight: Pos = 3.0
+    restitution_min: Annotated[float, Field(gt=0, le=1)] = 0.80
+    restitution_max: Annotated[float, Field(gt=0, le=1)] = 0.95
+    friction_min: NonNeg = 0.05
+    friction_max: NonNeg = 0.40
     q_accel_m2ps3: NonNeg = 0.5
     q_drag_ps: NonNeg = 0.01
     q_lift_ps3: NonNeg = 0.05

@@ -195,6 +195,8 @@ class EkfPredictor(Predictor):
         self._kd_lo = kpc * e.drag_coefficient_min
         self._kd_hi = kpc * e.drag_coefficient_max
         self._kd_sig = kpc * e.drag_coefficient_sigma
+        self._e_obs: list[float] = []
+        self._mu_obs: list[float] = []
         super().__init__(cfg)
 
     # ------------------------------------------------------------------ filter
@@ -203,6 +205,7 @@ class EkfPredictor(Predictor):
         self._t_state: float | None = None
         self._first: BallObservation | None = None
         self._cand: dict = {}
+        self._pending = None  # a bounce the filter went through, to learn e and mu from
         self.bounces_seen = 0
 
     def _jacobian(self, x: np.ndarray) -> np.ndarray:
@@ -241,6 +244,7 @@ class EkfPredictor(Predictor):
         t_done = 0.0
         bounced = None
         s_pre = s
+        info = None  # (time into dt, v before, s before) of a bounce
         if mode == "force":
             if t_force > 0:
                 pos, vel = _rk4(pos, vel, t_force, kd, s)
@@ -249,14 +253,17 @@ class EkfPredictor(Predictor):
             pos = (pos[0], pos[1], m.z_table_m)
             bounced = v_pre
             t_done = t_force
+            info = (t_force, v_pre, s_pre)
         guard = 0
         while dt - t_done > 1e-9 and guard < 8:
             guard += 1
+            s_before = s
             pos, vel, s, h, ev = m.step(pos, vel, dt - t_done, kd, s,
                                         bounce=(mode == "auto" and bounced is None))
-            t_done += h
             if ev is not None and ev[0] == "bounce":
                 bounced = ev[3]
+                info = (t_done + ev[1], ev[3], s_before)
+            t_done += h
         xn = np.array([*pos, *vel, kd, *s])
         a = self._jacobian(x)
         phi = np.eye(10) + a * dt + (a @ a) * (0.5 * dt * dt)
@@ -275,7 +282,7 @@ class EkfPredictor(Predictor):
             pn[3, 3] += tang
             pn[4, 4] += tang
             pn[7:10, 7:10] += np.eye(3) * tang * (1.5 * m.k_lift / m.radius_m) ** 2
-        return xn, 0.5 * (pn + pn.T), bounced is not None
+        return xn, 0.5 * (pn + pn.T), info
 
     def _hypotheses(self, obs: BallObservation) -> list[Hypothesis]:
         self._cand = {}
@@ -292,15 +299,15 @@ class EkfPredictor(Predictor):
         if near and bounced:
             xo, po, _ = self._propagate(x, p_cov, dt, "off")
             hyps.append(Hypothesis(xo[0:3], po[0:3, 0:3] + r, "off"))
-            self._cand["off"] = (xo, po, False)
+            self._cand["off"] = (xo, po, None)
         elif near and x[5] < 0 and obs.xyz_robot[2] > xa[2]:
             vz = abs(x[5]) + 1e-6
             e = self._model.restitution
             back = (obs.xyz_robot[2] - xa[2]) / ((1 + e) * vz)
             t_force = min(max(dt - back, 0.0), dt)
-            xf, pf, _ = self._propagate(x, p_cov, dt, "force", t_force)
+            xf, pf, _ = cand = self._propagate(x, p_cov, dt, "force", t_force)
             hyps.append(Hypothesis(xf[0:3], pf[0:3, 0:3] + r, "force"))
-            self._cand["force"] = (xf, pf, True)
+            self._cand["force"] = cand
         return hyps
 
     def _init_filter(self, o1: BallObservation, o2: BallObservation) -> None:
@@ -336,8 +343,10 @@ class EkfPredictor(Predictor):
             return
         xn, pn, bounced = self._cand.get(tag or "auto") or self._propagate(
             self._ekf.x.reshape(-1), self._ekf.P, obs.t_capture_s - self._t_state, "auto")
+        t_prev = self._t_state
         if bounced:
             self.bounces_seen += 1
+            self._pending = (t_prev + bounced[0], bounced[1], bounced[2], 0)
         ekf = self._ekf
         ekf.x = xn.reshape(10, 1)
         ekf.P = pn
@@ -353,6 +362,49 @@ class EkfPredictor(Predictor):
         ekf.P = 0.5 * (ekf.P + ekf.P.T)
         self._t_state = obs.t_capture_s
         self._cand = {}
+        if self._pending is not None and not bounced:
+            self._learn_bounce()
+
+    def _learn_bounce(self) -> None:
+        """Session estimate of restitution and friction from observed rebounds: once the
+        filter has tracked the ball for ``learn_after_s`` after a bounce, its velocity is
+        integrated back to the bounce and compared with the model's pre-bounce velocity:
+        e_obs = -v_z' / v_z; in the slip regime mu_obs = |dv_t| / ((1 + e) |v_z|). The
+        estimates are running means with the literature prior counted bounce_prior_weight
+        times, kept inside the literature bounds; they survive reset() (same ball, table)."""
+        t_b, v_pre, s_pre, n = self._pending
+        n += 1
+        e = self._ecfg
+        self._pending = (t_b, v_pre, s_pre, n)
+        if self._t_state - t_b < e.learn_after_s or n < 4:
+            return
+        self._pending = None
+        if not e.learn_bounce or v_pre[2] > -0.5:
+            return
+        x = self._ekf.x.reshape(-1)
+        pos, vel = tuple(x[0:3]), tuple(x[3:6])
+        kd, s = float(x[6]), tuple(x[7:10])
+        back = self._t_state - t_b
+        k = max(1, math.ceil(back / 0.02))
+        for _ in range(k):  # integrate the posterior back to the bounce (no events)
+            pos, vel = _rk4(pos, vel, -back / k, kd, s)
+        m = self._model
+        e_obs = -vel[2] / v_pre[2]
+        dvt = math.hypot(vel[0] - v_pre[0], vel[1] - v_pre[1])
+        w = np.asarray(s_pre) / m.k_lift
+        vc = math.hypot(v_pre[0] - m.radius_m * w[1], v_pre[1] + m.radius_m * w[0])
+        self._e_obs.append(min(max(e_obs, 0.5), 1.0))
+        if dvt < 0.9 * 0.4 * vc:  # slipping throughout: the impulse is mu (1 + e) |v_z|
+            self._mu_obs.append(dvt / ((1 + e_obs) * abs(v_pre[2])))
+        w0 = e.bounce_prior_weight
+        m.restitution = min(max((w0 * e.restitution_prior + sum(self._e_obs)) /
+                                (w0 + len(self._e_obs)), e.restitution_min), e.restitution_max)
+        m.friction = min(max((w0 * e.friction_prior + sum(self._mu_obs)) /
+                             (w0 + len(self._mu_obs)), e.friction_min), e.friction_max)
+
+    def bounce_parameters(self) -> tuple[float, float, int]:
+        """(restitution, friction, rebounds learned from) currently used by the model."""
+        return self._model.restitution, self._model.friction, len(self._e_obs)
 
     # ------------------------------------------------------------------ prediction
     def state(self) -> np.ndarray | None:

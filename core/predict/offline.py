@@ -188,10 +188,21 @@ class ModeSummary:
                 f"/{self.outliers_injected}, clean rejected {self.good_rejected}")
 
 
+def reachable(track: Track, cfg: RigConfig) -> bool:
+    """The true crossing lies inside the workspace (X, Z), as ``pongbot eval`` counts it."""
+    c = track.crossing()
+    ws = cfg.workspace
+    return c is not None and ws.x_min_m <= c.x_m <= ws.x_max_m and ws.z_min_m <= c.z_m <= ws.z_max_m
+
+
 def compare(tracks: Sequence[Track], cfg: RigConfig, modes: Sequence[str] = ("kalman", "poly",
             "ekf"), tau_s: float = 0.2, noise: NoiseModel = NoiseModel(), seed: int = 0,
-            rate_hz: float | None = None, latency_s: float = 0.0) -> dict[str, ModeSummary]:
-    """Median impact-prediction error tau_s before impact, per predictor, same noise draws."""
+            rate_hz: float | None = None, latency_s: float = 0.0,
+            reachable_only: bool = False) -> dict[str, ModeSummary]:
+    """Median impact-prediction error tau_s before impact, per predictor, same noise draws
+    (reachable_only: only tracks whose true crossing lies inside the workspace)."""
+    if reachable_only:
+        tracks = [t for t in tracks if reachable(t, cfg)]
     out = {}
     for mode in modes:
         pred = make_predictor(mode, cfg)
@@ -234,6 +245,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--outlier-rate", type=float, default=0.02)
     ap.add_argument("--rel-y", type=float, default=0.015)
     ap.add_argument("--centroid-px", type=float, default=0.3)
+    ap.add_argument("--all", action="store_true",
+                    help="score every track, not only those crossing inside the workspace")
     ap.add_argument("--latency", type=float, default=0.0,
                     help="count time-to-impact from delivery: capture + this (s); the "
                          "seed-faithful camera delivers 0.135 s after capture")
@@ -253,8 +266,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{src}: {cfg.name}, camera {cfg.camera.rate_hz:g} Hz, noise rel_y {noise.rel_y}, "
           f"outliers {noise.outlier_rate}; prediction in force {args.tau * 1000:.0f} ms before "
           f"impact (delivery latency {args.latency * 1000:.0f} ms)")
+    n_reach = sum(reachable(t, cfg) for t in tracks)
+    print(f"{len(tracks)} tracks, {n_reach} crossing inside the workspace"
+          + ("" if args.all else " (scored)"))
     for s in compare(tracks, cfg, tau_s=args.tau, noise=noise, seed=args.seed,
-                     latency_s=args.latency).values():
+                     latency_s=args.latency, reachable_only=not args.all).values():
         print("  " + s.line())
     return 0
 

@@ -170,3 +170,32 @@ def test_bounce_jacobian_couples_rebound_velocity_to_spin(rig):
     assert jac[1, 3] == pytest.approx(-0.4 * m.radius_m / m.k_lift, rel=1e-4)
     assert jac[2, 2] == pytest.approx(-m.restitution, rel=1e-6)
     assert jac[1, 1] == pytest.approx(0.6, rel=1e-4)
+
+
+def test_restitution_is_learned_from_observed_rebounds(rig):
+    """Balls that bounce with e = 0.82 (inside the literature bounds, far from the 0.90
+    prior): after a few observed rebounds the model's restitution moves toward it."""
+    from core.config import BallPhysicsConfig
+
+    truth = BallPhysicsConfig(restitution=0.82, friction=0.2)
+    phys = BallPhysics(truth, rig.ball, rig.table)
+    ek = EkfPredictor(rig)
+    e0 = ek.bounce_parameters()[0]
+    for i, vz in enumerate(np.linspace(-1.0, 0.5, 8)):
+        tr = phys.simulate(BallState(0.0, np.array([0.05 * i, 3.0, 0.2]),
+                                     np.array([0.0, -4.5, vz]), np.zeros(3)), 2.0, 0.005)
+        evaluate_on_track(shot_track(i, tr), ek, rig, noise=NOISELESS, seed=i)
+    e, _mu, n = ek.bounce_parameters()
+    assert n >= 4
+    assert e < e0 - 0.03 and abs(e - 0.82) < abs(e0 - 0.82)
+    assert rig.predictor.ekf.restitution_min <= e <= rig.predictor.ekf.restitution_max
+
+
+def test_learning_can_be_switched_off(rig, sim_tracks):
+    cfg = rig.model_copy(deep=True)
+    cfg.predictor.ekf.learn_bounce = False
+    ek = EkfPredictor(cfg)
+    for tr in sim_tracks:
+        evaluate_on_track(tr, ek, cfg, noise=NOISELESS, seed=1)
+    assert ek.bounce_parameters()[:2] == (cfg.predictor.ekf.restitution_prior,
+                                          cfg.predictor.ekf.friction_prior)
