@@ -8,7 +8,8 @@ per axis), i.e. the cheapest filter that could stand in for a predictor. Printed
 ratios predictor / baseline and predictor / camera frame period (the budget).
 
 Accuracy: median |impact error| (x, z) of the prediction in force 200 ms before impact, per
-predictor, on those launcher tracks and on ``../shared/data/launcher_tracks.csv`` when
+predictor, over the tracks whose true crossing lies inside the workspace, on those launcher
+tracks and on ``../shared/data/launcher_tracks.csv`` when
 present (SPEC section 8 target for the drag/spin-aware estimator: <= 3 cm); and once more with
 the time to impact counted from the image's delivery (camera.latency_s after capture), which is
 how ``pongbot eval`` counts it.
@@ -81,17 +82,19 @@ def run(cfg: RigConfig, quick: bool) -> dict:
         print(f"  {mode:7s} median {med:6.0f} us  p99 {p99:6.0f} us  = {med / b_med:5.1f} x "
               f"baseline, {100 * med / period_us:5.2f} % of the {period_us / 1e3:.1f} ms "
               "frame period")
-    print("impact error of the prediction in force 200 ms before impact:")
+    print("impact error of the prediction in force 200 ms before impact (tracks crossing inside "
+          "the workspace, as pongbot eval scores them):")
     for label, trs in [("launcher", tracks)] + (
             [("recorded", read_tracks(RECORDED))] if Path(RECORDED).is_file() else []):
-        acc = compare(trs, cfg, MODES, tau_s=0.2, noise=noise, seed=1)
+        acc = compare(trs, cfg, MODES, tau_s=0.2, noise=noise, seed=1, reachable_only=True)
         res[label] = {m: {"median_err_xz_m": s.median_err_xz_m, "median_err_t_s":
                           s.median_err_t_s, "p90_err_xz_m": s.p90_err_xz_m, "n": s.n_scored}
                       for m, s in acc.items()}
         for s in acc.values():
             print(f"  {label:8s} {s.line()}")
     lat = cfg.camera.latency_s
-    acc = compare(tracks, cfg, MODES, tau_s=0.2, noise=noise, seed=1, latency_s=lat)
+    acc = compare(tracks, cfg, MODES, tau_s=0.2, noise=noise, seed=1, latency_s=lat,
+                  reachable_only=True)
     res["launcher_delivered"] = {m: {"median_err_xz_m": s.median_err_xz_m, "n": s.n_scored}
                                  for m, s in acc.items()}
     print(f"the same, 200 ms before impact counted from delivery ({lat * 1000:.0f} ms after "

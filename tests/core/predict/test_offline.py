@@ -57,6 +57,17 @@ def test_compare_reports_every_mode(rig, shot, bounce_shot):
         assert "median |e_xz|" in s.line()
 
 
+def test_reachable_follows_the_workspace(rig, shot):
+    from core.predict.offline import reachable
+
+    p0, v0 = shot
+    assert reachable(make_track(0, p0, v0, 0.5), rig)
+    far = make_track(1, np.array([2.0, 2.5, 0.25]), v0, 0.5)  # crosses at x ~ 2.1 m
+    assert not reachable(far, rig)
+    res = compare([far], rig, modes=("poly",), reachable_only=True)
+    assert res["poly"].n_tracks == 0
+
+
 def test_main_prints_a_table(tmp_path, capsys, shot):
     from core.io.tracks import write_tracks
 
