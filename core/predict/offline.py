@@ -105,13 +105,16 @@ def _in_view(c: np.ndarray, cfg: RigConfig, min_range_m: float) -> bool:
 def evaluate_on_track(track: Track, predictor: Predictor, cfg: RigConfig,
                       rate_hz: float | None = None, noise: NoiseModel = NoiseModel(),
                       seed: int = 0, latency_s: float = 0.0, min_range_m: float = 0.15,
+                      field_of_view: bool = True,
                       obs_hook: Callable[[int, float, np.ndarray], np.ndarray] | None = None,
                       ) -> TrackResult:
     """Feed one track through ``predictor`` (reset first) and score every prediction.
 
-    rate_hz: camera rate (default cfg.camera.rate_hz). obs_hook(k, t_capture_s, xyz_robot) may
-    alter the k-th observation (tests inject outliers with it). Tracks without a crossing give no
-    records.
+    rate_hz: camera rate (default cfg.camera.rate_hz). field_of_view: only observe the ball
+    inside the parked camera's view (False: everywhere in front of the lens; the real camera
+    moves with the paddle, so the parked view is pessimistic for high balls).
+    obs_hook(k, t_capture_s, xyz_robot) may alter the k-th observation (tests inject outliers
+    with it). Tracks without a crossing give no records.
     """
     rate = float(rate_hz or cfg.camera.rate_hz)
     rng = np.random.default_rng([int(seed), int(track.track_id)])
@@ -126,7 +129,7 @@ def evaluate_on_track(track: Track, predictor: Predictor, cfg: RigConfig,
     while t <= track.t_s[-1]:
         p = track.position_at(t)
         c = p - lens
-        if _in_view(c, cfg, min_range_m):
+        if (_in_view(c, cfg, min_range_m) if field_of_view else c[1] >= min_range_m):
             c_meas, bad = noise.apply(c.copy(), rng, cfg.calibration.image_distance_px)
             xyz = c_meas + lens
             if obs_hook is not None:
@@ -198,7 +201,7 @@ def reachable(track: Track, cfg: RigConfig) -> bool:
 def compare(tracks: Sequence[Track], cfg: RigConfig, modes: Sequence[str] = ("kalman", "poly",
             "ekf"), tau_s: float = 0.2, noise: NoiseModel = NoiseModel(), seed: int = 0,
             rate_hz: float | None = None, latency_s: float = 0.0,
-            reachable_only: bool = False) -> dict[str, ModeSummary]:
+            reachable_only: bool = False, field_of_view: bool = True) -> dict[str, ModeSummary]:
     """Median impact-prediction error tau_s before impact, per predictor, same noise draws
     (reachable_only: only tracks whose true crossing lies inside the workspace)."""
     if reachable_only:
@@ -208,7 +211,8 @@ def compare(tracks: Sequence[Track], cfg: RigConfig, modes: Sequence[str] = ("ka
         pred = make_predictor(mode, cfg)
         errs, ups, rej, inj, caught, good = [], [], 0, 0, 0, 0
         for tr in tracks:
-            r = evaluate_on_track(tr, pred, cfg, rate_hz, noise, seed, latency_s)
+            r = evaluate_on_track(tr, pred, cfg, rate_hz, noise, seed, latency_s,
+                                  field_of_view=field_of_view)
             ups.extend(r.update_s)
             rej += r.rejected
             inj += r.n_outliers_injected
@@ -245,6 +249,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--outlier-rate", type=float, default=0.02)
     ap.add_argument("--rel-y", type=float, default=0.015)
     ap.add_argument("--centroid-px", type=float, default=0.3)
+    ap.add_argument("--no-fov", action="store_true",
+                    help="observe the ball everywhere in front of the lens (no parked view)")
     ap.add_argument("--all", action="store_true",
                     help="score every track, not only those crossing inside the workspace")
     ap.add_argument("--latency", type=float, default=0.0,
@@ -270,7 +276,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{len(tracks)} tracks, {n_reach} crossing inside the workspace"
           + ("" if args.all else " (scored)"))
     for s in compare(tracks, cfg, tau_s=args.tau, noise=noise, seed=args.seed,
-                     latency_s=args.latency, reachable_only=not args.all).values():
+                     latency_s=args.latency, reachable_only=not args.all,
+                     field_of_view=not args.no_fov).values():
         print("  " + s.line())
     return 0
 
