@@ -206,6 +206,7 @@ class EkfPredictor(Predictor):
         self._first: BallObservation | None = None
         self._cand: dict = {}
         self._pending = None  # a bounce the filter went through, to learn e and mu from
+        self._post: list = []  # observations after that bounce
         self.bounces_seen = 0
 
     def _jacobian(self, x: np.ndarray) -> np.ndarray:
@@ -347,6 +348,7 @@ class EkfPredictor(Predictor):
         if bounced:
             self.bounces_seen += 1
             self._pending = (t_prev + bounced[0], bounced[1], bounced[2], 0)
+            self._post = []
         ekf = self._ekf
         ekf.x = xn.reshape(10, 1)
         ekf.P = pn
@@ -362,16 +364,19 @@ class EkfPredictor(Predictor):
         ekf.P = 0.5 * (ekf.P + ekf.P.T)
         self._t_state = obs.t_capture_s
         self._cand = {}
-        if self._pending is not None and not bounced:
-            self._learn_bounce()
+        if self._pending is not None:
+            self._post.append((obs.t_capture_s, obs.xyz_robot.copy(), np.diag(r).copy()))
+            if not bounced:
+                self._learn_bounce()
 
     def _learn_bounce(self) -> None:
         """Session estimate of restitution and friction from observed rebounds: once the
-        filter has tracked the ball for ``learn_after_s`` after a bounce, its velocity is
-        integrated back to the bounce and compared with the model's pre-bounce velocity:
-        e_obs = -v_z' / v_z; in the slip regime mu_obs = |dv_t| / ((1 + e) |v_z|). The
-        estimates are running means with the literature prior counted bounce_prior_weight
-        times, kept inside the literature bounds; they survive reset() (same ball, table)."""
+        ball has been seen for ``learn_after_s`` after a bounce, the rebound velocity v' is
+        fitted to those observations (least squares, model acceleration) and compared with
+        the filter's pre-bounce velocity v: e_obs = -v_z' / v_z; in the slip regime
+        mu_obs = |dv_t| / ((1 + e) |v_z|). The estimates are running means with the
+        literature prior counted bounce_prior_weight times, kept inside the literature
+        bounds; they survive reset() (same ball, same table)."""
         t_b, v_pre, s_pre, n = self._pending
         n += 1
         e = self._ecfg
@@ -381,13 +386,24 @@ class EkfPredictor(Predictor):
         self._pending = None
         if not e.learn_bounce or v_pre[2] > -0.5:
             return
+        # rebound velocity from the raw post-bounce observations (unbiased by the prior):
+        # p_i - a tau_i^2 / 2 = p_b + v' tau_i, weighted least squares per axis, with the
+        # model's flight acceleration a at the filter's current velocity
         x = self._ekf.x.reshape(-1)
-        pos, vel = tuple(x[0:3]), tuple(x[3:6])
-        kd, s = float(x[6]), tuple(x[7:10])
-        back = self._t_state - t_b
-        k = max(1, math.ceil(back / 0.02))
-        for _ in range(k):  # integrate the posterior back to the bounce (no events)
-            pos, vel = _rk4(pos, vel, -back / k, kd, s)
+        v, kd, sl = x[3:6], float(x[6]), x[7:10]
+        acc = np.array([0.0, 0.0, -G]) - kd * float(np.linalg.norm(v)) * v + np.cross(sl, v)
+        tau = np.array([o[0] - t_b for o in self._post])
+        pts = np.array([o[1] for o in self._post])
+        var = np.array([o[2] for o in self._post])
+        if len(tau) < 3:
+            return
+        vel = np.empty(3)
+        design = np.column_stack([np.ones_like(tau), tau])
+        for ax in range(3):
+            w = 1.0 / np.sqrt(var[:, ax])
+            y = pts[:, ax] - 0.5 * acc[ax] * tau * tau
+            coef, *_ = np.linalg.lstsq(design * w[:, None], y * w, rcond=None)
+            vel[ax] = coef[1]
         m = self._model
         e_obs = -vel[2] / v_pre[2]
         dvt = math.hypot(vel[0] - v_pre[0], vel[1] - v_pre[1])
