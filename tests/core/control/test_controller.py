@@ -86,3 +86,18 @@ def test_clamped_setpoint_never_leaves_the_workspace(x, z, t):
         assert _WS.y_min_m <= p[1] <= _WS.y_max_m
         assert _WS.z_min_m <= p[2] <= _WS.z_max_m
     assert in_workspace_xz(out.target_xyz[0], out.target_xyz[2], _WS)
+
+
+def test_impact_is_the_setpoint_or_goes_through_the_robot_pid(rig):
+    c = Controller(rig)
+    c.set_mode(Mode.EKF)
+    r = np.array(rig.workspace.park_xyz_m)
+    out = c.step(ControlInput(now_s=0.1, robot_xyz=r, impact=Impact(0.3, 0.1, 1.0)))
+    assert np.allclose(out.setpoint_xyz, [0.3, 0.0, 0.1])  # default: SPEC 4, direct
+    cfg = rig.model_copy(deep=True)
+    cfg.control.impact_through_pid = True
+    c = Controller(cfg)
+    c.set_mode(Mode.EKF)
+    out = c.step(ControlInput(now_s=0.1, robot_xyz=r, impact=Impact(0.3, 0.1, 1.0)))
+    assert not np.allclose(out.setpoint_xyz, out.target_xyz)  # the PID's output
+    assert out.setpoint_xyz[0] > r[0]  # ... pushing toward the impact
