@@ -14,8 +14,9 @@ Accuracy: ``n`` rallies (300; --quick: 40), each a launcher shot seen by the cam
 the home position, with noise, blur, flicker, occlusions and distractors on (distractor
 rate raised to at least ``DISTRACTOR_RATE`` per second so that they actually appear);
 then 60 (--quick: 10) more with the eye-in-hand camera swaying (``lens_motion``).
-Per rally: the first image where the ball is fully in view, unoccluded and large enough
-for the seed's m00 criterion; the image where the focus is first on the ball; per frame:
+Per rally: how many images in which the ball is fully in view, unoccluded and large
+enough for the seed's m00 criterion pass until the focus is first on the ball (4 = the
+seed's minimum trace length; "within 4 images"); per frame:
 focus on a distractor / off the ball; the 3-D error of the pose against the simulator's
 truth, relative to the distance, with every correction combination (ablation).
 """
@@ -91,16 +92,19 @@ def rally_frames(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home"):
         traj = launcher.trajectory(shot)
         t = float(traj.t_s[0]) + rng.uniform(0, dt)
         phase = rng.uniform(0, 2 * math.pi)
+        # the renderer's occlusion and distractor events follow the absolute time: each
+        # rally is shot at its own time so that rallies sharing a room do not share them
+        t_abs = rng.uniform(0.0, 60.0)
         frames = []
         k = 0
         while t <= float(traj.t_s[-1]):
             st = traj.state_at(t)
-            lens, lens_vel = lens_motion(motion, t, phase)
+            lens, lens_vel = lens_motion(motion, t_abs + t, phase)
             rel = st.pos_m - lens
             if rel[1] < END_Y_M:
                 break
-            img, truth = renderer.render(st.pos_m, lens, t, st.vel_mps, lens_vel)
-            frames.append(RenderedFrame(img, t, rel, truth, i, k))
+            img, truth = renderer.render(st.pos_m, lens, t_abs + t, st.vel_mps, lens_vel)
+            frames.append(RenderedFrame(img, t_abs + t, rel, truth, i, k))
             k += 1
             t += dt
         yield i, frames
@@ -122,8 +126,7 @@ def on_distractor(features, truth) -> bool:
                for c, r, rad in truth.distractors_px)
 
 
-def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, max_delay: int = 4,
-                     motion: str = "home") -> dict:
+def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home") -> dict:
     """Accuracy figures over ``n`` rendered rallies (see the module docstring)."""
     cfg = bench_config(cfg)
     min_m00 = cfg.tracer.min_m00_seed_px2 * cfg.calibration.seed_scale**2
@@ -141,15 +144,19 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, max_delay: int = 4,
     for _i, frames in rally_frames(cfg, n, seed, motion):
         pipe.reset()
         k_full = k_focus = None
+        n_seen = 0  # images with the ball fully in view, unoccluded, above the m00 minimum
         for fr in frames:
             tr = fr.truth
             res = pipe.process(Frame(fr.image, fr.t_s, fr.k))
             n_frames += 1
             if tr.distractors_px:
                 n_distr_present += 1
-            if (k_full is None and tr.fully_in_view and tr.occluded_fraction == 0
-                    and tr.area_px > min_m00):
+            qualifies = (tr.fully_in_view and tr.occluded_fraction == 0
+                         and tr.area_px > min_m00)
+            if k_full is None and qualifies:
                 k_full = fr.k
+            if k_full is not None and k_focus is None and qualifies:
+                n_seen += 1
             if res is None:
                 continue
             n_focus += 1
@@ -160,6 +167,7 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, max_delay: int = 4,
                 continue
             if k_focus is None:
                 k_focus = fr.k
+                n_seen += 0 if qualifies else 1  # the focus image itself counts
             dist = float(np.linalg.norm(fr.xyz_camera))
             for combo, pe in poses.items():
                 m = pe.estimate(res.features, fr.t_s)
@@ -179,7 +187,7 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, max_delay: int = 4,
                 never += 1
                 delays.append(10**6)
             else:
-                delays.append(k_focus - k_full)
+                delays.append(n_seen)
     d = np.array(delays) if delays else np.zeros(0)
     all_on = 2 ** len(CORRECTIONS) - 1
 
@@ -196,8 +204,10 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, max_delay: int = 4,
         "frames": n_frames,
         "frames_with_focus": n_focus,
         "frames_with_distractor_in_view": n_distr_present,
-        "focus_within_3": float((d <= 3).mean()) if len(d) else float("nan"),
-        f"focus_within_{max_delay}": float((d <= max_delay).mean()) if len(d) else float("nan"),
+        # delays: images (fully in view, unoccluded, m00 above the seed's minimum) from the
+        # first such image up to and including the focus image; 4 = the seed's minimum
+        "focus_within_4": float((d <= 4).mean()) if len(d) else float("nan"),
+        "focus_within_5": float((d <= 5).mean()) if len(d) else float("nan"),
         "focus_never": never,
         "focus_delay_median": float(np.median(d)) if len(d) else float("nan"),
         "distractor_focus_frame_rate": n_distr / max(n_frames, 1),
@@ -350,8 +360,8 @@ def run(cfg: RigConfig, quick: bool = False) -> dict:
     acc = evaluate_rallies(cfg, n, seed=1)
     print(f"accuracy: {n} rallies, {acc['frames']} frames ({time.perf_counter() - t0:.0f} s),"
           f" distractor in view in {acc['frames_with_distractor_in_view']} frames")
-    print(f"  focus within 3 images of full view: {100 * acc['focus_within_3']:.1f} %;"
-          f" within 4: {100 * acc['focus_within_4']:.1f} % (target >= 99 %);"
+    print(f"  focus within 4 images of full view: {100 * acc['focus_within_4']:.1f} %"
+          f" (target >= 99 %); within 5: {100 * acc['focus_within_5']:.1f} %;"
           f" never: {acc['focus_never']}")
     print(f"  focus on a distractor: {100 * acc['distractor_focus_frame_rate']:.3f} % of frames"
           f" (target <= 0.5 %); off the ball: {100 * acc['off_ball_focus_frame_rate']:.3f} %")

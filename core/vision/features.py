@@ -78,6 +78,12 @@ def moment_ellipse(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> Ellips
     )
 
 
+#: fit the border-cut outline through its convex-hull vertices (see visible_outline_circle)
+HULL_POINTS = True
+#: outline pixel centres lie ~0.5 px inside the edge on average; hull vertices less so
+HULL_RADIUS_OFFSET = 0.25
+
+
 @dataclass(frozen=True, slots=True)
 class Circle:
     col_c: float
@@ -110,7 +116,8 @@ def fit_circle(points: np.ndarray) -> Circle | None:
 
 
 def visible_outline_circle(
-    blob_mask: np.ndarray, offset: tuple[int, int], width: int, height: int
+    blob_mask: np.ndarray, offset: tuple[int, int], width: int, height: int,
+    hull_points: bool = HULL_POINTS,
 ) -> Circle | None:
     """Circle through the outline of a blob cut by the image border.
 
@@ -131,10 +138,18 @@ def visible_outline_circle(
     vis = pts[inner]
     if len(vis) < max(8, len(pts) // 4):
         return None
+    if hull_points:
+        # motion blur flattens the ball's sides (coverage >= 1/2 is the disc minus two
+        # slivers along the motion), occlusion dents it; the hull keeps only the arcs'
+        # vertices there. Border points are dropped after the hull.
+        hull = cv2.convexHull(vis.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+        if len(hull) >= 6:
+            vis = hull
     c = fit_circle(vis)
     if c is None:
         return None
-    return Circle(c.col_c, c.row_c, c.radius_px + 0.5, c.n_points)
+    return Circle(c.col_c, c.row_c, c.radius_px + (HULL_RADIUS_OFFSET if hull_points and
+                                                    len(vis) < len(pts) else 0.5), c.n_points)
 
 
 def hull_circle(blob_mask: np.ndarray, offset: tuple[int, int]) -> Circle | None:
