@@ -4,10 +4,10 @@ It builds the real-time runtime (``core.runtime.RigRuntime`` unless the supervis
 another class with the same contract) and drives it, one ``tick()`` per camera frame. It
 never waits for the web side:
 
-* **records out** go into an ``Outbox``: a bounded deque for telemetry (``maxlen`` small,
-  the oldest record is dropped: "latest wins") and a larger one for events (hit events,
-  status, command replies), emptied by a sender thread that does the JSON encoding and the
-  pipe writes. The tick thread only appends.
+* **records out** go into an ``Outbox``: one queue in post order, bounded per kind - a
+  few telemetry records (when full the oldest is dropped: "latest wins") and many events
+  (hit events, status, command replies) - emptied by a sender thread that does the JSON
+  encoding and the pipe writes. The tick thread only appends.
 * **commands in** arrive on a pipe; a reader thread puts them in an inbox which the tick
   thread drains *between* ticks (``CommandGate``: the ``stop`` event given to
   ``runtime.run``), so a command takes effect on the next frame and the runtime is only
@@ -62,8 +62,14 @@ class Outbox:
 
     def __init__(self, conn: Connection, telemetry_slots: int = 4, event_slots: int = 512):
         self._conn = conn
-        self._tel: collections.deque = collections.deque(maxlen=telemetry_slots)
-        self._ev: collections.deque = collections.deque(maxlen=event_slots)
+        self.telemetry_slots = telemetry_slots
+        self.event_slots = event_slots
+        # one queue, so records leave in the order they were posted (a command's reply never
+        # overtakes the telemetry of the frame before it); counts per kind bound it
+        self._q: collections.deque = collections.deque()
+        self._n_tel = 0
+        self._n_ev = 0
+        self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = False
         self.posted = 0
@@ -73,13 +79,43 @@ class Outbox:
         self._thread.start()
 
     def post(self, kind: str, payload: BaseModel | dict) -> None:
-        """Queue one record; drops the oldest of its kind when full. Never blocks."""
-        box = self._tel if kind == "telemetry" else self._ev
-        if len(box) == box.maxlen:
-            self.dropped += 1
-        box.append((kind, time.monotonic(), payload))
-        self.posted += 1
+        """Queue one record; when its kind's share is full the *oldest* record of that kind
+        is dropped (counted). Never blocks on the reader."""
+        is_tel = kind == "telemetry"
+        with self._lock:
+            if is_tel and self._n_tel >= self.telemetry_slots:
+                self._drop_oldest(True)
+            elif not is_tel and self._n_ev >= self.event_slots:
+                self._drop_oldest(False)
+            self._q.append((kind, time.monotonic(), payload))
+            if is_tel:
+                self._n_tel += 1
+            else:
+                self._n_ev += 1
+            self.posted += 1
         self._wake.set()
+
+    def _drop_oldest(self, telemetry: bool) -> None:
+        for i, item in enumerate(self._q):
+            if (item[0] == "telemetry") == telemetry:
+                del self._q[i]
+                break
+        if telemetry:
+            self._n_tel -= 1
+        else:
+            self._n_ev -= 1
+        self.dropped += 1
+
+    def _pop(self):
+        with self._lock:
+            if not self._q:
+                return None
+            item = self._q.popleft()
+            if item[0] == "telemetry":
+                self._n_tel -= 1
+            else:
+                self._n_ev -= 1
+            return item
 
     def _encode(self, kind: str, t_post: float, payload: Any) -> bytes:
         data = payload.model_dump_json() if isinstance(payload, BaseModel) else json.dumps(
@@ -91,11 +127,8 @@ class Outbox:
             self._wake.wait(0.1)
             self._wake.clear()
             while True:
-                if self._ev:
-                    item = self._ev.popleft()
-                elif self._tel:
-                    item = self._tel.popleft()
-                else:
+                item = self._pop()
+                if item is None:
                     break
                 try:
                     self._conn.send_bytes(self._encode(*item))
@@ -105,7 +138,7 @@ class Outbox:
 
     def flush(self, timeout_s: float = 1.0) -> None:
         end = time.monotonic() + timeout_s
-        while (self._ev or self._tel) and time.monotonic() < end:
+        while self._q and time.monotonic() < end:
             self._wake.set()
             time.sleep(0.005)
 

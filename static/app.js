@@ -104,7 +104,7 @@ function onTelemetry(t) {
   } else {
     $("impact").textContent = "";
   }
-  if (t.faults && t.faults.length) showFault(t.faults.join("; "));
+  if (t.faults && t.faults.length) $("recent-faults").textContent = `frame ${t.seq}: ${t.faults.join("; ")}`;
 }
 
 function addErrorPoints(pts) {
@@ -129,12 +129,19 @@ function onStatus(s) {
   setPill("proc", `loop: ${p.state}${p.restarts ? ` (restarts ${p.restarts})` : ""}`,
     p.state === "running");
   const loop = s.loop || {};
+  // the banner: what is wrong *now*; recent loop messages go to the small line below it
   const faults = [];
   if (s.estop_latched) faults.push("EMERGENCY STOP active");
   if (p.state !== "running" && p.state !== "starting") faults.push(`loop ${p.state}`);
   if (s.fault) faults.push(s.fault);
-  for (const f of loop.faults || []) if (!faults.includes(f)) faults.push(f);
+  if (loop.camera_state && loop.camera_state !== "ok") faults.push(`camera ${loop.camera_state}`);
+  if (loop.can_state && !["ok", "unknown"].includes(loop.can_state)) faults.push(`CAN ${loop.can_state}`);
+  if (["fault", "estop"].includes(loop.robot_status) && !s.estop_latched) {
+    faults.push(`robot ${loop.robot_status}`);
+  }
   if (faults.length) showFault(faults.join(" · ")); else hideFault();
+  $("recent-faults").textContent = (loop.faults || []).length
+    ? `recent loop messages: ${loop.faults.slice(-3).join(" · ")}` : "";
   if (s.mode !== state.mode) setModeUi(s.mode);
   const h = s.hits || {};
   $("hits").textContent = h.hits ?? 0;

@@ -74,3 +74,15 @@ def test_command_gate_applies_commands_on_the_waiting_thread_and_keeps_pace():
     assert "ekf refused" in replies[1]["error"]
     inbox.put((4, Shutdown()))
     assert gate.is_set() is True
+
+
+def test_outbox_keeps_post_order_across_kinds():
+    # a reply must not overtake the telemetry of the frame before the command
+    recv, send = mp.Pipe(duplex=False)
+    box = Outbox(send)
+    box.post("telemetry", tel(1))
+    box.post("reply", {"id": 1, "ok": True})
+    box.post("telemetry", tel(2))
+    kinds = [json.loads(recv.recv_bytes())["type"] for _ in range(3)]
+    assert kinds == ["telemetry", "reply", "telemetry"]
+    box.close()

@@ -71,12 +71,19 @@ def test_operator_page_end_to_end(appliance, page):
     assert f":{served.app.state.scene.port}/" in page.get_attribute("#scene", "src")
 
     # the calibration wizard lists the procedures the appliance has
-    page.wait_for_selector("#wizard button[data-proc=optical-axis]", timeout=10000)
+    page.wait_for_function(
+        "document.querySelector('#wizard button[data-proc=\"optical-axis\"]') !== null",
+        timeout=15000)
 
     # switch mode
     page.click("button[data-mode=kalman]")
-    page.wait_for_function("document.getElementById('mode').textContent === 'kalman'",
-                           timeout=10000)
+    try:
+        page.wait_for_function("document.getElementById('mode').textContent === 'kalman'",
+                               timeout=15000)
+    except Exception as err:
+        raise AssertionError(f"mode not switched; page says {page.text_content('#msg')!r}, "
+                             f"{page.text_content('#mode')!r}; API "
+                             f"{api(served.url, '/api/status')['process']}") from err
     assert api(served.url, "/api/mode")["mode"] == "kalman"
     assert page.locator("button[data-mode=kalman]").get_attribute("class") == "active"
 
