@@ -39,6 +39,8 @@ from core.vision.pipeline import VisionPipeline
 
 #: The accuracy run raises the distractor rate to at least this (windows with one / all).
 DISTRACTOR_RATE = 0.5
+#: "Clearly in view": true area at least this times the seed's m00 minimum (second metric)
+VIEW_MARGIN = 1.3
 #: The rallies' lens position (home: paddle centre + lens offset), robot frame.
 HOME_LENS = (0.0, 0.0, 0.12)
 #: A rally ends when the ball is this close to the lens plane (m).
@@ -141,10 +143,13 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home"
     errs = {combo: [] for combo in poses}
     err_noborder, err_border, err_border_raw = [], [], []
     never = 0
+    delays_m: list[int] = []
     for _i, frames in rally_frames(cfg, n, seed, motion):
         pipe.reset()
         k_full = k_focus = None
         n_seen = 0  # images with the ball fully in view, unoccluded, above the m00 minimum
+        k_full_m = None  # the same with the ball's true area >= VIEW_MARGIN x that minimum
+        n_seen_m = 0
         for fr in frames:
             tr = fr.truth
             res = pipe.process(Frame(fr.image, fr.t_s, fr.k))
@@ -157,6 +162,11 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home"
                 k_full = fr.k
             if k_full is not None and k_focus is None and qualifies:
                 n_seen += 1
+            clear = qualifies and tr.area_px > VIEW_MARGIN * min_m00
+            if k_full_m is None and clear:
+                k_full_m = fr.k
+            if k_full_m is not None and k_focus is None and clear:
+                n_seen_m += 1
             if res is None:
                 continue
             n_focus += 1
@@ -168,6 +178,7 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home"
             if k_focus is None:
                 k_focus = fr.k
                 n_seen += 0 if qualifies else 1  # the focus image itself counts
+                n_seen_m += 0 if clear else 1
             dist = float(np.linalg.norm(fr.xyz_camera))
             for combo, pe in poses.items():
                 m = pe.estimate(res.features, fr.t_s)
@@ -188,7 +199,11 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home"
                 delays.append(10**6)
             else:
                 delays.append(n_seen)
+        if k_full_m is not None:
+            delays_m.append(10**6 if k_focus is None else
+                            n_seen_m if k_focus >= k_full_m else 0)
     d = np.array(delays) if delays else np.zeros(0)
+    dm = np.array(delays_m) if delays_m else np.zeros(0)
     all_on = 2 ** len(CORRECTIONS) - 1
 
     def stats(a: list[float]) -> dict:
@@ -208,6 +223,9 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home"
         # first such image up to and including the focus image; 4 = the seed's minimum
         "focus_within_4": float((d <= 4).mean()) if len(d) else float("nan"),
         "focus_within_5": float((d <= 5).mean()) if len(d) else float("nan"),
+        # the same counted from the first image where the ball's true area is VIEW_MARGIN
+        # times the m00 minimum (a ball right at the threshold is missed half the time)
+        "focus_within_4_margin": float((dm <= 4).mean()) if len(dm) else float("nan"),
         "focus_never": never,
         "focus_delay_median": float(np.median(d)) if len(d) else float("nan"),
         "distractor_focus_frame_rate": n_distr / max(n_frames, 1),
@@ -361,7 +379,9 @@ def run(cfg: RigConfig, quick: bool = False) -> dict:
     print(f"accuracy: {n} rallies, {acc['frames']} frames ({time.perf_counter() - t0:.0f} s),"
           f" distractor in view in {acc['frames_with_distractor_in_view']} frames")
     print(f"  focus within 4 images of full view: {100 * acc['focus_within_4']:.1f} %"
-          f" (target >= 99 %); within 5: {100 * acc['focus_within_5']:.1f} %;"
+          f" (target >= 99 %); within 5: {100 * acc['focus_within_5']:.1f} %; within 4 of the"
+          f" ball's area reaching {VIEW_MARGIN} x the m00 minimum:"
+          f" {100 * acc['focus_within_4_margin']:.1f} %;"
           f" never: {acc['focus_never']}")
     print(f"  focus on a distractor: {100 * acc['distractor_focus_frame_rate']:.3f} % of frames"
           f" (target <= 0.5 %); off the ball: {100 * acc['off_ball_focus_frame_rate']:.3f} %")
@@ -376,7 +396,8 @@ def run(cfg: RigConfig, quick: bool = False) -> dict:
     sway = evaluate_rallies(cfg, n_sway, seed=2, motion="sway")
     ps = sway["pose_error_rel"]
     print(f"  moving camera (sway, {n_sway} rallies): focus within 4 images"
-          f" {100 * sway['focus_within_4']:.1f} %, on a distractor"
+          f" {100 * sway['focus_within_4']:.1f} % ({VIEW_MARGIN} x margin:"
+          f" {100 * sway['focus_within_4_margin']:.1f} %), on a distractor"
           f" {100 * sway['distractor_focus_frame_rate']:.3f} % of frames, 3-D error median"
           f" {100 * ps['median']:.2f} % p95 {100 * ps['p95']:.2f} %")
     b = acc["border_truncated"]
