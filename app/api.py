@@ -77,7 +77,8 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
         if store.active_version != 0:
             run_cfg = cfg.model_copy(update={"calibration": store.active()})
         sup = Supervisor(run_cfg, runtime_path=runtime_path, preview_hz=settings.preview_hz,
-                         command_timeout_s=settings.command_timeout_s, seed=seed)
+                         command_timeout_s=settings.command_timeout_s, seed=seed,
+                         raise_priority=settings.loop_priority)
         hub = TelemetryHub(max_hz=settings.telemetry_hz)
         hub.bind(asyncio.get_running_loop())
         sup.subscribe(lambda kind, raw, _rec: hub.publish(kind, raw))

@@ -26,6 +26,7 @@ telemetry | hit | status | reply | channel | fault.
 from __future__ import annotations
 
 import collections
+import contextlib
 import importlib
 import json
 import os
@@ -233,10 +234,15 @@ class CommandGate(threading.Event):
 
 def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: str | None,
          preview_wanted, runtime_path: str = DEFAULT_RUNTIME, preview_hz: float = 15.0,
-         seed: int = 0, start_estopped: bool = False) -> int:
+         seed: int = 0, start_estopped: bool = False, raise_priority: int = 10) -> int:
     """Process entry. Returns when told to shut down (the runtime's ``stop()`` parks)."""
     # Ctrl-C in a terminal reaches the whole process group: the supervisor decides.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # The control loop goes before the web side and anything else on the box when allowed
+    # (root or CAP_SYS_NICE, e.g. docker run --cap-add SYS_NICE); otherwise it runs as is.
+    if raise_priority > 0:
+        with contextlib.suppress(OSError):
+            os.nice(-raise_priority)
     outbox = Outbox(out_conn)
     inbox: queue.Queue = queue.Queue()
     ring = None

@@ -50,6 +50,8 @@ class Settings(BaseSettings):
     preview_hz: float = Field(15.0, gt=0, le=120)
     telemetry_hz: float = Field(60.0, ge=25, le=200)
     scene: bool = True
+    #: raise the loop process's priority by this (nice -N) when allowed; 0 = leave it
+    loop_priority: int = Field(10, ge=0, le=19)
     #: how long the supervisor waits for the loop to answer a command
     command_timeout_s: float = Field(2.0, gt=0, le=30)
 

@@ -22,6 +22,7 @@ import contextlib
 import itertools
 import json
 import multiprocessing as mp
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -54,6 +55,13 @@ HEALTHY_AFTER_S = 30.0
 _STATUS = TypeAdapter(LoopStatus)
 _TELEMETRY = TypeAdapter(Telemetry)
 _HIT = TypeAdapter(HitEvent)
+
+
+def _nice_of(pid: int) -> int | None:
+    try:
+        return os.getpriority(os.PRIO_PROCESS, pid)
+    except OSError:
+        return None
 
 
 class LoopUnavailable(RuntimeError):
@@ -106,13 +114,14 @@ class Supervisor:
 
     def __init__(self, cfg: RigConfig, *, runtime_path: str = DEFAULT_RUNTIME,
                  preview_hz: float = 15.0, command_timeout_s: float = 2.0, seed: int = 0,
-                 restart: bool = True):
+                 restart: bool = True, raise_priority: int = 10):
         self._cfg = cfg
         self.runtime_path = runtime_path
         self.preview_hz = preview_hz
         self.command_timeout_s = command_timeout_s
         self.seed = seed
         self.restart_enabled = restart
+        self.raise_priority = raise_priority
         self._ctx = mp.get_context("spawn")
         self._lock = threading.RLock()
         self._cmd_lock = threading.Lock()
@@ -172,7 +181,8 @@ class Supervisor:
             args=(self._cfg.model_dump_json(), cmd_parent, out_child, self.ring.name,
                   self.preview_wanted),
             kwargs={"runtime_path": self.runtime_path, "preview_hz": self.preview_hz,
-                    "seed": self.seed, "start_estopped": self.estop_latched})
+                    "seed": self.seed, "start_estopped": self.estop_latched,
+                    "raise_priority": self.raise_priority})
         proc.start()
         cmd_parent.close()
         out_child.close()
@@ -380,6 +390,7 @@ class Supervisor:
                 "restarts": self.restarts,
                 "last_exit": self.last_exit,
                 "uptime_s": (time.monotonic() - self.started_at) if self.started_at else None,
+                "nice": _nice_of(proc.pid) if proc is not None and proc.is_alive() else None,
             },
             "mode": self.mode.value,
             "estop_latched": self.estop_latched,

@@ -174,6 +174,7 @@ def run(cfg: RigConfig, quick: bool) -> dict:
         "telemetry_dropped_in_loop": status["channel"]["loop_dropped"] - dropped0,
         "ws_dropped": app.state.hub.dropped_total,
         "loop_overruns": (status["loop"] or {}).get("overruns"),
+        "loop_nice": status["process"].get("nice"),
     }
     print(f"  rig {cfg.name}: {res['telemetry_hz_none']:.1f} Hz telemetry (no clients), "
           f"{res['telemetry_hz_clients']:.1f} Hz (5 clients)")
@@ -186,6 +187,7 @@ def run(cfg: RigConfig, quick: bool) -> dict:
               f"median {cli['median_ms']:.2f}")
         print(f"  ratio 5 clients / none: mean {res['ratio_mean_5_clients_vs_none']:.3f}, "
               f"median {res['ratio_median_5_clients_vs_none']:.3f} (target <= 1.05)")
-    print(f"  loop process RSS {res['loop_rss_mb']} MiB; telemetry dropped in the loop "
+    print(f"  loop process nice {res['loop_nice']} (raised when allowed: PONGBOT_LOOP_PRIORITY)")
+    print(f"  loop process RSS {res['loop_rss_mb']:.1f} MiB; telemetry dropped in the loop "
           f"{res['telemetry_dropped_in_loop']}, per-client drops {res['ws_dropped']}")
     return res
