@@ -19,7 +19,8 @@
 # --device /dev/video0 hands the V4L2 camera to the container. SocketCAN interfaces are
 # network interfaces of the host, so --network host makes can0 visible (bring it up on the
 # host first: ip link set can0 up type can bitrate 1000000). With --network host the ports
-# are the host's 8000 (operator page, API) and 8080 (3-D scene) directly.
+# are the host's 8000 (operator page, API) and 8080 (3-D scene) directly. Add
+# --cap-add SYS_NICE to let the loop process raise its priority (PONGBOT_LOOP_PRIORITY).
 FROM python:3.11-slim
 
 # OpenCV's headless wheel needs glib at run time.
