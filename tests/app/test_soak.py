@@ -81,7 +81,9 @@ def test_soak(tmp_path):
         samples = []
         while time.monotonic() - t0 < SOAK_S:
             time.sleep(min(5.0, SOAK_S / 6))
-            assert sup.status()["process"]["alive"], "the loop process died"
+            proc = sup.status()["process"]
+            assert proc["alive"] and proc["pid"] == pid and sup.restarts == 0, (
+                f"the loop process died or restarted: {sup.last_exit}; {sup.last_fault}")
             samples.append(round(rss_mb(pid), 1))
         elapsed = time.monotonic() - t0
         st1 = sup.latest_status
