@@ -139,6 +139,7 @@ class Supervisor:
         self.next_backoff_s = BACKOFF_START_S
         self.last_exit: str | None = None
         self.last_fault: str | None = None
+        self.loop_error: str | None = None
         self.estop_latched = False
         self.started_at: float | None = None
         self.latest_telemetry: Telemetry | None = None
@@ -212,7 +213,10 @@ class Supervisor:
                 self.state = "failed"
                 return
             self.state = "restarting"
-            self.last_fault = f"{self.last_exit}; restarting in {backoff:.1f} s (robot parked)"
+            cause = f" ({self.loop_error})" if self.loop_error else ""
+            self.loop_error = None
+            self.last_fault = (f"{self.last_exit}{cause}; restarting in {backoff:.1f} s "
+                               "(robot parked)")
             if self._stopping.wait(backoff):
                 return
             backoff = min(backoff * 2, BACKOFF_MAX_S)
@@ -293,8 +297,9 @@ class Supervisor:
             self.channel.loop_posted = data["posted"]
             self.channel.loop_dropped = data["dropped"]
             self.channel.loop_rss_mb = data.get("rss_mb")
-        elif kind == "fault":
-            self.last_fault = data.get("error")
+        elif kind == "fault":  # the loop's last words before it ends
+            self.loop_error = data.get("error")
+            self.last_fault = self.loop_error
         for fn in list(self._subscribers):
             try:
                 fn(kind, raw, rec)
