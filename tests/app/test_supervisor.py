@@ -58,6 +58,8 @@ def test_a_loop_that_keeps_crashing_backs_off(monkeypatch):
         assert s.state in ("restarting", "starting")
         assert "code 1" in s.last_exit
         assert "robot parked" in s.last_fault
+        # the operator sees why: the loop's own error travels with the restart message
+        wait_for(lambda: "configured to crash" in (s.last_fault or ""), 30)
         assert s.next_backoff_s >= 2.0  # 0.5 s, 1 s, 2 s, ...
         assert s.status()["process"]["alive"] in (True, False)
     finally:
