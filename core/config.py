@@ -203,8 +203,8 @@ class RobotConfig(_Model):
 
     cycle_s: Pos = 0.014
     plant_wn_hz: Pos = 1.5
-    plant_zeta: Pos = 0.55
-    plant_delay_s: NonNeg = 0.035
+    plant_zeta: Pos = 0.50
+    plant_delay_s: NonNeg = 0.025
     rod_resonance_hz: Pos = 7.5
     rod_zeta: Pos = 0.05
     stroke_latency_s: NonNeg = 0.060

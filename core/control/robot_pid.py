@@ -27,13 +27,13 @@ Anti-windup by conditional integration: when the output is clamped to the worksp
 is given) and e pushes further out, the integral keeps its previous value on that axis.
 
 With the seed's gains, run at the camera rate (50 Hz) on the latest 14 ms feedback of
-``core.sim.robot.RobotModel`` (plant_zeta 0.55), the closed loop target -> reported position
-fits a second order with wn = 3.29 Hz, zeta = 0.63, 8.5 % overshoot, fitted delay 42 ms
-(tests/core/control/test_robot_pid.py; SPEC section 1 asks 3.3 Hz, 0.6, 20 ms: a 20 ms
-time-domain delay is below the plant's own dead time of latch + transport ~ 28 ms, so the
-seed's 20 ms can only be a frequency-domain low-frequency fit). With plant_delay_s = 0.025
-(the value at which a 50 Hz identification finds SPEC's 35 ms) and plant_zeta = 0.5 the same
-fit gives wn = 3.18 Hz, zeta = 0.60, 31 ms, 9.7 % overshoot.
+``core.sim.robot.RobotModel`` (default plant_delay_s = 0.025, plant_zeta = 0.5), the closed
+loop target -> reported position fits a second order with wn = 3.18 Hz, zeta = 0.60, 9.7 %
+overshoot and a fitted delay of 31 ms (tests/core/control/test_robot_pid.py). SPEC section 1
+asks 3.3 Hz, 0.6, 20 ms: wn and zeta hold within 10 %, but a 20 ms *time-domain* delay is
+below the plant's own dead time (latch + transport ~ 25 ms), so it cannot be reproduced
+together with SPEC's 35 ms H_robot delay; the seed's 20 ms is a low-frequency
+frequency-domain approximation in which the PID's lead hides part of the dead time.
 """
 
 from __future__ import annotations

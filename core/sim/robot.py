@@ -20,11 +20,10 @@ Delays. ``plant_delay_s`` is the mean delay from a setpoint to the reported r as
 reads it (what a step test finds, tests/core/sim/test_robot.py): the command waits on
 average half a cycle for the next 14 ms latch, and the 14 ms feedback is on average half a
 cycle old when the loop reads it, so the pure transport delay inside is
-``d_t = plant_delay_s - cycle_s`` (21 ms by default). A sampled-data identification at the
-loop rate adds its own half-period setpoint hold on top (core.ident.report does the same:
-~45 ms at 50 Hz). NB: SPEC section 1 wants identification to *find* 35 ms (H_robot) and
-170 ms (camera path); that corresponds to ``plant_delay_s = 0.025`` here (a config value; the
-robot PID fit at that value is in core/control/robot_pid.py).
+``d_t = plant_delay_s - cycle_s`` (11 ms by default). A sampled-data identification at the
+loop rate adds its own half-period setpoint hold on top (core.ident.report does the same), so
+with the default ``plant_delay_s = 0.025`` a 50 Hz identification finds SPEC section 1's 35 ms
+(H_robot) and, with the camera's 135 ms latency, its 170 ms camera path.
 The actuator lags the reported intermediate setpoint by ``motor_lag_s`` (half a cycle): the
 robot reports a slightly *future* position, which cancels the feedback's own age (the seed:
 "because of the delay in feedback the error introduced by sending a future position is

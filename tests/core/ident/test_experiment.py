@@ -19,6 +19,9 @@ from core.config import load_config
 from core.ident.experiment import ExperimentSettings, WhiteNoiseExperiment, box_muller
 from core.ident.report import FIT_BAND_HZ, analyse_axis, model_numbers
 
+SPEC_H_ROBOT_DELAY_S = 0.035  # SPEC section 1: H_robot delay found by identification
+SPEC_CAMERA_PATH_DELAY_S = 0.170  # SPEC section 1: total camera-path delay
+
 
 def expected_camera_robot_delay(cfg) -> float:
     t = cfg.camera.frame_period_s
@@ -92,9 +95,9 @@ def test_box_muller_is_gaussian_white():
 def test_ideal_camera_identification_matches_the_simulated_plant(ideal, axis):
     cfg, rec, res = ideal
     n = res[axis].numbers
-    # robot delay within +-10 ms of the configured plant delay, and of the delay the
-    # experiment should see (plus its own half-period setpoint hold)
-    assert n["H_robot"]["delay_s"] == pytest.approx(cfg.robot.plant_delay_s, abs=0.010)
+    # robot delay within +-10 ms of SPEC section 1's identified 35 ms, and of the delay the
+    # experiment should see (the step-measured plant delay plus its own half-period hold)
+    assert n["H_robot"]["delay_s"] == pytest.approx(SPEC_H_ROBOT_DELAY_S, abs=0.010)
     assert n["H_robot"]["delay_s"] == pytest.approx(
         cfg.robot.plant_delay_s + cfg.camera.frame_period_s / 2, abs=0.010)
     assert n["H_robot"]["wn_hz"] == pytest.approx(cfg.robot.plant_wn_hz, rel=0.10)
@@ -131,7 +134,12 @@ def test_full_chain_identification(full_chain):
     n = res.numbers
     assert rig.frames >= len(rec)
     assert rec.dropouts < 0.1 * len(rec)
-    assert n["H_robot"]["delay_s"] == pytest.approx(cfg.robot.plant_delay_s, abs=0.010)
+    assert n["H_robot"]["delay_s"] == pytest.approx(SPEC_H_ROBOT_DELAY_S, abs=0.010)
+    # the camera path (robot + camera-vs-robot delay): SPEC section 1's 170 ms. The
+    # experiment reads frames on its 50 Hz tick, so the 135 ms latency is seen as 140 ms
+    # (as the seed's predictor rounds it), and the actuator lags the report by 7 ms: ~180 ms.
+    assert n["H_robot"]["delay_s"] + n["camera_robot_delay_s"] == pytest.approx(
+        SPEC_CAMERA_PATH_DELAY_S, abs=0.015)
     assert n["rod_resonance"]["f_hz"] == pytest.approx(cfg.robot.rod_resonance_hz, abs=0.5)
     mod = model_numbers(cfg, "x", res.responses["H_robot"].f_hz)
     # 60 s (20 averages) through the vision chain: the closed-loop wn within 10 %
