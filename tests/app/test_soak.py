@@ -12,7 +12,7 @@ import time
 import urllib.request
 
 import pytest
-from app_helpers import ServedApp, make_settings, wait_for
+from app_helpers import ServedApp, free_port, make_settings, wait_for
 
 from app.api import create_app
 from core.config import load_config
@@ -52,7 +52,8 @@ def mjpeg_viewer(url: str, stop: threading.Event, counts: dict) -> None:
 
 @pytest.mark.slow
 def test_soak(tmp_path):
-    app = create_app(make_settings(tmp_path), load_config())
+    app = create_app(make_settings(tmp_path, scene=True, viser_port=free_port()),
+                     load_config())
     with ServedApp(app) as served:
         sup = app.state.supervisor
         wait_for(lambda: sup.latest_telemetry is not None, 60)
@@ -103,6 +104,7 @@ def test_soak(tmp_path):
               f"per WebSocket client {app.state.hub.dropped_total}; clients received "
               f"{ {k: v for k, v in counts.items()} }")
         assert sup.restarts == 0 and sup.state == "running"
+        assert app.state.scene.updates > 5 * elapsed  # the 3-D scene kept up too
         assert tel / elapsed > 10  # telemetry kept flowing
         assert all(counts.get(f"ws{i}", 0) > 5 * elapsed for i in range(3))
         assert counts.get("mjpeg_frames", 0) > 0

@@ -69,6 +69,7 @@ def test_operator_page_end_to_end(appliance, page):
     # the 3-D scene iframe points at the viser port
     page.wait_for_function("document.getElementById('scene').src.length > 0", timeout=10000)
     assert f":{served.app.state.scene.port}/" in page.get_attribute("#scene", "src")
+    assert served.app.state.scene.updates > 0  # the 3-D scene is fed from the telemetry
 
     # the calibration wizard lists the procedures the appliance has
     page.wait_for_function(
