@@ -125,6 +125,8 @@ class Supervisor:
         self._ctx = mp.get_context("spawn")
         self._lock = threading.RLock()
         self._cmd_lock = threading.Lock()
+        #: serialises configuration changes (tracer, calibration, config) from the API threads
+        self.config_lock = threading.RLock()
         self._ids = itertools.count(1)
         self._pending: dict[int, tuple[threading.Event, list]] = {}
         self._proc = None
@@ -355,13 +357,22 @@ class Supervisor:
         self.mode = mode
 
     def set_tracer(self, tracer: dict) -> None:
-        self.command(SetTracer(tracer=tracer))
-        self._cfg = self._cfg.model_copy(update={"tracer": type(self._cfg.tracer)(**tracer)})
+        with self.config_lock:
+            self.command(SetTracer(tracer=tracer))
+            self._cfg = self._cfg.model_copy(
+                update={"tracer": type(self._cfg.tracer)(**tracer)})
+
+    def patch_tracer(self, merge: Callable[[dict], dict]) -> None:
+        """Read-modify-write of the thresholds under the config lock: ``merge(current)``
+        returns the new (validated) thresholds; two sliders moved at once both land."""
+        with self.config_lock:
+            self.set_tracer(merge(self._cfg.tracer.model_dump()))
 
     def apply_config(self, cfg: RigConfig) -> None:
         """Replace the running configuration; kept for restarts only once the loop took it."""
-        self.command(ApplyConfig(config=cfg.model_dump(mode="json")))
-        self._cfg = cfg
+        with self.config_lock:
+            self.command(ApplyConfig(config=cfg.model_dump(mode="json")))
+            self._cfg = cfg
 
     def estop(self) -> bool:
         """Latch the e-stop. Returns True if the loop confirmed it; False if the loop is down

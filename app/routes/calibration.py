@@ -28,8 +28,9 @@ def _respond(store) -> CalibrationResponse:
 
 
 def _apply(sup, calib: CalibrationConfig) -> None:
-    cfg = sup.config.model_copy(update={"calibration": calib})
-    loop_call(sup.apply_config, cfg)
+    with sup.config_lock:  # read-modify-write of the running config
+        cfg = sup.config.model_copy(update={"calibration": calib})
+        loop_call(sup.apply_config, cfg)
 
 
 @router.get("", response_model=CalibrationResponse)

@@ -144,9 +144,12 @@ def get_tracer(sup: SupervisorDep) -> TracerResponse:
 @router.patch("", response_model=TracerResponse, responses=_ERR)
 def patch_tracer(body: TracerPatch, sup: SupervisorDep, _op: Operator) -> TracerResponse:
     """Change some thresholds (the slider path)."""
-    merged = {**sup.config.tracer.model_dump(), **body.model_dump(exclude_none=True)}
-    cfg = validate_tracer(merged)
-    loop_call(sup.set_tracer, cfg.model_dump())
+    change = body.model_dump(exclude_none=True)
+
+    def merge(current: dict) -> dict:
+        return validate_tracer({**current, **change}).model_dump()
+
+    loop_call(sup.patch_tracer, merge)
     return _respond(sup)
 
 
