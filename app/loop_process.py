@@ -259,6 +259,9 @@ def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: s
         if start_estopped:
             runtime.handle(EStop())
         gate = CommandGate(runtime, inbox, outbox)
+        # SIGTERM straight to this process (a process-group or cgroup kill, systemd): stop
+        # between two ticks like a shutdown command, so the robot is parked on the way out.
+        signal.signal(signal.SIGTERM, lambda *_: threading.Event.set(gate))
         threading.Thread(target=_command_reader, args=(cmd_conn, inbox, gate),
                          name="commands", daemon=True).start()
 

@@ -76,3 +76,11 @@ def test_stop_ends_the_process_cleanly():
     assert not proc.is_alive() and proc.exitcode == 0
     with pytest.raises(LoopUnavailable):
         s.set_mode(Mode.IDLE)
+
+
+def test_sigterm_to_the_loop_stops_it_cleanly_and_it_is_restarted(sup):
+    pid = sup.status()["process"]["pid"]
+    os.kill(pid, signal.SIGTERM)  # e.g. a process-group kill: the loop parks and exits 0
+    wait_for(lambda: sup.last_exit is not None, 10)
+    assert sup.last_exit == "loop process exited with code 0"
+    wait_for(lambda: sup.state == "running" and sup.restarts == 1, 20)
