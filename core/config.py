@@ -242,7 +242,9 @@ class TracerConfig(_Model):
     max_step_v_seed_px: Pos = 50.0
     max_chi2: Pos = 2.5
     roi_half_size_seed_px: Pos = 40.0
-    max_missed_frames: Annotated[int, Field(ge=0, le=100)] = 3
+    # images a trace may go unseen (occlusion, dropout) and still be continued; 5 = 100 ms
+    # at 50 Hz, long enough for the ball passing behind a foreground object
+    max_missed_frames: Annotated[int, Field(ge=0, le=100)] = 5
     # beyond the seed: the fitted vertical acceleration must also reach this fraction of
     # what gravity gives at the blob's distance (g dt^2 sqrt(m00) / (sqrt(pi) r) px/frame^2);
     # 0 = only the seed's sign test. Rejects static look-alikes whose fit is flat.
@@ -255,6 +257,11 @@ class TracerConfig(_Model):
     # window is full (fit_window points); shorter traces that approach are preferred.
     # Rejects static look-alikes that the moving eye-in-hand camera makes "fall". 0 = off.
     min_approach_mps: NonNeg = 1.0
+    # beyond the seed (hysteresis on the m00 criterion): pixel sets down to this fraction of
+    # min_m00 may start or continue a trace, but only an image whose set passes min_m00
+    # itself can bring or carry the focus measurement. A far ball measured a few pixels
+    # under the minimum then still counts toward the trace length. 1 = the seed's rule.
+    track_m00_factor: Annotated[float, Field(gt=0, le=1)] = 0.8
 
 
 class VisionConfig(_Model):

@@ -10,6 +10,7 @@ scaled by step^2.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -84,3 +85,61 @@ def find_blobs(
             label=int(lab),
         ))
     return blobs
+
+
+@dataclass(frozen=True, slots=True)
+class CoarseBox:
+    """A pixel set of a (decimated) search mask, in full-image pixels: its extent
+    (inclusive) and its approximate pixel count ``m00_est`` (full-image pixels)."""
+
+    m00_est: float
+    col_min: int
+    col_max: int
+    row_min: int
+    row_max: int
+
+
+def coarse_boxes(
+    mask: np.ndarray,
+    offset: tuple[int, int] = (0, 0),
+    step: int = 1,
+    min_pixels: float = 1.0,
+    max_pixels: float = math.inf,
+) -> list[CoarseBox]:
+    """The outer 8-connected pixel sets of ``mask`` as boxes, largest first: the cheap first
+    pass of the coarse-to-fine search (``cv2.findContours`` on the outer borders only, a
+    fraction of the cost of labelling every pixel; each box is then refined at full
+    resolution, where the exact moments are taken).
+
+    The pixel count of a set is estimated from its outer border polygon (vertices at pixel
+    centres) with Pick's theorem, pixels = A + B / 2 + 1 (A its area, B the number of
+    border pixels, here the polygon's length: exact for straight and diagonal runs);
+    holes are not subtracted. ``min_pixels``/``max_pixels``: kept when
+    min_pixels <= estimate <= max_pixels (mask pixels).
+    """
+    if mask.dtype != np.uint8 or mask.ndim != 2:
+        raise ValueError(f"mask must be a 2-D uint8 array, got {mask.dtype} {mask.shape}")
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    oc, orow = offset
+    out = []
+    for c in contours:
+        x, y, w, h = cv2.boundingRect(c)
+        if w * h < min_pixels:  # the box bounds the count from above
+            continue
+        est = cv2.contourArea(c) + _border_pixels(c) / 2 + 1
+        if not min_pixels <= est <= max_pixels:
+            continue
+        out.append(CoarseBox(est * step * step, oc + x * step, oc + (x + w) * step - 1,
+                             orow + y * step, orow + (y + h) * step - 1))
+    out.sort(key=lambda b: -b.m00_est)
+    return out
+
+
+def _border_pixels(contour: np.ndarray) -> float:
+    """Border pixels of a CHAIN_APPROX_SIMPLE contour: the chain-code steps between its
+    vertices (each straight or diagonal run of n steps is n pixels), max(|dx|, |dy|)."""
+    p = contour.reshape(-1, 2)
+    if len(p) < 2:
+        return 0.0  # a single pixel: A = 0, B = 0, 1 pixel
+    d = np.abs(np.diff(p, axis=0, append=p[:1]))
+    return float(np.maximum(d[:, 0], d[:, 1]).sum())

@@ -30,7 +30,7 @@ import numpy as np
 
 from core.config import REPO_ROOT, CalibrationConfig, RigConfig, TracerConfig, VisionConfig
 from core.frames import BallFeatures, Frame
-from core.vision.blobs import Blob, find_blobs, label_mask
+from core.vision.blobs import Blob, coarse_boxes, label_mask
 from core.vision.classify import ColourLUT, HsvThreshold, check_image, load_classifier
 from core.vision.features import (
     Circle,
@@ -172,10 +172,11 @@ class VisionPipeline:
         return tc.min_m00_seed_px2 * self.scale**2, tc.min_fill, \
             self.vcfg.max_blob_fraction * self.width * self.height
 
-    def _window_candidates(self, img: np.ndarray, box: tuple[int, int, int, int],
-                           near: tuple[float, float] | None = None) -> list[Candidate]:
+    def _window_candidates(self, img: np.ndarray,
+                           box: tuple[int, int, int, int]) -> list[Candidate]:
         """Classify img[r0:r1, c0:c1] at full resolution; candidates passing the single-set
-        criteria. ``near``: keep only the blob closest to this point (coarse refinement)."""
+        criteria (every pixel set in the window, so a coarse blob that is two sets at full
+        resolution yields both)."""
         c0, c1, r0, r1 = box
         mask = self.classifier.classify(img[r0:r1, c0:c1])
         n, labels, stats, cents = label_mask(mask)
@@ -183,11 +184,13 @@ class VisionPipeline:
         if n <= 1:
             return []
         min_m00, min_fill, max_m00 = self._thresholds()
-        labs = range(1, n)
-        if near is not None:
-            d2 = (cents[1:, 0] + c0 - near[0]) ** 2 + (cents[1:, 1] + r0 - near[1]) ** 2
-            d2 = d2 - 1e-3 * stats[1:, cv2.CC_STAT_AREA]  # ties: the larger
-            labs = [int(np.argmin(d2)) + 1]
+        seed_m00 = min_m00
+        min_m00 *= self.tracer.tcfg.track_m00_factor  # the track floor (TracerConfig)
+        # every pixel set above the m00 floor (the same test as below, done in numpy):
+        # a coarse blob may be two pixel sets at full resolution (a ball next to an orange
+        # look-alike merges in the decimated mask), so a refinement keeps them all
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        labs = (np.nonzero((areas > min_m00) & (areas <= max_m00))[0] + 1).tolist()
         out = []
         for lab in labs:
             a = int(stats[lab, cv2.CC_STAT_AREA])
@@ -207,7 +210,8 @@ class VisionPipeline:
                 continue
             win = labels[y:y + h, x:x + w] if circle is None else None
             out.append(Candidate(blob.col_c, blob.row_c, blob.m00,
-                                 _Ref(blob, circle, win, lab, (c0 + x, r0 + y))))
+                                 _Ref(blob, circle, win, lab, (c0 + x, r0 + y)),
+                                 full=a > seed_m00))
         return out
 
     def _truncated_ok(self, blob: Blob, c: Circle, min_fill: float) -> bool:
@@ -244,16 +248,17 @@ class VisionPipeline:
                            interpolation=cv2.INTER_NEAREST)
         mask = self._coarse.classify(small)
         min_m00, _fill, max_m00 = self._thresholds()
-        coarse = find_blobs(mask, offset=(c0, r0), step=d,
-                            min_pixels=max(1, int(0.4 * min_m00 / d / d)))
-        coarse = [b for b in coarse if b.m00 <= max_m00][: self.vcfg.max_candidates]
+        min_m00 *= self.tracer.tcfg.track_m00_factor
+        coarse = coarse_boxes(mask, offset=(c0, r0), step=d,
+                              min_pixels=max(1.0, 0.4 * min_m00 / d / d),
+                              max_pixels=max_m00 / d / d)[: self.vcfg.max_candidates]
         out: list[Candidate] = []
         seen: set[tuple[int, int]] = set()
         for b in coarse:
             pad = 2 * d + 1
             wbox = (max(b.col_min - pad, 0), min(b.col_max + pad + 1, self.width),
                     max(b.row_min - pad, 0), min(b.row_max + pad + 1, self.height))
-            for c in self._window_candidates(img, wbox, near=(b.col_c, b.row_c)):
+            for c in self._window_candidates(img, wbox):
                 key = (round(c.col), round(c.row))
                 if key not in seen:
                     seen.add(key)
@@ -263,8 +268,8 @@ class VisionPipeline:
 
     def _roi_box(self, t_s: float) -> tuple[int, int, int, int] | None:
         f = self.tracer.focus_trace()
-        if f is None or not self.vcfg.roi or not f.confirmed:
-            return None
+        if f is None or not self.vcfg.roi or not f.confirmed or f.missed > 0:
+            return None  # not (or no longer) seen: the whole frame is searched
         pc, pr = self.tracer.predict(f, t_s)
         rad = math.sqrt(max(f.last.m00, 1.0) / math.pi)
         half = self.tracer.tcfg.roi_half_size_seed_px * self.scale + 1.5 * rad

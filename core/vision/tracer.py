@@ -88,6 +88,7 @@ class Candidate:
     row: float
     m00: float
     ref: object = None
+    full: bool = True  # passes the seed's m00 minimum (False: only the track floor)
 
 
 @dataclass(slots=True)
@@ -97,6 +98,7 @@ class TracePoint:
     row: float
     m00: float
     ref: object = None
+    full: bool = True
 
 
 @dataclass
@@ -242,7 +244,8 @@ class Tracer:
         # --- new traces for unclaimed candidates
         for ci, c in enumerate(candidates):
             if ci not in used_c:
-                tr = Trace(id=self._next_id, points=[TracePoint(t_s, c.col, c.row, c.m00, c.ref)])
+                tr = Trace(id=self._next_id,
+                           points=[TracePoint(t_s, c.col, c.row, c.m00, c.ref, c.full)])
                 tr.hit_this_frame = True
                 self._next_id += 1
                 self.traces.append(tr)
@@ -254,7 +257,9 @@ class Tracer:
             self._evaluate(tr, t_s)
         self._choose_focus()
         f = self.focus_trace()
-        point = f.last if (f is not None and f.hit_this_frame) else None
+        # a set under the seed's m00 minimum (track floor) continues the trace but is no
+        # measurement: the focus then coasts through that image
+        point = f.last if (f is not None and f.hit_this_frame and f.last.full) else None
         return TracerResult(focus=f, point=point, traces=tuple(self.traces))
 
     def _sigma(self, m00: np.ndarray) -> np.ndarray:
@@ -274,7 +279,7 @@ class Tracer:
                     and BOUNCE_AREA_RATIO[0] < c.m00 / last.m00 < BOUNCE_AREA_RATIO[1]):
                 tr.seg_start = len(tr.points)
                 tr.bounces += 1
-        tr.points.append(TracePoint(t_s, c.col, c.row, c.m00, c.ref))
+        tr.points.append(TracePoint(t_s, c.col, c.row, c.m00, c.ref, c.full))
         tr.missed = 0
         tr.hit_this_frame = True
         # keep memory bounded: the fit never needs more than fit_window + a few points
@@ -315,8 +320,11 @@ class Tracer:
         s2_floor = float(np.mean((Y_NOISE * y_m / np.sqrt(m00)) ** 2))
         se = math.sqrt(max(s2_fit, s2_floor) / float(((tt - tt.mean()) ** 2).sum()))
         ratio = np.ones_like(k)
-        if tc.approach_compensation and tr.approach_mps > 2 * se:
-            # only a confidently approaching trace is compensated (noise would bend it)
+        if tc.approach_compensation and tr.approach_mps > 0:
+            # a receding or static fit is not compensated. A short window's approach speed
+            # is noisy, but without the compensation a rising, approaching far ball's image
+            # acceleration is cut by ~2 dZ/dt |dY/dt| / (g Y) (often below the gravity
+            # test) until the window is long enough to be confident
             yfit = a1 + b1 * tt
             if (yfit > 0).all():
                 ratio = yfit / yfit[-1]
@@ -335,7 +343,9 @@ class Tracer:
         full = len(pts) >= self.vcfg.fit_window
         # a short window only has to be compatible with approaching (2 standard errors)
         maybe = tc.min_approach_mps <= 0 or tr.approach_mps + 2 * se >= tc.min_approach_mps
-        tr.eligible = bool(seed_ok and grav_ok and tr.chi2 < tc.max_chi2
+        # the focus is taken only on an image whose set passes the m00 minimum itself
+        newest_ok = tr.last.full or tr.id == self.focus_id
+        tr.eligible = bool(seed_ok and grav_ok and tr.chi2 < tc.max_chi2 and newest_ok
                            and (tr.approaching if full else maybe))
         tr.confirmed = tr.eligible and full and tr.approaching
 
