@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -54,3 +55,24 @@ def test_border_touch():
     m[0:3, 4:6] = 1
     (b,) = find_blobs(m)
     assert b.touches_border(10, 10)
+
+
+def test_coarse_boxes_extent_and_pick_estimate():
+    from core.vision.blobs import coarse_boxes
+
+    m = np.zeros((60, 80), np.uint8)
+    cv2.circle(m, (30, 30), 6, 255, -1)  # a disc: 113 pixels
+    m[5:8, 5:20] = 255  # a 3 x 15 bar: 45 pixels
+    m[50, 50] = 255  # a speck
+    boxes = coarse_boxes(m, offset=(100, 200), step=2, min_pixels=2)
+    assert len(boxes) == 2  # the speck is under min_pixels
+    disc, bar = boxes  # largest first
+    assert disc.m00_est == pytest.approx(4 * 113, rel=0.02)  # step^2 x pixel count
+    assert bar.m00_est == pytest.approx(4 * 45, rel=0.02)
+    assert (disc.col_min, disc.col_max) == (100 + 2 * 24, 100 + 2 * 37 - 1)
+    assert (bar.row_min, bar.row_max) == (200 + 10, 200 + 2 * 8 - 1)
+    small = coarse_boxes(m, max_pixels=100)  # mask pixels: the disc (113) is refused
+    assert [b.m00_est for b in small] == [pytest.approx(45, rel=0.02), 1.0]
+    assert coarse_boxes(np.zeros((5, 5), np.uint8)) == []
+    with pytest.raises(ValueError):
+        coarse_boxes(np.zeros((5, 5), np.float64))

@@ -172,3 +172,38 @@ def test_debug_overlay(cfg):
     assert ov.shape == frames[-1].shape and ov.dtype == np.uint8
     assert not np.array_equal(ov, frames[-1])
     assert np.array_equal(frames[-1], ball_frame(5))  # the input is untouched
+
+
+def test_ball_beside_a_large_look_alike_is_still_found(cfg):
+    # a large orange disc 2 px from the ball's edge: one set in the decimated mask, two at
+    # full resolution; the refinement must keep the ball (not only the set nearest the
+    # coarse centroid, which is the look-alike's)
+    img = np.full((480, 640, 3), (90, 100, 105), np.uint8)
+    cv2.circle(img, (300, 240), 40, ORANGE, -1)
+    cv2.circle(img, (300 + 40 + 2 + 6, 240), 6, ORANGE, -1)
+    pipe = VisionPipeline(cfg)
+    coarse_mask = pipe._coarse.classify(img[::2, ::2])
+    n_coarse = cv2.connectedComponents(coarse_mask, connectivity=8)[0] - 1
+    assert n_coarse == 1  # merged when decimated
+    cands = pipe._full_candidates(img)
+    assert any(abs(c.col - 348) < 1 and abs(c.row - 240) < 1 for c in cands)
+    assert any(abs(c.col - 300) < 1 for c in cands)
+
+
+def test_far_ball_just_under_the_m00_minimum_is_tracked_not_measured(cfg):
+    # m00 between track_m00_factor x the minimum and the minimum: a candidate marked not
+    # full (extends traces); under the floor: no candidate
+    pipe = VisionPipeline(cfg)
+    min_m00 = cfg.tracer.min_m00_seed_px2 * cfg.calibration.seed_scale**2
+
+    def cands_for(side_px: int):  # a square: m00 = side^2 exactly, well filled
+        img = np.full((480, 640, 3), (90, 100, 105), np.uint8)
+        img[240:240 + side_px, 320:320 + side_px] = ORANGE
+        return pipe._full_candidates(img)
+
+    assert 0.8 * min_m00 < 9 * 9 <= min_m00 < 10 * 10 and 0.8 * min_m00 > 8 * 8
+    (c,) = cands_for(9)
+    assert c.m00 == 81 and not c.full
+    (c,) = cands_for(10)
+    assert c.m00 == 100 and c.full
+    assert cands_for(8) == []

@@ -168,3 +168,60 @@ def test_approaching_ball_takes_focus_from_a_falling_look_alike():
     res = feed(tracer(), frames)
     assert res[3].focus.last.col == 100.0
     assert res[-1].focus.last.col > 250
+
+
+def _rising_far_ball(n: int) -> list[list[Candidate]]:
+    """A far ball (Y from 3.0 m, 4 m/s toward the lens) RISING at 3 m/s, as projected: the
+    approach (v = -lambda Z / Y) cuts its image acceleration to ~1/5 of gravity's."""
+    lam, frames = 879.3, []
+    for k in range(n):
+        t = k * DT
+        y, z = 3.0 - 4.0 * t, -0.1 + 3.0 * t - 4.905 * t * t
+        frames.append([Candidate(320.0, -lam * z / y, math.pi * (lam * 0.02 / y) ** 2)])
+    return frames
+
+
+def test_rising_approaching_far_ball_focused_on_fourth_image():
+    # 4 points cannot make the approach speed "confident" (pixel-count noise floor), but the
+    # compensation at the fitted speed is what brings the gravity test through at image 4
+    frames = _rising_far_ball(8)
+    res = feed(tracer(approach_compensation=True), frames)
+    assert [r.focus is None for r in res[:3]] == [True, True, True]
+    assert all(r.focus is not None for r in res[3:])
+    # ~ gravity's image acceleration at the newest distance (2.76 m), well above the test
+    assert res[3].focus.accel_px == pytest.approx(879.3 * 9.81 * DT**2 / 2.76, rel=0.2)
+    # uncompensated, the same 4 images fail the gravity test
+    assert feed(tracer(approach_compensation=False), frames)[3].focus is None
+
+
+def test_sub_minimum_set_extends_a_trace_but_is_never_the_focus_point():
+    min_m00 = 15.0 * SCALE**2
+    # a far ball near the m00 minimum, approaching (0.9, 1.0, ... x the minimum)
+    cands = [Candidate(c.col, c.row, min_m00 * (0.9 + 0.1 * k))
+             for k, c in enumerate(falling(k) for k in range(8))]
+    first = [Candidate(cands[0].col, cands[0].row, cands[0].m00, full=False)]
+    # image 0 only reaches the track floor: the trace still focuses at image 4 (k = 3)
+    res = feed(tracer(), [first] + [[c] for c in cands[1:]])
+    assert res[2].focus is None and res[3].focus is not None and res[3].point is not None
+    # the seed's rule (factor 1 is applied by the pipeline; here: no sub-minimum image)
+    res = feed(tracer(), [[]] + [[c] for c in cands[1:]])
+    assert res[3].focus is None and res[4].focus is not None
+    # the 4th image sub-minimum: no focus yet (the focus needs a full set on its image)
+    fourth = Candidate(cands[3].col, cands[3].row, cands[3].m00, full=False)
+    res = feed(tracer(), [[c] for c in cands[:3]] + [[fourth]] + [[c] for c in cands[4:]])
+    assert res[3].focus is None and res[4].focus is not None
+    # once focused, a sub-minimum image coasts (focus kept, no measurement)
+    res = feed(tracer(), [[c] for c in cands[:5]] + [[Candidate(cands[5].col, cands[5].row,
+                                                                 cands[5].m00, full=False)]])
+    assert res[5].focus is not None and res[5].point is None
+
+
+def test_trace_survives_a_five_image_occlusion():
+    cands = [falling(k) for k in range(12)]
+    frames = [[c] for c in cands[:2]] + [[]] * 5 + [[c] for c in cands[7:]]
+    res = feed(tracer(), frames)
+    # 2 images before, the 2nd after the gap is the trace's 4th point: focus there
+    assert res[7].focus is None and res[8].focus is not None
+    assert res[8].focus.id == res[0].traces[0].id  # the trace that began before the gap
+    res = feed(tracer(max_missed_frames=3), frames)
+    assert res[8].focus is None and res[10].focus is not None  # restarted after the gap
