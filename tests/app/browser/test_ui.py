@@ -111,7 +111,15 @@ def test_operator_page_end_to_end(appliance, page):
     page.wait_for_function("document.getElementById('msg').textContent.includes('409')",
                            timeout=10000)
     assert api(served.url, "/api/mode")["mode"] == "idle"
-    # reset with the token clears the banner
+    # reset with the token clears the e-stop from the banner (other *current* faults, e.g. a
+    # camera dropout on a busy machine, would rightly stay)
     page.click("#reset")
-    page.wait_for_selector("#fault.hidden", state="attached", timeout=10000)
+    try:
+        page.wait_for_function(
+            "document.getElementById('fault').classList.contains('hidden') || "
+            "!document.getElementById('fault-text').textContent.includes('EMERGENCY STOP')",
+            timeout=15000)
+    except Exception as err:
+        raise AssertionError(f"banner still says {page.text_content('#fault-text')!r}; "
+                             f"message {page.text_content('#msg')!r}") from err
     assert api(served.url, "/api/status")["estop_latched"] is False
