@@ -342,11 +342,13 @@ class RobotModel:
         if t_s < self._t_req - 1e-12:
             raise ValueError(f"RobotModel cannot go backwards ({t_s + self.t0_s} < "
                              f"{self.t_s})")
-        self._t_req = max(self._t_req, float(t_s))
         k_target = math.ceil(t_s / self.h_s - 1e-9)
         while self._k < k_target:
             if not self._batch(k_target):
                 self._substep()
+        # Published only once the grid covers it: another thread (the runtime scoring a
+        # crossing while the robot node advances) may read ``t_s`` at any moment.
+        self._t_req = max(self._t_req, float(t_s))
 
     def _batch(self, k_target: int) -> bool:
         """Run the sub-steps from k up to the next event (cycle boundary, change of the

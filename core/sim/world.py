@@ -214,14 +214,19 @@ class World:
         return BallScore(ball.ball_id, ball.source_id, c, p, dx, dz, hit, reachable)
 
     def due_scores(self, now_s: float) -> list[BallScore]:
-        """Scores of balls whose crossing time has passed (each ball once); needs a robot."""
+        """Scores of balls whose crossing time has passed (each ball once); needs a robot.
+
+        Only crossings the robot model has already simulated are scored: in real time the
+        robot node runs in its own thread and may be a cycle behind the loop's clock.
+        """
         out = []
         if self.robot is None:
             return out
+        reached_s = min(now_s, getattr(self.robot, "t_s", now_s))
         for b in self.balls:
             if b.t_start_s > now_s:
                 break
-            if b.ball_id in self._scored or b.crossing is None or b.crossing.t_s > now_s:
+            if b.ball_id in self._scored or b.crossing is None or b.crossing.t_s > reached_s:
                 continue
             self._scored.add(b.ball_id)
             s = self.score(b, self.robot.paddle_at(b.crossing.t_s))
