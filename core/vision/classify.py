@@ -57,6 +57,10 @@ def _check_pixels(px: np.ndarray, name: str) -> np.ndarray:
     return px.astype(np.uint8)
 
 
+#: above this share of pixels inside the ball box, every pixel is looked up directly
+SCREEN_MAX_FRACTION = 0.3
+
+
 @dataclass
 class HsvThreshold:
     """Fallback classifier: lo <= HSV(pixel) <= hi (OpenCV HSV ranges, inclusive)."""
@@ -100,6 +104,14 @@ class ColourLUT:
         self.shift = 8 - bits
         self.lut = np.where(lut > 0, 255, 0).astype(np.uint8)
         self.meta = dict(meta or {})
+        # the BGR box holding every ball bin: a pixel outside it is background for sure
+        ball = np.nonzero(self.lut.reshape((1 << bits,) * 3))
+        if len(ball[0]):
+            self._box_lo = np.array([a.min() << self.shift for a in ball], np.uint8)
+            self._box_hi = np.array([((a.max() + 1) << self.shift) - 1 for a in ball],
+                                    np.uint8)
+        else:
+            self._box_lo = self._box_hi = None
 
     # ------------------------------------------------------------------ training
     @classmethod
@@ -203,8 +215,28 @@ class ColourLUT:
 
     # ------------------------------------------------------------------ applying
     def classify(self, image_bgr: np.ndarray) -> np.ndarray:
-        """uint8 mask (255 = ball), one table look-up per pixel."""
-        q = image_bgr.astype(np.uint16 if self.bits <= 5 else np.uint32) >> self.shift
+        """uint8 mask (255 = ball), one table look-up per pixel inside the ball bins' BGR box.
+
+        Most of a scene lies outside the box around the table's ball bins, so the pixels
+        are first screened with one ``cv2.inRange`` pass and only those inside are looked
+        up (the same answer as looking up every pixel, at a fraction of the cost)."""
+        h, w = image_bgr.shape[:2]
+        if self._box_lo is None:
+            return np.zeros((h, w), np.uint8)
+        inside = cv2.findNonZero(cv2.inRange(image_bgr, self._box_lo, self._box_hi))
+        if inside is None:
+            return np.zeros((h, w), np.uint8)
+        if len(inside) > SCREEN_MAX_FRACTION * h * w:
+            return self._lookup(image_bgr)
+        xy = inside.reshape(-1, 2)
+        cols, rows = xy[:, 0], xy[:, 1]
+        out = np.zeros((h, w), np.uint8)
+        out[rows, cols] = self._lookup(image_bgr[rows, cols])
+        return out
+
+    def _lookup(self, bgr: np.ndarray) -> np.ndarray:
+        """The table entry of each pixel of ``bgr`` (..., 3)."""
+        q = bgr.astype(np.uint16 if self.bits <= 5 else np.uint32) >> self.shift
         idx = (q[..., 0] << (2 * self.bits)) | (q[..., 1] << self.bits) | q[..., 2]
         return np.take(self.lut, idx)
 

@@ -61,8 +61,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from core.config import SEED_IMAGE_DISTANCE_PX, TracerConfig, VisionConfig
 from core.frames import GRAVITY_MPS2
 
@@ -137,27 +135,49 @@ class TracerResult:
     traces: tuple[Trace, ...]
 
 
-def _fit_quadratic(k: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Weighted least squares y ~ p0 + p1 k + p2 k^2; returns (p0, p1, p2).
+def _fit_quadratic(k: list[float], y: list[float],
+                   w2: list[float]) -> tuple[float, float, float] | None:
+    """Weighted least squares y ~ p0 + p1 k + p2 k^2 with weights w2 (= 1 / sigma^2);
+    returns (p0, p1, p2), None when the points do not fix a parabola.
 
-    Normal equations (A^T W^2 A) p = A^T W^2 y on the 3x3 system (a few points: this is
-    several times cheaper than a general least-squares call)."""
-    w2 = w * w
-    k2 = k * k
-    s0, s1, s2 = w2.sum(), (w2 * k).sum(), (w2 * k2).sum()
-    s3, s4 = (w2 * k2 * k).sum(), (w2 * k2 * k2).sum()
-    m = np.array([[s0, s1, s2], [s1, s2, s3], [s2, s3, s4]])
-    b = np.array([(w2 * y).sum(), (w2 * k * y).sum(), (w2 * k2 * y).sum()])
-    return np.linalg.solve(m, b)
+    Normal equations (A^T W A) p = A^T W y, the 3x3 system solved by Cramer's rule in plain
+    Python (a trace has at most fit_window points: far cheaper than numpy calls)."""
+    s0 = s1 = s2 = s3 = s4 = t0 = t1 = t2 = 0.0
+    for ki, yi, wi in zip(k, y, w2, strict=True):
+        kk = ki * ki
+        s0 += wi
+        s1 += wi * ki
+        s2 += wi * kk
+        s3 += wi * kk * ki
+        s4 += wi * kk * kk
+        t0 += wi * yi
+        t1 += wi * ki * yi
+        t2 += wi * kk * yi
+    # | s0 s1 s2 |       | t0 |
+    # | s1 s2 s3 | p  =  | t1 |
+    # | s2 s3 s4 |       | t2 |
+    c0 = s2 * s4 - s3 * s3
+    c1 = s1 * s4 - s3 * s2
+    c2 = s1 * s3 - s2 * s2
+    det = s0 * c0 - s1 * c1 + s2 * c2
+    if not abs(det) > 1e-12 * max(s0 * s2 * s4, 1e-300):
+        return None
+    p0 = (t0 * c0 - s1 * (t1 * s4 - s3 * t2) + s2 * (t1 * s3 - s2 * t2)) / det
+    p1 = (s0 * (t1 * s4 - s3 * t2) - t0 * c1 + s2 * (s1 * t2 - t1 * s2)) / det
+    p2 = (s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * c2) / det
+    return p0, p1, p2
 
 
-def _fit_line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+def _fit_line(x: list[float], y: list[float]) -> tuple[float, float]:
     """Ordinary least squares y ~ a + b x; returns (a, b)."""
-    xm, ym = x.mean(), y.mean()
-    dx = x - xm
-    sxx = float(dx @ dx)
-    b = float(dx @ (y - ym)) / sxx if sxx > 0 else 0.0
-    return float(ym - b * xm), b
+    n = len(x)
+    xm, ym = sum(x) / n, sum(y) / n
+    sxx = sxy = 0.0
+    for xi, yi in zip(x, y, strict=True):
+        sxx += (xi - xm) * (xi - xm)
+        sxy += (xi - xm) * (yi - ym)
+    b = sxy / sxx if sxx > 0 else 0.0
+    return ym - b * xm, b
 
 
 class Tracer:
@@ -200,14 +220,16 @@ class Tracer:
         if len(seg) < 2:
             p = trace.last
             return p.col, p.row
-        k = np.array([(p.t_s - t_s) / self.dt for p in seg])
-        cols = np.array([p.col for p in seg])
-        rows = np.array([p.row for p in seg])
-        w = np.ones_like(k)
-        if len(seg) >= 3:
-            row0 = _fit_quadratic(k, rows, w)[0]
-        else:
+        k = [(p.t_s - t_s) / self.dt for p in seg]
+        cols = [p.col for p in seg]
+        rows = [p.row for p in seg]
+        fit = _fit_quadratic(k, rows, [1.0] * len(k)) if len(seg) >= 3 else None
+        if fit is not None:
+            row0 = fit[0]
+        elif k[-1] != k[-2]:
             row0 = rows[-1] - k[-1] * (rows[-1] - rows[-2]) / (k[-1] - k[-2])
+        else:
+            row0 = rows[-1]
         col0 = _fit_line(k[-4:], cols[-4:])[0]
         return float(col0), float(row0)
 
@@ -219,15 +241,19 @@ class Tracer:
             tr.hit_this_frame = False
         # --- association: greedy on the distance to each trace's prediction
         pairs = []
-        for ti, tr in enumerate(self.traces):
-            pc, pr = self.predict(tr, t_s)
+        for ti, tr in enumerate(self.traces) if candidates else ():
             gap = tr.missed + 1
             gu, gv = tc.max_step_u_seed_px * s * gap, tc.max_step_v_seed_px * s * gap
+            lo, hi = MIN_AREA_RATIO**gap, MAX_AREA_RATIO**gap
+            last = tr.last
+            pred = None  # the prediction only for a trace with a candidate in its gates
             for ci, c in enumerate(candidates):
-                ratio = c.m00 / max(tr.last.m00, 1e-9)
-                if (abs(c.col - tr.last.col) < gu and abs(c.row - tr.last.row) < gv
-                        and MIN_AREA_RATIO**gap < ratio < MAX_AREA_RATIO**gap):
-                    pairs.append((math.hypot(c.col - pc, c.row - pr), ti, ci))
+                ratio = c.m00 / max(last.m00, 1e-9)
+                if (abs(c.col - last.col) < gu and abs(c.row - last.row) < gv
+                        and lo < ratio < hi):
+                    if pred is None:
+                        pred = self.predict(tr, t_s)
+                    pairs.append((math.hypot(c.col - pred[0], c.row - pred[1]), ti, ci))
         pairs.sort(key=lambda x: x[0])
         used_t, used_c = set(), set()
         for _d, ti, ci in pairs:
@@ -262,15 +288,16 @@ class Tracer:
         point = f.last if (f is not None and f.hit_this_frame and f.last.full) else None
         return TracerResult(focus=f, point=point, traces=tuple(self.traces))
 
-    def _sigma(self, m00: np.ndarray) -> np.ndarray:
-        d = 2 * np.sqrt(np.maximum(m00, 0) / math.pi)
+    def _sigma(self, m00: float) -> float:
+        """Assumed centroid noise of a set of m00 pixels (diameter d = 2 sqrt(m00 / pi))."""
+        d = 2 * math.sqrt(max(m00, 0.0) / math.pi)
         return self.vcfg.chi2_sigma_seed_px * self.scale + self.vcfg.chi2_sigma_rel * d
 
     def _extend(self, tr: Trace, t_s: float, c: Candidate) -> None:
         seg = tr.segment()
         if len(seg) >= 3:
             pc, pr = self.predict(tr, t_s)
-            sig = float(self._sigma(np.array([c.m00]))[0])
+            sig = self._sigma(c.m00)
             last = tr.last
             # bounce: the ball is above where the falling parabola puts it, while it keeps
             # its horizontal course and its size (a look-alike elsewhere does not)
@@ -303,41 +330,49 @@ class Tracer:
         tr.chi2 = math.inf
         if len(pts) < max(tc.min_trace_length, 4):
             return
-        k = np.array([(p.t_s - pts[-1].t_s) / self.dt for p in pts])
-        rows = np.array([p.row for p in pts])
-        m00 = np.array([p.m00 for p in pts])
-        sig = self._sigma(m00)
+        n = len(pts)
+        t_last = pts[-1].t_s
+        k = [(p.t_s - t_last) / self.dt for p in pts]
+        sqrt_m00 = [math.sqrt(max(p.m00, 1e-9)) for p in pts]
         # approach: Y_i = sqrt(pi) r lambda / sqrt(m00_i), straight line in time
         lam = self.scale * SEED_IMAGE_DISTANCE_PX
-        y_m = math.sqrt(math.pi) * self.r * lam / np.sqrt(m00)
-        tt = k * self.dt
+        c_y = math.sqrt(math.pi) * self.r * lam
+        y_m = [c_y / q for q in sqrt_m00]
+        tt = [ki * self.dt for ki in k]
         a1, b1 = _fit_line(tt, y_m)
         tr.approach_mps = -b1
         # standard error of that slope, sqrt(s^2 / sum (t - tbar)^2), with s at least the
         # pixel-count noise of m00 (sigma_Y / Y ~ Y_NOISE / sqrt(m00)): 4 points say little
-        res_y = y_m - (a1 + b1 * tt)
-        s2_fit = float(res_y @ res_y) / (len(tt) - 2)
-        s2_floor = float(np.mean((Y_NOISE * y_m / np.sqrt(m00)) ** 2))
-        se = math.sqrt(max(s2_fit, s2_floor) / float(((tt - tt.mean()) ** 2).sum()))
-        ratio = np.ones_like(k)
-        if tc.approach_compensation and tr.approach_mps > 0:
+        yfit = [a1 + b1 * ti for ti in tt]
+        s2_fit = sum((yi - fi) ** 2 for yi, fi in zip(y_m, yfit, strict=True)) / (n - 2)
+        s2_floor = sum((Y_NOISE * yi / q) ** 2 for yi, q in zip(y_m, sqrt_m00, strict=True)) / n
+        tm = sum(tt) / n
+        sxx = sum((ti - tm) ** 2 for ti in tt)
+        se = math.sqrt(max(s2_fit, s2_floor) / sxx) if sxx > 0 else math.inf
+        ratio = [1.0] * n
+        if tc.approach_compensation and tr.approach_mps > 0 and min(yfit) > 0:
             # a receding or static fit is not compensated. A short window's approach speed
             # is noisy, but without the compensation a rising, approaching far ball's image
             # acceleration is cut by ~2 dZ/dt |dY/dt| / (g Y) (often below the gravity
             # test) until the window is long enough to be confident
-            yfit = a1 + b1 * tt
-            if (yfit > 0).all():
-                ratio = yfit / yfit[-1]
+            ratio = [fi / yfit[-1] for fi in yfit]
         # v about the optical-axis row: v = -lambda Z / Y, so v Y_i / Y_now ~ Z_i
-        v = (rows - self.axis_row_px) * ratio
-        sig = sig * ratio
-        p = _fit_quadratic(k, v, 1.0 / sig)
-        res = (v - (p[0] + p[1] * k + p[2] * k * k)) / sig
-        tr.chi2 = float(res @ res / (len(pts) - 3))
-        tr.accel_px = float(2 * p[2])
+        v = [(p.row - self.axis_row_px) * ri for p, ri in zip(pts, ratio, strict=True)]
+        sig = [self._sigma(p.m00) * ri for p, ri in zip(pts, ratio, strict=True)]
+        w2 = [1.0 / (si * si) for si in sig]
+        fit = _fit_quadratic(k, v, w2)
+        if fit is None:
+            return
+        p0, p1, p2 = fit
+        chi2 = 0.0
+        for ki, vi, wi in zip(k, v, w2, strict=True):
+            r = vi - (p0 + p1 * ki + p2 * ki * ki)
+            chi2 += r * r * wi
+        tr.chi2 = chi2 / (n - 3)
+        tr.accel_px = 2 * p2
         # seed: v_i - 2 v_{i-1} + v_{i-2} < -0.001 in its upward-positive v (see docstring)
         seed_ok = -tr.accel_px / self.scale < tc.max_vert_accel_seed_px
-        g_img = GRAVITY_MPS2 * self.dt**2 * math.sqrt(m00[-1]) / (math.sqrt(math.pi) * self.r)
+        g_img = GRAVITY_MPS2 * self.dt**2 * sqrt_m00[-1] / (math.sqrt(math.pi) * self.r)
         grav_ok = tr.accel_px >= tc.min_vert_accel_g * g_img
         tr.approaching = tc.min_approach_mps <= 0 or tr.approach_mps >= tc.min_approach_mps
         full = len(pts) >= self.vcfg.fit_window

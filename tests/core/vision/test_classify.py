@@ -144,3 +144,20 @@ def test_module_level_training_helpers():
     m = np.zeros((30, 30), np.uint8)
     m[5:15, 5:15] = 1
     assert train_from_image(img, m).classify(img)[10, 10] == 255
+
+
+def test_screened_lookup_equals_the_plain_table_lookup():
+    # the inRange screen around the ball bins' box may never change an answer
+    rng = np.random.default_rng(4)
+    ball = rng.integers((0, 60, 150), (60, 140, 256), (2000, 3)).astype(np.uint8)
+    bg = rng.integers(0, 256, (20000, 3)).astype(np.uint8)
+    lut = ColourLUT.train_from_pixels(ball, bg, bits=5)
+    img = rng.integers(0, 256, (120, 160, 3)).astype(np.uint8)
+    img[40:60, 40:80] = ball[:800].reshape(20, 40, 3)
+    for view in (img, img[10:90, 30:130], img[::2, ::2]):
+        m = lut.classify(view)
+        assert m.shape == view.shape[:2] and m.dtype == np.uint8
+        assert (m == lut._lookup(view)).all()
+    assert lut.classify(img)[40:60, 40:80].mean() > 200
+    empty = ColourLUT(np.zeros(1 << 15, np.uint8), 5)
+    assert not empty.classify(img).any()
