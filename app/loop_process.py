@@ -42,20 +42,11 @@ from typing import Any
 from pydantic import BaseModel, TypeAdapter
 
 from core.config import RigConfig
+from core.runtime import rss_mb
 from core.telemetry import Command, EStop, Shutdown
 
 COMMAND_ADAPTER: TypeAdapter = TypeAdapter(Command)
 DEFAULT_RUNTIME = "core.runtime:RigRuntime"
-
-
-def rss_mb() -> float | None:
-    """Resident set size of this process (Linux /proc), MiB."""
-    try:
-        with open("/proc/self/statm") as f:
-            pages = int(f.read().split()[1])
-        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except (OSError, ValueError, IndexError):
-        return None
 
 
 class Outbox:

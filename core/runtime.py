@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -58,12 +59,11 @@ from core.telemetry import (
 _channel_ids = itertools.count()
 
 
-def _rss_mb() -> float | None:
+def rss_mb() -> float | None:
+    """Resident set size of this process (Linux /proc/self/statm), MiB; None elsewhere."""
     try:
         with open("/proc/self/statm") as f:
             pages = int(f.read().split()[1])
-        import os
-
         return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
     except (OSError, ValueError, IndexError):
         return None
@@ -537,7 +537,7 @@ class RigRuntime:
                           stages=self._stats.snapshot(), camera_state=cam_state,
                           can_state=can_state, robot_status=robot_status,
                           faults=list(self._faults)[-5:], balls=self._balls, hits=self._hits,
-                          rss_mb=_rss_mb())
+                          rss_mb=rss_mb())
 
     def preview(self) -> np.ndarray | None:
         """The newest frame with the vision overlays (BGR), or None before the first."""

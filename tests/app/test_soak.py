@@ -1,6 +1,6 @@
 """Soak: the appliance plays on the simulated rig (real runtime, prediction mode) with
 browsers connected - WebSocket telemetry clients and an MJPEG viewer - for PONGBOT_SOAK_S
-seconds (default 20 s here; ``make soak`` runs the long version). Prints memory growth,
+seconds (default 120 s, the CI version; ``make soak`` runs the long version). Prints memory growth,
 loop overruns and dropped telemetry; asserts no crash (no restart, loop alive, telemetry
 flowing to the end) and bounded memory."""
 
@@ -17,7 +17,7 @@ from app_helpers import ServedApp, free_port, make_settings, wait_for
 from app.api import create_app
 from core.config import load_config
 
-SOAK_S = float(os.environ.get("PONGBOT_SOAK_S", "20"))
+SOAK_S = float(os.environ.get("PONGBOT_SOAK_S", "120"))
 #: RSS growth allowed over the soak (MiB): generous for CPython's allocator warming up,
 #: far below what a per-frame leak (50 Hz x minutes) produces
 MAX_GROWTH_MB = 40.0 + 0.05 * SOAK_S
