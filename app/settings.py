@@ -48,7 +48,7 @@ class Settings(BaseSettings):
     data_dir: Path = Path("data")
     dev_mode: bool | None = None
     preview_hz: float = Field(15.0, gt=0, le=120)
-    telemetry_hz: float = Field(60.0, ge=25, le=200)
+    telemetry_hz: float = Field(30.0, ge=25, le=200)
     scene: bool = True
     #: raise the loop process's priority by this (nice -N) when allowed; 0 = leave it
     loop_priority: int = Field(10, ge=0, le=19)
