@@ -33,11 +33,7 @@ def run(args: argparse.Namespace) -> int:
     names = list(BENCHES) if args.name == "all" else [args.name]
     results = {}
     for name in names:
-        try:
-            mod = importlib.import_module(BENCHES[name])
-        except ModuleNotFoundError as err:
-            print(f"[bench {name}] not available: {err}")
-            continue
+        mod = importlib.import_module(BENCHES[name])
         print(f"== bench {name} ==")
         results[name] = mod.run(cfg, quick=args.quick)
     if args.json_out:
