@@ -184,8 +184,13 @@ class VisionPipeline:
         if n <= 1:
             return []
         min_m00, min_fill, max_m00 = self._thresholds()
-        seed_m00 = min_m00
-        min_m00 *= self.tracer.tcfg.track_m00_factor  # the track floor (TracerConfig)
+        seed_m00, seed_fill = min_m00, min_fill
+        # the track floor (TracerConfig.track_m00_factor f): both single-set criteria are
+        # area tests, m00 > min_m00 and m00 > (min_fill side)^2; the floor scales both
+        # areas by f (a motion-blurred ball is elongated along its path and fails the fill
+        # test first). Only a set passing the seed's own criteria is "full".
+        f = self.tracer.tcfg.track_m00_factor
+        min_m00, min_fill = min_m00 * f, min_fill * math.sqrt(f)
         # every pixel set above the m00 floor (the same test as below, done in numpy):
         # a coarse blob may be two pixel sets at full resolution (a ball next to an orange
         # look-alike merges in the decimated mask), so a refinement keeps them all
@@ -204,14 +209,17 @@ class VisionPipeline:
             if blob.touches_border(self.width, self.height):
                 bm = (labels[y:y + h, x:x + w] == lab).astype(np.uint8)
                 circle = visible_outline_circle(bm, (c0 + x, r0 + y), self.width, self.height)
-                if circle is None or not self._truncated_ok(blob, circle, min_fill):
+                if circle is None or not self._truncated_ok(blob, circle, seed_fill):
                     continue
+                full = a > seed_m00
             elif not single_set_ok(blob, min_m00, min_fill):
                 continue
+            else:
+                full = single_set_ok(blob, seed_m00, seed_fill)
             win = labels[y:y + h, x:x + w] if circle is None else None
             out.append(Candidate(blob.col_c, blob.row_c, blob.m00,
                                  _Ref(blob, circle, win, lab, (c0 + x, r0 + y)),
-                                 full=a > seed_m00))
+                                 full=full))
         return out
 
     def _truncated_ok(self, blob: Blob, c: Circle, min_fill: float) -> bool:

@@ -207,3 +207,19 @@ def test_far_ball_just_under_the_m00_minimum_is_tracked_not_measured(cfg):
     (c,) = cands_for(10)
     assert c.m00 == 100 and c.full
     assert cands_for(8) == []
+
+
+def test_motion_blurred_ball_failing_the_fill_test_is_tracked_not_measured(cfg):
+    # a streak 8 px wide and 17 px long (a far ball blurred along its path): m00 = 136
+    # fails the seed's fill test m00 > (0.75 x 16)^2 = 144, passes the floor's 0.8 x 144
+    pipe = VisionPipeline(cfg)
+    img = np.full((480, 640, 3), (90, 100, 105), np.uint8)
+    img[200:217, 300:308] = ORANGE  # 8 x 17 = 136 px, side 16
+    (c,) = pipe._full_candidates(img)
+    assert c.m00 == 136 and not c.full  # so it only extends a trace
+    img[200:217, 300:311] = ORANGE  # 11 x 17 = 187 > 144: the seed's criteria pass
+    (c,) = pipe._full_candidates(img)
+    assert c.full
+    img[:] = (90, 100, 105)
+    img[200:240, 300:306] = ORANGE  # a 6 x 40 bar: fails even the track floor's fill
+    assert pipe._full_candidates(img) == []
