@@ -257,10 +257,11 @@ class TracerConfig(_Model):
     # window is full (fit_window points); shorter traces that approach are preferred.
     # Rejects static look-alikes that the moving eye-in-hand camera makes "fall". 0 = off.
     min_approach_mps: NonNeg = 1.0
-    # beyond the seed (hysteresis on the m00 criterion): pixel sets down to this fraction of
-    # min_m00 may start or continue a trace, but only an image whose set passes min_m00
-    # itself can bring or carry the focus measurement. A far ball measured a few pixels
-    # under the minimum then still counts toward the trace length. 1 = the seed's rule.
+    # beyond the seed (hysteresis on the single-set criteria): pixel sets whose areas pass
+    # both tests scaled by this factor (m00 > f min_m00, m00 > f (min_fill side)^2) may
+    # start or continue a trace, but only a set passing the seed's own criteria can bring
+    # or carry the focus measurement. A far ball measured a few pixels under the minimum,
+    # or stretched by motion blur, still counts toward the trace length. 1 = the seed's rule.
     track_m00_factor: Annotated[float, Field(gt=0, le=1)] = 0.8
 
 
