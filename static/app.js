@@ -259,8 +259,31 @@ async function refreshCalibration() {
   try {
     const c = await api("GET", "/api/calibration", undefined, false);
     $("calib-version").textContent = c.active.version;
-    $("calib-versions").innerHTML = c.versions.map((v) =>
-      `<li>${v.active ? "<b>" : ""}v${v.version} — ${v.created}${v.active ? "</b>" : ""}</li>`).join("");
+    const box = $("calib-versions");
+    box.innerHTML = "";
+    box.dataset.count = c.versions.length;
+    for (const v of c.versions) {
+      const li = document.createElement("li");
+      li.dataset.version = v.version;
+      li.classList.toggle("active", v.active);
+      const txt = document.createElement("span");
+      txt.textContent = `v${v.version} — ${v.created}${v.active ? " (active)" : ""}`;
+      li.appendChild(txt);
+      if (!v.active) {  // any stored version can be made active again
+        const b = document.createElement("button");
+        b.textContent = "activate";
+        b.className = "mini";
+        b.onclick = async () => {
+          try {
+            await api("POST", `/api/calibration/activate/${v.version}`);
+            flash(`calibration v${v.version} active`, false);
+          } catch (e) { flash(`activate v${v.version}: ${e.message}`); }
+          refreshCalibration();
+        };
+        li.appendChild(b);
+      }
+      box.appendChild(li);
+    }
   } catch (e) { $("calib-msg").textContent = e.message; }
 }
 
@@ -280,20 +303,45 @@ async function initWizard() {
   }
 }
 
+function showCalibResult(name, r) {
+  // accepted value + quality, or the refusal reason; data-* for scripts and tests
+  const el = $("calib-result");
+  const val = Array.isArray(r.value) ? `(${r.value.map((v) => fmt(v, 3)).join(", ")})`
+    : (typeof r.value === "number" ? fmt(r.value, 4) : String(r.value ?? "–"));
+  el.className = `result ${r.accepted ? "accepted" : "refused"}`;
+  el.dataset.procedure = name;
+  el.dataset.accepted = r.accepted ? "true" : "false";
+  el.dataset.value = JSON.stringify(r.value);
+  el.dataset.savedVersion = r.saved_version ?? "";
+  el.innerHTML = "";
+  const head = document.createElement("div");
+  head.innerHTML = `<b>${name}</b>: ${r.accepted ? "ACCEPTED" : "REFUSED"}`;
+  const body = document.createElement("div");
+  body.textContent = `${r.parameter ?? "?"} = ${val}` +
+    (Number.isFinite(r.quality) ? ` · quality ${fmt(r.quality, 3)} ${r.quality_unit || ""}` : "");
+  const why = document.createElement("div");
+  why.className = "small";
+  why.textContent = (r.accepted ? "" : "reason: ") + (r.reason || "") +
+    (r.saved_version ? ` — stored as calibration v${r.saved_version}` :
+      (r.accepted ? " — not stored" : " — the active calibration is unchanged"));
+  el.append(head, body, why);
+}
+
 async function runProcedure(name) {
   const bar = $("progress");
   const msg = $("calib-msg");
   bar.removeAttribute("value");  // indeterminate while the procedure runs
   bar.classList.remove("hidden");
   msg.textContent = `${name}: running…`;
+  for (const b of $("wizard").querySelectorAll("button")) b.disabled = true;
   try {
     const r = await api("POST", `/api/procedures/${name}`, { save: $("calib-save").checked });
-    const val = Array.isArray(r.value) ? r.value.map((v) => fmt(v, 3)).join(", ") : fmt(r.value, 4);
-    msg.textContent = `${name}: ${r.accepted ? "accepted" : "refused"} ${r.parameter ?? ""} = ${val}` +
-      (r.saved_version ? ` — stored as v${r.saved_version}` : "") + (r.reason ? ` (${r.reason})` : "");
+    msg.textContent = `${name}: ${r.accepted ? "accepted" : "refused"}`;
+    showCalibResult(name, r);
   } catch (e) {
     msg.textContent = `${name}: ${e.message}`;
   }
+  for (const b of $("wizard").querySelectorAll("button")) b.disabled = false;
   bar.classList.add("hidden");
   bar.value = 0;
   refreshCalibration();
@@ -302,21 +350,259 @@ async function runProcedure(name) {
 async function runIdentification() {
   const bar = $("progress");
   const msg = $("calib-msg");
-  try { await api("POST", "/api/identify", {}); }
+  const body = { duration_s: Number($("ident-duration").value), axes: $("ident-axes").value };
+  try { await api("POST", "/api/identify", body); }
   catch (e) { msg.textContent = `identification: ${e.message}`; return; }
   bar.value = 0;
   bar.classList.remove("hidden");
+  $("identify").disabled = true;
+  let job = null;
   for (;;) {
     await new Promise((r) => setTimeout(r, 500));
-    let job;
     try { job = await api("GET", "/api/identify", undefined, false); }
     catch (e) { msg.textContent = e.message; break; }
     bar.value = job.progress ?? 0;
     msg.textContent = `identification: ${job.state} ${(100 * (job.progress ?? 0)).toFixed(0)} %` +
-      (job.error ? ` — ${job.error}` : "") + (job.summary ? ` — ${job.summary}` : "");
+      (job.error ? ` — ${job.error}` : "");
     if (job.state !== "running") break;
   }
   bar.classList.add("hidden");
+  $("identify").disabled = false;
+  if (job && (job.state === "done" || job.state === "stopped")) {
+    $("ident-summary").textContent = job.summary || "";
+    await loadIdentification();
+  }
+}
+
+// ------------------------------------------------------------------ identification results
+const SYSTEMS = ["H_robot", "H_camera", "H_tot", "S"];
+const ident = { report: null, bode: new Map(), key: null, hoverI: null };
+
+async function loadIdentification() {
+  try { ident.report = await api("GET", "/api/identify/report", undefined, false); }
+  catch (e) { flash(`identification report: ${e.message}`); return; }
+  ident.bode.clear();
+  const sel = $("bode-select");
+  sel.innerHTML = "";
+  for (const axis of Object.keys(ident.report.axes)) {
+    for (const sys of SYSTEMS) {
+      try {
+        ident.bode.set(`${axis}/${sys}`, await api("GET", `/api/identify/bode/${axis}/${sys}`,
+          undefined, false));
+      } catch (e) { continue; }
+      const o = document.createElement("option");
+      o.value = `${axis}/${sys}`;
+      o.textContent = `${axis.toUpperCase()} axis · ${sys}`;
+      sel.appendChild(o);
+    }
+  }
+  $("ident-results").classList.remove("hidden");
+  $("ident-hint").classList.add("hidden");
+  showIdentNumbers(ident.report);
+  showProposals(ident.report.proposals || {});
+  if (sel.options.length) { sel.value = sel.options[0].value; selectBode(sel.value); }
+}
+
+function selectBode(key) {
+  ident.key = key;
+  ident.hoverI = null;
+  $("bode-readout").textContent = "hover a plot for the values";
+  drawBode();
+}
+
+const ms = (s) => (s === null || s === undefined ? "–" : `${(1000 * s).toFixed(1)} ms`);
+
+function showIdentNumbers(rep) {
+  const rows = [];
+  for (const [ax, n] of Object.entries(rep.axes)) {
+    const mod = (rep.model || {})[ax] || {};
+    const hr = n.H_robot || {}; const hc = n.H_camera || {}; const res = n.rod_resonance || {};
+    const mr = mod.H_robot || {};
+    const marg = (m) => (!m || m.error ? (m ? m.error : "–")
+      : `PM ${fmt(m.phase_margin_deg, 1)}°, GM ${fmt(m.gain_margin_db, 1)} dB, ` +
+        `modulus ${fmt(m.modulus_margin, 2)}, crossover ${fmt(m.crossover_hz, 2)} Hz`);
+    const fit = (f) => (!f ? "–" : f.degenerate ? "not second order"
+      : `ωn ${fmt(f.wn_hz, 2)} Hz, ζ ${fmt(f.zeta, 2)}, delay ${ms(f.delay_s)}`);
+    rows.push([`<b>${ax.toUpperCase()}</b>`, ""]);
+    rows.push(["H_robot", `ωn ${fmt(hr.wn_hz, 2)} Hz, ζ ${fmt(hr.zeta, 2)}, delay ${ms(hr.delay_s)}` +
+      ` (model ${fmt(mr.wn_hz, 2)} Hz, ${fmt(mr.zeta, 2)}, ${ms(mr.delay_s)})`]);
+    rows.push(["H_camera", `ωn ${fmt(hc.wn_hz, 2)} Hz, ζ ${fmt(hc.zeta, 2)}, delay ${ms(hc.delay_s)}`]);
+    rows.push(["camera-path delay", `${ms(n.camera_path_delay_s)} (model ${ms(mod.camera_path_delay_s)})`]);
+    rows.push(["camera-robot delay", ms(n.camera_robot_delay_s)]);
+    rows.push(["rod resonance", res.f_hz !== undefined
+      ? `${fmt(res.f_hz, 2)} Hz, ${fmt(res.peak_db, 1)} dB, Q ${fmt(res.q_factor, 1)}` +
+        ` (model ${fmt(mod.rod_resonance_hz, 2)} Hz)` : (res.error || "–")]);
+    const tl = n.tracking_loop || {}; const rl = n.robot_loop || {};
+    rows.push(["tracking loop", `${fit(tl.fit)}; ${marg(tl.margins)}`]);
+    rows.push(["robot PID loop", `${fit(rl.fit)}; ${marg(rl.margins)}`]);
+    const coh = n.coherence || {};
+    rows.push(["coherence mean", Object.entries(coh).map(([k, v]) => `${k} ${fmt(v.mean, 2)}`).join(", ")]);
+  }
+  $("ident-numbers").innerHTML = rows.map(([a, b]) => `<tr><td>${a}</td><td>${b}</td></tr>`).join("");
+}
+
+// proposal keys without a config field of their own (shown, not applied)
+const INFO_ONLY = new Set(["predictor.camera_robot_delay_intervals"]);
+
+function showProposals(prop) {
+  const box = $("ident-proposals");
+  box.innerHTML = "";
+  for (const [k, v] of Object.entries(prop)) {
+    const tr = document.createElement("tr");
+    const val = typeof v === "number" && !Number.isInteger(v) ? v.toPrecision(4) : String(v);
+    tr.innerHTML = INFO_ONLY.has(k) ? `<td></td><td>${k}</td><td>${val} (information)</td>`
+      : `<td><input type="checkbox" checked data-key="${k}" aria-label="apply ${k}"></td>` +
+        `<td>${k}</td><td>${val}</td>`;
+    box.appendChild(tr);
+  }
+  $("apply-proposals").disabled = !box.querySelector("input[data-key]");
+  $("apply-msg").textContent = "";
+}
+
+async function applyProposals() {
+  const keys = [...$("ident-proposals").querySelectorAll("input[data-key]:checked")]
+    .map((el) => el.dataset.key);
+  $("apply-msg").textContent = "";
+  if (!keys.length) { $("apply-msg").textContent = "nothing selected"; return; }
+  try {
+    const r = await api("POST", "/api/identify/apply", { keys });
+    const txt = Object.entries(r.config).map(([k, v]) => `${k} = ${fmt(v, 4)}`).join(", ");
+    $("apply-msg").textContent = `applied: ${txt}`;
+    flash("identification proposals applied", false);
+  } catch (e) {
+    $("apply-msg").textContent = `not applied (the previous configuration stays): ${e.message}`;
+  }
+}
+
+// log-frequency axis helpers; plot area inside margins
+const PAD = { l: 46, r: 10, t: 16, b: 22 };
+
+function bodeFrame(c, fmin, fmax, ymin, ymax, label, ticks) {
+  const ctx = c.getContext("2d"); const w = c.width; const h = c.height;
+  ctx.clearRect(0, 0, w, h);
+  const lx0 = Math.log10(fmin); const lx1 = Math.log10(fmax);
+  const X = (f) => PAD.l + (w - PAD.l - PAD.r) * (Math.log10(f) - lx0) / (lx1 - lx0);
+  const Y = (v) => PAD.t + (h - PAD.t - PAD.b) * (ymax - v) / (ymax - ymin);
+  ctx.font = "10px sans-serif"; ctx.lineWidth = 1;
+  for (let d = Math.floor(lx0); d <= Math.ceil(lx1); d++) {  // decades + 2, 5
+    for (const m of [1, 2, 5]) {
+      const f = m * 10 ** d;
+      if (f < fmin || f > fmax) continue;
+      ctx.strokeStyle = m === 1 ? "#3a424c" : "#262c34";
+      ctx.beginPath(); ctx.moveTo(X(f), PAD.t); ctx.lineTo(X(f), h - PAD.b); ctx.stroke();
+      ctx.fillStyle = "#9aa4ad"; ctx.fillText(`${f}`, X(f) - 6, h - 8);
+    }
+  }
+  for (const v of ticks) {
+    ctx.strokeStyle = "#262c34";
+    ctx.beginPath(); ctx.moveTo(PAD.l, Y(v)); ctx.lineTo(w - PAD.r, Y(v)); ctx.stroke();
+    ctx.fillStyle = "#9aa4ad"; ctx.fillText(`${+v.toFixed(2)}`, 2, Y(v) + 3);
+  }
+  ctx.fillStyle = "#c9d1d9"; ctx.fillText(label, PAD.l + 4, 11);
+  ctx.fillText("Hz", w - PAD.r - 14, h - 8);
+  ctx.strokeStyle = "#555"; ctx.strokeRect(PAD.l, PAD.t, w - PAD.l - PAD.r, h - PAD.t - PAD.b);
+  return { ctx, X, Y };
+}
+
+function niceTicks(lo, hi, n = 5) {
+  const step0 = (hi - lo) / n;
+  const mag = 10 ** Math.floor(Math.log10(step0));
+  const step = [1, 2, 5, 10].map((m) => m * mag).find((s) => s >= step0) || step0;
+  const out = [];
+  for (let v = Math.ceil(lo / step) * step; v <= hi + 1e-9; v += step) out.push(v);
+  return out;
+}
+
+function drawCurve(p, f, y, color, dash = []) {
+  const { ctx, X, Y } = p;
+  ctx.strokeStyle = color; ctx.setLineDash(dash); ctx.lineWidth = 1.5;
+  ctx.beginPath();
+  let n = 0; let pen = false;
+  for (let i = 0; i < f.length; i++) {
+    if (!(f[i] > 0) || y[i] === null || !Number.isFinite(y[i])) { pen = false; continue; }
+    if (pen) ctx.lineTo(X(f[i]), Y(y[i])); else ctx.moveTo(X(f[i]), Y(y[i]));
+    pen = true; n++;
+  }
+  ctx.stroke(); ctx.setLineDash([]); ctx.lineWidth = 1;
+  return n;
+}
+
+function range(arrays, pad) {
+  let lo = Infinity; let hi = -Infinity;
+  for (const a of arrays) for (const v of a) if (v !== null && Number.isFinite(v)) { lo = Math.min(lo, v); hi = Math.max(hi, v); }
+  if (!Number.isFinite(lo)) return [-1, 1];
+  if (hi - lo < 1e-6) { lo -= 1; hi += 1; }
+  return [lo - pad * (hi - lo), hi + pad * (hi - lo)];
+}
+
+const COLORS = { meas: "#58a6ff", fit: "#f0883e", model: "#8b949e" };
+
+function drawBode() {
+  const b = ident.bode.get(ident.key);
+  if (!b) return;
+  const f = b.f_hz;
+  const pos = f.filter((v) => v > 0);
+  const fmin = pos[0]; const fmax = pos[pos.length - 1];
+  const panels = [
+    ["bode-mag", "magnitude (dB)", "magnitude_db"],
+    ["bode-phase", "phase (deg)", "phase_deg"],
+  ];
+  let points = 0;
+  for (const [id, label, key] of panels) {
+    const series = [b[key]];
+    if (b.fit) series.push(b.fit[key]);
+    if (b.model) series.push(b.model[key]);
+    const [lo, hi] = key === "magnitude_db" ? range(series, 0.08) : range([b[key]], 0.08);
+    const p = bodeFrame($(id), fmin, fmax, lo, hi, label, niceTicks(lo, hi));
+    if (b.model) drawCurve(p, f, b.model[key], COLORS.model, [5, 4]);
+    if (b.fit) drawCurve(p, f, b.fit[key], COLORS.fit, [2, 2]);
+    const n = drawCurve(p, f, b[key], COLORS.meas);
+    $(id).dataset.points = n;
+    points = Math.max(points, n);
+    hoverLine(p, f, $(id));
+  }
+  const pc = bodeFrame($("bode-coh"), fmin, fmax, 0, 1.05, "coherence", [0, 0.5, 0.9, 1]);
+  $("bode-coh").dataset.points = drawCurve(pc, f, b.coherence, COLORS.meas);
+  hoverLine(pc, f, $("bode-coh"));
+  const box = $("bode");
+  box.dataset.drawn = ident.key;
+  box.dataset.points = points;
+  $("bode-legend").innerHTML =
+    `<span style="color:${COLORS.meas}">━ measured</span> ` +
+    (b.fit ? `<span style="color:${COLORS.fit}">┅ fitted (ωn ${fmt(b.fit.params.wn_hz, 2)} Hz, ` +
+      `ζ ${fmt(b.fit.params.zeta, 2)}, delay ${ms(b.fit.params.delay_s)})</span> ` : "") +
+    (b.model ? `<span style="color:${COLORS.model}">╌ configured model</span>` : "");
+}
+
+function hoverLine(p, f, c) {
+  const i = ident.hoverI;
+  if (i === null || !(f[i] > 0)) return;
+  const { ctx, X } = p;
+  ctx.strokeStyle = "#e6e6e6"; ctx.setLineDash([3, 3]);
+  ctx.beginPath(); ctx.moveTo(X(f[i]), PAD.t); ctx.lineTo(X(f[i]), c.height - PAD.b); ctx.stroke();
+  ctx.setLineDash([]);
+}
+
+function onBodeHover(ev) {
+  const b = ident.bode.get(ident.key);
+  if (!b) return;
+  const c = ev.currentTarget;
+  const x = ev.offsetX * c.width / c.clientWidth;  // CSS pixels -> canvas pixels
+  const f = b.f_hz;
+  const pos = f.filter((v) => v > 0);
+  const lx0 = Math.log10(pos[0]); const lx1 = Math.log10(pos[pos.length - 1]);
+  const fx = 10 ** (lx0 + (lx1 - lx0) * (x - PAD.l) / (c.width - PAD.l - PAD.r));
+  let best = null;
+  for (let i = 0; i < f.length; i++) {
+    if (f[i] > 0 && (best === null || Math.abs(Math.log(f[i] / fx)) < Math.abs(Math.log(f[best] / fx)))) best = i;
+  }
+  ident.hoverI = best;
+  const v = (a) => (a ? fmt(a[best], 2) : "–");
+  $("bode-readout").textContent = `f = ${fmt(f[best], 3)} Hz · |${b.system}| = ${v(b.magnitude_db)} dB` +
+    (b.fit ? ` (fit ${v(b.fit.magnitude_db)})` : "") + (b.model ? ` (model ${v(b.model.magnitude_db)})` : "") +
+    ` · phase ${v(b.phase_deg)}°` + (b.fit ? ` (fit ${v(b.fit.phase_deg)})` : "") +
+    ` · coherence ${v(b.coherence)}`;
+  drawBode();
 }
 
 // ------------------------------------------------------------------ plots
@@ -377,6 +663,9 @@ window.addEventListener("load", async () => {
     refreshCalibration();
   };
   $("identify").onclick = runIdentification;
+  $("bode-select").onchange = (e) => selectBode(e.target.value);
+  for (const id of ["bode-mag", "bode-phase", "bode-coh"]) $(id).addEventListener("mousemove", onBodeHover);
+  $("apply-proposals").onclick = applyProposals;
   $("identify-stop").onclick = async () => {
     try { await api("POST", "/api/identify/stop"); } catch (e) { flash(`stop: ${e.message}`); }
   };
@@ -386,6 +675,13 @@ window.addEventListener("load", async () => {
   try { await initModes(); await initSliders(); } catch (e) { flash(e.message); }
   refreshCalibration();
   initWizard();
+  try {  // a finished identification (e.g. before a reload) is shown again
+    const job = await api("GET", "/api/identify", undefined, false);
+    if (job.state === "done" || job.state === "stopped") {
+      $("ident-summary").textContent = job.summary || "";
+      loadIdentification();
+    }
+  } catch (_) { /* none */ }
   // the MJPEG stream reconnects if the loop restarted
   $("preview").onerror = () => setTimeout(() => {
     $("preview").src = `/api/preview.mjpg?r=${Date.now()}`;

@@ -234,3 +234,57 @@ def identify_bode(axis: Literal["x", "z"], system: Literal["S", "H_tot", "H_robo
         out["model"] = {"magnitude_db": (20 * np.log10(np.abs(h))).tolist(),
                         "phase_deg": np.degrees(np.unwrap(np.angle(h))).tolist()}
     return _finite(out)
+
+
+class ApplyIn(BaseModel):
+    """Which proposals of the last identification report to apply (all config keys when
+    ``keys`` is omitted)."""
+
+    keys: list[str] | None = None
+
+
+#: proposal keys that are informational only (no config field of their own)
+_INFO_ONLY = {"predictor.camera_robot_delay_intervals"}
+
+
+@router.post("/api/identify/apply", responses={
+    **AUTH_RESPONSES, 404: {"description": "no report yet"},
+    409: {"description": "refused by the loop"},
+    422: {"description": "unknown key or invalid value"}})
+def apply_proposals(request: Request, sup: SupervisorDep, _op: Operator,
+                    body: ApplyIn | None = None) -> dict:
+    """Apply the last identification's proposals (``section.field`` -> value) to the running
+    configuration, validated as a whole ``RigConfig``; the loop takes it (or refuses, 409,
+    and the previous configuration stays active)."""
+    from pydantic import ValidationError
+
+    from core.config import RigConfig, format_validation_error
+
+    job = _job(request)
+    if job is None or job.report is None:
+        raise HTTPException(404, detail="no identification report yet: run the identification")
+    prop = {k: v for k, v in (job.report.get("proposals") or {}).items() if k not in _INFO_ONLY}
+    keys = sorted(prop) if body is None or body.keys is None else body.keys
+    unknown = [k for k in keys if k not in prop]
+    if unknown:
+        raise HTTPException(422, detail=f"not a proposal of the last identification: "
+                                        f"{unknown}; one of {sorted(prop)}")
+    if not keys:
+        raise HTTPException(422, detail="no proposals to apply")
+    with sup.config_lock:  # read-modify-write of the running config
+        data = sup.config.model_dump()
+        for k in keys:
+            section, field = k.split(".", 1)
+            if section not in data or field not in data[section]:
+                raise HTTPException(422, detail=f"{k}: no such configuration key")
+            if prop[k] is None:
+                raise HTTPException(422, detail=f"{k}: the identification gave no value")
+            data[section][field] = prop[k]
+        try:
+            cfg = RigConfig.model_validate(data)
+        except ValidationError as err:
+            raise HTTPException(422, detail=format_validation_error(err, "proposal")) from None
+        loop_call(sup.apply_config, cfg)
+    return {"applied": {k: prop[k] for k in keys},
+            "config": {k: getattr(getattr(sup.config, k.split(".")[0]), k.split(".")[1])
+                       for k in keys}}

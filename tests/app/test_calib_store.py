@@ -64,3 +64,66 @@ def test_atomic_write_leaves_old_content_on_failure(tmp_path):
         atomic_write_text(p, 12345)  # not text: the write fails inside the temp file
     assert json.loads(p.read_text()) == {"v": 1}
     assert [f.name for f in tmp_path.iterdir()] == ["x.json"]
+
+
+#: the child: saves big calibrations (plus activations and roll-backs) in a tight loop
+_WRITER = r"""
+import sys
+from pathlib import Path
+from app.calib_store import CalibrationStore
+from core.config import CalibrationConfig
+
+store = CalibrationStore(Path(sys.argv[1]), CalibrationConfig())
+note = "x" * 400_000  # ~0.4 MB per version: each write takes a while
+print("ready", flush=True)
+i = 0
+while True:
+    i += 1
+    store.save(store.validate({"image_distance_px": 800.0 + i % 100}), note=f"{i} {note}")
+    if i % 3 == 0:
+        store.rollback()
+    elif i % 5 == 0:
+        store.activate(max(store.versions()) - 1)
+"""
+
+
+def test_kill_during_writes_leaves_nothing_half_written(tmp_path):
+    """SIGKILL a writer at random moments: after each kill a fresh store on the directory
+    loads, its active version parses and validates, every listed version parses and no
+    temp file is taken for a version."""
+    import os
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    rng = random.Random(7)
+    seen_versions = 0
+    for _ in range(5):
+        child = subprocess.Popen([sys.executable, "-c", _WRITER, str(tmp_path)], cwd=root,
+                                 env=env, stdout=subprocess.PIPE, text=True)
+        try:
+            assert child.stdout.readline().strip() == "ready"
+            time.sleep(rng.uniform(0.02, 0.3))
+        finally:
+            child.send_signal(signal.SIGKILL)
+            child.wait(10)
+        assert child.returncode == -signal.SIGKILL  # killed mid-loop, not finished
+        fresh = CalibrationStore(tmp_path, CalibrationConfig())
+        act = fresh.active()
+        CalibrationConfig.model_validate(act.model_dump())
+        assert act.version == fresh.active_version
+        listed = fresh.versions()
+        for v in listed:
+            assert fresh.get(v).version == v
+        assert [r["version"] for r in fresh.listing()] == listed
+        names = {p.name for p in fresh.dir.iterdir()}
+        versions = {f"v{v:04d}.json" for v in listed if v}
+        assert versions <= names
+        assert all(n in versions or n == "active.json" or n.endswith(".tmp") for n in names)
+        seen_versions = max(seen_versions, len(listed))
+    assert seen_versions > 3  # the writer did write (the kills were during real work)

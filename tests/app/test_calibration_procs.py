@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from types import SimpleNamespace
 
@@ -22,6 +23,7 @@ class FakeSupervisor:
         self.config = cfg
         self.applied = []
         self.refuse = refuse
+        self.config_lock = threading.RLock()
 
     def apply_config(self, cfg):
         from app.supervisor import CommandRefused
@@ -113,3 +115,39 @@ def test_early_stop_with_too_little_data_fails_with_a_reason(client):
     st = client.post("/api/identify/stop", headers=H).json()
     assert st["state"] == "failed" and "1024" in st["error"]
     assert client.post("/api/identify/stop", headers=H).status_code == 409
+
+
+def _run_identification(client, **body):
+    r = client.post("/api/identify", json={"duration_s": 25, "axes": "x", **body}, headers=H)
+    assert r.status_code == 202
+    end = time.monotonic() + 120
+    while client.get("/api/identify").json()["state"] == "running":
+        assert time.monotonic() < end
+        time.sleep(0.2)
+    assert client.get("/api/identify").json()["state"] == "done"
+
+
+def test_apply_proposals_validated_and_refusal_keeps_the_config(client):
+    sup = client.app_state.supervisor
+    assert client.post("/api/identify/apply", json={}, headers=H).status_code == 404
+    _run_identification(client)
+    prop = client.get("/api/identify/report").json()["proposals"]
+    before = sup.config
+    assert client.post("/api/identify/apply", json={}).status_code == 401
+    r = client.post("/api/identify/apply", json={"keys": ["robot.nope"]}, headers=H)
+    assert r.status_code == 422 and "robot.nope" in r.json()["detail"]
+    sup.refuse = True
+    r = client.post("/api/identify/apply", json={}, headers=H)
+    assert r.status_code == 409 and sup.config is before  # previous state kept
+    sup.refuse = False
+    r = client.post("/api/identify/apply", json={"keys": ["predictor.camera_robot_delay_s"]},
+                    headers=H)
+    assert r.status_code == 200, r.text
+    assert sup.config.predictor.camera_robot_delay_s == pytest.approx(
+        prop["predictor.camera_robot_delay_s"])
+    assert sup.config.robot.plant_wn_hz == before.robot.plant_wn_hz  # not asked for
+    r = client.post("/api/identify/apply", headers=H)  # no body: every config proposal
+    assert r.status_code == 200, r.text
+    assert set(r.json()["applied"]) == set(prop) - {"predictor.camera_robot_delay_intervals"}
+    assert sup.config.robot.plant_zeta == pytest.approx(prop["robot.plant_zeta"])
+    assert sup.config.robot.plant_delay_s == pytest.approx(prop["robot.plant_delay_s"])

@@ -1,0 +1,167 @@
+"""The calibration wizard and the identification in the operator page (Debian's Chromium via
+Playwright) against a served appliance on the real runtime (simulated rig): one calibration
+procedure run from the page (result with value and quality shown, stored as a new version
+that the version list shows, rolled back from the page) and one short identification (the
+Bode plots drawn on the canvases, the fitted numbers and proposals shown, the proposals
+applied through the authenticated API). A screenshot goes to test-output/."""
+
+from __future__ import annotations
+
+import json
+import sys
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/app helpers
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the launch settings of test_ui
+
+from app_helpers import ServedApp, make_settings, wait_for
+from test_ui import ARGS, CHROMIUM, OUT
+
+from app.api import create_app
+from core.config import load_config
+
+pytestmark = pytest.mark.browser
+
+
+def api(url: str, path: str) -> dict:
+    with urllib.request.urlopen(url + path, timeout=10) as r:
+        return json.loads(r.read())
+
+
+@pytest.fixture(scope="module")
+def appliance(tmp_path_factory):
+    settings = make_settings(tmp_path_factory.mktemp("calui"))
+    app = create_app(settings, load_config())  # the real core.runtime.RigRuntime
+    with ServedApp(app) as served:
+        wait_for(lambda: app.state.supervisor.latest_telemetry is not None, 60)
+        yield served, settings
+
+
+@pytest.fixture(scope="module")
+def page(appliance):
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} missing: the README's test command installs it")
+    from playwright.sync_api import sync_playwright
+
+    served, settings = appliance
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        pg = browser.new_page(viewport={"width": 1280, "height": 900})
+        errors: list[str] = []
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        pg.goto(f"{served.url}/#token={settings.operator_token}")
+        pg.js_errors = errors
+        yield pg
+        browser.close()
+
+
+def test_calibration_step_and_rollback(appliance, page):
+    served, _ = appliance
+    page.wait_for_selector('#wizard button[data-proc="image-distance"]', timeout=15000)
+    assert page.is_checked("#calib-save")
+    page.click('#wizard button[data-proc="image-distance"]')
+    page.wait_for_selector('#calib-result[data-procedure="image-distance"]', timeout=20000)
+    res = page.locator("#calib-result")
+    assert res.get_attribute("data-accepted") == "true", res.text_content()
+    value = json.loads(res.get_attribute("data-value"))
+    text = res.text_content()
+    assert "ACCEPTED" in text and "image_distance_px" in text and "quality" in text
+    assert f"{value:.4f}" in text  # the value itself is shown
+    truth = load_config().camera.image_distance_px  # the simulated camera's own
+    assert abs(value - truth) / truth < 0.02
+    # stored as version 1, active, in the page's version list and in the store
+    assert res.get_attribute("data-saved-version") == "1"
+    page.wait_for_selector('#calib-versions li[data-version="1"].active', timeout=10000)
+    cal = api(served.url, "/api/calibration")
+    assert cal["active"]["version"] == 1
+    assert cal["active"]["image_distance_px"] == pytest.approx(value)
+    wait_for(lambda: api(served.url, "/api/status")["calibration_version"] == 1, 15)
+    # roll back from the page: version 0 active again, version 1 still listed (activatable)
+    page.click("#rollback")
+    page.wait_for_selector('#calib-versions li[data-version="0"].active', timeout=10000)
+    assert api(served.url, "/api/calibration")["active"]["version"] == 0
+    page.wait_for_selector('#calib-versions li[data-version="1"] button', timeout=5000)
+    page.click('#calib-versions li[data-version="1"] button')
+    page.wait_for_selector('#calib-versions li[data-version="1"].active', timeout=10000)
+    assert api(served.url, "/api/calibration")["active"]["version"] == 1
+    assert not page.js_errors, page.js_errors
+
+
+def test_identification_draws_the_bode_plots(appliance, page):
+    served, _ = appliance
+    page.fill("#ident-duration", "25")  # simulated seconds: 1250 samples at 50 Hz
+    page.select_option("#ident-axes", "x")
+    page.click("#identify")
+    try:
+        page.wait_for_function(
+            "Number(document.getElementById('bode').dataset.points || 0) > 100", timeout=45000)
+    except Exception as err:
+        raise AssertionError(f"no Bode plot; page says {page.text_content('#calib-msg')!r}, "
+                             f"API {api(served.url, '/api/identify')}") from err
+    assert page.get_attribute("#bode", "data-drawn") == "x/H_robot"
+    bode = api(served.url, "/api/identify/bode/x/H_robot")
+    drawable = sum(f > 0 and m is not None
+                   for f, m in zip(bode["f_hz"], bode["magnitude_db"], strict=True))
+    assert int(page.get_attribute("#bode", "data-points")) == drawable  # every point drawn
+    # every canvas has drawn pixels: the measured curve colour appears in magnitude/phase
+    for cid in ("bode-mag", "bode-phase", "bode-coh"):
+        lit = page.evaluate(f"""() => {{
+            const c = document.getElementById('{cid}');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let blue = 0, any = 0;
+            for (let i = 0; i < d.length; i += 4) {{
+                if (d[i + 3] > 0) any++;
+                if (d[i + 2] > 200 && d[i] < 140 && d[i + 3] > 100) blue++;
+            }}
+            return [any, blue, c.toDataURL().length];
+        }}""")
+        assert lit[0] > 2000 and lit[1] > 100 and lit[2] > 5000, (cid, lit)
+    # the selector offers every identified system of the axis; switching redraws
+    opts = page.eval_on_selector_all("#bode-select option", "os => os.map(o => o.value)")
+    assert set(opts) == {"x/S", "x/H_tot", "x/H_robot", "x/H_camera"}
+    page.select_option("#bode-select", "x/H_camera")
+    page.wait_for_function("document.getElementById('bode').dataset.drawn === 'x/H_camera'")
+    # hover read-out
+    mag = page.locator("#bode-mag")
+    mag.scroll_into_view_if_needed()
+    box = mag.bounding_box()
+    mag.hover(position={"x": box["width"] * 0.5, "y": box["height"] * 0.5})
+    page.wait_for_function(
+        "document.getElementById('bode-readout').textContent.startsWith('f = ')", timeout=5000)
+    readout = page.text_content("#bode-readout")
+    assert "f = " in readout and "Hz" in readout and "coherence" in readout, readout
+    # the fitted numbers and the proposals
+    numbers = page.text_content("#ident-numbers")
+    for word in ("H_robot", "ωn", "ζ", "rod resonance", "PM", "GM"):
+        assert word in numbers, (word, numbers)
+    rep = api(served.url, "/api/identify/report")
+    assert "predictor.camera_robot_delay_s" in page.text_content("#ident-proposals")
+    OUT.mkdir(exist_ok=True)
+    page.screenshot(path=str(OUT / "calibration_identification.png"), full_page=True)
+    assert (OUT / "calibration_identification.png").stat().st_size > 10_000
+    # apply the proposals (authenticated API). All of them: the real loop refuses the robot
+    # model while running (needs a restart), the page says so, nothing changes
+    prop = rep["proposals"]
+    before = api(served.url, "/api/config")
+    page.click("#apply-proposals")
+    page.wait_for_function("document.getElementById('apply-msg').textContent.length > 0",
+                           timeout=15000)
+    msg = page.text_content("#apply-msg")
+    assert msg.startswith("not applied") and "robot" in msg, msg
+    assert api(served.url, "/api/config") == before
+    # the predictor's delay alone: taken by the running loop
+    for key in ("robot.plant_wn_hz", "robot.plant_zeta", "robot.plant_delay_s"):
+        page.uncheck(f'#ident-proposals input[data-key="{key}"]')
+    page.click("#apply-proposals")
+    page.wait_for_function(
+        "document.getElementById('apply-msg').textContent.startsWith('applied')", timeout=15000)
+    cfg = api(served.url, "/api/config")
+    assert cfg["predictor"]["camera_robot_delay_s"] == pytest.approx(
+        prop["predictor.camera_robot_delay_s"])
+    assert cfg["predictor"]["camera_robot_delay_s"] != before["predictor"][
+        "camera_robot_delay_s"]
+    assert cfg["robot"] == before["robot"]
+    assert not page.js_errors, page.js_errors
