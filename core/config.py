@@ -298,6 +298,9 @@ class VisionConfig(_Model):
     pose_correct_border: bool = True
     pose_correct_ccd_rotation: bool = True
     pose_correct_sphere: bool = True
+    # motion blur smears the ball into a stadium (m00 too large, the ball seems nearer):
+    # the focus m00 is replaced by the disc area from m00 and the across-path second moment
+    pose_correct_blur: bool = True
 
 
 class KalmanConfig(_Model):

@@ -260,14 +260,21 @@ class _Timer:
         self.wall.append(time.perf_counter() - w0)
         return out
 
-    def summary(self) -> dict:
+    def summary(self, reps: int = 1) -> dict:
+        """Medians and p99 over every call; with ``reps`` > 1 (the same frames timed ``reps``
+        times, in the same order) also the p99 over frames of each frame's best wall time
+        across the repetitions (``p99_best_ms``): a frame slowed by another process in one
+        repetition is not slow in all of them, while a frame that is costly to process is."""
+        nan = float("nan")
         if not self.wall:
-            return {"n": 0, "median_ms": float("nan"), "p99_ms": float("nan"),
-                    "cpu_median_ms": float("nan"), "cpu_p99_ms": float("nan")}
+            return {"n": 0, "median_ms": nan, "p99_ms": nan, "cpu_median_ms": nan,
+                    "cpu_p99_ms": nan, "p99_best_ms": nan}
         w, c = np.array(self.wall) * 1e3, np.array(self.cpu) * 1e3
+        best = w.reshape(reps, -1).min(axis=0) if reps > 1 and len(w) % reps == 0 else w
         return {"n": len(w), "median_ms": float(np.median(w)),
                 "p99_ms": float(np.percentile(w, 99)), "cpu_median_ms": float(np.median(c)),
-                "cpu_p99_ms": float(np.percentile(c, 99))}
+                "cpu_p99_ms": float(np.percentile(c, 99)),
+                "p99_best_ms": float(np.percentile(best, 99)), "reps": reps}
 
 
 def _sbd() -> cv2.SimpleBlobDetector:
@@ -343,7 +350,7 @@ def _time_pipelines(cfg: RigConfig, frames: list[RenderedFrame], reps: int) -> d
             timers["simple_blob_detector"](det.detect, fr.image)
             timers["hough_circles"](hough, fr.image)
             timers["inrange_findcontours"](floor, fr.image)
-    out = {k: t.summary() for k, t in timers.items()}
+    out = {k: t.summary(reps) for k, t in timers.items()}
     sbd = out["simple_blob_detector"]["median_ms"]
     out["ratio_full_vs_sbd"] = out["ours_full_frame"]["median_ms"] / sbd
     out["ratio_roi_vs_sbd"] = out["ours_roi"]["median_ms"] / sbd
@@ -371,8 +378,12 @@ def run(cfg: RigConfig, quick: bool = False) -> dict:
     print(f"  ratio ROI/SimpleBlobDetector  {speed['ratio_roi_vs_sbd']:.3f} (target <= 0.1)")
     print(f"  ratio full/HoughCircles       {speed['ratio_full_vs_hough']:.3f}")
     print(f"  ratio full/inRange+findContours (floor) {speed['ratio_full_vs_floor']:.3f}")
-    print(f"  full-pipeline p99 {speed['ours_full_frame']['p99_ms']:.3f} ms wall,"
-          f" {speed['ours_full_frame']['cpu_p99_ms']:.3f} ms CPU (target < 2 ms)")
+    sf = speed["ours_full_frame"]
+    print(f"  full-pipeline p99 {sf['p99_ms']:.3f} ms wall, {sf['cpu_p99_ms']:.3f} ms CPU,"
+          f" {sf['p99_best_ms']:.3f} ms per-frame best of {sf['reps']} runs (target < 2 ms;"
+          f" floor inRange+findContours p99 {speed['inrange_findcontours']['p99_ms']:.3f} ms"
+          f" wall, best of {sf['reps']}:"
+          f" {speed['inrange_findcontours']['p99_best_ms']:.3f} ms)")
     n = 40 if quick else 300
     t0 = time.perf_counter()
     acc = evaluate_rallies(cfg, n, seed=1)

@@ -35,6 +35,7 @@ from core.vision.classify import ColourLUT, HsvThreshold, check_image, load_clas
 from core.vision.features import (
     Circle,
     blob_features,
+    deblurred_area,
     hull_circle,
     single_set_ok,
     visible_outline_circle,
@@ -319,6 +320,11 @@ class VisionPipeline:
                                      row_c=c.row_c, w_bb_px=2 * c.radius_px,
                                      h_bb_px=2 * c.radius_px)
                 truncated = True
+            elif self.vcfg.pose_correct_blur and ref.labels is not None:
+                a = deblurred_area((ref.labels == ref.label).astype(np.uint8))
+                if a is not None and a < raw.m00:
+                    feats = BallFeatures(m00=a, col_c=raw.col_c, row_c=raw.row_c,
+                                         w_bb_px=raw.w_bb_px, h_bb_px=raw.h_bb_px)
             out = FocusResult(
                 features=feats, trace_id=res.focus.id, chi2=res.focus.chi2,
                 n_images=len(res.focus.points), roi_used=roi_used, t_capture_s=t_s,

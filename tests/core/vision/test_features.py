@@ -82,3 +82,33 @@ def test_circle_through_outline_cut_by_border():
     assert c.radius_px == pytest.approx(20, abs=0.7)
     # the truncated m00 underestimates the area badly; the circle does not
     assert b.m00 < 0.8 * math.pi * 20**2
+
+
+def _stadium(r: float, length: float, angle_deg: float) -> np.ndarray:
+    """A disc of radius r swept over ``length`` px at ``angle_deg`` (supersampled)."""
+    ss = 8
+    n = 160 * ss
+    yy, xx = np.mgrid[0:n, 0:n] / ss + 0.5 / ss
+    d = np.array([math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))])
+    px, py = xx - 80, yy - 80
+    t = np.clip(px * d[0] + py * d[1], -length / 2, length / 2)
+    inside = (px - t * d[0]) ** 2 + (py - t * d[1]) ** 2 <= r * r
+    cover = inside.reshape(160, ss, 160, ss).mean(axis=(1, 3))
+    return (cover >= 0.5).astype(np.uint8)
+
+
+@pytest.mark.parametrize(("r", "length", "angle"), [(6, 6, 0), (6, 12, 30), (10, 10, 70),
+                                                    (15, 20, 100)])
+def test_deblurred_area_recovers_the_disc_of_a_streak(r, length, angle):
+    from core.vision.features import deblurred_area
+
+    m = _stadium(r, length, angle)
+    assert m.sum() > 1.2 * math.pi * r * r  # the streak is much larger than the ball
+    assert deblurred_area(m) == pytest.approx(math.pi * r * r, rel=0.06)
+
+
+def test_deblurred_area_leaves_a_round_set_alone():
+    from core.vision.features import deblurred_area
+
+    assert deblurred_area(_stadium(8, 0, 0)) is None  # round: nothing to correct
+    assert deblurred_area(np.zeros((5, 5), np.uint8)) is None
