@@ -214,6 +214,20 @@ def closed_loop(h_plant: np.ndarray, c: np.ndarray) -> np.ndarray:
     return l_ / (1.0 + l_)
 
 
+def position_feedback_closed_loop(h_plant: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The robot position loop as ``core.control.robot_pid`` implements it (seed Fig. 12):
+    the setpoint is the fed-back position plus the controller output, u = r + C (t - r), so
+    r = H u gives H_cl = H C / (1 - H + H C); its loop gain is L = H (C - 1)."""
+    return h_plant * c / (1.0 - h_plant + h_plant * c)
+
+
+def robot_pid_lead(f_hz: np.ndarray, p: float, d_hz: float, rolloff: float) -> np.ndarray:
+    """C(j w) = P (1 + j w / wd) / (1 + j w / (rolloff wd)), wd = 2 pi D: the lead of
+    ``core.control.robot_pid.RobotPID`` (its default form, no explicit integral)."""
+    jf = 1j * np.asarray(f_hz, dtype=np.float64)
+    return p * (1.0 + jf / d_hz) / (1.0 + jf / (rolloff * d_hz))
+
+
 def pd_controller(f_hz: np.ndarray, p: float, d_hz: float) -> np.ndarray:
     """C(j w) = P (1 + j w / (2 pi D)), D the derivative corner in Hz (seed's P, D [Hz])."""
     return p * (1.0 + 1j * np.asarray(f_hz) / d_hz)

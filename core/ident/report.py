@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from core.config import RigConfig
+from core.control.robot_pid import DEFAULT_ROLLOFF
 from core.ident.experiment import Recording
 from core.ident.fits import (
     closed_loop,
@@ -36,7 +37,8 @@ from core.ident.fits import (
     fit_delay,
     fit_second_order,
     pd_controller_discrete,
-    pid_controller,
+    position_feedback_closed_loop,
+    robot_pid_lead,
     second_order_response,
 )
 from core.ident.margins import loop_margins
@@ -81,14 +83,27 @@ def _coh_stats(fr: FrequencyResponse, band: tuple[float, float]) -> dict:
             "fraction_above_0.9": float(np.mean(g > 0.9))}
 
 
+def _robot_controller(f: np.ndarray, ctl) -> np.ndarray:
+    """The robot PID as the product runs it (core.control.robot_pid: fed-back position plus
+    a lead; the seed's I term is off there, see its docstring)."""
+    return robot_pid_lead(f, ctl.pid_p, ctl.pid_d_hz, DEFAULT_ROLLOFF)
+
+
 def closed_loop_numbers(f: np.ndarray, h: np.ndarray, c: np.ndarray, name: str,
-                        band: tuple[float, float] = CLOSED_LOOP_BAND_HZ) -> dict:
-    cl = closed_loop(h, c)
+                        band: tuple[float, float] = CLOSED_LOOP_BAND_HZ, *,
+                        position_feedback: bool = False) -> dict:
+    """Second-order fit and margins of the loop closed around plant h with controller c:
+    unity feedback H C / (1 + H C), or with ``position_feedback`` the robot PID's form
+    H C / (1 - H + H C) (loop gain H (C - 1))."""
+    if position_feedback:
+        cl, loop = position_feedback_closed_loop(h, c), h * (c - 1.0)
+    else:
+        cl, loop = closed_loop(h, c), h * c
     fr = FrequencyResponse(name, f, cl, np.ones_like(f))
     fit = fit_second_order(fr, band)
     out = {"fit": fit.as_dict()}
     try:
-        out["margins"] = loop_margins(f, h * c).as_dict()
+        out["margins"] = loop_margins(f, loop).as_dict()
     except ValueError as err:
         out["margins"] = {"error": str(err)}
     return out
@@ -138,8 +153,8 @@ def analyse_axis(rec: Recording, axis: str, cfg: RigConfig,
         f[m], h_tot.h[m], pd_controller_discrete(f[m], p, dh, 1.0 / rec.rate_hz), "tracking")
     num["tracking_loop"]["controller"] = {"P": p, "D_hz": dh}
     num["robot_loop"] = closed_loop_numbers(
-        f[m], h_rob.h[m], pid_controller(f[m], ctl.pid_p, ctl.pid_i_hz, ctl.pid_d_hz),
-        "robot PID", ROBOT_LOOP_BAND_HZ)
+        f[m], h_rob.h[m], _robot_controller(f[m], ctl), "robot PID", ROBOT_LOOP_BAND_HZ,
+        position_feedback=True)
     return AxisResult(axis, {"S": sens, "H_tot": h_tot, "H_robot": h_rob,
                              "H_camera": h_cam}, num)
 
@@ -164,9 +179,8 @@ def model_numbers(cfg: RigConfig, axis: str, f: np.ndarray) -> dict:
                                                          cfg.camera.frame_period_s),
             "tracking model"),
         "robot_loop": closed_loop_numbers(
-            f[m], mr["H_robot"][m],
-            pid_controller(f[m], ctl.pid_p, ctl.pid_i_hz, ctl.pid_d_hz), "robot model",
-            ROBOT_LOOP_BAND_HZ),
+            f[m], mr["H_robot"][m], _robot_controller(f[m], ctl), "robot model",
+            ROBOT_LOOP_BAND_HZ, position_feedback=True),
         "H_robot": {"wn_hz": cfg.robot.plant_wn_hz, "zeta": cfg.robot.plant_zeta,
                     "delay_s": cfg.robot.plant_delay_s},
         "rod_resonance_hz": cfg.robot.rod_resonance_hz,
