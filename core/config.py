@@ -286,7 +286,7 @@ class VisionConfig(_Model):
     classifier_path: str = "colour_lut_sim.npz"
     hsv_lo: tuple[int, int, int] = (3, 110, 70)
     hsv_hi: tuple[int, int, int] = (24, 255, 255)
-    search_decimation: Annotated[int, Field(ge=1, le=8)] = 2
+    search_decimation: Annotated[int, Field(ge=1, le=8)] = 3
     max_blob_fraction: Annotated[float, Field(gt=0, le=1)] = 0.25
     max_candidates: Annotated[int, Field(ge=1, le=64)] = 8
     fit_window: Annotated[int, Field(ge=4, le=50)] = 8

@@ -5,10 +5,15 @@ Per image:
    half-size roi_half_size_seed_px s (+ the ball's radius) around the trace's predicted
    position, otherwise the whole frame; either is classified decimated by
    ``search_decimation`` (every n-th pixel, with the table pooled to 5 bits) and each
-   coarse blob is refined at full resolution (full table) in its padded bounding box;
-2. single-set criteria on each full-resolution blob (``core.vision.features``); a blob cut
+   coarse blob (``coarse_boxes``: outer contours only) is refined at full resolution (full
+   table) in its padded bounding box, keeping every pixel set found there;
+2. single-set criteria on each full-resolution blob (``core.vision.features``); sets that
+   pass them only at the track floor (TracerConfig.track_m00_factor) are offered to the
+   tracer as not ``full`` (they extend traces, never measure the focus); a blob cut
    by the image border is judged on the circle through its visible outline (and, with
    ``pose_correct_border``, that circle replaces its m00/centroid in the focus features);
+   with ``pose_correct_blur`` an elongated focus set (motion blur) is measured by the
+   disc area from its second moments (``deblurred_area``);
    likewise a focus blob that fills less than OCCLUDED_FILL of the circle through its
    convex hull (partly hidden by a foreground object) is measured by that circle;
 3. the tracer links candidates into traces and names the focus.
@@ -108,7 +113,9 @@ def _coarse_of(c: ColourLUT | HsvThreshold) -> ColourLUT | HsvThreshold:
 
 
 class VisionPipeline:
-    """Stateful per-camera vision sensor (one instance per image stream)."""
+    """Stateful per-camera vision sensor (one instance per image stream). The ROI is searched
+    only while the confirmed focus was seen in the previous image; otherwise the whole
+    frame."""
 
     def __init__(self, cfg: RigConfig):
         self.width = cfg.camera.width_px

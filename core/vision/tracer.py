@@ -13,6 +13,9 @@ Criteria (TracerConfig; seed pixels scaled by s = lambda_p / 366 at run time):
            (times the number of images since the trace was last seen), and (beyond the
            seed) the area within MIN_AREA_RATIO..MAX_AREA_RATIO of the last one;
 * length:  the current segment has >= min_trace_length points (seed: "length > 3");
+           points may come from sets that pass the single-set criteria only at the track
+           floor (``Candidate.full`` False); the focus is taken only on an image whose
+           set is full, and a focus whose new set is not full coasts (no measurement);
 * age:     only points younger than max_trace_age_s (seed: 600 ms) take part in the fit.
            The seed kills a trace that old; our launcher's slow serves fly longer than
            600 ms, so here the age bounds a sliding window instead;
@@ -34,7 +37,9 @@ Criteria (TracerConfig; seed pixels scaled by s = lambda_p / 366 at run time):
            ``approach_compensation`` each v_i is first rescaled to the current distance,
            v_i Y_i / Y_now, with Y_i from a straight-line fit of 1/sqrt(m00_i) ~ Y_i, which
            removes that bend (the criteria stay loose on purpose for the camera's own
-           motion);
+           motion). Every approaching fit is compensated, also a short window's noisy
+           one: uncompensated, a rising far ball's image acceleration is cut by
+           ~2 dZ/dt |dY/dt| / (g Y) and fails the gravity test at 4 points;
 * bounce:  at the table the vertical velocity flips, the parabola breaks. A new point that
            lies more than ``BOUNCE_SIGMA`` sigma ABOVE the segment's prediction (smaller
            row), on its horizontal course and of the same size, starts a new quadratic

@@ -182,7 +182,8 @@ def test_ball_beside_a_large_look_alike_is_still_found(cfg):
     cv2.circle(img, (300, 240), 40, ORANGE, -1)
     cv2.circle(img, (300 + 40 + 2 + 6, 240), 6, ORANGE, -1)
     pipe = VisionPipeline(cfg)
-    coarse_mask = pipe._coarse.classify(img[::2, ::2])
+    d = cfg.vision.search_decimation
+    coarse_mask = pipe._coarse.classify(np.ascontiguousarray(img[::d, ::d]))
     n_coarse = cv2.connectedComponents(coarse_mask, connectivity=8)[0] - 1
     assert n_coarse == 1  # merged when decimated
     cands = pipe._full_candidates(img)
