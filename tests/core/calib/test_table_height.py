@@ -1,5 +1,7 @@
 """Z_table from bounces (truth: table.z_surface_m of the simulator; the recorded tracks)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -7,7 +9,7 @@ from core.calib.result import CalibrationError
 from core.calib.table_height import table_height, tracks_from_csv
 from core.sim.launcher import Launcher
 
-DATA = "/work/shared/data/launcher_tracks.csv"
+DATA = Path(__file__).resolve().parents[4] / "shared" / "data" / "launcher_tracks.csv"
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +33,7 @@ def test_simulated_bounces_give_the_table_within_1_cm(sim_tracks):
     assert res.details["n_bounces"] >= 5
 
 
-@pytest.mark.skipif(not __import__("os").path.exists(DATA), reason="recorded tracks absent")
+@pytest.mark.skipif(not DATA.is_file(), reason="recorded tracks absent")
 def test_recorded_tracks_give_the_documented_table_height():
     res = table_height(tracks_from_csv(DATA), 0.020)
     assert res.accepted, res.reason

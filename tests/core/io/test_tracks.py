@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from core.io.tracks import MIN_SAMPLES, Track, TrackFileError, read_tracks, write_tracks
 
-RECORDED = Path("/work/shared/data/launcher_tracks.csv")
+RECORDED = Path(__file__).resolve().parents[4] / "shared" / "data" / "launcher_tracks.csv"
 HEADER = "track_id,t,x,y,z\n"
 
 

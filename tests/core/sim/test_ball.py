@@ -259,7 +259,7 @@ def test_landing_search_scalar_and_vectorised_agree(rig):
     np.testing.assert_allclose(tr.state_at(tl[0]).pos_m[:2], xy[:, 0] + [5.0, 0], atol=1e-6)
 
 
-RECORDED = Path("/work/shared/data/launcher_tracks.csv")
+RECORDED = Path(__file__).resolve().parents[4] / "shared" / "data" / "launcher_tracks.csv"
 
 
 def _fit_flight(p: BallPhysics, t: np.ndarray, xyz: np.ndarray):
