@@ -330,6 +330,9 @@ class EkfConfig(_Model):
     the prior counted bounce_prior_weight times, clamped to [*_min, *_max]).
     q_*: process-noise spectral densities (white acceleration / parameter random walk;
     q_drag_ps is relative: var(k_d) grows by q_drag_ps k_d0^2 per second).
+    min_measurements: accepted observations before the first impact prediction (overrides
+    predictor.min_measurements: the two-point start already gives a velocity, and an earlier
+    first setpoint matters more to the slow robot than that prediction's larger error).
     """
 
     air_density_kgpm3: Pos = 1.2
@@ -355,6 +358,7 @@ class EkfConfig(_Model):
     q_drag_ps: NonNeg = 0.01
     q_lift_ps3: NonNeg = 0.05
     init_vel_sigma_mps: Pos = 3.0
+    min_measurements: Annotated[int, Field(ge=2, le=50)] = 2
     integrate_step_s: Annotated[float, Field(gt=0, le=0.05)] = 0.02
     horizon_s: Pos = 2.0
 
@@ -409,6 +413,14 @@ class ControlConfig(_Model):
     # (core.control.robot_pid). With the safety limiter on the setpoints the vision-side PID
     # winds up (~45 % overshoot on a 0.25 m step), so the direct setpoint is the default.
     impact_through_pid: bool = False
+    # prediction modes: prior spread of impact points about the park position (x, z), m;
+    # the target is the posterior mean park + S0 (S0 + C)^-1 (impact - park) with the
+    # impact's covariance C (an uncertain early prediction moves the paddle part way);
+    # 0 = off (the impact as it is). Defaults: of the order of the workspace half-extent
+    # (x +-0.75 m, z -0.10..0.60 m about park z = 0.20); the truth (oracle) has no C, so it
+    # is unaffected
+    impact_prior_sigma_x_m: NonNeg = 0.5
+    impact_prior_sigma_z_m: NonNeg = 0.4
     pid_p: Pos = 1.0
     pid_i_hz: Pos = 0.45
     pid_d_hz: Pos = 0.75

@@ -15,6 +15,10 @@ Modes (SPEC section 5):
                     with the same robot model and limiter, 60 random targets with 0.2-0.7 s
                     to go: 77 % reached within the paddle square directly, 42 % through the
                     PID (it winds up against the limiter's acceleration bound).
+                    With ``control.impact_prior_sigma_*`` the predicted (x, z) is first
+                    combined with a prior N(park, S0) over where balls cross, using the
+                    prediction's covariance C: target = park + S0 (S0 + C)^-1 (impact -
+                    park) -- an uncertain early estimate moves the paddle part of the way.
                     The hit command is timed from the predicted impact time and the stroke
                     latency (``core.control.hit``).
                     After the predicted impact has passed the paddle returns to park.
@@ -198,6 +202,25 @@ class Controller:
             self.hit_timer.reset()
             return self.park, None
         # setpoint = predicted impact (x, z) on the impact plane (y = park depth, ~0)
-        target = np.array([last.x_m, self.park[1], last.z_m])
+        x_m, z_m = self._shrunk(last)
+        target = np.array([x_m, self.park[1], z_m])
         hit = self.hit_timer.update(last, inp.now_s)
         return target, hit
+
+    def _shrunk(self, imp: Impact) -> tuple[float, float]:
+        """Posterior mean of the impact point given a prior N(park, S0) over where balls
+        cross, S0 = diag(sigma_x^2, sigma_z^2) (``control.impact_prior_sigma_*``), and the
+        prediction N(impact, C):  m = park + S0 (S0 + C)^-1 (impact - park).
+        Without C, or with the prior off, the prediction itself."""
+        c = self.cfg.control
+        cov = imp.covariance
+        if cov is None or c.impact_prior_sigma_x_m <= 0 or c.impact_prior_sigma_z_m <= 0:
+            return imp.x_m, imp.z_m
+        cov = np.asarray(cov, dtype=np.float64)
+        if cov.shape != (2, 2) or not np.all(np.isfinite(cov)):
+            return imp.x_m, imp.z_m
+        s0 = np.diag([c.impact_prior_sigma_x_m ** 2, c.impact_prior_sigma_z_m ** 2])
+        d = np.array([imp.x_m - self.park[0], imp.z_m - self.park[2]])
+        # m = park + S0 (S0 + C)^-1 d
+        m = s0 @ np.linalg.solve(s0 + cov, d)
+        return float(self.park[0] + m[0]), float(self.park[2] + m[1])

@@ -122,9 +122,13 @@ class Predictor(ABC):
         self._ingest(obs, tag)
         self._n_accepted += 1
         self._t_accepted = t
-        enough = self._n_accepted >= self.cfg.predictor.min_measurements
+        enough = self._n_accepted >= self.min_measurements()
         self._impact = self._predict_impact() if enough else None
         return self._impact
+
+    def min_measurements(self) -> int:
+        """Accepted observations of a ball before the first impact prediction."""
+        return self.cfg.predictor.min_measurements
 
     def _start_over(self) -> None:
         self._n_accepted = 0

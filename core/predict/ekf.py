@@ -200,6 +200,10 @@ class EkfPredictor(Predictor):
         super().__init__(cfg)
 
     # ------------------------------------------------------------------ filter
+    def min_measurements(self) -> int:
+        """``predictor.ekf.min_measurements``: the filter starts from two points."""
+        return self._ecfg.min_measurements
+
     def _restart(self) -> None:
         self._ekf: ExtendedKalmanFilter | None = None
         self._t_state: float | None = None

@@ -101,3 +101,24 @@ def test_impact_is_the_setpoint_or_goes_through_the_robot_pid(rig):
     out = c.step(ControlInput(now_s=0.1, robot_xyz=r, impact=Impact(0.3, 0.1, 1.0)))
     assert not np.allclose(out.setpoint_xyz, out.target_xyz)  # the PID's output
     assert out.setpoint_xyz[0] > r[0]  # ... pushing toward the impact
+
+
+def test_uncertain_impact_is_shrunk_toward_park(rig):
+    """Target = park + S0 (S0 + C)^-1 (impact - park): with C = S0 halfway, with C -> 0 (or
+    without a covariance, or with the prior off) the impact itself."""
+    rig.control.impact_prior_sigma_x_m = 0.4
+    rig.control.impact_prior_sigma_z_m = 0.3
+    park = np.array(rig.workspace.park_xyz_m)
+    s0 = np.diag([0.4 ** 2, 0.3 ** 2])
+    cases = [(s0, 0.5), (s0 * 1e-8, 1.0), (None, 1.0)]
+    for cov, frac in cases:
+        c = Controller(rig)
+        c.set_mode(Mode.EKF)
+        out = c.step(ControlInput(now_s=0.2, impact=Impact(0.4, 0.4, 1.0, covariance=cov)))
+        assert np.allclose(out.target_xyz[[0, 2]], park[[0, 2]] + frac * (
+            np.array([0.4, 0.4]) - park[[0, 2]]), atol=1e-6)
+    rig.control.impact_prior_sigma_x_m = 0.0
+    c = Controller(rig)
+    c.set_mode(Mode.EKF)
+    out = c.step(ControlInput(now_s=0.2, impact=Impact(0.4, 0.4, 1.0, covariance=s0)))
+    assert np.allclose(out.target_xyz[[0, 2]], [0.4, 0.4])

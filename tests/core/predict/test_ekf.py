@@ -199,3 +199,16 @@ def test_learning_can_be_switched_off(rig, sim_tracks):
         evaluate_on_track(tr, ek, cfg, noise=NOISELESS, seed=1)
     assert ek.bounce_parameters()[:2] == (cfg.predictor.ekf.restitution_prior,
                                           cfg.predictor.ekf.friction_prior)
+
+
+def test_first_prediction_after_ekf_min_measurements(rig, shot):
+    """The EKF starts from two points, so it predicts after predictor.ekf.min_measurements
+    accepted observations (not the seed predictors' predictor.min_measurements)."""
+    from predict_helpers import parabola
+
+    p0, v0 = shot
+    ts = np.arange(5) / 50.0
+    for n in (2, 4):
+        rig.predictor.ekf.min_measurements = n
+        imps = feed(EkfPredictor(rig), ts, parabola(p0, v0, ts))
+        assert all(i is None for i in imps[: n - 1]) and imps[n - 1] is not None
