@@ -413,7 +413,7 @@ class ControlConfig(_Model):
     # (core.control.robot_pid). With the safety limiter on the setpoints the vision-side PID
     # winds up (~45 % overshoot on a 0.25 m step), so the direct setpoint is the default.
     impact_through_pid: bool = False
-    # prediction modes: prior spread of impact points about the park position (x, z), m;
+    # ekf mode: prior spread of impact points about the park position (x, z), m;
     # the target is the posterior mean park + S0 (S0 + C)^-1 (impact - park) with the
     # impact's covariance C (an uncertain early prediction moves the paddle part way);
     # 0 = off (the impact as it is). Defaults: of the order of the workspace half-extent

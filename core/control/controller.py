@@ -15,10 +15,12 @@ Modes (SPEC section 5):
                     with the same robot model and limiter, 60 random targets with 0.2-0.7 s
                     to go: 77 % reached within the paddle square directly, 42 % through the
                     PID (it winds up against the limiter's acceleration bound).
-                    With ``control.impact_prior_sigma_*`` the predicted (x, z) is first
-                    combined with a prior N(park, S0) over where balls cross, using the
-                    prediction's covariance C: target = park + S0 (S0 + C)^-1 (impact -
-                    park) -- an uncertain early estimate moves the paddle part of the way.
+                    In ekf mode, with ``control.impact_prior_sigma_*``, the predicted
+                    (x, z) is first combined with a prior N(park, S0) over where balls
+                    cross, using the prediction's covariance C: target = park + S0 (S0 +
+                    C)^-1 (impact - park) -- an uncertain early estimate moves the paddle
+                    part of the way (the seed predictors' covariances are not calibrated
+                    for this and go straight through).
                     The hit command is timed from the predicted impact time and the stroke
                     latency (``core.control.hit``).
                     After the predicted impact has passed the paddle returns to park.
@@ -202,7 +204,9 @@ class Controller:
             self.hit_timer.reset()
             return self.park, None
         # setpoint = predicted impact (x, z) on the impact plane (y = park depth, ~0)
-        x_m, z_m = self._shrunk(last)
+        # the shrinkage needs a calibrated covariance: the EKF's (the seed predictors' are
+        # not -- on the 300 sim tracks it cost kalman 6 and poly 13 hits)
+        x_m, z_m = self._shrunk(last) if self._mode == Mode.EKF else (last.x_m, last.z_m)
         target = np.array([x_m, self.park[1], z_m])
         hit = self.hit_timer.update(last, inp.now_s)
         return target, hit

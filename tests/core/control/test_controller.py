@@ -117,6 +117,10 @@ def test_uncertain_impact_is_shrunk_toward_park(rig):
         out = c.step(ControlInput(now_s=0.2, impact=Impact(0.4, 0.4, 1.0, covariance=cov)))
         assert np.allclose(out.target_xyz[[0, 2]], park[[0, 2]] + frac * (
             np.array([0.4, 0.4]) - park[[0, 2]]), atol=1e-6)
+    c = Controller(rig)
+    c.set_mode(Mode.KALMAN)  # the seed predictors' covariances are not used
+    out = c.step(ControlInput(now_s=0.2, impact=Impact(0.4, 0.4, 1.0, covariance=s0)))
+    assert np.allclose(out.target_xyz[[0, 2]], [0.4, 0.4])
     rig.control.impact_prior_sigma_x_m = 0.0
     c = Controller(rig)
     c.set_mode(Mode.EKF)
