@@ -8,54 +8,26 @@ applied through the authenticated API). A screenshot goes to test-output/."""
 from __future__ import annotations
 
 import json
-import sys
-import urllib.request
-from pathlib import Path
 
 import pytest
+from app_helpers import wait_for
+from browser_helpers import OUT, api, operator_page, served_appliance
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/app helpers
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # the launch settings of test_ui
-
-from app_helpers import ServedApp, make_settings, wait_for
-from test_ui import ARGS, CHROMIUM, OUT
-
-from app.api import create_app
 from core.config import load_config
 
 pytestmark = pytest.mark.browser
 
 
-def api(url: str, path: str) -> dict:
-    with urllib.request.urlopen(url + path, timeout=10) as r:
-        return json.loads(r.read())
-
-
 @pytest.fixture(scope="module")
 def appliance(tmp_path_factory):
-    settings = make_settings(tmp_path_factory.mktemp("calui"))
-    app = create_app(settings, load_config())  # the real core.runtime.RigRuntime
-    with ServedApp(app) as served:
-        wait_for(lambda: app.state.supervisor.latest_telemetry is not None, 60)
-        yield served, settings
+    with served_appliance(tmp_path_factory.mktemp("calui")) as pair:
+        yield pair
 
 
 @pytest.fixture(scope="module")
 def page(appliance):
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} missing: the README's test command installs it")
-    from playwright.sync_api import sync_playwright
-
-    served, settings = appliance
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        pg = browser.new_page(viewport={"width": 1280, "height": 900})
-        errors: list[str] = []
-        pg.on("pageerror", lambda e: errors.append(str(e)))
-        pg.goto(f"{served.url}/#token={settings.operator_token}")
-        pg.js_errors = errors
+    with operator_page(*appliance) as pg:
         yield pg
-        browser.close()
 
 
 def test_calibration_step_and_rollback(appliance, page):

@@ -5,54 +5,24 @@ goes to test-output/."""
 
 from __future__ import annotations
 
-import json
-import sys
-import urllib.request
-from pathlib import Path
-
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/app helpers
-
-from app_helpers import ServedApp, free_port, make_settings, wait_for
-
-from app.api import create_app
-from core.config import load_config
+from app_helpers import free_port, wait_for
+from browser_helpers import OUT, api, operator_page, served_appliance
 
 pytestmark = pytest.mark.browser
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run"]
-OUT = Path(__file__).resolve().parents[3] / "test-output"
-
-
-def api(url: str, path: str) -> dict:
-    with urllib.request.urlopen(url + path, timeout=10) as r:
-        return json.loads(r.read())
 
 
 @pytest.fixture(scope="module")
 def appliance(tmp_path_factory):
-    settings = make_settings(tmp_path_factory.mktemp("ui"), scene=True, viser_port=free_port())
-    app = create_app(settings, load_config())  # the real core.runtime.RigRuntime
-    with ServedApp(app) as served:
-        wait_for(lambda: app.state.supervisor.latest_telemetry is not None, 60)
-        yield served, settings
+    with served_appliance(tmp_path_factory.mktemp("ui"), scene=True,
+                          viser_port=free_port()) as pair:
+        yield pair
 
 
 @pytest.fixture(scope="module")
 def page(appliance):
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} missing: the README's test command installs it")
-    from playwright.sync_api import sync_playwright
-
-    served, settings = appliance
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        pg = browser.new_page(viewport={"width": 1280, "height": 900})
-        pg.goto(f"{served.url}/#token={settings.operator_token}")
+    with operator_page(*appliance) as pg:
         yield pg
-        browser.close()
 
 
 def test_operator_page_end_to_end(appliance, page):
