@@ -73,6 +73,19 @@ def second_order_response(f_hz: np.ndarray, wn_hz: float, zeta: float, delay_s: 
     return gain * wn**2 / (s**2 + 2 * zeta * wn * s + wn**2) * np.exp(-s * delay_s)
 
 
+def second_order_step(t_s: np.ndarray, wn_rad_s: float, zeta: float, delay_s: float = 0.0
+                      ) -> np.ndarray:
+    """Unit-step response of wn^2 / (s^2 + 2 zeta wn s + wn^2) e^(-s delay) (wn in rad/s):
+    y(t) = 1 - e^(-zeta wn tau) (cos wd tau + zeta wn / wd sin wd tau), tau = max(t - delay, 0),
+    wd = wn sqrt(1 - zeta^2) (complex for zeta > 1; zeta = 1 is nudged off the pole)."""
+    tt = np.clip(np.asarray(t_s, dtype=np.float64) - delay_s, 0.0, None)
+    zeta = zeta if abs(zeta - 1) > 1e-6 else 1 + 1e-6
+    wd = wn_rad_s * np.sqrt(complex(1 - zeta * zeta))
+    y = 1 - np.exp(-zeta * wn_rad_s * tt) * (np.cos(wd * tt)
+                                             + zeta * wn_rad_s / wd * np.sin(wd * tt))
+    return np.real(y)
+
+
 def _band_mask(fr: FrequencyResponse, band_hz: tuple[float, float], min_coherence: float
                ) -> np.ndarray:
     m = fr.band(*band_hz) & np.isfinite(fr.h) & (np.abs(fr.h) > 0)

@@ -16,6 +16,7 @@ from scipy.optimize import least_squares
 
 from core.config import RigConfig
 from core.control.robot_pid import RobotPID
+from core.ident.fits import second_order_step
 from core.sim.robot import RobotModel
 
 STEP_M = 0.1
@@ -45,15 +46,6 @@ def closed_loop_step(cfg: RigConfig, phase_s: float, axis: int = 0, step: float 
     tt = np.arange(0.0, T_RESP_S, 0.001)
     y = np.array([model.feedback_at(t_step + t)[axis] for t in tt]) - x0[axis]
     return tt, y / step
-
-
-def second_order_step(t: np.ndarray, wn: float, zeta: float, delay: float) -> np.ndarray:
-    """Step response of wn^2 / (s^2 + 2 zeta wn s + wn^2) e^(-s delay)."""
-    tt = np.clip(t - delay, 0.0, None)
-    zeta = zeta if abs(zeta - 1) > 1e-6 else 1 + 1e-6
-    wd = wn * np.sqrt(complex(1 - zeta * zeta))
-    y = 1 - np.exp(-zeta * wn * tt) * (np.cos(wd * tt) + zeta * wn / wd * np.sin(wd * tt))
-    return np.real(y)
 
 
 def fit_second_order(t: np.ndarray, y: np.ndarray) -> tuple[float, float, float, float]:

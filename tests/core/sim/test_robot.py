@@ -9,16 +9,8 @@ import pytest
 from scipy.optimize import least_squares
 
 from core.config import RigConfig
+from core.ident.fits import second_order_step
 from core.sim.robot import RobotModel
-
-
-def second_order_step(t: np.ndarray, wn: float, zeta: float, delay: float) -> np.ndarray:
-    """Step response of wn^2 / (s^2 + 2 zeta wn s + wn^2) e^(-s delay)."""
-    tt = np.clip(t - delay, 0.0, None)
-    zeta = zeta if abs(zeta - 1) > 1e-6 else 1 + 1e-6
-    wd = wn * np.sqrt(complex(1 - zeta * zeta))
-    y = 1 - np.exp(-zeta * wn * tt) * (np.cos(wd * tt) + zeta * wn / wd * np.sin(wd * tt))
-    return np.real(y)
 
 
 def test_setpoint_latched_at_next_cycle_then_transport_delay(rig):
