@@ -33,7 +33,10 @@ def test_simulated_bounces_give_the_table_within_1_cm(sim_tracks):
     assert res.details["n_bounces"] >= 5
 
 
-@pytest.mark.skipif(not DATA.is_file(), reason="recorded tracks absent")
+@pytest.mark.skipif(
+    not DATA.is_file(),
+    reason=("needs the recorded tracks ../shared/data/launcher_tracks.csv beside the checkout"
+            " (CI and the project machines have them)"))
 def test_recorded_tracks_give_the_documented_table_height():
     res = table_height(tracks_from_csv(DATA), 0.020)
     assert res.accepted, res.reason

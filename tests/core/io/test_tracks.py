@@ -28,7 +28,10 @@ def write(tmp_path: Path, text: str) -> Path:
     return p
 
 
-@pytest.mark.skipif(not RECORDED.is_file(), reason="shared data not present")
+@pytest.mark.skipif(
+    not RECORDED.is_file(),
+    reason=("needs the recorded tracks ../shared/data/launcher_tracks.csv beside the checkout"
+            " (CI and the project machines have them)"))
 def test_reads_the_recorded_launcher_tracks():
     tracks = read_tracks(RECORDED)
     assert len(tracks) == 27

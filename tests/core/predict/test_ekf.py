@@ -110,7 +110,10 @@ def test_outlier_moves_the_impact_less_than_2cm_with_gating(rig, sim_tracks):
     assert d_off > 0.02 and d_off > 5 * d_on
 
 
-@pytest.mark.skipif(not RECORDED.is_file(), reason="shared recorded tracks not present")
+@pytest.mark.skipif(
+    not RECORDED.is_file(),
+    reason=("needs the recorded tracks ../shared/data/launcher_tracks.csv beside the checkout"
+            " (CI and the project machines have them)"))
 def test_ekf_does_not_blow_up_on_recorded_tracks(rig):
     tracks = read_tracks(RECORDED)
     ek = EkfPredictor(rig)

@@ -273,7 +273,10 @@ def _fit_flight(p: BallPhysics, t: np.ndarray, xyz: np.ndarray):
     return float(np.sqrt(np.mean(r.fun**2))), r.x[6:9]
 
 
-@pytest.mark.skipif(not RECORDED.is_file(), reason="shared data not present")
+@pytest.mark.skipif(
+    not RECORDED.is_file(),
+    reason=("needs the recorded tracks ../shared/data/launcher_tracks.csv beside the checkout"
+            " (CI and the project machines have them)"))
 def test_the_model_reproduces_measured_flights(rig):
     """Pre-bounce parts of recorded launcher shots: with a fitted launch state and spin the
     default physics passes within a few mm of the tracker's samples (its noise level); the
