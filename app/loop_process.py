@@ -39,13 +39,12 @@ import traceback
 from multiprocessing.connection import Connection
 from typing import Any
 
-from pydantic import BaseModel, TypeAdapter
+from pydantic import BaseModel
 
 from core.config import RigConfig
 from core.runtime import rss_mb
-from core.telemetry import Command, EStop, Shutdown
+from core.telemetry import COMMAND_ADAPTER, EStop, Shutdown
 
-COMMAND_ADAPTER: TypeAdapter = TypeAdapter(Command)
 DEFAULT_RUNTIME = "core.runtime:RigRuntime"
 
 

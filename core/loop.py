@@ -38,6 +38,7 @@ from core.frames import (
     RobotState,
     Setpoint,
 )
+from core.predict.measurements import to_robot_frame
 from core.telemetry import PREDICTION_MODES, ImpactRec, Mode, Telemetry
 
 STAGES = ("vision", "pose", "predict", "control")
@@ -290,8 +291,6 @@ class ControlLoop:
                 raise ValueError("non-finite pose")
             lo = np.asarray(self.cfg.calibration.lens_offset_m)
             cam_err = np.array([xyz_cam[0] + lo[0], xyz_cam[2] + lo[2]])
-            from core.predict.measurements import to_robot_frame
-
             t_deliv = frame.t_delivered_s if frame.t_delivered_s is not None else now_s
             obs = to_robot_frame(meas, self.history, self.cfg, t_deliv)
             if obs is not None:

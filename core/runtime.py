@@ -41,9 +41,11 @@ from pydantic import BaseModel, ValidationError
 from core.clock import MonotonicClock, SimClock
 from core.config import RigConfig, TracerConfig, format_validation_error
 from core.frames import Frame, RobotState, Setpoint
+from core.io.cameras import CameraDropoutError
 from core.loop import STAGES, ControlLoop
 from core.sim.world import World
 from core.telemetry import (
+    COMMAND_ADAPTER,
     ApplyConfig,
     EStop,
     HitEvent,
@@ -278,12 +280,8 @@ class RigRuntime:
         """Apply one command (``core.telemetry``); ValueError(reason) on refusal, state
         unchanged."""
         if isinstance(cmd, dict):
-            from pydantic import TypeAdapter
-
-            from core.telemetry import Command
-
             try:
-                cmd = TypeAdapter(Command).validate_python(cmd)
+                cmd = COMMAND_ADAPTER.validate_python(cmd)
             except ValidationError as err:
                 raise ValueError(format_validation_error(err, "command")) from None
         if isinstance(cmd, SetMode):
@@ -376,8 +374,6 @@ class RigRuntime:
         """Simulated time: every frame delivered by now (one per tick on the delivery grid).
         Real time: only the newest (a loop that fell behind skips to the latest image). A
         camera dropout parks the robot."""
-        from core.io.cameras import CameraDropoutError
-
         try:
             if self.realtime or not hasattr(self.camera, "poll"):
                 f = self.camera.read(now)

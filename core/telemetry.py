@@ -13,7 +13,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 
 class Mode(StrEnum):
@@ -143,3 +143,6 @@ Command = Annotated[
     SetMode | SetTracer | ApplyConfig | EStop | ResetFault | Shutdown,
     Field(discriminator="cmd"),
 ]
+
+#: Parses a JSON-ish command mapping into its ``Command`` record (built once).
+COMMAND_ADAPTER: TypeAdapter = TypeAdapter(Command)
