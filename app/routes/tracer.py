@@ -43,21 +43,29 @@ KNOWN_RANGES: dict[str, SliderRange] = {
 
 
 def _derived_range(name: str, field) -> SliderRange:
-    """A slider range from a field's own limits: [ge|gt|0, le|lt|10 x default]."""
+    """A slider range from a field's own limits: [ge|gt|0, le|lt|10 x default]; an open
+    bound (gt/lt) is moved one slider step inside, so every slider position is accepted."""
     if field.annotation is bool:
         return SliderRange(kind="bool", min=0, max=1, step=1)
     lo = hi = None
+    lo_open = hi_open = False
     for m in field.metadata:
-        lo = getattr(m, "ge", None) if getattr(m, "ge", None) is not None else lo
-        lo = getattr(m, "gt", None) if getattr(m, "gt", None) is not None else lo
-        hi = getattr(m, "le", None) if getattr(m, "le", None) is not None else hi
-        hi = getattr(m, "lt", None) if getattr(m, "lt", None) is not None else hi
+        if getattr(m, "ge", None) is not None:
+            lo, lo_open = m.ge, False
+        if getattr(m, "gt", None) is not None:
+            lo, lo_open = m.gt, True
+        if getattr(m, "le", None) is not None:
+            hi, hi_open = m.le, False
+        if getattr(m, "lt", None) is not None:
+            hi, hi_open = m.lt, True
     default = field.default if isinstance(field.default, int | float) else 1.0
     lo = float(lo) if lo is not None else min(0.0, 10 * default)
     hi = float(hi) if hi is not None else max(10 * abs(default), lo + 1.0)
+    step = 1.0 if field.annotation is int else (hi - lo) / 1000
+    lo, hi = lo + step * lo_open, hi - step * hi_open
     if field.annotation is int:
         return SliderRange(kind="int", min=lo, max=hi, step=1)
-    return SliderRange(min=lo, max=hi, step=(hi - lo) / 1000)
+    return SliderRange(min=lo, max=hi, step=step)
 
 
 RANGES: dict[str, SliderRange] = {

@@ -103,6 +103,18 @@ def test_tracer_threshold_change_reads_back_and_reaches_the_loop(client, auth):
     assert client.get("/api/config").json()["tracer"]["max_chi2"] == 3.5
 
 
+def test_every_slider_end_is_a_threshold_the_config_accepts():
+    """Both ends of every operator slider validate (an open gt/lt bound sits one step
+    inside), so no slider position produces a 422."""
+    from app.routes.tracer import RANGES
+    from core.config import TracerConfig
+    for name, r in RANGES.items():
+        if r.kind == "bool":
+            continue
+        for v in (r.min, r.max):
+            TracerConfig(**{name: int(v) if r.kind == "int" else v})
+
+
 @pytest.mark.parametrize(("field", "value", "needle"), [
     ("min_fill", 5.0, "min_fill"),            # TracerConfig: le=2
     ("min_trace_length", 1, "min_trace_length"),  # TracerConfig: ge=2
