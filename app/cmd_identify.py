@@ -21,6 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--plain-background", action="store_true",
                    help="render without the room (faster)")
+    p.add_argument("--seed-timing", action="store_true",
+                   help="the seed's timing: one setpoint per camera tick into the robot's "
+                        "14 ms latch and the newest report (lower coherence; for comparison)")
 
 
 def plot_axis(res, model: dict, out: Path) -> list[Path]:
@@ -89,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
     if not axes or len(axes) != len(args.axes):
         raise ValueError(f"--axes must be x, z or xz, got {args.axes!r}")
     st = ExperimentSettings(duration_s=args.duration, rate_hz=cfg.camera.rate_hz,
-                            noise_sigma_m=args.noise, axes=axes, seed=args.seed)
+                            noise_sigma_m=args.noise, axes=axes, seed=args.seed,
+                            robot_clock=not args.seed_timing)
     t0 = time.perf_counter()
     rec, rig = run_simulated(cfg, st)
     wall = time.perf_counter() - t0

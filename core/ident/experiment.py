@@ -15,6 +15,29 @@ Recorded once per camera period: w, z, u, r (robot feedback) and c, per axis. Th
 (``analyse`` in ``core.ident.report``) S = S_wz/S_ww, H_tot = (1 - S)/(C S),
 H_robot = S_wr/S_wu, H_camera = S_wc/S_wu.
 
+The robot's clock. The robot latches setpoints on its own 14 ms cycle and reports its
+position every 14 ms; the experiment runs on the 20 ms camera ticks. Sent once per tick and
+read as the newest report (the seed's way), both are sampled with a phase that cycles
+through 7 values (20 k mod 14 ms): a periodically time-varying delay, not an LTI system.
+Its error (the setpoint step times the latch-wait deviation, ~10 % of the excitation's
+power) is not explained by w, and at low frequencies the P loop suppresses w in z but not
+this error (z ~ S w - e), so it caps every coherence (S: 0.55-0.65 below 0.2 Hz;
+H_robot/H_camera ~0.9 everywhere, see tests/core/ident/test_experiment.py). Two
+measures put the experiment on a common clock (``ExperimentSettings.robot_clock``):
+
+* setpoints on the robot cycle: each tick's setpoint u_k is sent as a ramp from u_(k-1)
+  (a causal first-order hold), one setpoint per robot cycle on a 14 ms grid of the
+  experiment's clock. Every send then waits the same time for the robot's latch, so the
+  robot's input is the ramp sampled on its own cycle: LTI up to aliasing. The ramp and the
+  14 ms hold lag the seed's per-tick hold by T/2 + cycle/2 (``Recording.setpoint_lag_s``);
+* the recorded r is the reported position at t - feedback_period, interpolated linearly
+  between the two reports around it (``IdentRig.feedback_delayed``), instead of the newest
+  report of varying age; it lags the newest report's mean age by feedback_period/2
+  (``Recording.feedback_lag_s``).
+
+The analysis removes both known lags (and the ramp's and hold's sinc magnitudes) from
+H_robot and H_camera, so their delays compare with the seed's 35 / 170 ms.
+
 The experiment is step driven: ``step()`` advances one camera period, so the same object
 runs faster than real time on the simulator (``run()``, simulated time) and in real time
 on a robot (the driver calls ``step()`` per delivered frame; ``progress`` for a progress
@@ -43,10 +66,15 @@ class IdentRig(Protocol):
         no new one arrived since the last call."""
 
     def feedback(self, t_s: float) -> np.ndarray:
-        """Robot position feedback at ``t_s`` (robot frame, m)."""
+        """Newest robot position report delivered by ``t_s`` (robot frame, m)."""
+
+    def feedback_delayed(self, t_s: float, lag_s: float) -> np.ndarray:
+        """The reported position at ``t_s - lag_s`` (lag_s >= the report period), linearly
+        interpolated between the two reports around that instant."""
 
     def command(self, setpoint_xyz: np.ndarray, t_s: float) -> None:
-        """Send a position setpoint."""
+        """Send a position setpoint at ``t_s`` (now or within the next camera period: a
+        real-time rig sends it when its clock reaches ``t_s``)."""
 
     def advance(self, t_s: float) -> None:
         """Let the rig run until ``t_s`` (simulator: integrate; real robot: no-op)."""
@@ -62,6 +90,9 @@ class ExperimentSettings:
     seed: int = 0
     settle_s: float = 2.0  # P loop only, not recorded
     gate_m: float = 0.05  # a measurement jumping further than this is an outlier (dropout)
+    #: setpoints ramped onto the robot cycle and r aligned to a fixed report age (module
+    #: docstring); False = the seed's way (one setpoint per tick, the newest report)
+    robot_clock: bool = True
 
     def __post_init__(self) -> None:
         if not self.duration_s > 0 or not self.rate_hz > 0:
@@ -87,6 +118,16 @@ class Recording:
     dropouts: int = 0
     outliers: int = 0
     clamped: int = 0
+    #: the experiment's own lags relative to the seed's design (module docstring): the
+    #: setpoint ramp + robot-cycle hold (0 when off), the aligned r's extra report age
+    setpoint_lag_s: float = 0.0
+    #: sample indices whose c holds the last good measurement (dropout or outlier)
+    held: list[int] = field(default_factory=list)
+    feedback_lag_s: float = 0.0
+    #: camera period T and robot cycle of the ramp (for the sinc corrections), 0 when off
+    ramp_period_s: float = 0.0
+    ramp_cycle_s: float = 0.0
+    feedback_period_s: float = 0.0
 
     def arrays(self, axis: str) -> dict[str, np.ndarray]:
         return {k: np.asarray(v) for k, v in self.signals[axis].items()}
@@ -126,6 +167,16 @@ class WhiteNoiseExperiment:
         self._hi = np.array([ws.x_max_m, ws.y_max_m, ws.z_max_m])
         self.rec = Recording(rate_hz=settings.rate_hz, p_gain=settings.p_gain,
                              signals={a: {s: [] for s in "wzurc"} for a in settings.axes})
+        self.cycle_s = cfg.robot.cycle_s
+        self.feedback_period_s = cfg.robot.feedback_period_s
+        self._u_prev: np.ndarray | None = None
+        self._j_send = 0
+        if settings.robot_clock:
+            self.rec.setpoint_lag_s = self.period_s / 2 + self.cycle_s / 2
+            self.rec.feedback_lag_s = self.feedback_period_s / 2
+            self.rec.ramp_period_s = self.period_s
+            self.rec.ramp_cycle_s = self.cycle_s
+            self.rec.feedback_period_s = self.feedback_period_s
 
     @property
     def progress(self) -> float:
@@ -154,6 +205,7 @@ class WhiteNoiseExperiment:
             self._n_gated += 1
             if recording:
                 self.rec.outliers += 1
+                self.rec.held.append(len(self.rec))
         elif m is not None:
             self._n_gated = 0  # five in a row agree with each other, not the old value
         if m is None:
@@ -168,6 +220,8 @@ class WhiteNoiseExperiment:
                 m = np.zeros(3)
                 if recording:
                     self.rec.dropouts += 1
+                    if not self.rec.held or self.rec.held[-1] != len(self.rec):
+                        self.rec.held.append(len(self.rec))
         else:
             self._last_m = np.asarray(m, dtype=np.float64)
         m = np.asarray(m, dtype=np.float64)
@@ -186,7 +240,13 @@ class WhiteNoiseExperiment:
         uc = np.clip(u, self._lo, self._hi)
         if recording and not np.array_equal(uc, u):
             self.rec.clamped += 1
-        self.rig.command(uc, t)
+        if self.st.robot_clock:
+            self._send_ramp(uc, t)
+            r_rec = np.asarray(self.rig.feedback_delayed(t, self.feedback_period_s),
+                               dtype=np.float64)
+            vals = {a: (w, z, float(r_rec[AXES[a]]), c) for a, (w, z, _, c) in vals.items()}
+        else:
+            self.rig.command(uc, t)
         if recording:
             self.rec.t_s.append(t)
             for a, (w, z, ri, c) in vals.items():
@@ -198,6 +258,22 @@ class WhiteNoiseExperiment:
                 s["c"].append(c)
         self.k += 1
         return not self.done
+
+    def _send_ramp(self, u: np.ndarray, t: float) -> None:
+        """Send the causal first-order hold from the previous setpoint to ``u`` over the
+        coming camera period, one setpoint per robot cycle at s_j = t0 + (j + 1/2) cycle:
+
+            v(s_j) = u_prev + (u - u_prev) (s_j - t) / T,     t <= s_j < t + T
+        """
+        prev = self._u_prev if self._u_prev is not None else u
+        while True:
+            s_j = self.t0_s + (self._j_send + 0.5) * self.cycle_s
+            if s_j >= t + self.period_s - 1e-9:
+                break
+            if s_j >= t - 1e-9:
+                self.rig.command(prev + (u - prev) * ((s_j - t) / self.period_s), s_j)
+            self._j_send += 1
+        self._u_prev = u.copy()
 
     def run(self) -> Recording:
         """Run to the end as fast as the rig allows (simulator: on simulated time)."""
@@ -306,8 +382,23 @@ class SimIdentRig:
         fp = self.cfg.robot.feedback_period_s
         return self.robot.feedback_at(math.floor(t_s / fp + 1e-9) * fp)
 
+    def feedback_delayed(self, t_s: float, lag_s: float) -> np.ndarray:
+        return _interpolated_report(self.robot, self.cfg.robot.feedback_period_s, t_s, lag_s)
+
     def command(self, setpoint_xyz: np.ndarray, t_s: float) -> None:
         self.robot.command(setpoint_xyz, t_s)
+
+
+def _interpolated_report(robot, period_s: float, t_s: float, lag_s: float) -> np.ndarray:
+    """The robot's periodic reports (one every ``period_s``, values ``robot.feedback_at``)
+    linearly interpolated at t - lag: r = r_0 + (r_1 - r_0) (t - lag - t_0) / period."""
+    if lag_s < period_s - 1e-12:
+        raise ValueError(f"lag {lag_s} s is shorter than the report period {period_s} s")
+    tt = max(t_s - lag_s, robot.t0_s)
+    t0 = math.floor((tt - robot.t0_s) / period_s + 1e-9) * period_s + robot.t0_s
+    a = (tt - t0) / period_s
+    r0 = robot.feedback_at(t0)
+    return r0 if a <= 1e-12 else r0 + (robot.feedback_at(t0 + period_s) - r0) * a
 
 
 def run_simulated(cfg: RigConfig, settings: ExperimentSettings,

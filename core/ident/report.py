@@ -42,13 +42,29 @@ from core.ident.fits import (
     second_order_response,
 )
 from core.ident.margins import loop_margins
-from core.ident.spectra import FrequencyResponse, SpectralSettings, frequency_response
+from core.ident.spectra import (
+    FrequencyResponse,
+    SpectralSettings,
+    coherence,
+    frequency_response,
+)
 
 #: The band the seed's coherence plots show as coherent, used for the fits and checks.
 FIT_BAND_HZ = (0.1, 3.0)
 #: H_robot (no rod in it) is fitted over a wider band: its delay and wn trade off less.
 ROBOT_FIT_BAND_HZ = (0.1, 6.0)
 RESONANCE_BAND_HZ = (4.0, 12.0)
+#: The seed's Fig. 27 plots the coherence gamma_wu^2 over the whole measured range: from
+#: "the lowest observable frequency" 50/1024 = 4.9e-2 Hz to the 25 Hz Nyquist frequency.
+SEED_COHERENCE_BAND_HZ = (0.045, 25.0)
+#: Where each coherence is checked (tests/core/ident/test_experiment.py): gamma_wu^2 over
+#: the seed's whole band; gamma_wr^2 and gamma_wc^2 up to 10 Hz (the seed reads H_robot and
+#: H_camera up to past the 7.5 Hz resonance; above it |H| < -30 dB); gamma_wz^2 of S from
+#: its third bin: S has a zero at DC, and with a 1024-sample Hann window its lowest two bins
+#: are biased low (~0.2-0.9) even for a noise-free LTI loop of any length (the window's
+#: main lobe spans +-2 bins, over which |S| rises from 0; test_spectra.py shows it).
+COHERENCE_BANDS_HZ = {"u": SEED_COHERENCE_BAND_HZ, "S": (0.14, 25.0),
+                      "H_robot": (0.045, 10.0), "H_camera": (0.045, 10.0)}
 CLOSED_LOOP_BAND_HZ = (0.05, 2.0)
 #: The robot PID loop is faster (seed: wn 3.3 Hz): fitted up to 6 Hz.
 ROBOT_LOOP_BAND_HZ = (0.05, 6.0)
@@ -59,6 +75,8 @@ class AxisResult:
     axis: str
     responses: dict[str, FrequencyResponse]
     numbers: dict = field(default_factory=dict)
+    #: gamma_wu^2 (the seed's Fig. 27) on the responses' frequencies
+    coherence_u: np.ndarray | None = None
 
 
 def model_responses(cfg: RigConfig, f_hz: np.ndarray) -> dict[str, np.ndarray]:
@@ -74,6 +92,47 @@ def model_responses(cfg: RigConfig, f_hz: np.ndarray) -> dict[str, np.ndarray]:
     rod = wr**2 / (s**2 + 2 * rc.rod_zeta * wr * s + wr**2)
     h_c = h_r * rod * np.exp(-s * cfg.camera.latency_s)
     return {"H_robot": h_r, "H_camera": h_c, "H_tot": h_c / (1.0 - h_r)}
+
+
+def fill_held(c: np.ndarray, held: list[int]) -> np.ndarray:
+    """c with the samples that held the last good measurement (dropouts, outliers)
+    replaced by the straight line between the good measurements on either side (np.interp;
+    the ends hold the nearest good one). Offline, after the experiment."""
+    if not held:
+        return c
+    idx = np.asarray(held, dtype=int)
+    idx = idx[(idx >= 0) & (idx < c.size)]
+    good = np.setdiff1d(np.arange(c.size), idx)
+    if good.size == 0:
+        return c
+    out = c.copy()
+    out[idx] = np.interp(idx, good, c[good])
+    return out
+
+
+def experiment_corrections(rec: Recording, f_hz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(setpoint, feedback) factors that turn the robot-clock experiment's responses into
+    the seed design's (core.ident.experiment docstring), 1 when the experiment ran the
+    seed's way:
+
+        setpoint: ramp (sinc^2(fT) e^(-j2 pi f T)) sampled and held on the robot cycle Tc
+                  (sinc(f Tc) e^(-j2 pi f Tc)) instead of the per-tick hold with its mean
+                  half-cycle latch wait (sinc(fT) e^(-j pi f T) e^(-j pi f Tc)):
+                  C_u = e^(j pi f (T + Tc)) / (sinc(fT) sinc(f Tc))
+        feedback: r interpolated between reports (Tf apart) at t - Tf (sinc^2(f Tf)
+                  e^(-j2 pi f Tf)) instead of the newest report (sinc(f Tf) e^(-j pi f Tf)):
+                  C_r = e^(j pi f Tf) / sinc(f Tf)
+    """
+    f = np.asarray(f_hz, dtype=np.float64)
+    one = np.ones_like(f, dtype=complex)
+    c_set, c_fb = one, one
+    if rec.ramp_period_s > 0:
+        t, tc = rec.ramp_period_s, rec.ramp_cycle_s
+        c_set = np.exp(1j * np.pi * f * (t + tc)) / (np.sinc(f * t) * np.sinc(f * tc))
+    if rec.feedback_period_s > 0:
+        tf = rec.feedback_period_s
+        c_fb = np.exp(1j * np.pi * f * tf) / np.sinc(f * tf)
+    return c_set, c_fb
 
 
 def _coh_stats(fr: FrequencyResponse, band: tuple[float, float]) -> dict:
@@ -113,7 +172,7 @@ def analyse_axis(rec: Recording, axis: str, cfg: RigConfig,
                  st: SpectralSettings | None = None) -> AxisResult:
     st = st or SpectralSettings(fs_hz=rec.rate_hz)
     d = rec.arrays(axis)
-    w, z, u, r, c = d["w"], d["z"], d["u"], d["r"], d["c"]
+    w, z, u, r, c = d["w"], d["z"], d["u"], d["r"], fill_held(d["c"], rec.held)
     sens = frequency_response(w, w, z, st, "S")
     cg = rec.p_gain
     h_tot = FrequencyResponse("H_tot", sens.f_hz, (1.0 - sens.h) / (cg * sens.h),
@@ -121,10 +180,19 @@ def analyse_axis(rec: Recording, axis: str, cfg: RigConfig,
     h_rob = frequency_response(w, u, r, st, "H_robot")
     h_cam = frequency_response(w, u, c, st, "H_camera")
     f = h_rob.f_hz
+    # the experiment's own (known) setpoint ramp and report alignment, removed so the
+    # responses compare with the seed's per-tick setpoint / newest-report design
+    c_set, c_fb = experiment_corrections(rec, f)
+    h_rob = FrequencyResponse("H_robot", f, h_rob.h * c_set * c_fb, h_rob.coherence)
+    h_cam = FrequencyResponse("H_camera", f, h_cam.h * c_set, h_cam.coherence)
+    _, g_wu = coherence(w, u, st)
+    coh_u = FrequencyResponse("u", f, np.ones_like(f, dtype=complex), g_wu[1:])
     num: dict = {"n_samples": len(w), "resolution_hz": st.resolution_hz,
-                 "coherence": {k: _coh_stats(v, FIT_BAND_HZ)
-                               for k, v in (("S", sens), ("H_robot", h_rob),
-                                            ("H_camera", h_cam))}}
+                 "coherence": {k: _coh_stats(v, COHERENCE_BANDS_HZ[k])
+                               for k, v in (("u", coh_u), ("S", sens), ("H_robot", h_rob),
+                                            ("H_camera", h_cam))},
+                 "experiment_lags_s": {"setpoint": rec.setpoint_lag_s,
+                                       "feedback": rec.feedback_lag_s}}
     fr_fit = fit_second_order(h_rob, ROBOT_FIT_BAND_HZ)
     fc_fit = fit_second_order(h_cam, FIT_BAND_HZ)
     num["H_robot"] = fr_fit.as_dict()
@@ -156,7 +224,7 @@ def analyse_axis(rec: Recording, axis: str, cfg: RigConfig,
         f[m], h_rob.h[m], _robot_controller(f[m], ctl), "robot PID", ROBOT_LOOP_BAND_HZ,
         position_feedback=True)
     return AxisResult(axis, {"S": sens, "H_tot": h_tot, "H_robot": h_rob,
-                             "H_camera": h_cam}, num)
+                             "H_camera": h_cam}, num, coh_u.coherence)
 
 
 def _tracking_gains(cfg: RigConfig, axis: str) -> tuple[float, float]:
@@ -228,6 +296,7 @@ def build_report(rec: Recording, results: list[AxisResult], cfg: RigConfig) -> d
         "experiment": {"rate_hz": rec.rate_hz, "p_gain": rec.p_gain, "samples": len(rec),
                        "duration_s": len(rec) / rec.rate_hz, "dropouts": rec.dropouts,
                        "outliers": rec.outliers, "clamped": rec.clamped,
+                       "held": len(rec.held), "robot_clock": rec.ramp_period_s > 0,
                        "fit_band_hz": list(FIT_BAND_HZ)},
         "axes": {r.axis: r.numbers for r in results},
         "model": {r.axis: model_numbers(cfg, r.axis, f) for r in results},
@@ -238,7 +307,10 @@ def summary_text(report: dict) -> str:
     e = report["experiment"]
     lines = [f"White-noise identification: {e['samples']} samples at {e['rate_hz']:g} Hz "
              f"({e['duration_s']:.0f} s), P = {e['p_gain']:g}; dropouts {e['dropouts']}, "
-             f"outliers {e['outliers']}, clamped {e['clamped']}",
+             f"outliers {e['outliers']}, clamped {e['clamped']} (c interpolated over "
+             f"{e.get('held', 0)} held samples); setpoints "
+             + ("ramped on the robot cycle, r aligned to a fixed report age"
+                if e.get("robot_clock") else "once per tick, r = the newest report"),
              f"fits over {e['fit_band_hz'][0]:g}-{e['fit_band_hz'][1]:g} Hz (H_robot "
              f"{ROBOT_FIT_BAND_HZ[0]:g}-{ROBOT_FIT_BAND_HZ[1]:g} Hz)"]
     for ax, n in report["axes"].items():
@@ -261,8 +333,10 @@ def summary_text(report: dict) -> str:
             f"  camera-robot delay: {n['camera_robot_delay_s'] * 1000:.1f} ms (phase slope of "
             f"H_camera/H_robot; difference of the fits "
             f"{n['camera_robot_delay_fits_s'] * 1000:.1f} ms)",
-            "  coherence (min/mean, share > 0.9): " + ", ".join(
-                f"{k} {v['min']:.2f}/{v['mean']:.2f}/{v['fraction_above_0.9']:.0%}"
+            "  coherence min/mean/share > 0.9 (gamma_w.^2; u = the seed's Fig. 27): "
+            + ", ".join(
+                f"{k} {v['band_hz'][0]:g}-{v['band_hz'][1]:g} Hz {v['min']:.2f}/"
+                f"{v['mean']:.2f}/{v['fraction_above_0.9']:.0%}"
                 for k, v in coh.items()),
             f"  tracking loop PD P={tl['controller']['P']:.3g} D={tl['controller']['D_hz']:g} "
             "Hz: closed loop " + _fit_text(tl["fit"], mod["tracking_loop"]["fit"]),

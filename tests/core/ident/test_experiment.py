@@ -2,10 +2,16 @@
 
 Two rigs:
 * ``IdealCameraRig``: the simulated robot (core.sim.robot) with a perfect camera (the true
-  lens position at capture, delivered after the latency) -- isolates the method: the
-  coherence must be above 0.9 over the seed's band 0.1-3 Hz.
+  lens position at capture, delivered after the latency) -- isolates the method.
 * ``SimIdentRig``: rendered frames through the product's vision + pose chain, a shorter run
-  (60 s simulated, plain background) -- the full chain with its dropouts and noise.
+  (60 s simulated, plain background) -- the full chain with its occlusions and noise.
+
+Coherence (issue 7: "above 0.9 in the band the seed shows"): the seed's Fig. 27 plots
+gamma_wu^2 over its whole measured range, 4.9e-2 Hz ("the lowest observable frequency") to
+the 25 Hz Nyquist frequency (core.ident.report.SEED_COHERENCE_BAND_HZ). Every bin there must
+be above 0.9; so must H_robot's and H_camera's up to 10 Hz and S's from its third bin
+(``COHERENCE_BANDS_HZ``). Run the seed's way (one setpoint per 20 ms tick into the robot's
+14 ms latch, the newest report) they are not: the test below shows the cause.
 """
 
 from __future__ import annotations
@@ -16,8 +22,18 @@ import numpy as np
 import pytest
 
 from core.config import load_config
-from core.ident.experiment import ExperimentSettings, WhiteNoiseExperiment, box_muller
-from core.ident.report import FIT_BAND_HZ, analyse_axis, model_numbers
+from core.ident.experiment import (
+    ExperimentSettings,
+    WhiteNoiseExperiment,
+    _interpolated_report,
+    box_muller,
+)
+from core.ident.report import (
+    COHERENCE_BANDS_HZ,
+    SEED_COHERENCE_BAND_HZ,
+    analyse_axis,
+    model_numbers,
+)
 
 SPEC_H_ROBOT_DELAY_S = 0.035  # SPEC section 1: H_robot delay found by identification
 SPEC_CAMERA_PATH_DELAY_S = 0.170  # SPEC section 1: total camera-path delay
@@ -59,8 +75,19 @@ class IdealCameraRig:
         fp = self.robot.cfg.robot.feedback_period_s  # the newest periodic (CAN) report
         return self.robot.feedback_at(math.floor(t / fp + 1e-9) * fp)
 
+    def feedback_delayed(self, t, lag):
+        return _interpolated_report(self.robot, self.robot.cfg.robot.feedback_period_s, t, lag)
+
     def command(self, sp, t):
         self.robot.command(sp, t)
+
+
+def coherence_min(res, name: str, band: tuple[float, float]) -> float:
+    """Lowest coherence of one system (``u`` = gamma_wu^2, the seed's Fig. 27) in band."""
+    fr = res.responses["S"] if name == "u" else res.responses[name]
+    g = res.coherence_u if name == "u" else fr.coherence
+    m = fr.band(*band)
+    return float(g[m].min())
 
 
 @pytest.fixture(scope="module")
@@ -103,15 +130,13 @@ def test_ideal_camera_identification_matches_the_simulated_plant(ideal, axis):
     assert n["H_robot"]["wn_hz"] == pytest.approx(cfg.robot.plant_wn_hz, rel=0.10)
     # the rod resonance within +-0.5 Hz
     assert n["rod_resonance"]["f_hz"] == pytest.approx(cfg.robot.rod_resonance_hz, abs=0.5)
-    # coherence over the seed's band 0.1-3 Hz: S (the seed's Fig. 27) above 0.9 on average
-    # and in most bins; the robot/camera paths lose some to the 14 ms / 20 ms cycle beat
-    # (a time-varying delay, not LTI), dipping to ~0.75 at 0.1-0.2 Hz
-    for k in ("S", "H_robot", "H_camera"):
-        assert n["coherence"][k]["band_hz"] == list(FIT_BAND_HZ)
-    assert n["coherence"]["S"]["mean"] > 0.9
-    assert n["coherence"]["S"]["fraction_above_0.9"] > 0.85
-    assert n["coherence"]["H_robot"]["mean"] > 0.85
-    assert n["coherence"]["H_camera"]["mean"] > 0.85
+    # coherence: every bin above 0.9 -- gamma_wu^2 (the seed's Fig. 27) over the seed's
+    # whole band 0.049-25 Hz, H_robot/H_camera up to 10 Hz, S from its third bin
+    assert COHERENCE_BANDS_HZ["u"] == SEED_COHERENCE_BAND_HZ
+    for k, band in COHERENCE_BANDS_HZ.items():
+        assert n["coherence"][k]["band_hz"] == list(band)
+        assert n["coherence"][k]["min"] > 0.9, k
+        assert coherence_min(res[axis], k, band) > 0.9, k
     # closed loops: wn of the robot PID loop (second order, the seed's 3.3 Hz loop) within
     # 10 % of the same fit on the configured model
     mod = model_numbers(cfg, axis, res[axis].responses["H_robot"].f_hz)
@@ -134,6 +159,15 @@ def test_full_chain_identification(full_chain):
     n = res.numbers
     assert rig.frames >= len(rec)
     assert rec.dropouts < 0.1 * len(rec)
+    # coherence through the rendered camera + vision chain, with the simulated room's
+    # occluders (occlusion_rate 0.02: ~7 % of the frames, bursts of ~100 ms; c is
+    # interpolated over them): gamma_wu^2 over the seed's whole band, H_robot to 10 Hz, S
+    # from its third bin; H_camera to 3 Hz (above, a line over a 100 ms gap misses the
+    # 7.5 Hz rod motion: 0.7-0.9 at 3-10 Hz; without occluders it stays > 0.96 to 10 Hz)
+    assert rec.dropouts > 0.03 * len(rec)  # the occluders are on
+    for k, band in (("u", SEED_COHERENCE_BAND_HZ), ("H_robot", COHERENCE_BANDS_HZ["H_robot"]),
+                    ("S", COHERENCE_BANDS_HZ["S"]), ("H_camera", (0.045, 3.0))):
+        assert coherence_min(res, k, band) > 0.9, k
     assert n["H_robot"]["delay_s"] == pytest.approx(SPEC_H_ROBOT_DELAY_S, abs=0.010)
     # the camera path (robot + camera-vs-robot delay): SPEC section 1's 170 ms. The
     # experiment reads frames on its 50 Hz tick, so the 135 ms latency is seen as 140 ms
@@ -151,6 +185,30 @@ def test_full_chain_identification(full_chain):
     # behind the reported position - the age of the periodic report
     assert n["camera_robot_delay_s"] == pytest.approx(expected_camera_robot_delay(cfg),
                                                       abs=0.010)
+
+
+def test_the_seed_timing_is_what_caps_the_coherence():
+    """The cause: one setpoint per 20 ms tick latched by the 14 ms robot cycle (and the
+    newest report of varying age) is a periodically time-varying delay; on the same rig,
+    same noise, it leaves gamma_wu^2 and H_robot's coherence below 0.9 in the band and S's
+    at 0.6 around 0.1-0.2 Hz. Ramping the setpoints onto the robot cycle and aligning r
+    (``robot_clock``) removes it."""
+    cfg = load_config()
+    out = {}
+    for rc in (False, True):
+        rig = IdealCameraRig(cfg, None)
+        rig.ball = rig.robot.lens_xyz + np.array([0.0, 1.0, 0.0])
+        st = ExperimentSettings(duration_s=60, seed=5, axes=("x",), robot_clock=rc)
+        out[rc] = analyse_axis(WhiteNoiseExperiment(rig, st, cfg).run(), "x", cfg)
+    for k in ("u", "H_robot", "H_camera"):
+        band = COHERENCE_BANDS_HZ[k]
+        assert coherence_min(out[False], k, band) < 0.88, k
+        assert coherence_min(out[True], k, band) > 0.9, k
+    assert coherence_min(out[False], "S", (0.14, 0.25)) < 0.8
+    assert coherence_min(out[True], "S", (0.14, 0.25)) > 0.9
+    # both ways identify the same robot (the analysis removes the ramp's known lag)
+    assert out[True].numbers["H_robot"]["delay_s"] == pytest.approx(
+        out[False].numbers["H_robot"]["delay_s"], abs=0.004)
 
 
 def test_step_driven_experiment_progress_and_early_stop():

@@ -83,3 +83,23 @@ def test_number_of_averages():
     assert n_averages(1023, ST) == 0
     assert n_averages(1024, ST) == 1
     assert n_averages(1024 + 102 * 10, ST) == 11
+
+
+def test_a_sensitivity_zero_at_dc_biases_its_lowest_two_bins():
+    """Why S's coherence is checked from its third bin (core.ident.report): for a noise-free
+    LTI loop z = S w with an integrator (S(0) = 0), the 1024-sample Hann estimate of
+    gamma_wz^2 stays far below 1 in bins 1-2 however long the record (the seed's hour too),
+    while from bin 3 on it is above 0.9: the window's main lobe (+-2 bins) spans |S| rising
+    from 0, a resolution bias, not noise."""
+    from scipy import signal
+
+    rng = np.random.default_rng(1)
+    a = np.zeros(4)
+    a[:2] = 1.0, -1.0
+    a[3] += 0.25  # 1 - q^-1 + C q^-3: the P = 0.25 loop around an integrator with a delay
+    for n in (6000, 60000):
+        w = rng.standard_normal(n)
+        z = signal.lfilter([1.0, -1.0], a, w)
+        _, g = coherence(w, z, ST)
+        assert g[1] < 0.5 and g[2] < 0.95
+        assert np.all(g[3:] > 0.9)
