@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import cv2
@@ -89,7 +90,10 @@ def distort_radius(r_u: np.ndarray, kappa: float) -> np.ndarray:
     for _ in range(8):
         # f(r) = kappa r^3 + r - r_u ;  f'(r) = 3 kappa r^2 + 1
         f = kappa * r_d**3 + r_d - r_u
-        r_d = r_d - f / (3.0 * kappa * r_d * r_d + 1.0)
+        r_new = r_d - f / (3.0 * kappa * r_d * r_d + 1.0)
+        if np.array_equal(r_new, r_d):
+            break  # a fixed point: every further step would return it unchanged
+        r_d = r_new
     return r_d
 
 
@@ -325,9 +329,53 @@ class _World:
 
 
 # --------------------------------------------------------------------------- renderer
+@dataclass
+class _BallLayer:
+    """The ball of one frame before compositing: its pixel box (c0, c1, r0, r1), coverage
+    alpha and shade over the box (full resolution), and the foreground occluder over it
+    ((col, row) and radius in 1/16 px), if any."""
+
+    box: tuple[int, int, int, int]
+    alpha: np.ndarray
+    shade: np.ndarray
+    occluder: tuple[tuple[int, int], int] | None = None
+
+    def region(self, w: int, h: int) -> tuple[int, int, int, int]:
+        """The pixels this layer can change: the box and the occluder's bounding box (with a
+        margin for its anti-aliased edge), inside the image."""
+        c0, c1, r0, r1 = self.box
+        if self.occluder is not None:
+            (x16, y16), rad16 = self.occluder
+            x0, x1 = (x16 - rad16) // 16 - 3, (x16 + rad16) // 16 + 4
+            y0, y1 = (y16 - rad16) // 16 - 3, (y16 + rad16) // 16 + 4
+            c0, c1, r0, r1 = min(c0, x0), max(c1, x1), min(r0, y0), max(r1, y1)
+        return max(c0, 0), min(c1, w), max(r0, 0), min(r1, h)
+
+    def composite(self, work: np.ndarray, origin: tuple[int, int]) -> None:
+        """Draw the ball (alpha-blended, I = a ball + (1 - a) I) and the occluder into
+        ``work``, the image region whose top-left pixel is ``origin`` (col, row)."""
+        ox, oy = origin
+        c0, c1, r0, r1 = self.box
+        sub = work[r0 - oy:r1 - oy, c0 - ox:c1 - ox]
+        alpha = self.alpha[..., None]
+        roi = sub.astype(np.float32)
+        ball_rgb = self.shade[..., None] * BALL_BGR[None, None, :]
+        roi = roi * (1 - alpha) + ball_rgb * alpha
+        sub[...] = np.clip(roi, 0, 255).astype(np.uint8)
+        if self.occluder is not None:
+            (x16, y16), rad16 = self.occluder
+            cv2.circle(work, (x16 - ox * 16, y16 - oy * 16), rad16, OCCLUDER_BGR, -1,
+                       cv2.LINE_AA, 4)
+
+
 class CameraRenderer:
     """Render the BGR image of the eye-in-hand camera (ground truth: ``cfg.camera`` and
-    ``cfg.sim.camera``); deterministic from ``seed`` and the capture time."""
+    ``cfg.sim.camera``); deterministic from ``seed`` and the capture time.
+
+    Per frame: background (room, people, distractor, table) -> ball composited over it ->
+    illumination flicker -> sensor noise. What does not change is not redrawn: the
+    background is cached by its display list (``_background``), the ray table and noise
+    tiles are shared; every frame is still a full image with every effect."""
 
     #: Distractors are drawn per window of this length (s); fixed in the world inside one.
     DISTRACTOR_WINDOW_S = 1.0
@@ -335,6 +383,11 @@ class CameraRenderer:
     MAX_BLUR_SAMPLES = 8
     #: Pixel-samples (box pixels x blur sub-positions) per frame at most (cost bound).
     PIXEL_SAMPLE_BUDGET = 60_000
+    #: Background images kept (keyed by their display list; see ``_background``).
+    BACKGROUND_CACHE_SIZE = 4
+    #: A polygon this far (px) outside the image cannot touch it (anti-aliasing reaches
+    #: one pixel): it is left out of the display list.
+    CULL_MARGIN_PX = 2
 
     def __init__(self, cfg: RigConfig, seed: int = 0) -> None:
         self.cfg = cfg
@@ -356,12 +409,20 @@ class CameraRenderer:
         allp = [p.pts_robot for p in (*w.room, *w.table)]
         ends = np.cumsum([len(p) for p in allp])
         self._poly_slices = list(zip([0, *ends[:-1]], ends, strict=True))
+        self._poly_starts = np.asarray([0, *ends[:-1]], dtype=np.intp)
         blobs = [b.xyz_robot for b in (*w.people, *w.distractors)]
         self._n_blobs = len(blobs)
         self._world_pts = np.vstack([*allp, np.asarray(blobs)])
         self._pad = 32
         self._flicker_phase = rng.uniform(0, 2 * math.pi)
         self._make_noise(self.fx.noise_sigma)
+        #: False: draw every background afresh (the reference the cache is tested against)
+        self.cache_background = True
+        self.background_draws = 0
+        self.background_reuses = 0
+        self._bg_cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._bg_last: tuple | None = None  # (lens bytes, distractor, key, distractor truth)
+        self._probe = np.arange(256, dtype=np.uint8).reshape(1, 256)
 
     def _make_noise(self, sigma: float) -> None:
         self._noise_pos, self._noise_neg = _noise_tiles(self.h + self._pad,
@@ -372,20 +433,48 @@ class CameraRenderer:
     def _frame_index(self, t_s: float) -> int:
         return math.floor(t_s * self.cam.rate_hz + 0.5)
 
-    def _project_world(self, lens: np.ndarray) -> tuple[list, np.ndarray, np.ndarray]:
+    def _project_sensor(self, ps: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) of points in sensor coordinates ``ps`` (N, 3): the arithmetic of
+        ``project_points`` step by step, for points all in front of the lens (else it
+        defers to ``project_points``, which handles the rest)."""
+        p = ps @ self._m  # back to lens-relative robot-parallel coordinates, as given to
+        ps = p @ self._m.T  # project_points (the same values, bit for bit)
+        y = ps[:, 1]
+        if not (y > 1e-9).all():
+            return project_points(p, self.cam)[0]
+        # x_u = x_s / y_s ; y_u = -z_s / y_s
+        xu = ps[:, 0] / y
+        yu = -ps[:, 2] / y
+        r_u = np.hypot(xu, yu)
+        r_d = distort_radius(r_u, self.cam.kappa)
+        if (r_u > 1e-12).all():
+            scale = r_d / r_u
+        else:
+            scale = np.where(r_u > 1e-12, r_d / np.where(r_u > 1e-12, r_u, 1.0), 1.0)
+        c0, r0 = image_centre(self.cam)
+        lam = self.cam.image_distance_px
+        return np.stack([c0 + lam * xu * scale, r0 + lam * yu * scale], axis=1)
+
+    def _project_world(self, lens: np.ndarray
+                       ) -> tuple[list, list[bool], np.ndarray, np.ndarray]:
         """Project every world polygon and blob centre in one batch.
 
-        Returns (per-polygon pixel arrays or None, blob pixel centres (B, 2), blob depth
-        along the sensor axis (B,)). Polygons reaching behind the near plane are clipped."""
+        Returns (per-polygon pixel arrays or None, per polygon whether it was clipped at the
+        near plane (else its pixels are rows of the batch), the batch's pixels (N, 2), the
+        blob centres' depth along the sensor axis (B,); the blob centres are the batch's
+        last B rows)."""
         ps = (self._world_pts - lens) @ self._m.T
-        px, _ = project_points(ps @ self._m, self.cam)
-        px = np.clip(np.nan_to_num(px, nan=-4000.0), -4000, 4000)
+        px = np.clip(np.nan_to_num(self._project_sensor(ps), nan=-4000.0), -4000, 4000)
+        ys = ps[:, 1]
+        y_min = np.minimum.reduceat(ys, self._poly_starts).tolist()
+        y_max = np.maximum.reduceat(ys, self._poly_starts).tolist()
         polys: list[np.ndarray | None] = []
-        for i0, i1 in self._poly_slices:
-            y = ps[i0:i1, 1]
-            if y.min() >= _NEAR_M:
+        clipped: list[bool] = []
+        for (i0, i1), lo, hi in zip(self._poly_slices, y_min, y_max, strict=True):
+            clipped.append(lo < _NEAR_M <= hi)
+            if lo >= _NEAR_M:
                 polys.append(px[i0:i1])
-            elif y.max() < _NEAR_M:
+            elif hi < _NEAR_M:
                 polys.append(None)
             else:
                 cl = _clip_near(ps[i0:i1], _NEAR_M)
@@ -394,68 +483,139 @@ class CameraRenderer:
                 else:
                     q, _ = project_points(cl @ self._m, self.cam)
                     polys.append(np.clip(q, -4000, 4000))
-        nb = self._n_blobs
-        return polys, px[-nb:], ps[-nb:, 1]
+        return polys, clipped, px, ps[-self._n_blobs:, 1]
 
-    def _fill(self, img: np.ndarray, poly: _Poly, px: np.ndarray | None) -> None:
-        if px is None:
-            return
-        pts = [np.rint(px * 16).astype(np.int32)]
-        if poly.alpha >= 1.0:
-            cv2.fillPoly(img, pts, poly.bgr, cv2.LINE_AA, 4)
-            return
-        r0 = max(int(px[:, 1].min()) - 1, 0)
-        r1 = min(int(px[:, 1].max()) + 2, self.h)
-        if r0 >= r1:
-            return
-        band = img[r0:r1]
-        over = band.copy()
-        cv2.fillPoly(over, [pts[0] - np.int32([0, r0 * 16])], poly.bgr, cv2.LINE_AA, 4)
-        cv2.addWeighted(over, poly.alpha, band, 1.0 - poly.alpha, 0.0, dst=band)
-
-    def _blob(self, img: np.ndarray, b: _Blob, px: np.ndarray, depth: float) -> tuple | None:
-        if depth < 0.1:
-            return None
-        col, row = float(px[0]), float(px[1])
-        ax = self.cam.image_distance_px * b.half_w_m / depth
-        ay = self.cam.image_distance_px * b.half_h_m / depth
-        if not (-ax < col < self.w + ax and -ay < row < self.h + ay):
-            return None
-        cv2.ellipse(img, (round(col * 16), round(row * 16)),
-                    (max(1, round(ax * 16)), max(1, round(ay * 16))), 0, 0, 360,
-                    b.bgr, -1, cv2.LINE_AA, 4)
-        return col, row, float(max(ax, ay))
-
-    def _background(self, lens: np.ndarray, k: int, truth: RenderTruth) -> np.ndarray:
-        if not self.fx.render_background:
-            return self._plain.copy()
-        img = self._wall.copy()
+    def _poly_ops(self, polys: list, clipped: list[bool], px_all: np.ndarray
+                  ) -> list[tuple | None]:
+        """Display-list entries of the polygons: ("poly", vertices in 1/16 px (int32),
+        colour, alpha, blended row band), None for one that cannot touch the image.
+        Polygons not clipped at the near plane are rows of the batch ``px_all``: their
+        vertices are rounded in one go."""
         w = self._world
-        polys, bpx, bdepth = self._project_world(lens)
+        q_all = np.rint(px_all * 16).astype(np.int32)
+        m = 16 * self.CULL_MARGIN_PX
+        out: list[tuple | None] = []
+        for poly, px, clip, (i0, i1) in zip((*w.room, *w.table), polys, clipped,
+                                            self._poly_slices, strict=True):
+            if px is None:
+                out.append(None)
+                continue
+            pts = np.rint(px * 16).astype(np.int32) if clip else q_all[i0:i1]
+            (x0, y0), (x1, y1) = pts.min(axis=0).tolist(), pts.max(axis=0).tolist()
+            if x1 < -m or y1 < -m or x0 > 16 * self.w + m or y0 > 16 * self.h + m:
+                out.append(None)
+            elif poly.alpha >= 1.0:
+                out.append(("poly", pts, poly.bgr, 1.0, 0, 0))
+            else:
+                r0 = max(int(px[:, 1].min()) - 1, 0)
+                r1 = min(int(px[:, 1].max()) + 2, self.h)
+                out.append(("poly", pts, poly.bgr, poly.alpha, r0, r1) if r0 < r1 else None)
+        return out
+
+    def _blob_ops(self, blobs: list[_Blob], px: np.ndarray, depth: np.ndarray
+                  ) -> list[tuple | None]:
+        """Display-list entries of blobs: ("ellipse", centre and half-axes in 1/16 px,
+        colour, (col, row, radius px)); None for one out of view."""
+        lam = self.cam.image_distance_px
+        out: list[tuple | None] = []
+        for b, (col, row), d in zip(blobs, px.tolist(), depth.tolist(), strict=True):
+            if d < 0.1:
+                out.append(None)
+                continue
+            ax = lam * b.half_w_m / d
+            ay = lam * b.half_h_m / d
+            if not (-ax < col < self.w + ax and -ay < row < self.h + ay):
+                out.append(None)
+                continue
+            out.append(("ellipse", (round(col * 16), round(row * 16)),
+                        (max(1, round(ax * 16)), max(1, round(ay * 16))), b.bgr,
+                        (col, row, float(max(ax, ay)))))
+        return out
+
+    def _display_list(self, lens: np.ndarray, k: int) -> tuple[list, list]:
+        """The background's drawing calls in order (room, people, the distractor behind
+        the table, table, the distractor on the table) and the distractors in view."""
+        w = self._world
+        polys, clipped, px_all, bdepth = self._project_world(lens)
+        bpx = px_all[-self._n_blobs:]
         nroom, npeople = len(w.room), len(w.people)
-        for i, p in enumerate(w.room):
-            self._fill(img, p, polys[i])
-        for j, b in enumerate(w.people):
-            self._blob(img, b, bpx[j], bdepth[j])
+        pops = self._poly_ops(polys, clipped, px_all)
+        ops = pops[:nroom]
+        ops += self._blob_ops(w.people, bpx[:npeople], bdepth[:npeople])
         di = self._distractor(k)
+        dist_op = None
+        seen: list[tuple[float, float, float]] = []
+        if di is not None:
+            dist_op = self._blob_ops([w.distractors[di]], bpx[npeople + di:npeople + di + 1],
+                                     bdepth[npeople + di:npeople + di + 1])[0]
+            if dist_op is not None:
+                col, row, rad = dist_op[4]
+                if -rad < col < self.w + rad and -rad < row < self.h + rad:
+                    seen.append(dist_op[4])
         on_table = di is not None and w.distractors[di].xyz_robot[2] <= \
             self.cfg.table.z_surface_m + 0.1
-        if di is not None and not on_table:
-            self._draw_distractor(img, w.distractors[di], bpx[npeople + di],
-                                  bdepth[npeople + di], truth)
-        for i, p in enumerate(w.table):
-            self._fill(img, p, polys[nroom + i])
-        if di is not None and on_table:
-            self._draw_distractor(img, w.distractors[di], bpx[npeople + di],
-                                  bdepth[npeople + di], truth)
+        if not on_table:
+            ops.append(dist_op)
+        ops += pops[nroom:]
+        if on_table:
+            ops.append(dist_op)
+        return [o for o in ops if o is not None], seen
+
+    def _draw(self, ops: list) -> np.ndarray:
+        """Execute a display list over the wall colour (anti-aliased, 4 fractional bits)."""
+        img = self._wall.copy()
+        for op in ops:
+            if op[0] == "ellipse":
+                cv2.ellipse(img, op[1], op[2], 0, 0, 360, op[3], -1, cv2.LINE_AA, 4)
+                continue
+            _, pts, bgr, alpha, r0, r1 = op
+            if alpha >= 1.0:
+                cv2.fillPoly(img, [pts], bgr, cv2.LINE_AA, 4)
+                continue
+            band = img[r0:r1]
+            over = band.copy()
+            cv2.fillPoly(over, [pts - np.int32([0, r0 * 16])], bgr, cv2.LINE_AA, 4)
+            cv2.addWeighted(over, alpha, band, 1.0 - alpha, 0.0, dst=band)
         return img
 
-    def _draw_distractor(self, img: np.ndarray, b: _Blob, px: np.ndarray, depth: float,
-                         truth: RenderTruth) -> None:
-        got = self._blob(img, b, px, depth)
-        if got is not None and -got[2] < got[0] < self.w + got[2] and \
-                -got[2] < got[1] < self.h + got[2]:
-            truth.distractors_px.append(got)
+    def _background(self, lens: np.ndarray, k: int, truth: RenderTruth) -> np.ndarray:
+        """The frame without the ball (read-only; the caller copies it).
+
+        Cached by its display list: every drawing call's integer arguments (vertices and
+        ellipse parameters in 1/16 px, colours, the blended band). A lens that moved by
+        less than the drawing resolution everywhere in the picture (a parked robot, or one
+        settling by micrometres) gives the same display list, hence the very same image,
+        which is then reused instead of redrawn; an identical lens position and distractor
+        skip the projection too."""
+        if not self.fx.render_background:
+            return self._plain
+        di = self._distractor(k)
+        lens_key = lens.tobytes()
+        last = self._bg_last
+        if self.cache_background and last is not None and last[0] == lens_key \
+                and last[1] == di and last[2] in self._bg_cache:
+            truth.distractors_px.extend(last[3])
+            self.background_reuses += 1
+            return self._bg_cache[last[2]]
+        ops, seen = self._display_list(lens, k)
+        truth.distractors_px.extend(seen)
+        if not self.cache_background:
+            self.background_draws += 1
+            return self._draw(ops)
+        key = tuple((o[0], o[1].tobytes(), *o[2:]) if o[0] == "poly" else o[:4] for o in ops)
+        img = self._bg_cache.get(key)
+        if img is None:
+            img = self._draw(ops)
+            img.flags.writeable = False
+            self._bg_cache[key] = img
+            while len(self._bg_cache) > self.BACKGROUND_CACHE_SIZE:
+                self._bg_cache.popitem(last=False)
+            self.background_draws += 1
+        else:
+            self._bg_cache.move_to_end(key)
+            self.background_reuses += 1
+        self._bg_last = (lens_key, di, key, seen)
+        return img
 
     def _distractor(self, k: int) -> int | None:
         """The orange distractor present in this time window, if any: each window of
@@ -487,18 +647,20 @@ class CameraRenderer:
         return None
 
     # ------------------------------------------------------------------ ball
-    def _ball(self, img: np.ndarray, c_cam: np.ndarray, v_rel: np.ndarray | None, k: int,
-              truth: RenderTruth) -> None:
-        """Ray-cast the ball into its pixel box and composite it (alpha = coverage).
+    def _ball(self, c_cam: np.ndarray, v_rel: np.ndarray | None, k: int,
+              truth: RenderTruth) -> _BallLayer | None:
+        """Ray-cast the ball into its pixel box: coverage alpha and shading (the layer the
+        caller composites, alpha = coverage).
 
         Motion blur: the coverage and shading are averaged over n sub-positions
-        c + v_rel * exposure * (i / (n - 1) - 1/2). Cost control: at most
-        PIXEL_SAMPLE_BUDGET pixel-samples per frame — a big (close) ball is ray-cast on a
-        2x / 4x coarser grid (then resized) and with fewer blur samples."""
+        c + v_rel * exposure * (i / (n - 1) - 1/2), all n at once (arrays (n, rows, cols)).
+        Cost control: at most PIXEL_SAMPLE_BUDGET pixel-samples per frame — a big (close)
+        ball is ray-cast on a 2x / 4x coarser grid (then resized) and with fewer blur
+        samples."""
         r = self.cfg.ball.radius_m
         dist = float(np.linalg.norm(c_cam))
         if dist <= r * 1.0001:
-            return  # the lens is inside the ball: nothing sensible to draw
+            return None  # the lens is inside the ball: nothing sensible to draw
         ps = self._m @ c_cam
         if ps[1] > 1e-6:
             px, _ = project_points(c_cam.reshape(1, 3), self.cam)
@@ -510,7 +672,7 @@ class CameraRenderer:
                                   * self.cam.image_distance_px)
         box = self._roi([c_cam - travel / 2, c_cam + travel / 2], r)
         if box is None:
-            return
+            return None
         c0, c1, r0, r1 = box
         n_px = (c1 - c0) * (r1 - r0)
         step = 1 if n_px <= self.PIXEL_SAMPLE_BUDGET // 2 else (
@@ -522,34 +684,37 @@ class CameraRenderer:
                                            for i in range(n)]
         sl = (slice(r0, r1, step), slice(c0, c1, step))
         dx, dy, dz = self._rx[sl], self._ry[sl], self._rz[sl]
-        acc_a = np.zeros(dx.shape, np.float32)
-        acc_s = np.zeros(dx.shape, np.float32)
         lx, ly, lz = (float(v) for v in LIGHT_DIR)
         dl = dx * np.float32(lx) + dy * np.float32(ly) + dz * np.float32(lz)
         r2 = np.float32(r * r)
-        area = 0.0
-        for idx, cc in enumerate(centres):
-            cx, cy, cz = (np.float32(v) for v in cc)
-            dn2 = float(cc @ cc)
-            # t_c = d . c : distance along the unit ray d to the closest approach to c
-            tc = dx * cx + dy * cy + dz * cz
-            # perpendicular distance^2 of the ray from the centre: |c|^2 - t_c^2
-            perp2 = np.maximum(np.float32(dn2) - tc * tc, 0)
-            # coverage: the silhouette edge is at perp = r; one pixel there spans
-            # |c| cos(beta_edge) * rad_per_px metres of perp
-            edge_m = math.sqrt(max(dn2 - r * r, 1e-12)) * self._rad_per_px * step
-            a = np.clip((r - np.sqrt(perp2)) * np.float32(1.0 / edge_m) + 0.5, 0, 1)
-            a[tc <= 0] = 0
-            # shading: hit point t = t_c - sqrt(r^2 - perp^2), normal n = (t d - c) / r,
-            # Lambert: ambient + diffuse max(0, n . l)
-            th = tc - np.sqrt(np.maximum(r2 - perp2, 0))
-            lam = (th * dl - np.float32(cx * lx + cy * ly + cz * lz)) * np.float32(1.0 / r)
-            shade = 0.62 + 0.38 * np.maximum(lam, 0)
-            acc_a += a
-            acc_s += a * shade
-            if idx == len(centres) // 2:
-                area = float(a.sum()) * step * step  # the box holds every sub-position
-        alpha = acc_a / np.float32(len(centres))
+        # per sub-position constants, shaped (n, 1, 1) to broadcast over the box
+        c32 = np.asarray(centres, dtype=np.float64).astype(np.float32)
+        cx, cy, cz = (c32[:, i].reshape(n, 1, 1) for i in range(3))
+        dn2s = [float(cc @ cc) for cc in centres]
+        dn2 = np.asarray(dn2s, dtype=np.float32).reshape(n, 1, 1)
+        # coverage: the silhouette edge is at perp = r; one pixel there spans
+        # |c| cos(beta_edge) * rad_per_px metres of perp
+        inv_edge = np.asarray([1.0 / (math.sqrt(max(d - r * r, 1e-12)) * self._rad_per_px
+                                      * step) for d in dn2s], dtype=np.float32).reshape(n, 1, 1)
+        # t_c = d . c : distance along the unit ray d to the closest approach to c
+        tc = dx * cx + dy * cy + dz * cz
+        # perpendicular distance^2 of the ray from the centre: |c|^2 - t_c^2
+        perp2 = np.maximum(dn2 - tc * tc, 0)
+        a = np.clip((r - np.sqrt(perp2)) * inv_edge + 0.5, 0, 1)
+        a[tc <= 0] = 0
+        # shading: hit point t = t_c - sqrt(r^2 - perp^2), normal n = (t d - c) / r,
+        # Lambert: ambient + diffuse max(0, n . l)
+        th = tc - np.sqrt(np.maximum(r2 - perp2, 0))
+        cl = (c32[:, 0] * lx + c32[:, 1] * ly + c32[:, 2] * lz).reshape(n, 1, 1)
+        lam = (th * dl - cl) * np.float32(1.0 / r)
+        shade = 0.62 + 0.38 * np.maximum(lam, 0)
+        a_shade = a * shade
+        acc_a, acc_s = a[0].copy(), a_shade[0].copy()
+        for i in range(1, n):  # summed in sub-position order
+            acc_a += a[i]
+            acc_s += a_shade[i]
+        area = float(a[n // 2].sum()) * step * step  # the box holds every sub-position
+        alpha = acc_a / np.float32(n)
         shade = np.where(acc_a > 1e-6, acc_s / np.maximum(acc_a, 1e-6), 0).astype(np.float32)
         if step > 1:  # back to full resolution: fine pixel x samples coarse x / step
             size = (c1 - c0, r1 - r0)
@@ -559,14 +724,11 @@ class CameraRenderer:
             shade = cv2.warpAffine(shade, up, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
         truth.area_px = area
         if not (alpha > 0.5 / 255).any():
-            return
+            return None
         truth.visible = area > 0.5 or bool((alpha > 0.5).any())
         # fully in view: the ball's coverage does not touch the image border
         truth.fully_in_view = truth.visible and not _touches_border(box, alpha, self.w, self.h)
-        roi = img[r0:r1, c0:c1].astype(np.float32)
-        ball_rgb = shade[..., None] * BALL_BGR[None, None, :]
-        roi = roi * (1 - alpha[..., None]) + ball_rgb * alpha[..., None]
-        img[r0:r1, c0:c1] = np.clip(roi, 0, 255).astype(np.uint8)
+        layer = _BallLayer(box, alpha, shade)
         # occlusion: a foreground object (a hand, a bat, a spectator's arm) over the ball
         occ = self._occlusion(k)
         if occ is not None and truth.centre_px is not None and area > 1:
@@ -582,7 +744,8 @@ class CameraRenderer:
                        cv2.LINE_AA, 4)
             m = mask.astype(np.float32) / 255.0
             truth.occluded_fraction = float((m * alpha).sum() / max(alpha.sum(), 1e-6))
-            cv2.circle(img, centre16, rad16, OCCLUDER_BGR, -1, cv2.LINE_AA, 4)
+            layer.occluder = (centre16, rad16)
+        return layer
 
     def _roi(self, centres: list[np.ndarray], r: float) -> tuple[int, int, int, int] | None:
         """Pixel box (c0, c1, r0, r1) that contains the ball at all sub-positions."""
@@ -605,6 +768,21 @@ class CameraRenderer:
             return None
         return c0, c1, r0, r1
 
+    # ------------------------------------------------------------------ flicker
+    def _flicker(self, src: np.ndarray, dst: np.ndarray, g: float) -> None:
+        """dst = flicker(src): out = min(255, floor(x g + 1/2)) per channel value (float32).
+
+        ``cv2.convertScaleAbs`` (rounds half to even) computes the same map faster except
+        at exact ties; it is used when it agrees with the table on all 256 values (a
+        per-value map: then it agrees on every pixel), else the table (``cv2.LUT``)."""
+        lut = np.clip(np.arange(256, dtype=np.float32) * np.float32(g) + 0.5, 0,
+                      255).astype(np.uint8)
+        alpha = float(np.float32(g))
+        if np.array_equal(cv2.convertScaleAbs(self._probe, alpha=alpha)[0], lut):
+            cv2.convertScaleAbs(src, dst=dst, alpha=alpha)
+        else:
+            cv2.LUT(src, lut, dst=dst)
+
     # ------------------------------------------------------------------ public
     def render(self, ball_xyz_robot: np.ndarray | None, lens_xyz_robot: np.ndarray, t_s: float,
                ball_vel_robot: np.ndarray | None = None,
@@ -614,7 +792,8 @@ class CameraRenderer:
         lens = np.asarray(lens_xyz_robot, dtype=np.float64)
         k = self._frame_index(t_s)
         truth = RenderTruth()
-        img = self._background(lens, k, truth)
+        bg = self._background(lens, k, truth)
+        layer = None
         if ball_xyz_robot is not None:
             c_cam = np.asarray(ball_xyz_robot, dtype=np.float64) - lens
             v_rel = None
@@ -622,15 +801,28 @@ class CameraRenderer:
                 v_rel = np.asarray(ball_vel_robot, dtype=np.float64)
                 if lens_vel_robot is not None:
                     v_rel = v_rel - np.asarray(lens_vel_robot, dtype=np.float64)
-            self._ball(img, c_cam, v_rel, k, truth)
+            layer = self._ball(c_cam, v_rel, k, truth)
         # illumination flicker: gain g = 1 + A sin(2 pi f t + phi) (mains not locked to the
-        # camera clock, so the phase drifts from frame to frame)
+        # camera clock, so the phase drifts from frame to frame); a per-pixel map, so the
+        # background is copied through it and the ball's region (composited over the
+        # unflickered background first) is mapped on its own
         amp = self.fx.flicker_amplitude
+        g = None
         if amp > 0:
             g = 1.0 + amp * math.sin(2 * math.pi * self.fx.flicker_hz * t_s + self._flicker_phase)
             truth.flicker_gain = g
-            lut = np.clip(np.arange(256, dtype=np.float32) * np.float32(g) + 0.5, 0, 255)
-            cv2.LUT(img, lut.astype(np.uint8), dst=img)
+        img = np.empty_like(bg)
+        if g is None:
+            np.copyto(img, bg)
+        else:
+            self._flicker(bg, img, g)
+        if layer is not None:
+            c0, c1, r0, r1 = layer.region(self.w, self.h)
+            work = bg[r0:r1, c0:c1].copy()
+            layer.composite(work, (c0, r0))
+            if g is not None:
+                self._flicker(work, work, g)
+            img[r0:r1, c0:c1] = work
         if self.fx.noise_sigma != self._noise_sigma:
             self._make_noise(self.fx.noise_sigma)
         if self.fx.noise_sigma > 0:

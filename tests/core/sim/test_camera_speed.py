@@ -1,0 +1,135 @@
+"""The renderer's speed paths give the very same images: the background cache (display-list
+keys), the fused flicker, the ball composited in its own region, all blur sub-positions at
+once — pinned against the renderer before that work and against the uncached path."""
+
+from __future__ import annotations
+
+import hashlib
+
+import cv2
+import numpy as np
+import pytest
+
+from core.config import RigConfig
+from core.sim.camera import CameraRenderer
+
+#: sha256 of the frames of ``_scenario`` rendered by the renderer before the speed work
+#: (commit 582e72e, every drawing call executed per frame). A deliberate change of the
+#: picture updates these digests; a speed change must not.
+PINNED = [
+    "d969823a9e11e6ee1f9efb35180d9253dcf7602c0a10c9742daa364f2c10c42b",
+    "2993b8419fcfdecdeec1cc9f4bb00b061eb54b02c99891b0bd1d75c39e129208",
+    "a31ca14b0809aa45d8ff72d7c4669377840a6d9bb2f592718f88027861ec5d5b",
+    "89eb08ca26b22466de60b7044e139cde4d12d691ba0fd2835ebdaeef5ddb1248",
+    "4cb3820030e19e9f15b66770593689922c1f36e186233f635a9844234cca6588",
+    "0adc8271220bf90d8d161f48d8a949ffdc8e1f74d669aabf00ed7169017ed788",
+    "813d49eb46f9dad8d82975c96122d312e8035aa4ddbe27775a7506cc2b832237",
+    "18768c98fe1eb77ce47a94c497212dc95803231fb1b80973005548adf5b6d564",
+    "2926af29791c0a1b531978865811f0ce208bf0b2b5587cecfbe8acecf7c36b32",
+    "ae4eed0bb8ca61492fab517599f1ce58962909c3d9196abc86c2a7db1a8f1922",
+    "5ea3f0962707cdf642c4cafe932ca9bb81b9dffb58bf519ee1cc8831796c3c07",
+    "18cb2e3e89744c6acfe0842a76827c2c341170b4a044aaefac16b4aa609b1782",
+    "0d77f801596376ec4110cd2a0443bda936721c2f6797ee7a688b7ca13a19f6f8",
+    "f5871bd42456c00cf7820ecde7913e8f0c9797eb3c2a952fc326dadfdbbc54ab",
+    "fcb1a5c66cabb8724372ac3b8a5ed12d8229bdb1446c631a179e35c10877571d",
+    "ac93f2937bc16d14a2327dc640b20af54a6b2e746dad89f48a87897f3f0f62e5",
+    "470dfd1d54b054255e8af56ad791c8f103ac95524cc4b273a531c29e50298911",
+    "729a3294470f35bde234aa8df18de03adf61fe1d04d5a8e8d86ceac4ca244dda",
+    "829623911769fd1e4f8411e8180efbc2b1ce2e03e9a5e7cdf30d1cc2e6203b73",
+    "d26289661c2096f6e58ddef096ba50e36ae1140fdf4a6edcc6ff0d22fe45e544",
+    "d07d1c6fab1652b7d0e9b01186ffc89ce1973574104f1be25419af86652556f5",
+    "51eef5043f472892bccbcc333981aefb6c6b54f167e4dccceebd31d24fe95852",
+    "09d387106b929faf78e176202031cd0f4469878c47d47f6f26bd830530013c09",
+    "879ed79a14f382e1066da3c2780293a49d2a3e676932229fb627023ee19806ca",
+]
+
+
+def _scenario(rig: RigConfig) -> list[tuple]:
+    """render() arguments: a lens parked, settling by micrometres, then moving; a blurred
+    ball approaching along a shot, close, at the border and absent; distractors and
+    occlusions frequent."""
+    fx = rig.sim.camera
+    fx.distractor_rate = 1.0
+    fx.occlusion_rate = 0.5
+    calls = []
+    park = np.array([0.0, 0.0, 0.12])
+    for i in range(24):
+        t = 0.02 * i + (1.0 if i >= 12 else 0.0)   # two distractor windows
+        if i < 6:
+            lens = park.copy()
+        elif i < 12:
+            lens = park + np.array([1e-7, 0.0, -2e-7]) * (12 - i)
+        else:
+            lens = park + np.array([0.004, 0.0, 0.003]) * (i - 11)
+        f = (i % 12) / 11.0
+        ball = np.array([0.25 - 0.2 * f, 2.8 - 2.4 * f, 0.05 + 0.2 * np.sin(np.pi * f)])
+        if i == 11:
+            ball = np.array([0.02, 0.18, 0.1])          # close: the coarse grid
+        if i == 17:
+            ball = np.array([0.27, 0.9, 0.12])          # cut by the right border
+        if i == 20:
+            ball = None
+        vel = np.array([-0.9, -10.0, 0.5]) if i % 5 else None
+        lens_vel = np.array([0.2, 0.0, 0.1]) if i >= 12 else np.zeros(3)
+        calls.append((ball, lens, t, vel, lens_vel))
+    return calls
+
+
+def _digests(ren: CameraRenderer, calls: list[tuple]) -> list[str]:
+    return [hashlib.sha256(ren.render(*c)[0].tobytes()).hexdigest() for c in calls]
+
+
+def test_frames_equal_the_renderer_before_the_speed_work(rig: RigConfig) -> None:
+    calls = _scenario(rig)
+    ren = CameraRenderer(rig, seed=5)
+    assert _digests(ren, calls) == PINNED
+    assert ren.background_reuses > 0 and ren.background_draws > 0
+
+
+def test_background_cache_gives_the_uncached_images_and_truth(rig: RigConfig) -> None:
+    calls = _scenario(rig)
+    cached, fresh = CameraRenderer(rig, seed=3), CameraRenderer(rig, seed=3)
+    fresh.cache_background = False
+    for c in calls + calls[::-1]:   # revisits: entries evicted, the same lens again
+        a, ta = cached.render(*c)
+        b, tb = fresh.render(*c)
+        assert np.array_equal(a, b)
+        assert ta == tb
+    # the parked and the micrometre-settling lens draw one background per distractor
+    # window; the moving lens draws one per frame
+    assert cached.background_reuses >= 10
+    assert fresh.background_reuses == 0
+
+
+def test_a_moved_lens_draws_a_new_background(rig: RigConfig) -> None:
+    ren = CameraRenderer(rig, seed=1)
+    lens = np.array([0.0, 0.0, 0.12])
+    a, _ = ren.render(None, lens, 0.0)
+    b, _ = ren.render(None, lens + np.array([0.01, 0.0, 0.0]), 0.02)
+    assert ren.background_draws == 2
+    assert float(np.abs(a.astype(int) - b).mean()) > 1.0  # the scene shifted
+
+
+def test_cached_background_is_not_written_by_a_frame(rig: RigConfig) -> None:
+    ren = CameraRenderer(rig, seed=1)
+    lens = np.array([0.0, 0.0, 0.12])
+    a, _ = ren.render(np.array([0.0, 1.0, 0.1]), lens, 0.0)
+    a[:] = 0   # the consumer owns its frame
+    b, _ = ren.render(None, lens, 0.0)
+    assert b.mean() > 50
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_fused_flicker_equals_the_table(rig: RigConfig, seed: int) -> None:
+    ren = CameraRenderer(rig)
+    src = (np.arange(480 * 640 * 3) % 251).astype(np.uint8).reshape(480, 640, 3)
+    src.reshape(-1)[:256] = np.arange(256)     # every value
+    gains = np.random.default_rng(seed).uniform(0.9, 1.1, 60).tolist()
+    gains += [1.03125, 0.96875, 1.0]   # x g = n + 1/2 exactly for some x: the table's case
+    for g in gains:
+        lut = np.clip(np.arange(256, dtype=np.float32) * np.float32(g) + 0.5, 0,
+                      255).astype(np.uint8)
+        want = cv2.LUT(src, lut)
+        got = np.empty_like(src)
+        ren._flicker(src, got, g)
+        assert np.array_equal(got, want), g
