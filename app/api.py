@@ -29,7 +29,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.calib_store import CalibrationStore
+from app.calib_store import CalibrationStore, RobotModelStore
 from app.hub import TelemetryHub
 from app.loop_process import DEFAULT_RUNTIME
 from app.preview import MjpegEncoder
@@ -76,6 +76,9 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
         run_cfg = cfg
         if store.active_version != 0:
             run_cfg = cfg.model_copy(update={"calibration": store.active()})
+        robot_store = RobotModelStore(settings.data_dir, cfg.robot)
+        if robot_store.active_version != 0:  # an identified robot model the operator applied
+            run_cfg = run_cfg.model_copy(update={"robot": robot_store.active().robot})
         sup = Supervisor(run_cfg, runtime_path=runtime_path, preview_hz=settings.preview_hz,
                          command_timeout_s=settings.command_timeout_s, seed=seed,
                          raise_priority=settings.loop_priority)
@@ -90,6 +93,7 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
             sup.subscribe(scene.on_message)
         app.state.settings = settings
         app.state.calib_store = store
+        app.state.robot_store = robot_store
         app.state.supervisor = sup
         app.state.hub = hub
         app.state.mjpeg = MjpegEncoder(sup.ring)

@@ -1,6 +1,8 @@
 """Versioned, validated, atomically written calibration storage with roll-back.
 
-Layout under ``<data_dir>/calibration/``:
+Layout under ``<data_dir>/calibration/`` (``CalibrationStore``; the same under
+``<data_dir>/robot_model/`` for ``RobotModelStore``, one ``RobotModelVersion`` -- the
+``robot`` section, e.g. the identified plant -- per version):
     v0001.json, v0002.json, ...   one ``CalibrationConfig`` per version (never rewritten)
     active.json                   {"active": N, "history": [..., N]} (0 = the rig file's own)
 
@@ -20,9 +22,9 @@ import threading
 from datetime import UTC, datetime
 from pathlib import Path
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from core.config import CalibrationConfig, format_validation_error
+from core.config import CalibrationConfig, RobotConfig, format_validation_error
 
 
 class CalibrationError(ValueError):
@@ -50,11 +52,25 @@ def atomic_write_text(path: Path, text: str) -> None:
         os.close(dfd)
 
 
-class CalibrationStore:
-    """Versions of ``CalibrationConfig``. Version 0 is the rig file's calibration (``base``)."""
+class RobotModelVersion(BaseModel):
+    """One stored robot model: the whole ``robot`` section (validated as ``RobotConfig``)."""
 
-    def __init__(self, root: Path, base: CalibrationConfig):
-        self.dir = Path(root) / "calibration"
+    model_config = ConfigDict(extra="forbid")
+    version: int = Field(0, ge=0)
+    created: str = "rig file"
+    robot: RobotConfig
+
+
+class VersionStore:
+    """Versions of one pydantic record type (with ``version`` and ``created`` fields) in
+    ``<root>/<subdir>/``. Version 0 is the rig file's own (``base``)."""
+
+    record_type: type[BaseModel] = CalibrationConfig
+    subdir = "calibration"
+    label = "calibration"
+
+    def __init__(self, root: Path, base: BaseModel):
+        self.dir = Path(root) / self.subdir
         self.dir.mkdir(parents=True, exist_ok=True)
         self.base = base.model_copy(update={"version": 0})
         self._lock = threading.Lock()
@@ -79,14 +95,14 @@ class CalibrationStore:
             out.append(int(p.stem[1:]))
         return out
 
-    def get(self, version: int) -> CalibrationConfig:
+    def get(self, version: int):
         if version == 0:
             return self.base
         p = self._path(version)
         if not p.is_file():
-            raise CalibrationError(f"calibration version {version} does not exist")
+            raise CalibrationError(f"{self.label} version {version} does not exist")
         try:
-            return CalibrationConfig.model_validate_json(p.read_text(encoding="utf-8"))
+            return self.record_type.model_validate_json(p.read_text(encoding="utf-8"))
         except ValidationError as err:
             raise CalibrationError(format_validation_error(err, p.name)) from None
 
@@ -94,7 +110,7 @@ class CalibrationStore:
     def active_version(self) -> int:
         return self._pointer()["active"]
 
-    def active(self) -> CalibrationConfig:
+    def active(self):
         return self.get(self.active_version)
 
     def listing(self) -> list[dict]:
@@ -106,25 +122,25 @@ class CalibrationStore:
         return rows
 
     # ------------------------------------------------------------------ writing
-    def validate(self, data: dict) -> CalibrationConfig:
-        """Validate a calibration body (``version``/``created`` are assigned here)."""
+    def validate(self, data: dict):
+        """Validate a record body (``version``/``created`` are assigned here)."""
         body = {k: v for k, v in data.items() if k not in ("version", "created")}
         try:
-            return CalibrationConfig.model_validate({**body, "version": 0, "created": "new"})
+            return self.record_type.model_validate({**body, "version": 0, "created": "new"})
         except ValidationError as err:
-            raise CalibrationError(format_validation_error(err, "calibration")) from None
+            raise CalibrationError(format_validation_error(err, self.label)) from None
 
     def next_version(self) -> int:
         return max(self.versions()) + 1
 
-    def save(self, calib: CalibrationConfig, note: str = "") -> CalibrationConfig:
+    def save(self, calib, note: str = ""):
         """Store ``calib`` as a new version and make it active; returns the stored record."""
         with self._lock:
             v = self.next_version()
             stamp = datetime.now(UTC).isoformat(timespec="seconds")
             rec = calib.model_copy(update={"version": v,
                                            "created": f"{stamp} {note}".strip()})
-            CalibrationConfig.model_validate(rec.model_dump())  # re-check the final record
+            self.record_type.model_validate(rec.model_dump())  # re-check the final record
             atomic_write_text(self._path(v), rec.model_dump_json(indent=2))
             self._activate_locked(v)
             return rec
@@ -135,7 +151,7 @@ class CalibrationStore:
         atomic_write_text(self.dir / "active.json",
                           json.dumps({"active": version, "history": hist}))
 
-    def activate(self, version: int) -> CalibrationConfig:
+    def activate(self, version: int):
         with self._lock:
             calib = self.get(version)
             self._activate_locked(version)
@@ -145,18 +161,43 @@ class CalibrationStore:
         """The version a roll-back would activate."""
         hist = self._pointer()["history"]
         if len(hist) < 2:
-            raise CalibrationError("nothing to roll back to: no earlier calibration was active")
+            raise CalibrationError(f"nothing to roll back to: no earlier {self.label} was "
+                                   "active")
         return hist[-2]
 
-    def rollback(self) -> CalibrationConfig:
+    def rollback(self):
         with self._lock:
             ptr = self._pointer()
             hist = ptr["history"]
             if len(hist) < 2:
-                raise CalibrationError("nothing to roll back to: no earlier calibration was "
-                                       "active")
+                raise CalibrationError(f"nothing to roll back to: no earlier {self.label} "
+                                       "was active")
             hist = hist[:-1]
             calib = self.get(hist[-1])
             atomic_write_text(self.dir / "active.json",
                               json.dumps({"active": hist[-1], "history": hist}))
             return calib
+
+
+class CalibrationStore(VersionStore):
+    """Versions of ``CalibrationConfig``. Version 0 is the rig file's calibration (``base``)."""
+
+    record_type = CalibrationConfig
+    subdir = "calibration"
+    label = "calibration"
+
+    def __init__(self, root: Path, base: CalibrationConfig):
+        super().__init__(root, base)
+
+
+class RobotModelStore(VersionStore):
+    """Versions of the robot model (``RobotModelVersion``: the ``robot`` section). Version 0
+    is the rig file's. A change of the robot model needs a restart of the loop process
+    (``Supervisor.restart_with_config``); the routes restart first and store after."""
+
+    record_type = RobotModelVersion
+    subdir = "robot_model"
+    label = "robot model"
+
+    def __init__(self, root: Path, base_robot: RobotConfig):
+        super().__init__(root, RobotModelVersion(robot=base_robot))

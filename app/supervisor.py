@@ -13,6 +13,12 @@
   else.
 * ``status()`` aggregates the loop's own ``LoopStatus`` with the process state, restarts,
   channel drops and hit statistics for the API.
+* **Planned restart with a new configuration** (``restart_with_config``; for changes the
+  running loop cannot take, e.g. a new robot model): the loop is set idle and shut down
+  (its runtime parks the robot), a new one is spawned with the new configuration (a latched
+  e-stop is re-applied), and if it does not come up the previous configuration is restored
+  and restarted, with the reason (``RestartFailed``;
+  ``status()["process"]["config_restart"]``).
 """
 
 from __future__ import annotations
@@ -66,6 +72,10 @@ def _nice_of(pid: int) -> int | None:
 
 class LoopUnavailable(RuntimeError):
     """The loop process is not running (starting, restarting or stopped) or did not answer."""
+
+
+class RestartFailed(RuntimeError):
+    """A planned restart with a new configuration failed; the previous one runs again."""
 
 
 class CommandRefused(ValueError):
@@ -151,6 +161,10 @@ class Supervisor:
         self.channel = ChannelStats()
         self.mode: Mode = Mode.IDLE
         self._subscribers: list[Callable[[str, str, Any], None]] = []
+        #: set while ``restart_with_config`` replaces the process (the watcher stays out)
+        self._planned_restart = threading.Event()
+        #: the last planned restart: {"reason", "state": restarting|done|failed, "error"}
+        self.config_restart: dict[str, Any] | None = None
 
     # ----------------------------------------------------------------- configuration
     @property
@@ -204,7 +218,8 @@ class Supervisor:
             if proc is None:
                 return
             proc.join(timeout=0.1)
-            if proc.is_alive() or self._stopping.is_set():
+            if (proc.is_alive() or self._stopping.is_set() or self._planned_restart.is_set()
+                    or proc is not self._proc):
                 if (self.started_at and time.monotonic() - self.started_at > HEALTHY_AFTER_S):
                     backoff = self.next_backoff_s = BACKOFF_START_S
                 continue
@@ -374,6 +389,79 @@ class Supervisor:
             self.command(ApplyConfig(config=cfg.model_dump(mode="json")))
             self._cfg = cfg
 
+    def restart_with_config(self, cfg: RigConfig, reason: str = "configuration",
+                            timeout_s: float = 20.0) -> None:
+        """Restart the loop process with ``cfg`` (a change the running loop cannot take):
+        idle (parked) first, shut down (the runtime parks the robot), spawn with ``cfg`` (a
+        latched e-stop is re-applied at start). If the new loop does not report within
+        ``timeout_s`` or ends, the previous configuration is restored and restarted, and
+        RestartFailed says why (the new loop's own fault message when it sent one)."""
+        with self.config_lock, self._lock:
+            if self._stopping.is_set() or self._proc is None:
+                raise LoopUnavailable(f"loop process is {self.state}")
+            old = self._cfg
+            self.config_restart = {"reason": reason, "state": "restarting", "error": None}
+            self._planned_restart.set()
+            try:
+                self._end_process()
+                self._cfg = cfg
+                err = self._spawn_and_wait(timeout_s)
+                if err is None:
+                    self.config_restart["state"] = "done"
+                    return
+                self._cfg = old
+                self._end_process()
+                back = self._spawn_and_wait(timeout_s)
+                msg = (f"the loop did not start with the new {reason}: {err}; the previous "
+                       "configuration " + ("is running again" if back is None
+                                           else f"did not come back either: {back}"))
+                self.config_restart.update(state="failed", error=msg)
+                raise RestartFailed(msg)
+            finally:
+                self._planned_restart.clear()
+
+    def _end_process(self, timeout_s: float = 5.0) -> None:
+        """Idle (parks), then shut the loop process down; terminate it if it hangs."""
+        proc = self._proc
+        if proc is not None and proc.is_alive():
+            with contextlib.suppress(LoopUnavailable, CommandRefused):
+                self.command(SetMode(mode=Mode.IDLE), timeout_s=1.0)
+            with contextlib.suppress(Exception):
+                self._send_nowait(Shutdown())
+            proc.join(timeout_s)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(2.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(1.0)
+        self._fail_pending(LoopUnavailable("loop process restarting"))
+        for conn in (self._cmd_conn, self._out_conn):
+            if conn is not None:
+                with contextlib.suppress(OSError):
+                    conn.close()
+
+    def _spawn_and_wait(self, timeout_s: float) -> str | None:
+        """Spawn with the current config; None once it reports, else the reason."""
+        self.loop_error = None
+        self.latest_status = None
+        self.latest_telemetry = None
+        self._spawn()
+        self.state = "restarting"
+        proc = self._proc
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if self.state == "running":
+                return None
+            if not proc.is_alive():
+                proc.join(0.5)
+                time.sleep(0.2)  # the reader thread may still deliver its last words
+                why = self.loop_error or f"loop process exited with code {proc.exitcode}"
+                self.last_exit = f"loop process exited with code {proc.exitcode}"
+                return why
+            time.sleep(0.02)
+        return f"no status from the loop within {timeout_s:.0f} s"
+
     def estop(self) -> bool:
         """Latch the e-stop. Returns True if the loop confirmed it; False if the loop is down
         (then the robot's own watchdog has it parked and the restart re-applies the e-stop).
@@ -407,6 +495,7 @@ class Supervisor:
                 "last_exit": self.last_exit,
                 "uptime_s": (time.monotonic() - self.started_at) if self.started_at else None,
                 "nice": _nice_of(proc.pid) if proc is not None and proc.is_alive() else None,
+                "config_restart": self.config_restart,
             },
             "mode": self.mode.value,
             "estop_latched": self.estop_latched,

@@ -12,6 +12,14 @@ identification (``core.calib``, ``core.ident``) from the browser.
   ``GET /api/identify/report`` the JSON report; ``GET /api/identify/bode/{axis}/{system}``
   the Bode data (frequency, magnitude, phase, coherence, fitted model) for the page's
   interactive plots.
+* ``POST /api/identify/apply``             apply the operator-confirmed proposals: the
+  predictor's delay hot (the running loop takes it); a robot model (``robot.*``) is
+  validated, the loop process restarted with it (robot parked first, a latched e-stop
+  kept; ``Supervisor.restart_with_config``) and only then stored as the new active robot
+  model version; a failed restart brings the previous configuration back and says why
+* ``GET /api/robot-model``, ``POST /api/robot-model/activate/{version}``,
+  ``POST /api/robot-model/rollback``   the robot model versions (``RobotModelStore``),
+  each activation a restart as above
 
 Mounted by adding ``calibration_procs.router`` to ``app.api.ROUTERS``.
 """
@@ -247,15 +255,108 @@ class ApplyIn(BaseModel):
 _INFO_ONLY = {"predictor.camera_robot_delay_intervals"}
 
 
+#: config sections the running loop cannot take (core.runtime): a restart of the process
+RESTART_SECTIONS = {"robot"}
+
+
+def _robot_store(request: Request):
+    from app.calib_store import RobotModelStore
+
+    store = getattr(request.app.state, "robot_store", None)
+    if not isinstance(store, RobotModelStore):
+        raise HTTPException(503, detail="no robot model store on this appliance")
+    return store
+
+
+def _restart(sup, cfg, reason: str) -> None:
+    """Restart the loop with ``cfg``; 409 with the reason when it fails (the previous
+    configuration runs again), 503 when the loop is down."""
+    from app.supervisor import LoopUnavailable, RestartFailed
+
+    try:
+        sup.restart_with_config(cfg, reason=reason)
+    except RestartFailed as err:
+        raise HTTPException(409, detail=str(err)) from None
+    except LoopUnavailable as err:
+        raise HTTPException(503, detail=str(err)) from None
+
+
+def _switch_robot_model(sup, store, robot, reason: str, commit) -> dict:
+    """Restart with ``robot`` (the rest of the running config kept), then ``commit()`` the
+    store change; a store failure restarts back on the previous robot model."""
+    with sup.config_lock:
+        old = sup.config
+        _restart(sup, old.model_copy(update={"robot": robot}), reason)
+        try:
+            rec = commit()
+        except OSError as err:
+            _restart(sup, old, "previous robot model")
+            raise HTTPException(409, detail=f"robot model not stored ({err}): the previous "
+                                            "one runs again") from None
+    return _robot_model_state(store, rec)
+
+
+def _robot_model_state(store, rec=None) -> dict:
+    act = rec if rec is not None else store.active()
+    return {"active": {"version": act.version, "created": act.created,
+                       "robot": act.robot.model_dump(mode="json")},
+            "versions": store.listing()}
+
+
+@router.get("/api/robot-model")
+def get_robot_model(request: Request) -> dict:
+    """The active robot model version and the stored versions (0 = the rig file's)."""
+    return _robot_model_state(_robot_store(request))
+
+
+@router.post("/api/robot-model/activate/{version}", responses={
+    **AUTH_RESPONSES, 404: {"description": "no such version"},
+    409: {"description": "restart failed (previous configuration running)"},
+    503: {"description": "loop down"}})
+def activate_robot_model(version: int, request: Request, sup: SupervisorDep,
+                         _op: Operator) -> dict:
+    """Restart the loop with a stored robot model and make it the active version."""
+    from app.calib_store import CalibrationError
+
+    store = _robot_store(request)
+    try:
+        rec = store.get(version)
+    except CalibrationError as err:
+        raise HTTPException(404, detail=str(err)) from None
+    return _switch_robot_model(sup, store, rec.robot, f"robot model v{version}",
+                               lambda: store.activate(version))
+
+
+@router.post("/api/robot-model/rollback", responses={
+    **AUTH_RESPONSES, 409: {"description": "nothing to roll back to, or restart failed"},
+    503: {"description": "loop down"}})
+def rollback_robot_model(request: Request, sup: SupervisorDep, _op: Operator) -> dict:
+    """Restart the loop with the robot model that was active before the current one."""
+    from app.calib_store import CalibrationError
+
+    store = _robot_store(request)
+    try:
+        prev = store.previous()
+        rec = store.get(prev)
+    except CalibrationError as err:
+        raise HTTPException(409, detail=str(err)) from None
+    return _switch_robot_model(sup, store, rec.robot, f"robot model v{prev} (roll-back)",
+                               store.rollback)
+
+
 @router.post("/api/identify/apply", responses={
     **AUTH_RESPONSES, 404: {"description": "no report yet"},
-    409: {"description": "refused by the loop"},
-    422: {"description": "unknown key or invalid value"}})
+    409: {"description": "refused by the loop, or its restart failed"},
+    422: {"description": "unknown key or invalid value"},
+    503: {"description": "loop down"}})
 def apply_proposals(request: Request, sup: SupervisorDep, _op: Operator,
                     body: ApplyIn | None = None) -> dict:
-    """Apply the last identification's proposals (``section.field`` -> value) to the running
-    configuration, validated as a whole ``RigConfig``; the loop takes it (or refuses, 409,
-    and the previous configuration stays active)."""
+    """Apply the last identification's proposals (``section.field`` -> value), validated as
+    a whole ``RigConfig``. Predictor values: the running loop takes them (or refuses, 409,
+    and the previous configuration stays active). Robot model values (``robot.*``): the
+    loop is restarted with them (robot parked, e-stop kept) and they are stored as the new
+    active robot model version (rollback via /api/robot-model/rollback); a failed restart
+    (409, with the reason) leaves the previous configuration running and nothing stored."""
     from pydantic import ValidationError
 
     from core.config import RigConfig, format_validation_error
@@ -284,7 +385,23 @@ def apply_proposals(request: Request, sup: SupervisorDep, _op: Operator,
             cfg = RigConfig.model_validate(data)
         except ValidationError as err:
             raise HTTPException(422, detail=format_validation_error(err, "proposal")) from None
-        loop_call(sup.apply_config, cfg)
+        robot_model = None
+        if any(k.split(".", 1)[0] in RESTART_SECTIONS for k in keys):
+            store = _robot_store(request)
+            rec = store.validate({"robot": cfg.robot.model_dump()})
+            version = store.next_version()
+            old = sup.config
+            _restart(sup, cfg, f"robot model v{version} (identified)")
+            try:
+                saved = store.save(rec, note="identified")
+            except OSError as err:
+                _restart(sup, old, "previous robot model")
+                raise HTTPException(409, detail=f"robot model not stored ({err}): the "
+                                                "previous one runs again") from None
+            robot_model = _robot_model_state(store, saved)
+        else:
+            loop_call(sup.apply_config, cfg)
     return {"applied": {k: prop[k] for k in keys},
             "config": {k: getattr(getattr(sup.config, k.split(".")[0]), k.split(".")[1])
-                       for k in keys}}
+                       for k in keys},
+            "restarted": robot_model is not None, "robot_model": robot_model}

@@ -42,6 +42,9 @@ class FakeRuntime:
         self.running = True
         if os.environ.get("FAKE_RUNTIME_CRASH_ON_START"):
             raise RuntimeError("configured to crash")
+        crash_wn = os.environ.get("FAKE_RUNTIME_CRASH_IF_WN_HZ")
+        if crash_wn and self.cfg.robot.plant_wn_hz == float(crash_wn):
+            raise RuntimeError(f"robot.plant_wn_hz = {crash_wn} refused by the test double")
 
     def stop(self) -> None:
         self.running = False

@@ -127,3 +127,26 @@ def test_kill_during_writes_leaves_nothing_half_written(tmp_path):
         assert all(n in versions or n == "active.json" or n.endswith(".tmp") for n in names)
         seen_versions = max(seen_versions, len(listed))
     assert seen_versions > 3  # the writer did write (the kills were during real work)
+
+
+def test_robot_model_store_versions_validation_and_rollback(tmp_path):
+    from app.calib_store import RobotModelStore, RobotModelVersion
+    from core.config import RobotConfig
+
+    base = RobotConfig()
+    store = RobotModelStore(tmp_path, base)
+    assert store.dir.name == "robot_model" and store.active().robot == base
+    with pytest.raises(CalibrationError, match="plant_wn_hz"):
+        store.validate({"robot": {**base.model_dump(), "plant_wn_hz": -1.0}})
+    assert store.versions() == [0]  # a refused model writes nothing
+    rec = store.save(store.validate({"robot": {**base.model_dump(), "plant_wn_hz": 1.6}}),
+                     note="identified")
+    assert rec.version == 1 and "identified" in rec.created
+    assert RobotModelStore(tmp_path, base).active().robot.plant_wn_hz == 1.6  # persisted
+    assert store.rollback().robot == base and store.active_version == 0
+    assert store.activate(1).robot.plant_wn_hz == 1.6
+    with pytest.raises(CalibrationError, match="robot model version 9 does not exist"):
+        store.get(9)
+    # a calibration store beside it is unaffected
+    assert CalibrationStore(tmp_path, CalibrationConfig()).versions() == [0]
+    assert isinstance(store.get(1), RobotModelVersion)

@@ -10,7 +10,7 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-from app.calib_store import CalibrationStore
+from app.calib_store import CalibrationStore, RobotModelStore
 from app.routes import calibration_procs
 from core.config import load_config
 
@@ -22,8 +22,19 @@ class FakeSupervisor:
     def __init__(self, cfg, refuse=False):
         self.config = cfg
         self.applied = []
+        self.restarted = []
         self.refuse = refuse
+        self.fail_restart = False
         self.config_lock = threading.RLock()
+
+    def restart_with_config(self, cfg, reason=""):
+        from app.supervisor import RestartFailed
+
+        if self.fail_restart:
+            raise RestartFailed(f"the loop did not start with the new {reason}: boom; the "
+                                "previous configuration is running again")
+        self.restarted.append((cfg, reason))
+        self.config = cfg
 
     def apply_config(self, cfg):
         from app.supervisor import CommandRefused
@@ -42,6 +53,7 @@ def client(tmp_path):
     app.include_router(calibration_procs.router)
     app.state.settings = SimpleNamespace(operator_token=TOKEN)
     app.state.calib_store = CalibrationStore(tmp_path, cfg.calibration)
+    app.state.robot_store = RobotModelStore(tmp_path, cfg.robot)
     app.state.supervisor = FakeSupervisor(cfg)
     with TestClient(app) as c:
         c.app_state = app.state
@@ -137,7 +149,8 @@ def test_apply_proposals_validated_and_refusal_keeps_the_config(client):
     r = client.post("/api/identify/apply", json={"keys": ["robot.nope"]}, headers=H)
     assert r.status_code == 422 and "robot.nope" in r.json()["detail"]
     sup.refuse = True
-    r = client.post("/api/identify/apply", json={}, headers=H)
+    r = client.post("/api/identify/apply", json={"keys": ["predictor.camera_robot_delay_s"]},
+                    headers=H)
     assert r.status_code == 409 and sup.config is before  # previous state kept
     sup.refuse = False
     r = client.post("/api/identify/apply", json={"keys": ["predictor.camera_robot_delay_s"]},
@@ -146,8 +159,85 @@ def test_apply_proposals_validated_and_refusal_keeps_the_config(client):
     assert sup.config.predictor.camera_robot_delay_s == pytest.approx(
         prop["predictor.camera_robot_delay_s"])
     assert sup.config.robot.plant_wn_hz == before.robot.plant_wn_hz  # not asked for
+    assert r.json()["restarted"] is False and not sup.restarted  # hot: no restart
+    # the robot model: a failed restart stores nothing and says why
+    store = client.app_state.robot_store
+    sup.fail_restart = True
+    r = client.post("/api/identify/apply", json={"keys": ["robot.plant_wn_hz"]}, headers=H)
+    assert r.status_code == 409 and "boom" in r.json()["detail"]
+    assert store.versions() == [0] and store.active_version == 0
+    assert sup.config.robot.plant_wn_hz == before.robot.plant_wn_hz
+    sup.fail_restart = False
     r = client.post("/api/identify/apply", headers=H)  # no body: every config proposal
     assert r.status_code == 200, r.text
-    assert set(r.json()["applied"]) == set(prop) - {"predictor.camera_robot_delay_intervals"}
+    out = r.json()
+    assert set(out["applied"]) == set(prop) - {"predictor.camera_robot_delay_intervals"}
+    assert out["restarted"] is True and len(sup.restarted) == 1
+    assert "robot model v1" in sup.restarted[0][1]
     assert sup.config.robot.plant_zeta == pytest.approx(prop["robot.plant_zeta"])
     assert sup.config.robot.plant_delay_s == pytest.approx(prop["robot.plant_delay_s"])
+    # stored as the new active robot model version; roll back restarts with the old one
+    assert out["robot_model"]["active"]["version"] == 1 and store.active_version == 1
+    assert store.active().robot.plant_wn_hz == pytest.approx(prop["robot.plant_wn_hz"])
+    lst = client.get("/api/robot-model").json()
+    assert [v["version"] for v in lst["versions"]] == [0, 1] and lst["active"]["version"] == 1
+    assert client.post("/api/robot-model/rollback").status_code == 401
+    r = client.post("/api/robot-model/rollback", headers=H)
+    assert r.status_code == 200 and r.json()["active"]["version"] == 0
+    assert sup.config.robot == before.robot and len(sup.restarted) == 2
+    r = client.post("/api/robot-model/activate/1", headers=H)
+    assert r.status_code == 200 and store.active_version == 1
+    assert client.post("/api/robot-model/activate/7", headers=H).status_code == 404
+
+
+def test_robot_model_switch_restarts_the_real_loop_and_a_failed_start_is_undone(
+        tmp_path, monkeypatch):
+    """A real Supervisor with a spawned loop (runtime test double): activating a stored
+    robot model restarts the loop process with it, the latched e-stop kept; a model the new
+    loop fails to start with brings the previous configuration back, with the loop's own
+    reason, and the store's active version unchanged."""
+    from app_helpers import FAKE_RUNTIME, wait_for
+
+    from app.calib_store import RobotModelVersion
+    from app.supervisor import Supervisor
+
+    cfg = load_config()
+    store = RobotModelStore(tmp_path, cfg.robot)
+    store.save(RobotModelVersion(robot=cfg.robot.model_copy(update={"plant_wn_hz": 1.6})))
+    store.save(RobotModelVersion(robot=cfg.robot.model_copy(update={"plant_wn_hz": 1.7})))
+    store.activate(0)
+    sup = Supervisor(cfg, runtime_path=FAKE_RUNTIME)
+    app = FastAPI()
+    app.include_router(calibration_procs.router)
+    app.state.settings = SimpleNamespace(operator_token=TOKEN)
+    app.state.robot_store = store
+    app.state.supervisor = sup
+    sup.start()
+    try:
+        wait_for(lambda: sup.latest_status is not None)
+        assert sup.estop() is True
+        pid0 = sup.status()["process"]["pid"]
+        with TestClient(app) as c:
+            r = c.post("/api/robot-model/activate/1", headers=H)
+            assert r.status_code == 200, r.text
+            st = sup.status()
+            assert st["process"]["pid"] != pid0 and st["process"]["state"] == "running"
+            assert st["process"]["config_restart"]["state"] == "done"
+            assert sup.config.robot.plant_wn_hz == 1.6 and store.active_version == 1
+            # the e-stop stays latched across the restart
+            wait_for(lambda: sup.latest_status is not None
+                     and sup.latest_status.robot_status == "estop", 5)
+            pid1 = st["process"]["pid"]
+            monkeypatch.setenv("FAKE_RUNTIME_CRASH_IF_WN_HZ", "1.7")
+            r = c.post("/api/robot-model/activate/2", headers=H)
+            assert r.status_code == 409, r.text
+            msg = r.json()["detail"]
+            assert "refused by the test double" in msg and "running again" in msg
+            st = sup.status()
+            assert st["process"]["config_restart"]["state"] == "failed" and st["process"]["alive"]
+            assert st["process"]["pid"] not in (pid0, pid1)
+            assert sup.config.robot.plant_wn_hz == 1.6 and store.active_version == 1
+            wait_for(lambda: sup.latest_status is not None
+                     and sup.latest_status.robot_status == "estop", 5)
+    finally:
+        sup.close()
