@@ -28,11 +28,13 @@ Hit rates carry a 95 % Wilson score interval:
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import math
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 
@@ -93,6 +95,7 @@ class TrackResult:
     n_faults: int = 0
     timed_out: bool = False
     wall_s: float = 0.0
+    cpu_s: float = 0.0  # CPU time of this process's thread (all of the chain runs on it)
     sim_s: float = 0.0
     # (t* - t, x_hat - x*, z_hat - z*, t_hat - t*) per frame with a prediction
     pred_errors: list[tuple[float, float, float, float]] = field(default_factory=list)
@@ -117,11 +120,22 @@ class OracleResult:
 # ----------------------------------------------------------------------- one track
 class _Worker:
     """Per-process state reused across tracks: the camera renderer is expensive to build
-    (ray tables, noise tiles); its per-frame randomness is re-seeded per track."""
+    (ray tables, noise tiles); its per-frame randomness is re-seeded per track. Likewise
+    the vision pipeline (its colour tables): reset to its initial state for every run."""
 
     def __init__(self, cfg: RigConfig) -> None:
         self.cfg = cfg
         self._renderer = None
+        self._vision = None
+
+    def vision(self):
+        """The shared vision pipeline, reset (no traces, no focus) for the next run."""
+        from core.vision.pipeline import VisionPipeline
+
+        if self._vision is None:
+            self._vision = VisionPipeline(self.cfg)
+        self._vision.reset()
+        return self._vision
 
     def renderer(self, seed: int):
         """The shared renderer: its scene (room, people, distractor places, noise tiles) is
@@ -138,8 +152,9 @@ class _Worker:
     def runtime(self, world: World, mode: Mode, seed: int):
         from core.runtime import RigRuntime
 
+        # no predicted path in the telemetry: it is drawn by the scene, never scored
         return RigRuntime(self.cfg, realtime=False, seed=seed, world=world, mode=mode,
-                          renderer=self.renderer(seed))
+                          renderer=self.renderer(seed), vision=self.vision(), path_samples=0)
 
 
 def _world_for(cfg: RigConfig, track) -> tuple[World, TrueCrossing | None, float]:
@@ -164,7 +179,7 @@ def run_track(cfg: RigConfig, track, mode: Mode, seed: int = 0,
                                                                       cfg.workspace))
     if cross is not None:
         res.t_cross_s, res.x_cross_m, res.z_cross_m = cross.t_s, cross.x_m, cross.z_m
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     rt = worker.runtime(world, mode, tseed)
     rt.start()
     try:
@@ -172,6 +187,7 @@ def run_track(cfg: RigConfig, track, mode: Mode, seed: int = 0,
     finally:
         rt.stop()
     res.wall_s = time.perf_counter() - t0
+    res.cpu_s = time.thread_time() - c0
     res.sim_s = t_end
     for r in recs:
         if isinstance(r, Telemetry):
@@ -257,8 +273,69 @@ def _limiter(cfg: RigConfig):
     return _default_limiter(cfg)
 
 
+# --------------------------------------------------------------------- one core
+#: (get, set) thread-count entry points of OpenBLAS builds (numpy's and scipy's wheels
+#: each bring their own, with prefixed names).
+_OPENBLAS_API = (
+    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+    ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+    ("openblas_get_num_threads", "openblas_set_num_threads"),
+)
+
+
+def _openblas_libs() -> list[tuple[Callable[[], int], Callable[[int], None]]]:
+    """(get, set) thread-count functions of every OpenBLAS loaded in this process, found
+    in /proc/self/maps (Linux; elsewhere none: the environment's OPENBLAS_NUM_THREADS)."""
+    try:
+        with open("/proc/self/maps") as f:
+            fields = [ln.split(maxsplit=5) for ln in f]
+        paths = sorted({fl[5].strip() for fl in fields
+                        if len(fl) == 6 and "openblas" in fl[5].lower()})
+    except OSError:
+        return []
+    out = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get_name, set_name in _OPENBLAS_API:
+            get, put = getattr(lib, get_name, None), getattr(lib, set_name, None)
+            if get is not None and put is not None:
+                get.restype, get.argtypes = ctypes.c_int, []
+                put.restype, put.argtypes = None, [ctypes.c_int]
+                out.append((get, put))
+                break
+    return out
+
+
+@contextlib.contextmanager
+def one_core() -> Iterator[None]:
+    """Run the numerics on the calling thread only: OpenCV and every loaded OpenBLAS
+    (numpy's and scipy's) set to one thread, restored afterwards. The evaluation's speed is
+    a figure per core; and BLAS workers that spin after each of the chain's small matrix
+    products would take a second core's worth of time from whatever else runs."""
+    import cv2
+    import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS, so that it is limited too)
+
+    libs = _openblas_libs()
+    prev_blas = [get() for get, _ in libs]
+    prev_cv = cv2.getNumThreads()
+    for _, put in libs:
+        put(1)
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(prev_cv)
+        for (_, put), n in zip(libs, prev_blas, strict=True):
+            put(n)
+
+
 # ------------------------------------------------------------------ many tracks
 _W: _Worker | None = None
+_ONE_CORE = None
 
 
 #: Wall-clock limit per track and mode (s): a stage that never returns must not hang the
@@ -313,7 +390,9 @@ def _job(args) -> tuple[str, int, object]:
 
 
 def _init_worker(cfg: RigConfig) -> None:
-    global _W
+    global _W, _ONE_CORE
+    _ONE_CORE = one_core()  # a pool process: one core for as long as it lives
+    _ONE_CORE.__enter__()
     _W = _Worker(cfg)
 
 
@@ -356,8 +435,9 @@ def evaluate(cfg: RigConfig, tracks: Sequence, modes: Sequence[Mode | str], seed
             progress(done, len(tasks), mode)
 
     if jobs <= 1:
-        for t in tasks:
-            collect(_job(t))
+        with one_core():
+            for t in tasks:
+                collect(_job(t))
     else:
         import multiprocessing as mp
 
@@ -401,7 +481,7 @@ def summarize(rep: EvalReport) -> dict:
            "parked": {"hits": (n_pk := sum(o.parked_hit for o in rep.oracle if o.reachable)),
                       "rate": n_pk / n_reach if n_reach else 0.0},
            "modes": {}, "wall_s": rep.wall_s, "jobs": rep.jobs}
-    sim_total = wall_total = 0.0
+    sim_total = wall_total = cpu_total = 0.0
     for m in rep.modes:
         rs = rep.results[m]
         rr = [r for r in rs if r.reachable]
@@ -412,8 +492,10 @@ def summarize(rep: EvalReport) -> dict:
         pe = [p for p in pe if p is not None]
         sim = sum(r.sim_s for r in rs)
         wall = sum(r.wall_s for r in rs)
+        cpu = sum(r.cpu_s for r in rs)
         sim_total += sim
         wall_total += wall
+        cpu_total += cpu
         out["modes"][m] = {
             "hits": k, "reachable": len(rr), "rate": rate,
             "ci95": wilson_interval(k, len(rr)),
@@ -431,9 +513,13 @@ def summarize(rep: EvalReport) -> dict:
             "faults": sum(r.n_faults for r in rs),
             "sim_s": sim, "wall_s": wall,
             "speed_x": sim / wall if wall > 0 else None,
+            "cpu_s": cpu, "speed_cpu_x": sim / cpu if cpu > 0 else None,
             "wall_per_track_s": wall / len(rs) if rs else None,
         }
     out["speed_x"] = sim_total / wall_total if wall_total > 0 else None
+    # the same against the CPU time of the thread that ran the chain (what a busy machine
+    # disturbs less than wall time)
+    out["speed_cpu_x"] = sim_total / cpu_total if cpu_total > 0 else None
     return out
 
 
@@ -469,7 +555,8 @@ def format_summary(s: dict) -> str:
             f"{f(d['median_pred_error_200ms_m'], '.3f'):>11}"
             f"{f(d['speed_x'], '.2f'):>9}x{f(d['wall_per_track_s'], '.3f'):>10}s")
     lines.append(f"wall time {s['wall_s']:.1f} s with {s['jobs']} job(s); "
-                 f"simulated-to-wall speed per core {f(s['speed_x'], '.2f')}x")
+                 f"simulated-to-wall speed per core {f(s['speed_x'], '.2f')}x "
+                 f"(simulated-to-CPU {f(s.get('speed_cpu_x'), '.2f')}x)")
     return "\n".join(lines)
 
 

@@ -81,14 +81,19 @@ class ControlLoop:
     def __init__(self, cfg: RigConfig, mode: Mode = Mode.IDLE, *, limiter=None,
                  perf_counter: Callable[[], float] = time.perf_counter,
                  new_ball_gap_s: float = 0.25, new_ball_jump_m: float = 0.5,
-                 return_after_s: float = 0.25, path_samples: int = 30) -> None:
+                 return_after_s: float = 0.25, path_samples: int = 30,
+                 vision=None) -> None:
+        """``path_samples``: points of the predicted path in the telemetry (the scene draws
+        them; 0 = none, for runs nobody watches). ``vision``: a VisionPipeline in its
+        initial state to use instead of building one (the evaluation reuses one per
+        process, reset between tracks; building one loads the colour tables)."""
         self.cfg = cfg
         self._pc = perf_counter
         self.new_ball_gap_s = float(new_ball_gap_s)
         self.new_ball_jump_m = float(new_ball_jump_m)
         self.return_after_s = float(return_after_s)
         self.path_samples = int(path_samples)
-        self._build(cfg, limiter)
+        self._build(cfg, limiter, vision)
         self._mode = Mode.IDLE
         self._pending_mode: Mode | None = Mode(mode)
         self._pending_tracer: TracerConfig | None = None
@@ -98,12 +103,12 @@ class ControlLoop:
         self._overlay_wanted = False
         self.apply_pending()
 
-    def _build(self, cfg: RigConfig, limiter) -> None:
+    def _build(self, cfg: RigConfig, limiter, vision=None) -> None:
         from core.pose.monocular import PoseEstimator
         from core.predict.measurements import RobotHistory
         from core.vision.pipeline import VisionPipeline
 
-        self.vision = VisionPipeline(cfg)
+        self.vision = vision if vision is not None else VisionPipeline(cfg)
         self.pose = PoseEstimator(cfg)
         self.history = RobotHistory()
         # no limiter by default: the robot link applies ``core.control.limits`` to every
@@ -232,7 +237,7 @@ class ControlLoop:
             tel["impact"] = ImpactRec(x_m=float(impact.x_m), z_m=float(impact.z_m),
                                       t_s=float(impact.t_s), sigma_x_m=sx, sigma_z_m=sz)
             tel["bounces"] = [(float(b[1]), float(b[2]), float(b[3])) for b in impact.bounces]
-            if obs is not None and self.predictor is not None:
+            if obs is not None and self.predictor is not None and self.path_samples > 0:
                 tel["predicted_path"] = self._path()
         if robot_xyz is not None:
             tel["robot_xyz"] = _vec(robot_xyz)

@@ -111,7 +111,8 @@ class RigRuntime:
 
     def __init__(self, cfg: RigConfig, *, realtime: bool = True, seed: int = 0, clock=None,
                  world: World | None = None, mode: Mode = Mode.IDLE,
-                 status_period_s: float = 1.0, renderer=None, robot: str = "can") -> None:
+                 status_period_s: float = 1.0, renderer=None, robot: str = "can",
+                 vision=None, path_samples: int = 30) -> None:
         if robot not in ("can", "direct"):
             raise ValueError(f"robot must be 'can' or 'direct', got {robot!r}")
         self.robot_backend = robot
@@ -123,7 +124,8 @@ class RigRuntime:
         self.world = world
         self.renderer = renderer
         self.status_period_s = float(status_period_s)
-        self.loop = ControlLoop(cfg, mode=mode)
+        self.loop = ControlLoop(cfg, mode=mode, vision=vision, path_samples=path_samples)
+        self._path_samples = int(path_samples)
         self.camera = None
         self.link = None
         self.node = None
@@ -324,7 +326,8 @@ class RigRuntime:
             if getattr(new, sec) != getattr(cur, sec):
                 raise ValueError(f"config.{sec} changes need a restart of the loop process")
         mode = self.loop.mode
-        loop = ControlLoop(new, mode=mode)  # build first: a failure leaves the old one
+        # build first: a failure leaves the old one
+        loop = ControlLoop(new, mode=mode, path_samples=self._path_samples)
         loop.history = self.loop.history
         self.cfg = new
         self.loop = loop

@@ -101,3 +101,40 @@ def test_same_results_whatever_the_number_of_processes(cfg, tracks):
     a = {r.track_id: (r.dx_m, r.dz_m, r.pred_errors) for r in one.results["poly"]}
     b = {r.track_id: (r.dx_m, r.dz_m, r.pred_errors) for r in two.results["poly"]}
     assert a == b
+
+
+def test_a_reused_worker_gives_a_fresh_workers_results(cfg, tracks):
+    """The worker reuses its renderer and vision pipeline across tracks (reset per run): a
+    track run after others gives exactly what a fresh worker gives."""
+    w = _Worker(cfg)
+    run_track(cfg, tracks[1], Mode.EKF, seed=4, worker=w)
+    oracle_track(cfg, tracks[2], seed=4, worker=w)
+    reused = run_track(cfg, tracks[0], Mode.EKF, seed=4, worker=w)
+    fresh = run_track(cfg, tracks[0], Mode.EKF, seed=4, worker=_Worker(cfg))
+    for k in ("hit", "dx_m", "dz_m", "hit_timing_error_s", "first_focus_s", "n_focus",
+              "pred_errors", "ball_track"):
+        assert getattr(reused, k) == getattr(fresh, k), k
+    assert oracle_track(cfg, tracks[0], seed=4, worker=w) == \
+        oracle_track(cfg, tracks[0], seed=4, worker=_Worker(cfg))
+
+
+def test_one_core_sets_one_thread_and_restores(cfg):
+    import cv2
+
+    from core.eval import _openblas_libs, one_core
+
+    before = cv2.getNumThreads()
+    libs = _openblas_libs()
+    counts = [get() for get, _ in libs]
+    with one_core():
+        assert cv2.getNumThreads() == 1
+        assert all(get() == 1 for get, _ in _openblas_libs())
+    assert cv2.getNumThreads() == before
+    assert [get() for get, _ in libs] == counts
+
+
+def test_summary_prints_the_speed_per_core(report):
+    s = summarize(report)
+    assert s["speed_x"] > 0 and s["speed_cpu_x"] > 0
+    assert all(r.cpu_s > 0 for rs in report.results.values() for r in rs)
+    assert "simulated-to-wall speed per core" in format_summary(s)

@@ -93,3 +93,34 @@ def test_a_rendered_ball_is_focused_and_its_impact_predicted(rig):
     tel = last.telemetry
     assert tel.ball_xyz_robot is not None and tel.impact is not None
     assert tel.setpoint_xyz is not None
+
+
+def test_no_path_and_an_injected_pipeline_change_nothing_else(rig):
+    """path_samples=0 (runs nobody watches) leaves the predicted path out of the telemetry
+    and nothing else; an injected fresh VisionPipeline is used instead of a new one."""
+    from core.vision.pipeline import VisionPipeline
+
+    track = Launcher(rig, 3).tracks(1)[0]
+    world = World(rig)
+    ball = world.add_track(track, t_start_s=0.2)
+    ren = CameraRenderer(rig, seed=5)
+    vision = VisionPipeline(rig)
+    full = ControlLoop(rig, mode=Mode.EKF)
+    lean = ControlLoop(rig, mode=Mode.EKF, path_samples=0, vision=vision)
+    assert lean.vision is vision
+    period, lat = rig.camera.frame_period_s, rig.camera.latency_s
+    paths = 0
+    k = 0
+    while k * period + lat < ball.crossing.t_s:
+        tc, td = k * period, k * period + lat
+        st = world.ball_at(tc)
+        img, _ = ren.render(None if st is None else st[0], world.lens_at(tc), tc,
+                            None if st is None else st[1], world.lens_vel_at(tc))
+        a = full.step(Frame(img, tc, k, td), _park_state(rig, td), td).telemetry
+        b = lean.step(Frame(img, tc, k, td), _park_state(rig, td), td).telemetry
+        paths += bool(a.predicted_path)
+        assert b.predicted_path == []
+        keep = {"predicted_path", "timings_ms"}
+        assert a.model_dump(exclude=keep) == b.model_dump(exclude=keep)
+        k += 1
+    assert paths > 0
