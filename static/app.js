@@ -464,13 +464,65 @@ async function applyProposals() {
     .map((el) => el.dataset.key);
   $("apply-msg").textContent = "";
   if (!keys.length) { $("apply-msg").textContent = "nothing selected"; return; }
+  const restart = keys.some((k) => k.startsWith("robot."));
+  $("apply-proposals").disabled = true;
+  $("apply-msg").dataset.state = "busy";
+  $("apply-msg").textContent = restart
+    ? "applying: the loop restarts with the new robot model (robot parked first) …" : "";
   try {
     const r = await api("POST", "/api/identify/apply", { keys });
     const txt = Object.entries(r.config).map(([k, v]) => `${k} = ${fmt(v, 4)}`).join(", ");
-    $("apply-msg").textContent = `applied: ${txt}`;
-    flash("identification proposals applied", false);
+    const rm = r.robot_model ? `; loop restarted with robot model v${r.robot_model.active.version}` : "";
+    $("apply-msg").textContent = `applied: ${txt}${rm}`;
+    $("apply-msg").dataset.state = "applied";
+    flash(r.restarted ? "robot model applied, loop restarted" : "identification proposals applied",
+      false);
   } catch (e) {
     $("apply-msg").textContent = `not applied (the previous configuration stays): ${e.message}`;
+    $("apply-msg").dataset.state = "refused";
+  }
+  $("apply-proposals").disabled = false;
+  refreshRobotModel();
+}
+
+// robot model versions (identified plants the operator applied; each switch restarts the loop)
+async function switchRobotModel(path, what) {
+  $("robot-msg").textContent = `${what}: the loop restarts (robot parked first) …`;
+  try {
+    const r = await api("POST", path);
+    $("robot-msg").textContent = `robot model v${r.active.version} active, loop restarted`;
+    flash(`robot model v${r.active.version} active`, false);
+  } catch (e) {
+    $("robot-msg").textContent = `${what} failed (the previous configuration stays): ${e.message}`;
+  }
+  refreshRobotModel();
+}
+
+async function refreshRobotModel() {
+  let m;
+  try { m = await api("GET", "/api/robot-model", undefined, false); } catch (_) { return; }
+  const box = $("robot-versions");
+  box.innerHTML = "";
+  box.dataset.count = m.versions.length;
+  for (const v of m.versions) {
+    const li = document.createElement("li");
+    li.dataset.version = v.version;
+    li.classList.toggle("active", v.active);
+    const txt = document.createElement("span");
+    const rb = v.active ? m.active.robot : null;
+    txt.textContent = `v${v.version} — ${v.created}${v.active ? " (active)" : ""}` +
+      (rb ? `: ωn ${fmt(rb.plant_wn_hz, 3)} Hz, ζ ${fmt(rb.plant_zeta, 3)}, ` +
+        `delay ${ms(rb.plant_delay_s)}` : "");
+    li.appendChild(txt);
+    if (!v.active) {
+      const b = document.createElement("button");
+      b.textContent = "activate";
+      b.className = "mini";
+      b.onclick = () => switchRobotModel(`/api/robot-model/activate/${v.version}`,
+        `activate v${v.version}`);
+      li.appendChild(b);
+    }
+    box.appendChild(li);
   }
 }
 
@@ -666,6 +718,8 @@ window.addEventListener("load", async () => {
   $("bode-select").onchange = (e) => selectBode(e.target.value);
   for (const id of ["bode-mag", "bode-phase", "bode-coh"]) $(id).addEventListener("mousemove", onBodeHover);
   $("apply-proposals").onclick = applyProposals;
+  $("robot-rollback").onclick = () => switchRobotModel("/api/robot-model/rollback", "roll back");
+  refreshRobotModel();
   $("identify-stop").onclick = async () => {
     try { await api("POST", "/api/identify/stop"); } catch (e) { flash(`stop: ${e.message}`); }
   };
