@@ -263,6 +263,12 @@ class TracerConfig(_Model):
     # or carry the focus measurement. A far ball measured a few pixels under the minimum,
     # or stretched by motion blur, still counts toward the trace length. 1 = the seed's rule.
     track_m00_factor: Annotated[float, Field(gt=0, le=1)] = 0.8
+    # beyond the seed (core.vision.split): a set at least split_flat_fraction of whose
+    # pixels lie within split_contrast x its brightness level is a flat look-alike; its
+    # sub-sets off that level (a shaded ball flying in front of it) are offered as sets of
+    # their own. split_contrast 0 = off.
+    split_contrast: Annotated[float, Field(ge=0, le=0.5)] = 0.06
+    split_flat_fraction: Annotated[float, Field(gt=0, le=1)] = 0.75
 
 
 class VisionConfig(_Model):

@@ -45,7 +45,8 @@ from core.vision.features import (
     single_set_ok,
     visible_outline_circle,
 )
-from core.vision.tracer import Candidate, Tracer, TracerResult
+from core.vision.split import shading_split
+from core.vision.tracer import MIN_AREA_RATIO, Candidate, Trace, Tracer, TracerResult
 
 
 @dataclass
@@ -204,7 +205,13 @@ class VisionPipeline:
         # look-alike merges in the decimated mask), so a refinement keeps them all
         areas = stats[1:, cv2.CC_STAT_AREA]
         labs = (np.nonzero((areas > min_m00) & (areas <= max_m00))[0] + 1).tolist()
-        out = []
+        tc = self.tracer.tcfg
+        # a flat patch holds >= split_flat_fraction f of its set's pixels, a sub-set at
+        # least min_m00 of the rest: smaller sets cannot be split (no test needed)
+        split_m00 = (min_m00 / (1 - tc.split_flat_fraction)
+                     if tc.split_contrast > 0 and tc.split_flat_fraction < 1 else math.inf)
+        focus = self.tracer.focus_trace()
+        out, subs = [], []
         for lab in labs:
             a = int(stats[lab, cv2.CC_STAT_AREA])
             if a <= min_m00 or a > max_m00:
@@ -224,10 +231,55 @@ class VisionPipeline:
                 continue
             else:
                 full = single_set_ok(blob, seed_m00, seed_fill)
+                # a solid set (it passes the criteria) may be a ball merged with a patch
+                if a >= split_m00 and not (focus is not None
+                                           and self._is_focus_alone(focus, blob)):
+                    subs += self._split_candidates(img, labels, stats[lab], lab, (c0, r0),
+                                                   (min_m00, min_fill), (seed_m00, seed_fill))
             win = labels[y:y + h, x:x + w] if circle is None else None
             out.append(Candidate(blob.col_c, blob.row_c, blob.m00,
                                  _Ref(blob, circle, win, lab, (c0 + x, r0 + y)),
                                  full=full))
+        return out + subs
+
+    def _is_focus_alone(self, focus: Trace, blob: Blob) -> bool:
+        """True when a set within the focus trace's step gates is too small to be the focus
+        ball merged with a flat patch: the ball keeps >= MIN_AREA_RATIO of its last size
+        b (else the tracer would not take it), the patch >= f of the set, so such a set
+        has m00 >= MIN_AREA_RATIO b / (1 - f). (Saves the test on the focus ball itself.)"""
+        tc, last = self.tracer.tcfg, focus.last
+        if focus.missed > 0:
+            return False
+        s = self.scale
+        return (abs(blob.col_c - last.col) < tc.max_step_u_seed_px * s
+                and abs(blob.row_c - last.row) < tc.max_step_v_seed_px * s
+                and blob.m00 < MIN_AREA_RATIO * last.m00 / (1 - tc.split_flat_fraction))
+
+    def _split_candidates(self, img: np.ndarray, labels: np.ndarray, stat: np.ndarray,
+                          lab: int, origin: tuple[int, int], floor: tuple[float, float],
+                          seed: tuple[float, float]) -> list[Candidate]:
+        """The sub-sets of pixel set ``lab`` (a flat look-alike with a shaded ball in front
+        of it, ``core.vision.split``) that pass the single-set criteria at the track floor
+        ``floor`` (full: at the seed's ``seed``); sets cut by the image border are left out
+        (their outline circle would mix the two objects)."""
+        c0, r0 = origin
+        x, y, w, h = (int(v) for v in stat[:4])
+        tc = self.tracer.tcfg
+        sp = shading_split(img[r0 + y:r0 + y + h, c0 + x:c0 + x + w],
+                           (labels[y:y + h, x:x + w] == lab).view(np.uint8),
+                           tc.split_contrast, tc.split_flat_fraction, floor[0])
+        if sp is None:
+            return []
+        out = []
+        for j, sub in enumerate(sp.subsets, start=1):
+            ox, oy = c0 + x + sub.x, r0 + y + sub.y
+            blob = Blob(sub.m00, c0 + x + sub.col_c, r0 + y + sub.row_c, ox, ox + sub.w - 1,
+                        oy, oy + sub.h - 1, j)
+            if blob.touches_border(self.width, self.height) or not single_set_ok(blob, *floor):
+                continue
+            out.append(Candidate(blob.col_c, blob.row_c, blob.m00,
+                                 _Ref(blob, None, sub.mask, 1, (ox, oy)),
+                                 full=single_set_ok(blob, *seed)))
         return out
 
     def _truncated_ok(self, blob: Blob, c: Circle, min_fill: float) -> bool:

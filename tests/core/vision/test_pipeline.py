@@ -224,3 +224,52 @@ def test_motion_blurred_ball_failing_the_fill_test_is_tracked_not_measured(cfg):
     img[:] = (90, 100, 105)
     img[200:240, 300:306] = ORANGE  # a 6 x 40 bar: fails even the track floor's fill
     assert pipe._full_candidates(img) == []
+
+
+LOOK_ALIKE = (30, 115, 240)  # a flat orange patch (a shirt) behind the ball's path
+
+
+def ball_at(k: int) -> tuple[float, float, float]:
+    """(col, row, radius) of ball_frame's ball in image k."""
+    t = k * DT
+    x, y, z = -0.1 + 0.5 * t, 2.0 - 5.0 * t, 0.05 + 0.5 * t - 4.905 * t * t
+    return 320 + 41.5 + 879.3 * x / y, 240 + 75.4 - 879.3 * z / y, 879.3 * 0.02 / y
+
+
+def shaded_ball_in_front_of_patch(k: int) -> np.ndarray:
+    """ball_frame's flight drawn as a Lambert-shaded sphere (ambient 0.62, light from the
+    upper left and the camera) in front of a flat look-alike covering images 0-6, with
+    pixel noise."""
+    img = np.full((480, 640, 3), (150, 160, 165), np.uint8)
+    cv2.ellipse(img, (330, 285), (75, 50), 0, 0, 360, LOOK_ALIKE, -1, cv2.LINE_AA)
+    col, row, rad = ball_at(k)
+    yy, xx = np.mgrid[:480, :640]
+    nx, ny = (xx - col) / rad, (yy - row) / rad
+    disc = nx * nx + ny * ny <= 1
+    nz = np.sqrt(np.clip(1 - nx * nx - ny * ny, 0, 1))
+    light = np.array([-0.25, -0.86, 0.45]) / np.linalg.norm([-0.25, -0.86, 0.45])
+    shade = 0.62 + 0.38 * np.maximum(nx * light[0] + ny * light[1] + nz * light[2], 0)
+    img[disc] = (shade[disc, None] * np.array(ORANGE)).astype(np.uint8)
+    noise = np.random.default_rng(k).normal(0, 3, img.shape)
+    return np.clip(img + noise, 0, 255).astype(np.uint8)
+
+
+def test_ball_in_front_of_a_flat_look_alike_is_focused_within_four_images(cfg):
+    frames = [shaded_ball_in_front_of_patch(k) for k in range(9)]
+    # colour alone: the ball and the patch are one pixel set in images 0-6
+    for k in range(7):
+        hsv = cv2.cvtColor(frames[k], cv2.COLOR_BGR2HSV)
+        mask = cv2.inRange(hsv, tuple(cfg.vision.hsv_lo), tuple(cfg.vision.hsv_hi))
+        labels = cv2.connectedComponents(mask, connectivity=8)[1]
+        col, row, _ = ball_at(k)
+        assert labels[round(row), round(col)] == labels[285, 330] != 0
+    res = run(VisionPipeline(cfg), frames)
+    assert all(r is None for r in res[:3])
+    for k in range(3, 9):  # the focus from the 4th image on, on the ball
+        col, row, rad = ball_at(k)
+        f = res[k].features
+        assert math.hypot(f.col_c - col, f.row_c - row) < 0.25 * rad
+        assert 0.8 < f.m00 / (math.pi * rad * rad) < 1.2
+    # the shading split off: no focus while the ball is in front of the patch
+    cfg.tracer.split_contrast = 0.0
+    assert all(r is None for r in run(VisionPipeline(cfg), frames)[:7])
