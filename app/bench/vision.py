@@ -144,12 +144,14 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home"
     err_noborder, err_border, err_border_raw = [], [], []
     never = 0
     delays_m: list[int] = []
+    n_qualifying: list[int] = []  # per rally with the ball in view: its qualifying images
     for _i, frames in rally_frames(cfg, n, seed, motion):
         pipe.reset()
         k_full = k_focus = None
         n_seen = 0  # images with the ball fully in view, unoccluded, above the m00 minimum
         k_full_m = None  # the same with the ball's true area >= VIEW_MARGIN x that minimum
         n_seen_m = 0
+        n_qual = 0
         for fr in frames:
             tr = fr.truth
             res = pipe.process(Frame(fr.image, fr.t_s, fr.k))
@@ -160,6 +162,7 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home"
                          and tr.area_px > min_m00)
             if k_full is None and qualifies:
                 k_full = fr.k
+            n_qual += qualifies
             if k_full is not None and k_focus is None and qualifies:
                 n_seen += 1
             clear = qualifies and tr.area_px > VIEW_MARGIN * min_m00
@@ -199,10 +202,14 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home"
                 delays.append(10**6)
             else:
                 delays.append(n_seen)
+            n_qualifying.append(n_qual)
         if k_full_m is not None:
             delays_m.append(10**6 if k_focus is None else
                             n_seen_m if k_focus >= k_full_m else 0)
     d = np.array(delays) if delays else np.zeros(0)
+    # rallies whose ball qualifies in at least 4 images (the seed's minimum trace length):
+    # a focus "within 4 images" is possible at all only for them
+    seen4 = np.array(n_qualifying) >= 4 if delays else np.zeros(0, bool)
     dm = np.array(delays_m) if delays_m else np.zeros(0)
     all_on = 2 ** len(CORRECTIONS) - 1
 
@@ -223,6 +230,9 @@ def evaluate_rallies(cfg: RigConfig, n: int, seed: int = 0, motion: str = "home"
         # first such image up to and including the focus image; 4 = the seed's minimum
         "focus_within_4": float((d <= 4).mean()) if len(d) else float("nan"),
         "focus_within_5": float((d <= 5).mean()) if len(d) else float("nan"),
+        "rallies_in_view_under_4": int((~seen4).sum()),
+        "focus_within_4_of_seen4": float((d[seen4] <= 4).mean()) if seen4.any()
+        else float("nan"),
         # the same counted from the first image where the ball's true area is VIEW_MARGIN
         # times the m00 minimum (a ball right at the threshold is missed half the time)
         "focus_within_4_margin": float((dm <= 4).mean()) if len(dm) else float("nan"),
@@ -394,6 +404,10 @@ def run(cfg: RigConfig, quick: bool = False) -> dict:
           f" ball's area reaching {VIEW_MARGIN} x the m00 minimum:"
           f" {100 * acc['focus_within_4_margin']:.1f} %;"
           f" never: {acc['focus_never']}")
+    print(f"  of the {acc['rallies_with_ball_in_view'] - acc['rallies_in_view_under_4']} rallies"
+          f" whose ball qualifies in >= 4 images (a 4-image trace is possible;"
+          f" {acc['rallies_in_view_under_4']} qualify in fewer): focus within 4 images"
+          f" {100 * acc['focus_within_4_of_seen4']:.1f} %")
     print(f"  focus on a distractor: {100 * acc['distractor_focus_frame_rate']:.3f} % of frames"
           f" (target <= 0.5 %); off the ball: {100 * acc['off_ball_focus_frame_rate']:.3f} %")
     pe = acc["pose_error_rel"]

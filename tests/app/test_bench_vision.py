@@ -19,6 +19,9 @@ def test_focus_found_quickly(acc):
     # (4 images = the seed's minimum trace length; the bench prints the 300-rally figures)
     assert acc["focus_within_4"] >= 0.8 and acc["focus_within_5"] >= 0.9
     assert acc["focus_never"] <= 1
+    # the same over the rallies whose ball qualifies in >= 4 images (printed beside it)
+    assert 0 <= acc["rallies_in_view_under_4"] < acc["rallies_with_ball_in_view"]
+    assert acc["focus_within_4_of_seen4"] >= 0.8
 
 
 def test_focus_not_on_distractors(acc):
