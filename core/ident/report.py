@@ -49,7 +49,8 @@ from core.ident.spectra import (
     frequency_response,
 )
 
-#: The band the seed's coherence plots show as coherent, used for the fits and checks.
+#: The band of the second-order + delay fits (the seed reads the slopes, the -90 deg at the
+#: 1.5 Hz corner and the delays there, below the 7.5 Hz rod resonance).
 FIT_BAND_HZ = (0.1, 3.0)
 #: H_robot (no rod in it) is fitted over a wider band: its delay and wn trade off less.
 ROBOT_FIT_BAND_HZ = (0.1, 6.0)
