@@ -433,12 +433,11 @@ class CameraRenderer:
     def _frame_index(self, t_s: float) -> int:
         return math.floor(t_s * self.cam.rate_hz + 0.5)
 
-    def _project_sensor(self, ps: np.ndarray) -> np.ndarray:
-        """Pixels (N, 2) of points in sensor coordinates ``ps`` (N, 3): the arithmetic of
-        ``project_points`` step by step, for points all in front of the lens (else it
-        defers to ``project_points``, which handles the rest)."""
-        p = ps @ self._m  # back to lens-relative robot-parallel coordinates, as given to
-        ps = p @ self._m.T  # project_points (the same values, bit for bit)
+    def _project_rel(self, p: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) of lens-relative robot-parallel points ``p`` (N, 3): the arithmetic
+        of ``project_points`` step by step, for points all in front of the lens (else it
+        defers to ``project_points``, which handles the rest: NaN behind the lens)."""
+        ps = p @ self._m.T
         y = ps[:, 1]
         if not (y > 1e-9).all():
             return project_points(p, self.cam)[0]
@@ -464,7 +463,8 @@ class CameraRenderer:
         blob centres' depth along the sensor axis (B,); the blob centres are the batch's
         last B rows)."""
         ps = (self._world_pts - lens) @ self._m.T
-        px = np.clip(np.nan_to_num(self._project_sensor(ps), nan=-4000.0), -4000, 4000)
+        # (back to lens-relative coordinates first, as the batch always was projected)
+        px = np.clip(np.nan_to_num(self._project_rel(ps @ self._m), nan=-4000.0), -4000, 4000)
         ys = ps[:, 1]
         y_min = np.minimum.reduceat(ys, self._poly_starts).tolist()
         y_max = np.maximum.reduceat(ys, self._poly_starts).tolist()
@@ -662,15 +662,17 @@ class CameraRenderer:
         if dist <= r * 1.0001:
             return None  # the lens is inside the ball: nothing sensible to draw
         ps = self._m @ c_cam
-        if ps[1] > 1e-6:
-            px, _ = project_points(c_cam.reshape(1, 3), self.cam)
-            truth.centre_px = (float(px[0, 0]), float(px[0, 1]))
         travel = np.zeros(3)
         if self.fx.motion_blur and v_rel is not None and self.fx.exposure_s > 0:
             travel = np.asarray(v_rel, dtype=np.float64) * self.fx.exposure_s
             truth.blur_px = float(np.linalg.norm(travel) / max(ps[1], r)
                                   * self.cam.image_distance_px)
-        box = self._roi([c_cam - travel / 2, c_cam + travel / 2], r)
+        # the centre and the ends of the exposure's travel, projected in one go
+        pts = np.stack([c_cam, c_cam - travel / 2, c_cam + travel / 2])
+        px3 = self._project_rel(pts)
+        if ps[1] > 1e-6:
+            truth.centre_px = (float(px3[0, 0]), float(px3[0, 1]))
+        box = self._roi(pts[1:], r, px3[1:])
         if box is None:
             return None
         c0, c1, r0, r1 = box
@@ -747,14 +749,17 @@ class CameraRenderer:
             layer.occluder = (centre16, rad16)
         return layer
 
-    def _roi(self, centres: list[np.ndarray], r: float) -> tuple[int, int, int, int] | None:
-        """Pixel box (c0, c1, r0, r1) that contains the ball at all sub-positions."""
+    def _roi(self, centres: np.ndarray, r: float, px: np.ndarray | None = None
+             ) -> tuple[int, int, int, int] | None:
+        """Pixel box (c0, c1, r0, r1) that contains the ball at all sub-positions (the
+        ends of its travel ``centres`` (2, 3), lens-relative; ``px`` their pixels)."""
         cc = np.asarray(centres)
         ps = cc @ self._m.T
         dn = np.linalg.norm(cc, axis=1)
         if (ps[:, 1] <= r * 1.05).any() or (dn <= r).any():
             return 0, self.w, 0, self.h  # very close / beside the lens: whole image
-        px, _ = project_points(cc, self.cam)
+        if px is None:
+            px, _ = project_points(cc, self.cam)
         cos_t = ps[:, 1] / dn
         rads = self.cam.image_distance_px * r / np.sqrt(dn * dn - r * r) / cos_t**2 * 1.15 + 3
         cols, rows = px[:, 0], px[:, 1]
