@@ -2,11 +2,13 @@
 
 Ours: ``CameraRenderer.render`` of a full 640x480 frame with every effect on (room, table,
 people, an orange distractor, flicker, sensor noise, motion blur of a 10 m/s ball
-approaching along a shot, the lens moving). Baseline, measured in the same run: the
-cheapest conceivable frame — fill a 640x480 image, draw the ball with ``cv2.circle`` and add
-a precomputed noise tile. Printed: median / p99 wall-clock ms of both (and the mean
-thread CPU time, which a busy machine disturbs less), ours/baseline and ours/frame-period
-(the renderer must stay well under the camera's frame period).
+approaching along a shot, the lens moving: the background is drawn afresh every frame);
+and the same shot with the lens parked (the background's display list repeats, so the
+cached image is reused and only ball, flicker and noise are rendered). Baseline, measured
+in the same run: the cheapest conceivable frame — fill a 640x480 image, draw the ball with
+``cv2.circle`` and add a precomputed noise tile. Printed: median / p99 wall-clock ms of all
+three (and the mean thread CPU time, which a busy machine disturbs less), ours/baseline and
+ours/frame-period (the renderer must stay well under the camera's frame period).
 """
 
 from __future__ import annotations
@@ -65,6 +67,11 @@ def _run(cfg: RigConfig, quick: bool) -> dict:
         ours.append(time.perf_counter() - t0)
         visible += truth.visible
     cmed = (time.thread_time() - c0) / n * 1e3
+    parked = []
+    for i in range(n):
+        t0 = time.perf_counter()
+        ren.render(balls[i], lens[0], ts[i], vel, lens_vel)
+        parked.append(time.perf_counter() - t0)
     noise = np.random.default_rng(0).integers(0, 6, size=(h + 16, w + 16, 3), dtype=np.uint8)
     base = []
     c0 = time.thread_time()
@@ -78,6 +85,7 @@ def _run(cfg: RigConfig, quick: bool) -> dict:
         base.append(time.perf_counter() - t0)
     bcmed = (time.thread_time() - c0) / n * 1e3
     med, p99 = _stats(ours)
+    pmed, pp99 = _stats(parked)
     bmed, bp99 = _stats(base)
     period_ms = cfg.camera.frame_period_s * 1e3
     res = {
@@ -92,15 +100,21 @@ def _run(cfg: RigConfig, quick: bool) -> dict:
         "ratio_p99_vs_frame_period": p99 / period_ms,
         "frame_period_ms": period_ms,
         "render_cpu_mean_ms": cmed,
+        "render_parked_median_ms": pmed,
+        "render_parked_p99_ms": pp99,
+        "ratio_parked_median_vs_baseline": pmed / bmed if bmed > 0 else float("inf"),
         "baseline_cpu_mean_ms": bcmed,
     }
     print(f"render: {n} frames ({visible} with the ball in view), all effects on, "
           "1 OpenCV thread")
     print(f"  ours      median {med:6.2f} ms   p99 {p99:6.2f} ms")
+    print(f"  parked    median {pmed:6.2f} ms   p99 {pp99:6.2f} ms   (lens still: background "
+          "reused)")
     print(f"  baseline  median {bmed:6.2f} ms   p99 {bp99:6.2f} ms   (fill + circle + noise)")
     print(f"  mean thread CPU time per frame (less sensitive to a busy machine): "
           f"ours {cmed:.2f} ms, baseline {bcmed:.2f} ms")
-    print(f"  ours/baseline {res['ratio_median_vs_baseline']:.1f}x   ours/frame period "
+    print(f"  ours/baseline {res['ratio_median_vs_baseline']:.1f}x (parked "
+          f"{res['ratio_parked_median_vs_baseline']:.1f}x)   ours/frame period "
           f"({period_ms:.1f} ms): median {res['ratio_median_vs_frame_period']:.3f}, "
           f"p99 {res['ratio_p99_vs_frame_period']:.3f}")
     return res
