@@ -7,6 +7,11 @@ Per identified axis:
     H_robot  = S_wr / S_wu                     setpoint -> robot feedback (52)
     H_camera = S_wc / S_wu                     setpoint -> camera position (55)
 
+With the robot-clock experiment (core.ident.experiment) H_robot and H_camera are corrected
+for its setpoint ramp and report alignment, and H_tot is taken as H_camera / (1 - H_robot)
+from them: the same (1 - S)/(C S) for a loop u = r + z run with per-tick setpoints (the
+loop the tracking controller runs), whereas this experiment's own S contains its ramp.
+
 Fits: H_robot and H_camera (below the rod resonance) by second order + delay; the rod
 resonance as the peak of |H_camera / H_robot|; the camera-vs-robot delay from the phase
 slope of H_camera / H_robot (and, for comparison, the difference of the two fitted delays).
@@ -188,6 +193,9 @@ def analyse_axis(rec: Recording, axis: str, cfg: RigConfig,
     h_cam = FrequencyResponse("H_camera", f, h_cam.h * c_set, h_cam.coherence)
     _, g_wu = coherence(w, u, st)
     coh_u = FrequencyResponse("u", f, np.ones_like(f, dtype=complex), g_wu[1:])
+    if rec.ramp_period_s > 0:
+        h_tot = FrequencyResponse("H_tot", f, h_cam.h / (1.0 - h_rob.h),
+                                  np.minimum(h_cam.coherence, h_rob.coherence))
     num: dict = {"n_samples": len(w), "resolution_hz": st.resolution_hz,
                  "coherence": {k: _coh_stats(v, COHERENCE_BANDS_HZ[k])
                                for k, v in (("u", coh_u), ("S", sens), ("H_robot", h_rob),

@@ -165,6 +165,11 @@ def test_full_chain_identification(full_chain):
     # from its third bin; H_camera to 3 Hz (above, a line over a 100 ms gap misses the
     # 7.5 Hz rod motion: 0.7-0.9 at 3-10 Hz; without occluders it stays > 0.96 to 10 Hz)
     assert rec.dropouts > 0.03 * len(rec)  # the occluders are on
+    # the tracking PD's margins on the identified H_tot, as for the model
+    tm = n["tracking_loop"]["margins"]
+    mm = model_numbers(cfg, "x", res.responses["H_robot"].f_hz)["tracking_loop"]["margins"]
+    assert tm["gain_margin_db"] == pytest.approx(mm["gain_margin_db"], abs=1.5)
+    assert tm["phase_margin_deg"] == pytest.approx(mm["phase_margin_deg"], abs=10)
     for k, band in (("u", SEED_COHERENCE_BAND_HZ), ("H_robot", COHERENCE_BANDS_HZ["H_robot"]),
                     ("S", COHERENCE_BANDS_HZ["S"]), ("H_camera", (0.045, 3.0))):
         assert coherence_min(res, k, band) > 0.9, k
