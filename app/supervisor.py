@@ -241,6 +241,8 @@ class Supervisor:
             with self._lock:
                 if self._stopping.is_set():
                     return
+                if self._proc is not proc:  # a planned restart replaced it meanwhile
+                    continue
                 self.restarts += 1
                 self._spawn()
 

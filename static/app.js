@@ -436,7 +436,9 @@ function showIdentNumbers(rep) {
     rows.push(["tracking loop", `${fit(tl.fit)}; ${marg(tl.margins)}`]);
     rows.push(["robot PID loop", `${fit(rl.fit)}; ${marg(rl.margins)}`]);
     const coh = n.coherence || {};
-    rows.push(["coherence mean", Object.entries(coh).map(([k, v]) => `${k} ${fmt(v.mean, 2)}`).join(", ")]);
+    rows.push(["coherence min / mean", Object.entries(coh).map(([k, v]) =>
+      `${k === "u" ? "γ²wu (seed Fig. 27)" : k} ${fmt(v.band_hz[0], 2)}–${fmt(v.band_hz[1], 0)} Hz: ` +
+      `${fmt(v.min, 2)} / ${fmt(v.mean, 2)}`).join("; ")]);
   }
   $("ident-numbers").innerHTML = rows.map(([a, b]) => `<tr><td>${a}</td><td>${b}</td></tr>`).join("");
 }

@@ -241,3 +241,34 @@ def test_robot_model_switch_restarts_the_real_loop_and_a_failed_start_is_undone(
                      and sup.latest_status.robot_status == "estop", 5)
     finally:
         sup.close()
+
+
+def test_a_robot_model_switch_during_a_crash_backoff_leaves_one_loop():
+    """The watcher's crash restart (after its back-off) does not spawn a second loop beside
+    the one a planned restart started meanwhile."""
+    import multiprocessing as mp
+    import os
+    import signal
+
+    from app_helpers import FAKE_RUNTIME, wait_for
+
+    from app.supervisor import Supervisor
+
+    cfg = load_config()
+    sup = Supervisor(cfg, runtime_path=FAKE_RUNTIME)
+    sup.start()
+    try:
+        wait_for(lambda: sup.state == "running")
+        os.kill(sup.status()["process"]["pid"], signal.SIGKILL)
+        wait_for(lambda: sup.state == "restarting", 5)
+        new = cfg.model_copy(update={"robot": cfg.robot.model_copy(
+            update={"plant_wn_hz": 1.55})})
+        sup.restart_with_config(new, reason="robot model v1")
+        pid = sup.status()["process"]["pid"]
+        time.sleep(2.0)  # past the 0.5 s back-off
+        loops = [p for p in mp.active_children() if p.name == "pongbot-loop"]
+        assert [p.pid for p in loops] == [pid]
+        assert sup.status()["process"]["pid"] == pid and sup.state == "running"
+        assert sup.config.robot.plant_wn_hz == 1.55
+    finally:
+        sup.close()
