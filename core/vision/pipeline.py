@@ -66,6 +66,10 @@ class FocusResult:
     seq: int = -1
 
 
+#: a set filling at least this share of its bounding box is solid enough for the shading
+#: split (an ellipse fills pi/4 = 0.785; a speckled, half-classified patch far less)
+SPLIT_SOLIDITY = 0.6
+
 #: a blob filling less than this share of the circle through its hull is taken as partly
 #: hidden (occluded) and measured by that circle
 OCCLUDED_FILL = 0.85
@@ -227,15 +231,17 @@ class VisionPipeline:
                 if circle is None or not self._truncated_ok(blob, circle, seed_fill):
                     continue
                 full = a > seed_m00
-            elif not single_set_ok(blob, min_m00, min_fill):
-                continue
             else:
-                full = single_set_ok(blob, seed_m00, seed_fill)
-                # a solid set (it passes the criteria) may be a ball merged with a patch
-                if a >= split_m00 and not (focus is not None
-                                           and self._is_focus_alone(focus, blob)):
+                # a solid set (it fills SPLIT_SOLIDITY of its box; a speckled one has no
+                # interior to judge) may be a ball merged with a flat patch, also when the
+                # merged set fails the fill test (a wide patch)
+                if (a >= split_m00 and a >= SPLIT_SOLIDITY * w * h
+                        and not (focus is not None and self._is_focus_alone(focus, blob))):
                     subs += self._split_candidates(img, labels, stats[lab], lab, (c0, r0),
                                                    (min_m00, min_fill), (seed_m00, seed_fill))
+                if not single_set_ok(blob, min_m00, min_fill):
+                    continue
+                full = single_set_ok(blob, seed_m00, seed_fill)
             win = labels[y:y + h, x:x + w] if circle is None else None
             out.append(Candidate(blob.col_c, blob.row_c, blob.m00,
                                  _Ref(blob, circle, win, lab, (c0 + x, r0 + y)),
@@ -261,7 +267,8 @@ class VisionPipeline:
         """The sub-sets of pixel set ``lab`` (a flat look-alike with a shaded ball in front
         of it, ``core.vision.split``) that pass the single-set criteria at the track floor
         ``floor`` (full: at the seed's ``seed``); sets cut by the image border are left out
-        (their outline circle would mix the two objects)."""
+        (their outline circle would mix the two objects). The focus features of a sub-set
+        are its own moments, uncorrected."""
         c0, r0 = origin
         x, y, w, h = (int(v) for v in stat[:4])
         tc = self.tracer.tcfg
@@ -277,8 +284,10 @@ class VisionPipeline:
                         oy, oy + sub.h - 1, j)
             if blob.touches_border(self.width, self.height) or not single_set_ok(blob, *floor):
                 continue
-            out.append(Candidate(blob.col_c, blob.row_c, blob.m00,
-                                 _Ref(blob, None, sub.mask, 1, (ox, oy)),
+            # measured as it is: the occlusion and blur corrections assume a whole set (on
+            # rendered rallies its m00 is within 2 % of the disc's in the median, while
+            # the circle through its hull is 6-19 % too large)
+            out.append(Candidate(blob.col_c, blob.row_c, blob.m00, _Ref(blob, None),
                                  full=single_set_ok(blob, *seed)))
         return out
 

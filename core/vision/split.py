@@ -15,13 +15,16 @@ channel on average (R for an orange ball; shading scales the three channels alik
    the tolerance m = max(contrast L, MIN_TOLERANCE);
 3. the set is a flat patch when the share of I within L +- m is at least ``flat_fraction``
    (a lone ball is not: its shading spreads V far wider than m, see below);
-4. the sub-sets: the 8-connected sets of {p in I : |V(p) - L| > m}, each of at least
-   ``min_pixels`` pixels (the pixel-noise specks of a flat patch are far smaller).
+4. the sub-sets: the 8-connected sets of {p in I : |V(p) - L| > m} (cores of at least
+   CORE_SHARE min_pixels), each with the set's rim pixels next to it that the erosion
+   removed, kept when it then has at least ``min_pixels`` pixels (the pixel-noise specks
+   of a flat patch are far smaller).
 
 Step 3 keeps a lone ball whole: its V runs from ambient to fully lit, so no +-m band holds
 half of it. A sub-set misses the ball's pixels that happen to be as bright as the patch
-(the highlight, near the rim) and its rim pixel; the pipeline's occlusion check measures
-such a set by the circle through its convex hull. A patch whose level lies inside the
+(the highlight, near the rim, and edge pixels mixed with the patch); the pipeline takes its
+moments as they are (on rendered rallies its m00 is the disc's within 2 % in the median;
+the circle through its hull is larger by 6-19 %). A patch whose level lies inside the
 ball's own shading range (as bright as its mid-tones) cuts the ball in two sub-sets, its lit
 and its shadow side; both are offered. The rendered look-alikes are all at least as bright
 as the ball's lit side.
@@ -43,6 +46,9 @@ import numpy as np
 MIN_TOLERANCE = 3
 #: the width (grey levels) of the histogram band whose centre is the patch level
 MODE_BAND = 5
+#: an off-level core needs this share of min_pixels before its rim is given back (a small
+#: ball at the patch's edge loses a large share of its pixels to the erosion)
+CORE_SHARE = 0.25
 
 _K3 = np.ones((3, 3), np.uint8)
 
@@ -112,7 +118,8 @@ def shading_split(bgr: np.ndarray, set_mask: np.ndarray, contrast: float,
     flat = n_flat / total
     if flat < flat_fraction:
         return None
-    if total - n_flat < min_pixels:  # too few off-level pixels for any sub-set
+    core_min = CORE_SHARE * min_pixels
+    if total - n_flat < core_min:  # too few off-level pixels for any sub-set
         return SplitResult((), level, m, flat)
     lo3, hi3 = [0, 0, 0], [255, 255, 255]
     lo3[ch], hi3[ch] = lo, hi
@@ -121,7 +128,7 @@ def shading_split(bgr: np.ndarray, set_mask: np.ndarray, contrast: float,
                                                              ltype=cv2.CV_32S)
     out = []
     hh, ww = set_mask.shape[:2]
-    for j in (np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= min_pixels)[0] + 1).tolist():
+    for j in (np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= core_min)[0] + 1).tolist():
         x, y, w, h = (int(q) for q in stats[j, :4])
         # the sub-set's box grown by the rim pixel, clipped to the window
         x0, y0, x1, y1 = max(x - 1, 0), max(y - 1, 0), min(x + w + 1, ww), min(y + h + 1, hh)
