@@ -89,9 +89,10 @@ def distort_radius(r_u: np.ndarray, kappa: float) -> np.ndarray:
         r_d = np.minimum(r_d, r_max)
     for _ in range(8):
         # f(r) = kappa r^3 + r - r_u ;  f'(r) = 3 kappa r^2 + 1
-        f = kappa * r_d**3 + r_d - r_u
-        r_new = r_d - f / (3.0 * kappa * r_d * r_d + 1.0)
-        if np.array_equal(r_new, r_d):
+        r2 = r_d * r_d
+        f = kappa * (r2 * r_d) + r_d - r_u
+        r_new = r_d - f / (3.0 * kappa * r2 + 1.0)
+        if r_d.size <= 16 and np.array_equal(r_new, r_d):
             break  # a fixed point: every further step would return it unchanged
         r_d = r_new
     return r_d
@@ -464,7 +465,10 @@ class CameraRenderer:
         last B rows)."""
         ps = (self._world_pts - lens) @ self._m.T
         # (back to lens-relative coordinates first, as the batch always was projected)
-        px = np.clip(np.nan_to_num(self._project_rel(ps @ self._m), nan=-4000.0), -4000, 4000)
+        px = self._project_rel(ps @ self._m)
+        if not np.isfinite(px).all():
+            px = np.nan_to_num(px, nan=-4000.0)
+        px = np.clip(px, -4000, 4000)
         ys = ps[:, 1]
         y_min = np.minimum.reduceat(ys, self._poly_starts).tolist()
         y_max = np.maximum.reduceat(ys, self._poly_starts).tolist()
@@ -493,15 +497,22 @@ class CameraRenderer:
         vertices are rounded in one go."""
         w = self._world
         q_all = np.rint(px_all * 16).astype(np.int32)
+        # per-polygon bounding boxes of the batch's vertices in one go
+        lo_all = np.minimum.reduceat(q_all, self._poly_starts, axis=0).tolist()
+        hi_all = np.maximum.reduceat(q_all, self._poly_starts, axis=0).tolist()
         m = 16 * self.CULL_MARGIN_PX
         out: list[tuple | None] = []
-        for poly, px, clip, (i0, i1) in zip((*w.room, *w.table), polys, clipped,
-                                            self._poly_slices, strict=True):
+        for j, (poly, px, clip, (i0, i1)) in enumerate(zip(
+                (*w.room, *w.table), polys, clipped, self._poly_slices, strict=True)):
             if px is None:
                 out.append(None)
                 continue
-            pts = np.rint(px * 16).astype(np.int32) if clip else q_all[i0:i1]
-            (x0, y0), (x1, y1) = pts.min(axis=0).tolist(), pts.max(axis=0).tolist()
+            if clip:
+                pts = np.rint(px * 16).astype(np.int32)
+                (x0, y0), (x1, y1) = pts.min(axis=0).tolist(), pts.max(axis=0).tolist()
+            else:
+                pts = q_all[i0:i1]
+                (x0, y0), (x1, y1) = lo_all[j], hi_all[j]
             if x1 < -m or y1 < -m or x0 > 16 * self.w + m or y0 > 16 * self.h + m:
                 out.append(None)
             elif poly.alpha >= 1.0:
