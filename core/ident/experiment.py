@@ -118,11 +118,11 @@ class Recording:
     dropouts: int = 0
     outliers: int = 0
     clamped: int = 0
+    #: sample indices whose c holds the last good measurement (dropout or outlier)
+    held: list[int] = field(default_factory=list)
     #: the experiment's own lags relative to the seed's design (module docstring): the
     #: setpoint ramp + robot-cycle hold (0 when off), the aligned r's extra report age
     setpoint_lag_s: float = 0.0
-    #: sample indices whose c holds the last good measurement (dropout or outlier)
-    held: list[int] = field(default_factory=list)
     feedback_lag_s: float = 0.0
     #: camera period T and robot cycle of the ramp (for the sinc corrections), 0 when off
     ramp_period_s: float = 0.0
