@@ -339,6 +339,9 @@ class EkfConfig(_Model):
     min_measurements: accepted observations before the first impact prediction (overrides
     predictor.min_measurements: the two-point start already gives a velocity, and an earlier
     first setpoint matters more to the slow robot than that prediction's larger error).
+    resume_gap_s: a ball out of sight for longer than predictor.new_ball_gap_s (a lob above
+    the camera's view) but no longer than this is the same ball when it reappears inside the
+    innovation gate of the filter's prediction (its velocity, drag and spin are kept).
     """
 
     air_density_kgpm3: Pos = 1.2
@@ -365,6 +368,7 @@ class EkfConfig(_Model):
     q_lift_ps3: NonNeg = 0.05
     init_vel_sigma_mps: Pos = 3.0
     min_measurements: Annotated[int, Field(ge=2, le=50)] = 2
+    resume_gap_s: NonNeg = 1.0
     integrate_step_s: Annotated[float, Field(gt=0, le=0.05)] = 0.02
     horizon_s: Pos = 2.0
 

@@ -7,7 +7,11 @@ Update cycle (``Predictor.update``):
     1. a non-finite observation raises ValueError and changes nothing; an observation not
        newer than the last one is ignored (returns the previous impact);
     2. after ``predictor.new_ball_gap_s`` without an accepted observation the filter starts
-       over (a new ball);
+       over (a new ball) -- unless the predictor resumes (``resume_gap_s() > 0``, the EKF):
+       then an observation within ``resume_gap_s()`` of the last accepted one that passes
+       the innovation gate against the filter's own prediction continues the same ball (a
+       lob above the camera's view, a ball hidden for a while). ``reset()`` (the loop's new
+       ball) keeps the filter as such a candidate too;
     3. outlier rejection: each predictor proposes one or more predicted measurements z_hat
        with innovation covariance S (hypotheses, e.g. "bounced" / "not bounced"); the best
        is tested by the innovation gate (``core.predict.outliers``); a rejected observation
@@ -62,6 +66,7 @@ class Predictor(ABC):
         self._impact: Impact | None = None
         self._t_seen: float | None = None
         self._t_accepted: float | None = None
+        self._resume_from: float | None = None
         self._start_over()
 
     # ------------------------------------------------------------------ public API
@@ -75,7 +80,11 @@ class Predictor(ABC):
         return self._impact
 
     def reset(self) -> None:
-        """Forget the ball and the counters."""
+        """Forget the ball and the counters. A predictor that resumes (``resume_gap_s()``)
+        keeps its filter as a candidate: the next observation continues it only if it comes
+        within ``resume_gap_s()`` of the last accepted one and passes the gate against it;
+        anything else (an older observation, another ball) starts over."""
+        t_acc = self._t_accepted
         self.gate = InnovationGate(self.cfg.predictor.gate_sigma,
                                    self.cfg.predictor.max_consecutive_rejections,
                                    self.cfg.predictor.gate_enabled)
@@ -84,7 +93,27 @@ class Predictor(ABC):
         self._impact = None
         self._t_seen = None
         self._t_accepted = None
-        self._start_over()
+        self._resume_from = t_acc if (self.resume_gap_s() > 0 and self.gate.enabled) else None
+        if self._resume_from is None:
+            self._start_over()
+
+    def resume_gap_s(self) -> float:
+        """Longest gap after which the same ball may be resumed (0: never; the seed's
+        predictors start over after ``predictor.new_ball_gap_s``)."""
+        return 0.0
+
+    def _continues(self, obs: BallObservation, xyz: np.ndarray, t_from: float | None) -> bool:
+        """Whether ``obs`` continues the ball of the current filter after a gap: recent
+        enough, and inside the innovation gate of the filter's own prediction."""
+        if t_from is None or not 0.0 < obs.t_capture_s - t_from <= self.resume_gap_s():
+            return False
+        if not self.gate.enabled:
+            return False
+        hyps = self._hypotheses(obs)
+        if not hyps:
+            return False
+        d2 = min(mahalanobis2(xyz - h.z_hat, h.s) for h in hyps)
+        return bool(d2 <= self.gate.gate_sigma ** 2)
 
     def update(self, obs: BallObservation) -> Impact | None:
         """Feed one observation; return the current impact prediction (or None)."""
@@ -98,13 +127,18 @@ class Predictor(ABC):
         if self._t_seen is not None and t <= self._t_seen:
             return self._impact
         self._t_seen = t
-        if self._t_accepted is not None and t - self._t_accepted > \
-                self.cfg.predictor.new_ball_gap_s:
+        if not isinstance(obs.xyz_robot, np.ndarray) or obs.xyz_robot.dtype != np.float64:
+            obs = replace(obs, xyz_robot=xyz)
+        if self._resume_from is not None:  # after reset(): the same ball, or a new one?
+            t_from, self._resume_from = self._resume_from, None
+            if not self._continues(obs, xyz, t_from):
+                self._start_over()
+        elif self._t_accepted is not None and t - self._t_accepted > \
+                self.cfg.predictor.new_ball_gap_s and \
+                not self._continues(obs, xyz, self._t_accepted):
             self._start_over()
             self._impact = None
         self.n_updates += 1
-        if not isinstance(obs.xyz_robot, np.ndarray) or obs.xyz_robot.dtype != np.float64:
-            obs = replace(obs, xyz_robot=xyz)
         hyps = self._hypotheses(obs)
         tag = None
         if hyps:

@@ -134,6 +134,21 @@ class BallModel:
         v2, w2 = table_bounce(v, omega, self.restitution, self.friction, self.radius_m)
         return tuple(float(q) for q in v2), tuple(float(q) for q in w2 * self.k_lift)
 
+    def bounce_sensitivity(self, v, s) -> tuple[np.ndarray, np.ndarray]:
+        """(d(v', s') / de, d(v', s') / dmu) of the bounce map (6-vectors, central
+        differences): how the rebound depends on the restitution and the friction the model
+        assumes. A contact that ends rolling does not depend on mu (zero), one that slips
+        throughout moves its tangential velocity by (1 + e) |v_z| per unit mu."""
+        e0, mu0 = self.restitution, self.friction
+        omega = np.asarray(s, dtype=np.float64) / self.k_lift
+        out = []
+        for de, dmu in ((1e-3, 0.0), (0.0, 1e-3)):
+            vp, wp = table_bounce(v, omega, e0 + de, mu0 + dmu, self.radius_m)
+            vm, wm = table_bounce(v, omega, e0 - de, max(mu0 - dmu, 0.0), self.radius_m)
+            h = 2e-3 if dmu == 0.0 or mu0 >= 1e-3 else mu0 + 1e-3
+            out.append(np.concatenate([vp - vm, (wp - wm) * self.k_lift]) / h)
+        return out[0], out[1]
+
     def bounce_jacobian(self, v, s) -> np.ndarray:
         """d(v', s') / d(v, s) of the bounce map (6x6, central differences): the post-bounce
         velocity depends on the spin through the contact-point velocity, so an observed
@@ -203,6 +218,12 @@ class EkfPredictor(Predictor):
     def min_measurements(self) -> int:
         """``predictor.ekf.min_measurements``: the filter starts from two points."""
         return self._ecfg.min_measurements
+
+    def resume_gap_s(self) -> float:
+        """``predictor.ekf.resume_gap_s``: a ball out of view for longer than the new-ball gap
+        (a lob above the camera's view) is resumed when it reappears where the filter
+        expects it -- its velocity, drag and spin estimates are kept."""
+        return self._ecfg.resume_gap_s
 
     def _restart(self) -> None:
         self._ekf: ExtendedKalmanFilter | None = None
@@ -281,12 +302,10 @@ class EkfPredictor(Predictor):
             idx = [3, 4, 5, 7, 8, 9]
             b[np.ix_(idx, idx)] = jb
             pn = b @ pn @ b.T
-            vz = abs(bounced[2])
-            tang = (e.friction_sigma * (1 + m.restitution) * vz) ** 2
-            pn[5, 5] += (e.restitution_sigma * vz) ** 2
-            pn[3, 3] += tang
-            pn[4, 4] += tang
-            pn[7:10, 7:10] += np.eye(3) * tang * (1.5 * m.k_lift / m.radius_m) ** 2
+            # the e, mu uncertainty: G_e G_e^T sigma_e^2 + G_mu G_mu^T sigma_mu^2 on (v, s)
+            g_e, g_mu = m.bounce_sensitivity(bounced, s_pre)
+            pn[np.ix_(idx, idx)] += (e.restitution_sigma ** 2 * np.outer(g_e, g_e) +
+                                     e.friction_sigma ** 2 * np.outer(g_mu, g_mu))
         return xn, 0.5 * (pn + pn.T), info
 
     def _hypotheses(self, obs: BallObservation) -> list[Hypothesis]:
@@ -449,6 +468,7 @@ class EkfPredictor(Predictor):
         bounces = []
         m = self._model
         while t < t_end:
+            s_pre = s
             pos, vel, s, hd, ev = m.step(pos, vel, h, kd, s, bounce=True, stop_y0=True)
             t += hd
             if record is not None:
@@ -456,7 +476,7 @@ class EkfPredictor(Predictor):
             if ev is not None:
                 if ev[0] == "impact":
                     return t, pos, vel, bounces, x
-                bounces.append((t, pos, ev[3]))
+                bounces.append((t, pos, ev[3], s_pre))
             if vel[1] >= 0:
                 return None
         return None
@@ -478,15 +498,18 @@ class EkfPredictor(Predictor):
         j = np.vstack([mm[0] - v_i[0] / vy * mm[1], mm[2] - v_i[2] / vy * mm[1]])
         cov = j @ self._ekf.P @ j.T
         e = self._ecfg
-        for tb, _pb, vpre in bounces:
+        for tb, _pb, vpre, spre in bounces:
+            # a rebound velocity error dv' (from e, mu: G_e, G_mu) moves the impact by
+            # (dv'_x - v_x / v_y dv'_y, dv'_z - v_z / v_y dv'_y) (t_i - t_b)
             after = t_i - tb
-            vz = abs(vpre[2])
-            cov[1, 1] += (e.restitution_sigma * vz * after) ** 2
-            cov[0, 0] += (e.friction_sigma * (1 + self._model.restitution) * vz * after) ** 2
+            g_e, g_mu = self._model.bounce_sensitivity(vpre, spre)
+            for sig, g in ((e.restitution_sigma, g_e), (e.friction_sigma, g_mu)):
+                d = np.array([g[0] - v_i[0] / vy * g[1], g[2] - v_i[2] / vy * g[1]]) * after
+                cov += sig * sig * np.outer(d, d)
         cov = 0.5 * (cov + cov.T)
         return Impact(x_m=float(p_i[0]), z_m=float(p_i[2]), t_s=float(t_i), covariance=cov,
-                      bounces=tuple((float(tb), float(pb[0]), float(pb[1]), float(pb[2]))
-                                    for tb, pb, _ in bounces))
+                      bounces=tuple((float(b[0]), float(b[1][0]), float(b[1][1]),
+                                     float(b[1][2])) for b in bounces))
 
     def _trajectory(self, ts: np.ndarray) -> np.ndarray:
         rec: list = [(self._t_state, tuple(self._ekf.x.reshape(-1)[0:3]))]

@@ -215,3 +215,62 @@ def test_first_prediction_after_ekf_min_measurements(rig, shot):
         rig.predictor.ekf.min_measurements = n
         imps = feed(EkfPredictor(rig), ts, parabola(p0, v0, ts))
         assert all(i is None for i in imps[: n - 1]) and imps[n - 1] is not None
+
+
+def test_bounce_sensitivity_to_friction_vanishes_when_the_contact_rolls(rig):
+    """The impact covariance takes the e, mu uncertainty through d(v', s')/d(e, mu): a
+    contact that ends rolling does not depend on mu, one that slips moves v_t by
+    (1 + e) |v_z| per unit mu; d v_z' / d e = -v_z."""
+    from core.predict.ekf import BallModel
+
+    m = BallModel(rig, -0.13)
+    v_roll, v_slip = (0.0, -1.0, -3.0), (0.0, -6.0, -3.0)
+    g_e, g_mu = m.bounce_sensitivity(v_roll, (0.0, 0.0, 0.0))
+    assert np.allclose(g_mu, 0.0, atol=1e-9)
+    assert g_e[2] == pytest.approx(3.0, rel=1e-6)
+    _g_e, g_mu = m.bounce_sensitivity(v_slip, (0.0, 0.0, 0.0))
+    assert g_mu[1] == pytest.approx((1 + m.restitution) * 3.0, rel=1e-4)
+    assert g_mu[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def _path_obs(p0, v0, ts):
+    from predict_helpers import parabola
+
+    from core.frames import BallObservation
+
+    return [BallObservation(float(t), p, 0.005) for t, p in zip(ts, parabola(p0, v0, ts),
+                                                               strict=True)]
+
+
+def test_a_ball_out_of_view_for_a_while_is_resumed(rig):
+    """A lob above the camera's view: seen, gone for 0.5 s (> new_ball_gap_s), seen again
+    where the filter expects it -- the EKF continues the same ball (its estimate is kept,
+    the first reappearing observation already predicts); another ball there starts over."""
+    p0, v0 = np.array([0.1, 3.0, 0.3]), np.array([0.2, -4.0, 3.5])
+    seen = _path_obs(p0, v0, np.arange(8) / 50.0)
+    back = _path_obs(p0, v0, 0.64 + np.arange(3) / 50.0)
+    assert back[0].t_capture_s - seen[-1].t_capture_s > rig.predictor.new_ball_gap_s
+    ek = EkfPredictor(rig)
+    for o in seen:
+        ek.update(o)
+    n0 = ek._n_accepted
+    assert ek.update(back[0]) is not None and ek._n_accepted == n0 + 1
+    # the loop declares a new ball (reset) on its own gap rule: the same ball is resumed too
+    ek2 = EkfPredictor(rig)
+    for o in seen:
+        ek2.update(o)
+    ek2.reset()
+    assert ek2.update(back[0]) is not None and ek2._n_accepted == n0 + 1
+    # a different ball at that time starts over (no prediction from one observation)
+    ek3 = EkfPredictor(rig)
+    for o in seen:
+        ek3.update(o)
+    other = _path_obs(np.array([-0.5, 2.8, 0.2]), np.array([0.0, -8.0, 1.0]), [0.64])[0]
+    assert ek3.update(other) is None and ek3._n_accepted == 1
+    # resume_gap_s = 0: the seed behaviour, every gap starts over
+    cfg = rig.model_copy(deep=True)
+    cfg.predictor.ekf.resume_gap_s = 0.0
+    ek4 = EkfPredictor(cfg)
+    for o in seen:
+        ek4.update(o)
+    assert ek4.update(back[0]) is None and ek4._n_accepted == 1
