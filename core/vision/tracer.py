@@ -16,6 +16,8 @@ Criteria (TracerConfig; seed pixels scaled by s = lambda_p / 366 at run time):
            points may come from sets that pass the single-set criteria only at the track
            floor (``Candidate.full`` False); the focus is taken only on an image whose
            set is full, and a focus whose new set is not full coasts (no measurement);
+           once the fit window holds min_trace_length full points, the fit (chi2,
+           accelerations, approach) uses the full points alone;
 * age:     only points younger than max_trace_age_s (seed: 600 ms) take part in the fit.
            The seed kills a trace that old; our launcher's slow serves fly longer than
            600 ms, so here the age bounds a sliding window instead;
@@ -335,6 +337,13 @@ class Tracer:
         tr.chi2 = math.inf
         if len(pts) < max(tc.min_trace_length, 4):
             return
+        n_window = len(pts)
+        # points from sets that pass only the track floor (partly hidden, blurred, at the
+        # m00 minimum) are the least accurate: once the window holds enough full ones, the
+        # fit uses those alone (one displaced early point bends a short parabola)
+        full_pts = [p for p in pts if p.full]
+        if len(full_pts) < n_window and len(full_pts) >= max(tc.min_trace_length, 4):
+            pts = full_pts
         n = len(pts)
         t_last = pts[-1].t_s
         k = [(p.t_s - t_last) / self.dt for p in pts]
@@ -380,7 +389,7 @@ class Tracer:
         g_img = GRAVITY_MPS2 * self.dt**2 * sqrt_m00[-1] / (math.sqrt(math.pi) * self.r)
         grav_ok = tr.accel_px >= tc.min_vert_accel_g * g_img
         tr.approaching = tc.min_approach_mps <= 0 or tr.approach_mps >= tc.min_approach_mps
-        full = len(pts) >= self.vcfg.fit_window
+        full = n_window >= self.vcfg.fit_window
         # a short window only has to be compatible with approaching (2 standard errors)
         maybe = tc.min_approach_mps <= 0 or tr.approach_mps + 2 * se >= tc.min_approach_mps
         # the focus is taken only on an image whose set passes the m00 minimum itself

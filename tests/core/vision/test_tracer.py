@@ -225,3 +225,25 @@ def test_trace_survives_a_five_image_occlusion():
     assert res[8].focus.id == res[0].traces[0].id  # the trace that began before the gap
     res = feed(tracer(max_missed_frames=3), frames)
     assert res[8].focus is None and res[10].focus is not None  # restarted after the gap
+
+
+def test_a_displaced_track_floor_point_leaves_the_fit_once_four_full_ones_exist():
+    # image 0: the ball half hidden (a not-full set, its centroid 6 px off the parabola).
+    # While fewer than 4 full points exist it is in the fit; from 4 full points on, the
+    # fit uses those alone (the exact parabola: the image acceleration of gravity)
+    cands = [falling(k) for k in range(8)]
+
+    def accel_and_chi2(first: Candidate) -> list[tuple[float, float]]:
+        tr, out = tracer(), []
+        for k, c in enumerate([first, *cands[1:]]):
+            f = tr.update(k * DT, [c]).focus  # a live Trace: read its fit now
+            out.append((f.accel_px, f.chi2) if f is not None else (math.nan, math.nan))
+        return out
+
+    hidden = Candidate(cands[0].col, cands[0].row + 6.0, 0.5 * cands[0].m00, full=False)
+    fits = accel_and_chi2(hidden)
+    assert abs(fits[3][0] - G_IMG) > 0.1  # 4 points, 3 of them full: all four fitted
+    assert fits[4][0] == pytest.approx(G_IMG, rel=1e-6) and fits[4][1] < 1e-9
+    # the same point as a full set stays in the fit
+    fits = accel_and_chi2(Candidate(hidden.col, hidden.row, cands[0].m00))
+    assert abs(fits[4][0] - G_IMG) > 0.1 and fits[4][1] > 0.01
