@@ -12,7 +12,8 @@ score uses the truth only:
 * unreachable: the true crossing lies outside the workspace (kept out of the hit rate);
 * hit-command timing error: t_hit - t*, t_hit = stroke start + stroke latency;
 * impact-prediction error against the time before impact, t* - t (t = loop time of the
-  prediction).
+  prediction: what the product has at that moment); also counted from the capture time of the
+  newest image the prediction used (t* - t_capture: the camera latency not included).
 
 The **oracle** is the ceiling any predictor is measured against: a robot with the same
 dynamics (same ``RobotModel``, the same controller with its robot PID and limits) that is
@@ -97,8 +98,9 @@ class TrackResult:
     wall_s: float = 0.0
     cpu_s: float = 0.0  # CPU time of this process's thread (all of the chain runs on it)
     sim_s: float = 0.0
-    # (t* - t, x_hat - x*, z_hat - z*, t_hat - t*) per frame with a prediction
-    pred_errors: list[tuple[float, float, float, float]] = field(default_factory=list)
+    # (t* - t, x_hat - x*, z_hat - z*, t_hat - t*, t* - t_capture of the newest image used)
+    # per frame with a prediction
+    pred_errors: list[tuple[float, float, float, float, float]] = field(default_factory=list)
     # (t, x_ball, y_ball, z_ball) estimated positions (for the example plots)
     ball_track: list[tuple[float, float, float, float]] = field(default_factory=list)
 
@@ -189,6 +191,7 @@ def run_track(cfg: RigConfig, track, mode: Mode, seed: int = 0,
     res.wall_s = time.perf_counter() - t0
     res.cpu_s = time.thread_time() - c0
     res.sim_s = t_end
+    t_cap = None  # capture time of the newest image with a ball observation
     for r in recs:
         if isinstance(r, Telemetry):
             res.n_frames += 1
@@ -199,9 +202,11 @@ def run_track(cfg: RigConfig, track, mode: Mode, seed: int = 0,
                     res.first_focus_s = r.t_s
             if r.ball_xyz_robot is not None:
                 res.ball_track.append((r.t_s, *r.ball_xyz_robot))
+                t_cap = r.t_capture_s if r.t_capture_s is not None else r.t_s
             if r.impact is not None and cross is not None and r.t_s <= cross.t_s:
                 res.pred_errors.append((cross.t_s - r.t_s, r.impact.x_m - cross.x_m,
-                                        r.impact.z_m - cross.z_m, r.impact.t_s - cross.t_s))
+                                        r.impact.z_m - cross.z_m, r.impact.t_s - cross.t_s,
+                                        cross.t_s - (t_cap if t_cap is not None else r.t_s)))
         elif isinstance(r, HitEvent):
             res.hit = bool(r.hit)
             res.dx_m, res.dz_m = r.dx_m, r.dz_m
@@ -459,12 +464,17 @@ def _median(a) -> float | None:
     return float(np.median(a)) if a else None
 
 
-def prediction_error_at(res: TrackResult, horizon_s: float = PRED_HORIZON_S) -> float | None:
-    """|(dx, dz)| of the newest prediction made at least ``horizon_s`` before impact."""
-    cands = [e for e in res.pred_errors if e[0] >= horizon_s]
+def prediction_error_at(res: TrackResult, horizon_s: float = PRED_HORIZON_S,
+                        from_capture: bool = False) -> float | None:
+    """|(dx, dz)| of the newest prediction made at least ``horizon_s`` before impact: in loop
+    time (what the product has then), or with ``from_capture`` counted from the capture of
+    the newest image it used (the camera latency excluded: the prediction exists only
+    that latency later)."""
+    k = 4 if from_capture else 0
+    cands = [e for e in res.pred_errors if e[k] >= horizon_s]
     if not cands:
         return None
-    e = min(cands, key=lambda e: e[0])
+    e = min(cands, key=lambda e: e[k])
     return float(math.hypot(e[1], e[2]))
 
 
@@ -490,6 +500,8 @@ def summarize(rep: EvalReport) -> dict:
         tim = [r.hit_timing_error_s for r in rr if r.hit_timing_error_s is not None]
         pe = [prediction_error_at(r) for r in rr]
         pe = [p for p in pe if p is not None]
+        pc = [prediction_error_at(r, from_capture=True) for r in rr]
+        pc = [p for p in pc if p is not None]
         sim = sum(r.sim_s for r in rs)
         wall = sum(r.wall_s for r in rs)
         cpu = sum(r.cpu_s for r in rs)
@@ -508,6 +520,8 @@ def summarize(rep: EvalReport) -> dict:
                                            if tim else None),
             "median_pred_error_200ms_m": _median(pe),
             "pred_error_200ms_n": len(pe),
+            "median_pred_error_200ms_capture_m": _median(pc),
+            "pred_error_200ms_capture_n": len(pc),
             "no_focus": sum(1 for r in rs if r.n_focus == 0),
             "timed_out": sum(1 for r in rs if r.timed_out),
             "faults": sum(r.n_faults for r in rs),
@@ -554,6 +568,11 @@ def format_summary(s: dict) -> str:
             f"{f(d['median_hit_timing_error_s'], '+.3f'):>14}"
             f"{f(d['median_pred_error_200ms_m'], '.3f'):>11}"
             f"{f(d['speed_x'], '.2f'):>9}x{f(d['wall_per_track_s'], '.3f'):>10}s")
+    lines.append("err@200ms: median |impact error| of the prediction in force 200 ms before "
+                 "impact (loop time, incl. the camera latency); counted from the capture of its "
+                 "newest image instead: " + ", ".join(
+                     f"{m} {f(d.get('median_pred_error_200ms_capture_m'), '.3f')} m"
+                     for m, d in s["modes"].items()))
     lines.append(f"wall time {s['wall_s']:.1f} s with {s['jobs']} job(s); "
                  f"simulated-to-wall speed per core {f(s['speed_x'], '.2f')}x "
                  f"(simulated-to-CPU {f(s.get('speed_cpu_x'), '.2f')}x)")
