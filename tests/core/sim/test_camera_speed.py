@@ -14,8 +14,10 @@ from core.config import RigConfig
 from core.sim.camera import CameraRenderer
 
 #: sha256 of the frames of ``_scenario`` rendered by the renderer before the speed work
-#: (commit 582e72e, every drawing call executed per frame). A deliberate change of the
+#: (commit 582e72e, every drawing call executed per frame), with these OpenCV / numpy
+#: versions (their rasteriser and float paths make the bytes). A deliberate change of the
 #: picture updates these digests; a speed change must not.
+PINNED_WITH = ("5.1.0", "2.4.6")
 PINNED = [
     "d969823a9e11e6ee1f9efb35180d9253dcf7602c0a10c9742daa364f2c10c42b",
     "2993b8419fcfdecdeec1cc9f4bb00b061eb54b02c99891b0bd1d75c39e129208",
@@ -80,6 +82,10 @@ def _digests(ren: CameraRenderer, calls: list[tuple]) -> list[str]:
 
 
 def test_frames_equal_the_renderer_before_the_speed_work(rig: RigConfig) -> None:
+    if (cv2.__version__, np.__version__) != PINNED_WITH:
+        pytest.skip(f"digests recorded with OpenCV/numpy {PINNED_WITH}, this is "
+                    f"{cv2.__version__}/{np.__version__} (the cache and flicker tests below "
+                    "still compare the fast paths with the plain ones)")
     calls = _scenario(rig)
     ren = CameraRenderer(rig, seed=5)
     assert _digests(ren, calls) == PINNED
@@ -133,3 +139,58 @@ def test_fused_flicker_equals_the_table(rig: RigConfig, seed: int) -> None:
         got = np.empty_like(src)
         ren._flicker(src, got, g)
         assert np.array_equal(got, want), g
+
+
+def _ball_reference(ren: CameraRenderer, c_cam: np.ndarray, travel: np.ndarray,
+                    box: tuple[int, int, int, int], step: int, n: int):
+    """The coverage/shade loop as it was: one blur sub-position at a time."""
+    from core.sim.camera import LIGHT_DIR
+
+    r = ren.cfg.ball.radius_m
+    c0, c1, r0, r1 = box
+    centres = [c_cam] if n == 1 else [c_cam + travel * (i / (n - 1) - 0.5) for i in range(n)]
+    sl = (slice(r0, r1, step), slice(c0, c1, step))
+    dx, dy, dz = ren._rx[sl], ren._ry[sl], ren._rz[sl]
+    acc_a = np.zeros(dx.shape, np.float32)
+    acc_s = np.zeros(dx.shape, np.float32)
+    lx, ly, lz = (float(v) for v in LIGHT_DIR)
+    dl = dx * np.float32(lx) + dy * np.float32(ly) + dz * np.float32(lz)
+    r2 = np.float32(r * r)
+    for cc in centres:
+        cx, cy, cz = (np.float32(v) for v in cc)
+        dn2 = float(cc @ cc)
+        tc = dx * cx + dy * cy + dz * cz
+        perp2 = np.maximum(np.float32(dn2) - tc * tc, 0)
+        edge_m = np.sqrt(max(dn2 - r * r, 1e-12)) * ren._rad_per_px * step
+        a = np.clip((r - np.sqrt(perp2)) * np.float32(1.0 / edge_m) + 0.5, 0, 1)
+        a[tc <= 0] = 0
+        th = tc - np.sqrt(np.maximum(r2 - perp2, 0))
+        lam = (th * dl - np.float32(cx * lx + cy * ly + cz * lz)) * np.float32(1.0 / r)
+        acc_a += a
+        acc_s += a * (0.62 + 0.38 * np.maximum(lam, 0))
+    alpha = acc_a / np.float32(len(centres))
+    shade = np.where(acc_a > 1e-6, acc_s / np.maximum(acc_a, 1e-6), 0).astype(np.float32)
+    return alpha, shade
+
+
+@pytest.mark.parametrize("ball, vel", [
+    ((0.1, 1.5, 0.2), (0.0, -9.0, 1.0)),     # blurred: 8 sub-positions
+    ((-0.2, 3.0, 0.0), (1.0, -12.0, 0.0)),
+    ((0.05, 0.9, 0.15), None),               # sharp: one
+])
+def test_blur_sub_positions_at_once_equal_one_at_a_time(rig: RigConfig, ball, vel) -> None:
+    from core.sim.camera import RenderTruth
+
+    ren = CameraRenderer(rig, seed=2)
+    c_cam = np.asarray(ball) - np.array([0.0, 0.0, 0.12])
+    v = None if vel is None else np.asarray(vel, dtype=np.float64)
+    layer = ren._ball(c_cam, v, 5, RenderTruth())
+    travel = np.zeros(3) if v is None else v * rig.sim.camera.exposure_s
+    c0, c1, r0, r1 = layer.box
+    tr = RenderTruth()
+    ren._ball(c_cam, v, 5, tr)
+    n = min(ren.MAX_BLUR_SAMPLES, max(1, int(np.ceil(tr.blur_px / 2.0))))
+    alpha, shade = _ball_reference(ren, c_cam, travel, layer.box, 1, n)
+    assert (c1 - c0) * (r1 - r0) * n <= ren.PIXEL_SAMPLE_BUDGET   # the full-resolution case
+    assert np.array_equal(layer.alpha, alpha)
+    assert np.array_equal(layer.shade, shade)
