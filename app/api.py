@@ -6,6 +6,8 @@ keeps them on ``app.state``:
     settings      app.settings.Settings (already ``resolved``: dev mode + token decided)
     calib_store   app.calib_store.CalibrationStore (its active version overrides the rig
                   file's calibration at start)
+    robot_store   app.calib_store.RobotModelStore (likewise the rig file's robot_model,
+                  the product's belief; the physical ``robot`` section is never overridden)
     supervisor    app.supervisor.Supervisor (the loop process)
     hub           app.hub.TelemetryHub (WebSocket fan-out)
     mjpeg         app.preview.MjpegEncoder (shared JPEG of the newest preview frame)
@@ -76,9 +78,9 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
         run_cfg = cfg
         if store.active_version != 0:
             run_cfg = cfg.model_copy(update={"calibration": store.active()})
-        robot_store = RobotModelStore(settings.data_dir, cfg.robot)
+        robot_store = RobotModelStore(settings.data_dir, cfg.robot_model)
         if robot_store.active_version != 0:  # an identified robot model the operator applied
-            run_cfg = run_cfg.model_copy(update={"robot": robot_store.active().robot})
+            run_cfg = run_cfg.model_copy(update={"robot_model": robot_store.active()})
         sup = Supervisor(run_cfg, runtime_path=runtime_path, preview_hz=settings.preview_hz,
                          command_timeout_s=settings.command_timeout_s, seed=seed,
                          raise_priority=settings.loop_priority)

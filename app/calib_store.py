@@ -1,8 +1,8 @@
 """Versioned, validated, atomically written calibration storage with roll-back.
 
 Layout under ``<data_dir>/calibration/`` (``CalibrationStore``; the same under
-``<data_dir>/robot_model/`` for ``RobotModelStore``, one ``RobotModelVersion`` -- the
-``robot`` section, e.g. the identified plant -- per version):
+``<data_dir>/robot_model/`` for ``RobotModelStore``, one ``RobotModelConfig`` -- the
+product's robot model, e.g. an identified plant -- per version):
     v0001.json, v0002.json, ...   one ``CalibrationConfig`` per version (never rewritten)
     active.json                   {"active": N, "history": [..., N]} (0 = the rig file's own)
 
@@ -22,9 +22,9 @@ import threading
 from datetime import UTC, datetime
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ValidationError
 
-from core.config import CalibrationConfig, RobotConfig, format_validation_error
+from core.config import CalibrationConfig, RobotModelConfig, format_validation_error
 
 
 class CalibrationError(ValueError):
@@ -50,15 +50,6 @@ def atomic_write_text(path: Path, text: str) -> None:
         os.fsync(dfd)
     finally:
         os.close(dfd)
-
-
-class RobotModelVersion(BaseModel):
-    """One stored robot model: the whole ``robot`` section (validated as ``RobotConfig``)."""
-
-    model_config = ConfigDict(extra="forbid")
-    version: int = Field(0, ge=0)
-    created: str = "rig file"
-    robot: RobotConfig
 
 
 class VersionStore:
@@ -133,16 +124,28 @@ class VersionStore:
     def next_version(self) -> int:
         return max(self.versions()) + 1
 
-    def save(self, calib, note: str = ""):
-        """Store ``calib`` as a new version and make it active; returns the stored record."""
+    def stamped(self, calib, note: str = ""):
+        """``calib`` as ``save`` would store it now (the next version, created = time +
+        note), e.g. to apply it before storing it with ``save(rec, as_is=True)``."""
+        stamp = datetime.now(UTC).isoformat(timespec="seconds")
+        return calib.model_copy(update={"version": self.next_version(),
+                                        "created": f"{stamp} {note}".strip()})
+
+    def save(self, calib, note: str = "", *, as_is: bool = False):
+        """Store ``calib`` as a new version and make it active; returns the stored record.
+        ``as_is``: ``calib`` is already ``stamped`` (refused if its version is no longer
+        the next one)."""
         with self._lock:
-            v = self.next_version()
-            stamp = datetime.now(UTC).isoformat(timespec="seconds")
-            rec = calib.model_copy(update={"version": v,
-                                           "created": f"{stamp} {note}".strip()})
+            if as_is:
+                if calib.version != self.next_version():
+                    raise CalibrationError(f"{self.label} version {calib.version} is taken; "
+                                           f"the next one is {self.next_version()}")
+                rec = calib
+            else:
+                rec = self.stamped(calib, note)
             self.record_type.model_validate(rec.model_dump())  # re-check the final record
-            atomic_write_text(self._path(v), rec.model_dump_json(indent=2))
-            self._activate_locked(v)
+            atomic_write_text(self._path(rec.version), rec.model_dump_json(indent=2))
+            self._activate_locked(rec.version)
             return rec
 
     def _activate_locked(self, version: int) -> None:
@@ -191,13 +194,13 @@ class CalibrationStore(VersionStore):
 
 
 class RobotModelStore(VersionStore):
-    """Versions of the robot model (``RobotModelVersion``: the ``robot`` section). Version 0
-    is the rig file's. A change of the robot model needs a restart of the loop process
-    (``Supervisor.restart_with_config``); the routes restart first and store after."""
+    """Versions of the product's robot model (``RobotModelConfig``, config ``robot_model``).
+    Version 0 is the rig file's. A belief only: the physical robot (config ``robot``, the
+    simulator's truth) is never stored here; the running loop takes a new one hot."""
 
-    record_type = RobotModelVersion
+    record_type = RobotModelConfig
     subdir = "robot_model"
     label = "robot model"
 
-    def __init__(self, root: Path, base_robot: RobotConfig):
-        super().__init__(root, RobotModelVersion(robot=base_robot))
+    def __init__(self, root: Path, base: RobotModelConfig):
+        super().__init__(root, base)

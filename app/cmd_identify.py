@@ -52,9 +52,9 @@ def plot_axis(res, model: dict, out: Path) -> list[Path]:
             ax[1].semilogx(f, np.degrees(np.unwrap(np.angle(hf))), "--", label=lbl)
         if name in model:
             hm = model[name]
-            ax[0].semilogx(f, 20 * np.log10(np.abs(hm)), ":", label="configured model")
+            ax[0].semilogx(f, 20 * np.log10(np.abs(hm)), ":", label="robot model (robot_model)")
             ax[1].semilogx(f, np.degrees(np.unwrap(np.angle(hm))), ":",
-                           label="configured model")
+                           label="robot model (robot_model)")
         ax[2].semilogx(f, fr.coherence, "-", lw=1)
         ax[2].axhline(0.9, color="grey", lw=0.5)
         ax[0].set_ylabel("magnitude [dB]")

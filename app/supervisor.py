@@ -14,7 +14,8 @@
 * ``status()`` aggregates the loop's own ``LoopStatus`` with the process state, restarts,
   channel drops and hit statistics for the API.
 * **Planned restart with a new configuration** (``restart_with_config``; for changes the
-  running loop cannot take, e.g. a new robot model): the loop is set idle and shut down
+  running loop cannot take, e.g. a camera, CAN or physical ``robot`` change; the
+  product's robot model, ``robot_model``, is applied hot): the loop is set idle and shut down
   (its runtime parks the robot), a new one is spawned with the new configuration (a latched
   e-stop is re-applied), and if it does not come up the previous configuration is restored
   and restarted, with the reason (``RestartFailed``;

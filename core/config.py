@@ -195,10 +195,15 @@ class BallConfig(_Model):
 
 
 class RobotConfig(_Model):
-    """Robot dynamics. The plant H_robot (setpoint u -> paddle position r) per axis is
-    second order (plant_wn_hz, plant_zeta) with a pure delay plant_delay_s and a zero-order
-    hold at cycle_s. The camera sits on a rod: c = r through a resonance at rod_resonance_hz.
-    The hit stroke is a pre-programmed move along +Y started by a hit command.
+    """The physical robot: on the simulated rig, the simulator's truth (``core.sim.robot``
+    runs these dynamics); its firmware facts (cycle_s, feedback_period_s, watchdog_s, the
+    pre-programmed stroke) are also what the product reads for timing. What the *product*
+    believes about the dynamics is ``RobotModelConfig`` (identified, versioned); applying a
+    robot model never changes this section. The plant H_robot (setpoint u -> paddle
+    position r) per axis is second order (plant_wn_hz, plant_zeta) with a pure delay
+    plant_delay_s and a zero-order hold at cycle_s. The camera sits on a rod: c = r through
+    a resonance at rod_resonance_hz. The hit stroke is a pre-programmed move along +Y
+    started by a hit command.
     """
 
     cycle_s: Pos = 0.014
@@ -224,6 +229,27 @@ class RobotConfig(_Model):
             raise ValueError(f"stroke_latency_s ({self.stroke_latency_s}) must be below "
                              f"stroke_duration_s ({self.stroke_duration_s})")
         return self
+
+
+class RobotModelConfig(_Model):
+    """What the *product* believes about the robot's dynamics (the ``robot`` section is the
+    physical robot: on the sim rig, the simulator's truth). Set by applying an identified
+    model (``core.ident.report.proposals``; versioned by ``app.calib_store.RobotModelStore``)
+    and used as "the model" the identification compares with (``core.ident.report``:
+    model curves and tracking margins). Same meaning as the ``robot`` fields of the same
+    name: H_robot = second order (plant_wn_hz, plant_zeta) with delay plant_delay_s (the
+    step-measured delay; a white-noise identification at the camera rate sees it plus half
+    a camera period), the camera rod a resonance (rod_resonance_hz, rod_zeta). Defaults
+    are what identification finds on the default simulated robot.
+    """
+
+    version: Annotated[int, Field(ge=0)] = 0
+    created: str = "factory default"
+    plant_wn_hz: Annotated[float, Field(gt=0, le=50)] = 1.5
+    plant_zeta: Annotated[float, Field(gt=0, le=10)] = 0.50
+    plant_delay_s: Annotated[float, Field(ge=0, le=1)] = 0.025
+    rod_resonance_hz: Annotated[float, Field(gt=0, le=200)] = 7.5
+    rod_zeta: Annotated[float, Field(gt=0, le=2)] = 0.05
 
 
 class TracerConfig(_Model):
@@ -512,6 +538,7 @@ class RigConfig(_Model):
     workspace: WorkspaceConfig = Field(default_factory=WorkspaceConfig)
     ball: BallConfig = Field(default_factory=BallConfig)
     robot: RobotConfig = Field(default_factory=RobotConfig)
+    robot_model: RobotModelConfig = Field(default_factory=RobotModelConfig)
     tracer: TracerConfig = Field(default_factory=TracerConfig)
     vision: VisionConfig = Field(default_factory=VisionConfig)
     predictor: PredictorConfig = Field(default_factory=PredictorConfig)

@@ -403,6 +403,20 @@ async function loadIdentification() {
   if (sel.options.length) { sel.value = sel.options[0].value; selectBode(sel.value); }
 }
 
+// after a robot model change: the model numbers and curves again (the measured data and
+// the proposals stay as they are)
+async function refreshModelCurves() {
+  if (!ident.report) return;
+  try { ident.report = await api("GET", "/api/identify/report", undefined, false); }
+  catch (_) { return; }
+  for (const key of [...ident.bode.keys()]) {
+    try { ident.bode.set(key, await api("GET", `/api/identify/bode/${key}`, undefined, false)); }
+    catch (_) { /* keep the previous curves */ }
+  }
+  showIdentNumbers(ident.report);
+  drawBode();
+}
+
 function selectBode(key) {
   ident.key = key;
   ident.hoverI = null;
@@ -466,19 +480,17 @@ async function applyProposals() {
     .map((el) => el.dataset.key);
   $("apply-msg").textContent = "";
   if (!keys.length) { $("apply-msg").textContent = "nothing selected"; return; }
-  const restart = keys.some((k) => k.startsWith("robot."));
   $("apply-proposals").disabled = true;
   $("apply-msg").dataset.state = "busy";
-  $("apply-msg").textContent = restart
-    ? "applying: the loop restarts with the new robot model (robot parked first) …" : "";
   try {
     const r = await api("POST", "/api/identify/apply", { keys });
     const txt = Object.entries(r.config).map(([k, v]) => `${k} = ${fmt(v, 4)}`).join(", ");
-    const rm = r.robot_model ? `; loop restarted with robot model v${r.robot_model.active.version}` : "";
+    const rm = r.robot_model ? `; robot model v${r.robot_model.active.version} active` : "";
     $("apply-msg").textContent = `applied: ${txt}${rm}`;
     $("apply-msg").dataset.state = "applied";
-    flash(r.restarted ? "robot model applied, loop restarted" : "identification proposals applied",
-      false);
+    flash(r.robot_model ? `robot model v${r.robot_model.active.version} active`
+      : "identification proposals applied", false);
+    if (r.robot_model) await refreshModelCurves();
   } catch (e) {
     $("apply-msg").textContent = `not applied (the previous configuration stays): ${e.message}`;
     $("apply-msg").dataset.state = "refused";
@@ -487,13 +499,15 @@ async function applyProposals() {
   refreshRobotModel();
 }
 
-// robot model versions (identified plants the operator applied; each switch restarts the loop)
+// robot model versions (the product's belief: identified plants the operator applied; a
+// switch is taken by the running loop and never changes the robot itself)
 async function switchRobotModel(path, what) {
-  $("robot-msg").textContent = `${what}: the loop restarts (robot parked first) …`;
+  $("robot-msg").textContent = `${what} …`;
   try {
     const r = await api("POST", path);
-    $("robot-msg").textContent = `robot model v${r.active.version} active, loop restarted`;
+    $("robot-msg").textContent = `robot model v${r.active.version} active`;
     flash(`robot model v${r.active.version} active`, false);
+    await refreshModelCurves();
   } catch (e) {
     $("robot-msg").textContent = `${what} failed (the previous configuration stays): ${e.message}`;
   }
@@ -511,7 +525,7 @@ async function refreshRobotModel() {
     li.dataset.version = v.version;
     li.classList.toggle("active", v.active);
     const txt = document.createElement("span");
-    const rb = v.active ? m.active.robot : null;
+    const rb = v.active ? m.active : null;
     txt.textContent = `v${v.version} — ${v.created}${v.active ? " (active)" : ""}` +
       (rb ? `: ωn ${fmt(rb.plant_wn_hz, 3)} Hz, ζ ${fmt(rb.plant_zeta, 3)}, ` +
         `delay ${ms(rb.plant_delay_s)}` : "");
@@ -625,7 +639,7 @@ function drawBode() {
     `<span style="color:${COLORS.meas}">━ measured</span> ` +
     (b.fit ? `<span style="color:${COLORS.fit}">┅ fitted (ωn ${fmt(b.fit.params.wn_hz, 2)} Hz, ` +
       `ζ ${fmt(b.fit.params.zeta, 2)}, delay ${ms(b.fit.params.delay_s)})</span> ` : "") +
-    (b.model ? `<span style="color:${COLORS.model}">╌ configured model</span>` : "");
+    (b.model ? `<span style="color:${COLORS.model}">╌ robot model v${b.model.version}</span>` : "");
 }
 
 function hoverLine(p, f, c) {

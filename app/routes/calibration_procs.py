@@ -12,14 +12,15 @@ identification (``core.calib``, ``core.ident``) from the browser.
   ``GET /api/identify/report`` the JSON report; ``GET /api/identify/bode/{axis}/{system}``
   the Bode data (frequency, magnitude, phase, coherence, fitted model) for the page's
   interactive plots.
-* ``POST /api/identify/apply``             apply the operator-confirmed proposals: the
-  predictor's delay hot (the running loop takes it); a robot model (``robot.*``) is
-  validated, the loop process restarted with it (robot parked first, a latched e-stop
-  kept; ``Supervisor.restart_with_config``) and only then stored as the new active robot
-  model version; a failed restart brings the previous configuration back and says why
+* ``POST /api/identify/apply``             apply the operator-confirmed proposals, hot
+  (the running loop takes them, or refuses and the previous configuration stays): the
+  predictor's delay, and the product's robot model (``robot_model.*``: a belief, used as
+  "the model" the identification compares with), which is then stored as the new active
+  robot model version. The physical robot (``robot``; on the sim rig the simulator's
+  truth) is never changed by it.
 * ``GET /api/robot-model``, ``POST /api/robot-model/activate/{version}``,
   ``POST /api/robot-model/rollback``   the robot model versions (``RobotModelStore``),
-  each activation a restart as above
+  each activation applied hot the same way
 
 Mounted by adding ``calibration_procs.router`` to ``app.api.ROUTERS``.
 """
@@ -174,6 +175,14 @@ def _job(request: Request) -> _IdentJob | None:
     return getattr(request.app.state, "identify_job", None)
 
 
+def _current_report(job: _IdentJob, sup) -> dict:
+    """The job's report with its ``model`` part for the robot model active now (the
+    operator may have applied one since the run)."""
+    from core.ident.report import model_section
+
+    return {**job.report, "model": model_section(sup.config, job.results)}
+
+
 @router.post("/api/identify", status_code=202, responses={
     **AUTH_RESPONSES, 409: {"description": "an identification is already running"}})
 def start_identify(body: IdentifyIn, request: Request, sup: SupervisorDep,
@@ -187,12 +196,17 @@ def start_identify(body: IdentifyIn, request: Request, sup: SupervisorDep,
 
 
 @router.get("/api/identify")
-def identify_status(request: Request) -> dict:
+def identify_status(request: Request, sup: SupervisorDep) -> dict:
+    from core.ident.report import summary_text
+
     job = _job(request)
     if job is None:
         return {"state": "idle", "progress": 0.0, "samples": 0, "error": None,
                 "summary": None}
-    return job.status()
+    st = job.status()
+    if job.report is not None:
+        st["summary"] = summary_text(_current_report(job, sup))
+    return st
 
 
 @router.post("/api/identify/stop", responses=AUTH_RESPONSES)
@@ -206,18 +220,20 @@ def stop_identify(request: Request, _op: Operator) -> dict:
 
 
 @router.get("/api/identify/report", responses={404: {"description": "no report yet"}})
-def identify_report(request: Request) -> dict:
+def identify_report(request: Request, sup: SupervisorDep) -> dict:
+    """The last identification's report; its ``model`` part is the active robot model."""
     job = _job(request)
     if job is None or job.report is None:
         raise HTTPException(404, detail="no identification report yet")
-    return job.report
+    return _current_report(job, sup)
 
 
 @router.get("/api/identify/bode/{axis}/{system}",
             responses={404: {"description": "no such response"}})
 def identify_bode(axis: Literal["x", "z"], system: Literal["S", "H_tot", "H_robot",
                                                           "H_camera"],
-                  request: Request) -> dict:
+                  request: Request, sup: SupervisorDep) -> dict:
+    """Measured response, its fit and ``model``: the product's active robot model."""
     from core.ident.fits import second_order_response
     from core.ident.report import model_responses
 
@@ -236,11 +252,12 @@ def identify_bode(axis: Literal["x", "z"], system: Literal["S", "H_tot", "H_robo
         out["fit"] = {"params": _finite(fit),
                       "magnitude_db": (20 * np.log10(np.abs(h))).tolist(),
                       "phase_deg": np.degrees(np.unwrap(np.angle(h))).tolist()}
-    mod = model_responses(job.cfg, fr.f_hz)
+    mod = model_responses(sup.config, fr.f_hz)
     if system in mod:
         h = mod[system]
         out["model"] = {"magnitude_db": (20 * np.log10(np.abs(h))).tolist(),
-                        "phase_deg": np.degrees(np.unwrap(np.angle(h))).tolist()}
+                        "phase_deg": np.degrees(np.unwrap(np.angle(h))).tolist(),
+                        "version": sup.config.robot_model.version}
     return _finite(out)
 
 
@@ -255,10 +272,6 @@ class ApplyIn(BaseModel):
 _INFO_ONLY = {"predictor.camera_robot_delay_intervals"}
 
 
-#: config sections the running loop cannot take (core.runtime): a restart of the process
-RESTART_SECTIONS = {"robot"}
-
-
 def _robot_store(request: Request):
     from app.calib_store import RobotModelStore
 
@@ -268,54 +281,41 @@ def _robot_store(request: Request):
     return store
 
 
-def _restart(sup, cfg, reason: str) -> None:
-    """Restart the loop with ``cfg``; 409 with the reason when it fails (the previous
-    configuration runs again), 503 when the loop is down."""
-    from app.supervisor import LoopUnavailable, RestartFailed
+def _switch_robot_model(sup, store, cfg, commit) -> dict:
+    """Apply ``cfg`` (the running config with a new ``robot_model``) to the loop hot, then
+    ``commit()`` the store change; a store failure applies the previous config again."""
+    from app.calib_store import CalibrationError
 
+    old = sup.config
+    loop_call(sup.apply_config, cfg)
     try:
-        sup.restart_with_config(cfg, reason=reason)
-    except RestartFailed as err:
-        raise HTTPException(409, detail=str(err)) from None
-    except LoopUnavailable as err:
-        raise HTTPException(503, detail=str(err)) from None
-
-
-def _switch_robot_model(sup, store, robot, reason: str, commit) -> dict:
-    """Restart with ``robot`` (the rest of the running config kept), then ``commit()`` the
-    store change; a store failure restarts back on the previous robot model."""
-    with sup.config_lock:
-        old = sup.config
-        _restart(sup, old.model_copy(update={"robot": robot}), reason)
-        try:
-            rec = commit()
-        except OSError as err:
-            _restart(sup, old, "previous robot model")
-            raise HTTPException(409, detail=f"robot model not stored ({err}): the previous "
-                                            "one runs again") from None
+        rec = commit()
+    except (OSError, CalibrationError) as err:
+        loop_call(sup.apply_config, old)
+        raise HTTPException(409, detail=f"robot model not stored ({err}): the previous "
+                                        "one is active again") from None
     return _robot_model_state(store, rec)
 
 
 def _robot_model_state(store, rec=None) -> dict:
     act = rec if rec is not None else store.active()
-    return {"active": {"version": act.version, "created": act.created,
-                       "robot": act.robot.model_dump(mode="json")},
-            "versions": store.listing()}
+    return {"active": act.model_dump(mode="json"), "versions": store.listing()}
 
 
 @router.get("/api/robot-model")
 def get_robot_model(request: Request) -> dict:
-    """The active robot model version and the stored versions (0 = the rig file's)."""
+    """The product's active robot model (the belief the identification compares with; not
+    the physical robot) and the stored versions (0 = the rig file's)."""
     return _robot_model_state(_robot_store(request))
 
 
 @router.post("/api/robot-model/activate/{version}", responses={
     **AUTH_RESPONSES, 404: {"description": "no such version"},
-    409: {"description": "restart failed (previous configuration running)"},
+    409: {"description": "refused by the loop or not stored (previous model active)"},
     503: {"description": "loop down"}})
 def activate_robot_model(version: int, request: Request, sup: SupervisorDep,
                          _op: Operator) -> dict:
-    """Restart the loop with a stored robot model and make it the active version."""
+    """Make a stored robot model the active one (the running loop takes it hot)."""
     from app.calib_store import CalibrationError
 
     store = _robot_store(request)
@@ -323,15 +323,16 @@ def activate_robot_model(version: int, request: Request, sup: SupervisorDep,
         rec = store.get(version)
     except CalibrationError as err:
         raise HTTPException(404, detail=str(err)) from None
-    return _switch_robot_model(sup, store, rec.robot, f"robot model v{version}",
-                               lambda: store.activate(version))
+    with sup.config_lock:
+        return _switch_robot_model(sup, store, sup.config.model_copy(
+            update={"robot_model": rec}), lambda: store.activate(version))
 
 
 @router.post("/api/robot-model/rollback", responses={
-    **AUTH_RESPONSES, 409: {"description": "nothing to roll back to, or restart failed"},
+    **AUTH_RESPONSES, 409: {"description": "nothing to roll back to, or refused"},
     503: {"description": "loop down"}})
 def rollback_robot_model(request: Request, sup: SupervisorDep, _op: Operator) -> dict:
-    """Restart the loop with the robot model that was active before the current one."""
+    """Re-activate the robot model that was active before the current one (hot)."""
     from app.calib_store import CalibrationError
 
     store = _robot_store(request)
@@ -340,23 +341,23 @@ def rollback_robot_model(request: Request, sup: SupervisorDep, _op: Operator) ->
         rec = store.get(prev)
     except CalibrationError as err:
         raise HTTPException(409, detail=str(err)) from None
-    return _switch_robot_model(sup, store, rec.robot, f"robot model v{prev} (roll-back)",
-                               store.rollback)
+    with sup.config_lock:
+        return _switch_robot_model(sup, store, sup.config.model_copy(
+            update={"robot_model": rec}), store.rollback)
 
 
 @router.post("/api/identify/apply", responses={
     **AUTH_RESPONSES, 404: {"description": "no report yet"},
-    409: {"description": "refused by the loop, or its restart failed"},
+    409: {"description": "refused by the loop, or not stored"},
     422: {"description": "unknown key or invalid value"},
     503: {"description": "loop down"}})
 def apply_proposals(request: Request, sup: SupervisorDep, _op: Operator,
                     body: ApplyIn | None = None) -> dict:
     """Apply the last identification's proposals (``section.field`` -> value), validated as
-    a whole ``RigConfig``. Predictor values: the running loop takes them (or refuses, 409,
-    and the previous configuration stays active). Robot model values (``robot.*``): the
-    loop is restarted with them (robot parked, e-stop kept) and they are stored as the new
-    active robot model version (rollback via /api/robot-model/rollback); a failed restart
-    (409, with the reason) leaves the previous configuration running and nothing stored."""
+    a whole ``RigConfig``; the running loop takes them hot (or refuses, 409, and the
+    previous configuration stays active). Robot model values (``robot_model.*``, the
+    product's belief; the physical ``robot`` is not touched) are then stored as the new
+    active robot model version (rollback via /api/robot-model/rollback)."""
     from pydantic import ValidationError
 
     from core.config import RigConfig, format_validation_error
@@ -386,22 +387,16 @@ def apply_proposals(request: Request, sup: SupervisorDep, _op: Operator,
         except ValidationError as err:
             raise HTTPException(422, detail=format_validation_error(err, "proposal")) from None
         robot_model = None
-        if any(k.split(".", 1)[0] in RESTART_SECTIONS for k in keys):
+        if any(k.startswith("robot_model.") for k in keys):
             store = _robot_store(request)
-            rec = store.validate({"robot": cfg.robot.model_dump()})
-            version = store.next_version()
-            old = sup.config
-            _restart(sup, cfg, f"robot model v{version} (identified)")
-            try:
-                saved = store.save(rec, note="identified")
-            except OSError as err:
-                _restart(sup, old, "previous robot model")
-                raise HTTPException(409, detail=f"robot model not stored ({err}): the "
-                                                "previous one runs again") from None
-            robot_model = _robot_model_state(store, saved)
+            # the loop takes the record exactly as it is then stored
+            rec = store.stamped(store.validate(cfg.robot_model.model_dump()), "identified")
+            robot_model = _switch_robot_model(
+                sup, store, cfg.model_copy(update={"robot_model": rec}),
+                lambda: store.save(rec, as_is=True))
         else:
             loop_call(sup.apply_config, cfg)
     return {"applied": {k: prop[k] for k in keys},
             "config": {k: getattr(getattr(sup.config, k.split(".")[0]), k.split(".")[1])
                        for k in keys},
-            "restarted": robot_model is not None, "robot_model": robot_model}
+            "robot_model": robot_model}

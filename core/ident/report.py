@@ -20,8 +20,11 @@ Closed loops: the tracking PD as the loop runs it (config ``control``: P scaled 
 the robot PID on H_robot, H_cl = H C / (1 + H C), each fitted by second order + delay over
 its low-frequency band, with the open-loop margins of H C.
 
-``model_responses`` gives the same quantities for the configured robot model (the nominal
-plant: what the simulator runs), drawn on the Bode plots for comparison.
+``model_responses`` gives the same quantities for the product's robot model (config
+``robot_model``: what the product believes, set by applying an identification; never the
+``robot`` section, which is the physical robot / the simulator's truth) with the product's
+camera-vs-robot delay (``predictor.camera_robot_delay_s``), drawn on the Bode plots and
+compared in the report.
 """
 
 from __future__ import annotations
@@ -86,17 +89,18 @@ class AxisResult:
 
 
 def model_responses(cfg: RigConfig, f_hz: np.ndarray) -> dict[str, np.ndarray]:
-    """H_robot, H_camera, H_tot of the configured (nominal) robot + camera model, as the
-    experiment sees it: the setpoint is held for a camera period, which adds the hold's
-    half-period delay, ZOH(f) = sinc(f T) e^(-j pi f T), to the configured plant delay."""
-    rc = cfg.robot
+    """H_robot, H_camera, H_tot of the product's robot model (``cfg.robot_model``) and
+    camera-vs-robot delay (``cfg.predictor.camera_robot_delay_s``), as the experiment sees
+    them: the setpoint is held for a camera period, which adds the hold's half-period
+    delay, ZOH(f) = sinc(f T) e^(-j pi f T), to the model's plant delay."""
+    rc = cfg.robot_model
     s = 2j * np.pi * f_hz
     t_cam = cfg.camera.frame_period_s
     h_r = second_order_response(f_hz, rc.plant_wn_hz, rc.plant_zeta, rc.plant_delay_s)
     h_r = h_r * np.sinc(f_hz * t_cam) * np.exp(-1j * np.pi * f_hz * t_cam)
     wr = 2 * np.pi * rc.rod_resonance_hz
     rod = wr**2 / (s**2 + 2 * rc.rod_zeta * wr * s + wr**2)
-    h_c = h_r * rod * np.exp(-s * cfg.camera.latency_s)
+    h_c = h_r * rod * np.exp(-s * cfg.predictor.camera_robot_delay_s)
     return {"H_robot": h_r, "H_camera": h_c, "H_tot": h_c / (1.0 - h_r)}
 
 
@@ -245,8 +249,10 @@ def _tracking_gains(cfg: RigConfig, axis: str) -> tuple[float, float]:
 
 
 def model_numbers(cfg: RigConfig, axis: str, f: np.ndarray) -> dict:
-    """The closed-loop fits of the nominal model (what identification should find)."""
+    """The closed-loop fits of the product's robot model (what identification should find
+    if the model is right)."""
     mr = model_responses(cfg, f)
+    rm = cfg.robot_model
     ctl = cfg.control
     p, dh = _tracking_gains(cfg, axis)
     m = f <= 10.0
@@ -258,10 +264,11 @@ def model_numbers(cfg: RigConfig, axis: str, f: np.ndarray) -> dict:
         "robot_loop": closed_loop_numbers(
             f[m], mr["H_robot"][m], _robot_controller(f[m], ctl), "robot model",
             ROBOT_LOOP_BAND_HZ, position_feedback=True),
-        "H_robot": {"wn_hz": cfg.robot.plant_wn_hz, "zeta": cfg.robot.plant_zeta,
-                    "delay_s": cfg.robot.plant_delay_s},
-        "rod_resonance_hz": cfg.robot.rod_resonance_hz,
-        "camera_path_delay_s": cfg.robot.plant_delay_s + cfg.camera.latency_s,
+        "H_robot": {"wn_hz": rm.plant_wn_hz, "zeta": rm.plant_zeta,
+                    "delay_s": rm.plant_delay_s},
+        "rod_resonance_hz": rm.rod_resonance_hz,
+        "camera_path_delay_s": rm.plant_delay_s + cfg.predictor.camera_robot_delay_s,
+        "robot_model_version": rm.version,
     }
 
 
@@ -280,7 +287,8 @@ def _clean(o):
 
 def proposals(results: list[AxisResult], cfg: RigConfig) -> dict:
     """Config values the identification suggests (mean over the identified axes), for the
-    operator to confirm: the predictor's camera-vs-robot delay and the robot model. The
+    operator to confirm: the predictor's camera-vs-robot delay and the product's robot
+    model (``robot_model``; applying it never changes the physical ``robot``). The
     camera-robot delay is also given rounded to whole camera intervals (the seed: 135 ms ->
     7 intervals = 140 ms)."""
     if not results:
@@ -291,15 +299,21 @@ def proposals(results: list[AxisResult], cfg: RigConfig) -> dict:
     return {
         "predictor.camera_robot_delay_s": d,
         "predictor.camera_robot_delay_intervals": round(d / t),
-        "robot.plant_wn_hz": float(np.mean([h["wn_hz"] for h in hr])),
-        "robot.plant_zeta": float(np.mean([h["zeta"] for h in hr])),
+        "robot_model.plant_wn_hz": float(np.mean([h["wn_hz"] for h in hr])),
+        "robot_model.plant_zeta": float(np.mean([h["zeta"] for h in hr])),
         # the identified delay includes the experiment's own half-period setpoint hold
-        "robot.plant_delay_s": float(np.mean([h["delay_s"] for h in hr])) - t / 2,
+        "robot_model.plant_delay_s": float(np.mean([h["delay_s"] for h in hr])) - t / 2,
     }
 
 
-def build_report(rec: Recording, results: list[AxisResult], cfg: RigConfig) -> dict:
+def model_section(cfg: RigConfig, results: list[AxisResult]) -> dict:
+    """The report's ``model`` part: ``model_numbers`` per identified axis for the product's
+    robot model in ``cfg`` (recomputed when the operator applies another one)."""
     f = results[0].responses["H_robot"].f_hz if results else np.array([])
+    return _clean({r.axis: model_numbers(cfg, r.axis, f) for r in results})
+
+
+def build_report(rec: Recording, results: list[AxisResult], cfg: RigConfig) -> dict:
     return _clean({
         "proposals": proposals(results, cfg),
         "experiment": {"rate_hz": rec.rate_hz, "p_gain": rec.p_gain, "samples": len(rec),
@@ -308,7 +322,7 @@ def build_report(rec: Recording, results: list[AxisResult], cfg: RigConfig) -> d
                        "held": len(rec.held), "robot_clock": rec.ramp_period_s > 0,
                        "fit_band_hz": list(FIT_BAND_HZ)},
         "axes": {r.axis: r.numbers for r in results},
-        "model": {r.axis: model_numbers(cfg, r.axis, f) for r in results},
+        "model": model_section(cfg, results),
     })
 
 

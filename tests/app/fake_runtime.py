@@ -63,7 +63,12 @@ class FakeRuntime:
         elif isinstance(cmd, SetTracer):
             self.cfg = self.cfg.model_copy(update={"tracer": TracerConfig(**cmd.tracer)})
         elif isinstance(cmd, ApplyConfig):
-            self.cfg = RigConfig.model_validate(cmd.config)
+            new = RigConfig.model_validate(cmd.config)
+            refuse_wn = os.environ.get("FAKE_RUNTIME_REFUSE_MODEL_WN_HZ")
+            if refuse_wn and new.robot_model.plant_wn_hz == float(refuse_wn):
+                raise ValueError(f"robot_model.plant_wn_hz = {refuse_wn} refused by the test "
+                                 "double")
+            self.cfg = new
         else:
             raise ValueError(f"unknown command {cmd!r}")
 

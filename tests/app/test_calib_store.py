@@ -130,23 +130,32 @@ def test_kill_during_writes_leaves_nothing_half_written(tmp_path):
 
 
 def test_robot_model_store_versions_validation_and_rollback(tmp_path):
-    from app.calib_store import RobotModelStore, RobotModelVersion
-    from core.config import RobotConfig
+    from app.calib_store import RobotModelStore
+    from core.config import RobotModelConfig
 
-    base = RobotConfig()
+    base = RobotModelConfig()
     store = RobotModelStore(tmp_path, base)
-    assert store.dir.name == "robot_model" and store.active().robot == base
+    assert store.dir.name == "robot_model" and store.active() == base
     with pytest.raises(CalibrationError, match="plant_wn_hz"):
-        store.validate({"robot": {**base.model_dump(), "plant_wn_hz": -1.0}})
+        store.validate({**base.model_dump(), "plant_wn_hz": -1.0})
+    with pytest.raises(CalibrationError, match="cycle_s"):  # the physical robot's, not a model's
+        store.validate({**base.model_dump(), "cycle_s": 0.01})
     assert store.versions() == [0]  # a refused model writes nothing
-    rec = store.save(store.validate({"robot": {**base.model_dump(), "plant_wn_hz": 1.6}}),
+    rec = store.save(store.validate({**base.model_dump(), "plant_wn_hz": 1.6}),
                      note="identified")
     assert rec.version == 1 and "identified" in rec.created
-    assert RobotModelStore(tmp_path, base).active().robot.plant_wn_hz == 1.6  # persisted
-    assert store.rollback().robot == base and store.active_version == 0
-    assert store.activate(1).robot.plant_wn_hz == 1.6
+    assert RobotModelStore(tmp_path, base).active().plant_wn_hz == 1.6  # persisted
+    assert store.rollback() == base and store.active_version == 0
+    assert store.activate(1).plant_wn_hz == 1.6
     with pytest.raises(CalibrationError, match="robot model version 9 does not exist"):
         store.get(9)
     # a calibration store beside it is unaffected
     assert CalibrationStore(tmp_path, CalibrationConfig()).versions() == [0]
-    assert isinstance(store.get(1), RobotModelVersion)
+    assert isinstance(store.get(1), RobotModelConfig)
+    # a record stamped before it is stored (applied to the loop first) is stored as it is;
+    # one whose version was taken meanwhile is refused
+    st = store.stamped(store.validate({**base.model_dump(), "plant_zeta": 0.6}), "identified")
+    assert st.version == 2 and "identified" in st.created
+    assert store.save(st, as_is=True) == st and store.get(2) == st and store.active_version == 2
+    with pytest.raises(CalibrationError, match="version 2 is taken"):
+        store.save(st, as_is=True)

@@ -6,6 +6,7 @@ import threading
 import time
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
@@ -53,7 +54,7 @@ def client(tmp_path):
     app.include_router(calibration_procs.router)
     app.state.settings = SimpleNamespace(operator_token=TOKEN)
     app.state.calib_store = CalibrationStore(tmp_path, cfg.calibration)
-    app.state.robot_store = RobotModelStore(tmp_path, cfg.robot)
+    app.state.robot_store = RobotModelStore(tmp_path, cfg.robot_model)
     app.state.supervisor = FakeSupervisor(cfg)
     with TestClient(app) as c:
         c.app_state = app.state
@@ -158,54 +159,192 @@ def test_apply_proposals_validated_and_refusal_keeps_the_config(client):
     assert r.status_code == 200, r.text
     assert sup.config.predictor.camera_robot_delay_s == pytest.approx(
         prop["predictor.camera_robot_delay_s"])
-    assert sup.config.robot.plant_wn_hz == before.robot.plant_wn_hz  # not asked for
-    assert r.json()["restarted"] is False and not sup.restarted  # hot: no restart
-    # the robot model: a failed restart stores nothing and says why
+    assert sup.config.robot_model == before.robot_model  # not asked for
+    assert sup.config.robot == before.robot
+    assert not sup.restarted  # hot: no restart
+    # the robot model: refused by the loop -> nothing stored, the previous one stays
     store = client.app_state.robot_store
-    sup.fail_restart = True
-    r = client.post("/api/identify/apply", json={"keys": ["robot.plant_wn_hz"]}, headers=H)
-    assert r.status_code == 409 and "boom" in r.json()["detail"]
-    assert store.versions() == [0] and store.active_version == 0
-    assert sup.config.robot.plant_wn_hz == before.robot.plant_wn_hz
-    sup.fail_restart = False
+    sup.refuse = True
+    cur = sup.config
+    r = client.post("/api/identify/apply", json={"keys": ["robot_model.plant_wn_hz"]},
+                    headers=H)
+    assert r.status_code == 409 and "loop refuses" in r.json()["detail"]
+    assert store.versions() == [0] and store.active_version == 0 and sup.config is cur
+    sup.refuse = False
     r = client.post("/api/identify/apply", headers=H)  # no body: every config proposal
     assert r.status_code == 200, r.text
     out = r.json()
     assert set(out["applied"]) == set(prop) - {"predictor.camera_robot_delay_intervals"}
-    assert out["restarted"] is True and len(sup.restarted) == 1
-    assert "robot model v1" in sup.restarted[0][1]
-    assert sup.config.robot.plant_zeta == pytest.approx(prop["robot.plant_zeta"])
-    assert sup.config.robot.plant_delay_s == pytest.approx(prop["robot.plant_delay_s"])
-    # stored as the new active robot model version; roll back restarts with the old one
+    assert not sup.restarted  # the product's belief: taken hot, nothing restarted
+    rm = sup.config.robot_model
+    assert rm.plant_zeta == pytest.approx(prop["robot_model.plant_zeta"])
+    assert rm.plant_delay_s == pytest.approx(prop["robot_model.plant_delay_s"])
+    assert sup.config.robot == before.robot  # the physical robot untouched
+    # stored as the new active robot model version, exactly what the loop runs
     assert out["robot_model"]["active"]["version"] == 1 and store.active_version == 1
-    assert store.active().robot.plant_wn_hz == pytest.approx(prop["robot.plant_wn_hz"])
+    assert store.active() == rm
+    assert store.active().plant_wn_hz == pytest.approx(prop["robot_model.plant_wn_hz"])
     lst = client.get("/api/robot-model").json()
     assert [v["version"] for v in lst["versions"]] == [0, 1] and lst["active"]["version"] == 1
+    assert lst["active"]["plant_wn_hz"] == pytest.approx(prop["robot_model.plant_wn_hz"])
     assert client.post("/api/robot-model/rollback").status_code == 401
     r = client.post("/api/robot-model/rollback", headers=H)
     assert r.status_code == 200 and r.json()["active"]["version"] == 0
-    assert sup.config.robot == before.robot and len(sup.restarted) == 2
+    assert sup.config.robot_model == before.robot_model and not sup.restarted
     r = client.post("/api/robot-model/activate/1", headers=H)
     assert r.status_code == 200 and store.active_version == 1
+    assert sup.config.robot_model == rm
     assert client.post("/api/robot-model/activate/7", headers=H).status_code == 404
+    # a store failure after the loop took it: the previous model is applied again
+    import app.calib_store as cs
+
+    def broken(*_a, **_k):
+        raise OSError("disk full")
+
+    orig = cs.atomic_write_text
+    cs.atomic_write_text = broken
+    try:
+        r = client.post("/api/robot-model/activate/0", headers=H)
+    finally:
+        cs.atomic_write_text = orig
+    assert r.status_code == 409 and "disk full" in r.json()["detail"]
+    assert sup.config.robot_model == rm and store.active_version == 1
 
 
-def test_robot_model_switch_restarts_the_real_loop_and_a_failed_start_is_undone(
+class SimRigSupervisor:
+    """The loop process's side in-process: a real ``RigRuntime`` on the simulated rig
+    (simulated time; its robot is ``SimRobotNode`` on a virtual CAN bus), taking configs
+    the way the loop process does (``ApplyConfig``; a restart builds a new runtime)."""
+
+    def __init__(self, cfg):
+        self.config_lock = threading.RLock()
+        self.runtime = None
+        self._start(cfg)
+
+    def _start(self, cfg):
+        from core.runtime import RigRuntime
+
+        if self.runtime is not None:
+            self.runtime.stop()
+        self.runtime = RigRuntime(cfg, realtime=False)
+        self.runtime.start()
+        self.config = cfg
+
+    def restart_with_config(self, cfg, reason=""):
+        self._start(cfg)
+
+    def apply_config(self, cfg):
+        from app.supervisor import CommandRefused
+        from core.telemetry import ApplyConfig
+
+        try:
+            self.runtime.handle(ApplyConfig(config=cfg.model_dump(mode="json")))
+        except ValueError as err:
+            raise CommandRefused(str(err)) from None
+        self.config = cfg
+
+    def close(self):
+        self.runtime.stop()
+
+
+def _step_response(model, dx_m=0.1, t_end_s=0.6):
+    """Paddle positions every 10 ms after a setpoint step of ``dx_m`` along X."""
+    t0 = model.t_s
+    model.command(model.paddle_xyz + np.array([dx_m, 0.0, 0.0]), t0)
+    out = []
+    for k in range(1, round(t_end_s / 0.01) + 1):
+        model.advance(t0 + 0.01 * k)
+        out.append(model.paddle_xyz.copy())
+    return np.array(out)
+
+
+def test_applying_a_robot_model_never_changes_the_simulated_robot(tmp_path):
+    """The applied robot model is the product's belief: on the simulated rig the robot the
+    loop runs (its ``SimRobotNode``'s dynamics) stays the rig file's after an identified
+    model with another plant_wn_hz is applied, and after the roll-back; the product's
+    active model (GET /api/robot-model, the report's model numbers and the Bode model
+    curve) reads the applied values."""
+    from core.ident.report import model_responses
+    from core.sim.robot import RobotModel
+
+    rig = load_config()
+    cfg = load_config()
+    cfg.sim.camera.render_background = False
+    sup = SimRigSupervisor(cfg)
+    app = FastAPI()
+    app.include_router(calibration_procs.router)
+    app.state.settings = SimpleNamespace(operator_token=TOKEN)
+    app.state.robot_store = RobotModelStore(tmp_path, cfg.robot_model)
+    app.state.supervisor = sup
+    # the reference: the rig file's robot, and one whose plant is the applied model's
+    wn_applied = 2.0
+    truth = _step_response(RobotModel(rig))
+    other = _step_response(RobotModel(rig.model_copy(update={"robot": rig.robot.model_copy(
+        update={"plant_wn_hz": wn_applied})})))
+    assert np.abs(truth - other).max() > 1e-3  # the step tells the two plants apart
+    try:
+        with TestClient(app) as c:
+            _run_identification(c)
+            b0 = c.get("/api/identify/bode/x/H_robot").json()
+            # the identification found the sim's plant; the operator applies a model that
+            # differs from it (as a real robot's would from the rig file)
+            job = app.state.identify_job
+            key = next(k for k in job.report["proposals"] if k.endswith("plant_wn_hz"))
+            assert job.report["proposals"][key] == pytest.approx(rig.robot.plant_wn_hz,
+                                                                 rel=0.1)
+            job.report["proposals"][key] = wn_applied
+            r = c.post("/api/identify/apply", headers=H)
+            assert r.status_code == 200, r.text
+            # the simulated robot: the rig file's dynamics, whatever the loop was given
+            node = sup.runtime.node
+            assert sup.config.robot == rig.robot and node.model.cfg.robot == rig.robot
+            np.testing.assert_array_equal(_step_response(node.model), truth)
+            # the product's belief: the applied model
+            act = c.get("/api/robot-model").json()["active"]
+            assert act["version"] == 1 and act["plant_wn_hz"] == wn_applied
+            rep = c.get("/api/identify/report").json()
+            assert rep["model"]["x"]["H_robot"]["wn_hz"] == wn_applied
+            assert rep["model"]["x"]["robot_model_version"] == 1
+            b1 = c.get("/api/identify/bode/x/H_robot").json()
+            want = model_responses(sup.config, np.asarray(b1["f_hz"]))["H_robot"]
+            np.testing.assert_allclose(b1["model"]["magnitude_db"],
+                                       20 * np.log10(np.abs(want)), atol=1e-9)
+            assert b1["model"]["version"] == 1
+            assert np.abs(np.subtract(b1["model"]["magnitude_db"],
+                                      b0["model"]["magnitude_db"])).max() > 1.0
+            assert b1["magnitude_db"] == b0["magnitude_db"]  # the measurement is the same
+            # roll back: the rig file's model believed again; the robot unchanged again
+            r = c.post("/api/robot-model/rollback", headers=H)
+            assert r.status_code == 200 and r.json()["active"]["version"] == 0
+            assert sup.runtime.node is node  # taken hot: the same simulated robot
+            assert node.model.cfg.robot == rig.robot
+            assert sup.config.robot_model == rig.robot_model
+            ref = RobotModel(rig)  # the same history: one step, then another
+            _step_response(ref)
+            np.testing.assert_array_equal(_step_response(node.model), _step_response(ref))
+            assert c.get("/api/identify/bode/x/H_robot").json()["model"]["version"] == 0
+            assert c.get("/api/identify/report").json()["model"]["x"]["H_robot"][
+                "wn_hz"] == rig.robot_model.plant_wn_hz
+    finally:
+        sup.close()
+
+
+def test_a_robot_model_switch_is_taken_hot_by_the_real_loop_and_a_refusal_keeps_it(
         tmp_path, monkeypatch):
     """A real Supervisor with a spawned loop (runtime test double): activating a stored
-    robot model restarts the loop process with it, the latched e-stop kept; a model the new
-    loop fails to start with brings the previous configuration back, with the loop's own
-    reason, and the store's active version unchanged."""
+    robot model is taken by the running loop (no restart: same process, the latched
+    e-stop untouched); a model the loop refuses leaves the previous one active, with the
+    loop's own reason, and the store's active version unchanged."""
     from app_helpers import FAKE_RUNTIME, wait_for
 
-    from app.calib_store import RobotModelVersion
     from app.supervisor import Supervisor
 
     cfg = load_config()
-    store = RobotModelStore(tmp_path, cfg.robot)
-    store.save(RobotModelVersion(robot=cfg.robot.model_copy(update={"plant_wn_hz": 1.6})))
-    store.save(RobotModelVersion(robot=cfg.robot.model_copy(update={"plant_wn_hz": 1.7})))
+    store = RobotModelStore(tmp_path, cfg.robot_model)
+    store.save(cfg.robot_model.model_copy(update={"plant_wn_hz": 1.6}))
+    store.save(cfg.robot_model.model_copy(update={"plant_wn_hz": 1.7}))
     store.activate(0)
+    monkeypatch.setenv("FAKE_RUNTIME_REFUSE_MODEL_WN_HZ", "1.7")  # seen by the spawned loop
     sup = Supervisor(cfg, runtime_path=FAKE_RUNTIME)
     app = FastAPI()
     app.include_router(calibration_procs.router)
@@ -221,24 +360,54 @@ def test_robot_model_switch_restarts_the_real_loop_and_a_failed_start_is_undone(
             r = c.post("/api/robot-model/activate/1", headers=H)
             assert r.status_code == 200, r.text
             st = sup.status()
-            assert st["process"]["pid"] != pid0 and st["process"]["state"] == "running"
-            assert st["process"]["config_restart"]["state"] == "done"
-            assert sup.config.robot.plant_wn_hz == 1.6 and store.active_version == 1
-            # the e-stop stays latched across the restart
+            assert st["process"]["pid"] == pid0 and st["process"]["state"] == "running"
+            assert sup.config.robot_model.plant_wn_hz == 1.6 and store.active_version == 1
+            assert sup.config.robot == cfg.robot
             wait_for(lambda: sup.latest_status is not None
                      and sup.latest_status.robot_status == "estop", 5)
-            pid1 = st["process"]["pid"]
-            monkeypatch.setenv("FAKE_RUNTIME_CRASH_IF_WN_HZ", "1.7")
             r = c.post("/api/robot-model/activate/2", headers=H)
             assert r.status_code == 409, r.text
-            msg = r.json()["detail"]
-            assert "refused by the test double" in msg and "running again" in msg
-            st = sup.status()
-            assert st["process"]["config_restart"]["state"] == "failed" and st["process"]["alive"]
-            assert st["process"]["pid"] not in (pid0, pid1)
-            assert sup.config.robot.plant_wn_hz == 1.6 and store.active_version == 1
-            wait_for(lambda: sup.latest_status is not None
-                     and sup.latest_status.robot_status == "estop", 5)
+            assert "refused by the test double" in r.json()["detail"]
+            assert sup.status()["process"]["pid"] == pid0
+            assert sup.config.robot_model.plant_wn_hz == 1.6 and store.active_version == 1
+    finally:
+        sup.close()
+
+
+def test_a_config_restart_keeps_the_estop_and_a_failed_start_is_undone(monkeypatch):
+    """``Supervisor.restart_with_config`` (for changes the running loop cannot take, e.g.
+    the physical robot's): the new loop starts with the e-stop still latched; a config the
+    new loop fails to start with brings the previous one back, with the loop's reason."""
+    from app_helpers import FAKE_RUNTIME, wait_for
+
+    from app.supervisor import RestartFailed, Supervisor
+
+    cfg = load_config()
+    sup = Supervisor(cfg, runtime_path=FAKE_RUNTIME)
+    sup.start()
+    try:
+        wait_for(lambda: sup.latest_status is not None)
+        assert sup.estop() is True
+        pid0 = sup.status()["process"]["pid"]
+        new = cfg.model_copy(update={"robot": cfg.robot.model_copy(
+            update={"watchdog_s": 0.2})})
+        sup.restart_with_config(new, reason="robot firmware")
+        st = sup.status()
+        assert st["process"]["pid"] != pid0 and st["process"]["config_restart"]["state"] == "done"
+        assert sup.config.robot.watchdog_s == 0.2
+        wait_for(lambda: sup.latest_status is not None
+                 and sup.latest_status.robot_status == "estop", 5)
+        pid1 = st["process"]["pid"]
+        monkeypatch.setenv("FAKE_RUNTIME_CRASH_IF_WN_HZ", "1.7")
+        bad = cfg.model_copy(update={"robot": cfg.robot.model_copy(update={"plant_wn_hz": 1.7})})
+        with pytest.raises(RestartFailed, match="refused by the test double"):
+            sup.restart_with_config(bad, reason="robot")
+        st = sup.status()
+        assert st["process"]["config_restart"]["state"] == "failed" and st["process"]["alive"]
+        assert st["process"]["pid"] not in (pid0, pid1)
+        assert sup.config.robot.watchdog_s == 0.2 and sup.config.robot.plant_wn_hz == 1.5
+        wait_for(lambda: sup.latest_status is not None
+                 and sup.latest_status.robot_status == "estop", 5)
     finally:
         sup.close()
 

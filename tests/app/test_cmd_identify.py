@@ -17,7 +17,7 @@ def test_identify_writes_report_summary_and_plots(tmp_path, capsys):
     assert 0.02 < rep["axes"]["x"]["H_robot"]["delay_s"] < 0.06
     # offered to the predictor / robot model (the seed: 7 camera intervals)
     assert rep["proposals"]["predictor.camera_robot_delay_intervals"] == 7
-    assert 1.2 < rep["proposals"]["robot.plant_wn_hz"] < 1.8
+    assert 1.2 < rep["proposals"]["robot_model.plant_wn_hz"] < 1.8
     assert "proposed config" in text
     assert (out / "summary.txt").read_text().startswith("White-noise identification")
     for name in ("S", "H_tot", "H_robot", "H_camera"):

@@ -3,8 +3,9 @@ Playwright) against a served appliance on the real runtime (simulated rig): one 
 procedure run from the page (result with value and quality shown, stored as a new version
 that the version list shows, rolled back from the page) and one short identification (the
 Bode plots drawn on the canvases, the fitted numbers and proposals shown, the predictor's
-delay applied hot and the robot model applied by a restart of the loop process, listed as
-robot model v1 and rolled back from the page). A screenshot goes to test-output/."""
+delay applied hot and the robot model -- the product's belief -- applied hot too, without
+touching the physical robot, listed as robot model v1, drawn as the Bode model curve and
+rolled back from the page). A screenshot goes to test-output/."""
 
 from __future__ import annotations
 
@@ -120,38 +121,49 @@ def test_identification_draws_the_bode_plots(appliance, page):
     prop = rep["proposals"]
     before = api(served.url, "/api/config")
     pid0 = api(served.url, "/api/status")["process"]["pid"]
-    for key in ("robot.plant_wn_hz", "robot.plant_zeta", "robot.plant_delay_s"):
+    for key in ("robot_model.plant_wn_hz", "robot_model.plant_zeta",
+                "robot_model.plant_delay_s"):
         page.uncheck(f'#ident-proposals input[data-key="{key}"]')
     page.click("#apply-proposals")
     page.wait_for_function(
         "document.getElementById('apply-msg').dataset.state === 'applied'", timeout=15000)
-    assert "restarted" not in page.text_content("#apply-msg")
+    assert "robot model" not in page.text_content("#apply-msg")
     cfg = api(served.url, "/api/config")
     assert cfg["predictor"]["camera_robot_delay_s"] == pytest.approx(
         prop["predictor.camera_robot_delay_s"])
     assert cfg["predictor"]["camera_robot_delay_s"] != before["predictor"][
         "camera_robot_delay_s"]
-    assert cfg["robot"] == before["robot"]
+    assert cfg["robot"] == before["robot"] and cfg["robot_model"] == before["robot_model"]
     assert api(served.url, "/api/status")["process"]["pid"] == pid0
-    # the robot model: the loop process is restarted with it and it becomes robot model v1
+    # the robot model (the product's belief): taken by the running loop, no restart, the
+    # physical robot (the simulator's) untouched; it becomes robot model v1 and the Bode
+    # plot's model curve is drawn from it
     page.wait_for_selector('#robot-versions li[data-version="0"].active', timeout=10000)
-    for key in ("robot.plant_wn_hz", "robot.plant_zeta", "robot.plant_delay_s"):
+    assert "robot model v0" in page.text_content("#bode-legend")
+    for key in ("robot_model.plant_wn_hz", "robot_model.plant_zeta",
+                "robot_model.plant_delay_s"):
         page.check(f'#ident-proposals input[data-key="{key}"]')
     page.click("#apply-proposals")
     page.wait_for_function(
         "['applied', 'refused'].includes(document.getElementById('apply-msg').dataset.state)",
         timeout=60000)
     msg = page.text_content("#apply-msg")
-    assert msg.startswith("applied") and "restarted with robot model v1" in msg, msg
+    assert msg.startswith("applied") and "robot model v1 active" in msg, msg
     cfg = api(served.url, "/api/config")
-    assert cfg["robot"]["plant_wn_hz"] == pytest.approx(prop["robot.plant_wn_hz"])
-    assert cfg["robot"]["plant_delay_s"] == pytest.approx(prop["robot.plant_delay_s"])
-    st = api(served.url, "/api/status")
-    assert st["process"]["pid"] != pid0 and st["process"]["config_restart"]["state"] == "done"
+    assert cfg["robot_model"]["plant_wn_hz"] == pytest.approx(prop["robot_model.plant_wn_hz"])
+    assert cfg["robot_model"]["plant_delay_s"] == pytest.approx(
+        prop["robot_model.plant_delay_s"])
+    assert cfg["robot"] == before["robot"]
+    assert api(served.url, "/api/status")["process"]["pid"] == pid0
     page.wait_for_selector('#robot-versions li[data-version="1"].active', timeout=10000)
-    # roll back from the page: the rig file's robot model (v0) again, after another restart
+    page.wait_for_function(
+        "document.getElementById('bode-legend').textContent.includes('robot model v1')",
+        timeout=10000)
+    # roll back from the page: the rig file's robot model (v0) again, still no restart
     page.click("#robot-rollback")
     page.wait_for_selector('#robot-versions li[data-version="0"].active', timeout=60000)
-    assert api(served.url, "/api/config")["robot"] == before["robot"]
+    cfg = api(served.url, "/api/config")
+    assert cfg["robot_model"] == before["robot_model"] and cfg["robot"] == before["robot"]
     assert "v0 active" in page.text_content("#robot-msg")
+    assert api(served.url, "/api/status")["process"]["pid"] == pid0
     assert not page.js_errors, page.js_errors
