@@ -184,7 +184,7 @@ class Scene:
         if tel.lens_xyz is not None:
             self.camera.position = tel.lens_xyz
         elif tel.robot_xyz is not None:
-            self.camera.position = tuple(np.add(tel.robot_xyz, self.cfg.camera.lens_offset_m))
+            self.camera.position = tuple(np.add(tel.robot_xyz, self.cfg.calibration.lens_offset_m))
         if tel.ball_xyz_robot is not None:
             self.ball.position = tel.ball_xyz_robot
             self.ball.visible = True
