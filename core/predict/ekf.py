@@ -50,6 +50,8 @@ from core.predict.bounce import table_bounce
 from core.predict.measurements import measurement_cov
 
 G = GRAVITY_MPS2
+#: Bounces before the impact plane beyond which the integration gives up (no prediction).
+MAX_BOUNCES = 3
 _H = np.hstack([np.eye(3), np.zeros((3, 7))])
 
 
@@ -467,7 +469,13 @@ class EkfPredictor(Predictor):
         h = self._ecfg.integrate_step_s
         bounces = []
         m = self._model
+        steps = 0
         while t < t_end:
+            # a ball bouncing ever lower on the table (a bounce whose rebound dies out within
+            # a step) would never advance t: it rolls, it is not flying to the paddle
+            steps += 1
+            if len(bounces) > MAX_BOUNCES or steps > 4 * self._ecfg.horizon_s / h + 50:
+                return None
             s_pre = s
             pos, vel, s, hd, ev = m.step(pos, vel, h, kd, s, bounce=True, stop_y0=True)
             t += hd

@@ -274,3 +274,21 @@ def test_a_ball_out_of_view_for_a_while_is_resumed(rig):
     for o in seen:
         ek4.update(o)
     assert ek4.update(back[0]) is None and ek4._n_accepted == 1
+
+
+def test_a_ball_bouncing_out_on_the_table_ends_the_integration(rig, shot):
+    """A state at table height with a dying vertical speed bounces ever lower (each rebound
+    shorter than a step): the impact integration must give up instead of never advancing."""
+    from core.predict.ekf import MAX_BOUNCES
+
+    p0, v0 = shot
+    ts = np.arange(4) / 50.0
+    ek = EkfPredictor(rig)
+    feed(ek, ts, np.array([p0 + v0 * t for t in ts]))
+    x = ek.state()
+    x[0:3] = (0.0, 1.5, ek._model.z_table_m + 1e-4)
+    x[3:6] = (0.0, -0.5, -0.05)
+    x[7:10] = 0.0
+    ek._ekf.x = x.reshape(10, 1)
+    res = ek._integrate()
+    assert res is None or len(res[3]) <= MAX_BOUNCES
