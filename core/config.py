@@ -402,8 +402,10 @@ class EkfConfig(_Model):
 class PredictorConfig(_Model):
     """Predictor tuning. camera_robot_delay_s: the camera-vs-robot feedback delay difference
     (seed: 135 ms, used as 7 camera intervals = 140 ms); the robot position at capture time is
-    looked up this far back. gate_sigma: innovation gate (outlier rejection), Mahalanobis
-    distance of the 3-D innovation; max_consecutive_rejections rejected in a row re-initialise
+    looked up this far back; a capture time after the newest robot report (a short camera
+    delay) is served by extrapolating the last reports for up to robot_extrapolation_s.
+    gate_sigma: innovation gate (outlier rejection), Mahalanobis distance of the 3-D
+    innovation; max_consecutive_rejections rejected in a row re-initialise
     the filter (a new ball); so does a gap of new_ball_gap_s without an observation.
 
     Monocular noise model (core.predict.measurements): sigma along the optical axis
@@ -418,6 +420,7 @@ class PredictorConfig(_Model):
     """
 
     camera_robot_delay_s: NonNeg = 0.140
+    robot_extrapolation_s: NonNeg = 0.030
     gate_sigma: Pos = 4.0
     gate_enabled: bool = True
     max_consecutive_rejections: Annotated[int, Field(ge=1, le=50)] = 3

@@ -84,8 +84,15 @@ class RobotHistory:
     def span(self) -> tuple[float, float] | None:
         return (self._t[0], self._t[-1]) if self._t else None
 
-    def at(self, t_s: float) -> np.ndarray | None:
-        """Paddle position at ``t_s`` by linear interpolation; None outside the kept span."""
+    def at(self, t_s: float, extrapolate_s: float = 0.0) -> np.ndarray | None:
+        """Paddle position at ``t_s`` by linear interpolation; None outside the kept span,
+        except up to ``extrapolate_s`` after the newest report: there the last two reports'
+        velocity carries it on (p_n + (p_n - p_{n-1}) (t - t_n) / (t_n - t_{n-1}))."""
+        if self._t and self._t[-1] < t_s <= self._t[-1] + extrapolate_s:
+            if len(self._t) < 2:
+                return self._xyz[-1].copy()
+            t0, t1 = self._t[-2], self._t[-1]
+            return self._xyz[-1] + (self._xyz[-1] - self._xyz[-2]) * ((t_s - t1) / (t1 - t0))
         if not self._t or t_s < self._t[0] or t_s > self._t[-1]:
             return None
         ts = np.fromiter(self._t, dtype=np.float64, count=len(self._t))
@@ -136,12 +143,15 @@ def capture_time_estimate(meas: BallMeasurement, cfg: RigConfig,
 def to_robot_frame(meas: BallMeasurement, history: RobotHistory, cfg: RigConfig,
                    t_delivered_s: float | None = None) -> BallObservation | None:
     """xyz_robot = xyz_camera + r(t_capture_est) + lens_offset; None when the robot position
-    at that time is not in the history (or the measurement is not finite)."""
+    at that time is not in the history (up to ``predictor.robot_extrapolation_s`` past the
+    newest report it is extrapolated) or the measurement is not finite."""
     xyz_cam = np.asarray(meas.xyz_camera, dtype=np.float64).reshape(3)
     if not np.all(np.isfinite(xyz_cam)):
         return None
     t_cap = capture_time_estimate(meas, cfg, t_delivered_s)
-    r = history.at(t_cap)
+    # a short camera delay (modern rig: 10 ms) puts the capture after the newest robot
+    # report (every 14 ms, plus its transport): carry the last reports on for that long
+    r = history.at(t_cap, cfg.predictor.robot_extrapolation_s)
     if r is None:
         return None
     lens = r + np.asarray(cfg.calibration.lens_offset_m, dtype=np.float64)

@@ -113,3 +113,20 @@ def test_moving_camera_with_delayed_delivery_gives_the_parked_answer(rig):
     assert abs(good.impact.t_s - t_star) < 1e-6
     assert abs(good.impact.x_m - x_star) < 1e-6 and abs(good.impact.z_m - z_star) < 1e-6
     assert abs(naive.impact.x_m - x_star) > 0.1
+
+
+def test_a_capture_just_after_the_newest_robot_report_is_extrapolated(rig):
+    """Modern rig: the image is captured 10 ms before delivery, often after the newest robot
+    report (every 14 ms). Up to predictor.robot_extrapolation_s the last reports' velocity
+    carries the lens position on; beyond that the observation is refused."""
+    v = np.array([0.5, 0.0, -0.2])
+    h = _moving_history(v=v, t_end=1.0)
+    t_last = h.span[1]
+    assert h.at(t_last + 0.01) is None  # plain lookup: outside the span
+    assert np.allclose(h.at(t_last + 0.01, extrapolate_s=0.03), v * (t_last + 0.01))
+    assert h.at(t_last + 0.05, extrapolate_s=0.03) is None
+    meas = BallMeasurement(t_capture_s=t_last + 0.01, xyz_camera=np.array([0.0, 2.0, 0.0]))
+    obs = to_robot_frame(meas, h, rig)
+    assert obs is not None
+    lens = v * (t_last + 0.01) + np.asarray(rig.calibration.lens_offset_m)
+    assert np.allclose(obs.xyz_robot, np.array([0.0, 2.0, 0.0]) + lens)
