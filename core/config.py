@@ -404,6 +404,8 @@ class PredictorConfig(_Model):
     (seed: 135 ms, used as 7 camera intervals = 140 ms); the robot position at capture time is
     looked up this far back; a capture time after the newest robot report (a short camera
     delay) is served by extrapolating the last reports for up to robot_extrapolation_s.
+    rod_compensation: the lens is the reported position filtered through the camera rod's
+    resonance (robot_model.rod_*), not the reported position itself.
     gate_sigma: innovation gate (outlier rejection), Mahalanobis distance of the 3-D
     innovation; max_consecutive_rejections rejected in a row re-initialise
     the filter (a new ball); so does a gap of new_ball_gap_s without an observation.
@@ -421,6 +423,7 @@ class PredictorConfig(_Model):
 
     camera_robot_delay_s: NonNeg = 0.140
     robot_extrapolation_s: NonNeg = 0.030
+    rod_compensation: bool = True
     gate_sigma: Pos = 4.0
     gate_enabled: bool = True
     max_consecutive_rejections: Annotated[int, Field(ge=1, le=50)] = 3

@@ -29,6 +29,8 @@ c is approximated by (0, Y, 0), i.e. R = diag(sigma_lat^2, sigma_Y^2, sigma_lat^
 
 from __future__ import annotations
 
+import math
+from bisect import bisect_right
 from collections import deque
 from dataclasses import dataclass
 
@@ -54,6 +56,10 @@ class RobotHistory:
         self.maxlen_s = float(maxlen_s)
         self._t: deque[float] = deque()
         self._xyz: deque[np.ndarray] = deque()
+        self._rod_par: tuple[float, float] | None = None
+        self._rod: deque[np.ndarray] = deque()  # rod-tip position per report (lazy)
+        self._rod_state: tuple[np.ndarray, np.ndarray] | None = None  # (c, c') at the last
+        self._rod_cache: dict = {}
 
     def __len__(self) -> int:
         return len(self._t)
@@ -61,6 +67,74 @@ class RobotHistory:
     def clear(self) -> None:
         self._t.clear()
         self._xyz.clear()
+        self._rod.clear()
+        self._rod_state = None
+
+    # ------------------------------------------------------------ camera rod deflection
+    def _rod_step(self, dt: float) -> np.ndarray:
+        """Exact discretisation over dt of the rod c'' = wr^2 (r - c) - 2 zeta wr c' driven by
+        a report r ramping linearly from r0 to r1: state' = M state, state = (c, c', r, r'),
+        returns expm(M dt) (4x4), cached per dt."""
+        key = round(dt, 7)
+        m = self._rod_cache.get(key)
+        if m is None:
+            from scipy.linalg import expm
+
+            wr, zeta = self._rod_par
+            a = np.zeros((4, 4))
+            a[0, 1] = 1.0
+            a[1, 0], a[1, 1], a[1, 2] = -wr * wr, -2 * zeta * wr, wr * wr
+            a[2, 3] = 1.0
+            m = expm(a * dt)
+            if len(self._rod_cache) > 256:
+                self._rod_cache.clear()
+            self._rod_cache[key] = m
+        return m
+
+    def _rod_update(self) -> None:
+        """Rod-tip positions for the reports not yet filtered (from rest at the first)."""
+        n_done = len(self._rod)
+        for i in range(n_done, len(self._t)):
+            r1 = self._xyz[i]
+            if self._rod_state is None or i == 0:
+                self._rod_state = (r1.copy(), np.zeros(3))
+            else:
+                dt = self._t[i] - self._t[i - 1]
+                r0 = self._xyz[i - 1]
+                c, cv = self._rod_state
+                if dt > 0:
+                    m = self._rod_step(dt)
+                    rv = (r1 - r0) / dt
+                    c, cv = (m[0, 0] * c + m[0, 1] * cv + m[0, 2] * r0 + m[0, 3] * rv,
+                             m[1, 0] * c + m[1, 1] * cv + m[1, 2] * r0 + m[1, 3] * rv)
+                self._rod_state = (c, cv)
+            self._rod.append(self._rod_state[0].copy())
+
+    def camera_at(self, t_s: float, rod_hz: float, rod_zeta: float,
+                  extrapolate_s: float = 0.0) -> np.ndarray | None:
+        """Camera (rod tip) position at ``t_s``: the reported positions filtered through the
+        camera rod's resonance (SPEC 1: H_camera = H_robot + a 7.5 Hz resonance; the product's
+        ``robot_model.rod_*``) -- while the robot accelerates the camera lags and then rings
+        about the reported position by a/wr^2 (~2 cm at 40 m/s^2). Interpolated between
+        reports like ``at``; None where ``at`` is None."""
+        par = (2 * math.pi * float(rod_hz), float(rod_zeta))
+        if self._rod_par != par:
+            self._rod_par = par
+            self._rod_cache = {}
+            self._rod.clear()
+            self._rod_state = None
+        base = self.at(t_s, extrapolate_s)
+        if base is None:
+            return None
+        self._rod_update()
+        i = bisect_right(self._t, t_s)
+        if i <= 0:
+            return self._rod[0].copy()
+        if i >= len(self._t):  # extrapolated: the last deflection carried on
+            return base + (self._rod[-1] - self._xyz[-1])
+        t0, t1 = self._t[i - 1], self._t[i]
+        w = (t_s - t0) / (t1 - t0)
+        return (1.0 - w) * self._rod[i - 1] + w * self._rod[i]
 
     def add(self, t_s: float, xyz_robot) -> None:
         """Append a report; reports must come in time order (an older one is refused)."""
@@ -72,13 +146,18 @@ class RobotHistory:
                 f"RobotHistory.add: report at t={t_s:.4f} s is older than the last "
                 f"({self._t[-1]:.4f} s)")
         if self._t and t_s == self._t[-1]:
-            self._xyz[-1] = xyz
+            if not np.array_equal(xyz, self._xyz[-1]):
+                self._xyz[-1] = xyz
+                self._rod.clear()  # refiltered from the oldest report when next asked
+                self._rod_state = None
             return
         self._t.append(float(t_s))
         self._xyz.append(xyz)
         while self._t and self._t[0] < t_s - self.maxlen_s:
             self._t.popleft()
             self._xyz.popleft()
+            if self._rod:
+                self._rod.popleft()
 
     @property
     def span(self) -> tuple[float, float] | None:
@@ -151,7 +230,12 @@ def to_robot_frame(meas: BallMeasurement, history: RobotHistory, cfg: RigConfig,
     t_cap = capture_time_estimate(meas, cfg, t_delivered_s)
     # a short camera delay (modern rig: 10 ms) puts the capture after the newest robot
     # report (every 14 ms, plus its transport): carry the last reports on for that long
-    r = history.at(t_cap, cfg.predictor.robot_extrapolation_s)
+    p = cfg.predictor
+    if p.rod_compensation:
+        rm = cfg.robot_model
+        r = history.camera_at(t_cap, rm.rod_resonance_hz, rm.rod_zeta, p.robot_extrapolation_s)
+    else:
+        r = history.at(t_cap, p.robot_extrapolation_s)
     if r is None:
         return None
     lens = r + np.asarray(cfg.calibration.lens_offset_m, dtype=np.float64)

@@ -42,6 +42,7 @@ def test_history_keeps_only_maxlen():
 
 
 def test_conversion_uses_the_delayed_robot_position(rig):
+    rig.predictor.rod_compensation = False  # a rigid camera mount
     h = _moving_history()
     cam = np.array([0.1, 1.5, 0.05])
     meas = BallMeasurement(t_capture_s=1.8, xyz_camera=cam)  # camera-clock stamp, unused
@@ -60,6 +61,7 @@ def test_conversion_uses_the_delayed_robot_position(rig):
 
 
 def test_conversion_falls_back_to_capture_stamp_and_refuses_gaps(rig):
+    rig.predictor.rod_compensation = False  # a rigid camera mount
     h = _moving_history()
     meas = BallMeasurement(t_capture_s=1.0, xyz_camera=np.array([0.0, 2.0, 0.0]))
     obs = to_robot_frame(meas, h, rig)
@@ -89,6 +91,7 @@ def test_moving_camera_with_delayed_delivery_gives_the_parked_answer(rig):
     """The camera rides on a moving paddle and images arrive 140 ms late: with the delayed
     robot position the predictor sees the true flight; with the position at delivery it
     does not."""
+    rig.predictor.rod_compensation = False  # a rigid camera mount
     from predict_helpers import analytic_crossing, parabola
 
     from core.predict.polyfit import PolyPredictor
@@ -119,6 +122,7 @@ def test_a_capture_just_after_the_newest_robot_report_is_extrapolated(rig):
     """Modern rig: the image is captured 10 ms before delivery, often after the newest robot
     report (every 14 ms). Up to predictor.robot_extrapolation_s the last reports' velocity
     carries the lens position on; beyond that the observation is refused."""
+    rig.predictor.rod_compensation = False  # a rigid camera mount
     v = np.array([0.5, 0.0, -0.2])
     h = _moving_history(v=v, t_end=1.0)
     t_last = h.span[1]
@@ -130,3 +134,34 @@ def test_a_capture_just_after_the_newest_robot_report_is_extrapolated(rig):
     assert obs is not None
     lens = v * (t_last + 0.01) + np.asarray(rig.calibration.lens_offset_m)
     assert np.allclose(obs.xyz_robot, np.array([0.0, 2.0, 0.0]) + lens)
+
+
+def test_rod_compensation_follows_the_camera_on_its_rod(rig):
+    """The camera rides on a rod (7.5 Hz resonance): when the robot accelerates the lens lags
+    and rings about the reported position. Filtering the reports through the product's rod
+    model (robot_model.rod_*) tracks the simulated camera (the test's truth) far better than
+    the reports themselves."""
+    from core.sim.robot import RobotModel
+
+    model = RobotModel(rig)
+    hist = RobotHistory()
+    t, dt = 0.0, rig.robot.feedback_period_s
+    model.command(np.array([0.0, 0.0, 0.2]), 0.0)
+    raw, comp = [], []
+    while t < 1.2:
+        if abs(t - 0.2) < dt / 2:
+            model.command(np.array([0.5, 0.0, 0.4]), t)  # a 0.5 m / 0.2 m step
+        model.advance(t)
+        hist.add(t, model.feedback_xyz)
+        if t > 0.25:
+            q = t - 0.5 * dt
+            truth = model.lens_at(q) - np.asarray(rig.camera.lens_offset_m)
+            raw.append(np.abs(hist.at(q) - truth)[[0, 2]].max())
+            rm = rig.robot_model
+            comp.append(np.abs(hist.camera_at(q, rm.rod_resonance_hz, rm.rod_zeta) -
+                               truth)[[0, 2]].max())
+        t += dt
+    raw, comp = np.array(raw), np.array(comp)
+    assert raw.max() > 0.02  # the rod really swings by centimetres
+    assert np.sqrt(np.mean(comp ** 2)) < 0.7 * np.sqrt(np.mean(raw ** 2))
+    assert comp.max() < 0.6 * raw.max()
