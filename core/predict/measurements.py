@@ -12,8 +12,18 @@ camera-vs-robot feedback delay difference d (seed: 135 ms, used as 7 camera inte
 
     t_capture ~= t_delivered - d
 
-and the robot position is looked up there in a short history (linear interpolation). That
-same estimate is the observation's time stamp for the filters.
+and the robot position is looked up there in a short history (linear interpolation; up to
+``predictor.robot_extrapolation_s`` past the newest report, extrapolated). That same
+estimate is the observation's time stamp for the filters.
+
+The camera sits on a rod (SPEC 1: H_camera = H_robot plus a 7.5 Hz resonance), so while the
+robot accelerates the lens lags and rings about the reported position (a / wr^2, ~2 cm at
+40 m/s^2). With ``predictor.rod_compensation`` the lens is the reports filtered through the
+product's rod model (``robot_model.rod_resonance_hz``, ``rod_zeta``):
+
+    c'' = wr^2 (r - c) - 2 zeta_r wr c'     (r ramping linearly between reports, exact)
+
+and xyz_robot = xyz_camera + c(t_capture) + lens_offset.
 
 Noise: the pose is c = (u, lambda_p, -v) sqrt(pi) r / sqrt(m00), so an error in the area
 m00 scales the whole camera-frame vector c: c (1 + eps), sigma_eps = 1/2 sigma_m00 / m00 =
