@@ -34,6 +34,8 @@ from cantools.database.errors import EncodeError
 from core.config import CONFIG_DIR
 
 DEFAULT_DBC = CONFIG_DIR / "robot.dbc"
+#: Entries of the encode / decode memo each (cleared when full).
+MEMO_SIZE = 4096
 
 
 class NodeState(IntEnum):
@@ -203,6 +205,11 @@ class Protocol:
             m.frame_id: [(s.name, s.minimum, s.maximum, abs(s.scale) / 2) for s in m.signals]
             for m in self.db.messages
         }
+        # Encoding and decoding are pure functions of the payload / the frame's id and bytes
+        # (payloads are frozen): results already computed are reused (a parked robot, the
+        # status and heartbeat frames repeat). Only successes are kept; bounded.
+        self._enc_memo: dict[Payload, tuple[int, bytes]] = {}
+        self._dec_memo: dict[tuple[int, bytes], Payload] = {}
 
     def frame_id(self, name: str) -> int:
         return self._by_name[name].frame_id
@@ -212,15 +219,21 @@ class Protocol:
         types cover them all) and every value must lie inside its DBC range, else cantools'
         EncodeError naming the signal. (The range check is done here from the DBC limits —
         the same test as cantools' ``strict=True`` at a third of its cost.)"""
-        m = self._by_name[_NAMES[type(payload)]]
-        sig = _to_signals(payload)
-        for name, lo, hi, _half in self._ranges[m.frame_id]:
-            v = sig[name]
-            if (lo is not None and v < lo) or (hi is not None and v > hi) or v != v:
-                raise EncodeError(f'Expected signal "{name}" value in [{lo}, {hi}] in '
-                                  f'message "{m.name}", but got {v}.')
-        data = m.encode(sig, strict=False)
-        return can.Message(arbitration_id=m.frame_id, data=data, is_extended_id=False,
+        name = _NAMES[type(payload)]
+        hit = self._enc_memo.get(payload)
+        if hit is None:
+            m = self._by_name[name]
+            sig = _to_signals(payload)
+            for sname, lo, hi, _half in self._ranges[m.frame_id]:
+                v = sig[sname]
+                if (lo is not None and v < lo) or (hi is not None and v > hi) or v != v:
+                    raise EncodeError(f'Expected signal "{sname}" value in [{lo}, {hi}] in '
+                                      f'message "{m.name}", but got {v}.')
+            hit = (m.frame_id, bytes(m.encode(sig, strict=False)))
+            if len(self._enc_memo) >= MEMO_SIZE:
+                self._enc_memo.clear()
+            self._enc_memo[payload] = hit
+        return can.Message(arbitration_id=hit[0], data=hit[1], is_extended_id=False,
                            timestamp=timestamp, check=False)
 
     def decode(self, msg: can.Message) -> Payload:
@@ -233,8 +246,19 @@ class Protocol:
             raise FrameError("unknown_id", f"unknown frame id=0x{msg.arbitration_id:X}")
         if msg.dlc != m.length or len(msg.data) != m.length:
             raise FrameError("wrong_dlc", f"{m.name}: DLC {msg.dlc}, expected {m.length}")
+        key = (msg.arbitration_id, bytes(msg.data))
+        hit = self._dec_memo.get(key)
+        if hit is not None:
+            return hit
+        p = self._decode(m, key[1])
+        if len(self._dec_memo) >= MEMO_SIZE:
+            self._dec_memo.clear()
+        self._dec_memo[key] = p
+        return p
+
+    def _decode(self, m, data: bytes) -> Payload:
         try:
-            sig = m.decode(bytes(msg.data), decode_choices=False, scaling=True,
+            sig = m.decode(data, decode_choices=False, scaling=True,
                            allow_truncated=False, allow_excess=False)
         except Exception as err:  # cantools raises several types
             raise FrameError("decode_error", f"{m.name}: {err}") from None

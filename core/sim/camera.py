@@ -424,6 +424,8 @@ class CameraRenderer:
         self._bg_cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._bg_last: tuple | None = None  # (lens bytes, distractor, key, distractor truth)
         self._probe = np.arange(256, dtype=np.uint8).reshape(1, 256)
+        self._flicker_g: float | None = None   # gain of the flicker map below
+        self._flicker_map: float | np.ndarray = 1.0   # convertScaleAbs alpha, or the table
 
     def _make_noise(self, sigma: float) -> None:
         self._noise_pos, self._noise_neg = _noise_tiles(self.h + self._pad,
@@ -790,14 +792,19 @@ class CameraRenderer:
 
         ``cv2.convertScaleAbs`` (rounds half to even) computes the same map faster except
         at exact ties; it is used when it agrees with the table on all 256 values (a
-        per-value map: then it agrees on every pixel), else the table (``cv2.LUT``)."""
-        lut = np.clip(np.arange(256, dtype=np.float32) * np.float32(g) + 0.5, 0,
-                      255).astype(np.uint8)
-        alpha = float(np.float32(g))
-        if np.array_equal(cv2.convertScaleAbs(self._probe, alpha=alpha)[0], lut):
-            cv2.convertScaleAbs(src, dst=dst, alpha=alpha)
+        per-value map: then it agrees on every pixel), else the table (``cv2.LUT``). The
+        choice is made once per gain (a frame maps its background and its ball region)."""
+        if self._flicker_g != g:
+            lut = np.clip(np.arange(256, dtype=np.float32) * np.float32(g) + 0.5, 0,
+                          255).astype(np.uint8)
+            alpha = float(np.float32(g))
+            same = np.array_equal(cv2.convertScaleAbs(self._probe, alpha=alpha)[0], lut)
+            self._flicker_g, self._flicker_map = g, (alpha if same else lut)
+        f = self._flicker_map
+        if isinstance(f, float):
+            cv2.convertScaleAbs(src, dst=dst, alpha=f)
         else:
-            cv2.LUT(src, lut, dst=dst)
+            cv2.LUT(src, f, dst=dst)
 
     # ------------------------------------------------------------------ public
     def render(self, ball_xyz_robot: np.ndarray | None, lens_xyz_robot: np.ndarray, t_s: float,

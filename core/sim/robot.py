@@ -385,12 +385,18 @@ class RobotModel:
         w[1, 1] = 0.0
         seq = self._Mp[:n_steps] @ s0 + self._Gp[:n_steps] @ w          # (n, 5, 3)
         vel = seq[:, 1, :]
-        if (np.abs(vel).max() >= self.v_act
-                or np.abs(np.diff(vel, axis=0, prepend=v0[None])).max()
-                >= self.a_act * h):
+        if np.abs(vel).max() >= self.v_act:
+            return False
+        # velocity change per sub-step (np.diff with v0 prepended, element for element)
+        dv = np.empty_like(vel)
+        np.subtract(vel[1:], vel[:-1], out=dv[1:])
+        np.subtract(vel[0], v0, out=dv[0])
+        if np.abs(dv, out=dv).max() >= self.a_act * h:
             return False
         ks = np.arange(k + 1, k_end + 1)
-        idx = ks % self._hist_n
+        i0 = (k + 1) % self._hist_n
+        # the ring's rows for k+1 .. k_end: one contiguous slice unless it wraps
+        idx = slice(i0, i0 + n_steps) if i0 + n_steps <= self._hist_n else ks % self._hist_n
         self._hist_t[idx] = ks * h
         self._hist_fb[idx] = seq[:, 0]
         self._hist_paddle[idx] = seq[:, 2]

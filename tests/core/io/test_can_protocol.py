@@ -100,3 +100,39 @@ def test_ids_priorities_and_missing_dbc(tmp_path):
                    ' SG_ engage : 0|8@1+ (1,0) [0|1] "" HOST\n')
     with pytest.raises(ValueError, match="messages missing"):
         Protocol(bad)
+
+
+@given(pos, pos, pos, byte, st.booleans())
+def test_memo_gives_what_a_fresh_protocol_computes(x, y, z, c, stroke):
+    """The encode/decode memo is exact: a warm protocol and a fresh one (empty memo) give
+    the same bytes and payloads, the second call included."""
+    fresh = Protocol()
+    p = FeedbackFrame(x, y, z, c, stroke)
+    for _ in range(2):
+        m_warm, m_fresh = P.encode(p, timestamp=1.5), fresh.encode(p)
+        assert bytes(m_warm.data) == bytes(m_fresh.data)
+        assert m_warm.arbitration_id == m_fresh.arbitration_id and m_warm.timestamp == 1.5
+        assert P.decode(m_warm) == Protocol().decode(m_fresh)
+
+
+def test_memo_does_not_let_bad_frames_through():
+    good = P.encode(StatusFrame(NodeState.ACTIVE, False, False, FaultCode.NONE,
+                                ResetResult.NONE, 0))
+    assert P.decode(good).state == NodeState.ACTIVE   # now memoised
+    bad = bytearray(good.data)
+    bad[0] = 0xFF                                      # state 15: outside the DBC range
+    with pytest.raises(FrameError) as e:
+        P.decode(can.Message(arbitration_id=good.arbitration_id, data=bytes(bad),
+                             is_extended_id=False))
+    assert e.value.kind == "out_of_range"
+    for kw in ({"is_remote_frame": True}, {"is_extended_id": True}, {"dlc": 2}):
+        msg = can.Message(arbitration_id=good.arbitration_id, data=bytes(good.data),
+                          **({"is_extended_id": False} | kw))
+        if "dlc" in kw:
+            msg.data = msg.data[:2]
+        with pytest.raises(FrameError):
+            P.decode(msg)
+    with pytest.raises(EncodeError):   # a NaN is refused every time (never memoised)
+        P.encode(SetpointFrame(float("nan"), 0.0, 0.0, 1))
+    with pytest.raises(EncodeError):
+        P.encode(SetpointFrame(float("nan"), 0.0, 0.0, 1))

@@ -189,3 +189,21 @@ def test_linear_fast_paths_equal_step_by_step_path(rig):
                          for t in np.arange(0, 1.19, 0.001)])
 
     np.testing.assert_allclose(run(True), run(False), atol=1e-12)
+
+
+def test_history_ring_consistent_across_its_wrap(rig):
+    """Batched sub-steps write the history ring as contiguous slices unless they wrap: after
+    more than one ring's worth of motion every kept row holds its own grid time, and the
+    lookups follow the motion across the wrap (no stale rows)."""
+    m = RobotModel(rig)
+    rng = np.random.default_rng(3)
+    t = 0.0
+    while t < 1.6 * 3.0:   # 1.6 x HISTORY_S
+        t += 0.02
+        m.command(np.array(rig.workspace.park_xyz_m) + rng.uniform(-0.05, 0.05, 3), t)
+        m.advance(t)
+    k_new = m._k
+    ks = np.arange(k_new - m._hist_n + 1, k_new + 1)
+    assert np.allclose(m._hist_t[ks % m._hist_n], ks * m.h_s, rtol=0, atol=1e-9)
+    fb = np.array([m.feedback_at(tt) for tt in np.arange(t - 2.9, t, 0.003)])
+    assert np.all(np.abs(np.diff(fb, axis=0)) < 0.05)   # continuous: no jump to old rows
