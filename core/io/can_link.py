@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import logging
 import math
 import queue
 import threading
@@ -72,6 +73,9 @@ class LinkTimeoutError(RobotLinkError):
     """Waiting for the robot timed out."""
 
 
+#: python-can's bus logger (``BusABC.recv`` logs each received frame there).
+_CAN_LOG = logging.getLogger("can.bus")
+
 MAX_HIT_DELAY_S = 6.5535
 BACKOFF_START_S = 0.05
 BACKOFF_MAX_S = 2.0
@@ -110,6 +114,22 @@ class SimVirtualBus(VirtualBus):
                 all_sent = False
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """As ``BusABC.recv``; a poll (``timeout=0``, simulated time) takes the queue's head
+        directly (skipping frames the filters reject) without BusABC's timing loop."""
+        if timeout != 0:
+            return super().recv(timeout)
+        self._check_if_open()
+        while True:
+            try:
+                msg = self.queue.get_nowait()
+            except queue.Empty:
+                return None
+            if self._matches_filters(msg):
+                if _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+                    _CAN_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+                return msg
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if timeout == 0:                      # polling (simulated time): no Condition wait
