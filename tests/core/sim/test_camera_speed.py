@@ -132,6 +132,8 @@ def test_fused_flicker_equals_the_table(rig: RigConfig, seed: int) -> None:
     src.reshape(-1)[:256] = np.arange(256)     # every value
     gains = np.random.default_rng(seed).uniform(0.9, 1.1, 60).tolist()
     gains += [1.03125, 0.96875, 1.0]   # x g = n + 1/2 exactly for some x: the table's case
+    # the map is chosen once per gain: repeats and returns to an earlier gain as well
+    gains += [1.0, 1.0, gains[0], 1.03125, gains[0], 1.03125]
     for g in gains:
         lut = np.clip(np.arange(256, dtype=np.float32) * np.float32(g) + 0.5, 0,
                       255).astype(np.uint8)
