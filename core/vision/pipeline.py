@@ -10,8 +10,9 @@ Per image:
 2. single-set criteria on each full-resolution blob (``core.vision.features``); sets that
    pass them only at the track floor (TracerConfig.track_m00_factor) are offered to the
    tracer as not ``full`` (they extend traces, never measure the focus); a blob cut
-   by the image border is judged on the circle through its visible outline (and, with
-   ``pose_correct_border``, that circle replaces its m00/centroid in the focus features);
+   by the image border is judged on the circle through its visible outline, is offered to
+   the tracer as that circle (centre, pi R^2), and, with ``pose_correct_border``, that
+   circle replaces its m00/centroid in the focus features;
    with ``pose_correct_blur`` an elongated focus set (motion blur) is measured by the
    disc area from its second moments (``deblurred_area``);
    likewise a focus blob that fills less than OCCLUDED_FILL of the circle through its
@@ -243,9 +244,15 @@ class VisionPipeline:
                     continue
                 full = single_set_ok(blob, seed_m00, seed_fill)
             win = labels[y:y + h, x:x + w] if circle is None else None
-            out.append(Candidate(blob.col_c, blob.row_c, blob.m00,
-                                 _Ref(blob, circle, win, lab, (c0 + x, r0 + y)),
-                                 full=full))
+            ref = _Ref(blob, circle, win, lab, (c0 + x, r0 + y))
+            if circle is None:
+                out.append(Candidate(blob.col_c, blob.row_c, blob.m00, ref, full=full))
+            else:
+                # cut by the border: the tracer judges the whole disc (its centre and
+                # area pi R^2), not the visible part, whose area understates the size (the
+                # distance of the approach fit) and whose centroid is pulled off the centre
+                out.append(Candidate(circle.col_c, circle.row_c,
+                                     math.pi * circle.radius_px**2, ref, full=full))
         return out + subs
 
     def _is_focus_alone(self, focus: Trace, blob: Blob) -> bool:

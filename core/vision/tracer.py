@@ -11,7 +11,14 @@ Criteria (TracerConfig; seed pixels scaled by s = lambda_p / 366 at run time):
 
 * steps:   |u_i - u_{i-1}| < max_step_u_seed_px s,  |v_i - v_{i-1}| < max_step_v_seed_px s
            (times the number of images since the trace was last seen), and (beyond the
-           seed) the area within MIN_AREA_RATIO..MAX_AREA_RATIO of the last one;
+           seed) the area within MIN_AREA_RATIO..MAX_AREA_RATIO of the last one; beyond the
+           seed, a gate is at least what a ball crossing the line of sight at
+           max_step_cross_mps moves in one image at the blob's distance (``step_gates``:
+           a near ball falling at 4-5 m/s steps ~130 px per image at 0.6 m on the 879 px,
+           50 Hz camera, more than the seed's 50 px x s = 120 px), and a coasting trace
+           (>= 2 points) is continued only within the seed's one-image gates of its
+           prediction (the gap-wide gates about its last point let a dead look-alike's
+           trace swallow a ball entering the image far from it);
 * length:  the current segment has >= min_trace_length points (seed: "length > 3");
            points may come from sets that pass the single-set criteria only at the track
            floor (``Candidate.full`` False); the focus is taken only on an image whose
@@ -240,6 +247,17 @@ class Tracer:
         col0 = _fit_line(k[-4:], cols[-4:])[0]
         return float(col0), float(row0)
 
+    def step_gates(self, m00: float) -> tuple[float, float]:
+        """Per-image step gates (col, row) in px for a trace whose last set has m00 pixels:
+        the seed's max_step_{u,v}_seed_px s, widened for a near ball to what a ball crossing
+        the line of sight at max_step_cross_mps moves in one image,
+            v dt lambda_p / Y = v dt d / (2 r)      (d = 2 sqrt(m00 / pi), Y from its size)."""
+        tc = self.tcfg
+        d = 2 * math.sqrt(max(m00, 0.0) / math.pi)
+        near = tc.max_step_cross_mps * self.dt * d / (2 * self.r)
+        return (max(tc.max_step_u_seed_px * self.scale, near),
+                max(tc.max_step_v_seed_px * self.scale, near))
+
     # ------------------------------------------------------------------ per image
     def update(self, t_s: float, candidates: list[Candidate]) -> TracerResult:
         """Feed one image's candidates (captured at ``t_s``); returns the focus."""
@@ -250,16 +268,26 @@ class Tracer:
         pairs = []
         for ti, tr in enumerate(self.traces) if candidates else ():
             gap = tr.missed + 1
-            gu, gv = tc.max_step_u_seed_px * s * gap, tc.max_step_v_seed_px * s * gap
-            lo, hi = MIN_AREA_RATIO**gap, MAX_AREA_RATIO**gap
             last = tr.last
+            g1u, g1v = self.step_gates(last.m00)
+            gu, gv = g1u * gap, g1v * gap
+            lo, hi = MIN_AREA_RATIO**gap, MAX_AREA_RATIO**gap
             pred = None  # the prediction only for a trace with a candidate in its gates
+            # a coasting trace with a course (>= 2 points) is continued only near where it
+            # went: within the seed's one-image gates of its prediction (the gap-wide gates
+            # about its last point alone let a dead look-alike's trace swallow a ball
+            # entering the image far from it; a large look-alike's widened gates more so)
+            coasting = tr.missed > 0 and len(tr.segment()) >= 2
+            c1u, c1v = tc.max_step_u_seed_px * s, tc.max_step_v_seed_px * s  # seed's gates
             for ci, c in enumerate(candidates):
                 ratio = c.m00 / max(last.m00, 1e-9)
                 if (abs(c.col - last.col) < gu and abs(c.row - last.row) < gv
                         and lo < ratio < hi):
                     if pred is None:
                         pred = self.predict(tr, t_s)
+                    if coasting and not (abs(c.col - pred[0]) < c1u
+                                         and abs(c.row - pred[1]) < c1v):
+                        continue
                     pairs.append((math.hypot(c.col - pred[0], c.row - pred[1]), ti, ci))
         pairs.sort(key=lambda x: x[0])
         used_t, used_c = set(), set()

@@ -273,3 +273,19 @@ def test_ball_in_front_of_a_flat_look_alike_is_focused_within_four_images(cfg):
     # the shading split off: no focus while the ball is in front of the patch
     cfg.tracer.split_contrast = 0.0
     assert all(r is None for r in run(VisionPipeline(cfg), frames)[:7])
+
+
+def test_ball_cut_by_the_border_is_offered_to_the_tracer_as_its_whole_disc(cfg):
+    # a ball entering through the top edge: the tracer sees the disc's centre and area
+    # pi R^2 (the visible part's area would put it too far away for the approach fit)
+    pipe = VisionPipeline(cfg)
+    img = np.full((480, 640, 3), (90, 100, 105), np.uint8)
+    col, row, rad = 300.0, 6.0, 20.0
+    cv2.circle(img, (round(col * 16), round(row * 16)), round(rad * 16), ORANGE, -1,
+               cv2.LINE_8, 4)
+    cands = pipe._full_candidates(img)
+    assert len(cands) == 1
+    c = cands[0]
+    assert c.ref.blob.m00 < 0.8 * math.pi * rad**2  # the visible part
+    assert c.m00 == pytest.approx(math.pi * rad**2, rel=0.08)
+    assert c.row == pytest.approx(row, abs=1.5) and c.col == pytest.approx(col, abs=1.0)

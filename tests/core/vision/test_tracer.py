@@ -247,3 +247,48 @@ def test_a_displaced_track_floor_point_leaves_the_fit_once_four_full_ones_exist(
     # the same point as a full set stays in the fit
     fits = accel_and_chi2(Candidate(hidden.col, hidden.row, cands[0].m00))
     assert abs(fits[4][0] - G_IMG) > 0.1 and fits[4][1] > 0.01
+
+
+def near_descent(k: int) -> Candidate:
+    """A lob's end seen by the camera: 0.70 m away, approaching at 2.25 m/s, falling from
+    4 m/s under gravity (projected: row = -lambda Z / Y, m00 = pi (lambda r / Y)^2);
+    its image steps grow from ~110 to ~180 px per image."""
+    t = k * DT
+    y, z = 0.70 - 2.25 * t, -4.0 * t - 4.905 * t * t
+    return Candidate(320.0, -879.3 * z / y, math.pi * (879.3 * 0.02 / y) ** 2)
+
+
+def test_near_fast_descent_passes_the_widened_step_gate():
+    steps = [near_descent(k + 1).row - near_descent(k).row for k in range(3)]
+    assert max(steps) > 50 * SCALE  # beyond the seed's fixed row gate
+    # seed gates only: the trace breaks at every long step, no focus
+    res = feed(tracer(approach_compensation=True, max_step_cross_mps=0.0),
+               [[near_descent(k)] for k in range(4)])
+    assert res[-1].focus is None
+    # widened for the near ball (8 m/s across the line of sight): focused on the 4th image
+    res = feed(tracer(approach_compensation=True), [[near_descent(k)] for k in range(4)])
+    assert [r.focus is not None for r in res] == [False, False, False, True]
+    assert res[-1].point is not None and res[-1].focus.accel_px > 0
+
+
+def test_step_gates_widen_with_the_blob_size_only_beyond_the_seed_gate():
+    tr = tracer()
+    assert tr.step_gates(M00) == (50 * SCALE, 50 * SCALE)  # a ball at 2 m: seed's gates
+    d = 2 * 879.3 * 0.02 / 0.6  # at 0.6 m: 8 m/s x 20 ms = 0.16 m = 4 ball diameters
+    near = tr.step_gates(math.pi * (d / 2) ** 2)
+    assert near[0] == pytest.approx(4 * d) and near[1] == pytest.approx(4 * d)
+
+
+def test_coasting_look_alike_trace_does_not_swallow_a_ball_entering_far_from_it():
+    # a static look-alike traced for 10 images, gone for 3; then a falling ball appears
+    # 150 px above it: within the gap-wide gates about its last point (4 x 120 px) but
+    # far from its prediction, so the ball starts a trace of its own and is focused on
+    # its 4th image (glued to the look-alike's trace its fit would be rejected)
+    still = Candidate(300.0, 300.0, M00)
+    frames = [[still] for _ in range(10)] + [[] for _ in range(3)]
+    frames += [[falling(k)] for k in range(4)]
+    res = feed(tracer(), frames)
+    look_alike_id = res[9].traces[0].id
+    f = res[-1].focus
+    assert f is not None and f.id != look_alike_id and len(f.points) == 4
+    assert res[-1].point is not None
