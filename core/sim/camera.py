@@ -711,19 +711,38 @@ class CameraRenderer:
         # |c| cos(beta_edge) * rad_per_px metres of perp
         inv_edge = np.asarray([1.0 / (math.sqrt(max(d - r * r, 1e-12)) * self._rad_per_px
                                       * step) for d in dn2s], dtype=np.float32).reshape(n, 1, 1)
+        # (the arrays (n, rows, cols) are computed in place, operation for operation as
+        # the expressions in the comments: no fresh buffers per step)
         # t_c = d . c : distance along the unit ray d to the closest approach to c
-        tc = dx * cx + dy * cy + dz * cz
+        tc = dx * cx
+        tmp = dy * cy
+        tc += tmp
+        tc += np.multiply(dz, cz, out=tmp)
         # perpendicular distance^2 of the ray from the centre: |c|^2 - t_c^2
-        perp2 = np.maximum(dn2 - tc * tc, 0)
-        a = np.clip((r - np.sqrt(perp2)) * inv_edge + 0.5, 0, 1)
+        perp2 = np.multiply(tc, tc)
+        np.maximum(np.subtract(dn2, perp2, out=perp2), 0, out=perp2)
+        # a = clip((r - sqrt(perp2)) inv_edge + 1/2, 0, 1), 0 where t_c <= 0
+        a = np.sqrt(perp2)
+        np.subtract(r, a, out=a)
+        a *= inv_edge
+        a += 0.5
+        np.clip(a, 0, 1, out=a)
         a[tc <= 0] = 0
         # shading: hit point t = t_c - sqrt(r^2 - perp^2), normal n = (t d - c) / r,
         # Lambert: ambient + diffuse max(0, n . l)
-        th = tc - np.sqrt(np.maximum(r2 - perp2, 0))
+        th = np.subtract(r2, perp2, out=tmp)
+        np.sqrt(np.maximum(th, 0, out=th), out=th)
+        np.subtract(tc, th, out=th)
         cl = (c32[:, 0] * lx + c32[:, 1] * ly + c32[:, 2] * lz).reshape(n, 1, 1)
-        lam = (th * dl - cl) * np.float32(1.0 / r)
-        shade = 0.62 + 0.38 * np.maximum(lam, 0)
-        a_shade = a * shade
+        # lam = (th dl - cl) / r ; shade = 0.62 + 0.38 max(lam, 0) ; a_shade = a shade
+        lam = th
+        lam *= dl
+        lam -= cl
+        lam *= np.float32(1.0 / r)
+        np.maximum(lam, 0, out=lam)
+        lam *= 0.38
+        lam += 0.62
+        a_shade = np.multiply(a, lam, out=lam)
         acc_a, acc_s = a[0].copy(), a_shade[0].copy()
         for i in range(1, n):  # summed in sub-position order
             acc_a += a[i]
