@@ -12,6 +12,7 @@ the recorded timestamps kept (``realtime=False``, for simulated-time analysis).
 
 from __future__ import annotations
 
+import copy
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,6 +30,13 @@ def _check_suffix(path: Path) -> None:
                          f"(use one of {', '.join(SUPPORTED_SUFFIXES)})")
 
 
+def _blf_channel_ok(channel) -> bool:
+    """BLF stores a channel as a uint16 (number + 1); python-can reads the number from a
+    name's trailing digits ("vcan0" -> 0), so a name like "log-1234567" would not fit."""
+    n = can.util.channel2int(channel)
+    return n is None or 0 <= n < 65535
+
+
 class CanRecorder:
     """Write every frame seen on ``bus`` to ``path`` (format from the suffix)."""
 
@@ -38,11 +46,15 @@ class CanRecorder:
         self.bus = bus
         self.count = 0
         self._writer = can.Logger(str(self.path))
+        self._blf = self.path.suffix.lower() == ".blf"
         self._notifier = (can.Notifier(bus, [self._on_message], timeout=0.05)
                           if threaded else None)
         self._closed = False
 
     def _on_message(self, msg: can.Message) -> None:
+        if self._blf and not _blf_channel_ok(msg.channel):
+            msg = copy.copy(msg)  # other listeners keep the bus's own channel name
+            msg.channel = None    # logged as the writer's default channel
         self._writer.on_message_received(msg)
         self.count += 1
 

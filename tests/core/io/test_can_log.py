@@ -78,6 +78,18 @@ def test_replay_onto_a_bus(cfg, tmp_path):
     assert elapsed > 0.15                 # paced by the recorded timestamps (0.3 s session)
 
 
+def test_blf_records_a_channel_whose_name_ends_in_a_large_number(tmp_path):
+    """BLF keeps a channel as a uint16 taken from the name's trailing digits; a bus named
+    "log-91234567" used to crash the recorder (struct.error) -- now its frames are logged
+    on the writer's default channel."""
+    cfg = RigConfig()
+    cfg.can.channel = f"log-{uuid.uuid4().hex[:4]}91234567"
+    path = tmp_path / "session.blf"
+    rec = session(cfg, path, seconds=0.1)
+    frames, bad = decode_log(path)
+    assert len(frames) == rec.count > 0 and not bad
+
+
 def test_replay_fast_keeps_timestamps(cfg, tmp_path):
     path = tmp_path / "s.asc"
     session(cfg, path, seconds=0.2)
