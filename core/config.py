@@ -266,10 +266,10 @@ class TracerConfig(_Model):
     max_trace_age_s: Pos = 0.600
     max_step_u_seed_px: Pos = 50.0
     max_step_v_seed_px: Pos = 50.0
-    # beyond the seed: the step gates widen for a near ball to what a ball crossing the line
-    # of sight at this speed moves per image at the blob's distance (v dt d / (2 r) px);
-    # the seed's fixed gates cut a close ball's fast fall. 0 = the seed's gates only.
-    max_step_cross_mps: NonNeg = 8.0
+    # beyond the seed: a trace with a course (>= 2 points) also takes a set within the step
+    # gates of its predicted position (not only of its last point): a near ball's fast fall
+    # outgrows the seed's fixed steps. False = the seed's gates about the last point only.
+    step_from_prediction: bool = True
     max_chi2: Pos = 2.5
     roi_half_size_seed_px: Pos = 40.0
     # images a trace may go unseen (occlusion, dropout) and still be continued; 5 = 100 ms

@@ -12,13 +12,13 @@ Criteria (TracerConfig; seed pixels scaled by s = lambda_p / 366 at run time):
 * steps:   |u_i - u_{i-1}| < max_step_u_seed_px s,  |v_i - v_{i-1}| < max_step_v_seed_px s
            (times the number of images since the trace was last seen), and (beyond the
            seed) the area within MIN_AREA_RATIO..MAX_AREA_RATIO of the last one; beyond the
-           seed, a gate is at least what a ball crossing the line of sight at
-           max_step_cross_mps moves in one image at the blob's distance (``step_gates``:
-           a near ball falling at 4-5 m/s steps ~130 px per image at 0.6 m on the 879 px,
-           50 Hz camera, more than the seed's 50 px x s = 120 px), and a coasting trace
-           (>= 2 points) is continued only within the seed's one-image gates of its
-           prediction (the gap-wide gates about its last point let a dead look-alike's
-           trace swallow a ball entering the image far from it);
+           seed, with ``step_from_prediction`` a trace with a course (>= 2 points) also
+           takes a point within PRED_GATE x those gates of its prediction (a near ball falling at
+           4-5 m/s steps ~130 px per image at 0.6 m on the 879 px, 50 Hz camera, more than
+           the seed's 50 px x s = 120 px), and a coasting trace (>= 2 points) is continued
+           only within one image's gates of its prediction (the gap-wide gates about its
+           last point let a dead look-alike's trace swallow a ball entering the image far
+           from it);
 * length:  the current segment has >= min_trace_length points (seed: "length > 3");
            points may come from sets that pass the single-set criteria only at the track
            floor (``Candidate.full`` False); the focus is taken only on an image whose
@@ -88,6 +88,9 @@ MIN_AREA_RATIO, MAX_AREA_RATIO = 0.5, 2.5
 #: relative distance noise of a blob, sigma_Y / Y ~ Y_NOISE / sqrt(m00) (pixel counting
 #: on blurred, noisy edges); the floor of the approach speed's standard error
 Y_NOISE = 0.5
+#: a set beyond the step gates about a trace's last point continues it when within this
+#: fraction of the gates of its prediction (TracerConfig.step_from_prediction)
+PRED_GATE = 0.5
 #: at most this many traces are kept (the oldest-missed are dropped first)
 MAX_TRACES = 24
 
@@ -247,17 +250,6 @@ class Tracer:
         col0 = _fit_line(k[-4:], cols[-4:])[0]
         return float(col0), float(row0)
 
-    def step_gates(self, m00: float) -> tuple[float, float]:
-        """Per-image step gates (col, row) in px for a trace whose last set has m00 pixels:
-        the seed's max_step_{u,v}_seed_px s, widened for a near ball to what a ball crossing
-        the line of sight at max_step_cross_mps moves in one image,
-            v dt lambda_p / Y = v dt d / (2 r)      (d = 2 sqrt(m00 / pi), Y from its size)."""
-        tc = self.tcfg
-        d = 2 * math.sqrt(max(m00, 0.0) / math.pi)
-        near = tc.max_step_cross_mps * self.dt * d / (2 * self.r)
-        return (max(tc.max_step_u_seed_px * self.scale, near),
-                max(tc.max_step_v_seed_px * self.scale, near))
-
     # ------------------------------------------------------------------ per image
     def update(self, t_s: float, candidates: list[Candidate]) -> TracerResult:
         """Feed one image's candidates (captured at ``t_s``); returns the focus."""
@@ -268,27 +260,36 @@ class Tracer:
         pairs = []
         for ti, tr in enumerate(self.traces) if candidates else ():
             gap = tr.missed + 1
-            last = tr.last
-            g1u, g1v = self.step_gates(last.m00)
+            g1u, g1v = tc.max_step_u_seed_px * s, tc.max_step_v_seed_px * s
             gu, gv = g1u * gap, g1v * gap
             lo, hi = MIN_AREA_RATIO**gap, MAX_AREA_RATIO**gap
+            last = tr.last
+            # a trace with a course (>= 2 points in its segment) is also continued within
+            # PRED_GATE x one image's gates of its prediction (step_from_prediction): a near
+            # ball's fall outgrows the gates about its last point. A coasting one is continued only
+            # there (the gap-wide gates about its last point let a dead look-alike's trace
+            # swallow a ball entering the image far from it)
+            course = len(tr.segment()) >= 2
+            coasting = tr.missed > 0 and course
+            by_pred = course and tc.step_from_prediction
             pred = None  # the prediction only for a trace with a candidate in its gates
-            # a coasting trace with a course (>= 2 points) is continued only near where it
-            # went: within the seed's one-image gates of its prediction (the gap-wide gates
-            # about its last point alone let a dead look-alike's trace swallow a ball
-            # entering the image far from it; a large look-alike's widened gates more so)
-            coasting = tr.missed > 0 and len(tr.segment()) >= 2
-            c1u, c1v = tc.max_step_u_seed_px * s, tc.max_step_v_seed_px * s  # seed's gates
             for ci, c in enumerate(candidates):
                 ratio = c.m00 / max(last.m00, 1e-9)
-                if (abs(c.col - last.col) < gu and abs(c.row - last.row) < gv
-                        and lo < ratio < hi):
-                    if pred is None:
-                        pred = self.predict(tr, t_s)
-                    if coasting and not (abs(c.col - pred[0]) < c1u
-                                         and abs(c.row - pred[1]) < c1v):
+                if not lo < ratio < hi:
+                    continue
+                near_last = abs(c.col - last.col) < gu and abs(c.row - last.row) < gv
+                if not (near_last or by_pred):
+                    continue
+                if pred is None:
+                    pred = self.predict(tr, t_s)
+                du, dv = abs(c.col - pred[0]), abs(c.row - pred[1])
+                if coasting:
+                    if not (near_last and du < g1u and dv < g1v):
                         continue
-                    pairs.append((math.hypot(c.col - pred[0], c.row - pred[1]), ti, ci))
+                elif not (near_last or (by_pred and du < PRED_GATE * g1u
+                                        and dv < PRED_GATE * g1v)):
+                    continue
+                pairs.append((math.hypot(c.col - pred[0], c.row - pred[1]), ti, ci))
         pairs.sort(key=lambda x: x[0])
         used_t, used_c = set(), set()
         for _d, ti, ci in pairs:

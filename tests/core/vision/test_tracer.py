@@ -258,25 +258,26 @@ def near_descent(k: int) -> Candidate:
     return Candidate(320.0, -879.3 * z / y, math.pi * (879.3 * 0.02 / y) ** 2)
 
 
-def test_near_fast_descent_passes_the_widened_step_gate():
+def test_near_fast_descent_passes_the_step_gate_about_its_prediction():
     steps = [near_descent(k + 1).row - near_descent(k).row for k in range(3)]
     assert max(steps) > 50 * SCALE  # beyond the seed's fixed row gate
-    # seed gates only: the trace breaks at every long step, no focus
-    res = feed(tracer(approach_compensation=True, max_step_cross_mps=0.0),
+    # the seed's gates about the last point only: the trace breaks at the long step
+    res = feed(tracer(approach_compensation=True, step_from_prediction=False),
                [[near_descent(k)] for k in range(4)])
     assert res[-1].focus is None
-    # widened for the near ball (8 m/s across the line of sight): focused on the 4th image
+    # also about the predicted position: focused on the 4th image
     res = feed(tracer(approach_compensation=True), [[near_descent(k)] for k in range(4)])
     assert [r.focus is not None for r in res] == [False, False, False, True]
     assert res[-1].point is not None and res[-1].focus.accel_px > 0
 
 
-def test_step_gates_widen_with_the_blob_size_only_beyond_the_seed_gate():
-    tr = tracer()
-    assert tr.step_gates(M00) == (50 * SCALE, 50 * SCALE)  # a ball at 2 m: seed's gates
-    d = 2 * 879.3 * 0.02 / 0.6  # at 0.6 m: 8 m/s x 20 ms = 0.16 m = 4 ball diameters
-    near = tr.step_gates(math.pi * (d / 2) ** 2)
-    assert near[0] == pytest.approx(4 * d) and near[1] == pytest.approx(4 * d)
+def test_a_long_step_off_the_predicted_course_is_refused():
+    # the same long step, but sideways (off the course): a new trace, no focus
+    cands = [near_descent(k) for k in range(4)]
+    c = cands[3]
+    cands[3] = Candidate(c.col + 60 * SCALE, cands[2].row + 30, c.m00)
+    res = feed(tracer(approach_compensation=True), [[x] for x in cands])
+    assert res[-1].focus is None and len(res[-1].traces) == 2
 
 
 def test_coasting_look_alike_trace_does_not_swallow_a_ball_entering_far_from_it():
