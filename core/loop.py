@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -38,7 +38,7 @@ from core.frames import (
     RobotState,
     Setpoint,
 )
-from core.predict.measurements import to_robot_frame
+from core.predict.measurements import to_robot_frame, visible_share
 from core.telemetry import PREDICTION_MODES, ImpactRec, Mode, Telemetry
 
 STAGES = ("vision", "pose", "predict", "control")
@@ -291,6 +291,8 @@ class ControlLoop:
         obs = cam_err = None
         try:
             meas = self.pose.estimate(feats, frame.t_capture_s)
+            if getattr(focus, "truncated", False):
+                meas = replace(meas, quality=visible_share(focus.raw_features, feats))
             xyz_cam = np.asarray(meas.xyz_camera, dtype=np.float64)
             if not np.all(np.isfinite(xyz_cam)):
                 raise ValueError("non-finite pose")

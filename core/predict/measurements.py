@@ -32,7 +32,9 @@ error adds sigma_lat = centroid_px * Y / lambda_p across the optical axis. Hence
 
     R = sigma_eps^2 c c^T + sigma_lat^2 diag(1, 0, 1)
 
-``BallObservation.sigma_m`` carries sigma_Y; ``to_robot_frame`` returns a ``RayObservation``
+A ball cut by the image border is measured from the circle through its visible outline;
+its measurement's ``quality`` q (the disc's share in view, ``visible_share``) scales sigma_Y
+to sigma_Y / q. ``BallObservation.sigma_m`` carries sigma_Y; ``to_robot_frame`` returns a ``RayObservation``
 that also carries the lens position, so the filters know c = xyz_robot - lens (without it
 c is approximated by (0, Y, 0), i.e. R = diag(sigma_lat^2, sigma_Y^2, sigma_lat^2)).
 """
@@ -47,7 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.config import RigConfig
-from core.frames import BallMeasurement, BallObservation
+from core.frames import BallFeatures, BallMeasurement, BallObservation
 
 
 @dataclass(frozen=True, slots=True)
@@ -199,6 +201,20 @@ def sigma_along_axis_m(y_camera_m: float, cfg: RigConfig) -> float:
     return max(p.meas_sigma_floor_m, p.meas_sigma_rel_y * abs(float(y_camera_m)))
 
 
+#: the smallest quality a measurement is given (a sliver of the disc: sigma_Y x 20 at most)
+MIN_QUALITY = 0.05
+
+
+def visible_share(visible: BallFeatures, disc: BallFeatures) -> float:
+    """quality of a ball cut by the image border: the share of its disc in view,
+    q = m00_visible / (pi R^2), clipped to [MIN_QUALITY, 1]. The disc's radius comes from a
+    circle fit on the visible outline, whose error grows as the arc shrinks; the noise model
+    scales sigma_Y by 1/q (see ``to_robot_frame``)."""
+    if not (disc.m00 > 0 and math.isfinite(visible.m00)):
+        return MIN_QUALITY
+    return min(1.0, max(MIN_QUALITY, visible.m00 / disc.m00))
+
+
 def measurement_cov(obs: BallObservation, cfg: RigConfig) -> np.ndarray:
     """3x3 R = sigma_eps^2 c c^T + sigma_lat^2 diag(1, 0, 1) (robot frame; the camera axes are
     parallel to the robot's). c = xyz_robot - lens when the observation carries the lens,
@@ -249,5 +265,8 @@ def to_robot_frame(meas: BallMeasurement, history: RobotHistory, cfg: RigConfig,
     if r is None:
         return None
     lens = r + np.asarray(cfg.calibration.lens_offset_m, dtype=np.float64)
+    # a measurement of quality q (a border-cut ball: its visible share) has sigma_Y / q
+    q = min(1.0, max(MIN_QUALITY, float(meas.quality)))
     return RayObservation(t_capture_s=t_cap, xyz_robot=xyz_cam + lens,
-                          sigma_m=sigma_along_axis_m(xyz_cam[1], cfg), lens_xyz_robot=lens)
+                          sigma_m=sigma_along_axis_m(xyz_cam[1], cfg) / q,
+                          lens_xyz_robot=lens)

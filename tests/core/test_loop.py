@@ -124,3 +124,32 @@ def test_no_path_and_an_injected_pipeline_change_nothing_else(rig):
         assert a.model_dump(exclude=keep) == b.model_dump(exclude=keep)
         k += 1
     assert paths > 0
+
+
+class _BorderCutVision:
+    """A vision stand-in that always reports a focus cut by the image border: its disc
+    (the circle fit) has 4x the area of the pixels in view."""
+
+    def process(self, frame, debug=False):
+        from core.frames import BallFeatures
+        from core.vision.pipeline import FocusResult
+
+        disc = BallFeatures(m00=400.0, col_c=630.0, row_c=240.0, w_bb_px=22.6, h_bb_px=22.6)
+        seen = BallFeatures(m00=100.0, col_c=636.0, row_c=240.0, w_bb_px=4.0, h_bb_px=20.0)
+        return FocusResult(features=disc, trace_id=1, chi2=0.1, n_images=5, roi_used=False,
+                           t_capture_s=frame.t_capture_s, raw_features=seen, truncated=True,
+                           seq=frame.seq)
+
+
+def test_a_border_cut_focus_is_measured_with_its_visible_share_as_quality(rig, monkeypatch):
+    import core.loop as loop_mod
+
+    seen = []
+    real = loop_mod.to_robot_frame
+    monkeypatch.setattr(loop_mod, "to_robot_frame",
+                        lambda meas, *a, **k: seen.append(meas) or real(meas, *a, **k))
+    loop = ControlLoop(rig, mode=Mode.EKF, path_samples=0, vision=_BorderCutVision())
+    for k in range(3):
+        t = 1.0 + k * rig.camera.frame_period_s
+        loop.step(_blank(rig, t, k), _park_state(rig, t), t)
+    assert seen and all(m.quality == pytest.approx(0.25) for m in seen)

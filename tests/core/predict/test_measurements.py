@@ -5,13 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.frames import BallMeasurement
+from core.frames import BallFeatures, BallMeasurement
 from core.predict.measurements import (
     RayObservation,
     RobotHistory,
     measurement_cov,
     sigma_along_axis_m,
     to_robot_frame,
+    visible_share,
 )
 
 
@@ -85,6 +86,27 @@ def test_noise_grows_with_distance_and_lies_along_the_ray(rig):
     assert abs(abs(v[:, -1] @ ray) - 1) < 1e-3  # the largest error is along the ray
     assert np.sqrt(w[-1]) == pytest.approx(rig.predictor.meas_sigma_rel_y * np.linalg.norm(c),
                                            rel=0.01)
+
+
+def test_a_border_cut_ball_is_trusted_by_the_share_of_its_disc_in_view(rig):
+    """quality q = visible m00 / disc m00; sigma_Y / q along the ray, the same lateral."""
+    disc = BallFeatures(m00=400.0, col_c=630.0, row_c=200.0, w_bb_px=22.6, h_bb_px=22.6)
+    sliver = BallFeatures(m00=100.0, col_c=636.0, row_c=200.0, w_bb_px=4.0, h_bb_px=20.0)
+    assert visible_share(sliver, disc) == pytest.approx(0.25)
+    assert visible_share(disc, disc) == 1.0
+    assert visible_share(BallFeatures(0.0, 0, 0, 0, 0), disc) == pytest.approx(0.05)
+    h = _moving_history()
+    cam = np.array([0.4, 1.5, 0.05])
+    whole = to_robot_frame(BallMeasurement(1.0, cam), h, rig)
+    cut = to_robot_frame(BallMeasurement(1.0, cam, quality=0.25), h, rig)
+    assert np.allclose(cut.xyz_robot, whole.xyz_robot)
+    assert cut.sigma_m == pytest.approx(4 * whole.sigma_m)
+    ray = cam / np.linalg.norm(cam)
+    r_whole, r_cut = measurement_cov(whole, rig), measurement_cov(cut, rig)
+    assert ray @ r_cut @ ray > 10 * (ray @ r_whole @ ray)
+    across = np.cross(ray, [0.0, 0.0, 1.0])
+    across /= np.linalg.norm(across)
+    assert across @ r_cut @ across == pytest.approx(across @ r_whole @ across, rel=1e-6)
 
 
 def test_moving_camera_with_delayed_delivery_gives_the_parked_answer(rig):
