@@ -34,9 +34,10 @@ error adds sigma_lat = centroid_px * Y / lambda_p across the optical axis. Hence
 
 A ball cut by the image border is measured from the circle through its visible outline;
 its measurement's ``quality`` q (the disc's share in view, ``visible_share``) scales sigma_Y
-to sigma_Y / q. ``BallObservation.sigma_m`` carries sigma_Y; ``to_robot_frame`` returns a ``RayObservation``
-that also carries the lens position, so the filters know c = xyz_robot - lens (without it
-c is approximated by (0, Y, 0), i.e. R = diag(sigma_lat^2, sigma_Y^2, sigma_lat^2)).
+to sigma_Y / q. ``BallObservation.sigma_m`` carries sigma_Y; ``to_robot_frame`` returns a
+``RayObservation`` that also carries the lens position, so the filters know
+c = xyz_robot - lens (without it c is approximated by (0, Y, 0), i.e.
+R = diag(sigma_lat^2, sigma_Y^2, sigma_lat^2)).
 """
 
 from __future__ import annotations
