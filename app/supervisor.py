@@ -253,19 +253,8 @@ class Supervisor:
         with self._lock:
             proc = self._proc
             if proc is not None and proc.is_alive():
-                with contextlib.suppress(Exception):
-                    self._send_nowait(Shutdown())
-                proc.join(timeout_s)
-                if proc.is_alive():
-                    proc.terminate()
-                    proc.join(2.0)
-                if proc.is_alive():
-                    proc.kill()
-                    proc.join(1.0)
-            for conn in (self._cmd_conn, self._out_conn):
-                if conn is not None:
-                    with contextlib.suppress(OSError):
-                        conn.close()
+                self._shutdown_and_join(proc, timeout_s)
+            self._close_conns()
             self.state = "stopped"
         for t in self._threads:
             t.join(timeout=2.0)
@@ -429,16 +418,24 @@ class Supervisor:
         if proc is not None and proc.is_alive():
             with contextlib.suppress(LoopUnavailable, CommandRefused):
                 self.command(SetMode(mode=Mode.IDLE), timeout_s=1.0)
-            with contextlib.suppress(Exception):
-                self._send_nowait(Shutdown())
-            proc.join(timeout_s)
-            if proc.is_alive():
-                proc.terminate()
-                proc.join(2.0)
-            if proc.is_alive():
-                proc.kill()
-                proc.join(1.0)
+            self._shutdown_and_join(proc, timeout_s)
         self._fail_pending(LoopUnavailable("loop process restarting"))
+        self._close_conns()
+
+    def _shutdown_and_join(self, proc, timeout_s: float) -> None:
+        """Ask the loop to shut down (its runtime parks the robot); terminate, then kill it
+        if it does not end within timeout_s (+2 s, +1 s)."""
+        with contextlib.suppress(Exception):
+            self._send_nowait(Shutdown())
+        proc.join(timeout_s)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(2.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(1.0)
+
+    def _close_conns(self) -> None:
         for conn in (self._cmd_conn, self._out_conn):
             if conn is not None:
                 with contextlib.suppress(OSError):

@@ -259,32 +259,37 @@ async function refreshCalibration() {
   try {
     const c = await api("GET", "/api/calibration", undefined, false);
     $("calib-version").textContent = c.active.version;
-    const box = $("calib-versions");
-    box.innerHTML = "";
-    box.dataset.count = c.versions.length;
-    for (const v of c.versions) {
-      const li = document.createElement("li");
-      li.dataset.version = v.version;
-      li.classList.toggle("active", v.active);
-      const txt = document.createElement("span");
-      txt.textContent = `v${v.version} — ${v.created}${v.active ? " (active)" : ""}`;
-      li.appendChild(txt);
-      if (!v.active) {  // any stored version can be made active again
-        const b = document.createElement("button");
-        b.textContent = "activate";
-        b.className = "mini";
-        b.onclick = async () => {
-          try {
-            await api("POST", `/api/calibration/activate/${v.version}`);
-            flash(`calibration v${v.version} active`, false);
-          } catch (e) { flash(`activate v${v.version}: ${e.message}`); }
-          refreshCalibration();
-        };
-        li.appendChild(b);
-      }
-      box.appendChild(li);
-    }
+    renderVersions($("calib-versions"), c.versions, () => "", async (v) => {
+      try {
+        await api("POST", `/api/calibration/activate/${v.version}`);
+        flash(`calibration v${v.version} active`, false);
+      } catch (e) { flash(`activate v${v.version}: ${e.message}`); }
+      refreshCalibration();
+    });
   } catch (e) { $("calib-msg").textContent = e.message; }
+}
+
+// a list of stored versions (calibration, robot model): "vN — created (active)" + detail(v),
+// and an "activate" button on every inactive one (any stored version can be made active)
+function renderVersions(box, versions, detail, activate) {
+  box.innerHTML = "";
+  box.dataset.count = versions.length;
+  for (const v of versions) {
+    const li = document.createElement("li");
+    li.dataset.version = v.version;
+    li.classList.toggle("active", v.active);
+    const txt = document.createElement("span");
+    txt.textContent = `v${v.version} — ${v.created}${v.active ? " (active)" : ""}` + detail(v);
+    li.appendChild(txt);
+    if (!v.active) {
+      const b = document.createElement("button");
+      b.textContent = "activate";
+      b.className = "mini";
+      b.onclick = () => activate(v);
+      li.appendChild(b);
+    }
+    box.appendChild(li);
+  }
 }
 
 async function initWizard() {
@@ -517,29 +522,11 @@ async function switchRobotModel(path, what) {
 async function refreshRobotModel() {
   let m;
   try { m = await api("GET", "/api/robot-model", undefined, false); } catch (_) { return; }
-  const box = $("robot-versions");
-  box.innerHTML = "";
-  box.dataset.count = m.versions.length;
-  for (const v of m.versions) {
-    const li = document.createElement("li");
-    li.dataset.version = v.version;
-    li.classList.toggle("active", v.active);
-    const txt = document.createElement("span");
-    const rb = v.active ? m.active : null;
-    txt.textContent = `v${v.version} — ${v.created}${v.active ? " (active)" : ""}` +
-      (rb ? `: ωn ${fmt(rb.plant_wn_hz, 3)} Hz, ζ ${fmt(rb.plant_zeta, 3)}, ` +
-        `delay ${ms(rb.plant_delay_s)}` : "");
-    li.appendChild(txt);
-    if (!v.active) {
-      const b = document.createElement("button");
-      b.textContent = "activate";
-      b.className = "mini";
-      b.onclick = () => switchRobotModel(`/api/robot-model/activate/${v.version}`,
-        `activate v${v.version}`);
-      li.appendChild(b);
-    }
-    box.appendChild(li);
-  }
+  const rb = m.active;
+  renderVersions($("robot-versions"), m.versions,
+    (v) => (v.active && rb ? `: ωn ${fmt(rb.plant_wn_hz, 3)} Hz, ζ ${fmt(rb.plant_zeta, 3)}, ` +
+      `delay ${ms(rb.plant_delay_s)}` : ""),
+    (v) => switchRobotModel(`/api/robot-model/activate/${v.version}`, `activate v${v.version}`));
 }
 
 // log-frequency axis helpers; plot area inside margins
