@@ -38,7 +38,7 @@ from core.frames import (
     RobotState,
     Setpoint,
 )
-from core.predict.measurements import to_robot_frame, visible_share
+from core.predict.measurements import lens_at, to_robot_frame, visible_share
 from core.telemetry import PREDICTION_MODES, ImpactRec, Mode, Telemetry
 
 STAGES = ("vision", "pose", "predict", "control")
@@ -276,7 +276,12 @@ class ControlLoop:
         t0 = pc()
         try:
             debug, self._overlay_wanted = self._overlay_wanted, False
-            focus = self.vision.process(frame, debug=debug)
+            # where the lens was at this capture, so the tracer can take the camera's own
+            # motion out of the ball's image motion (None before the first robot report)
+            t_deliv = frame.t_delivered_s if frame.t_delivered_s is not None else now_s
+            lens = lens_at(t_deliv - self.cfg.predictor.camera_robot_delay_s, self.history,
+                           self.cfg)
+            focus = self.vision.process(frame, debug=debug, lens_xyz_robot=lens)
         except Exception as err:  # garbage frame: report, keep the previous state
             faults.append(f"vision: {type(err).__name__}: {err}")
             focus = None

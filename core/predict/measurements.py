@@ -246,6 +246,24 @@ def capture_time_estimate(meas: BallMeasurement, cfg: RigConfig,
     return float(t_delivered_s) - cfg.predictor.camera_robot_delay_s
 
 
+def lens_at(t_capture_s: float, history: RobotHistory, cfg: RigConfig) -> np.ndarray | None:
+    """The lens position (robot frame) at a capture: the robot's position then (through the
+    camera rod's resonance with ``predictor.rod_compensation``) + the calibrated lens offset;
+    None when the history does not cover that time."""
+    # a short camera delay (modern rig: 10 ms) puts the capture after the newest robot
+    # report (every 14 ms, plus its transport): carry the last reports on for that long
+    p = cfg.predictor
+    if p.rod_compensation:
+        rm = cfg.robot_model
+        r = history.camera_at(t_capture_s, rm.rod_resonance_hz, rm.rod_zeta,
+                              p.robot_extrapolation_s)
+    else:
+        r = history.at(t_capture_s, p.robot_extrapolation_s)
+    if r is None:
+        return None
+    return r + np.asarray(cfg.calibration.lens_offset_m, dtype=np.float64)
+
+
 def to_robot_frame(meas: BallMeasurement, history: RobotHistory, cfg: RigConfig,
                    t_delivered_s: float | None = None) -> BallObservation | None:
     """xyz_robot = xyz_camera + r(t_capture_est) + lens_offset; None when the robot position
@@ -255,17 +273,9 @@ def to_robot_frame(meas: BallMeasurement, history: RobotHistory, cfg: RigConfig,
     if not np.all(np.isfinite(xyz_cam)):
         return None
     t_cap = capture_time_estimate(meas, cfg, t_delivered_s)
-    # a short camera delay (modern rig: 10 ms) puts the capture after the newest robot
-    # report (every 14 ms, plus its transport): carry the last reports on for that long
-    p = cfg.predictor
-    if p.rod_compensation:
-        rm = cfg.robot_model
-        r = history.camera_at(t_cap, rm.rod_resonance_hz, rm.rod_zeta, p.robot_extrapolation_s)
-    else:
-        r = history.at(t_cap, p.robot_extrapolation_s)
-    if r is None:
+    lens = lens_at(t_cap, history, cfg)
+    if lens is None:
         return None
-    lens = r + np.asarray(cfg.calibration.lens_offset_m, dtype=np.float64)
     # a measurement of quality q (a border-cut ball: its visible share) has sigma_Y / q
     q = min(1.0, max(MIN_QUALITY, float(meas.quality)))
     return RayObservation(t_capture_s=t_cap, xyz_robot=xyz_cam + lens,

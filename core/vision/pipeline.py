@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -138,6 +138,7 @@ class VisionPipeline:
         self._overlay: np.ndarray | None = None
         self._last: TracerResult | None = None
         self._cfg = cfg
+        self._lens_ref: tuple[float, float] | None = None  # (X, Z) of the reference lens
         self._pose = None
         self._last_mask: tuple[np.ndarray, tuple[int, int], int] | None = None
 
@@ -176,6 +177,7 @@ class VisionPipeline:
         self.tracer.reset()
         self._overlay = None
         self._last = None
+        self._lens_ref = None
 
     def last_overlay(self) -> np.ndarray | None:
         return self._overlay
@@ -350,11 +352,14 @@ class VisionPipeline:
         self._last_mask = (mask, (c0, r0), d)
         return out
 
-    def _roi_box(self, t_s: float) -> tuple[int, int, int, int] | None:
+    def _roi_box(self, t_s: float, shift: tuple[float, float] = (0.0, 0.0)
+                 ) -> tuple[int, int, int, int] | None:
         f = self.tracer.focus_trace()
         if f is None or not self.vcfg.roi or not f.confirmed or f.missed > 0:
             return None  # not (or no longer) seen: the whole frame is searched
         pc, pr = self.tracer.predict(f, t_s)
+        k = self._px_per_m(f.last.m00)  # the reference view -> this lens position
+        pc, pr = pc - shift[0] * k, pr + shift[1] * k
         rad = math.sqrt(max(f.last.m00, 1.0) / math.pi)
         half = self.tracer.tcfg.roi_half_size_seed_px * self.scale + 1.5 * rad
         box = (max(int(pc - half), 0), min(int(pc + half) + 1, self.width),
@@ -364,8 +369,36 @@ class VisionPipeline:
         return box
 
     # ------------------------------------------------------------------ per image
-    def process(self, frame: Frame, debug: bool = False) -> FocusResult | None:
-        """Find the focused ball in ``frame``; None = no focus in this image."""
+    def _px_per_m(self, m00: float) -> float:
+        """Image pixels per metre at the distance of a ball of area m00: lambda_p / Y =
+        sqrt(m00) / (sqrt(pi) r) (the monocular pose, SPEC section 3 step 6)."""
+        return math.sqrt(max(m00, 1.0)) / (math.sqrt(math.pi) * self.radius_m)
+
+    def _lens_shift(self, lens_xyz_robot) -> tuple[float, float]:
+        """(dX, dZ) of the lens at this capture from the reference lens position (taken when
+        no trace is alive), robot frame; (0, 0) without a lens position."""
+        if lens_xyz_robot is None:
+            self._lens_ref = None
+            return 0.0, 0.0
+        lens = (float(lens_xyz_robot[0]), float(lens_xyz_robot[2]))
+        if not all(math.isfinite(v) for v in lens):
+            raise ValueError(f"lens position must be finite, got {lens_xyz_robot}")
+        if self._lens_ref is None or not self.tracer.traces:
+            self._lens_ref = lens
+        return lens[0] - self._lens_ref[0], lens[1] - self._lens_ref[1]
+
+    def process(self, frame: Frame, debug: bool = False,
+                lens_xyz_robot=None) -> FocusResult | None:
+        """Find the focused ball in ``frame``; None = no focus in this image.
+
+        ``lens_xyz_robot``: where the lens was at the capture (the robot's reports), if
+        known. The eye-in-hand camera moves with the robot, and an accelerating robot adds
+        its own acceleration to the ball's image motion (at ~3 g it turns a falling ball's
+        image fall upward: the tracer's sign test fails and false bounces appear). With it,
+        the tracer sees every set as from the reference lens position:
+        u_ref = u + dX lambda_p / Y, v_ref = v - dZ lambda_p / Y, lambda_p / Y = sqrt(m00) /
+        (sqrt(pi) r); the search window is mapped back to the image, and the focus's
+        features stay the image's own."""
         t_start = time.perf_counter()
         img = frame.image
         check_image(img)
@@ -375,9 +408,13 @@ class VisionPipeline:
         t_s = float(frame.t_capture_s)
         if not math.isfinite(t_s):
             raise ValueError(f"t_capture_s must be finite, got {frame.t_capture_s}")
-        box = self._roi_box(t_s)
+        shift = self._lens_shift(lens_xyz_robot)
+        box = self._roi_box(t_s, shift)
         roi_used = box is not None
         cands = self._full_candidates(img, box)
+        if shift != (0.0, 0.0):
+            cands = [replace(c, col=c.col + shift[0] * self._px_per_m(c.m00),
+                             row=c.row - shift[1] * self._px_per_m(c.m00)) for c in cands]
         t_search = time.perf_counter()
         res = self.tracer.update(t_s, cands)
         self._last = res

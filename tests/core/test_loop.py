@@ -130,8 +130,13 @@ class _BorderCutVision:
     """A vision stand-in that always reports a focus cut by the image border: its disc
     (the circle fit) has 4x the area of the pixels in view."""
 
-    def process(self, frame, debug=False):
+    def __init__(self):
+        self.lenses = []
+
+    def process(self, frame, debug=False, lens_xyz_robot=None):
         from core.frames import BallFeatures
+
+        self.lenses.append(lens_xyz_robot)
         from core.vision.pipeline import FocusResult
 
         disc = BallFeatures(m00=400.0, col_c=630.0, row_c=240.0, w_bb_px=22.6, h_bb_px=22.6)
@@ -148,8 +153,17 @@ def test_a_border_cut_focus_is_measured_with_its_visible_share_as_quality(rig, m
     real = loop_mod.to_robot_frame
     monkeypatch.setattr(loop_mod, "to_robot_frame",
                         lambda meas, *a, **k: seen.append(meas) or real(meas, *a, **k))
-    loop = ControlLoop(rig, mode=Mode.EKF, path_samples=0, vision=_BorderCutVision())
-    for k in range(3):
+    vision = _BorderCutVision()
+    loop = ControlLoop(rig, mode=Mode.EKF, path_samples=0, vision=vision)
+    for k in range(12):
         t = 1.0 + k * rig.camera.frame_period_s
         loop.step(_blank(rig, t, k), _park_state(rig, t), t)
     assert seen and all(m.quality == pytest.approx(0.25) for m in seen)
+    # the vision is told where the lens was at each capture once the robot's reports
+    # cover it (capture = delivery - camera_robot_delay_s)
+    lens = np.add(rig.workspace.park_xyz_m, rig.calibration.lens_offset_m)
+    covered = [t - rig.predictor.camera_robot_delay_s >= 1.0 for t in
+               (1.0 + k * rig.camera.frame_period_s for k in range(12))]
+    assert any(covered) and not all(covered)
+    for got, ok in zip(vision.lenses, covered, strict=True):
+        assert (got is None) != ok and (got is None or np.allclose(got, lens))

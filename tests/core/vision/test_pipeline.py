@@ -289,3 +289,34 @@ def test_ball_cut_by_the_border_is_offered_to_the_tracer_as_its_whole_disc(cfg):
     assert c.ref.blob.m00 < 0.8 * math.pi * rad**2  # the visible part
     assert c.m00 == pytest.approx(math.pi * rad**2, rel=0.08)
     assert c.row == pytest.approx(row, abs=1.5) and c.col == pytest.approx(col, abs=1.0)
+
+
+def test_the_cameras_own_acceleration_is_taken_out_with_the_lens_position(cfg):
+    """The eye-in-hand camera accelerating downward at 3 g makes the falling ball of
+    ``ball_frame`` rise in the image with +2 g: the seed's sign test refuses it. Given the
+    lens position at each capture the tracer sees it from the reference lens: focused on
+    the 4th image, as from a parked camera; the features stay the image's own."""
+    a_lens = 3 * 9.81
+
+    def frame(k: int) -> tuple[np.ndarray, np.ndarray]:
+        t = k * DT
+        lens_z = -0.5 * a_lens * t * t
+        img = np.full((480, 640, 3), (90, 100, 105), np.uint8)
+        x, y, z = -0.1 + 0.5 * t, 2.0 - 5.0 * t, 0.05 + 0.5 * t - 4.905 * t * t - lens_z
+        col, row = 320 + 41.5 + 879.3 * x / y, 240 + 75.4 - 879.3 * z / y
+        cv2.circle(img, (round(col * 16), round(row * 16)), round(879.3 * 0.02 / y * 16),
+                   ORANGE, -1, cv2.LINE_8, 4)
+        return img, np.array([0.0, 0.0, lens_z])
+
+    frames = [frame(k) for k in range(9)]  # then it leaves through the image top
+    blind = run(VisionPipeline(cfg), [f for f, _ in frames])
+    assert all(r is None for r in blind)
+    pipe = VisionPipeline(cfg)
+    seen = [pipe.process(Frame(f, k * DT, k), lens_xyz_robot=lens)
+            for k, (f, lens) in enumerate(frames)]
+    assert all(r is None for r in seen[:3]) and all(r is not None for r in seen[3:])
+    drawn = np.all(frames[8][0] == ORANGE, axis=2)
+    rows, _ = np.nonzero(drawn)
+    assert seen[-1].features.row_c == pytest.approx(rows.mean(), abs=1e-9)
+    with pytest.raises(ValueError, match="lens position must be finite"):
+        pipe.process(Frame(frames[0][0], 1.0, 99), lens_xyz_robot=np.array([np.nan, 0, 0]))
