@@ -18,6 +18,19 @@ def _park_state(rig, t):
     return RobotState(t_s=t, xyz_robot=np.array(rig.workspace.park_xyz_m))
 
 
+def _rendered_frames(rig, world, ball, ren):
+    """(Frame, delivery time) of every image the camera delivers before the ball crosses."""
+    period, lat = rig.camera.frame_period_s, rig.camera.latency_s
+    k = 0
+    while k * period + lat < ball.crossing.t_s:
+        tc, td = k * period, k * period + lat
+        st = world.ball_at(tc)
+        img, _ = ren.render(None if st is None else st[0], world.lens_at(tc), tc,
+                            None if st is None else st[1], world.lens_vel_at(tc))
+        yield Frame(img, tc, k, td), td
+        k += 1
+
+
 def _blank(rig, t, seq=0):
     img = np.zeros((rig.camera.height_px, rig.camera.width_px, 3), np.uint8)
     return Frame(image=img, t_capture_s=t, seq=seq, t_delivered_s=t)
@@ -70,20 +83,13 @@ def test_a_rendered_ball_is_focused_and_its_impact_predicted(rig):
     ball = world.add_track(track, t_start_s=0.2)
     ren = CameraRenderer(rig, seed=5)
     loop = ControlLoop(rig, mode=Mode.EKF)
-    period, lat = rig.camera.frame_period_s, rig.camera.latency_s
     focus = 0
     last = None
-    k = 0
-    while k * period + lat < ball.crossing.t_s:
-        tc, td = k * period, k * period + lat
-        st = world.ball_at(tc)
-        img, _ = ren.render(None if st is None else st[0], world.lens_at(tc), tc,
-                            None if st is None else st[1], world.lens_vel_at(tc))
-        out = loop.step(Frame(img, tc, k, td), _park_state(rig, td), td)
+    for frame, td in _rendered_frames(rig, world, ball, ren):
+        out = loop.step(frame, _park_state(rig, td), td)
         focus += out.telemetry.focus
         if out.impact is not None and out.observation is not None:
             last = out
-        k += 1
     assert focus >= 4
     assert last is not None
     c = ball.crossing
@@ -108,21 +114,14 @@ def test_no_path_and_an_injected_pipeline_change_nothing_else(rig):
     full = ControlLoop(rig, mode=Mode.EKF)
     lean = ControlLoop(rig, mode=Mode.EKF, path_samples=0, vision=vision)
     assert lean.vision is vision
-    period, lat = rig.camera.frame_period_s, rig.camera.latency_s
     paths = 0
-    k = 0
-    while k * period + lat < ball.crossing.t_s:
-        tc, td = k * period, k * period + lat
-        st = world.ball_at(tc)
-        img, _ = ren.render(None if st is None else st[0], world.lens_at(tc), tc,
-                            None if st is None else st[1], world.lens_vel_at(tc))
-        a = full.step(Frame(img, tc, k, td), _park_state(rig, td), td).telemetry
-        b = lean.step(Frame(img, tc, k, td), _park_state(rig, td), td).telemetry
+    for frame, td in _rendered_frames(rig, world, ball, ren):
+        a = full.step(frame, _park_state(rig, td), td).telemetry
+        b = lean.step(frame, _park_state(rig, td), td).telemetry
         paths += bool(a.predicted_path)
         assert b.predicted_path == []
         keep = {"predicted_path", "timings_ms"}
         assert a.model_dump(exclude=keep) == b.model_dump(exclude=keep)
-        k += 1
     assert paths > 0
 
 
