@@ -274,11 +274,13 @@ class ControlLoop:
                   faults: list[str]):
         pc = self._pc
         t0 = pc()
+        t_deliv = frame.t_delivered_s if frame.t_delivered_s is not None else now_s
+        lens = None
         try:
             debug, self._overlay_wanted = self._overlay_wanted, False
-            # where the lens was at this capture, so the tracer can take the camera's own
-            # motion out of the ball's image motion (None before the first robot report)
-            t_deliv = frame.t_delivered_s if frame.t_delivered_s is not None else now_s
+            # where the lens was at this capture (None before the robot's reports cover it):
+            # the tracer takes the camera's own motion out of the ball's image motion with
+            # it, and the pose below is placed in the robot frame from it
             lens = lens_at(t_deliv - self.cfg.predictor.camera_robot_delay_s, self.history,
                            self.cfg)
             focus = self.vision.process(frame, debug=debug, lens_xyz_robot=lens)
@@ -303,8 +305,7 @@ class ControlLoop:
                 raise ValueError("non-finite pose")
             lo = np.asarray(self.cfg.calibration.lens_offset_m)
             cam_err = np.array([xyz_cam[0] + lo[0], xyz_cam[2] + lo[2]])
-            t_deliv = frame.t_delivered_s if frame.t_delivered_s is not None else now_s
-            obs = to_robot_frame(meas, self.history, self.cfg, t_deliv)
+            obs = to_robot_frame(meas, self.history, self.cfg, t_deliv, lens_xyz_robot=lens)
             if obs is not None:
                 tel["ball_xyz_robot"] = _vec(obs.xyz_robot)
         except Exception as err:

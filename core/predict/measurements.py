@@ -265,15 +265,17 @@ def lens_at(t_capture_s: float, history: RobotHistory, cfg: RigConfig) -> np.nda
 
 
 def to_robot_frame(meas: BallMeasurement, history: RobotHistory, cfg: RigConfig,
-                   t_delivered_s: float | None = None) -> BallObservation | None:
+                   t_delivered_s: float | None = None, *,
+                   lens_xyz_robot: np.ndarray | None = None) -> BallObservation | None:
     """xyz_robot = xyz_camera + r(t_capture_est) + lens_offset; None when the robot position
     at that time is not in the history (up to ``predictor.robot_extrapolation_s`` past the
-    newest report it is extrapolated) or the measurement is not finite."""
+    newest report it is extrapolated) or the measurement is not finite. ``lens_xyz_robot``:
+    ``lens_at`` for this capture when the caller has already looked it up."""
     xyz_cam = np.asarray(meas.xyz_camera, dtype=np.float64).reshape(3)
     if not np.all(np.isfinite(xyz_cam)):
         return None
     t_cap = capture_time_estimate(meas, cfg, t_delivered_s)
-    lens = lens_at(t_cap, history, cfg)
+    lens = lens_xyz_robot if lens_xyz_robot is not None else lens_at(t_cap, history, cfg)
     if lens is None:
         return None
     # a measurement of quality q (a border-cut ball: its visible share) has sigma_Y / q
