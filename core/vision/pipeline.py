@@ -139,6 +139,7 @@ class VisionPipeline:
         self._last: TracerResult | None = None
         self._cfg = cfg
         self._lens_ref: tuple[float, float] | None = None  # (X, Z) of the reference lens
+        self._shift = (0.0, 0.0)  # this image's lens (dX, dZ) from it (``_lens_shift``)
         self._pose = None
         self._last_mask: tuple[np.ndarray, tuple[int, int], int] | None = None
 
@@ -266,8 +267,9 @@ class VisionPipeline:
         if focus.missed > 0:
             return False
         s = self.scale
-        return (abs(blob.col_c - last.col) < tc.max_step_u_seed_px * s
-                and abs(blob.row_c - last.row) < tc.max_step_v_seed_px * s
+        col, row = self._to_image(last.col, last.row, last.m00)
+        return (abs(blob.col_c - col) < tc.max_step_u_seed_px * s
+                and abs(blob.row_c - row) < tc.max_step_v_seed_px * s
                 and blob.m00 < MIN_AREA_RATIO * last.m00 / (1 - tc.split_flat_fraction))
 
     def _split_candidates(self, img: np.ndarray, labels: np.ndarray, stat: np.ndarray,
@@ -352,14 +354,11 @@ class VisionPipeline:
         self._last_mask = (mask, (c0, r0), d)
         return out
 
-    def _roi_box(self, t_s: float, shift: tuple[float, float] = (0.0, 0.0)
-                 ) -> tuple[int, int, int, int] | None:
+    def _roi_box(self, t_s: float) -> tuple[int, int, int, int] | None:
         f = self.tracer.focus_trace()
         if f is None or not self.vcfg.roi or not f.confirmed or f.missed > 0:
             return None  # not (or no longer) seen: the whole frame is searched
-        pc, pr = self.tracer.predict(f, t_s)
-        k = self._px_per_m(f.last.m00)  # the reference view -> this lens position
-        pc, pr = pc - shift[0] * k, pr + shift[1] * k
+        pc, pr = self._to_image(*self.tracer.predict(f, t_s), f.last.m00)
         rad = math.sqrt(max(f.last.m00, 1.0) / math.pi)
         half = self.tracer.tcfg.roi_half_size_seed_px * self.scale + 1.5 * rad
         box = (max(int(pc - half), 0), min(int(pc + half) + 1, self.width),
@@ -373,6 +372,17 @@ class VisionPipeline:
         """Image pixels per metre at the distance of a ball of area m00: lambda_p / Y =
         sqrt(m00) / (sqrt(pi) r) (the monocular pose, SPEC section 3 step 6)."""
         return math.sqrt(max(m00, 1.0)) / (math.sqrt(math.pi) * self.radius_m)
+
+    def _to_image(self, col: float, row: float, m00: float) -> tuple[float, float]:
+        """A tracer position (seen from the reference lens) in this image, for a ball of
+        area m00: col - dX lambda_p / Y, row + dZ lambda_p / Y."""
+        k = self._px_per_m(m00)
+        return col - self._shift[0] * k, row + self._shift[1] * k
+
+    def _to_reference(self, c: Candidate) -> Candidate:
+        """A candidate as seen from the reference lens (the inverse of ``_to_image``)."""
+        k = self._px_per_m(c.m00)
+        return replace(c, col=c.col + self._shift[0] * k, row=c.row - self._shift[1] * k)
 
     def _lens_shift(self, lens_xyz_robot) -> tuple[float, float]:
         """(dX, dZ) of the lens at this capture from the reference lens position (taken when
@@ -408,13 +418,12 @@ class VisionPipeline:
         t_s = float(frame.t_capture_s)
         if not math.isfinite(t_s):
             raise ValueError(f"t_capture_s must be finite, got {frame.t_capture_s}")
-        shift = self._lens_shift(lens_xyz_robot)
-        box = self._roi_box(t_s, shift)
+        self._shift = self._lens_shift(lens_xyz_robot)
+        box = self._roi_box(t_s)
         roi_used = box is not None
         cands = self._full_candidates(img, box)
-        if shift != (0.0, 0.0):
-            cands = [replace(c, col=c.col + shift[0] * self._px_per_m(c.m00),
-                             row=c.row - shift[1] * self._px_per_m(c.m00)) for c in cands]
+        if self._shift != (0.0, 0.0):
+            cands = [self._to_reference(c) for c in cands]
         t_search = time.perf_counter()
         res = self.tracer.update(t_s, cands)
         self._last = res
