@@ -13,7 +13,7 @@ import json
 
 import pytest
 from app_helpers import wait_for
-from browser_helpers import OUT, api, operator_page, served_appliance
+from browser_helpers import OUT, api, served_appliance
 
 from core.config import load_config
 
@@ -24,12 +24,6 @@ pytestmark = pytest.mark.browser
 def appliance(tmp_path_factory):
     with served_appliance(tmp_path_factory.mktemp("calui")) as pair:
         yield pair
-
-
-@pytest.fixture(scope="module")
-def page(appliance):
-    with operator_page(*appliance) as pg:
-        yield pg
 
 
 def test_calibration_step_and_rollback(appliance, page):

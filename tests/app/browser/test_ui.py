@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pytest
 from app_helpers import free_port, wait_for
-from browser_helpers import OUT, api, operator_page, served_appliance
+from browser_helpers import OUT, api, served_appliance
 
 pytestmark = pytest.mark.browser
 
@@ -17,12 +17,6 @@ def appliance(tmp_path_factory):
     with served_appliance(tmp_path_factory.mktemp("ui"), scene=True,
                           viser_port=free_port()) as pair:
         yield pair
-
-
-@pytest.fixture(scope="module")
-def page(appliance):
-    with operator_page(*appliance) as pg:
-        yield pg
 
 
 def test_operator_page_end_to_end(appliance, page):
