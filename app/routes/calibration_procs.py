@@ -228,6 +228,12 @@ def identify_report(request: Request, sup: SupervisorDep) -> dict:
     return _current_report(job, sup)
 
 
+def _bode(h: np.ndarray) -> dict:
+    """Magnitude (dB) and unwrapped phase (deg) of a complex response, as JSON lists."""
+    return {"magnitude_db": (20 * np.log10(np.abs(h))).tolist(),
+            "phase_deg": np.degrees(np.unwrap(np.angle(h))).tolist()}
+
+
 @router.get("/api/identify/bode/{axis}/{system}",
             responses={404: {"description": "no such response"}})
 def identify_bode(axis: Literal["x", "z"], system: Literal["S", "H_tot", "H_robot",
@@ -249,15 +255,11 @@ def identify_bode(axis: Literal["x", "z"], system: Literal["S", "H_tot", "H_robo
     if fit is not None:
         h = second_order_response(fr.f_hz, fit["wn_hz"], fit["zeta"], fit["delay_s"],
                                   fit["gain"])
-        out["fit"] = {"params": _finite(fit),
-                      "magnitude_db": (20 * np.log10(np.abs(h))).tolist(),
-                      "phase_deg": np.degrees(np.unwrap(np.angle(h))).tolist()}
+        out["fit"] = {"params": _finite(fit), **_bode(h)}
     mod = model_responses(sup.config, fr.f_hz)
     if system in mod:
         h = mod[system]
-        out["model"] = {"magnitude_db": (20 * np.log10(np.abs(h))).tolist(),
-                        "phase_deg": np.degrees(np.unwrap(np.angle(h))).tolist(),
-                        "version": sup.config.robot_model.version}
+        out["model"] = {**_bode(h), "version": sup.config.robot_model.version}
     return _finite(out)
 
 
