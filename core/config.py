@@ -467,6 +467,12 @@ class ControlConfig(_Model):
     # is unaffected
     impact_prior_sigma_x_m: NonNeg = 0.5
     impact_prior_sigma_z_m: NonNeg = 0.4
+    # prediction modes: lead the setpoint so that the robot (as ``robot_model`` believes it
+    # moves) is on the target at the predicted impact time (core.control.arrival), instead of
+    # setpoint = target; the lead is capped at max_gain x the remaining distance
+    arrival_shaping: bool = True
+    arrival_max_gain: Annotated[float, Field(ge=1, le=20)] = 1.5
+    arrival_feedback_gain: Annotated[float, Field(ge=0, le=1)] = 0.3
     pid_p: Pos = 1.0
     pid_i_hz: Pos = 0.45
     pid_d_hz: Pos = 0.75

@@ -125,6 +125,11 @@ class ControlLoop:
         """Queue a mode switch; it takes effect at the start of the next step."""
         self._pending_mode = Mode(mode)
 
+    def note_sent(self, setpoint: Setpoint) -> None:
+        """The setpoint the robot link actually sent (after its limiter) for this step's
+        output: the controller's robot-state estimate follows what the robot was told."""
+        self.controller.note_sent(setpoint.t_s, setpoint.as_array())
+
     def request_overlay(self) -> None:
         """Draw the vision overlay on the next frame (``vision.last_overlay()``)."""
         self._overlay_wanted = True

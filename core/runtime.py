@@ -411,7 +411,8 @@ class RigRuntime:
         faults = list(step.telemetry.faults)
         if step.setpoint is not None and not self._estopped:
             try:
-                self.link.send_setpoint(step.setpoint)
+                sent = self.link.send_setpoint(step.setpoint)
+                self.loop.note_sent(sent)
             except Exception as err:
                 faults.append(f"can: setpoint: {err}")
         if step.hit is not None and not self._estopped:

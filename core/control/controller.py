@@ -21,6 +21,10 @@ Modes (SPEC section 5):
                     C)^-1 (impact - park) -- an uncertain early estimate moves the paddle
                     part of the way (the seed predictors' covariances are not calibrated
                     for this and go straight through).
+                    With ``control.arrival_shaping`` the setpoint leads the target so that the
+                    robot, as ``robot_model`` believes it moves, is on it at the predicted
+                    impact time (``core.control.arrival``): more when little time is left,
+                    less where the under-damped robot would overshoot.
                     The hit command is timed from the predicted impact time and the stroke
                     latency (``core.control.hit``).
                     After the predicted impact has passed the paddle returns to park.
@@ -40,7 +44,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.config import RigConfig, WorkspaceConfig
+from core.control.arrival import ArrivalPlanner
 from core.control.hit import HitTimer
+from core.control.limits import SetpointLimiter
 from core.control.robot_pid import RobotPID
 from core.control.tracking import TrackingPD
 from core.frames import HitCommand, Impact
@@ -110,6 +116,13 @@ class Controller:
         self._last_seen_s: float | None = None
         self._last_impact: Impact | None = None
         self._ident: IdentificationHook | None = None
+        c = cfg.control
+        # the planner steps the same limiter arithmetic as the robot link (its own instance:
+        # a model of what the link will do with the setpoints, not the link's state)
+        self.arrival = ArrivalPlanner(cfg.robot_model, max_gain=c.arrival_max_gain,
+                                      feedback_gain=c.arrival_feedback_gain,
+                                      limiter=SetpointLimiter(cfg.workspace),
+                                      frame_period_s=cfg.camera.frame_period_s)
 
     # ------------------------------------------------------------------ mode handling
     @property
@@ -142,6 +155,7 @@ class Controller:
             self._last_impact = None
         if inp.ball_seen:
             self._last_seen_s = inp.now_s
+        self.arrival.update(inp.now_s, inp.robot_xyz)
         mode = self._mode
         if mode == Mode.IDLE:
             target = self.park
@@ -157,14 +171,23 @@ class Controller:
         target = clamp_to_workspace(target, self.ws)
         self._target = target
         setpoint = target
-        if (mode == Mode.IDLE or mode in PREDICTION_MODES) and self.cfg.control.impact_through_pid:
+        c = self.cfg.control
+        if (mode == Mode.IDLE or mode in PREDICTION_MODES) and c.impact_through_pid:
             setpoint = self._pid(target, inp.robot_xyz)
+        elif mode in PREDICTION_MODES and c.arrival_shaping and self._last_impact is not None:
+            setpoint = self.arrival.setpoint(target, self._last_impact.t_s, inp.now_s)
         setpoint = clamp_to_workspace(setpoint, self.ws)
         if self.limiter is not None:
             if self.limiter.position is None and inp.robot_xyz is not None:
                 self.limiter.reset(inp.robot_xyz, inp.now_s)  # bumpless first setpoint
             setpoint = self._limit(setpoint, inp.now_s)
+        self.arrival.note_sent(inp.now_s, setpoint)
         return ControlOutput(target_xyz=target, setpoint_xyz=setpoint, hit=hit)
+
+    def note_sent(self, t_s: float, setpoint_xyz: np.ndarray) -> None:
+        """The setpoint that actually went to the robot at t_s (after the link's limiter),
+        for the arrival planner's robot-state estimate."""
+        self.arrival.note_sent(t_s, setpoint_xyz)
 
     def _pid(self, target: np.ndarray, robot_xyz: np.ndarray | None) -> np.ndarray:
         """Robot position PID on the fed-back position (bumpless after a mode switch)."""

@@ -74,7 +74,7 @@ class SetpointLimiter:
                                         self._lo_l, self._hi_l, strict=True))
 
     # ------------------------------------------------------------------ limiting
-    def _axis(self, x0: float, v0: float, target: float, lo: float, hi: float,
+    def step_axis(self, x0: float, v0: float, target: float, lo: float, hi: float,
               dt: float) -> float:
         """One axis of the limited step (module docstring); returns x1. Plain floats: this
         runs for every setpoint sent and numpy's per-call overhead dominates 3-vectors."""
@@ -103,7 +103,7 @@ class SetpointLimiter:
 
     def _step(self, x0: list[float], v0: list[float], target: list[float],
               dt: float) -> tuple[list[float], list[float]]:
-        x1 = [self._axis(x0[i], v0[i], target[i], self._lo_l[i], self._hi_l[i], dt)
+        x1 = [self.step_axis(x0[i], v0[i], target[i], self._lo_l[i], self._hi_l[i], dt)
               for i in range(3)]
         return x1, [(x1[i] - x0[i]) / dt for i in range(3)]
 

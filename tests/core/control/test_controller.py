@@ -89,11 +89,12 @@ def test_clamped_setpoint_never_leaves_the_workspace(x, z, t):
 
 
 def test_impact_is_the_setpoint_or_goes_through_the_robot_pid(rig):
+    rig.control.arrival_shaping = False  # (the arrival lead: tests/core/control/test_arrival)
     c = Controller(rig)
     c.set_mode(Mode.EKF)
     r = np.array(rig.workspace.park_xyz_m)
     out = c.step(ControlInput(now_s=0.1, robot_xyz=r, impact=Impact(0.3, 0.1, 1.0)))
-    assert np.allclose(out.setpoint_xyz, [0.3, 0.0, 0.1])  # default: SPEC 4, direct
+    assert np.allclose(out.setpoint_xyz, [0.3, 0.0, 0.1])  # SPEC 4, direct
     cfg = rig.model_copy(deep=True)
     cfg.control.impact_through_pid = True
     c = Controller(cfg)

@@ -1,0 +1,226 @@
+"""Arrival-timed setpoints: the setpoint that puts the robot on the target at the impact time.
+
+Robot model (the product's belief, ``robot_model``): per axis a second-order planner behind a
+transport delay d = plant_delay_s,
+
+    r'' = wn^2 (u(t - d) - r) - 2 zeta wn r'
+
+With the input held at u over an interval tau, the state s = (r, r') moves as
+
+    s(tau) = Phi(tau) (s0 - (u, 0)) + (u, 0),   Phi(tau) = exp(A tau),
+    A = [[0, 1], [-wn^2, -2 zeta wn]]
+
+(closed form below, any zeta). ``ArrivalPlanner`` keeps an estimate of s, driven by the
+setpoints actually sent and pulled toward the fed-back position, and the inputs still in the
+delay pipe. Holding a new setpoint u from now on (it acts from now + d), the position at the
+impact time t* is affine in u:
+
+    r(t*) = a + b u,   a = [Phi(tau) s1]_0,  b = 1 - Phi_00(tau),  tau = t* - now - d
+
+with s1 the state at now + d (the pipe's inputs applied). The setpoint that arrives on the
+target x* at t* is u = (x* - a) / b, written as target + lead,
+
+    u = x* + (x* - r_hold) / b,   r_hold = a + b x*  (where a plain setpoint x* would be)
+
+With little time left (b small: the robot can no longer get there) the lead is capped at
+|u - x*| <= max_gain |x* - r_hold|; with time to spare (b ~ 1 once the overshoot has died
+out) u ~ x*; near the under-damped robot's peak time (b > 1) u falls short of the target.
+
+The setpoints go through the safety limiter (velocity and acceleration bounds), which turns
+a jump to u into a ramp -- and a lead, once given, cannot be taken back at once. So the linear
+u is only the first guess: r(t*) is then computed by stepping the limiter (``limiter``, the
+same ``SetpointLimiter`` arithmetic as the robot link's) and the model frame by frame from
+the last sent setpoint, and u is corrected by the secant method (at most ``SOLVE_ITERATIONS``
+simulations per axis, stopping within ``SOLVE_TOL_M``). The controller re-solves it every
+frame (receding horizon), so new predictions are taken up as they come.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from core.config import RobotModelConfig
+from core.control.limits import SetpointLimiter
+
+#: How many sent setpoints are kept (the delay pipe needs only those of the last d).
+_SENT_KEPT = 64
+#: Simulations per axis for the limiter-aware solve, and its tolerance on r(t*) (m).
+SOLVE_ITERATIONS = 4
+SOLVE_TOL_M = 0.002
+
+
+def transition(wn_rad_s: float, zeta: float, tau_s: float) -> np.ndarray:
+    """Phi(tau) = exp(A tau), A = [[0, 1], [-wn^2, -2 zeta wn]] (2x2), in closed form:
+
+        exp(A t) = e^(sigma t) (C(t) I + S(t) (A - sigma I)),   sigma = -zeta wn,
+        q^2 = sigma^2 - wn^2:  C = cos(nu t), S = sin(nu t) / nu  (q^2 = -nu^2 < 0)
+                               C = cosh(q t), S = sinh(q t) / q    (q^2 > 0)
+                               C = 1, S = t                        (q^2 = 0)
+    """
+    w2 = wn_rad_s * wn_rad_s
+    sigma = -zeta * wn_rad_s
+    q2 = sigma * sigma - w2
+    if q2 < -1e-12 * w2:
+        nu = math.sqrt(-q2)
+        c, s = math.cos(nu * tau_s), math.sin(nu * tau_s) / nu
+    elif q2 > 1e-12 * w2:
+        q = math.sqrt(q2)
+        c, s = math.cosh(q * tau_s), math.sinh(q * tau_s) / q
+    else:
+        c, s = 1.0, tau_s
+    e = math.exp(sigma * tau_s)
+    zw = zeta * wn_rad_s
+    return e * np.array([[c + s * zw, s], [-s * w2, c - s * zw]])
+
+
+class ArrivalPlanner:
+    """Robot-state estimate + arrival-timed setpoint for the lateral axes (x, z)."""
+
+    def __init__(self, model: RobotModelConfig, max_gain: float = 1.5,
+                 feedback_gain: float = 0.3, limiter: SetpointLimiter | None = None,
+                 frame_period_s: float = 0.02) -> None:
+        if max_gain < 1.0:
+            raise ValueError(f"arrival max_gain must be >= 1, got {max_gain}")
+        if not 0.0 <= feedback_gain <= 1.0:
+            raise ValueError(f"arrival feedback_gain must be in [0, 1], got {feedback_gain}")
+        self.wn = 2.0 * math.pi * model.plant_wn_hz
+        self.zeta = model.plant_zeta
+        self.delay_s = model.plant_delay_s
+        self.b_min = 1.0 / max_gain
+        self.feedback_gain = feedback_gain
+        self.limiter = limiter
+        self.frame_period_s = float(frame_period_s)
+        self._phi_frame = transition(self.wn, self.zeta, self.frame_period_s)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the state (the next feedback starts it again, at rest)."""
+        self._t: float | None = None
+        self._s = np.zeros((2, 3))  # rows: position, velocity; columns x, y, z
+        self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=_SENT_KEPT)
+
+    @property
+    def started(self) -> bool:
+        return self._t is not None
+
+    def _input_at(self, t: float) -> np.ndarray:
+        """The input acting at t: the newest setpoint sent at or before t - d."""
+        u = None
+        for ts, xyz in self._sent:
+            if ts <= t - self.delay_s + 1e-12:
+                u = xyz
+            else:
+                break
+        return self._s[0] if u is None else u
+
+    def _breaks(self, t0: float, t1: float) -> list[float]:
+        """Times in (t0, t1) at which the acting input changes."""
+        d = self.delay_s
+        return [ts + d for ts, _ in self._sent if t0 < ts + d < t1]
+
+    def _propagate(self, s: np.ndarray, t0: float, t1: float) -> np.ndarray:
+        """The state at t1 from s at t0 under the inputs already sent."""
+        out = s
+        ta = t0
+        for tb in [*self._breaks(t0, t1), t1]:
+            if tb > ta:
+                u = self._input_at(ta)
+                phi = transition(self.wn, self.zeta, tb - ta)
+                pos = out[0] - u
+                out = np.vstack([phi[0, 0] * pos + phi[0, 1] * out[1] + u,
+                                 phi[1, 0] * pos + phi[1, 1] * out[1]])
+                ta = tb
+        return out
+
+    def update(self, now_s: float, feedback_xyz: np.ndarray | None) -> None:
+        """Advance the estimate to now and pull its position toward the fed-back one."""
+        if self._t is None:
+            if feedback_xyz is None:
+                return
+            self._s = np.vstack([np.asarray(feedback_xyz, dtype=np.float64), np.zeros(3)])
+            self._t = now_s
+            return
+        if now_s > self._t:
+            self._s = self._propagate(self._s, self._t, now_s)
+            self._t = now_s
+        if feedback_xyz is not None:
+            self._s[0] += self.feedback_gain * (np.asarray(feedback_xyz) - self._s[0])
+
+    def note_sent(self, t_s: float, xyz: np.ndarray) -> None:
+        """Record a setpoint that went to the robot (the newest per time replaces its own)."""
+        xyz = np.asarray(xyz, dtype=np.float64).copy()
+        if self._sent and abs(self._sent[-1][0] - t_s) < 1e-9:
+            self._sent[-1] = (t_s, xyz)
+        elif not self._sent or t_s > self._sent[-1][0]:
+            self._sent.append((t_s, xyz))
+        # only the input acting at now - d and the pipe after it are ever looked up
+        while len(self._sent) > 1 and self._sent[1][0] <= t_s - self.delay_s - 0.1:
+            self._sent.popleft()
+
+    def setpoint(self, target_xyz: np.ndarray, t_impact_s: float, now_s: float) -> np.ndarray:
+        """Target + lead on x and z (y as given) so that the model arrives at t_impact_s;
+        the target itself when the planner has no state or the impact is inside the delay."""
+        target = np.asarray(target_xyz, dtype=np.float64)
+        tau = t_impact_s - now_s - self.delay_s
+        if self._t is None or tau <= 0 or not math.isfinite(tau):
+            return target.copy()
+        s1 = self._propagate(self._s, now_s, now_s + self.delay_s)
+        phi = transition(self.wn, self.zeta, tau)
+        b = 1.0 - phi[0, 0]
+        # r_hold = a + b x*, with a = Phi00 r1 + Phi01 v1
+        r_hold = phi[0, 0] * s1[0] + phi[0, 1] * s1[1] + b * target
+        out = target.copy()
+        lead = (target - r_hold) / max(b, self.b_min)
+        for ax in (0, 2):
+            u = float(target[ax] + lead[ax])
+            if self.limiter is not None and len(self._sent) >= 2:
+                cap = (1.0 / self.b_min) * abs(float(target[ax] - r_hold[ax]))
+                u = self._solve_limited(ax, float(target[ax]), u, b, s1[:, ax], tau, cap)
+            out[ax] = u
+        return out
+
+    def _solve_limited(self, ax: int, x_star: float, u0: float, b_lin: float,
+                       s1: np.ndarray, tau: float, cap: float) -> float:
+        """The u whose limited setpoint ramp puts r(t*) on x_star (secant from u0)."""
+        lo, hi = float(self.limiter.lo[ax]), float(self.limiter.hi[ax])
+        lo_u, hi_u = max(lo, x_star - cap), min(hi, x_star + cap)
+
+        def clip(u: float) -> float:
+            return min(max(u, lo_u), hi_u)
+
+        u_prev = clip(u0)
+        f_prev = self._arrival(ax, u_prev, s1, tau) - x_star
+        if abs(f_prev) < SOLVE_TOL_M:
+            return u_prev
+        u = clip(u_prev - f_prev / max(b_lin, self.b_min))
+        for _ in range(SOLVE_ITERATIONS - 1):
+            if u == u_prev:
+                break
+            f = self._arrival(ax, u, s1, tau) - x_star
+            if abs(f) < SOLVE_TOL_M or f == f_prev:
+                break
+            u, u_prev, f_prev = clip(u - f * (u - u_prev) / (f - f_prev)), u, f
+        return u
+
+    def _arrival(self, ax: int, u: float, s1: np.ndarray, tau: float) -> float:
+        """r(t*) on one axis when u is requested every frame from now on: the limiter steps
+        from the last sent setpoint (and its velocity), each step acting a delay later."""
+        (t_a, x_a), (t_b, x_b) = self._sent[-2], self._sent[-1]
+        dt = self.frame_period_s
+        sp, v_sp = float(x_b[ax]), (float(x_b[ax]) - float(x_a[ax])) / max(t_b - t_a, 1e-6)
+        lo, hi = float(self.limiter.lo[ax]), float(self.limiter.hi[ax])
+        (p00, p01), (p10, p11) = self._phi_frame.tolist()
+        r, v = float(s1[0]), float(s1[1])
+        left = tau
+        while left > 1e-9:
+            sp_new = self.limiter.step_axis(sp, v_sp, u, lo, hi, dt)
+            v_sp, sp = (sp_new - sp) / dt, sp_new
+            if left < dt:
+                (p00, p01), (p10, p11) = transition(self.wn, self.zeta, left).tolist()
+            e = r - sp
+            r, v = p00 * e + p01 * v + sp, p10 * e + p11 * v
+            left -= dt
+        return r
