@@ -462,17 +462,22 @@ class ControlConfig(_Model):
     # ekf mode: prior spread of impact points about the park position (x, z), m;
     # the target is the posterior mean park + S0 (S0 + C)^-1 (impact - park) with the
     # impact's covariance C (an uncertain early prediction moves the paddle part way);
-    # 0 = off (the impact as it is). Defaults: of the order of the workspace half-extent
-    # (x +-0.75 m, z -0.10..0.60 m about park z = 0.20); the truth (oracle) has no C, so it
-    # is unaffected
-    impact_prior_sigma_x_m: NonNeg = 0.5
-    impact_prior_sigma_z_m: NonNeg = 0.4
+    # 0 = off (the impact as it is), the default: with the arrival-timed setpoint below the
+    # shrinkage costs hits (300 sim shots, seed 1 / 2: 161 / 154 hits off, 157 / 152 with
+    # 0.5 / 0.4 m), and the EKF's impact covariance is conservative (the error is a median
+    # 0.14-0.28 sigma on the sim shots, 0.14-0.33 sigma on the recorded ones), so it
+    # shrinks too much. The truth (oracle) has no C, so it is unaffected either way
+    impact_prior_sigma_x_m: NonNeg = 0.0
+    impact_prior_sigma_z_m: NonNeg = 0.0
     # prediction modes: lead the setpoint so that the robot (as ``robot_model`` believes it
     # moves) is on the target at the predicted impact time (core.control.arrival), instead of
     # setpoint = target; the lead is capped at max_gain x the remaining distance
     arrival_shaping: bool = True
     arrival_max_gain: Annotated[float, Field(ge=1, le=20)] = 1.5
     arrival_feedback_gain: Annotated[float, Field(ge=0, le=1)] = 0.3
+    # ... on the target on average over t* - w, t*, t* + w: the impact time is uncertain by
+    # tens of ms, and the robot should not still be on its way at an early impact
+    arrival_window_s: Annotated[float, Field(ge=0, lt=1)] = 0.04
     pid_p: Pos = 1.0
     pid_i_hz: Pos = 0.45
     pid_d_hz: Pos = 0.75

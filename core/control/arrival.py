@@ -31,8 +31,11 @@ a jump to u into a ramp -- and a lead, once given, cannot be taken back at once.
 u is only the first guess: r(t*) is then computed by stepping the limiter (``limiter``, the
 same ``SetpointLimiter`` arithmetic as the robot link's) and the model frame by frame from
 the last sent setpoint, and u is corrected by the secant method (at most ``SOLVE_ITERATIONS``
-simulations per axis, stopping within ``SOLVE_TOL_M``). The controller re-solves it every
-frame (receding horizon), so new predictions are taken up as they come.
+simulations per axis, stopping within ``SOLVE_TOL_M``). What is solved for is the mean of r
+over t* - w, t*, t* + w (``window_s``) rather than r(t*) alone: the predicted impact time is
+uncertain by tens of milliseconds, and an early ball should not find the robot still on
+its way. The controller re-solves it every frame (receding horizon), so new predictions are
+taken up as they come.
 """
 
 from __future__ import annotations
@@ -60,20 +63,27 @@ def transition(wn_rad_s: float, zeta: float, tau_s: float) -> np.ndarray:
                                C = cosh(q t), S = sinh(q t) / q    (q^2 > 0)
                                C = 1, S = t                        (q^2 = 0)
     """
-    w2 = wn_rad_s * wn_rad_s
-    sigma = -zeta * wn_rad_s
+    p00, p01, p10, p11 = _phi(wn_rad_s, zeta, tau_s)
+    return np.array([[p00, p01], [p10, p11]])
+
+
+def _phi(wn: float, zeta: float, tau: float) -> tuple[float, float, float, float]:
+    """The entries (00, 01, 10, 11) of ``transition`` as plain floats (the planner's inner
+    loop: numpy's per-call cost dominates 2x2 matrices)."""
+    w2 = wn * wn
+    sigma = -zeta * wn
     q2 = sigma * sigma - w2
     if q2 < -1e-12 * w2:
         nu = math.sqrt(-q2)
-        c, s = math.cos(nu * tau_s), math.sin(nu * tau_s) / nu
+        c, s = math.cos(nu * tau), math.sin(nu * tau) / nu
     elif q2 > 1e-12 * w2:
         q = math.sqrt(q2)
-        c, s = math.cosh(q * tau_s), math.sinh(q * tau_s) / q
+        c, s = math.cosh(q * tau), math.sinh(q * tau) / q
     else:
-        c, s = 1.0, tau_s
-    e = math.exp(sigma * tau_s)
-    zw = zeta * wn_rad_s
-    return e * np.array([[c + s * zw, s], [-s * w2, c - s * zw]])
+        c, s = 1.0, tau
+    e = math.exp(sigma * tau)
+    zw = zeta * wn
+    return e * (c + s * zw), e * s, -e * s * w2, e * (c - s * zw)
 
 
 class ArrivalPlanner:
@@ -81,7 +91,7 @@ class ArrivalPlanner:
 
     def __init__(self, model: RobotModelConfig, max_gain: float = 1.5,
                  feedback_gain: float = 0.3, limiter: SetpointLimiter | None = None,
-                 frame_period_s: float = 0.02) -> None:
+                 frame_period_s: float = 0.02, window_s: float = 0.04) -> None:
         if max_gain < 1.0:
             raise ValueError(f"arrival max_gain must be >= 1, got {max_gain}")
         if not 0.0 <= feedback_gain <= 1.0:
@@ -93,7 +103,10 @@ class ArrivalPlanner:
         self.feedback_gain = feedback_gain
         self.limiter = limiter
         self.frame_period_s = float(frame_period_s)
-        self._phi_frame = transition(self.wn, self.zeta, self.frame_period_s)
+        if not 0.0 <= window_s < 1.0:
+            raise ValueError(f"arrival window_s must be in [0, 1) s, got {window_s}")
+        self.window_s = float(window_s)
+        self._phi_frame = _phi(self.wn, self.zeta, self.frame_period_s)
         self.reset()
 
     def reset(self) -> None:
@@ -206,21 +219,26 @@ class ArrivalPlanner:
         return u
 
     def _arrival(self, ax: int, u: float, s1: np.ndarray, tau: float) -> float:
-        """r(t*) on one axis when u is requested every frame from now on: the limiter steps
-        from the last sent setpoint (and its velocity), each step acting a delay later."""
+        """Mean r over the arrival window {t* - w, t*, t* + w} (the samples after now + d) on
+        one axis when u is requested every frame from now on: the limiter steps from the
+        last sent setpoint (and its velocity), each step acting a delay later."""
         (t_a, x_a), (t_b, x_b) = self._sent[-2], self._sent[-1]
         dt = self.frame_period_s
         sp, v_sp = float(x_b[ax]), (float(x_b[ax]) - float(x_a[ax])) / max(t_b - t_a, 1e-6)
         lo, hi = float(self.limiter.lo[ax]), float(self.limiter.hi[ax])
-        (p00, p01), (p10, p11) = self._phi_frame.tolist()
+        p00, p01, p10, p11 = self._phi_frame
+        w = self.window_s
+        samples = [t for t in (tau - w, tau, tau + w) if t > 0] if w > 0 else [tau]
         r, v = float(s1[0]), float(s1[1])
-        left = tau
-        while left > 1e-9:
+        t0, acc, k = 0.0, 0.0, 0
+        while k < len(samples):
             sp_new = self.limiter.step_axis(sp, v_sp, u, lo, hi, dt)
             v_sp, sp = (sp_new - sp) / dt, sp_new
-            if left < dt:
-                (p00, p01), (p10, p11) = transition(self.wn, self.zeta, left).tolist()
             e = r - sp
+            while k < len(samples) and samples[k] <= t0 + dt:  # a sample inside this step
+                q00, q01, _, _ = _phi(self.wn, self.zeta, samples[k] - t0)
+                acc += q00 * e + q01 * v + sp
+                k += 1
             r, v = p00 * e + p01 * v + sp, p10 * e + p11 * v
-            left -= dt
-        return r
+            t0 += dt
+        return acc / len(samples)

@@ -122,7 +122,8 @@ class Controller:
         self.arrival = ArrivalPlanner(cfg.robot_model, max_gain=c.arrival_max_gain,
                                       feedback_gain=c.arrival_feedback_gain,
                                       limiter=SetpointLimiter(cfg.workspace),
-                                      frame_period_s=cfg.camera.frame_period_s)
+                                      frame_period_s=cfg.camera.frame_period_s,
+                                      window_s=c.arrival_window_s)
 
     # ------------------------------------------------------------------ mode handling
     @property

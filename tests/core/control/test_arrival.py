@@ -118,3 +118,5 @@ def test_a_bad_gain_is_refused():
         ArrivalPlanner(RobotModelConfig(), max_gain=0.5)
     with pytest.raises(ValueError, match="feedback_gain"):
         ArrivalPlanner(RobotModelConfig(), feedback_gain=1.5)
+    with pytest.raises(ValueError, match="window_s"):
+        ArrivalPlanner(RobotModelConfig(), window_s=-0.01)
