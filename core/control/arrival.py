@@ -51,8 +51,8 @@ from core.control.limits import SetpointLimiter
 #: How many sent setpoints are kept (the delay pipe needs only those of the last d).
 _SENT_KEPT = 64
 #: Simulations per axis for the limiter-aware solve, and its tolerance on r(t*) (m).
-SOLVE_ITERATIONS = 4
-SOLVE_TOL_M = 0.002
+SOLVE_ITERATIONS = 3
+SOLVE_TOL_M = 0.005
 
 
 def transition(wn_rad_s: float, zeta: float, tau_s: float) -> np.ndarray:
@@ -113,21 +113,22 @@ class ArrivalPlanner:
         """Forget the state (the next feedback starts it again, at rest)."""
         self._t: float | None = None
         self._s = np.zeros((2, 3))  # rows: position, velocity; columns x, y, z
-        self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=_SENT_KEPT)
+        self._sent: deque[tuple[float, list[float]]] = deque(maxlen=_SENT_KEPT)
 
     @property
     def started(self) -> bool:
         return self._t is not None
 
-    def _input_at(self, t: float) -> np.ndarray:
-        """The input acting at t: the newest setpoint sent at or before t - d."""
+    def _input_at(self, t: float, hold: list[float]) -> list[float]:
+        """The input acting at t: the newest setpoint sent at or before t - d (``hold``,
+        the position, before any)."""
         u = None
         for ts, xyz in self._sent:
             if ts <= t - self.delay_s + 1e-12:
                 u = xyz
             else:
                 break
-        return self._s[0] if u is None else u
+        return hold if u is None else u
 
     def _breaks(self, t0: float, t1: float) -> list[float]:
         """Times in (t0, t1) at which the acting input changes."""
@@ -135,18 +136,20 @@ class ArrivalPlanner:
         return [ts + d for ts, _ in self._sent if t0 < ts + d < t1]
 
     def _propagate(self, s: np.ndarray, t0: float, t1: float) -> np.ndarray:
-        """The state at t1 from s at t0 under the inputs already sent."""
-        out = s
+        """The state at t1 from s at t0 under the inputs already sent (plain floats per
+        axis: s = Phi (s - (u, 0)) + (u, 0) per constant-input segment)."""
+        (r, v) = s.tolist()
+        hold = list(r)
         ta = t0
         for tb in [*self._breaks(t0, t1), t1]:
             if tb > ta:
-                u = self._input_at(ta)
-                phi = transition(self.wn, self.zeta, tb - ta)
-                pos = out[0] - u
-                out = np.vstack([phi[0, 0] * pos + phi[0, 1] * out[1] + u,
-                                 phi[1, 0] * pos + phi[1, 1] * out[1]])
+                u = self._input_at(ta, hold)
+                p00, p01, p10, p11 = _phi(self.wn, self.zeta, tb - ta)
+                e = [r[i] - u[i] for i in range(3)]
+                r = [p00 * e[i] + p01 * v[i] + u[i] for i in range(3)]
+                v = [p10 * e[i] + p11 * v[i] for i in range(3)]
                 ta = tb
-        return out
+        return np.array([r, v])
 
     def update(self, now_s: float, feedback_xyz: np.ndarray | None) -> None:
         """Advance the estimate to now and pull its position toward the fed-back one."""
@@ -164,7 +167,7 @@ class ArrivalPlanner:
 
     def note_sent(self, t_s: float, xyz: np.ndarray) -> None:
         """Record a setpoint that went to the robot (the newest per time replaces its own)."""
-        xyz = np.asarray(xyz, dtype=np.float64).copy()
+        xyz = [float(c) for c in np.asarray(xyz, dtype=np.float64).reshape(3)]
         if self._sent and abs(self._sent[-1][0] - t_s) < 1e-9:
             self._sent[-1] = (t_s, xyz)
         elif not self._sent or t_s > self._sent[-1][0]:

@@ -62,6 +62,31 @@ def test_sim_time_run_produces_telemetry_hit_and_status(rig, shot):
     assert rt.sent_hits  # the hit command went out
 
 
+def test_the_controller_learns_what_the_link_sent(rig, shot):
+    """The arrival planner's robot-state estimate is driven by the setpoints the robot link
+    actually sent (after its limiter), not by what the controller asked for."""
+    world = _world(rig, shot)
+    rt = RigRuntime(rig, realtime=False, seed=3, world=world, mode=Mode.EKF)
+    sent, noted = [], []
+    with rt:  # (the link exists once started)
+        send = rt.link.send_setpoint
+
+        def spy_send(sp):
+            out = send(sp)
+            sent.append(out)
+            return out
+
+        rt.link.send_setpoint = spy_send
+        note = rt.loop.note_sent
+        rt.loop.note_sent = lambda sp: (noted.append(sp), note(sp))
+        rt.advance(world.balls[0].crossing.t_s + 0.1)
+    step_sent = [s for s in sent if any(s is n for n in noted)]
+    assert len(noted) > 30 and len(step_sent) == len(noted)
+    t_last, xyz_last = rt.loop.controller.arrival._sent[-1]
+    assert t_last == pytest.approx(noted[-1].t_s)
+    assert np.allclose(xyz_last, noted[-1].as_array())
+
+
 def test_sim_time_is_deterministic_for_a_seed(rig, shot):
     _, a = _run(rig, shot, Mode.KALMAN, seed=4)
     _, b = _run(rig, shot, Mode.KALMAN, seed=4)
