@@ -51,8 +51,8 @@ from core.control.limits import SetpointLimiter
 #: How many sent setpoints are kept (the delay pipe needs only those of the last d).
 _SENT_KEPT = 64
 #: Simulations per axis for the limiter-aware solve, and its tolerance on r(t*) (m).
-SOLVE_ITERATIONS = 3
-SOLVE_TOL_M = 0.005
+SOLVE_ITERATIONS = 4
+SOLVE_TOL_M = 0.002
 
 
 def transition(wn_rad_s: float, zeta: float, tau_s: float) -> np.ndarray:
