@@ -240,8 +240,6 @@ def first_focus_time(cfg: RigConfig, track, seed: int = 0,
 def oracle_track(cfg: RigConfig, track, seed: int = 0,
                  worker: _Worker | None = None) -> OracleResult:
     """Could the robot reach the true impact, knowing it from the first focused image?"""
-    from core.sim.robot import RobotModel
-
     _world, cross, _ = _world_for(cfg, track)
     reachable = cross is not None and in_workspace_xz(cross.x_m, cross.z_m, cfg.workspace)
     if cross is None:
@@ -252,24 +250,32 @@ def oracle_track(cfg: RigConfig, track, seed: int = 0,
     out = OracleResult(int(track.track_id), reachable, False, t_focus, parked_hit=parked)
     if t_focus is None or not reachable:
         return out
+    p = drive_to_known_impact(cfg, Impact(cross.x_m, cross.z_m, cross.t_s), t_focus)
+    out.dx_m, out.dz_m = float(p[0] - cross.x_m), float(p[2] - cross.z_m)
+    out.reached = max(abs(out.dx_m), abs(out.dz_m)) <= cfg.paddle.half_size_m
+    return out
+
+
+def drive_to_known_impact(cfg: RigConfig, impact: Impact, t_from_s: float) -> np.ndarray:
+    """The paddle position at ``impact.t_s`` when the controller (prediction mode, with the
+    safety limiter) is told the impact on every frame from ``t_from_s`` on and drives the
+    simulated robot directly (the oracle's run)."""
+    from core.sim.robot import RobotModel
+
     model = RobotModel(cfg)
     ctl = Controller(cfg, limiter=_limiter(cfg))
     ctl.set_mode(Mode.EKF)
     period = cfg.camera.frame_period_s
-    truth = Impact(cross.x_m, cross.z_m, cross.t_s)
-    k = math.ceil(t_focus / period - 1e-9)
-    while k * period < cross.t_s:
+    k = math.ceil(t_from_s / period - 1e-9)
+    while k * period < impact.t_s:
         t = k * period
         model.advance(t)
-        o = ctl.step(ControlInput(now_s=t, robot_xyz=model.feedback_xyz, impact=truth,
+        o = ctl.step(ControlInput(now_s=t, robot_xyz=model.feedback_xyz, impact=impact,
                                   ball_seen=True))
         model.command(o.setpoint_xyz, t)
         k += 1
-    model.advance(cross.t_s)
-    p = model.paddle_at(cross.t_s)
-    out.dx_m, out.dz_m = float(p[0] - cross.x_m), float(p[2] - cross.z_m)
-    out.reached = max(abs(out.dx_m), abs(out.dz_m)) <= cfg.paddle.half_size_m
-    return out
+    model.advance(impact.t_s)
+    return model.paddle_at(impact.t_s)
 
 
 def _limiter(cfg: RigConfig):

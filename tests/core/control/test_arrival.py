@@ -11,7 +11,7 @@ import scipy.linalg
 from core.config import RigConfig, RobotModelConfig
 from core.control.arrival import ArrivalPlanner, transition
 from core.control.controller import ControlInput, Controller
-from core.control.limits import SetpointLimiter
+from core.eval import drive_to_known_impact
 from core.frames import Impact
 from core.sim.robot import RobotModel
 from core.telemetry import Mode
@@ -48,22 +48,11 @@ def test_the_estimate_follows_the_simulated_robot():
 
 
 def _paddle_error_at_impact(cfg: RigConfig, time_to_go_s: float, target=(0.3, 0.45)):
-    """Oracle-like run: the true impact known from t = 0.5 s, the Controller with the safety
-    limiter driving the simulated robot; max(|dx|, |dz|) of the paddle at the impact time."""
-    robot = RobotModel(cfg)
-    ctl = Controller(cfg, limiter=SetpointLimiter(cfg.workspace))
-    ctl.set_mode(Mode.EKF)
+    """Oracle run (``core.eval.drive_to_known_impact``): the true impact known from t = 0.5 s,
+    the Controller with the safety limiter driving the simulated robot; max(|dx|, |dz|) of
+    the paddle at the impact time."""
     imp = Impact(target[0], target[1], 0.5 + time_to_go_s)
-    k = 25
-    while 0.02 * k < imp.t_s:
-        t = 0.02 * k
-        robot.advance(t)
-        out = ctl.step(ControlInput(now_s=t, robot_xyz=robot.feedback_xyz, impact=imp,
-                                    ball_seen=True))
-        robot.command(out.setpoint_xyz, t)
-        k += 1
-    robot.advance(imp.t_s)
-    p = robot.paddle_at(imp.t_s)
+    p = drive_to_known_impact(cfg, imp, 0.5)
     return max(abs(p[0] - imp.x_m), abs(p[2] - imp.z_m))
 
 
