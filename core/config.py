@@ -236,7 +236,9 @@ class RobotModelConfig(_Model):
     physical robot: on the sim rig, the simulator's truth). Set by applying an identified
     model (``core.ident.report.proposals``; versioned by ``app.calib_store.RobotModelStore``)
     and used as "the model" the identification compares with (``core.ident.report``:
-    model curves and tracking margins). Same meaning as the ``robot`` fields of the same
+    model curves and tracking margins), by the controller's arrival-timed setpoints
+    (``core.control.arrival``: wn, zeta, delay) and by the predictor's camera-rod filter
+    (rod_*). Same meaning as the ``robot`` fields of the same
     name: H_robot = second order (plant_wn_hz, plant_zeta) with delay plant_delay_s (the
     step-measured delay; a white-noise identification at the camera rate sees it plus half
     a camera period), the camera rod a resonance (rod_resonance_hz, rod_zeta). Defaults
