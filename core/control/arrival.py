@@ -50,7 +50,8 @@ from core.control.limits import SetpointLimiter
 
 #: How many sent setpoints are kept (the delay pipe needs only those of the last d).
 _SENT_KEPT = 64
-#: Simulations per axis for the limiter-aware solve, and its tolerance on r(t*) (m).
+#: Simulations per axis for the limiter-aware solve, and its tolerance on the window's
+#: mean position (m).
 SOLVE_ITERATIONS = 4
 SOLVE_TOL_M = 0.002
 
@@ -200,7 +201,8 @@ class ArrivalPlanner:
 
     def _solve_limited(self, ax: int, x_star: float, u0: float, b_lin: float,
                        s1: np.ndarray, tau: float, cap: float) -> float:
-        """The u whose limited setpoint ramp puts r(t*) on x_star (secant from u0)."""
+        """The u whose limited setpoint ramp puts the window's mean r on x_star (secant from
+        u0, u kept inside the workspace and the lead cap)."""
         lo, hi = float(self.limiter.lo[ax]), float(self.limiter.hi[ax])
         lo_u, hi_u = max(lo, x_star - cap), min(hi, x_star + cap)
 
