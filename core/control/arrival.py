@@ -116,10 +116,6 @@ class ArrivalPlanner:
         self._s = np.zeros((2, 3))  # rows: position, velocity; columns x, y, z
         self._sent: deque[tuple[float, list[float]]] = deque(maxlen=_SENT_KEPT)
 
-    @property
-    def started(self) -> bool:
-        return self._t is not None
-
     def _input_at(self, t: float, hold: list[float]) -> list[float]:
         """The input acting at t: the newest setpoint sent at or before t - d (``hold``,
         the position, before any)."""
