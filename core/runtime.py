@@ -401,9 +401,11 @@ class RigRuntime:
             return
         p = self.cfg.workspace.park_xyz_m
         try:
-            self.link.send_setpoint(Setpoint(p[0], p[1], p[2], t_s=now))
+            sent = self.link.send_setpoint(Setpoint(p[0], p[1], p[2], t_s=now))
         except Exception as err:
             self._faults.append(f"can: park: {err}")
+            return
+        self.loop.note_sent(sent)  # the controller's planner follows what the robot was told
 
     def _process(self, frame: Frame, now: float):
         t0 = time.perf_counter()

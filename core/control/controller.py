@@ -46,7 +46,7 @@ import numpy as np
 from core.config import RigConfig, WorkspaceConfig
 from core.control.arrival import ArrivalPlanner
 from core.control.hit import HitTimer
-from core.control.limits import SetpointLimiter
+from core.control.limits import SetpointLimiter, clamp_to_workspace
 from core.control.robot_pid import RobotPID
 from core.control.tracking import TrackingPD
 from core.frames import HitCommand, Impact
@@ -54,16 +54,6 @@ from core.telemetry import PREDICTION_MODES, Mode
 
 #: hook(now_s, robot_xyz | None, camera_err_xz | None) -> setpoint xyz (identification)
 IdentificationHook = Callable[[float, np.ndarray | None, np.ndarray | None], np.ndarray]
-
-
-def clamp_to_workspace(xyz: np.ndarray, ws: WorkspaceConfig) -> np.ndarray:
-    """The nearest point of the workspace box (robot frame, m); NaN is refused."""
-    p = np.asarray(xyz, dtype=np.float64)
-    if p.shape != (3,) or not np.all(np.isfinite(p)):
-        raise ValueError(f"setpoint must be 3 finite numbers, got {xyz!r}")
-    lo = np.array([ws.x_min_m, ws.y_min_m, ws.z_min_m])
-    hi = np.array([ws.x_max_m, ws.y_max_m, ws.z_max_m])
-    return np.minimum(np.maximum(p, lo), hi)
 
 
 def in_workspace_xz(x_m: float, z_m: float, ws: WorkspaceConfig) -> bool:

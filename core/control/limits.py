@@ -31,6 +31,19 @@ from core.config import WorkspaceConfig
 AXES = "xyz"
 
 
+def workspace_bounds(ws: WorkspaceConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) corners of the workspace box (robot frame, m)."""
+    return (np.array([ws.x_min_m, ws.y_min_m, ws.z_min_m], dtype=np.float64),
+            np.array([ws.x_max_m, ws.y_max_m, ws.z_max_m], dtype=np.float64))
+
+
+def clamp_to_workspace(xyz: np.ndarray, ws: WorkspaceConfig) -> np.ndarray:
+    """The nearest point of the workspace box; a NaN or infinite component is refused
+    (ValueError naming the axis)."""
+    lo, hi = workspace_bounds(ws)
+    return np.clip(SetpointLimiter.validate(xyz), lo, hi)
+
+
 class SetpointLimiter:
     """Workspace, rate and acceleration limits for position setpoints (robot frame, m).
 
@@ -41,8 +54,7 @@ class SetpointLimiter:
 
     def __init__(self, ws: WorkspaceConfig) -> None:
         self.ws = ws
-        self.lo = np.array([ws.x_min_m, ws.y_min_m, ws.z_min_m], dtype=np.float64)
-        self.hi = np.array([ws.x_max_m, ws.y_max_m, ws.z_max_m], dtype=np.float64)
+        self.lo, self.hi = workspace_bounds(ws)
         self._lo_l, self._hi_l = self.lo.tolist(), self.hi.tolist()
         self.v_max = float(ws.v_max_mps)
         self.a_max = float(ws.a_max_mps2)

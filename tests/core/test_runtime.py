@@ -87,6 +87,30 @@ def test_the_controller_learns_what_the_link_sent(rig, shot):
     assert np.allclose(xyz_last, noted[-1].as_array())
 
 
+def test_a_dropout_park_reaches_the_controllers_planner(rig, shot):
+    """The runtime parks the robot itself when the camera drops out; the controller's
+    robot-state estimate must learn those setpoints too, not only the loop's own."""
+    world = _world(rig, shot)
+    rt = RigRuntime(rig, realtime=False, seed=3, world=world, mode=Mode.EKF)
+    t_cross = world.balls[0].crossing.t_s
+    park = np.array(rig.workspace.park_xyz_m)
+    sent = []
+    with rt:
+        rt.advance(t_cross - 0.15)  # the robot is on its way to the ball
+        _t, before = rt.loop.controller.arrival._sent[-1]
+        assert np.hypot(*(before - park)[[0, 2]]) > 0.01
+        send = rt.link.send_setpoint
+        rt.link.send_setpoint = lambda sp: (sent.append((sp, send(sp))), sent[-1][1])[1]
+        rt.camera.inject_dropout(rt.clock.now() - 0.1, rt.clock.now() + 5.0)
+        rt.advance(rt.clock.now() + rig.camera.max_frame_age_s + 0.1)
+        assert rt._camera_state == "dropout"
+        t_last, xyz_last = rt.loop.controller.arrival._sent[-1]
+    asked, out = sent[-1]
+    assert np.allclose(asked.as_array(), park)  # the runtime's park command ...
+    assert t_last == pytest.approx(out.t_s) and t_last > t_cross - 0.15
+    assert np.allclose(xyz_last, out.as_array())  # ... as the link's limiter sent it
+
+
 def test_sim_time_is_deterministic_for_a_seed(rig, shot):
     _, a = _run(rig, shot, Mode.KALMAN, seed=4)
     _, b = _run(rig, shot, Mode.KALMAN, seed=4)

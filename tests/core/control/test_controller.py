@@ -67,8 +67,12 @@ def test_identification_hook(rig):
 
 
 def test_nan_target_is_refused(rig):
-    with pytest.raises(ValueError, match="finite"):
+    with pytest.raises(ValueError, match="x is NaN"):
         clamp_to_workspace(np.array([np.nan, 0, 0]), rig.workspace)
+    with pytest.raises(ValueError, match="z is infinite"):
+        clamp_to_workspace(np.array([0, 0, np.inf]), rig.workspace)
+    with pytest.raises(ValueError, match="3 components"):
+        clamp_to_workspace(np.array([0, 0]), rig.workspace)
 
 
 finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
