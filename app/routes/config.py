@@ -13,6 +13,26 @@ from core.config import RigConfig
 
 router = APIRouter(prefix="/api/config", tags=["config"])
 
+#: Sections with their own versioned store (history, roll-back): a PUT of the whole
+#: configuration must carry them as they are, never change them behind the store's back.
+VERSIONED = {
+    "calibration": "store a new version with POST /api/calibration (or activate one with "
+                   "POST /api/calibration/activate/{version})",
+    "robot_model": "identify one (POST /api/identify, then /api/identify/apply) or activate "
+                   "a stored version with POST /api/robot-model/activate/{version}",
+}
+
+
+def versioned_changes(old: RigConfig, new: RigConfig) -> list[str]:
+    """Why ``new`` may not replace ``old`` through PUT /api/config: one line per versioned
+    section that differs (empty: it may)."""
+    out = []
+    for name, how in VERSIONED.items():
+        if getattr(new, name) != getattr(old, name):
+            out.append(f"body.{name}: differs from the active {name} (version "
+                       f"{getattr(old, name).version}); it is versioned: {how}")
+    return out
+
 
 @router.get("", response_model=RigConfig)
 def get_config(sup: SupervisorDep) -> RigConfig:
@@ -24,12 +44,15 @@ def get_config(sup: SupervisorDep) -> RigConfig:
                 "schema": {"$ref": "#/components/schemas/RigConfig"}}}}},
             responses={**AUTH_RESPONSES,
                        422: {"description": "invalid (names the key)", "model": ErrorResponse},
-                       409: {"description": "refused by the loop", "model": ErrorResponse},
+                       409: {"description": "refused by the loop, or a versioned section "
+                                  "(calibration, robot_model) changed", "model": ErrorResponse},
                        503: {"description": "loop not running", "model": ErrorResponse}})
 async def put_config(request: Request, sup: SupervisorDep, _op: Operator) -> RigConfig:
     """Replace the running configuration: a full RigConfig, validated strictly (unknown keys
     refused, no type coercion). The loop takes it on the next frame (or refuses, 409, e.g.
-    camera/CAN changes that need a restart); it is also what a restarted loop starts with."""
+    camera/CAN changes that need a restart); it is also what a restarted loop starts with.
+    The versioned sections (``calibration``, ``robot_model``) must be the active ones (409
+    otherwise: they change through their own endpoints, which keep their history)."""
     raw = await request.body()
     try:
         body = RigConfig.model_validate_json(raw, strict=True)
@@ -38,5 +61,8 @@ async def put_config(request: Request, sup: SupervisorDep, _op: Operator) -> Rig
             f"body.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" if e["loc"]
             else f"body: {e['msg']}" for e in err.errors())
         raise HTTPException(422, detail=detail) from None
+    why = versioned_changes(sup.config, body)
+    if why:
+        raise HTTPException(409, detail="; ".join(why))
     await asyncio.to_thread(loop_call, sup.apply_config, body)
     return sup.config

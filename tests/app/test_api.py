@@ -161,6 +161,23 @@ def test_config_get_put_and_refusal(client, auth):
     assert client.get("/api/config").json() == cfg
 
 
+def test_config_put_refuses_changes_to_the_versioned_sections(client, auth):
+    """calibration and robot_model have their own versioned stores: a PUT of the whole
+    configuration that changes them is refused (409, naming the section and the way), and
+    nothing of it is applied."""
+    cfg = client.get("/api/config").json()
+    for section, key, value, how in (("calibration", "kappa", 0.123, "POST /api/calibration"),
+                                     ("robot_model", "plant_wn_hz", 2.5, "/api/identify")):
+        bad = json.loads(json.dumps(cfg))
+        bad[section][key] = value
+        bad["predictor"]["gate_sigma"] = 4.5  # an allowed change in the same body
+        r = client.put("/api/config", json=bad, headers=auth)
+        assert r.status_code == 409, r.text
+        detail = r.json()["detail"]
+        assert f"body.{section}" in detail and "versioned" in detail and how in detail
+        assert client.get("/api/config").json() == cfg
+
+
 # ------------------------------------------------------------------------- calibration
 CAL = {"image_distance_px": 900.0, "kappa": 0.07, "optical_axis_px": [40.0, 70.0],
        "lens_offset_m": [0.0, 0.0, 0.12], "table_z_m": -0.15, "note": "test"}
