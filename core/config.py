@@ -569,6 +569,18 @@ class RigConfig(_Model):
     can: CanConfig = Field(default_factory=CanConfig)
     sim: SimConfig = Field(default_factory=SimConfig)
 
+    @model_validator(mode="after")
+    def _stroke_inside_workspace(self) -> RigConfig:
+        # the hit stroke is the robot's own pre-programmed +Y move from the impact plane
+        # (the park depth): no setpoint limiter sees it, so it must fit the workspace here
+        y_end = self.workspace.park_xyz_m[1] + self.robot.stroke_depth_m
+        if y_end > self.workspace.y_max_m + 1e-9:
+            raise ValueError(
+                f"robot.stroke_depth_m ({self.robot.stroke_depth_m}) from the park depth "
+                f"y = {self.workspace.park_xyz_m[1]} reaches y = {y_end:.3f} m, beyond "
+                f"workspace.y_max_m ({self.workspace.y_max_m})")
+        return self
+
 
 def format_validation_error(err: ValidationError, source: str = "") -> str:
     """One line per problem: ``source: dotted.key: reason``."""

@@ -54,6 +54,15 @@ def test_workspace_order_and_park_checked():
         parse_config({"workspace": {"park_xyz_m": [5.0, 0.0, 0.0]}})
 
 
+def test_hit_stroke_must_fit_the_workspace():
+    """The stroke is the robot's own move (no setpoint limiter sees it): a stroke from the
+    park depth beyond y_max is refused, naming both keys."""
+    with pytest.raises(ConfigError, match=r"robot.stroke_depth_m \(0.3\).*y_max_m \(0.25\)"):
+        parse_config({"robot": {"stroke_depth_m": 0.3}})
+    ok = parse_config({"robot": {"stroke_depth_m": 0.25}})
+    assert ok.robot.stroke_depth_m == 0.25
+
+
 def test_camera_source_discriminated_union():
     cfg = parse_config({"camera": {"source": {"type": "opencv", "device": 2}}})
     assert cfg.camera.source.type == "opencv" and cfg.camera.source.device == 2
