@@ -66,6 +66,24 @@ def _format_errors(errors) -> str:
     return "; ".join(parts)
 
 
+def open_stores(settings: Settings, cfg: RigConfig
+                ) -> tuple[CalibrationStore, RobotModelStore, RigConfig]:
+    """The calibration and robot-model stores under ``settings.data_dir`` and the
+    configuration to run: ``cfg`` with their active versions (an identified robot model
+    the operator applied, a stored calibration). CalibrationError (naming the file and the
+    way out) when an active version cannot be read."""
+    store = CalibrationStore(settings.data_dir, cfg.calibration)
+    robot_store = RobotModelStore(settings.data_dir, cfg.robot_model)
+    store.check_active()
+    robot_store.check_active()
+    run_cfg = cfg
+    if store.active_version != 0:
+        run_cfg = cfg.model_copy(update={"calibration": store.active()})
+    if robot_store.active_version != 0:
+        run_cfg = run_cfg.model_copy(update={"robot_model": robot_store.active()})
+    return store, robot_store, run_cfg
+
+
 def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAULT_RUNTIME,
                seed: int = 0) -> FastAPI:
     """``settings`` must be ``Settings.resolved(cfg)`` (dev mode and token decided)."""
@@ -74,13 +92,7 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        store = CalibrationStore(settings.data_dir, cfg.calibration)
-        run_cfg = cfg
-        if store.active_version != 0:
-            run_cfg = cfg.model_copy(update={"calibration": store.active()})
-        robot_store = RobotModelStore(settings.data_dir, cfg.robot_model)
-        if robot_store.active_version != 0:  # an identified robot model the operator applied
-            run_cfg = run_cfg.model_copy(update={"robot_model": robot_store.active()})
+        store, robot_store, run_cfg = open_stores(settings, cfg)
         sup = Supervisor(run_cfg, runtime_path=runtime_path, preview_hz=settings.preview_hz,
                          command_timeout_s=settings.command_timeout_s, seed=seed,
                          raise_priority=settings.loop_priority)

@@ -74,7 +74,7 @@ class VersionStore:
         try:
             data = json.loads(p.read_text(encoding="utf-8"))
             return {"active": int(data["active"]), "history": [int(v) for v in data["history"]]}
-        except (ValueError, KeyError, TypeError) as err:
+        except (ValueError, KeyError, TypeError, OSError) as err:
             raise CalibrationError(f"{p}: unreadable pointer file: {err}") from None
 
     def _path(self, version: int) -> Path:
@@ -95,7 +95,9 @@ class VersionStore:
         try:
             return self.record_type.model_validate_json(p.read_text(encoding="utf-8"))
         except ValidationError as err:
-            raise CalibrationError(format_validation_error(err, p.name)) from None
+            raise CalibrationError(format_validation_error(err, str(p))) from None
+        except (OSError, UnicodeDecodeError) as err:
+            raise CalibrationError(f"{p}: unreadable: {err}") from None
 
     @property
     def active_version(self) -> int:
@@ -105,12 +107,29 @@ class VersionStore:
         return self.get(self.active_version)
 
     def listing(self) -> list[dict]:
+        """Every version (created, active); one that no longer reads is listed with the
+        reason in ``created`` rather than hiding the others (activating it is refused)."""
         act = self.active_version
         rows = []
         for v in self.versions():
-            c = self.get(v)
-            rows.append({"version": v, "created": c.created, "active": v == act})
+            try:
+                created = self.get(v).created
+            except CalibrationError as err:
+                created = f"unreadable: {err}"
+            rows.append({"version": v, "created": created, "active": v == act})
         return rows
+
+    def check_active(self) -> None:
+        """Raise CalibrationError if the active version cannot be read, saying how to
+        recover (the appliance does not run on a calibration it cannot read)."""
+        try:
+            self.active()
+        except CalibrationError as err:
+            ptr = self.dir / "active.json"
+            raise CalibrationError(
+                f"the active stored {self.label} cannot be used: {err}. Fix or restore that "
+                f"file, or point {ptr} at another version (moving {self.dir} away starts "
+                f"from the rig file's own {self.label})") from None
 
     # ------------------------------------------------------------------ writing
     def validate(self, data: dict):

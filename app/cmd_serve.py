@@ -41,7 +41,8 @@ def build_settings(args: argparse.Namespace) -> Settings:
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from app.api import create_app
+    from app.api import create_app, open_stores
+    from app.calib_store import CalibrationError
 
     settings = build_settings(args)
     cfg_path = args.config or (str(settings.config_path) if settings.config_path else None)
@@ -49,6 +50,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         settings = settings.resolved(cfg)
     except SettingsError as err:
+        print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
+        return 2
+    try:  # a stored calibration it cannot read: refuse here, before serving anything
+        open_stores(settings, cfg)
+    except CalibrationError as err:
         print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
         return 2
     app = create_app(settings, cfg, seed=args.seed)

@@ -56,6 +56,28 @@ def test_corrupt_pointer_is_reported(store):
         _ = store.active_version
 
 
+def test_an_unreadable_version_is_named_and_listed_not_hidden(store):
+    store.save(store.validate({"image_distance_px": 900.0}))
+    store.save(store.validate({"image_distance_px": 910.0}))
+    bad = store.dir / "v0001.json"
+    bad.write_bytes(b"\xff\xfe not text")
+    rows = store.listing()  # the others are still listed, the broken one says why
+    assert [r["version"] for r in rows] == [0, 1, 2]
+    assert rows[1]["created"].startswith("unreadable:") and str(bad) in rows[1]["created"]
+    assert store.active().image_distance_px == 910.0
+    store.check_active()  # the active one reads: fine
+    with pytest.raises(CalibrationError, match=r"v0001\.json: unreadable"):
+        store.activate(1)
+    assert store.active_version == 2  # nothing changed
+    bad.write_text('{"image_distance_px": "abc"}')
+    store.activate(0)
+    (store.dir / "active.json").write_text('{"active": 1, "history": [0, 1]}')
+    with pytest.raises(CalibrationError) as err:
+        store.check_active()
+    msg = str(err.value)
+    assert str(bad) in msg and "image_distance_px" in msg and "active.json" in msg
+
+
 def test_atomic_write_leaves_old_content_on_failure(tmp_path):
     p = tmp_path / "x.json"
     atomic_write_text(p, json.dumps({"v": 1}))

@@ -75,3 +75,20 @@ def test_serve_refuses_to_start_without_a_real_token_outside_dev_mode(tmp_path):
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "refusing to start" in r.stderr and "PONGBOT_OPERATOR_TOKEN" in r.stderr
+
+
+def test_serve_refuses_to_start_on_an_unreadable_active_calibration(tmp_path):
+    """A stored calibration it cannot read is not replaced silently by another: serve exits
+    with status 2 and one line naming the file, the problem and the way out."""
+    cal = tmp_path / "calibration"
+    cal.mkdir()
+    (cal / "v0001.json").write_text('{"kappa": "much"}')
+    (cal / "active.json").write_text('{"active": 1, "history": [0, 1]}')
+    env = {**os.environ, "PONGBOT_DATA_DIR": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port", str(free_port()),
+                        "--no-scene"], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "refusing to start" in r.stderr and str(cal / "v0001.json") in r.stderr
+    assert "kappa" in r.stderr and "Traceback" not in r.stderr
+    assert "operator page" not in r.stdout  # nothing was served
