@@ -318,6 +318,10 @@ class VisionConfig(_Model):
     centroid noise that normalises the chi-square. focus_keep_factor: the current focus
     wins unless another trace's chi-square is below this factor times its own. roi: search
     around the predicted position once focused. pose_*: the appendix-A/B corrections.
+    focus_backlog: when a trace first becomes the focus, its earlier images (the
+    ``min_trace_length`` - 1 that built it) are reported as measurements too, so the
+    predictor starts from a 60 ms track instead of one point (beyond the seed, which
+    reported the focus from then on only).
     """
 
     data_dir: str = "data"
@@ -339,6 +343,7 @@ class VisionConfig(_Model):
     # motion blur smears the ball into a stadium (m00 too large, the ball seems nearer):
     # the focus m00 is replaced by the disc area from m00 and the across-path second moment
     pose_correct_blur: bool = True
+    focus_backlog: bool = True
 
 
 class KalmanConfig(_Model):

@@ -15,11 +15,15 @@ score uses the truth only:
   prediction: what the product has at that moment); also counted from the capture time of the
   newest image the prediction used (t* - t_capture: the camera latency not included).
 
-The **oracle** is the ceiling any predictor is measured against: a robot with the same
-dynamics (same ``RobotModel``, the same controller with its robot PID and limits) that is
-told the true impact (x*, z*, t*) from the moment the vision first focuses on the ball (the
-delivery time of the first focused frame, camera parked), and moves there. The oracle
-reachability is the fraction of reachable tracks it hits.
+The **oracle** is the ceiling any predictor is measured against: could a robot with the same
+dynamics (the same ``RobotModel`` behind the same safety limiter) be on the true impact (x*,
+z*) at t*, knowing it from the moment the vision first focuses on the ball (the delivery time
+of the first focused frame, camera parked)? ``core.reach`` answers it with the best setpoint
+plan (a linear program over the setpoints of the frames left), executed on the simulated
+robot. The oracle reachability is the fraction of reachable tracks that plan hits. Beside
+it, the **truth-fed controller** (``oracle_controller``): the product's own controller told
+the true impact on every frame from then on -- how much of the ceiling the controller alone
+gives away, before any prediction error.
 
 Hit rates carry a 95 % Wilson score interval:
 
@@ -107,8 +111,10 @@ class TrackResult:
 
 @dataclass
 class OracleResult:
-    """The oracle's score of one track; ``parked_hit``: the robot standing still at the park
-    position would already be within the paddle square at t* (the do-nothing baseline)."""
+    """The oracle's score of one track: ``reached`` / ``dx_m`` / ``dz_m`` by the best plan
+    (``core.reach``), ``controller_*`` by the truth-fed controller; ``parked_hit``: the robot
+    standing still at the park position would already be within the paddle square at t*
+    (the do-nothing baseline)."""
 
     track_id: int
     reachable: bool
@@ -117,6 +123,9 @@ class OracleResult:
     dx_m: float | None = None
     dz_m: float | None = None
     parked_hit: bool = False
+    controller_reached: bool = False
+    controller_dx_m: float | None = None
+    controller_dz_m: float | None = None
 
 
 # ----------------------------------------------------------------------- one track
@@ -250,30 +259,41 @@ def oracle_track(cfg: RigConfig, track, seed: int = 0,
     out = OracleResult(int(track.track_id), reachable, False, t_focus, parked_hit=parked)
     if t_focus is None or not reachable:
         return out
+    from core.reach import best_plan
+
+    h = cfg.paddle.half_size_m
+    plan = best_plan(cfg, cross.x_m, cross.z_m, cross.t_s, t_focus)
+    if plan is not None:
+        p = plan.paddle_xyz
+        out.dx_m, out.dz_m = float(p[0] - cross.x_m), float(p[2] - cross.z_m)
+        out.reached = max(abs(out.dx_m), abs(out.dz_m)) <= h
     p = drive_to_known_impact(cfg, Impact(cross.x_m, cross.z_m, cross.t_s), t_focus)
-    out.dx_m, out.dz_m = float(p[0] - cross.x_m), float(p[2] - cross.z_m)
-    out.reached = max(abs(out.dx_m), abs(out.dz_m)) <= cfg.paddle.half_size_m
+    out.controller_dx_m, out.controller_dz_m = float(p[0] - cross.x_m), float(p[2] - cross.z_m)
+    out.controller_reached = max(abs(out.controller_dx_m), abs(out.controller_dz_m)) <= h
     return out
 
 
 def drive_to_known_impact(cfg: RigConfig, impact: Impact, t_from_s: float) -> np.ndarray:
     """The paddle position at ``impact.t_s`` when the controller (prediction mode, with the
-    safety limiter) is told the impact on every frame from ``t_from_s`` on and drives the
-    simulated robot directly (the oracle's run)."""
+    safety limiter) is told the impact on every frame from ``t_from_s`` on (the loop's
+    chances: t_from and every camera period after it) and drives the simulated robot
+    directly, the robot and the limiter waiting at park at rest before (the truth-fed
+    controller's run)."""
+    from core.reach import frame_times
     from core.sim.robot import RobotModel
 
     model = RobotModel(cfg)
-    ctl = Controller(cfg, limiter=_limiter(cfg))
+    lim = _limiter(cfg)
+    lim.reset(np.asarray(cfg.workspace.park_xyz_m, dtype=np.float64),
+              t_from_s - cfg.camera.frame_period_s)
+    ctl = Controller(cfg, limiter=lim)
     ctl.set_mode(Mode.EKF)
-    period = cfg.camera.frame_period_s
-    k = math.ceil(t_from_s / period - 1e-9)
-    while k * period < impact.t_s:
-        t = k * period
+    for t in frame_times(cfg, t_from_s, impact.t_s):
+        t = float(t)
         model.advance(t)
         o = ctl.step(ControlInput(now_s=t, robot_xyz=model.feedback_xyz, impact=impact,
                                   ball_seen=True))
         model.command(o.setpoint_xyz, t)
-        k += 1
     model.advance(impact.t_s)
     return model.paddle_at(impact.t_s)
 
@@ -494,6 +514,10 @@ def summarize(rep: EvalReport) -> dict:
            "unreachable": sum(1 for o in rep.oracle if not o.reachable),
            "oracle": {"hits": n_or, "rate": oracle_rate,
                       "ci95": wilson_interval(n_or, n_reach)},
+           "oracle_controller": {
+               "hits": (n_oc := sum(o.controller_reached for o in rep.oracle if o.reachable)),
+               "rate": n_oc / n_reach if n_reach else 0.0,
+               "vs_oracle": n_oc / n_or if n_or else None},
            "parked": {"hits": (n_pk := sum(o.parked_hit for o in rep.oracle if o.reachable)),
                       "rate": n_pk / n_reach if n_reach else 0.0},
            "modes": {}, "wall_s": rep.wall_s, "jobs": rep.jobs}
@@ -545,6 +569,9 @@ def summarize(rep: EvalReport) -> dict:
 
 def format_summary(s: dict) -> str:
     """The summary table the command prints."""
+    def f(v, fmt):
+        return format(v, fmt) if v is not None else "-"
+
     lines = []
     o = s["oracle"]
     lines.append(f"tracks: {s['tracks']}  reachable: {s['reachable']}  "
@@ -557,13 +584,15 @@ def format_summary(s: dict) -> str:
     lo, hi = o["ci95"]
     lines.append(f"{'oracle':<10}{o['hits']:>4}/{s['reachable']:<4}{o['rate']:>7.3f}  "
                  f"[{lo:.3f},{hi:.3f}]")
+    oc = s.get("oracle_controller")
+    if oc is not None:
+        lines.append(f"{'truth-ctl':<10}{oc['hits']:>4}/{s['reachable']:<4}{oc['rate']:>7.3f}"
+                     f"  {'':<13}{f(oc['vs_oracle'], '.3f'):>8}  (the product's controller "
+                     "told the true impact)")
     pk = s.get("parked")
     if pk is not None:
         lines.append(f"{'parked':<10}{pk['hits']:>4}/{s['reachable']:<4}{pk['rate']:>7.3f}  "
                      "(robot left at the park position: the do-nothing baseline)")
-
-    def f(v, fmt):
-        return format(v, fmt) if v is not None else "-"
 
     for m, d in s["modes"].items():
         lo, hi = d["ci95"]

@@ -183,6 +183,7 @@ class ControlLoop:
         tel = dict(t_s=float(now_s), mode=self._mode, seq=self._seq)
         obs = None
         cam_err = None
+        backlog: list[BallObservation] = []
         t_capture = None
         ball_seen = False
         if frame is not None:
@@ -194,7 +195,7 @@ class ControlLoop:
                 tel["seq"] = self._seq
                 t_capture = float(frame.t_capture_s)
                 tel["t_capture_s"] = t_capture
-                obs, cam_err = self._perceive(frame, now_s, tel, timings, faults)
+                obs, cam_err, backlog = self._perceive(frame, now_s, tel, timings, faults)
                 ball_seen = obs is not None or cam_err is not None
 
         # ----------------------------------------------------------- predict
@@ -202,22 +203,28 @@ class ControlLoop:
         new_ball = False
         impact = self._ball.impact
         if obs is not None:
-            new_ball = self._is_new_ball(obs, now_s)
+            feed = [*backlog, obs]  # oldest first
+            new_ball = self._is_new_ball(feed[0], now_s)
             if new_ball:
                 self._ball = _BallState()
                 if self.predictor is not None:
                     self.predictor.reset()
-            self._ball.last_obs, self._ball.last_obs_s = obs, now_s
-            self._ball.n_obs += 1
-            if self.predictor is not None:
-                try:
-                    imp = self.predictor.update(obs)
-                except Exception as err:  # a predictor must never take the loop down
-                    faults.append(f"predict: {type(err).__name__}: {err}")
-                    imp = None
-                if imp is not None and np.isfinite([imp.x_m, imp.z_m, imp.t_s]).all():
-                    self._ball.impact = imp
-            impact = self._ball.impact
+            b = self._ball
+            for o in feed:
+                # never behind what the predictor already took (a focus switched back)
+                if b.last_obs is not None and o.t_capture_s <= b.last_obs.t_capture_s:
+                    continue
+                b.last_obs, b.last_obs_s = o, now_s
+                b.n_obs += 1
+                if self.predictor is not None:
+                    try:
+                        imp = self.predictor.update(o)
+                    except Exception as err:  # a predictor must never take the loop down
+                        faults.append(f"predict: {type(err).__name__}: {err}")
+                        imp = None
+                    if imp is not None and np.isfinite([imp.x_m, imp.z_m, imp.t_s]).all():
+                        b.impact = imp
+            impact = b.impact
         timings["predict"] = (pc() - t0) * 1e3
 
         # ----------------------------------------------------------- control
@@ -294,29 +301,49 @@ class ControlLoop:
             focus = None
         timings["vision"] = (pc() - t0) * 1e3
         if focus is None:
-            return None, None
+            return None, None, []
         feats = focus.features
         tel["focus"] = True
         tel["trace_id"] = getattr(focus, "trace_id", None)
         tel["ball_px"] = (float(feats.col_c), float(feats.row_c))
         t0 = pc()
         obs = cam_err = None
+        backlog: list[BallObservation] = []
         try:
-            meas = self.pose.estimate(feats, frame.t_capture_s)
-            if getattr(focus, "truncated", False):
-                meas = replace(meas, quality=visible_share(focus.raw_features, feats))
-            xyz_cam = np.asarray(meas.xyz_camera, dtype=np.float64)
-            if not np.all(np.isfinite(xyz_cam)):
-                raise ValueError("non-finite pose")
+            xyz_cam, obs = self._observe(focus, t_deliv, lens)
             lo = np.asarray(self.cfg.calibration.lens_offset_m)
             cam_err = np.array([xyz_cam[0] + lo[0], xyz_cam[2] + lo[2]])
-            obs = to_robot_frame(meas, self.history, self.cfg, t_deliv, lens_xyz_robot=lens)
             if obs is not None:
                 tel["ball_xyz_robot"] = _vec(obs.xyz_robot)
+                # the images that built a new focus trace, each placed with the lens where
+                # it was at its own capture (the same camera latency as this frame's)
+                for b in getattr(focus, "backlog", ()):
+                    t_b = t_deliv - (float(frame.t_capture_s) - b.t_capture_s)
+                    lens_b = lens_at(t_b - self.cfg.predictor.camera_robot_delay_s,
+                                     self.history, self.cfg)
+                    ob = self._observe(b, t_b, lens_b)[1] if lens_b is not None else None
+                    if ob is not None:
+                        backlog.append(ob)
         except Exception as err:
             faults.append(f"pose: {type(err).__name__}: {err}")
         timings["pose"] = (pc() - t0) * 1e3
-        return obs, cam_err
+        if backlog:
+            tel["backlog_xyz_robot"] = [_vec(o.xyz_robot) for o in backlog]
+        return obs, cam_err, backlog
+
+    def _observe(self, focus, t_deliv: float, lens: np.ndarray | None
+                 ) -> tuple[np.ndarray, BallObservation | None]:
+        """(ball rel. lens in the camera frame, the robot-frame observation or None) of one
+        focus measurement delivered at ``t_deliv`` with the lens at ``lens``."""
+        feats = focus.features
+        meas = self.pose.estimate(feats, focus.t_capture_s)
+        if getattr(focus, "truncated", False):
+            meas = replace(meas, quality=visible_share(focus.raw_features, feats))
+        xyz_cam = np.asarray(meas.xyz_camera, dtype=np.float64)
+        if not np.all(np.isfinite(xyz_cam)):
+            raise ValueError("non-finite pose")
+        return xyz_cam, to_robot_frame(meas, self.history, self.cfg, t_deliv,
+                                       lens_xyz_robot=lens)
 
     def _is_new_ball(self, obs: BallObservation, now_s: float) -> bool:
         b = self._ball

@@ -56,6 +56,8 @@ class Telemetry(_Rec):
     trace_id: int | None = None
     ball_px: tuple[float, float] | None = None  # (col, row) of the focus centroid
     ball_xyz_robot: Vec3 | None = None
+    #: earlier images of a trace that just became the focus, measured now (oldest first)
+    backlog_xyz_robot: list[Vec3] = Field(default_factory=list)
     impact: ImpactRec | None = None
     predicted_path: list[Vec3] = Field(default_factory=list)  # sampled until Y = 0
     bounces: list[Vec3] = Field(default_factory=list)

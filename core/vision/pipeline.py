@@ -65,6 +65,10 @@ class FocusResult:
     raw_features: BallFeatures | None = None
     truncated: bool = False
     seq: int = -1
+    #: the focused trace's earlier measurements not reported before, oldest first: when a
+    #: trace first becomes the focus (after ``min_trace_length`` images) the images that
+    #: built it are measurements of the same ball too (``vision.focus_backlog``)
+    backlog: tuple[FocusResult, ...] = ()
 
 
 #: a set filling at least this share of its bounding box is solid enough for the shading
@@ -397,6 +401,31 @@ class VisionPipeline:
             self._lens_ref = lens
         return lens[0] - self._lens_ref[0], lens[1] - self._lens_ref[1]
 
+    def _focus_result(self, tr: Trace, point, roi_used: bool, seq: int) -> FocusResult:
+        """The measurement of one trace point: its blob's features, replaced by the circle
+        through its outline when cut by the border or occluded (``pose_correct_border``),
+        or by the deblurred disc area (``pose_correct_blur``)."""
+        ref: _Ref = point.ref
+        raw = blob_features(ref.blob)
+        feats, truncated = raw, False
+        c = None
+        if self.vcfg.pose_correct_border:
+            c = ref.circle if ref.circle is not None else ref.occluded_circle()
+        if c is not None:
+            feats = BallFeatures(m00=math.pi * c.radius_px**2, col_c=c.col_c,
+                                 row_c=c.row_c, w_bb_px=2 * c.radius_px,
+                                 h_bb_px=2 * c.radius_px)
+            truncated = True
+        elif self.vcfg.pose_correct_blur and ref.labels is not None:
+            a = deblurred_area((ref.labels == ref.label).astype(np.uint8))
+            if a is not None and a < raw.m00:
+                feats = BallFeatures(m00=a, col_c=raw.col_c, row_c=raw.row_c,
+                                     w_bb_px=raw.w_bb_px, h_bb_px=raw.h_bb_px)
+        return FocusResult(features=feats, trace_id=tr.id, chi2=tr.chi2,
+                           n_images=len(tr.points), roi_used=roi_used,
+                           t_capture_s=float(point.t_s), raw_features=raw,
+                           truncated=truncated, seq=seq)
+
     def process(self, frame: Frame, debug: bool = False,
                 lens_xyz_robot=None) -> FocusResult | None:
         """Find the focused ball in ``frame``; None = no focus in this image.
@@ -430,26 +459,15 @@ class VisionPipeline:
         t_trace = time.perf_counter()
         out = None
         if res.focus is not None and res.point is not None:
-            ref: _Ref = res.point.ref
-            raw = blob_features(ref.blob)
-            feats, truncated = raw, False
-            c = None
-            if self.vcfg.pose_correct_border:
-                c = ref.circle if ref.circle is not None else ref.occluded_circle()
-            if c is not None:
-                feats = BallFeatures(m00=math.pi * c.radius_px**2, col_c=c.col_c,
-                                     row_c=c.row_c, w_bb_px=2 * c.radius_px,
-                                     h_bb_px=2 * c.radius_px)
-                truncated = True
-            elif self.vcfg.pose_correct_blur and ref.labels is not None:
-                a = deblurred_area((ref.labels == ref.label).astype(np.uint8))
-                if a is not None and a < raw.m00:
-                    feats = BallFeatures(m00=a, col_c=raw.col_c, row_c=raw.row_c,
-                                         w_bb_px=raw.w_bb_px, h_bb_px=raw.h_bb_px)
-            out = FocusResult(
-                features=feats, trace_id=res.focus.id, chi2=res.focus.chi2,
-                n_images=len(res.focus.points), roi_used=roi_used, t_capture_s=t_s,
-                raw_features=raw, truncated=truncated, seq=frame.seq)
+            tr = res.focus
+            backlog = ()
+            if self.vcfg.focus_backlog:
+                backlog = tuple(self._focus_result(tr, p, roi_used, -1)  # (seq unknown)
+                                for p in tr.points[:-1]
+                                if p.full and p.t_s > tr.reported_until_s)
+            out = self._focus_result(tr, res.point, roi_used, frame.seq)
+            out.backlog = backlog
+            tr.reported_until_s = t_s
         t_end = time.perf_counter()
         if out is not None:
             out.timings_ms = {"search": 1e3 * (t_search - t_start),

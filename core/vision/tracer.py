@@ -133,6 +133,9 @@ class Trace:
     approach_mps: float = 0.0
     approaching: bool = False
     confirmed: bool = False
+    #: capture time of the newest point the pipeline has reported as a measurement (its
+    #: focus or backlog); -inf: none yet
+    reported_until_s: float = -math.inf
 
     @property
     def last(self) -> TracePoint:

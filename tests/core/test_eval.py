@@ -59,6 +59,12 @@ def test_chain_hits_reachable_tracks_and_oracle_bounds_it(report):
     assert s["oracle"]["hits"] >= 2  # a robot told the truth reaches these shots
     ekf = s["modes"]["ekf"]
     assert ekf["hits"] >= 1
+    # the ceiling (best plan) bounds the chain and the product's controller told the truth
+    assert s["oracle_controller"]["hits"] <= s["oracle"]["hits"]
+    assert all(d["hits"] <= s["oracle"]["hits"] for d in s["modes"].values())
+    for o in report.oracle:
+        if o.reached is False and o.reachable:
+            assert not o.controller_reached
     assert ekf["hit_commands"] >= 2
     assert ekf["median_hit_timing_error_s"] is not None
     assert abs(ekf["median_hit_timing_error_s"]) < 0.1

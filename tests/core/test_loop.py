@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -99,6 +101,37 @@ def test_a_rendered_ball_is_focused_and_its_impact_predicted(rig):
     tel = last.telemetry
     assert tel.ball_xyz_robot is not None and tel.impact is not None
     assert tel.setpoint_xyz is not None
+
+
+@pytest.mark.parametrize("backlog", [True, False])
+def test_the_images_that_built_the_focus_reach_the_predictor(rig, backlog):
+    """With vision.focus_backlog the first focused frame brings the trace's three earlier
+    images as measurements too (placed with the lens at their own captures): the EKF
+    predicts on that very frame from four points. Without it (the seed) it has one point
+    and predicts a frame later."""
+    cfg = rig.model_copy(deep=True)
+    cfg.vision.focus_backlog = backlog
+    track = Launcher(cfg, 3).tracks(1)[0]
+    world = World(cfg)
+    ball = world.add_track(track, t_start_s=0.2)
+    ren = CameraRenderer(cfg, seed=5)
+    loop = ControlLoop(cfg, mode=Mode.EKF)
+    first = None
+    for frame, td in _rendered_frames(cfg, world, ball, ren):
+        out = loop.step(frame, _park_state(cfg, td), td)
+        if out.telemetry.focus and out.observation is not None:
+            first = out
+            break
+    assert first is not None
+    tel = first.telemetry
+    if not backlog:
+        assert tel.backlog_xyz_robot == [] and first.impact is None
+        return
+    assert len(tel.backlog_xyz_robot) == cfg.tracer.min_trace_length - 1
+    ys = [p[1] for p in tel.backlog_xyz_robot] + [tel.ball_xyz_robot[1]]
+    assert all(a > b for a, b in itertools.pairwise(ys))  # oldest first, approaching
+    assert first.impact is not None
+    assert abs(first.impact.t_s - ball.crossing.t_s) < 0.1
 
 
 def test_no_path_and_an_injected_pipeline_change_nothing_else(rig):

@@ -62,6 +62,26 @@ def test_focus_after_four_images_then_roi(cfg):
     assert set(res[-1].timings_ms) >= {"search", "tracer", "total"}
 
 
+def test_a_new_focus_reports_the_images_that_built_it(cfg):
+    """When the trace first becomes the focus (4th image), the three images before it come
+    with it as measurements, oldest first, each with its own capture time and the very
+    features a focus on it would have had; later images carry no backlog."""
+    pipe = VisionPipeline(cfg)
+    res = run(pipe, [ball_frame(k) for k in range(7)])
+    first = res[3]
+    assert [b.t_capture_s for b in first.backlog] == pytest.approx([0.0, DT, 2 * DT])
+    assert all(r.backlog == () for r in res[4:])
+    for k, b in enumerate(first.backlog):
+        drawn = np.all(ball_frame(k) == ORANGE, axis=2)
+        rows, cols = np.nonzero(drawn)
+        assert b.features.m00 == drawn.sum() and b.trace_id == first.trace_id
+        assert (b.features.col_c, b.features.row_c) == pytest.approx(
+            (cols.mean(), rows.mean()), abs=1e-9)
+    cfg.vision.focus_backlog = False  # the seed's behaviour: the focus from then on only
+    res = run(VisionPipeline(cfg), [ball_frame(k) for k in range(5)])
+    assert res[3] is not None and res[3].backlog == ()
+
+
 def test_static_distractor_does_not_take_focus(cfg):
     pipe = VisionPipeline(cfg)
     res = run(pipe, [ball_frame(k, distractor=True) for k in range(10)])
