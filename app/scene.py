@@ -140,6 +140,8 @@ class Scene:
                     if rec.trace_id != self._trace_id:
                         self._trace_id = rec.trace_id
                         self._trace.clear()
+                    # a new focus brings the images that built its trace first
+                    self._trace.extend(getattr(rec, "backlog_xyz_robot", None) or ())
                     self._trace.append(rec.ball_xyz_robot)
         elif kind == "hit":
             self._hits.append(rec)

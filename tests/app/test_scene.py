@@ -40,10 +40,12 @@ def test_telemetry_moves_the_paddle_and_draws_the_prediction(scene):
     assert scene.impact.visible and np.allclose(scene.impact.position, (0.3, 0.0, 0.25))
     assert scene.impact_label.text == "impact in 200 ms"
     assert scene.bounces.visible
-    # a new trace starts a new set of measurements
-    scene.on_message("telemetry", "", tel.model_copy(update={"seq": 3, "trace_id": 4}))
+    # a new trace starts a new set of measurements, with the images that built it first
+    scene.on_message("telemetry", "", tel.model_copy(update={
+        "seq": 3, "trace_id": 4, "backlog_xyz_robot": [(0.0, 2.0, 0.1), (0.05, 1.8, 0.15)]}))
     scene.update()
-    assert len(scene.trace.points) == 1
+    assert len(scene.trace.points) == 3
+    assert np.allclose(scene.trace.points[0], (0.0, 2.0, 0.1), atol=1e-3)
     # no ball, no impact: hidden
     scene.on_message("telemetry", "", Telemetry(seq=4, t_s=11.0, mode=Mode.IDLE))
     scene.update()
