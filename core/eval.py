@@ -62,6 +62,13 @@ EVAL_MODES = (Mode.KALMAN, Mode.POLY, Mode.EKF, Mode.TRACKING)
 #: Seed of the rendered hall shared by all tracks (see ``_Worker.renderer``).
 SCENE_SEED = 0
 
+#: Issue #4's targets, printed under the table: the drag/spin-aware estimator's hits against
+#: the oracle on simulated shots and on recorded tracks, its err@200, the speed per core.
+TARGET_EKF_VS_ORACLE_SIM = 0.95
+TARGET_EKF_VS_ORACLE_RECORDED = 0.90
+TARGET_PRED_ERROR_200MS_M = 0.03
+TARGET_SPEED_X = 20.0
+
 
 def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     """95 % Wilson score interval of a binomial proportion k / n ((0, 1) for n = 0)."""
@@ -611,7 +618,37 @@ def format_summary(s: dict) -> str:
     lines.append(f"wall time {s['wall_s']:.1f} s with {s['jobs']} job(s); "
                  f"simulated-to-wall speed per core {f(s['speed_x'], '.2f')}x "
                  f"(simulated-to-CPU {f(s.get('speed_cpu_x'), '.2f')}x)")
+    lines.extend(format_targets(s))
     return "\n".join(lines)
+
+
+def format_targets(s: dict) -> list[str]:
+    """Issue #4's targets against this run's figures (met / not met)."""
+    def verdict(ok: bool | None) -> str:
+        return "-" if ok is None else ("met" if ok else "NOT met")
+
+    out = []
+    ekf = s["modes"].get("ekf")
+    if ekf is not None:
+        r = ekf["vs_oracle"]
+        out.append(
+            f"target: ekf >= {TARGET_EKF_VS_ORACLE_SIM:.2f} x oracle on simulated shots, "
+            f">= {TARGET_EKF_VS_ORACLE_RECORDED:.2f} x on recorded tracks: "
+            f"{'-' if r is None else format(r, '.3f')} x "
+            f"({verdict(None if r is None else r >= TARGET_EKF_VS_ORACLE_SIM)} / "
+            f"{verdict(None if r is None else r >= TARGET_EKF_VS_ORACLE_RECORDED)})")
+        e, ec = ekf["median_pred_error_200ms_m"], ekf["median_pred_error_200ms_capture_m"]
+        out.append(
+            f"target: ekf err@200ms <= {TARGET_PRED_ERROR_200MS_M * 100:.0f} cm: "
+            f"{'-' if e is None else format(e * 100, '.1f')} cm in loop time "
+            f"({verdict(None if e is None else e <= TARGET_PRED_ERROR_200MS_M)}), "
+            f"{'-' if ec is None else format(ec * 100, '.1f')} cm from capture "
+            f"({verdict(None if ec is None else ec <= TARGET_PRED_ERROR_200MS_M)})")
+    sp = s.get("speed_x")
+    out.append(f"target: >= {TARGET_SPEED_X:.0f} x real time per core: "
+               f"{'-' if sp is None else format(sp, '.1f')} x "
+               f"({verdict(None if sp is None else sp >= TARGET_SPEED_X)})")
+    return out
 
 
 def report_json(rep: EvalReport) -> dict:

@@ -10,6 +10,7 @@ from core.eval import (
     _Worker,
     evaluate,
     format_summary,
+    format_targets,
     oracle_track,
     run_track,
     summarize,
@@ -18,6 +19,17 @@ from core.eval import (
 from core.io.tracks import Track
 from core.sim.launcher import Launcher
 from core.telemetry import Mode
+
+
+def test_the_targets_are_printed_with_their_verdicts():
+    s = {"modes": {"ekf": {"vs_oracle": 0.93, "median_pred_error_200ms_m": 0.036,
+                           "median_pred_error_200ms_capture_m": 0.029}},
+         "speed_x": 8.1}
+    t = format_targets(s)
+    assert "0.930 x (NOT met / met)" in t[0]
+    assert "3.6 cm in loop time (NOT met), 2.9 cm from capture (met)" in t[1]
+    assert "8.1 x (NOT met)" in t[2]
+    assert len(format_targets({"modes": {}, "speed_x": None})) == 1  # no ekf: speed only
 
 
 def test_wilson_interval_known_values():
