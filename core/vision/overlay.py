@@ -9,6 +9,7 @@ ball's equivalent radius) and, when given, the estimated position (text, metres)
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -24,8 +25,14 @@ def draw_overlay(
     focus=None,
     roi_box: tuple[int, int, int, int] | None = None,
     xyz_camera: np.ndarray | None = None,
+    to_image: Callable[[float, float, float], tuple[float, float]] | None = None,
 ) -> np.ndarray:
-    """Annotated BGR copy of ``image`` (never modifies the input)."""
+    """Annotated BGR copy of ``image`` (never modifies the input). ``to_image(col, row,
+    m00)``: where a trace point (kept as seen from the tracer's reference lens position)
+    lies in this image (the pipeline's lens-motion mapping); None: as stored."""
+    def place(p) -> tuple[float, float]:
+        return (p.col, p.row) if to_image is None else to_image(p.col, p.row, p.m00)
+
     out = image.copy()
     h, w = out.shape[:2]
     if mask_info is not None:
@@ -48,13 +55,13 @@ def draw_overlay(
             cv2.rectangle(out, (b.col_min, b.row_min), (b.col_max, b.row_max), (255, 255, 0), 1)
     if result is not None:
         for tr in result.traces:
-            pts = np.array([[p.col, p.row] for p in tr.points], np.float64)
+            pts = np.array([place(p) for p in tr.points], np.float64)
             if len(pts) >= 2:
                 colour = (0, 200, 0) if tr.eligible else (150, 150, 150)
                 cv2.polylines(out, [np.rint(pts).astype(np.int32)], False, colour, 1)
             if math.isfinite(tr.chi2):
-                p = tr.last
-                cv2.putText(out, f"{tr.id}:{tr.chi2:.1f}", (int(p.col) + 6, int(p.row) - 6),
+                pc, pr = place(tr.last)
+                cv2.putText(out, f"{tr.id}:{tr.chi2:.1f}", (int(pc) + 6, int(pr) - 6),
                             cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1)
     if focus is not None:
         f = focus.features

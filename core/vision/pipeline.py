@@ -483,5 +483,6 @@ class VisionPipeline:
                     self._pose = PoseEstimator(self._cfg)
                 self._pose.set_calibration(self.cal)
                 xyz = self._pose.estimate(out.features, t_s).xyz_camera
-            self._overlay = draw_overlay(img, self._last_mask, cands, res, out, box, xyz)
+            self._overlay = draw_overlay(img, self._last_mask, cands, res, out, box, xyz,
+                                         to_image=self._to_image)
         return out

@@ -30,3 +30,17 @@ def test_overlay_draws_mask_boxes_traces_focus_and_position():
     red = (out[..., 0] == 0) & (out[..., 1] == 0) & (out[..., 2] == 255)
     assert red[30:50, 40:60].any()  # the focus ring around (50, 40)
     assert draw_overlay(img, None, [], None).shape == img.shape
+
+
+def test_traces_are_drawn_where_the_moving_camera_sees_them():
+    """Trace points are kept as seen from the tracer's reference lens; ``to_image`` maps them
+    into this image (the lens moved since): the polyline follows the mapping."""
+    img = np.full((120, 160, 3), 100, np.uint8)
+    tr = Trace(id=1, points=[TracePoint(0.0, 40.0, 60.0, 90.0),
+                             TracePoint(0.02, 60.0, 60.0, 90.0)])
+    res = TracerResult(focus=None, point=None, traces=(tr,))
+    plain = draw_overlay(img, None, [], res)
+    moved = draw_overlay(img, None, [], res, to_image=lambda c, r, m: (c + 50.0, r + 30.0))
+    grey_or_green = (150, 150, 150)
+    assert tuple(plain[60, 50]) == grey_or_green and tuple(moved[60, 50]) == (100, 100, 100)
+    assert tuple(moved[90, 100]) == grey_or_green
