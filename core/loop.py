@@ -315,17 +315,22 @@ class ControlLoop:
             cam_err = np.array([xyz_cam[0] + lo[0], xyz_cam[2] + lo[2]])
             if obs is not None:
                 tel["ball_xyz_robot"] = _vec(obs.xyz_robot)
-                # the images that built a new focus trace, each placed with the lens where
-                # it was at its own capture (the same camera latency as this frame's)
-                for b in getattr(focus, "backlog", ()):
-                    t_b = t_deliv - (float(frame.t_capture_s) - b.t_capture_s)
-                    lens_b = lens_at(t_b - self.cfg.predictor.camera_robot_delay_s,
-                                     self.history, self.cfg)
-                    ob = self._observe(b, t_b, lens_b)[1] if lens_b is not None else None
-                    if ob is not None:
-                        backlog.append(ob)
         except Exception as err:
             faults.append(f"pose: {type(err).__name__}: {err}")
+        # the images that built a new focus trace, each placed with the lens where it was at
+        # its own capture (the same camera latency as this frame's); one that fails is
+        # dropped on its own
+        for b in getattr(focus, "backlog", ()) if obs is not None else ():
+            try:
+                t_b = t_deliv - (float(frame.t_capture_s) - b.t_capture_s)
+                lens_b = lens_at(t_b - self.cfg.predictor.camera_robot_delay_s,
+                                 self.history, self.cfg)
+                ob = self._observe(b, t_b, lens_b)[1] if lens_b is not None else None
+            except Exception as err:
+                faults.append(f"pose: backlog image: {type(err).__name__}: {err}")
+                ob = None
+            if ob is not None:
+                backlog.append(ob)
         timings["pose"] = (pc() - t0) * 1e3
         if backlog:
             tel["backlog_xyz_robot"] = [_vec(o.xyz_robot) for o in backlog]

@@ -199,3 +199,37 @@ def test_a_border_cut_focus_is_measured_with_its_visible_share_as_quality(rig, m
     assert any(covered) and not all(covered)
     for got, ok in zip(vision.lenses, covered, strict=True):
         assert (got is None) != ok and (got is None or np.allclose(got, lens))
+
+
+class _BacklogVision:
+    """A vision stand-in whose focus brings a backlog of three earlier images, the middle
+    one unmeasurable (a NaN centroid)."""
+
+    def process(self, frame, debug=False, lens_xyz_robot=None):
+        from core.frames import BallFeatures
+        from core.vision.pipeline import FocusResult
+
+        def fr(t, col):
+            f = BallFeatures(m00=120.0, col_c=col, row_c=250.0, w_bb_px=12.4, h_bb_px=12.4)
+            return FocusResult(features=f, trace_id=1, chi2=0.1, n_images=4, roi_used=False,
+                               t_capture_s=t)
+
+        dt = 0.02
+        t = frame.t_capture_s
+        out = fr(t, 330.0)
+        out.backlog = (fr(t - 3 * dt, 300.0), fr(t - 2 * dt, float("nan")), fr(t - dt, 320.0))
+        return out
+
+
+def test_an_unmeasurable_backlog_image_is_dropped_alone(rig):
+    loop = ControlLoop(rig, mode=Mode.EKF, path_samples=0, vision=_BacklogVision())
+    t0 = 1.0
+    for k in range(12):  # robot reports cover the captures from here on
+        t = t0 + k * rig.camera.frame_period_s
+        loop.step(None, _park_state(rig, t), t)
+    t = t0 + 12 * rig.camera.frame_period_s
+    out = loop.step(Frame(_blank(rig, t).image, t - 0.02, 50, t), _park_state(rig, t), t)
+    tel = out.telemetry
+    assert tel.ball_xyz_robot is not None and out.observation is not None
+    assert len(tel.backlog_xyz_robot) == 2
+    assert any("backlog image" in f for f in tel.faults), tel.faults
