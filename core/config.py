@@ -480,6 +480,10 @@ class ControlConfig(_Model):
     # moves) is on the target at the predicted impact time (core.control.arrival), instead of
     # setpoint = target; the lead is capped at max_gain x the remaining distance
     arrival_shaping: bool = True
+    # ... in these prediction modes only: the seed predictors' impact times come ~80-90 ms
+    # early and their points are noisier, and led toward them the robot overshoots (300 sim
+    # shots, seed 1 / 2, shaped vs not: kalman 56 / 59 vs 59 / 73, poly 74 / 67 vs 86 / 85)
+    arrival_modes: tuple[Literal["kalman", "poly", "ekf"], ...] = ("ekf",)
     arrival_max_gain: Annotated[float, Field(ge=1, le=20)] = 1.5
     arrival_feedback_gain: Annotated[float, Field(ge=0, le=1)] = 0.3
     # ... on the target on average over t* - w, t*, t* + w: the impact time is uncertain by

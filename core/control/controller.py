@@ -21,10 +21,11 @@ Modes (SPEC section 5):
                     C)^-1 (impact - park) -- an uncertain early estimate moves the paddle
                     part of the way (the seed predictors' covariances are not calibrated
                     for this and go straight through).
-                    With ``control.arrival_shaping`` the setpoint leads the target so that the
-                    robot, as ``robot_model`` believes it moves, is on it at the predicted
-                    impact time (``core.control.arrival``): more when little time is left,
-                    less where the under-damped robot would overshoot.
+                    With ``control.arrival_shaping`` (in ``control.arrival_modes``: ekf by
+                    default) the setpoint leads the target so that the robot, as
+                    ``robot_model`` believes it moves, is on it at the predicted impact time
+                    (``core.control.arrival``): more when little time is left, less where the
+                    under-damped robot would overshoot.
                     The hit command is timed from the predicted impact time and the stroke
                     latency (``core.control.hit``).
                     After the predicted impact has passed the paddle returns to park.
@@ -165,7 +166,8 @@ class Controller:
         c = self.cfg.control
         if (mode == Mode.IDLE or mode in PREDICTION_MODES) and c.impact_through_pid:
             setpoint = self._pid(target, inp.robot_xyz)
-        elif mode in PREDICTION_MODES and c.arrival_shaping and self._last_impact is not None:
+        elif mode in PREDICTION_MODES and c.arrival_shaping and mode.value in c.arrival_modes \
+                and self._last_impact is not None:
             setpoint = self.arrival.setpoint(target, self._last_impact.t_s, inp.now_s)
         setpoint = clamp_to_workspace(setpoint, self.ws)
         if self.limiter is not None:

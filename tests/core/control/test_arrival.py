@@ -104,6 +104,26 @@ def test_the_lead_is_capped_and_the_setpoint_stays_in_the_workspace():
         assert ws.x_min_m <= p[0] <= ws.x_max_m and ws.z_min_m <= p[2] <= ws.z_max_m
 
 
+@pytest.mark.parametrize("modes, led", [(("ekf",), {Mode.EKF}),
+                                         (("kalman", "poly", "ekf"), {Mode.KALMAN, Mode.POLY,
+                                                                      Mode.EKF})])
+def test_the_lead_acts_in_the_configured_modes_only(modes, led):
+    """control.arrival_modes: the seed predictors (early, noisy impact times) get setpoint =
+    target by default; the EKF gets the lead."""
+    cfg = RigConfig()
+    cfg.control.arrival_modes = modes
+    park = np.array(cfg.workspace.park_xyz_m)
+    for mode in (Mode.KALMAN, Mode.POLY, Mode.EKF):
+        c = Controller(cfg)  # no limiter: the setpoint as asked
+        c.set_mode(mode)
+        out = None
+        for k in range(3):
+            out = c.step(ControlInput(now_s=0.02 * k, robot_xyz=park,
+                                      impact=Impact(0.3, 0.1, 0.04 + 0.35)))
+        lead = abs(out.setpoint_xyz[0] - out.target_xyz[0])
+        assert (lead > 0.01) == (mode in led), (mode, lead)
+
+
 def test_a_bad_gain_is_refused():
     with pytest.raises(ValueError, match="max_gain"):
         ArrivalPlanner(RobotModelConfig(), max_gain=0.5)
