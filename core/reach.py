@@ -85,16 +85,24 @@ def run_setpoints(cfg: RigConfig, t_frames_s: np.ndarray, setpoints_xyz: np.ndar
 def responses(cfg: RigConfig, t_frames_s: np.ndarray, t_star_s: float
               ) -> tuple[np.ndarray, np.ndarray]:
     """(p_park(t*) (3,), g (K, 3)): the paddle at t* with park sent on every frame, and its
-    change per metre of setpoint moved on frame k alone (x and z; y left at 0)."""
+    change per metre of setpoint moved on frame k alone (x and z; y left at 0).
+
+    The three axes have the same dynamics (one planner, motor and delay per robot) and do
+    not interact, so one simulation probes three frames at once: frame k on x, k + 1 on y,
+    k + 2 on z, each axis's response standing for all."""
     park = np.asarray(cfg.workspace.park_xyz_m, dtype=np.float64)
-    base_plan = np.tile(park, (len(t_frames_s), 1))
+    n = len(t_frames_s)
+    base_plan = np.tile(park, (n, 1))
     p0 = run_setpoints(cfg, t_frames_s, base_plan, t_star_s)
-    g = np.zeros((len(t_frames_s), 3))
-    for k in range(len(t_frames_s)):
+    g = np.zeros((n, 3))
+    for k0 in range(0, n, 3):
         plan = base_plan.copy()
-        plan[k, list(AXES)] += DELTA_M
-        g[k] = (run_setpoints(cfg, t_frames_s, plan, t_star_s) - p0) / DELTA_M
-        g[k, 1] = 0.0
+        probed = [(k0 + ax, ax) for ax in range(3) if k0 + ax < n]
+        for k, ax in probed:
+            plan[k, ax] += DELTA_M
+        dp = (run_setpoints(cfg, t_frames_s, plan, t_star_s) - p0) / DELTA_M
+        for k, ax in probed:
+            g[k, list(AXES)] = dp[ax]
     return p0, g
 
 

@@ -48,9 +48,16 @@ def test_responses_are_causal_and_add_up_to_the_step_response(cfg):
     p0, g = responses(cfg, t, 0.7)
     # a setpoint sent within the robot's delay of t* cannot move the paddle by t*
     assert g[-1, 0] == pytest.approx(0.0, abs=1e-3)
-    assert (g[:, 0] >= 0).all() and np.allclose(g[:, 0], g[:, 2])
-    # linearity: holding +5 cm from t0 on moves the paddle at t* by 5 cm x sum(g)
+    assert (g[:, 0] >= 0).all() and np.array_equal(g[:, 0], g[:, 2]) and not g[:, 1].any()
+    # one frame probed on its own, per axis, gives the same response (the axes are alike
+    # and independent, which lets one simulation probe three frames)
     park = np.asarray(cfg.workspace.park_xyz_m)
+    for k, ax in ((4, 0), (4, 2), (7, 1)):
+        plan = np.tile(park, (len(t), 1))
+        plan[k, ax] += 0.01
+        assert (run_setpoints(cfg, t, plan, 0.7)[ax] - p0[ax]) / 0.01 == \
+            pytest.approx(g[k, 0], abs=1e-9)
+    # linearity: holding +5 cm from t0 on moves the paddle at t* by 5 cm x sum(g)
     step = np.tile(park + np.array([0.05, 0.0, 0.05]), (len(t), 1))
     p = run_setpoints(cfg, t, step, 0.7)
     assert p[0] - p0[0] == pytest.approx(0.05 * g[:, 0].sum(), rel=1e-6)
