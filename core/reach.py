@@ -22,9 +22,9 @@ linear program
 that arrive). It is then *executed*: sent through the limiter (whose stopping margin, left
 out of the program, may still trim it near the workspace edge) to the simulated robot
 (whose actuator limits act there). ``reached`` is that run's paddle within the paddle
-square about the true crossing at t* -- an achieved run, not only the program's claim. The
-ceiling can be beaten only by a plan the program does not see (one that leans on the
-actuator's saturation, or a hit far from t*'s exact paddle position).
+square about the true crossing at t* -- an achieved run, not only the program's claim. Per
+axis no setpoint sequence the limiter passes ends nearer the crossing at t* (only one leaning
+on the actuator's saturation, which the linear model leaves out, could).
 """
 
 from __future__ import annotations
