@@ -48,7 +48,7 @@ import numpy as np
 from core.config import RigConfig
 from core.control.controller import ControlInput, Controller, in_workspace_xz
 from core.frames import Impact
-from core.sim.world import TrueCrossing, World
+from core.sim.world import TrueCrossing, World, paddle_offset
 from core.telemetry import HitEvent, Mode, Telemetry
 
 #: World time at which the ball starts (the camera runs and the robot is parked before).
@@ -261,22 +261,19 @@ def oracle_track(cfg: RigConfig, track, seed: int = 0,
     if cross is None:
         return OracleResult(int(track.track_id), False, False, None)
     t_focus = first_focus_time(cfg, track, seed, worker)
-    park = cfg.workspace.park_xyz_m
-    parked = max(abs(cross.x_m - park[0]), abs(cross.z_m - park[2])) <= cfg.paddle.half_size_m
+    parked = paddle_offset(cfg, cfg.workspace.park_xyz_m, cross.x_m, cross.z_m)[2]
     out = OracleResult(int(track.track_id), reachable, False, t_focus, parked_hit=parked)
     if t_focus is None or not reachable:
         return out
     from core.reach import best_plan
 
-    h = cfg.paddle.half_size_m
     plan = best_plan(cfg, cross.x_m, cross.z_m, cross.t_s, t_focus)
     if plan is not None:
-        p = plan.paddle_xyz
-        out.dx_m, out.dz_m = float(p[0] - cross.x_m), float(p[2] - cross.z_m)
-        out.reached = max(abs(out.dx_m), abs(out.dz_m)) <= h
+        out.dx_m, out.dz_m, out.reached = paddle_offset(cfg, plan.paddle_xyz, cross.x_m,
+                                                        cross.z_m)
     p = drive_to_known_impact(cfg, Impact(cross.x_m, cross.z_m, cross.t_s), t_focus)
-    out.controller_dx_m, out.controller_dz_m = float(p[0] - cross.x_m), float(p[2] - cross.z_m)
-    out.controller_reached = max(abs(out.controller_dx_m), abs(out.controller_dz_m)) <= h
+    out.controller_dx_m, out.controller_dz_m, out.controller_reached = paddle_offset(
+        cfg, p, cross.x_m, cross.z_m)
     return out
 
 
@@ -574,11 +571,14 @@ def summarize(rep: EvalReport) -> dict:
     return out
 
 
+def _fmt(v, fmt: str) -> str:
+    """``format(v, fmt)``, or "-" for a figure that is missing (None)."""
+    return format(v, fmt) if v is not None else "-"
+
+
 def format_summary(s: dict) -> str:
     """The summary table the command prints."""
-    def f(v, fmt):
-        return format(v, fmt) if v is not None else "-"
-
+    f = _fmt
     lines = []
     o = s["oracle"]
     lines.append(f"tracks: {s['tracks']}  reachable: {s['reachable']}  "
@@ -633,20 +633,18 @@ def format_targets(s: dict) -> list[str]:
         r = ekf["vs_oracle"]
         out.append(
             f"target: ekf >= {TARGET_EKF_VS_ORACLE_SIM:.2f} x oracle on simulated shots, "
-            f">= {TARGET_EKF_VS_ORACLE_RECORDED:.2f} x on recorded tracks: "
-            f"{'-' if r is None else format(r, '.3f')} x "
+            f">= {TARGET_EKF_VS_ORACLE_RECORDED:.2f} x on recorded tracks: {_fmt(r, '.3f')} x "
             f"({verdict(None if r is None else r >= TARGET_EKF_VS_ORACLE_SIM)} / "
             f"{verdict(None if r is None else r >= TARGET_EKF_VS_ORACLE_RECORDED)})")
         e, ec = ekf["median_pred_error_200ms_m"], ekf["median_pred_error_200ms_capture_m"]
         out.append(
             f"target: ekf err@200ms <= {TARGET_PRED_ERROR_200MS_M * 100:.0f} cm: "
-            f"{'-' if e is None else format(e * 100, '.1f')} cm in loop time "
+            f"{_fmt(None if e is None else e * 100, '.1f')} cm in loop time "
             f"({verdict(None if e is None else e <= TARGET_PRED_ERROR_200MS_M)}), "
-            f"{'-' if ec is None else format(ec * 100, '.1f')} cm from capture "
+            f"{_fmt(None if ec is None else ec * 100, '.1f')} cm from capture "
             f"({verdict(None if ec is None else ec <= TARGET_PRED_ERROR_200MS_M)})")
     sp = s.get("speed_x")
-    out.append(f"target: >= {TARGET_SPEED_X:.0f} x real time per core: "
-               f"{'-' if sp is None else format(sp, '.1f')} x "
+    out.append(f"target: >= {TARGET_SPEED_X:.0f} x real time per core: {_fmt(sp, '.1f')} x "
                f"({verdict(None if sp is None else sp >= TARGET_SPEED_X)})")
     return out
 

@@ -118,6 +118,14 @@ class BallScore:
     reachable: bool
 
 
+def paddle_offset(cfg: RigConfig, paddle_xyz, x_m: float, z_m: float
+                  ) -> tuple[float, float, bool]:
+    """(dx, dz, hit) of a paddle centre against a crossing at (x, z) (SPEC section 2):
+    hit = max(|dx|, |dz|) <= half the paddle size."""
+    dx, dz = float(paddle_xyz[0] - x_m), float(paddle_xyz[2] - z_m)
+    return dx, dz, max(abs(dx), abs(dz)) <= cfg.paddle.half_size_m
+
+
 class World:
     """Balls in flight + the robot model's camera pose: a ``SceneSource`` and the truth.
 
@@ -207,10 +215,9 @@ class World:
         if c is None:
             return None
         p = np.asarray(paddle_xyz, dtype=np.float64)
-        dx, dz = float(p[0] - c.x_m), float(p[2] - c.z_m)
+        dx, dz, hit = paddle_offset(self.cfg, p, c.x_m, c.z_m)
         ws = self.cfg.workspace
         reachable = ws.x_min_m <= c.x_m <= ws.x_max_m and ws.z_min_m <= c.z_m <= ws.z_max_m
-        hit = max(abs(dx), abs(dz)) <= self.cfg.paddle.half_size_m
         return BallScore(ball.ball_id, ball.source_id, c, p, dx, dz, hit, reachable)
 
     def due_scores(self, now_s: float) -> list[BallScore]:
