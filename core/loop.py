@@ -293,8 +293,7 @@ class ControlLoop:
             # where the lens was at this capture (None before the robot's reports cover it):
             # the tracer takes the camera's own motion out of the ball's image motion with
             # it, and the pose below is placed in the robot frame from it
-            lens = lens_at(t_deliv - self.cfg.predictor.camera_robot_delay_s, self.history,
-                           self.cfg)
+            lens = self._lens_for(t_deliv)
             focus = self.vision.process(frame, debug=debug, lens_xyz_robot=lens)
         except Exception as err:  # garbage frame: report, keep the previous state
             faults.append(f"vision: {type(err).__name__}: {err}")
@@ -323,8 +322,7 @@ class ControlLoop:
         for b in getattr(focus, "backlog", ()) if obs is not None else ():
             try:
                 t_b = t_deliv - (float(frame.t_capture_s) - b.t_capture_s)
-                lens_b = lens_at(t_b - self.cfg.predictor.camera_robot_delay_s,
-                                 self.history, self.cfg)
+                lens_b = self._lens_for(t_b)
                 ob = self._observe(b, t_b, lens_b)[1] if lens_b is not None else None
             except Exception as err:
                 faults.append(f"pose: backlog image: {type(err).__name__}: {err}")
@@ -335,6 +333,13 @@ class ControlLoop:
         if backlog:
             tel["backlog_xyz_robot"] = [_vec(o.xyz_robot) for o in backlog]
         return obs, cam_err, backlog
+
+    def _lens_for(self, t_deliv: float) -> np.ndarray | None:
+        """Where the lens was at the capture of an image delivered at ``t_deliv`` (capture
+        = delivery - camera_robot_delay_s on the robot's clock), None before the robot's
+        reports cover it."""
+        return lens_at(t_deliv - self.cfg.predictor.camera_robot_delay_s, self.history,
+                       self.cfg)
 
     def _observe(self, focus, t_deliv: float, lens: np.ndarray | None
                  ) -> tuple[np.ndarray, BallObservation | None]:
