@@ -74,13 +74,12 @@ def open_stores(settings: Settings, cfg: RigConfig
     way out) when an active version cannot be read."""
     store = CalibrationStore(settings.data_dir, cfg.calibration)
     robot_store = RobotModelStore(settings.data_dir, cfg.robot_model)
-    store.check_active()
-    robot_store.check_active()
+    calib, model = store.check_active(), robot_store.check_active()
     run_cfg = cfg
     if store.active_version != 0:
-        run_cfg = cfg.model_copy(update={"calibration": store.active()})
+        run_cfg = cfg.model_copy(update={"calibration": calib})
     if robot_store.active_version != 0:
-        run_cfg = run_cfg.model_copy(update={"robot_model": robot_store.active()})
+        run_cfg = run_cfg.model_copy(update={"robot_model": model})
     return store, robot_store, run_cfg
 
 

@@ -119,11 +119,11 @@ class VersionStore:
             rows.append({"version": v, "created": created, "active": v == act})
         return rows
 
-    def check_active(self) -> None:
-        """Raise CalibrationError if the active version cannot be read, saying how to
-        recover (the appliance does not run on a calibration it cannot read)."""
+    def check_active(self):
+        """The active record; CalibrationError if it cannot be read, saying how to recover
+        (the appliance does not run on a calibration it cannot read)."""
         try:
-            self.active()
+            return self.active()
         except CalibrationError as err:
             ptr = self.dir / "active.json"
             raise CalibrationError(
