@@ -400,6 +400,11 @@ class EkfConfig(_Model):
     restitution_max: Annotated[float, Field(gt=0, le=1)] = 0.95
     friction_min: NonNeg = 0.05
     friction_max: NonNeg = 0.40
+    # the contact model's own error on the rebound (v', s'): a contact that ends rolling maps
+    # (v, s) onto fewer dimensions (the rebound spin follows the rebound velocity), which the
+    # ideal model would make certain -- the filter's covariance would lose its rank there
+    bounce_velocity_sigma_mps: Pos = 0.02
+    bounce_spin_sigma_ps: Pos = 0.05
     q_accel_m2ps3: NonNeg = 0.5
     q_drag_ps: NonNeg = 0.01
     q_lift_ps3: NonNeg = 0.05

@@ -308,6 +308,10 @@ class EkfPredictor(Predictor):
             g_e, g_mu = m.bounce_sensitivity(bounced, s_pre)
             pn[np.ix_(idx, idx)] += (e.restitution_sigma ** 2 * np.outer(g_e, g_e) +
                                      e.friction_sigma ** 2 * np.outer(g_mu, g_mu))
+            # ... and the contact model's own error (full rank: a rolling contact's
+            # rebound would otherwise be certain along the directions it collapses)
+            pn[3:6, 3:6] += e.bounce_velocity_sigma_mps ** 2 * np.eye(3)
+            pn[7:10, 7:10] += e.bounce_spin_sigma_ps ** 2 * np.eye(3)
         return xn, 0.5 * (pn + pn.T), info
 
     def _hypotheses(self, obs: BallObservation) -> list[Hypothesis]:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from predict_helpers import feed
 
@@ -144,6 +144,7 @@ def test_predicted_path_runs_to_the_impact_plane(rig, sim_tracks):
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 10_000), rel=st.floats(0.002, 0.08), vz=st.floats(-1.0, 3.0),
        wx=st.floats(-300, 300), n=st.integers(3, 40))
+@example(seed=54, rel=0.002, vz=-1.0, wx=0.0, n=10)  # a rolling-contact bounce (found by CI)
 def test_covariance_stays_symmetric_positive_definite(seed, rel, vz, wx, n):
     cfg = RigConfig()
     phys = BallPhysics(cfg.sim.ball, cfg.ball, cfg.table)
