@@ -362,6 +362,9 @@ class _BallLayer:
         roi = sub.astype(np.float32)
         ball_rgb = self.shade[..., None] * BALL_BGR[None, None, :]
         roi = roi * (1 - alpha) + ball_rgb * alpha
+        # quantised to the nearest level (a truncation would darken every blended or shaded
+        # pixel by half a level on average: a bias no sensor has)
+        roi += 0.5
         sub[...] = np.clip(roi, 0, 255).astype(np.uint8)
         if self.occluder is not None:
             (x16, y16), rad16 = self.occluder
