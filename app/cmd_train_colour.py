@@ -3,6 +3,11 @@ of RGB values) from labelled images, or from simulator renders.
 
     pongbot train-colour IMG1.png IMG2.png --ball-mask M1.png M2.png --out lut.npz
     pongbot train-colour --from-sim 200 --out data/colour_lut_sim.npz
+    pongbot train-colour --from-sim 300 --seed 3 --table OLD.npz --out NEW.npz
+
+``--table OLD.npz`` keeps OLD's table and measures only the ball's colour direction (the
+coverage area's unmixing colour, ``core.vision.classify.colour_direction``) on the
+labelled pixels: on the fully covered ones for renders, on each hand mask's interior.
 
 Masks: greyscale/colour PNGs of the image's size, white (non-zero) = ball. Hand-drawn
 masks leave a 2-pixel band around each ball out of training (``--keep-edges`` keeps it).
@@ -26,7 +31,7 @@ import cv2
 import numpy as np
 
 from core.config import RigConfig, load_config
-from core.vision.classify import ColourLUT
+from core.vision.classify import ColourLUT, colour_direction, load_classifier
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -43,14 +48,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "count is unbiased on the training images)")
     p.add_argument("--keep-edges", action="store_true", help="train on mask edge pixels too")
     p.add_argument("--seed", type=int, default=0, help="simulator seed")
+    p.add_argument("--table", default=None, metavar="LUT.npz",
+                   help="keep this trained table; measure only the ball's colour direction")
 
 
 def ball_truth_mask(cfg: RigConfig, ball_rel_m: np.ndarray, vel_rel_mps: np.ndarray | None,
-                    rays: np.ndarray) -> np.ndarray:
-    """uint8 mask, 255 where the ball covers at least half of the pixel (its centre ray
-    inside the ball's tangent cone, averaged over the exposure like the renderer's motion
-    blur). ``rays``: (H, W, 3) unit pixel rays (``core.sim.camera.pixel_rays``); uses the
-    simulator's truth (camera, exposure): this is the renderer's labelling."""
+                    rays: np.ndarray, min_cover: float = 0.5) -> np.ndarray:
+    """uint8 mask, 255 where the ball covers at least ``min_cover`` of the pixel (its centre
+    ray inside the ball's tangent cone, averaged over the exposure like the renderer's
+    motion blur; 1.0: covered all the exposure). ``rays``: (H, W, 3) unit pixel rays
+    (``core.sim.camera.pixel_rays``); uses the simulator's truth (camera, exposure): this is
+    the renderer's labelling."""
     r = cfg.ball.radius_m
     centres = [np.asarray(ball_rel_m, dtype=np.float64)]
     if cfg.sim.camera.motion_blur and vel_rel_mps is not None and cfg.sim.camera.exposure_s > 0:
@@ -68,12 +76,13 @@ def ball_truth_mask(cfg: RigConfig, ball_rel_m: np.ndarray, vel_rel_mps: np.ndar
         # inside the tangent cone: angle(ray, c) <= asin(r / |c|)
         cos_edge = math.sqrt(1.0 - (r / dist) ** 2)
         cover += ((rays @ (c / dist)) >= cos_edge).astype(np.float32)
-    return np.where(cover / len(centres) >= 0.5, 255, 0).astype(np.uint8)
+    return np.where(cover / len(centres) >= min_cover, 255, 0).astype(np.uint8)
 
 
 def sim_training_set(cfg: RigConfig, n: int, seed: int = 0
-                     ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """``n`` rendered frames with their ball masks (see the module docstring)."""
+                     ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """``n`` rendered frames with their ball masks (see the module docstring) and the masks
+    of the pixels the ball covers all the exposure (its own colour, shaded)."""
     from core.sim.camera import CameraRenderer, pixel_rays
     from core.sim.launcher import Launcher
 
@@ -83,7 +92,7 @@ def sim_training_set(cfg: RigConfig, n: int, seed: int = 0
     rng = np.random.default_rng(seed)
     launcher = Launcher(c, seed + 17)
     shots = launcher.shots(max(4, n // 8))
-    images, masks = [], []
+    images, masks, pures = [], [], []
     ws = c.workspace
     home = np.array(c.calibration.lens_offset_m)
     renderer = None
@@ -109,29 +118,41 @@ def sim_training_set(cfg: RigConfig, n: int, seed: int = 0
             continue
         images.append(img)
         masks.append(m)
+        # covered all the exposure, one pixel in from that edge (a pixel whose centre is
+        # just inside is still partly background)
+        pures.append(cv2.erode(ball_truth_mask(c, st.pos_m - lens, st.vel_mps, rays,
+                                               min_cover=1.0), np.ones((3, 3), np.uint8)))
     if len(images) < n:
         raise ValueError(f"only {len(images)} of {n} renders showed the ball")
-    return images, masks
+    return images, masks, pures
 
 
 def train_from_sim(cfg: RigConfig, n: int, seed: int = 0, bits: int = 5,
                    smooth_bins: float = 0.7, threshold: float | None = None) -> ColourLUT:
     """A LUT trained on ``n`` simulator renders labelled by coverage (empirical prior).
     ``threshold`` None: calibrated with ``calibrate_threshold`` on the same renders."""
-    images, masks = sim_training_set(cfg, n, seed)
+    images, masks, pures = sim_training_set(cfg, n, seed)
     return train_lut(images, masks, seed, bits, smooth_bins, threshold,
-                     f"simulator renders (n={n}, seed={seed}), coverage >= 0.5")
+                     f"simulator renders (n={n}, seed={seed}), coverage >= 0.5",
+                     colour_masks=pures)
 
 
 def train_lut(images: list[np.ndarray], masks: list[np.ndarray], seed: int, bits: int,
               smooth_bins: float, threshold: float | None, source: str,
-              edge_band_px: int = 0) -> ColourLUT:
+              edge_band_px: int = 0, colour_masks: list[np.ndarray] | None = None
+              ) -> ColourLUT:
+    """The LUT of the labelled images; the ball's colour direction is measured on the
+    pixels of ``colour_masks`` (fully covered ball pixels), by default on each mask's
+    interior (COLOUR_ERODE_PX inside its edge)."""
     ball, bg = _pixels_near_balls(images, masks, seed, edge_band_px=edge_band_px)
+    if colour_masks is None:
+        colour_masks = [interior(m) for m in masks]
+    colour = np.concatenate([img[m > 0] for img, m in zip(images, colour_masks, strict=True)])
 
     def fit(th: float) -> ColourLUT:
         return ColourLUT.train_from_pixels(
             ball, bg, bits=bits, smooth_bins=smooth_bins, threshold=th, prior_ball=None,
-            meta={"source": source})
+            meta={"source": source}, colour_bgr=colour)
 
     if threshold is None:
         threshold, ratio = calibrate_threshold(fit, images, masks)
@@ -139,6 +160,17 @@ def train_lut(images: list[np.ndarray], masks: list[np.ndarray], seed: int, bits
         lut.meta["calibrated_area_ratio"] = ratio
         return lut
     return fit(threshold)
+
+
+#: a hand-drawn mask's pixels this far inside its edge are taken as the ball's own colour
+COLOUR_ERODE_PX = 2
+
+
+
+def interior(mask: np.ndarray) -> np.ndarray:
+    """The pixels of a ball mask at least COLOUR_ERODE_PX inside its edge (uint8 mask)."""
+    k = np.ones((2 * COLOUR_ERODE_PX + 1,) * 2, np.uint8)
+    return cv2.erode(np.where(mask > 0, 255, 0).astype(np.uint8), k)
 
 
 #: likelihood-ratio factors tried by ``calibrate_threshold``
@@ -213,18 +245,33 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("nothing to train on: give IMAGES with --ball-mask, or --from-sim N")
     images: list[np.ndarray] = []
     masks: list[np.ndarray] = []
+    colour: list[np.ndarray] = []
     if args.images:
         images += [_read(p, cv2.IMREAD_COLOR) for p in args.images]
         masks += [np.where(_read(p, cv2.IMREAD_GRAYSCALE) > 0, 255, 0).astype(np.uint8)
                   for p in args.masks]
+    colour += [interior(m) for m in masks]
     if args.from_sim > 0:
-        im, ma = sim_training_set(cfg, args.from_sim, args.seed)
+        im, ma, pu = sim_training_set(cfg, args.from_sim, args.seed)
         images += im
         masks += ma
+        colour += pu
+    if args.table:
+        old = load_classifier(args.table)
+        pixels = np.concatenate([img[m > 0] for img, m in zip(images, colour, strict=True)])
+        d = colour_direction(pixels)
+        lut = ColourLUT(old.lut, old.bits, {**old.meta, "ball_colour_dir": [
+            round(float(v), 6) for v in d], "ball_colour_source":
+            f"train-colour --table: {len(args.images)} images, {args.from_sim} renders, "
+            f"{len(pixels)} pixels"})
+        out = lut.save(Path(args.out))
+        print(f"wrote {out}: the table of {args.table} with the ball's colour direction "
+              f"(B, G, R) = ({d[0]:.4f}, {d[1]:.4f}, {d[2]:.4f}) from {len(pixels)} pixels")
+        return 0
     band = 2 if (args.images and not args.keep_edges and not args.from_sim) else 0
     lut = train_lut(images, masks, args.seed, args.bits, args.smooth, args.threshold,
                     f"train-colour: {len(args.images)} images, {args.from_sim} renders",
-                    edge_band_px=band)
+                    edge_band_px=band, colour_masks=colour)
     out = lut.save(Path(args.out))
     print(f"wrote {out}: {lut.meta['ball_bins']} ball bins of {len(lut.lut)} "
           f"({lut.meta['n_ball']} ball / {lut.meta['n_background']} background pixels)")

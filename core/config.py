@@ -321,7 +321,11 @@ class VisionConfig(_Model):
     focus_backlog: when a trace first becomes the focus, its earlier images (the
     ``min_trace_length`` - 1 that built it) are reported as measurements too, so the
     predictor starts from a 60 ms track instead of one point (beyond the seed, which
-    reported the focus from then on only).
+    reported the focus from then on only). pose_correct_coverage: the focus m00 is the
+    ball's coverage integral (``core.vision.coverage``: sub-pixel, blur-proof), unmixed from
+    the background with the ball's colour direction -- the trained LUT's, else
+    ball_colour_bgr (the HSV thresholds know no colour); without one, or where the
+    background does not allow it, the blur correction above.
     """
 
     data_dir: str = "data"
@@ -343,6 +347,8 @@ class VisionConfig(_Model):
     # motion blur smears the ball into a stadium (m00 too large, the ball seems nearer):
     # the focus m00 is replaced by the disc area from m00 and the across-path second moment
     pose_correct_blur: bool = True
+    pose_correct_coverage: bool = True
+    ball_colour_bgr: tuple[Pos, Pos, Pos] | None = None
     focus_backlog: bool = True
 
 

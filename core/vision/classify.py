@@ -85,8 +85,46 @@ class HsvThreshold:
         return {"kind": self.kind, "lo": list(self.lo), "hi": list(self.hi)}
 
 
+#: ball pixels darker than this (|BGR|, 8-bit levels) carry too little colour to vote on its
+#: direction
+MIN_COLOUR_NORM = 40.0
+
+
+def colour_direction(pixels_bgr: np.ndarray) -> np.ndarray:
+    """Unit BGR direction of a ball's colour from its pixels (N x 3): the per-channel median
+    of the pixels' own directions c / |c|, normalised. Under white light, shading and
+    illumination scale a colour without turning it, so every fully covered ball pixel has
+    this direction (``core.vision.coverage`` needs it); the median keeps a minority of edge
+    pixels, mixed with the background, from turning it. ValueError with fewer than 10
+    usable pixels."""
+    px = np.asarray(pixels_bgr, dtype=np.float64).reshape(-1, 3)
+    n = np.linalg.norm(px, axis=1)
+    ok = n > MIN_COLOUR_NORM
+    if int(ok.sum()) < 10:
+        raise ValueError(f"need at least 10 ball pixels brighter than {MIN_COLOUR_NORM:g} "
+                         f"to measure the ball's colour, got {int(ok.sum())}")
+    d = np.median(px[ok] / n[ok, None], axis=0)
+    return d / np.linalg.norm(d)
+
+
+def _parse_direction(value: object) -> np.ndarray | None:
+    """A stored ball colour direction (3 finite numbers, not all zero), or None when absent;
+    ValueError naming the problem otherwise."""
+    if value is None:
+        return None
+    try:
+        d = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"ball_colour_dir must be 3 numbers, got {value!r}") from None
+    if d.shape != (3,) or not np.all(np.isfinite(d)) or not np.linalg.norm(d) > 0:
+        raise ValueError(f"ball_colour_dir must be 3 finite numbers, not all zero, got {value!r}")
+    return d / np.linalg.norm(d)
+
+
 class ColourLUT:
-    """A trained 3-D colour look-up table. ``lut`` has 2^(3 bits) entries, 0 or 255."""
+    """A trained 3-D colour look-up table. ``lut`` has 2^(3 bits) entries, 0 or 255.
+    ``meta["ball_colour_dir"]``, when present, is the trained ball's colour direction
+    (``colour_direction``)."""
 
     kind = "lut"
 
@@ -104,6 +142,7 @@ class ColourLUT:
         self.shift = 8 - bits
         self.lut = np.where(lut > 0, 255, 0).astype(np.uint8)
         self.meta = dict(meta or {})
+        self.ball_colour_dir = _parse_direction(self.meta.get("ball_colour_dir"))
         # the BGR box holding every ball bin: a pixel outside it is background for sure
         ball = np.nonzero(self.lut.reshape((1 << bits,) * 3))
         if len(ball[0]):
@@ -124,8 +163,12 @@ class ColourLUT:
         threshold: float = 1.0,
         prior_ball: float | None = 0.5,
         meta: dict | None = None,
+        colour_bgr: np.ndarray | None = None,
     ) -> ColourLUT:
         """Learn the table from labelled BGR values (N x 3 ball, M x 3 background).
+
+        The ball's colour direction is measured on ``colour_bgr`` (fully covered ball pixels,
+        when the labels know them), else on the ball pixels themselves.
 
         Ball where p(c | ball) P(ball) > threshold p(c | bg) P(bg). ``prior_ball`` None uses
         the labelled frequencies (P(ball) = N / (N + M): the Bayes rule that minimises the
@@ -174,6 +217,8 @@ class ColourLUT:
             "threshold": threshold,
             "prior_ball": prior_ball,
             "ball_bins": int(lut.sum()),
+            "ball_colour_dir": [round(float(v), 6) for v in colour_direction(
+                ball if colour_bgr is None else _check_pixels(colour_bgr, "colour_bgr"))],
         }
         info.update(meta or {})
         return cls(lut.reshape(-1), bits, info)

@@ -38,6 +38,7 @@ from core.config import REPO_ROOT, CalibrationConfig, RigConfig, TracerConfig, V
 from core.frames import BallFeatures, Frame
 from core.vision.blobs import Blob, coarse_boxes, label_mask
 from core.vision.classify import ColourLUT, HsvThreshold, check_image, load_classifier
+from core.vision.coverage import MARGIN_PX, coverage_area
 from core.vision.features import (
     Circle,
     blob_features,
@@ -91,6 +92,9 @@ class _Ref:
     labels: np.ndarray | None = None
     label: int = 0
     origin: tuple[int, int] = (0, 0)
+    #: (image crop, the set's mask, every ball pixel's mask) around the set, for its
+    #: coverage area (``pose_correct_coverage``); None when not taken
+    crop: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def occluded_circle(self) -> Circle | None:
         if self.labels is None:
@@ -116,6 +120,19 @@ def resolve_classifier(vcfg: VisionConfig) -> ColourLUT | HsvThreshold:
     return HsvThreshold(vcfg.hsv_lo, vcfg.hsv_hi)
 
 
+def ball_colour_dir(c: ColourLUT | HsvThreshold, vcfg: VisionConfig) -> np.ndarray | None:
+    """The ball's colour direction for the coverage area: the trained LUT's, else
+    ``vision.ball_colour_bgr``; None (the set's own area is used) without either, or with
+    ``pose_correct_coverage`` off."""
+    if not vcfg.pose_correct_coverage:
+        return None
+    d = getattr(c, "ball_colour_dir", None)
+    if d is None and vcfg.ball_colour_bgr is not None:
+        d = np.asarray(vcfg.ball_colour_bgr, dtype=np.float64)
+        d = d / np.linalg.norm(d)
+    return d
+
+
 def _coarse_of(c: ColourLUT | HsvThreshold) -> ColourLUT | HsvThreshold:
     """The classifier for the decimated search: a LUT above 5 bits is pooled to 5 bits (a
     coarse bin is ball if any of its fine bins is; 16-bit indices are cheaper)."""
@@ -137,6 +154,7 @@ class VisionPipeline:
         self.scale = self.cal.seed_scale
         self.classifier: ColourLUT | HsvThreshold = resolve_classifier(self.vcfg)
         self._coarse = _coarse_of(self.classifier)
+        self._ball_dir = ball_colour_dir(self.classifier, self.vcfg)
         self.tracer = Tracer(cfg.tracer, self.vcfg, self.scale, self.frame_period_s,
                              self.radius_m, self.height / 2 + self.cal.optical_axis_px[1])
         self._overlay: np.ndarray | None = None
@@ -171,6 +189,7 @@ class VisionPipeline:
             raise ValueError(f"not a classifier: {type(c).__name__}")
         self._coarse = _coarse_of(c)
         self.classifier = c
+        self._ball_dir = ball_colour_dir(c, self.vcfg)
 
     def set_calibration(self, cal: CalibrationConfig) -> None:
         self.cal = CalibrationConfig.model_validate(cal.model_dump())
@@ -251,7 +270,9 @@ class VisionPipeline:
                     continue
                 full = single_set_ok(blob, seed_m00, seed_fill)
             win = labels[y:y + h, x:x + w] if circle is None else None
-            ref = _Ref(blob, circle, win, lab, (c0 + x, r0 + y))
+            crop = (self._crop(img, labels, mask, lab, (c0, r0), (x, y, w, h))
+                    if circle is None and self._ball_dir is not None else None)
+            ref = _Ref(blob, circle, win, lab, (c0 + x, r0 + y), crop)
             if circle is None:
                 out.append(Candidate(blob.col_c, blob.row_c, blob.m00, ref, full=full))
             else:
@@ -401,6 +422,26 @@ class VisionPipeline:
             self._lens_ref = lens
         return lens[0] - self._lens_ref[0], lens[1] - self._lens_ref[1]
 
+    def _crop(self, img: np.ndarray, labels: np.ndarray, mask: np.ndarray, lab: int,
+              origin: tuple[int, int], bbox: tuple[int, int, int, int]
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The image around set ``lab`` (its box + coverage.MARGIN_PX, inside the image),
+        with the set's mask and the mask of every ball pixel there (``labels`` and ``mask``
+        cover the classified window at ``origin``; beyond it nothing is ball)."""
+        c0, r0 = origin
+        x, y, w, h = bbox
+        m = MARGIN_PX
+        xa, xb = max(c0 + x - m, 0), min(c0 + x + w + m, self.width)
+        ya, yb = max(r0 + y - m, 0), min(r0 + y + h + m, self.height)
+        wh, ww = labels.shape
+        ia, ib = max(xa, c0), min(xb, c0 + ww)
+        ja, jb = max(ya, r0), min(yb, r0 + wh)
+        blob = np.zeros((yb - ya, xb - xa), dtype=bool)
+        ball = np.zeros_like(blob)
+        blob[ja - ya:jb - ya, ia - xa:ib - xa] = labels[ja - r0:jb - r0, ia - c0:ib - c0] == lab
+        ball[ja - ya:jb - ya, ia - xa:ib - xa] = mask[ja - r0:jb - r0, ia - c0:ib - c0] > 0
+        return img[ya:yb, xa:xb].copy(), blob, ball
+
     def _focus_result(self, tr: Trace, point, roi_used: bool, seq: int) -> FocusResult:
         """The measurement of one trace point: its blob's features, replaced by the circle
         through its outline when cut by the border or occluded (``pose_correct_border``),
@@ -416,6 +457,10 @@ class VisionPipeline:
                                  row_c=c.row_c, w_bb_px=2 * c.radius_px,
                                  h_bb_px=2 * c.radius_px)
             truncated = True
+        elif (ref.crop is not None and self._ball_dir is not None
+              and (a := coverage_area(*ref.crop, self._ball_dir)) is not None):
+            feats = BallFeatures(m00=a, col_c=raw.col_c, row_c=raw.row_c,
+                                 w_bb_px=raw.w_bb_px, h_bb_px=raw.h_bb_px)
         elif self.vcfg.pose_correct_blur and ref.labels is not None:
             a = deblurred_area((ref.labels == ref.label).astype(np.uint8))
             if a is not None and a < raw.m00:

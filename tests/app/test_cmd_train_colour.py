@@ -69,8 +69,43 @@ def test_from_sim_trains_a_lut_that_finds_the_ball(tmp_path):
     assert main(["train-colour", "--from-sim", "6", "--out", str(out)]) == 0
     lut = load_classifier(out)
     assert lut.meta["threshold"] > 0 and 0.8 < lut.meta["calibrated_area_ratio"] < 1.2
-    imgs, masks = sim_training_set(load_config(), 2, seed=5)
+    imgs, masks, _pure = sim_training_set(load_config(), 2, seed=5)
     for img, m in zip(imgs, masks, strict=True):
         got = lut.classify(img) > 0
         inside = got[m > 0].mean()
         assert inside > 0.8
+
+
+def _angle_deg(a, b) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    c = float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+    return math.degrees(math.acos(min(1.0, c)))
+
+
+def test_table_option_keeps_the_table_and_measures_the_ball_colour(tmp_path):
+    a, ma, _ = _scene(tmp_path, 0)
+    first = tmp_path / "first.npz"
+    assert main(["train-colour", a, "--ball-mask", ma, "--out", str(first)]) == 0
+    old = load_classifier(first)
+    assert _angle_deg(old.ball_colour_dir, ORANGE) < 0.1  # trained tables carry it
+    stripped = tmp_path / "stripped.npz"
+    type(old)(old.lut, old.bits, {k: v for k, v in old.meta.items()
+                                  if k != "ball_colour_dir"}).save(stripped)
+    out = tmp_path / "with_colour.npz"
+    assert main(["train-colour", a, "--ball-mask", ma, "--table", str(stripped),
+                 "--out", str(out)]) == 0
+    new = load_classifier(out)
+    assert np.array_equal(new.lut, old.lut) and new.bits == old.bits
+    assert _angle_deg(new.ball_colour_dir, ORANGE) < 0.1
+    assert main(["train-colour", a, "--ball-mask", ma, "--table", str(tmp_path / "no.npz"),
+                 "--out", str(out)]) == 1
+
+
+def test_from_sim_measures_the_renderers_ball_colour(tmp_path):
+    """The renders' fully covered pixels give the colour the renderer draws the ball with
+    (read here from the simulator: the product only gets it through training)."""
+    from core.sim.camera import BALL_BGR
+
+    out = tmp_path / "sim.npz"
+    assert main(["train-colour", "--from-sim", "6", "--out", str(out)]) == 0
+    assert _angle_deg(load_classifier(out).ball_colour_dir, BALL_BGR) < 0.15

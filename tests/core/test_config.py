@@ -78,3 +78,13 @@ def test_rate_validation_never_crashes(rate):
         assert "camera.rate_hz" in str(err)
     else:
         assert 0 < cfg.camera.rate_hz <= 2000
+
+
+@pytest.mark.parametrize("value", ["[20, 110]", "[0, 110, 240]", "[-1, 110, 240]", '"orange"'])
+def test_a_bad_ball_colour_names_the_key(tmp_path, value):
+    p = tmp_path / "colour.toml"
+    p.write_text(f"[vision]\nball_colour_bgr = {value}\n")
+    with pytest.raises(ConfigError, match=r"vision\.ball_colour_bgr"):
+        load_config(p)
+    p.write_text("[vision]\nball_colour_bgr = [20, 110, 240]\n")
+    assert load_config(p).vision.ball_colour_bgr == (20.0, 110.0, 240.0)

@@ -388,3 +388,26 @@ def test_renders_from_anywhere_in_the_workspace(rig: RigConfig) -> None:
                 assert img.shape == (480, 640, 3)
                 assert truth.visible and truth.fully_in_view
                 assert 40 < img.mean() < 230
+
+
+@pytest.mark.parametrize("ball,vel", [((0.0, 2.0, 0.12), None), ((0.3, 1.5, 0.3), None),
+                                      ((0.2, 1.2, 0.0), (3.0, -7.0, 0.0))])
+def test_the_ball_is_composited_without_a_quantisation_bias(ball, vel):
+    """Blended and shaded pixels are rounded to the nearest level: the coverage integral
+    unmixed from a noiseless image matches the alpha the renderer drew to 0.4 % (truncation
+    darkened each of them by half a level: +0.9 % on this dark background)."""
+    from core.sim.camera import BALL_BGR
+    from core.vision.coverage import coverage_area
+
+    cfg = RigConfig()
+    fx = cfg.sim.camera
+    fx.noise_sigma = fx.flicker_amplitude = fx.distractor_rate = fx.occlusion_rate = 0.0
+    fx.render_background = False
+    lens = np.asarray(cfg.calibration.lens_offset_m)
+    img, truth = CameraRenderer(cfg, seed=1).render(
+        np.array(ball), lens, 0.0, None if vel is None else np.array(vel))
+    ballish = np.abs(img.astype(int) - img[0, 0].astype(int)).sum(axis=2) > 40
+    _n, lab, st, _ = cv2.connectedComponentsWithStats(ballish.astype(np.uint8))
+    blob = lab == 1 + int(np.argmax(st[1:, cv2.CC_STAT_AREA]))
+    a = coverage_area(img, blob, blob, BALL_BGR / np.linalg.norm(BALL_BGR))
+    assert a == pytest.approx(truth.area_px, rel=0.004)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -161,3 +163,45 @@ def test_screened_lookup_equals_the_plain_table_lookup():
     assert lut.classify(img)[40:60, 40:80].mean() > 200
     empty = ColourLUT(np.zeros(1 << 15, np.uint8), 5)
     assert not empty.classify(img).any()
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v)
+
+
+def test_colour_direction_ignores_shading_and_a_minority_of_edge_pixels():
+    from core.vision.classify import colour_direction
+
+    rng = np.random.default_rng(3)
+    shade = rng.uniform(0.62, 1.0, (500, 1))
+    pure = np.clip(shade * np.array(ORANGE) + rng.normal(0, 3, (500, 3)), 0, 255)
+    a = rng.uniform(0.5, 0.9, (100, 1))  # edge pixels mixed with the grey background
+    edge = a * np.array(ORANGE) + (1 - a) * np.array(GREY)
+    d = colour_direction(np.concatenate([pure, edge]))
+    assert np.degrees(np.arccos(min(1.0, float(d @ _unit(ORANGE))))) < 0.5
+    # the plain mean is turned toward the background by those edge pixels
+    m = _unit(np.concatenate([pure, edge]).mean(axis=0))
+    assert np.degrees(np.arccos(min(1.0, float(m @ _unit(ORANGE))))) > 1.0
+    with pytest.raises(ValueError, match="at least 10 ball pixels"):
+        colour_direction(np.zeros((50, 3)))
+
+
+def test_trained_table_keeps_the_ball_colour_direction(tmp_path, lut):
+    assert lut.ball_colour_dir is not None
+    assert float(lut.ball_colour_dir @ _unit(ORANGE)) > 0.9999
+    back = load_classifier(lut.save(tmp_path / "lut.npz"))
+    assert np.allclose(back.ball_colour_dir, lut.ball_colour_dir)
+    # a table without it (trained before) loads, with no direction
+    old = ColourLUT(lut.lut, lut.bits, {k: v for k, v in lut.meta.items()
+                                        if k != "ball_colour_dir"})
+    assert load_classifier(old.save(tmp_path / "old.npz")).ball_colour_dir is None
+
+
+@pytest.mark.parametrize("bad", [[1, 2], [0, 0, 0], ["a", 1, 2], [1, float("nan"), 2]])
+def test_a_malformed_ball_colour_direction_is_refused_naming_the_file(tmp_path, lut, bad):
+    p = tmp_path / "bad_dir.npz"
+    np.savez(p, lut=(lut.lut > 0).astype(np.uint8), bits=np.int64(lut.bits),
+             meta=np.array(json.dumps({**lut.meta, "ball_colour_dir": bad})))
+    with pytest.raises(ValueError, match=r"bad_dir\.npz: ball_colour_dir"):
+        load_classifier(p)

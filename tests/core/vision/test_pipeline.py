@@ -340,3 +340,46 @@ def test_the_cameras_own_acceleration_is_taken_out_with_the_lens_position(cfg):
     assert seen[-1].features.row_c == pytest.approx(rows.mean(), abs=1e-9)
     with pytest.raises(ValueError, match="lens position must be finite"):
         pipe.process(Frame(frames[0][0], 1.0, 99), lens_xyz_robot=np.array([np.nan, 0, 0]))
+
+
+def test_a_blurred_rendered_balls_focus_area_is_its_coverage():
+    """With the shipped LUT (it carries the ball's colour direction) the focus m00 is the
+    coverage integral: within 1 % of the disc the renderer drew, where the blur correction
+    from second moments (coverage off) is several per cent off."""
+    from core.sim.camera import CameraRenderer
+
+    c = load_config()
+    c.sim.camera.distractor_rate = 0.0
+    c.sim.camera.occlusion_rate = 0.0
+    c.sim.camera.render_background = False  # one colour behind the ball: see test_coverage
+    off = c.model_copy(deep=True)
+    off.vision.pose_correct_coverage = False
+    lens = np.asarray(c.calibration.lens_offset_m, dtype=np.float64)
+    renderer = CameraRenderer(c, seed=4)
+    pipes = {"on": VisionPipeline(c), "off": VisionPipeline(off)}
+    assert pipes["on"]._ball_dir is not None and pipes["off"]._ball_dir is None
+    errs = {"on": [], "off": []}
+    for k in range(14):
+        t = k * DT  # a drive toward the camera, falling
+        ball = np.array([-0.4 + 3.0 * t, 2.8 - 7.0 * t, 0.35 + 0.5 * t - 4.905 * t * t])
+        vel = np.array([3.0, -7.0, 0.5 - 9.81 * t])
+        img, truth = renderer.render(ball, lens, t, vel)
+        assert truth.blur_px > 5
+        for name, pipe in pipes.items():
+            out = pipe.process(Frame(img, t, k), lens_xyz_robot=lens)
+            if out is not None and not out.truncated:
+                errs[name].append(out.features.m00 / truth.area_px - 1)
+    assert len(errs["on"]) >= 8 and len(errs["off"]) == len(errs["on"])
+    on, off_ = np.abs(errs["on"]), np.abs(errs["off"])
+    assert np.median(on) < 0.01
+    assert np.median(off_) > 2 * np.median(on)
+
+
+def test_without_a_ball_colour_the_set_measures_the_ball(cfg):
+    """The HSV thresholds know no ball colour: no coverage area unless one is configured."""
+    pipe = VisionPipeline(cfg)
+    assert pipe._ball_dir is None
+    cfg.vision.ball_colour_bgr = (20.0, 110.0, 240.0)
+    pipe = VisionPipeline(cfg)
+    orange = np.array(ORANGE) / np.linalg.norm(ORANGE)
+    assert pipe._ball_dir is not None and float(pipe._ball_dir @ orange) > 0.9999

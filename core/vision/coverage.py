@@ -1,0 +1,141 @@
+"""Sub-pixel ball area from colour mixing: the coverage integral of the ball's image.
+
+A pixel the ball covers for a fraction alpha of its area and of the exposure (anti-aliased
+edge, motion blur) records the mixture
+
+    c = g ((1 - alpha) b + alpha s f) + noise
+
+with b the background there, f the ball's colour, s its shading (Lambert under white light:
+an intensity) and g the frame's illumination gain. The integral of alpha over the image is
+the ball's disc area -- motion blur spreads the disc along its path without changing the
+integral -- so
+
+    A = sum over pixels of alpha
+
+measures the size without the classification threshold: the set's m00 counts the pixels
+whose alpha lies above a colour-dependent level, which a blur streak's ends and sides fall
+below (the blur correction from second moments, ``deblurred_area``, models that cut only
+roughly). Shading drops out in the plane orthogonal to the ball's colour direction f_hat
+(``core.vision.classify.colour_direction``, trained with the colour table): there
+c_perp = (1 - alpha) b_perp whatever s is, hence
+
+    alpha = 1 - (c_perp . b_perp) / |b_perp|^2
+
+* b_perp: the median over a ring of pixels just outside the band the ball can reach, not
+  classified as ball;
+* the band: the set dilated by BAND_PX + BAND_PER_SWEEP L, with L the sweep length of the
+  disc-swept-along-a-line model of the set (``sweep``): a streak's ends ramp over L, and
+  their faint part lies outside the set;
+* A: the sum of alpha over the set and the band.
+
+f_hat must be known: its component along the background cannot be told from the mixing
+itself (a ball colour f + eps b fits every pixel with alpha scaled by 1 / (1 + s eps)).
+
+No value is returned (the caller keeps its other measures) where the model cannot be
+trusted: a background too close to the ball's colour (|b_perp| < MIN_CONTRAST), a ring of
+more than one colour (its mean alpha, ideally 0, times the band's pixels above MAX_RING_BIAS
+of the area), another ball-coloured set (of MIN_OTHER_PX or more) inside the band, or too
+few ring pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+#: pixels beyond the set that may still hold part of the ball's edge (anti-aliasing)
+BAND_PX = 2
+#: extra band along a blur streak, per pixel of the sweep length L the set's moments give
+#: (they see only its classified part: chosen so that synthetic streaks of up to 3.5 ball
+#: radii are summed whole)
+BAND_PER_SWEEP = 1.5
+#: the band is at most this wide
+MAX_BAND_PX = 12
+#: width of the background ring outside the band
+RING_PX = 2
+MIN_RING = 12
+#: a ball-coloured set this large (px) inside the band is another object: no estimate
+MIN_OTHER_PX = 6
+#: least background contrast orthogonal to the ball's colour (8-bit levels)
+MIN_CONTRAST = 25.0
+#: largest share of the area the ring's mean alpha (ideally 0) may imply over the band
+MAX_RING_BIAS = 0.01
+#: margin a crop needs around the set's bounding box for ``coverage_area``
+MARGIN_PX = MAX_BAND_PX + RING_PX + 1
+
+
+@lru_cache(maxsize=8)
+def _perp_basis(f: tuple[float, float, float]) -> np.ndarray:
+    """(3, 2) orthonormal basis (float32) of the plane orthogonal to the colour ``f``."""
+    v = np.asarray(f, dtype=np.float64)
+    q, _ = np.linalg.qr(np.column_stack([v / np.linalg.norm(v), np.eye(3)]))
+    return q[:, 1:3].astype(np.float32)
+
+
+def sweep_length(blob: np.ndarray) -> float | None:
+    """Sweep length L (px) of a disc of radius r swept along a line that best matches the
+    pixel set: m00 = pi r^2 + 2 r L and the across-path variance
+    sigma^2 = (pi r^4 / 4 + 2 L r^3 / 3) / m00 give pi r^4 / 12 - (m00 / 3) r^2 +
+    sigma^2 m00 = 0 (smaller root: r^2; a pixel adds 1/12 px^2 to the variance). None for
+    an empty set."""
+    m = cv2.moments(blob.astype(np.uint8), binaryImage=True)
+    m00 = m["m00"]
+    if m00 <= 0:
+        return None
+    mu20, mu02, mu11 = m["mu20"] / m00, m["mu02"] / m00, m["mu11"] / m00
+    tr, det = mu20 + mu02, mu20 * mu02 - mu11 * mu11
+    s2 = tr / 2 - math.sqrt(max(tr * tr / 4 - det, 0.0)) + 1.0 / 12.0
+    a, b, c = math.pi / 12, -m00 / 3, s2 * m00
+    disc = b * b - 4 * a * c
+    r2 = (-b - math.sqrt(disc)) / (2 * a) if disc >= 0 else m00 / math.pi
+    r2 = min(max(r2, 0.0), m00 / math.pi)
+    r = math.sqrt(r2)
+    return max((m00 - math.pi * r2) / (2 * r), 0.0) if r > 0 else 0.0
+
+
+def coverage_area(img_bgr: np.ndarray, blob: np.ndarray, ball_mask: np.ndarray,
+                  ball_dir_bgr: np.ndarray) -> float | None:
+    """Coverage area (px^2) of the ball whose classified set is ``blob`` in the crop
+    ``img_bgr`` (H x W x 3 uint8, MARGIN_PX around the set where the image allows);
+    ``ball_mask`` (H x W) marks every ball-classified pixel of the crop; ``ball_dir_bgr``
+    is the ball's colour direction. None where the mixing model cannot be trusted (module
+    docstring)."""
+    length = sweep_length(blob)
+    if length is None:
+        return None
+    band = min(math.ceil(BAND_PX + BAND_PER_SWEEP * length), MAX_BAND_PX)
+    blob = blob.astype(bool)
+    # distance of every pixel from the set (0 on it): the band and the ring beyond it
+    dist = cv2.distanceTransform(np.where(blob, 0, 255).astype(np.uint8), cv2.DIST_L2, 3)
+    region = dist <= band
+    others = ball_mask.astype(bool) & ~blob
+    if others.any():
+        # another ball-coloured set within the ball's reach; speckles smaller than
+        # MIN_OTHER_PX are the faint ends of the ball's own streak, summed with it
+        _n, lab, st, _ = cv2.connectedComponentsWithStats(others.astype(np.uint8),
+                                                          connectivity=8)
+        big = np.flatnonzero(st[1:, cv2.CC_STAT_AREA] >= MIN_OTHER_PX) + 1
+        if len(big) and np.isin(lab[region], big).any():
+            return None
+    ring = (dist > band) & (dist <= band + RING_PX) & ~others
+    if int(ring.sum()) < MIN_RING:
+        return None
+    basis = _perp_basis(tuple(float(v) for v in ball_dir_bgr))
+    cp_ring = img_bgr[ring].astype(np.float32) @ basis  # (n, 2): colour orthogonal to f_hat
+    cp_reg = img_bgr[region].astype(np.float32) @ basis
+    n_band = len(cp_reg) - int(blob.sum())
+    b = np.median(cp_ring, axis=0)
+    bn2 = float(b @ b)
+    if bn2 < MIN_CONTRAST ** 2:
+        return None
+    area = float((1.0 - (cp_reg @ b) / bn2).sum())
+    # the ring's own alpha averages 0 where the background is one colour plus noise; a
+    # second colour in it shifts the mean, and the band's background likewise: refuse when
+    # that shift over the band's pixels outside the set would move the area by MAX_RING_BIAS
+    ring_mean = 1.0 - float((cp_ring @ b).mean()) / bn2
+    if abs(ring_mean) * n_band > MAX_RING_BIAS * max(area, 1.0):
+        return None
+    return area
