@@ -436,8 +436,13 @@ class PredictorConfig(_Model):
     the pose scales the whole camera-frame vector c by 1/sqrt(m00), so an area error gives
     c (1 + eps) with sigma_eps = sigma_Y / Y = max(meas_sigma_floor_m / Y, meas_sigma_rel_y)
     (= 1/2 sigma_m00 / m00), and the centroid error adds meas_centroid_sigma_px * Y / lambda_p
-    across the optical axis (X, Z).
-    The seed's Kalman keeps its fixed R (kalman.meas_var_m2); poly gating and the EKF use this.
+    across the optical axis (X, Z). sigma_Y is multiplied by the measurement's path:
+    meas_sigma_scale_coverage for a coverage area (``vision.pose_correct_coverage``; on
+    rendered shots its depth error is 0.4 % rms, 0.4 % of images beyond 3 %),
+    meas_sigma_scale_set for the set's own or deblurred area (2.0 % rms, 12 % beyond 3 %); a
+    border-cut ball's by its visible share instead.
+    The seed's Kalman and the polynomial fit keep the fixed R kalman.meas_var_m2; the EKF
+    uses this model.
 
     Bounce detector (seed eq. 18, Kalman and poly): Z'' = (Z_i - 2 Z_{i-1} + Z_{i-2}) Fs^2 >
     bounce_accel_mps2 while the ball is within bounce_band_m above the table (ball centre).
@@ -452,6 +457,8 @@ class PredictorConfig(_Model):
     new_ball_gap_s: Pos = 0.30
     min_measurements: Annotated[int, Field(ge=2, le=50)] = 3
     meas_sigma_rel_y: Pos = 0.015
+    meas_sigma_scale_coverage: Pos = 0.5
+    meas_sigma_scale_set: Pos = 1.4
     meas_sigma_floor_m: Pos = 0.003
     meas_centroid_sigma_px: Pos = 0.3
     bounce_accel_mps2: Pos = 60.0

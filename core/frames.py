@@ -63,12 +63,16 @@ class BallFeatures:
 
 @dataclass(frozen=True, slots=True)
 class BallMeasurement:
-    """A ball position estimated from one image, relative to the lens, camera frame (m)."""
+    """A ball position estimated from one image, relative to the lens, camera frame (m).
+    quality: the share of the ball's disc in view (a border-cut ball); sigma_scale: the
+    measurement path's depth-error multiplier (``predictor.meas_sigma_scale_*``). The noise
+    model's sigma_Y is multiplied by sigma_scale / quality."""
 
     t_capture_s: float
     xyz_camera: np.ndarray
     quality: float = 1.0
     seq: int = -1
+    sigma_scale: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -347,8 +347,12 @@ class ControlLoop:
         focus measurement delivered at ``t_deliv`` with the lens at ``lens``."""
         feats = focus.features
         meas = self.pose.estimate(feats, focus.t_capture_s)
+        p = self.cfg.predictor
         if getattr(focus, "truncated", False):
             meas = replace(meas, quality=visible_share(focus.raw_features, feats))
+        else:  # the coverage area is far more precise than the set's own (deblurred) area
+            meas = replace(meas, sigma_scale=p.meas_sigma_scale_coverage
+                           if getattr(focus, "coverage", False) else p.meas_sigma_scale_set)
         xyz_cam = np.asarray(meas.xyz_camera, dtype=np.float64)
         if not np.all(np.isfinite(xyz_cam)):
             raise ValueError("non-finite pose")

@@ -278,8 +278,12 @@ def to_robot_frame(meas: BallMeasurement, history: RobotHistory, cfg: RigConfig,
     lens = lens_xyz_robot if lens_xyz_robot is not None else lens_at(t_cap, history, cfg)
     if lens is None:
         return None
-    # a measurement of quality q (a border-cut ball: its visible share) has sigma_Y / q
+    # a measurement of quality q (a border-cut ball: its visible share) has sigma_Y / q, and
+    # its path's multiplier (coverage area, the set's own area) on top
     q = min(1.0, max(MIN_QUALITY, float(meas.quality)))
+    k = float(meas.sigma_scale)
+    if not (math.isfinite(k) and k > 0):
+        raise ValueError(f"sigma_scale must be > 0, got {meas.sigma_scale}")
     return RayObservation(t_capture_s=t_cap, xyz_robot=xyz_cam + lens,
-                          sigma_m=sigma_along_axis_m(xyz_cam[1], cfg) / q,
+                          sigma_m=sigma_along_axis_m(xyz_cam[1], cfg) * k / q,
                           lens_xyz_robot=lens)

@@ -103,11 +103,17 @@ def coverage_area(img_bgr: np.ndarray, blob: np.ndarray, ball_mask: np.ndarray,
     ``ball_mask`` (H x W) marks every ball-classified pixel of the crop; ``ball_dir_bgr``
     is the ball's colour direction. None where the mixing model cannot be trusted (module
     docstring)."""
-    length = sweep_length(blob)
-    if length is None:
-        return None
-    band = min(math.ceil(BAND_PX + BAND_PER_SWEEP * length), MAX_BAND_PX)
     blob = blob.astype(bool)
+    rows, cols = np.flatnonzero(blob.any(axis=1)), np.flatnonzero(blob.any(axis=0))
+    if not len(rows):
+        return None
+    length = sweep_length(blob[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1])
+    band = min(math.ceil(BAND_PX + BAND_PER_SWEEP * length), MAX_BAND_PX)
+    # only the set's box + band + ring is looked at
+    m = band + RING_PX + 1
+    sl = (slice(max(rows[0] - m, 0), rows[-1] + m + 1),
+          slice(max(cols[0] - m, 0), cols[-1] + m + 1))
+    img_bgr, blob, ball_mask = img_bgr[sl], blob[sl], ball_mask[sl]
     # distance of every pixel from the set (0 on it): the band and the ring beyond it
     dist = cv2.distanceTransform(np.where(blob, 0, 255).astype(np.uint8), cv2.DIST_L2, 3)
     region = dist <= band
@@ -125,13 +131,15 @@ def coverage_area(img_bgr: np.ndarray, blob: np.ndarray, ball_mask: np.ndarray,
         return None
     basis = _perp_basis(tuple(float(v) for v in ball_dir_bgr))
     cp_ring = img_bgr[ring].astype(np.float32) @ basis  # (n, 2): colour orthogonal to f_hat
-    cp_reg = img_bgr[region].astype(np.float32) @ basis
-    n_band = len(cp_reg) - int(blob.sum())
     b = np.median(cp_ring, axis=0)
     bn2 = float(b @ b)
     if bn2 < MIN_CONTRAST ** 2:
         return None
-    area = float((1.0 - (cp_reg @ b) / bn2).sum())
+    # sum over the region of alpha = n - (sum of c) . (basis b) / |b|^2 (alpha is linear in c)
+    n_reg = int(region.sum())
+    c_sum = np.asarray(cv2.mean(img_bgr, mask=region.astype(np.uint8))[:3]) * n_reg
+    area = n_reg - float(c_sum @ (basis @ b)) / bn2
+    n_band = n_reg - int(blob.sum())
     # the ring's own alpha averages 0 where the background is one colour plus noise; a
     # second colour in it shifts the mean, and the band's background likewise: refuse when
     # that shift over the band's pixels outside the set would move the area by MAX_RING_BIAS

@@ -12,11 +12,14 @@ Per image:
    tracer as not ``full`` (they extend traces, never measure the focus); a blob cut
    by the image border is judged on the circle through its visible outline, is offered to
    the tracer as that circle (centre, pi R^2), and, with ``pose_correct_border``, that
-   circle replaces its m00/centroid in the focus features;
-   with ``pose_correct_blur`` an elongated focus set (motion blur) is measured by the
-   disc area from its second moments (``deblurred_area``);
-   likewise a focus blob that fills less than OCCLUDED_FILL of the circle through its
-   convex hull (partly hidden by a foreground object) is measured by that circle;
+   circle replaces its m00/centroid in the focus features; likewise a focus blob that
+   fills less than OCCLUDED_FILL of the circle through its convex hull (partly hidden by a
+   foreground object) is measured by that circle; any other focus set is measured, with
+   ``pose_correct_coverage`` and a known ball colour, by the ball's coverage integral
+   around it (``core.vision.coverage``: sub-pixel, blur-proof; a crop around every
+   candidate is kept for it), and where that cannot be trusted (a background of more than
+   one colour) or without it, with ``pose_correct_blur``, an elongated set (motion blur) by
+   the disc area from its second moments (``deblurred_area``);
 3. the tracer links candidates into traces and names the focus.
 
 When the focus is lost for more than max_missed_frames the next image is searched full
@@ -66,6 +69,8 @@ class FocusResult:
     raw_features: BallFeatures | None = None
     truncated: bool = False
     seq: int = -1
+    #: the features' m00 is the ball's coverage area (``core.vision.coverage``)
+    coverage: bool = False
     #: the focused trace's earlier measurements not reported before, oldest first: when a
     #: trace first becomes the focus (after ``min_trace_length`` images) the images that
     #: built it are measurements of the same ball too (``vision.focus_backlog``)
@@ -445,10 +450,11 @@ class VisionPipeline:
     def _focus_result(self, tr: Trace, point, roi_used: bool, seq: int) -> FocusResult:
         """The measurement of one trace point: its blob's features, replaced by the circle
         through its outline when cut by the border or occluded (``pose_correct_border``),
-        or by the deblurred disc area (``pose_correct_blur``)."""
+        else by its coverage area (``pose_correct_coverage``), else by the deblurred disc
+        area (``pose_correct_blur``)."""
         ref: _Ref = point.ref
         raw = blob_features(ref.blob)
-        feats, truncated = raw, False
+        feats, truncated, cov = raw, False, False
         c = None
         if self.vcfg.pose_correct_border:
             c = ref.circle if ref.circle is not None else ref.occluded_circle()
@@ -461,6 +467,7 @@ class VisionPipeline:
               and (a := coverage_area(*ref.crop, self._ball_dir)) is not None):
             feats = BallFeatures(m00=a, col_c=raw.col_c, row_c=raw.row_c,
                                  w_bb_px=raw.w_bb_px, h_bb_px=raw.h_bb_px)
+            cov = True
         elif self.vcfg.pose_correct_blur and ref.labels is not None:
             a = deblurred_area((ref.labels == ref.label).astype(np.uint8))
             if a is not None and a < raw.m00:
@@ -469,7 +476,7 @@ class VisionPipeline:
         return FocusResult(features=feats, trace_id=tr.id, chi2=tr.chi2,
                            n_images=len(tr.points), roi_used=roi_used,
                            t_capture_s=float(point.t_s), raw_features=raw,
-                           truncated=truncated, seq=seq)
+                           truncated=truncated, seq=seq, coverage=cov)
 
     def process(self, frame: Frame, debug: bool = False,
                 lens_xyz_robot=None) -> FocusResult | None:

@@ -178,6 +178,39 @@ class _BorderCutVision:
                            seq=frame.seq)
 
 
+class _WholeBallVision(_BorderCutVision):
+    """A focus in full view, measured by its coverage area or by its set's own."""
+
+    def __init__(self, coverage: bool):
+        super().__init__()
+        self.coverage = coverage
+
+    def process(self, frame, debug=False, lens_xyz_robot=None):
+        from dataclasses import replace
+
+        out = super().process(frame, debug, lens_xyz_robot)
+        return replace(out, raw_features=out.features, truncated=False,
+                       coverage=self.coverage)
+
+
+@pytest.mark.parametrize("coverage", [True, False])
+def test_a_whole_focus_is_trusted_by_its_measurement_path(rig, monkeypatch, coverage):
+    import core.loop as loop_mod
+
+    seen = []
+    real = loop_mod.to_robot_frame
+    monkeypatch.setattr(loop_mod, "to_robot_frame",
+                        lambda meas, *a, **k: seen.append(meas) or real(meas, *a, **k))
+    rig.predictor.meas_sigma_scale_coverage = 0.3
+    rig.predictor.meas_sigma_scale_set = 1.7
+    loop = ControlLoop(rig, mode=Mode.EKF, path_samples=0, vision=_WholeBallVision(coverage))
+    for k in range(6):
+        t = 1.0 + k * rig.camera.frame_period_s
+        loop.step(_blank(rig, t, k), _park_state(rig, t), t)
+    want = 0.3 if coverage else 1.7
+    assert seen and all(m.sigma_scale == want and m.quality == 1.0 for m in seen)
+
+
 def test_a_border_cut_focus_is_measured_with_its_visible_share_as_quality(rig, monkeypatch):
     import core.loop as loop_mod
 

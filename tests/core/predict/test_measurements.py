@@ -187,3 +187,16 @@ def test_rod_compensation_follows_the_camera_on_its_rod(rig):
     assert raw.max() > 0.02  # the rod really swings by centimetres
     assert np.sqrt(np.mean(comp ** 2)) < 0.7 * np.sqrt(np.mean(raw ** 2))
     assert comp.max() < 0.6 * raw.max()
+
+
+def test_the_measurement_paths_sigma_scale_multiplies_sigma_y(rig):
+    h = _moving_history()
+    cam = np.array([0.1, 2.0, 0.05])
+    base = to_robot_frame(BallMeasurement(1.0, cam), h, rig)
+    sharp = to_robot_frame(BallMeasurement(1.0, cam, sigma_scale=0.5), h, rig)
+    both = to_robot_frame(BallMeasurement(1.0, cam, quality=0.5, sigma_scale=1.4), h, rig)
+    assert sharp.sigma_m == pytest.approx(0.5 * base.sigma_m)
+    assert both.sigma_m == pytest.approx(2.8 * base.sigma_m)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="sigma_scale"):
+            to_robot_frame(BallMeasurement(1.0, cam, sigma_scale=bad), h, rig)
