@@ -104,15 +104,14 @@ def coverage_area(img_bgr: np.ndarray, blob: np.ndarray, ball_mask: np.ndarray,
     is the ball's colour direction. None where the mixing model cannot be trusted (module
     docstring)."""
     blob = blob.astype(bool)
-    rows, cols = np.flatnonzero(blob.any(axis=1)), np.flatnonzero(blob.any(axis=0))
-    if not len(rows):
+    x, y, w, h = cv2.boundingRect(blob.view(np.uint8))
+    if w == 0:
         return None
-    length = sweep_length(blob[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1])
+    length = sweep_length(blob[y:y + h, x:x + w])
     band = min(math.ceil(BAND_PX + BAND_PER_SWEEP * length), MAX_BAND_PX)
     # only the set's box + band + ring is looked at
     m = band + RING_PX + 1
-    sl = (slice(max(rows[0] - m, 0), rows[-1] + m + 1),
-          slice(max(cols[0] - m, 0), cols[-1] + m + 1))
+    sl = (slice(max(y - m, 0), y + h + m), slice(max(x - m, 0), x + w + m))
     img_bgr, blob, ball_mask = img_bgr[sl], blob[sl], ball_mask[sl]
     # distance of every pixel from the set (0 on it): the band and the ring beyond it
     dist = cv2.distanceTransform(np.where(blob, 0, 255).astype(np.uint8), cv2.DIST_L2, 3)
@@ -131,7 +130,9 @@ def coverage_area(img_bgr: np.ndarray, blob: np.ndarray, ball_mask: np.ndarray,
         return None
     basis = _perp_basis(tuple(float(v) for v in ball_dir_bgr))
     cp_ring = img_bgr[ring].astype(np.float32) @ basis  # (n, 2): colour orthogonal to f_hat
-    b = np.median(cp_ring, axis=0)
+    k = len(cp_ring) // 2  # the median (of the two middle values for an even count)
+    part = np.partition(cp_ring, (k - 1, k), axis=0)
+    b = part[k] if len(cp_ring) % 2 else 0.5 * (part[k - 1] + part[k])
     bn2 = float(b @ b)
     if bn2 < MIN_CONTRAST ** 2:
         return None
