@@ -166,7 +166,6 @@ def train_lut(images: list[np.ndarray], masks: list[np.ndarray], seed: int, bits
 COLOUR_ERODE_PX = 2
 
 
-
 def interior(mask: np.ndarray) -> np.ndarray:
     """The pixels of a ball mask at least COLOUR_ERODE_PX inside its edge (uint8 mask)."""
     k = np.ones((2 * COLOUR_ERODE_PX + 1,) * 2, np.uint8)

@@ -21,6 +21,7 @@ file + ``os.replace``); ``load_classifier`` refuses malformed files with a clear
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -217,9 +218,11 @@ class ColourLUT:
             "threshold": threshold,
             "prior_ball": prior_ball,
             "ball_bins": int(lut.sum()),
-            "ball_colour_dir": [round(float(v), 6) for v in colour_direction(
-                ball if colour_bgr is None else _check_pixels(colour_bgr, "colour_bgr"))],
         }
+        colour_px = ball if colour_bgr is None else _check_pixels(colour_bgr, "colour_bgr")
+        # too few bright ball pixels: a table without it (the coverage area is then off)
+        with contextlib.suppress(ValueError):
+            info["ball_colour_dir"] = [round(float(v), 6) for v in colour_direction(colour_px)]
         info.update(meta or {})
         return cls(lut.reshape(-1), bits, info)
 

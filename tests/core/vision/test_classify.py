@@ -205,3 +205,10 @@ def test_a_malformed_ball_colour_direction_is_refused_naming_the_file(tmp_path, 
              meta=np.array(json.dumps({**lut.meta, "ball_colour_dir": bad})))
     with pytest.raises(ValueError, match=r"bad_dir\.npz: ball_colour_dir"):
         load_classifier(p)
+
+
+def test_a_table_of_dark_ball_pixels_trains_without_a_colour_direction():
+    rng = np.random.default_rng(1)
+    dark = _pixels((5, 12, 25), 200, rng, sigma=2)  # |c| < 40: no colour to measure
+    lut = ColourLUT.train_from_pixels(dark, _pixels(GREY, 500, rng))
+    assert lut.ball_colour_dir is None and "ball_colour_dir" not in lut.meta
