@@ -46,6 +46,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from core.vision.features import swept_disc
+
 #: pixels beyond the set that may still hold part of the ball's edge (anti-aliasing)
 BAND_PX = 2
 #: extra band along a blur streak, per pixel of the sweep length L the set's moments give
@@ -76,21 +78,13 @@ def _perp_basis(f: tuple[float, float, float]) -> np.ndarray:
 
 
 def sweep_length(blob: np.ndarray) -> float | None:
-    """Sweep length L (px) of a disc of radius r swept along a line that best matches the
-    pixel set: m00 = pi r^2 + 2 r L and the across-path variance
-    sigma^2 = (pi r^4 / 4 + 2 L r^3 / 3) / m00 give pi r^4 / 12 - (m00 / 3) r^2 +
-    sigma^2 m00 = 0 (smaller root: r^2; a pixel adds 1/12 px^2 to the variance). None for
-    an empty set."""
-    m = cv2.moments(blob.astype(np.uint8), binaryImage=True)
-    m00 = m["m00"]
-    if m00 <= 0:
+    """Sweep length L = (m00 - pi r^2) / (2 r) (px) of the swept disc that matches the pixel
+    set (``core.vision.features.swept_disc``, r^2 kept inside [0, m00 / pi]); None for an
+    empty set."""
+    sd = swept_disc(blob)
+    if sd is None:
         return None
-    mu20, mu02, mu11 = m["mu20"] / m00, m["mu02"] / m00, m["mu11"] / m00
-    tr, det = mu20 + mu02, mu20 * mu02 - mu11 * mu11
-    s2 = tr / 2 - math.sqrt(max(tr * tr / 4 - det, 0.0)) + 1.0 / 12.0
-    a, b, c = math.pi / 12, -m00 / 3, s2 * m00
-    disc = b * b - 4 * a * c
-    r2 = (-b - math.sqrt(disc)) / (2 * a) if disc >= 0 else m00 / math.pi
+    m00, _l1, _s2, r2 = sd
     r2 = min(max(r2, 0.0), m00 / math.pi)
     r = math.sqrt(r2)
     return max((m00 - math.pi * r2) / (2 * r), 0.0) if r > 0 else 0.0

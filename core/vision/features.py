@@ -179,29 +179,38 @@ def hull_circle(blob_mask: np.ndarray, offset: tuple[int, int]) -> Circle | None
 BLUR_MIN_ELONGATION = 1.15
 
 
-def deblurred_area(mask: np.ndarray, min_elongation: float = BLUR_MIN_ELONGATION
-                   ) -> float | None:
-    """Disc area of a ball smeared along a straight path (motion blur), from its set.
+def swept_disc(mask: np.ndarray) -> tuple[float, float, float, float] | None:
+    """(m00, major variance, minor variance, r^2) of a pixel set taken as a disc of radius r
+    swept over a length L along its major axis (motion blur); None for an empty set.
 
-    The classified set of a disc of radius r swept over a length L is close to a stadium:
-    m00 = pi r^2 + 2 r L, and its variance across the path (the smaller principal second
-    moment) is sigma^2 = (pi r^2 r^2/4 + 2 r L r^2/3) / m00. Eliminating L,
+    The classified set of such a disc is close to a stadium: m00 = pi r^2 + 2 r L, and its
+    variance across the path (the smaller principal second moment) is
+    sigma^2 = (pi r^2 r^2/4 + 2 r L r^2/3) / m00. Eliminating L,
         pi r^4 / 12 - (m00 / 3) r^2 + sigma^2 m00 = 0,
-    whose smaller root is the disc's r^2 (for a disc, sigma^2 = r^2 / 4 and r^2 = m00 / pi).
-    Returns pi r^2 (<= m00); None for an empty or degenerate set, or one whose major to
-    minor variance ratio is not above ``min_elongation``."""
-    m = cv2.moments(mask, binaryImage=True)
+    whose smaller root is the disc's r^2 (for a disc, sigma^2 = r^2 / 4 and r^2 = m00 / pi;
+    a pixel, a unit square, adds 1/12 px^2 to the continuous sigma^2; a negative
+    discriminant is taken as 0). The variances returned are the set's own."""
+    m = cv2.moments(mask.astype(np.uint8), binaryImage=True)
     m00 = m["m00"]
     if m00 <= 0:
         return None
     mu20, mu02, mu11 = m["mu20"] / m00, m["mu02"] / m00, m["mu11"] / m00
     tr, det = mu20 + mu02, mu20 * mu02 - mu11 * mu11
     s2 = tr / 2 - math.sqrt(max(tr * tr / 4 - det, 0.0))  # the minor variance
-    l1 = tr - s2
+    a, b, c = math.pi / 12, -m00 / 3, (s2 + 1.0 / 12.0) * m00
+    r2 = (-b - math.sqrt(max(b * b - 4 * a * c, 0.0))) / (2 * a)
+    return m00, tr - s2, s2, r2
+
+
+def deblurred_area(mask: np.ndarray, min_elongation: float = BLUR_MIN_ELONGATION
+                   ) -> float | None:
+    """Disc area pi r^2 (<= m00) of a ball smeared along a straight path (motion blur), from
+    its set (``swept_disc``); None for an empty or degenerate set, or one whose major to
+    minor variance ratio is not above ``min_elongation``."""
+    sd = swept_disc(mask)
+    if sd is None:
+        return None
+    m00, l1, s2, r2 = sd
     if not l1 > min_elongation * s2:
         return None  # round enough: no streak worth correcting
-    # pixel sets: each pixel is a unit square, adding 1/12 px^2 to the continuous variance
-    s2 += 1.0 / 12.0
-    a, b, c = math.pi / 12, -m00 / 3, s2 * m00
-    r2 = (-b - math.sqrt(max(b * b - 4 * a * c, 0.0))) / (2 * a)
     return min(math.pi * r2, m00) if r2 > 0 else None
