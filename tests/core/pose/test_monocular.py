@@ -136,8 +136,11 @@ def rays():
 
 def test_project_then_estimate_round_trip(rays):
     """Property: for balls anywhere fully in view at 0.5-3.5 m, the estimate from the exact
-    coverage mask is within 1.5 % of the distance (4 % beyond 2.5 m, where the ball is
-    < 7 px in radius and counting pixels on its rim dominates)."""
+    coverage mask is within 0.4 % + 0.2 / R_px of the distance (R_px: the mask's equivalent
+    radius). Counting whole pixels on the rim (~2 pi R of them) misses a share of them, so the
+    area is off by ~2 f / R and the distance, which goes as 1 / sqrt(area), by f / R; a scan
+    of 3 000 positions gives f <= 0.17 (5-60 px), hence 0.2. The constant is the model's own
+    share (0.28 % at most for R > 25 px)."""
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
@@ -154,7 +157,7 @@ def test_project_then_estimate_round_trip(rays):
             return
         b = blobs[0]
         est = pe.estimate(BallFeatures(b.m00, b.col_c, b.row_c, b.w_bb_px, b.h_bb_px), 0.0)
-        tol = 0.015 if y < 2.5 else 0.04
+        tol = 0.004 + 0.2 / math.sqrt(b.m00 / math.pi)
         assert np.linalg.norm(est.xyz_camera - rel) / np.linalg.norm(rel) < tol
 
     check()
