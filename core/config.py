@@ -439,8 +439,10 @@ class PredictorConfig(_Model):
     across the optical axis (X, Z). sigma_Y is multiplied by the measurement's path:
     meas_sigma_scale_coverage for a coverage area (``vision.pose_correct_coverage``; on
     rendered shots its depth error is 0.4 % rms, 0.4 % of images beyond 3 %),
-    meas_sigma_scale_set for the set's own or deblurred area (2.0 % rms, 12 % beyond 3 %); a
-    border-cut ball's by its visible share instead.
+    meas_sigma_scale_set for the set's own or deblurred area (2.0 % rms, 12 % beyond 3 %);
+    a ball measured by the circle through its outline (cut by the border, or partly hidden)
+    by meas_sigma_scale_circle / q, q its visible share (the error times q is 4.1 % rms on
+    rendered shots, against 1.5 % nominal).
     The seed's Kalman and the polynomial fit keep the fixed R kalman.meas_var_m2; the EKF
     uses this model.
 
@@ -459,6 +461,7 @@ class PredictorConfig(_Model):
     meas_sigma_rel_y: Pos = 0.015
     meas_sigma_scale_coverage: Pos = 0.5
     meas_sigma_scale_set: Pos = 1.4
+    meas_sigma_scale_circle: Pos = 2.7
     meas_sigma_floor_m: Pos = 0.003
     meas_centroid_sigma_px: Pos = 0.3
     bounce_accel_mps2: Pos = 60.0

@@ -348,8 +348,9 @@ class ControlLoop:
         feats = focus.features
         meas = self.pose.estimate(feats, focus.t_capture_s)
         p = self.cfg.predictor
-        if getattr(focus, "truncated", False):
-            meas = replace(meas, quality=visible_share(focus.raw_features, feats))
+        if getattr(focus, "truncated", False):  # the circle through its visible outline
+            meas = replace(meas, quality=visible_share(focus.raw_features, feats),
+                           sigma_scale=p.meas_sigma_scale_circle)
         else:  # the coverage area is far more precise than the set's own (deblurred) area
             meas = replace(meas, sigma_scale=p.meas_sigma_scale_coverage
                            if getattr(focus, "coverage", False) else p.meas_sigma_scale_set)

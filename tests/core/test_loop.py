@@ -211,19 +211,22 @@ def test_a_whole_focus_is_trusted_by_its_measurement_path(rig, monkeypatch, cove
     assert seen and all(m.sigma_scale == want and m.quality == 1.0 for m in seen)
 
 
-def test_a_border_cut_focus_is_measured_with_its_visible_share_as_quality(rig, monkeypatch):
+def test_a_border_cut_focus_is_measured_by_its_visible_share_and_the_circle_scale(rig,
+                                                                                  monkeypatch):
     import core.loop as loop_mod
 
     seen = []
     real = loop_mod.to_robot_frame
     monkeypatch.setattr(loop_mod, "to_robot_frame",
                         lambda meas, *a, **k: seen.append(meas) or real(meas, *a, **k))
+    rig.predictor.meas_sigma_scale_circle = 3.3
     vision = _BorderCutVision()
     loop = ControlLoop(rig, mode=Mode.EKF, path_samples=0, vision=vision)
     for k in range(12):
         t = 1.0 + k * rig.camera.frame_period_s
         loop.step(_blank(rig, t, k), _park_state(rig, t), t)
-    assert seen and all(m.quality == pytest.approx(0.25) for m in seen)
+    assert seen and all(m.quality == pytest.approx(0.25) and m.sigma_scale == 3.3
+                        for m in seen)
     # the vision is told where the lens was at each capture once the robot's reports
     # cover it (capture = delivery - camera_robot_delay_s)
     lens = np.add(rig.workspace.park_xyz_m, rig.calibration.lens_offset_m)
