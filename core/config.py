@@ -379,8 +379,12 @@ class EkfConfig(_Model):
     the prior counted bounce_prior_weight times, clamped to [*_min, *_max]).
     q_*: process-noise spectral densities (white acceleration / parameter random walk;
     q_drag_ps is relative: var(k_d) grows by q_drag_ps k_d0^2 per second).
+    init_points: the filter starts from a least-squares fit of position and velocity through
+    this many observations (2: the two-point start; the first prediction comes after
+    max(init_points, min_measurements), and at a new focus the vision's backlog brings the
+    images that built its trace at once). init_vel_sigma_mps caps the start's velocity sigma.
     min_measurements: accepted observations before the first impact prediction (overrides
-    predictor.min_measurements: the two-point start already gives a velocity, and an earlier
+    predictor.min_measurements: the filter's start already gives a velocity, and an earlier
     first setpoint matters more to the slow robot than that prediction's larger error).
     resume_gap_s: a ball out of sight for longer than predictor.new_ball_gap_s (a lob above
     the camera's view) but no longer than this is the same ball when it reappears inside the
@@ -415,6 +419,7 @@ class EkfConfig(_Model):
     q_drag_ps: NonNeg = 0.01
     q_lift_ps3: NonNeg = 0.05
     init_vel_sigma_mps: Pos = 3.0
+    init_points: Annotated[int, Field(ge=2, le=10)] = 3
     min_measurements: Annotated[int, Field(ge=2, le=50)] = 2
     resume_gap_s: NonNeg = 1.0
     integrate_step_s: Annotated[float, Field(gt=0, le=0.05)] = 0.02

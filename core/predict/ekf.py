@@ -11,6 +11,10 @@ k_d = rho C_d A / (2 m) starts at the literature prior (C_d ~ 0.45) and is kept 
 the curvature of the track (the component along v is unobservable and stays at its prior).
 Nothing here reads ``cfg.sim``: the priors and bounds are ``predictor.ekf``.
 
+Start: p and v at the newest of the first ``init_points`` observations by a generalised
+least-squares fit with each observation's own covariance (``_start_fit``), k_d at its prior,
+s = 0.
+
 Between images the state is integrated with RK4 (one step per image interval); a crossing of
 Z_table (ball centre) inside a step, between the table's side lines and short of its far end
 (``cfg.table``), is located by cubic Hermite interpolation and the bounce model of
@@ -218,7 +222,8 @@ class EkfPredictor(Predictor):
 
     # ------------------------------------------------------------------ filter
     def min_measurements(self) -> int:
-        """``predictor.ekf.min_measurements``: the filter starts from two points."""
+        """``predictor.ekf.min_measurements``: the filter starts from a fit through
+        ``predictor.ekf.init_points`` observations (the first prediction needs both)."""
         return self._ecfg.min_measurements
 
     def resume_gap_s(self) -> float:
@@ -230,7 +235,7 @@ class EkfPredictor(Predictor):
     def _restart(self) -> None:
         self._ekf: ExtendedKalmanFilter | None = None
         self._t_state: float | None = None
-        self._first: BallObservation | None = None
+        self._early: list[BallObservation] = []  # observations before the filter starts
         self._cand: dict = {}
         self._pending = None  # a bounce the filter went through, to learn e and mu from
         self._post: list = []  # observations after that bounce
@@ -340,36 +345,66 @@ class EkfPredictor(Predictor):
             self._cand["force"] = cand
         return hyps
 
-    def _init_filter(self, o1: BallObservation, o2: BallObservation) -> None:
+    def _start_fit(self, obs: list[BallObservation]) -> tuple[np.ndarray, np.ndarray]:
+        """(p, v) at the newest of ``obs`` and their 6x6 covariance: the generalised least
+        squares fit of z_i = p + v tau_i + a tau_i^2 / 2 (tau_i = t_i - t_newest <= 0, R_i
+        each observation's own covariance), with a the flight model's acceleration at the
+        prior drag and no lift, evaluated at the fit's own velocity (a second pass):
+
+            [p; v] = (sum H_i^T R_i^-1 H_i)^-1 sum H_i^T R_i^-1 (z_i - a tau_i^2 / 2),
+            H_i = [I, tau_i I].
+
+        Two observations give the two-point start (p = z_2, v = the chord slope with the
+        acceleration's mid-interval term, cov(v) = (R_1 + R_2) / dt^2); three or more give a
+        velocity that one far-off depth cannot turn around (a two-point start from a depth
+        8 % too far has the ball flying away, and the gate then rejects the good images
+        after it)."""
+        t_new = obs[-1].t_capture_s
+        taus = [o.t_capture_s - t_new for o in obs]
+        infos = [np.linalg.inv(measurement_cov(o, self.cfg)) for o in obs]
+        a = np.array([0.0, 0.0, -G])
+        for _ in range(2):
+            lam = np.zeros((6, 6))
+            eta = np.zeros(6)
+            for o, tau, ri in zip(obs, taus, infos, strict=True):
+                h = np.hstack([np.eye(3), tau * np.eye(3)])
+                lam += h.T @ ri @ h
+                eta += h.T @ ri @ (np.asarray(o.xyz_robot, dtype=np.float64)
+                                   - 0.5 * tau * tau * a)
+            cov = np.linalg.inv(lam)
+            theta = cov @ eta
+            v = theta[3:6]
+            a = np.array([0.0, 0.0, -G]) - self._kd0 * float(np.linalg.norm(v)) * v
+        return theta, 0.5 * (cov + cov.T)
+
+    def _init_filter(self, obs: list[BallObservation]) -> None:
         e = self._ecfg
-        dt = o2.t_capture_s - o1.t_capture_s
-        r1, r2 = measurement_cov(o1, self.cfg), measurement_cov(o2, self.cfg)
-        v = (o2.xyz_robot - o1.xyz_robot) / dt
-        v[2] -= 0.5 * G * dt  # the chord slope is the velocity at mid-interval
-        x = np.concatenate([o2.xyz_robot, v, [self._kd0], np.zeros(3)])
+        theta, cov = self._start_fit(obs)
+        x = np.concatenate([theta, [self._kd0], np.zeros(3)])
         p_cov = np.zeros((10, 10))
-        p_cov[0:3, 0:3] = r2
-        pv = (r1 + r2) / dt ** 2  # covariance of the two-point velocity
+        p_cov[0:3, 0:3] = cov[0:3, 0:3]
+        pv = cov[3:6, 3:6]
         w, vec = np.linalg.eigh(pv)
         if w.max() > e.init_vel_sigma_mps ** 2:  # cap it (keeps it positive definite)
             p_cov[3:6, 3:6] = (vec * np.minimum(w, e.init_vel_sigma_mps ** 2)) @ vec.T
         else:
             p_cov[3:6, 3:6] = pv
-            p_cov[0:3, 3:6] = p_cov[3:6, 0:3] = r2 / dt
+            p_cov[0:3, 3:6] = cov[0:3, 3:6]
+            p_cov[3:6, 0:3] = cov[3:6, 0:3]
         p_cov[6, 6] = self._kd_sig ** 2
         p_cov[7:10, 7:10] = np.eye(3) * e.lift_sigma_prior_ps ** 2
         ekf = ExtendedKalmanFilter(dim_x=10, dim_z=3)
         ekf.x = x.reshape(10, 1)
         ekf.P = p_cov
         self._ekf = ekf
-        self._t_state = o2.t_capture_s
+        self._t_state = obs[-1].t_capture_s
 
     def _ingest(self, obs: BallObservation, tag: object) -> None:
         if self._ekf is None:
-            if self._first is None:
-                self._first = obs
-            else:
-                self._init_filter(self._first, obs)
+            self._early.append(obs)
+            if len(self._early) >= self._ecfg.init_points:
+                self._init_filter(self._early)
+                self._early = []
             return
         xn, pn, bounced = self._cand.get(tag or "auto") or self._propagate(
             self._ekf.x.reshape(-1), self._ekf.P, obs.t_capture_s - self._t_state, "auto")

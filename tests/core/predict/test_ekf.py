@@ -205,17 +205,98 @@ def test_learning_can_be_switched_off(rig, sim_tracks):
                                           cfg.predictor.ekf.friction_prior)
 
 
-def test_first_prediction_after_ekf_min_measurements(rig, shot):
-    """The EKF starts from two points, so it predicts after predictor.ekf.min_measurements
-    accepted observations (not the seed predictors' predictor.min_measurements)."""
+@pytest.mark.parametrize("init_points", [2, 3])
+def test_first_prediction_after_ekf_min_measurements(rig, shot, init_points):
+    """The EKF starts from a fit through predictor.ekf.init_points observations, so it
+    predicts after max(init_points, predictor.ekf.min_measurements) accepted observations
+    (not the seed predictors' predictor.min_measurements)."""
     from predict_helpers import parabola
 
     p0, v0 = shot
     ts = np.arange(5) / 50.0
+    rig.predictor.ekf.init_points = init_points
     for n in (2, 4):
         rig.predictor.ekf.min_measurements = n
+        first = max(n, init_points)
         imps = feed(EkfPredictor(rig), ts, parabola(p0, v0, ts))
-        assert all(i is None for i in imps[: n - 1]) and imps[n - 1] is not None
+        assert all(i is None for i in imps[: first - 1]) and imps[first - 1] is not None
+
+
+def _ray_obs(t, xyz, rel=0.02):
+    """An observation from a lens at the origin with sigma_Y = rel * Y along its ray."""
+    from core.predict.measurements import RayObservation
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    return RayObservation(t_capture_s=float(t), xyz_robot=xyz, sigma_m=rel * float(xyz[1]),
+                          lens_xyz_robot=np.zeros(3))
+
+
+def test_two_point_start_is_the_chord_with_its_covariance(rig):
+    """Two observations: the start is the newest point, and the velocity's covariance is
+    (R_1 + R_2) / dt^2, the two-point start's."""
+    from core.predict.measurements import measurement_cov
+
+    ek = EkfPredictor(rig)
+    o1, o2 = _ray_obs(0.0, [0.1, 3.0, 0.2]), _ray_obs(0.02, [0.09, 2.86, 0.21])
+    theta, cov = ek._start_fit([o1, o2])
+    assert np.allclose(theta[0:3], o2.xyz_robot, atol=1e-9)
+    want = (measurement_cov(o1, rig) + measurement_cov(o2, rig)) / 0.02 ** 2
+    assert np.allclose(cov[3:6, 3:6], want, rtol=1e-6)
+
+
+def test_start_fit_recovers_a_drag_flight(rig):
+    """Noiseless points of a flight with the prior's drag (no spin): the fitted velocity at
+    the newest point is the flight's own, drag included."""
+    cfg = rig.model_copy(deep=True)
+    cfg.sim.ball.drag_coefficient = cfg.predictor.ekf.drag_coefficient_prior
+    cfg.sim.ball.lift_coefficient = 0.0
+    phys = BallPhysics(cfg.sim.ball, cfg.ball, cfg.table)
+    tr = phys.simulate(BallState(0.0, np.array([0.2, 3.2, 0.2]), np.array([-0.3, -9.0, 1.5]),
+                                 np.zeros(3)), 0.1, 0.02)
+    ek = EkfPredictor(cfg)
+    obs = [_ray_obs(t, p, rel=1e-4) for t, p in zip(tr.t_s[:4], tr.pos_m[:4], strict=True)]
+    theta, _cov = ek._start_fit(obs)
+    assert np.allclose(theta[3:6], tr.vel_mps[3], atol=0.02)
+    assert np.allclose(theta[0:3], tr.pos_m[3], atol=1e-3)
+
+
+def test_a_three_point_start_halves_the_depth_noise_in_the_velocity(rig):
+    """With 2 % depth noise at 3 m and 50 Hz images, the approach velocity from three points
+    scatters about half as much as the two-point chord's (theory: 1 / 2)."""
+    ek = EkfPredictor(rig)
+    rng = np.random.default_rng(4)
+    v = np.array([0.0, -8.0, 0.0])
+    ts = np.array([0.0, 0.02, 0.04])
+    err2, err3 = [], []
+    for _ in range(300):
+        pts = [np.array([0.0, 3.0, 0.2]) + v * t for t in ts]
+        obs = [_ray_obs(t, p * (1 + rng.normal(0, 0.02)), rel=0.02)
+               for t, p in zip(ts, pts, strict=True)]
+        err2.append(ek._start_fit(obs[1:])[0][4] - v[1])
+        err3.append(ek._start_fit(obs)[0][4] - v[1])
+    ratio = np.std(err3) / np.std(err2)
+    assert 0.35 < ratio < 0.65
+
+
+def test_one_far_depth_does_not_turn_the_start_around(rig):
+    """An incoming ball whose second image reads 8 % too far (4 sigma of the set's area; 12 %
+    of such images are off by more than 3 %): a two-point start then rejects the next
+    images and starts over (as on a rendered quick shot, where it cost the first 60 ms of
+    predictions); a three-point start accepts them all and keeps the ball incoming."""
+    v = np.array([0.3, -7.0, 0.5])
+    ts = np.arange(6) * 0.02
+    pts = [np.array([-0.3, 3.3, 0.1]) + v * t for t in ts]
+    pts[1] = pts[1] * 1.08
+    out = {}
+    for n in (2, 3):
+        cfg = rig.model_copy(deep=True)
+        cfg.predictor.ekf.init_points = n
+        ek = EkfPredictor(cfg)
+        for t, p in zip(ts, pts, strict=True):
+            ek.update(_ray_obs(t, p, rel=0.021))
+        out[n] = (ek.rejected, ek.n_reinit, ek.state()[4])
+    assert out[2][0] >= 2 and out[2][1] >= 1
+    assert out[3][:2] == (0, 0) and out[3][2] < -6.0
 
 
 def test_bounce_sensitivity_to_friction_vanishes_when_the_contact_rolls(rig):
