@@ -219,7 +219,9 @@ def _bounce(vx, vy, vz, wx, wy, wz, e, mu, r, k=INERTIA_FACTOR):
     u = np.hypot(ux, uy)
     roll = k / (1.0 + k)
     rolls = roll * u <= mu * jn
-    scale = np.where(rolls, roll, mu * jn / np.where(u > 0, u, 1.0))
+    # slipping throughout: u > mu J_n / roll >= 0, so the quotient is below roll (dividing
+    # only there: a denormal u of a rolling contact would overflow)
+    scale = np.where(rolls, roll, mu * jn / np.where(rolls, 1.0, u))
     jx, jy = -scale * ux, -scale * uy
     kr = k * r
     return vx + jx, vy + jy, -e * vz, wx + jy / kr, wy - jx / kr, wz.copy()

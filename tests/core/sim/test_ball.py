@@ -156,6 +156,17 @@ def test_bounce_impulse_is_consistent(v, w, mu, e):
     assert out[2] == pytest.approx(-e * v[2])
 
 
+def test_a_vanishing_slip_rolls_without_a_numerical_warning():
+    """A contact slipping by a denormal speed rolls (no impulse worth the name), and the
+    slip quotient is not formed for it (it overflowed, found by the property test above)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = [float(q[()]) for q in _bounce(5e-324, 0.0, -2.0, 0.0, 0.0, 0.0, 0.9, 0.2, 0.02)]
+    assert out[0] == pytest.approx(0.0, abs=1e-300) and out[2] == pytest.approx(1.8)
+
+
 def test_net_hit_is_detected_and_ends_the_flight(rig):
     p = physics(rig)
     tr = p.simulate(state((0.0, 2.8, -0.05), (0.0, -8.0, 0.0)), 2.0, 0.005)
