@@ -361,20 +361,20 @@ class EkfPredictor(Predictor):
         after it)."""
         t_new = obs[-1].t_capture_s
         taus = [o.t_capture_s - t_new for o in obs]
-        infos = [np.linalg.inv(measurement_cov(o, self.cfg)) for o in obs]
-        a = np.array([0.0, 0.0, -G])
+        hs = [np.hstack([np.eye(3), tau * np.eye(3)]) for tau in taus]
+        # H_i^T R_i^-1, and the normal matrix: neither depends on the acceleration
+        hts = [h.T @ np.linalg.inv(measurement_cov(o, self.cfg))
+               for h, o in zip(hs, obs, strict=True)]
+        cov = np.linalg.inv(sum(ht @ h for ht, h in zip(hts, hs, strict=True)))
+        zs = [np.asarray(o.xyz_robot, dtype=np.float64) for o in obs]
+        gravity = np.array([0.0, 0.0, -G])
+        a = gravity
         for _ in range(2):
-            lam = np.zeros((6, 6))
-            eta = np.zeros(6)
-            for o, tau, ri in zip(obs, taus, infos, strict=True):
-                h = np.hstack([np.eye(3), tau * np.eye(3)])
-                lam += h.T @ ri @ h
-                eta += h.T @ ri @ (np.asarray(o.xyz_robot, dtype=np.float64)
-                                   - 0.5 * tau * tau * a)
-            cov = np.linalg.inv(lam)
+            eta = sum(ht @ (z - 0.5 * tau * tau * a)
+                      for ht, z, tau in zip(hts, zs, taus, strict=True))
             theta = cov @ eta
             v = theta[3:6]
-            a = np.array([0.0, 0.0, -G]) - self._kd0 * float(np.linalg.norm(v)) * v
+            a = gravity - self._kd0 * float(np.linalg.norm(v)) * v
         return theta, 0.5 * (cov + cov.T)
 
     def _init_filter(self, obs: list[BallObservation]) -> None:
