@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from core.config import RigConfig, load_config
-from core.vision.classify import ColourLUT, colour_direction, load_classifier
+from core.vision.classify import ColourLUT, colour_direction_meta, load_classifier
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -147,7 +147,7 @@ def train_lut(images: list[np.ndarray], masks: list[np.ndarray], seed: int, bits
     ball, bg = _pixels_near_balls(images, masks, seed, edge_band_px=edge_band_px)
     if colour_masks is None:
         colour_masks = [interior(m) for m in masks]
-    colour = np.concatenate([img[m > 0] for img, m in zip(images, colour_masks, strict=True)])
+    colour = masked_pixels(images, colour_masks)
 
     def fit(th: float) -> ColourLUT:
         return ColourLUT.train_from_pixels(
@@ -160,6 +160,11 @@ def train_lut(images: list[np.ndarray], masks: list[np.ndarray], seed: int, bits
         lut.meta["calibrated_area_ratio"] = ratio
         return lut
     return fit(threshold)
+
+
+def masked_pixels(images: list[np.ndarray], masks: list[np.ndarray]) -> np.ndarray:
+    """(N, 3) BGR pixels of every image where its mask is non-zero."""
+    return np.concatenate([img[m > 0] for img, m in zip(images, masks, strict=True)])
 
 
 #: a hand-drawn mask's pixels this far inside its edge are taken as the ball's own colour
@@ -257,12 +262,12 @@ def run(args: argparse.Namespace) -> int:
         colour += pu
     if args.table:
         old = load_classifier(args.table)
-        pixels = np.concatenate([img[m > 0] for img, m in zip(images, colour, strict=True)])
-        d = colour_direction(pixels)
-        lut = ColourLUT(old.lut, old.bits, {**old.meta, "ball_colour_dir": [
-            round(float(v), 6) for v in d], "ball_colour_source":
-            f"train-colour --table: {len(args.images)} images, {args.from_sim} renders, "
-            f"{len(pixels)} pixels"})
+        pixels = masked_pixels(images, colour)
+        d = colour_direction_meta(pixels)
+        source = (f"train-colour --table: {len(args.images)} images, {args.from_sim} "
+                  f"renders, {len(pixels)} pixels")
+        lut = ColourLUT(old.lut, old.bits,
+                        {**old.meta, "ball_colour_dir": d, "ball_colour_source": source})
         out = lut.save(Path(args.out))
         print(f"wrote {out}: the table of {args.table} with the ball's colour direction "
               f"(B, G, R) = ({d[0]:.4f}, {d[1]:.4f}, {d[2]:.4f}) from {len(pixels)} pixels")

@@ -91,6 +91,12 @@ class HsvThreshold:
 MIN_COLOUR_NORM = 40.0
 
 
+def colour_direction_meta(pixels_bgr: np.ndarray) -> list[float]:
+    """``colour_direction`` as a table stores it (``meta["ball_colour_dir"]``, 6 decimals);
+    ValueError when the pixels are too dark to give one."""
+    return [round(float(v), 6) for v in colour_direction(pixels_bgr)]
+
+
 def colour_direction(pixels_bgr: np.ndarray) -> np.ndarray:
     """Unit BGR direction of a ball's colour from its pixels (N x 3): the per-channel median
     of the pixels' own directions c / |c|, normalised. Under white light, shading and
@@ -222,7 +228,7 @@ class ColourLUT:
         colour_px = ball if colour_bgr is None else _check_pixels(colour_bgr, "colour_bgr")
         # too few bright ball pixels: a table without it (the coverage area is then off)
         with contextlib.suppress(ValueError):
-            info["ball_colour_dir"] = [round(float(v), 6) for v in colour_direction(colour_px)]
+            info["ball_colour_dir"] = colour_direction_meta(colour_px)
         info.update(meta or {})
         return cls(lut.reshape(-1), bits, info)
 
