@@ -22,6 +22,7 @@ than ``new_ball_jump_m`` (the next launcher shot).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -99,6 +100,7 @@ class ControlLoop:
         self._pending_tracer: TracerConfig | None = None
         self._ball = _BallState()
         self._seq = -1
+        self._t_capture_last: float | None = None  # the newest frame taken (capture time)
         self._last_setpoint: Setpoint | None = None
         self._overlay_wanted = False
         self.apply_pending()
@@ -170,15 +172,11 @@ class ControlLoop:
         timings = dict.fromkeys(STAGES, 0.0)
         robot_xyz = None
         if robot is not None:
-            robot_xyz = np.asarray(robot.xyz_robot, dtype=np.float64)
-            if robot_xyz.shape == (3,) and np.all(np.isfinite(robot_xyz)) \
-                    and np.isfinite(robot.t_s):
-                last = self.history.span
-                if last is None or robot.t_s >= last[1]:
-                    self.history.add(float(robot.t_s), robot_xyz)
+            robot_xyz, why = self._check_robot(robot, now_s)
+            if why:
+                faults.append(why)
             else:
-                faults.append("robot: non-finite position feedback ignored")
-                robot_xyz = None
+                self.history.add(float(robot.t_s), robot_xyz)
 
         tel = dict(t_s=float(now_s), mode=self._mode, seq=self._seq)
         obs = None
@@ -194,6 +192,7 @@ class ControlLoop:
                 self._seq = int(frame.seq)
                 tel["seq"] = self._seq
                 t_capture = float(frame.t_capture_s)
+                self._t_capture_last = t_capture
                 tel["t_capture_s"] = t_capture
                 obs, cam_err, backlog = self._perceive(frame, now_s, tel, timings, faults)
                 ball_seen = obs is not None or cam_err is not None
@@ -263,6 +262,34 @@ class ControlLoop:
                           observation=obs, impact=impact)
 
     # ----------------------------------------------------------------- helpers
+    def _check_robot(self, robot: RobotState, now_s: float) -> tuple[np.ndarray | None, str]:
+        """(position, "") for a robot state the loop can use, else (None, why) or, for a
+        repeat of the newest state, (its position, "").
+
+        Refused: a position that is not three finite numbers, a time that is not finite or
+        lies more than ``robot.watchdog_s`` ahead of the loop's clock (it would close the
+        position history to every true report after it), and a state older than the newest
+        already taken (out of order: the newest stays the robot's position)."""
+        try:
+            xyz = np.asarray(robot.xyz_robot, dtype=np.float64)
+            t = float(robot.t_s)
+        except (TypeError, ValueError):
+            return None, (f"robot: position feedback {robot.xyz_robot!r} at {robot.t_s!r} "
+                          f"is not numeric: ignored")
+        if xyz.shape != (3,):
+            return None, f"robot: position feedback has shape {xyz.shape}, not (3,): ignored"
+        if not (np.all(np.isfinite(xyz)) and math.isfinite(t)):
+            return None, "robot: non-finite position feedback ignored"
+        ahead = t - float(now_s)
+        if ahead > self.cfg.robot.watchdog_s:
+            return None, (f"robot: feedback time {t:.3f} s is {ahead:.3f} s ahead of the loop "
+                          f"clock: ignored")
+        span = self.history.span
+        if span is not None and t < span[1]:
+            return None, (f"robot: feedback at {t:.3f} s is older than the newest "
+                          f"({span[1]:.3f} s): ignored")
+        return xyz, ""
+
     def _check_frame(self, frame: Frame, now_s: float) -> tuple[bool, str]:
         img = getattr(frame, "image", None)
         if not isinstance(img, np.ndarray):
@@ -274,12 +301,20 @@ class ControlLoop:
             return False, (f"frame: image is {img.shape[1]}x{img.shape[0]}, "
                            f"configured {cam.width_px}x{cam.height_px}")
         t = frame.t_capture_s
-        if not isinstance(t, (int, float)) or not np.isfinite(t):
+        if isinstance(t, bool) or not isinstance(t, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(t):
             return False, f"frame: capture time {t!r} is not a finite number"
+        seq = frame.seq
+        if isinstance(seq, bool) or not isinstance(seq, (int, np.integer)):
+            return False, f"frame: seq {seq!r} is not an integer"
         if now_s - t > cam.max_frame_age_s:
             return False, f"frame: stale ({(now_s - t) * 1e3:.0f} ms old)"
         if t > now_s + 1e-6:
             return False, "frame: captured in the future"
+        last = self._t_capture_last
+        if last is not None and t <= last:
+            return False, (f"frame: capture time {float(t):.4f} s is not after the previous "
+                           f"frame's ({last:.4f} s): refused")
         return True, ""
 
     def _perceive(self, frame: Frame, now_s: float, tel: dict, timings: dict,

@@ -147,6 +147,8 @@ class RigRuntime:
         self._last_tel = None
         self._estopped = False
         self._camera_state = "unknown"
+        self._feedback_state = "unknown"  # ok | lost (no fresh robot feedback)
+        self._bad_seen = {"can": 0, "camera": 0}  # bad frames already reported
         self.shutdown_requested = False
         self.hit_events: list[HitEvent] = []
         self.sent_hits: list = []
@@ -342,7 +344,10 @@ class RigRuntime:
         self.loop.apply_pending()  # commands take effect before the next frame
         if self.node is not None and (not self.realtime or isinstance(self.node,
                                                                       DirectRobotLink)):
-            self.node.run_until(now)
+            try:
+                self.node.run_until(now)
+            except Exception as err:  # the simulated robot must not take the loop down
+                self._faults.append(f"robot node: {type(err).__name__}: {err}")
         try:
             st = self.link.state()
         except Exception as err:
@@ -350,9 +355,10 @@ class RigRuntime:
             st = None
         if st is not None:
             self._state = st
+        fresh = self._feedback_fresh(now)
         frames = self._frames_due(now)
         for frame in frames:
-            out.append(self._process(frame, now))
+            out.append(self._process(frame, now, send=fresh))
         if now - self._last_heartbeat_s >= self.cfg.can.heartbeat_period_s:
             self._last_heartbeat_s = now
             try:
@@ -370,8 +376,46 @@ class RigRuntime:
                 out.append(ev)
         if now - self._last_status_s >= self.status_period_s:
             self._last_status_s = now
+            self._report_bad_frames()
             out.append(self.status())
         return out
+
+    def _feedback_fresh(self, now: float) -> bool:
+        """False while the robot's position feedback is older than ``robot.watchdog_s``
+        (the limit the robot applies to our heartbeats): the ball's robot-frame position
+        and the setpoints' limits need it, so the robot is sent to park on every tick and
+        the loop's own setpoints are held back until it returns; reported once per
+        episode."""
+        age_fn = getattr(self.link, "feedback_age_s", None)
+        if age_fn is None or self._state is None:
+            return True   # no link, or before the first report (start-up)
+        age = age_fn()
+        limit = self.cfg.robot.watchdog_s
+        if age <= limit:
+            self._feedback_state = "ok"
+            return True
+        if self._feedback_state != "lost":
+            self._faults.append(f"robot: no position feedback for {age:.3f} s "
+                                f"(robot.watchdog_s = {limit} s): parked")
+            self._feedback_state = "lost"
+        self._park_now(now)  # every tick: the robot's own watchdog wants fresh setpoints
+        return False
+
+    def _report_bad_frames(self) -> None:
+        """One fault line per status period for CAN / camera frames refused since the last
+        (counted by the link and the camera; the reason is the newest refusal's)."""
+        link_stats = getattr(self.link, "stats", None)
+        cam_stats = getattr(self.camera, "stats", None)
+        for src, stats in (("can", link_stats), ("camera", cam_stats)):
+            if stats is None:
+                continue
+            bad = stats.bad_frames
+            n = sum(bad.values()) if isinstance(bad, dict) else int(bad)
+            new = n - self._bad_seen[src]
+            if new > 0:
+                self._faults.append(f"{src}: {new} bad frame(s) refused "
+                                    f"(last: {stats.last_error})")
+            self._bad_seen[src] = n
 
     def _frames_due(self, now: float) -> list[Frame]:
         """Simulated time: every frame delivered by now (one per tick on the delivery grid).
@@ -407,17 +451,20 @@ class RigRuntime:
             return
         self.loop.note_sent(sent)  # the controller's planner follows what the robot was told
 
-    def _process(self, frame: Frame, now: float):
+    def _process(self, frame: Frame, now: float, send: bool = True):
+        """One frame through the loop; its setpoint and hit go out when ``send`` (not
+        while the robot's feedback is lost)."""
         t0 = time.perf_counter()
         step = self.loop.step(frame, self._state, now)
         faults = list(step.telemetry.faults)
-        if step.setpoint is not None and not self._estopped:
+        send = send and not self._estopped
+        if step.setpoint is not None and send:
             try:
                 sent = self.link.send_setpoint(step.setpoint)
                 self.loop.note_sent(sent)
             except Exception as err:
                 faults.append(f"can: setpoint: {err}")
-        if step.hit is not None and not self._estopped:
+        if step.hit is not None and send:
             try:
                 self.link.send_hit(step.hit)
                 self.sent_hits.append(step.hit)
@@ -532,6 +579,8 @@ class RigRuntime:
         robot_status = "unknown" if st is None else str(st.status)
         if st is not None and st.status in ("fault", "estop"):
             can_state = "fault" if st.status == "fault" else can_state
+        if self._feedback_state == "lost":
+            can_state = "fault"
         if self._estopped:
             robot_status = "estop"
         return LoopStatus(t_s=now, mode=self.loop.mode, fps=fps, frames=self._frames,

@@ -315,7 +315,11 @@ class SimCamera(Camera):
 
     @requires_connection
     def poll(self, now_s: float) -> list[Frame]:
-        """Every frame delivered up to ``now_s`` and not returned before, oldest first."""
+        """Every frame delivered up to ``now_s`` and not returned before, oldest first.
+
+        A malformed image is refused (counted in ``stats.bad_frames``, its reason in
+        ``stats.last_error``) and the good ones are returned all the same; CameraFrameError
+        is raised only when no good frame came with it."""
         now = self._now(now_s)
         k_new = self._newest_deliverable(now)
         # frames delivered longer than max_frame_age_s ago are gone from the buffer
@@ -325,18 +329,27 @@ class SimCamera(Camera):
             self.stats.dropped += min(k_old, k_new + 1) - self._k_next
             self._k_next = min(k_old, k_new + 1)
         out = []
+        bad: CameraFrameError | None = None
         for k in range(self._k_next, k_new + 1):
             if self._lost(self.capture_time(k)):
                 self.stats.dropped += 1
                 continue
             f = self._render(k)
-            validate_image(f.image, self.cfg.camera.height_px, self.cfg.camera.width_px)
+            try:
+                validate_image(f.image, self.cfg.camera.height_px, self.cfg.camera.width_px)
+            except CameraFrameError as err:  # this frame is refused, the others still count
+                bad = err
+                self.stats.bad_frames += 1
+                self.stats.last_error = str(err)
+                continue
             self._last_fresh_s = f.t_delivered_s
             self.stats.delivered += 1
             out.append(f)
         self._k_next = max(self._k_next, k_new + 1)
         if not out:
             self._check_age(now)
+            if bad is not None:
+                raise bad
         return out
 
 

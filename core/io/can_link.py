@@ -79,6 +79,12 @@ _CAN_LOG = logging.getLogger("can.bus")
 MAX_HIT_DELAY_S = 6.5535
 BACKOFF_START_S = 0.05
 BACKOFF_MAX_S = 2.0
+#: How far outside the workspace (m) a reported position may lie: the under-damped robot
+#: overshoots an edge setpoint by centimetres; decimetres beyond it is not a position.
+FEEDBACK_MARGIN_M = 0.3
+#: Consecutive FEEDBACK frames with a counter behind the newest that are refused as
+#: older frames before they are taken as a robot that restarted its counter.
+FEEDBACK_RESYNC = 3
 
 _STATUS_MAP = {
     NodeState.IDLE: RobotStatus.PARKED,
@@ -232,6 +238,7 @@ class RobotLink:
         self._reseed = False
         self._sender_stamps = False
         self._feedback: tuple[float, FeedbackFrame] | None = None
+        self._fb_backwards = 0  # consecutive FEEDBACK frames whose counter went back
         self._status: tuple[float, StatusFrame] | None = None
         self._robot_hb: tuple[float, RobotHeartbeatFrame] | None = None
         self._hb_counter = 0
@@ -345,7 +352,16 @@ class RobotLink:
                 self.stats.last_error = str(err)
             return
         t = msg.timestamp if self._sender_stamps else self.clock.now()
+        if not math.isfinite(t):  # a sender's broken stamp: the frame is still news now
+            t = self.clock.now()
         with self._lock:
+            if isinstance(payload, FeedbackFrame):
+                why = self._feedback_problem(payload)
+                if why is not None:
+                    kind, text = why
+                    self.stats.bad_frames[kind] += 1
+                    self.stats.last_error = text
+                    return
             self.stats.frames_received += 1
             self.stats.by_type[type(payload).__name__] += 1
             if isinstance(payload, FeedbackFrame):
@@ -355,6 +371,37 @@ class RobotLink:
             elif isinstance(payload, RobotHeartbeatFrame):
                 self._robot_hb = (t, payload)
             # host-side frames seen on the bus (another host?) are valid but not ours
+
+    def _feedback_problem(self, f: FeedbackFrame) -> tuple[str, str] | None:
+        """Why a decoded FEEDBACK frame is not taken as the robot's position, or None.
+
+        * ``implausible``: a position no robot of this workspace can report (beyond
+          FEEDBACK_MARGIN_M outside it; along +y the stroke's depth is added);
+        * ``stale_feedback``: the counter (the robot increments it every cycle, mod 256) did
+          not advance -- the same frame again (a frozen robot must not look alive) -- or went
+          back (an older frame overtaken). FEEDBACK_RESYNC consecutive backward frames are a
+          robot that restarted its counter: the next one is taken again.
+        (Caller holds the lock.)"""
+        ws, m = self.cfg.workspace, FEEDBACK_MARGIN_M
+        y_hi = ws.y_max_m + self.cfg.robot.stroke_depth_m
+        if not (ws.x_min_m - m <= f.x_m <= ws.x_max_m + m
+                and ws.y_min_m - m <= f.y_m <= y_hi + m
+                and ws.z_min_m - m <= f.z_m <= ws.z_max_m + m):
+            return "implausible", (f"FEEDBACK: position ({f.x_m:.3f}, {f.y_m:.3f}, "
+                                   f"{f.z_m:.3f}) m is more than {m} m outside the workspace")
+        if self._feedback is None:
+            return None
+        prev = self._feedback[1].counter
+        d = (f.counter - prev) & 0xFF
+        if d == 0:
+            return "stale_feedback", f"FEEDBACK: counter {f.counter} repeated (robot frozen?)"
+        if d >= 128:
+            self._fb_backwards += 1
+            if self._fb_backwards <= FEEDBACK_RESYNC:
+                return "stale_feedback", (f"FEEDBACK: counter {f.counter} is behind "
+                                          f"{prev} (an older frame)")
+        self._fb_backwards = 0
+        return None
 
     @_requires_connection
     def poll(self) -> int:
@@ -366,7 +413,7 @@ class RobotLink:
         while self._bus is not None:
             try:
                 msg = self._bus.recv(timeout=0.0)
-            except can.CanError as err:
+            except (can.CanError, OSError) as err:  # bus-off, adapter unplugged (ENODEV)
                 self.stats.receive_errors += 1
                 self._set_fault(f"receive failed: {err}")
                 break

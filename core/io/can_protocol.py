@@ -241,11 +241,20 @@ class Protocol:
         if msg.is_error_frame or msg.is_remote_frame:
             raise FrameError("decode_error", f"{'error' if msg.is_error_frame else 'remote'} "
                              f"frame id=0x{msg.arbitration_id:X}")
+        if getattr(msg, "is_fd", False):
+            raise FrameError("decode_error", f"CAN FD frame id=0x{msg.arbitration_id:X} "
+                             f"(the robot protocol is classic CAN)")
         m = self._by_id.get(msg.arbitration_id)
-        if m is None or msg.is_extended_id:
+        if msg.is_extended_id:
+            raise FrameError("unknown_id", f"extended (29-bit) frame id=0x"
+                             f"{msg.arbitration_id:X} (the protocol's ids are 11-bit)")
+        if m is None:
             raise FrameError("unknown_id", f"unknown frame id=0x{msg.arbitration_id:X}")
-        if msg.dlc != m.length or len(msg.data) != m.length:
+        if msg.dlc != m.length:
             raise FrameError("wrong_dlc", f"{m.name}: DLC {msg.dlc}, expected {m.length}")
+        if len(msg.data) != m.length:
+            raise FrameError("wrong_dlc", f"{m.name}: {len(msg.data)} data bytes for DLC "
+                             f"{msg.dlc}, expected {m.length}")
         key = (msg.arbitration_id, bytes(msg.data))
         hit = self._dec_memo.get(key)
         if hit is not None:

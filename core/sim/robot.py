@@ -176,11 +176,17 @@ class RobotModel:
 
     def start_stroke(self, t_s: float) -> None:
         """Start the pre-programmed hit stroke at ``t_s`` (contact-ready at
-        t_s + stroke_latency_s). A stroke already in progress at t_s is not restarted."""
-        t_s = t_s - self.t0_s
-        if self._stroke_starts and t_s < self._stroke_starts[-1]:
-            raise ValueError(f"stroke start {t_s} goes backwards")
-        self._stroke_starts.append(float(t_s))
+        t_s + stroke_latency_s). A stroke already in progress at t_s is not restarted.
+
+        The newest command is the host's plan: strokes scheduled after ``t_s`` and not yet
+        begun are dropped (a host that re-planned the hit earlier replaces its first
+        command, it does not get two strokes)."""
+        t_s = float(t_s - self.t0_s)
+        if not math.isfinite(t_s):
+            raise ValueError(f"stroke start {t_s} is not finite")
+        while self._stroke_starts and self._stroke_starts[-1] > t_s:
+            self._stroke_starts.pop()
+        self._stroke_starts.append(t_s)
 
     def stop(self, t_s: float) -> None:
         """Controlled stop at ``t_s`` (now or later): pending setpoints are dropped, the

@@ -153,6 +153,8 @@ class SimRobotNode:
             if msg is None:
                 return
             t = msg.timestamp if self._sender_stamps else self.clock.now()
+            if not math.isfinite(t):  # a sender's broken stamp: received now
+                t = self.clock.now()
             heapq.heappush(self._inbox, (max(t, self._t_proc), next(self._seq), msg))
 
     # ------------------------------------------------------------------ real time
@@ -222,7 +224,15 @@ class SimRobotNode:
         except FrameError as err:
             self.bad_frames[err.kind] += 1
             return
+        try:
+            self._act(p, t)
+        except ValueError:  # a command the firmware cannot carry out: refused, counted
+            self.bad_frames["refused"] += 1
+            return
         self.frames_received += 1
+
+    def _act(self, p, t: float) -> None:
+        """Carry out one decoded host frame received at ``t``."""
         if isinstance(p, HostHeartbeatFrame):
             if p.counter != self._last_hb_counter:      # a stuck loop does not count
                 self._last_hb_counter = p.counter

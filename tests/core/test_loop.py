@@ -44,6 +44,7 @@ def _blank(rig, t, seq=0):
     (lambda rig: Frame(None, 0.9, 1), "not an array"),
     (lambda rig: Frame(np.zeros((480, 640, 3), np.uint8), float("nan"), 1), "finite"),
     (lambda rig: Frame(np.zeros((480, 640, 3), np.uint8), 0.0, 1), "stale"),
+    (lambda rig: Frame(np.zeros((480, 640, 3), np.uint8), 0.9, None), "seq None"),
 ])
 def test_garbage_frames_give_a_fault_not_an_exception(rig, bad, why):
     loop = ControlLoop(rig, mode=Mode.KALMAN)
@@ -57,6 +58,37 @@ def test_nan_robot_feedback_is_ignored(rig):
     loop = ControlLoop(rig)
     out = loop.step(None, RobotState(t_s=0.1, xyz_robot=np.array([np.nan, 0, 0])), 0.1)
     assert any("robot" in f for f in out.telemetry.faults)
+
+
+@pytest.mark.parametrize("state, why", [
+    (RobotState(t_s=0.2, xyz_robot=["a", "b", "c"]), "not numeric"),
+    (RobotState(t_s=0.2, xyz_robot=np.array([0.1, 0.2])), "shape (2,)"),
+    (RobotState(t_s=float("nan"), xyz_robot=np.zeros(3)), "non-finite"),
+    (RobotState(t_s=100.0, xyz_robot=np.zeros(3)), "ahead of the loop clock"),
+    (RobotState(t_s=0.05, xyz_robot=np.array([0.5, 0.0, 0.5])), "older than the newest"),
+])
+def test_unusable_robot_feedback_is_refused_and_the_newest_kept(rig, state, why):
+    loop = ControlLoop(rig)
+    loop.step(None, RobotState(t_s=0.1, xyz_robot=np.array([0.1, 0.0, 0.2])), 0.1)
+    out = loop.step(None, state, 0.2)
+    assert any(why in f for f in out.telemetry.faults), out.telemetry.faults
+    assert out.telemetry.robot_xyz is None                   # not used as the position
+    assert loop.history.span == (0.1, 0.1)                   # and not in the history
+    # a good report later is taken as before (a future stamp did not close the history)
+    out = loop.step(None, RobotState(t_s=0.22, xyz_robot=np.array([0.1, 0.0, 0.25])), 0.22)
+    assert not out.telemetry.faults and loop.history.span == (0.1, 0.22)
+
+
+def test_a_frame_captured_before_the_last_one_is_refused(rig):
+    loop = ControlLoop(rig, mode=Mode.KALMAN)
+    st = _park_state(rig, 1.0)
+    assert not loop.step(_blank(rig, 0.98, seq=4), st, 1.0).telemetry.faults
+    for t, seq in ((0.96, 5), (0.98, 6)):                    # older, and the same again
+        out = loop.step(_blank(rig, t, seq=seq), st, 1.01)
+        assert any("not after the previous frame" in f for f in out.telemetry.faults)
+        assert out.telemetry.seq == 4
+    out = loop.step(_blank(rig, np.float32(1.0), seq=7), st, 1.02)   # numpy scalars are fine
+    assert not out.telemetry.faults and out.telemetry.seq == 7
 
 
 def test_mode_and_tracer_take_effect_on_the_next_step(rig):

@@ -161,3 +161,56 @@ def test_real_time_run_serves_balls_and_stops(rig):
     assert any(isinstance(r, LoopStatus) for r in got)
     assert rt.world is not None and rt.world.balls  # the launcher keeps serving
     assert rt.preview() is not None
+
+
+def test_lost_robot_feedback_parks_and_is_reported_until_it_returns(rig, shot):
+    """A robot that stops reporting its position (the bus is fine) is a fault: the ball's
+    robot-frame position needs it. The runtime parks, holds the loop's setpoints back and
+    says so; when the reports return, the loop drives again."""
+    from core.io.can_protocol import FeedbackFrame
+
+    world = _world(rig, shot)
+    rt = RigRuntime(rig, realtime=False, seed=3, world=world, mode=Mode.EKF)
+    park = np.array(rig.workspace.park_xyz_m)
+    sent = []
+    with rt:
+        rt.advance(0.6)
+        assert rt.status().can_state == "ok"
+        publish = rt.node._publish
+        rt.node._publish = lambda p, tc: None if isinstance(p, FeedbackFrame) else publish(p, tc)
+        send = rt.link.send_setpoint
+        rt.link.send_setpoint = lambda sp: (sent.append(sp), send(sp))[1]
+        recs = rt.advance(0.6 + rig.robot.watchdog_s + 0.2)
+        st = rt.status()
+        assert st.can_state == "fault"
+        lost = [f for f in st.faults if "no position feedback" in f]
+        assert len(lost) == 1 and "robot.watchdog_s" in lost[0]   # once per episode
+        late = [s for s in sent if s.t_s > 0.6 + rig.robot.watchdog_s + 0.02]
+        assert late and all(np.allclose(s.as_array(), park) for s in late)
+        assert any(isinstance(r, Telemetry) for r in recs)        # frames still processed
+        rt.node._publish = publish
+        rt.advance(rt.clock.now() + 0.1)
+        assert rt.status().can_state == "ok"
+        assert not np.allclose(sent[-1].as_array(), park)          # the loop drives again
+
+
+def test_refused_can_frames_reach_the_status_faults(rig, shot):
+    import can
+
+    from core.io.can_link import open_bus
+
+    world = _world(rig, shot)
+    rt = RigRuntime(rig, realtime=False, seed=3, world=world, mode=Mode.EKF,
+                    status_period_s=0.1)
+    with rt:
+        rt.advance(0.3)
+        assert not any(f.startswith("can:") for f in rt.status().faults)
+        rogue = open_bus(rig.can, channel=rt._buses[1].channel_id)
+        for _ in range(4):
+            rogue.send(can.Message(arbitration_id=0x321, data=bytes(8), is_extended_id=False,
+                                   timestamp=rt.clock.now()))
+        rogue.shutdown()
+        recs = rt.advance(0.45)
+    faults = [f for r in recs if isinstance(r, LoopStatus) for f in r.faults
+              if f.startswith("can:")]
+    assert faults == ["can: 4 bad frame(s) refused (last: unknown frame id=0x321)"]

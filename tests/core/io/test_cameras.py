@@ -266,6 +266,37 @@ def test_sim_calibration_target_replaces_the_scene(rig: RigConfig) -> None:
         assert f2.image.std() > 10  # the room is back
 
 
+def test_sim_poll_refuses_one_bad_frame_and_keeps_the_rest(rig: RigConfig) -> None:
+    """One malformed image (here from the calibration-target hook) is refused on its own:
+    the good frames of the same poll are returned and the next poll is not blocked."""
+    quiet(rig)
+    cam = SimCamera(rig, FlyingBall())
+    good = np.zeros((rig.camera.height_px, rig.camera.width_px, 3), np.uint8)
+    bad_k = 10
+    cam.set_target(lambda t, _lens: good[..., 0] if round(t * rig.camera.rate_hz) == bad_k
+                   else good)
+    with cam:
+        t = rig.camera.latency_s + 8 * rig.camera.frame_period_s + 1e-6
+        first = cam.poll(t)
+        t += 4 * rig.camera.frame_period_s        # one poll spans frames 9 .. 12
+        frames = cam.poll(t)
+        seqs = [f.seq for f in frames]
+        assert bad_k not in seqs and seqs == [9, 11, 12]
+        assert cam.stats.bad_frames == 1 and "expected 480x640x3" in cam.stats.last_error
+        t += rig.camera.frame_period_s
+        assert [f.seq for f in cam.poll(t)] == [13]
+    assert [f.seq for f in first][-1] == 8
+    assert cam.stats.delivered == len(first) + 4
+
+
+def test_sim_poll_with_only_a_bad_frame_raises_it(rig: RigConfig) -> None:
+    quiet(rig)
+    cam = SimCamera(rig, FlyingBall())
+    cam.set_target(lambda t, _lens: np.zeros((4, 4), np.uint8))
+    with cam, pytest.raises(CameraFrameError, match="expected 480x640x3"):
+        cam.poll(rig.camera.latency_s + 1e-6)
+
+
 def test_opencv_stream_that_fails_is_reopened(rig: RigConfig, tmp_path: Path) -> None:
     """A stream whose reads fail (here: a file opened as a stream URL reaching its end) is
     released and reopened with back-off; frames flow again."""

@@ -378,3 +378,101 @@ def test_limiter_reseeded_from_robot_after_bus_fault(simpair):
     # ...but the first setpoint after recovery starts again from where the robot is
     robot_x = link.state().xyz_robot[0]
     assert abs(sent.x_m - robot_x) <= link.cfg.workspace.v_max_mps * 0.2 + 1e-9
+
+
+# ------------------------------------------------------------------ feedback plausibility
+def _feedback(x: float, y: float, z: float, counter: int, t: float) -> can.Message:
+    from core.io.can_protocol import FeedbackFrame
+
+    return PROTO.encode(FeedbackFrame(x, y, z, counter, False), timestamp=t)
+
+
+def test_feedback_outside_any_reachable_position_is_refused(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.3, target=(0.0, 0.0, 0.2))
+    good = link.state()
+    n = node._fb_counter
+    rogue = open_bus(cfg.can)
+    rogue.send(_feedback(1.9, -1.9, 1.9, (n + 1) & 0xFF, clock.now()))  # valid per the DBC
+    rogue.shutdown()
+    s = link.state()
+    np.testing.assert_allclose(s.xyz_robot, good.xyz_robot)
+    assert link.stats.bad_frames["implausible"] == 1
+    assert "outside the workspace" in link.stats.last_error
+    # and the limiter is not reseeded from it: the next setpoint starts where the robot is
+    clock.advance(0.3)                                        # silent longer than watchdog_s
+    sent = link.send_setpoint(Setpoint(0.0, 0.0, 0.2, clock.now()))
+    np.testing.assert_allclose(sent.as_array(), [0.0, 0.0, 0.2], atol=0.01)
+
+
+def test_repeated_and_older_feedback_is_not_fresh(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.3, target=(0.0, 0.0, 0.2))
+    n = node._fb_counter
+    rogue = open_bus(cfg.can)
+    t0 = clock.now()
+    rogue.send(_feedback(0.30, 0.0, 0.3, (n + 1) & 0xFF, t0))
+    assert link.state().xyz_robot[0] == pytest.approx(0.30)
+    rogue.send(_feedback(0.10, 0.0, 0.3, n, t0 + 0.001))         # overtaken: older counter
+    assert link.state().xyz_robot[0] == pytest.approx(0.30)
+    clock.advance(0.2)
+    rogue.send(_feedback(0.30, 0.0, 0.3, (n + 1) & 0xFF, clock.now()))  # frozen: same again
+    s = link.state()
+    assert s.t_s == pytest.approx(t0)                          # not taken as news
+    assert link.feedback_age_s() == pytest.approx(0.2)
+    assert link.stats.bad_frames["stale_feedback"] == 2
+    assert "repeated" in link.stats.last_error
+    rogue.shutdown()
+
+
+def test_a_robot_that_restarts_its_counter_is_followed_again(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.3, target=(0.0, 0.0, 0.2))
+    n = node._fb_counter
+    rogue = open_bus(cfg.can)
+    base = (n - 100) & 0xFF                                     # far behind: a restart
+    for i in range(5):
+        clock.advance(cfg.robot.cycle_s)
+        rogue.send(_feedback(0.05 * i, 0.0, 0.3, (base + i) & 0xFF, clock.now()))
+        link.state()
+    rogue.shutdown()
+    assert link.stats.bad_frames["stale_feedback"] == 3         # FEEDBACK_RESYNC refusals
+    assert link.state().xyz_robot[0] == pytest.approx(0.20)     # then followed
+
+
+def test_a_broken_sender_timestamp_is_taken_as_now(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.3, target=(0.0, 0.0, 0.2))
+    n = node._fb_counter
+    rogue = open_bus(cfg.can)
+    rogue.send(_feedback(0.1, 0.0, 0.3, (n + 1) & 0xFF, float("nan")))
+    rogue.shutdown()
+    assert link.state().t_s == clock.now() and link.feedback_age_s() == 0.0
+
+
+def test_receive_oserror_in_poll_mode_is_a_link_fault(simpair):
+    _cfg, _clock, _node, link = simpair
+
+    def unplugged(*_a, **_k):
+        raise OSError(19, "No such device")
+
+    link._bus.recv = unplugged
+    assert link.state() is None                        # no exception into the caller
+    assert link.link_state == "fault" and "No such device" in link.fault
+    assert link.stats.receive_errors == 1
+
+
+def test_an_earlier_hit_command_replans_the_stroke(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.2, target=(0.0, 0.0, 0.2))
+    link.send_hit(HitCommand(clock.now() + 0.5))
+    loop(clock, node, link, 0.22, target=(0.0, 0.0, 0.2))
+    t_start = clock.now() + 0.1                         # re-planned earlier
+    link.send_hit(HitCommand(t_start))
+    loop(clock, node, link, 1.2, target=(0.0, 0.0, 0.2))
+    assert node.running is False and node.bad_frames == {}      # nothing refused, no crash
+    lat = cfg.robot.stroke_latency_s
+    assert node.model.paddle_at(t_start + lat)[1] == pytest.approx(0.0, abs=3e-3)
+    assert node.model.paddle_at(t_start + lat + 0.05)[1] > 0.05
+    # one stroke, not two: the first command's start (0.7 s) passes with the paddle home
+    assert node.model.paddle_at(0.2 + 0.5 + lat + 0.05)[1] == pytest.approx(0.0, abs=3e-3)

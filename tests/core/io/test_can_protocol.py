@@ -90,6 +90,18 @@ def test_bad_frames_refused_by_kind(frame, kind):
     assert err.value.kind == kind
 
 
+@pytest.mark.parametrize(("frame", "words"), [
+    (msg(0x180, bytes(8), ext=True), r"extended \(29-bit\)"),
+    (can.Message(arbitration_id=0x180, data=bytes(3), dlc=8, is_extended_id=False,
+                 check=False), "3 data bytes for DLC 8"),
+    (can.Message(arbitration_id=0x180, data=bytes(8), is_extended_id=False, is_fd=True),
+     "CAN FD"),
+])
+def test_bad_frames_say_what_is_wrong(frame, words):
+    with pytest.raises(FrameError, match=words):
+        P.decode(frame)
+
+
 def test_ids_priorities_and_missing_dbc(tmp_path):
     assert P.frame_id("ESTOP") < P.frame_id("FAULT_RESET") < P.frame_id("HIT_COMMAND") \
         < P.frame_id("SETPOINT") < P.frame_id("FEEDBACK")
