@@ -15,41 +15,36 @@ was active before the current one.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
-import os
-import tempfile
+import re
 import threading
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 
 from pydantic import BaseModel, ValidationError
 
 from core.config import CalibrationConfig, RobotModelConfig, format_validation_error
+from core.io.atomic import atomic_write_text
 
 
 class CalibrationError(ValueError):
     """A calibration was refused or a version does not exist; the message says why."""
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temp file + fsync + rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    dfd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
+class VersionNotFound(CalibrationError):
+    """No stored version of that number (the API's 404; a file that is there but cannot be
+    read is a plain CalibrationError)."""
+
+
+#: The largest version number (a 300-digit one would make a file name the OS refuses).
+MAX_VERSION = 10**9 - 1
+
+
+#: A version file's name: v0001.json ... v9999.json, v10000.json, ... (ASCII digits)
+_VERSION_FILE = re.compile(r"v([0-9]{4,})\.json", re.ASCII)
 
 
 class VersionStore:
@@ -66,38 +61,73 @@ class VersionStore:
         self.base = base.model_copy(update={"version": 0})
         self._lock = threading.Lock()
 
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        """Exclusive across threads (the lock) and processes (``flock`` on ``.lock``: a
+        ``pongbot calibrate --save`` next to a serving appliance): the next version number
+        and the history are read, changed and written back under it."""
+        with self._lock, open(self.dir / ".lock", "a") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
     # ------------------------------------------------------------------ reading
     def _pointer(self) -> dict:
+        """``{"active": N, "history": [..., N]}`` from active.json, checked strictly
+        (integers that are stored versions or 0; the history ends at the active one)."""
         p = self.dir / "active.json"
         if not p.is_file():
             return {"active": 0, "history": [0]}
         try:
             data = json.loads(p.read_text(encoding="utf-8"))
-            return {"active": int(data["active"]), "history": [int(v) for v in data["history"]]}
-        except (ValueError, KeyError, TypeError, OSError) as err:
+        except (ValueError, OSError) as err:
             raise CalibrationError(f"{p}: unreadable pointer file: {err}") from None
+
+        def version(v) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+        if not isinstance(data, dict) or not version(data.get("active")):
+            raise CalibrationError(f"{p}: unreadable pointer file: 'active' must be a "
+                                   f"version number (an integer >= 0)")
+        hist = data.get("history")
+        if not isinstance(hist, list) or not hist or not all(version(v) for v in hist) \
+                or hist[-1] != data["active"]:
+            raise CalibrationError(f"{p}: unreadable pointer file: 'history' must be a list "
+                                   f"of version numbers ending with the active one")
+        act = data["active"]
+        if act != 0 and not self._path(act).is_file():
+            raise CalibrationError(f"{p}: points at {self.label} version {act}, which has no "
+                                   f"file {self._path(act).name}")
+        return {"active": act, "history": hist}
 
     def _path(self, version: int) -> Path:
         return self.dir / f"v{version:04d}.json"
 
     def versions(self) -> list[int]:
-        out = [0]
-        for p in sorted(self.dir.glob("v[0-9][0-9][0-9][0-9].json")):
-            out.append(int(p.stem[1:]))
-        return out
+        found = (_VERSION_FILE.fullmatch(p.name) for p in self.dir.glob("v*.json"))
+        return [0, *sorted(int(m.group(1)) for m in found if m)]
 
     def get(self, version: int):
         if version == 0:
             return self.base
+        if not 0 < version <= MAX_VERSION:
+            raise VersionNotFound(f"{self.label} version {version} does not exist (versions "
+                                  f"are 0 .. {MAX_VERSION})")
         p = self._path(version)
         if not p.is_file():
-            raise CalibrationError(f"{self.label} version {version} does not exist")
+            raise VersionNotFound(f"{self.label} version {version} does not exist")
         try:
-            return self.record_type.model_validate_json(p.read_text(encoding="utf-8"))
+            rec = self.record_type.model_validate_json(p.read_text(encoding="utf-8"))
         except ValidationError as err:
             raise CalibrationError(format_validation_error(err, str(p))) from None
         except (OSError, UnicodeDecodeError) as err:
             raise CalibrationError(f"{p}: unreadable: {err}") from None
+        if rec.version != version:
+            raise CalibrationError(f"{p}: says version {rec.version}, not {version} (a file "
+                                   f"copied over another?)")
+        return rec
 
     @property
     def active_version(self) -> int:
@@ -141,7 +171,11 @@ class VersionStore:
             raise CalibrationError(format_validation_error(err, self.label)) from None
 
     def next_version(self) -> int:
-        return max(self.versions()) + 1
+        v = max(self.versions()) + 1
+        if v > MAX_VERSION:
+            raise CalibrationError(f"no {self.label} version number left (the last is "
+                                   f"{MAX_VERSION}): archive {self.dir}")
+        return v
 
     def stamped(self, calib, note: str = ""):
         """``calib`` as ``save`` would store it now (the next version, created = time +
@@ -153,8 +187,10 @@ class VersionStore:
     def save(self, calib, note: str = "", *, as_is: bool = False):
         """Store ``calib`` as a new version and make it active; returns the stored record.
         ``as_is``: ``calib`` is already ``stamped`` (refused if its version is no longer
-        the next one)."""
-        with self._lock:
+        the next one). The pointer file is read before anything is written: if it cannot
+        be, nothing on disk changes."""
+        with self._locked():
+            self._pointer()
             if as_is:
                 if calib.version != self.next_version():
                     raise CalibrationError(f"{self.label} version {calib.version} is taken; "
@@ -174,7 +210,7 @@ class VersionStore:
                           json.dumps({"active": version, "history": hist}))
 
     def activate(self, version: int):
-        with self._lock:
+        with self._locked():
             calib = self.get(version)
             self._activate_locked(version)
             return calib
@@ -188,7 +224,7 @@ class VersionStore:
         return hist[-2]
 
     def rollback(self):
-        with self._lock:
+        with self._locked():
             ptr = self._pointer()
             hist = ptr["history"]
             if len(hist) < 2:

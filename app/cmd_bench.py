@@ -8,9 +8,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-from pathlib import Path
 
 from core.config import load_config
+from core.io.atomic import atomic_write_text, check_writable
 
 BENCHES: dict[str, str] = {
     "render": "app.bench.render",
@@ -30,6 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
+    if args.json_out:  # found out now, not after the benchmarks ran
+        check_writable(args.json_out, "--json")
     names = list(BENCHES) if args.name == "all" else [args.name]
     results = {}
     for name in names:
@@ -37,5 +39,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"== bench {name} ==")
         results[name] = mod.run(cfg, quick=args.quick)
     if args.json_out:
-        Path(args.json_out).write_text(json.dumps(results, indent=2, default=float))
+        atomic_write_text(args.json_out, json.dumps(results, indent=2, default=float))
     return 0

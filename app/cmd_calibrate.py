@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -136,13 +137,20 @@ def _delay(cfg, a):
     if not a.report:
         raise ValueError("delay: give --report DIR/report.json from `pongbot identify` "
                          "(the simulated identification measures it)")
-    rep = json.loads(Path(a.report).read_text(encoding="utf-8"))
+    try:
+        rep = json.loads(Path(a.report).read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{a.report}: not valid JSON ({err})") from None
     try:
         ax = next(iter(rep["axes"].values()))
         cam, rob = ax["H_camera"]["delay_s"], ax["H_robot"]["delay_s"]
-    except (KeyError, StopIteration, TypeError):
+    except (KeyError, StopIteration, TypeError, AttributeError):
         raise ValueError(f"{a.report}: not an identification report") from None
-    return delay_from_identification(cam, rob)
+    for name, v in (("H_camera.delay_s", cam), ("H_robot.delay_s", rob)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"{a.report}: {name} must be a finite number of seconds, "
+                             f"got {v!r}")
+    return delay_from_identification(float(cam), float(rob))
 
 
 def _colour(cfg, a):

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from core.config import load_config
 from core.eval import EVAL_MODES, evaluate, format_summary, progress_bar, report_json, summarize
+from core.io.atomic import atomic_write_text, check_writable
 from core.io.tracks import read_tracks
 from core.telemetry import Mode
 
@@ -36,6 +37,10 @@ def run(args: argparse.Namespace) -> int:
         tracks = tracks[: args.limit]
     if args.jobs < 1:
         raise ValueError("--jobs must be at least 1")
+    if args.json_out:  # found out now, not after the whole run
+        check_writable(args.json_out, "--json")
+    if args.plots:
+        check_writable(Path(args.plots) / "probe.png", "--plots")
     modes = [Mode(m) for m in (args.mode or [m.value for m in EVAL_MODES])]
     modes = list(dict.fromkeys(modes))
     print(f"eval: {len(tracks)} track(s) from {args.tracks}, modes "
@@ -46,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     summary = summarize(rep)
     print(format_summary(summary))
     if args.json_out:
-        Path(args.json_out).write_text(json.dumps(report_json(rep), indent=1))
+        atomic_write_text(args.json_out, json.dumps(report_json(rep), indent=1))
         print(f"results written to {args.json_out}")
     if args.plots:
         for p in write_plots(rep, args.plots):

@@ -38,6 +38,16 @@ def build_settings(args: argparse.Namespace) -> Settings:
     return Settings(**over)
 
 
+def check_rig_files(cfg) -> None:
+    """Load the files the configuration names (the colour table, the CAN database) as
+    the loop will; ValueError / OSError naming the file and the problem."""
+    from core.io.can_protocol import load_protocol
+    from core.vision.pipeline import resolve_classifier
+
+    resolve_classifier(cfg.vision)
+    load_protocol(cfg.can.dbc_file())
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -55,6 +65,11 @@ def run(args: argparse.Namespace) -> int:
     try:  # a stored calibration it cannot read: refuse here, before serving anything
         open_stores(settings, cfg)
     except CalibrationError as err:
+        print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
+        return 2
+    try:  # the files the loop process loads: a broken one would restart it forever
+        check_rig_files(cfg)
+    except (ValueError, OSError) as err:
         print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
         return 2
     app = create_app(settings, cfg, seed=args.seed)

@@ -21,6 +21,7 @@ Sections (all SI units unless the name says otherwise):
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from pathlib import Path
@@ -41,12 +42,23 @@ class ConfigError(ValueError):
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    # no NaN or inf anywhere: an infinite limit is no limit (x_max_m = inf would let the
+    # setpoint limiter walk the robot off its rails), and NaN compares false to every bound
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False,
+                              allow_inf_nan=False)
 
 
 Pos = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
 Prob = Annotated[float, Field(ge=0, le=1)]
+#: Plausibility bounds of calibrated values: an optical-axis offset (px), a lens offset
+#: from the paddle (m), a height in the robot frame (m).
+AxisPx = Annotated[float, Field(ge=-10_000, le=10_000)]
+OffsetM = Annotated[float, Field(ge=-1.0, le=1.0)]
+HeightM = Annotated[float, Field(ge=-3.0, le=3.0)]
+#: An OpenCV HSV colour: hue 0..179, saturation and value 0..255.
+HsvTriple = tuple[Annotated[int, Field(ge=0, le=179)], Annotated[int, Field(ge=0, le=255)],
+                  Annotated[int, Field(ge=0, le=255)]]
 
 
 # --------------------------------------------------------------------------- camera sources
@@ -129,9 +141,10 @@ class CalibrationConfig(_Model):
     created: str = "factory default"
     image_distance_px: Annotated[float, Field(gt=10, le=100_000)] = 879.3
     kappa: Annotated[float, Field(ge=-1.0, le=1.0)] = 0.08
-    optical_axis_px: tuple[float, float] = (41.5, 75.4)
-    lens_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.12)
-    table_z_m: float = -0.15
+    # bounds are of plausibility only (the calibration procedures judge tighter ones)
+    optical_axis_px: tuple[AxisPx, AxisPx] = (41.5, 75.4)
+    lens_offset_m: tuple[OffsetM, OffsetM, OffsetM] = (0.0, 0.0, 0.12)
+    table_z_m: HeightM = -0.15
 
     @property
     def seed_scale(self) -> float:
@@ -140,7 +153,7 @@ class CalibrationConfig(_Model):
 
 
 class TableConfig(_Model):
-    z_surface_m: float = -0.15
+    z_surface_m: HeightM = -0.15
     near_edge_y_m: float = 0.25
     length_m: Pos = 2.74
     width_m: Pos = 1.525
@@ -330,8 +343,8 @@ class VisionConfig(_Model):
 
     data_dir: str = "data"
     classifier_path: str = "colour_lut_sim.npz"
-    hsv_lo: tuple[int, int, int] = (3, 110, 70)
-    hsv_hi: tuple[int, int, int] = (24, 255, 255)
+    hsv_lo: HsvTriple = (3, 110, 70)
+    hsv_hi: HsvTriple = (24, 255, 255)
     search_decimation: Annotated[int, Field(ge=1, le=8)] = 3
     max_blob_fraction: Annotated[float, Field(gt=0, le=1)] = 0.25
     max_candidates: Annotated[int, Field(ge=1, le=64)] = 8
@@ -350,6 +363,14 @@ class VisionConfig(_Model):
     pose_correct_coverage: bool = True
     ball_colour_bgr: tuple[Pos, Pos, Pos] | None = None
     focus_backlog: bool = True
+
+    @model_validator(mode="after")
+    def _hsv_box(self) -> VisionConfig:
+        bad = [n for n, lo, hi in zip("HSV", self.hsv_lo, self.hsv_hi, strict=True) if lo > hi]
+        if bad:
+            raise ValueError(f"hsv_lo {self.hsv_lo} must not exceed hsv_hi {self.hsv_hi} "
+                             f"(channel {', '.join(bad)})")
+        return self
 
 
 class KalmanConfig(_Model):
@@ -588,7 +609,7 @@ class SimConfig(_Model):
 
 
 class RigConfig(_Model):
-    name: str = "seed-faithful"
+    name: Annotated[str, Field(max_length=200)] = "seed-faithful"
     camera: CameraConfig = Field(default_factory=CameraConfig)
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     table: TableConfig = Field(default_factory=TableConfig)
@@ -628,9 +649,15 @@ def format_validation_error(err: ValidationError, source: str = "") -> str:
 
 
 def parse_config(data: dict, source: str = "<config>") -> RigConfig:
-    """Validate a parsed mapping; raise ConfigError naming the key and reason."""
+    """Validate a parsed mapping (a TOML file's) with the strict types of PUT /api/config:
+    "50" is not a number and 0 / 1 are not booleans, but arrays are tuples (the mapping is
+    validated as JSON); raise ConfigError naming the key and reason."""
     try:
-        return RigConfig.model_validate(data)
+        raw = json.dumps(data, allow_nan=True)
+    except (TypeError, ValueError) as err:  # a TOML date/time: no setting takes one
+        raise ConfigError(f"{source}: unsupported value: {err}") from None
+    try:
+        return RigConfig.model_validate_json(raw, strict=True)
     except ValidationError as err:
         raise ConfigError(format_validation_error(err, source)) from None
 
@@ -638,12 +665,23 @@ def parse_config(data: dict, source: str = "<config>") -> RigConfig:
 def load_config(path: str | Path | None = None) -> RigConfig:
     """Load and validate a TOML rig file (default: ``configs/rig.toml``)."""
     p = Path(path) if path is not None else DEFAULT_CONFIG
+    if p.is_dir():
+        raise ConfigError(f"{p}: is a directory, not a config file")
     if not p.is_file():
         raise ConfigError(f"{p}: no such config file")
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p.name}: not valid TOML: {err}") from None
+        text = p.read_text(encoding="utf-8")
     except UnicodeDecodeError as err:
         raise ConfigError(f"{p.name}: not UTF-8 text: {err}") from None
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot be read: {err.strerror or err}") from None
+    if text.startswith("\ufeff"):
+        text = text[1:]  # a UTF-8 byte-order mark (some Windows editors write one)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{p.name}: not valid TOML: {err}") from None
+    if not data:
+        raise ConfigError(f"{p.name}: no settings in the file (an empty or truncated "
+                          f"config; start from configs/rig.toml)")
     return parse_config(data, p.name)

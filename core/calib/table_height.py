@@ -89,22 +89,13 @@ def table_height(tracks: Sequence[tuple[np.ndarray, np.ndarray]], ball_radius_m:
 
 
 def tracks_from_csv(path: str) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Read a SPEC section 9 track CSV (track_id,t,x,y,z) into [(t, z), ...]."""
-    import csv
+    """Read a SPEC section 9 track CSV (track_id,t,x,y,z) into [(t, z), ...] with the
+    product's track reader (``core.io.tracks.read_tracks``: the same rules, and an error
+    naming the line and reason, as CalibrationError)."""
+    from core.io.tracks import TrackFileError, read_tracks
 
-    rows: dict[str, list[tuple[float, float]]] = {}
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        need = {"track_id", "t", "z"}
-        if reader.fieldnames is None or not need <= set(reader.fieldnames):
-            raise CalibrationError(f"{path}: needs columns {sorted(need)}")
-        for row in reader:
-            try:
-                rows.setdefault(row["track_id"], []).append((float(row["t"]), float(row["z"])))
-            except ValueError as err:
-                raise CalibrationError(f"{path}: bad number in row {row}: {err}") from None
-    out = []
-    for v in rows.values():
-        a = np.asarray(sorted(v))
-        out.append((a[:, 0], a[:, 1]))
-    return out
+    try:
+        tracks = read_tracks(path)
+    except TrackFileError as err:
+        raise CalibrationError(str(err)) from None
+    return [(tr.t_s, tr.xyz_m[:, 2]) for tr in tracks]

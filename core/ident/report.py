@@ -56,6 +56,7 @@ from core.ident.spectra import (
     coherence,
     frequency_response,
 )
+from core.io.atomic import atomic_write_text
 
 #: The band of the second-order + delay fits (the seed reads the slopes, the -90 deg at the
 #: 1.5 Hz corner and the delays there, below the 7.5 Hz rod resonance).
@@ -399,8 +400,6 @@ def write_report(report: dict, out_dir: str | Path) -> tuple[Path, Path]:
     out.mkdir(parents=True, exist_ok=True)
     pj = out / "report.json"
     ps = out / "summary.txt"
-    tmp = pj.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(report, indent=2), encoding="utf-8")
-    tmp.replace(pj)
-    ps.write_text(summary_text(report) + "\n", encoding="utf-8")
+    atomic_write_text(pj, json.dumps(report, indent=2))
+    atomic_write_text(ps, summary_text(report) + "\n")
     return pj, ps

@@ -137,6 +137,18 @@ _NAMES: dict[type, str] = {
 }
 
 
+#: The signals of every message, as ``_to_signals`` writes and ``_decode`` reads them: a
+#: DBC with other signal names is refused when loaded (else every send fails later).
+_SIGNALS: dict[str, set[str]] = {
+    "ESTOP": {"engage"}, "FAULT_RESET": {"request"},
+    "HIT_COMMAND": {"delay", "immediate", "sequence"},
+    "SETPOINT": {"x", "y", "z", "sequence"}, "FEEDBACK": {"x", "y", "z", "counter", "stroke"},
+    "STATUS": {"state", "estop_engaged", "cause_active", "fault_code", "reset_result",
+               "bad_frames"},
+    "HOST_HEARTBEAT": {"counter"}, "ROBOT_HEARTBEAT": {"counter", "echo"},
+}
+
+
 def _to_signals(p: Payload) -> dict[str, float | int]:
     match p:
         case EstopFrame(engage=e):
@@ -194,12 +206,25 @@ class Protocol:
         self.path = Path(dbc_path)
         if not self.path.is_file():
             raise FileNotFoundError(f"CAN database {self.path} not found")
-        self.db = cantools.database.load_file(str(self.path), strict=True)
+        try:
+            self.db = cantools.database.load_file(str(self.path), database_format="dbc",
+                                                  strict=True)
+        except (cantools.database.UnsupportedDatabaseFormatError, ValueError,
+                UnicodeDecodeError) as err:  # syntax, overlapping signals, not text
+            raise ValueError(f"CAN database {self.path}: not a valid DBC file: "
+                             f"{str(err).splitlines()[0] if str(err) else type(err).__name__}"
+                             ) from None
         self._by_name = {m.name: m for m in self.db.messages}
         self._by_id = {m.frame_id: m for m in self.db.messages}
         missing = set(_NAMES.values()) - set(self._by_name)
         if missing:
             raise ValueError(f"{self.path.name}: messages missing: {sorted(missing)}")
+        for name, signals in _SIGNALS.items():
+            have = {sg.name for sg in self._by_name[name].signals}
+            if have != signals:
+                raise ValueError(
+                    f"{self.path.name}: message {name} has signals {sorted(have)}, the "
+                    f"protocol's are {sorted(signals)}")
         # (signal name, min, max, half LSB) per message, for the strict decode range check.
         self._ranges = {
             m.frame_id: [(s.name, s.minimum, s.maximum, abs(s.scale) / 2) for s in m.signals]

@@ -16,11 +16,8 @@ crossing of Y = 0 moving toward -Y, found on the local piecewise cubic (modified
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,11 +25,19 @@ import numpy as np
 from scipy.interpolate import Akima1DInterpolator
 from scipy.optimize import brentq
 
+from core.io.atomic import atomic_write_text
+
 HEADER = ("track_id", "t", "x", "y", "z")
 MIN_SAMPLES = 10
 MIN_RATE_HZ = 100.0
-_NUMBER = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
-_INT = re.compile(r"^[+]?\d+$")
+#: The largest gap between two samples of a track (s): the recorded tracks have dropouts
+#: of up to 56 ms; beyond this the interpolated flight between them is made up.
+MAX_GAP_S = 0.1
+#: The largest |coordinate| (m) a ball in a table-tennis hall can have.
+MAX_ABS_M = 100.0
+# ASCII digits only (\d would take Arabic-Indic or full-width digits as numbers)
+_NUMBER = re.compile(r"^[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]+)?$")
+_INT = re.compile(r"^[+]?[0-9]+$")
 _NONFINITE = {"nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity", "+infinity",
               "-infinity"}
 
@@ -140,6 +145,12 @@ def _check_track(path, first_line: int, tid: int, t: list[float]) -> None:
     if rate < MIN_RATE_HZ * (1 - 1e-9):
         raise TrackFileError(path, first_line, f"track {tid} is sampled at {rate:.1f} Hz "
                              f"(need >= {MIN_RATE_HZ:.0f} Hz)")
+    gaps = np.diff(t)
+    k = int(np.argmax(gaps))
+    if gaps[k] > MAX_GAP_S:
+        raise TrackFileError(path, first_line, f"track {tid} has a {gaps[k]:.3f} s gap "
+                             f"between samples at t = {t[k]!r} and {t[k + 1]!r} s (at most "
+                             f"{MAX_GAP_S} s)")
 
 
 def read_tracks(path: str | Path) -> list[Track]:
@@ -154,7 +165,9 @@ def read_tracks(path: str | Path) -> list[Track]:
         raise TrackFileError(name, 0, f"not UTF-8 text: {err}") from None
     except OSError as err:
         raise TrackFileError(name, 0, f"cannot read: {err.strerror or err}") from None
-    lines = text.splitlines()
+    # lines end at \n, \r\n or \r only (str.splitlines also breaks at form feeds and
+    # U+2028, which would shift every later line number)
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
     first = next((k for k, ln in enumerate(lines) if ln.strip()), None)
     if first is None:
         raise TrackFileError(name, 1, "empty file: no tracks")
@@ -196,6 +209,9 @@ def read_tracks(path: str | Path) -> list[Track]:
             v = float(cell)
             if not math.isfinite(v):
                 raise TrackFileError(name, ln, f"{col} is not finite ('{cell}')")
+            if col != "t" and abs(v) > MAX_ABS_M:
+                raise TrackFileError(name, ln, f"{col} = {cell} m is not a ball position "
+                                     f"(|{col}| <= {MAX_ABS_M:.0f} m)")
             vals.append(v)
         tid = int(cells[0])
         if tid != cur_id:
@@ -229,6 +245,8 @@ def _validate_for_writing(tracks: list[Track]) -> None:
             raise ValueError(f"track {tr.track_id}: id must be >= 0")
         if not (np.isfinite(tr.t_s).all() and np.isfinite(tr.xyz_m).all()):
             raise ValueError(f"track {tr.track_id}: NaN or infinite values")
+        if len(tr) and float(np.abs(tr.xyz_m).max()) > MAX_ABS_M:
+            raise ValueError(f"track {tr.track_id}: a position beyond {MAX_ABS_M:.0f} m")
         if len(tr) >= 2 and not (np.diff(tr.t_s) > 0).all():
             raise ValueError(f"track {tr.track_id}: time is not strictly increasing")
         try:
@@ -246,14 +264,4 @@ def write_tracks(path: str | Path, tracks: list[Track]) -> None:
         tid = tr.track_id
         parts.extend(f"{tid},{t:.9f},{x:.6f},{y:.6f},{z:.6f}\n"
                      for t, (x, y, z) in zip(tr.t_s.tolist(), tr.xyz_m.tolist(), strict=True))
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent or ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write("".join(parts))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(p, "".join(parts))

@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -310,22 +308,11 @@ class ColourLUT:
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | Path) -> Path:
         """Write ``path`` (.npz) atomically: a half-written file never replaces a good one."""
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(
-                    fh,
-                    lut=(self.lut > 0).astype(np.uint8),
-                    bits=np.int64(self.bits),
-                    meta=np.array(json.dumps(self.meta)),
-                )
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return p
+        from core.io.atomic import atomic_write
+
+        return atomic_write(path, lambda fh: np.savez_compressed(
+            fh, lut=(self.lut > 0).astype(np.uint8), bits=np.int64(self.bits),
+            meta=np.array(json.dumps(self.meta))), binary=True)
 
 
 Classifier = ColourLUT | HsvThreshold
@@ -337,16 +324,33 @@ def load_classifier(path: str | Path) -> ColourLUT:
     if not p.is_file():
         raise ValueError(f"{p}: no such classifier file")
     try:
-        with np.load(p, allow_pickle=False) as z:
-            lut, bits, meta = z["lut"], int(z["bits"]), json.loads(str(z["meta"]))
-    except (OSError, KeyError, ValueError, json.JSONDecodeError) as err:
-        raise ValueError(f"{p}: not a colour classifier file ({err})") from None
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{p}: not a colour classifier file (format {meta.get('format')!r})")
+        z = np.load(p, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise ValueError("a single array, not an .npz archive")
+        with z:
+            lut, bits_arr, meta = z["lut"], z["bits"], json.loads(str(z["meta"]))
+    except KeyError as err:
+        raise ValueError(f"{p}: not a colour classifier file "
+                         f"({err.args[0] if err.args else err})") from None
+    except Exception as err:
+        raise ValueError(f"{p}: not a colour classifier file ({type(err).__name__}: "
+                         f"{err})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        fmt = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise ValueError(f"{p}: not a colour classifier file (format {fmt!r})")
+    if bits_arr.shape != () or bits_arr.dtype.kind not in "iu":
+        raise ValueError(f"{p}: 'bits' must be one integer, got {bits_arr.dtype} "
+                         f"{bits_arr.shape}")
+    if lut.dtype.kind not in "biuf" or (lut.dtype.kind == "f" and not np.isfinite(lut).all()):
+        raise ValueError(f"{p}: the look-up table must hold finite numbers, got {lut.dtype}")
     try:
-        return ColourLUT(lut, bits, meta)
+        table = ColourLUT(lut, int(bits_arr), meta)
     except ValueError as err:
         raise ValueError(f"{p}: {err}") from None
+    if not table.lut.any():
+        raise ValueError(f"{p}: the look-up table has no ball colour (every bin is "
+                         f"background): the ball would never be seen")
+    return table
 
 
 def train_from_pixels(ball_bgr: np.ndarray, background_bgr: np.ndarray, **kwargs) -> ColourLUT:

@@ -56,6 +56,86 @@ def test_corrupt_pointer_is_reported(store):
         _ = store.active_version
 
 
+@pytest.mark.parametrize("text, why", [
+    ('{"active": 1.9, "history": [0, 1]}', "'active' must be a version number"),
+    ('{"active": true, "history": [0, 1]}', "'active' must be a version number"),
+    ('{"active": 1, "history": "101"}', "'history' must be a list"),
+    ('{"active": 1, "history": [0, 2]}', "ending with the active one"),
+    ('[1]', "'active' must be a version number"),
+])
+def test_a_pointer_file_is_read_strictly(store, text, why):
+    store.save(store.validate({"image_distance_px": 900.0}))
+    (store.dir / "active.json").write_text(text)
+    with pytest.raises(CalibrationError, match=why):
+        _ = store.active_version
+
+
+def test_a_save_with_an_unreadable_pointer_writes_nothing(store):
+    store.save(store.validate({"image_distance_px": 900.0}))
+    (store.dir / "active.json").write_text("{not json")
+    before = sorted(p.name for p in store.dir.iterdir())
+    with pytest.raises(CalibrationError, match="pointer"):
+        store.save(store.validate({"image_distance_px": 910.0}))
+    assert sorted(p.name for p in store.dir.iterdir()) == before
+
+
+def test_versions_beyond_9999_and_a_file_that_names_another_version(store):
+    rec = store.validate({"image_distance_px": 900.0})
+    atomic_write_text(store._path(9999), rec.model_copy(update={"version": 9999})
+                      .model_dump_json())
+    a = store.save(rec)
+    b = store.save(store.validate({"image_distance_px": 910.0}))
+    assert (a.version, b.version) == (10000, 10001)
+    assert store.get(10000).image_distance_px == 900.0 and store.versions()[-2:] == [10000,
+                                                                                     10001]
+    (store.dir / "v0003.json").write_text(store.get(10000).model_dump_json())
+    with pytest.raises(CalibrationError, match="says version 10000, not 3"):
+        store.get(3)
+
+
+def test_stored_nan_and_infinity_are_refused(store):
+    store.save(store.validate({"image_distance_px": 900.0}))
+    p = store._path(1)
+    p.write_text(p.read_text().replace('"image_distance_px": 900.0',
+                                       '"image_distance_px": NaN'))
+    with pytest.raises(CalibrationError, match="image_distance_px"):
+        store.get(1)
+    with pytest.raises(CalibrationError, match="table_z_m"):
+        store.validate({"table_z_m": float("inf")})
+
+
+_SAVER = """
+import sys
+from pathlib import Path
+from app.calib_store import CalibrationStore
+from core.config import CalibrationConfig
+s = CalibrationStore(Path(sys.argv[1]), CalibrationConfig())
+for i in range(25):
+    s.save(s.validate({"image_distance_px": 800.0 + i}), note=sys.argv[2])
+"""
+
+
+def test_two_processes_saving_at_once_lose_nothing(tmp_path):
+    """``pongbot calibrate --save`` next to a serving appliance: every save is a version of
+    its own and in the history (the store's lock holds across processes)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    kids = [subprocess.Popen([sys.executable, "-c", _SAVER, str(tmp_path), tag], cwd=root,
+                             env=env) for tag in ("A", "B")]
+    assert [k.wait(120) for k in kids] == [0, 0]
+    s = CalibrationStore(tmp_path, CalibrationConfig())
+    assert s.versions() == list(range(51))
+    hist = json.loads((s.dir / "active.json").read_text())["history"]
+    assert hist == list(range(51))
+    notes = [s.get(v).created.split()[-1] for v in range(1, 51)]
+    assert notes.count("A") == notes.count("B") == 25
+
+
 def test_an_unreadable_version_is_named_and_listed_not_hidden(store):
     store.save(store.validate({"image_distance_px": 900.0}))
     store.save(store.validate({"image_distance_px": 910.0}))
@@ -146,7 +226,8 @@ def test_kill_during_writes_leaves_nothing_half_written(tmp_path):
         names = {p.name for p in fresh.dir.iterdir()}
         versions = {f"v{v:04d}.json" for v in listed if v}
         assert versions <= names
-        assert all(n in versions or n == "active.json" or n.endswith(".tmp") for n in names)
+        assert all(n in versions or n in ("active.json", ".lock") or n.endswith(".tmp")
+                   for n in names)
         seen_versions = max(seen_versions, len(listed))
     assert seen_versions > 3  # the writer did write (the kills were during real work)
 

@@ -33,8 +33,15 @@ def test_delay_from_an_identification_report(tmp_path, capsys):
     assert main(["calibrate", "delay", "--report", str(rep), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["value"] == pytest.approx(0.135)
     bad = tmp_path / "bad.json"
-    bad.write_text("{}")
-    assert main(["calibrate", "delay", "--report", str(bad)]) == 1
+    for text, why in (("{}", "not an identification report"),
+                      ('{"axes": {"x": 1', "not valid JSON"),
+                      ('{"axes": {"x": {"H_camera": {"delay_s": "abc"}, '
+                       '"H_robot": {"delay_s": 0.03}}}}', "H_camera.delay_s must be a finite")):
+        bad.write_text(text)
+        capsys.readouterr()
+        assert main(["calibrate", "delay", "--report", str(bad)]) == 1
+        err = capsys.readouterr().err
+        assert str(bad) in err and why in err and "Traceback" not in err
 
 
 def test_save_stores_a_new_version(tmp_path, capsys):

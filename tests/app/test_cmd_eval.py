@@ -51,3 +51,18 @@ def test_small_run_prints_summary_and_writes_json_and_plots(tmp_path, capsys):
     assert len(data["tracks"]["ekf"]) == 2
     assert np.isfinite(s["modes"]["ekf"]["speed_x"])
     assert (plots / "prediction_error_vs_time.png").stat().st_size > 1000
+
+
+def test_an_unwritable_json_output_is_refused_before_the_run(tmp_path, capsys):
+    """Found out before the tracks are run, not after (the results would be lost)."""
+    cfg = load_config()
+    p = tmp_path / "one.csv"
+    write_tracks(p, Launcher(cfg, 5).tracks(1))
+    for out in (tmp_path, "/proc/pongbot-nope/res.json"):
+        assert main(["eval", str(p), "--mode", "ekf", "--quiet", "--json", str(out)]) == 1
+        err = capsys.readouterr().err
+        assert "--json" in err and str(out) in err
+        assert "eval: 1 track(s)" not in err                  # nothing was run
+    out = tmp_path / "new" / "dir" / "res.json"               # a missing directory is made
+    assert main(["eval", str(p), "--mode", "ekf", "--quiet", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["summary"]["tracks"] == 1

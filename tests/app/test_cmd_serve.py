@@ -92,3 +92,20 @@ def test_serve_refuses_to_start_on_an_unreadable_active_calibration(tmp_path):
     assert "refusing to start" in r.stderr and str(cal / "v0001.json") in r.stderr
     assert "kappa" in r.stderr and "Traceback" not in r.stderr
     assert "operator page" not in r.stdout  # nothing was served
+
+
+def test_serve_refuses_to_start_on_a_broken_colour_table(tmp_path):
+    """The loop process loads the colour table; a corrupt one would restart it forever.
+    serve checks it first: status 2 and one line naming the file."""
+    bad = tmp_path / "lut.npz"
+    bad.write_bytes(b"PK\x03\x04 not really a zip")
+    rig = tmp_path / "rig.toml"
+    rig.write_text(f'[vision]\nclassifier_path = "{bad}"\n')
+    env = {**os.environ, "PONGBOT_DATA_DIR": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "app.cli", "--config", str(rig), "serve",
+                        "--port", str(free_port()), "--no-scene"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "refusing to start" in r.stderr and str(bad) in r.stderr
+    assert "not a colour classifier file" in r.stderr and "Traceback" not in r.stderr
+    assert "operator page" not in r.stdout

@@ -47,6 +47,47 @@ def test_not_toml_and_missing(tmp_path):
         load_config(tmp_path / "nope.toml")
 
 
+@pytest.mark.parametrize("toml, key", [
+    ("[workspace]\nx_max_m = inf\n", "workspace.x_max_m"),
+    ("[workspace]\nv_max_mps = inf\n", "workspace.v_max_mps"),
+    ("[robot]\nwatchdog_s = inf\n", "robot.watchdog_s"),
+    ("[table]\nz_surface_m = nan\n", "table.z_surface_m"),
+    ("[calibration]\noptical_axis_px = [inf, 75.4]\n", "calibration.optical_axis_px.0"),
+])
+def test_infinite_and_nan_values_are_refused_naming_the_key(tmp_path, toml, key):
+    """An infinite limit is no limit (x_max_m = inf let the setpoint limiter walk the robot
+    to x = 24 m); NaN passes every bound check by comparing false."""
+    p = tmp_path / "nonfinite.toml"
+    p.write_text(toml)
+    with pytest.raises(ConfigError, match=rf"nonfinite.toml: {key}: .*finite"):
+        load_config(p)
+
+
+@pytest.mark.parametrize("toml, key", [
+    ('[camera]\nrate_hz = "50"\n', "camera.rate_hz"),
+    ("[camera]\nwidth_px = true\n", "camera.width_px"),
+    ('[vision]\nroi = "no"\n', "vision.roi"),
+    ("[vision]\nroi = 0\n", "vision.roi"),
+])
+def test_a_file_is_as_strict_about_types_as_the_api(tmp_path, toml, key):
+    p = tmp_path / "types.toml"
+    p.write_text(toml)
+    with pytest.raises(ConfigError, match=rf"types.toml: {key}: Input should be a valid"):
+        load_config(p)
+
+
+def test_empty_bom_and_directory_files(tmp_path):
+    empty = tmp_path / "empty.toml"
+    empty.write_text("")
+    with pytest.raises(ConfigError, match=r"empty\.toml: no settings in the file"):
+        load_config(empty)
+    bom = tmp_path / "bom.toml"
+    bom.write_text("\ufeff[camera]\nrate_hz = 60\n", encoding="utf-8")
+    assert load_config(bom).camera.rate_hz == 60
+    with pytest.raises(ConfigError, match="is a directory"):
+        load_config(tmp_path)
+
+
 def test_workspace_order_and_park_checked():
     with pytest.raises(ConfigError, match="x_min_m"):
         parse_config({"workspace": {"x_min_m": 1.0, "x_max_m": 0.5}})

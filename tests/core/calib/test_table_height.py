@@ -67,3 +67,18 @@ def test_scattered_bounces_refused():
 def test_bad_track_arrays_refused():
     with pytest.raises(CalibrationError, match="increase"):
         table_height([(np.array([0, 1, 1, 2, 3.0]), np.zeros(5))], 0.02)
+
+
+@pytest.mark.parametrize("body, why", [
+    ("0,0.010,0,1.0,0.2\n0,0.000,0,1.0,0.2\n", ":3: time goes backwards"),
+    ("0,0.000,0,1.0,0.2,note\n", ":2: extra columns"),
+    ("0,0.000,0,1.0,nan\n", ":2: z is not finite"),
+    ("", ":2: no tracks"),
+])
+def test_a_track_file_is_read_by_the_products_reader(tmp_path, body, why):
+    """The table-height calibration reads tracks with ``read_tracks``: its rules and its
+    line-numbered reasons, not a looser reader of its own."""
+    p = tmp_path / "t.csv"
+    p.write_text("track_id,t,x,y,z\n" + body)
+    with pytest.raises(CalibrationError, match=why):
+        tracks_from_csv(str(p))

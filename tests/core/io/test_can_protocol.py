@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import can
 import pytest
 from cantools.database.errors import EncodeError
@@ -112,6 +114,20 @@ def test_ids_priorities_and_missing_dbc(tmp_path):
                    ' SG_ engage : 0|8@1+ (1,0) [0|1] "" HOST\n')
     with pytest.raises(ValueError, match="messages missing"):
         Protocol(bad)
+
+
+def test_a_dbc_that_is_not_ours_is_refused_when_loaded(tmp_path):
+    from core.io.can_protocol import DEFAULT_DBC
+
+    text = Path(DEFAULT_DBC).read_text()
+    garbage = tmp_path / "garbage.dbc"
+    garbage.write_text("garbage not a dbc {{{\n")
+    with pytest.raises(ValueError, match=r"garbage.dbc: not a valid DBC file: .*line 1"):
+        Protocol(garbage)
+    renamed = tmp_path / "renamed.dbc"
+    renamed.write_text(text.replace(" SG_ sequence : ", " SG_ seqno : ", 1))
+    with pytest.raises(ValueError, match=r"renamed.dbc: message \w+ has signals .*'seqno'"):
+        Protocol(renamed)
 
 
 @given(pos, pos, pos, byte, st.booleans())

@@ -89,6 +89,33 @@ def test_load_refuses_garbage(tmp_path):
         load_classifier(tmp_path / "other.npz")
 
 
+def test_load_names_every_kind_of_broken_table(tmp_path, lut):
+    """Corruption of any kind is a ValueError naming the file (not a zipfile / EOF /
+    tokenizer traceback), and a table that can never see the ball is refused."""
+    import json as _json
+
+    good = lut.save(tmp_path / "good.npz")
+    raw = good.read_bytes()
+    cases = {"truncated.npz": raw[: len(raw) // 2], "empty.npz": b""}
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+    meta = _json.dumps(lut.meta)
+    np.savez(tmp_path / "meta_list.npz", lut=lut.lut, bits=np.int64(lut.bits),
+             meta=np.array("[1, 2]"))
+    np.savez(tmp_path / "bits_arr.npz", lut=lut.lut, bits=np.array([6, 6]),
+             meta=np.array(meta))
+    np.savez(tmp_path / "allzero.npz", lut=np.zeros_like(lut.lut), bits=np.int64(lut.bits),
+             meta=np.array(meta))
+    np.save(tmp_path / "plain.npy", lut.lut)
+    want = {"truncated.npz": "not a colour classifier", "empty.npz": "not a colour classifier",
+            "meta_list.npz": "format 'list'", "bits_arr.npz": "'bits' must be one integer",
+            "allzero.npz": "no ball colour", "plain.npy": "not an .npz archive"}
+    for name, why in want.items():
+        with pytest.raises(ValueError, match=why) as err:
+            load_classifier(tmp_path / name)
+        assert name in str(err.value)
+
+
 def test_training_input_validated():
     good = np.zeros((20, 3), np.uint8)
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
