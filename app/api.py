@@ -31,7 +31,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.calib_store import CalibrationStore, RobotModelStore
+from app.calib_store import CalibrationError, CalibrationStore, RobotModelStore
 from app.hub import TelemetryHub
 from app.loop_process import DEFAULT_RUNTIME
 from app.preview import MjpegEncoder
@@ -149,6 +149,12 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
         return JSONResponse(status_code=422, content={
             "detail": _format_errors(errs),
             "errors": [{"loc": list(e.get("loc", ())), "msg": e.get("msg")} for e in errs]})
+
+    @app.exception_handler(CalibrationError)
+    async def _store(_request: Request, exc: CalibrationError) -> JSONResponse:
+        # a stored calibration / robot model that cannot be read (a broken pointer or
+        # version file): the request is refused and says which file and why
+        return JSONResponse({"detail": str(exc)}, status_code=409)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:

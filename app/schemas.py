@@ -89,7 +89,8 @@ class StatusResponse(_Body):
     telemetry_clients: int
     dev_mode: bool
     viser_port: int | None
-    calibration_version: int
+    calibration_version: int | None  # None: the store's pointer file cannot be read
+    calibration_error: str | None = None
 
 
 class ErrorResponse(BaseModel):

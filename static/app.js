@@ -151,7 +151,7 @@ function onStatus(s) {
     ? "–" : `${(100 * h.hit_rate).toFixed(0)} %`;
   $("hitrate-win").textContent = h.hit_rate_window === null || h.hit_rate_window === undefined
     ? "–" : `${(100 * h.hit_rate_window).toFixed(0)} %`;
-  $("calib-version").textContent = s.calibration_version;
+  $("calib-version").textContent = s.calibration_version ?? `unreadable: ${s.calibration_error}`;
   const rows = [["fps", fmt(loop.fps, 1)], ["overruns", loop.overruns ?? "–"],
     ["e2e latency ms", fmt(loop.e2e_latency_ms, 1)], ["camera", loop.camera_state ?? "–"],
     ["CAN", loop.can_state ?? "–"], ["robot", loop.robot_status ?? "–"],

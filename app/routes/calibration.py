@@ -10,8 +10,14 @@ from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException
 
-from app.calib_store import CalibrationError
-from app.routes.deps import AUTH_RESPONSES, Operator, StoreDep, SupervisorDep, loop_call
+from app.calib_store import CalibrationError, VersionNotFound
+from app.routes.deps import (
+    AUTH_RESPONSES,
+    Operator,
+    StoreDep,
+    SupervisorDep,
+    apply_then_commit,
+)
 from app.schemas import CalibrationIn, CalibrationResponse, ErrorResponse
 from core.config import CalibrationConfig
 
@@ -27,10 +33,14 @@ def _respond(store) -> CalibrationResponse:
     return CalibrationResponse(active=store.active(), versions=store.listing())
 
 
-def _apply(sup, calib: CalibrationConfig) -> None:
+def _switch(sup, store, calib: CalibrationConfig, commit) -> CalibrationResponse:
+    """The loop takes ``calib`` first; only then does ``commit()`` change the store (a
+    failure there puts the loop back on the previous calibration)."""
     with sup.config_lock:  # read-modify-write of the running config
+        store.active_version  # noqa: B018 -- an unreadable pointer file: 409 before anything
         cfg = sup.config.model_copy(update={"calibration": calib})
-        loop_call(sup.apply_config, cfg)
+        apply_then_commit(sup, cfg, commit, "calibration")
+    return _respond(store)
 
 
 @router.get("", response_model=CalibrationResponse)
@@ -47,14 +57,8 @@ def post_calibration(body: CalibrationIn, store: StoreDep, sup: SupervisorDep,
         calib = store.validate(data)
     except CalibrationError as err:
         raise HTTPException(422, detail=str(err)) from None
-    provisional = calib.model_copy(update={"version": store.next_version()})
-    _apply(sup, provisional)
-    try:
-        store.save(calib, note=body.note)
-    except OSError as err:  # disk trouble: put the loop back on the old calibration
-        _apply(sup, store.active())
-        raise HTTPException(409, detail=f"calibration not stored: {err}") from None
-    return _respond(store)
+    rec = store.stamped(calib, body.note)  # the loop takes exactly what is then stored
+    return _switch(sup, store, rec, lambda: store.save(rec, as_is=True))
 
 
 @router.post("/activate/{version}", response_model=CalibrationResponse, responses=_ERR)
@@ -63,11 +67,10 @@ def activate(version: int, store: StoreDep, sup: SupervisorDep,
     """Make an earlier (or later) stored version the active one."""
     try:
         calib = store.get(version)
-    except CalibrationError as err:
-        raise HTTPException(404, detail=str(err)) from None
-    _apply(sup, calib)
-    store.activate(version)
-    return _respond(store)
+    except CalibrationError as err:  # missing: 404; there but unreadable: 409
+        raise HTTPException(404 if isinstance(err, VersionNotFound) else 409,
+                            detail=str(err)) from None
+    return _switch(sup, store, calib, lambda: store.activate(version))
 
 
 @router.post("/rollback", response_model=CalibrationResponse, responses=_ERR)
@@ -77,6 +80,4 @@ def rollback(store: StoreDep, sup: SupervisorDep, _op: Operator) -> CalibrationR
         prev = store.get(store.previous())
     except CalibrationError as err:
         raise HTTPException(409, detail=str(err)) from None
-    _apply(sup, prev)
-    store.rollback()
-    return _respond(store)
+    return _switch(sup, store, prev, store.rollback)

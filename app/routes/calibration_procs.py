@@ -33,9 +33,16 @@ from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Request
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
-from app.routes.deps import AUTH_RESPONSES, Operator, StoreDep, SupervisorDep, loop_call
+from app.routes.deps import (
+    AUTH_RESPONSES,
+    Operator,
+    StoreDep,
+    SupervisorDep,
+    apply_then_commit,
+    loop_call,
+)
 
 router = APIRouter(tags=["calibration procedures"])
 
@@ -50,12 +57,18 @@ PROCEDURES = {
 }
 
 
+#: request bodies: unknown (misspelt) keys refused, no type coercion, no NaN / inf
+_STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+
+
 class ProcedureIn(BaseModel):
+    model_config = _STRICT
     seed: Annotated[int, Field(ge=0, le=2**31)] = 0
     save: bool = False
 
 
 class IdentifyIn(BaseModel):
+    model_config = _STRICT
     duration_s: Annotated[float, Field(ge=25, le=3600)] = 120.0
     axes: Literal["x", "z", "xz"] = "xz"
     noise_sigma_m: Annotated[float, Field(gt=0, le=0.1)] = 0.02
@@ -97,16 +110,17 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     out["saved_version"] = None
     if body.save and res.accepted and res.parameter in STORABLE:
         cal = store.active().model_copy(update={res.parameter: res.value})
-        cal = store.validate(cal.model_dump())
-        provisional = cal.model_copy(update={"version": store.next_version()})
-        loop_call(sup.apply_config, sup.config.model_copy(update={"calibration": provisional}))
-        try:
-            saved = store.save(cal, note=f"procedure {name}")
-        except OSError as err:
-            loop_call(sup.apply_config, sup.config.model_copy(
-                update={"calibration": store.active()}))
-            raise HTTPException(409, detail=f"calibration not stored: {err}") from None
+        rec = store.stamped(store.validate(cal.model_dump()), f"procedure {name}")
+        with sup.config_lock:
+            saved = apply_then_commit(sup, sup.config.model_copy(update={"calibration": rec}),
+                                      lambda: store.save(rec, as_is=True), "calibration")
         out["saved_version"] = saved.version
+    elif body.save:  # asked to save, and why it was not
+        out["not_saved"] = (
+            "the result was refused" if not res.accepted else
+            f"{res.parameter} is not a calibration field: "
+            + ("apply it with POST /api/identify/apply"
+               if name == "delay" else "it is reported only"))
     return out
 
 
@@ -267,6 +281,7 @@ class ApplyIn(BaseModel):
     """Which proposals of the last identification report to apply (all config keys when
     ``keys`` is omitted)."""
 
+    model_config = _STRICT
     keys: list[str] | None = None
 
 
@@ -285,18 +300,8 @@ def _robot_store(request: Request):
 
 def _switch_robot_model(sup, store, cfg, commit) -> dict:
     """Apply ``cfg`` (the running config with a new ``robot_model``) to the loop hot, then
-    ``commit()`` the store change; a store failure applies the previous config again."""
-    from app.calib_store import CalibrationError
-
-    old = sup.config
-    loop_call(sup.apply_config, cfg)
-    try:
-        rec = commit()
-    except (OSError, CalibrationError) as err:
-        loop_call(sup.apply_config, old)
-        raise HTTPException(409, detail=f"robot model not stored ({err}): the previous "
-                                        "one is active again") from None
-    return _robot_model_state(store, rec)
+    ``commit()`` the store change (``apply_then_commit``)."""
+    return _robot_model_state(store, apply_then_commit(sup, cfg, commit, "robot model"))
 
 
 def _robot_model_state(store, rec=None) -> dict:
@@ -318,13 +323,14 @@ def get_robot_model(request: Request) -> dict:
 def activate_robot_model(version: int, request: Request, sup: SupervisorDep,
                          _op: Operator) -> dict:
     """Make a stored robot model the active one (the running loop takes it hot)."""
-    from app.calib_store import CalibrationError
+    from app.calib_store import CalibrationError, VersionNotFound
 
     store = _robot_store(request)
     try:
         rec = store.get(version)
-    except CalibrationError as err:
-        raise HTTPException(404, detail=str(err)) from None
+    except CalibrationError as err:  # missing: 404; there but unreadable: 409
+        raise HTTPException(404 if isinstance(err, VersionNotFound) else 409,
+                            detail=str(err)) from None
     with sup.config_lock:
         return _switch_robot_model(sup, store, sup.config.model_copy(
             update={"robot_model": rec}), lambda: store.activate(version))

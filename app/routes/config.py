@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import json
 
 from fastapi import APIRouter, HTTPException, Request
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from app.routes.deps import AUTH_RESPONSES, Operator, SupervisorDep, loop_call
+from app.routes.tracer import validate_tracer
 from app.schemas import ErrorResponse
 from core.config import RigConfig
 
@@ -39,6 +41,20 @@ def get_config(sup: SupervisorDep) -> RigConfig:
     return sup.config
 
 
+def _missing_keys(model: type[BaseModel], data, prefix: str = "") -> list[str]:
+    """Dotted keys of ``model`` (and its sub-models) absent from ``data``."""
+    out = []
+    for name, f in model.model_fields.items():
+        key = f"{prefix}{name}"
+        if not isinstance(data, dict) or name not in data:
+            out.append(key)
+            continue
+        sub = f.annotation
+        if isinstance(sub, type) and issubclass(sub, BaseModel):
+            out += _missing_keys(sub, data[name], f"{key}.")
+    return out
+
+
 @router.put("", response_model=RigConfig,
             openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
                 "schema": {"$ref": "#/components/schemas/RigConfig"}}}}},
@@ -61,6 +77,13 @@ async def put_config(request: Request, sup: SupervisorDep, _op: Operator) -> Rig
             f"body.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" if e["loc"]
             else f"body: {e['msg']}" for e in err.errors())
         raise HTTPException(422, detail=detail) from None
+    missing = _missing_keys(RigConfig, json.loads(raw))
+    if missing:  # a partial body would reset what it leaves out to the defaults
+        raise HTTPException(422, detail=f"body: a full configuration is needed (GET "
+                                        f"/api/config, change, PUT); missing: "
+                                        f"{', '.join(missing[:10])}"
+                                        f"{' ...' if len(missing) > 10 else ''}")
+    validate_tracer(body.tracer.model_dump())  # the sliders' operator ranges hold here too
     why = versioned_changes(sup.config, body)
     if why:
         raise HTTPException(409, detail="; ".join(why))

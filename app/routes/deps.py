@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, Security, status
 from fastapi.security import APIKeyHeader
 
-from app.calib_store import CalibrationStore
+from app.calib_store import CalibrationError, CalibrationStore
 from app.hub import TelemetryHub
 from app.schemas import ErrorResponse
 from app.settings import Settings
@@ -70,3 +70,20 @@ def loop_call(fn, *args):
             from None
     except LoopUnavailable as err:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail=str(err)) from None
+
+
+def apply_then_commit(sup: Supervisor, cfg, commit, label: str):
+    """Apply ``cfg`` to the running loop hot, then ``commit()`` the store change and
+    return its result. If the store refuses (disk trouble, an unreadable pointer file, a
+    version taken meanwhile) the previous configuration is applied again and 409 names
+    why, so the loop and the store stay as they were. The caller holds
+    ``sup.config_lock``."""
+    old = sup.config
+    loop_call(sup.apply_config, cfg)
+    try:
+        return commit()
+    except (OSError, CalibrationError) as err:
+        loop_call(sup.apply_config, old)
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            detail=f"{label} not stored ({err}): the previous one is active "
+                                   "again") from None

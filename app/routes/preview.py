@@ -4,8 +4,9 @@ GET /api/preview.jpg (one frame)."""
 from __future__ import annotations
 
 import asyncio
+from typing import Annotated
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response, StreamingResponse
 
 from app.preview import mjpeg_part, placeholder_jpeg
@@ -34,7 +35,7 @@ async def snapshot(request: Request, _sup: SupervisorDep) -> Response:
 @router.get("/preview.mjpg", response_class=StreamingResponse,
             responses={200: {"content": {"multipart/x-mixed-replace; boundary=frame": {}}}})
 async def stream(request: Request, _sup: SupervisorDep,
-                 max_frames: int | None = None) -> StreamingResponse:
+                 max_frames: Annotated[int | None, Query(ge=1)] = None) -> StreamingResponse:
     """Newest frame wins: a slow viewer skips frames; the loop never waits for it."""
     period = 1.0 / request.app.state.settings.preview_hz
 

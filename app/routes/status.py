@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
+from app.calib_store import CalibrationError
 from app.routes.deps import HubDep, SettingsDep, StoreDep, SupervisorDep
 from app.schemas import StatusResponse
 
@@ -16,7 +17,10 @@ def status_dict(state) -> dict:
     s["telemetry_clients"] = len(state.hub.clients)
     s["dev_mode"] = bool(state.settings.dev_mode)
     s["viser_port"] = state.scene.port if state.scene is not None else None
-    s["calibration_version"] = state.calib_store.active_version
+    try:
+        s["calibration_version"] = state.calib_store.active_version
+    except CalibrationError as err:  # the page still shows everything else, and why
+        s["calibration_version"], s["calibration_error"] = None, str(err)
     return s
 
 

@@ -110,11 +110,11 @@ def _request_field(name: str, field, optional: bool):
         ann = Annotated[field.annotation, Field(**kw)]
     if optional:
         return (ann | None, None)
-    return (ann, field.default)
+    return (ann, ...)  # PUT replaces all: an omitted threshold is an error, not a reset
 
 
-_CFG = ConfigDict(extra="forbid")
-#: PUT body: every threshold (defaults = the seed's)
+_CFG = ConfigDict(extra="forbid", allow_inf_nan=False)
+#: PUT body: every threshold
 _NUMBERS = [n for n, f in TracerConfig.model_fields.items() if f.annotation is not bool]
 _VALIDATORS = {"numbers_only": field_validator(*_NUMBERS, mode="before")(
     lambda v: v if v is None else _json_number(v))}
@@ -152,6 +152,10 @@ def get_tracer(sup: SupervisorDep) -> TracerResponse:
 @router.patch("", response_model=TracerResponse, responses=_ERR)
 def patch_tracer(body: TracerPatch, sup: SupervisorDep, _op: Operator) -> TracerResponse:
     """Change some thresholds (the slider path)."""
+    nulls = sorted(n for n in body.model_fields_set if getattr(body, n) is None)
+    if nulls:
+        raise HTTPException(422, detail="; ".join(
+            f"body.{n}: null is not a value (leave the field out to keep it)" for n in nulls))
     change = body.model_dump(exclude_none=True)
 
     def merge(current: dict) -> dict:

@@ -161,6 +161,81 @@ def test_config_get_put_and_refusal(client, auth):
     assert client.get("/api/config").json() == cfg
 
 
+def test_config_put_needs_the_whole_configuration_and_the_slider_ranges(client, auth):
+    """A partial PUT would reset what it leaves out to the defaults; a tracer value beyond
+    the sliders' range would lock every later slider change."""
+    cfg = client.get("/api/config").json()
+    part = json.loads(json.dumps(cfg))
+    del part["predictor"]
+    r = client.put("/api/config", json=part, headers=auth)
+    assert r.status_code == 422 and "missing: predictor" in r.json()["detail"]
+    part = json.loads(json.dumps(cfg))
+    part["predictor"] = {}
+    r = client.put("/api/config", json=part, headers=auth)
+    assert r.status_code == 422 and "predictor.gate_sigma" in r.json()["detail"]
+    big = json.loads(json.dumps(cfg))
+    big["tracer"]["min_m00_seed_px2"] = 1e6
+    r = client.put("/api/config", json=big, headers=auth)
+    assert r.status_code == 422 and "tracer.min_m00_seed_px2" in r.json()["detail"]
+    nan = json.dumps(cfg).replace('"gate_sigma": ' + json.dumps(cfg["predictor"]["gate_sigma"]),
+                                  '"gate_sigma": Infinity')
+    r = client.put("/api/config", content=nan.encode(),
+                   headers={**auth, "Content-Type": "application/json"})
+    assert r.status_code == 422 and "finite" in r.json()["detail"]
+    assert client.get("/api/config").json() == cfg
+
+
+def test_tracer_put_needs_every_threshold_and_patch_refuses_null(client, auth):
+    before = client.get("/api/tracer").json()["tracer"]
+    r = client.put("/api/tracer", json={"min_fill": 0.7}, headers=auth)
+    assert r.status_code == 422 and "body.max_chi2" in r.json()["detail"]
+    r = client.patch("/api/tracer", json={"min_fill": None}, headers=auth)
+    assert r.status_code == 422 and "body.min_fill: null is not a value" in r.json()["detail"]
+    r = client.patch("/api/tracer", content=b'{"min_fill": NaN}',
+                     headers={**auth, "Content-Type": "application/json"})
+    assert r.status_code == 422 and "finite" in r.json()["detail"]
+    assert client.get("/api/tracer").json()["tracer"] == before
+
+
+def test_calibration_values_no_table_can_have_are_refused(client, auth):
+    before = client.get("/api/calibration").json()
+    for change, key in (({"table_z_m": 1e300}, "table_z_m"),
+                        ({"lens_offset_m": [1e6, -1e6, 1e6]}, "lens_offset_m")):
+        r = client.post("/api/calibration", json={**CAL, **change}, headers=auth)
+        assert r.status_code == 422 and key in r.json()["detail"], r.text
+    r = client.post(f"/api/calibration/activate/1{'0' * 300}", headers=auth)
+    assert r.status_code == 404
+    assert client.get("/api/calibration").json() == before
+
+
+def test_a_pointer_at_a_missing_version_is_reported(client, auth):
+    store = client.app.state.calib_store
+    ptr = store.dir / "active.json"
+    good = ptr.read_bytes() if ptr.exists() else None
+    ptr.write_text('{"active": 777, "history": [0, 777]}')
+    try:
+        st = client.get("/api/status").json()
+        assert st["calibration_version"] is None and "v0777.json" in st["calibration_error"]
+        r = client.post("/api/calibration", json=CAL, headers=auth)
+        assert r.status_code == 409 and not (store.dir / "v0778.json").exists()
+    finally:
+        if good is None:
+            ptr.unlink()
+        else:
+            ptr.write_bytes(good)
+
+
+def test_identify_nan_is_refused_as_not_finite(client, auth):
+    r = client.post("/api/identify", content=b'{"duration_s": NaN}',
+                    headers={**auth, "Content-Type": "application/json"})
+    assert r.status_code == 422 and "body.duration_s: Input should be a finite number" in \
+        r.json()["detail"]
+
+
+def test_preview_stream_frame_count_must_be_positive(client):
+    assert client.get("/api/preview.mjpg?max_frames=0").status_code == 422
+
+
 def test_config_put_refuses_changes_to_the_versioned_sections(client, auth):
     """calibration and robot_model have their own versioned stores: a PUT of the whole
     configuration that changes them is refused (409, naming the section and the way), and
@@ -209,6 +284,35 @@ def test_bad_calibration_is_refused_and_nothing_changes(client, auth):
     r = client.post("/api/calibration", json={**CAL, "lens_offset_m": [0, 0]}, headers=auth)
     assert r.status_code == 422 and "lens_offset_m" in r.json()["detail"]
     assert client.get("/api/calibration").json() == before
+
+
+def test_a_pointer_file_broken_while_serving_refuses_and_changes_nothing(client, auth):
+    """active.json corrupted under a running appliance: the calibration routes say which
+    file and why (409, not 500), the status page still answers, and a new calibration is
+    neither applied to the loop nor written."""
+    store = client.app.state.calib_store
+    ptr = store.dir / "active.json"
+    good = ptr.read_bytes() if ptr.exists() else None
+    cfg_before = client.get("/api/config").json()["calibration"]
+    files_before = sorted(p.name for p in store.dir.iterdir())
+    ptr.write_text('{"active": 1, "hist')
+    try:
+        r = client.get("/api/calibration")
+        assert r.status_code == 409 and "active.json" in r.json()["detail"]
+        st = client.get("/api/status")
+        assert st.status_code == 200
+        assert st.json()["calibration_version"] is None
+        assert "active.json" in st.json()["calibration_error"]
+        r = client.post("/api/calibration", json={**CAL, "kappa": 0.03}, headers=auth)
+        assert r.status_code == 409 and "active.json" in r.json()["detail"]
+        assert client.get("/api/config").json()["calibration"] == cfg_before
+        assert sorted(p.name for p in store.dir.iterdir()) == files_before
+    finally:
+        if good is None:
+            ptr.unlink()
+        else:
+            ptr.write_bytes(good)
+    assert client.get("/api/calibration").status_code == 200
 
 
 # ------------------------------------------------------------------------------ safety

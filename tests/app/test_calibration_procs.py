@@ -441,3 +441,44 @@ def test_a_robot_model_switch_during_a_crash_backoff_leaves_one_loop():
         assert sup.config.robot.plant_wn_hz == 1.55
     finally:
         sup.close()
+
+
+@pytest.mark.parametrize("path, body, needle", [
+    ("/api/procedures/table-height", {"sav": True}, "body.sav"),
+    ("/api/procedures/table-height", {"save": "yes"}, "body.save"),
+    ("/api/procedures/table-height", {"seed": "1"}, "body.seed"),
+    ("/api/identify", {"duration_s": 25, "sed": 5}, "body.sed"),
+    ("/api/identify", {"duration_s": "30"}, "body.duration_s"),
+    ("/api/identify/apply", {"key": ["predictor.camera_robot_delay_s"]}, "body.key"),
+])
+def test_misspelt_and_loosely_typed_bodies_are_refused(client, path, body, needle):
+    """A misspelt key must not run with the defaults (``{"key": [...]}`` on apply would
+    apply every proposal and store a robot model)."""
+    sup = client.app_state.supervisor
+    r = client.post(path, json=body, headers=H)
+    # (this minimal app has FastAPI's own error list; the appliance's names "body.key")
+    locs = [".".join(map(str, e["loc"])) for e in r.json()["detail"]]
+    assert r.status_code == 422 and needle in locs, r.text
+    assert client.get("/api/identify").json()["state"] == "idle"
+    assert sup.applied == [] and client.app_state.robot_store.versions() == [0]
+    assert client.app_state.calib_store.versions() == [0]
+
+
+def test_a_save_that_cannot_be_done_says_why(client):
+    _run_identification(client)
+    d = client.post("/api/procedures/delay", json={"save": True}, headers=H).json()
+    assert d["accepted"] and d["saved_version"] is None
+    assert "/api/identify/apply" in d["not_saved"]
+
+
+def test_robot_model_versions_out_of_range_or_unreadable(client):
+    store = client.app_state.robot_store
+    huge = "1" + "0" * 300
+    r = client.post(f"/api/robot-model/activate/{huge}", headers=H)
+    assert r.status_code == 404 and "does not exist" in r.json()["detail"]
+    rec = store.save(store.validate({"plant_wn_hz": 1.6}))
+    store.rollback()
+    store._path(rec.version).write_text("{broken")
+    r = client.post(f"/api/robot-model/activate/{rec.version}", headers=H)
+    assert r.status_code == 409 and store._path(rec.version).name in r.json()["detail"]
+    assert store.active_version == 0
