@@ -219,7 +219,7 @@ class RobotConfig(_Model):
     started by a hit command.
     """
 
-    cycle_s: Pos = 0.014
+    cycle_s: Annotated[float, Field(ge=1e-3, le=1)] = 0.014
     plant_wn_hz: Pos = 1.5
     plant_zeta: Pos = 0.50
     plant_delay_s: NonNeg = 0.025
@@ -229,7 +229,7 @@ class RobotConfig(_Model):
     stroke_duration_s: Pos = 0.20
     stroke_depth_m: Pos = 0.10
     watchdog_s: Pos = 0.100
-    feedback_period_s: Pos = 0.014
+    feedback_period_s: Annotated[float, Field(ge=1e-3, le=1)] = 0.014
     # core.sim.robot: the actuator lags the reported intermediate setpoint by motor_lag_s;
     # the planner saturates at these actuator limits (above the setpoint limits).
     motor_lag_s: NonNeg = 0.007
@@ -381,7 +381,7 @@ class KalmanConfig(_Model):
     meas_var_m2: Pos = 2.5e-3
     q_pos_m2: Pos = 2.5e-3
     q_vel_m2ps2: Pos = 0.25
-    predict_step_s: Annotated[float, Field(gt=0, le=0.05)] = 0.005
+    predict_step_s: Annotated[float, Field(ge=1e-4, le=0.05)] = 0.005
 
 
 class EkfConfig(_Model):
@@ -443,8 +443,9 @@ class EkfConfig(_Model):
     init_points: Annotated[int, Field(ge=2, le=10)] = 3
     min_measurements: Annotated[int, Field(ge=2, le=50)] = 2
     resume_gap_s: NonNeg = 1.0
-    integrate_step_s: Annotated[float, Field(gt=0, le=0.05)] = 0.02
-    horizon_s: Pos = 2.0
+    # (steps per prediction = horizon_s / integrate_step_s: bounded so a frame stays a frame)
+    integrate_step_s: Annotated[float, Field(ge=1e-3, le=0.05)] = 0.02
+    horizon_s: Annotated[float, Field(gt=0, le=10)] = 2.0
 
 
 class PredictorConfig(_Model):
@@ -546,7 +547,7 @@ class CanConfig(_Model):
     channel: str = "pongbot"
     bitrate: Annotated[int, Field(gt=0)] = 1_000_000
     dbc_path: str = "robot.dbc"
-    heartbeat_period_s: Pos = 0.020
+    heartbeat_period_s: Annotated[float, Field(ge=1e-3, le=1)] = 0.020
     receive_own_messages: bool = False
 
     def dbc_file(self) -> Path:
@@ -569,7 +570,7 @@ class BallPhysicsConfig(_Model):
     lift_coefficient: NonNeg = 0.60
     restitution: Annotated[float, Field(gt=0, le=1)] = 0.88
     friction: NonNeg = 0.25
-    dt_s: Annotated[float, Field(gt=0, le=0.001)] = 0.001
+    dt_s: Annotated[float, Field(ge=1e-5, le=0.001)] = 0.001
 
 
 class CameraEffectsConfig(_Model):

@@ -148,7 +148,7 @@ class RigRuntime:
         self._estopped = False
         self._camera_state = "unknown"
         self._feedback_state = "unknown"  # ok | lost (no fresh robot feedback)
-        self._bad_seen = {"can": 0, "camera": 0}  # bad frames already reported
+        self._bad_seen = {"can": 0, "camera": 0, "robot": 0}  # bad frames already reported
         self.shutdown_requested = False
         self.hit_events: list[HitEvent] = []
         self.sent_hits: list = []
@@ -403,7 +403,8 @@ class RigRuntime:
 
     def _report_bad_frames(self) -> None:
         """One fault line per status period for CAN / camera frames refused since the last
-        (counted by the link and the camera; the reason is the newest refusal's)."""
+        (counted by the link and the camera; the reason is the newest refusal's), and for
+        our frames the robot refused (its STATUS count)."""
         link_stats = getattr(self.link, "stats", None)
         cam_stats = getattr(self.camera, "stats", None)
         for src, stats in (("can", link_stats), ("camera", cam_stats)):
@@ -416,6 +417,15 @@ class RigRuntime:
                 self._faults.append(f"{src}: {new} bad frame(s) refused "
                                     f"(last: {stats.last_error})")
             self._bad_seen[src] = n
+        # the robot's count of our frames it refused (its STATUS; saturates at 255)
+        status_fn = getattr(self.link, "status", None)
+        st = status_fn() if callable(status_fn) else None
+        if st is not None:
+            new = int(st.bad_frames) - self._bad_seen["robot"]
+            if new > 0:
+                self._faults.append(f"robot: refused {new} of our frame(s) (its STATUS "
+                                    f"bad_frames = {st.bad_frames})")
+            self._bad_seen["robot"] = int(st.bad_frames)
 
     def _frames_due(self, now: float) -> list[Frame]:
         """Simulated time: every frame delivered by now (one per tick on the delivery grid).

@@ -80,7 +80,8 @@ MAX_HIT_DELAY_S = 6.5535
 BACKOFF_START_S = 0.05
 BACKOFF_MAX_S = 2.0
 #: How far outside the workspace (m) a reported position may lie: the under-damped robot
-#: overshoots an edge setpoint by centimetres; decimetres beyond it is not a position.
+#: overshoots an edge setpoint (0.14 m measured on the simulated robot for corner-to-corner
+#: steps through the limiter); twice that beyond is not a position.
 FEEDBACK_MARGIN_M = 0.3
 #: Consecutive FEEDBACK frames with a counter behind the newest that are refused as
 #: older frames before they are taken as a robot that restarted its counter.

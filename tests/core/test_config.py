@@ -76,6 +76,23 @@ def test_a_file_is_as_strict_about_types_as_the_api(tmp_path, toml, key):
         load_config(p)
 
 
+@pytest.mark.parametrize("section, key, value", [
+    ("predictor.ekf", "horizon_s", 1e300), ("predictor.ekf", "integrate_step_s", 1e-12),
+    ("predictor.kalman", "predict_step_s", 1e-12), ("robot", "cycle_s", 1e-9),
+    ("can", "heartbeat_period_s", 1e-9), ("sim.ball", "dt_s", 1e-12),
+])
+def test_values_that_would_stall_a_frame_are_refused(section, key, value):
+    """Steps per prediction or per cycle grow without bound as a step shrinks or a horizon
+    grows: the loop would never finish a frame."""
+    data: dict = {}
+    d = data
+    for part in section.split("."):
+        d = d.setdefault(part, {})
+    d[key] = value
+    with pytest.raises(ConfigError, match=rf"{section}\.{key}: Input should be"):
+        parse_config(data)
+
+
 def test_empty_bom_and_directory_files(tmp_path):
     empty = tmp_path / "empty.toml"
     empty.write_text("")

@@ -211,6 +211,9 @@ def test_refused_can_frames_reach_the_status_faults(rig, shot):
                                    timestamp=rt.clock.now()))
         rogue.shutdown()
         recs = rt.advance(0.45)
-    faults = [f for r in recs if isinstance(r, LoopStatus) for f in r.faults
-              if f.startswith("can:")]
-    assert faults == ["can: 4 bad frame(s) refused (last: unknown frame id=0x321)"]
+    faults = [f for r in recs if isinstance(r, LoopStatus) for f in r.faults]
+    assert [f for f in faults if f.startswith("can:")] == [
+        "can: 4 bad frame(s) refused (last: unknown frame id=0x321)"]
+    # the robot node saw them too, and says so in its STATUS
+    assert [f for f in faults if f.startswith("robot:")] == [
+        "robot: refused 4 of our frame(s) (its STATUS bad_frames = 4)"]
