@@ -263,8 +263,8 @@ class ControlLoop:
 
     # ----------------------------------------------------------------- helpers
     def _check_robot(self, robot: RobotState, now_s: float) -> tuple[np.ndarray | None, str]:
-        """(position, "") for a robot state the loop can use, else (None, why) or, for a
-        repeat of the newest state, (its position, "").
+        """(position, "") for a robot state the loop can use (a repeat of the newest one
+        included), else (None, why).
 
         Refused: a position that is not three finite numbers, a time that is not finite or
         lies more than ``robot.watchdog_s`` ahead of the loop's clock (it would close the

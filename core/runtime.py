@@ -404,7 +404,7 @@ class RigRuntime:
     def _report_bad_frames(self) -> None:
         """One fault line per status period for CAN / camera frames refused since the last
         (counted by the link and the camera; the reason is the newest refusal's), and for
-        our frames the robot refused (its STATUS count)."""
+        frames the robot refused (its STATUS count)."""
         link_stats = getattr(self.link, "stats", None)
         cam_stats = getattr(self.camera, "stats", None)
         for src, stats in (("can", link_stats), ("camera", cam_stats)):
@@ -417,13 +417,13 @@ class RigRuntime:
                 self._faults.append(f"{src}: {new} bad frame(s) refused "
                                     f"(last: {stats.last_error})")
             self._bad_seen[src] = n
-        # the robot's count of our frames it refused (its STATUS; saturates at 255)
+        # the robot's count of frames it refused (its STATUS; saturates at 255)
         status_fn = getattr(self.link, "status", None)
         st = status_fn() if callable(status_fn) else None
         if st is not None:
             new = int(st.bad_frames) - self._bad_seen["robot"]
             if new > 0:
-                self._faults.append(f"robot: refused {new} of our frame(s) (its STATUS "
+                self._faults.append(f"robot: refused {new} frame(s) (its STATUS "
                                     f"bad_frames = {st.bad_frames})")
             self._bad_seen["robot"] = int(st.bad_frames)
 

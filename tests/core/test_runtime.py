@@ -216,4 +216,4 @@ def test_refused_can_frames_reach_the_status_faults(rig, shot):
         "can: 4 bad frame(s) refused (last: unknown frame id=0x321)"]
     # the robot node saw them too, and says so in its STATUS
     assert [f for f in faults if f.startswith("robot:")] == [
-        "robot: refused 4 of our frame(s) (its STATUS bad_frames = 4)"]
+        "robot: refused 4 frame(s) (its STATUS bad_frames = 4)"]
