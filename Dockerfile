@@ -7,12 +7,16 @@
 #
 # Real hardware (production mode: a real token is required, the appliance refuses to start
 # with an empty or default one). Put a rig file with the camera and CAN sections set, e.g.
-#   [camera.source] type = "opencv"  device = 0
-#   [can]           interface = "socketcan"  channel = "can0"
+#   [camera.source]
+#   type = "opencv"
+#   device = 0
+#   [can]
+#   interface = "socketcan"
+#   channel = "can0"
 # into ./site and pass the devices through:
 #   docker run --rm --network host \
 #     --device /dev/video0 \
-#     -v "$PWD/site:/app/site:ro" -v pongbot-data:/app/data \
+#     -v "$PWD/site:/app/site:ro" -v pongbot-data:/var/lib/pongbot \
 #     -e PONGBOT_CONFIG_PATH=/app/site/rig.toml \
 #     -e PONGBOT_OPERATOR_TOKEN=<a long random secret> -e PONGBOT_DEV_MODE=false \
 #     pongbot
@@ -28,24 +32,26 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends libglib2.0-0 \
     && rm -rf /var/lib/apt/lists/*
 
+# /app: the code and its shipped data (data/colour_lut_sim.npz); /var/lib/pongbot: what the
+# appliance writes (calibration and robot-model versions), the volume
 RUN useradd --create-home --uid 1000 --user-group pongbot \
-    && mkdir -p /app/data && chown -R pongbot:pongbot /app
+    && mkdir -p /app /var/lib/pongbot && chown -R pongbot:pongbot /app /var/lib/pongbot
 # video group: access to /dev/video* passed through with --device
 RUN usermod -aG video pongbot
 WORKDIR /app
 COPY --chown=pongbot:pongbot . /app
 USER pongbot
 
-# The README's install steps, unchanged.
-RUN python3.11 -m venv .venv && .venv/bin/pip install -e .
+# The README's install step, unchanged (the image's Python has venv: no apt step is taken).
+RUN bash .ci/install
 
 ENV PONGBOT_HOST=0.0.0.0 \
     PONGBOT_PORT=8000 \
     PONGBOT_VISER_PORT=8080 \
-    PONGBOT_DATA_DIR=/app/data \
+    PONGBOT_DATA_DIR=/var/lib/pongbot \
     PYTHONUNBUFFERED=1
 EXPOSE 8000 8080
-VOLUME ["/app/data"]
+VOLUME ["/var/lib/pongbot"]
 
 HEALTHCHECK --interval=15s --timeout=5s --start-period=40s --retries=3 \
     CMD [".venv/bin/python", "-c", "import sys, urllib.request; r = urllib.request.urlopen('http://127.0.0.1:8000/api/status/health', timeout=4); sys.exit(0 if r.status == 200 else 1)"]

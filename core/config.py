@@ -321,7 +321,7 @@ class VisionConfig(_Model):
 
     classifier_path: trained colour look-up table (.npz, ``pongbot train-colour``), relative
     to ``data_dir`` (itself relative to the repository root unless absolute); "" = use the
-    HSV thresholds below (OpenCV HSV: H 0-180, S and V 0-255). The default file is the LUT
+    HSV thresholds below (OpenCV HSV: H 0-179, S and V 0-255). The default file is the LUT
     trained on simulator renders (``pongbot train-colour --from-sim 300 --bits 6 --seed 3``).
     search_decimation: the full-frame search classifies every n-th pixel (blobs are then
     refined at full resolution around each candidate). max_blob_fraction: blobs larger than
@@ -548,6 +548,10 @@ class CanConfig(_Model):
     bitrate: Annotated[int, Field(gt=0)] = 1_000_000
     dbc_path: str = "robot.dbc"
     heartbeat_period_s: Annotated[float, Field(ge=1e-3, le=1)] = 0.020
+    # no position feedback for this long: the robot is reported lost and sent to park (a
+    # host starved of CPU can miss ~0.2 s of reports and the robot is still fine: its own
+    # watchdog guards it; this is for a robot that stopped reporting)
+    feedback_timeout_s: Annotated[float, Field(ge=0.05, le=5)] = 0.5
     receive_own_messages: bool = False
 
     def dbc_file(self) -> Path:

@@ -35,7 +35,7 @@ def instructions() -> list[tuple[str, str]]:
 
 def readme_run_command() -> list[str]:
     text = (ROOT / "README.md").read_text()
-    m = re.search(r"^\s+(python3\.11 -m venv \.venv && .*pongbot serve)\s*$", text, re.M)
+    m = re.search(r"^\s+(bash \.ci/install && .*pongbot serve)\s*$", text, re.M)
     assert m, "README's run command not found"
     return [step.strip() for step in m.group(1).split("&&")]
 
@@ -51,7 +51,7 @@ def test_base_image_and_user():
     assert users and users[-1] not in ("root", "0")
     # the install runs as that user, not as root
     i_user = next(i for i, (w, _) in enumerate(ins) if w == "USER")
-    i_install = next(i for i, (w, a) in enumerate(ins) if w == "RUN" and "pip install" in a)
+    i_install = next(i for i, (w, a) in enumerate(ins) if w == "RUN" and ".ci/install" in a)
     assert i_user < i_install
 
 
@@ -105,3 +105,51 @@ def test_cmd_runs_help_in_this_venv():
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert "usage: pongbot serve" in r.stdout and "--viser-port" in r.stdout
+
+
+def _context_files() -> list[str]:
+    """The tracked files a ``docker build .`` sends, with .dockerignore applied (its
+    patterns are plain paths, globs and ``**/`` prefixes: matched per path component)."""
+    import fnmatch
+
+    pats = [p.strip().rstrip("/") for p in (ROOT / ".dockerignore").read_text().splitlines()
+            if p.strip() and not p.startswith("#")]
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                             check=True).stdout.split()
+
+    def ignored(path: str) -> bool:
+        parts = path.split("/")
+        prefixes = ["/".join(parts[:i]) for i in range(1, len(parts) + 1)]
+        for pat in pats:
+            pat = pat.removeprefix("**/")
+            if any(fnmatch.fnmatch(pre, pat) or fnmatch.fnmatch(pre.rsplit("/", 1)[-1], pat)
+                   for pre in prefixes):
+                return True
+        return False
+
+    return [f for f in tracked if not ignored(f)]
+
+
+def test_the_build_context_holds_every_file_the_default_rig_loads():
+    """A default image must start: the colour table and the CAN database the shipped
+    configs name are in the build context (an ignored ``data`` once left the table out and
+    ``serve`` refused to start in the image)."""
+    from core.config import CONFIG_DIR, load_config
+
+    files = set(_context_files())
+    assert "pyproject.toml" in files and ".ci/install" in files
+    for rig in ("rig.toml", "rig_modern.toml"):
+        cfg = load_config(CONFIG_DIR / rig)
+        lut = (ROOT / cfg.vision.data_dir / cfg.vision.classifier_path).relative_to(ROOT)
+        dbc = cfg.can.dbc_file().resolve().relative_to(ROOT)
+        assert str(lut) in files and str(dbc) in files, (rig, lut, dbc)
+
+
+def test_the_volume_is_where_the_appliance_writes_and_hides_no_shipped_file():
+    env = " ".join(a for w, a in instructions() if w == "ENV")
+    data_dir = re.search(r"PONGBOT_DATA_DIR=(\S+)", env).group(1)
+    volumes = [v for w, a in instructions() if w == "VOLUME" for v in exec_form(a)]
+    assert volumes == [data_dir]
+    workdir = [a for w, a in instructions() if w == "WORKDIR"][-1]
+    shipped = [f"{workdir}/{f}" for f in _context_files()]
+    assert not [f for f in shipped if f.startswith(data_dir.rstrip("/") + "/")]
