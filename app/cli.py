@@ -24,13 +24,33 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Appends "(default: X)" to an option's help when it has a default worth showing (not
+    None / False, and the help does not already say it)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        h = action.help or ""
+        d = action.default
+        if d is None or d is False or d == argparse.SUPPRESS or "default" in h \
+                or not action.option_strings:
+            return h
+        return f"{h} (default: %(default)s)"
+
+
+DESCRIPTION = ("The pongbot appliance: a visual-control loop for a ping pong robot (camera "
+               "on the paddle, ball prediction, CAN robot), its simulated rig, evaluation, "
+               "calibration and identification. `pongbot COMMAND --help` for each command.")
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
-    parser = argparse.ArgumentParser(prog="pongbot", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="pongbot", description=DESCRIPTION)
     parser.add_argument("--config", default=None, help="rig TOML (default configs/rig.toml)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     subs = {}
     for name, (_mod, help_) in COMMANDS.items():
-        subs[name] = sub.add_parser(name, help=help_)
+        # every option's default in its help line
+        subs[name] = sub.add_parser(name, help=help_, description=help_,
+                                    formatter_class=_DefaultsFormatter)
     return parser, subs
 
 
@@ -40,7 +60,12 @@ def main(argv: list[str] | None = None) -> int:
     # Find the sub-command first so only its module is imported.
     name = next((a for a in argv if a in COMMANDS), None)
     if name is None:
-        parser.print_help()
+        # --help / -h / nothing: the help (status 0 when asked for); anything else is a
+        # command that does not exist, which argparse names (status 2)
+        if not argv or any(a in ("-h", "--help") for a in argv):
+            parser.print_help()
+            return 0 if argv else 2
+        parser.parse_args(argv)  # exits 2: "invalid choice: 'foo' (choose from ...)"
         return 2
     module = importlib.import_module(COMMANDS[name][0])
     module.add_arguments(subs[name])

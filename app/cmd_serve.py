@@ -13,6 +13,8 @@ import os
 import signal
 import sys
 
+from pydantic import ValidationError
+
 from app.settings import Settings, SettingsError
 from core.config import load_config
 
@@ -35,7 +37,16 @@ def build_settings(args: argparse.Namespace) -> Settings:
             over[key] = v
     if getattr(args, "no_scene", False):
         over["scene"] = False
-    return Settings(**over)
+    try:
+        return Settings(**over)
+    except ValidationError as err:  # one line per problem, named as the operator set it
+        probs = []
+        for e in err.errors():
+            key = str(e["loc"][0]) if e["loc"] else "?"
+            where = (f"--{key.replace('_', '-')}" if key in over
+                     else f"PONGBOT_{key.upper()}")
+            probs.append(f"{where}: {e['msg']}")
+        raise SettingsError("; ".join(probs)) from None
 
 
 def check_rig_files(cfg) -> None:
@@ -54,7 +65,11 @@ def run(args: argparse.Namespace) -> int:
     from app.api import create_app, open_stores
     from app.calib_store import CalibrationError
 
-    settings = build_settings(args)
+    try:
+        settings = build_settings(args)
+    except SettingsError as err:
+        print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
+        return 2
     cfg_path = args.config or (str(settings.config_path) if settings.config_path else None)
     cfg = load_config(cfg_path)
     try:

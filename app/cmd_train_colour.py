@@ -41,7 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--from-sim", type=int, default=0, metavar="N",
                    help="also train on N simulator renders labelled by the renderer")
     p.add_argument("--out", required=True, help="output .npz (written atomically)")
-    p.add_argument("--bits", type=int, default=5, help="bits per channel (default 5: 32^3)")
+    p.add_argument("--bits", type=int, default=5, choices=range(3, 8), metavar="{3..7}",
+                   help="bits per channel (default 5: 32^3)")
     p.add_argument("--smooth", type=float, default=0.7, help="histogram smoothing, bins")
     p.add_argument("--threshold", type=float, default=None,
                    help="likelihood-ratio factor (default: calibrated so the ball's pixel "

@@ -1,6 +1,7 @@
 """``pongbot watch [--mode M] [--seconds N]``: run the simulated rig in real time in the
 terminal and print once a second what the loop sees — focus, estimated ball position,
-predicted impact, robot position, hits (a stand-in run command until ``serve``)."""
+predicted impact, robot position, hits (the appliance without the web page: a quick look
+at the loop from a terminal)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,9 @@ from core.telemetry import HitEvent, LoopStatus, Mode, Telemetry
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", default=Mode.EKF.value, choices=[m.value for m in Mode],
+    # (identification is a page/API experiment with its own excitation: not a watch mode)
+    p.add_argument("--mode", default=Mode.EKF.value,
+                   choices=[m.value for m in Mode if m != Mode.IDENTIFICATION],
                    help="operating mode (default ekf)")
     p.add_argument("--seconds", type=float, default=None, help="stop after N seconds")
     p.add_argument("--seed", type=int, default=0, help="launcher / camera seed")

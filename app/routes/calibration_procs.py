@@ -285,8 +285,6 @@ class ApplyIn(BaseModel):
     keys: list[str] | None = None
 
 
-#: proposal keys that are informational only (no config field of their own)
-_INFO_ONLY = {"predictor.camera_robot_delay_intervals"}
 
 
 def _robot_store(request: Request):
@@ -369,11 +367,12 @@ def apply_proposals(request: Request, sup: SupervisorDep, _op: Operator,
     from pydantic import ValidationError
 
     from core.config import RigConfig, format_validation_error
+    from core.ident.report import INFO_ONLY
 
     job = _job(request)
     if job is None or job.report is None:
         raise HTTPException(404, detail="no identification report yet: run the identification")
-    prop = {k: v for k, v in (job.report.get("proposals") or {}).items() if k not in _INFO_ONLY}
+    prop = {k: v for k, v in (job.report.get("proposals") or {}).items() if k not in INFO_ONLY}
     keys = sorted(prop) if body is None or body.keys is None else body.keys
     unknown = [k for k in keys if k not in prop]
     if unknown:

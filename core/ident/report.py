@@ -286,6 +286,10 @@ def _clean(o):
     return o
 
 
+#: proposal keys that are information only (no config field of their own)
+INFO_ONLY = frozenset({"predictor.camera_robot_delay_intervals"})
+
+
 def proposals(results: list[AxisResult], cfg: RigConfig) -> dict:
     """Config values the identification suggests (mean over the identified axes), for the
     operator to confirm: the predictor's camera-vs-robot delay and the product's robot
@@ -372,7 +376,9 @@ def summary_text(report: dict) -> str:
     if prop:
         lines.append("proposed config (apply on confirmation): " + ", ".join(
             f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
-            for k, v in prop.items()))
+            for k, v in prop.items() if k not in INFO_ONLY))
+        for k in INFO_ONLY & prop.keys():
+            lines.append(f"  (for information: {k.split('.')[-1]} = {prop[k]})")
     return "\n".join(lines)
 
 

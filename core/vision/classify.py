@@ -181,6 +181,13 @@ class ColourLUT:
         labelled by coverage); 0.5 weighs the two classes equally (right for a handful of
         clicked pixels).
         """
+        if isinstance(bits, bool) or not isinstance(bits, (int, np.integer)) \
+                or not 3 <= bits <= 7:
+            raise ValueError(f"bits per channel must be 3..7, got {bits}")
+        if not (np.isfinite(smooth_bins) and smooth_bins >= 0):
+            raise ValueError(f"smoothing must be >= 0 bins, got {smooth_bins}")
+        if not (np.isfinite(threshold) and threshold > 0):
+            raise ValueError(f"the decision threshold must be > 0, got {threshold}")
         ball = _check_pixels(ball_bgr, "ball_bgr")
         bg = _check_pixels(background_bgr, "background_bgr")
         if len(ball) < 10:

@@ -109,3 +109,14 @@ def test_serve_refuses_to_start_on_a_broken_colour_table(tmp_path):
     assert "refusing to start" in r.stderr and str(bad) in r.stderr
     assert "not a colour classifier file" in r.stderr and "Traceback" not in r.stderr
     assert "operator page" not in r.stdout
+
+
+def test_bad_settings_are_one_line_naming_the_flag_or_variable(tmp_path):
+    env = {**os.environ, "PONGBOT_DATA_DIR": str(tmp_path), "PONGBOT_TELEMETRY_HZ": "10"}
+    r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port", "99999"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "refusing to start" in lines[0]
+    assert "--port: Input should be less than or equal to 65535" in lines[0]
+    assert "PONGBOT_TELEMETRY_HZ: Input should be greater than or equal to 25" in lines[0]

@@ -118,6 +118,11 @@ def test_load_names_every_kind_of_broken_table(tmp_path, lut):
 
 def test_training_input_validated():
     good = np.zeros((20, 3), np.uint8)
+    for kw, why in (({"bits": 9}, "3..7"), ({"bits": 2}, "3..7"),
+                    ({"smooth_bins": -1.0}, "smoothing"), ({"threshold": -1.0}, "threshold"),
+                    ({"threshold": float("nan")}, "threshold")):
+        with pytest.raises(ValueError, match=why):
+            ColourLUT.train_from_pixels(good, good + 100, **kw)
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         ColourLUT.train_from_pixels(np.zeros((20, 2)), good)
     with pytest.raises(ValueError, match="at least 10 ball"):
