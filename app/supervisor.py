@@ -277,6 +277,14 @@ class Supervisor:
             except Exception as err:  # a bad record must not kill the reader
                 self.last_fault = f"bad record from loop: {err}"
 
+    def _now_running(self) -> None:
+        """The loop answers again: a restart's "restarting in ..." banner is over (the exit
+        that caused it stays in ``last_exit``, shown with the restart count)."""
+        self.state = "running"
+        if self.last_fault is not None and self.last_exit is not None \
+                and self.last_fault.startswith(self.last_exit):
+            self.last_fault = None
+
     def _dispatch(self, msg: dict, raw: str) -> None:
         kind, data = msg["type"], msg["data"]
         rec: Any = data
@@ -286,13 +294,13 @@ class Supervisor:
             self.channel.telemetry_received += 1
             self.mode = rec.mode
             if self.state in ("starting", "restarting"):
-                self.state = "running"
+                self._now_running()
         elif kind == "status":
             rec = _STATUS.validate_python(data)
             self.latest_status = rec
             self.mode = rec.mode
             if self.state in ("starting", "restarting"):
-                self.state = "running"
+                self._now_running()
         elif kind == "hit":
             rec = _HIT.validate_python(data)
             self.hits.add(rec)

@@ -381,22 +381,21 @@ class RigRuntime:
         return out
 
     def _feedback_fresh(self, now: float) -> bool:
-        """False while the robot's position feedback is older than ``robot.watchdog_s``
-        (the limit the robot applies to our heartbeats): the ball's robot-frame position
-        and the setpoints' limits need it, so the robot is sent to park on every tick and
-        the loop's own setpoints are held back until it returns; reported once per
-        episode."""
+        """False while the robot's position feedback is older than
+        ``can.feedback_timeout_s``: the ball's robot-frame position and the setpoints'
+        limits need it, so the robot is sent to park on every tick and the loop's own
+        setpoints are held back until it returns; reported once per episode."""
         age_fn = getattr(self.link, "feedback_age_s", None)
         if age_fn is None or self._state is None:
             return True   # no link, or before the first report (start-up)
         age = age_fn()
-        limit = self.cfg.robot.watchdog_s
+        limit = self.cfg.can.feedback_timeout_s
         if age <= limit:
             self._feedback_state = "ok"
             return True
         if self._feedback_state != "lost":
             self._faults.append(f"robot: no position feedback for {age:.3f} s "
-                                f"(robot.watchdog_s = {limit} s): parked")
+                                f"(can.feedback_timeout_s = {limit} s): parked")
             self._feedback_state = "lost"
         self._park_now(now)  # every tick: the robot's own watchdog wants fresh setpoints
         return False
@@ -587,8 +586,15 @@ class RigRuntime:
                                                                       "ok")
         st = self._state
         robot_status = "unknown" if st is None else str(st.status)
-        if st is not None and st.status in ("fault", "estop"):
-            can_state = "fault" if st.status == "fault" else can_state
+        robot_fault = None
+        if st is not None and st.status in ("fault", "estop") and st.fault_code:
+            # the robot's own fault (its watchdog, a limit): the robot's, not the bus's
+            from core.io.can_protocol import FaultCode
+
+            try:
+                robot_fault = FaultCode(st.fault_code).name
+            except ValueError:
+                robot_fault = f"code {st.fault_code}"
         if self._feedback_state == "lost":
             can_state = "fault"
         if self._estopped:
@@ -597,6 +603,7 @@ class RigRuntime:
                           overruns=self._overruns, e2e_latency_ms=self._e2e_ms,
                           stages=self._stats.snapshot(), camera_state=cam_state,
                           can_state=can_state, robot_status=robot_status,
+                          robot_fault=robot_fault,
                           faults=list(self._faults)[-5:], balls=self._balls, hits=self._hits,
                           rss_mb=rss_mb())
 

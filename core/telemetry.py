@@ -103,7 +103,8 @@ class LoopStatus(_Rec):
     camera_state: str = "unknown"  # ok | dropout | disconnected
     can_state: str = "unknown"  # ok | fault | disconnected
     robot_status: str = "unknown"
-    faults: list[str] = Field(default_factory=list)
+    robot_fault: str | None = None  # the robot's fault code while it is in fault (e.g.
+    faults: list[str] = Field(default_factory=list)  # HEARTBEAT_LOSS), else None
     balls: int = 0
     hits: int = 0
     rss_mb: float | None = None

@@ -10,7 +10,13 @@ const state = {
   traces: new Map(),       // trace_id -> [{t, x, z, ti}]
   errPoints: [],           // [{tti, err}]
   sliders: {},
+  sliderShow: {},          // name -> show(value) unless the operator is dragging it
+  lastTelemetryMs: null,   // performance.now() of the newest telemetry message
+  wsWasClosed: false, estopUnsent: false,
 };
+
+//: no telemetry for this long while connected: the loop is stalled, not "live"
+const STALL_MS = 2000;
 
 // ------------------------------------------------------------------ token
 function initToken() {
@@ -57,9 +63,20 @@ function connect() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
   const ws = new WebSocket(`${proto}://${location.host}/ws/telemetry`);
   state.ws = ws;
-  ws.onopen = () => { state.wsBackoff = 500; setPill("conn", "live", true); };
+  ws.onopen = () => {
+    state.wsBackoff = 500;
+    setPill("conn", "live", true);
+    if (state.wsWasClosed) {  // the server (or its loop) may have restarted meanwhile
+      state.wsWasClosed = false;
+      reloadPreview();
+      refreshSliders();
+      refreshCalibration();
+    }
+  };
   ws.onclose = () => {
+    state.wsWasClosed = true;
     setPill("conn", "disconnected", false);
+    setPill("proc", "loop: unknown (server unreachable)", false);
     setTimeout(connect, state.wsBackoff);
     state.wsBackoff = Math.min(state.wsBackoff * 2, 8000);
   };
@@ -84,14 +101,18 @@ function onTelemetry(t) {
   const now = performance.now();
   state.frames.push(now);
   while (state.frames.length && now - state.frames[0] > 1000) state.frames.shift();
-  $("fps").textContent = `${state.frames.length} Hz telemetry · frame ${t.seq}`;
+  state.lastTelemetryMs = now;
+  $("fps").textContent = `telemetry ${state.frames.length}/s · frame ${t.seq}`;
+  $("fps").classList.remove("bad");
   $("fps").dataset.seq = t.seq;
   if (t.mode !== state.mode) setModeUi(t.mode);
   $("ball").textContent = t.ball_xyz_robot
     ? `ball (${t.ball_xyz_robot.map((v) => fmt(v)).join(", ")}) m` : "no ball";
   if (t.impact) {
-    $("impact").textContent =
-      `impact x=${fmt(t.impact.x_m)} z=${fmt(t.impact.z_m)} in ${fmt((t.impact.t_s - t.t_s) * 1000, 0)} ms`;
+    const dtMs = (t.impact.t_s - t.t_s) * 1000;
+    $("impact").textContent = dtMs >= 0
+      ? `impact x=${fmt(t.impact.x_m)} z=${fmt(t.impact.z_m)} in ${fmt(dtMs, 0)} ms`
+      : `last impact x=${fmt(t.impact.x_m)} z=${fmt(t.impact.z_m)} (${fmt(-dtMs / 1000, 1)} s ago)`;
     if (t.trace_id !== null && t.trace_id !== undefined) {
       if (!state.traces.has(t.trace_id)) state.traces.set(t.trace_id, []);
       state.traces.get(t.trace_id).push({ t: t.t_s, x: t.impact.x_m, z: t.impact.z_m, ti: t.impact.t_s });
@@ -132,12 +153,15 @@ function onStatus(s) {
   // the banner: what is wrong *now*; recent loop messages go to the small line below it
   const faults = [];
   if (s.estop_latched) faults.push("EMERGENCY STOP active");
+  else if (state.estopUnsent) {
+    faults.push("an EMERGENCY STOP pressed while the server was unreachable was NOT sent");
+  }
   if (p.state !== "running" && p.state !== "starting") faults.push(`loop ${p.state}`);
   if (s.fault) faults.push(s.fault);
   if (loop.camera_state && loop.camera_state !== "ok") faults.push(`camera ${loop.camera_state}`);
   if (loop.can_state && !["ok", "unknown"].includes(loop.can_state)) faults.push(`CAN ${loop.can_state}`);
   if (["fault", "estop"].includes(loop.robot_status) && !s.estop_latched) {
-    faults.push(`robot ${loop.robot_status}`);
+    faults.push(`robot ${loop.robot_status}${loop.robot_fault ? ` (${loop.robot_fault})` : ""}`);
   }
   if (faults.length) showFault(faults.join(" · ")); else hideFault();
   $("recent-faults").textContent = (loop.faults || []).length
@@ -222,6 +246,7 @@ async function initSliders() {
       out.textContent = String(v);
     };
     show(t.tracer[name]);
+    state.sliderShow[name] = (v) => { if (document.activeElement !== input) show(v); };
     input.addEventListener("input", () => { out.textContent = isBool ? input.checked : input.value; });
     input.addEventListener("change", async () => {
       const v = isBool ? input.checked : Number(input.value);
@@ -239,16 +264,34 @@ async function initSliders() {
   }
 }
 
+async function refreshSliders() {
+  // the running values (another tab, a restarted server): every slider not being dragged
+  try {
+    const t = await api("GET", "/api/tracer", undefined, false);
+    for (const [name, v] of Object.entries(t.tracer)) state.sliderShow[name]?.(v);
+  } catch (_) { /* the next refresh */ }
+}
+
+function reloadPreview() {
+  $("preview").src = `/api/preview.mjpg?r=${Date.now()}`;
+}
+
 async function estop() {
   try {
     const r = await api("POST", "/api/estop", undefined, false);
+    state.estopUnsent = false;
     showFault(`EMERGENCY STOP active — ${r.detail}`);
-  } catch (e) { showFault(`EMERGENCY STOP requested; server said ${e.message}`); }
+  } catch (e) {
+    state.estopUnsent = true;  // stays on the banner until an e-stop or a reset goes through
+    showFault(`EMERGENCY STOP NOT SENT: the server cannot be reached (${e.message}) — ` +
+      "use the robot's own e-stop button");
+  }
 }
 
 async function resetFault() {
   try {
     await api("POST", "/api/fault/reset");
+    state.estopUnsent = false;
     hideFault();
     flash("fault reset; robot idle", false);
   } catch (e) { flash(`reset: ${e.message}`); }
@@ -328,7 +371,8 @@ function showCalibResult(name, r) {
   why.className = "small";
   why.textContent = (r.accepted ? "" : "reason: ") + (r.reason || "") +
     (r.saved_version ? ` — stored as calibration v${r.saved_version}` :
-      (r.accepted ? " — not stored" : " — the active calibration is unchanged"));
+      (r.accepted ? ` — not stored${r.not_saved ? `: ${r.not_saved}` : ""}`
+        : " — the active calibration is unchanged"));
   el.append(head, body, why);
 }
 
@@ -353,11 +397,17 @@ async function runProcedure(name) {
 }
 
 async function runIdentification() {
-  const bar = $("progress");
   const msg = $("calib-msg");
   const body = { duration_s: Number($("ident-duration").value), axes: $("ident-axes").value };
   try { await api("POST", "/api/identify", body); }
   catch (e) { msg.textContent = `identification: ${e.message}`; return; }
+  await followIdentification();
+}
+
+async function followIdentification() {
+  // progress until the run ends, then its results (a run started before a reload too)
+  const bar = $("progress");
+  const msg = $("calib-msg");
   bar.value = 0;
   bar.classList.remove("hidden");
   $("identify").disabled = true;
@@ -367,8 +417,10 @@ async function runIdentification() {
     try { job = await api("GET", "/api/identify", undefined, false); }
     catch (e) { msg.textContent = e.message; break; }
     bar.value = job.progress ?? 0;
-    msg.textContent = `identification: ${job.state} ${(100 * (job.progress ?? 0)).toFixed(0)} %` +
-      (job.error ? ` — ${job.error}` : "");
+    const done = job.state === "running" && (job.progress ?? 0) >= 0.999;
+    msg.textContent = done ? "identification: recorded; analysing the spectra…"
+      : `identification: ${job.state} ${(100 * (job.progress ?? 0)).toFixed(0)} %` +
+        (job.error ? ` — ${job.error}` : "");
     if (job.state !== "running") break;
   }
   bar.classList.add("hidden");
@@ -737,8 +789,19 @@ window.addEventListener("load", async () => {
     if (job.state === "done" || job.state === "stopped") {
       $("ident-summary").textContent = job.summary || "";
       loadIdentification();
+    } else if (job.state === "running") {
+      followIdentification();
     }
   } catch (_) { /* none */ }
+  setInterval(() => {  // a loop that stopped sending (stalled, paused) must not look live
+    const last = state.lastTelemetryMs;
+    if (last !== null && state.ws && state.ws.readyState === WebSocket.OPEN
+        && performance.now() - last > STALL_MS) {
+      setPill("fps", `no telemetry for ${((performance.now() - last) / 1000).toFixed(0)} s`,
+        false);
+    }
+  }, 1000);
+  setInterval(refreshSliders, 10000);
   // the MJPEG stream reconnects if the loop restarted
   $("preview").onerror = () => setTimeout(() => {
     $("preview").src = `/api/preview.mjpg?r=${Date.now()}`;

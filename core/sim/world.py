@@ -146,6 +146,8 @@ class World:
         self._next_id = 0
         self._lock = threading.Lock()
         self._scored: set[int] = set()
+        #: balls whose crossing could not be scored (older than the robot's kept history)
+        self.unscored: list[int] = []
         self._cursor = 0
         self._park = np.asarray(cfg.workspace.park_xyz_m, dtype=np.float64)
         self._lens_offset = np.asarray(cfg.camera.lens_offset_m, dtype=np.float64)
@@ -224,7 +226,8 @@ class World:
         """Scores of balls whose crossing time has passed (each ball once); needs a robot.
 
         Only crossings the robot model has already simulated are scored: in real time the
-        robot node runs in its own thread and may be a cycle behind the loop's clock.
+        robot node runs in its own thread and may be a cycle behind the loop's clock. A
+        crossing older than the robot model's kept history is listed in ``unscored``.
         """
         out = []
         if self.robot is None:
@@ -236,7 +239,14 @@ class World:
             if b.ball_id in self._scored or b.crossing is None or b.crossing.t_s > reached_s:
                 continue
             self._scored.add(b.ball_id)
-            s = self.score(b, self.robot.paddle_at(b.crossing.t_s))
+            try:
+                paddle = self.robot.paddle_at(b.crossing.t_s)
+            except ValueError:
+                # older than the robot model's kept history: the process was paused (a
+                # debugger, SIGSTOP) past the crossing; the ball is not scored
+                self.unscored.append(b.ball_id)
+                continue
+            s = self.score(b, paddle)
             if s is not None:
                 out.append(s)
         return out

@@ -44,6 +44,8 @@ def test_crash_restarts_with_the_estop_reapplied(sup):
     assert "-9" in sup.last_exit
     wait_for(lambda: sup.state == "running" and sup.restarts == 1, 20)
     assert sup.status()["process"]["pid"] != pid
+    # the "restarting in ..." banner ends with the restart; the exit stays on record
+    assert sup.last_fault is None and "-9" in sup.status()["process"]["last_exit"]
     wait_for(lambda: sup.latest_status is not None and "estop" in sup.latest_status.faults, 10)
     with pytest.raises(CommandRefused):
         sup.set_mode(Mode.KALMAN)  # still e-stopped after the restart

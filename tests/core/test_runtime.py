@@ -169,6 +169,7 @@ def test_lost_robot_feedback_parks_and_is_reported_until_it_returns(rig, shot):
     says so; when the reports return, the loop drives again."""
     from core.io.can_protocol import FeedbackFrame
 
+    rig.can.feedback_timeout_s = 0.1  # (fresh per test) the episode ends before the ball
     world = _world(rig, shot)
     rt = RigRuntime(rig, realtime=False, seed=3, world=world, mode=Mode.EKF)
     park = np.array(rig.workspace.park_xyz_m)
@@ -180,12 +181,12 @@ def test_lost_robot_feedback_parks_and_is_reported_until_it_returns(rig, shot):
         rt.node._publish = lambda p, tc: None if isinstance(p, FeedbackFrame) else publish(p, tc)
         send = rt.link.send_setpoint
         rt.link.send_setpoint = lambda sp: (sent.append(sp), send(sp))[1]
-        recs = rt.advance(0.6 + rig.robot.watchdog_s + 0.2)
+        recs = rt.advance(0.6 + rig.can.feedback_timeout_s + 0.2)
         st = rt.status()
         assert st.can_state == "fault"
         lost = [f for f in st.faults if "no position feedback" in f]
-        assert len(lost) == 1 and "robot.watchdog_s" in lost[0]   # once per episode
-        late = [s for s in sent if s.t_s > 0.6 + rig.robot.watchdog_s + 0.02]
+        assert len(lost) == 1 and "can.feedback_timeout_s" in lost[0]   # once per episode
+        late = [s for s in sent if s.t_s > 0.6 + rig.can.feedback_timeout_s + 0.02]
         assert late and all(np.allclose(s.as_array(), park) for s in late)
         assert any(isinstance(r, Telemetry) for r in recs)        # frames still processed
         rt.node._publish = publish
@@ -217,3 +218,15 @@ def test_refused_can_frames_reach_the_status_faults(rig, shot):
     # the robot node saw them too, and says so in its STATUS
     assert [f for f in faults if f.startswith("robot:")] == [
         "robot: refused 4 frame(s) (its STATUS bad_frames = 4)"]
+
+
+def test_a_robot_fault_is_named_and_not_blamed_on_the_bus(rig, shot):
+    rt = RigRuntime(rig, realtime=False, seed=3, world=_world(rig, shot), mode=Mode.EKF)
+    with rt:
+        rt.advance(0.3)
+        assert rt.status().robot_fault is None
+        rt.link.heartbeat = lambda: None            # the host's heartbeats stop
+        rt.advance(0.3 + rig.robot.watchdog_s + 0.1)
+        st = rt.status()
+    assert st.robot_status == "fault" and st.robot_fault == "HEARTBEAT_LOSS"
+    assert st.can_state == "ok"

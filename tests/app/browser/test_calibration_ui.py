@@ -161,3 +161,13 @@ def test_identification_draws_the_bode_plots(appliance, page):
     assert "v0 active" in page.text_content("#robot-msg")
     assert api(served.url, "/api/status")["process"]["pid"] == pid0
     assert not page.js_errors, page.js_errors
+
+
+def test_a_result_that_is_not_stored_says_why(appliance, page):
+    page.wait_for_selector('#wizard button[data-proc="colour"]', timeout=15000)
+    assert page.is_checked("#calib-save")
+    page.click('#wizard button[data-proc="colour"]')
+    page.wait_for_selector('#calib-result[data-procedure="colour"]', timeout=60000)
+    text = page.text_content("#calib-result")
+    assert "not stored: " in text and "not a calibration field" in text, text
+    assert not page.js_errors, page.js_errors

@@ -87,3 +87,29 @@ def test_operator_page_end_to_end(appliance, page):
         raise AssertionError(f"banner still says {page.text_content('#fault-text')!r}; "
                              f"message {page.text_content('#msg')!r}") from err
     assert api(served.url, "/api/status")["estop_latched"] is False
+
+
+def test_an_estop_the_server_never_got_says_so_and_stays(appliance, page):
+    """E-STOP pressed while the server is unreachable: the banner says it was NOT sent
+    (not "requested"), and stays after the server answers again until an e-stop or a
+    reset goes through."""
+    served, _settings = appliance
+    page.wait_for_function("Number(document.getElementById('fps').dataset.seq) > 0",
+                           timeout=20000)
+    page.route("**/api/estop", lambda route: route.abort())
+    page.click("#estop")
+    page.wait_for_selector("#fault:not(.hidden)", timeout=10000)
+    assert "not sent" in page.text_content("#fault-text").lower()
+    assert api(served.url, "/api/status")["estop_latched"] is False
+    page.unroute("**/api/estop")
+    # the page's status poll brings the server's state back: the warning stays on it
+    page.wait_for_timeout(2500)
+    assert "was NOT sent" in page.text_content("#fault-text")
+    page.click("#estop")  # now it goes through
+    page.wait_for_function(
+        "document.getElementById('fault-text').textContent.includes('EMERGENCY STOP active')",
+        timeout=10000)
+    assert api(served.url, "/api/status")["estop_latched"] is True
+    page.click("#reset")
+    wait_for(lambda: api(served.url, "/api/status")["estop_latched"] is False, 15)
+    assert not page.js_errors, page.js_errors

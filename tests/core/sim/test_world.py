@@ -67,6 +67,21 @@ def test_scoring_hit_miss_unreachable(rig):
     assert w.due_scores(200.0) == []  # each ball once
 
 
+def test_a_crossing_older_than_the_robots_history_is_not_scored(rig):
+    """A process paused past a crossing (SIGSTOP, a debugger) used to take the loop down
+    with the robot model's "older than the kept history" error."""
+    from core.sim.robot import RobotModel
+
+    robot = RobotModel(rig, t0_s=0.0)
+    w = World(rig, robot=robot, gap_s=0.0)
+    w.add_track(_line_track(0))
+    robot.advance(30.0)                       # far beyond the crossing at 0.4 s
+    with pytest.raises(ValueError, match="older than the kept history"):
+        robot.paddle_at(0.4)
+    assert w.due_scores(30.0) == [] and w.unscored == [0]
+    assert w.due_scores(31.0) == []           # once
+
+
 def test_feed_keeps_serving_balls(rig):
     calls = []
 
