@@ -187,6 +187,12 @@ function onStatus(s) {
   const frame = $("scene");
   if (s.viser_port && !frame.src) {
     frame.src = `${location.protocol}//${location.hostname}:${s.viser_port}/`;
+    $("scene-note").innerHTML = `<a href="${frame.src}" target="_blank" rel="noopener">` +
+      "open the 3-D scene in its own tab</a>";
+  } else if (!s.viser_port) {
+    frame.classList.add("hidden");
+    $("scene-note").textContent =
+      "3-D scene off (started with --no-scene or PONGBOT_SCENE=false)";
   }
 }
 

@@ -149,6 +149,7 @@ class _IdentJob:
         )
 
         self.cfg = cfg
+        self._model_memo: tuple[str, dict] | None = None  # (robot model JSON, report)
         st = ExperimentSettings(duration_s=body.duration_s, rate_hz=cfg.camera.rate_hz,
                                 noise_sigma_m=body.noise_sigma_m, axes=tuple(body.axes),
                                 seed=body.seed)
@@ -191,10 +192,16 @@ def _job(request: Request) -> _IdentJob | None:
 
 def _current_report(job: _IdentJob, sup) -> dict:
     """The job's report with its ``model`` part for the robot model active now (the
-    operator may have applied one since the run)."""
+    operator may have applied one since the run). The model part takes seconds to compute:
+    it is kept per robot model (the page asks for status, report and summary in turn)."""
     from core.ident.report import model_section
 
-    return {**job.report, "model": model_section(sup.config, job.results)}
+    key = sup.config.robot_model.model_dump_json()
+    memo = job._model_memo
+    if memo is None or memo[0] != key:
+        memo = (key, {**job.report, "model": model_section(sup.config, job.results)})
+        job._model_memo = memo
+    return memo[1]
 
 
 @router.post("/api/identify", status_code=202, responses={
@@ -394,8 +401,17 @@ def apply_proposals(request: Request, sup: SupervisorDep, _op: Operator,
         except ValidationError as err:
             raise HTTPException(422, detail=format_validation_error(err, "proposal")) from None
         robot_model = None
-        if any(k.startswith("robot_model.") for k in keys):
-            store = _robot_store(request)
+        store = _robot_store(request) if any(k.startswith("robot_model.") for k in keys) \
+            else None
+        same = ("version", "created")
+        if store is not None and store.active().model_dump(exclude=same) \
+                == cfg.robot_model.model_dump(exclude=same):
+            # the active robot model already is this one (Apply pressed again): no new
+            # version of the same values; the rest of the proposals still go to the loop
+            cfg = cfg.model_copy(update={"robot_model": store.active()})
+            loop_call(sup.apply_config, cfg)
+            robot_model = _robot_model_state(store)
+        elif store is not None:
             # the loop takes the record exactly as it is then stored
             rec = store.stamped(store.validate(cfg.robot_model.model_dump()), "identified")
             robot_model = _switch_robot_model(

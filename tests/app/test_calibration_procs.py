@@ -186,6 +186,10 @@ def test_apply_proposals_validated_and_refusal_keeps_the_config(client):
     assert store.active().plant_wn_hz == pytest.approx(prop["robot_model.plant_wn_hz"])
     lst = client.get("/api/robot-model").json()
     assert [v["version"] for v in lst["versions"]] == [0, 1] and lst["active"]["version"] == 1
+    # Apply again: the active model already is this one, no second identical version
+    r = client.post("/api/identify/apply", headers=H)
+    assert r.status_code == 200 and r.json()["robot_model"]["active"]["version"] == 1
+    assert store.versions() == [0, 1] and sup.config.robot_model == rm
     assert lst["active"]["plant_wn_hz"] == pytest.approx(prop["robot_model.plant_wn_hz"])
     assert client.post("/api/robot-model/rollback").status_code == 401
     r = client.post("/api/robot-model/rollback", headers=H)
