@@ -150,32 +150,29 @@ def test_config_get_put_and_refusal(client, auth):
     cfg["predictor"]["gate_sigma"] = 3.0
     r = client.put("/api/config", json=cfg, headers=auth)
     assert r.status_code == 200 and r.json()["predictor"]["gate_sigma"] == 3.0
-    bad = json.loads(json.dumps(cfg))
-    bad["camera"]["rate_hz"] = -5
-    r = client.put("/api/config", json=bad, headers=auth)
+    r = _put_edited(client, auth, cfg, lambda c: c["camera"].update(rate_hz=-5))
     assert r.status_code == 422 and "body.camera.rate_hz" in r.json()["detail"]
-    bad = json.loads(json.dumps(cfg))
-    bad["camera"]["rate_hzz"] = 50
-    r = client.put("/api/config", json=bad, headers=auth)
+    r = _put_edited(client, auth, cfg, lambda c: c["camera"].update(rate_hzz=50))
     assert r.status_code == 422 and "rate_hzz" in r.json()["detail"]
     assert client.get("/api/config").json() == cfg
+
+
+def _put_edited(client, auth, cfg: dict, edit):
+    """PUT /api/config with a deep copy of ``cfg`` changed by ``edit(copy)``."""
+    body = json.loads(json.dumps(cfg))
+    edit(body)
+    return client.put("/api/config", json=body, headers=auth)
 
 
 def test_config_put_needs_the_whole_configuration_and_the_slider_ranges(client, auth):
     """A partial PUT would reset what it leaves out to the defaults; a tracer value beyond
     the sliders' range would lock every later slider change."""
     cfg = client.get("/api/config").json()
-    part = json.loads(json.dumps(cfg))
-    del part["predictor"]
-    r = client.put("/api/config", json=part, headers=auth)
+    r = _put_edited(client, auth, cfg, lambda c: c.pop("predictor"))
     assert r.status_code == 422 and "missing: predictor" in r.json()["detail"]
-    part = json.loads(json.dumps(cfg))
-    part["predictor"] = {}
-    r = client.put("/api/config", json=part, headers=auth)
+    r = _put_edited(client, auth, cfg, lambda c: c.update(predictor={}))
     assert r.status_code == 422 and "predictor.gate_sigma" in r.json()["detail"]
-    big = json.loads(json.dumps(cfg))
-    big["tracer"]["min_m00_seed_px2"] = 1e6
-    r = client.put("/api/config", json=big, headers=auth)
+    r = _put_edited(client, auth, cfg, lambda c: c["tracer"].update(min_m00_seed_px2=1e6))
     assert r.status_code == 422 and "tracer.min_m00_seed_px2" in r.json()["detail"]
     nan = json.dumps(cfg).replace('"gate_sigma": ' + json.dumps(cfg["predictor"]["gate_sigma"]),
                                   '"gate_sigma": Infinity')

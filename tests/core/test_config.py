@@ -24,18 +24,22 @@ def test_toml_file_matches_model_defaults():
     assert load_config().model_dump() == RigConfig().model_dump()
 
 
-def test_bad_value_names_key(tmp_path):
-    p = tmp_path / "bad.toml"
-    p.write_text("[camera]\nrate_hz = -5\n")
-    with pytest.raises(ConfigError, match=r"bad.toml: camera.rate_hz: .*greater than 0"):
+def _refused(tmp_path, name: str, toml: str, match: str) -> None:
+    """A rig file ``name`` with ``toml`` is refused with a message matching ``match``."""
+    p = tmp_path / name
+    p.write_text(toml)
+    with pytest.raises(ConfigError, match=match):
         load_config(p)
+
+
+def test_bad_value_names_key(tmp_path):
+    _refused(tmp_path, "bad.toml", "[camera]\nrate_hz = -5\n",
+             r"bad.toml: camera.rate_hz: .*greater than 0")
 
 
 def test_unknown_key_refused(tmp_path):
-    p = tmp_path / "typo.toml"
-    p.write_text("[tracer]\nmax_chi = 3\n")
-    with pytest.raises(ConfigError, match=r"tracer.max_chi: Extra inputs are not permitted"):
-        load_config(p)
+    _refused(tmp_path, "typo.toml", "[tracer]\nmax_chi = 3\n",
+             r"tracer.max_chi: Extra inputs are not permitted")
 
 
 def test_not_toml_and_missing(tmp_path):
@@ -57,10 +61,7 @@ def test_not_toml_and_missing(tmp_path):
 def test_infinite_and_nan_values_are_refused_naming_the_key(tmp_path, toml, key):
     """An infinite limit is no limit (x_max_m = inf let the setpoint limiter walk the robot
     to x = 24 m); NaN passes every bound check by comparing false."""
-    p = tmp_path / "nonfinite.toml"
-    p.write_text(toml)
-    with pytest.raises(ConfigError, match=rf"nonfinite.toml: {key}: .*finite"):
-        load_config(p)
+    _refused(tmp_path, "nonfinite.toml", toml, rf"nonfinite.toml: {key}: .*finite")
 
 
 @pytest.mark.parametrize("toml, key", [
@@ -70,10 +71,7 @@ def test_infinite_and_nan_values_are_refused_naming_the_key(tmp_path, toml, key)
     ("[vision]\nroi = 0\n", "vision.roi"),
 ])
 def test_a_file_is_as_strict_about_types_as_the_api(tmp_path, toml, key):
-    p = tmp_path / "types.toml"
-    p.write_text(toml)
-    with pytest.raises(ConfigError, match=rf"types.toml: {key}: Input should be a valid"):
-        load_config(p)
+    _refused(tmp_path, "types.toml", toml, rf"types.toml: {key}: Input should be a valid")
 
 
 @pytest.mark.parametrize("section, key, value", [
