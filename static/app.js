@@ -27,9 +27,11 @@ function initToken() {
   }
   state.token = localStorage.getItem("pongbot-token") || "";
   $("token").value = state.token;
+  $("readonly").classList.toggle("hidden", !!state.token);
   $("token").addEventListener("change", (e) => {
     state.token = e.target.value.trim();
     localStorage.setItem("pongbot-token", state.token);
+    $("readonly").classList.toggle("hidden", !!state.token);
   });
 }
 
@@ -176,7 +178,7 @@ function onStatus(s) {
   $("hitrate-win").textContent = h.hit_rate_window === null || h.hit_rate_window === undefined
     ? "–" : `${(100 * h.hit_rate_window).toFixed(0)} %`;
   $("calib-version").textContent = s.calibration_version ?? `unreadable: ${s.calibration_error}`;
-  const rows = [["fps", fmt(loop.fps, 1)], ["overruns", loop.overruns ?? "–"],
+  const rows = [["fps", fmt(loop.fps, 1)], ["overruns (late loop ticks)", loop.overruns ?? "–"],
     ["e2e latency ms", fmt(loop.e2e_latency_ms, 1)], ["camera", loop.camera_state ?? "–"],
     ["CAN", loop.can_state ?? "–"], ["robot", loop.robot_status ?? "–"],
     ["dropped telemetry", s.channel ? s.channel.loop_dropped : "–"]];
@@ -674,7 +676,7 @@ function drawBode() {
     points = Math.max(points, n);
     hoverLine(p, f, $(id));
   }
-  const pc = bodeFrame($("bode-coh"), fmin, fmax, 0, 1.05, "coherence", [0, 0.5, 0.9, 1]);
+  const pc = bodeFrame($("bode-coh"), fmin, fmax, 0, 1.05, "coherence", [0, 0.5, 0.9]);
   $("bode-coh").dataset.points = drawCurve(pc, f, b.coherence, COLORS.meas);
   hoverLine(pc, f, $("bode-coh"));
   const box = $("bode");
