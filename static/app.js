@@ -548,7 +548,7 @@ async function applyProposals() {
   $("apply-proposals").disabled = true;
   $("apply-msg").dataset.state = "busy";
   try {
-    const r = await api("POST", "/api/identify/apply", { keys });
+    const r = await api("POST", "/api/identify/apply", { keys, report: ident.report?.id });
     const txt = Object.entries(r.config).map(([k, v]) => `${k} = ${fmt(v, 4)}`).join(", ");
     const rm = r.robot_model ? `; robot model v${r.robot_model.active.version} active` : "";
     $("apply-msg").textContent = `applied: ${txt}${rm}`;

@@ -27,6 +27,7 @@ Mounted by adding ``calibration_procs.router`` to ``app.api.ROUTERS``.
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 from typing import Annotated, Literal
@@ -138,6 +139,9 @@ def _delay_from_last_identification(request: Request):
     return delay_from_identification(cam, rob)
 
 
+_job_ids = itertools.count(1)
+
+
 class _IdentJob:
     """One identification run in a background thread."""
 
@@ -149,6 +153,7 @@ class _IdentJob:
         )
 
         self.cfg = cfg
+        self.id = next(_job_ids)  # which run a page's proposals came from
         self._model_memo: tuple[str, dict] | None = None  # (robot model JSON, report)
         st = ExperimentSettings(duration_s=body.duration_s, rate_hz=cfg.camera.rate_hz,
                                 noise_sigma_m=body.noise_sigma_m, axes=tuple(body.axes),
@@ -182,7 +187,7 @@ class _IdentJob:
             self.state, self.error = "failed", str(err)
 
     def status(self) -> dict:
-        return {"state": self.state, "progress": self.exp.progress,
+        return {"id": self.id, "state": self.state, "progress": self.exp.progress,
                 "samples": len(self.exp.rec), "error": self.error, "summary": self.summary}
 
 
@@ -199,7 +204,8 @@ def _current_report(job: _IdentJob, sup) -> dict:
     key = sup.config.robot_model.model_dump_json()
     memo = job._model_memo
     if memo is None or memo[0] != key:
-        memo = (key, {**job.report, "model": model_section(sup.config, job.results)})
+        memo = (key, {**job.report, "id": job.id,
+                      "model": model_section(sup.config, job.results)})
         job._model_memo = memo
     return memo[1]
 
@@ -290,6 +296,9 @@ class ApplyIn(BaseModel):
 
     model_config = _STRICT
     keys: list[str] | None = None
+    #: the report the proposals were read from (its ``id``); refused if a newer run has
+    #: replaced it since
+    report: Annotated[int, Field(ge=1)] | None = None
 
 
 
@@ -379,6 +388,10 @@ def apply_proposals(request: Request, sup: SupervisorDep, _op: Operator,
     job = _job(request)
     if job is None or job.report is None:
         raise HTTPException(404, detail="no identification report yet: run the identification")
+    if body is not None and body.report is not None and body.report != job.id:
+        raise HTTPException(409, detail=f"the proposals shown come from identification run "
+                                        f"{body.report}, not the last one ({job.id}): load "
+                                        f"the last run's results and apply those")
     prop = {k: v for k, v in (job.report.get("proposals") or {}).items() if k not in INFO_ONLY}
     keys = sorted(prop) if body is None or body.keys is None else body.keys
     unknown = [k for k in keys if k not in prop]

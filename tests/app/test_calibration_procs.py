@@ -171,6 +171,12 @@ def test_apply_proposals_validated_and_refusal_keeps_the_config(client):
     assert r.status_code == 409 and "loop refuses" in r.json()["detail"]
     assert store.versions() == [0] and store.active_version == 0 and sup.config is cur
     sup.refuse = False
+    # proposals read from an older run (a newer one replaced it) are refused
+    rid = client.get("/api/identify/report").json()["id"]
+    assert client.get("/api/identify").json()["id"] == rid
+    r = client.post("/api/identify/apply", json={"report": rid + 1}, headers=H)
+    assert r.status_code == 409 and "not the last one" in r.json()["detail"]
+    assert store.versions() == [0] and sup.config is cur
     r = client.post("/api/identify/apply", headers=H)  # no body: every config proposal
     assert r.status_code == 200, r.text
     out = r.json()
