@@ -85,7 +85,9 @@ class CommandRefused(ValueError):
 
 @dataclass
 class HitStats:
-    """Hit statistics over all balls and the last ``window`` balls."""
+    """Hit statistics as SPEC section 2 scores them: the hit rate is over the reachable
+    balls (a crossing outside the workspace is kept out, a lucky paddle-edge touch of one
+    included), overall and over the last ``window`` reachable balls; ``balls`` counts all."""
 
     window: int = 20
     balls: int = 0
@@ -95,17 +97,17 @@ class HitStats:
 
     def add(self, ev: HitEvent) -> None:
         self.balls += 1
-        self.hits += int(ev.hit)
+        self.hits += int(ev.hit and ev.reachable)
         self.reachable += int(ev.reachable)
         self.recent.append(ev)
 
     def summary(self) -> dict[str, Any]:
-        last = list(self.recent)[-self.window:]
+        last = [e for e in self.recent if e.reachable][-self.window:]
         return {
             "balls": self.balls,
             "hits": self.hits,
             "reachable": self.reachable,
-            "hit_rate": self.hits / self.balls if self.balls else None,
+            "hit_rate": self.hits / self.reachable if self.reachable else None,
             "window": self.window,
             "hit_rate_window": (sum(e.hit for e in last) / len(last)) if last else None,
             "recent": [e.model_dump(mode="json") for e in list(self.recent)[-50:]],

@@ -552,6 +552,10 @@ class CanConfig(_Model):
     # host starved of CPU can miss ~0.2 s of reports and the robot is still fine: its own
     # watchdog guards it; this is for a robot that stopped reporting)
     feedback_timeout_s: Annotated[float, Field(ge=0.05, le=5)] = 0.5
+    # a robot watchdog fault (HEARTBEAT_LOSS, STALE_SETPOINT: our frames were late, e.g. a
+    # host stall) is reset by the host once its frames flow again (the robot refuses while
+    # the cause lasts); never an e-stop, a limit violation or a bus error
+    auto_reset_watchdog_faults: bool = True
     receive_own_messages: bool = False
 
     def dbc_file(self) -> Path:

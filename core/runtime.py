@@ -59,6 +59,8 @@ from core.telemetry import (
 )
 
 _channel_ids = itertools.count()
+#: a robot watchdog fault lasts this long before the host resets it (and then retries)
+AUTO_RESET_AFTER_S = 0.5
 
 
 def rss_mb() -> float | None:
@@ -148,6 +150,9 @@ class RigRuntime:
         self._estopped = False
         self._camera_state = "unknown"
         self._feedback_state = "unknown"  # ok | lost (no fresh robot feedback)
+        self._watchdog_fault_since: float | None = None  # a robot watchdog fault seen since
+        self._last_auto_reset_s = -math.inf
+        self.auto_resets = 0
         self._bad_seen = {"can": 0, "camera": 0, "robot": 0}  # bad frames already reported
         self.shutdown_requested = False
         self.hit_events: list[HitEvent] = []
@@ -355,6 +360,7 @@ class RigRuntime:
             st = None
         if st is not None:
             self._state = st
+        self._auto_reset(now)
         fresh = self._feedback_fresh(now)
         frames = self._frames_due(now)
         for frame in frames:
@@ -379,6 +385,38 @@ class RigRuntime:
             self._report_bad_frames()
             out.append(self.status())
         return out
+
+    def _auto_reset(self, now: float) -> None:
+        """A robot watchdog fault (HEARTBEAT_LOSS / STALE_SETPOINT: our heartbeats or
+        setpoints came later than robot.watchdog_s, a host stall) is reset once it has
+        lasted AUTO_RESET_AFTER_S, and again every AUTO_RESET_AFTER_S while the robot refuses
+        (it does while the cause lasts). The robot did its controlled stop; a booth should
+        not need an operator for every scheduling hiccup. Never an e-stop (ours or the
+        robot's), a limit violation or a bus error; ``can.auto_reset_watchdog_faults``."""
+        from core.io.can_protocol import FaultCode
+
+        st = self._state
+        codes = (FaultCode.HEARTBEAT_LOSS, FaultCode.STALE_SETPOINT)
+        if (not self.cfg.can.auto_reset_watchdog_faults or self._estopped or st is None
+                or st.status != "fault" or st.fault_code not in codes
+                or not hasattr(self.link, "reset_fault")):
+            self._watchdog_fault_since = None
+            return
+        if self._watchdog_fault_since is None:
+            self._watchdog_fault_since = now
+            self._faults.append(
+                f"robot: {FaultCode(st.fault_code).name} (our frames came later than "
+                f"robot.watchdog_s = {self.cfg.robot.watchdog_s} s: a host stall); it "
+                f"stopped; reset automatically after {AUTO_RESET_AFTER_S} s")
+            return
+        if now - self._watchdog_fault_since >= AUTO_RESET_AFTER_S \
+                and now - self._last_auto_reset_s >= AUTO_RESET_AFTER_S:
+            self._last_auto_reset_s = now
+            self.auto_resets += 1
+            try:
+                self.link.reset_fault()
+            except Exception as err:
+                self._faults.append(f"can: automatic fault reset: {err}")
 
     def _feedback_fresh(self, now: float) -> bool:
         """False while the robot's position feedback is older than

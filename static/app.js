@@ -171,7 +171,7 @@ function onStatus(s) {
   if (s.mode !== state.mode) setModeUi(s.mode);
   const h = s.hits || {};
   $("hits").textContent = h.hits ?? 0;
-  $("balls").textContent = h.balls ?? 0;
+  $("balls").textContent = h.reachable ?? 0;
   $("win").textContent = h.window ?? 20;
   $("hitrate").textContent = h.hit_rate === null || h.hit_rate === undefined
     ? "–" : `${(100 * h.hit_rate).toFixed(0)} %`;

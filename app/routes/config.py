@@ -84,8 +84,15 @@ async def put_config(request: Request, sup: SupervisorDep, _op: Operator) -> Rig
                                         f"{', '.join(missing[:10])}"
                                         f"{' ...' if len(missing) > 10 else ''}")
     validate_tracer(body.tracer.model_dump())  # the sliders' operator ranges hold here too
-    why = versioned_changes(sup.config, body)
-    if why:
-        raise HTTPException(409, detail="; ".join(why))
-    await asyncio.to_thread(loop_call, sup.apply_config, body)
+
+    def check_and_apply() -> None:
+        # one step under the config lock: a calibration activated between the check and
+        # the apply would otherwise be overwritten by this body's older one
+        with sup.config_lock:
+            why = versioned_changes(sup.config, body)
+            if why:
+                raise HTTPException(409, detail="; ".join(why))
+            loop_call(sup.apply_config, body)
+
+    await asyncio.to_thread(check_and_apply)
     return sup.config

@@ -545,7 +545,9 @@ class RobotLink:
     @_requires_connection
     def reset_fault(self) -> bool:
         """Ask the robot to clear its latched fault (it refuses while the cause persists:
-        see status().reset_result)."""
+        see status().reset_result). The next setpoint starts from where the robot is: it
+        braked and held while the setpoints sent meanwhile were refused."""
+        self._reseed = True
         return self._send(FaultResetFrame())
 
     # ------------------------------------------------------------------ helpers

@@ -148,6 +148,8 @@ class World:
         self._scored: set[int] = set()
         #: balls whose crossing could not be scored (older than the robot's kept history)
         self.unscored: list[int] = []
+        #: lens queries ahead of the robot model (its thread behind real time)
+        self.lens_behind = 0
         self._cursor = 0
         self._park = np.asarray(cfg.workspace.park_xyz_m, dtype=np.float64)
         self._lens_offset = np.asarray(cfg.camera.lens_offset_m, dtype=np.float64)
@@ -200,15 +202,25 @@ class World:
         b = self.active_ball(t_s)
         return None if b is None else b.state_at(t_s)
 
+    def _robot_time(self, t_s: float) -> float:
+        """``t_s``, or the robot model's newest time when its thread is behind (real time on
+        a starved host): the camera then shows the lens where the simulated robot last is,
+        instead of failing the frame (counted in ``lens_behind``)."""
+        t_model = getattr(self.robot, "t_s", t_s)
+        if t_s > t_model:
+            self.lens_behind += 1
+            return t_model
+        return t_s
+
     def lens_at(self, t_s: float) -> np.ndarray:
         if self.robot is None:
             return self._park + self._lens_offset
-        return self.robot.lens_at(t_s)
+        return self.robot.lens_at(self._robot_time(t_s))
 
     def lens_vel_at(self, t_s: float) -> np.ndarray:
         if self.robot is None:
             return np.zeros(3)
-        return self.robot.lens_vel_at(t_s)
+        return self.robot.lens_vel_at(self._robot_time(t_s))
 
     # --------------------------------------------------------------- the truth
     def score(self, ball: Ball, paddle_xyz: np.ndarray) -> BallScore | None:

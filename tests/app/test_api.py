@@ -233,6 +233,32 @@ def test_preview_stream_frame_count_must_be_positive(client):
     assert client.get("/api/preview.mjpg?max_frames=0").status_code == 422
 
 
+def test_a_config_put_racing_a_calibration_change_cannot_undo_it(client, auth):
+    """The versioned-section check and the apply are one step under the config lock: a
+    calibration activated while a PUT waits makes the PUT a 409, it is never overwritten
+    by the body's older calibration."""
+    import threading
+
+    cfg = client.get("/api/config").json()
+    sup = client.app.state.supervisor
+    out = {}
+    with sup.config_lock:  # an activation in progress elsewhere holds the lock
+        t = threading.Thread(target=lambda: out.update(
+            r=client.put("/api/config", json=cfg, headers=auth)))
+        t.start()
+        t.join(0.5)  # the PUT waits for the lock
+        assert t.is_alive()
+        # what POST /api/calibration does under that lock: store a version, apply it
+        store = client.app.state.calib_store
+        body = {k: v for k, v in CAL.items() if k != "note"}
+        rec = store.save(store.validate({**body, "kappa": 0.031}))
+        sup.apply_config(sup.config.model_copy(update={"calibration": rec}))
+    t.join(10)
+    assert out["r"].status_code == 409 and "calibration" in out["r"].json()["detail"]
+    active = client.get("/api/calibration").json()["active"]
+    assert client.get("/api/config").json()["calibration"] == active
+
+
 def test_config_put_refuses_changes_to_the_versioned_sections(client, auth):
     """calibration and robot_model have their own versioned stores: a PUT of the whole
     configuration that changes them is refused (409, naming the section and the way), and
@@ -334,8 +360,9 @@ def test_estop_needs_no_token_and_blocks_until_reset(client, auth):
 def test_hit_statistics(client):
     wait_for(lambda: client.get("/api/stats/hits").json()["balls"] >= 2)
     h = client.get("/api/stats/hits").json()
-    assert 0 <= h["hits"] <= h["balls"]
-    assert h["hit_rate"] == pytest.approx(h["hits"] / h["balls"])
+    assert 0 <= h["hits"] <= h["reachable"] <= h["balls"]
+    if h["reachable"]:  # SPEC 2: the rate is over the reachable balls
+        assert h["hit_rate"] == pytest.approx(h["hits"] / h["reachable"])
     assert h["recent"] and h["recent"][-1]["kind"] == "hit"
 
 

@@ -230,3 +230,37 @@ def test_a_robot_fault_is_named_and_not_blamed_on_the_bus(rig, shot):
         st = rt.status()
     assert st.robot_status == "fault" and st.robot_fault == "HEARTBEAT_LOSS"
     assert st.can_state == "ok"
+
+
+@pytest.mark.parametrize("auto", [True, False])
+def test_a_watchdog_fault_after_a_host_stall_is_reset_automatically(rig, shot, auto):
+    """A host stall longer than robot.watchdog_s (here: heartbeats held back 0.2 s) faults
+    the robot (HEARTBEAT_LOSS); once the heartbeats flow again the runtime resets it, unless
+    can.auto_reset_watchdog_faults is off (then it stays until the operator resets)."""
+    rig.can.auto_reset_watchdog_faults = auto
+    rt = RigRuntime(rig, realtime=False, seed=3, world=_world(rig, shot), mode=Mode.EKF)
+    with rt:
+        rt.advance(0.3)
+        beat = rt.link.heartbeat
+        rt.link.heartbeat = lambda: None
+        rt.advance(0.3 + rig.robot.watchdog_s + 0.1)
+        assert rt.status().robot_fault == "HEARTBEAT_LOSS"
+        rt.link.heartbeat = beat
+        rt.advance(rt.clock.now() + 1.2)
+        st = rt.status()
+        msgs = [f for f in st.faults if "reset automatically" in f]
+    if auto:
+        assert st.robot_status != "fault" and st.robot_fault is None, st
+        assert rt.auto_resets >= 1 and len(msgs) == 1
+    else:
+        assert st.robot_fault == "HEARTBEAT_LOSS" and rt.auto_resets == 0 and not msgs
+
+
+def test_no_automatic_reset_of_an_estop(rig, shot):
+    rt = RigRuntime(rig, realtime=False, seed=3, world=_world(rig, shot), mode=Mode.EKF)
+    with rt:
+        rt.advance(0.3)
+        rt.handle(EStop())
+        rt.advance(1.5)
+        st = rt.status()
+    assert st.robot_status == "estop" and rt.auto_resets == 0

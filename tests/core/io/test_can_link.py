@@ -476,3 +476,21 @@ def test_an_earlier_hit_command_replans_the_stroke(simpair):
     assert node.model.paddle_at(t_start + lat + 0.05)[1] > 0.05
     # one stroke, not two: the first command's start (0.7 s) passes with the paddle home
     assert node.model.paddle_at(0.2 + 0.5 + lat + 0.05)[1] == pytest.approx(0.0, abs=3e-3)
+
+
+def test_after_a_fault_reset_the_setpoints_start_from_the_robot(simpair):
+    """While the robot held in fault the host's setpoints (refused) walked on toward the
+    target; the first one after the reset starts again from where the robot is."""
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.3, target=(-0.6, 0.0, 0.2))
+    link.estop()
+    loop(clock, node, link, 0.4, target=(-0.6, 0.0, 0.2))
+    x_held = link.state().xyz_robot[0]
+    loop(clock, node, link, 1.0, target=(0.7, 0.0, 0.2))            # refused, limiter walks
+    assert link._last_sent.x_m > x_held + 0.5
+    link.release_estop()
+    link.reset_fault()
+    clock.advance(0.02)
+    node.run_until(clock.now())
+    sent = link.send_setpoint(Setpoint(0.7, 0.0, 0.2, clock.now()))
+    assert abs(sent.x_m - link.state().xyz_robot[0]) <= cfg.workspace.v_max_mps * 0.02 + 1e-6

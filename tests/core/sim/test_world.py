@@ -82,6 +82,21 @@ def test_a_crossing_older_than_the_robots_history_is_not_scored(rig):
     assert w.due_scores(31.0) == []           # once
 
 
+def test_the_lens_ahead_of_a_lagging_robot_model_is_its_newest(rig):
+    """Real time on a starved host: the camera asks for a capture time the robot node's
+    thread has not simulated yet; the frame shows the newest lens, not a camera fault."""
+    from core.sim.robot import RobotModel
+
+    robot = RobotModel(rig, t0_s=0.0)
+    w = World(rig, robot=robot, gap_s=0.0)
+    robot.advance(1.0)
+    with pytest.raises(ValueError, match="ahead of the model"):
+        robot.lens_at(1.2)
+    assert w.lens_at(1.2) == pytest.approx(robot.lens_at(1.0))
+    assert w.lens_vel_at(1.2) == pytest.approx(robot.lens_vel_at(1.0))
+    assert w.lens_behind == 2 and w.lens_at(0.5) == pytest.approx(robot.lens_at(0.5))
+
+
 def test_feed_keeps_serving_balls(rig):
     calls = []
 
