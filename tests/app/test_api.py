@@ -257,6 +257,9 @@ def test_a_config_put_racing_a_calibration_change_cannot_undo_it(client, auth):
     assert out["r"].status_code == 409 and "calibration" in out["r"].json()["detail"]
     active = client.get("/api/calibration").json()["active"]
     assert client.get("/api/config").json()["calibration"] == active
+    # (the module's client is shared: back to the calibration the other tests expect)
+    r = client.post("/api/calibration/rollback", headers=auth)
+    assert r.status_code == 200 and r.json()["active"] == cfg["calibration"]
 
 
 def test_config_put_refuses_changes_to_the_versioned_sections(client, auth):
