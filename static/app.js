@@ -12,7 +12,7 @@ const state = {
   sliders: {},
   sliderShow: {},          // name -> show(value) unless the operator is dragging it
   lastTelemetryMs: null,   // performance.now() of the newest telemetry message
-  wsWasClosed: false, estopUnsent: false,
+  wsWasClosed: false, estopUnsent: false, followingIdent: false,
 };
 
 //: no telemetry for this long while connected: the loop is stalled, not "live"
@@ -413,7 +413,14 @@ async function runIdentification() {
 }
 
 async function followIdentification() {
-  // progress until the run ends, then its results (a run started before a reload too)
+  // progress until the run ends, then its results (a run started before a reload, or in
+  // another tab, too)
+  if (state.followingIdent) return;
+  state.followingIdent = true;
+  try { await followRun(); } finally { state.followingIdent = false; }
+}
+
+async function followRun() {
   const bar = $("progress");
   const msg = $("calib-msg");
   bar.value = 0;
@@ -810,6 +817,13 @@ window.addEventListener("load", async () => {
     }
   }, 1000);
   setInterval(refreshSliders, 10000);
+  setInterval(async () => {  // a run started in another tab is followed here too
+    if (state.followingIdent) return;
+    try {
+      const job = await api("GET", "/api/identify", undefined, false);
+      if (job.state === "running") followIdentification();
+    } catch (_) { /* the next check */ }
+  }, 5000);
   // the MJPEG stream reconnects if the loop restarted
   $("preview").onerror = () => setTimeout(() => {
     $("preview").src = `/api/preview.mjpg?r=${Date.now()}`;

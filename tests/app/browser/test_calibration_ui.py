@@ -171,3 +171,29 @@ def test_a_result_that_is_not_stored_says_why(appliance, page):
     text = page.text_content("#calib-result")
     assert "not stored: " in text and "not a calibration field" in text, text
     assert not page.js_errors, page.js_errors
+
+
+def test_a_run_started_elsewhere_is_followed(appliance, page):
+    """An identification started by another tab (here: the API) shows its progress on this
+    page within a few seconds; stopped early it ends with the reason."""
+    import urllib.request
+
+    served, settings = appliance
+
+    def post(path: str, body: dict | None = None) -> dict:
+        req = urllib.request.Request(
+            served.url + path, data=json.dumps(body or {}).encode(), method="POST",
+            headers={"Content-Type": "application/json",
+                     "X-Operator-Token": settings.operator_token})
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return json.loads(r.read())
+
+    page.wait_for_selector("#identify", timeout=15000)
+    post("/api/identify", {"duration_s": 60, "axes": "x"})
+    page.wait_for_selector("#progress:not(.hidden)", timeout=15000)
+    assert page.is_disabled("#identify")
+    post("/api/identify/stop")
+    page.wait_for_function(
+        "document.getElementById('calib-msg').textContent.includes('failed')", timeout=20000)
+    assert not page.is_disabled("#identify")
+    assert not page.js_errors, page.js_errors
