@@ -188,7 +188,9 @@ def test_a_run_started_elsewhere_is_followed(appliance, page):
         with urllib.request.urlopen(req, timeout=30) as r:
             return json.loads(r.read())
 
-    page.wait_for_selector("#identify", timeout=15000)
+    page.wait_for_selector('#wizard button[data-proc="colour"]', timeout=15000)
+    page.wait_for_function("document.getElementById('fps').dataset.seq > 0", timeout=20000)
+    page.wait_for_timeout(2000)  # the page's start-up (its own look at /api/identify) is over
     post("/api/identify", {"duration_s": 60, "axes": "x"})
     page.wait_for_selector("#progress:not(.hidden)", timeout=15000)
     assert page.is_disabled("#identify")
