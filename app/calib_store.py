@@ -86,11 +86,11 @@ class VersionStore:
             raise CalibrationError(f"{p}: unreadable pointer file: {err}") from None
 
         def version(v) -> bool:
-            return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+            return isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_VERSION
 
         if not isinstance(data, dict) or not version(data.get("active")):
             raise CalibrationError(f"{p}: unreadable pointer file: 'active' must be a "
-                                   f"version number (an integer >= 0)")
+                                   f"version number (an integer 0 .. {MAX_VERSION})")
         hist = data.get("history")
         if not isinstance(hist, list) or not hist or not all(version(v) for v in hist) \
                 or hist[-1] != data["active"]:
@@ -190,7 +190,7 @@ class VersionStore:
         the next one). The pointer file is read before anything is written: if it cannot
         be, nothing on disk changes."""
         with self._locked():
-            self._pointer()
+            ptr = self._pointer()
             if as_is:
                 if calib.version != self.next_version():
                     raise CalibrationError(f"{self.label} version {calib.version} is taken; "
@@ -200,11 +200,12 @@ class VersionStore:
                 rec = self.stamped(calib, note)
             self.record_type.model_validate(rec.model_dump())  # re-check the final record
             atomic_write_text(self._path(rec.version), rec.model_dump_json(indent=2))
-            self._activate_locked(rec.version)
+            self._activate_locked(rec.version, ptr)
             return rec
 
-    def _activate_locked(self, version: int) -> None:
-        ptr = self._pointer()
+    def _activate_locked(self, version: int, ptr: dict | None = None) -> None:
+        """Make ``version`` active (``ptr``: the pointer as just read under the lock)."""
+        ptr = ptr if ptr is not None else self._pointer()
         hist = [*ptr["history"], version][-100:]
         atomic_write_text(self.dir / "active.json",
                           json.dumps({"active": version, "history": hist}))

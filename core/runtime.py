@@ -393,13 +393,15 @@ class RigRuntime:
         (it does while the cause lasts). The robot did its controlled stop; a booth should
         not need an operator for every scheduling hiccup. Never an e-stop (ours or the
         robot's), a limit violation or a bus error; ``can.auto_reset_watchdog_faults``."""
+        st = self._state
+        if st is None or st.status != "fault":  # every tick: the cheap test first
+            self._watchdog_fault_since = None
+            return
         from core.io.can_protocol import FaultCode
 
-        st = self._state
         codes = (FaultCode.HEARTBEAT_LOSS, FaultCode.STALE_SETPOINT)
-        if (not self.cfg.can.auto_reset_watchdog_faults or self._estopped or st is None
-                or st.status != "fault" or st.fault_code not in codes
-                or not hasattr(self.link, "reset_fault")):
+        if (not self.cfg.can.auto_reset_watchdog_faults or self._estopped
+                or st.fault_code not in codes or not hasattr(self.link, "reset_fault")):
             self._watchdog_fault_since = None
             return
         if self._watchdog_fault_since is None:

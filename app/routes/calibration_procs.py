@@ -417,11 +417,12 @@ def apply_proposals(request: Request, sup: SupervisorDep, _op: Operator,
         store = _robot_store(request) if any(k.startswith("robot_model.") for k in keys) \
             else None
         same = ("version", "created")
-        if store is not None and store.active().model_dump(exclude=same) \
+        active = store.active() if store is not None else None
+        if active is not None and active.model_dump(exclude=same) \
                 == cfg.robot_model.model_dump(exclude=same):
             # the active robot model already is this one (Apply pressed again): no new
             # version of the same values; the rest of the proposals still go to the loop
-            cfg = cfg.model_copy(update={"robot_model": store.active()})
+            cfg = cfg.model_copy(update={"robot_model": active})
             loop_call(sup.apply_config, cfg)
             robot_model = _robot_model_state(store)
         elif store is not None:

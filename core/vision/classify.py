@@ -60,6 +60,12 @@ def _check_pixels(px: np.ndarray, name: str) -> np.ndarray:
 SCREEN_MAX_FRACTION = 0.3
 
 
+def _check_bits(bits) -> None:
+    """ValueError unless ``bits`` (per colour channel of a LUT) is an integer 3..7."""
+    if isinstance(bits, bool) or not isinstance(bits, (int, np.integer)) or not 3 <= bits <= 7:
+        raise ValueError(f"bits per channel must be 3..7, got {bits}")
+
+
 @dataclass
 class HsvThreshold:
     """Fallback classifier: lo <= HSV(pixel) <= hi (OpenCV HSV ranges, inclusive)."""
@@ -134,8 +140,7 @@ class ColourLUT:
     kind = "lut"
 
     def __init__(self, lut: np.ndarray, bits: int, meta: dict | None = None):
-        if not 3 <= bits <= 7:
-            raise ValueError(f"bits per channel must be 3..7, got {bits}")
+        _check_bits(bits)
         lut = np.asarray(lut)
         n = 1 << (3 * bits)
         if lut.shape == (1 << bits,) * 3:
@@ -181,9 +186,7 @@ class ColourLUT:
         labelled by coverage); 0.5 weighs the two classes equally (right for a handful of
         clicked pixels).
         """
-        if isinstance(bits, bool) or not isinstance(bits, (int, np.integer)) \
-                or not 3 <= bits <= 7:
-            raise ValueError(f"bits per channel must be 3..7, got {bits}")
+        _check_bits(bits)  # before the histogram, whose size is 2^(3 bits)
         if not (np.isfinite(smooth_bins) and smooth_bins >= 0):
             raise ValueError(f"smoothing must be >= 0 bins, got {smooth_bins}")
         if not (np.isfinite(threshold) and threshold > 0):

@@ -262,3 +262,12 @@ def test_robot_model_store_versions_validation_and_rollback(tmp_path):
     assert store.save(st, as_is=True) == st and store.get(2) == st and store.active_version == 2
     with pytest.raises(CalibrationError, match="version 2 is taken"):
         store.save(st, as_is=True)
+
+
+def test_a_pointer_at_a_version_no_file_name_can_hold_is_refused(store):
+    # a 300-digit version would make a file name the OS refuses (ENAMETOOLONG): named, no
+    # OSError out of the store
+    (store.dir / "active.json").write_text(
+        json.dumps({"active": 10**300, "history": [0, 10**300]}))
+    with pytest.raises(CalibrationError, match="'active' must be a version number"):
+        _ = store.active_version
