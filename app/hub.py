@@ -1,10 +1,19 @@
-"""Fan-out of loop messages to WebSocket clients, "latest wins" per client.
+"""Fan-out of loop messages to WebSocket clients: the newest telemetry per client, every
+event in order, and a bounded number of messages in flight to each.
 
 The supervisor's reader thread calls ``publish(kind, raw_json)``; the hub hands the message
-to the event loop (``call_soon_threadsafe``) which puts it in every client's small queue.
-A client that cannot keep up loses its *oldest* queued messages (counted in ``dropped``),
-never slows the reader, the other clients or the loop process. Telemetry is thinned per
-client to at most ``max_hz``.
+to the event loop (``call_soon_threadsafe``), which puts it in every client's outbox. An
+outbox holds at most one telemetry record, the newest (an older one still waiting is
+replaced and counted in ``dropped``), and up to ``MAX_EVENTS`` events (hit, status,
+appliance) in order (beyond that the oldest is dropped). Telemetry is thinned per client to
+at most ``max_hz``. Nothing here ever slows the reader, the other clients or the loop.
+
+Flow control: a socket's kernel buffers hold seconds of telemetry, so a client that reads
+slowly (a tablet on the booth's Wi-Fi) would read old records long after newer ones exist,
+and no queue on this side would notice. A client that acknowledges what it has read (the
+page sends ``{"ack": n}``, n = messages received on this connection) gets at most
+``WINDOW`` unacknowledged messages: while the window is full its outbox keeps only the
+newest telemetry, so what it reads next is at most ``WINDOW`` messages old.
 """
 
 from __future__ import annotations
@@ -12,15 +21,78 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
+from collections import deque
 from dataclasses import dataclass, field
+
+#: messages sent to an acknowledging client and not yet acknowledged, at most
+WINDOW = 4
+#: events (hit, status, appliance) an outbox holds before it drops the oldest
+MAX_EVENTS = 32
 
 
 @dataclass(eq=False)
 class Client:
-    queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(maxsize=8))
+    """One WebSocket client's outbox and its flow-control window."""
+
+    windowed: bool = False  #: acknowledges what it reads (see the module doc)
     last_telemetry: float = 0.0
     sent: int = 0
+    acked: int = 0
     dropped: int = 0
+    _items: deque = field(default_factory=deque)  # (kind, raw) in arrival order
+    _ready: asyncio.Event = field(default_factory=asyncio.Event)
+    _acks: asyncio.Event = field(default_factory=asyncio.Event)
+
+    def put(self, kind: str, raw: str) -> None:
+        """Queue one message: a telemetry record replaces the one still waiting."""
+        items = self._items
+        if kind == "telemetry":
+            for i, (k, _) in enumerate(items):
+                if k == "telemetry":
+                    del items[i]
+                    self.dropped += 1
+                    break
+        elif sum(1 for k, _ in items if k != "telemetry") >= MAX_EVENTS:
+            for i, (k, _) in enumerate(items):
+                if k != "telemetry":
+                    del items[i]
+                    self.dropped += 1
+                    break
+        items.append((kind, raw))
+        self._ready.set()
+
+    def qsize(self) -> int:
+        return len(self._items)
+
+    def get_nowait(self) -> str:
+        if not self._items:
+            raise asyncio.QueueEmpty
+        raw = self._items.popleft()[1]
+        if not self._items:
+            self._ready.clear()
+        return raw
+
+    async def get(self) -> str:
+        while not self._items:
+            await self._ready.wait()
+        return self.get_nowait()
+
+    def ack(self, n: int) -> None:
+        """The client has read ``n`` messages of this connection (never more than sent)."""
+        n = min(int(n), self.sent)
+        if n > self.acked:
+            self.acked = n
+            self._acks.set()
+
+    def window_open(self) -> bool:
+        return not self.windowed or self.sent - self.acked < WINDOW
+
+    async def wait_window(self) -> None:
+        while True:
+            self._acks.clear()
+            if self.window_open():
+                return
+            await self._acks.wait()
 
 
 class TelemetryHub:
@@ -50,15 +122,12 @@ class TelemetryHub:
                 if now - c.last_telemetry < self.min_interval_s:
                     continue
                 c.last_telemetry = now
-            if c.queue.full():
-                with contextlib.suppress(asyncio.QueueEmpty):
-                    c.queue.get_nowait()
-                c.dropped += 1
-                self.dropped_total += 1
-            c.queue.put_nowait(raw)
+            before = c.dropped
+            c.put(kind, raw)
+            self.dropped_total += c.dropped - before
 
-    def add(self) -> Client:
-        c = Client()
+    def add(self, windowed: bool = False) -> Client:
+        c = Client(windowed=windowed)
         self.clients.add(c)
         return c
 

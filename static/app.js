@@ -63,8 +63,11 @@ function flash(text, isError = true) {
 // ------------------------------------------------------------------ websocket
 function connect() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
-  const ws = new WebSocket(`${proto}://${location.host}/ws/telemetry`);
+  // ?ack=1: the server sends at most a few messages ahead of our acknowledgements, so a
+  // slow link shows the newest telemetry instead of a backlog held in socket buffers
+  const ws = new WebSocket(`${proto}://${location.host}/ws/telemetry?ack=1`);
   state.ws = ws;
+  let received = 0;
   ws.onopen = () => {
     state.wsBackoff = 500;
     setPill("conn", "live", true);
@@ -83,6 +86,8 @@ function connect() {
     state.wsBackoff = Math.min(state.wsBackoff * 2, 8000);
   };
   ws.onmessage = (ev) => {
+    received += 1;
+    if (ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ ack: received }));
     const msg = JSON.parse(ev.data);
     if (msg.type === "telemetry") onTelemetry(msg.data);
     else if (msg.type === "hit") onHit(msg.data);

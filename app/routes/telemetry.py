@@ -10,6 +10,7 @@ import json
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response
 
+from app.hub import Client
 from app.routes.deps import SupervisorDep
 
 router = APIRouter(tags=["telemetry"])
@@ -26,26 +27,35 @@ def latest(sup: SupervisorDep) -> Response:
 
 
 @router.websocket("/ws/telemetry")
-async def ws_telemetry(ws: WebSocket) -> None:
+async def ws_telemetry(ws: WebSocket, ack: bool = False) -> None:
     """Messages are JSON ``{"type": telemetry|hit|status|appliance, "t_post": s, "data"}``;
-    ``t_post`` is the loop's ``time.monotonic()`` when it posted the record."""
+    ``t_post`` is the loop's ``time.monotonic()`` when it posted the record.
+
+    ``?ack=1``: the client acknowledges what it has read by sending ``{"ack": n}`` (n =
+    messages received on this connection) and gets at most ``app.hub.WINDOW`` messages
+    ahead of its acknowledgements, so a slow reader reads fresh telemetry, not a backlog.
+    Anything else it sends is answered with ``{"type": "error", "data": {"error": ...}}``."""
     hub = ws.app.state.hub
     await ws.accept()
-    client = hub.add()
+    client = hub.add(windowed=ack)
     sup = ws.app.state.supervisor
     if sup.latest_telemetry_json:
-        client.queue.put_nowait(sup.latest_telemetry_json)
+        client.put("telemetry", sup.latest_telemetry_json)
 
-    async def drain_incoming() -> None:  # notice disconnects; clients send nothing we need
+    async def drain_incoming() -> None:  # acknowledgements; notices disconnects
         with contextlib.suppress(WebSocketDisconnect, RuntimeError):
             while True:
-                await ws.receive_text()
+                problem = read_ack(await ws.receive_text(), client)
+                if problem:  # answered in order with the rest (one sender per socket)
+                    client.put("error", json.dumps(
+                        {"type": "error", "t_post": None, "data": {"error": problem}}))
 
     reader = asyncio.create_task(drain_incoming())
     try:
         while not reader.done():
             try:
-                raw = await asyncio.wait_for(client.queue.get(), timeout=1.0)
+                await asyncio.wait_for(client.wait_window(), timeout=1.0)
+                raw = await asyncio.wait_for(client.get(), timeout=1.0)
             except TimeoutError:
                 continue
             await ws.send_text(raw)
@@ -55,6 +65,21 @@ async def ws_telemetry(ws: WebSocket) -> None:
     finally:
         hub.remove(client)
         reader.cancel()
+
+
+def read_ack(text: str, client: Client) -> str | None:
+    """Apply one ``{"ack": n}`` message to ``client``; the problem with it, if any."""
+    try:
+        msg = json.loads(text)
+    except ValueError:
+        return "expected JSON {\"ack\": n}"
+    n = msg.get("ack") if isinstance(msg, dict) and set(msg) == {"ack"} else None
+    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        return "expected {\"ack\": n} with n a non-negative integer"
+    if not client.windowed:
+        return "acknowledgements need ?ack=1 on the connection"
+    client.ack(n)
+    return None
 
 
 def appliance_message(status: dict) -> str:
