@@ -140,6 +140,9 @@ class RigRuntime:
         self._fps_t: deque[float] = deque(maxlen=100)
         self._last_status_s = -math.inf
         self._last_heartbeat_s = -math.inf
+        self._held: Setpoint | None = None  # the newest setpoint asked of the link
+        self._last_sent_s = -math.inf       # when a setpoint last went out
+        self.holds = 0                       # setpoints re-sent by _hold_setpoint
         self._faults: deque[str] = deque(maxlen=20)
         self._state: RobotState | None = None
         self._e2e_ms: float | None = None
@@ -311,6 +314,7 @@ class RigRuntime:
             self._apply_config(new)
         elif isinstance(cmd, EStop):
             self._estopped = True
+            self._held = None  # never re-send a pre-stop target after the release
             self.loop.set_mode(Mode.IDLE)
             if self.link is not None:
                 self.link.estop()
@@ -361,16 +365,19 @@ class RigRuntime:
         if st is not None:
             self._state = st
         self._auto_reset(now)
-        fresh = self._feedback_fresh(now)
-        frames = self._frames_due(now)
-        for frame in frames:
-            out.append(self._process(frame, now, send=fresh))
+        # the heartbeat before the frame's work: a slow frame must not starve the robot's
+        # heartbeat watchdog
         if now - self._last_heartbeat_s >= self.cfg.can.heartbeat_period_s:
             self._last_heartbeat_s = now
             try:
                 self.link.heartbeat()
             except Exception as err:
                 self._faults.append(f"can: heartbeat: {err}")
+        fresh = self._feedback_fresh(now)
+        frames = self._frames_due(now)
+        for frame in frames:
+            out.append(self._process(frame, now, send=fresh))
+        self._hold_setpoint(now)
         if self.world is not None:
             t_truth = now
             model = getattr(self.node, "model", None)
@@ -494,11 +501,38 @@ class RigRuntime:
             return
         p = self.cfg.workspace.park_xyz_m
         try:
-            sent = self.link.send_setpoint(Setpoint(p[0], p[1], p[2], t_s=now))
+            sent = self._send_setpoint(Setpoint(p[0], p[1], p[2], t_s=now), now)
         except Exception as err:
             self._faults.append(f"can: park: {err}")
             return
         self.loop.note_sent(sent)  # the controller's planner follows what the robot was told
+
+    def _send_setpoint(self, sp: Setpoint, now: float) -> Setpoint:
+        """Send ``sp`` through the link and remember it for ``_hold_setpoint``."""
+        sent = self.link.send_setpoint(sp)
+        self._held, self._last_sent_s = sp, now
+        return sent
+
+    def _hold_setpoint(self, now: float) -> None:
+        """Re-send the newest setpoint when none went out for half of ``robot.watchdog_s``.
+
+        Setpoints go out per processed frame, and the robot latches STALE_SETPOINT when
+        none came for ``robot.watchdog_s`` (0.1 s). A real camera stalls for longer now and
+        then (a USB hiccup, an exposure change) without counting as a dropout yet
+        (``camera.max_frame_age_s``, 0.5 s; after that the robot is parked): meanwhile the
+        last target is held, and the link's limiter goes on walking the robot toward it."""
+        sp = self._held
+        if (sp is None or self._estopped or self.link is None
+                or now - self._last_sent_s < self.cfg.robot.watchdog_s / 2):
+            return
+        try:
+            sent = self._send_setpoint(Setpoint(sp.x_m, sp.y_m, sp.z_m, t_s=now), now)
+        except Exception as err:
+            self._faults.append(f"can: held setpoint: {err}")
+            self._last_sent_s = now  # once per half watchdog, not every tick
+            return
+        self.holds += 1
+        self.loop.note_sent(sent)
 
     def _process(self, frame: Frame, now: float, send: bool = True):
         """One frame through the loop; its setpoint and hit go out when ``send`` (not
@@ -509,7 +543,7 @@ class RigRuntime:
         send = send and not self._estopped
         if step.setpoint is not None and send:
             try:
-                sent = self.link.send_setpoint(step.setpoint)
+                sent = self._send_setpoint(step.setpoint, now)
                 self.loop.note_sent(sent)
             except Exception as err:
                 faults.append(f"can: setpoint: {err}")

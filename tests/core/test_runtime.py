@@ -264,3 +264,52 @@ def test_no_automatic_reset_of_an_estop(rig, shot):
         rt.advance(1.5)
         st = rt.status()
     assert st.robot_status == "estop" and rt.auto_resets == 0
+
+
+@pytest.mark.parametrize("gap_s", [0.15, 0.3, 0.45])
+def test_a_camera_stall_short_of_a_dropout_holds_the_setpoint(rig, gap_s):
+    """Frames missing for longer than robot.watchdog_s but shorter than
+    camera.max_frame_age_s (a USB hiccup): the runtime re-sends the newest setpoint, so the
+    robot's watchdog never latches STALE_SETPOINT (it did, with every gap above 0.1 s)."""
+    assert rig.robot.watchdog_s < gap_s < rig.camera.max_frame_age_s
+    rt = RigRuntime(rig, realtime=False, seed=0)
+    with rt:
+        rt.advance(1.0)
+        rt.camera.inject_dropout(1.0, 1.0 + gap_s)
+        faults = []
+        for t in np.arange(1.05, 2.0, 0.05):
+            rt.advance(float(t))
+            faults.append(rt.status().robot_fault)
+        st = rt.status()
+    assert set(faults) == {None}, faults
+    assert rt.holds >= 1 and rt.auto_resets == 0
+    assert not [f for f in st.faults if "STALE_SETPOINT" in f], st.faults
+
+
+def test_no_setpoint_is_held_through_an_estop(rig, shot):
+    rt = RigRuntime(rig, realtime=False, seed=3, world=_world(rig, shot), mode=Mode.EKF)
+    with rt:
+        rt.advance(0.3)
+        rt.handle(EStop())
+        rt.camera.inject_dropout(0.3, 0.45)
+        rt.advance(0.45)
+        assert rt.holds == 0
+        rt.handle(ResetFault())
+        rt.advance(0.5)  # the camera is still stalled: nothing from before the stop
+        assert rt.holds == 0
+
+
+def test_the_heartbeat_goes_out_before_the_frames_work(rig, shot):
+    """A slow frame (the first one, or a busy host) must not delay the heartbeat past the
+    robot's watchdog: within a tick it is sent before the frame is processed."""
+    rt = RigRuntime(rig, realtime=False, seed=3, world=_world(rig, shot), mode=Mode.EKF)
+    calls: list[list[str]] = []
+    with rt:
+        beat, step, tick = rt.link.heartbeat, rt.loop.step, rt.tick
+        rt.tick = lambda: (calls.append([]), tick())[1]
+        rt.link.heartbeat = lambda: (calls[-1].append("heartbeat"), beat())[1]
+        rt.loop.step = lambda *a: (calls[-1].append("frame"), step(*a))[1]
+        rt.advance(0.5)
+    both = [c for c in calls if "heartbeat" in c and "frame" in c]
+    assert len(both) >= 3
+    assert all(c.index("heartbeat") < c.index("frame") for c in both), both
