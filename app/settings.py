@@ -62,7 +62,7 @@ class Settings(BaseSettings):
         """
         dev = self.dev_mode
         if dev is None:
-            dev = cfg.camera.source.type == "sim" and cfg.can.interface == "virtual"
+            dev = cfg.simulated
         token = self.operator_token.strip()
         if not dev:
             if token.lower() in DEFAULT_TOKENS:

@@ -634,6 +634,12 @@ class RigConfig(_Model):
     can: CanConfig = Field(default_factory=CanConfig)
     sim: SimConfig = Field(default_factory=SimConfig)
 
+    @property
+    def simulated(self) -> bool:
+        """The simulated rig: the rendered camera and the simulated robot on the virtual
+        bus (the embedded default). Anything else drives real hardware, at least in part."""
+        return self.camera.source.type == "sim" and self.can.interface == "virtual"
+
     @model_validator(mode="after")
     def _stroke_inside_workspace(self) -> RigConfig:
         # the hit stroke is the robot's own pre-programmed +Y move from the impact plane

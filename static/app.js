@@ -357,10 +357,20 @@ async function initWizard() {
   for (const p of list.procedures) {
     const b = document.createElement("button");
     b.textContent = p.name;
-    b.title = p.calibrates;
+    b.title = list.unavailable || p.calibrates;
     b.dataset.proc = p.name;
+    b.disabled = Boolean(list.unavailable);
     b.onclick = () => runProcedure(p.name);
     box.appendChild(b);
+  }
+  if (list.unavailable) {  // real hardware: these would calibrate the simulator
+    const note = document.createElement("p");
+    note.className = "hint";
+    note.id = "wizard-unavailable";
+    note.textContent = list.unavailable;
+    box.appendChild(note);
+    $("identify").disabled = true;
+    $("identify").title = "the identification runs on the simulated rig only";
   }
 }
 

@@ -3,10 +3,12 @@ identification (``core.calib``, ``core.ident``) from the browser.
 
 * ``GET  /api/procedures``                the procedures and what each calibrates
 * ``POST /api/procedures/{name}``          run one on simulator-rendered data (the CLI's
-  defaults, ``app.cmd_calibrate``); ``save: true`` stores an accepted result as a new
-  calibration version (applied to the loop first, like ``POST /api/calibration``); a
-  refused result changes nothing and says why
-* ``POST /api/identify``                   start the experiment on the simulated rig in a
+  defaults, ``app.cmd_calibrate``; 409 on a rig with real hardware, where that data would
+  calibrate the simulator: there the CLI takes captured images); ``save: true`` stores an
+  accepted result as a new calibration version (applied to the loop first, like
+  ``POST /api/calibration``); a refused result changes nothing and says why
+* ``POST /api/identify``                   start the experiment on the simulated rig (409 on
+  real hardware: a real-time experiment on the robot is not built) in a
   background thread (faster than real time); ``GET /api/identify`` progress/state/summary;
   ``POST /api/identify/stop`` ends it early (the analysis uses what was recorded);
   ``GET /api/identify/report`` the JSON report; ``GET /api/identify/bode/{axis}/{system}``
@@ -89,8 +91,17 @@ def _finite(o):
 
 
 @router.get("/api/procedures")
-def list_procedures() -> dict:
-    return {"procedures": [{"name": k, "calibrates": v} for k, v in PROCEDURES.items()]}
+def list_procedures(sup: SupervisorDep) -> dict:
+    """The procedures; ``simulated_rig`` false: they (and the identification) are refused
+    here, ``unavailable`` says why and what to do instead."""
+    cfg = sup.config
+    try:
+        _require_simulated_rig(cfg, "each procedure")
+        why = None
+    except HTTPException as err:
+        why = err.detail
+    return {"procedures": [{"name": k, "calibrates": v} for k, v in PROCEDURES.items()],
+            "simulated_rig": cfg.simulated, "unavailable": why}
 
 
 @router.post("/api/procedures/{name}", responses={
@@ -103,6 +114,7 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     if name not in PROCEDURES:
         raise HTTPException(404, detail=f"no procedure {name!r}; one of {sorted(PROCEDURES)}")
     cfg = sup.config.model_copy(deep=True)
+    _require_simulated_rig(cfg, f"the {name} procedure")
     if name == "delay":
         res = _delay_from_last_identification(request)
     else:
@@ -123,6 +135,21 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
             + ("apply it with POST /api/identify/apply"
                if name == "delay" else "it is reported only"))
     return out
+
+
+def _require_simulated_rig(cfg, what: str) -> None:
+    """409 unless the rig is the simulated one: these routes render their data (images,
+    tracks, the identification experiment) on the simulator, so on real hardware they would
+    calibrate the simulator, not this camera or robot."""
+    if cfg.simulated:
+        return
+    raise HTTPException(409, detail=(
+        f"{what} runs on the simulated rig only (it renders its data on the simulator); "
+        f"this rig drives real hardware (camera {cfg.camera.source.type!r}, CAN "
+        f"{cfg.can.interface!r}). Capture the images or tracks on this rig and run "
+        "`pongbot calibrate PROCEDURE --image/--images/--before/--after/--tracks ...` with "
+        "--save, then activate the version (README: calibrating a real rig), or POST "
+        "measured values to /api/calibration"))
 
 
 def _delay_from_last_identification(request: Request):
@@ -218,6 +245,7 @@ def start_identify(body: IdentifyIn, request: Request, sup: SupervisorDep,
     if job is not None and job.state == "running":
         raise HTTPException(409, detail="an identification is already running; stop it first")
     cfg = sup.config.model_copy(deep=True)
+    _require_simulated_rig(cfg, "the identification")
     request.app.state.identify_job = _IdentJob(cfg, body)
     return request.app.state.identify_job.status()
 

@@ -492,3 +492,33 @@ def test_robot_model_versions_out_of_range_or_unreadable(client):
     r = client.post(f"/api/robot-model/activate/{rec.version}", headers=H)
     assert r.status_code == 409 and store._path(rec.version).name in r.json()["detail"]
     assert store.active_version == 0
+
+
+@pytest.mark.parametrize("source, interface", [("opencv", "virtual"), ("sim", "socketcan")])
+def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, interface):
+    """The procedures and the identification render their data on the simulator: on a rig
+    with a real camera or a real bus they would store the simulator's values as this rig's
+    calibration. They are refused (409, saying what to do instead); nothing is stored."""
+    sup = client.app_state.supervisor
+    from core.config import OpenCVSource
+
+    cfg = sup.config.model_copy(deep=True)
+    if source == "opencv":
+        cfg.camera.source = OpenCVSource(type="opencv", device=0)
+    cfg.can.interface = interface
+    sup.config = cfg
+    listing = client.get("/api/procedures").json()
+    assert listing["simulated_rig"] is False and "pongbot calibrate" in listing["unavailable"]
+    for name in [p["name"] for p in listing["procedures"]]:
+        r = client.post(f"/api/procedures/{name}", json={"save": True}, headers=H)
+        assert r.status_code == 409, (name, r.text)
+        assert "simulated rig only" in r.json()["detail"] and source in r.json()["detail"]
+    r = client.post("/api/identify", json={"duration_s": 30}, headers=H)
+    assert r.status_code == 409 and "simulated rig only" in r.json()["detail"]
+    assert client.get("/api/identify").json()["state"] == "idle"
+    assert client.app_state.calib_store.active_version == 0 and not sup.applied
+
+
+def test_the_simulated_rig_lists_its_procedures_as_available(client):
+    listing = client.get("/api/procedures").json()
+    assert listing["simulated_rig"] is True and listing["unavailable"] is None
