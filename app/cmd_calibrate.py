@@ -210,10 +210,38 @@ def default_args(procedure: str, **overrides) -> argparse.Namespace:
     return ns
 
 
+#: what each procedure needs from a rig with real hardware (without it, it renders the
+#: simulator's data, which would calibrate the simulator); None: no real-data path yet
+REAL_INPUTS = {"image-distance": ("image",), "distortion": ("images",),
+               "optical-axis": ("before", "after"), "table-height": ("tracks",),
+               "delay": ("report",), "colour": ("image",), "offset": None}
+
+
+def check_real_inputs(cfg, args: argparse.Namespace) -> None:
+    """ValueError when ``cfg`` drives real hardware and the procedure would fall back to
+    the simulator's rendered data."""
+    if cfg.simulated:
+        return
+    need = REAL_INPUTS[args.procedure]
+    if need is None:
+        raise ValueError(
+            f"{args.procedure}: works on the simulated rig only (it renders the ball and the "
+            "robot poses); on real hardware measure the value and give it in [calibration] "
+            "or POST it to /api/calibration")
+    missing = [f"--{n}" for n in need if not getattr(args, n)]
+    if missing:
+        raise ValueError(
+            f"{args.procedure}: this rig drives real hardware (camera "
+            f"{cfg.camera.source.type!r}, CAN {cfg.can.interface!r}): give "
+            f"{' and '.join(missing)} captured on it; without them the procedure renders the "
+            "simulator's data and would calibrate the simulator")
+
+
 def run_procedure(cfg, args: argparse.Namespace):
     """Run one procedure; a CalibrationError becomes a refused result with the reason."""
     from core.calib.result import CalibrationError, CalibrationResult
 
+    check_real_inputs(cfg, args)
     try:
         return RUNNERS[args.procedure](cfg, args)
     except CalibrationError as err:

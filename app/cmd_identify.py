@@ -86,6 +86,11 @@ def run(args: argparse.Namespace) -> int:
     )
 
     cfg = load_config(args.config)
+    if not cfg.simulated:  # its report would carry the simulator's delays as this rig's
+        raise ValueError(
+            f"identify runs the experiment on the simulated rig only; {args.config} drives "
+            f"real hardware (camera {cfg.camera.source.type!r}, CAN {cfg.can.interface!r}), "
+            "and a real-time experiment on the robot is not built")
     if args.plain_background:
         cfg.sim.camera.render_background = False
     axes = tuple(a for a in args.axes.lower() if a in "xz")

@@ -53,3 +53,42 @@ def test_save_stores_a_new_version(tmp_path, capsys):
     store = CalibrationStore(tmp_path, load_config().calibration)
     assert store.active_version == 1
     assert store.active().table_z_m == pytest.approx(-0.15, abs=0.01)
+
+
+def _real_rig_config(tmp_path):
+    from pathlib import Path
+
+    base = (Path(__file__).resolve().parents[2] / "configs" / "rig.toml").read_text()
+    text = base.replace('[camera.source]\ntype = "sim"', '[camera.source]\ntype = "opencv"\n'
+                        'device = 0', 1)
+    assert text != base
+    p = tmp_path / "real.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("proc,flags", [
+    ("image-distance", "--image"), ("distortion", "--images"),
+    ("optical-axis", "--before and --after"), ("table-height", "--tracks"),
+    ("colour", "--image"), ("offset", "simulated rig only")])
+def test_on_real_hardware_the_simulator_is_never_the_data(tmp_path, capsys, proc, flags):
+    """Without captured data a procedure renders the simulator's; on a rig with a real
+    camera that would store the simulator's value as this camera's calibration."""
+    cfg = _real_rig_config(tmp_path)
+    assert main(["--config", str(cfg), "calibrate", proc, "--save", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert flags in err and "Traceback" not in err
+    assert not list(tmp_path.glob("calibration/v*.json"))  # nothing stored
+
+
+def test_on_real_hardware_a_captured_image_is_calibrated(tmp_path, capsys):
+    from core.config import load_config
+    from core.sim.scene_objects import render_bar
+
+    img = tmp_path / "bar.png"  # stands in for a frame captured on the real camera
+    cv2.imwrite(str(img), render_bar(load_config(), 0.6, 0.9, width_m=0.02,
+                                     noise_sigma=2.0, seed=0).image)
+    cfg = _real_rig_config(tmp_path)
+    assert main(["--config", str(cfg), "calibrate", "image-distance", "--image", str(img),
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["accepted"]

@@ -29,3 +29,17 @@ def test_identify_writes_report_summary_and_plots(tmp_path, capsys):
 def test_bad_axes_refused(tmp_path, capsys):
     assert main(["identify", "--duration", "25", "--axes", "y", "--out", str(tmp_path)]) == 1
     assert "--axes" in capsys.readouterr().err
+
+
+def test_identify_on_real_hardware_is_refused(tmp_path, capsys):
+    from pathlib import Path
+
+    base = (Path(__file__).resolve().parents[2] / "configs" / "rig.toml").read_text()
+    cfg = tmp_path / "real.toml"
+    cfg.write_text(base.replace('interface = "virtual"', 'interface = "socketcan"', 1))
+    assert cfg.read_text() != base
+    assert main(["--config", str(cfg), "identify", "--duration", "25",
+                 "--out", str(tmp_path / "ident")]) == 1
+    err = capsys.readouterr().err
+    assert "simulated rig only" in err and "socketcan" in err
+    assert not (tmp_path / "ident").exists()
