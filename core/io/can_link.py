@@ -8,28 +8,39 @@ manager; calls on a link that is not connected raise :class:`LinkOperationError`
   code change — or pass a ready ``bus``.
 * Receiving: a python-can ``Notifier`` thread feeds ``_Receiver`` (threaded=True, real time),
   or ``poll()`` drains the bus in the caller's thread (threaded=False: deterministic
-  simulated time; ``state()`` polls first). Bad frames are counted by kind and ignored.
+  simulated time; ``state()`` polls first). Bad frames are counted by kind
+  (``stats.bad_frames``; the newest reason in ``stats.last_error``, each kind's in
+  ``stats.last_by_kind``) and ignored. CAN error frames are counted by their class
+  (``error_ack``, ``error_busoff``, ... in words: ``can_protocol.describe_error_frame``); a
+  bus-off one puts the link in fault until frames flow again. Host -> robot frames from the
+  bus are another host driving the robot: ``other_host`` ("two masters").
 * Sending: ``send_setpoint`` owns the policy and validates ONCE (``core.control.limits``:
   NaN/inf refused with ValueError, workspace clamp, velocity/acceleration limits with a
   stopping margin), then encodes (``core.io.can_protocol``, cantools, strict).
-* Bus errors (send failure, bus-off, the receiver thread dying) never raise into the control
-  loop: the link goes to the fault state (``fault``, ``link_state == "fault"``), counts them
-  in ``stats`` and reconnects with exponential back-off on the next call (owned buses only).
+* Bus errors (send failure, bus-off, the receiver thread dying) put the link in the fault
+  state (``fault_reason``, ``link_state == "fault"``), are counted in ``stats`` and the bus
+  is reopened with exponential back-off on the next call (owned buses only). A frame that
+  was not sent is never reported as sent: ``send_setpoint`` / ``send_hit`` / ``heartbeat``
+  raise :class:`LinkSendError` naming the cause (``estop`` / ``reset_fault`` return False).
 * Time: ``clock`` (core.clock) stamps everything; with a virtual bus that preserves sender
   timestamps (the buses ``open_bus`` makes) a feedback frame keeps the robot's publication
-  time, so simulated time stays exact.
+  time, so simulated time stays exact. On SocketCAN a frame keeps its receive time (the
+  kernel's, ``time.time()`` epoch, in ``msg.timestamp``) moved onto our clock when plausible
+  (not in the future, at most STAMP_MAX_AGE_S old); else, and on other adapters (their own
+  clocks drift against ours), the time it reached the link.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
 import logging
 import math
 import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import can
@@ -41,6 +52,7 @@ from core.config import CanConfig, RigConfig
 from core.control.limits import SetpointLimiter
 from core.frames import HitCommand, RobotState, RobotStatus, Setpoint
 from core.io.can_protocol import (
+    HOST_PAYLOADS,
     EstopFrame,
     FaultCode,
     FaultResetFrame,
@@ -54,6 +66,7 @@ from core.io.can_protocol import (
     SetpointFrame,
     StatusFrame,
     load_protocol,
+    payload_name,
 )
 
 
@@ -73,8 +86,14 @@ class LinkTimeoutError(RobotLinkError):
     """Waiting for the robot timed out."""
 
 
+class LinkSendError(LinkOperationError):
+    """A frame was not sent (nothing went on the bus): the link is in fault or the adapter
+    refused it; the message names the cause (``not sent: send failed: ...``)."""
+
+
 #: python-can's bus logger (``BusABC.recv`` logs each received frame there).
 _CAN_LOG = logging.getLogger("can.bus")
+log = logging.getLogger(__name__)
 
 MAX_HIT_DELAY_S = 6.5535
 BACKOFF_START_S = 0.05
@@ -86,6 +105,11 @@ FEEDBACK_MARGIN_M = 0.3
 #: Consecutive FEEDBACK frames with a counter behind the newest that are refused as
 #: older frames before they are taken as a robot that restarted its counter.
 FEEDBACK_RESYNC = 3
+#: An adapter's receive stamp is used when it is at most this old at arrival (a stamp on
+#: another time base, e.g. seconds since boot, is not) and not in the future by more than
+#: STAMP_FUTURE_TOL_S (the two clocks are read a few microseconds apart).
+STAMP_MAX_AGE_S = 1.0
+STAMP_FUTURE_TOL_S = 0.002
 
 _STATUS_MAP = {
     NodeState.IDLE: RobotStatus.PARKED,
@@ -154,20 +178,59 @@ def open_bus(can_cfg: CanConfig, channel: str | None = None) -> can.BusABC:
     time survives the bus); anything else goes through ``can.Bus(interface=...)``."""
     kwargs: dict = {"interface": can_cfg.interface, "channel": channel or can_cfg.channel,
                     "receive_own_messages": can_cfg.receive_own_messages}
-    if can_cfg.interface == "virtual":
-        kwargs.pop("interface")
-        return SimVirtualBus(preserve_timestamps=True, **kwargs)
-    kwargs["bitrate"] = can_cfg.bitrate
     try:
+        if can_cfg.interface == "virtual":
+            kwargs.pop("interface")
+            return SimVirtualBus(preserve_timestamps=True, **kwargs)
+        kwargs["bitrate"] = can_cfg.bitrate
         return can.Bus(**kwargs)
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as err:
+    except Exception as err:  # a driver can raise anything (NameError, OSError, ...)
         raise LinkInitializationError(
-            f"cannot open CAN bus interface={can_cfg.interface!r} "
-            f"channel={kwargs['channel']!r}: {err}") from err
+            f"cannot open CAN bus {can_cfg.interface}/{kwargs['channel']}: "
+            f"{type(err).__name__}: {err}{_open_hint(err)}") from err
+
+
+def _open_hint(err: Exception) -> str:
+    """A hint for the usual reasons an adapter does not open ("" when none applies)."""
+    text = str(err).lower()
+    code = getattr(err, "errno", None) or getattr(err, "error_code", None)
+    if isinstance(err, (NameError, ImportError, AttributeError)) or "library" in text \
+            or "not installed" in text or "no module" in text:
+        return (" (the adapter's driver library or Python package is missing: install "
+                "the vendor's driver)")
+    if code == errno.EAFNOSUPPORT:
+        return " (this kernel has no SocketCAN: modprobe can_raw; in Docker: --network host)"
+    if code == errno.ENODEV or "no such device" in text:
+        return " (no such interface: is the adapter plugged in? `ip link` lists them)"
+    if "unknown interface type" in text:
+        return " (not a python-can interface name: socketcan, pcan, kvaser, slcan, ...)"
+    return ""
+
+
+def _send_hint(err: Exception) -> str:
+    """What a send failure usually means on a real bus ("" when nothing specific)."""
+    code = getattr(err, "errno", None) or getattr(err, "error_code", None)
+    text = str(err).lower()
+    if code == errno.ENOBUFS or "buffer full" in text:
+        return (" (transmit queue full: no node acknowledges -- robot off, wrong bitrate, "
+                "missing termination -- or the controller is bus-off)")
+    if code == errno.ENETDOWN or "network is down" in text:
+        return (" (interface down, or bus-off without automatic restart: "
+                "`ip -details link show`; set restart-ms)")
+    return ""
 
 
 def bus_preserves_timestamps(bus: can.BusABC) -> bool:
     return bool(getattr(bus, "preserve_timestamps", False))
+
+
+def bus_stamps_on_host_clock(bus: can.BusABC) -> bool:
+    """Whether the bus stamps received frames with this host's ``time.time()``: SocketCAN
+    (the kernel's receive time) and python-can's virtual bus. Other adapters stamp with
+    their own clock mapped onto epoch when opened, which drifts (crystal tolerance: a
+    tenth of a second an hour) -- arrival time is the safer stamp there."""
+    return isinstance(bus, VirtualBus) or type(bus).__module__.startswith(
+        "can.interfaces.socketcan")
 
 
 @dataclass
@@ -183,13 +246,23 @@ class LinkStats:
     reconnects: int = 0
     setpoints_clamped: int = 0
     last_error: str = ""
+    last_by_kind: dict = field(default_factory=dict)        # bad-frame kind -> newest reason
+    fault_episodes: int = 0                                  # times the link went to fault
 
     def as_dict(self) -> dict:
         return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
                 "bad_frames": dict(self.bad_frames), "by_type": dict(self.by_type),
                 "send_errors": self.send_errors,
                 "receive_errors": self.receive_errors, "reconnects": self.reconnects,
-                "setpoints_clamped": self.setpoints_clamped, "last_error": self.last_error}
+                "setpoints_clamped": self.setpoints_clamped, "last_error": self.last_error,
+                "last_by_kind": dict(self.last_by_kind),
+                "fault_episodes": self.fault_episodes}
+
+    def bad(self, kind: str, text: str) -> None:
+        """Count a refused frame (caller holds the link's lock)."""
+        self.bad_frames[kind] += 1
+        self.last_error = text
+        self.last_by_kind[kind] = text
 
 
 def _requires_connection(fn):
@@ -232,12 +305,16 @@ class RobotLink:
         self._connected = False
         self._lock = threading.Lock()
         self.stats = LinkStats()
-        self.fault: str | None = None
+        self.fault: str | None = None       # a fault that reopening the bus may clear
+        self._bus_off: str | None = None    # a bus-off error frame; cleared by traffic
+        # what we sent, to recognise our own frames when the bus echoes them
+        self._own = deque(maxlen=64) if cfg.can.receive_own_messages else None
         self._backoff_s = BACKOFF_START_S
         self._next_attempt_s = 0.0
         self._last_reconnect_s = -math.inf
         self._reseed = False
         self._sender_stamps = False
+        self._host_stamps = False
         self._feedback: tuple[float, FeedbackFrame] | None = None
         self._fb_backwards = 0  # consecutive FEEDBACK frames whose counter went back
         self._status: tuple[float, StatusFrame] | None = None
@@ -258,6 +335,7 @@ class RobotLink:
     def _open(self) -> None:
         self._bus = self._injected_bus if self._injected_bus is not None else open_bus(self.cfg.can)
         self._sender_stamps = bus_preserves_timestamps(self._bus)
+        self._host_stamps = bus_stamps_on_host_clock(self._bus)
         if self.threaded:
             self._notifier = can.Notifier(self._bus, [_Receiver(self)], timeout=0.05)
 
@@ -289,12 +367,21 @@ class RobotLink:
         """``ok`` | ``fault`` | ``disconnected`` (telemetry's LoopStatus.can_state)."""
         if not self._connected:
             return "disconnected"
-        return "fault" if self.fault else "ok"
+        return "fault" if self.fault_reason else "ok"
+
+    @property
+    def fault_reason(self) -> str | None:
+        """Why the link is in fault now (None when it is not): a send or receive failure,
+        an adapter that cannot be reopened, a bus-off error frame."""
+        if not self._connected:
+            return None
+        return self.fault or self._bus_off
 
     # ------------------------------------------------------------------ faults
     def _set_fault(self, reason: str) -> None:
         with self._lock:
             if self.fault is None:
+                self._note_fault(reason)
                 now = self.clock.now()
                 if now - self._last_reconnect_s < 1.0:   # flapping: back off further
                     self._backoff_s = min(self._backoff_s * 2, BACKOFF_MAX_S)
@@ -303,6 +390,12 @@ class RobotLink:
                 self._next_attempt_s = now + self._backoff_s
             self.fault = reason
             self.stats.last_error = reason
+
+    def _note_fault(self, reason: str) -> None:
+        """A new fault episode (the link was ok): counted and logged once."""
+        if self.fault is None and self._bus_off is None:
+            self.stats.fault_episodes += 1
+            log.warning("CAN link fault: %s", reason)
 
     def _on_receive_error(self, exc: Exception) -> None:
         self.stats.receive_errors += 1
@@ -332,8 +425,10 @@ class RobotLink:
             self._backoff_s = min(self._backoff_s * 2, BACKOFF_MAX_S)
             self._next_attempt_s = self.clock.now() + self._backoff_s
             self.stats.last_error = str(err)
+            self.fault = f"reopening failed: {err}"
             return
         self.stats.reconnects += 1
+        log.info("CAN link reopened after: %s", self.fault)
         self.fault = None
         self._last_reconnect_s = self.clock.now()
 
@@ -345,23 +440,29 @@ class RobotLink:
 
     # ------------------------------------------------------------------ receive
     def _on_frame(self, msg: can.Message) -> None:
+        if not msg.is_error_frame and self._bus_off is not None:
+            with self._lock:   # a frame arrived: the controller is back on the bus
+                if self._bus_off is not None:
+                    log.info("CAN bus-off over: frames flow again")
+                    self._bus_off = None
         try:
             payload = self.protocol.decode(msg)
         except FrameError as err:
             with self._lock:
-                self.stats.bad_frames[err.kind] += 1
-                self.stats.last_error = str(err)
+                self.stats.bad(err.kind, str(err))
+                if err.kind == "error_busoff" and self._bus_off is None:
+                    self._note_fault(str(err))
+                    self._bus_off = str(err)
             return
-        t = msg.timestamp if self._sender_stamps else self.clock.now()
-        if not math.isfinite(t):  # a sender's broken stamp: the frame is still news now
-            t = self.clock.now()
+        t = self._stamp(msg)
         with self._lock:
+            if type(payload) in HOST_PAYLOADS:
+                self._other_host(msg, payload)
+                return
             if isinstance(payload, FeedbackFrame):
                 why = self._feedback_problem(payload)
                 if why is not None:
-                    kind, text = why
-                    self.stats.bad_frames[kind] += 1
-                    self.stats.last_error = text
+                    self.stats.bad(*why)
                     return
             self.stats.frames_received += 1
             self.stats.by_type[type(payload).__name__] += 1
@@ -371,7 +472,34 @@ class RobotLink:
                 self._status = (t, payload)
             elif isinstance(payload, RobotHeartbeatFrame):
                 self._robot_hb = (t, payload)
-            # host-side frames seen on the bus (another host?) are valid but not ours
+
+    def _other_host(self, msg: can.Message, payload) -> None:
+        """A host -> robot frame on the bus: ours echoed (``can.receive_own_messages``) or
+        another host's -- two masters driving one robot. (Caller holds the lock.)"""
+        if self._own is not None:
+            key = (msg.arbitration_id, bytes(msg.data))
+            if key in self._own:
+                self._own.remove(key)
+                return
+        self.stats.bad("other_host", f"another host on the bus sends {payload_name(payload)}: "
+                       f"two masters (a second pongbot, or a can-check still running?)")
+
+    def _stamp(self, msg: can.Message) -> float:
+        """The frame's publication time on our clock. Sender stamps (the simulated rig's
+        virtual bus) are kept; a host-clock receive stamp (``time.time()`` epoch: the
+        kernel's on SocketCAN) is moved onto our clock when plausible; else arrival."""
+        now = self.clock.now()
+        ts = msg.timestamp
+        if not math.isfinite(ts):   # a sender's broken stamp: the frame is still news now
+            return now
+        if self._sender_stamps:
+            return ts
+        if not self._host_stamps:
+            return now
+        t = ts - time.time() + now
+        if now - STAMP_MAX_AGE_S <= t <= now + STAMP_FUTURE_TOL_S:
+            return min(t, now)
+        return now
 
     def _feedback_problem(self, f: FeedbackFrame) -> tuple[str, str] | None:
         """Why a decoded FEEDBACK frame is not taken as the robot's position, or None.
@@ -470,35 +598,39 @@ class RobotLink:
         raise LinkTimeoutError(f"no robot feedback within {timeout_s} s")
 
     # ------------------------------------------------------------------ send
-    def _send(self, payload) -> bool:
+    def _send(self, payload) -> None:
+        """Put one frame on the bus; LinkSendError (the cause) when it did not go out."""
         self.maintain()
-        if self.fault is not None or self._bus is None:
-            return False
+        reason = self.fault_reason
+        if reason is not None or self._bus is None:
+            raise LinkSendError(f"not sent: {reason or 'no bus'}")
         msg = self.protocol.encode(payload, timestamp=self.clock.now())
         try:
             self._bus.send(msg, timeout=0.01)
         except (can.CanError, OSError, ValueError) as err:
             self.stats.send_errors += 1
-            self._set_fault(f"send failed: {err}")
-            return False
+            reason = f"send failed: {err}{_send_hint(err)}"
+            self._set_fault(reason)
+            raise LinkSendError(f"not sent: {reason}") from err
         self.stats.frames_sent += 1
-        return True
+        if self._own is not None:
+            with self._lock:   # the receiver thread looks through it
+                self._own.append((msg.arbitration_id, bytes(msg.data)))
 
     @_requires_connection
     def send_setpoint(self, sp: Setpoint) -> Setpoint:
         """Validate once (NaN/inf -> ValueError; workspace; v/a limits with a stopping
         margin), encode, send. Returns the setpoint that was sent (limited, t_s = now when
-        sp.t_s is 0). On a bus error the link faults and the return value is what would
-        have been sent."""
+        sp.t_s is 0). When it did not go out (the link is in fault, the adapter refused it)
+        LinkSendError names the cause, and the next one starts again from the robot."""
         xyz = self.limiter.validate(sp.as_array())
         t = sp.t_s if sp.t_s > 0 else self.clock.now()
         last = self._last_sent
         if (last is None or t - last.t_s > self.cfg.robot.watchdog_s
-                or self.limiter.position is None or self.fault is not None
-                or self._reseed):
+                or self.limiter.position is None or self._reseed):
             # (Re)start from where the robot is: it held still while we were silent, or it
             # never got what we meant to send while the bus was down.
-            self._reseed = self.fault is not None
+            self._reseed = False
             st = self.state()
             start = st.xyz_robot if st is not None else xyz
             self.limiter.reset(start, t)
@@ -507,14 +639,18 @@ class RobotLink:
             self.stats.setpoints_clamped += 1
         self._sp_seq = (self._sp_seq + 1) & 0xFF
         sent = Setpoint(float(out[0]), float(out[1]), float(out[2]), t)
-        self._send(SetpointFrame(sent.x_m, sent.y_m, sent.z_m, self._sp_seq))
+        try:
+            self._send(SetpointFrame(sent.x_m, sent.y_m, sent.z_m, self._sp_seq))
+        except LinkSendError:
+            self._reseed = True   # the robot never got it: restart from where it is
+            raise
         self._last_sent = sent
         return sent
 
     @_requires_connection
     def send_hit(self, cmd: HitCommand) -> float:
         """Start the stroke at cmd.t_start_s (our clock); in the past or now -> immediate.
-        Returns the delay sent (s)."""
+        Returns the delay sent (s); LinkSendError when it did not go out."""
         if not math.isfinite(cmd.t_start_s):
             raise ValueError(f"hit start time is not finite ({cmd.t_start_s})")
         delay = cmd.t_start_s - self.clock.now()
@@ -529,15 +665,25 @@ class RobotLink:
 
     @_requires_connection
     def heartbeat(self) -> int:
-        """Send the next heartbeat counter (call once per control-loop step)."""
+        """Send the next heartbeat counter (call once per control-loop step);
+        LinkSendError when it did not go out."""
         self._hb_counter = (self._hb_counter + 1) & 0xFF
         self._send(HostHeartbeatFrame(self._hb_counter))
         return self._hb_counter
 
+    def _try_send(self, payload) -> bool:
+        try:
+            self._send(payload)
+        except LinkSendError as err:
+            log.warning("CAN: %s %s", payload_name(payload), err)
+            return False
+        return True
+
     @_requires_connection
     def estop(self, engage: bool = True) -> bool:
-        """Engage (or release, engage=False) the robot's emergency stop."""
-        return self._send(EstopFrame(engage))
+        """Engage (or release, engage=False) the robot's emergency stop; False when the
+        frame did not go out (``fault_reason`` says why)."""
+        return self._try_send(EstopFrame(engage))
 
     def release_estop(self) -> bool:
         return self.estop(False)
@@ -548,7 +694,7 @@ class RobotLink:
         see status().reset_result). The next setpoint starts from where the robot is: it
         braked and held while the setpoints sent meanwhile were refused."""
         self._reseed = True
-        return self._send(FaultResetFrame())
+        return self._try_send(FaultResetFrame())
 
     # ------------------------------------------------------------------ helpers
     def robot_fault(self) -> FaultCode:

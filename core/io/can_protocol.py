@@ -14,10 +14,18 @@ Messages (11-bit IDs; lower ID = higher bus priority):
 
 Encoding uses ``strict=True`` (every signal present, every value inside the DBC range).
 Decoding is just as strict and never lets a bad frame through: an unknown ID, a DLC other
-than the DBC length, a remote/error/extended frame, or any decoded value outside its DBC
-range raises :class:`FrameError` whose ``kind`` names the problem (``unknown_id``,
-``wrong_dlc``, ``out_of_range``, ``decode_error``) — the receivers count them by kind and
-ignore the frame.
+than the DBC length, a remote/extended frame, or any decoded value outside its DBC range
+raises :class:`FrameError` whose ``kind`` names the problem (``unknown_id``, ``wrong_dlc``,
+``out_of_range``, ``decode_error``) — the receivers count them by kind and ignore the frame.
+An error frame (``msg.is_error_frame``: the adapter reporting a bus problem, not a frame
+anyone sent) is decoded into words by :func:`describe_error_frame` (SocketCAN's error
+classes, ``linux/can/error.h``) and refused with ``kind = "error_<class>"`` (the most serious
+class it carries: ``error_busoff``, ``error_ack``, ...).
+
+Host -> robot messages (:data:`HOST_PAYLOADS`) arriving at a host mean a second host drives
+the robot (the link reports them as ``other_host``). The IDs collide with CANopen's default
+ones (0x100 TIME, 0x190 node 16's TPDO1, 0x701 node 1's heartbeat): the robot's bus must be
+dedicated to the robot and this host.
 """
 
 from __future__ import annotations
@@ -68,7 +76,101 @@ class FrameError(ValueError):
         self.kind = kind
 
 
-FRAME_ERROR_KINDS = ("unknown_id", "wrong_dlc", "out_of_range", "decode_error")
+#: The robot sends STATUS and ROBOT_HEARTBEAT every this many cycles (and on a change);
+#: FEEDBACK every cycle (``robot.cycle_s``). See the DBC's comment.
+STATUS_EVERY_CYCLES = 5
+
+# ----------------------------------------------------------------------------- error frames
+# SocketCAN error classes: the bits of an error frame's id (linux/can/error.h; python-can's
+# socketcan bus delivers error frames with ``is_error_frame`` and these bits in
+# ``arbitration_id``). data[1]: controller status (CRTL), data[2]: protocol error type
+# (PROT), data[6]/data[7]: TX/RX error counters (CNT).
+CAN_ERR_TX_TIMEOUT = 0x001
+CAN_ERR_LOSTARB = 0x002
+CAN_ERR_CRTL = 0x004
+CAN_ERR_PROT = 0x008
+CAN_ERR_TRX = 0x010
+CAN_ERR_ACK = 0x020
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_BUSERROR = 0x080
+CAN_ERR_RESTARTED = 0x100
+CAN_ERR_CNT = 0x200
+
+_WIRING = "electrical noise, a node at another bitrate or bad termination"
+#: (bit, class name, what happened, hint); most serious first (the first present names the
+#: frame's kind).
+ERROR_CLASSES: tuple[tuple[int, str, str, str], ...] = (
+    (CAN_ERR_BUSOFF, "busoff", "bus-off",
+     "the controller left the bus after too many errors and rejoins only when restarted "
+     "(SocketCAN: `ip link set <channel> type can restart-ms 100`)"),
+    (CAN_ERR_ACK, "ack", "no acknowledgement",
+     "robot off, wrong bitrate or missing termination"),
+    (CAN_ERR_TX_TIMEOUT, "tx_timeout", "transmit timeout",
+     "nobody acknowledges or the bus is jammed"),
+    (CAN_ERR_TRX, "trx", "transceiver problem", "CAN_H/CAN_L open or shorted"),
+    (CAN_ERR_CRTL, "crtl", "controller problem", ""),
+    (CAN_ERR_PROT, "prot", "protocol violation", _WIRING),
+    (CAN_ERR_BUSERROR, "buserror", "bus error", _WIRING),
+    (CAN_ERR_LOSTARB, "lostarb", "lost arbitration",
+     "normal on a shared bus; often: another node sends the robot's ids"),
+    (CAN_ERR_RESTARTED, "restarted", "controller restarted", "after a bus-off"),
+)
+_CRTL_BITS = ((0x01, "RX buffer overflow: frames lost"), (0x02, "TX buffer overflow"),
+              (0x04, "RX error warning level"), (0x08, "TX error warning level"),
+              (0x10, "RX error-passive"), (0x20, "TX error-passive"),
+              (0x40, "back to error-active"))
+_PROT_BITS = ((0x01, "bit error"), (0x02, "form error"), (0x04, "stuff error"),
+              (0x08, "could not send a dominant bit"),
+              (0x10, "could not send a recessive bit"), (0x20, "bus overload"),
+              (0x40, "active error announcement"), (0x80, "while transmitting"))
+
+
+@dataclass(frozen=True, slots=True)
+class ErrorFrameInfo:
+    """An error frame in words: ``classes`` (names, most serious first), ``kind`` (the bad
+    frame kind: ``error_`` + the first class, ``error_unknown`` without one), ``text``."""
+
+    classes: tuple[str, ...]
+    kind: str
+    text: str
+
+    @property
+    def bus_off(self) -> bool:
+        return "busoff" in self.classes
+
+
+def describe_error_frame(msg: can.Message) -> ErrorFrameInfo:
+    """Decode a SocketCAN error frame (``msg.is_error_frame``) into words with a hint:
+    ``CAN error frame: no acknowledgement: robot off, wrong bitrate or missing
+    termination``."""
+    err = msg.arbitration_id
+    data = bytes(msg.data or b"")
+    classes, parts, hints = [], [], []
+    for bit, name, what, hint in ERROR_CLASSES:
+        if not err & bit:
+            continue
+        classes.append(name)
+        detail = ""
+        if bit == CAN_ERR_CRTL and len(data) > 1 and data[1]:
+            detail = ", ".join(w for b, w in _CRTL_BITS if data[1] & b)
+        elif bit == CAN_ERR_PROT and len(data) > 2 and data[2]:
+            detail = ", ".join(w for b, w in _PROT_BITS if data[2] & b)
+        parts.append(f"{what} ({detail})" if detail else what)
+        if hint and hint not in hints:
+            hints.append(hint)
+    if not classes:
+        parts.append(f"no error class the host knows (id=0x{err:X}, data={data.hex()})")
+    text = "CAN error frame: " + ", ".join(parts)
+    if err & CAN_ERR_CNT and len(data) >= 8:
+        text += f" [error counters TX {data[6]}, RX {data[7]}]"
+    if hints:
+        text += ": " + "; ".join(hints)
+    kind = f"error_{classes[0]}" if classes else "error_unknown"
+    return ErrorFrameInfo(tuple(classes), kind, text)
+
+
+FRAME_ERROR_KINDS = ("unknown_id", "wrong_dlc", "out_of_range", "decode_error",
+                     *(f"error_{c[1]}" for c in ERROR_CLASSES), "error_unknown")
 
 
 # ----------------------------------------------------------------------------- payloads
@@ -135,6 +237,16 @@ _NAMES: dict[type, str] = {
     SetpointFrame: "SETPOINT", FeedbackFrame: "FEEDBACK", StatusFrame: "STATUS",
     HostHeartbeatFrame: "HOST_HEARTBEAT", RobotHeartbeatFrame: "ROBOT_HEARTBEAT",
 }
+
+#: The messages only a host sends (the DBC's sender HOST): one received by a host comes from
+#: another host driving the same robot.
+HOST_PAYLOADS: frozenset[type] = frozenset(
+    {EstopFrame, FaultResetFrame, HitFrame, SetpointFrame, HostHeartbeatFrame})
+
+
+def payload_name(p: Payload) -> str:
+    """The DBC message name of a payload (``SETPOINT``, ...)."""
+    return _NAMES[type(p)]
 
 
 #: The signals of every message, as ``_to_signals`` writes and ``_decode`` reads them: a
@@ -219,6 +331,12 @@ class Protocol:
         missing = set(_NAMES.values()) - set(self._by_name)
         if missing:
             raise ValueError(f"{self.path.name}: messages missing: {sorted(missing)}")
+        for typ, name in _NAMES.items():   # who sends what (two-master detection)
+            want = "HOST" if typ in HOST_PAYLOADS else "ROBOT"
+            senders = self._by_name[name].senders
+            if senders and senders != [want]:
+                raise ValueError(f"{self.path.name}: message {name} is sent by {senders}, "
+                                 f"the protocol's sender is {want}")
         for name, signals in _SIGNALS.items():
             have = {sg.name for sg in self._by_name[name].signals}
             if have != signals:
@@ -263,9 +381,11 @@ class Protocol:
 
     def decode(self, msg: can.Message) -> Payload:
         """can.Message -> payload; FrameError(kind) for anything not exactly per the DBC."""
-        if msg.is_error_frame or msg.is_remote_frame:
-            raise FrameError("decode_error", f"{'error' if msg.is_error_frame else 'remote'} "
-                             f"frame id=0x{msg.arbitration_id:X}")
+        if msg.is_error_frame:
+            info = describe_error_frame(msg)
+            raise FrameError(info.kind, info.text)
+        if msg.is_remote_frame:
+            raise FrameError("decode_error", f"remote frame id=0x{msg.arbitration_id:X}")
         if getattr(msg, "is_fd", False):
             raise FrameError("decode_error", f"CAN FD frame id=0x{msg.arbitration_id:X} "
                              f"(the robot protocol is classic CAN)")
@@ -276,7 +396,8 @@ class Protocol:
         if m is None:
             raise FrameError("unknown_id", f"unknown frame id=0x{msg.arbitration_id:X}")
         if msg.dlc != m.length:
-            raise FrameError("wrong_dlc", f"{m.name}: DLC {msg.dlc}, expected {m.length}")
+            raise FrameError("wrong_dlc", f"{m.name}: DLC {msg.dlc}, expected {m.length} "
+                             f"(another device on the robot's bus? it must be dedicated)")
         if len(msg.data) != m.length:
             raise FrameError("wrong_dlc", f"{m.name}: {len(msg.data)} data bytes for DLC "
                              f"{msg.dlc}, expected {m.length}")

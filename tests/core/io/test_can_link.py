@@ -7,6 +7,7 @@ ones run the node thread and the Notifier with generous timeouts.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -24,6 +25,7 @@ from core.frames import HitCommand, RobotStatus, Setpoint
 from core.io.can_link import (
     LinkInitializationError,
     LinkOperationError,
+    LinkSendError,
     LinkTimeoutError,
     RobotLink,
     RobotLinkError,
@@ -72,15 +74,21 @@ def simpair():
 
 
 def loop(clock, node, link, t_end, target=None, hb=True, dt=0.02):
-    """The control loop's CAN side at 50 Hz on simulated time."""
+    """The control loop's CAN side at 50 Hz on simulated time; returns the send errors
+    (LinkSendError: frames that did not go out), as the runtime collects them."""
+    errors = []
     while clock.now() < t_end - 1e-9:
         clock.advance(dt)
         node.run_until(clock.now())
         link.state()
-        if hb:
-            link.heartbeat()
-        if target is not None:
-            link.send_setpoint(Setpoint(*target, t_s=clock.now()))
+        try:
+            if hb:
+                link.heartbeat()
+            if target is not None:
+                link.send_setpoint(Setpoint(*target, t_s=clock.now()))
+        except LinkSendError as err:
+            errors.append(str(err))
+    return errors
 
 
 def test_round_trip_on_simulated_time(simpair):
@@ -289,10 +297,11 @@ def rtpair(request):
 def rt_loop(link, seconds, target=None, hb=True):
     t_end = time.monotonic() + seconds
     while time.monotonic() < t_end:
-        if hb:
-            link.heartbeat()
-        if target is not None:
-            link.send_setpoint(Setpoint(*target))
+        with contextlib.suppress(LinkSendError):
+            if hb:
+                link.heartbeat()
+            if target is not None:
+                link.send_setpoint(Setpoint(*target))
         time.sleep(0.02)
 
 
@@ -330,7 +339,8 @@ def test_real_time_receiver_death_reconnects(rtpair):
     link._bus.shutdown()                      # recv in the Notifier thread now raises
     deadline = time.monotonic() + 3.0
     while link.stats.reconnects == 0 and time.monotonic() < deadline:
-        link.heartbeat()
+        with contextlib.suppress(LinkSendError):
+            link.heartbeat()
         time.sleep(0.02)
     assert link.stats.receive_errors + link.stats.send_errors >= 1
     assert link.stats.reconnects >= 1 and link.link_state == "ok"
@@ -369,7 +379,8 @@ def test_limiter_reseeded_from_robot_after_bus_fault(simpair):
     # while the bus is down the limiter would walk toward the far target...
     for _ in range(2):
         clock.advance(0.02)
-        link.send_setpoint(Setpoint(0.7, 0.0, 0.2, clock.now()))
+        with pytest.raises(LinkSendError, match=r"not sent: .*bus-off"):
+            link.send_setpoint(Setpoint(0.7, 0.0, 0.2, clock.now()))
     assert link.link_state == "fault"
     link._bus.send = real
     clock.advance(0.2)                           # back-off elapses; reconnect on next call
@@ -494,3 +505,178 @@ def test_after_a_fault_reset_the_setpoints_start_from_the_robot(simpair):
     node.run_until(clock.now())
     sent = link.send_setpoint(Setpoint(0.7, 0.0, 0.2, clock.now()))
     assert abs(sent.x_m - link.state().xyz_robot[0]) <= cfg.workspace.v_max_mps * 0.02 + 1e-6
+
+
+# ------------------------------------------------------------------ faults reach the caller
+def _enobufs(*_a, **_k):
+    import errno
+
+    raise can.CanOperationError("Transmit buffer full", error_code=errno.ENOBUFS)
+
+
+def test_a_frame_the_adapter_did_not_send_is_not_reported_as_sent(simpair):
+    """Bus-off / no ACK on SocketCAN: every send fails with ENOBUFS. send_setpoint used to
+    return the setpoint as if sent; now it raises with the cause, and so does every send
+    while the link is in fault (the runtime puts the message in the status faults)."""
+    _cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.2, target=(0.1, 0.0, 0.2))
+    n_sent = link.stats.frames_sent
+    link._bus.send = _enobufs
+    clock.advance(0.02)
+    with pytest.raises(LinkSendError, match=r"not sent: send failed: Transmit buffer full"
+                                            r".*no node acknowledges.*bus-off"):
+        link.send_setpoint(Setpoint(0.1, 0.0, 0.2, clock.now()))
+    assert link.link_state == "fault"
+    assert "Transmit buffer full" in link.fault_reason
+    # during the back-off nothing is tried, and nothing is pretended
+    for send in (lambda: link.send_setpoint(Setpoint(0.1, 0.0, 0.2, clock.now())),
+                 link.heartbeat, lambda: link.send_hit(HitCommand(clock.now() + 0.1))):
+        with pytest.raises(LinkSendError, match="Transmit buffer full"):
+            send()
+    assert link.estop() is False and link.reset_fault() is False      # bool API kept
+    assert link.stats.frames_sent == n_sent and link.stats.send_errors == 1
+    assert link.stats.fault_episodes == 1
+    del link._bus.send                                   # the adapter sends again
+    errors = loop(clock, node, link, 0.6, target=(0.1, 0.0, 0.2))
+    assert 0 < len(errors) <= 6                          # until the 50 ms back-off is over
+    assert link.link_state == "ok" and link.fault_reason is None
+    assert loop(clock, node, link, 0.7, target=(0.1, 0.0, 0.2)) == []
+
+
+def _error_frame(classes: int) -> can.Message:
+    return can.Message(arbitration_id=classes, is_error_frame=True, data=bytes(8),
+                       is_extended_id=False)
+
+
+def test_error_frames_are_counted_by_class_and_bus_off_faults_the_link(simpair):
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.2, target=(0.0, 0.0, 0.2))
+    rogue = open_bus(cfg.can)
+    for _ in range(3):
+        rogue.send(_error_frame(0x20))                          # CAN_ERR_ACK
+    link.state()
+    assert dict(link.stats.bad_frames) == {"error_ack": 3}
+    assert link.link_state == "ok"                              # ACK errors: not a fault
+    assert ("no acknowledgement: robot off, wrong bitrate or missing termination"
+            in link.stats.last_by_kind["error_ack"])
+    rogue.send(_error_frame(0x40))                              # CAN_ERR_BUSOFF
+    link.state()
+    assert link.stats.bad_frames["error_busoff"] == 1
+    assert link.link_state == "fault" and "bus-off" in link.fault_reason
+    assert "error_ack" in link.stats.last_by_kind                # its reason is kept too
+    with pytest.raises(LinkSendError, match="not sent: CAN error frame: bus-off"):
+        link.heartbeat()
+    clock.advance(0.5)                       # no reopening: that does not restart it
+    link.state()
+    assert link.link_state == "fault" and link.stats.reconnects == 0
+    rogue.shutdown()
+    clock.advance(0.02)
+    node.run_until(clock.now())              # the robot's frames flow again
+    link.state()
+    assert link.link_state == "ok" and link.fault_reason is None
+    assert loop(clock, node, link, clock.now() + 0.2, target=(0.0, 0.0, 0.2)) == []
+
+
+def test_another_host_on_the_bus_is_two_masters(simpair):
+    from core.io.can_protocol import HostHeartbeatFrame
+
+    cfg, clock, node, link = simpair
+    loop(clock, node, link, 0.2)
+    received, by_type = link.stats.frames_received, dict(link.stats.by_type)
+    rogue = open_bus(cfg.can)
+    rogue.send(PROTO.encode(SetpointFrame(0.5, 0.0, 0.5, 1), timestamp=clock.now()))
+    rogue.send(PROTO.encode(HostHeartbeatFrame(9), timestamp=clock.now()))
+    rogue.shutdown()
+    link.state()
+    assert link.stats.bad_frames == {"other_host": 2}
+    assert link.stats.last_by_kind["other_host"].startswith(
+        "another host on the bus sends HOST_HEARTBEAT: two masters")
+    assert link.stats.frames_received == received and dict(link.stats.by_type) == by_type
+
+
+def test_our_own_frames_echoed_are_not_another_host():
+    cfg = make_cfg()
+    cfg.can.receive_own_messages = True
+    clock = SimClock()
+    node = SimRobotNode(cfg, clock=clock)
+    try:
+        with RobotLink(cfg, clock=clock, threaded=False) as link:
+            assert loop(clock, node, link, 0.3, target=(0.0, 0.0, 0.2)) == []
+            link.state()
+            assert link.stats.frames_sent > 20 and link.stats.bad_frames == {}
+            assert len(link._own) == 0                 # every one came back and was ours
+            other = open_bus(cfg.can)
+            other.send(PROTO.encode(SetpointFrame(0.5, 0.0, 0.5, 1), timestamp=clock.now()))
+            other.shutdown()
+            link.state()
+            assert link.stats.bad_frames == {"other_host": 1}
+    finally:
+        node.close()
+
+
+# ------------------------------------------------------------------ adapter receive stamps
+def test_the_adapters_receive_stamp_is_used_when_plausible():
+    """A real adapter (socketcan) stamps frames on receipt (time.time() epoch); the link
+    used its own arrival time instead (Python's scheduling: up to tens of ms late). Now the
+    stamp is moved onto the link's clock -- unless it is implausible."""
+    from can.interfaces.virtual import VirtualBus
+
+    cfg = make_cfg()
+    clock = MonotonicClock()
+    adapter = VirtualBus(channel=cfg.can.channel)                  # receive stamps, like
+    robot = VirtualBus(channel=cfg.can.channel, preserve_timestamps=True)   # socketcan
+    with RobotLink(cfg, bus=adapter, clock=clock, threaded=False) as link:
+        def feed(counter: int, stamp: float) -> tuple[float, float]:
+            t_before = clock.now()
+            robot.send(_feedback(0.0, 0.0, 0.3, counter, stamp))
+            return t_before, link.state().t_s
+
+        t_before, t_s = feed(1, time.time() - 0.3)      # received 0.3 s before we look
+        assert t_s == pytest.approx(t_before - 0.3, abs=0.05)
+        for counter, stamp in ((2, time.time() + 5.0),    # in the future
+                               (3, time.time() - 50.0),   # another time base (boot)
+                               (4, 0.0), (5, float("nan"))):
+            t_before, t_s = feed(counter, stamp)
+            assert t_before <= t_s <= clock.now()         # taken as arrival
+    robot.shutdown()
+    adapter.shutdown()
+
+
+def test_only_host_clock_stamps_are_trusted():
+    from can.interfaces.socketcan import SocketcanBus
+    from can.interfaces.virtual import VirtualBus
+
+    from core.io.can_link import bus_stamps_on_host_clock
+
+    assert bus_stamps_on_host_clock(SocketcanBus.__new__(SocketcanBus))   # kernel stamps
+    assert bus_stamps_on_host_clock(VirtualBus.__new__(VirtualBus))
+    # an adapter with its own clock (pcan, kvaser, ...): its stamps drift against ours
+    class PcanLike(can.BusABC):
+        def __init__(self):   # no adapter behind it
+            pass
+
+        def send(self, msg, timeout=None):
+            pass
+
+    assert not bus_stamps_on_host_clock(PcanLike())
+
+
+# ------------------------------------------------------------------ opening the bus
+@pytest.mark.parametrize(("exc", "words"), [
+    (NameError("name 'canGetNumberOfChannels' is not defined"),
+     r"cannot open CAN bus kvaser/0: NameError: name 'canGetNumberOfChannels' is not "
+     r"defined \(the adapter's driver library"),
+    (OSError(97, "Address family not supported by protocol"),
+     r"cannot open CAN bus kvaser/0: OSError: .*Address family.*no SocketCAN"),
+    (RuntimeError("something else"), r"cannot open CAN bus kvaser/0: RuntimeError: "
+                                     r"something else$"),
+])
+def test_any_error_opening_the_bus_is_a_clear_initialization_error(monkeypatch, exc, words):
+    def broken_driver(**_kw):
+        raise exc
+
+    monkeypatch.setattr(can, "Bus", broken_driver)
+    cfg = make_cfg()
+    cfg.can.interface, cfg.can.channel = "kvaser", "0"
+    with pytest.raises(LinkInitializationError, match=words):
+        RobotLink(cfg).connect()

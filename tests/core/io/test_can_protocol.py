@@ -7,10 +7,12 @@ from pathlib import Path
 import can
 import pytest
 from cantools.database.errors import EncodeError
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core.io.can_protocol import (
+    FRAME_ERROR_KINDS,
+    HOST_PAYLOADS,
     EstopFrame,
     FaultCode,
     FaultResetFrame,
@@ -24,7 +26,9 @@ from core.io.can_protocol import (
     RobotHeartbeatFrame,
     SetpointFrame,
     StatusFrame,
+    describe_error_frame,
     load_protocol,
+    payload_name,
 )
 
 P = load_protocol()
@@ -81,7 +85,9 @@ def msg(arb, data, **kw):
     (msg(0x020, bytes([0x00])), "out_of_range"),                           # request must be 1
     (can.Message(arbitration_id=0x110, is_remote_frame=True, dlc=8, is_extended_id=False),
      "decode_error"),
-    (can.Message(is_error_frame=True), "decode_error"),
+    (can.Message(is_error_frame=True), "error_unknown"),       # an adapter without classes
+    (can.Message(arbitration_id=0x20, is_error_frame=True, data=bytes(8)), "error_ack"),
+    (can.Message(arbitration_id=0x60, is_error_frame=True, data=bytes(8)), "error_busoff"),
 ])
 def test_bad_frames_refused_by_kind(frame, kind):
     if kind is None:
@@ -130,6 +136,7 @@ def test_a_dbc_that_is_not_ours_is_refused_when_loaded(tmp_path):
         Protocol(renamed)
 
 
+@settings(deadline=None)      # two fresh DBC loads per example: slow on a busy machine
 @given(pos, pos, pos, byte, st.booleans())
 def test_memo_gives_what_a_fresh_protocol_computes(x, y, z, c, stroke):
     """The encode/decode memo is exact: a warm protocol and a fresh one (empty memo) give
@@ -164,3 +171,56 @@ def test_memo_does_not_let_bad_frames_through():
         P.encode(SetpointFrame(float("nan"), 0.0, 0.0, 1))
     with pytest.raises(EncodeError):
         P.encode(SetpointFrame(float("nan"), 0.0, 0.0, 1))
+
+
+# ------------------------------------------------------------------ error frames, senders
+def err_frame(classes: int, data: bytes = bytes(8)) -> can.Message:
+    return can.Message(arbitration_id=classes, is_error_frame=True, data=data,
+                       is_extended_id=False)
+
+
+@pytest.mark.parametrize(("classes", "data", "kind", "words"), [
+    (0x20, bytes(8), "error_ack",
+     "no acknowledgement: robot off, wrong bitrate or missing termination"),
+    (0x40, bytes(8), "error_busoff", "bus-off: the controller left the bus .*restart-ms 100"),
+    (0x01, bytes(8), "error_tx_timeout", "transmit timeout"),
+    (0x10, bytes(8), "error_trx", "transceiver problem: CAN_H/CAN_L"),
+    (0x02, bytes(8), "error_lostarb", "lost arbitration"),
+    (0x100, bytes(8), "error_restarted", "controller restarted"),
+    # controller warning + protocol stuff error + bus error, with the error counters
+    (0x004 | 0x008 | 0x080 | 0x200, bytes([0, 0x14, 0x04, 0, 0, 0, 130, 5]), "error_crtl",
+     r"controller problem \(RX error warning level, RX error-passive\), protocol violation "
+     r"\(stuff error\), bus error \[error counters TX 130, RX 5\]: electrical noise"),
+    (0x040 | 0x020, bytes(8), "error_busoff", "bus-off.*no acknowledgement"),  # worst first
+    (0x000, bytes(8), "error_unknown", "no error class the host knows"),
+])
+def test_error_frames_are_decoded_into_words(classes, data, kind, words):
+    """SocketCAN error classes (linux/can/error.h) in the id: each frame is refused with the
+    kind of its most serious class and a text saying what it means, not "error frame"."""
+    info = describe_error_frame(err_frame(classes, data))
+    assert info.kind == kind and kind in FRAME_ERROR_KINDS
+    assert info.text.startswith("CAN error frame: ")
+    with pytest.raises(FrameError, match=words) as err:
+        P.decode(err_frame(classes, data))
+    assert err.value.kind == kind
+    assert info.bus_off == bool(classes & 0x40)
+
+
+def test_host_messages_are_the_dbc_host_senders():
+    host = {m.name for m in P.db.messages if m.senders == ["HOST"]}
+    assert {payload_name(t.__new__(t)) for t in HOST_PAYLOADS} == host
+    assert host == {"ESTOP", "FAULT_RESET", "HIT_COMMAND", "SETPOINT", "HOST_HEARTBEAT"}
+
+
+def test_a_dbc_with_swapped_senders_is_refused(tmp_path):
+    src = Path(P.path).read_text().replace("BO_ 272 SETPOINT: 8 HOST", "BO_ 272 SETPOINT: 8 ROBOT")
+    bad = tmp_path / "swapped.dbc"
+    bad.write_text(src)
+    with pytest.raises(ValueError, match=r"SETPOINT is sent by .*ROBOT.*sender is HOST"):
+        Protocol(bad)
+
+
+def test_a_foreign_frame_with_our_id_says_the_bus_must_be_dedicated():
+    """A CANopen node 1 heartbeat (0x701, DLC 1) on the robot's bus."""
+    with pytest.raises(FrameError, match=r"ROBOT_HEARTBEAT: DLC 1, expected 2 .*dedicated"):
+        P.decode(msg(0x701, b"\x05"))
