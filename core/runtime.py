@@ -144,6 +144,7 @@ class RigRuntime:
         self._last_sent_s = -math.inf       # when a setpoint last went out
         self.holds = 0                       # setpoints re-sent by _hold_setpoint
         self._faults: deque[str] = deque(maxlen=20)
+        self._fault_seen: dict[str, float] = {}  # message -> when last appended
         self._state: RobotState | None = None
         self._e2e_ms: float | None = None
         self._balls = 0
@@ -151,6 +152,7 @@ class RigRuntime:
         self._last_frame: Frame | None = None
         self._last_tel = None
         self._estopped = False
+        self._estop_pending = False  # an e-stop the link could not send yet
         self._camera_state = "unknown"
         self._feedback_state = "unknown"  # ok | lost (no fresh robot feedback)
         self._watchdog_fault_since: float | None = None  # a robot watchdog fault seen since
@@ -205,7 +207,7 @@ class RigRuntime:
                     for tr in feed(3):
                         world.add_track(tr, not_before_s=self.clock.now() + 0.5)
                 except Exception as err:  # the launcher must never take the loop down
-                    self._faults.append(f"launcher: {err}")
+                    self._fault(f"launcher: {err}")
 
         self._feeder = threading.Thread(target=keep_serving, name="launcher-feed",
                                         daemon=True)
@@ -261,7 +263,7 @@ class RigRuntime:
                 if not self.realtime and self.node is not None:
                     self.node.run_until(self.clock.now())
         except Exception as err:  # parking is best effort; the robot's watchdog parks too
-            self._faults.append(f"stop: could not park: {err}")
+            self._fault(f"stop: could not park: {err}")
         for obj, names in ((self.camera, ("disconnect", "close")),
                            (self.link, ("disconnect", "close")),
                            (self.node, ("stop",))):
@@ -273,7 +275,7 @@ class RigRuntime:
                     try:
                         fn()
                     except Exception as err:
-                        self._faults.append(f"stop: {type(obj).__name__}.{n}: {err}")
+                        self._fault(f"stop: {type(obj).__name__}.{n}: {err}")
                     break
         for b in self._buses:
             with contextlib.suppress(Exception):
@@ -316,14 +318,18 @@ class RigRuntime:
             self._estopped = True
             self._held = None  # never re-send a pre-stop target after the release
             self.loop.set_mode(Mode.IDLE)
-            if self.link is not None:
-                self.link.estop()
+            self._estop_pending = self.link is not None and self.link.estop() is False
+            if self._estop_pending:
+                self._fault(f"can: e-stop NOT sent to the robot: "
+                            f"{getattr(self.link, 'fault_reason', None) or 'the bus refused it'}"
+                            "; setpoints are held back, the e-stop is retried every tick")
         elif isinstance(cmd, ResetFault):
             if self.link is not None:
                 if self._estopped and hasattr(self.link, "release_estop"):
                     self.link.release_estop()
                 self.link.reset_fault()
             self._estopped = False
+            self._estop_pending = False
         elif isinstance(cmd, Shutdown):
             self.shutdown_requested = True
         else:
@@ -356,15 +362,19 @@ class RigRuntime:
             try:
                 self.node.run_until(now)
             except Exception as err:  # the simulated robot must not take the loop down
-                self._faults.append(f"robot node: {type(err).__name__}: {err}")
+                self._fault(f"robot node: {type(err).__name__}: {err}")
         try:
             st = self.link.state()
         except Exception as err:
-            self._faults.append(f"can: {err}")
+            self._fault(f"can: {err}")
             st = None
         if st is not None:
             self._state = st
         self._auto_reset(now)
+        if self._estop_pending and self._estopped:
+            self._estop_pending = self.link.estop() is False
+            if not self._estop_pending:
+                self._fault("can: e-stop sent to the robot (on a retry)")
         # the heartbeat before the frame's work: a slow frame must not starve the robot's
         # heartbeat watchdog
         if now - self._last_heartbeat_s >= self.cfg.can.heartbeat_period_s:
@@ -372,7 +382,7 @@ class RigRuntime:
             try:
                 self.link.heartbeat()
             except Exception as err:
-                self._faults.append(f"can: heartbeat: {err}")
+                self._fault(f"can: heartbeat: {err}")
         fresh = self._feedback_fresh(now)
         frames = self._frames_due(now)
         for frame in frames:
@@ -392,6 +402,20 @@ class RigRuntime:
             self._report_bad_frames()
             out.append(self.status())
         return out
+
+    def _fault(self, msg: str) -> None:
+        """Append a fault line, unless the same line was appended within the last status
+        period: a lasting cause (a bus-off fails every send, park, hold and heartbeat) would
+        otherwise push every other message out of the 20 kept."""
+        now = self.clock.now()
+        last = self._fault_seen.get(msg)
+        if last is not None and now - last < self.status_period_s:
+            return
+        if len(self._fault_seen) > 200:
+            self._fault_seen = {m: t for m, t in self._fault_seen.items()
+                                if now - t < self.status_period_s}
+        self._fault_seen[msg] = now
+        self._faults.append(msg)
 
     def _auto_reset(self, now: float) -> None:
         """A robot watchdog fault (HEARTBEAT_LOSS / STALE_SETPOINT: our heartbeats or
@@ -413,7 +437,7 @@ class RigRuntime:
             return
         if self._watchdog_fault_since is None:
             self._watchdog_fault_since = now
-            self._faults.append(
+            self._fault(
                 f"robot: {FaultCode(st.fault_code).name} (our frames came later than "
                 f"robot.watchdog_s = {self.cfg.robot.watchdog_s} s: a host stall); it "
                 f"stopped; reset automatically after {AUTO_RESET_AFTER_S} s")
@@ -425,7 +449,7 @@ class RigRuntime:
             try:
                 self.link.reset_fault()
             except Exception as err:
-                self._faults.append(f"can: automatic fault reset: {err}")
+                self._fault(f"can: automatic fault reset: {err}")
 
     def _feedback_fresh(self, now: float) -> bool:
         """False while the robot's position feedback is older than
@@ -441,7 +465,7 @@ class RigRuntime:
             self._feedback_state = "ok"
             return True
         if self._feedback_state != "lost":
-            self._faults.append(f"robot: no position feedback for {age:.3f} s "
+            self._fault(f"robot: no position feedback for {age:.3f} s "
                                 f"(can.feedback_timeout_s = {limit} s): parked")
             self._feedback_state = "lost"
         self._park_now(now)  # every tick: the robot's own watchdog wants fresh setpoints
@@ -460,7 +484,7 @@ class RigRuntime:
             n = sum(bad.values()) if isinstance(bad, dict) else int(bad)
             new = n - self._bad_seen[src]
             if new > 0:
-                self._faults.append(f"{src}: {new} bad frame(s) refused "
+                self._fault(f"{src}: {new} bad frame(s) refused "
                                     f"(last: {stats.last_error})")
             self._bad_seen[src] = n
         # the robot's count of frames it refused (its STATUS; saturates at 255)
@@ -469,7 +493,7 @@ class RigRuntime:
         if st is not None:
             new = int(st.bad_frames) - self._bad_seen["robot"]
             if new > 0:
-                self._faults.append(f"robot: refused {new} frame(s) (its STATUS "
+                self._fault(f"robot: refused {new} frame(s) (its STATUS "
                                     f"bad_frames = {st.bad_frames})")
             self._bad_seen["robot"] = int(st.bad_frames)
 
@@ -487,11 +511,11 @@ class RigRuntime:
             return frames
         except CameraDropoutError as err:
             if self._camera_state != "dropout":
-                self._faults.append(f"camera: {err}")
+                self._fault(f"camera: {err}")
             self._camera_state = "dropout"
             self._park_now(now)
         except Exception as err:
-            self._faults.append(f"camera: {type(err).__name__}: {err}")
+            self._fault(f"camera: {type(err).__name__}: {err}")
             self._camera_state = "fault"
             self._park_now(now)
         return []
@@ -503,7 +527,7 @@ class RigRuntime:
         try:
             sent = self._send_setpoint(Setpoint(p[0], p[1], p[2], t_s=now), now)
         except Exception as err:
-            self._faults.append(f"can: park: {err}")
+            self._fault(f"can: park: {err}")
             return
         self.loop.note_sent(sent)  # the controller's planner follows what the robot was told
 
@@ -528,7 +552,7 @@ class RigRuntime:
         try:
             sent = self._send_setpoint(Setpoint(sp.x_m, sp.y_m, sp.z_m, t_s=now), now)
         except Exception as err:
-            self._faults.append(f"can: held setpoint: {err}")
+            self._fault(f"can: held setpoint: {err}")
             self._last_sent_s = now  # once per half watchdog, not every tick
             return
         self.holds += 1
@@ -564,7 +588,7 @@ class RigRuntime:
             self._e2e_ms = (now - frame.t_capture_s) * 1e3 + wall_ms
         self._last_frame = frame
         for f in faults:
-            self._faults.append(f)
+            self._fault(f)
         tel = step.telemetry.model_copy(update={"timings_ms": timings, "faults": faults})
         self._last_tel = tel
         return tel
@@ -669,14 +693,19 @@ class RigRuntime:
                 robot_fault = FaultCode(st.fault_code).name
             except ValueError:
                 robot_fault = f"code {st.fault_code}"
+        can_error = None if self.link is None else getattr(self.link, "fault_reason", None)
         if self._feedback_state == "lost":
             can_state = "fault"
+            can_error = can_error or (f"no robot feedback for more than "
+                                      f"can.feedback_timeout_s = "
+                                      f"{self.cfg.can.feedback_timeout_s} s")
         if self._estopped:
             robot_status = "estop"
         return LoopStatus(t_s=now, mode=self.loop.mode, fps=fps, frames=self._frames,
                           overruns=self._overruns, e2e_latency_ms=self._e2e_ms,
                           stages=self._stats.snapshot(), camera_state=cam_state,
-                          can_state=can_state, robot_status=robot_status,
+                          can_state=can_state, can_error=can_error,
+                          robot_status=robot_status,
                           robot_fault=robot_fault,
                           faults=list(self._faults)[-5:], balls=self._balls, hits=self._hits,
                           rss_mb=rss_mb())

@@ -102,6 +102,7 @@ class LoopStatus(_Rec):
     stages: dict[str, StageStats] = Field(default_factory=dict)
     camera_state: str = "unknown"  # ok | dropout | disconnected
     can_state: str = "unknown"  # ok | fault | disconnected
+    can_error: str | None = None  # why can_state is fault (the link's reason), else None
     robot_status: str = "unknown"
     robot_fault: str | None = None  # the robot's fault code while it is in fault (e.g.
     faults: list[str] = Field(default_factory=list)  # HEARTBEAT_LOSS), else None

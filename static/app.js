@@ -166,7 +166,9 @@ function onStatus(s) {
   if (p.state !== "running" && p.state !== "starting") faults.push(`loop ${p.state}`);
   if (s.fault) faults.push(s.fault);
   if (loop.camera_state && loop.camera_state !== "ok") faults.push(`camera ${loop.camera_state}`);
-  if (loop.can_state && !["ok", "unknown"].includes(loop.can_state)) faults.push(`CAN ${loop.can_state}`);
+  if (loop.can_state && !["ok", "unknown"].includes(loop.can_state)) {
+    faults.push(`CAN ${loop.can_state}${loop.can_error ? `: ${loop.can_error}` : ""}`);
+  }
   if (["fault", "estop"].includes(loop.robot_status) && !s.estop_latched) {
     faults.push(`robot ${loop.robot_status}${loop.robot_fault ? ` (${loop.robot_fault})` : ""}`);
   }

@@ -313,3 +313,54 @@ def test_the_heartbeat_goes_out_before_the_frames_work(rig, shot):
     both = [c for c in calls if "heartbeat" in c and "frame" in c]
     assert len(both) >= 3
     assert all(c.index("heartbeat") < c.index("frame") for c in both), both
+
+
+def _jam_the_bus(rt):
+    """The adapter refuses every frame from now on (a bus-off without restart): the link's
+    own bus only, not reopened; returns the function that ends the jam."""
+    import can
+
+    bus, send, maintain = rt.link._bus, rt.link._bus.send, rt.link.maintain
+
+    def refuse(msg, timeout=None):
+        raise can.CanOperationError("Transmit buffer full [Error Code 105]")
+
+    bus.send, rt.link.maintain = refuse, lambda: None
+
+    def end():
+        bus.send, rt.link.maintain = send, maintain
+        rt.link.fault = None
+    return end
+
+
+def test_a_jammed_bus_is_reported_with_its_reason_once_per_status_period(rig, shot):
+    rt = RigRuntime(rig, realtime=False, seed=3, world=_world(rig, shot), mode=Mode.EKF,
+                    status_period_s=0.2)
+    with rt:
+        rt.advance(0.3)
+        assert rt.status().can_error is None
+        end = _jam_the_bus(rt)
+        rt.advance(1.3)  # 50 frames, their setpoints, holds, heartbeats: all refused
+        st = rt.status()
+        faults = list(rt._faults)
+        end()
+    assert st.can_state == "fault" and "Transmit buffer full" in st.can_error
+    assert "transmit queue full" in st.can_error  # the hint, in words
+    same = [f for f in faults if f.startswith("can: setpoint:")]
+    assert 1 <= len(same) <= 1.0 / 0.2 + 1, faults  # once per status period, not per frame
+
+
+def test_an_estop_the_bus_refused_is_said_and_retried(rig, shot):
+    rt = RigRuntime(rig, realtime=False, seed=3, world=_world(rig, shot), mode=Mode.EKF)
+    with rt:
+        rt.advance(0.3)
+        end = _jam_the_bus(rt)
+        rt.handle(EStop())
+        assert any("e-stop NOT sent" in f for f in rt._faults)
+        rt.advance(0.4)
+        assert rt._estop_pending
+        end()
+        rt.advance(0.6)
+        assert not rt._estop_pending
+        assert any("e-stop sent to the robot (on a retry)" in f for f in rt._faults)
+        assert rt.link.state().status == "estop"
