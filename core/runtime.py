@@ -182,9 +182,16 @@ class RigRuntime:
 
             self.link = RobotLink(cfg, bus=None, clock=self.clock)
         self.link.connect()
-        self.camera = self._open_camera()
-        if hasattr(self.camera, "connect") and not getattr(self.camera, "is_connected", True):
-            self.camera.connect()
+        try:
+            self.camera = self._open_camera()
+            if hasattr(self.camera, "connect") and not getattr(self.camera, "is_connected",
+                                                               True):
+                self.camera.connect()
+        except BaseException:  # no half-started runtime: the bus (a real adapter) is closed
+            if getattr(self, "_feeder_stop", None) is not None:
+                self._feeder_stop.set()
+            self._disconnect_all(report=False)
+            raise
         self._started = True
 
     def _launcher_world(self) -> World:
@@ -264,6 +271,12 @@ class RigRuntime:
                     self.node.run_until(self.clock.now())
         except Exception as err:  # parking is best effort; the robot's watchdog parks too
             self._fault(f"stop: could not park: {err}")
+        self._disconnect_all(report=True)
+
+    def _disconnect_all(self, report: bool) -> None:
+        """Disconnect the camera, the link and the robot node, shut the buses down; each
+        failure a fault line when ``report`` (``stop``), ignored otherwise (a failed
+        ``start`` cleaning up)."""
         for obj, names in ((self.camera, ("disconnect", "close")),
                            (self.link, ("disconnect", "close")),
                            (self.node, ("stop",))):
@@ -275,7 +288,8 @@ class RigRuntime:
                     try:
                         fn()
                     except Exception as err:
-                        self._fault(f"stop: {type(obj).__name__}.{n}: {err}")
+                        if report:
+                            self._fault(f"stop: {type(obj).__name__}.{n}: {err}")
                     break
         for b in self._buses:
             with contextlib.suppress(Exception):

@@ -364,3 +364,18 @@ def test_an_estop_the_bus_refused_is_said_and_retried(rig, shot):
         assert not rt._estop_pending
         assert any("e-stop sent to the robot (on a retry)" in f for f in rt._faults)
         assert rt.link.state().status == "estop"
+
+
+def test_a_start_that_fails_at_the_camera_closes_the_bus(rig, monkeypatch):
+    """A camera that cannot open must not leave the robot link (a real adapter) open: the
+    supervisor retries start, and each try would keep another bus."""
+    rt = RigRuntime(rig, realtime=False, seed=0)
+
+    def no_camera():
+        raise RuntimeError("no camera")
+
+    monkeypatch.setattr(rt, "_open_camera", no_camera)
+    with pytest.raises(RuntimeError, match="no camera"):
+        rt.start()
+    assert rt.link is not None and not rt.link.is_connected
+    assert not rt._started
