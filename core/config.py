@@ -27,7 +27,14 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO_ROOT / "configs"
@@ -557,6 +564,17 @@ class CanConfig(_Model):
     # the cause lasts); never an e-stop, a limit violation or a bus error
     auto_reset_watchdog_faults: bool = True
     receive_own_messages: bool = False
+    # adapter-specific keyword arguments for python-can's Bus (e.g. slcan's tty_baudrate,
+    # pcan's device_id); interface, channel, bitrate and receive_own_messages have keys above
+    options: dict[str, str | int | float | bool] = Field(default_factory=dict)
+
+    @field_validator("options")
+    @classmethod
+    def _options_not_the_keys_above(cls, v: dict) -> dict:
+        taken = sorted(set(v) & {"interface", "channel", "bitrate", "receive_own_messages"})
+        if taken:
+            raise ValueError(f"{', '.join(taken)}: set by can.{taken[0]}, not in can.options")
+        return v
 
     def dbc_file(self) -> Path:
         p = Path(self.dbc_path)

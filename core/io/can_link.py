@@ -175,7 +175,8 @@ class SimVirtualBus(VirtualBus):
 def open_bus(can_cfg: CanConfig, channel: str | None = None) -> can.BusABC:
     """Open the configured python-can bus; LinkInitializationError naming the problem.
     ``virtual`` gives a :class:`SimVirtualBus` that preserves sender timestamps (simulated
-    time survives the bus); anything else goes through ``can.Bus(interface=...)``."""
+    time survives the bus); anything else goes through ``can.Bus(interface=...)`` with
+    ``can.options`` as the adapter's own keyword arguments."""
     kwargs: dict = {"interface": can_cfg.interface, "channel": channel or can_cfg.channel,
                     "receive_own_messages": can_cfg.receive_own_messages}
     try:
@@ -183,7 +184,7 @@ def open_bus(can_cfg: CanConfig, channel: str | None = None) -> can.BusABC:
             kwargs.pop("interface")
             return SimVirtualBus(preserve_timestamps=True, **kwargs)
         kwargs["bitrate"] = can_cfg.bitrate
-        return can.Bus(**kwargs)
+        return can.Bus(**kwargs, **can_cfg.options)
     except Exception as err:  # a driver can raise anything (NameError, OSError, ...)
         raise LinkInitializationError(
             f"cannot open CAN bus {can_cfg.interface}/{kwargs['channel']}: "

@@ -680,3 +680,27 @@ def test_any_error_opening_the_bus_is_a_clear_initialization_error(monkeypatch, 
     cfg.can.interface, cfg.can.channel = "kvaser", "0"
     with pytest.raises(LinkInitializationError, match=words):
         RobotLink(cfg).connect()
+
+
+def test_adapter_options_reach_the_bus_and_cannot_override_the_keys(monkeypatch):
+    """``can.options``: an adapter's own keyword arguments (slcan's tty_baudrate, ...)."""
+    from pydantic import ValidationError
+
+    from core.io.can_link import open_bus
+
+    seen = {}
+
+    def bus(**kw):
+        seen.update(kw)
+        raise OSError("stop here")
+
+    monkeypatch.setattr(can, "Bus", bus)
+    cfg = make_cfg()
+    cfg.can.interface, cfg.can.channel = "slcan", "/dev/ttyACM0"
+    cfg.can.options = {"tty_baudrate": 115200, "sleep_after_open": 0.5}
+    with pytest.raises(LinkInitializationError):
+        open_bus(cfg.can)
+    assert seen["tty_baudrate"] == 115200 and seen["sleep_after_open"] == 0.5
+    assert seen["interface"] == "slcan" and seen["bitrate"] == cfg.can.bitrate
+    with pytest.raises(ValidationError, match=r"bitrate: set by can\.bitrate"):
+        type(cfg.can).model_validate({"interface": "slcan", "options": {"bitrate": 5}})
