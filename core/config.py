@@ -283,7 +283,9 @@ class TracerConfig(_Model):
 
     min_m00_seed_px2: NonNeg = 15.0
     min_fill: Annotated[float, Field(ge=0, le=2)] = 0.75
-    min_trace_length: Annotated[int, Field(ge=2, le=50)] = 4
+    # seed: "trace length > 3"; the vertical quadratic's chi2 needs 4 points (3 parameters
+    # and one degree of freedom), so fewer cannot be honoured and is refused
+    min_trace_length: Annotated[int, Field(ge=4, le=50)] = 4
     max_vert_accel_seed_px: float = -0.001
     max_trace_age_s: Pos = 0.600
     max_step_u_seed_px: Pos = 50.0
@@ -547,6 +549,9 @@ class ControlConfig(_Model):
     pid_p: Pos = 1.0
     pid_i_hz: Pos = 0.45
     pid_d_hz: Pos = 0.75
+    # the seed's explicit integral at pid_i_hz on top of the fed-back position (which
+    # already integrates): a type-2 loop, ~37 % step overshoot on this robot, so off
+    pid_integral: bool = False
 
 
 class CanConfig(_Model):

@@ -31,7 +31,7 @@ router = APIRouter(prefix="/api/tracer", tags=["tracer"])
 KNOWN_RANGES: dict[str, SliderRange] = {
     "min_m00_seed_px2": SliderRange(min=0, max=200, step=1),
     "min_fill": SliderRange(min=0, max=2, step=0.01),
-    "min_trace_length": SliderRange(kind="int", min=2, max=50, step=1),
+    "min_trace_length": SliderRange(kind="int", min=4, max=50, step=1),
     "max_vert_accel_seed_px": SliderRange(min=-2, max=0.5, step=0.001),
     "max_trace_age_s": SliderRange(min=0.05, max=3, step=0.01),
     "max_step_u_seed_px": SliderRange(min=1, max=300, step=1),

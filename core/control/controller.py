@@ -9,8 +9,9 @@ Modes (SPEC section 5):
                     workspace and refreshed whenever the estimate improves. By default it is
                     the setpoint itself (SPEC 4: the robot's own planner/position loop moves
                     there); with ``control.impact_through_pid`` the vision-side robot
-                    position PID (``core.control.robot_pid``, seed P = 1, I = 0.45 Hz,
-                    D = 0.75 Hz, at the camera rate on the fed-back position) turns the
+                    position PID (``core.control.robot_pid``, seed P = 1, D = 0.75 Hz, the
+                    seed's I = 0.45 Hz only with ``control.pid_integral``, at the camera
+                    rate on the fed-back position) turns the
                     target into the setpoint (idle's park target goes the same way). Measured
                     with the same robot model and limiter, 60 random targets with 0.2-0.7 s
                     to go: 77 % reached within the paddle square directly, 42 % through the
@@ -100,7 +101,8 @@ class Controller:
         self.return_after_s = float(return_after_s)
         self.pd = TrackingPD(cfg.control, y_hold_m=float(self.park[1]))
         self.hit_timer = HitTimer(cfg.robot.stroke_latency_s, cfg.camera.frame_period_s)
-        self.pid = RobotPID(cfg.control, cfg.camera.frame_period_s, ws=cfg.workspace)
+        self.pid = RobotPID(cfg.control, cfg.camera.frame_period_s, ws=cfg.workspace,
+                            integral=cfg.control.pid_integral)
         self._pid_fresh = True
         self._mode = Mode.IDLE
         self._target = self.park.copy()

@@ -117,7 +117,7 @@ def test_every_slider_end_is_a_threshold_the_config_accepts():
 
 @pytest.mark.parametrize(("field", "value", "needle"), [
     ("min_fill", 5.0, "min_fill"),            # TracerConfig: le=2
-    ("min_trace_length", 1, "min_trace_length"),  # TracerConfig: ge=2
+    ("min_trace_length", 3, "min_trace_length"),  # TracerConfig: ge=4 (chi2 needs 4)
     ("max_chi2", 1000.0, "max_chi2"),          # operator range: <= 50
     ("max_missed_frames", -1, "max_missed_frames"),
 ])

@@ -108,6 +108,15 @@ def test_impact_is_the_setpoint_or_goes_through_the_robot_pid(rig):
     assert out.setpoint_xyz[0] > r[0]  # ... pushing toward the impact
 
 
+def test_the_seeds_integral_is_a_config_switch(rig):
+    """control.pid_integral turns the seed's I = pid_i_hz on in the robot PID (off by
+    default: on top of the fed-back position it overshoots); pid_i_hz is read only then."""
+    assert Controller(rig).pid.wi == 0.0
+    cfg = rig.model_copy(deep=True)
+    cfg.control.pid_integral = True
+    assert Controller(cfg).pid.wi == pytest.approx(2 * np.pi * cfg.control.pid_i_hz)
+
+
 def test_uncertain_impact_is_shrunk_toward_park(rig):
     """Target = park + S0 (S0 + C)^-1 (impact - park): with C = S0 halfway, with C -> 0 (or
     without a covariance, or with the prior off) the impact itself."""
