@@ -515,8 +515,9 @@ class ControlConfig(_Model):
     tracking_p_z: Pos = 0.43
     tracking_d_hz_z: Pos = 0.45
     # The seed's P acts in its own units; this maps it onto a metre-per-metre setpoint
-    # increment per frame so the closed loop matches the seed's step response (~90 % in
-    # ~0.3-0.4 s incl. delay, modest overshoot). u = r + scale * P (e + T_d de/dt).
+    # increment per frame: u = r + scale * P (e + T_d de/dt). No scale reproduces the seed's
+    # margins on this plant (core.control.tracking): 0.28 gives X crossover 0.19 Hz, PM 93
+    # deg, GM 10.2 dB, 90 % of a step in ~2.2 s (the seed: 0.72 Hz, 59 deg, 6.4 dB, 405 ms)
     tracking_scale: Pos = 0.28
     # prediction modes: the impact is the robot's setpoint (SPEC 4; the robot's planner is
     # its own position loop), or (true) it is the target of the vision-side robot PID

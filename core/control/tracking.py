@@ -13,10 +13,21 @@ loop an integrator (the -1 slope of the seed's H_tot) and removes the steady-sta
 
 Seed gains (configs/rig.toml ``[control]``): X P = 0.57, f_D = 0.50 Hz; Z P = 0.43,
 f_D = 0.45 Hz. The seed's P acts in its own (pixel-derived) units; ``tracking_scale`` s maps
-it onto our metre-per-metre increment per frame. With s = 1 the loop (170 ms camera path,
-3.3 Hz robot) is unstable; s = 0.28 gives a step to 90 % in ~0.3 s with ~7 % overshoot,
-close to the seed's 405 ms / xi = 0.55. Y is not controlled by tracking: the paddle stays
-at the park depth.
+it onto our metre-per-metre increment per frame. Y is not controlled by tracking: the
+paddle stays at the park depth.
+
+**The seed's tracking loop is not reproduced.** SPEC 1 gives X: crossover 0.72 Hz, PM 59.2
+deg, GM 6.4 dB, 90 % step in 405 ms. On this rig's plant (H_robot 1.5 Hz / zeta 0.5 / 35 ms,
+the rod, the 170 ms camera path; ``core.ident.report.model_numbers``) no scale gives those
+together: s = 0.28 (the default) has X crossover 0.19 Hz, PM 93 deg, GM 10.2 dB (Z 0.14 Hz,
+95 deg, 11.9 dB) and reaches 90 % of a step in ~2.2 s (X) / ~3.0 s (Z) without overshoot
+on ``core.sim.robot.RobotModel``; s = 0.5 has crossover 0.42 Hz and GM 5.2 dB (below the
+seed's); s = 0.7 crossover 0.86 Hz, GM 2.3 dB, zeta 0.16; s = 1 is unstable. The phase
+crossover sits at 1.84 Hz here, so the seed's margins at its crossover need a plant with
+less high-frequency lag than the one SPEC's identified numbers give. s = 0.28 was set
+against a 3.3 Hz robot loop (``tests/core/control/test_tracking.py``: ~0.3 s, ~7 %), which
+is not the plant tracking drives (the setpoints go to the robot's own position loop,
+H_robot). Tracking mode's hit figures therefore come from a loop slower than the seed's.
 """
 
 from __future__ import annotations
