@@ -27,7 +27,9 @@ crossover sits at 1.84 Hz here, so the seed's margins at its crossover need a pl
 less high-frequency lag than the one SPEC's identified numbers give. s = 0.28 was set
 against a 3.3 Hz robot loop (``tests/core/control/test_tracking.py``: ~0.3 s, ~7 %), which
 is not the plant tracking drives (the setpoints go to the robot's own position loop,
-H_robot). Tracking mode's hit figures therefore come from a loop slower than the seed's.
+H_robot). Tracking mode's hit figures therefore come from a loop slower than the seed's;
+a faster one (s = 0.44, the seed's 6.4 dB gain margin here) hits the same 7 of 45 reachable
+balls on the first 60 ``sim-tracks --seed 1`` shots (median |dx| 0.25 m against 0.29 m).
 """
 
 from __future__ import annotations
