@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -57,6 +58,8 @@ ROUTERS = [status.router, mode.router, tracer.router, calibration.router,
            calibration_procs.router, config.router, safety.router, stats.router,
            telemetry.router, preview.router]
 
+
+log = logging.getLogger(__name__)
 
 def _format_errors(errors) -> str:
     parts = []
@@ -116,20 +119,30 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
         async def appliance_status() -> None:  # process-level status, even when the loop is down
             while True:
                 await asyncio.sleep(0.5)
-                if hub.clients:
-                    hub._fanout("appliance", telemetry.appliance_message(
-                        status.status_dict(app.state)))
+                if not hub.clients:
+                    continue
+                try:
+                    msg = telemetry.appliance_message(status.status_dict(app.state))
+                except Exception:  # one bad status must not end the pages' status feed
+                    log.exception("appliance status: could not build the status")
+                    continue
+                hub._fanout("appliance", msg)
 
         task = asyncio.create_task(appliance_status())
         try:
             yield
         finally:
             task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
-            await asyncio.to_thread(sup.close)  # parks the robot, ends the loop process
-            if scene is not None:
-                scene.close()
+            try:
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+            except Exception:  # the task's own failure must not skip the shutdown below
+                log.exception("appliance status task failed")
+            try:
+                await asyncio.to_thread(sup.close)  # parks the robot, ends the loop process
+            finally:
+                if scene is not None:
+                    scene.close()
 
     app = FastAPI(
         title="pongbot appliance",

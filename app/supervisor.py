@@ -94,23 +94,31 @@ class HitStats:
     hits: int = 0
     reachable: int = 0
     recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
+    # the reader thread adds while request handlers and the status task summarise: iterating
+    # the deque during an append raised "deque mutated during iteration" (it killed the
+    # page's status feed after 42 minutes of a soak)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def add(self, ev: HitEvent) -> None:
-        self.balls += 1
-        self.hits += int(ev.hit and ev.reachable)
-        self.reachable += int(ev.reachable)
-        self.recent.append(ev)
+        with self._lock:
+            self.balls += 1
+            self.hits += int(ev.hit and ev.reachable)
+            self.reachable += int(ev.reachable)
+            self.recent.append(ev)
 
     def summary(self) -> dict[str, Any]:
-        last = [e for e in self.recent if e.reachable][-self.window:]
+        with self._lock:
+            balls, hits, reachable = self.balls, self.hits, self.reachable
+            recent = list(self.recent)
+        last = [e for e in recent if e.reachable][-self.window:]
         return {
-            "balls": self.balls,
-            "hits": self.hits,
-            "reachable": self.reachable,
-            "hit_rate": self.hits / self.reachable if self.reachable else None,
+            "balls": balls,
+            "hits": hits,
+            "reachable": reachable,
+            "hit_rate": hits / reachable if reachable else None,
             "window": self.window,
             "hit_rate_window": (sum(e.hit for e in last) / len(last)) if last else None,
-            "recent": [e.model_dump(mode="json") for e in list(self.recent)[-50:]],
+            "recent": [e.model_dump(mode="json") for e in recent[-50:]],
         }
 
 

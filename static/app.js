@@ -15,6 +15,8 @@ const state = {
   wsWasClosed: false, estopUnsent: false, followingIdent: false,
 };
 
+//: no appliance status for this long while connected: poll /api/status instead
+const STATUS_STALE_MS = 3000;
 //: no telemetry for this long while connected: the loop is stalled, not "live"
 const STALL_MS = 2000;
 
@@ -153,6 +155,7 @@ function onHit(h) {
 
 function onStatus(s) {
   state.status = s;
+  state.lastStatusMs = performance.now();
   const p = s.process;
   setPill("proc", `loop: ${p.state}${p.restarts ? ` (restarts ${p.restarts})` : ""}`,
     p.state === "running");
@@ -833,7 +836,15 @@ window.addEventListener("load", async () => {
         false);
     }
   }, 1000);
+  setInterval(async () => {  // the status feed stalled on a live socket: ask for it
+    const last = state.lastStatusMs;
+    if (last === undefined || !state.ws || state.ws.readyState !== WebSocket.OPEN
+        || performance.now() - last < STATUS_STALE_MS) return;
+    try { onStatus(await api("GET", "/api/status", undefined, false)); } catch (_) { /* next */ }
+  }, 1000);
   setInterval(refreshSliders, 10000);
+  // versions saved or activated from another tab, the API or the command line
+  setInterval(refreshCalibration, 15000);  // (it refreshes the robot models too)
   setInterval(async () => {  // a run started in another tab is followed here too
     if (state.followingIdent) return;
     try {

@@ -86,3 +86,33 @@ def test_sigterm_to_the_loop_stops_it_cleanly_and_it_is_restarted(sup):
     wait_for(lambda: sup.last_exit is not None, 10)
     assert sup.last_exit == "loop process exited with code 0"
     wait_for(lambda: sup.state == "running" and sup.restarts == 1, 20)
+
+
+def test_hit_stats_summarise_while_the_reader_adds():
+    """The reader thread adds hit events while request handlers and the page's status task
+    summarise: iterating the deque during an append raised "deque mutated during
+    iteration" (it ended the status feed after 42 minutes of a soak)."""
+    import threading
+
+    from app.supervisor import HitStats
+    from core.telemetry import HitEvent, Mode
+
+    stats = HitStats()
+    ev = HitEvent(ball_id=1, t_cross_s=1.0, hit=True, dx_m=0.01, dz_m=0.02,
+                  hit_timing_error_s=None, reachable=True, mode=Mode.EKF)
+    stop = threading.Event()
+
+    def reader():
+        while not stop.is_set():
+            stats.add(ev)
+
+    t = threading.Thread(target=reader)
+    t.start()
+    try:
+        for _ in range(20000):
+            s = stats.summary()
+            assert s["hits"] <= s["reachable"] <= s["balls"]
+    finally:
+        stop.set()
+        t.join()
+    assert stats.summary()["balls"] == stats.balls > 0
