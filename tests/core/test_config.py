@@ -144,3 +144,65 @@ def test_a_bad_ball_colour_names_the_key(tmp_path, value):
         load_config(p)
     p.write_text("[vision]\nball_colour_bgr = [20, 110, 240]\n")
     assert load_config(p).vision.ball_colour_bgr == (20.0, 110.0, 240.0)
+
+
+# SPEC's numbers as literals: test_toml_file_matches_model_defaults only checks that the
+# file and the models agree, so a change made in both places would pass it.
+SPEC_DEFAULTS = [
+    # section 2: frames, table, workspace, ball, paddle
+    ("workspace.x_min_m", -0.75), ("workspace.x_max_m", 0.75),
+    ("workspace.z_min_m", -0.10), ("workspace.z_max_m", 0.60),
+    ("table.z_surface_m", -0.15), ("calibration.table_z_m", -0.15),
+    ("table.near_edge_y_m", 0.25), ("table.length_m", 2.74), ("table.width_m", 1.525),
+    ("table.net_height_m", 0.1525),
+    ("camera.lens_offset_m", (0.0, 0.0, 0.12)), ("calibration.lens_offset_m", (0.0, 0.0, 0.12)),
+    ("paddle.size_m", 0.20), ("ball.radius_m", 0.020), ("ball.mass_kg", 0.0027),
+    # section 1: robot cycle (ZOH) and position feedback 14 ms, camera 50 Hz
+    ("robot.cycle_s", 0.014), ("robot.feedback_period_s", 0.014), ("camera.rate_hz", 50.0),
+    ("camera.latency_s", 0.135), ("predictor.camera_robot_delay_s", 0.140),
+    ("robot.plant_wn_hz", 1.5), ("robot.rod_resonance_hz", 7.5),
+    # section 3: tracer defaults in seed pixels (scaled by lambda_p / 366, areas by its square)
+    ("tracer.min_m00_seed_px2", 15.0), ("tracer.min_fill", 0.75),
+    ("tracer.min_trace_length", 4),  # "trace length > 3"
+    ("tracer.max_vert_accel_seed_px", -0.001), ("tracer.max_trace_age_s", 0.600),
+    ("tracer.max_step_u_seed_px", 50.0), ("tracer.max_step_v_seed_px", 50.0),
+    ("tracer.max_chi2", 2.5),
+    # section 4: the seed's Kalman filter
+    ("predictor.kalman.meas_var_m2", 2.5e-3), ("predictor.kalman.q_pos_m2", 2.5e-3),
+    ("predictor.kalman.q_vel_m2ps2", 0.25),
+    # section 1 / 5: tracking PD (X, Z) and robot PID
+    ("control.tracking_p_x", 0.57), ("control.tracking_d_hz_x", 0.50),
+    ("control.tracking_p_z", 0.43), ("control.tracking_d_hz_z", 0.45),
+    ("control.pid_p", 1.0), ("control.pid_i_hz", 0.45), ("control.pid_d_hz", 0.75),
+    # section 8: the simulator's bounce restitution
+    ("sim.ball.restitution", 0.88),
+]
+
+
+def _get(cfg, dotted: str):
+    for part in dotted.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+@pytest.mark.parametrize(("key", "value"), SPEC_DEFAULTS, ids=[k for k, _ in SPEC_DEFAULTS])
+def test_spec_defaults_in_the_file_and_the_models(key, value):
+    for cfg in (load_config(), RigConfig()):
+        got = _get(cfg, key)
+        if isinstance(value, tuple):
+            assert tuple(got) == pytest.approx(value, abs=1e-12), key
+        else:
+            assert type(got) is type(value) and got == pytest.approx(value, rel=1e-12), key
+
+
+def test_spec_constants_and_the_seed_pixel_scale():
+    from core.config import SEED_IMAGE_DISTANCE_PX
+    from core.frames import GRAVITY_MPS2
+
+    assert GRAVITY_MPS2 == 9.81
+    assert SEED_IMAGE_DISTANCE_PX == 366.0  # the seed camera's lambda_p (SPEC section 3)
+    cfg = load_config()
+    assert cfg.paddle.half_size_m == pytest.approx(0.10)
+    assert cfg.camera.frame_period_s == pytest.approx(0.020)
+    assert cfg.camera.seed_scale == pytest.approx(879.3 / 366.0)
+    assert cfg.calibration.seed_scale == pytest.approx(879.3 / 366.0)

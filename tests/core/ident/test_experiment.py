@@ -174,9 +174,11 @@ def test_full_chain_identification(full_chain):
                     ("S", COHERENCE_BANDS_HZ["S"]), ("H_camera", (0.045, 3.0))):
         assert coherence_min(res, k, band) > 0.9, k
     assert n["H_robot"]["delay_s"] == pytest.approx(SPEC_H_ROBOT_DELAY_S, abs=0.010)
-    # the camera path (robot + camera-vs-robot delay): SPEC section 1's 170 ms. The
-    # experiment reads frames on its 50 Hz tick, so the 135 ms latency is seen as 140 ms
-    # (as the seed's predictor rounds it), and the actuator lags the report by 7 ms: ~180 ms.
+    # the camera path (robot + camera-vs-robot delay): SPEC section 1's 170 ms, within
+    # 15 ms. The experiment reads frames on its 50 Hz tick, so the 135 ms latency is seen
+    # as 140 ms (as the seed's predictor rounds it); the actuator's 7 ms lag behind the
+    # report and the report's mean age (half the 14 ms period) cancel
+    # (expected_camera_robot_delay): ~35 + 140 = ~175 ms (seed 4: 34.7 + 141.6 ms).
     assert n["H_robot"]["delay_s"] + n["camera_robot_delay_s"] == pytest.approx(
         SPEC_CAMERA_PATH_DELAY_S, abs=0.015)
     assert n["rod_resonance"]["f_hz"] == pytest.approx(cfg.robot.rod_resonance_hz, abs=0.5)
@@ -247,3 +249,65 @@ def test_bad_settings_refused():
         ExperimentSettings(axes=("y",))
     with pytest.raises(ValueError, match="p_gain"):
         ExperimentSettings(p_gain=0)
+
+
+class _DelayRig:
+    """A discrete rig with known dynamics, on the experiment's camera ticks: the robot
+    reports the previous tick's setpoint (H_robot = q^-1) and the camera sees the setpoint
+    of two ticks before (H_camera = q^-2). With u = r + z the plant the P loop closes is
+    H_tot(q) = q^-2 / (1 - q^-1)."""
+
+    def __init__(self):
+        self.home = np.array([0.0, 0.0, 0.2])
+        self.ball = self.home + np.array([0.0, 1.0, 0.0])
+        self.sent = []
+
+    def _u(self, ticks_back):
+        return self.sent[-ticks_back] if len(self.sent) >= ticks_back else self.home
+
+    def advance(self, t):
+        pass
+
+    def measure(self, t):
+        return self.ball - self._u(2)
+
+    def feedback(self, t):
+        return self._u(1)
+
+    def feedback_delayed(self, t, lag):
+        raise AssertionError("not used with robot_clock=False")
+
+    def command(self, sp, t):
+        self.sent.append(np.asarray(sp, dtype=float).copy())
+
+
+class _NoFit:
+    delay_s = 0.0
+
+    def as_dict(self):
+        return {}
+
+
+def test_h_tot_is_one_minus_s_over_c_s_with_the_seeds_c_of_025(monkeypatch):
+    """SPEC section 7: a P = 0.25 loop; S = S_wz / S_ww, H_tot = (1 - S) / (C S) with
+    C = 0.25 (the seed's timing: one setpoint per tick, so the analysis uses this form)."""
+    # the second-order fits (seconds on this rig's pure delays) are not under test here
+    monkeypatch.setattr("core.ident.report.fit_second_order", lambda *a, **k: _NoFit())
+    cfg = load_config()
+    assert ExperimentSettings().p_gain == 0.25
+    # (no outlier gate: this rig has no outliers, and the noise steps it by up to ~8 cm)
+    st = ExperimentSettings(duration_s=60, seed=1, axes=("x",), robot_clock=False, gate_m=1.0)
+    rec = WhiteNoiseExperiment(_DelayRig(), st, cfg).run()
+    assert rec.p_gain == 0.25 and rec.ramp_period_s == 0 and rec.dropouts == 0
+    d = rec.arrays("x")
+    # the controller: z = C e + w with e = m = -c
+    np.testing.assert_allclose(d["z"] - d["w"], -0.25 * d["c"], atol=1e-12)
+    res = analyse_axis(rec, "x", cfg)
+    s, h_tot = res.responses["S"], res.responses["H_tot"]
+    np.testing.assert_allclose(h_tot.h, (1.0 - s.h) / (0.25 * s.h), rtol=1e-12)
+    # ... and it is the rig's plant (a noise-free LTI loop: exact but for the Welch
+    # estimate's bias near the integrator's pole at DC)
+    q = np.exp(2j * np.pi * h_tot.f_hz / st.rate_hz)
+    true = q**-2 / (1.0 - q**-1)
+    m = h_tot.band(0.5, 24.0)
+    np.testing.assert_allclose(h_tot.h[m], true[m], rtol=0.05)

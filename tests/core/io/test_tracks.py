@@ -179,3 +179,18 @@ def test_position_and_velocity_interpolation():
             tr.position_at(bad)
         with pytest.raises(ValueError):
             tr.velocity_at(bad)
+
+
+def _uniform(rate_hz: float, n: int = 40) -> str:
+    return HEADER + "".join(f"0,{k / rate_hz:.9f},0.01,{2.0 - 0.05 * k:.4f},0.1\n"
+                            for k in range(n))
+
+
+def test_100_hz_is_accepted_and_99_hz_refused_naming_the_line(tmp_path):
+    """SPEC section 9: any sample rate >= 100 Hz."""
+    (tr,) = read_tracks(write(tmp_path, _uniform(100.0)))
+    assert len(tr) == 40 and tr.t_s[-1] == pytest.approx(0.39)
+    with pytest.raises(TrackFileError) as ei:
+        read_tracks(write(tmp_path, _uniform(99.0)))
+    assert ei.value.line == 2  # the track's first row
+    assert "track 0 is sampled at 99.0 Hz (need >= 100 Hz)" in str(ei.value)

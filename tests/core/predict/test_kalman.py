@@ -3,10 +3,19 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from predict_helpers import analytic_crossing, bounced_path, elastic_bounce_crossing, feed, parabola
+from predict_helpers import (
+    Z_TABLE,
+    analytic_crossing,
+    bounced_path,
+    elastic_bounce_crossing,
+    feed,
+    parabola,
+)
 
+from core.frames import BallObservation
 from core.predict.kalman import KalmanPredictor
 
 RATE = 50.0
@@ -115,3 +124,52 @@ def test_covariance_stays_symmetric_positive_definite(seed, sigma, vz, n):
     imp = kp.impact
     if imp is not None:
         assert np.all(np.linalg.eigvalsh(imp.covariance) > 0)
+
+
+# SPEC section 4: measurement variance 2.5e-3 m^2, model variances 2.5e-3 (position) and
+# 0.25 (velocity) per camera interval. The seed's values as literals, not the config's.
+SEED_R_M2 = 2.5e-3
+SEED_Q = np.diag([2.5e-3, 0.25])
+
+
+def test_the_filter_runs_the_seed_variances_to_the_analytic_steady_state_gain(rig):
+    from scipy.linalg import solve_discrete_are
+
+    dt = 1.0 / RATE
+    f = np.array([[1.0, dt], [0.0, 1.0]])
+    h = np.array([[1.0, 0.0]])
+    # steady-state prior covariance (Riccati equation) and the Kalman gain it gives
+    p = solve_discrete_are(f.T, h.T, SEED_Q, np.array([[SEED_R_M2]]))
+    gain = (p @ h.T / (h @ p @ h.T + SEED_R_M2)).ravel()
+    # a slow, high shot: 30 frames (0.58 s) without a bounce or a crossing; the gain
+    # converges from the two-point start to 2e-4 of the steady state
+    ts = _times(30)
+    kp = KalmanPredictor(rig)
+    feed(kp, ts, parabola(np.array([0.1, 3.0, 0.3]), np.array([0.2, -1.0, 4.0]), ts))
+    assert kp.rejected == 0 and kp.n_reinit == 0
+    for kf in kp._kf:  # X, Y and Z alike
+        assert kf.R.shape == (1, 1) and kf.R[0, 0] == pytest.approx(SEED_R_M2, rel=1e-12)
+        assert kf.K.ravel() == pytest.approx(gain, rel=1e-3)
+        assert kf.P_prior == pytest.approx(p, rel=1e-3)
+
+
+def test_the_eq18_detector_flips_the_velocity_when_the_model_misses_the_bounce(rig):
+    """The table 6 cm above the calibrated one (inside the detector's band): the filter's
+    own prediction never goes below Z_table, so its clamp does not fire; only the seed's
+    detector on the raw heights (eq. 18) sees the bounce and flips z'."""
+    p0, v0 = np.array([0.1, 3.5, 0.2]), np.array([0.3, -6.0, 1.0])
+    z_real = Z_TABLE + 0.06
+    *_, tb = elastic_bounce_crossing(p0, v0, z_table=z_real)
+    ts = _times(24)  # the bounce at ~0.358 s, the crossing of Y = 0 at 0.583 s
+    pts = bounced_path(p0, v0, ts, z_table=z_real)
+    kp = KalmanPredictor(rig)
+    after = []
+    for t, p in zip(ts, pts, strict=True):
+        imp = kp.update(BallObservation(float(t), p, 0.01))
+        if t > tb + 1.5 / RATE:  # from the third image that shows the rebound
+            after.append((kp._kf[2].x[1, 0], imp))
+    assert kp.bounces_seen == 1 and kp.rejected == 0
+    assert len(after) == 4
+    for vz, imp in after:
+        assert vz > 0  # rising after the bounce, as the ball is
+        assert imp is not None and imp.bounces == ()  # no second bounce before Y = 0

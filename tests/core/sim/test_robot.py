@@ -1,4 +1,5 @@
-"""The simulated robot: ZOH at 14 ms, the 35 ms plant delay, stroke timing, rod, limits."""
+"""The simulated robot: ZOH at 14 ms, the plant delay (25 ms step-fitted, 35 ms as the 50 Hz
+identification sees it), stroke timing, rod, limits."""
 
 from __future__ import annotations
 
@@ -51,7 +52,10 @@ def _open_loop_mean_step(cfg: RigConfig) -> tuple[np.ndarray, np.ndarray]:
     return t, np.mean(ys, axis=0)
 
 
-def test_identified_plant_delay_is_35_ms(rig):
+def test_step_fitted_delay_is_the_configured_plant_delay(rig):
+    """The delay a second-order step fit finds is robot.plant_delay_s (25 ms, +-10 %). The
+    35 ms of SPEC section 1 is what the 50 Hz white-noise identification finds on this
+    plant (the hold's half period on top): tests/core/ident/test_experiment.py."""
     t, y = _open_loop_mean_step(rig)
     wn = 2 * math.pi * rig.robot.plant_wn_hz
 

@@ -116,3 +116,69 @@ def test_feed_keeps_serving_balls(rig):
 def test_bad_samples_refused():
     with pytest.raises(ValueError, match="increasing"):
         Ball(0, np.array([0.0, 0.0]), np.zeros((2, 3)), 0.0)
+
+
+# --------------------------------------------------------------------------- the hit criterion
+# SPEC section 2: at t*, when the TRUE ball centre crosses Y = 0, the ACTUAL paddle centre
+# is within max(|dx|, |dz|) <= 0.10 m (half the 0.20 m paddle) of it.
+PADDLE = (0.1, 0.0, 0.25)
+
+
+@pytest.mark.parametrize("dx, dz, hit", [
+    (0.099, 0.0, True), (-0.099, 0.0, True), (0.101, 0.0, False), (-0.101, 0.0, False),
+    (0.0, 0.099, True), (0.0, -0.099, True), (0.0, 0.101, False), (0.0, -0.101, False),
+    # the max-norm: 0.09 on both axes is a hit although the Euclidean distance is 0.127
+    (0.09, 0.09, True), (-0.09, 0.09, True), (0.09, -0.09, True),
+    (0.101, 0.05, False), (0.05, -0.101, False),
+])
+def test_hit_is_the_max_norm_within_half_the_020_m_paddle(rig, dx, dz, hit):
+    assert rig.paddle.half_size_m == pytest.approx(0.10)
+    w = World(rig, robot=_FakeRobot(PADDLE), gap_s=0.0)
+    # the ball crosses Y = 0 at (paddle - (dx, dz)): the paddle is (dx, dz) off it
+    w.add_track(_line_track(0, x=PADDLE[0] - dx, z=PADDLE[2] - dz))
+    (s,) = w.due_scores(100.0)
+    assert s.dx_m == pytest.approx(dx, abs=1e-9) and s.dz_m == pytest.approx(dz, abs=1e-9)
+    assert s.hit is hit
+
+
+class _MovingRobot:
+    """A robot sweeping along X at 4 m/s (0.20 m in 50 ms) whose actual paddle is at
+    ``x_at_t_star`` at ``t_star``; its setpoint and reported position are somewhere else
+    (the score must read neither)."""
+
+    def __init__(self, t_star, x_at_t_star, z):
+        self.t_star, self.x0, self.z = t_star, x_at_t_star, z
+
+    def paddle_at(self, t):
+        return np.array([self.x0 + 4.0 * (t - self.t_star), 0.0, self.z])
+
+    def lens_at(self, t):
+        return self.paddle_at(t) + np.array([0, 0, 0.12])
+
+    def lens_vel_at(self, t):
+        return np.array([4.0, 0.0, 0.0])
+
+    # the setpoint and the (delayed) feedback: 0.5 m away from the actual paddle
+    setpoint_xyz = np.array([0.6, 0.0, 0.25])
+    feedback_xyz = np.array([-0.4, 0.0, 0.25])
+
+    def feedback_at(self, t):
+        return self.feedback_xyz
+
+
+def test_hit_reads_the_actual_paddle_at_the_true_crossing_time(rig):
+    # on the ball exactly at t*, 0.20 m off it 50 ms before and after: a hit
+    w = World(rig, gap_s=0.0)
+    b = w.add_track(_line_track(0, x=0.1, z=0.2))
+    t_star = b.crossing.t_s
+    w.attach_robot(_MovingRobot(t_star, 0.1, 0.2))
+    (s,) = w.due_scores(100.0)
+    assert s.crossing.t_s == pytest.approx(0.4, abs=1e-9)
+    assert s.paddle_xyz == pytest.approx([0.1, 0.0, 0.2], abs=1e-9)
+    assert s.hit and s.dx_m == pytest.approx(0.0, abs=1e-9)
+    # on the ball 50 ms before t* (and gone 0.20 m past it by t*): a miss
+    w = World(rig, gap_s=0.0)
+    b = w.add_track(_line_track(0, x=0.1, z=0.2))
+    w.attach_robot(_MovingRobot(b.crossing.t_s, 0.1 + 0.2, 0.2))
+    (s,) = w.due_scores(100.0)
+    assert not s.hit and s.dx_m == pytest.approx(0.2, abs=1e-9)

@@ -293,3 +293,41 @@ def test_coasting_look_alike_trace_does_not_swallow_a_ball_entering_far_from_it(
     f = res[-1].focus
     assert f is not None and f.id != look_alike_id and len(f.points) == 4
     assert res[-1].point is not None
+
+
+def test_the_seeds_sign_test_alone_refuses_a_too_flat_fall():
+    """min_vert_accel_g = 0 leaves only the seed's test: the image acceleration must beat
+    0.001 seed px per frame^2, i.e. 0.001 x lambda_p / 366 px here (the gravity test,
+    accel >= 0 at 0, passes all of these)."""
+    thr = 0.001 * SCALE  # 0.0024 px / frame^2
+    for a, focused in ((0.8 * thr, False), (0.0, False), (1.25 * thr, True)):
+        res = feed(tracer(min_vert_accel_g=0.0), [[falling(k, a=a)] for k in range(8)])
+        assert (res[-1].focus is not None) is focused, a
+        assert res[-1].traces[0].chi2 < 1e-6  # an exact parabola: only the sign test decides
+    # 1.5x the unscaled 0.001: below the threshold once scaled by lambda_p / 366
+    res = feed(tracer(min_vert_accel_g=0.0), [[falling(k, a=0.0015)] for k in range(8)])
+    assert all(r.focus is None for r in res)
+
+
+def _step_after_three(du: float, dv: float) -> Tracer:
+    tr = tracer()
+    feed(tr, [[falling(k)] for k in range(3)])
+    nxt = falling(3)
+    last = falling(2)
+    # the 4th set (du, dv) off the trace's last point: the other coordinate on course
+    col = last.col + du if du else nxt.col
+    row = last.row + dv if dv else nxt.row
+    tr.update(3 * DT, [Candidate(col, row, nxt.m00)])
+    return tr
+
+
+@pytest.mark.parametrize("axis", ["u", "v"])
+def test_step_gates_are_50_seed_px_scaled_from_both_sides(axis):
+    """|u_i - u_(i-1)| < 50 px and |v_i - v_(i-1)| < 50 px in seed pixels, scaled by
+    lambda_p / 366 (120 px here): a 45 px x s step continues the trace, 55 px x s breaks
+    it (both far beyond the prediction gate, so the step about the last point decides)."""
+    for seed_px, traces in ((45.0, 1), (55.0, 2)):
+        step = seed_px * SCALE
+        tr = _step_after_three(step if axis == "u" else 0.0, step if axis == "v" else 0.0)
+        assert len(tr.traces) == traces, (axis, seed_px)
+        assert len(tr.traces[0].points) == (4 if traces == 1 else 3)
