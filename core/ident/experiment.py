@@ -199,9 +199,11 @@ class WhiteNoiseExperiment:
         self.rig.advance(t)
         m = self.rig.measure(t)
         recording = self.k >= self.n_settle
+        gated = False
         if (m is not None and self._last_m is not None and self._n_gated < 5
                 and float(np.max(np.abs(np.asarray(m) - self._last_m))) > self.st.gate_m):
             m = None  # outlier (a distractor, a partly hidden ball): hold the last value
+            gated = True
             self._n_gated += 1
             if recording:
                 self.rec.outliers += 1
@@ -218,7 +220,7 @@ class WhiteNoiseExperiment:
                 # no information this period: no correction (holding the stale error
                 # would make the u = r + z integrator run away)
                 m = np.zeros(3)
-                if recording:
+                if recording and not gated:  # (an outlier is counted as one, above)
                     self.rec.dropouts += 1
                     if not self.rec.held or self.rec.held[-1] != len(self.rec):
                         self.rec.held.append(len(self.rec))

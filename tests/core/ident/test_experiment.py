@@ -311,3 +311,23 @@ def test_h_tot_is_one_minus_s_over_c_s_with_the_seeds_c_of_025(monkeypatch):
     true = q**-2 / (1.0 - q**-1)
     m = h_tot.band(0.5, 24.0)
     np.testing.assert_allclose(h_tot.h[m], true[m], rtol=0.05)
+
+
+def test_an_outlier_is_counted_as_an_outlier_not_also_as_a_dropout():
+    """A measurement the gate refuses is held like a dropout but counted once: the report's
+    dropout count was every outlier again."""
+
+    class OneOutlier(_DelayRig):
+        n = 0
+
+        def measure(self, t):
+            self.n += 1
+            m = super().measure(t)
+            return m + np.array([0.5, 0.0, 0.0]) if self.n == 80 else m
+
+    cfg = load_config()
+    st = ExperimentSettings(duration_s=2, settle_s=0.2, seed=1, axes=("x",),
+                            robot_clock=False, noise_sigma_m=0.002)
+    rec = WhiteNoiseExperiment(OneOutlier(), st, cfg).run()
+    assert rec.outliers == 1 and rec.dropouts == 0
+    assert len(rec.held) == 1
