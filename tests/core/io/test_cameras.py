@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 from pathlib import Path
 
@@ -184,16 +185,19 @@ def test_opencv_file_frames_paced_and_newest(rig: RigConfig, tmp_path: Path) -> 
     cam = OpenCVCamera(file_rig(rig, path, loop=True))
     with cam:
         assert cam.is_connected
-        seqs, t0 = [], time.monotonic()
+        seqs, caps, t0 = [], [], time.monotonic()
         while time.monotonic() - t0 < 0.5:
             f = cam.read()
             if f is not None:
                 assert f.image.shape == (480, 640, 3) and f.image.dtype == np.uint8
-                assert f.t_delivered_s - f.t_capture_s == pytest.approx(rig.camera.latency_s)
+                # capture = arrival - latency, or earlier (CaptureClock takes the jitter out)
+                assert f.t_delivered_s - f.t_capture_s >= rig.camera.latency_s - 1e-9
                 seqs.append(f.seq)
+                caps.append(f.t_capture_s)
             time.sleep(0.005)
     assert not cam.is_connected
     assert seqs == sorted(set(seqs))  # strictly newer each time
+    assert all(b > a for a, b in itertools.pairwise(caps))  # capture times increase
     # paced at the file's 50 fps (looping): ~25 frames in 0.5 s, not hundreds
     assert 10 <= seqs[-1] <= 40
 
@@ -205,7 +209,7 @@ def test_opencv_file_without_loop_drops_out(rig: RigConfig, tmp_path: Path) -> N
     cam.connect()
     try:
         got, t0 = 0, time.monotonic()
-        with pytest.raises(CameraDropoutError, match="no fresh frame"):
+        with pytest.raises(CameraDropoutError, match=r"no fresh frame.*end of file"):
             while time.monotonic() - t0 < 3.0:
                 if cam.read() is not None:
                     got += 1
@@ -304,6 +308,7 @@ def test_opencv_stream_that_fails_is_reopened(rig: RigConfig, tmp_path: Path) ->
     write_video(path, 3)
     rig.camera.source = StreamSource(type="stream", url=str(path))
     cam = OpenCVCamera(rig)
+    cam.SETTLE_S = 0.0  # the 3 frames of each reopen come at once: none would be left
     with cam:
         t0, seqs = time.monotonic(), []
         while time.monotonic() - t0 < 2.0 and cam.stats.reconnects < 2:
@@ -312,5 +317,5 @@ def test_opencv_stream_that_fails_is_reopened(rig: RigConfig, tmp_path: Path) ->
                 seqs.append(f.seq)
             time.sleep(0.005)
         assert cam.stats.reconnects >= 2
-        assert "reconnecting" in (cam.stats.last_error or "")
+        assert "read failed; reconnecting" in (cam.stats.loss_reason or "")
     assert len(seqs) >= 2 and seqs == sorted(set(seqs))
