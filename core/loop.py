@@ -321,7 +321,10 @@ class ControlLoop:
                   faults: list[str]):
         pc = self._pc
         t0 = pc()
-        t_deliv = frame.t_delivered_s if frame.t_delivered_s is not None else now_s
+        # the delivery the camera path's delay is measured from: capture + camera latency
+        # (a real camera's capture time is de-jittered, core.io.cameras.CaptureClock, its
+        # raw arrival is not; on the simulator the two are the same)
+        t_deliv = float(frame.t_capture_s) + self.cfg.camera.latency_s
         lens = None
         try:
             debug, self._overlay_wanted = self._overlay_wanted, False

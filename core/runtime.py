@@ -399,6 +399,10 @@ class RigRuntime:
                 self._fault(f"can: heartbeat: {err}")
         fresh = self._feedback_fresh(now)
         frames = self._frames_due(now)
+        take = getattr(self.camera, "take_notices", None)
+        if callable(take):  # recovered, rate off camera.rate_hz, a backend error
+            for msg in take():
+                self._fault(f"camera: {msg}")
         for frame in frames:
             out.append(self._process(frame, now, send=fresh))
         self._hold_setpoint(now)

@@ -260,9 +260,10 @@ def test_a_border_cut_focus_is_measured_by_its_visible_share_and_the_circle_scal
     assert seen and all(m.quality == pytest.approx(0.25) and m.sigma_scale == 3.3
                         for m in seen)
     # the vision is told where the lens was at each capture once the robot's reports
-    # cover it (capture = delivery - camera_robot_delay_s)
+    # cover it (the robot's time of it = capture + camera latency - camera_robot_delay_s)
     lens = np.add(rig.workspace.park_xyz_m, rig.calibration.lens_offset_m)
-    covered = [t - rig.predictor.camera_robot_delay_s >= 1.0 for t in
+    lag = rig.camera.latency_s - rig.predictor.camera_robot_delay_s
+    covered = [t + lag >= 1.0 for t in
                (1.0 + k * rig.camera.frame_period_s for k in range(12))]
     assert any(covered) and not all(covered)
     for got, ok in zip(vision.lenses, covered, strict=True):

@@ -379,3 +379,16 @@ def test_a_start_that_fails_at_the_camera_closes_the_bus(rig, monkeypatch):
         rt.start()
     assert rt.link is not None and not rt.link.is_connected
     assert not rt._started
+
+
+def test_the_cameras_notices_reach_the_status_faults(rig):
+    """The camera's one-off messages (frames flow again after a dropout, a delivered rate
+    off camera.rate_hz, a backend error) are status faults."""
+    rt = RigRuntime(rig, realtime=False, seed=0)
+    with rt:
+        rt.advance(0.5)
+        rt.camera.inject_dropout(0.5, 0.5 + rig.camera.max_frame_age_s + 0.3)
+        rt.advance(2.0)
+        faults = list(rt._faults)
+    assert any(f.startswith("camera:") and "no fresh frame" in f for f in faults), faults
+    assert any(f.startswith("camera:") and "recovered" in f for f in faults), faults
