@@ -79,20 +79,19 @@ class _Stats:
     def __init__(self, n: int = 500) -> None:
         self.n = n
         self._d: dict[str, deque[float]] = {}
-        self.worst: dict[str, float] = {}
 
     def add(self, timings: dict[str, float]) -> None:
         for k, v in timings.items():
             self._d.setdefault(k, deque(maxlen=self.n)).append(float(v))
-            self.worst[k] = max(self.worst.get(k, 0.0), float(v))
 
     def snapshot(self) -> dict[str, StageStats]:
+        """The worst is the window's too (an all-time maximum stuck after one hiccup for
+        the rest of a booth day)."""
         out = {}
         for k, d in self._d.items():
             a = np.fromiter(d, dtype=np.float64)
             out[k] = StageStats(last_ms=float(a[-1]), mean_ms=float(a.mean()),
-                                p95_ms=float(np.percentile(a, 95)),
-                                worst_ms=float(self.worst.get(k, a.max())))
+                                p95_ms=float(np.percentile(a, 95)), worst_ms=float(a.max()))
         return out
 
 
@@ -690,6 +689,8 @@ class RigRuntime:
                 self.world.prune(self.clock.now() - 5.0)
                 if len(self.sent_hits) > 100:
                     del self.sent_hits[:50]
+            if len(self.hit_events) > 200:  # a booth day: ~2 MB an hour otherwise
+                del self.hit_events[:100]
 
     # ---------------------------------------------------------------------- status
     def status(self) -> LoopStatus:

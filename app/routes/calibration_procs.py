@@ -200,8 +200,13 @@ class _IdentJob:
         from core.ident.report import analyse_axis, build_report, summary_text
 
         try:
-            while self.exp.step():
-                pass
+            try:
+                while self.exp.step():
+                    pass
+            finally:
+                # the simulated rig (renderer, room, robot model: ~85 MB) is done with; the
+                # web process kept the last one for good
+                self.exp.rig = None
             rec = self.exp.rec
             if len(rec) < 1024:
                 raise ValueError(f"only {len(rec)} samples recorded (stopped too early); "

@@ -37,7 +37,7 @@ import heapq
 import itertools
 import math
 import threading
-from collections import Counter
+from collections import Counter, deque
 
 import can
 import numpy as np
@@ -110,7 +110,7 @@ class SimRobotNode:
         self.frames_received = 0
         self.frames_sent = 0
         self.overruns = 0
-        self.fault_log: list[tuple[float, FaultCode]] = []
+        self.fault_log: deque[tuple[float, FaultCode]] = deque(maxlen=1000)  # the newest
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._lock = threading.RLock()

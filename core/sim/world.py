@@ -269,3 +269,5 @@ class World:
             keep = [b for b in self.balls if b.t_end_s >= before_s]
             self._cursor = 0
             self.balls = keep
+            ids = {b.ball_id for b in keep}
+            self._scored &= ids  # (ids only grow: a forgotten ball never comes back)

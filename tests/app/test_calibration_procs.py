@@ -114,6 +114,8 @@ def test_identification_runs_in_the_background_and_serves_bode_data(client):
     # the delay procedure takes the identified camera-vs-robot delay
     d = client.post("/api/procedures/delay", json={}, headers=H).json()
     assert d["accepted"] and 0.12 < d["value"] < 0.17
+    # the simulated rig is let go once the run is over (~85 MB each run kept for good)
+    assert client.app_state.identify_job.exp.rig is None
 
 
 def test_delay_without_identification_refused(client):

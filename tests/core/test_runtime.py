@@ -392,3 +392,15 @@ def test_the_cameras_notices_reach_the_status_faults(rig):
         faults = list(rt._faults)
     assert any(f.startswith("camera:") and "no fresh frame" in f for f in faults), faults
     assert any(f.startswith("camera:") and "recovered" in f for f in faults), faults
+
+
+def test_the_stage_worst_is_the_windows_not_all_time():
+    """One hiccup (a 1 s stall) must not be the 'worst' for the rest of the day."""
+    from core.runtime import _Stats
+
+    st = _Stats(n=50)
+    st.add({"total": 1000.0})
+    assert st.snapshot()["total"].worst_ms == 1000.0
+    for _ in range(50):
+        st.add({"total": 2.0})
+    assert st.snapshot()["total"].worst_ms == 2.0

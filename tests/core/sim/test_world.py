@@ -67,6 +67,17 @@ def test_scoring_hit_miss_unreachable(rig):
     assert w.due_scores(200.0) == []  # each ball once
 
 
+def test_pruning_forgets_the_scored_balls_too(rig):
+    """A booth day: the set of scored ball ids is pruned with the balls (it only grew)."""
+    w = World(rig, robot=_FakeRobot([0.1, 0.0, 0.25]), gap_s=0.0)
+    for i in range(30):
+        w.add_track(_line_track(i, x=0.1, z=0.2))
+    assert len(w.due_scores(1e4)) == 30 and len(w._scored) == 30
+    w.prune(1e4)
+    assert w.balls == [] and len(w._scored) == 0
+    assert w.due_scores(2e4) == []
+
+
 def test_a_crossing_older_than_the_robots_history_is_not_scored(rig):
     """A process paused past a crossing (SIGSTOP, a debugger) used to take the loop down
     with the robot model's "older than the kept history" error."""
