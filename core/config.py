@@ -74,8 +74,13 @@ class SimSource(_Model):
 
 
 class OpenCVSource(_Model):
+    """A V4L2/USB camera: ``device`` an index (0 = /dev/video0) or a device path (a stable
+    one: /dev/v4l/by-id/...); ``fourcc`` the pixel format to ask for (UVC cameras often
+    need "MJPG" for more than 30 fps at 640x480), None = the driver's default."""
+
     type: Literal["opencv"]
-    device: Annotated[int, Field(ge=0)] = 0
+    device: Annotated[int, Field(ge=0)] | Annotated[str, Field(pattern=r"^/dev/\S+$")] = 0
+    fourcc: Annotated[str, Field(pattern=r"^[ -~]{4}$")] | None = None
 
 
 class FileSource(_Model):

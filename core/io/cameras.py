@@ -658,6 +658,8 @@ class OpenCVCamera(Camera):
             return None
         if isinstance(s, OpenCVSource):
             cam = self.cfg.camera
+            if s.fourcc is not None:  # before the size: the format decides what sizes exist
+                cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*s.fourcc))
             cap.set(cv2.CAP_PROP_FRAME_WIDTH, cam.width_px)
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, cam.height_px)
             cap.set(cv2.CAP_PROP_FPS, cam.rate_hz)

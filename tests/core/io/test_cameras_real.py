@@ -626,3 +626,21 @@ def test_grey_and_bgra_frames_are_converted(rig, tmp_path, fake_cv2, kind, fmt) 
     v = int(f.image[5, 5, 0])
     want = (v, v, v) if fmt != "bgra" else (v, v // 2, v // 3)
     assert tuple(int(x) for x in f.image[5, 5]) == want
+
+
+def test_a_device_path_and_a_pixel_format(rig, tmp_path, fake_cv2) -> None:
+    """``device`` may be a stable path (/dev/v4l/by-id/...), ``fourcc`` the pixel format
+    asked for before the size (UVC: MJPG for more than 30 fps); anything else is refused."""
+    from pydantic import ValidationError
+
+    path = "/dev/v4l/by-id/usb-cam-video-index0"
+    rig.camera.source = OpenCVSource(type="opencv", device=path, fourcc="MJPG")
+    with OpenCVCamera(rig):
+        pass
+    assert fake_cv2.opens[0][0] == path
+    props = [p for p, _ in fake_cv2.sets]
+    assert props.index(cv2.CAP_PROP_FOURCC) < props.index(cv2.CAP_PROP_FRAME_WIDTH)
+    assert (cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*"MJPG")) in fake_cv2.sets
+    for bad in ({"device": "video0"}, {"device": -1}, {"fourcc": "MJPEG"}):
+        with pytest.raises(ValidationError):
+            OpenCVSource(type="opencv", **bad)
