@@ -98,7 +98,8 @@ class LoopStatus(_Rec):
     fps: float = 0.0
     frames: int = 0
     overruns: int = 0
-    e2e_latency_ms: float | None = None  # capture -> setpoint on the bus
+    e2e_latency_ms: float | None = None  # capture -> setpoint on the bus (the capture time
+    # is arrival - camera.latency_s for a real camera: the configured latency, not measured)
     stages: dict[str, StageStats] = Field(default_factory=dict)
     camera_state: str = "unknown"  # ok | dropout | disconnected
     can_state: str = "unknown"  # ok | fault | disconnected

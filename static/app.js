@@ -189,7 +189,7 @@ function onStatus(s) {
     ? "–" : `${(100 * h.hit_rate_window).toFixed(0)} %`;
   $("calib-version").textContent = s.calibration_version ?? `unreadable: ${s.calibration_error}`;
   const rows = [["fps", fmt(loop.fps, 1)], ["overruns (late loop ticks)", loop.overruns ?? "–"],
-    ["e2e latency ms", fmt(loop.e2e_latency_ms, 1)], ["camera", loop.camera_state ?? "–"],
+    ["e2e latency ms (camera.latency_s + ours)", fmt(loop.e2e_latency_ms, 1)], ["camera", loop.camera_state ?? "–"],
     ["CAN", loop.can_state ?? "–"], ["robot", loop.robot_status ?? "–"],
     ["dropped telemetry", s.channel ? s.channel.loop_dropped : "–"]];
   for (const [name, st] of Object.entries(loop.stages || {})) {
