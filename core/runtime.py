@@ -246,7 +246,11 @@ class RigRuntime:
         if self.cfg.camera.source.type != "sim":
             return open_camera(self.cfg, self.world)
         if self.world is None:
-            raise ValueError("the simulated camera needs a world to render")
+            raise ValueError(
+                "camera.source = sim renders the simulated rig, and there is none with "
+                f"can.interface = {self.cfg.can.interface!r} (a real robot): give "
+                "[camera.source] a real camera (opencv, file or stream)"
+                if not self.sim_robot else "the simulated camera needs a world to render")
         cam = SimCamera(self.cfg, self.world, seed=self.seed)
         if self.renderer is not None:
             # the evaluation reuses one renderer per process (its ray tables and noise tiles

@@ -404,3 +404,10 @@ def test_the_stage_worst_is_the_windows_not_all_time():
     for _ in range(50):
         st.add({"total": 2.0})
     assert st.snapshot()["total"].worst_ms == 2.0
+
+
+def test_the_simulated_camera_with_a_real_robot_is_a_clear_refusal(rig):
+    cfg = rig.model_copy(deep=True)
+    cfg.can.interface = "socketcan"
+    with pytest.raises(ValueError, match=r"can.interface = 'socketcan' \(a real robot\)"):
+        RigRuntime(cfg, realtime=False)._open_camera()
