@@ -144,6 +144,7 @@ class RigRuntime:
         self.holds = 0                       # setpoints re-sent by _hold_setpoint
         self._faults: deque[str] = deque(maxlen=20)
         self._fault_seen: dict[str, float] = {}  # message -> when last appended
+        self._fault_lock = threading.Lock()
         self._state: RobotState | None = None
         self._e2e_ms: float | None = None
         self._balls = 0
@@ -429,14 +430,15 @@ class RigRuntime:
         period: a lasting cause (a bus-off fails every send, park, hold and heartbeat) would
         otherwise push every other message out of the 20 kept."""
         now = self.clock.now()
-        last = self._fault_seen.get(msg)
-        if last is not None and now - last < self.status_period_s:
-            return
-        if len(self._fault_seen) > 200:
-            self._fault_seen = {m: t for m, t in self._fault_seen.items()
-                                if now - t < self.status_period_s}
-        self._fault_seen[msg] = now
-        self._faults.append(msg)
+        with self._fault_lock:  # (the launcher's feeder thread reports here too)
+            last = self._fault_seen.get(msg)
+            if last is not None and now - last < self.status_period_s:
+                return
+            if len(self._fault_seen) > 200:
+                self._fault_seen = {m: t for m, t in self._fault_seen.items()
+                                    if now - t < self.status_period_s}
+            self._fault_seen[msg] = now
+            self._faults.append(msg)
 
     def _auto_reset(self, now: float) -> None:
         """A robot watchdog fault (HEARTBEAT_LOSS / STALE_SETPOINT: our heartbeats or
