@@ -328,6 +328,19 @@ class TracerConfig(_Model):
     # their own. split_contrast 0 = off.
     split_contrast: Annotated[float, Field(ge=0, le=0.5)] = 0.06
     split_flat_fraction: Annotated[float, Field(gt=0, le=1)] = 0.75
+    # association and bounce gates (core.vision.tracer; beyond the seed, whose bounce
+    # "needs its own criteria"): a set continues a trace when its area is within
+    # area_ratio_min..max of the last point's per image (an approaching ball at 13 m/s
+    # grows ~2x per image at 0.6 m), and within pred_gate x the step gates of the trace's
+    # prediction (step_from_prediction); a point bounce_sigma sigma ABOVE the falling
+    # parabola's prediction, its size within bounce_area_ratio_min..max of the last,
+    # starts a new segment (the bounce)
+    area_ratio_min: Annotated[float, Field(gt=0, le=1)] = 0.5
+    area_ratio_max: Annotated[float, Field(ge=1, le=10)] = 2.5
+    pred_gate: Annotated[float, Field(gt=0, le=2)] = 0.5
+    bounce_sigma: Annotated[float, Field(gt=0, le=20)] = 4.0
+    bounce_area_ratio_min: Annotated[float, Field(gt=0, le=1)] = 0.6
+    bounce_area_ratio_max: Annotated[float, Field(ge=1, le=10)] = 1.8
 
 
 class VisionConfig(_Model):

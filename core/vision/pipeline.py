@@ -51,7 +51,7 @@ from core.vision.features import (
     visible_outline_circle,
 )
 from core.vision.split import shading_split
-from core.vision.tracer import MIN_AREA_RATIO, Candidate, Trace, Tracer, TracerResult
+from core.vision.tracer import Candidate, Trace, Tracer, TracerResult
 
 
 @dataclass
@@ -290,9 +290,9 @@ class VisionPipeline:
 
     def _is_focus_alone(self, focus: Trace, blob: Blob) -> bool:
         """True when a set within the focus trace's step gates is too small to be the focus
-        ball merged with a flat patch: the ball keeps >= MIN_AREA_RATIO of its last size
+        ball merged with a flat patch: the ball keeps >= area_ratio_min of its last size
         b (else the tracer would not take it), the patch >= f of the set, so such a set
-        has m00 >= MIN_AREA_RATIO b / (1 - f). (Saves the test on the focus ball itself.)"""
+        has m00 >= area_ratio_min b / (1 - f). (Saves the test on the focus ball itself.)"""
         tc, last = self.tracer.tcfg, focus.last
         if focus.missed > 0:
             return False
@@ -300,7 +300,7 @@ class VisionPipeline:
         col, row = self._to_image(last.col, last.row, last.m00)
         return (abs(blob.col_c - col) < tc.max_step_u_seed_px * s
                 and abs(blob.row_c - row) < tc.max_step_v_seed_px * s
-                and blob.m00 < MIN_AREA_RATIO * last.m00 / (1 - tc.split_flat_fraction))
+                and blob.m00 < tc.area_ratio_min * last.m00 / (1 - tc.split_flat_fraction))
 
     def _split_candidates(self, img: np.ndarray, labels: np.ndarray, stat: np.ndarray,
                           lab: int, origin: tuple[int, int], floor: tuple[float, float],

@@ -11,9 +11,9 @@ Criteria (TracerConfig; seed pixels scaled by s = lambda_p / 366 at run time):
 
 * steps:   |u_i - u_{i-1}| < max_step_u_seed_px s,  |v_i - v_{i-1}| < max_step_v_seed_px s
            (times the number of images since the trace was last seen), and (beyond the
-           seed) the area within MIN_AREA_RATIO..MAX_AREA_RATIO of the last one; beyond the
+           seed) the area within area_ratio_min..max of the last one; beyond the
            seed, with ``step_from_prediction`` a trace with a course (>= 2 points) also
-           takes a point within PRED_GATE x those gates of its prediction (a near ball falling at
+           takes a point within pred_gate x those gates of its prediction (a near ball falling at
            4-5 m/s steps ~130 px per image at 0.6 m on the 879 px, 50 Hz camera, more than
            the seed's 50 px x s = 120 px), and a coasting trace (>= 2 points) is continued
            only within one image's gates of its prediction (the gap-wide gates about its
@@ -50,7 +50,7 @@ Criteria (TracerConfig; seed pixels scaled by s = lambda_p / 366 at run time):
            one: uncompensated, a rising far ball's image acceleration is cut by
            ~2 dZ/dt |dY/dt| / (g Y) and fails the gravity test at 4 points;
 * bounce:  at the table the vertical velocity flips, the parabola breaks. A new point that
-           lies more than ``BOUNCE_SIGMA`` sigma ABOVE the segment's prediction (smaller
+           lies more than ``bounce_sigma`` sigma ABOVE the segment's prediction (smaller
            row), on its horizontal course and of the same size, starts a new quadratic
            segment of the same trace; while that segment is
            shorter than min_trace_length the trace keeps a focus it had (bounce hold),
@@ -78,19 +78,9 @@ from dataclasses import dataclass, field
 from core.config import SEED_IMAGE_DISTANCE_PX, TracerConfig, VisionConfig
 from core.frames import GRAVITY_MPS2
 
-#: a new point this many sigma above the segment's prediction starts a new segment (bounce)
-BOUNCE_SIGMA = 4.0
-#: ... and only when the new point keeps the size within these factors of the last one
-BOUNCE_AREA_RATIO = (0.6, 1.8)
-#: association size gate per image: a ball's area changes by less than these factors
-#: between images (an approaching ball at 13 m/s grows ~2x per image at 0.6 m)
-MIN_AREA_RATIO, MAX_AREA_RATIO = 0.5, 2.5
 #: relative distance noise of a blob, sigma_Y / Y ~ Y_NOISE / sqrt(m00) (pixel counting
 #: on blurred, noisy edges); the floor of the approach speed's standard error
 Y_NOISE = 0.5
-#: a set beyond the step gates about a trace's last point continues it when within this
-#: fraction of the gates of its prediction (TracerConfig.step_from_prediction)
-PRED_GATE = 0.5
 #: at most this many traces are kept (the oldest-missed are dropped first)
 MAX_TRACES = 24
 
@@ -265,10 +255,10 @@ class Tracer:
             gap = tr.missed + 1
             g1u, g1v = tc.max_step_u_seed_px * s, tc.max_step_v_seed_px * s
             gu, gv = g1u * gap, g1v * gap
-            lo, hi = MIN_AREA_RATIO**gap, MAX_AREA_RATIO**gap
+            lo, hi = tc.area_ratio_min**gap, tc.area_ratio_max**gap
             last = tr.last
             # a trace with a course (>= 2 points in its segment) is also continued within
-            # PRED_GATE x one image's gates of its prediction (step_from_prediction): a near
+            # pred_gate x one image's gates of its prediction (step_from_prediction): a near
             # ball's fall outgrows the gates about its last point. A coasting one is continued only
             # there (the gap-wide gates about its last point let a dead look-alike's trace
             # swallow a ball entering the image far from it)
@@ -289,8 +279,8 @@ class Tracer:
                 if coasting:
                     if not (near_last and du < g1u and dv < g1v):
                         continue
-                elif not (near_last or (by_pred and du < PRED_GATE * g1u
-                                        and dv < PRED_GATE * g1v)):
+                elif not (near_last or (by_pred and du < tc.pred_gate * g1u
+                                        and dv < tc.pred_gate * g1v)):
                     continue
                 pairs.append((math.hypot(c.col - pred[0], c.row - pred[1]), ti, ci))
         pairs.sort(key=lambda x: x[0])
@@ -340,9 +330,11 @@ class Tracer:
             last = tr.last
             # bounce: the ball is above where the falling parabola puts it, while it keeps
             # its horizontal course and its size (a look-alike elsewhere does not)
-            if (c.row < pr - BOUNCE_SIGMA * sig
-                    and abs(c.col - pc) < BOUNCE_SIGMA * sig + 0.25 * abs(pc - last.col) + 2
-                    and BOUNCE_AREA_RATIO[0] < c.m00 / last.m00 < BOUNCE_AREA_RATIO[1]):
+            tc = self.tcfg
+            if (c.row < pr - tc.bounce_sigma * sig
+                    and abs(c.col - pc) < tc.bounce_sigma * sig + 0.25 * abs(pc - last.col) + 2
+                    and tc.bounce_area_ratio_min < c.m00 / last.m00
+                    < tc.bounce_area_ratio_max):
                 tr.seg_start = len(tr.points)
                 tr.bounces += 1
         tr.points.append(TracePoint(t_s, c.col, c.row, c.m00, c.ref, c.full))
