@@ -85,6 +85,9 @@ class ExperimentSettings:
     duration_s: float = 240.0
     rate_hz: float = 50.0
     p_gain: float = 0.25
+    # the seed's noise is "amplitude 100" in its controller units, which it never relates to
+    # metres; 2 cm (1 sigma) on the setpoint increment keeps the ball in view at 1 m and the
+    # coherence above 0.9 over the band (tests/core/ident/test_experiment.py)
     noise_sigma_m: float = 0.02
     axes: tuple[str, ...] = ("x", "z")
     seed: int = 0

@@ -9,6 +9,8 @@ every accepted measurement weighted equally. A bounce found by the seed's detect
 exist the pre-bounce parabola, continued through its analytic bounce, stands in.
 
 Continuous predictor: t_impact solves Y = 0 (t = -b_y / a_y, a_y < 0), X_impact = X(t_impact).
+SPEC 4 has t_impact after 2 measurements and Z after 3; the robot's setpoint needs X and Z
+together, so the first impact is given at ``predictor.min_measurements`` (3) accepted ones.
 If Z(t_impact) < Z_table a bounce is predicted: t_b solves Z(t_b) = Z_table, the rebound is
 fully elastic (seed: Z'_post = -Z'_pre) and the new parabola is evaluated again, repeated
 until Z_impact >= Z_table.
