@@ -224,7 +224,8 @@ class CommandGate(threading.Event):
 
 def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: str | None,
          preview_wanted, runtime_path: str = DEFAULT_RUNTIME, preview_hz: float = 15.0,
-         seed: int = 0, start_estopped: bool = False, raise_priority: int = 10) -> int:
+         seed: int = 0, start_estopped: bool = False, raise_priority: int = 10,
+         raw_wanted=None) -> int:
     """Process entry. Returns when told to shut down (the runtime's ``stop()`` parks)."""
     # Ctrl-C in a terminal reaches the whole process group: the supervisor decides.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -259,9 +260,19 @@ def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: s
             outbox.post(getattr(rec, "kind", "telemetry"), rec)
 
         def on_preview(img) -> None:
-            # only while somebody watches (the supervisor stamps the last request)
-            if ring is not None and time.monotonic() - preview_wanted.value < 3.0:
-                ring.write(img, time.monotonic())
+            # only while somebody watches (the supervisor stamps the last request); for a
+            # second after a snapshot request the camera's own image, without overlays
+            if ring is None:
+                return
+            now = time.monotonic()
+            raw_fn = getattr(runtime, "raw_frame", None)
+            if raw_wanted is not None and now - raw_wanted.value < 1.0 and callable(raw_fn):
+                raw = raw_fn()
+                if raw is not None:
+                    ring.write(raw, now, raw=True)
+                    return
+            if now - preview_wanted.value < 3.0:
+                ring.write(img, now)
 
         runtime.run(gate, on_record, on_preview, preview_period_s=1.0 / preview_hz)
         return 0

@@ -81,8 +81,10 @@ class FrameRing:
                           offset=off)
 
     # ------------------------------------------------------------------ writer (loop side)
-    def write(self, image: np.ndarray, t_s: float = 0.0) -> int:
-        """Copy one BGR frame in (downscaled if larger than the ring); returns its seq."""
+    def write(self, image: np.ndarray, t_s: float = 0.0, raw: bool = False) -> int:
+        """Copy one BGR frame in (downscaled if larger than the ring); returns its seq.
+        ``raw``: the camera's image as it came, without the vision overlays (a snapshot for
+        calibration, ``read_raw``)."""
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"preview frame must be HxWx3 uint8, got {image.shape} {image.dtype}")
         h, w = image.shape[:2]
@@ -95,7 +97,7 @@ class FrameRing:
         sh = self._slot_hdr(i)
         sh["seq"] = WRITING
         self._slot_pixels(i)[: h * w * 3] = np.ascontiguousarray(image).reshape(-1)
-        sh["h"], sh["w"], sh["t_s"] = h, w, t_s
+        sh["h"], sh["w"], sh["t_s"], sh["pad"] = h, w, t_s, int(raw)
         sh["seq"] = seq
         self._hdr["newest"] = seq
         return seq
@@ -106,6 +108,20 @@ class FrameRing:
 
     def read_latest(self, retries: int = 5) -> tuple[int, float, np.ndarray] | None:
         """(seq, t_s, copy of the newest frame), or None if nothing was written yet."""
+        got = self._read_newest(retries)
+        return None if got is None else got[:3]
+
+    def read_raw(self, not_before_s: float, retries: int = 5
+                 ) -> tuple[int, float, np.ndarray] | None:
+        """The newest frame when it is a raw one (``write(raw=True)``) written at or after
+        ``not_before_s``, else None."""
+        got = self._read_newest(retries)
+        if got is None or not got[3] or got[1] < not_before_s:
+            return None
+        return got[:3]
+
+    def _read_newest(self, retries: int) -> tuple[int, float, np.ndarray, bool] | None:
+        """(seq, t_s, copy, raw) of the newest slot, torn copies retried (seqlock)."""
         for _ in range(retries):
             seq = self.newest_seq()
             if seq < 0:
@@ -115,9 +131,10 @@ class FrameRing:
             if int(sh["seq"][0]) != seq:
                 continue  # overwritten meanwhile; take the newer one
             h, w, t_s = int(sh["h"][0]), int(sh["w"][0]), float(sh["t_s"][0])
+            raw = bool(sh["pad"][0])
             img = self._slot_pixels(i)[: h * w * 3].copy().reshape(h, w, 3)
             if int(sh["seq"][0]) == seq:
-                return seq, t_s, img
+                return seq, t_s, img, raw
         return None
 
     def close(self) -> None:

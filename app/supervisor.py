@@ -36,6 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, TypeAdapter
 
 from app.loop_process import DEFAULT_RUNTIME
@@ -157,6 +158,7 @@ class Supervisor:
         self._stopping = threading.Event()
         self.ring = FrameRing.create(cfg.camera.height_px, cfg.camera.width_px, n_slots=3)
         self.preview_wanted = self._ctx.Value("d", 0.0, lock=False)
+        self.raw_wanted = self._ctx.Value("d", -1e9, lock=False)  # snapshot requests
         self.state = "stopped"  # starting | running | restarting | stopped | failed
         self.restarts = 0
         self.next_backoff_s = BACKOFF_START_S
@@ -210,7 +212,7 @@ class Supervisor:
                   self.preview_wanted),
             kwargs={"runtime_path": self.runtime_path, "preview_hz": self.preview_hz,
                     "seed": self.seed, "start_estopped": self.estop_latched,
-                    "raise_priority": self.raise_priority})
+                    "raise_priority": self.raise_priority, "raw_wanted": self.raw_wanted})
         proc.start()
         cmd_parent.close()
         out_child.close()
@@ -500,6 +502,20 @@ class Supervisor:
     # ----------------------------------------------------------------- status
     def want_preview(self) -> None:
         self.preview_wanted.value = time.monotonic()
+
+    def snapshot(self, timeout_s: float = 2.0) -> np.ndarray | None:
+        """The camera's newest image as it came (BGR, no vision overlays), taken after this
+        call; None when the loop delivers none within ``timeout_s`` (no camera frames)."""
+        t0 = time.monotonic()
+        self.raw_wanted.value = t0
+        self.preview_wanted.value = t0
+        end = t0 + timeout_s
+        while time.monotonic() < end:
+            got = self.ring.read_raw(t0)
+            if got is not None:
+                return got[2]
+            time.sleep(0.01)
+        return None
 
     def status(self) -> dict[str, Any]:
         proc = self._proc

@@ -735,6 +735,12 @@ class RigRuntime:
                           faults=list(self._faults)[-5:], balls=self._balls, hits=self._hits,
                           rss_mb=rss_mb())
 
+    def raw_frame(self) -> np.ndarray | None:
+        """The newest camera image as it came (BGR, no overlays), or None before the first:
+        what a calibration captures on a real rig."""
+        f = self._last_frame
+        return None if f is None else f.image
+
     def preview(self) -> np.ndarray | None:
         """The newest frame with the vision overlays (BGR), or None before the first."""
         f = self._last_frame

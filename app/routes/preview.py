@@ -1,12 +1,13 @@
 """Live preview with the vision overlays: GET /api/preview.mjpg (multipart MJPEG stream) and
-GET /api/preview.jpg (one frame)."""
+GET /api/preview.jpg (one frame); GET /api/frame.png the camera's own image, lossless and
+without overlays, for calibrating a real rig (``pongbot calibrate ... --image``)."""
 
 from __future__ import annotations
 
 import asyncio
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import Response, StreamingResponse
 
 from app.preview import mjpeg_part, placeholder_jpeg
@@ -53,3 +54,25 @@ async def stream(request: Request, _sup: SupervisorDep,
 
     return StreamingResponse(frames(), media_type="multipart/x-mixed-replace; boundary=frame",
                              headers={"Cache-Control": "no-store"})
+
+
+@router.get("/frame.png", response_class=Response,
+            responses={200: {"content": {"image/png": {}}},
+                       503: {"description": "the loop delivers no camera frame"}})
+async def camera_frame(request: Request, sup: SupervisorDep) -> Response:
+    """The camera's newest image as it came (PNG, full size, no vision overlays), captured
+    after the request: what the calibration procedures take on a rig with real hardware.
+    (For about a second the preview shows it too, without its overlays.)"""
+    import cv2
+
+    img = await asyncio.to_thread(sup.snapshot)
+    if img is None:
+        loop = (sup.latest_status.camera_state if sup.latest_status is not None
+                else "unknown")
+        raise HTTPException(503, detail=f"no camera frame within 2 s (loop {sup.state}, "
+                                        f"camera {loop})")
+    ok, png = cv2.imencode(".png", img)
+    if not ok:
+        raise HTTPException(500, detail="the frame could not be encoded as PNG")
+    return Response(png.tobytes(), media_type="image/png",
+                    headers={"Cache-Control": "no-store"})

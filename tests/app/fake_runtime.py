@@ -104,6 +104,9 @@ class FakeRuntime:
         img[:, :, 1] = (self.seq * 5) % 255
         return img
 
+    def raw_frame(self):
+        return self.frame
+
     def run(self, stop, on_record, on_preview=None, preview_period_s: float = 0.1) -> None:
         """Like the real runtime: absolute deadlines, ``stop.is_set()``/``stop.wait()``."""
         period = self.cfg.camera.frame_period_s

@@ -405,6 +405,20 @@ def test_preview_snapshot_and_mjpeg(client):
     assert data.count(b"--frame\r\n") == 2 and data.count(b"\xff\xd8") >= 2
 
 
+def test_the_camera_frame_is_the_cameras_image_lossless_and_without_overlays(client):
+    """GET /api/frame.png: what a real rig's calibration captures (the fake runtime's raw
+    frame is all zeros; its preview paints the green channel)."""
+    import cv2
+    import numpy as np
+
+    r = client.get("/api/frame.png")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+    cfg = client.app.state.supervisor.config
+    assert img.shape == (cfg.camera.height_px, cfg.camera.width_px, 3)
+    assert int(img.max()) == 0  # no overlay, no preview paint: the frame as it came
+
+
 def test_operator_page_is_served(client):
     r = client.get("/")
     assert r.status_code == 200 and "E-STOP" in r.text

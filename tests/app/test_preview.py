@@ -31,6 +31,18 @@ def test_newest_frame_wins(ring):
     assert got[0] == seq == 9 and got[1] == 9.0 and int(got[2][0, 0, 0]) == 9
 
 
+def test_a_raw_frame_is_read_only_as_the_newest_and_not_before_its_time(ring):
+    ring.write(frame(1), t_s=1.0)
+    assert ring.read_raw(0.0) is None  # an overlaid preview frame is not a snapshot
+    ring.write(frame(2), t_s=2.0, raw=True)
+    got = ring.read_raw(1.5)
+    assert got is not None and got[1] == 2.0 and int(got[2][0, 0, 0]) == 2
+    assert ring.read_raw(2.5) is None  # older than the request
+    ring.write(frame(3), t_s=3.0)
+    assert ring.read_raw(1.5) is None  # no longer the newest
+    assert int(ring.read_latest()[2][0, 0, 0]) == 3
+
+
 def test_attach_by_name_sees_the_writers_frames(ring):
     other = FrameRing.attach(ring.name)
     try:
