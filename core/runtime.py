@@ -691,12 +691,18 @@ class RigRuntime:
                 self._overruns += 1
                 if delay < -10 * period:  # far behind (debugger, suspend): resynchronise
                     due = time.monotonic()
-            if self.world is not None and len(self.world.balls) > 12:
-                self.world.prune(self.clock.now() - 5.0)
-                if len(self.sent_hits) > 100:
-                    del self.sent_hits[:50]
-            if len(self.hit_events) > 200:  # a booth day: ~2 MB an hour otherwise
-                del self.hit_events[:100]
+            self._trim_history()
+
+    def _trim_history(self) -> None:
+        """Real time, a booth day: forget balls that ended 5 s ago (the world's and the
+        sent hits) and old hit events (~2 MB an hour otherwise); simulated time keeps all
+        (the evaluation scores from them)."""
+        if self.world is not None and len(self.world.balls) > 12:
+            self.world.prune(self.clock.now() - 5.0)
+            if len(self.sent_hits) > 100:
+                del self.sent_hits[:50]
+        if len(self.hit_events) > 200:
+            del self.hit_events[:100]
 
     # ---------------------------------------------------------------------- status
     def status(self) -> LoopStatus:

@@ -411,3 +411,14 @@ def test_the_simulated_camera_with_a_real_robot_is_a_clear_refusal(rig):
     cfg.can.interface = "socketcan"
     with pytest.raises(ValueError, match=r"can.interface = 'socketcan' \(a real robot\)"):
         RigRuntime(cfg, realtime=False)._open_camera()
+
+
+def test_a_booth_day_keeps_the_histories_bounded(rig, shot):
+    rt = RigRuntime(rig, realtime=False, seed=3, world=_world(rig, shot), mode=Mode.EKF)
+    ev = HitEvent(ball_id=1, t_cross_s=1.0, hit=True, dx_m=0.0, dz_m=0.0,
+                  hit_timing_error_s=None, reachable=True, mode=Mode.EKF)
+    rt.hit_events.extend([ev] * 1000)
+    rt.sent_hits.extend([object()] * 1000)
+    for _ in range(20):
+        rt._trim_history()
+    assert len(rt.hit_events) <= 200 and rt.hit_events[-1] is ev
