@@ -55,7 +55,7 @@ def check_rig_files(cfg) -> None:
     from core.io.can_protocol import load_protocol
     from core.vision.pipeline import resolve_classifier
 
-    resolve_classifier(cfg.vision)
+    resolve_classifier(cfg.vision, cfg.calibration)
     load_protocol(cfg.can.dbc_file())
 
 

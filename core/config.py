@@ -147,6 +147,8 @@ class CalibrationConfig(_Model):
     coordinates (see CameraConfig). optical_axis_px: offset (col, row) of the optical-axis
     pixel (u_n, v_n) from the image centre (the seed's (19, 34) px on its camera).
     lens_offset_m: lens centre minus paddle centre, robot frame. table_z_m: table surface.
+    colour_table: the colour procedure's table from clicks on the live image, which then
+    replaces ``vision.classifier_path`` (the lighting is the venue's).
     """
 
     version: Annotated[int, Field(ge=0)] = 0
@@ -157,6 +159,9 @@ class CalibrationConfig(_Model):
     optical_axis_px: tuple[AxisPx, AxisPx] = (41.5, 75.4)
     lens_offset_m: tuple[OffsetM, OffsetM, OffsetM] = (0.0, 0.0, 0.12)
     table_z_m: HeightM = -0.15
+    # the colour table trained from the operator's clicks on this camera's image (.npz,
+    # absolute or relative to vision.data_dir); None = vision.classifier_path
+    colour_table: Annotated[str, Field(min_length=1, max_length=1000)] | None = None
 
     @property
     def seed_scale(self) -> float:

@@ -372,7 +372,8 @@ async function initWizard() {
     const note = document.createElement("p");
     note.className = "hint";
     note.id = "wizard-unavailable";
-    note.textContent = list.unavailable;
+    note.textContent = `${list.unavailable}. The colour table from clicks on the live image ` +
+      "(below) works on this rig.";
     box.appendChild(note);
     $("identify").disabled = true;
     $("identify").title = "the identification runs on the simulated rig only";
@@ -421,6 +422,50 @@ async function runProcedure(name) {
   for (const b of $("wizard").querySelectorAll("button")) b.disabled = false;
   bar.classList.add("hidden");
   bar.value = 0;
+  refreshCalibration();
+}
+
+// ------------------------------------------------------------------ colour from clicks
+// The operator clicks ball and background pixels on the live preview; the server trains
+// the colour table on the camera's newest image (any rig, a real camera too).
+const clicks = { mode: null, ball: [], background: [] };
+
+function showClicks() {
+  $("click-count").textContent = `ball ${clicks.ball.length} · background ${clicks.background.length}`;
+  for (const k of ["ball", "background"]) {
+    $(`click-${k}`).classList.toggle("active", clicks.mode === k);
+  }
+  $("preview").style.cursor = clicks.mode ? "crosshair" : "";
+}
+
+function previewClick(e) {
+  if (!clicks.mode) return;
+  const img = e.currentTarget;
+  if (!img.naturalWidth) return;
+  // object-fit: contain -- the picture's own rectangle inside the element
+  const s = Math.min(img.clientWidth / img.naturalWidth, img.clientHeight / img.naturalHeight);
+  const col = (e.offsetX - (img.clientWidth - img.naturalWidth * s) / 2) / s;
+  const row = (e.offsetY - (img.clientHeight - img.naturalHeight * s) / 2) / s;
+  if (col < 0 || row < 0 || col >= img.naturalWidth || row >= img.naturalHeight) return;
+  clicks[clicks.mode].push([col, row]);
+  showClicks();
+}
+
+async function trainColour() {
+  const msg = $("calib-msg");
+  if (!clicks.ball.length || !clicks.background.length) {
+    msg.textContent = "colour: click the ball and the background in the preview first";
+    return;
+  }
+  msg.textContent = "colour: training on the camera's newest image…";
+  try {
+    const r = await api("POST", "/api/procedures/colour", {
+      ball: clicks.ball, background: clicks.background, save: $("calib-save").checked });
+    msg.textContent = `colour: ${r.accepted ? "accepted" : "refused"}`;
+    showCalibResult("colour", r);
+  } catch (e) {
+    msg.textContent = `colour: ${e.message}`;
+  }
   refreshCalibration();
 }
 
@@ -805,6 +850,12 @@ window.addEventListener("load", async () => {
     refreshCalibration();
   };
   $("identify").onclick = runIdentification;
+  for (const k of ["ball", "background"]) {
+    $(`click-${k}`).onclick = () => { clicks.mode = clicks.mode === k ? null : k; showClicks(); };
+  }
+  $("click-clear").onclick = () => { clicks.ball = []; clicks.background = []; showClicks(); };
+  $("click-train").onclick = trainColour;
+  $("preview").addEventListener("click", previewClick);
   $("bode-select").onchange = (e) => selectBode(e.target.value);
   for (const id of ["bode-mag", "bode-phase", "bode-coh"]) $(id).addEventListener("mousemove", onBodeHover);
   $("apply-proposals").onclick = applyProposals;

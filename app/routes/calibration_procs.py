@@ -32,6 +32,7 @@ from __future__ import annotations
 import itertools
 import math
 import threading
+from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
@@ -64,10 +65,19 @@ PROCEDURES = {
 _STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
+#: a click (col, row) on the image, px
+Click = Annotated[list[Annotated[float, Field(ge=0, le=100_000)]],
+                  Field(min_length=2, max_length=2)]
+
+
 class ProcedureIn(BaseModel):
     model_config = _STRICT
     seed: Annotated[int, Field(ge=0, le=2**31)] = 0
     save: bool = False
+    # colour only: the operator's clicks (col, row) on the live image; given, the table is
+    # trained on the camera's newest image (GET /api/frame.png) on any rig
+    ball: Annotated[list[Click], Field(min_length=1, max_length=500)] | None = None
+    background: Annotated[list[Click], Field(min_length=1, max_length=500)] | None = None
 
 
 class IdentifyIn(BaseModel):
@@ -114,6 +124,12 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     if name not in PROCEDURES:
         raise HTTPException(404, detail=f"no procedure {name!r}; one of {sorted(PROCEDURES)}")
     cfg = sup.config.model_copy(deep=True)
+    if (body.ball is None) != (body.background is None) or (
+            body.ball is not None and name != "colour"):
+        raise HTTPException(422, detail="ball and background clicks go together, and only "
+                                        "with the colour procedure")
+    if body.ball is not None:
+        return _colour_from_clicks(body, store, sup)
     _require_simulated_rig(cfg, f"the {name} procedure")
     if name == "delay":
         res = _delay_from_last_identification(request)
@@ -134,6 +150,46 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
             f"{res.parameter} is not a calibration field: "
             + ("apply it with POST /api/identify/apply"
                if name == "delay" else "it is reported only"))
+    return out
+
+
+def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
+    """The colour table from the operator's clicks on the camera's newest image (any rig).
+    Saved: the table goes to the store's ``colour_v<N>.npz`` and calibration
+    version N names it (``colour_table``); the loop takes it first (a table it cannot load
+    is refused and nothing is stored)."""
+    from core.calib.colour import pixels_at, train_colour
+    from core.calib.result import CalibrationError, CalibrationResult
+
+    img = sup.snapshot()
+    if img is None:
+        raise HTTPException(503, detail="no camera frame within 2 s: the colour table needs "
+                                        "the camera's image")
+    try:
+        res, lut = train_colour(pixels_at(img, np.array(body.ball)),
+                                pixels_at(img, np.array(body.background)))
+    except CalibrationError as err:
+        res, lut = CalibrationResult("colour_classifier", None, float("nan"), False,
+                                     str(err)), None
+    out = _finite(res.as_dict())
+    out["saved_version"] = None
+    if body.save and lut is not None:
+        rec = store.stamped(store.active(), "procedure colour (clicks)")
+        path = Path(store.dir) / f"colour_v{rec.version}.npz"
+        lut.save(path)
+        rec = rec.model_copy(update={"colour_table": str(path.resolve())})
+        try:
+            with sup.config_lock:
+                saved = apply_then_commit(
+                    sup, sup.config.model_copy(update={"calibration": rec}),
+                    lambda: store.save(rec, as_is=True), "calibration")
+        except BaseException:
+            path.unlink(missing_ok=True)  # no version names it
+            raise
+        out["saved_version"] = saved.version
+        out["colour_table"] = rec.colour_table
+    elif body.save:
+        out["not_saved"] = "the result was refused"
     return out
 
 

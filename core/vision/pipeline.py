@@ -114,10 +114,13 @@ class _Ref:
         return c
 
 
-def resolve_classifier(vcfg: VisionConfig) -> ColourLUT | HsvThreshold:
-    """The configured classifier: the trained LUT file if set, else the HSV thresholds."""
-    if vcfg.classifier_path:
-        p = Path(vcfg.classifier_path)
+def resolve_classifier(vcfg: VisionConfig, cal: CalibrationConfig | None = None
+                       ) -> ColourLUT | HsvThreshold:
+    """The configured classifier: the calibration's colour table (trained on this camera's
+    image) if set, else the configured LUT file, else the HSV thresholds."""
+    path = cal.colour_table if cal is not None and cal.colour_table else vcfg.classifier_path
+    if path:
+        p = Path(path)
         if not p.is_absolute():
             d = Path(vcfg.data_dir)
             p = (d if d.is_absolute() else REPO_ROOT / d) / p
@@ -157,7 +160,7 @@ class VisionPipeline:
         self.vcfg = cfg.vision
         self.cal = cfg.calibration
         self.scale = self.cal.seed_scale
-        self.classifier: ColourLUT | HsvThreshold = resolve_classifier(self.vcfg)
+        self.classifier: ColourLUT | HsvThreshold = resolve_classifier(self.vcfg, self.cal)
         self._coarse = _coarse_of(self.classifier)
         self._ball_dir = ball_colour_dir(self.classifier, self.vcfg)
         self.tracer = Tracer(cfg.tracer, self.vcfg, self.scale, self.frame_period_s,
@@ -187,7 +190,7 @@ class VisionPipeline:
     def set_classifier(self, c: ColourLUT | HsvThreshold | str | Path | None) -> None:
         """A trained LUT (object or .npz path), HSV thresholds, or None = config default."""
         if c is None:
-            c = resolve_classifier(self.vcfg)
+            c = resolve_classifier(self.vcfg, self.cal)
         elif isinstance(c, str | Path):
             c = load_classifier(c)
         elif not isinstance(c, ColourLUT | HsvThreshold):
@@ -197,7 +200,14 @@ class VisionPipeline:
         self._ball_dir = ball_colour_dir(c, self.vcfg)
 
     def set_calibration(self, cal: CalibrationConfig) -> None:
-        self.cal = CalibrationConfig.model_validate(cal.model_dump())
+        """A new calibration; a changed colour table is loaded first (ValueError naming the
+        file keeps the old calibration and classifier)."""
+        new = CalibrationConfig.model_validate(cal.model_dump())
+        if new.colour_table != self.cal.colour_table:
+            c = resolve_classifier(self.vcfg, new)
+            self._coarse, self.classifier = _coarse_of(c), c
+            self._ball_dir = ball_colour_dir(c, self.vcfg)
+        self.cal = new
         self.scale = self.cal.seed_scale
         self.tracer.scale = self.scale
         self.tracer.axis_row_px = self.height / 2 + self.cal.optical_axis_px[1]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -524,3 +525,73 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
 def test_the_simulated_rig_lists_its_procedures_as_available(client):
     listing = client.get("/api/procedures").json()
     assert listing["simulated_rig"] is True and listing["unavailable"] is None
+
+
+def _scene():
+    """A rendered camera image with the ball at a known pixel (the stand-in for the loop's
+    newest raw frame)."""
+    from core.sim.camera import CameraRenderer
+
+    cfg = load_config()
+    img, truth = CameraRenderer(cfg, 0).render(np.array([0.0, 1.0, 0.3]),
+                                               np.array([0.0, 0.0, 0.32]), 0.0)
+    c, r = truth.centre_px
+    ball = [[c + dc, r + dr] for dc, dr in ((0, 0), (-4, 0), (4, 0), (0, -4), (0, 4))]
+    g = np.random.default_rng(0).uniform([0, 0], [639, 479], (80, 2))
+    bg = [list(p) for p in g[np.hypot(g[:, 0] - c, g[:, 1] - r) > 40]]
+    return img, ball, bg
+
+
+@pytest.mark.parametrize("real_camera", [False, True])
+def test_colour_from_clicks_on_the_live_image_is_stored_and_applied(client, real_camera):
+    """The operator clicks ball and background on the live image: the table is trained on
+    the camera's newest frame (any rig, a real camera too), stored beside the calibration
+    versions, named by the new version and taken by the loop."""
+    from core.config import OpenCVSource
+
+    sup = client.app_state.supervisor
+    if real_camera:
+        cfg = sup.config.model_copy(deep=True)
+        cfg.camera.source = OpenCVSource(type="opencv", device=0)
+        sup.config = cfg
+    img, ball, bg = _scene()
+    sup.snapshot = lambda: img
+    r = client.post("/api/procedures/colour", json={"ball": ball, "background": bg,
+                                                    "save": True}, headers=H)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["accepted"] and out["saved_version"] == 1
+    store = client.app_state.calib_store
+    path = store.active().colour_table
+    assert path == out["colour_table"] and path.endswith("colour_v1.npz")
+    assert sup.applied[-1].calibration.colour_table == path
+    from core.vision.classify import load_classifier
+
+    assert load_classifier(path).bits >= 4
+
+
+def test_colour_clicks_refused_or_not_applied_leave_nothing(client, tmp_path):
+    sup = client.app_state.supervisor
+    img, ball, bg = _scene()
+    sup.snapshot = lambda: img
+    store = client.app_state.calib_store
+    for body, code in [({"ball": ball}, 422), ({"background": bg}, 422),
+                       ({"ball": [[1e6, 0]], "background": bg}, 422)]:
+        assert client.post("/api/procedures/colour", json=body, headers=H).status_code == code
+    assert client.post("/api/procedures/table-height", json={"ball": ball, "background": bg},
+                       headers=H).status_code == 422
+    # ball clicks on the background: the colours overlap, refused, nothing stored
+    r = client.post("/api/procedures/colour", json={"ball": bg[:5], "background": bg[5:],
+                                                    "save": True}, headers=H)
+    assert r.status_code == 200 and not r.json()["accepted"] and r.json()["not_saved"]
+    # a loop that refuses the table: 409, nothing stored, no table file left behind
+    sup.refuse = True
+    r = client.post("/api/procedures/colour", json={"ball": ball, "background": bg,
+                                                    "save": True}, headers=H)
+    assert r.status_code == 409
+    assert store.active_version == 0 and not list(Path(store.dir).glob("colour_v*.npz"))
+    sup.refuse = False
+    sup.snapshot = lambda: None  # no camera frames
+    r = client.post("/api/procedures/colour", json={"ball": ball, "background": bg},
+                    headers=H)
+    assert r.status_code == 503 and "camera" in r.json()["detail"]

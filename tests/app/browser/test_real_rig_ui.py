@@ -32,3 +32,29 @@ def test_the_simulator_procedures_are_disabled_and_explained(appliance, page):
     assert buttons and all(b.is_disabled() for b in buttons)
     assert page.is_disabled("#identify")
     assert page.js_errors == []
+
+
+def test_the_colour_table_from_clicks_works_on_a_real_camera(appliance, page):
+    """Clicks on the live preview are mapped to image pixels and sent with the colour
+    procedure; the server trains on the camera's newest image (here the test double's
+    black frame: ball and background alike, so the result is refused, with its reason)."""
+    page.wait_for_function("document.getElementById('preview').naturalWidth >= 320",
+                           timeout=30000)
+    preview = page.locator("#preview")
+    box = preview.bounding_box()
+    page.click("#click-ball")
+    preview.click(position={"x": box["width"] / 2, "y": box["height"] / 2})
+    page.click("#click-background")
+    preview.click(position={"x": box["width"] * 0.1, "y": box["height"] * 0.1})
+    assert page.text_content("#click-count") == "ball 1 · background 1"
+    with page.expect_request(lambda r: r.url.endswith("/api/procedures/colour")) as req:
+        page.click("#click-train")
+    body = req.value.post_data_json
+    (bc, br), = body["ball"]
+    (gc, gr), = body["background"]
+    assert abs(bc - 320) < 4 and abs(br - 240) < 4, body
+    assert abs(gc - 64) < 4 and abs(gr - 48) < 4, body
+    page.wait_for_function("document.getElementById('calib-result').dataset.procedure "
+                           "=== 'colour'", timeout=15000)
+    assert page.get_attribute("#calib-result", "data-accepted") == "false"
+    assert page.js_errors == []

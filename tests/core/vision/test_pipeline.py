@@ -158,6 +158,29 @@ def test_set_classifier(cfg, tmp_path):
         pipe.set_classifier(42)
 
 
+def test_the_calibrations_colour_table_replaces_the_configured_classifier(cfg, tmp_path):
+    """calibration.colour_table (the colour procedure's table from clicks on this camera's
+    image) is the classifier when set; a calibration naming a table that cannot be loaded
+    is refused and the previous one stays (classifier included)."""
+    rng = np.random.default_rng(0)
+    ball = np.clip(np.array(ORANGE) + rng.normal(0, 4, (500, 3)), 0, 255)
+    bg = np.clip(np.array((90, 100, 105)) + rng.normal(0, 4, (500, 3)), 0, 255)
+    p = ColourLUT.train_from_pixels(ball, bg).save(tmp_path / "clicked.npz")
+    assert isinstance(VisionPipeline(cfg).classifier, HsvThreshold)
+    cal = cfg.calibration.model_copy(update={"colour_table": str(p)})
+    with_table = cfg.model_copy(update={"calibration": cal})
+    assert isinstance(VisionPipeline(with_table).classifier, ColourLUT)
+    pipe = VisionPipeline(cfg)
+    pipe.set_calibration(cal)
+    assert isinstance(pipe.classifier, ColourLUT) and pipe.cal.colour_table == str(p)
+    broken = cal.model_copy(update={"colour_table": str(tmp_path / "gone.npz"), "kappa": 0.1})
+    with pytest.raises(ValueError, match="no such classifier"):
+        pipe.set_calibration(broken)
+    assert pipe.cal.colour_table == str(p) and pipe.cal.kappa == cal.kappa
+    with pytest.raises(ValueError, match="no such classifier"):
+        VisionPipeline(cfg.model_copy(update={"calibration": broken}))
+
+
 def test_ball_cut_by_the_border_is_kept_and_corrected(cfg):
     pipe = VisionPipeline(cfg)
 
