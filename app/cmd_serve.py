@@ -55,7 +55,15 @@ def check_rig_files(cfg) -> None:
     from core.io.can_protocol import load_protocol
     from core.vision.pipeline import resolve_classifier
 
-    resolve_classifier(cfg.vision, cfg.calibration)
+    cal = cfg.calibration
+    try:
+        resolve_classifier(cfg.vision, cal)
+    except ValueError as err:
+        if not cal.colour_table:
+            raise
+        raise ValueError(f"{err} (the colour table of the active calibration, version "
+                         f"{cal.version}: restore the file, or point the calibration "
+                         "store's active.json at another version)") from None
     load_protocol(cfg.can.dbc_file())
 
 
@@ -78,12 +86,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
         return 2
     try:  # a stored calibration it cannot read: refuse here, before serving anything
-        open_stores(settings, cfg)
+        _stores, _models, run_cfg = open_stores(settings, cfg)
     except CalibrationError as err:
         print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
         return 2
     try:  # the files the loop process loads: a broken one would restart it forever
-        check_rig_files(cfg)
+        check_rig_files(run_cfg)
     except (ValueError, OSError) as err:
         print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
         return 2

@@ -120,3 +120,21 @@ def test_bad_settings_are_one_line_naming_the_flag_or_variable(tmp_path):
     assert len(lines) == 1 and "refusing to start" in lines[0]
     assert "--port: Input should be less than or equal to 65535" in lines[0]
     assert "PONGBOT_TELEMETRY_HZ: Input should be greater than or equal to 25" in lines[0]
+
+
+def test_serve_refuses_to_start_when_the_active_calibrations_colour_table_is_gone(tmp_path):
+    """A stored calibration naming a colour table (from the colour clicks) whose file is
+    gone: the loop would restart forever; serve refuses with the file and the way out."""
+    cal = tmp_path / "calibration"
+    cal.mkdir()
+    gone = cal / "colour_v1.npz"
+    (cal / "v0001.json").write_text(json.dumps({"version": 1, "created": "test",
+                                                "colour_table": str(gone)}))
+    (cal / "active.json").write_text('{"active": 1, "history": [0, 1]}')
+    env = {**os.environ, "PONGBOT_DATA_DIR": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port", str(free_port()),
+                        "--no-scene"], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert str(gone) in r.stderr and "active calibration, version 1" in r.stderr
+    assert "Traceback" not in r.stderr and "operator page" not in r.stdout
