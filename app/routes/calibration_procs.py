@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import secrets
 import threading
 from pathlib import Path
 from typing import Annotated, Literal
@@ -155,7 +156,7 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
 
 def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
     """The colour table from the operator's clicks on the camera's newest image (any rig).
-    Saved: the table goes to the store's ``colour_v<N>.npz`` and calibration
+    Saved: the table goes to the store's ``colour_v<N>_<random>.npz`` and calibration
     version N names it (``colour_table``); the loop takes it first (a table it cannot load
     is refused and nothing is stored)."""
     from core.calib.colour import pixels_at, train_colour
@@ -175,8 +176,13 @@ def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
     out["saved_version"] = None
     if body.save and lut is not None:
         rec = store.stamped(store.active(), "procedure colour (clicks)")
-        path = Path(store.dir) / f"colour_v{rec.version}.npz"
-        lut.save(path)
+        # unique: a concurrent save that loses the race for version N removes only its own
+        path = Path(store.dir) / f"colour_v{rec.version}_{secrets.token_hex(4)}.npz"
+        try:
+            lut.save(path)
+        except OSError as err:
+            raise HTTPException(409, detail=f"the colour table could not be written to "
+                                            f"{path}: {err}") from None
         rec = rec.model_copy(update={"colour_table": str(path.resolve())})
         try:
             with sup.config_lock:

@@ -563,7 +563,7 @@ def test_colour_from_clicks_on_the_live_image_is_stored_and_applied(client, real
     assert out["accepted"] and out["saved_version"] == 1
     store = client.app_state.calib_store
     path = store.active().colour_table
-    assert path == out["colour_table"] and path.endswith("colour_v1.npz")
+    assert path == out["colour_table"] and Path(path).name.startswith("colour_v1_")
     assert sup.applied[-1].calibration.colour_table == path
     from core.vision.classify import load_classifier
 
