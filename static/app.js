@@ -15,6 +15,8 @@ const state = {
   wsWasClosed: false, estopUnsent: false, followingIdent: false,
 };
 
+//: after our own mode switch, telemetry with another mode is taken as in flight for this long
+const MODE_HOLD_MS = 1000;
 //: no appliance status for this long while connected: poll /api/status instead
 const STATUS_STALE_MS = 3000;
 //: no telemetry for this long while connected: the loop is stalled, not "live"
@@ -114,7 +116,7 @@ function onTelemetry(t) {
   $("fps").textContent = `telemetry ${state.frames.length}/s · frame ${t.seq}`;
   $("fps").classList.remove("bad");
   $("fps").dataset.seq = t.seq;
-  if (t.mode !== state.mode) setModeUi(t.mode);
+  followMode(t.mode);
   $("ball").textContent = t.ball_xyz_robot
     ? `ball (${t.ball_xyz_robot.map((v) => fmt(v)).join(", ")}) m` : "no ball";
   if (t.impact) {
@@ -178,7 +180,7 @@ function onStatus(s) {
   if (faults.length) showFault(faults.join(" · ")); else hideFault();
   $("recent-faults").textContent = (loop.faults || []).length
     ? `recent loop messages: ${loop.faults.slice(-3).join(" · ")}` : "";
-  if (s.mode !== state.mode) setModeUi(s.mode);
+  followMode(s.mode);
   const h = s.hits || {};
   $("hits").textContent = h.hits ?? 0;
   $("balls").textContent = h.reachable ?? 0;
@@ -226,12 +228,23 @@ async function initModes() {
     b.onclick = async () => {
       try {
         const r = await api("PUT", "/api/mode", { mode });
+        state.modeSetMs = performance.now();
         setModeUi(r.mode);
       } catch (e) { flash(`mode ${mode}: ${e.message}`); }
     };
     box.appendChild(b);
   }
   setModeUi(m.mode);
+}
+
+function followMode(mode) {
+  // the loop's mode from telemetry / status: a record posted before our own switch can
+  // still arrive after its reply (it travels the WebSocket, the reply HTTP), so for
+  // MODE_HOLD_MS after it another mode is taken as in flight; a change made elsewhere
+  // shows after that
+  if (mode === undefined || mode === state.mode) return;
+  if (performance.now() - (state.modeSetMs ?? -1e9) < MODE_HOLD_MS) return;
+  setModeUi(mode);
 }
 
 function setModeUi(mode) {
