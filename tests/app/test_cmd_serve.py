@@ -77,18 +77,25 @@ def test_serve_refuses_to_start_without_a_real_token_outside_dev_mode(tmp_path):
     assert "refusing to start" in r.stderr and "PONGBOT_OPERATOR_TOKEN" in r.stderr
 
 
+def _serve_with_active_version_1(data_dir, record_json: str):
+    """``pongbot serve`` on a data dir whose active calibration is version 1 = the given
+    record text; the finished process (it is expected to refuse)."""
+    cal = data_dir / "calibration"
+    cal.mkdir()
+    (cal / "v0001.json").write_text(record_json)
+    (cal / "active.json").write_text('{"active": 1, "history": [0, 1]}')
+    env = {**os.environ, "PONGBOT_DATA_DIR": str(data_dir)}
+    return subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port",
+                           str(free_port()), "--no-scene"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=60)
+
+
 def test_serve_refuses_to_start_on_an_unreadable_active_calibration(tmp_path):
     """A stored calibration it cannot read is not replaced silently by another: serve exits
     with status 2 and one line naming the file, the problem and the way out."""
-    cal = tmp_path / "calibration"
-    cal.mkdir()
-    (cal / "v0001.json").write_text('{"kappa": "much"}')
-    (cal / "active.json").write_text('{"active": 1, "history": [0, 1]}')
-    env = {**os.environ, "PONGBOT_DATA_DIR": str(tmp_path)}
-    r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port", str(free_port()),
-                        "--no-scene"], cwd=ROOT, env=env, capture_output=True, text=True,
-                       timeout=60)
+    r = _serve_with_active_version_1(tmp_path, '{"kappa": "much"}')
     assert r.returncode == 2, r.stdout + r.stderr
+    cal = tmp_path / "calibration"
     assert "refusing to start" in r.stderr and str(cal / "v0001.json") in r.stderr
     assert "kappa" in r.stderr and "Traceback" not in r.stderr
     assert "operator page" not in r.stdout  # nothing was served
@@ -125,16 +132,9 @@ def test_bad_settings_are_one_line_naming_the_flag_or_variable(tmp_path):
 def test_serve_refuses_to_start_when_the_active_calibrations_colour_table_is_gone(tmp_path):
     """A stored calibration naming a colour table (from the colour clicks) whose file is
     gone: the loop would restart forever; serve refuses with the file and the way out."""
-    cal = tmp_path / "calibration"
-    cal.mkdir()
-    gone = cal / "colour_v1.npz"
-    (cal / "v0001.json").write_text(json.dumps({"version": 1, "created": "test",
-                                                "colour_table": str(gone)}))
-    (cal / "active.json").write_text('{"active": 1, "history": [0, 1]}')
-    env = {**os.environ, "PONGBOT_DATA_DIR": str(tmp_path)}
-    r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port", str(free_port()),
-                        "--no-scene"], cwd=ROOT, env=env, capture_output=True, text=True,
-                       timeout=60)
+    gone = tmp_path / "calibration" / "colour_v1.npz"
+    r = _serve_with_active_version_1(tmp_path, json.dumps(
+        {"version": 1, "created": "test", "colour_table": str(gone)}))
     assert r.returncode == 2, r.stdout + r.stderr
     assert str(gone) in r.stderr and "active calibration, version 1" in r.stderr
     assert "Traceback" not in r.stderr and "operator page" not in r.stdout
