@@ -43,6 +43,9 @@ class CalibrationIn(_Body):
     optical_axis_px: tuple[StrictFloat, StrictFloat]
     lens_offset_m: tuple[StrictFloat, StrictFloat, StrictFloat]
     table_z_m: StrictFloat
+    # the colour procedure's table (calibration.colour_table); left out = the active one's
+    # (a calibration posted by hand keeps the venue's colour table), null = none
+    colour_table: StrictStr | None = Field(None, max_length=1000)
     note: StrictStr = Field("", max_length=200)
 
 

@@ -53,6 +53,8 @@ def post_calibration(body: CalibrationIn, store: StoreDep, sup: SupervisorDep,
                      _op: Operator) -> CalibrationResponse:
     """Store a new calibration version and make it active."""
     data = body.model_dump(exclude={"note"})
+    if "colour_table" not in body.model_fields_set:
+        data["colour_table"] = store.active().colour_table
     try:
         calib = store.validate(data)
     except CalibrationError as err:

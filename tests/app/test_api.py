@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from app_helpers import wait_for
 
@@ -423,3 +424,23 @@ def test_operator_page_is_served(client):
     r = client.get("/")
     assert r.status_code == 200 and "E-STOP" in r.text
     assert client.get("/static/app.js").status_code == 200
+
+
+def test_a_calibration_posted_by_hand_keeps_the_colour_table(client, auth, tmp_path):
+    """calibration.colour_table (the colour procedure's table from clicks) stays when a
+    calibration is posted without it; an explicit null removes it."""
+    from core.vision.classify import ColourLUT
+
+    rng = np.random.default_rng(0)
+    ball = np.clip(np.array((30, 120, 240)) + rng.normal(0, 4, (200, 3)), 0, 255)
+    bg = np.clip(np.array((90, 100, 105)) + rng.normal(0, 4, (200, 3)), 0, 255)
+    table = str(ColourLUT.train_from_pixels(ball, bg).save(tmp_path / "t.npz"))
+    store = client.app.state.calib_store
+    r = client.post("/api/calibration", json={**CAL, "colour_table": table}, headers=auth)
+    assert r.status_code == 201, r.text
+    assert store.active().colour_table == table
+    r = client.post("/api/calibration", json={**CAL, "kappa": 0.079}, headers=auth)
+    assert r.status_code == 201 and store.active().colour_table == table
+    assert store.active().kappa == 0.079
+    r = client.post("/api/calibration", json={**CAL, "colour_table": None}, headers=auth)
+    assert r.status_code == 201 and store.active().colour_table is None

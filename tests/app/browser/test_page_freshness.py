@@ -1,0 +1,54 @@
+"""The operator page stays current on a long day (the loop is the runtime test double):
+when the WebSocket's status feed stops the page asks /api/status itself, and versions
+stored elsewhere (another tab, the API, the command line) reach its lists within 15 s."""
+
+from __future__ import annotations
+
+import json
+import urllib.request
+
+import pytest
+from app_helpers import FAKE_RUNTIME, TOKEN, ServedApp, make_settings, wait_for
+from browser_helpers import api
+
+from app.api import create_app
+from core.config import load_config
+
+pytestmark = pytest.mark.browser
+
+
+@pytest.fixture(scope="module")
+def appliance(tmp_path_factory):
+    settings = make_settings(tmp_path_factory.mktemp("fresh"))
+    app = create_app(settings, load_config(), runtime_path=FAKE_RUNTIME)
+    with ServedApp(app) as served:
+        wait_for(lambda: app.state.supervisor.latest_telemetry is not None, 60)
+        yield served, settings
+
+
+def test_a_stalled_status_feed_is_replaced_by_polling(appliance, page):
+    served, _ = appliance
+    page.wait_for_function("document.getElementById('fps').dataset.seq > 0", timeout=20000)
+    hub = served.app.state.hub
+    fanout = hub._fanout
+    hub._fanout = lambda kind, raw: None if kind == "appliance" else fanout(kind, raw)
+    try:
+        with page.expect_request(lambda r: r.url.endswith("/api/status"), timeout=10000):
+            pass
+    finally:
+        hub._fanout = fanout
+
+
+def test_a_version_stored_elsewhere_reaches_the_list(appliance, page):
+    served, _ = appliance
+    page.wait_for_selector("#calib-versions li", timeout=20000)
+    n = len(page.query_selector_all("#calib-versions li"))
+    cal = api(served.url, "/api/calibration")["active"]
+    cal = {k: v for k, v in cal.items() if k not in ("version", "created", "colour_table")}
+    req = urllib.request.Request(
+        f"{served.url}/api/calibration", method="POST",
+        data=json.dumps({**cal, "kappa": 0.081}).encode(),
+        headers={"Content-Type": "application/json", "X-Operator-Token": TOKEN})
+    assert urllib.request.urlopen(req, timeout=10).status == 201
+    page.wait_for_function(
+        f"document.querySelectorAll('#calib-versions li').length > {n}", timeout=20000)
