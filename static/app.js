@@ -180,7 +180,11 @@ function onStatus(s) {
   if (faults.length) showFault(faults.join(" · ")); else hideFault();
   $("recent-faults").textContent = (loop.faults || []).length
     ? `recent loop messages: ${loop.faults.slice(-3).join(" · ")}` : "";
-  followMode(s.mode);
+  // the mode from the status only while no telemetry comes (the loop down): a status is
+  // built apart from the telemetry stream and can be older than its newest record
+  if (state.lastTelemetryMs === null || performance.now() - state.lastTelemetryMs > STALL_MS) {
+    followMode(s.mode);
+  }
   const h = s.hits || {};
   $("hits").textContent = h.hits ?? 0;
   $("balls").textContent = h.reachable ?? 0;
@@ -238,10 +242,10 @@ async function initModes() {
 }
 
 function followMode(mode) {
-  // the loop's mode from telemetry / status: a record posted before our own switch can
-  // still arrive after its reply (it travels the WebSocket, the reply HTTP), so for
-  // MODE_HOLD_MS after it another mode is taken as in flight; a change made elsewhere
-  // shows after that
+  // the loop's mode from telemetry (or the status while there is none): a record posted
+  // before our own switch can still arrive after its reply (it travels the WebSocket, the
+  // reply HTTP), so for MODE_HOLD_MS after it another mode is taken as in flight; a change
+  // made elsewhere shows after that
   if (mode === undefined || mode === state.mode) return;
   if (performance.now() - (state.modeSetMs ?? -1e9) < MODE_HOLD_MS) return;
   setModeUi(mode);
