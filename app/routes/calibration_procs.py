@@ -141,10 +141,7 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     if body.save and res.accepted and res.parameter in STORABLE:
         cal = store.active().model_copy(update={res.parameter: res.value})
         rec = store.stamped(store.validate(cal.model_dump()), f"procedure {name}")
-        with sup.config_lock:
-            saved = apply_then_commit(sup, sup.config.model_copy(update={"calibration": rec}),
-                                      lambda: store.save(rec, as_is=True), "calibration")
-        out["saved_version"] = saved.version
+        out["saved_version"] = _apply_and_store(sup, store, rec).version
     elif body.save:  # asked to save, and why it was not
         out["not_saved"] = (
             "the result was refused" if not res.accepted else
@@ -152,6 +149,14 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
             + ("apply it with POST /api/identify/apply"
                if name == "delay" else "it is reported only"))
     return out
+
+
+def _apply_and_store(sup, store, rec):
+    """The loop takes the calibration ``rec`` (``store.stamped``), then it is stored as the
+    new active version (``apply_then_commit``: a store failure puts the loop back)."""
+    with sup.config_lock:
+        return apply_then_commit(sup, sup.config.model_copy(update={"calibration": rec}),
+                                 lambda: store.save(rec, as_is=True), "calibration")
 
 
 def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
@@ -185,14 +190,10 @@ def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
                                             f"{path}: {err}") from None
         rec = rec.model_copy(update={"colour_table": str(path.resolve())})
         try:
-            with sup.config_lock:
-                saved = apply_then_commit(
-                    sup, sup.config.model_copy(update={"calibration": rec}),
-                    lambda: store.save(rec, as_is=True), "calibration")
+            out["saved_version"] = _apply_and_store(sup, store, rec).version
         except BaseException:
             path.unlink(missing_ok=True)  # no version names it
             raise
-        out["saved_version"] = saved.version
         out["colour_table"] = rec.colour_table
     elif body.save:
         out["not_saved"] = "the result was refused"
