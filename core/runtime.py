@@ -336,7 +336,7 @@ class RigRuntime:
             self._estopped = True
             self._held = None  # never re-send a pre-stop target after the release
             self.loop.set_mode(Mode.IDLE)
-            self._estop_pending = self.link is not None and self.link.estop() is False
+            self._estop_pending = self.link is not None and not self._send_estop()
             if self._estop_pending:
                 self._fault(f"can: e-stop NOT sent to the robot: "
                             f"{getattr(self.link, 'fault_reason', None) or 'the bus refused it'}"
@@ -390,7 +390,7 @@ class RigRuntime:
             self._state = st
         self._auto_reset(now)
         if self._estop_pending and self._estopped:
-            self._estop_pending = self.link.estop() is False
+            self._estop_pending = not self._send_estop()
             if not self._estop_pending:
                 self._fault("can: e-stop sent to the robot (on a retry)")
         # the heartbeat before the frame's work: a slow frame must not starve the robot's
@@ -424,6 +424,11 @@ class RigRuntime:
             self._report_bad_frames()
             out.append(self.status())
         return out
+
+    def _send_estop(self) -> bool:
+        """Engage the robot's e-stop; False when the frame did not go out (the link says
+        so; a link without that answer counts as sent)."""
+        return self.link.estop() is not False
 
     def _fault(self, msg: str) -> None:
         """Append a fault line, unless the same line was appended within the last status
@@ -489,7 +494,7 @@ class RigRuntime:
             return True
         if self._feedback_state != "lost":
             self._fault(f"robot: no position feedback for {age:.3f} s "
-                                f"(can.feedback_timeout_s = {limit} s): parked")
+                        f"(can.feedback_timeout_s = {limit} s): parked")
             self._feedback_state = "lost"
         self._park_now(now)  # every tick: the robot's own watchdog wants fresh setpoints
         return False
@@ -507,8 +512,7 @@ class RigRuntime:
             n = sum(bad.values()) if isinstance(bad, dict) else int(bad)
             new = n - self._bad_seen[src]
             if new > 0:
-                self._fault(f"{src}: {new} bad frame(s) refused "
-                                    f"(last: {stats.last_error})")
+                self._fault(f"{src}: {new} bad frame(s) refused (last: {stats.last_error})")
             self._bad_seen[src] = n
         # the robot's count of frames it refused (its STATUS; saturates at 255)
         status_fn = getattr(self.link, "status", None)
@@ -517,7 +521,7 @@ class RigRuntime:
             new = int(st.bad_frames) - self._bad_seen["robot"]
             if new > 0:
                 self._fault(f"robot: refused {new} frame(s) (its STATUS "
-                                    f"bad_frames = {st.bad_frames})")
+                            f"bad_frames = {st.bad_frames})")
             self._bad_seen["robot"] = int(st.bad_frames)
 
     def _frames_due(self, now: float) -> list[Frame]:
