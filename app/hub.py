@@ -45,21 +45,19 @@ class Client:
 
     def put(self, kind: str, raw: str) -> None:
         """Queue one message: a telemetry record replaces the one still waiting."""
-        items = self._items
-        if kind == "telemetry":
-            for i, (k, _) in enumerate(items):
-                if k == "telemetry":
-                    del items[i]
-                    self.dropped += 1
-                    break
-        elif sum(1 for k, _ in items if k != "telemetry") >= MAX_EVENTS:
-            for i, (k, _) in enumerate(items):
-                if k != "telemetry":
-                    del items[i]
-                    self.dropped += 1
-                    break
-        items.append((kind, raw))
+        telemetry = kind == "telemetry"
+        if telemetry or sum(1 for k, _ in self._items if k != "telemetry") >= MAX_EVENTS:
+            self._drop_oldest(telemetry)
+        self._items.append((kind, raw))
         self._ready.set()
+
+    def _drop_oldest(self, telemetry: bool) -> None:
+        """Drop the oldest waiting telemetry record (or event), if there is one."""
+        for i, (k, _) in enumerate(self._items):
+            if (k == "telemetry") == telemetry:
+                del self._items[i]
+                self.dropped += 1
+                return
 
     def qsize(self) -> int:
         return len(self._items)

@@ -10,7 +10,8 @@ pays one memcpy per preview frame, whatever the browsers do.
 
 Layout (little-endian):
     header  (32 bytes): magic u32 | n_slots u32 | max_h u32 | max_w u32 | newest_seq i64 | pad
-    slot i  (32 bytes + max_h*max_w*3): seq i64 | h u32 | w u32 | t_s f64 | pad | pixels
+    slot i  (32 bytes + max_h*max_w*3): seq i64 | h u32 | w u32 | t_s f64 | raw u64 | pixels
+            (raw: 1 = the camera's image without overlays, ``write(raw=True)``)
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 MAGIC = 0x50425052  # "PBPR"
 HEADER = np.dtype([("magic", "<u4"), ("n_slots", "<u4"), ("max_h", "<u4"), ("max_w", "<u4"),
                    ("newest", "<i8"), ("pad", "<u8")])
-SLOT = np.dtype([("seq", "<i8"), ("h", "<u4"), ("w", "<u4"), ("t_s", "<f8"), ("pad", "<u8")])
+SLOT = np.dtype([("seq", "<i8"), ("h", "<u4"), ("w", "<u4"), ("t_s", "<f8"), ("raw", "<u8")])
 WRITING = -1
 
 
@@ -97,7 +98,7 @@ class FrameRing:
         sh = self._slot_hdr(i)
         sh["seq"] = WRITING
         self._slot_pixels(i)[: h * w * 3] = np.ascontiguousarray(image).reshape(-1)
-        sh["h"], sh["w"], sh["t_s"], sh["pad"] = h, w, t_s, int(raw)
+        sh["h"], sh["w"], sh["t_s"], sh["raw"] = h, w, t_s, int(raw)
         sh["seq"] = seq
         self._hdr["newest"] = seq
         return seq
@@ -131,7 +132,7 @@ class FrameRing:
             if int(sh["seq"][0]) != seq:
                 continue  # overwritten meanwhile; take the newer one
             h, w, t_s = int(sh["h"][0]), int(sh["w"][0]), float(sh["t_s"][0])
-            raw = bool(sh["pad"][0])
+            raw = bool(sh["raw"][0])
             img = self._slot_pixels(i)[: h * w * 3].copy().reshape(h, w, 3)
             if int(sh["seq"][0]) == seq:
                 return seq, t_s, img, raw
