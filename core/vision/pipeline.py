@@ -195,6 +195,9 @@ class VisionPipeline:
             c = load_classifier(c)
         elif not isinstance(c, ColourLUT | HsvThreshold):
             raise ValueError(f"not a classifier: {type(c).__name__}")
+        self._use_classifier(c)
+
+    def _use_classifier(self, c: ColourLUT | HsvThreshold) -> None:
         self._coarse = _coarse_of(c)
         self.classifier = c
         self._ball_dir = ball_colour_dir(c, self.vcfg)
@@ -204,9 +207,7 @@ class VisionPipeline:
         file keeps the old calibration and classifier)."""
         new = CalibrationConfig.model_validate(cal.model_dump())
         if new.colour_table != self.cal.colour_table:
-            c = resolve_classifier(self.vcfg, new)
-            self._coarse, self.classifier = _coarse_of(c), c
-            self._ball_dir = ball_colour_dir(c, self.vcfg)
+            self._use_classifier(resolve_classifier(self.vcfg, new))
         self.cal = new
         self.scale = self.cal.seed_scale
         self.tracer.scale = self.scale
