@@ -160,9 +160,8 @@ class VisionPipeline:
         self.vcfg = cfg.vision
         self.cal = cfg.calibration
         self.scale = self.cal.seed_scale
-        self.classifier: ColourLUT | HsvThreshold = resolve_classifier(self.vcfg, self.cal)
-        self._coarse = _coarse_of(self.classifier)
-        self._ball_dir = ball_colour_dir(self.classifier, self.vcfg)
+        self.classifier: ColourLUT | HsvThreshold
+        self._use_classifier(resolve_classifier(self.vcfg, self.cal))
         self.tracer = Tracer(cfg.tracer, self.vcfg, self.scale, self.frame_period_s,
                              self.radius_m, self.height / 2 + self.cal.optical_axis_px[1])
         self._overlay: np.ndarray | None = None
