@@ -10,7 +10,15 @@ import sys
 from pathlib import Path
 
 from core.config import load_config
-from core.eval import EVAL_MODES, evaluate, format_summary, progress_bar, report_json, summarize
+from core.eval import (
+    EVAL_MODES,
+    SESSION_SHOTS,
+    evaluate,
+    format_summary,
+    progress_bar,
+    report_json,
+    summarize,
+)
 from core.io.atomic import atomic_write_text, check_writable
 from core.io.tracks import read_tracks
 from core.telemetry import Mode
@@ -23,6 +31,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="render/noise seed (deterministic)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes")
     p.add_argument("--limit", type=int, default=None, help="only the first N tracks")
+    p.add_argument("--session", type=int, default=SESSION_SHOTS, metavar="N",
+                   help="shots played in a row on one table: what the product learns about "
+                        "the table (the EKF's bounce) carries from shot to shot within a "
+                        "session; 1 = every shot alone")
     p.add_argument("--json", dest="json_out", default=None, help="write all results here")
     p.add_argument("--plots", default=None, help="write PNG plots into this directory")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -37,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
         tracks = tracks[: args.limit]
     if args.jobs < 1:
         raise ValueError("--jobs must be at least 1")
+    if args.session < 1:
+        raise ValueError("--session must be at least 1 shot")
     if args.json_out:  # found out now, not after the whole run
         check_writable(args.json_out, "--json")
     if args.plots:
@@ -44,10 +58,11 @@ def run(args: argparse.Namespace) -> int:
     modes = [Mode(m) for m in (args.mode or [m.value for m in EVAL_MODES])]
     modes = list(dict.fromkeys(modes))
     print(f"eval: {len(tracks)} track(s) from {args.tracks}, modes "
-          f"{', '.join(m.value for m in modes)}, seed {args.seed}, {args.jobs} job(s)",
-          file=sys.stderr)
+          f"{', '.join(m.value for m in modes)}, seed {args.seed}, {args.jobs} job(s), "
+          f"sessions of {args.session} shot(s)", file=sys.stderr)
     rep = evaluate(cfg, tracks, modes, seed=args.seed, jobs=args.jobs,
-                   progress=None if args.quiet else progress_bar())
+                   progress=None if args.quiet else progress_bar(),
+                   session_shots=args.session)
     summary = summarize(rep)
     print(format_summary(summary))
     if args.json_out:

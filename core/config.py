@@ -429,7 +429,9 @@ class EkfConfig(_Model):
     Bounce: restitution on the normal velocity (literature 0.85-0.93), Coulomb friction
     (0.1-0.3) on the contact-point velocity, limited by rolling (hollow sphere, I = 2/3 m r^2).
     learn_bounce: estimate e and mu from observed rebounds (running means over the session,
-    the prior counted bounce_prior_weight times, clamped to [*_min, *_max]).
+    the prior counted bounce_prior_weight times, clamped to [*_min, *_max];
+    ``core.predict.bounce_learning``: the loop keeps them across balls, mode switches and
+    config applies, ``pongbot eval`` across the shots of a session).
     q_*: process-noise spectral densities (white acceleration / parameter random walk;
     q_drag_ps is relative: var(k_d) grows by q_drag_ps k_d0^2 per second).
     init_points: the filter starts from a least-squares fit of position and velocity through

@@ -25,6 +25,15 @@ it, the **truth-fed controller** (``oracle_controller``): the product's own cont
 the true impact on every frame from then on -- how much of the ceiling the controller alone
 gives away, before any prediction error.
 
+Shots are played in **sessions** (``session_shots`` consecutive tracks of the file, in file
+order, on one table): what the product learns about the table carries from one shot to the
+next within a session, as it does at the booth -- the EKF's estimate of the table's
+restitution and friction from the rebounds it has watched (``core.predict.bounce_learning``);
+every session starts from the literature priors. Nothing else carries over (each track has
+its own world, robot and randomness from (seed, track_id)); the results do not depend on
+``jobs``, which runs sessions (not tracks) in parallel. ``session_shots = 1``: every shot
+alone, from the priors.
+
 Hit rates carry a 95 % Wilson score interval:
 
     p_hat = k / n,  centre = (p_hat + z^2 / 2n) / (1 + z^2 / n),
@@ -57,6 +66,9 @@ LEAD_IN_S = 0.2
 TAIL_S = 0.1
 #: Prediction-error figure of merit: the newest prediction made this long before impact.
 PRED_HORIZON_S = 0.2
+#: Shots per session (see the module docstring): a booth plays hundreds on one table; 25 is
+#: short enough that 300 shots still run in 12 parallel sessions per mode.
+SESSION_SHOTS = 25
 
 EVAL_MODES = (Mode.KALMAN, Mode.POLY, Mode.EKF, Mode.TRACKING)
 #: Seed of the rendered hall shared by all tracks (see ``_Worker.renderer``).
@@ -109,6 +121,9 @@ class TrackResult:
     wall_s: float = 0.0
     cpu_s: float = 0.0  # CPU time of this process's thread (all of the chain runs on it)
     sim_s: float = 0.0
+    # the table's bounce the EKF started this shot from: (restitution, friction, rebounds of
+    # the session it was learned from); None in the other modes
+    bounce_start: tuple[float, float, int] | None = None
     # (t* - t, x_hat - x*, z_hat - z*, t_hat - t*, t* - t_capture of the newest image used)
     # per frame with a prediction
     pred_errors: list[tuple[float, float, float, float, float]] = field(default_factory=list)
@@ -167,12 +182,13 @@ class _Worker:
         self._renderer.seed = int(seed)
         return self._renderer
 
-    def runtime(self, world: World, mode: Mode, seed: int):
+    def runtime(self, world: World, mode: Mode, seed: int, bounce_learning=None):
         from core.runtime import RigRuntime
 
         # no predicted path in the telemetry: it is drawn by the scene, never scored
         return RigRuntime(self.cfg, realtime=False, seed=seed, world=world, mode=mode,
-                          renderer=self.renderer(seed), vision=self.vision(), path_samples=0)
+                          renderer=self.renderer(seed), vision=self.vision(), path_samples=0,
+                          bounce_learning=bounce_learning)
 
 
 def _world_for(cfg: RigConfig, track) -> tuple[World, TrueCrossing | None, float]:
@@ -185,8 +201,10 @@ def _world_for(cfg: RigConfig, track) -> tuple[World, TrueCrossing | None, float
 
 
 def run_track(cfg: RigConfig, track, mode: Mode, seed: int = 0,
-              worker: _Worker | None = None) -> TrackResult:
-    """Run one track through the full chain in ``mode`` and score it."""
+              worker: _Worker | None = None, bounce_learning=None) -> TrackResult:
+    """Run one track through the full chain in ``mode`` and score it. ``bounce_learning``:
+    the session's ``BounceLearning`` (the EKF starts from it and adds this shot's rebound);
+    None: a fresh one (the shot alone)."""
     worker = worker or _Worker(cfg)
     mode = Mode(mode)
     world, cross, t_end = _world_for(cfg, track)
@@ -197,8 +215,15 @@ def run_track(cfg: RigConfig, track, mode: Mode, seed: int = 0,
                                                                       cfg.workspace))
     if cross is not None:
         res.t_cross_s, res.x_cross_m, res.z_cross_m = cross.t_s, cross.x_m, cross.z_m
+    if mode is Mode.EKF:
+        from core.predict.bounce_learning import BounceLearning
+
+        if bounce_learning is None:
+            bounce_learning = BounceLearning()
+        res.bounce_start = (*bounce_learning.estimate(cfg.predictor.ekf),
+                            bounce_learning.n_rebounds)
     t0, c0 = time.perf_counter(), time.thread_time()
-    rt = worker.runtime(world, mode, tseed)
+    rt = worker.runtime(world, mode, tseed, bounce_learning)
     rt.start()
     try:
         recs = rt.advance(t_end)
@@ -382,7 +407,8 @@ class _TrackTimeout(BaseException):  # not swallowed by the loop's fault handlin
     pass
 
 
-def _guarded(cfg: RigConfig, track, mode: str, seed: int, worker: _Worker):
+def _guarded(cfg: RigConfig, track, mode: str, seed: int, worker: _Worker,
+             bounce_learning=None):
     """Run one task under a wall-clock alarm (main thread of this process only)."""
     import signal
     import threading
@@ -398,7 +424,7 @@ def _guarded(cfg: RigConfig, track, mode: str, seed: int, worker: _Worker):
     try:
         if mode == "oracle":
             return oracle_track(cfg, track, seed, worker)
-        return run_track(cfg, track, Mode(mode), seed, worker)
+        return run_track(cfg, track, Mode(mode), seed, worker, bounce_learning)
     except (_TrackTimeout, Exception) as err:
         why = (f"exceeded {TRACK_TIMEOUT_S:.0f} s of wall time" if isinstance(err, _TrackTimeout)
                else f"{type(err).__name__}: {err}")
@@ -416,12 +442,31 @@ def _guarded(cfg: RigConfig, track, mode: str, seed: int, worker: _Worker):
             signal.signal(signal.SIGALRM, prev)
 
 
-def _job(args) -> tuple[str, int, object]:
+def _session(cfg: RigConfig, tracks: Sequence, mode: str, seed: int, worker: _Worker
+             ) -> list[tuple[str, int, object]]:
+    """One session: its tracks in order in one mode, the table's learning carried along."""
+    from core.predict.bounce_learning import BounceLearning
+
+    learning = BounceLearning()
+    return [(mode, tr.track_id, _guarded(cfg, tr, mode, seed, worker, learning))
+            for tr in tracks]
+
+
+def sessions(tracks: Sequence, session_shots: int) -> list[list]:
+    """The file's tracks cut into consecutive sessions of ``session_shots`` (the last one
+    shorter), in file order."""
+    if session_shots < 1:
+        raise ValueError(f"session_shots must be >= 1 shot, got {session_shots}")
+    tracks = list(tracks)
+    return [tracks[i:i + session_shots] for i in range(0, len(tracks), session_shots)]
+
+
+def _job(args) -> list[tuple[str, int, object]]:
     global _W
-    cfg, track, mode, seed = args
+    cfg, block, mode, seed = args
     if _W is None or _W.cfg is not cfg:
         _W = _Worker(cfg)
-    return mode, track.track_id, _guarded(cfg, track, mode, seed, _W)
+    return _session(cfg, block, mode, seed, _W)
 
 
 def _init_worker(cfg: RigConfig) -> None:
@@ -431,9 +476,9 @@ def _init_worker(cfg: RigConfig) -> None:
     _W = _Worker(cfg)
 
 
-def _job_pool(args) -> tuple[str, int, object]:
-    _cfg, track, mode, seed = args
-    return mode, track.track_id, _guarded(_W.cfg, track, mode, seed, _W)
+def _job_pool(args) -> list[tuple[str, int, object]]:
+    _cfg, block, mode, seed = args
+    return _session(_W.cfg, block, mode, seed, _W)
 
 
 @dataclass
@@ -443,31 +488,36 @@ class EvalReport:
     oracle: list[OracleResult]
     wall_s: float
     jobs: int
+    session_shots: int = SESSION_SHOTS
 
 
 def evaluate(cfg: RigConfig, tracks: Sequence, modes: Sequence[Mode | str], seed: int = 0,
-             jobs: int = 1, progress: Callable[[int, int, str], None] | None = None
-             ) -> EvalReport:
+             jobs: int = 1, progress: Callable[[int, int, str], None] | None = None,
+             session_shots: int = SESSION_SHOTS) -> EvalReport:
     """Every track through every mode, plus the oracle; deterministic for a seed (each
-    track's randomness comes from (seed, track_id) alone, whatever ``jobs`` is)."""
+    track's randomness comes from (seed, track_id) alone, what it starts from from the
+    shots before it in its session; whatever ``jobs`` is)."""
     mode_names = [Mode(m).value for m in modes]
-    tasks = [(cfg, tr, "oracle", seed) for tr in tracks]
-    tasks += [(cfg, tr, m, seed) for m in mode_names for tr in tracks]
+    blocks = sessions(tracks, session_shots)
+    # the oracle learns nothing: one track per task balances the processes best
+    tasks = [(cfg, [tr], "oracle", seed) for tr in tracks]
+    tasks += [(cfg, b, m, seed) for m in mode_names for b in blocks]
+    n_runs = len(tracks) * (1 + len(mode_names))
     results: dict[str, dict[int, TrackResult]] = {m: {} for m in mode_names}
     oracle: dict[int, OracleResult] = {}
     t0 = time.perf_counter()
     done = 0
 
-    def collect(item) -> None:
+    def collect(items) -> None:
         nonlocal done
-        mode, tid, r = item
-        if mode == "oracle":
-            oracle[tid] = r
-        else:
-            results[mode][tid] = r
-        done += 1
-        if progress is not None:
-            progress(done, len(tasks), mode)
+        for mode, tid, r in items:
+            if mode == "oracle":
+                oracle[tid] = r
+            else:
+                results[mode][tid] = r
+            done += 1
+        if progress is not None and items:
+            progress(done, n_runs, items[-1][0])
 
     if jobs <= 1:
         with one_core():
@@ -479,13 +529,14 @@ def evaluate(cfg: RigConfig, tracks: Sequence, modes: Sequence[Mode | str], seed
         light = [(None, tr, m, s) for (_c, tr, m, s) in tasks]
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
                                  initializer=_init_worker, initargs=(cfg,)) as ex:
-            for item in ex.map(_job_pool, light, chunksize=4):
-                collect(item)
+            for items in ex.map(_job_pool, light):
+                collect(items)
     order = [int(tr.track_id) for tr in tracks]
     return EvalReport(modes=mode_names,
                       results={m: [results[m][i] for i in order] for m in mode_names},
                       oracle=[oracle[i] for i in order],
-                      wall_s=time.perf_counter() - t0, jobs=int(jobs))
+                      wall_s=time.perf_counter() - t0, jobs=int(jobs),
+                      session_shots=int(session_shots))
 
 
 # ---------------------------------------------------------------------- summary
@@ -524,7 +575,8 @@ def summarize(rep: EvalReport) -> dict:
                "vs_oracle": n_oc / n_or if n_or else None},
            "parked": {"hits": (n_pk := sum(o.parked_hit for o in rep.oracle if o.reachable)),
                       "rate": n_pk / n_reach if n_reach else 0.0},
-           "modes": {}, "wall_s": rep.wall_s, "jobs": rep.jobs}
+           "modes": {}, "wall_s": rep.wall_s, "jobs": rep.jobs,
+           "session_shots": rep.session_shots}
     sim_total = wall_total = cpu_total = 0.0
     for m in rep.modes:
         rs = rep.results[m]
@@ -564,11 +616,27 @@ def summarize(rep: EvalReport) -> dict:
             "cpu_s": cpu, "speed_cpu_x": sim / cpu if cpu > 0 else None,
             "wall_per_track_s": wall / len(rs) if rs else None,
         }
+        learned = _bounce_learned(rs, rep.session_shots)
+        if learned is not None:
+            out["modes"][m]["bounce_learned"] = learned
     out["speed_x"] = sim_total / wall_total if wall_total > 0 else None
     # the same against the CPU time of the thread that ran the chain (what a busy machine
     # disturbs less than wall time)
     out["speed_cpu_x"] = sim_total / cpu_total if cpu_total > 0 else None
     return out
+
+
+def _bounce_learned(rs: Sequence[TrackResult], session_shots: int) -> dict | None:
+    """What the sessions' last shots started from (the table's bounce learned over the
+    shots before them): medians over the sessions, and the prior (the first shot's)."""
+    starts = [r.bounce_start for r in rs]
+    if not starts or any(b is None for b in starts):
+        return None
+    last = [b[-1] for b in sessions(starts, session_shots)]
+    return {"sessions": len(last), "prior": list(starts[0][:2]),
+            "restitution": float(np.median([b[0] for b in last])),
+            "friction": float(np.median([b[1] for b in last])),
+            "rebounds": float(np.median([b[2] for b in last]))}
 
 
 def _fmt(v, fmt: str) -> str:
@@ -615,6 +683,15 @@ def format_summary(s: dict) -> str:
                  "newest image instead: " + ", ".join(
                      f"{m} {f(d.get('median_pred_error_200ms_capture_m'), '.3f')} m"
                      for m, d in s["modes"].items()))
+    for m, d in s["modes"].items():
+        b = d.get("bounce_learned")
+        if b is not None:
+            lines.append(
+                f"{m} table bounce learned in sessions of {s.get('session_shots')} shot(s) "
+                f"(--session): the sessions' last shots started from e {b['restitution']:.3f}, "
+                f"mu {b['friction']:.3f} (priors {b['prior'][0]:.2f}, {b['prior'][1]:.2f}; "
+                f"median of {b['sessions']} sessions, {b['rebounds']:.0f} rebounds seen "
+                "before it)")
     lines.append(f"wall time {s['wall_s']:.1f} s with {s['jobs']} job(s); "
                  f"simulated-to-wall speed per core {f(s['speed_x'], '.2f')}x "
                  f"(simulated-to-CPU {f(s.get('speed_cpu_x'), '.2f')}x)")

@@ -39,6 +39,7 @@ from core.frames import (
     RobotState,
     Setpoint,
 )
+from core.predict.bounce_learning import BounceLearning
 from core.predict.measurements import lens_at, to_robot_frame, visible_share
 from core.telemetry import PREDICTION_MODES, ImpactRec, Mode, Telemetry
 
@@ -83,12 +84,17 @@ class ControlLoop:
                  perf_counter: Callable[[], float] = time.perf_counter,
                  new_ball_gap_s: float = 0.25, new_ball_jump_m: float = 0.5,
                  return_after_s: float = 0.25, path_samples: int = 30,
-                 vision=None) -> None:
+                 vision=None, bounce_learning: BounceLearning | None = None) -> None:
         """``path_samples``: points of the predicted path in the telemetry (the scene draws
         them; 0 = none, for runs nobody watches). ``vision``: a VisionPipeline in its
         initial state to use instead of building one (the evaluation reuses one per
-        process, reset between tracks; building one loads the colour tables)."""
+        process, reset between tracks; building one loads the colour tables).
+        ``bounce_learning``: the table's rebounds seen so far (a rebuilt loop keeps its
+        predecessor's; the evaluation carries one through a session of shots); every EKF
+        this loop builds learns into it and starts from its estimate."""
         self.cfg = cfg
+        self.bounce_learning = (bounce_learning if bounce_learning is not None
+                                else BounceLearning())
         self._pc = perf_counter
         self.new_ball_gap_s = float(new_ball_gap_s)
         self.new_ball_jump_m = float(new_ball_jump_m)
@@ -160,7 +166,7 @@ class ControlLoop:
             return None
         from core.predict.base import make_predictor
 
-        return make_predictor(mode.value, self.cfg)
+        return make_predictor(mode.value, self.cfg, bounce_learning=self.bounce_learning)
 
     # ---------------------------------------------------------------------- step
     def step(self, frame: Frame | None, robot: RobotState | None, now_s: float) -> StepOutput:

@@ -56,6 +56,7 @@ from core.telemetry import (
     SetTracer,
     Shutdown,
     StageStats,
+    TableBounce,
 )
 
 _channel_ids = itertools.count()
@@ -113,7 +114,7 @@ class RigRuntime:
     def __init__(self, cfg: RigConfig, *, realtime: bool = True, seed: int = 0, clock=None,
                  world: World | None = None, mode: Mode = Mode.IDLE,
                  status_period_s: float = 1.0, renderer=None, robot: str = "can",
-                 vision=None, path_samples: int = 30) -> None:
+                 vision=None, path_samples: int = 30, bounce_learning=None) -> None:
         if robot not in ("can", "direct"):
             raise ValueError(f"robot must be 'can' or 'direct', got {robot!r}")
         self.robot_backend = robot
@@ -125,7 +126,8 @@ class RigRuntime:
         self.world = world
         self.renderer = renderer
         self.status_period_s = float(status_period_s)
-        self.loop = ControlLoop(cfg, mode=mode, vision=vision, path_samples=path_samples)
+        self.loop = ControlLoop(cfg, mode=mode, vision=vision, path_samples=path_samples,
+                                bounce_learning=bounce_learning)
         self._path_samples = int(path_samples)
         self.camera = None
         self.link = None
@@ -362,7 +364,8 @@ class RigRuntime:
                 raise ValueError(f"config.{sec} changes need a restart of the loop process")
         mode = self.loop.mode
         # build first: a failure leaves the old one
-        loop = ControlLoop(new, mode=mode, path_samples=self._path_samples)
+        loop = ControlLoop(new, mode=mode, path_samples=self._path_samples,
+                           bounce_learning=self.loop.bounce_learning)
         loop.history = self.loop.history
         self.cfg = new
         self.loop = loop
@@ -743,7 +746,12 @@ class RigRuntime:
                           robot_status=robot_status,
                           robot_fault=robot_fault,
                           faults=list(self._faults)[-5:], balls=self._balls, hits=self._hits,
-                          rss_mb=rss_mb())
+                          rss_mb=rss_mb(), table_bounce=self._table_bounce())
+
+    def _table_bounce(self) -> TableBounce:
+        learned = self.loop.bounce_learning
+        e, mu = learned.estimate(self.loop.cfg.predictor.ekf)
+        return TableBounce(restitution=e, friction=mu, rebounds=learned.n_rebounds)
 
     def raw_frame(self) -> np.ndarray | None:
         """The newest camera image as it came (BGR, no overlays), or None before the first:

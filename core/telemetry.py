@@ -89,6 +89,15 @@ class StageStats(_Rec):
     worst_ms: float = 0.0
 
 
+class TableBounce(_Rec):
+    """The table's bounce the EKF uses now: learned from the rebounds it watched this session
+    (``core.predict.bounce_learning``), the literature priors before the first."""
+
+    restitution: float
+    friction: float
+    rebounds: int = 0
+
+
 class LoopStatus(_Rec):
     """The loop's health, reported about once a second."""
 
@@ -110,6 +119,7 @@ class LoopStatus(_Rec):
     balls: int = 0
     hits: int = 0
     rss_mb: float | None = None
+    table_bounce: TableBounce | None = None
 
 
 # ------------------------------------------------------------------------------- commands

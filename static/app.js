@@ -197,7 +197,10 @@ function onStatus(s) {
   const rows = [["fps", fmt(loop.fps, 1)], ["overruns (late loop ticks)", loop.overruns ?? "–"],
     ["e2e latency ms (camera.latency_s + ours)", fmt(loop.e2e_latency_ms, 1)], ["camera", loop.camera_state ?? "–"],
     ["CAN", loop.can_state ?? "–"], ["robot", loop.robot_status ?? "–"],
-    ["dropped telemetry", s.channel ? s.channel.loop_dropped : "–"]];
+    ["dropped telemetry", s.channel ? s.channel.loop_dropped : "–"],
+    ["table bounce e / μ (rebounds learned)", loop.table_bounce
+      ? `${fmt(loop.table_bounce.restitution, 3)} / ${fmt(loop.table_bounce.friction, 3)} ` +
+        `(${loop.table_bounce.rebounds})` : "–"]];
   for (const [name, st] of Object.entries(loop.stages || {})) {
     rows.push([`${name} ms (mean/p95/worst)`, `${fmt(st.mean_ms)} / ${fmt(st.p95_ms)} / ${fmt(st.worst_ms)}`]);
   }

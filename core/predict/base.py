@@ -199,9 +199,11 @@ class Predictor(ABC):
         """Predicted ball centre (len(ts), 3) at the times ts (>= latest observation)."""
 
 
-def make_predictor(mode, cfg: RigConfig) -> Predictor:
+def make_predictor(mode, cfg: RigConfig, bounce_learning=None) -> Predictor:
     """Predictor for a mode: "kalman" (seed Kalman + discrete predictor), "poly" (seed
-    polynomial fit + continuous predictor), "ekf" (drag- and spin-aware EKF)."""
+    polynomial fit + continuous predictor), "ekf" (drag- and spin-aware EKF; it learns the
+    table's bounce into ``bounce_learning``, a ``core.predict.bounce_learning.BounceLearning``
+    shared with the predictors built before it, when one is given)."""
     from core.predict.ekf import EkfPredictor
     from core.predict.kalman import KalmanPredictor
     from core.predict.polyfit import PolyPredictor
@@ -211,4 +213,6 @@ def make_predictor(mode, cfg: RigConfig) -> Predictor:
     if key not in table:
         raise ValueError(f"make_predictor: no predictor for mode {key!r} "
                          f"(expected one of {sorted(table)})")
+    if key == "ekf":
+        return EkfPredictor(cfg, learning=bounce_learning)
     return table[key](cfg)

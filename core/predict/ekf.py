@@ -51,6 +51,7 @@ from core.config import RigConfig
 from core.frames import GRAVITY_MPS2, BallObservation, Impact
 from core.predict.base import Hypothesis, Predictor
 from core.predict.bounce import table_bounce
+from core.predict.bounce_learning import BounceLearning
 from core.predict.measurements import measurement_cov
 
 G = GRAVITY_MPS2
@@ -207,7 +208,7 @@ class EkfPredictor(Predictor):
 
     name = "ekf"
 
-    def __init__(self, cfg: RigConfig) -> None:
+    def __init__(self, cfg: RigConfig, learning: BounceLearning | None = None) -> None:
         e = cfg.predictor.ekf
         self._ecfg = e
         self._model = BallModel(cfg, cfg.calibration.table_z_m + cfg.ball.radius_m)
@@ -216,8 +217,9 @@ class EkfPredictor(Predictor):
         self._kd_lo = kpc * e.drag_coefficient_min
         self._kd_hi = kpc * e.drag_coefficient_max
         self._kd_sig = kpc * e.drag_coefficient_sigma
-        self._e_obs: list[float] = []
-        self._mu_obs: list[float] = []
+        # the session's rebounds (shared with the loop's other EKFs when it hands one in)
+        self._learning = learning if learning is not None else BounceLearning()
+        self._model.restitution, self._model.friction = self._learning.estimate(e)
         super().__init__(cfg)
 
     # ------------------------------------------------------------------ filter
@@ -438,9 +440,10 @@ class EkfPredictor(Predictor):
         ball has been seen for ``learn_after_s`` after a bounce, the rebound velocity v' is
         fitted to those observations (least squares, model acceleration) and compared with
         the filter's pre-bounce velocity v: e_obs = -v_z' / v_z; in the slip regime
-        mu_obs = |dv_t| / ((1 + e) |v_z|). The estimates are running means with the
-        literature prior counted bounce_prior_weight times, kept inside the literature
-        bounds; they survive reset() (same ball, same table)."""
+        mu_obs = |dv_t| / ((1 + e) |v_z|). The estimate (``core.predict.bounce_learning``:
+        running means with the literature prior counted bounce_prior_weight times, kept
+        inside the literature bounds) survives reset() and, through the loop's shared
+        ``BounceLearning``, a new predictor (same ball, same table)."""
         t_b, v_pre, s_pre, n = self._pending
         n += 1
         e = self._ecfg
@@ -473,18 +476,14 @@ class EkfPredictor(Predictor):
         dvt = math.hypot(vel[0] - v_pre[0], vel[1] - v_pre[1])
         w = np.asarray(s_pre) / m.k_lift
         vc = math.hypot(v_pre[0] - m.radius_m * w[1], v_pre[1] + m.radius_m * w[0])
-        self._e_obs.append(min(max(e_obs, 0.5), 1.0))
-        if dvt < 0.9 * 0.4 * vc:  # slipping throughout: the impulse is mu (1 + e) |v_z|
-            self._mu_obs.append(dvt / ((1 + e_obs) * abs(v_pre[2])))
-        w0 = e.bounce_prior_weight
-        m.restitution = min(max((w0 * e.restitution_prior + sum(self._e_obs)) /
-                                (w0 + len(self._e_obs)), e.restitution_min), e.restitution_max)
-        m.friction = min(max((w0 * e.friction_prior + sum(self._mu_obs)) /
-                             (w0 + len(self._mu_obs)), e.friction_min), e.friction_max)
+        # slipping throughout: the impulse is mu (1 + e) |v_z|
+        mu_obs = dvt / ((1 + e_obs) * abs(v_pre[2])) if dvt < 0.9 * 0.4 * vc else None
+        self._learning.add(min(max(e_obs, 0.5), 1.0), mu_obs)
+        m.restitution, m.friction = self._learning.estimate(e)
 
     def bounce_parameters(self) -> tuple[float, float, int]:
         """(restitution, friction, rebounds learned from) currently used by the model."""
-        return self._model.restitution, self._model.friction, len(self._e_obs)
+        return self._model.restitution, self._model.friction, self._learning.n_rebounds
 
     # ------------------------------------------------------------------ prediction
     def state(self) -> np.ndarray | None:

@@ -45,12 +45,29 @@ def test_small_run_prints_summary_and_writes_json_and_plots(tmp_path, capsys):
     assert "oracle" in text and "ekf" in text and "sim/wall" in text
     data = json.loads(out_json.read_text())
     s = data["summary"]
-    assert s["tracks"] == 2
+    assert s["tracks"] == 2 and s["session_shots"] == 25  # the default: booth-like sessions
     assert set(s["modes"]) == {"ekf"}
     assert 0.0 <= s["modes"]["ekf"]["rate"] <= 1.0
     assert len(data["tracks"]["ekf"]) == 2
     assert np.isfinite(s["modes"]["ekf"]["speed_x"])
     assert (plots / "prediction_error_vs_time.png").stat().st_size > 1000
+
+
+def test_the_session_length_is_an_option_and_a_bad_one_is_refused(tmp_path, capsys):
+    cfg = load_config()
+    p = tmp_path / "two.csv"
+    write_tracks(p, Launcher(cfg, 5).tracks(2))
+    assert main(["eval", str(p), "--mode", "ekf", "--quiet", "--session", "0"]) == 1
+    assert "--session must be at least 1" in capsys.readouterr().err
+    out_json = tmp_path / "res.json"
+    assert main(["eval", str(p), "--mode", "ekf", "--quiet", "--session", "1",
+                 "--json", str(out_json)]) == 0
+    cap = capsys.readouterr()
+    assert "sessions of 1 shot(s)" in cap.err and "sessions of 1 shot(s) (--session)" in cap.out
+    data = json.loads(out_json.read_text())
+    assert data["summary"]["session_shots"] == 1
+    assert data["summary"]["modes"]["ekf"]["bounce_learned"]["sessions"] == 2
+    assert [t["bounce_start"][2] for t in data["tracks"]["ekf"]] == [0, 0]
 
 
 def test_an_unwritable_json_output_is_refused_before_the_run(tmp_path, capsys):

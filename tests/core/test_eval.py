@@ -13,6 +13,7 @@ from core.eval import (
     format_targets,
     oracle_track,
     run_track,
+    sessions,
     summarize,
     wilson_interval,
 )
@@ -119,6 +120,54 @@ def test_same_results_whatever_the_number_of_processes(cfg, tracks):
     a = {r.track_id: (r.dx_m, r.dz_m, r.pred_errors) for r in one.results["poly"]}
     b = {r.track_id: (r.dx_m, r.dz_m, r.pred_errors) for r in two.results["poly"]}
     assert a == b
+
+
+def test_sessions_cut_the_file_in_order():
+    assert sessions(list(range(7)), 3) == [[0, 1, 2], [3, 4, 5], [6]]
+    assert sessions(list(range(2)), 1) == [[0], [1]]
+    with pytest.raises(ValueError, match="session_shots must be >= 1"):
+        sessions([1], 0)
+
+
+def test_a_session_carries_the_table_learned_from_shot_to_shot(cfg, tracks):
+    """run_track starts the EKF from the session's BounceLearning (a table seen to bounce
+    low changes the predictions), reports what it started from and leaves its own rebound
+    in it; the other modes learn nothing."""
+    from core.predict.bounce_learning import BounceLearning
+
+    low = BounceLearning()
+    for _ in range(20):
+        low.add(0.81, 0.35)
+    w = _Worker(cfg)
+    warm = run_track(cfg, tracks[0], Mode.EKF, seed=2, worker=w, bounce_learning=low)
+    cold = run_track(cfg, tracks[0], Mode.EKF, seed=2, worker=w)
+    assert warm.bounce_start == (*low.estimate(cfg.predictor.ekf), 20)
+    assert cold.bounce_start == (cfg.predictor.ekf.restitution_prior,
+                                 cfg.predictor.ekf.friction_prior, 0)
+    assert warm.pred_errors != cold.pred_errors
+    assert low.n_rebounds >= 20
+    assert run_track(cfg, tracks[0], Mode.POLY, seed=2, worker=w).bounce_start is None
+
+
+def test_sessions_give_the_same_results_whatever_the_number_of_processes(cfg, tracks):
+    """A session's shots run in file order in one process: --jobs cannot change a result,
+    and each shot starts from what the shots before it in its session left."""
+    one = evaluate(cfg, tracks, [Mode.EKF], seed=5, jobs=1, session_shots=2)
+    two = evaluate(cfg, tracks, [Mode.EKF], seed=5, jobs=2, session_shots=2)
+    assert [(r.track_id, r.dx_m, r.dz_m, r.pred_errors, r.bounce_start)
+            for r in one.results["ekf"]] == \
+        [(r.track_id, r.dx_m, r.dz_m, r.pred_errors, r.bounce_start)
+         for r in two.results["ekf"]]
+    starts = [r.bounce_start for r in one.results["ekf"]]
+    prior = (cfg.predictor.ekf.restitution_prior, cfg.predictor.ekf.friction_prior, 0)
+    assert starts[0] == prior and starts[2] == prior  # sessions [0, 1] and [2]
+    learned = summarize(one)["modes"]["ekf"]["bounce_learned"]
+    assert learned["sessions"] == 2 and learned["prior"] == list(prior[:2])
+    assert learned["restitution"] == pytest.approx(np.median([starts[1][0], prior[0]]))
+    assert "table bounce learned in sessions of 2 shot(s)" in format_summary(summarize(one))
+    alone = evaluate(cfg, tracks[:2], [Mode.EKF], seed=5, jobs=1, session_shots=1)
+    assert [r.bounce_start for r in alone.results["ekf"]] == [prior, prior]
+    assert alone.results["ekf"][0].pred_errors == one.results["ekf"][0].pred_errors
 
 
 def test_a_reused_worker_gives_a_fresh_workers_results(cfg, tracks):

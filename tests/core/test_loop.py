@@ -103,6 +103,21 @@ def test_mode_and_tracer_take_effect_on_the_next_step(rig):
     assert loop.vision.tracer_config.max_chi2 == 1.0
 
 
+def test_the_table_bounce_learned_survives_a_mode_switch(rig):
+    """What the EKF learned about the table is the loop's: kalman and back to ekf (a booth
+    operator's switch) builds a new filter that starts from it."""
+    loop = ControlLoop(rig, mode=Mode.EKF)
+    loop.apply_pending()
+    learned = loop.bounce_learning
+    learned.add(0.84, 0.27)
+    loop.set_mode(Mode.KALMAN)
+    loop.apply_pending()
+    loop.set_mode(Mode.EKF)
+    loop.apply_pending()
+    assert loop.bounce_learning is learned
+    assert loop.predictor.bounce_parameters() == (*learned.estimate(rig.predictor.ekf), 1)
+
+
 def test_stage_timings_reported(rig):
     loop = ControlLoop(rig, mode=Mode.EKF)
     out = loop.step(_blank(rig, 0.02, 1), _park_state(rig, 0.02), 0.02)

@@ -422,3 +422,25 @@ def test_a_booth_day_keeps_the_histories_bounded(rig, shot):
     for _ in range(20):
         rt._trim_history()
     assert len(rt.hit_events) <= 200 and rt.hit_events[-1] is ev
+
+
+def test_a_config_apply_keeps_the_table_bounce_learned(rig):
+    """ApplyConfig rebuilds the loop: the rebounds seen so far stay (the table did not
+    change), re-weighed with the new config's priors."""
+    from core.telemetry import ApplyConfig
+
+    rt = RigRuntime(rig, realtime=False, mode=Mode.EKF)
+    tb = rt.status().table_bounce  # the operator sees what the EKF uses
+    assert (tb.restitution, tb.friction, tb.rebounds) == (0.90, 0.20, 0)
+    learned = rt.loop.bounce_learning
+    learned.add(0.84, 0.27)
+    new = rig.model_copy(deep=True)
+    new.predictor.ekf.bounce_prior_weight = 1.0
+    rt.handle(ApplyConfig(config=new.model_dump(mode="json")))
+    rt.loop.apply_pending()
+    assert rt.loop.bounce_learning is learned
+    e_hat, mu_hat, n = rt.loop.predictor.bounce_parameters()
+    assert n == 1 and e_hat == pytest.approx((0.90 + 0.84) / 2)
+    assert mu_hat == pytest.approx((0.20 + 0.27) / 2)
+    tb = rt.status().table_bounce
+    assert (tb.restitution, tb.friction, tb.rebounds) == (e_hat, mu_hat, 1)

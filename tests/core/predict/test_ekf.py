@@ -195,6 +195,29 @@ def test_restitution_is_learned_from_observed_rebounds(rig):
     assert rig.predictor.ekf.restitution_min <= e <= rig.predictor.ekf.restitution_max
 
 
+def test_a_new_filter_starts_from_the_shared_learning(rig):
+    """The rebounds belong to the table: an EKF built on a session's BounceLearning starts
+    from its estimate, and what one filter learns the next one built on it uses."""
+    from core.config import BallPhysicsConfig
+    from core.predict.bounce_learning import BounceLearning
+
+    shared = BounceLearning()
+    shared.add(0.84, 0.28)
+    first = EkfPredictor(rig, learning=shared)
+    assert first.bounce_parameters() == (*shared.estimate(rig.predictor.ekf), 1)
+    assert first.bounce_parameters()[0] < rig.predictor.ekf.restitution_prior
+    truth = BallPhysicsConfig(restitution=0.82, friction=0.2)
+    phys = BallPhysics(truth, rig.ball, rig.table)
+    for i, vz in enumerate(np.linspace(-1.0, 0.5, 4)):
+        tr = phys.simulate(BallState(0.0, np.array([0.05 * i, 3.0, 0.2]),
+                                     np.array([0.0, -4.5, vz]), np.zeros(3)), 2.0, 0.005)
+        evaluate_on_track(shot_track(i, tr), first, rig, noise=NOISELESS, seed=i)
+    assert shared.n_rebounds > 1
+    second = EkfPredictor(rig, learning=shared)
+    assert second.bounce_parameters() == first.bounce_parameters()
+    assert EkfPredictor(rig).bounce_parameters()[2] == 0  # without one: its own, empty
+
+
 def test_learning_can_be_switched_off(rig, sim_tracks):
     cfg = rig.model_copy(deep=True)
     cfg.predictor.ekf.learn_bounce = False

@@ -1,0 +1,53 @@
+"""The session's estimate of the table's restitution and friction from observed rebounds."""
+
+from __future__ import annotations
+
+import pytest
+
+from core.config import EkfConfig
+from core.predict.bounce_learning import BounceLearning
+
+
+def test_no_rebound_gives_the_literature_priors():
+    e = EkfConfig()
+    assert BounceLearning().estimate(e) == (e.restitution_prior, e.friction_prior)
+
+
+def test_the_estimate_is_the_prior_weighted_running_mean():
+    e = EkfConfig()  # prior 0.90 / 0.20 counted 3 times
+    b = BounceLearning()
+    b.add(0.86, 0.26)
+    b.add(0.84, None)  # rolled: says nothing about the friction
+    e_hat, mu_hat = b.estimate(e)
+    assert e_hat == pytest.approx((3 * 0.90 + 0.86 + 0.84) / 5)
+    assert mu_hat == pytest.approx((3 * 0.20 + 0.26) / 4)
+    assert b.n_rebounds == 2
+
+
+def test_the_estimate_stays_inside_the_literature_bounds():
+    e = EkfConfig()
+    b = BounceLearning()
+    for _ in range(50):
+        b.add(0.55, 0.9)
+    assert b.estimate(e) == (e.restitution_min, e.friction_max)
+
+
+def test_only_the_newest_window_counts():
+    e = EkfConfig(bounce_prior_weight=1e-9)
+    b = BounceLearning(window=3)
+    for v in (0.81, 0.82, 0.86, 0.87, 0.88):
+        b.add(v, None)
+    assert b.n_rebounds == 3
+    assert b.estimate(e)[0] == pytest.approx((0.86 + 0.87 + 0.88) / 3)
+
+
+def test_learning_off_gives_the_priors_whatever_was_seen():
+    b = BounceLearning()
+    b.add(0.82, 0.3)
+    e = EkfConfig(learn_bounce=False)
+    assert b.estimate(e) == (e.restitution_prior, e.friction_prior)
+
+
+def test_an_empty_window_is_refused():
+    with pytest.raises(ValueError, match="window must be >= 1"):
+        BounceLearning(window=0)
