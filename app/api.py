@@ -53,6 +53,8 @@ from app.settings import Settings
 from app.supervisor import Supervisor
 from core.config import RigConfig
 
+#: record kinds from the loop not forwarded to the pages' telemetry socket
+PRIVATE_KINDS = frozenset({"ident"})
 STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
 ROUTERS = [status.router, mode.router, tracer.router, calibration.router,
            calibration_procs.router, config.router, safety.router, stats.router,
@@ -100,7 +102,13 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
                          raise_priority=settings.loop_priority)
         hub = TelemetryHub(max_hz=settings.telemetry_hz)
         hub.bind(asyncio.get_running_loop())
-        sup.subscribe(lambda kind, raw, _rec: hub.publish(kind, raw))
+        def to_pages(kind: str, raw: str, _rec) -> None:
+            # a live identification's records (its recording: megabytes) are for its job;
+            # pages poll GET /api/identify
+            if kind not in PRIVATE_KINDS:
+                hub.publish(kind, raw)
+
+        sup.subscribe(to_pages)
         scene = None
         if settings.scene:
             from app.scene import Scene

@@ -49,6 +49,7 @@ from core.telemetry import (
     ApplyConfig,
     EStop,
     HitEvent,
+    IdentRecord,
     LoopStatus,
     Mode,
     ResetFault,
@@ -56,12 +57,18 @@ from core.telemetry import (
     SetTracer,
     Shutdown,
     StageStats,
+    StartIdentification,
+    StopIdentification,
     TableBounce,
+    Telemetry,
 )
 
 _channel_ids = itertools.count()
 #: a robot watchdog fault lasts this long before the host resets it (and then retries)
 AUTO_RESET_AFTER_S = 0.5
+#: real-time tick while an identification runs: its setpoints go out on the robot's 14 ms
+#: cycle, within this of their time
+IDENT_TICK_S = 0.002
 
 
 def rss_mb() -> float | None:
@@ -164,6 +171,9 @@ class RigRuntime:
         self.shutdown_requested = False
         self.hit_events: list[HitEvent] = []
         self.sent_hits: list = []
+        self._ident = None  # a running core.ident.live.LiveIdentification
+        self._ident_run_id = 0
+        self._ident_reported_s = -math.inf
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -335,6 +345,8 @@ class RigRuntime:
                 raise ValueError(format_validation_error(err, "config")) from None
             self._apply_config(new)
         elif isinstance(cmd, EStop):
+            if self._ident is not None:
+                self._ident.fail("emergency stop")
             self._estopped = True
             self._held = None  # never re-send a pre-stop target after the release
             self.loop.set_mode(Mode.IDLE)
@@ -352,8 +364,37 @@ class RigRuntime:
             self._estop_pending = False
         elif isinstance(cmd, Shutdown):
             self.shutdown_requested = True
+        elif isinstance(cmd, StartIdentification):
+            self._start_identification(cmd)
+        elif isinstance(cmd, StopIdentification):
+            if self._ident is None or not self._ident.running:
+                raise ValueError("no identification is running")
+            self._ident.stop()  # the next tick reports the recording so far
         else:
             raise ValueError(f"unknown command {cmd!r}")
+
+    def _start_identification(self, cmd: StartIdentification) -> None:
+        """The white-noise experiment on this rig's camera and robot (``core.ident.live``)
+        instead of the loop's step until it ends; then idle (park)."""
+        from core.ident.experiment import ExperimentSettings
+        from core.ident.live import LiveIdentification
+
+        if self._estopped:
+            raise ValueError("emergency stop active: reset the fault before the identification")
+        if self._ident is not None and self._ident.running:
+            raise ValueError("an identification is already running; stop it first")
+        if not self._started:
+            raise ValueError("identification: the rig is not started")
+        if self._camera_state not in ("ok", "unknown"):
+            raise ValueError(f"identification: camera {self._camera_state}")
+        st = ExperimentSettings(duration_s=cmd.duration_s, rate_hz=self.cfg.camera.rate_hz,
+                                noise_sigma_m=cmd.noise_sigma_m, axes=tuple(cmd.axes),
+                                seed=cmd.seed)
+        self._ident = LiveIdentification(self.cfg, st, self.loop.vision.classifier,
+                                         self._state, self.clock.now())
+        self._ident_run_id = cmd.run_id
+        self._ident_reported_s = -math.inf
+        self.loop.set_mode(Mode.IDLE)  # what follows the experiment
 
     def _apply_config(self, new: RigConfig) -> None:
         """Hot-swap what can change while running: the loop's tuning (tracer, predictor,
@@ -410,8 +451,11 @@ class RigRuntime:
         if callable(take):  # recovered, rate off camera.rate_hz, a backend error
             for msg in take():
                 self._fault(f"camera: {msg}")
-        for frame in frames:
-            out.append(self._process(frame, now, send=fresh))
+        if self._ident is not None:
+            out.extend(self._identification_tick(now, frames, fresh))
+        else:
+            for frame in frames:
+                out.append(self._process(frame, now, send=fresh))
         self._hold_setpoint(now)
         if self.world is not None:
             t_truth = now
@@ -623,6 +667,60 @@ class RigRuntime:
         self._last_tel = tel
         return tel
 
+    def _identification_tick(self, now: float, frames: list[Frame], fresh: bool
+                             ) -> list[BaseModel]:
+        """While an identification runs: its steps due by now, its setpoints out, one
+        Telemetry per frame (the ball it measures, the robot), its progress about once a
+        status period and its end (with the recording) once."""
+        ident = self._ident
+        if ident.running and self._camera_state not in ("ok", "unknown"):
+            ident.fail(f"camera {self._camera_state}: the identification needs every image")
+        elif ident.running and not fresh:
+            ident.fail("robot position feedback lost")
+        n_meas = ident.rig.measured
+        due = ident.tick(now, frames, self._state)
+        if not self._estopped:
+            for xyz in due:
+                try:
+                    sent = self._send_setpoint(Setpoint(*map(float, xyz), t_s=now), now)
+                    self.loop.note_sent(sent)
+                except Exception as err:
+                    ident.fail(f"can: setpoint: {err}")
+                    break
+        out: list[BaseModel] = []
+        lens_off = np.asarray(self.cfg.calibration.lens_offset_m, dtype=np.float64)
+        robot = None if self._state is None else np.asarray(self._state.xyz_robot)
+        m = ident.rig.last_measurement if ident.rig.measured > n_meas else None
+        for f in frames:
+            self._frames += 1
+            self._fps_t.append(now)
+            self._last_frame = f
+            ball = None
+            if f is frames[-1] and m is not None and robot is not None:
+                ball = tuple(float(v) for v in m + robot + lens_off)
+            out.append(Telemetry(
+                seq=f.seq, t_s=now, t_capture_s=f.t_capture_s, mode=Mode.IDENTIFICATION,
+                focus=ball is not None, ball_xyz_robot=ball,
+                robot_xyz=None if robot is None else tuple(float(v) for v in robot),
+                setpoint_xyz=None if self._held is None else (
+                    self._held.x_m, self._held.y_m, self._held.z_m)))
+        if not ident.running:
+            out.append(self._ident_record(with_recording=ident.state != "failed"))
+            if ident.error:
+                self._fault(f"identification {ident.state}: {ident.error}")
+            self._ident = None
+        elif now - self._ident_reported_s >= self.status_period_s:
+            self._ident_reported_s = now
+            out.append(self._ident_record())
+        return out
+
+    def _ident_record(self, with_recording: bool = False) -> IdentRecord:
+        ident = self._ident
+        rec = ident.recording
+        return IdentRecord(run_id=self._ident_run_id, state=ident.state,
+                           progress=ident.exp.progress, samples=len(rec), error=ident.error,
+                           recording=rec.to_dict() if with_recording else None)
+
     def _hit_event(self, s) -> HitEvent:
         self._balls += int(s.reachable)
         self._hits += int(s.hit and s.reachable)
@@ -653,7 +751,10 @@ class RigRuntime:
         now = self.clock.now()
         k = math.floor((now - phase) / period + 1e-9) + 1  # the next delivery after now
         while True:
-            t = k * period + phase
+            t_frame = k * period + phase
+            # an identification's steps and setpoints fall between the deliveries
+            t_ident = self._ident.next_due_s() if self._ident is not None else math.inf
+            t = min(t_frame, max(t_ident, self.clock.now() + 1e-6))
             if t > t_end_s + 1e-12:
                 break
             self.clock.set(t)
@@ -661,7 +762,8 @@ class RigRuntime:
                 recs.append(r)
                 if on_record is not None:
                     on_record(r)
-            k += 1
+            if t >= t_frame - 1e-12:
+                k += 1
         return recs
 
     # ----------------------------------------------------------------- real time
@@ -671,7 +773,7 @@ class RigRuntime:
         """Real time: tick on absolute deadlines (due += period) until ``stop`` is set."""
         if not self._started:
             self.start()
-        period = self.cfg.camera.frame_period_s / 4
+        tick_s = self.cfg.camera.frame_period_s / 4
         due = time.monotonic()
         last_preview = -math.inf
         overlay_asked = False
@@ -690,6 +792,8 @@ class RigRuntime:
                 img = self.preview()
                 if img is not None:
                     on_preview(img)
+            # an identification sends its setpoints on the robot's cycle: finer ticks
+            period = tick_s if self._ident is None else min(tick_s, IDENT_TICK_S)
             due += period
             delay = due - time.monotonic()
             if delay > 0:
@@ -739,7 +843,8 @@ class RigRuntime:
                                       f"{self.cfg.can.feedback_timeout_s} s")
         if self._estopped:
             robot_status = "estop"
-        return LoopStatus(t_s=now, mode=self.loop.mode, fps=fps, frames=self._frames,
+        mode = Mode.IDENTIFICATION if self._ident is not None else self.loop.mode
+        return LoopStatus(t_s=now, mode=mode, fps=fps, frames=self._frames,
                           overruns=self._overruns, e2e_latency_ms=self._e2e_ms,
                           stages=self._stats.snapshot(), camera_state=cam_state,
                           can_state=can_state, can_error=can_error,

@@ -154,8 +154,41 @@ class Shutdown(_Rec):
     cmd: Literal["shutdown"] = "shutdown"
 
 
+class StartIdentification(_Rec):
+    """Run the white-noise identification on this rig's camera and robot
+    (``core.ident.live``): a ball must hang still in front of the camera."""
+
+    cmd: Literal["start_identification"] = "start_identification"
+    run_id: int = Field(ge=0)
+    duration_s: float = Field(ge=25, le=3600)
+    axes: Literal["x", "z", "xz"] = "xz"
+    noise_sigma_m: float = Field(gt=0, le=0.1)
+    seed: int = Field(default=0, ge=0, le=2**31)
+
+
+class StopIdentification(_Rec):
+    """End the running identification early (its recording so far is the result)."""
+
+    cmd: Literal["stop_identification"] = "stop_identification"
+
+
+class IdentRecord(_Rec):
+    """A live identification's progress (about once a second) and its end: ``state``
+    running | done | stopped | failed (``error`` why); ``recording`` (the end only, not
+    failed): ``core.ident.experiment.Recording.to_dict()``."""
+
+    kind: Literal["ident"] = "ident"
+    run_id: int
+    state: Literal["running", "done", "stopped", "failed"]
+    progress: float = 0.0
+    samples: int = 0
+    error: str | None = None
+    recording: dict[str, Any] | None = None
+
+
 Command = Annotated[
-    SetMode | SetTracer | ApplyConfig | EStop | ResetFault | Shutdown,
+    SetMode | SetTracer | ApplyConfig | EStop | ResetFault | Shutdown | StartIdentification
+    | StopIdentification,
     Field(discriminator="cmd"),
 ]
 

@@ -395,9 +395,14 @@ async function initWizard() {
     note.textContent = `${list.unavailable}. The colour table from clicks on the live image ` +
       "(below) works on this rig.";
     box.appendChild(note);
-    $("identify").disabled = true;
-    $("identify").title = "the identification runs on the simulated rig only";
   }
+  // the identification runs on the simulator there, live on this rig's camera and robot
+  // (in real time) on real hardware
+  $("identify").title = list.simulated_rig
+    ? "on the simulator, faster than real time"
+    : "live on this rig, in real time: hang a ball still about 1 m in front of the camera " +
+      "first; the robot moves by centimetres around where it stands for the whole duration";
+  $("ident-live-hint").classList.toggle("hidden", Boolean(list.simulated_rig));
 }
 
 function showCalibResult(name, r) {

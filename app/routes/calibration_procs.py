@@ -7,9 +7,12 @@ identification (``core.calib``, ``core.ident``) from the browser.
   calibrate the simulator: there the CLI takes captured images); ``save: true`` stores an
   accepted result as a new calibration version (applied to the loop first, like
   ``POST /api/calibration``); a refused result changes nothing and says why
-* ``POST /api/identify``                   start the experiment on the simulated rig (409 on
-  real hardware: a real-time experiment on the robot is not built) in a
-  background thread (faster than real time); ``GET /api/identify`` progress/state/summary;
+* ``POST /api/identify``                   start the experiment: on the simulated rig in a
+  background thread of this process, faster than real time (``"rig": "simulated"``, the
+  default there); on real hardware (or ``"rig": "live"``) in the loop process on the rig's
+  own camera and robot in real time (``core.ident.live``; a ball hangs still ~1 m in front
+  of the camera), the recording sent back and analysed here; ``GET /api/identify``
+  progress/state/summary;
   ``POST /api/identify/stop`` ends it early (the analysis uses what was recorded);
   ``GET /api/identify/report`` the JSON report; ``GET /api/identify/bode/{axis}/{system}``
   the Bode data (frequency, magnitude, phase, coherence, fitted model) for the page's
@@ -33,6 +36,8 @@ import itertools
 import math
 import secrets
 import threading
+import time
+from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -87,6 +92,10 @@ class IdentifyIn(BaseModel):
     axes: Literal["x", "z", "xz"] = "xz"
     noise_sigma_m: Annotated[float, Field(gt=0, le=0.1)] = 0.02
     seed: Annotated[int, Field(ge=0, le=2**31)] = 0
+    #: "simulated": the simulator in this process, faster than real time (simulated rig
+    #: only); "live": this rig's camera and robot in real time, a ball hanging still in front
+    #: of the camera; None: live on real hardware, simulated on the simulated rig
+    rig: Literal["simulated", "live"] | None = None
 
 
 def _finite(o):
@@ -103,8 +112,8 @@ def _finite(o):
 
 @router.get("/api/procedures")
 def list_procedures(sup: SupervisorDep) -> dict:
-    """The procedures; ``simulated_rig`` false: they (and the identification) are refused
-    here, ``unavailable`` says why and what to do instead."""
+    """The procedures; ``simulated_rig`` false: they are refused here (the identification
+    runs live on the rig instead), ``unavailable`` says why and what to do instead."""
     cfg = sup.config
     try:
         _require_simulated_rig(cfg, "each procedure")
@@ -232,58 +241,156 @@ def _delay_from_last_identification(request: Request):
 _job_ids = itertools.count(1)
 
 
-class _IdentJob:
-    """One identification run in a background thread."""
+class _IdentJob(ABC):
+    """One identification run and its analysis (``core.ident.report``) in a background
+    thread; ``_record`` is what a kind of run does to get its recording."""
+
+    rig = "simulated"
 
     def __init__(self, cfg, body: IdentifyIn) -> None:
-        from core.ident.experiment import (
-            ExperimentSettings,
-            SimIdentRig,
-            WhiteNoiseExperiment,
-        )
+        from core.ident.experiment import ExperimentSettings
 
         self.cfg = cfg
         self.id = next(_job_ids)  # which run a page's proposals came from
         self._model_memo: tuple[str, dict] | None = None  # (robot model JSON, report)
-        st = ExperimentSettings(duration_s=body.duration_s, rate_hz=cfg.camera.rate_hz,
-                                noise_sigma_m=body.noise_sigma_m, axes=tuple(body.axes),
-                                seed=body.seed)
-        rig = SimIdentRig(cfg, seed=body.seed)
-        rig.ball = rig.robot.lens_xyz + np.array([0.0, 1.0, 0.0])
-        self.exp = WhiteNoiseExperiment(rig, st, cfg)
+        self.settings = ExperimentSettings(
+            duration_s=body.duration_s, rate_hz=cfg.camera.rate_hz,
+            noise_sigma_m=body.noise_sigma_m, axes=tuple(body.axes), seed=body.seed)
         self.state = "running"
         self.error: str | None = None
         self.report: dict | None = None
         self.summary: str | None = None
         self.results = []
         self.thread = threading.Thread(target=self._run, name="identify", daemon=True)
-        self.thread.start()
 
     def _run(self) -> None:
         from core.ident.report import analyse_axis, build_report, summary_text
 
         try:
-            try:
-                while self.exp.step():
-                    pass
-            finally:
-                # the simulated rig (renderer, room, robot model: ~85 MB) is done with; the
-                # web process kept the last one for good
-                self.exp.rig = None
-            rec = self.exp.rec
+            rec, stopped = self._record()
             if len(rec) < 1024:
                 raise ValueError(f"only {len(rec)} samples recorded (stopped too early); "
                                  "need at least 1024 for one spectral window")
-            self.results = [analyse_axis(rec, a, self.cfg) for a in self.exp.st.axes]
+            self.results = [analyse_axis(rec, a, self.cfg) for a in self.settings.axes]
             self.report = build_report(rec, self.results, self.cfg)
             self.summary = summary_text(self.report)
-            self.state = "stopped" if self.exp.stopped else "done"
+            self.state = "stopped" if stopped else "done"
         except (ValueError, RuntimeError) as err:
             self.state, self.error = "failed", str(err)
 
+    @abstractmethod
+    def _record(self):
+        """Run the experiment: (Recording, stopped early)."""
+
+    @abstractmethod
+    def progress(self) -> tuple[float, int]:
+        """(fraction done, samples recorded)."""
+
+    @abstractmethod
+    def stop(self) -> None:
+        """End early (the analysis uses what was recorded) and wait for the analysis."""
+
     def status(self) -> dict:
-        return {"id": self.id, "state": self.state, "progress": self.exp.progress,
-                "samples": len(self.exp.rec), "error": self.error, "summary": self.summary}
+        progress, samples = self.progress()
+        return {"id": self.id, "state": self.state, "progress": progress,
+                "samples": samples, "error": self.error, "summary": self.summary,
+                "rig": self.rig}
+
+
+class _SimIdentJob(_IdentJob):
+    """On the simulator, in the web process, faster than real time."""
+
+    def __init__(self, cfg, body: IdentifyIn) -> None:
+        from core.ident.experiment import SimIdentRig, WhiteNoiseExperiment
+
+        super().__init__(cfg, body)
+        rig = SimIdentRig(cfg, seed=body.seed)
+        rig.ball = rig.robot.lens_xyz + np.array([0.0, 1.0, 0.0])
+        self.exp = WhiteNoiseExperiment(rig, self.settings, cfg)
+        self.thread.start()
+
+    def _record(self):
+        try:
+            while self.exp.step():
+                pass
+        finally:
+            # the simulated rig (renderer, room, robot model: ~85 MB) is done with; the
+            # web process kept the last one for good
+            self.exp.rig = None
+        return self.exp.rec, self.exp.stopped
+
+    def progress(self) -> tuple[float, int]:
+        return self.exp.progress, len(self.exp.rec)
+
+    def stop(self) -> None:
+        self.exp.stop()
+        self.thread.join(timeout=30)
+
+
+class _LiveIdentJob(_IdentJob):
+    """On this rig's own camera and robot, in real time: the loop process runs the
+    experiment (``core.ident.live``) and sends its recording back; the analysis runs here."""
+
+    rig = "live"
+
+    def __init__(self, cfg, body: IdentifyIn, sup) -> None:
+        from core.telemetry import StartIdentification
+
+        super().__init__(cfg, body)
+        self.sup = sup
+        self._progress = (0.0, 0)
+        self._final = None
+        self._ended = threading.Event()
+        sup.subscribe(self._on_record)
+        try:
+            loop_call(sup.command, StartIdentification(
+                run_id=self.id, duration_s=body.duration_s, axes=body.axes,
+                noise_sigma_m=body.noise_sigma_m, seed=body.seed))
+        except BaseException:
+            sup.unsubscribe(self._on_record)
+            raise
+        self.thread.start()
+
+    def _on_record(self, kind, _raw, data) -> None:
+        from core.telemetry import IdentRecord
+
+        if kind != "ident" or data.get("run_id") != self.id:
+            return
+        rec = IdentRecord.model_validate(data)
+        self._progress = (rec.progress, rec.samples)
+        if rec.state != "running":
+            self._final = rec
+            self._ended.set()
+
+    def _record(self):
+        from core.ident.experiment import Recording
+
+        st = self.settings
+        try:
+            # the loop's end record, or the loop is gone (a restart ends the experiment)
+            limit = time.monotonic() + st.settle_s + st.duration_s + 30.0
+            while not self._ended.wait(0.5):
+                if time.monotonic() > limit:
+                    raise RuntimeError("the loop sent no end of the identification (was it "
+                                       "restarted?)")
+                if self.sup.state not in ("running", "starting"):
+                    raise RuntimeError(f"the loop process is {self.sup.state}: the "
+                                       "identification ended with it")
+        finally:
+            self.sup.unsubscribe(self._on_record)
+        fin = self._final
+        if fin.state == "failed":
+            raise RuntimeError(fin.error or "the identification failed")
+        return Recording.from_dict(fin.recording), fin.state == "stopped"
+
+    def progress(self) -> tuple[float, int]:
+        return self._progress
+
+    def stop(self) -> None:
+        from core.telemetry import StopIdentification
+
+        loop_call(self.sup.command, StopIdentification())
+        self.thread.join(timeout=30)
 
 
 def _job(request: Request) -> _IdentJob | None:
@@ -313,9 +420,14 @@ def start_identify(body: IdentifyIn, request: Request, sup: SupervisorDep,
     if job is not None and job.state == "running":
         raise HTTPException(409, detail="an identification is already running; stop it first")
     cfg = sup.config.model_copy(deep=True)
-    _require_simulated_rig(cfg, "the identification")
-    request.app.state.identify_job = _IdentJob(cfg, body)
-    return request.app.state.identify_job.status()
+    live = body.rig == "live" or (body.rig is None and not cfg.simulated)
+    if not live:
+        _require_simulated_rig(cfg, "the simulated identification")
+        job = _SimIdentJob(cfg, body)
+    else:
+        job = _LiveIdentJob(cfg, body, sup)
+    request.app.state.identify_job = job
+    return job.status()
 
 
 @router.get("/api/identify")
@@ -337,8 +449,7 @@ def stop_identify(request: Request, _op: Operator) -> dict:
     job = _job(request)
     if job is None or job.state != "running":
         raise HTTPException(409, detail="no identification is running")
-    job.exp.stop()
-    job.thread.join(timeout=30)
+    job.stop()
     return job.status()
 
 

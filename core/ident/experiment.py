@@ -48,7 +48,7 @@ bar, ``stop()`` to end early with what was recorded). The rig behind it is an ``
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -121,6 +121,9 @@ class Recording:
     dropouts: int = 0
     outliers: int = 0
     clamped: int = 0
+    #: samples whose setpoint the experiment's own rate / acceleration limiter changed (a
+    #: live rig's: what the robot gets is what is recorded as u)
+    limited: int = 0
     #: sample indices whose c holds the last good measurement (dropout or outlier)
     held: list[int] = field(default_factory=list)
     #: the experiment's own lags relative to the seed's design (module docstring): the
@@ -134,6 +137,28 @@ class Recording:
 
     def arrays(self, axis: str) -> dict[str, np.ndarray]:
         return {k: np.asarray(v) for k, v in self.signals[axis].items()}
+
+    def to_dict(self) -> dict:
+        """JSON-able (the live identification sends it from the loop process)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Recording:
+        """Back from ``to_dict``; ValueError naming what is wrong with a mangled one."""
+        try:
+            rec = cls(**d)
+            n = len(rec.t_s)
+            for axis, sig in rec.signals.items():
+                if axis not in AXES or set(sig) != set("wzurc"):
+                    raise ValueError(f"axis {axis!r} with signals {sorted(sig)}")
+                bad = [k for k, v in sig.items() if len(v) != n]
+                if bad:
+                    raise ValueError(f"axis {axis}: signals {bad} are not {n} samples long")
+                if not all(math.isfinite(x) for v in sig.values() for x in v):
+                    raise ValueError(f"axis {axis}: a sample is not a finite number")
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"identification recording refused: {err}") from None
+        return rec
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -150,7 +175,11 @@ class WhiteNoiseExperiment:
     """Step-driven white-noise experiment (see module docstring)."""
 
     def __init__(self, rig: IdentRig, settings: ExperimentSettings, cfg: RigConfig,
-                 t0_s: float = 0.0) -> None:
+                 t0_s: float = 0.0, limiter=None) -> None:
+        """``limiter``: a ``core.control.limits.SetpointLimiter`` the setpoints u go through
+        on the camera grid before they are sent and recorded (a live rig: the link's own
+        limiter then leaves them alone, and u is what the robot got); None: unlimited (the
+        simulated rig drives its robot model directly)."""
         self.rig = rig
         self.st = settings
         self.cfg = cfg
@@ -168,6 +197,9 @@ class WhiteNoiseExperiment:
         ws = cfg.workspace
         self._lo = np.array([ws.x_min_m, ws.y_min_m, ws.z_min_m])
         self._hi = np.array([ws.x_max_m, ws.y_max_m, ws.z_max_m])
+        self._limiter = limiter
+        if limiter is not None:
+            limiter.reset(self.home, t0_s)
         self.rec = Recording(rate_hz=settings.rate_hz, p_gain=settings.p_gain,
                              signals={a: {s: [] for s in "wzurc"} for a in settings.axes})
         self.cycle_s = cfg.robot.cycle_s
@@ -245,6 +277,11 @@ class WhiteNoiseExperiment:
         uc = np.clip(u, self._lo, self._hi)
         if recording and not np.array_equal(uc, u):
             self.rec.clamped += 1
+        if self._limiter is not None:
+            ul = self._limiter.apply(uc, t)
+            if recording and float(np.max(np.abs(ul - uc))) > 1e-6:
+                self.rec.limited += 1
+            uc = ul
         if self.st.robot_clock:
             self._send_ramp(uc, t)
             r_rec = np.asarray(self.rig.feedback_delayed(t, self.feedback_period_s),
@@ -289,20 +326,17 @@ class WhiteNoiseExperiment:
 
 class SimIdentRig:
     """The simulated rig for identification: ``RobotModel`` + ``CameraRenderer`` + the
-    product's vision and pose chain (colour classification -> 8-connected blobs -> single-
-    set criteria -> features -> ``PoseEstimator``) on every rendered frame.
+    product's vision and pose chain on every rendered frame (``core.ident.still_ball``).
 
     A frame is captured at each camera period k T (lens position at that instant) and
     delivered ``camera.latency_s`` later; the robot feedback is the newest periodic report
     (``robot.feedback_period_s``), as it arrives over CAN; ``measure(t)`` returns the
-    newest measurement delivered by t. The ball is searched in a window around its
-    previous position (the whole image when lost). The tracer is not used: it looks for
-    ballistic traces, and this ball hangs still.
+    newest measurement delivered by t.
     """
 
     def __init__(self, cfg: RigConfig, ball_xyz_robot: np.ndarray | None = None,
                  seed: int = 0) -> None:
-        from core.pose.monocular import PoseEstimator
+        from core.ident.still_ball import StillBallMeter
         from core.sim.camera import CameraRenderer
         from core.sim.robot import RobotModel
         from core.vision.classify import HsvThreshold
@@ -310,8 +344,8 @@ class SimIdentRig:
         self.cfg = cfg
         self.robot = RobotModel(cfg)
         self.renderer = CameraRenderer(cfg, seed)
-        self.classifier = HsvThreshold(tuple(cfg.vision.hsv_lo), tuple(cfg.vision.hsv_hi))
-        self.pose = PoseEstimator(cfg)
+        self.meter = StillBallMeter(cfg, HsvThreshold(tuple(cfg.vision.hsv_lo),
+                                                      tuple(cfg.vision.hsv_hi)))
         lens0 = self.robot.lens_xyz
         self.ball = (np.asarray(ball_xyz_robot, dtype=np.float64) if ball_xyz_robot is not None
                      else lens0 + np.array([0.0, 1.0, 0.0]))
@@ -319,48 +353,7 @@ class SimIdentRig:
         self.latency_s = cfg.camera.latency_s
         self._next_capture_k = 0
         self._pending: list[tuple[float, np.ndarray | None]] = []  # (t_delivery, m)
-        self._roi_centre: tuple[float, float] | None = None
-        self._last_m00: float | None = None
-        self._lost = 0
-        s = cfg.camera.seed_scale
-        self._min_m00 = cfg.tracer.min_m00_seed_px2 * s * s
-        self._min_fill = cfg.tracer.min_fill
         self.frames = 0
-
-    def _process(self, image: np.ndarray, t_capture: float) -> np.ndarray | None:
-        from core.vision.blobs import find_blobs
-        from core.vision.features import blob_features, single_set_ok
-
-        h, w = image.shape[:2]
-        off = (0, 0)
-        sub = image
-        if self._roi_centre is not None:
-            half = 80
-            c0 = max(0, int(self._roi_centre[0]) - half)
-            r0 = max(0, int(self._roi_centre[1]) - half)
-            sub = image[r0:min(h, r0 + 2 * half), c0:min(w, c0 + 2 * half)]
-            off = (c0, r0)
-        blobs = find_blobs(self.classifier.classify(np.ascontiguousarray(sub)), offset=off)
-        good = [b for b in blobs
-                if single_set_ok(b, self._min_m00, self._min_fill) and not b.touches_border(w, h)]
-        if self._last_m00 is not None:
-            # the same ball at about the same size: a distractor or a partly occluded ball
-            # is not the ball we hold still
-            good = [b for b in good if abs(b.m00 / self._last_m00 - 1.0) < 0.5]
-        if good:
-            if self._roi_centre is not None:
-                rc = self._roi_centre
-                good.sort(key=lambda b: (b.col_c - rc[0]) ** 2 + (b.row_c - rc[1]) ** 2)
-            b = good[0]
-            self._roi_centre = (b.col_c, b.row_c)
-            self._last_m00 = b.m00
-            self._lost = 0
-            return self.pose.estimate(blob_features(b), t_capture).xyz_camera
-        self._lost += 1
-        if self._lost > 25:  # lost for half a second: search the whole image again
-            self._roi_centre = None
-            self._last_m00 = None
-        return None
 
     def advance(self, t_s: float) -> None:
         # capture (render + process) every frame whose exposure time has been reached
@@ -368,7 +361,7 @@ class SimIdentRig:
             tc = self._next_capture_k * self.period_s
             self.robot.advance(tc)
             img, _ = self.renderer.render(self.ball, self.robot.lens_at(tc), tc)
-            self._pending.append((tc + self.latency_s, self._process(img, tc)))
+            self._pending.append((tc + self.latency_s, self.meter.measure(img, tc)))
             self.frames += 1
             self._next_capture_k += 1
         self.robot.advance(t_s)

@@ -171,6 +171,16 @@ class World:
             self.balls.append(b)
         return b
 
+    def hang_ball(self, xyz_robot, t_start_s: float, duration_s: float) -> Ball:
+        """A ball hanging still at ``xyz_robot`` from ``t_start_s`` for ``duration_s`` (the
+        identification's target, on a thread in front of the camera): a track of one
+        position, sampled every 10 ms."""
+        from core.io.tracks import Track
+
+        t = np.arange(0.0, float(duration_s), 0.01)
+        xyz = np.tile(np.asarray(xyz_robot, dtype=np.float64), (len(t), 1))
+        return self.add_track(Track(-1, t, xyz), t_start_s=t_start_s)
+
     def _top_up(self, t_s: float) -> None:
         if self.feed is None:
             return

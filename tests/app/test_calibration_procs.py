@@ -46,6 +46,20 @@ class FakeSupervisor:
         self.applied.append(cfg)
         self.config = cfg
 
+    commands: tuple = ()
+
+    def subscribe(self, fn):
+        pass
+
+    def unsubscribe(self, fn):
+        pass
+
+    def command(self, cmd, timeout_s=None):
+        from app.supervisor import LoopUnavailable
+
+        self.commands = (*self.commands, cmd)
+        raise LoopUnavailable("loop process is stopped")
+
 
 @pytest.fixture
 def client(tmp_path):
@@ -499,9 +513,10 @@ def test_robot_model_versions_out_of_range_or_unreadable(client):
 
 @pytest.mark.parametrize("source, interface", [("opencv", "virtual"), ("sim", "socketcan")])
 def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, interface):
-    """The procedures and the identification render their data on the simulator: on a rig
-    with a real camera or a real bus they would store the simulator's values as this rig's
-    calibration. They are refused (409, saying what to do instead); nothing is stored."""
+    """The procedures and the simulated identification render their data on the simulator:
+    on a rig with a real camera or a real bus they would store the simulator's values as
+    this rig's calibration. They are refused (409, saying what to do instead); nothing is
+    stored. The identification runs live there instead."""
     sup = client.app_state.supervisor
     from core.config import OpenCVSource
 
@@ -516,8 +531,13 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
         r = client.post(f"/api/procedures/{name}", json={"save": True}, headers=H)
         assert r.status_code == 409, (name, r.text)
         assert "simulated rig only" in r.json()["detail"] and source in r.json()["detail"]
-    r = client.post("/api/identify", json={"duration_s": 30}, headers=H)
+    r = client.post("/api/identify", json={"duration_s": 30, "rig": "simulated"}, headers=H)
     assert r.status_code == 409 and "simulated rig only" in r.json()["detail"]
+    assert client.get("/api/identify").json()["state"] == "idle"
+    # by default it runs live, in the loop process on this rig (here: no loop, 503)
+    r = client.post("/api/identify", json={"duration_s": 30}, headers=H)
+    assert r.status_code == 503 and "loop process is stopped" in r.json()["detail"]
+    assert type(sup.commands[-1]).__name__ == "StartIdentification"
     assert client.get("/api/identify").json()["state"] == "idle"
     assert client.app_state.calib_store.active_version == 0 and not sup.applied
 
@@ -595,3 +615,90 @@ def test_colour_clicks_refused_or_not_applied_leave_nothing(client, tmp_path):
     r = client.post("/api/procedures/colour", json={"ball": ball, "background": bg},
                     headers=H)
     assert r.status_code == 503 and "camera" in r.json()["detail"]
+
+
+class LiveRigSupervisor:
+    """The loop process's side in-process for the live identification: a real ``RigRuntime``
+    on the simulated rig in simulated time (camera images rendered, the robot a
+    ``SimRobotNode`` on a virtual CAN bus) whose world holds a ball hanging still 1 m in
+    front of the lens; commands go to ``runtime.handle``, records to the subscribers (as
+    the supervisor's reader thread hands them: kind and JSON data)."""
+
+    def __init__(self, cfg):
+        from core.runtime import RigRuntime
+        from core.sim.world import World
+
+        self.config = cfg
+        self.config_lock = threading.RLock()
+        self.state = "running"
+        lens = np.asarray(cfg.workspace.park_xyz_m) + np.asarray(cfg.calibration.lens_offset_m)
+        world = World(cfg, gap_s=0.0)
+        world.hang_ball(lens + np.array([0.0, 1.0, 0.0]), 0.0, 120.0)
+        self.runtime = RigRuntime(cfg, realtime=False, seed=1, world=world)
+        self.runtime.start()
+        self.runtime.advance(1.0)
+        self._subs = []
+
+    def subscribe(self, fn):
+        self._subs.append(fn)
+
+    def unsubscribe(self, fn):
+        if fn in self._subs:
+            self._subs.remove(fn)
+
+    def command(self, cmd, timeout_s=None):
+        from app.supervisor import CommandRefused
+
+        try:
+            self.runtime.handle(cmd)
+        except ValueError as err:
+            raise CommandRefused(str(err)) from None
+
+    def run_until(self, t_s):
+        def post(rec):
+            for fn in list(self._subs):
+                fn(rec.kind, None, rec.model_dump(mode="json"))
+        self.runtime.advance(t_s, on_record=post)
+
+
+def test_the_identification_runs_live_on_the_rigs_own_camera_and_robot(tmp_path):
+    """``"rig": "live"`` (the default on real hardware): the loop's runtime runs the
+    experiment on its camera images and its robot over CAN, sends the recording back, and
+    the web side analyses it: the robot's plant and the camera-robot delay come out near
+    the simulated rig's (plant_wn_hz 1.5, delay 25 ms + the CAN path; the predictor's
+    delay ~0.14 s). A second start while it runs is refused; the report is served."""
+    cfg = load_config()
+    sup = LiveRigSupervisor(cfg)
+    app = FastAPI()
+    app.include_router(calibration_procs.router)
+    app.state.settings = SimpleNamespace(operator_token=TOKEN)
+    app.state.robot_store = RobotModelStore(tmp_path, cfg.robot_model)
+    app.state.supervisor = sup
+    try:
+        with TestClient(app) as c:
+            r = c.post("/api/identify", json={"duration_s": 25, "axes": "x", "rig": "live"},
+                       headers=H)
+            assert r.status_code == 202, r.text
+            assert r.json()["rig"] == "live" and r.json()["state"] == "running"
+            r2 = c.post("/api/identify", json={"duration_s": 25, "rig": "live"}, headers=H)
+            assert r2.status_code == 409
+            sup.run_until(10.0)
+            st = c.get("/api/identify").json()
+            assert st["state"] == "running" and 0.2 < st["progress"] < 0.5
+            assert sup.runtime.status().mode.value == "identification"
+            sup.run_until(1.0 + 2.0 + 25.0 + 0.5)
+            deadline = time.monotonic() + 60
+            while c.get("/api/identify").json()["state"] == "running":
+                assert time.monotonic() < deadline
+                time.sleep(0.2)
+            st = c.get("/api/identify").json()
+            assert st["state"] == "done", st
+            rep = c.get("/api/identify/report").json()
+            x = rep["axes"]["x"]
+            assert x["H_robot"]["wn_hz"] == pytest.approx(1.5, abs=0.15)
+            assert 0.02 < x["H_robot"]["delay_s"] < 0.05
+            delay = rep["proposals"]["predictor.camera_robot_delay_s"]
+            assert 0.12 < delay < 0.17
+            assert sup.runtime.status().mode.value == "idle"  # back to the loop, parked
+    finally:
+        sup.runtime.stop()

@@ -24,13 +24,17 @@ def appliance(tmp_path_factory):
         yield served, settings
 
 
-def test_the_simulator_procedures_are_disabled_and_explained(appliance, page):
+def test_the_simulator_procedures_are_disabled_and_the_identification_runs_live(appliance, page):
     page.wait_for_selector("#wizard-unavailable", timeout=20000)
     note = page.text_content("#wizard-unavailable")
     assert "simulated rig only" in note and "opencv" in note and "pongbot calibrate" in note
     buttons = page.query_selector_all("#wizard button[data-proc]")
     assert buttons and all(b.is_disabled() for b in buttons)
-    assert page.is_disabled("#identify")
+    # the identification runs live on this rig instead: enabled, and the page says how
+    assert not page.is_disabled("#identify")
+    assert page.is_visible("#ident-live-hint")
+    assert "hang a ball still" in page.text_content("#ident-live-hint")
+    assert "live on this rig" in page.get_attribute("#identify", "title")
     assert page.js_errors == []
 
 

@@ -1,0 +1,144 @@
+"""The identification on a running rig (``core.ident.live``): the rig over the runtime's
+frames and reports, and the runtime's identification mode on the simulated rig (rendered
+images through the vision, the robot over CAN), in simulated time."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.config import load_config
+from core.frames import RobotState
+from core.ident.experiment import Recording
+from core.ident.live import LiveIdentRig, experiment_limiter
+from core.runtime import RigRuntime
+from core.sim.world import World
+from core.telemetry import EStop, IdentRecord, Mode, StartIdentification, StopIdentification
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config()
+
+
+def test_reports_interpolated_at_a_lag_and_the_newest_by_a_time(cfg):
+    rig = LiveIdentRig(cfg, classifier=None)
+    for k in range(5):  # reports every 14 ms, x = 10 k mm
+        rig.on_state(RobotState(0.014 * k, np.array([0.01 * k, 0.0, 0.2])))
+    rig.on_state(RobotState(0.014 * 4, np.array([9.0, 9.0, 9.0])))  # the same report again
+    assert rig.feedback(0.030)[0] == pytest.approx(0.02)
+    # r(t - lag) between the reports at 28 and 42 ms
+    assert rig.feedback_delayed(0.049, 0.014)[0] == pytest.approx(0.02 + 0.01 * 7 / 14)
+    assert rig.feedback_delayed(0.2, 0.014)[0] == pytest.approx(0.04)  # nothing newer
+    rig.command(np.array([1.0, 0, 0]), 0.10)
+    rig.command(np.array([2.0, 0, 0]), 0.11)
+    assert rig.due_commands(0.105)[0][0] == 1.0 and rig.next_command_s() == 0.11
+    assert [c[0] for c in rig.due_commands(0.2)] == [2.0]
+
+
+def test_no_feedback_is_an_error_not_a_zero(cfg):
+    rig = LiveIdentRig(cfg, classifier=None)
+    with pytest.raises(RuntimeError, match="no robot position feedback"):
+        rig.feedback(1.0)
+
+
+def test_the_experiment_limiter_is_tighter_than_the_links(cfg):
+    lim = experiment_limiter(cfg, cfg.camera.rate_hz)
+    assert lim.a_max == pytest.approx(cfg.workspace.a_max_mps2 * 0.9 * cfg.robot.cycle_s
+                                      * cfg.camera.rate_hz)
+    assert lim.v_max == cfg.workspace.v_max_mps
+
+
+def test_a_mangled_recording_is_refused_with_the_reason():
+    rec = Recording(rate_hz=50.0, p_gain=0.25, t_s=[0.0, 0.02],
+                    signals={"x": {k: [0.0, 0.1] for k in "wzurc"}})
+    assert Recording.from_dict(rec.to_dict()).signals == rec.signals
+    bad = rec.to_dict()
+    bad["signals"]["x"]["r"] = [0.0]
+    with pytest.raises(ValueError, match="not 2 samples long"):
+        Recording.from_dict(bad)
+    bad = rec.to_dict()
+    bad["signals"]["x"]["c"] = [0.0, float("nan")]
+    with pytest.raises(ValueError, match="not a finite number"):
+        Recording.from_dict(bad)
+    with pytest.raises(ValueError, match="recording refused"):
+        Recording.from_dict({"rate_hz": 50.0})
+
+
+def _rig(cfg, ball=True):
+    lens = np.asarray(cfg.workspace.park_xyz_m) + np.asarray(cfg.calibration.lens_offset_m)
+    world = World(cfg, gap_s=0.0)
+    if ball:
+        world.hang_ball(lens + np.array([0.0, 1.0, 0.0]), 0.0, 60.0)
+    rt = RigRuntime(cfg, realtime=False, seed=1, world=world)
+    rt.start()
+    rt.advance(1.0)
+    return rt
+
+
+def _start(rt, **kw):
+    rt.handle(StartIdentification(run_id=3, duration_s=kw.pop("duration_s", 25.0),
+                                  axes="xz", noise_sigma_m=0.02, **kw))
+
+
+def test_the_sends_pass_the_links_limiter_unchanged_and_stop_keeps_the_recording(cfg):
+    """The experiment's own limits keep the safety limiter out of the way (else the robot
+    would not get the recorded u); a stop ends it with the recording so far; the loop
+    takes over again (idle: parked)."""
+    rt = _rig(cfg)
+    asked, got = [], []
+    send = rt._send_setpoint
+
+    def spy(sp, now):
+        sent = send(sp, now)
+        if rt._ident is not None:
+            asked.append((sp.x_m, sp.z_m))
+            got.append((sent.x_m, sent.z_m))
+        return sent
+
+    rt._send_setpoint = spy
+    _start(rt)
+    with pytest.raises(ValueError, match="already running"):
+        _start(rt)
+    recs = rt.advance(6.0)
+    assert len(asked) > 300
+    assert np.abs(np.array(asked) - np.array(got)).max() < 1e-9
+    assert np.ptp(np.array(got)[:, 0]) > 0.01  # the robot was excited by centimetres
+    tel = [r for r in recs if getattr(r, "kind", "") == "telemetry"]
+    assert tel and all(t.mode == Mode.IDENTIFICATION for t in tel)
+    assert sum(t.ball_xyz_robot is not None for t in tel) > 0.8 * len(tel)
+    progress = [r for r in recs if isinstance(r, IdentRecord)]
+    assert progress and all(p.state == "running" and p.recording is None for p in progress)
+    rt.handle(StopIdentification())
+    end = [r for r in rt.advance(6.1) if isinstance(r, IdentRecord)]
+    assert end[-1].state == "stopped" and end[-1].recording is not None
+    assert len(Recording.from_dict(end[-1].recording)) == end[-1].samples > 100
+    with pytest.raises(ValueError, match="no identification is running"):
+        rt.handle(StopIdentification())
+    assert rt.status().mode == Mode.IDLE
+    rt.stop()
+
+
+def test_an_estop_ends_it_and_nothing_more_is_sent(cfg):
+    rt = _rig(cfg)
+    _start(rt)
+    rt.advance(4.0)
+    rt.handle(EStop())
+    n_sent = rt._last_sent_s
+    end = [r for r in rt.advance(5.0) if isinstance(r, IdentRecord)]
+    assert end[-1].state == "failed" and end[-1].error == "emergency stop"
+    assert end[-1].recording is None
+    assert rt._last_sent_s == n_sent
+    with pytest.raises(ValueError, match="emergency stop active"):
+        _start(rt)
+    rt.stop()
+
+
+def test_no_ball_in_view_fails_with_what_to_do(cfg):
+    rt = _rig(cfg, ball=False)
+    _start(rt)
+    end = [r for r in rt.advance(5.0) if isinstance(r, IdentRecord)]
+    assert end[-1].state == "failed"
+    assert "place it in front of the camera" in end[-1].error
+    assert any("identification failed" in f for f in rt.status().faults)
+    rt.stop()
