@@ -10,6 +10,7 @@ from core.config import load_config
 
 #: a test double of the runtime contract (tests only); see fake_runtime.py
 FAKE_RUNTIME = "fake_runtime:FakeRuntime"
+STILL_BALL_RUNTIME = "still_ball_runtime:StillBallRuntime"
 TOKEN = "test-operator-token-1234"
 
 

@@ -15,6 +15,7 @@ from fastapi.testclient import TestClient
 from app.calib_store import CalibrationStore, RobotModelStore
 from app.routes import calibration_procs
 from core.config import load_config
+from core.telemetry import Mode
 
 TOKEN = "procs-test-token"
 H = {"X-Operator-Token": TOKEN}
@@ -702,3 +703,43 @@ def test_the_identification_runs_live_on_the_rigs_own_camera_and_robot(tmp_path)
             assert sup.runtime.status().mode.value == "idle"  # back to the loop, parked
     finally:
         sup.runtime.stop()
+
+
+def test_the_live_identification_through_the_loop_process(tmp_path):
+    """The whole way on a spawned loop process in real time: the command over the pipe,
+    the experiment on the runtime's rendered images and its robot over CAN, progress and
+    the recording back through the outbox and the supervisor, the analysis here."""
+    from app_helpers import STILL_BALL_RUNTIME, wait_for
+
+    from app.supervisor import Supervisor
+
+    cfg = load_config()
+    sup = Supervisor(cfg, runtime_path=STILL_BALL_RUNTIME)
+    app = FastAPI()
+    app.include_router(calibration_procs.router)
+    app.state.settings = SimpleNamespace(operator_token=TOKEN)
+    app.state.robot_store = RobotModelStore(tmp_path, cfg.robot_model)
+    app.state.supervisor = sup
+    sup.start()
+    try:
+        wait_for(lambda: sup.latest_status is not None, 60)
+        with TestClient(app) as c:
+            r = c.post("/api/identify", json={"duration_s": 25, "axes": "x"}, headers=H)
+            assert r.status_code == 202, r.text  # the simulated rig: "rig" says which
+            assert r.json()["rig"] == "simulated"
+            c.post("/api/identify/stop", headers=H)
+            r = c.post("/api/identify", json={"duration_s": 25, "axes": "x", "rig": "live"},
+                       headers=H)
+            assert r.status_code == 202, r.text
+            wait_for(lambda: c.get("/api/identify").json()["progress"] > 0.1, 30)
+            assert sup.mode == Mode.IDENTIFICATION
+            wait_for(lambda: c.get("/api/identify").json()["state"] != "running", 120, 0.5)
+            st = c.get("/api/identify").json()
+            assert st["state"] == "done", st
+            assert st["samples"] == 1250
+            rep = c.get("/api/identify/report").json()
+            assert rep["axes"]["x"]["H_robot"]["wn_hz"] == pytest.approx(1.5, abs=0.3)
+            assert 0.10 < rep["proposals"]["predictor.camera_robot_delay_s"] < 0.20
+        wait_for(lambda: sup.mode == Mode.IDLE, 10)
+    finally:
+        sup.close()
