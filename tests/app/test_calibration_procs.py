@@ -62,16 +62,24 @@ class FakeSupervisor:
         raise LoopUnavailable("loop process is stopped")
 
 
+def _procs_app(sup, robot_store, calib_store=None) -> FastAPI:
+    """The procedures router alone, with ``sup`` as the supervisor."""
+    app = FastAPI()
+    app.include_router(calibration_procs.router)
+    app.state.settings = SimpleNamespace(operator_token=TOKEN)
+    if calib_store is not None:
+        app.state.calib_store = calib_store
+    app.state.robot_store = robot_store
+    app.state.supervisor = sup
+    return app
+
+
 @pytest.fixture
 def client(tmp_path):
     cfg = load_config()
     cfg.sim.camera.render_background = False
-    app = FastAPI()
-    app.include_router(calibration_procs.router)
-    app.state.settings = SimpleNamespace(operator_token=TOKEN)
-    app.state.calib_store = CalibrationStore(tmp_path, cfg.calibration)
-    app.state.robot_store = RobotModelStore(tmp_path, cfg.robot_model)
-    app.state.supervisor = FakeSupervisor(cfg)
+    app = _procs_app(FakeSupervisor(cfg), RobotModelStore(tmp_path, cfg.robot_model),
+                     CalibrationStore(tmp_path, cfg.calibration))
     with TestClient(app) as c:
         c.app_state = app.state
         yield c
@@ -299,11 +307,7 @@ def test_applying_a_robot_model_never_changes_the_simulated_robot(tmp_path):
     cfg = load_config()
     cfg.sim.camera.render_background = False
     sup = SimRigSupervisor(cfg)
-    app = FastAPI()
-    app.include_router(calibration_procs.router)
-    app.state.settings = SimpleNamespace(operator_token=TOKEN)
-    app.state.robot_store = RobotModelStore(tmp_path, cfg.robot_model)
-    app.state.supervisor = sup
+    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model))
     # the reference: the rig file's robot, and one whose plant is the applied model's
     wn_applied = 2.0
     truth = _step_response(RobotModel(rig))
@@ -374,11 +378,7 @@ def test_a_robot_model_switch_is_taken_hot_by_the_real_loop_and_a_refusal_keeps_
     store.activate(0)
     monkeypatch.setenv("FAKE_RUNTIME_REFUSE_MODEL_WN_HZ", "1.7")  # seen by the spawned loop
     sup = Supervisor(cfg, runtime_path=FAKE_RUNTIME)
-    app = FastAPI()
-    app.include_router(calibration_procs.router)
-    app.state.settings = SimpleNamespace(operator_token=TOKEN)
-    app.state.robot_store = store
-    app.state.supervisor = sup
+    app = _procs_app(sup, store)
     sup.start()
     try:
         wait_for(lambda: sup.latest_status is not None)
@@ -670,11 +670,7 @@ def test_the_identification_runs_live_on_the_rigs_own_camera_and_robot(tmp_path)
     delay ~0.14 s). A second start while it runs is refused; the report is served."""
     cfg = load_config()
     sup = LiveRigSupervisor(cfg)
-    app = FastAPI()
-    app.include_router(calibration_procs.router)
-    app.state.settings = SimpleNamespace(operator_token=TOKEN)
-    app.state.robot_store = RobotModelStore(tmp_path, cfg.robot_model)
-    app.state.supervisor = sup
+    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model))
     try:
         with TestClient(app) as c:
             r = c.post("/api/identify", json={"duration_s": 25, "axes": "x", "rig": "live"},
@@ -715,11 +711,7 @@ def test_the_live_identification_through_the_loop_process(tmp_path):
 
     cfg = load_config()
     sup = Supervisor(cfg, runtime_path=STILL_BALL_RUNTIME)
-    app = FastAPI()
-    app.include_router(calibration_procs.router)
-    app.state.settings = SimpleNamespace(operator_token=TOKEN)
-    app.state.robot_store = RobotModelStore(tmp_path, cfg.robot_model)
-    app.state.supervisor = sup
+    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model))
     sup.start()
     try:
         wait_for(lambda: sup.latest_status is not None, 60)
