@@ -390,8 +390,10 @@ class RigRuntime:
         st = ExperimentSettings(duration_s=cmd.duration_s, rate_hz=self.cfg.camera.rate_hz,
                                 noise_sigma_m=cmd.noise_sigma_m, axes=tuple(cmd.axes),
                                 seed=cmd.seed)
+        last = self._last_frame
         self._ident = LiveIdentification(self.cfg, st, self.loop.vision.classifier,
-                                         self._state, self.clock.now())
+                                         self._state, self.clock.now(),
+                                         None if last is None else last.t_capture_s)
         self._ident_run_id = cmd.run_id
         self._ident_reported_s = -math.inf
         self.loop.set_mode(Mode.IDLE)  # what follows the experiment

@@ -175,11 +175,14 @@ class WhiteNoiseExperiment:
     """Step-driven white-noise experiment (see module docstring)."""
 
     def __init__(self, rig: IdentRig, settings: ExperimentSettings, cfg: RigConfig,
-                 t0_s: float = 0.0, limiter=None) -> None:
-        """``limiter``: a ``core.control.limits.SetpointLimiter`` the setpoints u go through
-        on the camera grid before they are sent and recorded (a live rig: the link's own
-        limiter then leaves them alone, and u is what the robot got); None: unlimited (the
-        simulated rig drives its robot model directly)."""
+                 t0_s: float = 0.0, limiter=None, t0_send_s: float | None = None) -> None:
+        """``t0_s``: the first step (the camera's capture grid: a step reads the newest
+        image delivered by then); ``t0_send_s``: the origin of the robot-cycle grid the
+        setpoint ramp is sent on (default ``t0_s``). ``limiter``: a
+        ``core.control.limits.SetpointLimiter`` the setpoints u go through on the camera
+        grid before they are sent and recorded (a live rig: the link's own limiter then
+        leaves them alone, and u is what the robot got); None: unlimited (the simulated rig
+        drives its robot model directly)."""
         self.rig = rig
         self.st = settings
         self.cfg = cfg
@@ -188,6 +191,7 @@ class WhiteNoiseExperiment:
         self.n_total = self.n_settle + round(settings.duration_s * settings.rate_hz)
         self.k = 0
         self.t0_s = t0_s
+        self.t0_send_s = t0_s if t0_send_s is None else float(t0_send_s)
         self.stopped = False
         self._rngs = {a: np.random.default_rng([settings.seed, i])
                       for i, a in enumerate(settings.axes)}
@@ -309,7 +313,7 @@ class WhiteNoiseExperiment:
         """
         prev = self._u_prev if self._u_prev is not None else u
         while True:
-            s_j = self.t0_s + (self._j_send + 0.5) * self.cycle_s
+            s_j = self.t0_send_s + (self._j_send + 0.5) * self.cycle_s
             if s_j >= t + self.period_s - 1e-9:
                 break
             if s_j >= t - 1e-9:

@@ -16,11 +16,14 @@ through the same camera and CAN code), on the runtime's clock:
   would otherwise reshape most of them (at 2 cm of noise it changed 87 % of the sends by up
   to 15 cm), and the recorded u would not be what the robot got.
 
-The experiment's clock starts on the robot's report grid: t0 = the newest report's stamp
-plus whole robot cycles, so the setpoint ramp's sends (t0 + (j + 1/2) cycle) fall half a
-cycle after the robot's reports -- the phase the simulated experiment has, which the
-analysis assumes (``Recording.setpoint_lag_s``). A real robot that latches at another
-phase of its report cycle shifts H_robot's delay by up to +-cycle/2.
+Two grids, as in the simulated experiment: the steps run on the camera's capture grid
+(t_k = a capture time + k T: a step reads the newest image delivered by then, captured
+ceil(latency / T) periods earlier, the quantisation the simulated experiment and the seed's
+"7 camera intervals" have), the setpoint ramp's sends on the robot's report grid (the newest
+report's stamp + (j + 1/2) cycle: half a cycle after the reports, the phase the analysis
+assumes, ``Recording.setpoint_lag_s``). A real robot that latches at another phase of its
+report cycle shifts H_robot's and H_camera's delays alike by up to +-cycle/2 (their
+difference, the camera-robot delay, not).
 
 ``LiveIdentification.tick(now, frames, state)`` runs every experiment step due by ``now``
 and returns the setpoints due; the runtime calls it instead of the loop's step while an
@@ -146,17 +149,22 @@ class LiveIdentification:
     stopped (ended early: the recording so far) | failed (``error`` says why)."""
 
     def __init__(self, cfg: RigConfig, settings: ExperimentSettings, classifier,
-                 robot_state: RobotState | None, now_s: float) -> None:
+                 robot_state: RobotState | None, now_s: float,
+                 last_capture_s: float | None) -> None:
         self.rig = LiveIdentRig(cfg, classifier)
         self.rig.on_state(robot_state)
         if not self.rig.has_feedback():
             raise ValueError("identification: no robot position feedback yet (is the robot "
                              "on the bus?)")
+        if last_capture_s is None:
+            raise ValueError("identification: no camera image yet")
+        period = 1.0 / settings.rate_hz
+        t0 = last_capture_s + math.ceil((now_s - last_capture_s) / period - 1e-9) * period
         cyc = cfg.robot.cycle_s
         t_r = self.rig.newest_report_s()
-        t0 = t_r + math.ceil((now_s - t_r) / cyc - 1e-9) * cyc
+        t0_send = t_r + math.ceil((t0 - t_r) / cyc - 1e-9) * cyc
         self.settings = settings
-        self.exp = WhiteNoiseExperiment(self.rig, settings, cfg, t0_s=t0,
+        self.exp = WhiteNoiseExperiment(self.rig, settings, cfg, t0_s=t0, t0_send_s=t0_send,
                                         limiter=experiment_limiter(cfg, settings.rate_hz))
         self.state = "running"
         self.error: str | None = None

@@ -665,9 +665,9 @@ class LiveRigSupervisor:
 def test_the_identification_runs_live_on_the_rigs_own_camera_and_robot(tmp_path):
     """``"rig": "live"`` (the default on real hardware): the loop's runtime runs the
     experiment on its camera images and its robot over CAN, sends the recording back, and
-    the web side analyses it: the robot's plant and the camera-robot delay come out near
-    the simulated rig's (plant_wn_hz 1.5, delay 25 ms + the CAN path; the predictor's
-    delay ~0.14 s). A second start while it runs is refused; the report is served."""
+    the web side analyses it: the robot's plant and the camera-robot delay come out as the
+    simulated experiment finds them. A second start while it runs is refused; the report
+    is served."""
     cfg = load_config()
     sup = LiveRigSupervisor(cfg)
     app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model))
@@ -692,10 +692,12 @@ def test_the_identification_runs_live_on_the_rigs_own_camera_and_robot(tmp_path)
             assert st["state"] == "done", st
             rep = c.get("/api/identify/report").json()
             x = rep["axes"]["x"]
-            assert x["H_robot"]["wn_hz"] == pytest.approx(1.5, abs=0.15)
-            assert 0.02 < x["H_robot"]["delay_s"] < 0.05
+            # as the simulated experiment finds (tests/core/ident/test_experiment.py): the
+            # plant, SPEC's 35 ms, and 7 camera periods + the motor lag - the report age
+            assert x["H_robot"]["wn_hz"] == pytest.approx(cfg.robot.plant_wn_hz, abs=0.1)
+            assert x["H_robot"]["delay_s"] == pytest.approx(0.035, abs=0.01)
             delay = rep["proposals"]["predictor.camera_robot_delay_s"]
-            assert 0.12 < delay < 0.17
+            assert delay == pytest.approx(7 * cfg.camera.frame_period_s, abs=0.01)
             assert sup.runtime.status().mode.value == "idle"  # back to the loop, parked
     finally:
         sup.runtime.stop()

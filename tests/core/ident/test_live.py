@@ -142,3 +142,13 @@ def test_no_ball_in_view_fails_with_what_to_do(cfg):
     assert "place it in front of the camera" in end[-1].error
     assert any("identification failed" in f for f in rt.status().faults)
     rt.stop()
+
+
+def test_it_needs_a_robot_report_and_an_image_first(cfg):
+    rt = RigRuntime(cfg, realtime=False, seed=1, world=World(cfg, gap_s=0.0))
+    with pytest.raises(ValueError, match="not started"):
+        _start(rt)
+    rt.start()
+    with pytest.raises(ValueError, match="no robot position feedback yet"):
+        _start(rt)
+    rt.stop()
