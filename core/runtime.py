@@ -331,6 +331,8 @@ class RigRuntime:
         if isinstance(cmd, SetMode):
             if self._estopped and cmd.mode != Mode.IDLE:
                 raise ValueError("emergency stop active: reset the fault before changing mode")
+            if self._ident is not None and self._ident.running:
+                raise ValueError("an identification is running: stop it first (it ends idle)")
             self.loop.set_mode(cmd.mode)
         elif isinstance(cmd, SetTracer):
             try:

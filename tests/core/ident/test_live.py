@@ -13,7 +13,14 @@ from core.ident.experiment import Recording
 from core.ident.live import LiveIdentRig, experiment_limiter
 from core.runtime import RigRuntime
 from core.sim.world import World
-from core.telemetry import EStop, IdentRecord, Mode, StartIdentification, StopIdentification
+from core.telemetry import (
+    EStop,
+    IdentRecord,
+    Mode,
+    SetMode,
+    StartIdentification,
+    StopIdentification,
+)
 
 
 @pytest.fixture(scope="module")
@@ -100,6 +107,8 @@ def test_the_sends_pass_the_links_limiter_unchanged_and_stop_keeps_the_recording
     _start(rt)
     with pytest.raises(ValueError, match="already running"):
         _start(rt)
+    with pytest.raises(ValueError, match="an identification is running: stop it first"):
+        rt.handle(SetMode(mode=Mode.EKF))
     recs = rt.advance(6.0)
     assert len(asked) > 300
     assert np.abs(np.array(asked) - np.array(got)).max() < 1e-9
