@@ -382,9 +382,14 @@ async function initWizard() {
   for (const p of list.procedures) {
     const b = document.createElement("button");
     b.textContent = p.name;
-    b.title = list.unavailable || p.calibrates;
+    // on real hardware only what takes its data from this rig (the colour table: by the
+    // clicks below, not this button)
+    const usable = !list.unavailable || (Boolean(p.on_any_rig) && p.name !== "colour");
+    b.title = !usable ? list.unavailable
+      : (list.unavailable ? `${p.calibrates}: ${p.on_any_rig}` : p.calibrates);
     b.dataset.proc = p.name;
-    b.disabled = Boolean(list.unavailable);
+    b.dataset.usable = usable ? "1" : "";
+    b.disabled = !usable;
     b.onclick = () => runProcedure(p.name);
     box.appendChild(b);
   }
@@ -392,8 +397,10 @@ async function initWizard() {
     const note = document.createElement("p");
     note.className = "hint";
     note.id = "wizard-unavailable";
-    note.textContent = `${list.unavailable}. The colour table from clicks on the live image ` +
-      "(below) works on this rig.";
+    note.textContent = `${list.unavailable}. On this rig: image-distance (a bar of the ` +
+      "length below held square to the camera at the distance below, in the live image), " +
+      "delay (from the live identification) and the colour table from clicks on the live " +
+      "image (below).";
     box.appendChild(note);
   }
   // the identification runs on the simulator there, live on this rig's camera and robot
@@ -438,13 +445,18 @@ async function runProcedure(name) {
   msg.textContent = `${name}: running…`;
   for (const b of $("wizard").querySelectorAll("button")) b.disabled = true;
   try {
-    const r = await api("POST", `/api/procedures/${name}`, { save: $("calib-save").checked });
+    const body = { save: $("calib-save").checked };
+    if (name === "image-distance") {
+      body.length_m = Number($("bar-length").value);
+      body.distance_m = Number($("bar-distance").value);
+    }
+    const r = await api("POST", `/api/procedures/${name}`, body);
     msg.textContent = `${name}: ${r.accepted ? "accepted" : "refused"}`;
     showCalibResult(name, r);
   } catch (e) {
     msg.textContent = `${name}: ${e.message}`;
   }
-  for (const b of $("wizard").querySelectorAll("button")) b.disabled = false;
+  for (const b of $("wizard").querySelectorAll("button")) b.disabled = !b.dataset.usable;
   bar.classList.add("hidden");
   bar.value = 0;
   refreshCalibration();

@@ -66,6 +66,15 @@ PROCEDURES = {
     "delay": "predictor.camera_robot_delay_s from the last identification (run it first)",
 }
 
+#: what the procedures that run on any rig take from it (the others render the simulator's
+#: data, so on real hardware only the command line with captured data calibrates them)
+ON_ANY_RIG = {
+    "image-distance": "the camera's newest image with a bar of known length (length_m) "
+                      "square to the camera at a known distance (distance_m) in view",
+    "delay": "the last identification's report (live on this rig)",
+    "colour": "the operator's clicks on the camera's newest image",
+}
+
 
 #: request bodies: unknown (misspelt) keys refused, no type coercion, no NaN / inf
 _STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
@@ -84,6 +93,11 @@ class ProcedureIn(BaseModel):
     # trained on the camera's newest image (GET /api/frame.png) on any rig
     ball: Annotated[list[Click], Field(min_length=1, max_length=500)] | None = None
     background: Annotated[list[Click], Field(min_length=1, max_length=500)] | None = None
+    # image-distance: the bar's length and distance; with ``live`` (the default on real
+    # hardware) it is measured in the camera's newest image, else in a rendered one
+    length_m: Annotated[float, Field(gt=0, le=5)] | None = None
+    distance_m: Annotated[float, Field(gt=0, le=10)] | None = None
+    live: bool | None = None
 
 
 class IdentifyIn(BaseModel):
@@ -116,11 +130,12 @@ def list_procedures(sup: SupervisorDep) -> dict:
     runs live on the rig instead), ``unavailable`` says why and what to do instead."""
     cfg = sup.config
     try:
-        _require_simulated_rig(cfg, "each procedure")
+        _require_simulated_rig(cfg, "each procedure without on_any_rig")
         why = None
     except HTTPException as err:
         why = err.detail
-    return {"procedures": [{"name": k, "calibrates": v} for k, v in PROCEDURES.items()],
+    return {"procedures": [{"name": k, "calibrates": v, "on_any_rig": ON_ANY_RIG.get(k)}
+                           for k, v in PROCEDURES.items()],
             "simulated_rig": cfg.simulated, "unavailable": why}
 
 
@@ -140,11 +155,20 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
                                         "with the colour procedure")
     if body.ball is not None:
         return _colour_from_clicks(body, store, sup)
-    _require_simulated_rig(cfg, f"the {name} procedure")
-    if name == "delay":
+    live = body.live if body.live is not None else not cfg.simulated
+    if (body.length_m is not None or body.distance_m is not None or body.live) \
+            and name != "image-distance":
+        raise HTTPException(422, detail="length_m, distance_m and live go with the "
+                                        "image-distance procedure only")
+    if name == "delay":  # the last identification's, simulated or live: any rig
         res = _delay_from_last_identification(request)
+    elif name == "image-distance" and live:
+        res = _image_distance_live(body, cfg, sup)
     else:
-        res = run_proc(cfg, default_args(name, seed=body.seed))
+        _require_simulated_rig(cfg, f"the {name} procedure")
+        bar = {k: v for k, v in (("length", body.length_m), ("distance", body.distance_m))
+               if v is not None}
+        res = run_proc(cfg, default_args(name, seed=body.seed, **bar))
     out = _finite(res.as_dict())
     out["saved_version"] = None
     if body.save and res.accepted and res.parameter in STORABLE:
@@ -168,6 +192,32 @@ def _apply_and_store(sup, store, rec):
                                  lambda: store.save(rec, as_is=True), "calibration")
 
 
+def _newest_frame(sup, what: str) -> np.ndarray:
+    """The camera's newest image as it came (503 when none comes within 2 s)."""
+    img = sup.snapshot()
+    if img is None:
+        raise HTTPException(503, detail=f"no camera frame within 2 s: {what} needs the "
+                                        "camera's image")
+    return img
+
+
+def _image_distance_live(body: ProcedureIn, cfg, sup):
+    """image_distance_px from the bar in the camera's newest image (any rig)."""
+    from core.calib.image_distance import image_distance_from_image
+    from core.calib.result import CalibrationError, CalibrationResult
+
+    if body.length_m is None or body.distance_m is None:
+        raise HTTPException(422, detail="image-distance on the camera's image needs the bar's "
+                                        "length_m and its distance_m from the lens")
+    img = _newest_frame(sup, "the image distance")
+    cal = cfg.calibration
+    try:
+        return image_distance_from_image(img, body.length_m, body.distance_m, kappa=cal.kappa,
+                                         lambda_guess_px=cal.image_distance_px)
+    except CalibrationError as err:
+        return CalibrationResult("image_distance_px", None, float("nan"), False, str(err))
+
+
 def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
     """The colour table from the operator's clicks on the camera's newest image (any rig).
     Saved: the table goes to the store's ``colour_v<N>_<random>.npz`` and calibration
@@ -176,10 +226,7 @@ def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
     from core.calib.colour import pixels_at, train_colour
     from core.calib.result import CalibrationError, CalibrationResult
 
-    img = sup.snapshot()
-    if img is None:
-        raise HTTPException(503, detail="no camera frame within 2 s: the colour table needs "
-                                        "the camera's image")
+    img = _newest_frame(sup, "the colour table")
     try:
         res, lut = train_colour(pixels_at(img, np.array(body.ball)),
                                 pixels_at(img, np.array(body.background)))

@@ -528,10 +528,20 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
     sup.config = cfg
     listing = client.get("/api/procedures").json()
     assert listing["simulated_rig"] is False and "pongbot calibrate" in listing["unavailable"]
+    any_rig = {p["name"] for p in listing["procedures"] if p["on_any_rig"]}
+    assert any_rig == {"image-distance", "delay", "colour"}
     for name in [p["name"] for p in listing["procedures"]]:
+        if name in ("image-distance", "delay"):
+            continue  # from this rig's own data (below and in their own tests)
         r = client.post(f"/api/procedures/{name}", json={"save": True}, headers=H)
         assert r.status_code == 409, (name, r.text)
         assert "simulated rig only" in r.json()["detail"] and source in r.json()["detail"]
+    r = client.post("/api/procedures/image-distance", json={"live": False}, headers=H)
+    assert r.status_code == 409 and "simulated rig only" in r.json()["detail"]
+    # the delay comes from the last identification (live on this rig): none yet
+    r = client.post("/api/procedures/delay", json={"save": True}, headers=H)
+    assert r.status_code == 200 and not r.json()["accepted"]
+    assert "run the identification first" in r.json()["reason"]
     r = client.post("/api/identify", json={"duration_s": 30, "rig": "simulated"}, headers=H)
     assert r.status_code == 409 and "simulated rig only" in r.json()["detail"]
     assert client.get("/api/identify").json()["state"] == "idle"
@@ -615,6 +625,40 @@ def test_colour_clicks_refused_or_not_applied_leave_nothing(client, tmp_path):
     sup.snapshot = lambda: None  # no camera frames
     r = client.post("/api/procedures/colour", json={"ball": ball, "background": bg},
                     headers=H)
+    assert r.status_code == 503 and "camera" in r.json()["detail"]
+
+
+def test_image_distance_from_a_bar_in_the_cameras_image(client):
+    """On real hardware image-distance measures the bar in the camera's newest image (here
+    an image of a 0.6 m bar at 0.9 m as the rig's camera would take it): the rig's image
+    distance comes out; without the bar's length and distance it says what it needs."""
+    from core.config import OpenCVSource
+    from core.sim.scene_objects import render_bar
+
+    sup = client.app_state.supervisor
+    cfg = sup.config.model_copy(deep=True)
+    cfg.camera.source = OpenCVSource(type="opencv", device=0)
+    sup.config = cfg
+    sup.snapshot = lambda: render_bar(cfg, 0.6, 0.9, width_m=0.02, noise_sigma=2.0,
+                                      seed=3).image
+    r = client.post("/api/procedures/image-distance", json={"save": True}, headers=H)
+    assert r.status_code == 422 and "length_m" in r.json()["detail"]
+    r = client.post("/api/procedures/image-distance", headers=H,
+                    json={"length_m": 0.6, "distance_m": 0.9, "save": True})
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["accepted"] and out["value"] == pytest.approx(cfg.calibration.image_distance_px,
+                                                             rel=0.02)
+    assert out["saved_version"] == 1
+    # the bar said to be twice as far: twice the image distance, from the same image
+    r = client.post("/api/procedures/image-distance", headers=H,
+                    json={"length_m": 0.6, "distance_m": 1.8})
+    assert r.json()["value"] == pytest.approx(2 * out["value"], rel=0.01)
+    assert client.post("/api/procedures/table-height", json={"length_m": 0.6},
+                       headers=H).status_code == 422
+    sup.snapshot = lambda: None
+    r = client.post("/api/procedures/image-distance", headers=H,
+                    json={"length_m": 0.6, "distance_m": 0.9})
     assert r.status_code == 503 and "camera" in r.json()["detail"]
 
 

@@ -28,8 +28,14 @@ def test_the_simulator_procedures_are_disabled_and_the_identification_runs_live(
     page.wait_for_selector("#wizard-unavailable", timeout=20000)
     note = page.text_content("#wizard-unavailable")
     assert "simulated rig only" in note and "opencv" in note and "pongbot calibrate" in note
-    buttons = page.query_selector_all("#wizard button[data-proc]")
-    assert buttons and all(b.is_disabled() for b in buttons)
+    buttons = {b.get_attribute("data-proc"): b
+               for b in page.query_selector_all("#wizard button[data-proc]")}
+    # only what takes its data from this rig: the bar in the live image, the delay from
+    # the live identification (the colour table: by the clicks, not its button)
+    usable = {name for name, b in buttons.items() if not b.is_disabled()}
+    assert usable == {"image-distance", "delay"}
+    assert "bar of known length" in buttons["image-distance"].get_attribute("title")
+    assert "image-distance" in note and "live identification" in note
     # the identification runs live on this rig instead: enabled, and the page says how
     assert not page.is_disabled("#identify")
     assert page.is_visible("#ident-live-hint")
@@ -61,4 +67,25 @@ def test_the_colour_table_from_clicks_works_on_a_real_camera(appliance, page):
     page.wait_for_function("document.getElementById('calib-result').dataset.procedure "
                            "=== 'colour'", timeout=15000)
     assert page.get_attribute("#calib-result", "data-accepted") == "false"
+    assert page.js_errors == []
+
+
+def test_image_distance_takes_the_bar_from_the_page_and_the_rest_stays_off(appliance, page):
+    """The bar's length and distance go with the request; the server measures it in the
+    camera's image (the test double's black frame: no bar, refused with the reason); the
+    procedures that would calibrate the simulator stay disabled after the run."""
+    sel = "#wizard button[data-proc='image-distance']"
+    page.wait_for_selector(f"{sel}:not([disabled])", timeout=20000)
+    page.fill("#bar-length", "0.5")
+    page.fill("#bar-distance", "1.2")
+    with page.expect_request(
+            lambda r: r.url.endswith("/api/procedures/image-distance")) as req:
+        page.click(sel)
+    body = req.value.post_data_json
+    assert body["length_m"] == 0.5 and body["distance_m"] == 1.2
+    page.wait_for_function("document.getElementById('calib-result').dataset.procedure "
+                           "=== 'image-distance'", timeout=15000)
+    assert page.get_attribute("#calib-result", "data-accepted") == "false"
+    assert not page.is_disabled(sel)
+    assert page.is_disabled("#wizard button[data-proc='optical-axis']")
     assert page.js_errors == []
