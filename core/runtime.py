@@ -684,10 +684,12 @@ class RigRuntime:
         n_meas = ident.rig.measured
         due = ident.tick(now, frames, self._state)
         if not self._estopped:
-            for xyz in due:
+            for t_for, xyz in due:
                 try:
-                    sent = self._send_setpoint(Setpoint(*map(float, xyz), t_s=now), now)
+                    sent = self._send_setpoint(Setpoint(*map(float, xyz), t_s=t_for), now)
                     self.loop.note_sent(sent)
+                    if float(np.max(np.abs(sent.as_array() - xyz))) > 1e-6:
+                        ident.recording.link_changed += 1
                 except Exception as err:
                     ident.fail(f"can: setpoint: {err}")
                     break

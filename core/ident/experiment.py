@@ -124,6 +124,9 @@ class Recording:
     #: samples whose setpoint the experiment's own rate / acceleration limiter changed (a
     #: live rig's: what the robot gets is what is recorded as u)
     limited: int = 0
+    #: setpoints a live rig's link (its safety limiter) sent otherwise than asked: then u is
+    #: not exactly what the robot got (the summary warns)
+    link_changed: int = 0
     #: sample indices whose c holds the last good measurement (dropout or outlier)
     held: list[int] = field(default_factory=list)
     #: the experiment's own lags relative to the seed's design (module docstring): the

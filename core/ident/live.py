@@ -10,8 +10,10 @@ through the same camera and CAN code), on the runtime's clock:
   over CAN (stamped with their publication time on our clock), the newest by t /
   interpolated linearly at t - lag between the two reports around it:
   r = r_0 + (r_1 - r_0) (t - lag - t_0) / (t_1 - t_0);
-* ``command(xyz, t)``: queued and sent by the runtime's tick once its clock reaches t
-  (through the link and its limiter, like every setpoint). The experiment's setpoints go
+* ``command(xyz, t)``: queued and sent by the runtime's tick once its clock reaches t,
+  stamped t (the robot latches it on its cycle: the link's limiter then sees the 14 ms
+  steps of the ramp, not the tick's jitter), through the link and its limiter like every
+  setpoint. The experiment's setpoints go
   through the workspace's own limits first (``experiment_limiter``): the safety limiter
   would otherwise reshape most of them (at 2 cm of noise it changed 87 % of the sends by up
   to 15 cm), and the recorded u would not be what the robot got.
@@ -85,10 +87,12 @@ class LiveIdentRig:
     def newest_report_s(self) -> float:
         return self._reports[-1][0]
 
-    def due_commands(self, now_s: float) -> list[np.ndarray]:
+    def due_commands(self, now_s: float) -> list[tuple[float, np.ndarray]]:
+        """The queued setpoints due by ``now_s``: (the time they are for, xyz), oldest
+        first."""
         out = []
         while self._commands and self._commands[0][0] <= now_s + 1e-9:
-            out.append(self._commands.popleft()[1])
+            out.append(self._commands.popleft())
         return out
 
     def next_command_s(self) -> float:
@@ -184,9 +188,9 @@ class LiveIdentification:
         return min(t_step, self.rig.next_command_s())
 
     def tick(self, now_s: float, frames: list[Frame], robot_state: RobotState | None
-             ) -> list[np.ndarray]:
+             ) -> list[tuple[float, np.ndarray]]:
         """Take the frames and the report, run the steps due by ``now_s``; the setpoints
-        due now (oldest first)."""
+        due now, (the time they are for, xyz), oldest first."""
         for f in frames:
             self.rig.on_frame(f, now_s)
         self.rig.on_state(robot_state)

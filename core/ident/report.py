@@ -324,6 +324,7 @@ def build_report(rec: Recording, results: list[AxisResult], cfg: RigConfig) -> d
         "experiment": {"rate_hz": rec.rate_hz, "p_gain": rec.p_gain, "samples": len(rec),
                        "duration_s": len(rec) / rec.rate_hz, "dropouts": rec.dropouts,
                        "outliers": rec.outliers, "clamped": rec.clamped,
+                       "limited": rec.limited, "link_changed": rec.link_changed,
                        "held": len(rec.held), "robot_clock": rec.ramp_period_s > 0,
                        "fit_band_hz": list(FIT_BAND_HZ)},
         "axes": {r.axis: r.numbers for r in results},
@@ -341,6 +342,12 @@ def summary_text(report: dict) -> str:
                 if e.get("robot_clock") else "once per tick, r = the newest report"),
              f"fits over {e['fit_band_hz'][0]:g}-{e['fit_band_hz'][1]:g} Hz (H_robot "
              f"{ROBOT_FIT_BAND_HZ[0]:g}-{ROBOT_FIT_BAND_HZ[1]:g} Hz)"]
+    if e.get("limited"):
+        lines.append(f"setpoints rate / acceleration limited before sending: {e['limited']} "
+                     "samples (u recorded as sent)")
+    if e.get("link_changed"):
+        lines.append(f"WARNING: the robot link's safety limiter changed {e['link_changed']} "
+                     "sends: u is not exactly what the robot got (lower noise_sigma_m)")
     for ax, n in report["axes"].items():
         mod = report["model"][ax]
         hr, hc = n["H_robot"], n["H_camera"]

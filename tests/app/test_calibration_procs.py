@@ -778,6 +778,9 @@ def test_the_live_identification_through_the_loop_process(tmp_path):
             rep = c.get("/api/identify/report").json()
             assert rep["axes"]["x"]["H_robot"]["wn_hz"] == pytest.approx(1.5, abs=0.3)
             assert 0.10 < rep["proposals"]["predictor.camera_robot_delay_s"] < 0.20
+            # the sends stamped with their robot-cycle times: the link's limiter sees the
+            # ramp's own steps, not the real-time tick's jitter, and changes none
+            assert rep["experiment"]["link_changed"] == 0
         wait_for(lambda: sup.mode == Mode.IDLE, 10)
     finally:
         sup.close()

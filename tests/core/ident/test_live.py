@@ -39,8 +39,9 @@ def test_reports_interpolated_at_a_lag_and_the_newest_by_a_time(cfg):
     assert rig.feedback_delayed(0.2, 0.014)[0] == pytest.approx(0.04)  # nothing newer
     rig.command(np.array([1.0, 0, 0]), 0.10)
     rig.command(np.array([2.0, 0, 0]), 0.11)
-    assert rig.due_commands(0.105)[0][0] == 1.0 and rig.next_command_s() == 0.11
-    assert [c[0] for c in rig.due_commands(0.2)] == [2.0]
+    (t_for, xyz), = rig.due_commands(0.105)
+    assert t_for == 0.10 and xyz[0] == 1.0 and rig.next_command_s() == 0.11
+    assert [(t, c[0]) for t, c in rig.due_commands(0.2)] == [(0.11, 2.0)]
 
 
 def test_no_feedback_is_an_error_not_a_zero(cfg):
@@ -121,7 +122,9 @@ def test_the_sends_pass_the_links_limiter_unchanged_and_stop_keeps_the_recording
     rt.handle(StopIdentification())
     end = [r for r in rt.advance(6.1) if isinstance(r, IdentRecord)]
     assert end[-1].state == "stopped" and end[-1].recording is not None
-    assert len(Recording.from_dict(end[-1].recording)) == end[-1].samples > 100
+    rec = Recording.from_dict(end[-1].recording)
+    assert len(rec) == end[-1].samples > 100
+    assert rec.link_changed == 0 and rec.limited > 0  # the experiment limited, not the link
     with pytest.raises(ValueError, match="no identification is running"):
         rt.handle(StopIdentification())
     assert rt.status().mode == Mode.IDLE
@@ -161,3 +164,16 @@ def test_it_needs_a_robot_report_and_an_image_first(cfg):
     with pytest.raises(ValueError, match="no robot position feedback yet"):
         _start(rt)
     rt.stop()
+
+
+def test_the_summary_warns_when_the_link_changed_sends():
+    from core.ident.report import summary_text
+
+    e = {"samples": 1250, "rate_hz": 50.0, "duration_s": 25.0, "p_gain": 0.25,
+         "dropouts": 0, "outliers": 0, "clamped": 0, "held": 0, "robot_clock": True,
+         "fit_band_hz": [0.1, 3.0], "limited": 40, "link_changed": 0}
+    base = {"experiment": e, "axes": {}, "model": {}, "proposals": {}}
+    text = summary_text(base)
+    assert "limited before sending: 40 samples" in text and "WARNING" not in text
+    text = summary_text({**base, "experiment": {**e, "link_changed": 7}})
+    assert "WARNING: the robot link's safety limiter changed 7 sends" in text
