@@ -77,25 +77,30 @@ def _pattern(a) -> tuple[int, int]:
     return c, r
 
 
-def _distortion(cfg, a):
-    from core.calib.distortion import distortion_from_images
+def rendered_board_views(cfg, pattern: tuple[int, int], square_m: float,
+                         seed: int = 0) -> list[np.ndarray]:
+    """Five simulator-rendered views of a checkerboard (centre and four tilted corners)."""
     from core.sim.camera import pixel_rays
     from core.sim.scene_objects import board_rotation, render_checkerboard
 
+    poses = [((320, 240), 0.8, (0, 0, 0)), ((190, 150), 0.8, (25, -20, 10)),
+             ((450, 330), 0.8, (-25, 20, -10)), ((450, 150), 0.85, (15, 25, 0)),
+             ((190, 330), 0.85, (-20, -25, 20))]
+    imgs = []
+    for (col, row), depth, (tx, tz, rr) in poses:
+        d = pixel_rays(np.array([col]), np.array([row]), cfg.camera)[0]
+        imgs.append(render_checkerboard(cfg, d / d[1] * depth, board_rotation(tx, tz, rr),
+                                        inner_corners=pattern, square_m=square_m,
+                                        supersample=2, noise_sigma=2.0, seed=seed).image)
+    return imgs
+
+
+def _distortion(cfg, a):
+    from core.calib.distortion import distortion_from_images
+
     pat = _pattern(a)
-    if a.images:
-        imgs = [_read_image(p) for p in a.images]
-    else:
-        poses = [((320, 240), 0.8, (0, 0, 0)), ((190, 150), 0.8, (25, -20, 10)),
-                 ((450, 330), 0.8, (-25, 20, -10)), ((450, 150), 0.85, (15, 25, 0)),
-                 ((190, 330), 0.85, (-20, -25, 20))]
-        imgs = []
-        for (col, row), depth, (tx, tz, rr) in poses:
-            d = pixel_rays(np.array([col]), np.array([row]), cfg.camera)[0]
-            imgs.append(render_checkerboard(cfg, d / d[1] * depth, board_rotation(tx, tz, rr),
-                                            inner_corners=pat, square_m=a.square,
-                                            supersample=2, noise_sigma=2.0,
-                                            seed=a.seed).image)
+    imgs = ([_read_image(p) for p in a.images] if a.images
+            else rendered_board_views(cfg, pat, a.square, a.seed))
     return distortion_from_images(imgs, pat, a.square, cfg.calibration.image_distance_px)
 
 

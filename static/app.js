@@ -399,8 +399,8 @@ async function initWizard() {
     note.id = "wizard-unavailable";
     note.textContent = `${list.unavailable}. On this rig: image-distance (a bar of the ` +
       "length below held square to the camera at the distance below, in the live image), " +
-      "delay (from the live identification) and the colour table from clicks on the live " +
-      "image (below).";
+      "distortion (checkerboard views captured below, at least 3), delay (from the live " +
+      "identification) and the colour table from clicks on the live image (below).";
     box.appendChild(note);
   }
   // the identification runs on the simulator there, live on this rig's camera and robot
@@ -449,6 +449,9 @@ async function runProcedure(name) {
     if (name === "image-distance") {
       body.length_m = Number($("bar-length").value);
       body.distance_m = Number($("bar-distance").value);
+    } else if (name === "distortion") {
+      body.pattern = $("board-pattern").value;
+      body.square_m = Number($("board-square").value);
     }
     const r = await api("POST", `/api/procedures/${name}`, body);
     msg.textContent = `${name}: ${r.accepted ? "accepted" : "refused"}`;
@@ -460,6 +463,18 @@ async function runProcedure(name) {
   bar.classList.add("hidden");
   bar.value = 0;
   refreshCalibration();
+}
+
+// The distortion from checkerboard views: each capture keeps the camera's newest image if
+// the whole board is found in it (the operator moves and tilts the board between them).
+async function captureBoardView() {
+  const msg = $("calib-msg");
+  try {
+    const r = await api("POST", "/api/procedures/distortion/views",
+      { pattern: $("board-pattern").value });
+    $("board-views").textContent = String(r.views);
+    msg.textContent = r.added ? `board view ${r.views} kept` : `board view not kept: ${r.reason}`;
+  } catch (e) { msg.textContent = `board view: ${e.message}`; }
 }
 
 // ------------------------------------------------------------------ colour from clicks
@@ -892,6 +907,11 @@ window.addEventListener("load", async () => {
   }
   $("click-clear").onclick = () => { clicks.ball = []; clicks.background = []; showClicks(); };
   $("click-train").onclick = trainColour;
+  $("board-capture").onclick = captureBoardView;
+  $("board-clear").onclick = async () => {
+    try { await api("DELETE", "/api/procedures/distortion/views"); $("board-views").textContent = "0"; }
+    catch (e) { $("calib-msg").textContent = `board views: ${e.message}`; }
+  };
   $("preview").addEventListener("click", previewClick);
   $("bode-select").onchange = (e) => selectBode(e.target.value);
   for (const id of ["bode-mag", "bode-phase", "bode-coh"]) $(id).addEventListener("mousemove", onBodeHover);

@@ -72,6 +72,8 @@ ON_ANY_RIG = {
     "image-distance": "the camera's newest image with a bar of known length (length_m) "
                       "square to the camera at a known distance (distance_m) in view",
     "delay": "the last identification's report (live on this rig)",
+    "distortion": "checkerboard views captured from the camera's image (POST "
+                  "/api/procedures/distortion/views, one per pose of the board)",
     "colour": "the operator's clicks on the camera's newest image",
 }
 
@@ -97,7 +99,24 @@ class ProcedureIn(BaseModel):
     # hardware) it is measured in the camera's newest image, else in a rendered one
     length_m: Annotated[float, Field(gt=0, le=5)] | None = None
     distance_m: Annotated[float, Field(gt=0, le=10)] | None = None
+    # distortion: the board (inner corners CxR, square side); with ``live`` (the default on
+    # real hardware) it is computed from the views captured from the camera
+    pattern: Annotated[str, Field(pattern=r"^[0-9]{1,2}x[0-9]{1,2}$")] | None = None
+    square_m: Annotated[float, Field(gt=0, le=0.5)] | None = None
     live: bool | None = None
+
+
+class BoardViewIn(BaseModel):
+    model_config = _STRICT
+    pattern: Annotated[str, Field(pattern=r"^[0-9]{1,2}x[0-9]{1,2}$")] = "9x6"
+
+
+#: the procedure-specific body fields and the procedures they go with
+BODY_FIELDS = {"length_m": ("image-distance",), "distance_m": ("image-distance",),
+               "pattern": ("distortion",), "square_m": ("distortion",),
+               "live": ("image-distance", "distortion")}
+#: checkerboard views kept for the live distortion procedure
+MAX_BOARD_VIEWS = 20
 
 
 class IdentifyIn(BaseModel):
@@ -156,19 +175,24 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     if body.ball is not None:
         return _colour_from_clicks(body, store, sup)
     live = body.live if body.live is not None else not cfg.simulated
-    if (body.length_m is not None or body.distance_m is not None or body.live) \
-            and name != "image-distance":
-        raise HTTPException(422, detail="length_m, distance_m and live go with the "
-                                        "image-distance procedure only")
+    stray = [k for k, procs in BODY_FIELDS.items()
+             if getattr(body, k) not in (None, False) and name not in procs]
+    if stray:
+        raise HTTPException(422, detail=f"{', '.join(stray)} do(es) not go with {name}: "
+                                        "length_m / distance_m go with image-distance, "
+                                        "pattern / square_m with distortion, live with both")
     if name == "delay":  # the last identification's, simulated or live: any rig
         res = _delay_from_last_identification(request)
     elif name == "image-distance" and live:
         res = _image_distance_live(body, cfg, sup)
+    elif name == "distortion" and live:
+        res = _distortion_live(body, cfg, request)
     else:
         _require_simulated_rig(cfg, f"the {name} procedure")
-        bar = {k: v for k, v in (("length", body.length_m), ("distance", body.distance_m))
-               if v is not None}
-        res = run_proc(cfg, default_args(name, seed=body.seed, **bar))
+        given = {k: v for k, v in (("length", body.length_m), ("distance", body.distance_m),
+                                   ("pattern", body.pattern), ("square", body.square_m))
+                 if v is not None}
+        res = run_proc(cfg, default_args(name, seed=body.seed, **given))
     out = _finite(res.as_dict())
     out["saved_version"] = None
     if body.save and res.accepted and res.parameter in STORABLE:
@@ -216,6 +240,69 @@ def _image_distance_live(body: ProcedureIn, cfg, sup):
                                          lambda_guess_px=cal.image_distance_px)
     except CalibrationError as err:
         return CalibrationResult("image_distance_px", None, float("nan"), False, str(err))
+
+
+def _board_views(request: Request) -> list:
+    views = getattr(request.app.state, "board_views", None)
+    if views is None:
+        views = request.app.state.board_views = []
+    return views
+
+
+def _pattern_of(text: str) -> tuple[int, int]:
+    c, r = (int(v) for v in text.split("x"))
+    if c < 2 or r < 2:
+        raise HTTPException(422, detail=f"pattern {text!r}: at least 2x2 inner corners")
+    return c, r
+
+
+@router.post("/api/procedures/distortion/views", responses=AUTH_RESPONSES)
+def capture_board_view(body: BoardViewIn, request: Request, sup: SupervisorDep,
+                       _op: Operator) -> dict:
+    """Add the camera's newest image as a checkerboard view for the live distortion
+    procedure, if the board (``pattern`` inner corners) is found in it whole; the views
+    so far (the oldest dropped beyond MAX_BOARD_VIEWS)."""
+    from core.calib.optical_axis import find_corners
+    from core.calib.result import CalibrationError
+
+    pattern = _pattern_of(body.pattern)
+    img = _newest_frame(sup, "a checkerboard view")
+    views = _board_views(request)
+    try:
+        find_corners(img, pattern)
+    except CalibrationError as err:
+        return {"views": len(views), "added": False,
+                "reason": f"{err}: hold the whole board in view, still, and try again"}
+    views.append((body.pattern, img))
+    del views[:-MAX_BOARD_VIEWS]
+    return {"views": len(views), "added": True, "reason": None}
+
+
+@router.delete("/api/procedures/distortion/views", responses=AUTH_RESPONSES)
+def clear_board_views(request: Request, _op: Operator) -> dict:
+    _board_views(request).clear()
+    return {"views": 0}
+
+
+def _distortion_live(body: ProcedureIn, cfg, request: Request):
+    """kappa from the checkerboard views captured from the camera (any rig)."""
+    from core.calib.distortion import distortion_from_images
+    from core.calib.result import CalibrationError, CalibrationResult
+
+    if body.pattern is None or body.square_m is None:
+        raise HTTPException(422, detail="distortion on the camera's views needs the board's "
+                                        "pattern (inner corners, e.g. 9x6) and square_m")
+    imgs = [img for pat, img in _board_views(request) if pat == body.pattern]
+    if len(imgs) < 3:
+        raise HTTPException(422, detail=f"{len(imgs)} view(s) of a {body.pattern} board "
+                                        "captured: capture at least 3 (POST "
+                                        "/api/procedures/distortion/views), the board in "
+                                        "different places and tilts")
+    try:
+        return distortion_from_images(imgs, _pattern_of(body.pattern), body.square_m,
+                                      cfg.calibration.image_distance_px)
+    except CalibrationError as err:
+        return CalibrationResult("kappa", None, float("nan"), False, str(err))
 
 
 def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:

@@ -529,15 +529,16 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
     listing = client.get("/api/procedures").json()
     assert listing["simulated_rig"] is False and "pongbot calibrate" in listing["unavailable"]
     any_rig = {p["name"] for p in listing["procedures"] if p["on_any_rig"]}
-    assert any_rig == {"image-distance", "delay", "colour"}
+    assert any_rig == {"image-distance", "delay", "colour", "distortion"}
     for name in [p["name"] for p in listing["procedures"]]:
-        if name in ("image-distance", "delay"):
+        if name in ("image-distance", "delay", "distortion"):
             continue  # from this rig's own data (below and in their own tests)
         r = client.post(f"/api/procedures/{name}", json={"save": True}, headers=H)
         assert r.status_code == 409, (name, r.text)
         assert "simulated rig only" in r.json()["detail"] and source in r.json()["detail"]
-    r = client.post("/api/procedures/image-distance", json={"live": False}, headers=H)
-    assert r.status_code == 409 and "simulated rig only" in r.json()["detail"]
+    for name in ("image-distance", "distortion"):
+        r = client.post(f"/api/procedures/{name}", json={"live": False}, headers=H)
+        assert r.status_code == 409 and "simulated rig only" in r.json()["detail"]
     # the delay comes from the last identification (live on this rig): none yet
     r = client.post("/api/procedures/delay", json={"save": True}, headers=H)
     assert r.status_code == 200 and not r.json()["accepted"]
@@ -660,6 +661,44 @@ def test_image_distance_from_a_bar_in_the_cameras_image(client):
     r = client.post("/api/procedures/image-distance", headers=H,
                     json={"length_m": 0.6, "distance_m": 0.9})
     assert r.status_code == 503 and "camera" in r.json()["detail"]
+
+
+def test_distortion_from_board_views_captured_from_the_camera(client):
+    """On real hardware distortion is computed from checkerboard views the operator
+    captures one by one from the camera's image (here views as the rig's camera would take
+    them); a view without the whole board is not kept, and fewer than 3 say so."""
+    from app.cmd_calibrate import rendered_board_views
+    from core.config import OpenCVSource
+
+    sup = client.app_state.supervisor
+    cfg = sup.config.model_copy(deep=True)
+    cfg.camera.source = OpenCVSource(type="opencv", device=0)
+    sup.config = cfg
+    views = rendered_board_views(cfg, (9, 6), 0.025, seed=2)
+    body = {"pattern": "9x6", "square_m": 0.025, "save": True}
+    r = client.post("/api/procedures/distortion", json=body, headers=H)
+    assert r.status_code == 422 and "0 view(s)" in r.json()["detail"]
+    sup.snapshot = lambda: np.zeros_like(views[0])  # nothing in view
+    r = client.post("/api/procedures/distortion/views", json={"pattern": "9x6"}, headers=H)
+    assert r.status_code == 200 and r.json() == {
+        "views": 0, "added": False, "reason": r.json()["reason"]}
+    assert "whole board" in r.json()["reason"]
+    for i, img in enumerate(views):
+        sup.snapshot = lambda img=img: img
+        r = client.post("/api/procedures/distortion/views", json={"pattern": "9x6"},
+                        headers=H)
+        assert r.json()["added"] and r.json()["views"] == i + 1
+    assert client.post("/api/procedures/distortion/views", json={}).status_code == 401
+    r = client.post("/api/procedures/distortion", json=body, headers=H)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["accepted"] and out["parameter"] == "kappa"
+    assert out["value"] == pytest.approx(cfg.calibration.kappa, abs=0.15 * abs(
+        cfg.calibration.kappa) + 1e-9)
+    assert out["saved_version"] == 1
+    assert client.delete("/api/procedures/distortion/views", headers=H).json()["views"] == 0
+    r = client.post("/api/procedures/distortion", json={"pattern": "9x6"}, headers=H)
+    assert r.status_code == 422 and "square_m" in r.json()["detail"]
 
 
 class LiveRigSupervisor:

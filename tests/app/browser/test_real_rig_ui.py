@@ -33,7 +33,7 @@ def test_the_simulator_procedures_are_disabled_and_the_identification_runs_live(
     # only what takes its data from this rig: the bar in the live image, the delay from
     # the live identification (the colour table: by the clicks, not its button)
     usable = {name for name, b in buttons.items() if not b.is_disabled()}
-    assert usable == {"image-distance", "delay"}
+    assert usable == {"image-distance", "delay", "distortion"}
     assert "bar of known length" in buttons["image-distance"].get_attribute("title")
     assert "image-distance" in note and "live identification" in note
     # the identification runs live on this rig instead: enabled, and the page says how
@@ -88,4 +88,12 @@ def test_image_distance_takes_the_bar_from_the_page_and_the_rest_stays_off(appli
     assert page.get_attribute("#calib-result", "data-accepted") == "false"
     assert not page.is_disabled(sel)
     assert page.is_disabled("#wizard button[data-proc='optical-axis']")
+    # a checkerboard view: the black frame has no board, so it is not kept, and says why
+    with page.expect_request(
+            lambda r: r.url.endswith("/api/procedures/distortion/views")) as req:
+        page.click("#board-capture")
+    assert req.value.post_data_json == {"pattern": "9x6"}
+    page.wait_for_function(
+        "document.getElementById('calib-msg').textContent.includes('not kept')", timeout=10000)
+    assert page.text_content("#board-views") == "0"
     assert page.js_errors == []
