@@ -54,7 +54,7 @@ from app.supervisor import Supervisor
 from core.config import RigConfig
 
 #: record kinds from the loop not forwarded to the pages' telemetry socket
-PRIVATE_KINDS = frozenset({"ident"})
+PRIVATE_KINDS = frozenset({"experiment"})
 STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
 ROUTERS = [status.router, mode.router, tracer.router, calibration.router,
            calibration_procs.router, config.router, safety.router, stats.router,

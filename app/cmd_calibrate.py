@@ -177,7 +177,7 @@ def _colour(cfg, a):
 
 
 def _offset(cfg, a):
-    from core.calib.paddle_offset import paddle_offset
+    from core.calib.paddle_offset import SURVEY_POSES_M, paddle_offset
     from core.pose.monocular import PoseEstimator
     from core.sim.camera import CameraRenderer
     from core.vision.blobs import find_blobs
@@ -186,8 +186,7 @@ def _offset(cfg, a):
 
     ball = np.array([0.05, 1.1, 0.30])
     off = np.array(cfg.camera.lens_offset_m)  # the simulator's physical camera
-    poses = np.array([[0.0, 0.0, 0.2], [0.1, 0.0, 0.15], [-0.1, 0.0, 0.25],
-                      [0.05, 0.0, 0.1], [-0.05, 0.0, 0.2]])
+    poses = np.array(SURVEY_POSES_M)
     cfg.sim.camera.occlusion_rate = 0.0
     cfg.sim.camera.distractor_rate = 0.0
     ren, pose, cls = CameraRenderer(cfg, a.seed), PoseEstimator(cfg), HsvThreshold()

@@ -48,8 +48,8 @@ from core.telemetry import (
     COMMAND_ADAPTER,
     ApplyConfig,
     EStop,
+    ExperimentRecord,
     HitEvent,
-    IdentRecord,
     LoopStatus,
     Mode,
     ResetFault,
@@ -58,7 +58,8 @@ from core.telemetry import (
     Shutdown,
     StageStats,
     StartIdentification,
-    StopIdentification,
+    StartPoseSurvey,
+    StopExperiment,
     TableBounce,
     Telemetry,
 )
@@ -171,9 +172,11 @@ class RigRuntime:
         self.shutdown_requested = False
         self.hit_events: list[HitEvent] = []
         self.sent_hits: list = []
-        self._ident = None  # a running core.ident.live.LiveIdentification
-        self._ident_run_id = 0
-        self._ident_reported_s = -math.inf
+        # a running live experiment: core.ident.live.LiveIdentification or
+        # core.calib.pose_survey.LivePoseSurvey (one at a time, instead of the loop's step)
+        self._exp = None
+        self._exp_run_id = 0
+        self._exp_reported_s = -math.inf
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -331,8 +334,9 @@ class RigRuntime:
         if isinstance(cmd, SetMode):
             if self._estopped and cmd.mode != Mode.IDLE:
                 raise ValueError("emergency stop active: reset the fault before changing mode")
-            if self._ident is not None and self._ident.running:
-                raise ValueError("an identification is running: stop it first (it ends idle)")
+            if self._exp is not None and self._exp.running:
+                raise ValueError(f"the {self._exp.name.replace('_', ' ')} is running: stop "
+                                 "it first (it ends idle)")
             self.loop.set_mode(cmd.mode)
         elif isinstance(cmd, SetTracer):
             try:
@@ -347,8 +351,8 @@ class RigRuntime:
                 raise ValueError(format_validation_error(err, "config")) from None
             self._apply_config(new)
         elif isinstance(cmd, EStop):
-            if self._ident is not None:
-                self._ident.fail("emergency stop")
+            if self._exp is not None:
+                self._exp.fail("emergency stop")
             self._estopped = True
             self._held = None  # never re-send a pre-stop target after the release
             self.loop.set_mode(Mode.IDLE)
@@ -368,12 +372,31 @@ class RigRuntime:
             self.shutdown_requested = True
         elif isinstance(cmd, StartIdentification):
             self._start_identification(cmd)
-        elif isinstance(cmd, StopIdentification):
-            if self._ident is None or not self._ident.running:
-                raise ValueError("no identification is running")
-            self._ident.stop()  # the next tick reports the recording so far
+        elif isinstance(cmd, StartPoseSurvey):
+            self._start_pose_survey(cmd)
+        elif isinstance(cmd, StopExperiment):
+            if self._exp is None or not self._exp.running:
+                raise ValueError("no identification or pose survey is running")
+            self._exp.stop()  # the next tick reports its end
         else:
             raise ValueError(f"unknown command {cmd!r}")
+
+    def _may_start_experiment(self, what: str) -> None:
+        if self._estopped:
+            raise ValueError(f"emergency stop active: reset the fault before the {what}")
+        if self._exp is not None and self._exp.running:
+            raise ValueError(f"the {self._exp.name.replace('_', ' ')} is already running; "
+                             "stop it first")
+        if not self._started:
+            raise ValueError(f"{what}: the rig is not started")
+        if self._camera_state not in ("ok", "unknown"):
+            raise ValueError(f"{what}: camera {self._camera_state}")
+
+    def _start_experiment(self, exp, run_id: int) -> None:
+        self._exp = exp
+        self._exp_run_id = run_id
+        self._exp_reported_s = -math.inf
+        self.loop.set_mode(Mode.IDLE)  # what follows the experiment
 
     def _start_identification(self, cmd: StartIdentification) -> None:
         """The white-noise experiment on this rig's camera and robot (``core.ident.live``)
@@ -381,24 +404,24 @@ class RigRuntime:
         from core.ident.experiment import ExperimentSettings
         from core.ident.live import LiveIdentification
 
-        if self._estopped:
-            raise ValueError("emergency stop active: reset the fault before the identification")
-        if self._ident is not None and self._ident.running:
-            raise ValueError("an identification is already running; stop it first")
-        if not self._started:
-            raise ValueError("identification: the rig is not started")
-        if self._camera_state not in ("ok", "unknown"):
-            raise ValueError(f"identification: camera {self._camera_state}")
+        self._may_start_experiment("identification")
         st = ExperimentSettings(duration_s=cmd.duration_s, rate_hz=self.cfg.camera.rate_hz,
                                 noise_sigma_m=cmd.noise_sigma_m, axes=tuple(cmd.axes),
                                 seed=cmd.seed)
         last = self._last_frame
-        self._ident = LiveIdentification(self.cfg, st, self.loop.vision.classifier,
-                                         self._state, self.clock.now(),
-                                         None if last is None else last.t_capture_s)
-        self._ident_run_id = cmd.run_id
-        self._ident_reported_s = -math.inf
-        self.loop.set_mode(Mode.IDLE)  # what follows the experiment
+        self._start_experiment(LiveIdentification(
+            self.cfg, st, self.loop.vision.classifier, self._state, self.clock.now(),
+            None if last is None else last.t_capture_s), cmd.run_id)
+
+    def _start_pose_survey(self, cmd: StartPoseSurvey) -> None:
+        """Visit the poses and measure the still ball at each (``core.calib.pose_survey``)
+        instead of the loop's step until it ends; then idle (park)."""
+        from core.calib.pose_survey import LivePoseSurvey
+
+        self._may_start_experiment("pose survey")
+        self._start_experiment(LivePoseSurvey(
+            self.cfg, [list(p) for p in cmd.poses], cmd.settle_s, cmd.frames,
+            self.loop.vision.classifier, self._state, self.clock.now()), cmd.run_id)
 
     def _apply_config(self, new: RigConfig) -> None:
         """Hot-swap what can change while running: the loop's tuning (tracer, predictor,
@@ -455,8 +478,8 @@ class RigRuntime:
         if callable(take):  # recovered, rate off camera.rate_hz, a backend error
             for msg in take():
                 self._fault(f"camera: {msg}")
-        if self._ident is not None:
-            out.extend(self._identification_tick(now, frames, fresh))
+        if self._exp is not None:
+            out.extend(self._experiment_tick(now, frames, fresh))
         else:
             for frame in frames:
                 out.append(self._process(frame, now, send=fresh))
@@ -671,14 +694,15 @@ class RigRuntime:
         self._last_tel = tel
         return tel
 
-    def _identification_tick(self, now: float, frames: list[Frame], fresh: bool
-                             ) -> list[BaseModel]:
-        """While an identification runs: its steps due by now, its setpoints out, one
+    def _experiment_tick(self, now: float, frames: list[Frame], fresh: bool
+                         ) -> list[BaseModel]:
+        """While a live experiment runs: its steps due by now, its setpoints out, one
         Telemetry per frame (the ball it measures, the robot), its progress about once a
-        status period and its end (with the recording) once."""
-        ident = self._ident
+        status period and its end (with its result) once."""
+        ident = self._exp
         if ident.running and self._camera_state not in ("ok", "unknown"):
-            ident.fail(f"camera {self._camera_state}: the identification needs every image")
+            ident.fail(f"camera {self._camera_state}: the {ident.name.replace('_', ' ')} "
+                       "needs every image")
         elif ident.running and not fresh:
             ident.fail("robot position feedback lost")
         n_meas = ident.rig.measured
@@ -689,7 +713,7 @@ class RigRuntime:
                     sent = self._send_setpoint(Setpoint(*map(float, xyz), t_s=t_for), now)
                     self.loop.note_sent(sent)
                     if float(np.max(np.abs(sent.as_array() - xyz))) > 1e-6:
-                        ident.recording.link_changed += 1
+                        ident.note_link_changed()
                 except Exception as err:
                     ident.fail(f"can: setpoint: {err}")
                     break
@@ -705,27 +729,27 @@ class RigRuntime:
             if f is frames[-1] and m is not None and robot is not None:
                 ball = tuple(float(v) for v in m + robot + lens_off)
             out.append(Telemetry(
-                seq=f.seq, t_s=now, t_capture_s=f.t_capture_s, mode=Mode.IDENTIFICATION,
+                seq=f.seq, t_s=now, t_capture_s=f.t_capture_s,
+                mode=Mode(ident.telemetry_mode),
                 focus=ball is not None, ball_xyz_robot=ball,
                 robot_xyz=None if robot is None else tuple(float(v) for v in robot),
                 setpoint_xyz=None if self._held is None else (
                     self._held.x_m, self._held.y_m, self._held.z_m)))
         if not ident.running:
-            out.append(self._ident_record(with_recording=ident.state != "failed"))
+            out.append(self._experiment_record(with_result=ident.state != "failed"))
             if ident.error:
-                self._fault(f"identification {ident.state}: {ident.error}")
-            self._ident = None
-        elif now - self._ident_reported_s >= self.status_period_s:
-            self._ident_reported_s = now
-            out.append(self._ident_record())
+                self._fault(f"{ident.name.replace('_', ' ')} {ident.state}: {ident.error}")
+            self._exp = None
+        elif now - self._exp_reported_s >= self.status_period_s:
+            self._exp_reported_s = now
+            out.append(self._experiment_record())
         return out
 
-    def _ident_record(self, with_recording: bool = False) -> IdentRecord:
-        ident = self._ident
-        rec = ident.recording
-        return IdentRecord(run_id=self._ident_run_id, state=ident.state,
-                           progress=ident.exp.progress, samples=len(rec), error=ident.error,
-                           recording=rec.to_dict() if with_recording else None)
+    def _experiment_record(self, with_result: bool = False) -> ExperimentRecord:
+        e = self._exp
+        return ExperimentRecord(experiment=e.name, run_id=self._exp_run_id, state=e.state,
+                                progress=e.progress, samples=e.samples, error=e.error,
+                                recording=e.result_dict() if with_result else None)
 
     def _hit_event(self, s) -> HitEvent:
         self._balls += int(s.reachable)
@@ -759,7 +783,7 @@ class RigRuntime:
         while True:
             t_frame = k * period + phase
             # an identification's steps and setpoints fall between the deliveries
-            t_ident = self._ident.next_due_s() if self._ident is not None else math.inf
+            t_ident = self._exp.next_due_s() if self._exp is not None else math.inf
             t = min(t_frame, max(t_ident, self.clock.now() + 1e-6))
             if t > t_end_s + 1e-12:
                 break
@@ -799,7 +823,7 @@ class RigRuntime:
                 if img is not None:
                     on_preview(img)
             # an identification sends its setpoints on the robot's cycle: finer ticks
-            period = tick_s if self._ident is None else min(tick_s, IDENT_TICK_S)
+            period = tick_s if self._exp is None else min(tick_s, IDENT_TICK_S)
             due += period
             delay = due - time.monotonic()
             if delay > 0:
@@ -849,7 +873,7 @@ class RigRuntime:
                                       f"{self.cfg.can.feedback_timeout_s} s")
         if self._estopped:
             robot_status = "estop"
-        mode = Mode.IDENTIFICATION if self._ident is not None else self.loop.mode
+        mode = Mode(self._exp.telemetry_mode) if self._exp is not None else self.loop.mode
         return LoopStatus(t_s=now, mode=mode, fps=fps, frames=self._frames,
                           overruns=self._overruns, e2e_latency_ms=self._e2e_ms,
                           stages=self._stats.snapshot(), camera_state=cam_state,

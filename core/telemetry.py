@@ -166,18 +166,34 @@ class StartIdentification(_Rec):
     seed: int = Field(default=0, ge=0, le=2**31)
 
 
-class StopIdentification(_Rec):
-    """End the running identification early (its recording so far is the result)."""
+class StartPoseSurvey(_Rec):
+    """Visit robot poses and measure there (``core.calib.pose_survey``): a ball hanging still
+    in view (``need_ball``: the offset procedure) or fixed markers (the optical axis)."""
 
-    cmd: Literal["stop_identification"] = "stop_identification"
+    cmd: Literal["start_pose_survey"] = "start_pose_survey"
+    run_id: int = Field(ge=0)
+    poses: list[Vec3] = Field(min_length=1, max_length=20)
+    settle_s: float = Field(default=1.0, ge=0, le=10)
+    frames: int = Field(default=10, ge=1, le=200)
+    need_ball: bool = True
 
 
-class IdentRecord(_Rec):
-    """A live identification's progress (about once a second) and its end: ``state``
-    running | done | stopped | failed (``error`` why); ``recording`` (the end only, not
-    failed): ``core.ident.experiment.Recording.to_dict()``."""
+class StopExperiment(_Rec):
+    """End the running experiment early (an identification's recording so far is its
+    result; a pose survey stops without one)."""
 
-    kind: Literal["ident"] = "ident"
+    cmd: Literal["stop_experiment"] = "stop_experiment"
+
+
+class ExperimentRecord(_Rec):
+    """A live experiment's progress (about once a second) and its end: ``experiment``
+    identification | pose_survey; ``state`` running | done | stopped | failed (``error``
+    why); ``recording`` (the end only, not failed): an identification's
+    ``core.ident.experiment.Recording.to_dict()``, a survey's
+    ``core.calib.pose_survey.SurveyResult.to_dict()``."""
+
+    kind: Literal["experiment"] = "experiment"
+    experiment: Literal["identification", "pose_survey"] = "identification"
     run_id: int
     state: Literal["running", "done", "stopped", "failed"]
     progress: float = 0.0
@@ -188,7 +204,7 @@ class IdentRecord(_Rec):
 
 Command = Annotated[
     SetMode | SetTracer | ApplyConfig | EStop | ResetFault | Shutdown | StartIdentification
-    | StopIdentification,
+    | StartPoseSurvey | StopExperiment,
     Field(discriminator="cmd"),
 ]
 

@@ -5,7 +5,7 @@
 
 const $ = (id) => document.getElementById(id);
 const state = {
-  token: "", ws: null, wsBackoff: 500, frames: [], status: null, mode: null,
+  token: "", simulatedRig: true, ws: null, wsBackoff: 500, frames: [], status: null, mode: null,
   hitHistory: [],          // [{hit: bool}], newest last
   traces: new Map(),       // trace_id -> [{t, x, z, ti}]
   errPoints: [],           // [{tti, err}]
@@ -399,10 +399,13 @@ async function initWizard() {
     note.id = "wizard-unavailable";
     note.textContent = `${list.unavailable}. On this rig: image-distance (a bar of the ` +
       "length below held square to the camera at the distance below, in the live image), " +
-      "distortion (checkerboard views captured below, at least 3), delay (from the live " +
-      "identification) and the colour table from clicks on the live image (below).";
+      "distortion (checkerboard views captured below, at least 3), offset (a ball hanging " +
+      "still where the fields below say; the robot moves to a few poses around park), " +
+      "delay (from the live identification) and the colour table from clicks on the live " +
+      "image (below).";
     box.appendChild(note);
   }
+  state.simulatedRig = Boolean(list.simulated_rig);
   // the identification runs on the simulator there, live on this rig's camera and robot
   // (in real time) on real hardware
   $("identify").title = list.simulated_rig
@@ -452,6 +455,9 @@ async function runProcedure(name) {
     } else if (name === "distortion") {
       body.pattern = $("board-pattern").value;
       body.square_m = Number($("board-square").value);
+    } else if (name === "offset" && !state.simulatedRig) {
+      // the robot visits a few poses around park while the camera measures the ball
+      body.ball_xyz_m = ["x", "y", "z"].map((k) => Number($(`offset-ball-${k}`).value));
     }
     const r = await api("POST", `/api/procedures/${name}`, body);
     msg.textContent = `${name}: ${r.accepted ? "accepted" : "refused"}`;

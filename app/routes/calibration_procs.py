@@ -74,6 +74,8 @@ ON_ANY_RIG = {
     "delay": "the last identification's report (live on this rig)",
     "distortion": "checkerboard views captured from the camera's image (POST "
                   "/api/procedures/distortion/views, one per pose of the board)",
+    "offset": "a ball hanging still at a surveyed place (ball_xyz_m, robot frame) that the "
+              "camera sees while the robot visits a few poses (it moves!)",
     "colour": "the operator's clicks on the camera's newest image",
 }
 
@@ -85,6 +87,10 @@ _STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 #: a click (col, row) on the image, px
 Click = Annotated[list[Annotated[float, Field(ge=0, le=100_000)]],
                   Field(min_length=2, max_length=2)]
+
+
+#: a robot-frame position (m) in a request body
+Xyz = Annotated[list[Annotated[float, Field(ge=-10, le=10)]], Field(min_length=3, max_length=3)]
 
 
 class ProcedureIn(BaseModel):
@@ -103,6 +109,10 @@ class ProcedureIn(BaseModel):
     # real hardware) it is computed from the views captured from the camera
     pattern: Annotated[str, Field(pattern=r"^[0-9]{1,2}x[0-9]{1,2}$")] | None = None
     square_m: Annotated[float, Field(gt=0, le=0.5)] | None = None
+    # offset: the still ball's surveyed place (robot frame, m) and the robot poses to visit
+    # (default core.calib.paddle_offset.SURVEY_POSES_M); live: the robot moves there
+    ball_xyz_m: Xyz | None = None
+    poses: Annotated[list[Xyz], Field(min_length=3, max_length=20)] | None = None
     live: bool | None = None
 
 
@@ -114,7 +124,8 @@ class BoardViewIn(BaseModel):
 #: the procedure-specific body fields and the procedures they go with
 BODY_FIELDS = {"length_m": ("image-distance",), "distance_m": ("image-distance",),
                "pattern": ("distortion",), "square_m": ("distortion",),
-               "live": ("image-distance", "distortion")}
+               "ball_xyz_m": ("offset",), "poses": ("offset",),
+               "live": ("image-distance", "distortion", "offset")}
 #: checkerboard views kept for the live distortion procedure
 MAX_BOARD_VIEWS = 20
 
@@ -180,13 +191,16 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     if stray:
         raise HTTPException(422, detail=f"{', '.join(stray)} do(es) not go with {name}: "
                                         "length_m / distance_m go with image-distance, "
-                                        "pattern / square_m with distortion, live with both")
+                                        "pattern / square_m with distortion, ball_xyz_m / "
+                                        "poses with offset, live with those three")
     if name == "delay":  # the last identification's, simulated or live: any rig
         res = _delay_from_last_identification(request)
     elif name == "image-distance" and live:
         res = _image_distance_live(body, cfg, sup)
     elif name == "distortion" and live:
         res = _distortion_live(body, cfg, request)
+    elif name == "offset" and live:
+        res = _offset_live(body, sup)
     else:
         _require_simulated_rig(cfg, f"the {name} procedure")
         given = {k: v for k, v in (("length", body.length_m), ("distance", body.distance_m),
@@ -303,6 +317,52 @@ def _distortion_live(body: ProcedureIn, cfg, request: Request):
                                       cfg.calibration.image_distance_px)
     except CalibrationError as err:
         return CalibrationResult("kappa", None, float("nan"), False, str(err))
+
+
+_survey_ids = itertools.count(1)
+
+
+def _offset_live(body: ProcedureIn, sup):
+    """lens_offset_m from the still ball at ``ball_xyz_m`` measured at robot poses the loop
+    visits (``core.calib.pose_survey`` in the loop process); waits for the survey's end."""
+    from core.calib.paddle_offset import SURVEY_POSES_M, paddle_offset
+    from core.calib.pose_survey import NO_BALL_S, POSE_TIMEOUT_S, SurveyResult
+    from core.calib.result import CalibrationError, CalibrationResult
+    from core.telemetry import StartPoseSurvey
+
+    if body.ball_xyz_m is None:
+        raise HTTPException(422, detail="offset on this rig needs ball_xyz_m: where the still "
+                                        "ball hangs (robot frame, m, surveyed)")
+    poses = [list(p) for p in (body.poses or SURVEY_POSES_M)]
+    run_id = next(_survey_ids)
+    ended = threading.Event()
+    box: list = []
+
+    def on_record(kind, _raw, data) -> None:
+        if (kind == "experiment" and data.get("experiment") == "pose_survey"
+                and data.get("run_id") == run_id and data.get("state") != "running"):
+            box.append(data)
+            ended.set()
+
+    settle_s, frames = 1.0, 10
+    sup.subscribe(on_record)
+    try:
+        loop_call(sup.command, StartPoseSurvey(run_id=run_id, poses=poses, settle_s=settle_s,
+                                               frames=frames))
+        limit = len(poses) * (POSE_TIMEOUT_S + settle_s + NO_BALL_S + 1.0) + 5.0
+        if not ended.wait(limit):
+            raise HTTPException(504, detail=f"the pose survey sent no end within {limit:.0f} s")
+    finally:
+        sup.unsubscribe(on_record)
+    end = box[0]
+    if end["state"] != "done":
+        return CalibrationResult("lens_offset_m", None, float("nan"), False,
+                                 f"pose survey {end['state']}: {end.get('error') or 'stopped'}")
+    try:
+        res = SurveyResult.from_dict(end["recording"])
+        return paddle_offset(body.ball_xyz_m, res.robot(), res.measured())
+    except (ValueError, CalibrationError) as err:
+        return CalibrationResult("lens_offset_m", None, float("nan"), False, str(err))
 
 
 def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
@@ -486,11 +546,12 @@ class _LiveIdentJob(_IdentJob):
         self.thread.start()
 
     def _on_record(self, kind, _raw, data) -> None:
-        from core.telemetry import IdentRecord
+        from core.telemetry import ExperimentRecord
 
-        if kind != "ident" or data.get("run_id") != self.id:
+        if kind != "experiment" or data.get("experiment") != "identification" \
+                or data.get("run_id") != self.id:
             return
-        rec = IdentRecord.model_validate(data)
+        rec = ExperimentRecord.model_validate(data)
         self._progress = (rec.progress, rec.samples)
         if rec.state != "running":
             self._final = rec
@@ -521,9 +582,9 @@ class _LiveIdentJob(_IdentJob):
         return self._progress
 
     def stop(self) -> None:
-        from core.telemetry import StopIdentification
+        from core.telemetry import StopExperiment
 
-        loop_call(self.sup.command, StopIdentification())
+        loop_call(self.sup.command, StopExperiment())
         self.thread.join(timeout=30)
 
 

@@ -20,6 +20,10 @@ import numpy as np
 from core.calib.result import CalibrationError, CalibrationResult, judge
 
 OFFSET_BOUNDS_M = (-0.5, 0.5)
+#: robot poses (paddle centre, robot frame, m) the procedure visits by default: around the
+#: park position, spread sideways and in height so a wrong lambda_p or axis shows
+SURVEY_POSES_M = ((0.0, 0.0, 0.2), (0.1, 0.0, 0.15), (-0.1, 0.0, 0.25), (0.05, 0.0, 0.1),
+                  (-0.05, 0.0, 0.2))
 
 
 def paddle_offset(ball_xyz_robot: Sequence[float], robot_xyz: np.ndarray,

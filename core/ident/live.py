@@ -150,7 +150,11 @@ def experiment_limiter(cfg: RigConfig, rate_hz: float) -> SetpointLimiter:
 
 class LiveIdentification:
     """One identification run on a runtime (module docstring). ``state``: running | done |
-    stopped (ended early: the recording so far) | failed (``error`` says why)."""
+    stopped (ended early: the recording so far) | failed (``error`` says why). The
+    runtime's experiment interface, shared with ``core.calib.pose_survey.LivePoseSurvey``."""
+
+    name = "identification"
+    telemetry_mode = "identification"
 
     def __init__(self, cfg: RigConfig, settings: ExperimentSettings, classifier,
                  robot_state: RobotState | None, now_s: float,
@@ -180,6 +184,21 @@ class LiveIdentification:
     @property
     def recording(self) -> Recording:
         return self.exp.rec
+
+    @property
+    def progress(self) -> float:
+        return self.exp.progress
+
+    @property
+    def samples(self) -> int:
+        return len(self.exp.rec)
+
+    def result_dict(self) -> dict:
+        return self.exp.rec.to_dict()
+
+    def note_link_changed(self) -> None:
+        """A send the link's limiter changed: u is not exactly what the robot got."""
+        self.exp.rec.link_changed += 1
 
     def next_due_s(self) -> float:
         """When the next experiment step or queued setpoint is due (inf when none)."""

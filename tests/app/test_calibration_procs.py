@@ -529,14 +529,14 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
     listing = client.get("/api/procedures").json()
     assert listing["simulated_rig"] is False and "pongbot calibrate" in listing["unavailable"]
     any_rig = {p["name"] for p in listing["procedures"] if p["on_any_rig"]}
-    assert any_rig == {"image-distance", "delay", "colour", "distortion"}
+    assert any_rig == {"image-distance", "delay", "colour", "distortion", "offset"}
     for name in [p["name"] for p in listing["procedures"]]:
-        if name in ("image-distance", "delay", "distortion"):
+        if name in ("image-distance", "delay", "distortion", "offset"):
             continue  # from this rig's own data (below and in their own tests)
         r = client.post(f"/api/procedures/{name}", json={"save": True}, headers=H)
         assert r.status_code == 409, (name, r.text)
         assert "simulated rig only" in r.json()["detail"] and source in r.json()["detail"]
-    for name in ("image-distance", "distortion"):
+    for name in ("image-distance", "distortion", "offset"):
         r = client.post(f"/api/procedures/{name}", json={"live": False}, headers=H)
         assert r.status_code == 409 and "simulated rig only" in r.json()["detail"]
     # the delay comes from the last identification (live on this rig): none yet
@@ -820,6 +820,41 @@ def test_the_live_identification_through_the_loop_process(tmp_path):
             # the sends stamped with their robot-cycle times: the link's limiter sees the
             # ramp's own steps, not the real-time tick's jitter, and changes none
             assert rep["experiment"]["link_changed"] == 0
+        wait_for(lambda: sup.mode == Mode.IDLE, 10)
+    finally:
+        sup.close()
+
+
+def test_the_offset_on_a_running_rig_moves_the_robot_and_finds_the_camera(tmp_path):
+    """``offset`` live (the default on real hardware): the loop process visits the poses
+    with the robot over CAN in real time, measures the ball hanging still where the
+    operator says it is (StillBallRuntime: 1 m in front of the lens at park), and the
+    camera's offset from the paddle comes out as the rig's (camera.lens_offset_m)."""
+    from app_helpers import STILL_BALL_RUNTIME, wait_for
+
+    from app.supervisor import Supervisor
+
+    cfg = load_config()
+    sup = Supervisor(cfg, runtime_path=STILL_BALL_RUNTIME)
+    store = CalibrationStore(tmp_path, cfg.calibration)
+    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model), store)
+    ball = (np.asarray(cfg.workspace.park_xyz_m) + np.asarray(cfg.calibration.lens_offset_m)
+            + [0.0, 1.0, 0.0])
+    sup.start()
+    try:
+        wait_for(lambda: sup.latest_status is not None, 60)
+        with TestClient(app) as c:
+            r = c.post("/api/procedures/offset", json={"live": True}, headers=H)
+            assert r.status_code == 422 and "ball_xyz_m" in r.json()["detail"]
+            r = c.post("/api/procedures/offset", headers=H, json={
+                "live": True, "ball_xyz_m": [float(v) for v in ball], "save": True})
+            assert r.status_code == 200, r.text
+            out = r.json()
+            assert out["accepted"], out
+            assert np.abs(np.asarray(out["value"]) - np.asarray(cfg.camera.lens_offset_m)
+                          ).max() < 0.01
+            assert out["saved_version"] == 1
+            assert store.active().lens_offset_m == pytest.approx(out["value"])
         wait_for(lambda: sup.mode == Mode.IDLE, 10)
     finally:
         sup.close()

@@ -33,7 +33,7 @@ def test_the_simulator_procedures_are_disabled_and_the_identification_runs_live(
     # only what takes its data from this rig: the bar in the live image, the delay from
     # the live identification (the colour table: by the clicks, not its button)
     usable = {name for name, b in buttons.items() if not b.is_disabled()}
-    assert usable == {"image-distance", "delay", "distortion"}
+    assert usable == {"image-distance", "delay", "distortion", "offset"}
     assert "bar of known length" in buttons["image-distance"].get_attribute("title")
     assert "image-distance" in note and "live identification" in note
     # the identification runs live on this rig instead: enabled, and the page says how
@@ -96,4 +96,13 @@ def test_image_distance_takes_the_bar_from_the_page_and_the_rest_stays_off(appli
     page.wait_for_function(
         "document.getElementById('calib-msg').textContent.includes('not kept')", timeout=10000)
     assert page.text_content("#board-views") == "0"
+    # the offset sends where the still ball hangs (the test double refuses the survey)
+    page.fill("#offset-ball-y", "1.2")
+    with page.expect_request(lambda r: r.url.endswith("/api/procedures/offset")) as req:
+        page.click("#wizard button[data-proc='offset']")
+    assert req.value.post_data_json["ball_xyz_m"] == [0.0, 1.2, 0.32]
+    page.wait_for_function(
+        "document.getElementById('calib-msg').textContent.startsWith('offset: ') && "
+        "!document.getElementById('calib-msg').textContent.includes('running')",
+        timeout=15000)
     assert page.js_errors == []

@@ -15,11 +15,11 @@ from core.runtime import RigRuntime
 from core.sim.world import World
 from core.telemetry import (
     EStop,
-    IdentRecord,
+    ExperimentRecord,
     Mode,
     SetMode,
     StartIdentification,
-    StopIdentification,
+    StopExperiment,
 )
 
 
@@ -99,7 +99,7 @@ def test_the_sends_pass_the_links_limiter_unchanged_and_stop_keeps_the_recording
 
     def spy(sp, now):
         sent = send(sp, now)
-        if rt._ident is not None:
+        if rt._exp is not None:
             asked.append((sp.x_m, sp.z_m))
             got.append((sent.x_m, sent.z_m))
         return sent
@@ -108,7 +108,7 @@ def test_the_sends_pass_the_links_limiter_unchanged_and_stop_keeps_the_recording
     _start(rt)
     with pytest.raises(ValueError, match="already running"):
         _start(rt)
-    with pytest.raises(ValueError, match="an identification is running: stop it first"):
+    with pytest.raises(ValueError, match="the identification is running: stop it first"):
         rt.handle(SetMode(mode=Mode.EKF))
     recs = rt.advance(6.0)
     assert len(asked) > 300
@@ -117,16 +117,16 @@ def test_the_sends_pass_the_links_limiter_unchanged_and_stop_keeps_the_recording
     tel = [r for r in recs if getattr(r, "kind", "") == "telemetry"]
     assert tel and all(t.mode == Mode.IDENTIFICATION for t in tel)
     assert sum(t.ball_xyz_robot is not None for t in tel) > 0.8 * len(tel)
-    progress = [r for r in recs if isinstance(r, IdentRecord)]
+    progress = [r for r in recs if isinstance(r, ExperimentRecord)]
     assert progress and all(p.state == "running" and p.recording is None for p in progress)
-    rt.handle(StopIdentification())
-    end = [r for r in rt.advance(6.1) if isinstance(r, IdentRecord)]
+    rt.handle(StopExperiment())
+    end = [r for r in rt.advance(6.1) if isinstance(r, ExperimentRecord)]
     assert end[-1].state == "stopped" and end[-1].recording is not None
     rec = Recording.from_dict(end[-1].recording)
     assert len(rec) == end[-1].samples > 100
     assert rec.link_changed == 0 and rec.limited > 0  # the experiment limited, not the link
-    with pytest.raises(ValueError, match="no identification is running"):
-        rt.handle(StopIdentification())
+    with pytest.raises(ValueError, match="no identification or pose survey is running"):
+        rt.handle(StopExperiment())
     assert rt.status().mode == Mode.IDLE
     rt.stop()
 
@@ -137,7 +137,7 @@ def test_an_estop_ends_it_and_nothing_more_is_sent(cfg):
     rt.advance(4.0)
     rt.handle(EStop())
     n_sent = rt._last_sent_s
-    end = [r for r in rt.advance(5.0) if isinstance(r, IdentRecord)]
+    end = [r for r in rt.advance(5.0) if isinstance(r, ExperimentRecord)]
     assert end[-1].state == "failed" and end[-1].error == "emergency stop"
     assert end[-1].recording is None
     assert rt._last_sent_s == n_sent
@@ -149,7 +149,7 @@ def test_an_estop_ends_it_and_nothing_more_is_sent(cfg):
 def test_no_ball_in_view_fails_with_what_to_do(cfg):
     rt = _rig(cfg, ball=False)
     _start(rt)
-    end = [r for r in rt.advance(5.0) if isinstance(r, IdentRecord)]
+    end = [r for r in rt.advance(5.0) if isinstance(r, ExperimentRecord)]
     assert end[-1].state == "failed"
     assert "place it in front of the camera" in end[-1].error
     assert any("identification failed" in f for f in rt.status().faults)

@@ -1,0 +1,199 @@
+"""Visit robot poses on a running rig and measure a still ball at each (the offset procedure
+on real hardware).
+
+For each pose p_i in turn the robot is sent to p_i (once per robot cycle, through the link
+and its limiter like every setpoint) until its report is within ``REACHED_M`` of it (or at
+rest within ``NEAR_M``: its reports move less than ``STILL_M`` over ``STILL_S``); after
+``settle_s`` (the camera rod rings at 7.5 Hz) the next ``frames`` images are taken: the
+still ball's position relative to the lens in each (``core.ident.still_ball``) with the
+robot's report at its capture time, averaged,
+
+    r_i = mean_k r(t_capture,k),   m_i = mean_k m_k.
+
+Then ``core.calib.paddle_offset.paddle_offset(ball, r, m)`` gives the lens offset
+(ball = r_i + offset + m_i). (The optical axis, from images of fixed markers before and
+after a forward move, could use the same visits; not built: the images would have to go
+back to the web process.)
+
+It fails, saying why, when a pose is not reached within ``POSE_TIMEOUT_S`` (the robot is
+held, in fault or the pose is out of its reach) or the ball is not seen at a pose; the
+runtime stops it on an e-stop, a camera dropout or lost robot feedback, as it does the
+identification (``core.ident.live``; the same interface).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.config import RigConfig
+from core.control.limits import SetpointLimiter
+from core.frames import Frame, RobotState
+from core.ident.live import LiveIdentRig
+
+REACHED_M = 0.002
+#: ... or it has come to rest this near (a robot with a steady-state error), still within
+#: STILL_M over STILL_S
+NEAR_M = 0.02
+STILL_M = 0.0005
+STILL_S = 0.2
+POSE_TIMEOUT_S = 5.0
+#: after settling, this long without a ball measurement at a pose fails the survey
+NO_BALL_S = 2.0
+
+
+@dataclass
+class SurveyPose:
+    """What was measured at one pose (robot frame / camera frame, m)."""
+
+    target_xyz: list[float]
+    robot_xyz: list[float]
+    measured_xyz_camera: list[float]
+    n_frames: int
+
+
+@dataclass
+class SurveyResult:
+    poses: list[SurveyPose] = field(default_factory=list)
+
+    def robot(self) -> np.ndarray:
+        return np.array([p.robot_xyz for p in self.poses])
+
+    def measured(self) -> np.ndarray:
+        return np.array([p.measured_xyz_camera for p in self.poses])
+
+    def to_dict(self) -> dict:
+        return {"poses": [vars(p) for p in self.poses]}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SurveyResult:
+        try:
+            poses = [SurveyPose(**p) for p in d["poses"]]
+            for p in poses:
+                vals = [*p.target_xyz, *p.robot_xyz, *p.measured_xyz_camera]
+                if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
+                    raise ValueError("a position is not a finite number")
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"pose survey result refused: {err}") from None
+        return cls(poses=poses)
+
+
+class LivePoseSurvey:
+    """One survey on a runtime (module docstring). ``state``: running | done | stopped |
+    failed (``error`` says why)."""
+
+    name = "pose_survey"
+    telemetry_mode = "idle"
+
+    def __init__(self, cfg: RigConfig, poses: list, settle_s: float, frames: int,
+                 classifier, robot_state: RobotState | None, now_s: float) -> None:
+        lim = SetpointLimiter(cfg.workspace)
+        self.poses = []
+        for i, p in enumerate(poses):
+            xyz = lim.validate(p)
+            if not lim.inside(xyz):
+                raise ValueError(f"pose survey: pose {i} {tuple(float(v) for v in xyz)} is "
+                                 "outside the workspace")
+            self.poses.append(xyz)
+        self.rig = LiveIdentRig(cfg, classifier)
+        self.rig.on_state(robot_state)
+        if not self.rig.has_feedback():
+            raise ValueError("pose survey: no robot position feedback yet (is the robot on "
+                             "the bus?)")
+        self.cycle_s = cfg.robot.cycle_s
+        self.settle_s = float(settle_s)
+        self.frames = int(frames)
+        self.result = SurveyResult()
+        self.state = "running"
+        self.error: str | None = None
+        self._i = 0
+        self._begin_pose(now_s)
+        self._last_send_s = -math.inf
+
+    def _begin_pose(self, now_s: float) -> None:
+        self._t_pose = now_s
+        self._reached_s: float | None = None
+        self._m: list[np.ndarray] = []
+        self._r: list[np.ndarray] = []
+
+    # the runtime's experiment interface (as core.ident.live.LiveIdentification) -----------
+    @property
+    def running(self) -> bool:
+        return self.state == "running"
+
+    @property
+    def progress(self) -> float:
+        return min(1.0, self._i / len(self.poses))
+
+    @property
+    def samples(self) -> int:
+        return len(self.result.poses)
+
+    def next_due_s(self) -> float:
+        return self._last_send_s + self.cycle_s if self.running else math.inf
+
+    def stop(self) -> None:
+        if self.running:
+            self.state = "stopped"
+
+    def fail(self, why: str) -> None:
+        if self.running:
+            self.state, self.error = "failed", why
+
+    def result_dict(self) -> dict:
+        return self.result.to_dict()
+
+    def note_link_changed(self) -> None:
+        """(The link's limiter walks the robot to each pose: that is the point.)"""
+
+    def tick(self, now_s: float, frames: list[Frame], robot_state: RobotState | None
+             ) -> list[tuple[float, np.ndarray]]:
+        self.rig.on_state(robot_state)
+        if not self.running:
+            for f in frames:
+                self.rig.on_frame(f, now_s)
+            return []
+        pose = self.poses[self._i]
+        rep = self.rig.feedback(now_s)
+        if self._reached_s is None:
+            off = float(np.max(np.abs(rep - pose)))
+            still = (now_s - self._t_pose > STILL_S and float(np.max(np.abs(
+                rep - self.rig.feedback(now_s - STILL_S)))) < STILL_M)
+            if off <= REACHED_M or (off <= NEAR_M and still):
+                self._reached_s = now_s
+            elif now_s - self._t_pose > POSE_TIMEOUT_S:
+                self.fail(f"pose {self._i} {tuple(round(float(v), 3) for v in pose)} not "
+                          f"reached within {POSE_TIMEOUT_S} s (the robot reports "
+                          f"{tuple(round(float(v), 3) for v in rep)})")
+                return []
+        for f in frames:
+            m = self.rig.on_frame(f, now_s)
+            if (m is not None and self._reached_s is not None
+                    and f.t_capture_s >= self._reached_s + self.settle_s):
+                self._m.append(m)
+                self._r.append(self.rig.feedback(f.t_capture_s))
+        if len(self._m) >= self.frames:
+            self._finish_pose(now_s)
+        elif (self._reached_s is not None
+              and now_s - self._reached_s > self.settle_s + NO_BALL_S):
+            self.fail(f"no ball seen at pose {self._i}: hang it still in view of the camera "
+                      "at every pose")
+            return []
+        if not self.running or now_s - self._last_send_s < self.cycle_s - 1e-9:
+            return []
+        self._last_send_s = now_s
+        return [(now_s, self.poses[min(self._i, len(self.poses) - 1)].copy())]
+
+    def _finish_pose(self, now_s: float) -> None:
+        pose = self.poses[self._i]
+        r, m = np.mean(self._r, axis=0), np.mean(self._m, axis=0)
+        self.result.poses.append(SurveyPose(
+            target_xyz=[float(v) for v in pose], robot_xyz=[float(v) for v in r],
+            measured_xyz_camera=[float(v) for v in m], n_frames=len(self._m)))
+        self._i += 1
+        if self._i == len(self.poses):
+            self.state = "done"
+        else:
+            self._begin_pose(now_s)

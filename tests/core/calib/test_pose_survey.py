@@ -1,0 +1,92 @@
+"""The pose survey on a running rig (``core.calib.pose_survey``): the simulated rig's
+rendered images through the still-ball measurement, its robot over CAN, simulated time."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.calib.paddle_offset import paddle_offset
+from core.calib.pose_survey import SurveyResult
+from core.config import load_config
+from core.runtime import RigRuntime
+from core.sim.world import World
+from core.telemetry import EStop, ExperimentRecord, StartPoseSurvey, StopExperiment
+
+BALL = np.array([0.05, 1.1, 0.30])  # a fixture at a surveyed place (robot frame)
+POSES = [[0.0, 0.0, 0.2], [0.1, 0.0, 0.15], [-0.1, 0.0, 0.25], [0.05, 0.0, 0.1]]
+
+
+@pytest.fixture
+def cfg():
+    c = load_config()
+    c.camera.lens_offset_m = (0.01, -0.02, 0.13)  # the physical camera, off the nominal
+    return c
+
+
+def _rig(cfg, ball=True):
+    world = World(cfg, gap_s=0.0)
+    if ball:
+        world.hang_ball(BALL, 0.0, 120.0)
+    rt = RigRuntime(cfg, realtime=False, seed=2, world=world)
+    rt.start()
+    rt.advance(1.0)
+    return rt
+
+
+def _end(recs):
+    ends = [r for r in recs if isinstance(r, ExperimentRecord) and r.state != "running"]
+    assert ends, "the survey did not end"
+    return ends[-1]
+
+
+def test_the_survey_visits_the_poses_and_finds_the_physical_camera_offset(cfg):
+    rt = _rig(cfg)
+    rt.handle(StartPoseSurvey(run_id=4, poses=POSES, settle_s=0.5, frames=8))
+    end = _end(rt.advance(20.0))
+    assert end.experiment == "pose_survey" and end.state == "done", end.error
+    res = SurveyResult.from_dict(end.recording)
+    assert [p.target_xyz for p in res.poses] == POSES
+    assert np.abs(res.robot() - np.array(POSES)).max() < 0.01  # it went there
+    assert all(p.n_frames == 8 for p in res.poses)
+    off = paddle_offset(BALL, res.robot(), res.measured())
+    assert off.accepted
+    assert np.abs(np.asarray(off.value) - np.asarray(cfg.camera.lens_offset_m)).max() < 0.01
+    assert rt.status().mode.value == "idle"
+    rt.stop()
+
+
+def test_no_ball_a_pose_out_of_reach_or_an_estop_end_it_with_why(cfg):
+    rt = _rig(cfg, ball=False)
+    rt.handle(StartPoseSurvey(run_id=1, poses=POSES[:2], settle_s=0.2, frames=3))
+    end = _end(rt.advance(10.0))
+    assert end.state == "failed" and "no ball seen at pose 0" in end.error
+    with pytest.raises(ValueError, match="outside the workspace"):
+        rt.handle(StartPoseSurvey(run_id=2, poses=[[0.0, 0.0, 5.0]]))
+    rt.handle(StartPoseSurvey(run_id=3, poses=POSES, settle_s=0.2, frames=3))
+    with pytest.raises(ValueError, match="the pose survey is already running"):
+        rt.handle(StartPoseSurvey(run_id=3, poses=POSES))
+    rt.advance(10.5)
+    rt.handle(EStop())
+    end = _end(rt.advance(11.0))
+    assert end.state == "failed" and end.error == "emergency stop"
+    rt.stop()
+
+
+def test_a_stop_ends_it_without_a_result_to_use(cfg):
+    rt = _rig(cfg)
+    rt.handle(StartPoseSurvey(run_id=5, poses=POSES, settle_s=0.5, frames=8))
+    rt.advance(2.0)
+    rt.handle(StopExperiment())
+    end = _end(rt.advance(2.2))
+    assert end.state == "stopped"
+    assert len(SurveyResult.from_dict(end.recording).poses) < len(POSES)
+    rt.stop()
+
+
+def test_a_mangled_result_is_refused():
+    with pytest.raises(ValueError, match="pose survey result refused"):
+        SurveyResult.from_dict({"poses": [{"target_xyz": [0, 0, "x"], "robot_xyz": [0, 0, 0],
+                                           "measured_xyz_camera": [0, 1, 0], "n_frames": 3}]})
+    with pytest.raises(ValueError, match="pose survey result refused"):
+        SurveyResult.from_dict({})
