@@ -344,7 +344,7 @@ def _offset_live(body: ProcedureIn, sup):
             box.append(data)
             ended.set()
 
-    settle_s, frames = 1.0, 10
+    settle_s, frames = 1.0, 15
     sup.subscribe(on_record)
     try:
         loop_call(sup.command, StartPoseSurvey(run_id=run_id, poses=poses, settle_s=settle_s,

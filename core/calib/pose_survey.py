@@ -6,9 +6,10 @@ and its limiter like every setpoint) until its report is within ``REACHED_M`` of
 rest within ``NEAR_M``: its reports move less than ``STILL_M`` over ``STILL_S``); after
 ``settle_s`` (the camera rod rings at 7.5 Hz) the next ``frames`` images are taken: the
 still ball's position relative to the lens in each (``core.ident.still_ball``) with the
-robot's report at its capture time, averaged,
+robot's report at its capture time, per axis the median (a person walking past the ball
+cuts its image in a few frames, and a cut ball's depth is wrong by centimetres),
 
-    r_i = mean_k r(t_capture,k),   m_i = mean_k m_k.
+    r_i = median_k r(t_capture,k),   m_i = median_k m_k.
 
 Then ``core.calib.paddle_offset.paddle_offset(ball, r, m)`` gives the lens offset
 (ball = r_i + offset + m_i). (The optical axis, from images of fixed markers before and
@@ -188,7 +189,7 @@ class LivePoseSurvey:
 
     def _finish_pose(self, now_s: float) -> None:
         pose = self.poses[self._i]
-        r, m = np.mean(self._r, axis=0), np.mean(self._m, axis=0)
+        r, m = np.median(self._r, axis=0), np.median(self._m, axis=0)
         self.result.poses.append(SurveyPose(
             target_xyz=[float(v) for v in pose], robot_xyz=[float(v) for v in r],
             measured_xyz_camera=[float(v) for v in m], n_frames=len(self._m)))
