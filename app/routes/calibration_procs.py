@@ -322,6 +322,53 @@ def _distortion_live(body: ProcedureIn, cfg, request: Request):
 _survey_ids = itertools.count(1)
 
 
+class _LiveExperiment:
+    """A live experiment in the loop process (an identification, a pose survey), seen from
+    here: started with ``start`` (its ``run_id`` names it), followed through its
+    ``ExperimentRecord``s (``progress``), and waited for to its end."""
+
+    def __init__(self, sup, experiment: str, start) -> None:
+        self.sup, self.experiment, self.run_id = sup, experiment, start.run_id
+        self.progress = (0.0, 0)
+        self.final = None
+        self._ended = threading.Event()
+        sup.subscribe(self._on_record)
+        try:
+            loop_call(sup.command, start)
+        except BaseException:
+            sup.unsubscribe(self._on_record)
+            raise
+
+    def _on_record(self, kind, _raw, data) -> None:
+        from core.telemetry import ExperimentRecord
+
+        if kind != "experiment" or data.get("experiment") != self.experiment \
+                or data.get("run_id") != self.run_id:
+            return
+        rec = ExperimentRecord.model_validate(data)
+        self.progress = (rec.progress, rec.samples)
+        if rec.state != "running":
+            self.final = rec
+            self._ended.set()
+
+    def wait(self, timeout_s: float):
+        """Its end record; RuntimeError when the loop sends none within ``timeout_s`` or is
+        gone (a restart ends the experiment)."""
+        name = self.experiment.replace("_", " ")
+        try:
+            limit = time.monotonic() + timeout_s
+            while not self._ended.wait(0.5):
+                if time.monotonic() > limit:
+                    raise RuntimeError(f"the loop sent no end of the {name} within "
+                                       f"{timeout_s:.0f} s (was it restarted?)")
+                if self.sup.state not in ("running", "starting"):
+                    raise RuntimeError(f"the loop process is {self.sup.state}: the {name} "
+                                       "ended with it")
+        finally:
+            self.sup.unsubscribe(self._on_record)
+        return self.final
+
+
 def _offset_live(body: ProcedureIn, sup):
     """lens_offset_m from the still ball at ``ball_xyz_m`` measured at robot poses the loop
     visits (``core.calib.pose_survey`` in the loop process); waits for the survey's end."""
@@ -334,32 +381,18 @@ def _offset_live(body: ProcedureIn, sup):
         raise HTTPException(422, detail="offset on this rig needs ball_xyz_m: where the still "
                                         "ball hangs (robot frame, m, surveyed)")
     poses = [list(p) for p in (body.poses or SURVEY_POSES_M)]
-    run_id = next(_survey_ids)
-    ended = threading.Event()
-    box: list = []
-
-    def on_record(kind, _raw, data) -> None:
-        if (kind == "experiment" and data.get("experiment") == "pose_survey"
-                and data.get("run_id") == run_id and data.get("state") != "running"):
-            box.append(data)
-            ended.set()
-
     settle_s, frames = 1.0, 15
-    sup.subscribe(on_record)
+    survey = _LiveExperiment(sup, "pose_survey", StartPoseSurvey(
+        run_id=next(_survey_ids), poses=poses, settle_s=settle_s, frames=frames))
     try:
-        loop_call(sup.command, StartPoseSurvey(run_id=run_id, poses=poses, settle_s=settle_s,
-                                               frames=frames))
-        limit = len(poses) * (POSE_TIMEOUT_S + settle_s + NO_BALL_S + 1.0) + 5.0
-        if not ended.wait(limit):
-            raise HTTPException(504, detail=f"the pose survey sent no end within {limit:.0f} s")
-    finally:
-        sup.unsubscribe(on_record)
-    end = box[0]
-    if end["state"] != "done":
+        end = survey.wait(len(poses) * (POSE_TIMEOUT_S + settle_s + NO_BALL_S + 1.0) + 5.0)
+    except RuntimeError as err:
+        raise HTTPException(504, detail=str(err)) from None
+    if end.state != "done":
         return CalibrationResult("lens_offset_m", None, float("nan"), False,
-                                 f"pose survey {end['state']}: {end.get('error') or 'stopped'}")
+                                 f"pose survey {end.state}: {end.error or 'stopped'}")
     try:
-        res = SurveyResult.from_dict(end["recording"])
+        res = SurveyResult.from_dict(end.recording)
         return paddle_offset(body.ball_xyz_m, res.robot(), res.measured())
     except (ValueError, CalibrationError) as err:
         return CalibrationResult("lens_offset_m", None, float("nan"), False, str(err))
@@ -532,54 +565,22 @@ class _LiveIdentJob(_IdentJob):
 
         super().__init__(cfg, body)
         self.sup = sup
-        self._progress = (0.0, 0)
-        self._final = None
-        self._ended = threading.Event()
-        sup.subscribe(self._on_record)
-        try:
-            loop_call(sup.command, StartIdentification(
-                run_id=self.id, duration_s=body.duration_s, axes=body.axes,
-                noise_sigma_m=body.noise_sigma_m, seed=body.seed))
-        except BaseException:
-            sup.unsubscribe(self._on_record)
-            raise
+        self.live = _LiveExperiment(sup, "identification", StartIdentification(
+            run_id=self.id, duration_s=body.duration_s, axes=body.axes,
+            noise_sigma_m=body.noise_sigma_m, seed=body.seed))
         self.thread.start()
-
-    def _on_record(self, kind, _raw, data) -> None:
-        from core.telemetry import ExperimentRecord
-
-        if kind != "experiment" or data.get("experiment") != "identification" \
-                or data.get("run_id") != self.id:
-            return
-        rec = ExperimentRecord.model_validate(data)
-        self._progress = (rec.progress, rec.samples)
-        if rec.state != "running":
-            self._final = rec
-            self._ended.set()
 
     def _record(self):
         from core.ident.experiment import Recording
 
         st = self.settings
-        try:
-            # the loop's end record, or the loop is gone (a restart ends the experiment)
-            limit = time.monotonic() + st.settle_s + st.duration_s + 30.0
-            while not self._ended.wait(0.5):
-                if time.monotonic() > limit:
-                    raise RuntimeError("the loop sent no end of the identification (was it "
-                                       "restarted?)")
-                if self.sup.state not in ("running", "starting"):
-                    raise RuntimeError(f"the loop process is {self.sup.state}: the "
-                                       "identification ended with it")
-        finally:
-            self.sup.unsubscribe(self._on_record)
-        fin = self._final
+        fin = self.live.wait(st.settle_s + st.duration_s + 30.0)
         if fin.state == "failed":
             raise RuntimeError(fin.error or "the identification failed")
         return Recording.from_dict(fin.recording), fin.state == "stopped"
 
     def progress(self) -> tuple[float, int]:
-        return self._progress
+        return self.live.progress
 
     def stop(self) -> None:
         from core.telemetry import StopExperiment
