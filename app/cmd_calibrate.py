@@ -69,12 +69,17 @@ def _image_distance(cfg, a):
                                      lambda_guess_px=cal.image_distance_px)
 
 
+def parse_pattern(text: str) -> tuple[int, int]:
+    """A checkerboard's inner corners "CxR" -> (C, R); ValueError when it is not that."""
+    c, r = (int(v) for v in text.lower().split("x"))
+    return c, r
+
+
 def _pattern(a) -> tuple[int, int]:
     try:
-        c, r = (int(v) for v in a.pattern.lower().split("x"))
+        return parse_pattern(a.pattern)
     except ValueError:
         raise ValueError(f"--pattern must look like 9x6, got {a.pattern!r}") from None
-    return c, r
 
 
 def rendered_board_views(cfg, pattern: tuple[int, int], square_m: float,

@@ -264,7 +264,9 @@ def _board_views(request: Request) -> list:
 
 
 def _pattern_of(text: str) -> tuple[int, int]:
-    c, r = (int(v) for v in text.split("x"))
+    from app.cmd_calibrate import parse_pattern
+
+    c, r = parse_pattern(text)  # (the body's pattern is digits x digits)
     if c < 2 or r < 2:
         raise HTTPException(422, detail=f"pattern {text!r}: at least 2x2 inner corners")
     return c, r
