@@ -335,7 +335,7 @@ class RigRuntime:
             if self._estopped and cmd.mode != Mode.IDLE:
                 raise ValueError("emergency stop active: reset the fault before changing mode")
             if self._exp is not None and self._exp.running:
-                raise ValueError(f"the {self._exp.name.replace('_', ' ')} is running: stop "
+                raise ValueError(f"the {self._exp.label} is running: stop "
                                  "it first (it ends idle)")
             self.loop.set_mode(cmd.mode)
         elif isinstance(cmd, SetTracer):
@@ -385,7 +385,7 @@ class RigRuntime:
         if self._estopped:
             raise ValueError(f"emergency stop active: reset the fault before the {what}")
         if self._exp is not None and self._exp.running:
-            raise ValueError(f"the {self._exp.name.replace('_', ' ')} is already running; "
+            raise ValueError(f"the {self._exp.label} is already running; "
                              "stop it first")
         if not self._started:
             raise ValueError(f"{what}: the rig is not started")
@@ -699,28 +699,27 @@ class RigRuntime:
         """While a live experiment runs: its steps due by now, its setpoints out, one
         Telemetry per frame (the ball it measures, the robot), its progress about once a
         status period and its end (with its result) once."""
-        ident = self._exp
-        if ident.running and self._camera_state not in ("ok", "unknown"):
-            ident.fail(f"camera {self._camera_state}: the {ident.name.replace('_', ' ')} "
-                       "needs every image")
-        elif ident.running and not fresh:
-            ident.fail("robot position feedback lost")
-        n_meas = ident.rig.measured
-        due = ident.tick(now, frames, self._state)
+        exp = self._exp
+        if exp.running and self._camera_state not in ("ok", "unknown"):
+            exp.fail(f"camera {self._camera_state}: the {exp.label} needs every image")
+        elif exp.running and not fresh:
+            exp.fail("robot position feedback lost")
+        n_meas = exp.rig.measured
+        due = exp.tick(now, frames, self._state)
         if not self._estopped:
             for t_for, xyz in due:
                 try:
                     sent = self._send_setpoint(Setpoint(*map(float, xyz), t_s=t_for), now)
                     self.loop.note_sent(sent)
                     if float(np.max(np.abs(sent.as_array() - xyz))) > 1e-6:
-                        ident.note_link_changed()
+                        exp.note_link_changed()
                 except Exception as err:
-                    ident.fail(f"can: setpoint: {err}")
+                    exp.fail(f"can: setpoint: {err}")
                     break
         out: list[BaseModel] = []
         lens_off = np.asarray(self.cfg.calibration.lens_offset_m, dtype=np.float64)
         robot = None if self._state is None else np.asarray(self._state.xyz_robot)
-        m = ident.rig.last_measurement if ident.rig.measured > n_meas else None
+        m = exp.rig.last_measurement if exp.rig.measured > n_meas else None
         for f in frames:
             self._frames += 1
             self._fps_t.append(now)
@@ -730,15 +729,15 @@ class RigRuntime:
                 ball = tuple(float(v) for v in m + robot + lens_off)
             out.append(Telemetry(
                 seq=f.seq, t_s=now, t_capture_s=f.t_capture_s,
-                mode=Mode(ident.telemetry_mode),
+                mode=Mode(exp.telemetry_mode),
                 focus=ball is not None, ball_xyz_robot=ball,
                 robot_xyz=None if robot is None else tuple(float(v) for v in robot),
                 setpoint_xyz=None if self._held is None else (
                     self._held.x_m, self._held.y_m, self._held.z_m)))
-        if not ident.running:
-            out.append(self._experiment_record(with_result=ident.state != "failed"))
-            if ident.error:
-                self._fault(f"{ident.name.replace('_', ' ')} {ident.state}: {ident.error}")
+        if not exp.running:
+            out.append(self._experiment_record(with_result=exp.state != "failed"))
+            if exp.error:
+                self._fault(f"{exp.label} {exp.state}: {exp.error}")
             self._exp = None
         elif now - self._exp_reported_s >= self.status_period_s:
             self._exp_reported_s = now

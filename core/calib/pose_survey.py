@@ -86,6 +86,7 @@ class LivePoseSurvey:
     failed (``error`` says why)."""
 
     name = "pose_survey"
+    label = "pose survey"
     telemetry_mode = "idle"
 
     def __init__(self, cfg: RigConfig, poses: list, settle_s: float, frames: int,

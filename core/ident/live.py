@@ -154,6 +154,7 @@ class LiveIdentification:
     runtime's experiment interface, shared with ``core.calib.pose_survey.LivePoseSurvey``."""
 
     name = "identification"
+    label = "identification"
     telemetry_mode = "identification"
 
     def __init__(self, cfg: RigConfig, settings: ExperimentSettings, classifier,
