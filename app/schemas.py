@@ -15,7 +15,8 @@ class _Body(BaseModel):
 
 
 class ModeRequest(_Body):
-    mode: Mode = Field(description="idle | tracking | kalman | poly | ekf | identification")
+    mode: Mode = Field(description="idle | tracking | kalman | poly | ekf (identification is "
+                                   "refused here: POST /api/identify starts it)")
 
 
 class ModeResponse(_Body):

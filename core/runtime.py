@@ -332,6 +332,10 @@ class RigRuntime:
             except ValidationError as err:
                 raise ValueError(format_validation_error(err, "command")) from None
         if isinstance(cmd, SetMode):
+            if cmd.mode == Mode.IDENTIFICATION:
+                raise ValueError("identification is an experiment, not a mode to switch to: "
+                                 "start it with the page's Identification button (POST "
+                                 "/api/identify); the mode reads identification while it runs")
             if self._estopped and cmd.mode != Mode.IDLE:
                 raise ValueError("emergency stop active: reset the fault before changing mode")
             if self._exp is not None and self._exp.running:

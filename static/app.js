@@ -232,6 +232,17 @@ async function initModes() {
     const b = document.createElement("button");
     b.textContent = mode;
     b.dataset.mode = mode;
+    if (mode === "identification") {
+      // an experiment, not a mode switch (the loop refuses that): the same run as the
+      // Calibration card's button, with its duration and axes
+      b.title = "runs the white-noise identification (Calibration card: duration, axes)";
+      b.onclick = () => {
+        if ($("identify").disabled) flash("identification: one is running already");
+        else runIdentification();
+      };
+      box.appendChild(b);
+      continue;
+    }
     b.onclick = async () => {
       try {
         const r = await api("PUT", "/api/mode", { mode });

@@ -30,8 +30,9 @@ Modes (SPEC section 5):
                     The hit command is timed from the predicted impact time and the stroke
                     latency (``core.control.hit``).
                     After the predicted impact has passed the paddle returns to park.
-    identification  an injected experiment (``set_identification``) supplies the setpoint
-                    (the white-noise experiment of SPEC section 7); without one, park.
+    identification  park: the white-noise experiment of SPEC section 7 drives the robot
+                    itself (``core.ident.live`` in the runtime, bypassing this controller),
+                    and the mode only names it while it runs.
 
 Every setpoint passes the ``SetpointLimiter`` of ``core.control.limits`` when one is given
 (workspace clamp, velocity and acceleration limits: the one place for safety); the target
@@ -40,7 +41,6 @@ itself is clamped to the workspace here so the telemetry shows what is commanded
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,9 +53,6 @@ from core.control.robot_pid import RobotPID
 from core.control.tracking import TrackingPD
 from core.frames import HitCommand, Impact
 from core.telemetry import PREDICTION_MODES, Mode
-
-#: hook(now_s, robot_xyz | None, camera_err_xz | None) -> setpoint xyz (identification)
-IdentificationHook = Callable[[float, np.ndarray | None, np.ndarray | None], np.ndarray]
 
 
 def in_workspace_xz(x_m: float, z_m: float, ws: WorkspaceConfig) -> bool:
@@ -89,7 +86,7 @@ class ControlOutput:
 
 
 class Controller:
-    """Mode switch + tracking PD + impact setpoint + hit timing (+ identification hook)."""
+    """Mode switch + tracking PD + impact setpoint + hit timing."""
 
     def __init__(self, cfg: RigConfig, limiter=None, lost_park_s: float = 0.5,
                  return_after_s: float = 0.25) -> None:
@@ -108,7 +105,6 @@ class Controller:
         self._target = self.park.copy()
         self._last_seen_s: float | None = None
         self._last_impact: Impact | None = None
-        self._ident: IdentificationHook | None = None
         c = cfg.control
         # the planner steps the same limiter arithmetic as the robot link (its own instance:
         # a model of what the link will do with the setpoints, not the link's state)
@@ -132,10 +128,6 @@ class Controller:
         self._last_impact = None
         self._last_seen_s = None
 
-    def set_identification(self, hook: IdentificationHook | None) -> None:
-        """Attach (or detach) the identification experiment used in identification mode."""
-        self._ident = hook
-
     @property
     def target_xyz(self) -> np.ndarray:
         return self._target.copy()
@@ -157,10 +149,7 @@ class Controller:
             target = self._tracking(inp)
         elif mode in PREDICTION_MODES:
             target, hit = self._prediction(inp)
-        elif mode == Mode.IDENTIFICATION:
-            target = self.park if self._ident is None else np.asarray(
-                self._ident(inp.now_s, inp.robot_xyz, inp.camera_err_xz_m), dtype=np.float64)
-        else:  # pragma: no cover - Mode is closed
+        else:  # identification: the experiment drives the robot, not this controller
             target = self.park
         target = clamp_to_workspace(target, self.ws)
         self._target = target

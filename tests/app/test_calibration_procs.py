@@ -14,6 +14,7 @@ from fastapi.testclient import TestClient
 
 from app.calib_store import CalibrationStore, RobotModelStore
 from app.routes import calibration_procs
+from app.routes import mode as mode_routes
 from core.config import load_config
 from core.telemetry import Mode
 
@@ -797,10 +798,15 @@ def test_the_live_identification_through_the_loop_process(tmp_path):
     cfg = load_config()
     sup = Supervisor(cfg, runtime_path=STILL_BALL_RUNTIME)
     app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model))
+    app.include_router(mode_routes.router)
     sup.start()
     try:
         wait_for(lambda: sup.latest_status is not None, 60)
         with TestClient(app) as c:
+            # a mode switch to identification parked the robot silently: the loop refuses
+            # it, naming what starts the experiment
+            r = c.put("/api/mode", json={"mode": "identification"}, headers=H)
+            assert r.status_code == 409 and "POST /api/identify" in r.json()["detail"]
             r = c.post("/api/identify", json={"duration_s": 25, "axes": "x"}, headers=H)
             assert r.status_code == 202, r.text  # the simulated rig: "rig" says which
             assert r.json()["rig"] == "simulated"

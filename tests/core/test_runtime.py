@@ -133,6 +133,11 @@ def test_commands_and_refusals(rig, shot):
         assert rt.loop.vision.tracer_config.max_chi2 == rig.tracer.max_chi2
         with pytest.raises(ValueError, match="mode"):
             rt.handle({"cmd": "set_mode", "mode": "warp"})
+        # identification is the experiment's, started by its own command, never a switch
+        with pytest.raises(ValueError, match="POST /api/identify"):
+            rt.handle(SetMode(mode=Mode.IDENTIFICATION))
+        rt.advance(0.07)  # simulated time to advance to
+        assert rt.status().mode == Mode.POLY
         rt.handle(EStop())
         with pytest.raises(ValueError, match="emergency stop"):
             rt.handle(SetMode(mode=Mode.KALMAN))

@@ -62,7 +62,9 @@ def test_identification_draws_the_bode_plots(appliance, page):
     served, _ = appliance
     page.fill("#ident-duration", "25")  # simulated seconds: 1250 samples at 50 Hz
     page.select_option("#ident-axes", "x")
-    page.click("#identify")
+    # the modes bar's identification starts the same run as the card's #identify (the loop
+    # refuses it as a mode switch)
+    page.click("#modes button[data-mode=identification]")
     try:
         page.wait_for_function(
             "Number(document.getElementById('bode').dataset.points || 0) > 100", timeout=45000)

@@ -58,12 +58,14 @@ def test_tracking_holds_then_parks_when_the_ball_is_lost(rig):
     assert np.allclose(parked.target_xyz, rig.workspace.park_xyz_m)
 
 
-def test_identification_hook(rig):
+def test_identification_parks(rig):
+    """The experiment drives the robot itself (core.ident.live); the controller parks."""
     c = Controller(rig)
+    c.set_mode(Mode.TRACKING)
+    c.step(ControlInput(now_s=0, robot_xyz=np.array([0.2, 0.0, 0.3]),
+                        camera_err_xz_m=np.array([0.1, 0.1]), ball_seen=True))
     c.set_mode(Mode.IDENTIFICATION)
-    assert np.allclose(c.step(ControlInput(now_s=0)).target_xyz, rig.workspace.park_xyz_m)
-    c.set_identification(lambda t, r, e: np.array([0.1, 0.0, 0.3]))
-    assert np.allclose(c.step(ControlInput(now_s=0)).target_xyz, [0.1, 0.0, 0.3])
+    assert np.allclose(c.step(ControlInput(now_s=0.02)).target_xyz, rig.workspace.park_xyz_m)
 
 
 def test_nan_target_is_refused(rig):
