@@ -167,15 +167,14 @@ class StartIdentification(_Rec):
 
 
 class StartPoseSurvey(_Rec):
-    """Visit robot poses and measure there (``core.calib.pose_survey``): a ball hanging still
-    in view (``need_ball``: the offset procedure) or fixed markers (the optical axis)."""
+    """Visit robot poses and measure a ball hanging still in view at each
+    (``core.calib.pose_survey``: the offset and the optical-axis procedures)."""
 
     cmd: Literal["start_pose_survey"] = "start_pose_survey"
     run_id: int = Field(ge=0)
     poses: list[Vec3] = Field(min_length=1, max_length=20)
     settle_s: float = Field(default=1.0, ge=0, le=10)
     frames: int = Field(default=10, ge=1, le=200)
-    need_ball: bool = True
 
 
 class StopExperiment(_Rec):

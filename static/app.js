@@ -412,6 +412,8 @@ async function initWizard() {
       "length below held square to the camera at the distance below, in the live image), " +
       "distortion (checkerboard views captured below, at least 3), offset (a ball hanging " +
       "still where the fields below say; the robot moves to a few poses around park), " +
+      "optical-axis (a ball hanging still about 1 m in front of the camera; the robot moves " +
+      "forward from four poses around park), " +
       "delay (from the live identification) and the colour table from clicks on the live " +
       "image (below).";
     box.appendChild(note);

@@ -76,6 +76,8 @@ ON_ANY_RIG = {
                   "/api/procedures/distortion/views, one per pose of the board)",
     "offset": "a ball hanging still at a surveyed place (ball_xyz_m, robot frame) that the "
               "camera sees while the robot visits a few poses (it moves!)",
+    "optical-axis": "a ball hanging still about 1 m in front of the camera, in view while "
+                    "the robot moves forward from four poses around park (it moves!)",
     "colour": "the operator's clicks on the camera's newest image",
 }
 
@@ -110,7 +112,9 @@ class ProcedureIn(BaseModel):
     pattern: Annotated[str, Field(pattern=r"^[0-9]{1,2}x[0-9]{1,2}$")] | None = None
     square_m: Annotated[float, Field(gt=0, le=0.5)] | None = None
     # offset: the still ball's surveyed place (robot frame, m) and the robot poses to visit
-    # (default core.calib.paddle_offset.SURVEY_POSES_M); live: the robot moves there
+    # (default core.calib.paddle_offset.SURVEY_POSES_M); optical-axis: pairs of poses, the
+    # second a forward move of the first (default FORWARD_MOVE_POSES_M of
+    # core.calib.optical_axis); live: the robot moves there
     ball_xyz_m: Xyz | None = None
     poses: Annotated[list[Xyz], Field(min_length=3, max_length=20)] | None = None
     live: bool | None = None
@@ -124,8 +128,8 @@ class BoardViewIn(BaseModel):
 #: the procedure-specific body fields and the procedures they go with
 BODY_FIELDS = {"length_m": ("image-distance",), "distance_m": ("image-distance",),
                "pattern": ("distortion",), "square_m": ("distortion",),
-               "ball_xyz_m": ("offset",), "poses": ("offset",),
-               "live": ("image-distance", "distortion", "offset")}
+               "ball_xyz_m": ("offset",), "poses": ("offset", "optical-axis"),
+               "live": ("image-distance", "distortion", "offset", "optical-axis")}
 #: checkerboard views kept for the live distortion procedure
 MAX_BOARD_VIEWS = 20
 
@@ -191,8 +195,9 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     if stray:
         raise HTTPException(422, detail=f"{', '.join(stray)} do(es) not go with {name}: "
                                         "length_m / distance_m go with image-distance, "
-                                        "pattern / square_m with distortion, ball_xyz_m / "
-                                        "poses with offset, live with those three")
+                                        "pattern / square_m with distortion, ball_xyz_m "
+                                        "with offset, poses with offset and optical-axis, "
+                                        "live with those four")
     if name == "delay":  # the last identification's, simulated or live: any rig
         res = _delay_from_last_identification(request)
     elif name == "image-distance" and live:
@@ -201,6 +206,8 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
         res = _distortion_live(body, cfg, request)
     elif name == "offset" and live:
         res = _offset_live(body, sup)
+    elif name == "optical-axis" and live:
+        res = _optical_axis_live(body, cfg, sup)
     else:
         _require_simulated_rig(cfg, f"the {name} procedure")
         given = {k: v for k, v in (("length", body.length_m), ("distance", body.distance_m),
@@ -371,18 +378,14 @@ class _LiveExperiment:
         return self.final
 
 
-def _offset_live(body: ProcedureIn, sup):
-    """lens_offset_m from the still ball at ``ball_xyz_m`` measured at robot poses the loop
-    visits (``core.calib.pose_survey`` in the loop process); waits for the survey's end."""
-    from core.calib.paddle_offset import SURVEY_POSES_M, paddle_offset
+def _survey(sup, poses: list, parameter: str):
+    """Visit ``poses`` with the robot and measure the still ball at each
+    (``core.calib.pose_survey`` in the loop process); waits for the survey's end: its
+    ``SurveyResult``, or the refused ``CalibrationResult`` of ``parameter`` saying why."""
     from core.calib.pose_survey import NO_BALL_S, POSE_TIMEOUT_S, SurveyResult
-    from core.calib.result import CalibrationError, CalibrationResult
+    from core.calib.result import CalibrationResult
     from core.telemetry import StartPoseSurvey
 
-    if body.ball_xyz_m is None:
-        raise HTTPException(422, detail="offset on this rig needs ball_xyz_m: where the still "
-                                        "ball hangs (robot frame, m, surveyed)")
-    poses = [list(p) for p in (body.poses or SURVEY_POSES_M)]
     settle_s, frames = 1.0, 15
     survey = _LiveExperiment(sup, "pose_survey", StartPoseSurvey(
         run_id=next(_survey_ids), poses=poses, settle_s=settle_s, frames=frames))
@@ -391,13 +394,53 @@ def _offset_live(body: ProcedureIn, sup):
     except RuntimeError as err:
         raise HTTPException(504, detail=str(err)) from None
     if end.state != "done":
-        return CalibrationResult("lens_offset_m", None, float("nan"), False,
+        return CalibrationResult(parameter, None, float("nan"), False,
                                  f"pose survey {end.state}: {end.error or 'stopped'}")
     try:
-        res = SurveyResult.from_dict(end.recording)
+        return SurveyResult.from_dict(end.recording)
+    except ValueError as err:
+        return CalibrationResult(parameter, None, float("nan"), False, str(err))
+
+
+def _offset_live(body: ProcedureIn, sup):
+    """lens_offset_m from the still ball at ``ball_xyz_m`` measured at robot poses the loop
+    visits."""
+    from core.calib.paddle_offset import SURVEY_POSES_M, paddle_offset
+    from core.calib.result import CalibrationError, CalibrationResult
+
+    if body.ball_xyz_m is None:
+        raise HTTPException(422, detail="offset on this rig needs ball_xyz_m: where the still "
+                                        "ball hangs (robot frame, m, surveyed)")
+    res = _survey(sup, [list(p) for p in (body.poses or SURVEY_POSES_M)], "lens_offset_m")
+    if isinstance(res, CalibrationResult):
+        return res
+    try:
         return paddle_offset(body.ball_xyz_m, res.robot(), res.measured())
-    except (ValueError, CalibrationError) as err:
+    except CalibrationError as err:
         return CalibrationResult("lens_offset_m", None, float("nan"), False, str(err))
+
+
+def _optical_axis_live(body: ProcedureIn, cfg, sup):
+    """optical_axis_px from the still ball seen before and after forward moves of the robot
+    from several poses (pairs of ``poses``, default
+    ``core.calib.optical_axis.FORWARD_MOVE_POSES_M``), measured by the loop's survey."""
+    from core.calib.optical_axis import FORWARD_MOVE_POSES_M, optical_axis_from_forward_moves
+    from core.calib.result import CalibrationError, CalibrationResult
+
+    poses = [list(p) for p in (body.poses or FORWARD_MOVE_POSES_M)]
+    if len(poses) % 2 or len(poses) < 8:
+        raise HTTPException(422, detail=f"optical-axis poses: pairs (before, after a forward "
+                                        f"move), at least 4 of them; got {len(poses)} poses")
+    res = _survey(sup, poses, "optical_axis_px")
+    if isinstance(res, CalibrationResult):
+        return res
+    cam, cal = cfg.camera, cfg.calibration
+    try:
+        return optical_axis_from_forward_moves(
+            res.robot(), np.array([p.measured_px for p in res.poses]), res.measured()[:, 1],
+            cam.width_px, cam.height_px, cal.image_distance_px, cal.kappa)
+    except CalibrationError as err:
+        return CalibrationResult("optical_axis_px", None, float("nan"), False, str(err))
 
 
 def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:

@@ -3,9 +3,11 @@ rotations it implies (seed section 4, appendix B).
 
 The pure geometry (focus of expansion of undistorted point pairs; rz = atan(x_n),
 rx = atan(y_n cos rz)) is ``core.pose.optical_axis``; this module finds the point pairs
-(checkerboard corners in the image before and after the move, or given pixel pairs),
-measures how well the motions agree on one common point (rms distance of the
-undistorted motion lines from it, px) and validates the result.
+(checkerboard corners or fixed markers in the image before and after the move, given pixel
+pairs, or a still ball seen before and after forward moves from several poses: the live
+procedure, ``optical_axis_from_forward_moves``), measures how well the motions agree on one
+common point (rms distance of the undistorted motion lines from it, px) and validates the
+result.
 """
 
 from __future__ import annotations
@@ -133,3 +135,59 @@ def optical_axis_from_marker_images(before: np.ndarray, after: np.ndarray,
     p, q = match_markers(find_markers(before), find_markers(after))
     h, w = before.shape[:2]
     return optical_axis(p, q, w, h, image_distance_px, kappa)
+
+
+#: the live procedure's robot poses (robot frame, m): from each of four start poses around
+#: park the paddle moves straight forward (+Y) by 0.2 m, a ball hanging still about 1 m in
+#: front of the camera in view throughout (pairs: before, after)
+FORWARD_MOVE_POSES_M = tuple(
+    pose for x, z in ((-0.1, 0.1), (0.1, 0.1), (0.1, 0.3), (-0.1, 0.3))
+    for pose in ((x, 0.0, z), (x, 0.2, z)))
+#: a pair whose after pose is less far forward than this is no forward move (m)
+MIN_FORWARD_M = 0.05
+#: ... or that missed its start pose's line by more than this sideways (m)
+MAX_SIDEWAYS_M = 0.01
+
+
+def optical_axis_from_forward_moves(robot_xyz: np.ndarray, ball_px: np.ndarray,
+                                    ball_depth_m: np.ndarray, width: int, height: int,
+                                    image_distance_px: float, kappa: float
+                                    ) -> CalibrationResult:
+    """(u_n, v_n) from a still ball seen at pairs of robot poses (2k: before, 2k+1: after a
+    forward move), as the live pose survey measures them: the robot's reports ``robot_xyz``
+    (2N, 3), the ball's centroid pixel ``ball_px`` (2N, 2) and its depth (camera-frame Y)
+    ``ball_depth_m`` (2N,). The ball is the seed's fixed marker: between the poses of a pair
+    its image slides along a line through the focus of expansion, one line per start pose.
+
+    A robot does not end exactly on its start pose's line: the sideways miss (dx, dz) of the
+    after pose moves the image too, to first order by (-lambda dx / Y, +lambda dz / Y) (the
+    pixel column grows with X / Y, the row with -Z / Y), which is taken off the after pixel
+    before the fit; a miss above ``MAX_SIDEWAYS_M`` or a move of less than ``MIN_FORWARD_M``
+    forward is refused."""
+    r = np.asarray(robot_xyz, dtype=np.float64)
+    px = np.asarray(ball_px, dtype=np.float64)
+    depth = np.asarray(ball_depth_m, dtype=np.float64)
+    n = len(r)
+    if r.shape != (n, 3) or px.shape != (n, 2) or depth.shape != (n,) or n % 2:
+        raise CalibrationError(f"the forward moves need pairs of poses (before, after), each "
+                               f"with a robot position, a ball pixel and a depth; got "
+                               f"{r.shape}, {px.shape}, {depth.shape}")
+    if not (np.isfinite(r).all() and np.isfinite(px).all() and (depth > 0).all()):
+        raise CalibrationError("a pose's robot position, ball pixel or depth is not finite "
+                               "(or the depth not positive)")
+    before, after = px[0::2], px[1::2].copy()
+    moves = r[1::2] - r[0::2]
+    for k, (dx, dy, dz) in enumerate(moves):
+        if dy < MIN_FORWARD_M:
+            raise CalibrationError(f"pair {k}: the robot moved {dy:.3f} m forward (at least "
+                                   f"{MIN_FORWARD_M} m makes a forward move)")
+        if math.hypot(dx, dz) > MAX_SIDEWAYS_M:
+            raise CalibrationError(f"pair {k}: the robot moved {math.hypot(dx, dz):.3f} m "
+                                   f"sideways as well (at most {MAX_SIDEWAYS_M} m)")
+    lam = float(image_distance_px)
+    after[:, 0] += lam * moves[:, 0] / depth[1::2]
+    after[:, 1] -= lam * moves[:, 2] / depth[1::2]
+    res = optical_axis(before, after, width, height, lam, kappa)
+    res.details["max_sideways_m"] = float(np.max(np.hypot(moves[:, 0], moves[:, 2])))
+    res.details["forward_m"] = float(np.median(moves[:, 1]))
+    return res

@@ -1,20 +1,21 @@
-"""Visit robot poses on a running rig and measure a still ball at each (the offset procedure
-on real hardware).
+"""Visit robot poses on a running rig and measure a still ball at each (the offset and the
+optical-axis procedures on real hardware).
 
 For each pose p_i in turn the robot is sent to p_i (once per robot cycle, through the link
 and its limiter like every setpoint) until its report is within ``REACHED_M`` of it (or at
 rest within ``NEAR_M``: its reports move less than ``STILL_M`` over ``STILL_S``); after
 ``settle_s`` (the camera rod rings at 7.5 Hz) the next ``frames`` images are taken: the
 still ball's position relative to the lens in each (``core.ident.still_ball``) with the
-robot's report at its capture time, per axis the median (a person walking past the ball
-cuts its image in a few frames, and a cut ball's depth is wrong by centimetres),
+robot's report at its capture time and the ball's centroid pixel, per axis the median (a
+person walking past the ball cuts its image in a few frames, and a cut ball's depth is wrong
+by centimetres),
 
-    r_i = median_k r(t_capture,k),   m_i = median_k m_k.
+    r_i = median_k r(t_capture,k),   m_i = median_k m_k,   px_i = median_k px_k.
 
 Then ``core.calib.paddle_offset.paddle_offset(ball, r, m)`` gives the lens offset
-(ball = r_i + offset + m_i). (The optical axis, from images of fixed markers before and
-after a forward move, could use the same visits; not built: the images would have to go
-back to the web process.)
+(ball = r_i + offset + m_i), and ``core.calib.optical_axis.optical_axis_from_survey`` the
+optical-axis pixel from pairs of poses a forward move apart (the still ball is the seed's
+fixed marker: its image slides along a line through the focus of expansion).
 
 It fails, saying why, when a pose is not reached within ``POSE_TIMEOUT_S`` (the robot is
 held, in fault or the pose is out of its reach) or the ball is not seen at a pose; the
@@ -53,6 +54,8 @@ class SurveyPose:
     robot_xyz: list[float]
     measured_xyz_camera: list[float]
     n_frames: int
+    #: the ball's centroid (col, row) in the camera's (distorted) image, px
+    measured_px: list[float]
 
 
 @dataclass
@@ -73,7 +76,9 @@ class SurveyResult:
         try:
             poses = [SurveyPose(**p) for p in d["poses"]]
             for p in poses:
-                vals = [*p.target_xyz, *p.robot_xyz, *p.measured_xyz_camera]
+                if len(p.measured_px) != 2:
+                    raise ValueError("measured_px is not a (col, row) pixel")
+                vals = [*p.target_xyz, *p.robot_xyz, *p.measured_xyz_camera, *p.measured_px]
                 if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
                     raise ValueError("a position is not a finite number")
         except (KeyError, TypeError, ValueError) as err:
@@ -119,6 +124,7 @@ class LivePoseSurvey:
         self._reached_s: float | None = None
         self._m: list[np.ndarray] = []
         self._r: list[np.ndarray] = []
+        self._px: list[tuple[float, float]] = []
 
     # the runtime's experiment interface (as core.ident.live.LiveIdentification) -----------
     @property
@@ -176,6 +182,7 @@ class LivePoseSurvey:
                     and f.t_capture_s >= self._reached_s + self.settle_s):
                 self._m.append(m)
                 self._r.append(self.rig.feedback(f.t_capture_s))
+                self._px.append(self.rig.meter.last_px)
         if len(self._m) >= self.frames:
             self._finish_pose(now_s)
         elif (self._reached_s is not None
@@ -191,9 +198,11 @@ class LivePoseSurvey:
     def _finish_pose(self, now_s: float) -> None:
         pose = self.poses[self._i]
         r, m = np.median(self._r, axis=0), np.median(self._m, axis=0)
+        px = np.median(self._px, axis=0)
         self.result.poses.append(SurveyPose(
             target_xyz=[float(v) for v in pose], robot_xyz=[float(v) for v in r],
-            measured_xyz_camera=[float(v) for v in m], n_frames=len(self._m)))
+            measured_xyz_camera=[float(v) for v in m], n_frames=len(self._m),
+            measured_px=[float(v) for v in px]))
         self._i += 1
         if self._i == len(self.poses):
             self.state = "done"

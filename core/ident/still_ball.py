@@ -32,6 +32,9 @@ class StillBallMeter:
         self._roi_centre: tuple[float, float] | None = None
         self._last_m00: float | None = None
         self._lost = 0
+        #: (col, row) px of the ball's centroid in the last image it was measured in (the
+        #: distorted image, as the camera gives it); None after an image without it
+        self.last_px: tuple[float, float] | None = None
         s = cfg.camera.seed_scale
         self._min_m00 = cfg.tracer.min_m00_seed_px2 * s * s
         self._min_fill = cfg.tracer.min_fill
@@ -61,7 +64,9 @@ class StillBallMeter:
             self._roi_centre = (b.col_c, b.row_c)
             self._last_m00 = b.m00
             self._lost = 0
+            self.last_px = (float(b.col_c), float(b.row_c))
             return self.pose.estimate(blob_features(b), t_capture_s).xyz_camera
+        self.last_px = None
         self._lost += 1
         if self._lost > LOST_FRAMES:
             self._roi_centre = None

@@ -530,14 +530,15 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
     listing = client.get("/api/procedures").json()
     assert listing["simulated_rig"] is False and "pongbot calibrate" in listing["unavailable"]
     any_rig = {p["name"] for p in listing["procedures"] if p["on_any_rig"]}
-    assert any_rig == {"image-distance", "delay", "colour", "distortion", "offset"}
+    assert any_rig == {"image-distance", "delay", "colour", "distortion", "offset",
+                       "optical-axis"}
     for name in [p["name"] for p in listing["procedures"]]:
-        if name in ("image-distance", "delay", "distortion", "offset"):
+        if name in ("image-distance", "delay", "distortion", "offset", "optical-axis"):
             continue  # from this rig's own data (below and in their own tests)
         r = client.post(f"/api/procedures/{name}", json={"save": True}, headers=H)
         assert r.status_code == 409, (name, r.text)
         assert "simulated rig only" in r.json()["detail"] and source in r.json()["detail"]
-    for name in ("image-distance", "distortion", "offset"):
+    for name in ("image-distance", "distortion", "offset", "optical-axis"):
         r = client.post(f"/api/procedures/{name}", json={"live": False}, headers=H)
         assert r.status_code == 409 and "simulated rig only" in r.json()["detail"]
     # the delay comes from the last identification (live on this rig): none yet
@@ -861,6 +862,42 @@ def test_the_offset_on_a_running_rig_moves_the_robot_and_finds_the_camera(tmp_pa
                           ).max() < 0.01
             assert out["saved_version"] == 1
             assert store.active().lens_offset_m == pytest.approx(out["value"])
+        wait_for(lambda: sup.mode == Mode.IDLE, 10)
+    finally:
+        sup.close()
+
+
+def test_the_optical_axis_on_a_running_rig_moves_the_robot_forward(tmp_path):
+    """``optical-axis`` live: the loop process moves the robot forward from four poses in
+    real time with the still ball in view (StillBallRuntime), and the optical-axis pixel of
+    the physical camera comes out (its CCD turned otherwise than the calibration says)."""
+    from app_helpers import STILL_BALL_RUNTIME, wait_for
+
+    from app.supervisor import Supervisor
+    from core.sim.camera import image_centre, optical_axis_pixel
+
+    cfg = load_config()
+    cfg.camera.ccd_rot_z_deg = 1.0
+    truth = np.array(optical_axis_pixel(cfg.camera)) - np.array(image_centre(cfg.camera))
+    sup = Supervisor(cfg, runtime_path=STILL_BALL_RUNTIME)
+    store = CalibrationStore(tmp_path, cfg.calibration)
+    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model), store)
+    sup.start()
+    try:
+        wait_for(lambda: sup.latest_status is not None, 60)
+        with TestClient(app) as c:
+            r = c.post("/api/procedures/optical-axis", headers=H,
+                       json={"live": True, "poses": [[0.0, 0.0, 0.2]] * 3})
+            assert r.status_code == 422 and "at least 4" in r.json()["detail"]
+            r = c.post("/api/procedures/optical-axis", json={"live": True, "save": True},
+                       headers=H)
+            assert r.status_code == 200, r.text
+            out = r.json()
+            assert out["accepted"], out
+            assert np.linalg.norm(np.asarray(out["value"]) - truth) < 1.5
+            assert out["details"]["forward_m"] == pytest.approx(0.2, abs=0.01)
+            assert out["saved_version"] == 1
+            assert store.active().optical_axis_px == pytest.approx(out["value"])
         wait_for(lambda: sup.mode == Mode.IDLE, 10)
     finally:
         sup.close()

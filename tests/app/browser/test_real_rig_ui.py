@@ -33,9 +33,10 @@ def test_the_simulator_procedures_are_disabled_and_the_identification_runs_live(
     # only what takes its data from this rig: the bar in the live image, the delay from
     # the live identification (the colour table: by the clicks, not its button)
     usable = {name for name, b in buttons.items() if not b.is_disabled()}
-    assert usable == {"image-distance", "delay", "distortion", "offset"}
+    assert usable == {"image-distance", "delay", "distortion", "offset", "optical-axis"}
     assert "bar of known length" in buttons["image-distance"].get_attribute("title")
     assert "image-distance" in note and "live identification" in note
+    assert "optical-axis (a ball hanging still" in note
     # the identification runs live on this rig instead: enabled, and the page says how
     assert not page.is_disabled("#identify")
     assert page.is_visible("#ident-live-hint")
@@ -87,7 +88,7 @@ def test_image_distance_takes_the_bar_from_the_page_and_the_rest_stays_off(appli
                            "=== 'image-distance'", timeout=15000)
     assert page.get_attribute("#calib-result", "data-accepted") == "false"
     assert not page.is_disabled(sel)
-    assert page.is_disabled("#wizard button[data-proc='optical-axis']")
+    assert page.is_disabled("#wizard button[data-proc='table-height']")
     # a checkerboard view: the black frame has no board, so it is not kept, and says why
     with page.expect_request(
             lambda r: r.url.endswith("/api/procedures/distortion/views")) as req:

@@ -90,3 +90,34 @@ def test_a_mangled_result_is_refused():
                                            "measured_xyz_camera": [0, 1, 0], "n_frames": 3}]})
     with pytest.raises(ValueError, match="pose survey result refused"):
         SurveyResult.from_dict({})
+
+
+def test_forward_moves_of_the_still_ball_find_the_physical_optical_axis():
+    """The live optical-axis procedure's survey (FORWARD_MOVE_POSES_M) on the simulated rig:
+    rendered images through the still-ball measurement, the robot over CAN; the physical
+    camera's CCD is rotated otherwise than the calibration believes."""
+    from core.calib.optical_axis import FORWARD_MOVE_POSES_M, optical_axis_from_forward_moves
+    from core.sim.camera import image_centre, optical_axis_pixel
+
+    c = load_config()
+    c.camera.ccd_rot_z_deg, c.camera.ccd_rot_x_deg = 1.0, 6.0
+    truth = np.array(optical_axis_pixel(c.camera)) - np.array(image_centre(c.camera))
+    assert np.linalg.norm(truth - np.array(c.calibration.optical_axis_px)) > 20
+    world = World(c, gap_s=0.0)
+    lens = np.asarray(c.workspace.park_xyz_m) + np.asarray(c.camera.lens_offset_m)
+    world.hang_ball(lens + [0.0, 1.0, 0.0], 0.0, 120.0)
+    rt = RigRuntime(c, realtime=False, seed=2, world=world)
+    rt.start()
+    rt.advance(1.0)
+    rt.handle(StartPoseSurvey(run_id=7, poses=[list(p) for p in FORWARD_MOVE_POSES_M],
+                              settle_s=1.0, frames=15))
+    end = _end(rt.advance(30.0))
+    rt.stop()
+    assert end.state == "done", end.error
+    res = SurveyResult.from_dict(end.recording)
+    px = np.array([p.measured_px for p in res.poses])
+    cam, cal = c.camera, c.calibration
+    out = optical_axis_from_forward_moves(res.robot(), px, res.measured()[:, 1], cam.width_px,
+                                          cam.height_px, cal.image_distance_px, cal.kappa)
+    assert out.accepted, out.reason
+    assert np.linalg.norm(np.array(out.value) - truth) < 1.5
