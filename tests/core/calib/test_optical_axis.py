@@ -99,11 +99,11 @@ def test_forward_moves_that_are_not_forward_or_not_pairs_are_refused(rig):
         optical_axis_from_forward_moves(poses[:7], px[:7], depth[:7], *args)
     short = poses.copy()
     short[3, 1] = short[2, 1] + 0.01
-    with pytest.raises(CalibrationError, match="pair 1: the robot moved 0.010 m forward"):
+    with pytest.raises(CalibrationError, match=r"pair 1: the robot moved 0\.010 m forward"):
         optical_axis_from_forward_moves(short, px, depth, *args)
     wide = poses.copy()
     wide[5, 0] += 0.03
-    with pytest.raises(CalibrationError, match="pair 2: .* sideways"):
+    with pytest.raises(CalibrationError, match=r"pair 2: .* sideways"):
         optical_axis_from_forward_moves(wide, px, depth, *args)
     bad = depth.copy()
     bad[0] = np.nan

@@ -105,7 +105,7 @@ def test_forward_moves_of_the_still_ball_find_the_physical_optical_axis():
     assert np.linalg.norm(truth - np.array(c.calibration.optical_axis_px)) > 20
     world = World(c, gap_s=0.0)
     lens = np.asarray(c.workspace.park_xyz_m) + np.asarray(c.camera.lens_offset_m)
-    world.hang_ball(lens + [0.0, 1.0, 0.0], 0.0, 120.0)
+    world.hang_ball(lens + np.array([0.0, 1.0, 0.0]), 0.0, 120.0)
     rt = RigRuntime(c, realtime=False, seed=2, world=world)
     rt.start()
     rt.advance(1.0)
