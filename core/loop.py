@@ -42,6 +42,7 @@ from core.frames import (
 from core.predict.bounce_learning import BounceLearning
 from core.predict.measurements import lens_at, to_robot_frame, visible_share
 from core.telemetry import PREDICTION_MODES, ImpactRec, Mode, Telemetry
+from core.track_log import TrackLog
 
 STAGES = ("vision", "pose", "predict", "control")
 
@@ -84,17 +85,21 @@ class ControlLoop:
                  perf_counter: Callable[[], float] = time.perf_counter,
                  new_ball_gap_s: float = 0.25, new_ball_jump_m: float = 0.5,
                  return_after_s: float = 0.25, path_samples: int = 30,
-                 vision=None, bounce_learning: BounceLearning | None = None) -> None:
+                 vision=None, bounce_learning: BounceLearning | None = None,
+                 track_log: TrackLog | None = None) -> None:
         """``path_samples``: points of the predicted path in the telemetry (the scene draws
         them; 0 = none, for runs nobody watches). ``vision``: a VisionPipeline in its
         initial state to use instead of building one (the evaluation reuses one per
         process, reset between tracks; building one loads the colour tables).
         ``bounce_learning``: the table's rebounds seen so far (a rebuilt loop keeps its
         predecessor's; the evaluation carries one through a session of shots); every EKF
-        this loop builds learns into it and starts from its estimate."""
+        this loop builds learns into it and starts from its estimate. ``track_log``: the
+        measured tracks of the balls followed so far (``core.track_log``; kept like
+        ``bounce_learning``)."""
         self.cfg = cfg
         self.bounce_learning = (bounce_learning if bounce_learning is not None
                                 else BounceLearning())
+        self.track_log = track_log if track_log is not None else TrackLog()
         self._pc = perf_counter
         self.new_ball_gap_s = float(new_ball_gap_s)
         self.new_ball_jump_m = float(new_ball_jump_m)
@@ -212,6 +217,7 @@ class ControlLoop:
             new_ball = self._is_new_ball(feed[0], now_s)
             if new_ball:
                 self._ball = _BallState()
+                self.track_log.new_ball()
                 if self.predictor is not None:
                     self.predictor.reset()
             b = self._ball
@@ -221,6 +227,7 @@ class ControlLoop:
                     continue
                 b.last_obs, b.last_obs_s = o, now_s
                 b.n_obs += 1
+                self.track_log.add(o.t_capture_s, o.xyz_robot)
                 if self.predictor is not None:
                     try:
                         imp = self.predictor.update(o)

@@ -59,6 +59,7 @@ from core.telemetry import (
     StageStats,
     StartIdentification,
     StartPoseSurvey,
+    StartTableWatch,
     StopExperiment,
     TableBounce,
     Telemetry,
@@ -378,9 +379,11 @@ class RigRuntime:
             self._start_identification(cmd)
         elif isinstance(cmd, StartPoseSurvey):
             self._start_pose_survey(cmd)
+        elif isinstance(cmd, StartTableWatch):
+            self._start_table_watch(cmd)
         elif isinstance(cmd, StopExperiment):
             if self._exp is None or not self._exp.running:
-                raise ValueError("no identification or pose survey is running")
+                raise ValueError("no identification, pose survey or table watch is running")
             self._exp.stop()  # the next tick reports its end
         else:
             raise ValueError(f"unknown command {cmd!r}")
@@ -427,6 +430,17 @@ class RigRuntime:
             self.cfg, [list(p) for p in cmd.poses], cmd.settle_s, cmd.frames,
             self.loop.vision.classifier, self._state, self.clock.now()), cmd.run_id)
 
+    def _start_table_watch(self, cmd: StartTableWatch) -> None:
+        """Idle, parked low at the table watch pose, for ``cmd.duration_s``: the loop runs
+        as ever and logs the balls' tracks (``core.calib.table_watch``); then idle (park)."""
+        from core.calib.table_watch import LiveTableWatch
+
+        self._may_start_experiment("table watch")
+        exp = LiveTableWatch(self.cfg.workspace, cmd.duration_s, self.loop.track_log,
+                             self.clock.now())
+        self._start_experiment(exp, cmd.run_id)
+        self.loop.controller.set_park(exp.watch_xyz)
+
     def _apply_config(self, new: RigConfig) -> None:
         """Hot-swap what can change while running: the loop's tuning (tracer, predictor,
         control, calibration). Camera, CAN and robot changes need a restart."""
@@ -437,8 +451,11 @@ class RigRuntime:
         mode = self.loop.mode
         # build first: a failure leaves the old one
         loop = ControlLoop(new, mode=mode, path_samples=self._path_samples,
-                           bounce_learning=self.loop.bounce_learning)
+                           bounce_learning=self.loop.bounce_learning,
+                           track_log=self.loop.track_log)
         loop.history = self.loop.history
+        if self._exp is not None and getattr(self._exp, "uses_loop", False):
+            loop.controller.set_park(self._exp.watch_xyz)  # a table watch goes on watching
         self.cfg = new
         self.loop = loop
 
@@ -482,11 +499,13 @@ class RigRuntime:
         if callable(take):  # recovered, rate off camera.rate_hz, a backend error
             for msg in take():
                 self._fault(f"camera: {msg}")
-        if self._exp is not None:
+        if self._exp is not None and not getattr(self._exp, "uses_loop", False):
             out.extend(self._experiment_tick(now, frames, fresh))
         else:
             for frame in frames:
                 out.append(self._process(frame, now, send=fresh))
+            if self._exp is not None:
+                out.extend(self._loop_experiment_tick(now))
         self._hold_setpoint(now)
         if self.world is not None:
             t_truth = now
@@ -738,15 +757,35 @@ class RigRuntime:
                 robot_xyz=None if robot is None else tuple(float(v) for v in robot),
                 setpoint_xyz=None if self._held is None else (
                     self._held.x_m, self._held.y_m, self._held.z_m)))
+        out.extend(self._experiment_report(now))
+        return out
+
+    def _loop_experiment_tick(self, now: float) -> list[BaseModel]:
+        """While a live experiment that keeps the loop running (the table watch) runs: its
+        end on a camera dropout or when its time is up (the park pose the configured one
+        again), its progress about once a status period."""
+        exp = self._exp
+        if exp.running and self._camera_state not in ("ok", "unknown"):
+            exp.fail(f"camera {self._camera_state}: the {exp.label} needs the images")
+        exp.tick(now)
         if not exp.running:
-            out.append(self._experiment_record(with_result=exp.state != "failed"))
+            self.loop.controller.set_park(None)
+        return self._experiment_report(now)
+
+    def _experiment_report(self, now: float) -> list[BaseModel]:
+        """The running experiment's end (with its result unless it failed) once, or its
+        progress about once a status period."""
+        exp = self._exp
+        if not exp.running:
+            rec = self._experiment_record(with_result=exp.state != "failed")
             if exp.error:
                 self._fault(f"{exp.label} {exp.state}: {exp.error}")
             self._exp = None
-        elif now - self._exp_reported_s >= self.status_period_s:
+            return [rec]
+        if now - self._exp_reported_s >= self.status_period_s:
             self._exp_reported_s = now
-            out.append(self._experiment_record())
-        return out
+            return [self._experiment_record()]
+        return []
 
     def _experiment_record(self, with_result: bool = False) -> ExperimentRecord:
         e = self._exp
@@ -826,7 +865,8 @@ class RigRuntime:
                 if img is not None:
                     on_preview(img)
             # an identification sends its setpoints on the robot's cycle: finer ticks
-            period = tick_s if self._exp is None else min(tick_s, IDENT_TICK_S)
+            period = (tick_s if self._exp is None or getattr(self._exp, "uses_loop", False)
+                      else min(tick_s, IDENT_TICK_S))
             due += period
             delay = due - time.monotonic()
             if delay > 0:

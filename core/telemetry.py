@@ -177,6 +177,15 @@ class StartPoseSurvey(_Rec):
     frames: int = Field(default=10, ge=1, le=200)
 
 
+class StartTableWatch(_Rec):
+    """Park low and watch the table's bounces for ``duration_s``, keeping the balls'
+    measured tracks (``core.calib.table_watch``: the table-height procedure)."""
+
+    cmd: Literal["start_table_watch"] = "start_table_watch"
+    run_id: int = Field(ge=0)
+    duration_s: float = Field(default=60.0, ge=5, le=1800)
+
+
 class StopExperiment(_Rec):
     """End the running experiment early (an identification's recording so far is its
     result; a pose survey stops without one)."""
@@ -186,13 +195,14 @@ class StopExperiment(_Rec):
 
 class ExperimentRecord(_Rec):
     """A live experiment's progress (about once a second) and its end: ``experiment``
-    identification | pose_survey; ``state`` running | done | stopped | failed (``error``
-    why); ``recording`` (the end only, not failed): an identification's
+    identification | pose_survey | table_watch; ``state`` running | done | stopped |
+    failed (``error`` why); ``recording`` (the end only, not failed): an identification's
     ``core.ident.experiment.Recording.to_dict()``, a survey's
-    ``core.calib.pose_survey.SurveyResult.to_dict()``."""
+    ``core.calib.pose_survey.SurveyResult.to_dict()``, a watch's
+    ``core.calib.table_watch.LiveTableWatch.result_dict()``."""
 
     kind: Literal["experiment"] = "experiment"
-    experiment: Literal["identification", "pose_survey"] = "identification"
+    experiment: Literal["identification", "pose_survey", "table_watch"] = "identification"
     run_id: int
     state: Literal["running", "done", "stopped", "failed"]
     progress: float = 0.0
@@ -203,7 +213,7 @@ class ExperimentRecord(_Rec):
 
 Command = Annotated[
     SetMode | SetTracer | ApplyConfig | EStop | ResetFault | Shutdown | StartIdentification
-    | StartPoseSurvey | StopExperiment,
+    | StartPoseSurvey | StartTableWatch | StopExperiment,
     Field(discriminator="cmd"),
 ]
 

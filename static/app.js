@@ -413,7 +413,8 @@ async function initWizard() {
       "distortion (checkerboard views captured below, at least 3), offset (a ball hanging " +
       "still where the fields below say; the robot moves to a few poses around park), " +
       "optical-axis (a ball hanging still about 1 m in front of the camera; the robot moves " +
-      "forward from four poses around park), " +
+      "forward from four poses around park), table-height (the robot parks low and the " +
+      "camera watches the bounces of balls served meanwhile, for the time below), " +
       "delay (from the live identification) and the colour table from clicks on the live " +
       "image (below).";
     box.appendChild(note);
@@ -471,6 +472,9 @@ async function runProcedure(name) {
     } else if (name === "offset" && !state.simulatedRig) {
       // the robot visits a few poses around park while the camera measures the ball
       body.ball_xyz_m = ["x", "y", "z"].map((k) => Number($(`offset-ball-${k}`).value));
+    } else if (name === "table-height" && !state.simulatedRig) {
+      // the robot parks low and the camera watches the served balls' bounces
+      body.duration_s = Number($("watch-duration").value);
     }
     const r = await api("POST", `/api/procedures/${name}`, body);
     msg.textContent = `${name}: ${r.accepted ? "accepted" : "refused"}`;

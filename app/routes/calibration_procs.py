@@ -78,6 +78,8 @@ ON_ANY_RIG = {
               "camera sees while the robot visits a few poses (it moves!)",
     "optical-axis": "a ball hanging still about 1 m in front of the camera, in view while "
                     "the robot moves forward from four poses around park (it moves!)",
+    "table-height": "balls served onto the table while the robot parks low and the camera "
+                    "watches their bounces for duration_s (default 60 s; it moves!)",
     "colour": "the operator's clicks on the camera's newest image",
 }
 
@@ -117,6 +119,8 @@ class ProcedureIn(BaseModel):
     # core.calib.optical_axis); live: the robot moves there
     ball_xyz_m: Xyz | None = None
     poses: Annotated[list[Xyz], Field(min_length=3, max_length=20)] | None = None
+    # table-height: how long the robot parks low and watches the bounces (s)
+    duration_s: Annotated[float, Field(ge=5, le=1800)] | None = None
     live: bool | None = None
 
 
@@ -129,7 +133,9 @@ class BoardViewIn(BaseModel):
 BODY_FIELDS = {"length_m": ("image-distance",), "distance_m": ("image-distance",),
                "pattern": ("distortion",), "square_m": ("distortion",),
                "ball_xyz_m": ("offset",), "poses": ("offset", "optical-axis"),
-               "live": ("image-distance", "distortion", "offset", "optical-axis")}
+               "duration_s": ("table-height",),
+               "live": ("image-distance", "distortion", "offset", "optical-axis",
+                        "table-height")}
 #: checkerboard views kept for the live distortion procedure
 MAX_BOARD_VIEWS = 20
 
@@ -160,11 +166,12 @@ def _finite(o):
 
 @router.get("/api/procedures")
 def list_procedures(sup: SupervisorDep) -> dict:
-    """The procedures; ``simulated_rig`` false: they are refused here (the identification
-    runs live on the rig instead), ``unavailable`` says why and what to do instead."""
+    """The procedures; ``on_any_rig``: what each takes from a rig with real hardware (all
+    of them, live); ``simulated_rig`` false: their rendered variants are refused here,
+    ``unavailable`` says why."""
     cfg = sup.config
     try:
-        _require_simulated_rig(cfg, "each procedure without on_any_rig")
+        _require_simulated_rig(cfg, "a procedure on rendered data (\"live\": false)")
         why = None
     except HTTPException as err:
         why = err.detail
@@ -197,7 +204,8 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
                                         "length_m / distance_m go with image-distance, "
                                         "pattern / square_m with distortion, ball_xyz_m "
                                         "with offset, poses with offset and optical-axis, "
-                                        "live with those four")
+                                        "duration_s with table-height, live with those "
+                                        "five")
     if name == "delay":  # the last identification's, simulated or live: any rig
         res = _delay_from_last_identification(request)
     elif name == "image-distance" and live:
@@ -208,6 +216,8 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
         res = _offset_live(body, sup)
     elif name == "optical-axis" and live:
         res = _optical_axis_live(body, cfg, sup)
+    elif name == "table-height" and live:
+        res = _table_height_live(body, cfg, sup)
     else:
         _require_simulated_rig(cfg, f"the {name} procedure")
         given = {k: v for k, v in (("length", body.length_m), ("distance", body.distance_m),
@@ -378,26 +388,41 @@ class _LiveExperiment:
         return self.final
 
 
+def _experiment_result(sup, experiment: str, start, timeout_s: float, parameter: str):
+    """Run a live experiment in the loop process to its end: its ``recording``, or the
+    refused ``CalibrationResult`` of ``parameter`` saying why it did not finish (504 when
+    the loop sends no end)."""
+    from core.calib.result import CalibrationResult
+
+    live = _LiveExperiment(sup, experiment, start)
+    try:
+        end = live.wait(timeout_s)
+    except RuntimeError as err:
+        raise HTTPException(504, detail=str(err)) from None
+    if end.state != "done":
+        return CalibrationResult(parameter, None, float("nan"), False,
+                                 f"{experiment.replace('_', ' ')} {end.state}: "
+                                 f"{end.error or 'stopped'}")
+    return end.recording
+
+
 def _survey(sup, poses: list, parameter: str):
     """Visit ``poses`` with the robot and measure the still ball at each
-    (``core.calib.pose_survey`` in the loop process); waits for the survey's end: its
-    ``SurveyResult``, or the refused ``CalibrationResult`` of ``parameter`` saying why."""
+    (``core.calib.pose_survey`` in the loop process): its ``SurveyResult``, or the refused
+    ``CalibrationResult`` of ``parameter`` saying why."""
     from core.calib.pose_survey import NO_BALL_S, POSE_TIMEOUT_S, SurveyResult
     from core.calib.result import CalibrationResult
     from core.telemetry import StartPoseSurvey
 
     settle_s, frames = 1.0, 15
-    survey = _LiveExperiment(sup, "pose_survey", StartPoseSurvey(
-        run_id=next(_survey_ids), poses=poses, settle_s=settle_s, frames=frames))
+    rec = _experiment_result(
+        sup, "pose_survey", StartPoseSurvey(run_id=next(_survey_ids), poses=poses,
+                                            settle_s=settle_s, frames=frames),
+        len(poses) * (POSE_TIMEOUT_S + settle_s + NO_BALL_S + 1.0) + 5.0, parameter)
+    if isinstance(rec, CalibrationResult):
+        return rec
     try:
-        end = survey.wait(len(poses) * (POSE_TIMEOUT_S + settle_s + NO_BALL_S + 1.0) + 5.0)
-    except RuntimeError as err:
-        raise HTTPException(504, detail=str(err)) from None
-    if end.state != "done":
-        return CalibrationResult(parameter, None, float("nan"), False,
-                                 f"pose survey {end.state}: {end.error or 'stopped'}")
-    try:
-        return SurveyResult.from_dict(end.recording)
+        return SurveyResult.from_dict(rec)
     except ValueError as err:
         return CalibrationResult(parameter, None, float("nan"), False, str(err))
 
@@ -441,6 +466,32 @@ def _optical_axis_live(body: ProcedureIn, cfg, sup):
             cam.width_px, cam.height_px, cal.image_distance_px, cal.kappa)
     except CalibrationError as err:
         return CalibrationResult("optical_axis_px", None, float("nan"), False, str(err))
+
+
+def _table_height_live(body: ProcedureIn, cfg, sup):
+    """table_z_m from the bounces the loop saw while parked low for ``duration_s``
+    (``core.calib.table_watch`` in the loop process; shots must come meanwhile)."""
+    from core.calib.result import CalibrationError, CalibrationResult
+    from core.calib.table_height import table_height
+    from core.calib.table_watch import tracks_from_result
+    from core.telemetry import StartTableWatch
+
+    duration_s = body.duration_s if body.duration_s is not None else 60.0
+    rec = _experiment_result(
+        sup, "table_watch", StartTableWatch(run_id=next(_survey_ids), duration_s=duration_s),
+        duration_s + 30.0, "table_z_m")
+    if isinstance(rec, CalibrationResult):
+        return rec
+    try:
+        tracks = tracks_from_result(rec)
+        res = table_height(tracks, cfg.ball.radius_m)
+    except CalibrationError as err:
+        return CalibrationResult("table_z_m", None, float("nan"), False,
+                                 f"{err}: serve balls during the watch, or watch longer")
+    except ValueError as err:
+        return CalibrationResult("table_z_m", None, float("nan"), False, str(err))
+    res.details["n_tracks"] = len(tracks)
+    return res
 
 
 def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:

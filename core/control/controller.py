@@ -119,6 +119,12 @@ class Controller:
     def mode(self) -> Mode:
         return self._mode
 
+    def set_park(self, xyz=None) -> None:
+        """Park (idle, and where every mode returns) at ``xyz`` instead of the configured
+        ``workspace.park_xyz_m`` (None: that again); clamped to the workspace."""
+        xyz = self.cfg.workspace.park_xyz_m if xyz is None else xyz
+        self.park = clamp_to_workspace(np.asarray(xyz, dtype=np.float64), self.ws)
+
     def set_mode(self, mode: Mode) -> None:
         """Switch mode; every mode starts from a clean state (no stale impact or D term)."""
         self._mode = Mode(mode)

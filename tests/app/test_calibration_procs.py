@@ -530,15 +530,15 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
     listing = client.get("/api/procedures").json()
     assert listing["simulated_rig"] is False and "pongbot calibrate" in listing["unavailable"]
     any_rig = {p["name"] for p in listing["procedures"] if p["on_any_rig"]}
-    assert any_rig == {"image-distance", "delay", "colour", "distortion", "offset",
-                       "optical-axis"}
+    live = ("image-distance", "delay", "distortion", "offset", "optical-axis", "table-height")
+    assert any_rig == {"colour", *live}
     for name in [p["name"] for p in listing["procedures"]]:
-        if name in ("image-distance", "delay", "distortion", "offset", "optical-axis"):
+        if name in live:
             continue  # from this rig's own data (below and in their own tests)
         r = client.post(f"/api/procedures/{name}", json={"save": True}, headers=H)
         assert r.status_code == 409, (name, r.text)
         assert "simulated rig only" in r.json()["detail"] and source in r.json()["detail"]
-    for name in ("image-distance", "distortion", "offset", "optical-axis"):
+    for name in ("image-distance", "distortion", "offset", "optical-axis", "table-height"):
         r = client.post(f"/api/procedures/{name}", json={"live": False}, headers=H)
         assert r.status_code == 409 and "simulated rig only" in r.json()["detail"]
     # the delay comes from the last identification (live on this rig): none yet
@@ -710,20 +710,24 @@ class LiveRigSupervisor:
     front of the lens; commands go to ``runtime.handle``, records to the subscribers (as
     the supervisor's reader thread hands them: kind and JSON data)."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, still_ball: bool = True):
         from core.runtime import RigRuntime
         from core.sim.world import World
 
         self.config = cfg
         self.config_lock = threading.RLock()
         self.state = "running"
-        lens = np.asarray(cfg.workspace.park_xyz_m) + np.asarray(cfg.calibration.lens_offset_m)
-        world = World(cfg, gap_s=0.0)
-        world.hang_ball(lens + np.array([0.0, 1.0, 0.0]), 0.0, 120.0)
+        world = None  # the launcher's shots
+        if still_ball:
+            lens = (np.asarray(cfg.workspace.park_xyz_m)
+                    + np.asarray(cfg.calibration.lens_offset_m))
+            world = World(cfg, gap_s=0.0)
+            world.hang_ball(lens + np.array([0.0, 1.0, 0.0]), 0.0, 120.0)
         self.runtime = RigRuntime(cfg, realtime=False, seed=1, world=world)
         self.runtime.start()
         self.runtime.advance(1.0)
         self._subs = []
+        self.commanded = threading.Event()  # a command was handled
 
     def subscribe(self, fn):
         self._subs.append(fn)
@@ -739,6 +743,14 @@ class LiveRigSupervisor:
             self.runtime.handle(cmd)
         except ValueError as err:
             raise CommandRefused(str(err)) from None
+        finally:
+            self.commanded.set()
+
+    def apply_config(self, cfg):
+        from core.telemetry import ApplyConfig
+
+        self.command(ApplyConfig(config=cfg.model_dump(mode="json")))
+        self.config = cfg
 
     def run_until(self, t_s):
         def post(rec):
@@ -901,3 +913,36 @@ def test_the_optical_axis_on_a_running_rig_moves_the_robot_forward(tmp_path):
         wait_for(lambda: sup.mode == Mode.IDLE, 10)
     finally:
         sup.close()
+
+
+def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp_path):
+    """``table-height`` live: the loop parks the robot low and watches the launcher's shots
+    for ``duration_s`` (simulated time here, the request waiting in its own thread); the
+    bounces in the measured tracks give the physical table, not the calibration's."""
+    cfg = load_config()
+    cfg.table.z_surface_m = -0.12
+    sup = LiveRigSupervisor(cfg, still_ball=False)
+    store = CalibrationStore(tmp_path, cfg.calibration)
+    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model), store)
+    try:
+        with TestClient(app) as c:
+            r = c.post("/api/procedures/offset", json={"duration_s": 60}, headers=H)
+            assert r.status_code == 422 and "duration_s" in r.json()["detail"]
+            box = {}
+            req = threading.Thread(target=lambda: box.update(r=c.post(
+                "/api/procedures/table-height", headers=H,
+                json={"live": True, "duration_s": 60, "save": True})))
+            req.start()
+            assert sup.commanded.wait(30)
+            sup.run_until(1.0 + 60.0 + 1.0)
+            req.join(60)
+            r = box["r"]
+            assert r.status_code == 200, r.text
+            out = r.json()
+            assert out["accepted"], out
+            assert out["value"] == pytest.approx(-0.12, abs=0.01)
+            assert out["details"]["n_bounces"] >= 4 and out["details"]["n_tracks"] > 15
+            assert out["saved_version"] == 1
+            assert store.active().table_z_m == pytest.approx(out["value"])
+    finally:
+        sup.runtime.stop()

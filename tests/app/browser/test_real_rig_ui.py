@@ -33,10 +33,12 @@ def test_the_simulator_procedures_are_disabled_and_the_identification_runs_live(
     # only what takes its data from this rig: the bar in the live image, the delay from
     # the live identification (the colour table: by the clicks, not its button)
     usable = {name for name, b in buttons.items() if not b.is_disabled()}
-    assert usable == {"image-distance", "delay", "distortion", "offset", "optical-axis"}
+    assert usable == {"image-distance", "delay", "distortion", "offset", "optical-axis",
+                      "table-height"}
     assert "bar of known length" in buttons["image-distance"].get_attribute("title")
     assert "image-distance" in note and "live identification" in note
     assert "optical-axis (a ball hanging still" in note
+    assert "table-height (the robot parks low" in note
     # the identification runs live on this rig instead: enabled, and the page says how
     assert not page.is_disabled("#identify")
     assert page.is_visible("#ident-live-hint")
@@ -88,7 +90,7 @@ def test_image_distance_takes_the_bar_from_the_page_and_the_rest_stays_off(appli
                            "=== 'image-distance'", timeout=15000)
     assert page.get_attribute("#calib-result", "data-accepted") == "false"
     assert not page.is_disabled(sel)
-    assert page.is_disabled("#wizard button[data-proc='table-height']")
+    assert page.is_disabled("#wizard button[data-proc='colour']")  # by clicks, below
     # a checkerboard view: the black frame has no board, so it is not kept, and says why
     with page.expect_request(
             lambda r: r.url.endswith("/api/procedures/distortion/views")) as req:
@@ -106,4 +108,11 @@ def test_image_distance_takes_the_bar_from_the_page_and_the_rest_stays_off(appli
         "document.getElementById('calib-msg').textContent.startsWith('offset: ') && "
         "!document.getElementById('calib-msg').textContent.includes('running')",
         timeout=15000)
+    page.wait_for_selector("#wizard button[data-proc='table-height']:not([disabled])",
+                           timeout=20000)
+    # the table height sends how long the robot watches from low
+    page.fill("#watch-duration", "90")
+    with page.expect_request(lambda r: r.url.endswith("/api/procedures/table-height")) as req:
+        page.click("#wizard button[data-proc='table-height']")
+    assert req.value.post_data_json["duration_s"] == 90
     assert page.js_errors == []

@@ -1,0 +1,102 @@
+"""The table watch on a running rig (``core.calib.table_watch``): the simulated launcher's
+shots in rendered images through the loop's vision and pose, the robot over CAN parked
+low, simulated time; the table height from the bounces it saw."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.calib.table_height import table_height
+from core.calib.table_watch import tracks_from_result, watch_pose
+from core.config import load_config
+from core.runtime import RigRuntime
+from core.telemetry import (
+    ApplyConfig,
+    EStop,
+    ExperimentRecord,
+    Mode,
+    ResetFault,
+    SetMode,
+    StartTableWatch,
+    StopExperiment,
+    Telemetry,
+)
+
+
+@pytest.fixture
+def cfg():
+    c = load_config()
+    c.table.z_surface_m = -0.12  # the physical table; the calibration believes -0.15
+    return c
+
+
+def _rig(cfg):
+    rt = RigRuntime(cfg, realtime=False, seed=1)
+    rt.start()
+    rt.advance(1.0)
+    return rt
+
+
+def _end(recs):
+    ends = [r for r in recs if isinstance(r, ExperimentRecord) and r.state != "running"]
+    assert ends, "the watch did not end"
+    return ends[-1]
+
+
+def test_a_minute_watched_from_low_gives_the_physical_table(cfg):
+    assert cfg.calibration.table_z_m == pytest.approx(-0.15)
+    rt = _rig(cfg)
+    rt.handle(StartTableWatch(run_id=3, duration_s=60))
+    with pytest.raises(ValueError, match="the table watch is running"):
+        rt.handle(SetMode(mode=Mode.EKF))
+    recs = rt.advance(30.0)
+    # a config applied meanwhile rebuilds the loop: it goes on watching from low
+    rt.handle(ApplyConfig(config=rt.cfg.model_dump()))
+    recs += rt.advance(63.0)
+    end = _end(recs)
+    assert end.experiment == "table_watch" and end.state == "done", end.error
+    low = watch_pose(cfg.workspace)
+    during = [r.robot_xyz for r in recs if isinstance(r, Telemetry) and r.robot_xyz
+              and 10.0 < r.t_s < 60.0]
+    assert np.abs(np.array(during) - low).max() < 0.01  # parked low all along
+    after = [r for r in rt.advance(65.0) if isinstance(r, Telemetry) and r.robot_xyz]
+    assert rt.status().mode == Mode.IDLE  # and back at the configured park
+    assert np.abs(np.array(after[-1].robot_xyz) - cfg.workspace.park_xyz_m).max() < 0.01
+    tracks = tracks_from_result(end.recording)
+    assert len(tracks) > 15
+    res = table_height(tracks, cfg.ball.radius_m)
+    assert res.accepted, res.reason
+    assert res.details["n_bounces"] >= 4
+    assert res.value == pytest.approx(-0.12, abs=0.01)
+    rt.stop()
+
+
+def test_an_estop_or_a_stop_ends_it_and_the_robot_parks_where_configured(cfg):
+    rt = _rig(cfg)
+    rt.handle(StartTableWatch(run_id=1, duration_s=30))
+    rt.advance(3.0)
+    rt.handle(EStop())
+    end = _end(rt.advance(3.5))
+    assert end.state == "failed" and end.error == "emergency stop" and end.recording is None
+    assert np.allclose(rt.loop.controller.park, cfg.workspace.park_xyz_m)
+    with pytest.raises(ValueError, match="emergency stop"):
+        rt.handle(StartTableWatch(run_id=2, duration_s=30))
+    rt.handle(ResetFault())
+    rt.handle(StartTableWatch(run_id=2, duration_s=30))
+    rt.advance(5.0)
+    rt.handle(StopExperiment())
+    end = _end(rt.advance(5.5))
+    assert end.state == "stopped"
+    assert np.allclose(rt.loop.controller.park, cfg.workspace.park_xyz_m)
+    rt.stop()
+
+
+@pytest.mark.parametrize("bad, why", [
+    ({}, "tracks"),
+    ({"tracks": [{"t_s": [0.0, 0.1], "xyz_robot": [[0, 1, 0]]}]}, "do not match"),
+    ({"tracks": [{"t_s": [0.0], "xyz_robot": [[0, float("nan"), 0]]}]}, "not finite"),
+])
+def test_a_malformed_watch_result_is_refused_naming_the_problem(bad, why):
+    with pytest.raises(ValueError, match=why):
+        tracks_from_result(bad)
