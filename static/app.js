@@ -461,6 +461,9 @@ async function runProcedure(name) {
   bar.classList.remove("hidden");
   msg.textContent = `${name}: running…`;
   for (const b of $("wizard").querySelectorAll("button")) b.disabled = true;
+  // the robot moves for these on real hardware (a survey, a table watch): they can be ended
+  const moves = !state.simulatedRig && ["offset", "optical-axis", "table-height"].includes(name);
+  $("calib-stop").classList.toggle("hidden", !moves);
   try {
     const body = { save: $("calib-save").checked };
     if (name === "image-distance") {
@@ -483,6 +486,7 @@ async function runProcedure(name) {
     msg.textContent = `${name}: ${e.message}`;
   }
   for (const b of $("wizard").querySelectorAll("button")) b.disabled = !b.dataset.usable;
+  $("calib-stop").classList.add("hidden");
   bar.classList.add("hidden");
   bar.value = 0;
   refreshCalibration();
@@ -925,6 +929,10 @@ window.addEventListener("load", async () => {
     refreshCalibration();
   };
   $("identify").onclick = runIdentification;
+  $("calib-stop").onclick = async () => {
+    try { await api("POST", "/api/procedures/stop", {}); }
+    catch (e) { $("calib-msg").textContent = `stop: ${e.message}`; }
+  };
   for (const k of ["ball", "background"]) {
     $(`click-${k}`).onclick = () => { clicks.mode = clicks.mode === k ? null : k; showClicks(); };
   }

@@ -1,12 +1,18 @@
 """/api/procedures and /api/identify: run the calibration procedures and the white-noise
 identification (``core.calib``, ``core.ident``) from the browser.
 
-* ``GET  /api/procedures``                the procedures and what each calibrates
-* ``POST /api/procedures/{name}``          run one on simulator-rendered data (the CLI's
-  defaults, ``app.cmd_calibrate``; 409 on a rig with real hardware, where that data would
-  calibrate the simulator: there the CLI takes captured images); ``save: true`` stores an
-  accepted result as a new calibration version (applied to the loop first, like
-  ``POST /api/calibration``); a refused result changes nothing and says why
+* ``GET  /api/procedures``                the procedures, what each calibrates and what it
+  takes from a rig with real hardware (``on_any_rig``)
+* ``POST /api/procedures/{name}``          run one: ``live`` (the default on real hardware)
+  on this rig's own data (the camera's newest image, captured board views, a pose survey,
+  forward moves or a table watch of the robot in the loop process, the last
+  identification, clicks), else on simulator-rendered data (the CLI's defaults,
+  ``app.cmd_calibrate``; 409 on real hardware, where that data would calibrate the
+  simulator); ``save: true`` stores an accepted result as a new calibration version
+  (applied to the loop first, like ``POST /api/calibration``); a refused result changes
+  nothing and says why
+* ``POST /api/procedures/stop``            end the running pose survey or table watch early
+  (a stopped watch's tracks so far still give the table height; a survey needs every pose)
 * ``POST /api/identify``                   start the experiment: on the simulated rig in a
   background thread of this process, faster than real time (``"rig": "simulated"``, the
   default there); on real hardware (or ``"rig": "live"``) in the loop process on the rig's
@@ -178,6 +184,17 @@ def list_procedures(sup: SupervisorDep) -> dict:
     return {"procedures": [{"name": k, "calibrates": v, "on_any_rig": ON_ANY_RIG.get(k)}
                            for k, v in PROCEDURES.items()],
             "simulated_rig": cfg.simulated, "unavailable": why}
+
+
+@router.post("/api/procedures/stop", responses={
+    **AUTH_RESPONSES, 409: {"description": "nothing is running"}})
+def stop_procedure(sup: SupervisorDep, _op: Operator) -> dict:
+    """End the running pose survey (offset, optical axis) or table watch (table height)
+    now; the procedure's request then answers (registered before ``/{name}``)."""
+    from core.telemetry import StopExperiment
+
+    loop_call(sup.command, StopExperiment())
+    return {"stopped": True}
 
 
 @router.post("/api/procedures/{name}", responses={
@@ -388,10 +405,11 @@ class _LiveExperiment:
         return self.final
 
 
-def _experiment_result(sup, experiment: str, start, timeout_s: float, parameter: str):
-    """Run a live experiment in the loop process to its end: its ``recording``, or the
-    refused ``CalibrationResult`` of ``parameter`` saying why it did not finish (504 when
-    the loop sends no end)."""
+def _experiment_result(sup, experiment: str, start, timeout_s: float, parameter: str,
+                       stopped_ok: bool = False):
+    """Run a live experiment in the loop process to its end: its ``recording`` (also of a
+    stopped one with ``stopped_ok``), or the refused ``CalibrationResult`` of ``parameter``
+    saying why it did not finish (504 when the loop sends no end)."""
     from core.calib.result import CalibrationResult
 
     live = _LiveExperiment(sup, experiment, start)
@@ -399,7 +417,9 @@ def _experiment_result(sup, experiment: str, start, timeout_s: float, parameter:
         end = live.wait(timeout_s)
     except RuntimeError as err:
         raise HTTPException(504, detail=str(err)) from None
-    if end.state != "done":
+    usable = end.state == "done" or (stopped_ok and end.state == "stopped"
+                                     and end.recording is not None)
+    if not usable:
         return CalibrationResult(parameter, None, float("nan"), False,
                                  f"{experiment.replace('_', ' ')} {end.state}: "
                                  f"{end.error or 'stopped'}")
@@ -479,7 +499,7 @@ def _table_height_live(body: ProcedureIn, cfg, sup):
     duration_s = body.duration_s if body.duration_s is not None else 60.0
     rec = _experiment_result(
         sup, "table_watch", StartTableWatch(run_id=next(_survey_ids), duration_s=duration_s),
-        duration_s + 30.0, "table_z_m")
+        duration_s + 30.0, "table_z_m", stopped_ok=True)
     if isinstance(rec, CalibrationResult):
         return rec
     try:

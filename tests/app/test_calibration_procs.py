@@ -917,8 +917,9 @@ def test_the_optical_axis_on_a_running_rig_moves_the_robot_forward(tmp_path):
 
 def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp_path):
     """``table-height`` live: the loop parks the robot low and watches the launcher's shots
-    for ``duration_s`` (simulated time here, the request waiting in its own thread); the
-    bounces in the measured tracks give the physical table, not the calibration's."""
+    (simulated time here, the request waiting in its own thread) until the operator stops
+    it; the bounces in the measured tracks give the physical table, not the
+    calibration's."""
     cfg = load_config()
     cfg.table.z_surface_m = -0.12
     sup = LiveRigSupervisor(cfg, still_ball=False)
@@ -928,13 +929,19 @@ def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp
         with TestClient(app) as c:
             r = c.post("/api/procedures/offset", json={"duration_s": 60}, headers=H)
             assert r.status_code == 422 and "duration_s" in r.json()["detail"]
+            r = c.post("/api/procedures/stop", headers=H)
+            assert r.status_code == 409 and "no identification, pose survey or table watch" \
+                in r.json()["detail"]
             box = {}
             req = threading.Thread(target=lambda: box.update(r=c.post(
                 "/api/procedures/table-height", headers=H,
-                json={"live": True, "duration_s": 60, "save": True})))
+                json={"live": True, "duration_s": 600, "save": True})))
             req.start()
             assert sup.commanded.wait(30)
-            sup.run_until(1.0 + 60.0 + 1.0)
+            sup.run_until(1.0 + 60.0)
+            # the operator has seen enough: stopped, the minute's tracks give the table
+            assert c.post("/api/procedures/stop", headers=H).json() == {"stopped": True}
+            sup.run_until(1.0 + 60.0 + 0.5)
             req.join(60)
             r = box["r"]
             assert r.status_code == 200, r.text

@@ -112,7 +112,17 @@ def test_image_distance_takes_the_bar_from_the_page_and_the_rest_stays_off(appli
                            timeout=20000)
     # the table height sends how long the robot watches from low
     page.fill("#watch-duration", "90")
+    page.evaluate("""() => { const el = document.getElementById('calib-stop');
+        window.stopShown = false;
+        new MutationObserver(() => { if (!el.classList.contains('hidden'))
+            window.stopShown = true; }).observe(el, { attributes: true }); }""")
     with page.expect_request(lambda r: r.url.endswith("/api/procedures/table-height")) as req:
         page.click("#wizard button[data-proc='table-height']")
     assert req.value.post_data_json["duration_s"] == 90
+    page.wait_for_function(
+        "document.getElementById('calib-msg').textContent.startsWith('table-height: ') && "
+        "!document.getElementById('calib-msg').textContent.includes('running')",
+        timeout=15000)
+    # the stop button was shown while the robot watched, and is gone after
+    assert page.evaluate("window.stopShown") and page.is_hidden("#calib-stop")
     assert page.js_errors == []
