@@ -454,7 +454,7 @@ class RigRuntime:
                            bounce_learning=self.loop.bounce_learning,
                            track_log=self.loop.track_log)
         loop.history = self.loop.history
-        if self._exp is not None and getattr(self._exp, "uses_loop", False):
+        if self._exp is not None and self._exp.uses_loop:
             loop.controller.set_park(self._exp.watch_xyz)  # a table watch goes on watching
         self.cfg = new
         self.loop = loop
@@ -499,13 +499,13 @@ class RigRuntime:
         if callable(take):  # recovered, rate off camera.rate_hz, a backend error
             for msg in take():
                 self._fault(f"camera: {msg}")
-        if self._exp is not None and not getattr(self._exp, "uses_loop", False):
+        if self._exp is not None and not self._exp.uses_loop:
             out.extend(self._experiment_tick(now, frames, fresh))
         else:
             for frame in frames:
                 out.append(self._process(frame, now, send=fresh))
             if self._exp is not None:
-                out.extend(self._loop_experiment_tick(now))
+                out.extend(self._loop_experiment_tick(now, fresh))
         self._hold_setpoint(now)
         if self.world is not None:
             t_truth = now
@@ -760,13 +760,16 @@ class RigRuntime:
         out.extend(self._experiment_report(now))
         return out
 
-    def _loop_experiment_tick(self, now: float) -> list[BaseModel]:
+    def _loop_experiment_tick(self, now: float, fresh: bool) -> list[BaseModel]:
         """While a live experiment that keeps the loop running (the table watch) runs: its
-        end on a camera dropout or when its time is up (the park pose the configured one
-        again), its progress about once a status period."""
+        end on a camera dropout, lost robot feedback (the tracks need the lens position) or
+        when its time is up (the park pose the configured one again), its progress about
+        once a status period."""
         exp = self._exp
         if exp.running and self._camera_state not in ("ok", "unknown"):
             exp.fail(f"camera {self._camera_state}: the {exp.label} needs the images")
+        elif exp.running and not fresh:
+            exp.fail("robot position feedback lost")
         exp.tick(now)
         if not exp.running:
             self.loop.controller.set_park(None)
@@ -865,7 +868,7 @@ class RigRuntime:
                 if img is not None:
                     on_preview(img)
             # an identification sends its setpoints on the robot's cycle: finer ticks
-            period = (tick_s if self._exp is None or getattr(self._exp, "uses_loop", False)
+            period = (tick_s if self._exp is None or self._exp.uses_loop
                       else min(tick_s, IDENT_TICK_S))
             due += period
             delay = due - time.monotonic()

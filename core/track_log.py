@@ -58,9 +58,14 @@ class TrackLog:
         tr.t_s.append(float(t_capture_s))
         tr.xyz_robot.append((float(xyz[0]), float(xyz[1]), float(xyz[2])))
 
-    def tracks(self) -> list[LoggedTrack]:
-        """The kept tracks, oldest first (copies)."""
-        return [LoggedTrack(t.ball, list(t.t_s), list(t.xyz_robot)) for t in self._tracks]
+    def tracks(self, since_s: float = -float("inf")) -> list[LoggedTrack]:
+        """The kept tracks that began at ``since_s`` or later, oldest first (copies)."""
+        return [LoggedTrack(t.ball, list(t.t_s), list(t.xyz_robot)) for t in self._tracks
+                if t.t_s and t.t_s[0] >= since_s]
+
+    def count(self, since_s: float = -float("inf")) -> int:
+        """How many kept tracks began at ``since_s`` or later."""
+        return sum(1 for t in self._tracks if t.t_s and t.t_s[0] >= since_s)
 
     def __len__(self) -> int:
         return len(self._tracks)

@@ -13,7 +13,7 @@ by centimetres),
     r_i = median_k r(t_capture,k),   m_i = median_k m_k,   px_i = median_k px_k.
 
 Then ``core.calib.paddle_offset.paddle_offset(ball, r, m)`` gives the lens offset
-(ball = r_i + offset + m_i), and ``core.calib.optical_axis.optical_axis_from_survey`` the
+(ball = r_i + offset + m_i), and ``core.calib.optical_axis.optical_axis_from_forward_moves`` the
 optical-axis pixel from pairs of poses a forward move apart (the still ball is the seed's
 fixed marker: its image slides along a line through the focus of expansion).
 
@@ -93,6 +93,7 @@ class LivePoseSurvey:
     name = "pose_survey"
     label = "pose survey"
     telemetry_mode = "idle"
+    uses_loop = False  # the runtime hands it the frames instead of running its loop
 
     def __init__(self, cfg: RigConfig, poses: list, settle_s: float, frames: int,
                  classifier, robot_state: RobotState | None, now_s: float) -> None:

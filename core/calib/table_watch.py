@@ -76,7 +76,7 @@ class LiveTableWatch:
     @property
     def samples(self) -> int:
         """Balls seen since the watch began."""
-        return len(self._tracks())
+        return self.log.count(self.t_start_s)
 
     def next_due_s(self) -> float:
         """(It ticks with the camera's frames, like the loop.)"""
@@ -95,14 +95,11 @@ class LiveTableWatch:
         if self.running and now_s - self.t_start_s >= self.duration_s:
             self.state = "done"
 
-    def _tracks(self):
-        return [t for t in self.log.tracks() if t.t_s and t.t_s[0] >= self.t_start_s]
-
     def result_dict(self) -> dict:
         return {"watch_xyz_m": [float(v) for v in self.watch_xyz],
                 "duration_s": self._now_s - self.t_start_s,
                 "tracks": [{"ball": t.ball, "t_s": t.t_s, "xyz_robot": t.xyz_robot}
-                           for t in self._tracks()]}
+                           for t in self.log.tracks(self.t_start_s)]}
 
 
 def tracks_from_result(d: dict) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -156,6 +156,7 @@ class LiveIdentification:
     name = "identification"
     label = "identification"
     telemetry_mode = "identification"
+    uses_loop = False  # the runtime hands it the frames instead of running its loop
 
     def __init__(self, cfg: RigConfig, settings: ExperimentSettings, classifier,
                  robot_state: RobotState | None, now_s: float,

@@ -23,6 +23,8 @@ def test_balls_are_split_where_the_loop_says_and_kept_in_time_order():
     assert tr[1].t_s == [1.0]
     tr[0].t_s.append(9.0)  # a copy: the log is not changed through it
     assert log.tracks()[0].t_s == [0.0, 0.02]
+    assert [t.ball for t in log.tracks(since_s=0.5)] == [2] and log.count(0.5) == 1
+    assert log.count() == 2
 
 
 def test_the_newest_balls_and_the_first_points_of_each_are_kept():
