@@ -552,19 +552,21 @@ def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
     return out
 
 
-def _require_simulated_rig(cfg, what: str) -> None:
+def _require_simulated_rig(cfg, what: str,
+                           live: str = "leave out \"live\": false") -> None:
     """409 unless the rig is the simulated one: these routes render their data (images,
     tracks, the identification experiment) on the simulator, so on real hardware they would
-    calibrate the simulator, not this camera or robot."""
+    calibrate the simulator, not this camera or robot. ``live``: how to ask for the live
+    variant instead."""
     if cfg.simulated:
         return
     raise HTTPException(409, detail=(
         f"{what} runs on the simulated rig only (it renders its data on the simulator); "
         f"this rig drives real hardware (camera {cfg.camera.source.type!r}, CAN "
-        f"{cfg.can.interface!r}). Capture the images or tracks on this rig and run "
+        f"{cfg.can.interface!r}). Run it live on this rig's own data (the default here: "
+        f"{live}; README: calibrating a real rig), or capture the images or tracks and run "
         "`pongbot calibrate PROCEDURE --image/--images/--before/--after/--tracks ...` with "
-        "--save, then activate the version (README: calibrating a real rig), or POST "
-        "measured values to /api/calibration"))
+        "--save, then activate the version, or POST measured values to /api/calibration"))
 
 
 def _delay_from_last_identification(request: Request):
@@ -734,7 +736,8 @@ def start_identify(body: IdentifyIn, request: Request, sup: SupervisorDep,
     cfg = sup.config.model_copy(deep=True)
     live = body.rig == "live" or (body.rig is None and not cfg.simulated)
     if not live:
-        _require_simulated_rig(cfg, "the simulated identification")
+        _require_simulated_rig(cfg, "the simulated identification",
+                               live="leave out \"rig\": \"simulated\"")
         job = _SimIdentJob(cfg, body)
     else:
         job = _LiveIdentJob(cfg, body, sup)

@@ -727,7 +727,7 @@ class LiveRigSupervisor:
         self.runtime.start()
         self.runtime.advance(1.0)
         self._subs = []
-        self.commanded = threading.Event()  # a command was handled
+        self.handled = []  # the commands the runtime took, by type name
 
     def subscribe(self, fn):
         self._subs.append(fn)
@@ -743,8 +743,7 @@ class LiveRigSupervisor:
             self.runtime.handle(cmd)
         except ValueError as err:
             raise CommandRefused(str(err)) from None
-        finally:
-            self.commanded.set()
+        self.handled.append(type(cmd).__name__)
 
     def apply_config(self, cfg):
         from core.telemetry import ApplyConfig
@@ -920,6 +919,8 @@ def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp
     (simulated time here, the request waiting in its own thread) until the operator stops
     it; the bounces in the measured tracks give the physical table, not the
     calibration's."""
+    from app_helpers import wait_for
+
     cfg = load_config()
     cfg.table.z_surface_m = -0.12
     sup = LiveRigSupervisor(cfg, still_ball=False)
@@ -935,9 +936,11 @@ def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp
             box = {}
             req = threading.Thread(target=lambda: box.update(r=c.post(
                 "/api/procedures/table-height", headers=H,
-                json={"live": True, "duration_s": 600, "save": True})))
+                json={"live": True, "duration_s": 100, "save": True})))
             req.start()
-            assert sup.commanded.wait(30)
+            # simulated time moves only once the watch has started (one thread at a time
+            # on the runtime)
+            wait_for(lambda: "StartTableWatch" in sup.handled, 30)
             sup.run_until(1.0 + 60.0)
             # the operator has seen enough: stopped, the minute's tracks give the table
             assert c.post("/api/procedures/stop", headers=H).json() == {"stopped": True}
