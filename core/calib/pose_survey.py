@@ -34,6 +34,7 @@ from core.config import RigConfig
 from core.control.limits import SetpointLimiter
 from core.frames import Frame, RobotState
 from core.ident.live import LiveIdentRig
+from core.live_experiment import LiveExperiment
 
 REACHED_M = 0.002
 #: ... or it has come to rest this near (a robot with a steady-state error), still within
@@ -86,14 +87,12 @@ class SurveyResult:
         return cls(poses=poses)
 
 
-class LivePoseSurvey:
+class LivePoseSurvey(LiveExperiment):
     """One survey on a runtime (module docstring). ``state``: running | done | stopped |
     failed (``error`` says why)."""
 
     name = "pose_survey"
     label = "pose survey"
-    telemetry_mode = "idle"
-    uses_loop = False  # the runtime hands it the frames instead of running its loop
 
     def __init__(self, cfg: RigConfig, poses: list, settle_s: float, frames: int,
                  classifier, robot_state: RobotState | None, now_s: float) -> None:
@@ -114,8 +113,7 @@ class LivePoseSurvey:
         self.settle_s = float(settle_s)
         self.frames = int(frames)
         self.result = SurveyResult()
-        self.state = "running"
-        self.error: str | None = None
+        super().__init__()
         self._i = 0
         self._begin_pose(now_s)
         self._last_send_s = -math.inf
@@ -127,11 +125,7 @@ class LivePoseSurvey:
         self._r: list[np.ndarray] = []
         self._px: list[tuple[float, float]] = []
 
-    # the runtime's experiment interface (as core.ident.live.LiveIdentification) -----------
-    @property
-    def running(self) -> bool:
-        return self.state == "running"
-
+    # the runtime's experiment interface (core.live_experiment) ----------------------------
     @property
     def progress(self) -> float:
         return min(1.0, self._i / len(self.poses))
@@ -143,19 +137,8 @@ class LivePoseSurvey:
     def next_due_s(self) -> float:
         return self._last_send_s + self.cycle_s if self.running else math.inf
 
-    def stop(self) -> None:
-        if self.running:
-            self.state = "stopped"
-
-    def fail(self, why: str) -> None:
-        if self.running:
-            self.state, self.error = "failed", why
-
     def result_dict(self) -> dict:
         return self.result.to_dict()
-
-    def note_link_changed(self) -> None:
-        """(The link's limiter walks the robot to each pose: that is the point.)"""
 
     def tick(self, now_s: float, frames: list[Frame], robot_state: RobotState | None
              ) -> list[tuple[float, np.ndarray]]:

@@ -26,6 +26,7 @@ import numpy as np
 
 from core.config import WorkspaceConfig
 from core.control.limits import SetpointLimiter
+from core.live_experiment import LiveExperiment
 from core.track_log import TrackLog
 
 #: the watch pose's height above the workspace floor (m)
@@ -38,14 +39,13 @@ def watch_pose(ws: WorkspaceConfig) -> np.ndarray:
     return np.array([x, y, ws.z_min_m + WATCH_ABOVE_FLOOR_M], dtype=np.float64)
 
 
-class LiveTableWatch:
+class LiveTableWatch(LiveExperiment):
     """One watch on a runtime (module docstring). ``state``: running | done | stopped |
     failed (``error`` says why). ``uses_loop``: the runtime keeps running its loop (idle,
     parked at ``watch_xyz``) instead of handing this the frames."""
 
     name = "table_watch"
     label = "table watch"
-    telemetry_mode = "idle"
     uses_loop = True
 
     def __init__(self, ws: WorkspaceConfig, duration_s: float, track_log: TrackLog,
@@ -62,12 +62,7 @@ class LiveTableWatch:
         self.log = track_log
         self.t_start_s = float(now_s)
         self._now_s = float(now_s)
-        self.state = "running"
-        self.error: str | None = None
-
-    @property
-    def running(self) -> bool:
-        return self.state == "running"
+        super().__init__()
 
     @property
     def progress(self) -> float:
@@ -77,18 +72,6 @@ class LiveTableWatch:
     def samples(self) -> int:
         """Balls seen since the watch began."""
         return self.log.count(self.t_start_s)
-
-    def next_due_s(self) -> float:
-        """(It ticks with the camera's frames, like the loop.)"""
-        return math.inf
-
-    def stop(self) -> None:
-        if self.running:
-            self.state = "stopped"
-
-    def fail(self, why: str) -> None:
-        if self.running:
-            self.state, self.error = "failed", why
 
     def tick(self, now_s: float) -> None:
         self._now_s = float(now_s)

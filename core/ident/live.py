@@ -45,6 +45,7 @@ from core.control.limits import SetpointLimiter
 from core.frames import Frame, RobotState
 from core.ident.experiment import ExperimentSettings, Recording, WhiteNoiseExperiment
 from core.ident.still_ball import StillBallMeter
+from core.live_experiment import LiveExperiment
 
 #: robot reports kept for ``feedback_delayed`` (a second and a half at 14 ms)
 REPORTS_KEPT = 128
@@ -148,15 +149,13 @@ def experiment_limiter(cfg: RigConfig, rate_hz: float) -> SetpointLimiter:
     return SetpointLimiter(ws.model_copy(update={"a_max_mps2": ws.a_max_mps2 * scale}))
 
 
-class LiveIdentification:
+class LiveIdentification(LiveExperiment):
     """One identification run on a runtime (module docstring). ``state``: running | done |
-    stopped (ended early: the recording so far) | failed (``error`` says why). The
-    runtime's experiment interface, shared with ``core.calib.pose_survey.LivePoseSurvey``."""
+    stopped (ended early: the recording so far) | failed (``error`` says why)."""
 
     name = "identification"
     label = "identification"
     telemetry_mode = "identification"
-    uses_loop = False  # the runtime hands it the frames instead of running its loop
 
     def __init__(self, cfg: RigConfig, settings: ExperimentSettings, classifier,
                  robot_state: RobotState | None, now_s: float,
@@ -176,12 +175,7 @@ class LiveIdentification:
         self.settings = settings
         self.exp = WhiteNoiseExperiment(self.rig, settings, cfg, t0_s=t0, t0_send_s=t0_send,
                                         limiter=experiment_limiter(cfg, settings.rate_hz))
-        self.state = "running"
-        self.error: str | None = None
-
-    @property
-    def running(self) -> bool:
-        return self.state == "running"
+        super().__init__()
 
     @property
     def recording(self) -> Recording:
@@ -233,12 +227,12 @@ class LiveIdentification:
         """End early; the recording so far is the result."""
         if self.running:
             self.exp.stop()
-            self.state = "stopped"
+        super().stop()
 
     def fail(self, why: str) -> None:
         if self.running:
             self.exp.stop()
-            self.state, self.error = "failed", why
+        super().fail(why)
 
     @property
     def home_xyz(self) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from pathlib import Path
@@ -843,75 +844,72 @@ def test_the_live_identification_through_the_loop_process(tmp_path):
         sup.close()
 
 
+@contextlib.contextmanager
+def _still_ball_rig(cfg, tmp_path):
+    """A spawned loop process in real time with the still ball 1 m in front of the lens at
+    park (StillBallRuntime), the procedures router on it: (client, calibration store); at
+    the end the robot is back idle."""
+    from app_helpers import STILL_BALL_RUNTIME, wait_for
+
+    from app.supervisor import Supervisor
+
+    sup = Supervisor(cfg, runtime_path=STILL_BALL_RUNTIME)
+    store = CalibrationStore(tmp_path, cfg.calibration)
+    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model), store)
+    sup.start()
+    try:
+        wait_for(lambda: sup.latest_status is not None, 60)
+        with TestClient(app) as c:
+            yield c, store
+        wait_for(lambda: sup.mode == Mode.IDLE, 10)
+    finally:
+        sup.close()
+
+
 def test_the_offset_on_a_running_rig_moves_the_robot_and_finds_the_camera(tmp_path):
     """``offset`` live (the default on real hardware): the loop process visits the poses
     with the robot over CAN in real time, measures the ball hanging still where the
     operator says it is (StillBallRuntime: 1 m in front of the lens at park), and the
     camera's offset from the paddle comes out as the rig's (camera.lens_offset_m)."""
-    from app_helpers import STILL_BALL_RUNTIME, wait_for
-
-    from app.supervisor import Supervisor
-
     cfg = load_config()
-    sup = Supervisor(cfg, runtime_path=STILL_BALL_RUNTIME)
-    store = CalibrationStore(tmp_path, cfg.calibration)
-    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model), store)
     ball = (np.asarray(cfg.workspace.park_xyz_m) + np.asarray(cfg.calibration.lens_offset_m)
             + [0.0, 1.0, 0.0])
-    sup.start()
-    try:
-        wait_for(lambda: sup.latest_status is not None, 60)
-        with TestClient(app) as c:
-            r = c.post("/api/procedures/offset", json={"live": True}, headers=H)
-            assert r.status_code == 422 and "ball_xyz_m" in r.json()["detail"]
-            r = c.post("/api/procedures/offset", headers=H, json={
-                "live": True, "ball_xyz_m": [float(v) for v in ball], "save": True})
-            assert r.status_code == 200, r.text
-            out = r.json()
-            assert out["accepted"], out
-            assert np.abs(np.asarray(out["value"]) - np.asarray(cfg.camera.lens_offset_m)
-                          ).max() < 0.01
-            assert out["saved_version"] == 1
-            assert store.active().lens_offset_m == pytest.approx(out["value"])
-        wait_for(lambda: sup.mode == Mode.IDLE, 10)
-    finally:
-        sup.close()
+    with _still_ball_rig(cfg, tmp_path) as (c, store):
+        r = c.post("/api/procedures/offset", json={"live": True}, headers=H)
+        assert r.status_code == 422 and "ball_xyz_m" in r.json()["detail"]
+        r = c.post("/api/procedures/offset", headers=H, json={
+            "live": True, "ball_xyz_m": [float(v) for v in ball], "save": True})
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert out["accepted"], out
+        assert np.abs(np.asarray(out["value"]) - np.asarray(cfg.camera.lens_offset_m)
+                      ).max() < 0.01
+        assert out["saved_version"] == 1
+        assert store.active().lens_offset_m == pytest.approx(out["value"])
 
 
 def test_the_optical_axis_on_a_running_rig_moves_the_robot_forward(tmp_path):
     """``optical-axis`` live: the loop process moves the robot forward from four poses in
     real time with the still ball in view (StillBallRuntime), and the optical-axis pixel of
     the physical camera comes out (its CCD turned otherwise than the calibration says)."""
-    from app_helpers import STILL_BALL_RUNTIME, wait_for
-
-    from app.supervisor import Supervisor
     from core.sim.camera import image_centre, optical_axis_pixel
 
     cfg = load_config()
     cfg.camera.ccd_rot_z_deg = 1.0
     truth = np.array(optical_axis_pixel(cfg.camera)) - np.array(image_centre(cfg.camera))
-    sup = Supervisor(cfg, runtime_path=STILL_BALL_RUNTIME)
-    store = CalibrationStore(tmp_path, cfg.calibration)
-    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model), store)
-    sup.start()
-    try:
-        wait_for(lambda: sup.latest_status is not None, 60)
-        with TestClient(app) as c:
-            r = c.post("/api/procedures/optical-axis", headers=H,
-                       json={"live": True, "poses": [[0.0, 0.0, 0.2]] * 3})
-            assert r.status_code == 422 and "at least 4" in r.json()["detail"]
-            r = c.post("/api/procedures/optical-axis", json={"live": True, "save": True},
-                       headers=H)
-            assert r.status_code == 200, r.text
-            out = r.json()
-            assert out["accepted"], out
-            assert np.linalg.norm(np.asarray(out["value"]) - truth) < 1.5
-            assert out["details"]["forward_m"] == pytest.approx(0.2, abs=0.01)
-            assert out["saved_version"] == 1
-            assert store.active().optical_axis_px == pytest.approx(out["value"])
-        wait_for(lambda: sup.mode == Mode.IDLE, 10)
-    finally:
-        sup.close()
+    with _still_ball_rig(cfg, tmp_path) as (c, store):
+        r = c.post("/api/procedures/optical-axis", headers=H,
+                   json={"live": True, "poses": [[0.0, 0.0, 0.2]] * 3})
+        assert r.status_code == 422 and "at least 4" in r.json()["detail"]
+        r = c.post("/api/procedures/optical-axis", json={"live": True, "save": True},
+                   headers=H)
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert out["accepted"], out
+        assert np.linalg.norm(np.asarray(out["value"]) - truth) < 1.5
+        assert out["details"]["forward_m"] == pytest.approx(0.2, abs=0.01)
+        assert out["saved_version"] == 1
+        assert store.active().optical_axis_px == pytest.approx(out["value"])
 
 
 def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp_path):

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from live_rig import experiment_end, started_rig
 
 from core.calib.paddle_offset import paddle_offset
 from core.calib.pose_survey import SurveyResult
 from core.config import load_config
-from core.runtime import RigRuntime
 from core.sim.world import World
-from core.telemetry import EStop, ExperimentRecord, StartPoseSurvey, StopExperiment
+from core.telemetry import EStop, StartPoseSurvey, StopExperiment
 
 BALL = np.array([0.05, 1.1, 0.30])  # a fixture at a surveyed place (robot frame)
 POSES = [[0.0, 0.0, 0.2], [0.1, 0.0, 0.15], [-0.1, 0.0, 0.25], [0.05, 0.0, 0.1]]
@@ -28,22 +28,13 @@ def _rig(cfg, ball=True):
     world = World(cfg, gap_s=0.0)
     if ball:
         world.hang_ball(BALL, 0.0, 120.0)
-    rt = RigRuntime(cfg, realtime=False, seed=2, world=world)
-    rt.start()
-    rt.advance(1.0)
-    return rt
-
-
-def _end(recs):
-    ends = [r for r in recs if isinstance(r, ExperimentRecord) and r.state != "running"]
-    assert ends, "the survey did not end"
-    return ends[-1]
+    return started_rig(cfg, world, seed=2)
 
 
 def test_the_survey_visits_the_poses_and_finds_the_physical_camera_offset(cfg):
     rt = _rig(cfg)
     rt.handle(StartPoseSurvey(run_id=4, poses=POSES, settle_s=0.5, frames=8))
-    end = _end(rt.advance(20.0))
+    end = experiment_end(rt.advance(20.0))
     assert end.experiment == "pose_survey" and end.state == "done", end.error
     res = SurveyResult.from_dict(end.recording)
     assert [p.target_xyz for p in res.poses] == POSES
@@ -59,7 +50,7 @@ def test_the_survey_visits_the_poses_and_finds_the_physical_camera_offset(cfg):
 def test_no_ball_a_pose_out_of_reach_or_an_estop_end_it_with_why(cfg):
     rt = _rig(cfg, ball=False)
     rt.handle(StartPoseSurvey(run_id=1, poses=POSES[:2], settle_s=0.2, frames=3))
-    end = _end(rt.advance(10.0))
+    end = experiment_end(rt.advance(10.0))
     assert end.state == "failed" and "no ball seen at pose 0" in end.error
     with pytest.raises(ValueError, match="outside the workspace"):
         rt.handle(StartPoseSurvey(run_id=2, poses=[[0.0, 0.0, 5.0]]))
@@ -68,7 +59,7 @@ def test_no_ball_a_pose_out_of_reach_or_an_estop_end_it_with_why(cfg):
         rt.handle(StartPoseSurvey(run_id=3, poses=POSES))
     rt.advance(10.5)
     rt.handle(EStop())
-    end = _end(rt.advance(11.0))
+    end = experiment_end(rt.advance(11.0))
     assert end.state == "failed" and end.error == "emergency stop"
     rt.stop()
 
@@ -78,7 +69,7 @@ def test_a_stop_ends_it_without_a_result_to_use(cfg):
     rt.handle(StartPoseSurvey(run_id=5, poses=POSES, settle_s=0.5, frames=8))
     rt.advance(2.0)
     rt.handle(StopExperiment())
-    end = _end(rt.advance(2.2))
+    end = experiment_end(rt.advance(2.2))
     assert end.state == "stopped"
     assert len(SurveyResult.from_dict(end.recording).poses) < len(POSES)
     rt.stop()
@@ -106,12 +97,10 @@ def test_forward_moves_of_the_still_ball_find_the_physical_optical_axis():
     world = World(c, gap_s=0.0)
     lens = np.asarray(c.workspace.park_xyz_m) + np.asarray(c.camera.lens_offset_m)
     world.hang_ball(lens + np.array([0.0, 1.0, 0.0]), 0.0, 120.0)
-    rt = RigRuntime(c, realtime=False, seed=2, world=world)
-    rt.start()
-    rt.advance(1.0)
+    rt = started_rig(c, world, seed=2)
     rt.handle(StartPoseSurvey(run_id=7, poses=[list(p) for p in FORWARD_MOVE_POSES_M],
                               settle_s=1.0, frames=15))
-    end = _end(rt.advance(30.0))
+    end = experiment_end(rt.advance(30.0))
     rt.stop()
     assert end.state == "done", end.error
     res = SurveyResult.from_dict(end.recording)

@@ -6,15 +6,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from live_rig import experiment_end, started_rig
 
 from core.calib.table_height import table_height
 from core.calib.table_watch import tracks_from_result, watch_pose
 from core.config import load_config
-from core.runtime import RigRuntime
 from core.telemetry import (
     ApplyConfig,
     EStop,
-    ExperimentRecord,
     Mode,
     ResetFault,
     SetMode,
@@ -31,22 +30,11 @@ def cfg():
     return c
 
 
-def _rig(cfg):
-    rt = RigRuntime(cfg, realtime=False, seed=1)
-    rt.start()
-    rt.advance(1.0)
-    return rt
-
-
-def _end(recs):
-    ends = [r for r in recs if isinstance(r, ExperimentRecord) and r.state != "running"]
-    assert ends, "the watch did not end"
-    return ends[-1]
 
 
 def test_a_minute_watched_from_low_gives_the_physical_table(cfg):
     assert cfg.calibration.table_z_m == pytest.approx(-0.15)
-    rt = _rig(cfg)
+    rt = started_rig(cfg)
     rt.handle(StartTableWatch(run_id=3, duration_s=60))
     with pytest.raises(ValueError, match="the table watch is running"):
         rt.handle(SetMode(mode=Mode.EKF))
@@ -54,7 +42,7 @@ def test_a_minute_watched_from_low_gives_the_physical_table(cfg):
     # a config applied meanwhile rebuilds the loop: it goes on watching from low
     rt.handle(ApplyConfig(config=rt.cfg.model_dump()))
     recs += rt.advance(63.0)
-    end = _end(recs)
+    end = experiment_end(recs)
     assert end.experiment == "table_watch" and end.state == "done", end.error
     low = watch_pose(cfg.workspace)
     during = [r.robot_xyz for r in recs if isinstance(r, Telemetry) and r.robot_xyz
@@ -73,11 +61,11 @@ def test_a_minute_watched_from_low_gives_the_physical_table(cfg):
 
 
 def test_an_estop_or_a_stop_ends_it_and_the_robot_parks_where_configured(cfg):
-    rt = _rig(cfg)
+    rt = started_rig(cfg)
     rt.handle(StartTableWatch(run_id=1, duration_s=30))
     rt.advance(3.0)
     rt.handle(EStop())
-    end = _end(rt.advance(3.5))
+    end = experiment_end(rt.advance(3.5))
     assert end.state == "failed" and end.error == "emergency stop" and end.recording is None
     assert np.allclose(rt.loop.controller.park, cfg.workspace.park_xyz_m)
     with pytest.raises(ValueError, match="emergency stop"):
@@ -86,7 +74,7 @@ def test_an_estop_or_a_stop_ends_it_and_the_robot_parks_where_configured(cfg):
     rt.handle(StartTableWatch(run_id=2, duration_s=30))
     rt.advance(5.0)
     rt.handle(StopExperiment())
-    end = _end(rt.advance(5.5))
+    end = experiment_end(rt.advance(5.5))
     assert end.state == "stopped"
     assert np.allclose(rt.loop.controller.park, cfg.workspace.park_xyz_m)
     rt.stop()
