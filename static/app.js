@@ -464,6 +464,17 @@ async function runProcedure(name) {
   // the robot moves for these on real hardware (a survey, a table watch): they can be ended
   const moves = !state.simulatedRig && ["offset", "optical-axis", "table-height"].includes(name);
   $("calib-stop").classList.toggle("hidden", !moves);
+  let finished = false;
+  const follow = moves ? setInterval(async () => {  // the loop's survey or watch under way
+    try {
+      const run = await api("GET", "/api/procedures/running", undefined, false);
+      if (!run.running || finished) return;  // (an answer after the procedure's own)
+      bar.value = run.progress;
+      const what = run.experiment === "table_watch" ? "balls seen" : "poses measured";
+      msg.textContent = `${name}: running… ${(100 * run.progress).toFixed(0)} % · ` +
+        `${run.samples} ${what}`;
+    } catch (e) { /* the procedure's own answer says what went wrong */ }
+  }, 1000) : null;
   try {
     const body = { save: $("calib-save").checked };
     if (name === "image-distance") {
@@ -485,6 +496,8 @@ async function runProcedure(name) {
   } catch (e) {
     msg.textContent = `${name}: ${e.message}`;
   }
+  finished = true;
+  if (follow !== null) clearInterval(follow);
   for (const b of $("wizard").querySelectorAll("button")) b.disabled = !b.dataset.usable;
   $("calib-stop").classList.add("hidden");
   bar.classList.add("hidden");

@@ -11,6 +11,7 @@ identification (``core.calib``, ``core.ident``) from the browser.
   simulator); ``save: true`` stores an accepted result as a new calibration version
   (applied to the loop first, like ``POST /api/calibration``); a refused result changes
   nothing and says why
+* ``GET  /api/procedures/running``         the live procedure under way: its progress
 * ``POST /api/procedures/stop``            end the running pose survey or table watch early
   (a stopped watch's tracks so far still give the table height; a survey needs every pose)
 * ``POST /api/identify``                   start the experiment: on the simulated rig in a
@@ -186,6 +187,18 @@ def list_procedures(sup: SupervisorDep) -> dict:
             "simulated_rig": cfg.simulated, "unavailable": why}
 
 
+@router.get("/api/procedures/running")
+def procedure_running(request: Request) -> dict:
+    """The live procedure under way (its pose survey or table watch in the loop process):
+    ``experiment``, ``progress`` 0..1 and ``samples`` (poses measured, balls seen)."""
+    live = getattr(request.app.state, "live_procedure", None)
+    if live is None:
+        return {"running": False}
+    progress, samples = live.progress
+    return {"running": True, "experiment": live.experiment, "progress": progress,
+            "samples": samples}
+
+
 @router.post("/api/procedures/stop", responses={
     **AUTH_RESPONSES, 409: {"description": "nothing is running"}})
 def stop_procedure(sup: SupervisorDep, _op: Operator) -> dict:
@@ -230,11 +243,11 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     elif name == "distortion" and live:
         res = _distortion_live(body, cfg, request)
     elif name == "offset" and live:
-        res = _offset_live(body, sup)
+        res = _offset_live(body, request, sup)
     elif name == "optical-axis" and live:
-        res = _optical_axis_live(body, cfg, sup)
+        res = _optical_axis_live(body, cfg, request, sup)
     elif name == "table-height" and live:
-        res = _table_height_live(body, cfg, sup)
+        res = _table_height_live(body, cfg, request, sup)
     else:
         _require_simulated_rig(cfg, f"the {name} procedure")
         given = {k: v for k, v in (("length", body.length_m), ("distance", body.distance_m),
@@ -405,18 +418,22 @@ class _LiveExperiment:
         return self.final
 
 
-def _experiment_result(sup, experiment: str, start, timeout_s: float, parameter: str,
-                       stopped_ok: bool = False):
-    """Run a live experiment in the loop process to its end: its ``recording`` (also of a
-    stopped one with ``stopped_ok``), or the refused ``CalibrationResult`` of ``parameter``
-    saying why it did not finish (504 when the loop sends no end)."""
+def _experiment_result(request: Request, sup, experiment: str, start, timeout_s: float,
+                       parameter: str, stopped_ok: bool = False):
+    """Run a live experiment in the loop process to its end (``GET
+    /api/procedures/running`` follows it meanwhile): its ``recording`` (also of a stopped
+    one with ``stopped_ok``), or the refused ``CalibrationResult`` of ``parameter`` saying
+    why it did not finish (504 when the loop sends no end)."""
     from core.calib.result import CalibrationResult
 
     live = _LiveExperiment(sup, experiment, start)
+    request.app.state.live_procedure = live
     try:
         end = live.wait(timeout_s)
     except RuntimeError as err:
         raise HTTPException(504, detail=str(err)) from None
+    finally:
+        request.app.state.live_procedure = None
     usable = end.state == "done" or (stopped_ok and end.state == "stopped"
                                      and end.recording is not None)
     if not usable:
@@ -426,7 +443,7 @@ def _experiment_result(sup, experiment: str, start, timeout_s: float, parameter:
     return end.recording
 
 
-def _survey(sup, poses: list, parameter: str):
+def _survey(request: Request, sup, poses: list, parameter: str):
     """Visit ``poses`` with the robot and measure the still ball at each
     (``core.calib.pose_survey`` in the loop process): its ``SurveyResult``, or the refused
     ``CalibrationResult`` of ``parameter`` saying why."""
@@ -436,7 +453,7 @@ def _survey(sup, poses: list, parameter: str):
 
     settle_s, frames = 1.0, 15
     rec = _experiment_result(
-        sup, "pose_survey", StartPoseSurvey(run_id=next(_survey_ids), poses=poses,
+        request, sup, "pose_survey", StartPoseSurvey(run_id=next(_survey_ids), poses=poses,
                                             settle_s=settle_s, frames=frames),
         len(poses) * (POSE_TIMEOUT_S + settle_s + NO_BALL_S + 1.0) + 5.0, parameter)
     if isinstance(rec, CalibrationResult):
@@ -447,7 +464,7 @@ def _survey(sup, poses: list, parameter: str):
         return CalibrationResult(parameter, None, float("nan"), False, str(err))
 
 
-def _offset_live(body: ProcedureIn, sup):
+def _offset_live(body: ProcedureIn, request: Request, sup):
     """lens_offset_m from the still ball at ``ball_xyz_m`` measured at robot poses the loop
     visits."""
     from core.calib.paddle_offset import SURVEY_POSES_M, paddle_offset
@@ -456,7 +473,8 @@ def _offset_live(body: ProcedureIn, sup):
     if body.ball_xyz_m is None:
         raise HTTPException(422, detail="offset on this rig needs ball_xyz_m: where the still "
                                         "ball hangs (robot frame, m, surveyed)")
-    res = _survey(sup, [list(p) for p in (body.poses or SURVEY_POSES_M)], "lens_offset_m")
+    res = _survey(request, sup, [list(p) for p in (body.poses or SURVEY_POSES_M)],
+                  "lens_offset_m")
     if isinstance(res, CalibrationResult):
         return res
     try:
@@ -465,7 +483,7 @@ def _offset_live(body: ProcedureIn, sup):
         return CalibrationResult("lens_offset_m", None, float("nan"), False, str(err))
 
 
-def _optical_axis_live(body: ProcedureIn, cfg, sup):
+def _optical_axis_live(body: ProcedureIn, cfg, request: Request, sup):
     """optical_axis_px from the still ball seen before and after forward moves of the robot
     from several poses (pairs of ``poses``, default
     ``core.calib.optical_axis.FORWARD_MOVE_POSES_M``), measured by the loop's survey."""
@@ -476,7 +494,7 @@ def _optical_axis_live(body: ProcedureIn, cfg, sup):
     if len(poses) % 2 or len(poses) < 8:
         raise HTTPException(422, detail=f"optical-axis poses: pairs (before, after a forward "
                                         f"move), at least 4 of them; got {len(poses)} poses")
-    res = _survey(sup, poses, "optical_axis_px")
+    res = _survey(request, sup, poses, "optical_axis_px")
     if isinstance(res, CalibrationResult):
         return res
     cam, cal = cfg.camera, cfg.calibration
@@ -488,7 +506,7 @@ def _optical_axis_live(body: ProcedureIn, cfg, sup):
         return CalibrationResult("optical_axis_px", None, float("nan"), False, str(err))
 
 
-def _table_height_live(body: ProcedureIn, cfg, sup):
+def _table_height_live(body: ProcedureIn, cfg, request: Request, sup):
     """table_z_m from the bounces the loop saw while parked low for ``duration_s``
     (``core.calib.table_watch`` in the loop process; shots must come meanwhile)."""
     from core.calib.result import CalibrationError, CalibrationResult
@@ -498,8 +516,9 @@ def _table_height_live(body: ProcedureIn, cfg, sup):
 
     duration_s = body.duration_s if body.duration_s is not None else 60.0
     rec = _experiment_result(
-        sup, "table_watch", StartTableWatch(run_id=next(_survey_ids), duration_s=duration_s),
-        duration_s + 30.0, "table_z_m", stopped_ok=True)
+        request, sup, "table_watch",
+        StartTableWatch(run_id=next(_survey_ids), duration_s=duration_s), duration_s + 30.0,
+        "table_z_m", stopped_ok=True)
     if isinstance(rec, CalibrationResult):
         return rec
     try:
