@@ -88,3 +88,16 @@ def test_an_estop_or_a_stop_ends_it_and_the_robot_parks_where_configured(cfg):
 def test_a_malformed_watch_result_is_refused_naming_the_problem(bad, why):
     with pytest.raises(ValueError, match=why):
         tracks_from_result(bad)
+
+
+def test_a_camera_dropout_ends_it_saying_so_and_parks_where_configured(cfg):
+    rt = started_rig(cfg)
+    rt.handle(StartTableWatch(run_id=4, duration_s=30))
+    rt.advance(3.0)
+    rt.camera.inject_dropout(rt.clock.now(), rt.clock.now() + 5.0)
+    end = experiment_end(rt.advance(5.0))
+    assert end.state == "failed" and "camera dropout" in end.error
+    assert end.recording is None
+    assert np.allclose(rt.loop.controller.park, cfg.workspace.park_xyz_m)
+    assert any("table watch failed: camera dropout" in f for f in rt.status().faults)
+    rt.stop()
