@@ -467,8 +467,8 @@ async function runProcedure(name) {
   let finished = false;
   const follow = moves ? setInterval(async () => {  // the loop's survey or watch under way
     try {
-      const run = await api("GET", "/api/procedures/running", undefined, false);
-      if (!run.running || finished) return;  // (an answer after the procedure's own)
+      const run = (await api("GET", "/api/procedures", undefined, false)).running;
+      if (!run || finished) return;  // (an answer after the procedure's own)
       bar.value = run.progress;
       const what = run.experiment === "table_watch" ? "balls seen" : "poses measured";
       msg.textContent = `${name}: running… ${(100 * run.progress).toFixed(0)} % · ` +

@@ -2,7 +2,7 @@
 identification (``core.calib``, ``core.ident``) from the browser.
 
 * ``GET  /api/procedures``                the procedures, what each calibrates and what it
-  takes from a rig with real hardware (``on_any_rig``)
+  takes from a rig with real hardware (``on_any_rig``), the live one under way (``running``)
 * ``POST /api/procedures/{name}``          run one: ``live`` (the default on real hardware)
   on this rig's own data (the camera's newest image, captured board views, a pose survey,
   forward moves or a table watch of the robot in the loop process, the last
@@ -11,7 +11,6 @@ identification (``core.calib``, ``core.ident``) from the browser.
   simulator); ``save: true`` stores an accepted result as a new calibration version
   (applied to the loop first, like ``POST /api/calibration``); a refused result changes
   nothing and says why
-* ``GET  /api/procedures/running``         the live procedure under way: its progress
 * ``POST /api/procedures/stop``            end the running pose survey or table watch early
   (a stopped watch's tracks so far still give the table height; a survey needs every pose)
 * ``POST /api/identify``                   start the experiment: on the simulated rig in a
@@ -172,11 +171,18 @@ def _finite(o):
 
 
 @router.get("/api/procedures")
-def list_procedures(sup: SupervisorDep) -> dict:
+def list_procedures(request: Request, sup: SupervisorDep) -> dict:
     """The procedures; ``on_any_rig``: what each takes from a rig with real hardware (all
     of them, live); ``simulated_rig`` false: their rendered variants are refused here,
-    ``unavailable`` says why."""
+    ``unavailable`` says why; ``running``: the live procedure under way (its pose survey or
+    table watch in the loop process: ``experiment``, ``progress`` 0..1, ``samples`` poses
+    measured or balls seen), else None."""
     cfg = sup.config
+    live = getattr(request.app.state, "live_procedure", None)
+    running = None
+    if live is not None:
+        progress, samples = live.progress
+        running = {"experiment": live.experiment, "progress": progress, "samples": samples}
     try:
         _require_simulated_rig(cfg, "a procedure on rendered data (\"live\": false)")
         why = None
@@ -184,19 +190,7 @@ def list_procedures(sup: SupervisorDep) -> dict:
         why = err.detail
     return {"procedures": [{"name": k, "calibrates": v, "on_any_rig": ON_ANY_RIG.get(k)}
                            for k, v in PROCEDURES.items()],
-            "simulated_rig": cfg.simulated, "unavailable": why}
-
-
-@router.get("/api/procedures/running")
-def procedure_running(request: Request) -> dict:
-    """The live procedure under way (its pose survey or table watch in the loop process):
-    ``experiment``, ``progress`` 0..1 and ``samples`` (poses measured, balls seen)."""
-    live = getattr(request.app.state, "live_procedure", None)
-    if live is None:
-        return {"running": False}
-    progress, samples = live.progress
-    return {"running": True, "experiment": live.experiment, "progress": progress,
-            "samples": samples}
+            "simulated_rig": cfg.simulated, "unavailable": why, "running": running}
 
 
 @router.post("/api/procedures/stop", responses={
@@ -420,8 +414,8 @@ class _LiveExperiment:
 
 def _experiment_result(request: Request, sup, experiment: str, start, timeout_s: float,
                        parameter: str, stopped_ok: bool = False):
-    """Run a live experiment in the loop process to its end (``GET
-    /api/procedures/running`` follows it meanwhile): its ``recording`` (also of a stopped
+    """Run a live experiment in the loop process to its end (``GET /api/procedures``
+    shows it ``running`` meanwhile): its ``recording`` (also of a stopped
     one with ``stopped_ok``), or the refused ``CalibrationResult`` of ``parameter`` saying
     why it did not finish (504 when the loop sends no end)."""
     from core.calib.result import CalibrationResult

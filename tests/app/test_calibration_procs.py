@@ -940,15 +940,15 @@ def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp
             # on the runtime)
             wait_for(lambda: "StartTableWatch" in sup.handled, 30)
             sup.run_until(1.0 + 30.0)
-            run = c.get("/api/procedures/running").json()
-            assert run["running"] and run["experiment"] == "table_watch"
+            run = c.get("/api/procedures").json()["running"]
+            assert run["experiment"] == "table_watch"
             assert run["progress"] == pytest.approx(0.3, abs=0.02) and run["samples"] > 5
             sup.run_until(1.0 + 60.0)
             # the operator has seen enough: stopped, the minute's tracks give the table
             assert c.post("/api/procedures/stop", headers=H).json() == {"stopped": True}
             sup.run_until(1.0 + 60.0 + 0.5)
             req.join(60)
-            assert c.get("/api/procedures/running").json() == {"running": False}
+            assert c.get("/api/procedures").json()["running"] is None
             r = box["r"]
             assert r.status_code == 200, r.text
             out = r.json()
