@@ -20,8 +20,8 @@ never waits for the web side:
 
 Wire format loop -> supervisor: one JSON text per message,
 ``{"type": <kind>, "t_post": <time.monotonic() at post>, "data": <record>}`` with kind
-telemetry | hit | status | experiment (a live identification or pose survey: its progress and
-result) | reply | channel | fault.
+telemetry | hit | status | experiment (a live identification, pose survey or table watch: its
+progress and result) | reply | channel | fault.
 """
 
 from __future__ import annotations

@@ -134,6 +134,11 @@ class ControlLoop:
     def mode(self) -> Mode:
         return self._mode
 
+    @property
+    def next_mode(self) -> Mode:
+        """The mode of the next step: a queued switch, else the current mode."""
+        return self._pending_mode if self._pending_mode is not None else self._mode
+
     def set_mode(self, mode: Mode) -> None:
         """Queue a mode switch; it takes effect at the start of the next step."""
         self._pending_mode = Mode(mode)

@@ -173,8 +173,8 @@ class RigRuntime:
         self.shutdown_requested = False
         self.hit_events: list[HitEvent] = []
         self.sent_hits: list = []
-        # a running live experiment: core.ident.live.LiveIdentification or
-        # core.calib.pose_survey.LivePoseSurvey (one at a time, instead of the loop's step)
+        # a running live experiment (core.live_experiment: the identification, the pose
+        # survey, the table watch; one at a time)
         self._exp = None
         self._exp_run_id = 0
         self._exp_reported_s = -math.inf
@@ -436,6 +436,9 @@ class RigRuntime:
         from core.calib.table_watch import LiveTableWatch
 
         self._may_start_experiment("table watch")
+        if self._state is None:
+            raise ValueError("table watch: no robot position feedback yet (is the robot on "
+                             "the bus?)")
         exp = LiveTableWatch(self.cfg.workspace, cmd.duration_s, self.loop.track_log,
                              self.clock.now())
         self._start_experiment(exp, cmd.run_id)
@@ -448,7 +451,7 @@ class RigRuntime:
         for sec in ("camera", "can", "robot", "sim", "workspace"):
             if getattr(new, sec) != getattr(cur, sec):
                 raise ValueError(f"config.{sec} changes need a restart of the loop process")
-        mode = self.loop.mode
+        mode = self.loop.next_mode  # a switch queued meanwhile (an experiment's idle) too
         # build first: a failure leaves the old one
         loop = ControlLoop(new, mode=mode, path_samples=self._path_samples,
                            bounce_learning=self.loop.bounce_learning,

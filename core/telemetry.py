@@ -183,12 +183,13 @@ class StartTableWatch(_Rec):
 
     cmd: Literal["start_table_watch"] = "start_table_watch"
     run_id: int = Field(ge=0)
-    duration_s: float = Field(default=60.0, ge=5, le=1800)
+    duration_s: float = Field(default=60.0, ge=5, le=600)
 
 
 class StopExperiment(_Rec):
-    """End the running experiment early (an identification's recording so far is its
-    result; a pose survey stops without one)."""
+    """End the running experiment early: an identification's recording so far and a table
+    watch's tracks so far are its result; a pose survey's poses so far are reported, but
+    the procedures need every pose."""
 
     cmd: Literal["stop_experiment"] = "stop_experiment"
 

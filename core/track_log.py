@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-MAX_BALLS = 200
+MAX_BALLS = 400  # a 10-minute table watch at a shot every 1.5 s
 MAX_POINTS = 250  # 5 s at 50 Hz
 
 

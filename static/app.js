@@ -237,8 +237,10 @@ async function initModes() {
       // Calibration card's button, with its duration and axes
       b.title = "runs the white-noise identification (Calibration card: duration, axes)";
       b.onclick = () => {
-        if ($("identify").disabled) flash("identification: one is running already");
-        else runIdentification();
+        if ($("identify").disabled) { flash("identification: one is running already"); return; }
+        flash("identification: starting; its progress and results are in the Calibration card",
+          false);
+        runIdentification();
       };
       box.appendChild(b);
       continue;

@@ -72,8 +72,8 @@ PROCEDURES = {
     "delay": "predictor.camera_robot_delay_s from the last identification (run it first)",
 }
 
-#: what the procedures that run on any rig take from it (the others render the simulator's
-#: data, so on real hardware only the command line with captured data calibrates them)
+#: what each procedure takes from a rig with real hardware when it runs live there (its
+#: rendered variant would calibrate the simulator: refused there)
 ON_ANY_RIG = {
     "image-distance": "the camera's newest image with a bar of known length (length_m) "
                       "square to the camera at a known distance (distance_m) in view",
@@ -126,7 +126,7 @@ class ProcedureIn(BaseModel):
     ball_xyz_m: Xyz | None = None
     poses: Annotated[list[Xyz], Field(min_length=3, max_length=20)] | None = None
     # table-height: how long the robot parks low and watches the bounces (s)
-    duration_s: Annotated[float, Field(ge=5, le=1800)] | None = None
+    duration_s: Annotated[float, Field(ge=5, le=600)] | None = None
     live: bool | None = None
 
 
@@ -195,11 +195,15 @@ def list_procedures(request: Request, sup: SupervisorDep) -> dict:
 
 @router.post("/api/procedures/stop", responses={
     **AUTH_RESPONSES, 409: {"description": "nothing is running"}})
-def stop_procedure(sup: SupervisorDep, _op: Operator) -> dict:
+def stop_procedure(request: Request, sup: SupervisorDep, _op: Operator) -> dict:
     """End the running pose survey (offset, optical axis) or table watch (table height)
-    now; the procedure's request then answers (registered before ``/{name}``)."""
+    now; the procedure's request then answers (registered before ``/{name}``). An
+    identification is not a procedure: ``POST /api/identify/stop`` ends it."""
     from core.telemetry import StopExperiment
 
+    if getattr(request.app.state, "live_procedure", None) is None:
+        raise HTTPException(409, detail="no procedure is running (an identification is "
+                                        "stopped with POST /api/identify/stop)")
     loop_call(sup.command, StopExperiment())
     return {"stopped": True}
 
@@ -221,6 +225,11 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     if body.ball is not None:
         return _colour_from_clicks(body, store, sup)
     live = body.live if body.live is not None else not cfg.simulated
+    live_only = [k for k in ("ball_xyz_m", "poses", "duration_s")
+                 if getattr(body, k) is not None]
+    if live_only and not live:
+        raise HTTPException(422, detail=f"{', '.join(live_only)} go(es) with the live "
+                                        f"procedure only; the rendered one takes none")
     stray = [k for k, procs in BODY_FIELDS.items()
              if getattr(body, k) not in (None, False) and name not in procs]
     if stray:
@@ -366,8 +375,8 @@ _survey_ids = itertools.count(1)
 
 
 class _LiveExperiment:
-    """A live experiment in the loop process (an identification, a pose survey), seen from
-    here: started with ``start`` (its ``run_id`` names it), followed through its
+    """A live experiment in the loop process (an identification, a pose survey, a table
+    watch), seen from here: started with ``start`` (its ``run_id`` names it), followed through its
     ``ExperimentRecord``s (``progress``), and waited for to its end."""
 
     def __init__(self, sup, experiment: str, start) -> None:
@@ -433,7 +442,7 @@ def _experiment_result(request: Request, sup, experiment: str, start, timeout_s:
     if not usable:
         return CalibrationResult(parameter, None, float("nan"), False,
                                  f"{experiment.replace('_', ' ')} {end.state}: "
-                                 f"{end.error or 'stopped'}")
+                                 f"{end.error or 'by the operator'}")
     return end.recording
 
 
@@ -481,13 +490,21 @@ def _optical_axis_live(body: ProcedureIn, cfg, request: Request, sup):
     """optical_axis_px from the still ball seen before and after forward moves of the robot
     from several poses (pairs of ``poses``, default
     ``core.calib.optical_axis.FORWARD_MOVE_POSES_M``), measured by the loop's survey."""
-    from core.calib.optical_axis import FORWARD_MOVE_POSES_M, optical_axis_from_forward_moves
+    from core.calib.optical_axis import (
+        FORWARD_MOVE_POSES_M,
+        check_forward_moves,
+        optical_axis_from_forward_moves,
+    )
     from core.calib.result import CalibrationError, CalibrationResult
 
     poses = [list(p) for p in (body.poses or FORWARD_MOVE_POSES_M)]
     if len(poses) % 2 or len(poses) < 8:
         raise HTTPException(422, detail=f"optical-axis poses: pairs (before, after a forward "
                                         f"move), at least 4 of them; got {len(poses)} poses")
+    try:  # before the robot moves
+        check_forward_moves(np.array(poses))
+    except CalibrationError as err:
+        raise HTTPException(422, detail=f"optical-axis poses: {err}") from None
     res = _survey(request, sup, poses, "optical_axis_px")
     if isinstance(res, CalibrationResult):
         return res

@@ -1,4 +1,6 @@
-"""GET/PUT /api/mode: idle, tracking, prediction (kalman | poly | ekf), identification."""
+"""GET/PUT /api/mode: idle, tracking, prediction (kalman | poly | ekf); GET also reads
+identification while a live identification runs (it is started by POST /api/identify: a PUT
+of it is refused)."""
 
 from __future__ import annotations
 

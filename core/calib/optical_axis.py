@@ -149,6 +149,25 @@ MIN_FORWARD_M = 0.05
 MAX_SIDEWAYS_M = 0.01
 
 
+def check_forward_moves(robot_xyz: np.ndarray) -> np.ndarray:
+    """The moves (after - before) of pairs of poses (2N, 3), each at least ``MIN_FORWARD_M``
+    forward (+Y) and at most ``MAX_SIDEWAYS_M`` sideways; CalibrationError naming the pair
+    otherwise (for the poses asked before the robot moves, and for its reports after)."""
+    r = np.asarray(robot_xyz, dtype=np.float64)
+    if r.ndim != 2 or r.shape[1] != 3 or len(r) % 2 or not np.isfinite(r).all():
+        raise CalibrationError(f"the forward moves need pairs of finite poses (before, "
+                               f"after); got {r.shape}")
+    moves = r[1::2] - r[0::2]
+    for k, (dx, dy, dz) in enumerate(moves):
+        if dy < MIN_FORWARD_M:
+            raise CalibrationError(f"pair {k}: the robot moved {dy:.3f} m forward (at least "
+                                   f"{MIN_FORWARD_M} m makes a forward move)")
+        if math.hypot(dx, dz) > MAX_SIDEWAYS_M:
+            raise CalibrationError(f"pair {k}: the robot moved {math.hypot(dx, dz):.3f} m "
+                                   f"sideways as well (at most {MAX_SIDEWAYS_M} m)")
+    return moves
+
+
 def optical_axis_from_forward_moves(robot_xyz: np.ndarray, ball_px: np.ndarray,
                                     ball_depth_m: np.ndarray, width: int, height: int,
                                     image_distance_px: float, kappa: float
@@ -176,14 +195,7 @@ def optical_axis_from_forward_moves(robot_xyz: np.ndarray, ball_px: np.ndarray,
         raise CalibrationError("a pose's robot position, ball pixel or depth is not finite "
                                "(or the depth not positive)")
     before, after = px[0::2], px[1::2].copy()
-    moves = r[1::2] - r[0::2]
-    for k, (dx, dy, dz) in enumerate(moves):
-        if dy < MIN_FORWARD_M:
-            raise CalibrationError(f"pair {k}: the robot moved {dy:.3f} m forward (at least "
-                                   f"{MIN_FORWARD_M} m makes a forward move)")
-        if math.hypot(dx, dz) > MAX_SIDEWAYS_M:
-            raise CalibrationError(f"pair {k}: the robot moved {math.hypot(dx, dz):.3f} m "
-                                   f"sideways as well (at most {MAX_SIDEWAYS_M} m)")
+    moves = check_forward_moves(r)
     lam = float(image_distance_px)
     after[:, 0] += lam * moves[:, 0] / depth[1::2]
     after[:, 1] -= lam * moves[:, 2] / depth[1::2]

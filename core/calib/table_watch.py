@@ -14,8 +14,10 @@ is the configured one again and the result is the tracks logged since the watch 
 
     {"watch_xyz_m": [x, y, z], "duration_s": T, "tracks": [{"ball", "t_s", "xyz_robot"}]}
 
-for ``core.calib.table_height.table_height``. The runtime ends it on an e-stop or a camera
-dropout, as the other live experiments (``core.ident.live``, ``core.calib.pose_survey``).
+for ``core.calib.table_height.table_height`` (a stopped watch's result is its tracks so far).
+The runtime ends it on an e-stop, a camera dropout or lost robot feedback, as the other
+live experiments (``core.ident.live``, ``core.calib.pose_survey``), and refuses to start it
+without robot feedback (the tracks need the lens position).
 """
 
 from __future__ import annotations

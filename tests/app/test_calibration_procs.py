@@ -929,8 +929,7 @@ def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp
             r = c.post("/api/procedures/offset", json={"duration_s": 60}, headers=H)
             assert r.status_code == 422 and "duration_s" in r.json()["detail"]
             r = c.post("/api/procedures/stop", headers=H)
-            assert r.status_code == 409 and "no identification, pose survey or table watch" \
-                in r.json()["detail"]
+            assert r.status_code == 409 and "no procedure is running" in r.json()["detail"]
             box = {}
             req = threading.Thread(target=lambda: box.update(r=c.post(
                 "/api/procedures/table-height", headers=H,
@@ -959,3 +958,27 @@ def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp
             assert store.active().table_z_m == pytest.approx(out["value"])
     finally:
         sup.runtime.stop()
+
+
+def test_live_procedure_fields_are_checked_before_the_robot_moves(client):
+    """Pairs of optical-axis poses that are no forward moves are refused before the survey
+    (which would move the robot for minutes first); the live-only fields are refused with
+    the rendered variant instead of ignored."""
+    bad = [[x, 0.0, 0.2] for x in (-0.1, -0.1, 0.1, 0.1, 0.0, 0.0, 0.05, 0.05)]
+    r = client.post("/api/procedures/optical-axis", json={"live": True, "poses": bad},
+                    headers=H)
+    assert r.status_code == 422 and "pair 0: the robot moved 0.000 m forward" in \
+        r.json()["detail"]
+    sideways = [[x, y, 0.2] for x in (-0.1, 0.1, 0.0, 0.05) for y in (0.0, 0.2)]
+    sideways[1][0] += 0.05
+    r = client.post("/api/procedures/optical-axis", json={"live": True, "poses": sideways},
+                    headers=H)
+    assert r.status_code == 422 and "pair 0" in r.json()["detail"] and "sideways" in \
+        r.json()["detail"]
+    for name, extra in (("table-height", {"duration_s": 30}),
+                        ("optical-axis", {"poses": sideways}),
+                        ("offset", {"ball_xyz_m": [0.0, 1.0, 0.3]})):
+        r = client.post(f"/api/procedures/{name}", json={"live": False, **extra}, headers=H)
+        assert r.status_code == 422 and "live procedure only" in r.json()["detail"], name
+    r = client.post("/api/procedures/stop", headers=H)
+    assert r.status_code == 409 and "POST /api/identify/stop" in r.json()["detail"]

@@ -101,3 +101,26 @@ def test_a_camera_dropout_ends_it_saying_so_and_parks_where_configured(cfg):
     assert np.allclose(rt.loop.controller.park, cfg.workspace.park_xyz_m)
     assert any("table watch failed: camera dropout" in f for f in rt.status().faults)
     rt.stop()
+
+
+def test_it_needs_robot_feedback_and_a_config_applied_with_it_keeps_it_watching(cfg):
+    from core.runtime import RigRuntime
+
+    rt = RigRuntime(cfg, realtime=False, seed=1)
+    rt.start()  # no robot report yet
+    with pytest.raises(ValueError, match="no robot position feedback yet"):
+        rt.handle(StartTableWatch(run_id=1, duration_s=30))
+    rt.advance(1.0)
+    rt.handle(SetMode(mode=Mode.EKF))
+    rt.advance(2.0)
+    # the watch and a config apply between the same two frames: the watch's idle (queued)
+    # must not be lost to the rebuilt loop
+    rt.handle(StartTableWatch(run_id=2, duration_s=30))
+    rt.handle(ApplyConfig(config=rt.cfg.model_dump()))
+    recs = rt.advance(6.0)
+    assert rt.loop.mode == Mode.IDLE
+    low = watch_pose(cfg.workspace)
+    late = [r.robot_xyz for r in recs if isinstance(r, Telemetry) and r.robot_xyz
+            and r.t_s > 4.0]
+    assert np.abs(np.array(late) - low).max() < 0.01
+    rt.stop()
