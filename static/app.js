@@ -429,6 +429,37 @@ async function initWizard() {
     : "live on this rig, in real time: hang a ball still about 1 m in front of the camera " +
       "first; the robot moves by centimetres around where it stands for the whole duration";
   $("ident-live-hint").classList.toggle("hidden", Boolean(list.simulated_rig));
+  if (list.running) followRunningProcedure(list.running);  // started before this page
+}
+
+function showRunning(run, name) {
+  // one look at the live procedure under way (GET /api/procedures' running)
+  $("progress").value = run.progress;
+  const what = run.experiment === "table_watch" ? "balls seen" : "poses measured";
+  $("calib-msg").textContent = `${name}: running… ${(100 * run.progress).toFixed(0)} % · ` +
+    `${run.samples} ${what}`;
+}
+
+async function followRunningProcedure(run) {
+  // a survey or table watch that started before this page loaded: its progress and the
+  // stop button until it ends (its answer goes to the page that asked; a stored result
+  // shows in the versions list)
+  const name = run.experiment.replace("_", " ");
+  const bar = $("progress");
+  bar.classList.remove("hidden");
+  $("calib-stop").classList.remove("hidden");
+  for (const b of $("wizard").querySelectorAll("button")) b.disabled = true;
+  while (run) {
+    showRunning(run, name);
+    await new Promise((r) => setTimeout(r, 1000));
+    try { run = (await api("GET", "/api/procedures", undefined, false)).running; }
+    catch (e) { run = null; }
+  }
+  for (const b of $("wizard").querySelectorAll("button")) b.disabled = !b.dataset.usable;
+  $("calib-stop").classList.add("hidden");
+  bar.classList.add("hidden");
+  $("calib-msg").textContent = `${name}: ended (a stored result is in the versions list)`;
+  refreshCalibration();
 }
 
 function showCalibResult(name, r) {
@@ -470,11 +501,7 @@ async function runProcedure(name) {
   const follow = moves ? setInterval(async () => {  // the loop's survey or watch under way
     try {
       const run = (await api("GET", "/api/procedures", undefined, false)).running;
-      if (!run || finished) return;  // (an answer after the procedure's own)
-      bar.value = run.progress;
-      const what = run.experiment === "table_watch" ? "balls seen" : "poses measured";
-      msg.textContent = `${name}: running… ${(100 * run.progress).toFixed(0)} % · ` +
-        `${run.samples} ${what}`;
+      if (run && !finished) showRunning(run, name);  // (not an answer after the procedure's)
     } catch (e) { /* the procedure's own answer says what went wrong */ }
   }, 1000) : null;
   try {

@@ -126,3 +126,29 @@ def test_image_distance_takes_the_bar_from_the_page_and_the_rest_stays_off(appli
     # the stop button was shown while the robot watched, and is gone after
     assert page.evaluate("window.stopShown") and page.is_hidden("#calib-stop")
     assert page.js_errors == []
+
+
+def test_a_survey_or_watch_under_way_is_followed_after_a_reload(appliance, page):
+    """The page that asked has gone (a reload, another tab): a new page shows the live
+    procedure's progress and the stop button until it ends, then gives the wizard back.
+    (The loop is the test double here: the app's running procedure is set by hand.)"""
+    from types import SimpleNamespace
+
+    served, _ = appliance
+    state = served.app.state
+    state.live_procedure = SimpleNamespace(experiment="table_watch", progress=(0.4, 3))
+    try:
+        page.reload()
+        page.wait_for_function(
+            "document.getElementById('calib-msg').textContent.includes('40 % · 3 balls seen')",
+            timeout=20000)
+        assert page.is_visible("#calib-stop")
+        assert page.is_disabled("#wizard button[data-proc='table-height']")
+    finally:
+        state.live_procedure = None
+    page.wait_for_function(
+        "document.getElementById('calib-msg').textContent.includes('table watch: ended')",
+        timeout=20000)
+    assert page.is_hidden("#calib-stop")
+    assert not page.is_disabled("#wizard button[data-proc='table-height']")
+    assert page.js_errors == []
