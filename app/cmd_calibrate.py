@@ -248,13 +248,10 @@ def check_real_inputs(cfg, args: argparse.Namespace) -> None:
 
 def run_procedure(cfg, args: argparse.Namespace):
     """Run one procedure; a CalibrationError becomes a refused result with the reason."""
-    from core.calib.result import CalibrationError, CalibrationResult
+    from core.calib.result import refuse_on_error
 
     check_real_inputs(cfg, args)
-    try:
-        return RUNNERS[args.procedure](cfg, args)
-    except CalibrationError as err:
-        return CalibrationResult(args.procedure, None, float("nan"), False, str(err))
+    return refuse_on_error(args.procedure, lambda: RUNNERS[args.procedure](cfg, args))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -292,18 +292,16 @@ def _newest_frame(sup, what: str) -> np.ndarray:
 def _image_distance_live(body: ProcedureIn, cfg, sup):
     """image_distance_px from the bar in the camera's newest image (any rig)."""
     from core.calib.image_distance import image_distance_from_image
-    from core.calib.result import CalibrationError, CalibrationResult
+    from core.calib.result import refuse_on_error
 
     if body.length_m is None or body.distance_m is None:
         raise HTTPException(422, detail="image-distance on the camera's image needs the bar's "
                                         "length_m and its distance_m from the lens")
     img = _newest_frame(sup, "the image distance")
     cal = cfg.calibration
-    try:
-        return image_distance_from_image(img, body.length_m, body.distance_m, kappa=cal.kappa,
-                                         lambda_guess_px=cal.image_distance_px)
-    except CalibrationError as err:
-        return CalibrationResult("image_distance_px", None, float("nan"), False, str(err))
+    return refuse_on_error("image_distance_px", lambda: image_distance_from_image(
+        img, body.length_m, body.distance_m, kappa=cal.kappa,
+        lambda_guess_px=cal.image_distance_px))
 
 
 def _board_views(request: Request) -> list:
@@ -353,7 +351,7 @@ def clear_board_views(request: Request, _op: Operator) -> dict:
 def _distortion_live(body: ProcedureIn, cfg, request: Request):
     """kappa from the checkerboard views captured from the camera (any rig)."""
     from core.calib.distortion import distortion_from_images
-    from core.calib.result import CalibrationError, CalibrationResult
+    from core.calib.result import refuse_on_error
 
     if body.pattern is None or body.square_m is None:
         raise HTTPException(422, detail="distortion on the camera's views needs the board's "
@@ -364,11 +362,9 @@ def _distortion_live(body: ProcedureIn, cfg, request: Request):
                                         "captured: capture at least 3 (POST "
                                         "/api/procedures/distortion/views), the board in "
                                         "different places and tilts")
-    try:
-        return distortion_from_images(imgs, _pattern_of(body.pattern), body.square_m,
-                                      cfg.calibration.image_distance_px)
-    except CalibrationError as err:
-        return CalibrationResult("kappa", None, float("nan"), False, str(err))
+    pattern = _pattern_of(body.pattern)
+    return refuse_on_error("kappa", lambda: distortion_from_images(
+        imgs, pattern, body.square_m, cfg.calibration.image_distance_px))
 
 
 _survey_ids = itertools.count(1)
@@ -427,7 +423,7 @@ def _experiment_result(request: Request, sup, experiment: str, start, timeout_s:
     shows it ``running`` meanwhile): its ``recording`` (also of a stopped
     one with ``stopped_ok``), or the refused ``CalibrationResult`` of ``parameter`` saying
     why it did not finish (504 when the loop sends no end)."""
-    from core.calib.result import CalibrationResult
+    from core.calib.result import refused
 
     live = _LiveExperiment(sup, experiment, start)
     request.app.state.live_procedure = live
@@ -440,9 +436,8 @@ def _experiment_result(request: Request, sup, experiment: str, start, timeout_s:
     usable = end.state == "done" or (stopped_ok and end.state == "stopped"
                                      and end.recording is not None)
     if not usable:
-        return CalibrationResult(parameter, None, float("nan"), False,
-                                 f"{experiment.replace('_', ' ')} {end.state}: "
-                                 f"{end.error or 'by the operator'}")
+        return refused(parameter, f"{experiment.replace('_', ' ')} {end.state}: "
+                                  f"{end.error or 'by the operator'}")
     return end.recording
 
 
@@ -451,7 +446,7 @@ def _survey(request: Request, sup, poses: list, parameter: str):
     (``core.calib.pose_survey`` in the loop process): its ``SurveyResult``, or the refused
     ``CalibrationResult`` of ``parameter`` saying why."""
     from core.calib.pose_survey import NO_BALL_S, POSE_TIMEOUT_S, SurveyResult
-    from core.calib.result import CalibrationResult
+    from core.calib.result import CalibrationResult, refused
     from core.telemetry import StartPoseSurvey
 
     settle_s, frames = 1.0, 15
@@ -464,14 +459,14 @@ def _survey(request: Request, sup, poses: list, parameter: str):
     try:
         return SurveyResult.from_dict(rec)
     except ValueError as err:
-        return CalibrationResult(parameter, None, float("nan"), False, str(err))
+        return refused(parameter, str(err))
 
 
 def _offset_live(body: ProcedureIn, request: Request, sup):
     """lens_offset_m from the still ball at ``ball_xyz_m`` measured at robot poses the loop
     visits."""
     from core.calib.paddle_offset import SURVEY_POSES_M, paddle_offset
-    from core.calib.result import CalibrationError, CalibrationResult
+    from core.calib.result import CalibrationResult, refuse_on_error
 
     if body.ball_xyz_m is None:
         raise HTTPException(422, detail="offset on this rig needs ball_xyz_m: where the still "
@@ -480,10 +475,8 @@ def _offset_live(body: ProcedureIn, request: Request, sup):
                   "lens_offset_m")
     if isinstance(res, CalibrationResult):
         return res
-    try:
-        return paddle_offset(body.ball_xyz_m, res.robot(), res.measured())
-    except CalibrationError as err:
-        return CalibrationResult("lens_offset_m", None, float("nan"), False, str(err))
+    return refuse_on_error("lens_offset_m", lambda: paddle_offset(
+        body.ball_xyz_m, res.robot(), res.measured()))
 
 
 def _optical_axis_live(body: ProcedureIn, cfg, request: Request, sup):
@@ -495,7 +488,7 @@ def _optical_axis_live(body: ProcedureIn, cfg, request: Request, sup):
         check_forward_moves,
         optical_axis_from_forward_moves,
     )
-    from core.calib.result import CalibrationError, CalibrationResult
+    from core.calib.result import CalibrationError, CalibrationResult, refuse_on_error
 
     poses = [list(p) for p in (body.poses or FORWARD_MOVE_POSES_M)]
     if len(poses) % 2 or len(poses) < 8:
@@ -509,18 +502,15 @@ def _optical_axis_live(body: ProcedureIn, cfg, request: Request, sup):
     if isinstance(res, CalibrationResult):
         return res
     cam, cal = cfg.camera, cfg.calibration
-    try:
-        return optical_axis_from_forward_moves(
-            res.robot(), np.array([p.measured_px for p in res.poses]), res.measured()[:, 1],
-            cam.width_px, cam.height_px, cal.image_distance_px, cal.kappa)
-    except CalibrationError as err:
-        return CalibrationResult("optical_axis_px", None, float("nan"), False, str(err))
+    return refuse_on_error("optical_axis_px", lambda: optical_axis_from_forward_moves(
+        res.robot(), np.array([p.measured_px for p in res.poses]), res.measured()[:, 1],
+        cam.width_px, cam.height_px, cal.image_distance_px, cal.kappa))
 
 
 def _table_height_live(body: ProcedureIn, cfg, request: Request, sup):
     """table_z_m from the bounces the loop saw while parked low for ``duration_s``
     (``core.calib.table_watch`` in the loop process; shots must come meanwhile)."""
-    from core.calib.result import CalibrationError, CalibrationResult
+    from core.calib.result import CalibrationError, CalibrationResult, refused
     from core.calib.table_height import table_height
     from core.calib.table_watch import tracks_from_result
     from core.telemetry import StartTableWatch
@@ -536,10 +526,9 @@ def _table_height_live(body: ProcedureIn, cfg, request: Request, sup):
         tracks = tracks_from_result(rec)
         res = table_height(tracks, cfg.ball.radius_m)
     except CalibrationError as err:
-        return CalibrationResult("table_z_m", None, float("nan"), False,
-                                 f"{err}: serve balls during the watch, or watch longer")
+        return refused("table_z_m", f"{err}: serve balls during the watch, or watch longer")
     except ValueError as err:
-        return CalibrationResult("table_z_m", None, float("nan"), False, str(err))
+        return refused("table_z_m", str(err))
     res.details["n_tracks"] = len(tracks)
     return res
 
@@ -550,15 +539,14 @@ def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
     version N names it (``colour_table``); the loop takes it first (a table it cannot load
     is refused and nothing is stored)."""
     from core.calib.colour import pixels_at, train_colour
-    from core.calib.result import CalibrationError, CalibrationResult
+    from core.calib.result import CalibrationError, refused
 
     img = _newest_frame(sup, "the colour table")
     try:
         res, lut = train_colour(pixels_at(img, np.array(body.ball)),
                                 pixels_at(img, np.array(body.background)))
     except CalibrationError as err:
-        res, lut = CalibrationResult("colour_classifier", None, float("nan"), False,
-                                     str(err)), None
+        res, lut = refused("colour_classifier", str(err)), None
     out = _finite(res.as_dict())
     out["saved_version"] = None
     if body.save and lut is not None:
@@ -601,12 +589,12 @@ def _require_simulated_rig(cfg, what: str,
 
 def _delay_from_last_identification(request: Request):
     from core.calib.delay import delay_from_identification
-    from core.calib.result import CalibrationResult
+    from core.calib.result import refused
 
     job = _job(request)
     if job is None or job.report is None:
-        return CalibrationResult("camera_robot_delay_s", None, float("nan"), False,
-                                 "no identification report yet: run the identification first")
+        return refused("camera_robot_delay_s",
+                       "no identification report yet: run the identification first")
     axes = list(job.report["axes"].values())
     cam = float(np.mean([a["camera_path_delay_s"] for a in axes]))
     rob = float(np.mean([a["H_robot"]["delay_s"] for a in axes]))

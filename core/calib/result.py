@@ -79,9 +79,14 @@ def judge(parameter: str, value: Any, quality: float, *, quality_unit: str,
                              details)
 
 
+def refused(parameter: str, why: str) -> CalibrationResult:
+    """A refused result of ``parameter`` without a value, saying ``why``."""
+    return CalibrationResult(parameter, None, float("nan"), False, why)
+
+
 def refuse_on_error(parameter: str, fn: Callable[[], CalibrationResult]) -> CalibrationResult:
     """Run a procedure; a ``CalibrationError`` becomes a refused result with its message."""
     try:
         return fn()
     except CalibrationError as err:
-        return CalibrationResult(parameter, None, float("nan"), False, str(err))
+        return refused(parameter, str(err))
