@@ -457,8 +457,9 @@ class RigRuntime:
                            bounce_learning=self.loop.bounce_learning,
                            track_log=self.loop.track_log)
         loop.history = self.loop.history
-        if self._exp is not None and self._exp.uses_loop:
-            loop.controller.set_park(self._exp.watch_xyz)  # a table watch goes on watching
+        # the park pose as it is now (a table watch's, else the configured one: the
+        # workspace cannot change here)
+        loop.controller.set_park(self.loop.controller.park)
         self.cfg = new
         self.loop = loop
 
@@ -726,10 +727,7 @@ class RigRuntime:
         Telemetry per frame (the ball it measures, the robot), its progress about once a
         status period and its end (with its result) once."""
         exp = self._exp
-        if exp.running and self._camera_state not in ("ok", "unknown"):
-            exp.fail(f"camera {self._camera_state}: the {exp.label} needs every image")
-        elif exp.running and not fresh:
-            exp.fail("robot position feedback lost")
+        self._experiment_health(exp, fresh)
         n_meas = exp.rig.measured
         due = exp.tick(now, frames, self._state)
         if not self._estopped:
@@ -769,14 +767,19 @@ class RigRuntime:
         when its time is up (the park pose the configured one again), its progress about
         once a status period."""
         exp = self._exp
-        if exp.running and self._camera_state not in ("ok", "unknown"):
-            exp.fail(f"camera {self._camera_state}: the {exp.label} needs the images")
-        elif exp.running and not fresh:
-            exp.fail("robot position feedback lost")
+        self._experiment_health(exp, fresh)
         exp.tick(now)
         if not exp.running:
             self.loop.controller.set_park(None)
         return self._experiment_report(now)
+
+    def _experiment_health(self, exp, fresh: bool) -> None:
+        """End a running experiment on a camera dropout or lost robot feedback (every one
+        needs the images and the robot's position)."""
+        if exp.running and self._camera_state not in ("ok", "unknown"):
+            exp.fail(f"camera {self._camera_state}: the {exp.label} needs every image")
+        elif exp.running and not fresh:
+            exp.fail("robot position feedback lost")
 
     def _experiment_report(self, now: float) -> list[BaseModel]:
         """The running experiment's end (with its result unless it failed) once, or its
