@@ -124,10 +124,7 @@ def test_identification_runs_in_the_background_and_serves_bode_data(client):
     assert r.status_code == 202
     assert client.post("/api/identify", json={"duration_s": 25}, headers=H).status_code in (
         409, 202)
-    end = time.monotonic() + 120
-    while client.get("/api/identify").json()["state"] == "running":
-        assert time.monotonic() < end
-        time.sleep(0.2)
+    _wait_identify_end(client, 120)
     st = client.get("/api/identify").json()
     assert st["state"] == "done", st
     assert "H_robot" in st["summary"]
@@ -158,13 +155,18 @@ def test_early_stop_with_too_little_data_fails_with_a_reason(client):
     assert client.post("/api/identify/stop", headers=H).status_code == 409
 
 
+def _wait_identify_end(client, timeout_s: float) -> None:
+    """Until the identification job is no longer running (AssertionError after
+    ``timeout_s``)."""
+    from app_helpers import wait_for
+
+    wait_for(lambda: client.get("/api/identify").json()["state"] != "running", timeout_s, 0.2)
+
+
 def _run_identification(client, **body):
     r = client.post("/api/identify", json={"duration_s": 25, "axes": "x", **body}, headers=H)
     assert r.status_code == 202
-    end = time.monotonic() + 120
-    while client.get("/api/identify").json()["state"] == "running":
-        assert time.monotonic() < end
-        time.sleep(0.2)
+    _wait_identify_end(client, 120)
     assert client.get("/api/identify").json()["state"] == "done"
 
 
@@ -781,10 +783,7 @@ def test_the_identification_runs_live_on_the_rigs_own_camera_and_robot(tmp_path)
             assert st["state"] == "running" and 0.2 < st["progress"] < 0.5
             assert sup.runtime.status().mode.value == "identification"
             sup.run_until(1.0 + 2.0 + 25.0 + 0.5)
-            deadline = time.monotonic() + 60
-            while c.get("/api/identify").json()["state"] == "running":
-                assert time.monotonic() < deadline
-                time.sleep(0.2)
+            _wait_identify_end(c, 60)
             st = c.get("/api/identify").json()
             assert st["state"] == "done", st
             rep = c.get("/api/identify/report").json()
