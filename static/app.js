@@ -5,7 +5,7 @@
 
 const $ = (id) => document.getElementById(id);
 const state = {
-  token: "", simulatedRig: true, ws: null, wsBackoff: 500, frames: [], status: null, mode: null,
+  token: "", simulatedRig: null, ws: null, wsBackoff: 500, frames: [], status: null, mode: null,
   hitHistory: [],          // [{hit: bool}], newest last
   traces: new Map(),       // trace_id -> [{t, x, z, ti}]
   errPoints: [],           // [{tti, err}]
@@ -238,9 +238,12 @@ async function initModes() {
       b.title = "runs the white-noise identification (Calibration card: duration, axes)";
       b.onclick = () => {
         if ($("identify").disabled) { flash("identification: one is running already"); return; }
-        flash("identification: starting; its progress and results are in the Calibration card",
-          false);
-        runIdentification();
+        startIdentification().then((started) => {
+          if (!started) { flash($("calib-msg").textContent); return; }
+          flash("identification: started; its progress and results are in the Calibration card",
+            false);
+          followIdentification();
+        });
       };
       box.appendChild(b);
       continue;
@@ -487,15 +490,34 @@ function showCalibResult(name, r) {
   el.append(head, body, why);
 }
 
+// on real hardware these move the robot (a survey, a table watch, the white-noise
+// identification): the operator says the workspace is clear first
+const ROBOT_MOVES = {
+  "offset": "visits a few poses around park",
+  "optical-axis": "moves forward from four poses around park",
+  "table-height": "parks low for the watch",
+  "identification": "moves with white noise about park",
+};
+
+function confirmRobotMoves(what) {
+  if (state.simulatedRig === true) return true;  // null: not known yet, so ask
+  return window.confirm(`${what}: the robot ${ROBOT_MOVES[what]}. ` +
+    "Is its workspace clear of people and things?");
+}
+
 async function runProcedure(name) {
   const bar = $("progress");
   const msg = $("calib-msg");
+  if (name in ROBOT_MOVES && !confirmRobotMoves(name)) {
+    msg.textContent = `${name}: not started (the workspace was not confirmed clear)`;
+    return;
+  }
   bar.removeAttribute("value");  // indeterminate while the procedure runs
   bar.classList.remove("hidden");
   msg.textContent = `${name}: running…`;
   for (const b of $("wizard").querySelectorAll("button")) b.disabled = true;
   // the robot moves for these on real hardware (a survey, a table watch): they can be ended
-  const moves = !state.simulatedRig && ["offset", "optical-axis", "table-height"].includes(name);
+  const moves = !state.simulatedRig && name in ROBOT_MOVES;
   $("calib-stop").classList.toggle("hidden", !moves);
   let finished = false;
   const follow = moves ? setInterval(async () => {  // the loop's survey or watch under way
@@ -590,12 +612,21 @@ async function trainColour() {
   refreshCalibration();
 }
 
-async function runIdentification() {
+async function startIdentification() {
+  // true once the server has started the run (on real hardware the operator confirms first)
   const msg = $("calib-msg");
+  if (!confirmRobotMoves("identification")) {
+    msg.textContent = "identification: not started (the workspace was not confirmed clear)";
+    return false;
+  }
   const body = { duration_s: Number($("ident-duration").value), axes: $("ident-axes").value };
   try { await api("POST", "/api/identify", body); }
-  catch (e) { msg.textContent = `identification: ${e.message}`; return; }
-  await followIdentification();
+  catch (e) { msg.textContent = `identification: ${e.message}`; return false; }
+  return true;
+}
+
+async function runIdentification() {
+  if (await startIdentification()) await followIdentification();
 }
 
 async function followIdentification() {

@@ -63,7 +63,16 @@ def test_identification_draws_the_bode_plots(appliance, page):
     page.fill("#ident-duration", "25")  # simulated seconds: 1250 samples at 50 Hz
     page.select_option("#ident-axes", "x")
     # the modes bar's identification starts the same run as the card's #identify (the loop
-    # refuses it as a mode switch)
+    # refuses it as a mode switch); on the simulated rig it asks no confirmation (known
+    # once the procedures are listed: before, the page would ask)
+    page.wait_for_selector('#wizard button[data-proc="image-distance"]', timeout=15000)
+    dialogs = []
+
+    def dismiss(dialog):
+        dialogs.append(dialog.message)
+        dialog.dismiss()
+
+    page.on("dialog", dismiss)  # the page is the module's: taken off again below
     page.click("#modes button[data-mode=identification]")
     try:
         page.wait_for_function(
@@ -72,6 +81,8 @@ def test_identification_draws_the_bode_plots(appliance, page):
         raise AssertionError(f"no Bode plot; page says {page.text_content('#calib-msg')!r}, "
                              f"API {api(served.url, '/api/identify')}") from err
     assert page.get_attribute("#bode", "data-drawn") == "x/H_robot"
+    page.remove_listener("dialog", dismiss)
+    assert dialogs == []
     bode = api(served.url, "/api/identify/bode/x/H_robot")
     drawable = sum(f > 0 and m is not None
                    for f, m in zip(bode["f_hz"], bode["magnitude_db"], strict=True))

@@ -99,7 +99,15 @@ def test_image_distance_takes_the_bar_from_the_page_and_the_rest_stays_off(appli
     page.wait_for_function(
         "document.getElementById('calib-msg').textContent.includes('not kept')", timeout=10000)
     assert page.text_content("#board-views") == "0"
-    # the offset sends where the still ball hangs (the test double refuses the survey)
+    # the offset sends where the still ball hangs (the test double refuses the survey),
+    # once the operator has confirmed the workspace clear: the robot moves for it
+    asked = []
+
+    def accept(dialog):
+        asked.append(dialog.message)
+        dialog.accept()
+
+    page.on("dialog", accept)  # the page is the module's: taken off again below
     page.fill("#offset-ball-y", "1.2")
     with page.expect_request(lambda r: r.url.endswith("/api/procedures/offset")) as req:
         page.click("#wizard button[data-proc='offset']")
@@ -125,7 +133,57 @@ def test_image_distance_takes_the_bar_from_the_page_and_the_rest_stays_off(appli
         timeout=15000)
     # the stop button was shown while the robot watched, and is gone after
     assert page.evaluate("window.stopShown") and page.is_hidden("#calib-stop")
+    page.remove_listener("dialog", accept)
+    assert [m.split(":")[0] for m in asked] == ["offset", "table-height"], asked
+    assert all("workspace clear" in m for m in asked), asked
     assert page.js_errors == []
+
+
+def test_nothing_that_moves_the_robot_starts_unless_the_workspace_is_confirmed_clear(
+        appliance, page):
+    """A survey, a table watch and the identification (both its buttons) ask first on real
+    hardware; answered no, no request goes out and the page says why."""
+    page.wait_for_selector("#wizard button[data-proc='optical-axis']:not([disabled])",
+                           timeout=20000)
+    asked, sent = [], []
+
+    def dismiss(dialog):
+        asked.append(dialog.message)
+        dialog.dismiss()
+
+    def post(request):
+        if request.method == "POST":
+            sent.append(request.url)
+
+    page.on("dialog", dismiss)
+    page.on("request", post)
+    try:
+        _say_no_to_each(page)
+    finally:
+        page.remove_listener("dialog", dismiss)
+        page.remove_listener("request", post)
+    assert [m.split(":")[0] for m in asked] == ["offset", "optical-axis", "table-height",
+                                               "identification", "identification"], asked
+    assert "moves with white noise" in asked[-1]
+    assert not [u for u in sent if "/api/procedures" in u or "/api/identify" in u], sent
+    assert page.is_hidden("#calib-stop") and page.is_hidden("#progress")
+    assert page.js_errors == []
+
+
+def _say_no_to_each(page):
+    for proc in ("offset", "optical-axis", "table-height"):
+        page.click(f"#wizard button[data-proc='{proc}']")
+        assert page.text_content("#calib-msg") == (
+            f"{proc}: not started (the workspace was not confirmed clear)")
+        assert not page.is_disabled(f"#wizard button[data-proc='{proc}']")
+    page.click("#identify")
+    page.wait_for_function("document.getElementById('calib-msg').textContent"
+                           ".startsWith('identification: not started')", timeout=5000)
+    page.click("#modes button[data-mode=identification]")
+    page.wait_for_function("document.getElementById('msg').textContent"
+                           ".startsWith('identification: not started')", timeout=5000)
+    assert page.is_visible("#msg")
+    page.wait_for_timeout(500)  # time for a request that should not go out
 
 
 def test_a_survey_or_watch_under_way_is_followed_after_a_reload(appliance, page):
