@@ -3,7 +3,8 @@ given files or, by default, on data the simulator renders for it, print the resu
 whether it was accepted (exit 0) or refused with the reason (exit 3). ``--save DIR`` stores
 an accepted result as a new calibration version (``app.calib_store``) under DIR.
 
-Procedures: image-distance, distortion, optical-axis, table-height, delay, colour, offset.
+Procedures: image-distance, distortion, optical-axis, table-height, delay, colour, offset,
+table-bounce.
 """
 
 from __future__ import annotations
@@ -16,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 PROCS = ("image-distance", "distortion", "optical-axis", "table-height", "delay", "colour",
-         "offset")
+         "offset", "table-bounce")
 #: CalibrationConfig fields a procedure's result may be saved into.
-STORABLE = {"image_distance_px", "kappa", "optical_axis_px", "lens_offset_m", "table_z_m"}
+STORABLE = {"image_distance_px", "kappa", "optical_axis_px", "lens_offset_m", "table_z_m",
+            "table_bounce"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ball", nargs="+", default=[], help="ball clicks col,row (colour)")
     p.add_argument("--background", nargs="+", default=[],
                    help="background clicks col,row (colour)")
+    p.add_argument("--shots", type=int, default=150,
+                   help="simulated launcher shots played in ekf mode (table-bounce)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", help="calibration data dir: store an accepted result")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -204,9 +208,24 @@ def _offset(cfg, a):
     return paddle_offset(ball, poses, np.array(meas))
 
 
+def _table_bounce(cfg, a):
+    """The simulated rig's session: ``--shots`` launcher shots played in ekf mode through
+    the full chain (``core.eval.play_session``), then the table from the EKF's rebounds."""
+    from core.calib.result import CalibrationError
+    from core.calib.table_bounce import table_bounce_from_rebounds
+    from core.eval import play_session
+    from core.predict.bounce_learning import table_priors
+    from core.sim.launcher import Launcher
+
+    if not 1 <= a.shots <= 5000:
+        raise CalibrationError(f"--shots must be 1..5000, got {a.shots}")
+    learning = play_session(cfg, Launcher(cfg, seed=a.seed).tracks(a.shots), a.seed)
+    return table_bounce_from_rebounds(learning.summary(), table_priors(cfg))
+
+
 RUNNERS = {"image-distance": _image_distance, "distortion": _distortion,
            "optical-axis": _optical_axis, "table-height": _table_height, "delay": _delay,
-           "colour": _colour, "offset": _offset}
+           "colour": _colour, "offset": _offset, "table-bounce": _table_bounce}
 
 
 def default_args(procedure: str, **overrides) -> argparse.Namespace:
@@ -223,7 +242,8 @@ def default_args(procedure: str, **overrides) -> argparse.Namespace:
 #: simulator's data, which would calibrate the simulator); None: no real-data path yet
 REAL_INPUTS = {"image-distance": ("image",), "distortion": ("images",),
                "optical-axis": ("before", "after"), "table-height": ("tracks",),
-               "delay": ("report",), "colour": ("image",), "offset": None}
+               "delay": ("report",), "colour": ("image",), "offset": None,
+               "table-bounce": None}
 
 
 def check_real_inputs(cfg, args: argparse.Namespace) -> None:
@@ -232,6 +252,11 @@ def check_real_inputs(cfg, args: argparse.Namespace) -> None:
     if cfg.simulated:
         return
     need = REAL_INPUTS[args.procedure]
+    if args.procedure == "table-bounce":
+        raise ValueError(
+            "table-bounce: on real hardware the serving appliance learns the table from the "
+            "balls it plays in ekf mode; store it from the page (POST "
+            "/api/procedures/table-bounce with save); here it would play simulated shots")
     if need is None:
         raise ValueError(
             f"{args.procedure}: works on the simulated rig only (it renders the ball and the "

@@ -47,6 +47,10 @@ class CalibrationIn(_Body):
     # the colour procedure's table (calibration.colour_table); left out = the active one's
     # (a calibration posted by hand keeps the venue's colour table), null = none
     colour_table: StrictStr | None = Field(None, max_length=1000)
+    # the table-bounce procedure's (restitution, friction) (calibration.table_bounce); left
+    # out = the active one's (a session's learning is not dropped by a hand-posted
+    # calibration), null = none (the EKF's literature priors)
+    table_bounce: tuple[StrictFloat, StrictFloat] | None = None
     note: StrictStr = Field("", max_length=200)
 
 

@@ -148,7 +148,10 @@ class CalibrationConfig(_Model):
     pixel (u_n, v_n) from the image centre (the seed's (19, 34) px on its camera).
     lens_offset_m: lens centre minus paddle centre, robot frame. table_z_m: table surface.
     colour_table: the colour procedure's table from clicks on the live image, which then
-    replaces ``vision.classifier_path`` (the lighting is the venue's).
+    replaces ``vision.classifier_path`` (the lighting is the venue's). table_bounce: the
+    table's (restitution, friction) as the EKF learned them from a session's rebounds (the
+    table-bounce procedure), which then replace ``predictor.ekf``'s literature priors
+    (``core.predict.bounce_learning.table_priors``); None = those priors.
     """
 
     version: Annotated[int, Field(ge=0)] = 0
@@ -162,6 +165,8 @@ class CalibrationConfig(_Model):
     # the colour table trained from the operator's clicks on this camera's image (.npz,
     # absolute or relative to vision.data_dir); None = vision.classifier_path
     colour_table: Annotated[str, Field(min_length=1, max_length=1000)] | None = None
+    table_bounce: tuple[Annotated[float, Field(gt=0, le=1)],
+                        Annotated[float, Field(ge=0, le=1)]] | None = None
 
     @property
     def seed_scale(self) -> float:

@@ -216,11 +216,11 @@ def run_track(cfg: RigConfig, track, mode: Mode, seed: int = 0,
     if cross is not None:
         res.t_cross_s, res.x_cross_m, res.z_cross_m = cross.t_s, cross.x_m, cross.z_m
     if mode is Mode.EKF:
-        from core.predict.bounce_learning import BounceLearning
+        from core.predict.bounce_learning import BounceLearning, table_priors
 
         if bounce_learning is None:
             bounce_learning = BounceLearning()
-        res.bounce_start = (*bounce_learning.estimate(cfg.predictor.ekf),
+        res.bounce_start = (*bounce_learning.estimate(table_priors(cfg)),
                             bounce_learning.n_rebounds)
     t0, c0 = time.perf_counter(), time.thread_time()
     rt = worker.runtime(world, mode, tseed, bounce_learning)
@@ -450,6 +450,22 @@ def _session(cfg: RigConfig, tracks: Sequence, mode: str, seed: int, worker: _Wo
     learning = BounceLearning()
     return [(mode, tr.track_id, _guarded(cfg, tr, mode, seed, worker, learning))
             for tr in tracks]
+
+
+def play_session(cfg: RigConfig, tracks: Sequence, seed: int = 0,
+                 progress: Callable[[int, int], None] | None = None):
+    """Play ``tracks`` one after another in ekf mode through the full chain (rendered
+    images, vision, the EKF, the controller, the simulated robot over CAN) and return the
+    session's ``BounceLearning``: the table's rebounds the EKF watched (the simulated rig's
+    table-bounce calibration). ``progress(done, total)`` after each shot."""
+    from core.predict.bounce_learning import BounceLearning
+
+    learning, worker = BounceLearning(), _Worker(cfg)
+    for i, tr in enumerate(tracks):
+        run_track(cfg, tr, Mode.EKF, seed, worker, bounce_learning=learning)
+        if progress is not None:
+            progress(i + 1, len(tracks))
+    return learning
 
 
 def sessions(tracks: Sequence, session_shots: int) -> list[list]:

@@ -34,6 +34,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import asdict
 
 import numpy as np
 from pydantic import BaseModel, ValidationError
@@ -43,6 +44,7 @@ from core.config import RigConfig, TracerConfig, format_validation_error
 from core.frames import Frame, RobotState, Setpoint
 from core.io.cameras import CameraDropoutError
 from core.loop import STAGES, ControlLoop
+from core.predict.bounce_learning import table_priors
 from core.sim.world import World
 from core.telemetry import (
     COMMAND_ADAPTER,
@@ -937,8 +939,9 @@ class RigRuntime:
 
     def _table_bounce(self) -> TableBounce:
         learned = self.loop.bounce_learning
-        e, mu = learned.estimate(self.loop.cfg.predictor.ekf)
-        return TableBounce(restitution=e, friction=mu, rebounds=learned.n_rebounds)
+        e, mu = learned.estimate(table_priors(self.loop.cfg))
+        return TableBounce(restitution=e, friction=mu, rebounds=learned.n_rebounds,
+                           observed=asdict(learned.summary()))
 
     def raw_frame(self) -> np.ndarray | None:
         """The newest camera image as it came (BGR, no overlays), or None before the first:

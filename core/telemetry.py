@@ -91,11 +91,14 @@ class StageStats(_Rec):
 
 class TableBounce(_Rec):
     """The table's bounce the EKF uses now: learned from the rebounds it watched this session
-    (``core.predict.bounce_learning``), the literature priors before the first."""
+    (``core.predict.bounce_learning``), the priors (calibrated or the literature's) before the
+    first. ``observed``: the rebounds alone (``ReboundSummary``: counts, medians, standard
+    errors), what the table-bounce calibration stores."""
 
     restitution: float
     friction: float
     rebounds: int = 0
+    observed: dict | None = None
 
 
 class LoopStatus(_Rec):

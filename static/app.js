@@ -420,7 +420,8 @@ async function initWizard() {
       "optical-axis (a ball hanging still about 1 m in front of the camera; the robot moves " +
       "forward from four poses around park), table-height (the robot parks low and the " +
       "camera watches the bounces of balls served meanwhile, for the time below), " +
-      "delay (from the live identification) and the colour table from clicks on the live " +
+      "delay (from the live identification), table-bounce (from the rebounds the EKF " +
+      "watched in ekf mode this session) and the colour table from clicks on the live " +
       "image (below).";
     box.appendChild(note);
   }

@@ -53,8 +53,9 @@ def post_calibration(body: CalibrationIn, store: StoreDep, sup: SupervisorDep,
                      _op: Operator) -> CalibrationResponse:
     """Store a new calibration version and make it active."""
     data = body.model_dump(exclude={"note"})
-    if "colour_table" not in body.model_fields_set:
-        data["colour_table"] = store.active().colour_table
+    for kept in ("colour_table", "table_bounce"):  # left out: the active one's
+        if kept not in body.model_fields_set:
+            data[kept] = getattr(store.active(), kept)
     try:
         calib = store.validate(data)
     except CalibrationError as err:

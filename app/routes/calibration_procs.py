@@ -70,6 +70,8 @@ PROCEDURES = {
     "colour": "the colour classifier from clicked ball/background pixels",
     "offset": "lens_offset_m from a ball at a known position and several robot poses",
     "delay": "predictor.camera_robot_delay_s from the last identification (run it first)",
+    "table-bounce": "table_bounce (restitution, friction) from the rebounds the EKF watched "
+                    "this session (the EKF's priors from then on)",
 }
 
 #: what each procedure takes from a rig with real hardware when it runs live there (its
@@ -87,6 +89,8 @@ ON_ANY_RIG = {
     "table-height": "balls served onto the table while the robot parks low and the camera "
                     "watches their bounces for duration_s (default 60 s; it moves!)",
     "colour": "the operator's clicks on the camera's newest image",
+    "table-bounce": "the rebounds the EKF watched this session (balls played in ekf mode; "
+                    "about one shot in ten bounces in view)",
 }
 
 
@@ -241,6 +245,8 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
                                         "five")
     if name == "delay":  # the last identification's, simulated or live: any rig
         res = _delay_from_last_identification(request)
+    elif name == "table-bounce":  # the running loop's session, simulated or live: any rig
+        res = _table_bounce_from_session(sup)
     elif name == "image-distance" and live:
         res = _image_distance_live(body, cfg, sup)
     elif name == "distortion" and live:
@@ -599,6 +605,20 @@ def _delay_from_last_identification(request: Request):
     cam = float(np.mean([a["camera_path_delay_s"] for a in axes]))
     rob = float(np.mean([a["H_robot"]["delay_s"] for a in axes]))
     return delay_from_identification(cam, rob)
+
+
+def _table_bounce_from_session(sup):
+    """The table's bounce from the loop's rebounds this session (its newest status)."""
+    from core.calib.result import refuse_on_error, refused
+    from core.calib.table_bounce import PARAMETER, table_bounce_from_rebounds
+    from core.predict.bounce_learning import ReboundSummary, table_priors
+
+    st = sup.latest_status
+    if st is None or st.table_bounce is None or st.table_bounce.observed is None:
+        return refused(PARAMETER, "no loop status yet: the loop's rebounds are not known")
+    obs = ReboundSummary(**st.table_bounce.observed)
+    return refuse_on_error(PARAMETER, lambda: table_bounce_from_rebounds(
+        obs, table_priors(sup.config)))
 
 
 _job_ids = itertools.count(1)

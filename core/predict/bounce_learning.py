@@ -7,21 +7,53 @@ bounds:
 
     e_hat = clamp((w0 e_prior + sum_i e_i) / (w0 + n), e_min, e_max)     (the same for mu)
 
-over the newest ``window`` rebounds. The observations belong to the table and the ball, not
-to one flight or one predictor: one ``BounceLearning`` lives as long as the loop (it
-survives a new ball, a mode switch and a config apply) and is shared by every EKF the loop
-builds. The priors and bounds are read at each estimate, so a config apply that changes them
-re-weighs the same observations.
+over the newest ``window`` rebounds (the prior: ``table_priors``, the calibrated table
+bounce where one is stored, else the literature's). The observations belong to the table
+and the ball, not to one flight or one predictor: one ``BounceLearning`` lives as long as
+the loop (it survives a new ball, a mode switch and a config apply) and is shared by every
+EKF the loop builds. The priors and bounds are read at each estimate, so a config apply
+that changes them re-weighs the same observations.
+
+``summary()`` is what the table-bounce calibration (``core.calib.table_bounce``) stores:
+the observations' medians and their standard errors, se = 1.2533 * 1.4826 MAD / sqrt(n)
+(a median's, for normal scatter), without the prior.
 """
 
 from __future__ import annotations
 
+import math
+import statistics
 from collections import deque
 from dataclasses import dataclass, field
 
-from core.config import EkfConfig
+from core.config import EkfConfig, RigConfig
 
 DEFAULT_WINDOW = 200  # rebounds: a booth hour at one ball every ~20 s
+
+
+def table_priors(cfg: RigConfig) -> EkfConfig:
+    """``predictor.ekf`` with the calibrated table bounce (``calibration.table_bounce``, kept
+    inside the EKF's bounds) as its restitution and friction priors; as it is without one."""
+    ecfg = cfg.predictor.ekf
+    if cfg.calibration.table_bounce is None:
+        return ecfg
+    e, mu = cfg.calibration.table_bounce
+    return ecfg.model_copy(update={
+        "restitution_prior": min(max(e, ecfg.restitution_min), ecfg.restitution_max),
+        "friction_prior": min(max(mu, ecfg.friction_min), ecfg.friction_max)})
+
+
+@dataclass(frozen=True)
+class ReboundSummary:
+    """The session's observed rebounds without the prior: counts, medians and the medians'
+    standard errors (None with fewer than two observations)."""
+
+    rebounds: int
+    restitution_median: float | None
+    restitution_se: float | None
+    slipping: int  # rebounds whose contact slipped throughout: the friction's
+    friction_median: float | None
+    friction_se: float | None
 
 
 @dataclass
@@ -57,6 +89,23 @@ class BounceLearning:
                       ecfg.restitution_min, ecfg.restitution_max),
                 _mean(ecfg.friction_prior, ecfg.bounce_prior_weight, self.mu_obs,
                       ecfg.friction_min, ecfg.friction_max))
+
+
+    def summary(self) -> ReboundSummary:
+        """The observations' medians and standard errors (module docstring)."""
+        return ReboundSummary(len(self.e_obs), *_median_se(self.e_obs),
+                              len(self.mu_obs), *_median_se(self.mu_obs))
+
+
+def _median_se(obs: deque[float]) -> tuple[float | None, float | None]:
+    """(median, 1.2533 * 1.4826 MAD / sqrt(n)); Nones without observations, se None with one."""
+    if not obs:
+        return None, None
+    med = statistics.median(obs)
+    if len(obs) < 2:
+        return med, None
+    mad = statistics.median(abs(x - med) for x in obs)
+    return med, 1.2533 * 1.4826 * mad / math.sqrt(len(obs))
 
 
 def _mean(prior: float, w0: float, obs: deque[float], lo: float, hi: float) -> float:

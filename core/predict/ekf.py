@@ -9,7 +9,8 @@ State (10): x = [p (3), v (3), k_d, s (3)], robot frame. Flight model (continuou
 k_d = rho C_d A / (2 m) starts at the literature prior (C_d ~ 0.45) and is kept inside
 [C_d,min, C_d,max]; the lift vector s = k_l omega (k_l = rho C_l A r / (2 m)) is estimated from
 the curvature of the track (the component along v is unobservable and stays at its prior).
-Nothing here reads ``cfg.sim``: the priors and bounds are ``predictor.ekf``.
+Nothing here reads ``cfg.sim``: the priors and bounds are ``predictor.ekf`` (the table's
+restitution and friction priors: ``calibration.table_bounce`` where one is stored).
 
 Start: p and v at the newest of the first ``init_points`` observations by a generalised
 least-squares fit with each observation's own covariance (``_start_fit``), k_d at its prior,
@@ -51,7 +52,7 @@ from core.config import RigConfig
 from core.frames import GRAVITY_MPS2, BallObservation, Impact
 from core.predict.base import Hypothesis, Predictor
 from core.predict.bounce import table_bounce
-from core.predict.bounce_learning import BounceLearning
+from core.predict.bounce_learning import BounceLearning, table_priors
 from core.predict.measurements import measurement_cov
 
 G = GRAVITY_MPS2
@@ -114,10 +115,11 @@ def _hermite_root(q0, q1, d0, d1, level):
 
 
 class BallModel:
-    """Flight + bounce integration with the EKF's parameters (literature priors)."""
+    """Flight + bounce integration with the EKF's parameters (literature priors; the table's
+    bounce calibrated where it is)."""
 
     def __init__(self, cfg: RigConfig, z_table_m: float) -> None:
-        e = cfg.predictor.ekf
+        e = table_priors(cfg)
         area = math.pi * cfg.ball.radius_m ** 2
         self.radius_m = cfg.ball.radius_m
         self.kd_per_cd = e.air_density_kgpm3 * area / (2 * cfg.ball.mass_kg)
@@ -209,7 +211,7 @@ class EkfPredictor(Predictor):
     name = "ekf"
 
     def __init__(self, cfg: RigConfig, learning: BounceLearning | None = None) -> None:
-        e = cfg.predictor.ekf
+        e = table_priors(cfg)
         self._ecfg = e
         self._model = BallModel(cfg, cfg.calibration.table_z_m + cfg.ball.radius_m)
         kpc = self._model.kd_per_cd

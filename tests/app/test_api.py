@@ -444,3 +444,23 @@ def test_a_calibration_posted_by_hand_keeps_the_colour_table(client, auth, tmp_p
     assert store.active().kappa == 0.079
     r = client.post("/api/calibration", json={**CAL, "colour_table": None}, headers=auth)
     assert r.status_code == 201 and store.active().colour_table is None
+
+
+def test_a_calibration_posted_by_hand_keeps_the_table_bounce(client, auth):
+    """calibration.table_bounce (the table-bounce procedure's) likewise: kept when left out,
+    removed by null, refused out of range (nothing stored)."""
+    store = client.app.state.calib_store
+    r = client.post("/api/calibration", json={**CAL, "table_bounce": [0.86, 0.25]},
+                    headers=auth)
+    assert r.status_code == 201, r.text
+    assert store.active().table_bounce == (0.86, 0.25)
+    assert client.app.state.supervisor.config.calibration.table_bounce == (0.86, 0.25)
+    r = client.post("/api/calibration", json={**CAL, "kappa": 0.079}, headers=auth)
+    assert r.status_code == 201 and store.active().table_bounce == (0.86, 0.25)
+    n = store.active_version
+    r = client.post("/api/calibration", json={**CAL, "table_bounce": [1.3, 0.25]},
+                    headers=auth)
+    assert r.status_code == 422 and "table_bounce" in r.text
+    assert store.active_version == n
+    r = client.post("/api/calibration", json={**CAL, "table_bounce": None}, headers=auth)
+    assert r.status_code == 201 and store.active().table_bounce is None

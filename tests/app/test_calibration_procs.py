@@ -31,6 +31,7 @@ class FakeSupervisor:
         self.refuse = refuse
         self.fail_restart = False
         self.config_lock = threading.RLock()
+        self.latest_status = None
 
     def restart_with_config(self, cfg, reason=""):
         from app.supervisor import RestartFailed
@@ -533,7 +534,8 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
     listing = client.get("/api/procedures").json()
     assert listing["simulated_rig"] is False and "pongbot calibrate" in listing["unavailable"]
     any_rig = {p["name"] for p in listing["procedures"] if p["on_any_rig"]}
-    live = ("image-distance", "delay", "distortion", "offset", "optical-axis", "table-height")
+    live = ("image-distance", "delay", "distortion", "offset", "optical-axis", "table-height",
+            "table-bounce")
     assert any_rig == {"colour", *live}
     for name in [p["name"] for p in listing["procedures"]]:
         if name in live:
@@ -557,6 +559,40 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
     assert type(sup.commands[-1]).__name__ == "StartIdentification"
     assert client.get("/api/identify").json()["state"] == "idle"
     assert client.app_state.calib_store.active_version == 0 and not sup.applied
+
+
+def test_the_table_bounce_from_the_loops_session_becomes_the_ekfs_prior(client):
+    """The loop's rebounds this session (its newest status) judged and, with save, stored
+    and applied; too few are refused by count, and nothing is stored."""
+    from dataclasses import asdict
+
+    from core.predict.bounce_learning import ReboundSummary
+    from core.telemetry import TableBounce
+
+    sup, store = client.app_state.supervisor, client.app_state.calib_store
+
+    def post(**body):
+        r = client.post("/api/procedures/table-bounce", json=body, headers=H)
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    def status(obs):
+        sup.latest_status = SimpleNamespace(table_bounce=TableBounce(
+            restitution=0.9, friction=0.2, rebounds=obs.rebounds, observed=asdict(obs)))
+
+    out = post(save=True)
+    assert not out["accepted"] and "no loop status yet" in out["reason"]
+    status(ReboundSummary(3, 0.86, 0.01, 3, 0.25, 0.01))
+    out = post(save=True)
+    assert not out["accepted"] and "only 3 rebound(s)" in out["reason"]
+    assert out["not_saved"] == "the result was refused" and store.active_version == 0
+    status(ReboundSummary(12, 0.86, 0.006, 10, 0.25, 0.012))
+    out = post(save=True)
+    assert out["accepted"] and out["value"] == [0.86, 0.25] and out["saved_version"] == 1
+    assert store.active().table_bounce == (0.86, 0.25)
+    assert sup.applied[-1].calibration.table_bounce == (0.86, 0.25)
+    r = client.post("/api/procedures/table-bounce", json={"live": True}, headers=H)
+    assert r.status_code == 422 and "live do(es) not go with table-bounce" in r.text
 
 
 def test_the_simulated_rig_lists_its_procedures_as_available(client):

@@ -55,6 +55,44 @@ def test_save_stores_a_new_version(tmp_path, capsys):
     assert store.active().table_z_m == pytest.approx(-0.15, abs=0.01)
 
 
+def test_table_bounce_from_shots_played_through_the_whole_chain(tmp_path, capsys):
+    """150 launcher shots in ekf mode (rendered images, vision, EKF, robot over CAN): the
+    EKF's rebounds give the table's bounce; stored, it is the EKF's prior from then on.
+    (The simulator's own coefficients only judge the result here: the learner's e reads
+    ~0.02 low, see core.calib.table_bounce.)"""
+    from app.calib_store import CalibrationStore
+    from core.config import load_config
+    from core.predict.bounce_learning import table_priors
+
+    assert main(["calibrate", "table-bounce", "--shots", "150", "--seed", "2", "--json",
+                 "--save", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    res = json.loads(out.splitlines()[0])
+    assert res["parameter"] == "table_bounce" and res["accepted"], res
+    assert res["details"]["rebounds"] >= 10 and res["details"]["friction_measured"]
+    cfg = load_config()
+    e, mu = res["value"]
+    assert e == pytest.approx(cfg.sim.ball.restitution, abs=0.04)
+    assert mu == pytest.approx(cfg.sim.ball.friction, abs=0.04)
+    # and the literature priors it replaces are farther off (0.90 / 0.20)
+    assert abs(mu - cfg.sim.ball.friction) < abs(cfg.predictor.ekf.friction_prior
+                                                  - cfg.sim.ball.friction)
+    assert "version 1" in out
+    stored = CalibrationStore(tmp_path, cfg.calibration).active()
+    assert stored.table_bounce == pytest.approx((e, mu))
+    cfg.calibration = stored
+    assert (table_priors(cfg).restitution_prior, table_priors(cfg).friction_prior) == \
+        pytest.approx((e, mu))
+
+
+def test_table_bounce_from_too_few_shots_is_refused(capsys):
+    assert main(["calibrate", "table-bounce", "--shots", "3", "--json"]) == 3
+    res = json.loads(capsys.readouterr().out)
+    assert not res["accepted"] and "rebound(s) watched this session, 6 needed" in res["reason"]
+    assert main(["calibrate", "table-bounce", "--shots", "0"]) == 3
+    assert "--shots must be 1..5000" in capsys.readouterr().out
+
+
 def _real_rig_config(tmp_path):
     from pathlib import Path
 
@@ -70,7 +108,8 @@ def _real_rig_config(tmp_path):
 @pytest.mark.parametrize("proc,flags", [
     ("image-distance", "--image"), ("distortion", "--images"),
     ("optical-axis", "--before and --after"), ("table-height", "--tracks"),
-    ("colour", "--image"), ("offset", "simulated rig only")])
+    ("colour", "--image"), ("offset", "simulated rig only"),
+    ("table-bounce", "store it from the page")])
 def test_on_real_hardware_the_simulator_is_never_the_data(tmp_path, capsys, proc, flags):
     """Without captured data a procedure renders the simulator's; on a rig with a real
     camera that would store the simulator's value as this camera's calibration."""

@@ -449,3 +449,26 @@ def test_a_config_apply_keeps_the_table_bounce_learned(rig):
     assert mu_hat == pytest.approx((0.20 + 0.27) / 2)
     tb = rt.status().table_bounce
     assert (tb.restitution, tb.friction, tb.rebounds) == (e_hat, mu_hat, 1)
+
+
+def test_a_calibrated_table_bounce_is_where_the_ekf_starts_and_the_status_shows_the_rebounds(
+        rig):
+    """A stored table bounce (calibration.table_bounce) is the EKF's prior; the status also
+    carries the rebounds alone (what the table-bounce procedure stores)."""
+    from core.telemetry import ApplyConfig
+
+    rt = RigRuntime(rig, realtime=False, mode=Mode.EKF)
+    rt.loop.bounce_learning.add(0.84, 0.27)
+    rt.loop.bounce_learning.add(0.86, None)
+    new = rig.model_copy(deep=True)
+    new.calibration.table_bounce = (0.87, 0.26)
+    rt.handle(ApplyConfig(config=new.model_dump(mode="json")))
+    rt.loop.apply_pending()
+    e_hat, mu_hat, n = rt.loop.predictor.bounce_parameters()
+    assert n == 2 and e_hat == pytest.approx((3 * 0.87 + 0.84 + 0.86) / 5)
+    assert mu_hat == pytest.approx((3 * 0.26 + 0.27) / 4)
+    tb = rt.status().table_bounce
+    assert (tb.restitution, tb.friction) == pytest.approx((e_hat, mu_hat))
+    assert tb.observed["rebounds"] == 2 and tb.observed["slipping"] == 1
+    assert tb.observed["restitution_median"] == pytest.approx(0.85)
+    assert tb.observed["friction_median"] == pytest.approx(0.27)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from core.config import EkfConfig
-from core.predict.bounce_learning import BounceLearning
+from core.config import EkfConfig, load_config
+from core.predict.bounce_learning import BounceLearning, ReboundSummary, table_priors
 
 
 def test_no_rebound_gives_the_literature_priors():
@@ -51,3 +51,33 @@ def test_learning_off_gives_the_priors_whatever_was_seen():
 def test_an_empty_window_is_refused():
     with pytest.raises(ValueError, match="window must be >= 1"):
         BounceLearning(window=0)
+
+
+def test_the_summary_is_the_observations_medians_without_the_prior():
+    b = BounceLearning()
+    assert b.summary() == ReboundSummary(0, None, None, 0, None, None)
+    b.add(0.80, 0.30)
+    s = b.summary()
+    assert (s.rebounds, s.restitution_median, s.restitution_se) == (1, 0.80, None)
+    for e, mu in ((0.86, None), (0.90, 0.20), (0.84, 0.26), (0.88, None)):
+        b.add(e, mu)
+    s = b.summary()
+    # e: 0.80 0.84 0.86 0.88 0.90 -> median 0.86, MAD 0.02; mu: 0.20 0.26 0.30 -> 0.26, 0.04
+    assert (s.rebounds, s.slipping) == (5, 3)
+    assert s.restitution_median == pytest.approx(0.86)
+    assert s.restitution_se == pytest.approx(1.2533 * 1.4826 * 0.02 / 5 ** 0.5)
+    assert s.friction_median == pytest.approx(0.26)
+    assert s.friction_se == pytest.approx(1.2533 * 1.4826 * 0.04 / 3 ** 0.5)
+
+
+def test_a_calibrated_table_bounce_is_the_prior_inside_the_bounds():
+    cfg = load_config()
+    assert table_priors(cfg) is cfg.predictor.ekf  # none stored: the literature's
+    cfg.calibration.table_bounce = (0.86, 0.26)
+    e = table_priors(cfg)
+    assert (e.restitution_prior, e.friction_prior) == (0.86, 0.26)
+    assert cfg.predictor.ekf.restitution_prior == 0.90  # the config itself is unchanged
+    assert BounceLearning().estimate(e) == (0.86, 0.26)  # before the first rebound
+    cfg.calibration.table_bounce = (0.99, 0.01)  # a hand-edited file beyond the bounds
+    e = table_priors(cfg)
+    assert (e.restitution_prior, e.friction_prior) == (e.restitution_max, e.friction_min)
