@@ -452,19 +452,16 @@ def _session(cfg: RigConfig, tracks: Sequence, mode: str, seed: int, worker: _Wo
             for tr in tracks]
 
 
-def play_session(cfg: RigConfig, tracks: Sequence, seed: int = 0,
-                 progress: Callable[[int, int], None] | None = None):
+def play_session(cfg: RigConfig, tracks: Sequence, seed: int = 0):
     """Play ``tracks`` one after another in ekf mode through the full chain (rendered
     images, vision, the EKF, the controller, the simulated robot over CAN) and return the
     session's ``BounceLearning``: the table's rebounds the EKF watched (the simulated rig's
-    table-bounce calibration). ``progress(done, total)`` after each shot."""
+    table-bounce calibration)."""
     from core.predict.bounce_learning import BounceLearning
 
     learning, worker = BounceLearning(), _Worker(cfg)
-    for i, tr in enumerate(tracks):
+    for tr in tracks:
         run_track(cfg, tr, Mode.EKF, seed, worker, bounce_learning=learning)
-        if progress is not None:
-            progress(i + 1, len(tracks))
     return learning
 
 

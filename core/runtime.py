@@ -34,7 +34,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict
 
 import numpy as np
 from pydantic import BaseModel, ValidationError
@@ -941,7 +940,7 @@ class RigRuntime:
         learned = self.loop.bounce_learning
         e, mu = learned.estimate(table_priors(self.loop.cfg))
         return TableBounce(restitution=e, friction=mu, rebounds=learned.n_rebounds,
-                           observed=asdict(learned.summary()))
+                           observed=learned.summary())
 
     def raw_frame(self) -> np.ndarray | None:
         """The newest camera image as it came (BGR, no overlays), or None before the first:

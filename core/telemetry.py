@@ -15,6 +15,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
+from core.predict.bounce_learning import ReboundSummary
+
 
 class Mode(StrEnum):
     """Operator modes (SPEC section 5)."""
@@ -98,7 +100,7 @@ class TableBounce(_Rec):
     restitution: float
     friction: float
     rebounds: int = 0
-    observed: dict | None = None
+    observed: ReboundSummary | None = None
 
 
 class LoopStatus(_Rec):

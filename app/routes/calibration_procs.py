@@ -611,14 +611,13 @@ def _table_bounce_from_session(sup):
     """The table's bounce from the loop's rebounds this session (its newest status)."""
     from core.calib.result import refuse_on_error, refused
     from core.calib.table_bounce import PARAMETER, table_bounce_from_rebounds
-    from core.predict.bounce_learning import ReboundSummary, table_priors
+    from core.predict.bounce_learning import table_priors
 
     st = sup.latest_status
     if st is None or st.table_bounce is None or st.table_bounce.observed is None:
         return refused(PARAMETER, "no loop status yet: the loop's rebounds are not known")
-    obs = ReboundSummary(**st.table_bounce.observed)
     return refuse_on_error(PARAMETER, lambda: table_bounce_from_rebounds(
-        obs, table_priors(sup.config)))
+        st.table_bounce.observed, table_priors(sup.config)))
 
 
 _job_ids = itertools.count(1)

@@ -90,7 +90,6 @@ class BounceLearning:
                 _mean(ecfg.friction_prior, ecfg.bounce_prior_weight, self.mu_obs,
                       ecfg.friction_min, ecfg.friction_max))
 
-
     def summary(self) -> ReboundSummary:
         """The observations' medians and standard errors (module docstring)."""
         return ReboundSummary(len(self.e_obs), *_median_se(self.e_obs),

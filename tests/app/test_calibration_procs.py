@@ -564,8 +564,6 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
 def test_the_table_bounce_from_the_loops_session_becomes_the_ekfs_prior(client):
     """The loop's rebounds this session (its newest status) judged and, with save, stored
     and applied; too few are refused by count, and nothing is stored."""
-    from dataclasses import asdict
-
     from core.predict.bounce_learning import ReboundSummary
     from core.telemetry import TableBounce
 
@@ -578,7 +576,7 @@ def test_the_table_bounce_from_the_loops_session_becomes_the_ekfs_prior(client):
 
     def status(obs):
         sup.latest_status = SimpleNamespace(table_bounce=TableBounce(
-            restitution=0.9, friction=0.2, rebounds=obs.rebounds, observed=asdict(obs)))
+            restitution=0.9, friction=0.2, rebounds=obs.rebounds, observed=obs))
 
     out = post(save=True)
     assert not out["accepted"] and "no loop status yet" in out["reason"]
