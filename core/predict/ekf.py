@@ -114,6 +114,50 @@ def _hermite_root(q0, q1, d0, d1, level):
     return tau
 
 
+def _rebound_fit(tau: np.ndarray, pts: np.ndarray, var: np.ndarray, acc0: np.ndarray,
+                 jerk: np.ndarray) -> tuple[np.ndarray, float]:
+    """Velocity and height (at tau = 0) of a rebound from its observations p_i at tau_i,
+    weighted least squares per axis with the acceleration a(tau) = a0 + j tau known:
+
+        p_i - a0 tau_i^2 / 2 - j tau_i^3 / 6 = p_0 + v tau_i
+
+    Returns (v (3,), p_0 along z)."""
+    vel = np.empty(3)
+    z0 = 0.0
+    design = np.column_stack([np.ones_like(tau), tau])
+    for ax in range(3):
+        w = 1.0 / np.sqrt(var[:, ax])
+        y = pts[:, ax] - 0.5 * acc0[ax] * tau * tau - jerk[ax] * tau ** 3 / 6.0
+        coef, *_ = np.linalg.lstsq(design * w[:, None], y * w, rcond=None)
+        vel[ax] = coef[1]
+        z0 = coef[0]
+    return vel, float(z0)
+
+
+def _contact_time_error(height_m: float, slope_mps: float, accel_mps2: float,
+                        max_s: float = 0.03) -> float | None:
+    """How much earlier than the filter's bounce time t_b the ball left the table, from the
+    rebound's fit: with tau = t - t_b and the true contact at tau = -delta (the ball centre
+    at the table then), z - z_c = v' (tau + delta) + a (tau + delta)^2 / 2, so the fitted
+    line's height at tau = 0 and its slope are
+
+        h = v' delta + a delta^2 / 2,   s = v' + a delta
+        =>  a delta^2 / 2 - s delta + h = 0,  delta = 2 h / (s + sqrt(s^2 - 2 a h)),
+            v' = s - a delta.
+
+    A bounce time a few ms late (the filter's pre-bounce track is extrapolated: the ball is
+    below the view just before most bounces) otherwise reads e low by ~|a| delta / v_z:
+    ~0.02 at 5 ms. None when the fit says no consistent rebound (no real root, v' < 0.1 m/s
+    or |delta| > ``max_s``)."""
+    disc = slope_mps * slope_mps - 2.0 * accel_mps2 * height_m
+    if disc < 0 or slope_mps + math.sqrt(disc) <= 0:
+        return None
+    delta = 2.0 * height_m / (slope_mps + math.sqrt(disc))
+    if slope_mps - accel_mps2 * delta < 0.1 or abs(delta) > max_s:
+        return None
+    return delta
+
+
 class BallModel:
     """Flight + bounce integration with the EKF's parameters (literature priors; the table's
     bounce calibrated where it is)."""
@@ -440,12 +484,14 @@ class EkfPredictor(Predictor):
     def _learn_bounce(self) -> None:
         """Session estimate of restitution and friction from observed rebounds: once the
         ball has been seen for ``learn_after_s`` after a bounce, the rebound velocity v' is
-        fitted to those observations (least squares, model acceleration) and compared with
-        the filter's pre-bounce velocity v: e_obs = -v_z' / v_z; in the slip regime
-        mu_obs = |dv_t| / ((1 + e) |v_z|). The estimate (``core.predict.bounce_learning``:
-        running means with the literature prior counted bounce_prior_weight times, kept
-        inside the literature bounds) survives reset() and, through the loop's shared
-        ``BounceLearning``, a new predictor (same ball, same table)."""
+        fitted to those observations (``_rebound_fit``: least squares with the model's
+        acceleration along the rebound) and compared with the filter's pre-bounce velocity
+        v, both at the contact time the rebound's height shows (``_contact_time_error``):
+        e_obs = -v_z' / v_z; in the slip regime mu_obs = |dv_t| / ((1 + e) |v_z|). The
+        estimate (``core.predict.bounce_learning``: running means with the literature prior
+        counted bounce_prior_weight times, kept inside the literature bounds) survives
+        reset() and, through the loop's shared ``BounceLearning``, a new predictor (same
+        ball, same table)."""
         t_b, v_pre, s_pre, n = self._pending
         n += 1
         e = self._ecfg
@@ -456,24 +502,34 @@ class EkfPredictor(Predictor):
         if not e.learn_bounce or v_pre[2] > -0.5:
             return
         # rebound velocity from the raw post-bounce observations (unbiased by the prior):
-        # p_i - a tau_i^2 / 2 = p_b + v' tau_i, weighted least squares per axis, with the
-        # model's flight acceleration a at the filter's current velocity
+        # _rebound_fit with the model's flight acceleration along the rebound, tau from the
+        # filter's bounce time (its height at the contact then says how far off that was:
+        # _contact_time_error)
         x = self._ekf.x.reshape(-1)
         v, kd, sl = x[3:6], float(x[6]), x[7:10]
-        acc = np.array([0.0, 0.0, -G]) - kd * float(np.linalg.norm(v)) * v + np.cross(sl, v)
+
+        def accel(vel):
+            return np.array([0.0, 0.0, -G]) - kd * float(np.linalg.norm(vel)) * vel + \
+                np.cross(sl, vel)
+
         tau = np.array([o[0] - t_b for o in self._post])
         pts = np.array([o[1] for o in self._post])
         var = np.array([o[2] for o in self._post])
         if len(tau) < 3:
             return
-        vel = np.empty(3)
-        design = np.column_stack([np.ones_like(tau), tau])
-        for ax in range(3):
-            w = 1.0 / np.sqrt(var[:, ax])
-            y = pts[:, ax] - 0.5 * acc[ax] * tau * tau
-            coef, *_ = np.linalg.lstsq(design * w[:, None], y * w, rcond=None)
-            vel[ax] = coef[1]
+        acc_now = accel(v)
+        vel, z_fit = _rebound_fit(tau, pts, var, acc_now, np.zeros(3))
+        # drag is largest just after the contact: the acceleration there, from the first
+        # fit's rebound velocity, and a linear change to the filter's now
+        acc = accel(vel)
+        if tau[-1] > 1e-3:
+            vel, z_fit = _rebound_fit(tau, pts, var, acc, (acc_now - acc) / tau[-1])
         m = self._model
+        v_pre = np.array(v_pre, dtype=np.float64)
+        delta = _contact_time_error(z_fit - m.z_table_m, vel[2], acc[2])
+        if delta is not None:  # both velocities at the contact the rebound shows
+            vel -= acc * delta   # v' = s - a delta
+            v_pre -= acc * delta  # v(t_b - delta) = v(t_b) - a delta
         e_obs = -vel[2] / v_pre[2]
         dvt = math.hypot(vel[0] - v_pre[0], vel[1] - v_pre[1])
         w = np.asarray(s_pre) / m.k_lift

@@ -58,8 +58,8 @@ def test_save_stores_a_new_version(tmp_path, capsys):
 def test_table_bounce_from_shots_played_through_the_whole_chain(tmp_path, capsys):
     """150 launcher shots in ekf mode (rendered images, vision, EKF, robot over CAN): the
     EKF's rebounds give the table's bounce; stored, it is the EKF's prior from then on.
-    (The simulator's own coefficients only judge the result here: the learner's e reads
-    ~0.02 low, see core.calib.table_bounce.)"""
+    (The simulator's own coefficients only judge the result here. Before the learner took
+    the contact time from the rebound, its e read 0.859 here.)"""
     from app.calib_store import CalibrationStore
     from core.config import load_config
     from core.predict.bounce_learning import table_priors
@@ -72,8 +72,8 @@ def test_table_bounce_from_shots_played_through_the_whole_chain(tmp_path, capsys
     assert res["details"]["rebounds"] >= 10 and res["details"]["friction_measured"]
     cfg = load_config()
     e, mu = res["value"]
-    assert e == pytest.approx(cfg.sim.ball.restitution, abs=0.04)
-    assert mu == pytest.approx(cfg.sim.ball.friction, abs=0.04)
+    assert e == pytest.approx(cfg.sim.ball.restitution, abs=0.015)  # ~2 standard errors
+    assert mu == pytest.approx(cfg.sim.ball.friction, abs=0.035)  # ~2 standard errors
     # and the literature priors it replaces are farther off (0.90 / 0.20)
     assert abs(mu - cfg.sim.ball.friction) < abs(cfg.predictor.ekf.friction_prior
                                                   - cfg.sim.ball.friction)

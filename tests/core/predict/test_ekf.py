@@ -14,6 +14,7 @@ from predict_helpers import feed
 from core.config import RigConfig
 from core.io.tracks import read_tracks
 from core.predict.base import make_predictor
+from core.predict.bounce_learning import table_priors
 from core.predict.ekf import EkfPredictor
 from core.predict.offline import NOISELESS, NoiseModel, error_at, evaluate_on_track
 from core.sim.ball import BallPhysics, BallState
@@ -195,6 +196,48 @@ def test_restitution_is_learned_from_observed_rebounds(rig):
     assert rig.predictor.ekf.restitution_min <= e <= rig.predictor.ekf.restitution_max
 
 
+def test_the_rebounds_restitution_is_read_without_bias_on_exact_observations(rig):
+    """Noiseless images of shots bouncing with e = 0.84, mu = 0.25 (some with side spin):
+    each rebound's own e and mu (not the prior-weighted estimate) come out within 0.006 and
+    0.01. Before the learner took the contact time from the rebound and the drag's change
+    along it, e read 0.826 here (0.829 with the contact time alone)."""
+    from core.config import BallPhysicsConfig
+    from core.predict.bounce_learning import BounceLearning
+
+    phys = BallPhysics(BallPhysicsConfig(restitution=0.84, friction=0.25), rig.ball, rig.table)
+    learning = BounceLearning()
+    ek = EkfPredictor(rig, learning=learning)
+    for i, vz in enumerate(np.linspace(-1.0, 0.5, 8)):
+        tr = phys.simulate(BallState(0.0, np.array([0.05 * i, 3.0, 0.2]),
+                                     np.array([0.0, -4.5, vz]),
+                                     np.array([30.0 * (i % 3 - 1), 0.0, 0.0])), 2.0, 0.005)
+        evaluate_on_track(shot_track(i, tr), ek, rig, noise=NOISELESS, seed=i)
+    obs = learning.summary()
+    assert obs.rebounds >= 8
+    assert obs.restitution_median == pytest.approx(0.84, abs=0.006)
+    assert obs.friction_median == pytest.approx(0.25, abs=0.01)
+
+
+@pytest.mark.parametrize("v_up, delta", [(2.5, 0.005), (1.2, -0.008), (3.5, 0.0)])
+def test_the_contact_time_error_from_the_rebounds_fitted_line(v_up, delta):
+    """A rebound that left the table delta before the filter's bounce time, fitted about
+    that time: its line's height there and its slope give delta back."""
+    from core.predict.ekf import _contact_time_error
+
+    a = -9.9
+    height = v_up * delta + 0.5 * a * delta * delta
+    slope = v_up + a * delta
+    assert _contact_time_error(height, slope, a) == pytest.approx(delta, abs=1e-12)
+
+
+def test_no_contact_time_from_a_line_that_is_no_rebound():
+    from core.predict.ekf import _contact_time_error
+
+    assert _contact_time_error(-0.05, 0.5, -9.8) is None  # no real root
+    assert _contact_time_error(0.0, 0.05, -9.8) is None   # hardly leaves the table
+    assert _contact_time_error(0.2, 2.5, -9.8) is None    # 80 ms off: not this bounce
+
+
 def test_a_new_filter_starts_from_the_shared_learning(rig):
     """The rebounds belong to the table: an EKF built on a session's BounceLearning starts
     from its estimate, and what one filter learns the next one built on it uses."""
@@ -204,8 +247,8 @@ def test_a_new_filter_starts_from_the_shared_learning(rig):
     shared = BounceLearning()
     shared.add(0.84, 0.28)
     first = EkfPredictor(rig, learning=shared)
-    assert first.bounce_parameters() == (*shared.estimate(rig.predictor.ekf), 1)
-    assert first.bounce_parameters()[0] < rig.predictor.ekf.restitution_prior
+    assert first.bounce_parameters() == (*shared.estimate(table_priors(rig)), 1)
+    assert first.bounce_parameters()[0] < table_priors(rig).restitution_prior
     truth = BallPhysicsConfig(restitution=0.82, friction=0.2)
     phys = BallPhysics(truth, rig.ball, rig.table)
     for i, vz in enumerate(np.linspace(-1.0, 0.5, 4)):
@@ -224,8 +267,8 @@ def test_learning_can_be_switched_off(rig, sim_tracks):
     ek = EkfPredictor(cfg)
     for tr in sim_tracks:
         evaluate_on_track(tr, ek, cfg, noise=NOISELESS, seed=1)
-    assert ek.bounce_parameters()[:2] == (cfg.predictor.ekf.restitution_prior,
-                                          cfg.predictor.ekf.friction_prior)
+    assert ek.bounce_parameters()[:2] == (table_priors(cfg).restitution_prior,
+                                          table_priors(cfg).friction_prior)
 
 
 @pytest.mark.parametrize("init_points", [2, 3])
