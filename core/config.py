@@ -151,7 +151,8 @@ class CalibrationConfig(_Model):
     replaces ``vision.classifier_path`` (the lighting is the venue's). table_bounce: the
     table's (restitution, friction) as the EKF learned them from a session's rebounds (the
     table-bounce procedure), which then replace ``predictor.ekf``'s literature priors
-    (``core.predict.bounce_learning.table_priors``); None = those priors.
+    (``core.predict.bounce_learning.table_priors``); None (a stored version's null; in a rig
+    file give the priors' values) = those priors.
     """
 
     version: Annotated[int, Field(ge=0)] = 0
@@ -166,7 +167,7 @@ class CalibrationConfig(_Model):
     # absolute or relative to vision.data_dir); None = vision.classifier_path
     colour_table: Annotated[str, Field(min_length=1, max_length=1000)] | None = None
     table_bounce: tuple[Annotated[float, Field(gt=0, le=1)],
-                        Annotated[float, Field(ge=0, le=1)]] | None = None
+                        Annotated[float, Field(ge=0, le=1)]] | None = (0.877, 0.244)
 
     @property
     def seed_scale(self) -> float:

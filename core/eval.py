@@ -29,7 +29,8 @@ Shots are played in **sessions** (``session_shots`` consecutive tracks of the fi
 order, on one table): what the product learns about the table carries from one shot to the
 next within a session, as it does at the booth -- the EKF's estimate of the table's
 restitution and friction from the rebounds it has watched (``core.predict.bounce_learning``);
-every session starts from the literature priors. Nothing else carries over (each track has
+every session starts from the priors (the calibrated table bounce, else the literature's:
+``table_priors``). Nothing else carries over (each track has
 its own world, robot and randomness from (seed, track_id)); the results do not depend on
 ``jobs``, which runs sessions (not tracks) in parallel. ``session_shots = 1``: every shot
 alone, from the priors.

@@ -18,6 +18,7 @@ from core.eval import (
     wilson_interval,
 )
 from core.io.tracks import Track
+from core.predict.bounce_learning import table_priors
 from core.sim.launcher import Launcher
 from core.telemetry import Mode
 
@@ -141,9 +142,9 @@ def test_a_session_carries_the_table_learned_from_shot_to_shot(cfg, tracks):
     w = _Worker(cfg)
     warm = run_track(cfg, tracks[0], Mode.EKF, seed=2, worker=w, bounce_learning=low)
     cold = run_track(cfg, tracks[0], Mode.EKF, seed=2, worker=w)
-    assert warm.bounce_start == (*low.estimate(cfg.predictor.ekf), 20)
-    assert cold.bounce_start == (cfg.predictor.ekf.restitution_prior,
-                                 cfg.predictor.ekf.friction_prior, 0)
+    priors = table_priors(cfg)  # the calibrated table bounce
+    assert warm.bounce_start == (*low.estimate(priors), 20)
+    assert cold.bounce_start == (priors.restitution_prior, priors.friction_prior, 0)
     assert warm.pred_errors != cold.pred_errors
     assert low.n_rebounds >= 20
     assert run_track(cfg, tracks[0], Mode.POLY, seed=2, worker=w).bounce_start is None
@@ -159,7 +160,7 @@ def test_sessions_give_the_same_results_whatever_the_number_of_processes(cfg, tr
         [(r.track_id, r.dx_m, r.dz_m, r.pred_errors, r.bounce_start)
          for r in two.results["ekf"]]
     starts = [r.bounce_start for r in one.results["ekf"]]
-    prior = (cfg.predictor.ekf.restitution_prior, cfg.predictor.ekf.friction_prior, 0)
+    prior = (table_priors(cfg).restitution_prior, table_priors(cfg).friction_prior, 0)
     assert starts[0] == prior and starts[2] == prior  # sessions [0, 1] and [2]
     learned = summarize(one)["modes"]["ekf"]["bounce_learned"]
     assert learned["sessions"] == 2 and learned["prior"] == list(prior[:2])

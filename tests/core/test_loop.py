@@ -10,6 +10,7 @@ import pytest
 from core.config import TracerConfig
 from core.frames import Frame, RobotState
 from core.loop import STAGES, ControlLoop
+from core.predict.bounce_learning import table_priors
 from core.sim.camera import CameraRenderer
 from core.sim.launcher import Launcher
 from core.sim.world import World
@@ -115,7 +116,7 @@ def test_the_table_bounce_learned_survives_a_mode_switch(rig):
     loop.set_mode(Mode.EKF)
     loop.apply_pending()
     assert loop.bounce_learning is learned
-    assert loop.predictor.bounce_parameters() == (*learned.estimate(rig.predictor.ekf), 1)
+    assert loop.predictor.bounce_parameters() == (*learned.estimate(table_priors(rig)), 1)
 
 
 def test_stage_timings_reported(rig):

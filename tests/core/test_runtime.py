@@ -434,6 +434,8 @@ def test_a_config_apply_keeps_the_table_bounce_learned(rig):
     change), re-weighed with the new config's priors."""
     from core.telemetry import ApplyConfig
 
+    rig = rig.model_copy(deep=True)
+    rig.calibration.table_bounce = None  # the literature priors (0.90 / 0.20)
     rt = RigRuntime(rig, realtime=False, mode=Mode.EKF)
     tb = rt.status().table_bounce  # the operator sees what the EKF uses
     assert (tb.restitution, tb.friction, tb.rebounds) == (0.90, 0.20, 0)

@@ -40,10 +40,11 @@ def test_operator_page_end_to_end(appliance, page):
         "document.querySelector('#wizard button[data-proc=\"optical-axis\"]') !== null",
         timeout=15000)
 
-    # the loop's health table says what table bounce the EKF uses (no rebound learned yet)
+    # the loop's health table says what table bounce the EKF uses (no rebound learned yet:
+    # the rig's calibrated one)
     page.wait_for_function(
         "document.getElementById('stages').textContent.includes('table bounce')", timeout=15000)
-    assert "0.900 / 0.200 (" in page.text_content("#stages")
+    assert "0.877 / 0.244 (" in page.text_content("#stages")
 
     # switch mode
     page.click("button[data-mode=kalman]")

@@ -72,6 +72,7 @@ def test_the_summary_is_the_observations_medians_without_the_prior():
 
 def test_a_calibrated_table_bounce_is_the_prior_inside_the_bounds():
     cfg = load_config()
+    cfg.calibration.table_bounce = None
     assert table_priors(cfg) is cfg.predictor.ekf  # none stored: the literature's
     cfg.calibration.table_bounce = (0.86, 0.26)
     e = table_priors(cfg)
