@@ -89,8 +89,9 @@ ON_ANY_RIG = {
     "table-height": "balls served onto the table while the robot parks low and the camera "
                     "watches their bounces for duration_s (default 60 s; it moves!)",
     "colour": "the operator's clicks on the camera's newest image",
-    "table-bounce": "the rebounds the EKF watched this session (balls played in ekf mode; "
-                    "about one shot in ten bounces in view)",
+    "table-bounce": "the rebounds the EKF watched this session (balls played in ekf mode, "
+                    "the table height calibrated first; about one shot in ten bounces in "
+                    "view)",
 }
 
 
