@@ -269,7 +269,9 @@ class RigRuntime:
                 f"can.interface = {self.cfg.can.interface!r} (a real robot): give "
                 "[camera.source] a real camera (opencv, file or stream)"
                 if not self.sim_robot else "the simulated camera needs a world to render")
-        cam = SimCamera(self.cfg, self.world, seed=self.seed)
+        # switched on now: in real time the clock is the machine's monotonic one, and a
+        # camera counted from 0 would be "connecting" for the machine's uptime at once
+        cam = SimCamera(self.cfg, self.world, seed=self.seed, t_start_s=self.clock.now())
         if self.renderer is not None:
             # the evaluation reuses one renderer per process (its ray tables and noise tiles
             # take ~0.2 s to build); its per-frame randomness follows ``renderer.seed``

@@ -164,6 +164,12 @@ def test_real_time_run_serves_balls_and_stops(rig):
     tels = [r for r in got if isinstance(r, Telemetry)]
     assert len(tels) >= 20  # ~50 Hz frames for about a second (slack for a busy machine)
     assert any(isinstance(r, LoopStatus) for r in got)
+    # the simulated camera is switched on at start: no dropout "since connecting" for the
+    # machine's uptime (the monotonic clock) before its first frame
+    faults = [f for r in got if isinstance(r, LoopStatus) for f in r.faults]
+    assert not [f for f in faults if "camera" in f], faults
+    assert all(r.camera_state == "ok" for r in got if isinstance(r, LoopStatus)), \
+        [r.camera_state for r in got if isinstance(r, LoopStatus)]
     assert rt.world is not None and rt.world.balls  # the launcher keeps serving
     assert rt.preview() is not None
 
