@@ -239,11 +239,20 @@ def default_args(procedure: str, **overrides) -> argparse.Namespace:
 
 
 #: what each procedure needs from a rig with real hardware (without it, it renders the
-#: simulator's data, which would calibrate the simulator); None: no real-data path yet
+#: simulator's data, which would calibrate the simulator)
 REAL_INPUTS = {"image-distance": ("image",), "distortion": ("images",),
                "optical-axis": ("before", "after"), "table-height": ("tracks",),
-               "delay": ("report",), "colour": ("image",), "offset": None,
-               "table-bounce": None}
+               "delay": ("report",), "colour": ("image",)}
+#: the procedures with no real-data path here: (what they simulate, what to do instead)
+SIM_ONLY = {
+    "offset": ("it renders the ball and the robot poses",
+               "on real hardware measure the value and give it in [calibration] or POST it "
+               "to /api/calibration"),
+    "table-bounce": ("it plays simulated shots",
+                     "on real hardware the serving appliance learns the table from the balls "
+                     "it plays in ekf mode: store it from the page (POST "
+                     "/api/procedures/table-bounce with save)"),
+}
 
 
 def check_real_inputs(cfg, args: argparse.Namespace) -> None:
@@ -251,17 +260,11 @@ def check_real_inputs(cfg, args: argparse.Namespace) -> None:
     the simulator's rendered data."""
     if cfg.simulated:
         return
+    if args.procedure in SIM_ONLY:
+        what, instead = SIM_ONLY[args.procedure]
+        raise ValueError(f"{args.procedure}: works on the simulated rig only ({what}); "
+                         f"{instead}")
     need = REAL_INPUTS[args.procedure]
-    if args.procedure == "table-bounce":
-        raise ValueError(
-            "table-bounce: on real hardware the serving appliance learns the table from the "
-            "balls it plays in ekf mode; store it from the page (POST "
-            "/api/procedures/table-bounce with save); here it would play simulated shots")
-    if need is None:
-        raise ValueError(
-            f"{args.procedure}: works on the simulated rig only (it renders the ball and the "
-            "robot poses); on real hardware measure the value and give it in [calibration] "
-            "or POST it to /api/calibration")
     missing = [f"--{n}" for n in need if not getattr(args, n)]
     if missing:
         raise ValueError(
