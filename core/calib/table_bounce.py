@@ -55,15 +55,14 @@ def _friction(obs: ReboundSummary, priors: EkfConfig) -> tuple[float, str, bool]
     """(mu, what it is, measured): the slipping contacts' median friction, or the prior in
     force and why."""
     mu, se = obs.friction_median, obs.friction_se
-    keep = f"mu kept at {priors.friction_prior:.3f} (the prior in force)"
     if obs.slipping < MIN_SLIPPING or mu is None or se is None:
-        return priors.friction_prior, (f"{keep}: {obs.slipping} slipping contact(s), "
-                                       f"{MIN_SLIPPING} needed"), False
-    if se > MAX_SE_FRICTION:
-        return priors.friction_prior, f"{keep}: standard error {se:.3f} > {MAX_SE_FRICTION:g}", \
-            False
-    if not priors.friction_min <= mu <= priors.friction_max:
-        return priors.friction_prior, (f"{keep}: {mu:.3f} is outside the EKF's bounds "
-                                       f"[{priors.friction_min:g}, {priors.friction_max:g}]"), \
-            False
-    return mu, f"mu {mu:.3f} from {obs.slipping} slipping contacts", True
+        why = f"{obs.slipping} slipping contact(s), {MIN_SLIPPING} needed"
+    elif se > MAX_SE_FRICTION:
+        why = f"standard error {se:.3f} > {MAX_SE_FRICTION:g}"
+    elif not priors.friction_min <= mu <= priors.friction_max:
+        why = (f"{mu:.3f} is outside the EKF's bounds [{priors.friction_min:g}, "
+               f"{priors.friction_max:g}]")
+    else:
+        return mu, f"mu {mu:.3f} from {obs.slipping} slipping contacts", True
+    return (priors.friction_prior,
+            f"mu kept at {priors.friction_prior:.3f} (the prior in force): {why}", False)
