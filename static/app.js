@@ -501,18 +501,18 @@ const ROBOT_MOVES = {
 };
 
 function confirmRobotMoves(what) {
+  // declined: the Calibration card's message says so
   if (state.simulatedRig === true) return true;  // null: not known yet, so ask
-  return window.confirm(`${what}: the robot ${ROBOT_MOVES[what]}. ` +
-    "Is its workspace clear of people and things?");
+  if (window.confirm(`${what}: the robot ${ROBOT_MOVES[what]}. ` +
+    "Is its workspace clear of people and things?")) return true;
+  $("calib-msg").textContent = `${what}: not started (the workspace was not confirmed clear)`;
+  return false;
 }
 
 async function runProcedure(name) {
   const bar = $("progress");
   const msg = $("calib-msg");
-  if (name in ROBOT_MOVES && !confirmRobotMoves(name)) {
-    msg.textContent = `${name}: not started (the workspace was not confirmed clear)`;
-    return;
-  }
+  if (name in ROBOT_MOVES && !confirmRobotMoves(name)) return;
   bar.removeAttribute("value");  // indeterminate while the procedure runs
   bar.classList.remove("hidden");
   msg.textContent = `${name}: running…`;
@@ -616,10 +616,7 @@ async function trainColour() {
 async function startIdentification() {
   // true once the server has started the run (on real hardware the operator confirms first)
   const msg = $("calib-msg");
-  if (!confirmRobotMoves("identification")) {
-    msg.textContent = "identification: not started (the workspace was not confirmed clear)";
-    return false;
-  }
+  if (!confirmRobotMoves("identification")) return false;
   const body = { duration_s: Number($("ident-duration").value), axes: $("ident-axes").value };
   try { await api("POST", "/api/identify", body); }
   catch (e) { msg.textContent = `identification: ${e.message}`; return false; }
