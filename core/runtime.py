@@ -27,6 +27,7 @@ hit command out over CAN, heartbeat, truth scoring of passed balls (simulated ri
 from __future__ import annotations
 
 import contextlib
+import gc
 import itertools
 import math
 import os
@@ -854,9 +855,26 @@ class RigRuntime:
     def run(self, stop: threading.Event, on_record: Callable[[BaseModel], None],
             on_preview: Callable[[np.ndarray], None] | None = None,
             preview_period_s: float = 0.1) -> None:
-        """Real time: tick on absolute deadlines (due += period) until ``stop`` is set."""
+        """Real time: tick on absolute deadlines (due += period) until ``stop`` is set.
+
+        The objects alive at the start (the imports', the config's: ~70 000) are frozen out
+        of the cyclic garbage collector while it runs (``gc.freeze``): a full collection
+        that scans them stopped the loop for ~30 ms on an idle machine and ~100 ms on a
+        busy one, as long as the robot's setpoint watchdog (``robot.watchdog_s``), which
+        then stopped the robot (STALE_SETPOINT). Frozen, a collection scans only what the
+        loop made since (< 2 ms measured)."""
         if not self._started:
+            gc.collect()  # before the robot's watchdogs are armed
             self.start()
+        gc.freeze()
+        try:
+            self._run_realtime(stop, on_record, on_preview, preview_period_s)
+        finally:
+            gc.unfreeze()
+
+    def _run_realtime(self, stop: threading.Event, on_record: Callable[[BaseModel], None],
+                      on_preview: Callable[[np.ndarray], None] | None,
+                      preview_period_s: float) -> None:
         tick_s = self.cfg.camera.frame_period_s / 4
         due = time.monotonic()
         last_preview = -math.inf

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import threading
 
 import numpy as np
@@ -152,15 +153,19 @@ def test_commands_and_refusals(rig, shot):
 def test_real_time_run_serves_balls_and_stops(rig):
     rt = RigRuntime(rig, realtime=True, seed=1, mode=Mode.EKF)
     rt.start()
-    got = []
+    got, frozen = [], []
     stop = threading.Event()
     timer = threading.Timer(1.0, stop.set)
     timer.start()
     try:
-        rt.run(stop, got.append)
+        rt.run(stop, lambda r: (got.append(r), frozen.append(gc.get_freeze_count())))
     finally:
         timer.cancel()
         rt.stop()
+    # the objects alive at its start are out of the garbage collector's full passes while
+    # it runs (a ~30-100 ms pause there stopped the robot on its setpoint watchdog), and
+    # back in afterwards
+    assert frozen and min(frozen) > 10_000 and gc.get_freeze_count() == 0
     tels = [r for r in got if isinstance(r, Telemetry)]
     assert len(tels) >= 20  # ~50 Hz frames for about a second (slack for a busy machine)
     assert any(isinstance(r, LoopStatus) for r in got)
