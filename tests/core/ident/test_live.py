@@ -146,6 +146,23 @@ def test_an_estop_ends_it_and_nothing_more_is_sent(cfg):
     rt.stop()
 
 
+def test_a_robot_fault_ends_it_with_the_reason_and_no_recording(cfg):
+    """A host stall longer than the robot's setpoint watchdog: the robot brakes and holds
+    (STALE_SETPOINT), so the rest of the recording would not be what it did."""
+    rt = _rig(cfg)
+    _start(rt)
+    rt.advance(3.0)
+    send = rt.link.send_setpoint
+    rt.link.send_setpoint = lambda sp: sp  # nothing reaches the bus for a while
+    recs = rt.advance(3.0 + 2 * cfg.robot.watchdog_s)
+    rt.link.send_setpoint = send
+    end = [r for r in recs + rt.advance(4.0) if isinstance(r, ExperimentRecord)]
+    assert end[-1].state == "failed" and end[-1].recording is None
+    assert "STALE_SETPOINT" in end[-1].error and "host stall" in end[-1].error
+    assert "run the identification again" in end[-1].error
+    rt.stop()
+
+
 def test_no_ball_in_view_fails_with_what_to_do(cfg):
     rt = _rig(cfg, ball=False)
     _start(rt)
