@@ -226,7 +226,7 @@ class LiveIdentification(LiveExperiment):
             self.rig.on_frame(f, now_s)
         self.rig.on_state(robot_state)
         if self.running and robot_state is not None \
-                and robot_state.status == RobotStatus.FAULT:
+                and robot_state.status in (RobotStatus.FAULT, RobotStatus.ESTOP):
             self.fail(robot_fault_reason(robot_state.fault_code))
         if not self.running:
             return []

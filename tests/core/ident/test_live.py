@@ -163,6 +163,18 @@ def test_a_robot_fault_ends_it_with_the_reason_and_no_recording(cfg):
     rt.stop()
 
 
+def test_the_robots_own_emergency_stop_ends_it_too(cfg):
+    from core.io.can_protocol import FaultCode
+
+    rt = _rig(cfg)
+    _start(rt)
+    rt.advance(3.0)
+    rt.node._set_fault(FaultCode.ESTOP, 3.0)  # its own button, not our e-stop
+    end = [r for r in rt.advance(4.0) if isinstance(r, ExperimentRecord)]
+    assert end[-1].state == "failed" and "ESTOP" in end[-1].error
+    rt.stop()
+
+
 def test_no_ball_in_view_fails_with_what_to_do(cfg):
     rt = _rig(cfg, ball=False)
     _start(rt)
