@@ -158,14 +158,15 @@ def test_real_time_run_serves_balls_and_stops(rig):
     timer = threading.Timer(1.0, stop.set)
     timer.start()
     try:
-        rt.run(stop, lambda r: (got.append(r), frozen.append(gc.get_freeze_count())))
+        # (gc.get_freeze_count walks the frozen objects: once, not per record)
+        rt.run(stop, lambda r: (got.append(r), frozen or frozen.append(gc.get_freeze_count())))
     finally:
         timer.cancel()
         rt.stop()
     # the objects alive at its start are out of the garbage collector's full passes while
     # it runs (a ~30-100 ms pause there stopped the robot on its setpoint watchdog), and
     # back in afterwards
-    assert frozen and min(frozen) > 10_000 and gc.get_freeze_count() == 0
+    assert frozen and frozen[0] > 10_000 and gc.get_freeze_count() == 0
     tels = [r for r in got if isinstance(r, Telemetry)]
     assert len(tels) >= 20  # ~50 Hz frames for about a second (slack for a busy machine)
     assert any(isinstance(r, LoopStatus) for r in got)

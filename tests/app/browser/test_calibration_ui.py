@@ -188,7 +188,10 @@ def test_a_result_that_is_not_stored_says_why(appliance, page):
 
 def test_a_run_started_elsewhere_is_followed(appliance, page):
     """An identification started by another tab (here: the API) shows its progress on this
-    page within a few seconds; stopped early it ends with the reason."""
+    page within a few seconds; stopped early it ends: analysed ("stopped") when the
+    simulated experiment got far enough for the spectra's window before the stop came (how
+    far depends on the machine's speed: 48 % on a fast one), else "failed" with the
+    reason."""
     import urllib.request
 
     served, settings = appliance
@@ -209,6 +212,12 @@ def test_a_run_started_elsewhere_is_followed(appliance, page):
     assert page.is_disabled("#identify")
     post("/api/identify/stop")
     page.wait_for_function(
-        "document.getElementById('calib-msg').textContent.includes('failed')", timeout=20000)
+        "/identification: (stopped|failed) /.test(document.getElementById('calib-msg')"
+        ".textContent)", timeout=20000)
+    text = page.text_content("#calib-msg")
+    job = json.loads(urllib.request.urlopen(served.url + "/api/identify", timeout=30).read())
+    assert job["state"] in ("stopped", "failed") and f"identification: {job['state']} " in text
+    if job["state"] == "failed":
+        assert job["error"] and job["error"] in text, text  # with the reason
     assert not page.is_disabled("#identify")
     assert not page.js_errors, page.js_errors
