@@ -932,12 +932,9 @@ class RigRuntime:
         robot_fault = None
         if st is not None and st.status in ("fault", "estop") and st.fault_code:
             # the robot's own fault (its watchdog, a limit): the robot's, not the bus's
-            from core.io.can_protocol import FaultCode
+            from core.io.can_protocol import fault_name
 
-            try:
-                robot_fault = FaultCode(st.fault_code).name
-            except ValueError:
-                robot_fault = f"code {st.fault_code}"
+            robot_fault = fault_name(st.fault_code)
         can_error = None if self.link is None else getattr(self.link, "fault_reason", None)
         if self._feedback_state == "lost":
             can_state = "fault"

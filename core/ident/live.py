@@ -47,7 +47,7 @@ from core.control.limits import SetpointLimiter
 from core.frames import Frame, RobotState, RobotStatus
 from core.ident.experiment import ExperimentSettings, Recording, WhiteNoiseExperiment
 from core.ident.still_ball import StillBallMeter
-from core.io.can_protocol import FaultCode
+from core.io.can_protocol import FaultCode, fault_name
 from core.live_experiment import LiveExperiment
 
 #: robot reports kept for ``feedback_delayed`` (a second and a half at 14 ms)
@@ -57,10 +57,7 @@ REPORTS_KEPT = 128
 def robot_fault_reason(code: int) -> str:
     """Why an identification stops when the robot faults: it braked and holds, so what it
     does no longer follows the recorded setpoints."""
-    try:
-        name = FaultCode(code).name
-    except ValueError:
-        name = f"code {code}"
+    name = fault_name(code)
     why = (" (our setpoints came later than robot.watchdog_s: a host stall)"
            if code == FaultCode.STALE_SETPOINT else "")
     return (f"the robot stopped on a fault, {name}{why}: from then on it did not follow "

@@ -62,6 +62,14 @@ class FaultCode(IntEnum):
     ESTOP = 5
 
 
+def fault_name(code: int) -> str:
+    """The robot's fault code by name ("code N" for one this protocol does not know)."""
+    try:
+        return FaultCode(code).name
+    except ValueError:
+        return f"code {code}"
+
+
 class ResetResult(IntEnum):
     NONE = 0
     ACCEPTED = 1
