@@ -48,7 +48,7 @@ import math
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from core.config import RigConfig
+from core.config import EkfConfig, RigConfig
 from core.frames import GRAVITY_MPS2, BallObservation, Impact
 from core.predict.base import Hypothesis, Predictor
 from core.predict.bounce import table_bounce
@@ -162,8 +162,10 @@ class BallModel:
     """Flight + bounce integration with the EKF's parameters (literature priors; the table's
     bounce calibrated where it is)."""
 
-    def __init__(self, cfg: RigConfig, z_table_m: float) -> None:
-        e = table_priors(cfg)
+    def __init__(self, cfg: RigConfig, z_table_m: float, ecfg: EkfConfig | None = None
+                 ) -> None:
+        """``ecfg``: the EKF's priors in force (``table_priors(cfg)`` when not given)."""
+        e = ecfg if ecfg is not None else table_priors(cfg)
         area = math.pi * cfg.ball.radius_m ** 2
         self.radius_m = cfg.ball.radius_m
         self.kd_per_cd = e.air_density_kgpm3 * area / (2 * cfg.ball.mass_kg)
@@ -257,7 +259,7 @@ class EkfPredictor(Predictor):
     def __init__(self, cfg: RigConfig, learning: BounceLearning | None = None) -> None:
         e = table_priors(cfg)
         self._ecfg = e
-        self._model = BallModel(cfg, cfg.calibration.table_z_m + cfg.ball.radius_m)
+        self._model = BallModel(cfg, cfg.calibration.table_z_m + cfg.ball.radius_m, e)
         kpc = self._model.kd_per_cd
         self._kd0 = kpc * e.drag_coefficient_prior
         self._kd_lo = kpc * e.drag_coefficient_min
