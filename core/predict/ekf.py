@@ -122,16 +122,13 @@ def _rebound_fit(tau: np.ndarray, pts: np.ndarray, var: np.ndarray, acc0: np.nda
         p_i - a0 tau_i^2 / 2 - j tau_i^3 / 6 = p_0 + v tau_i
 
     Returns (v (3,), p_0 along z)."""
-    vel = np.empty(3)
-    z0 = 0.0
+    fit = np.empty((3, 2))  # per axis (p_0, v)
     design = np.column_stack([np.ones_like(tau), tau])
     for ax in range(3):
         w = 1.0 / np.sqrt(var[:, ax])
         y = pts[:, ax] - 0.5 * acc0[ax] * tau * tau - jerk[ax] * tau ** 3 / 6.0
-        coef, *_ = np.linalg.lstsq(design * w[:, None], y * w, rcond=None)
-        vel[ax] = coef[1]
-        z0 = coef[0]
-    return vel, float(z0)
+        fit[ax], *_ = np.linalg.lstsq(design * w[:, None], y * w, rcond=None)
+    return fit[:, 1].copy(), float(fit[2, 0])
 
 
 def _contact_time_error(height_m: float, slope_mps: float, accel_mps2: float,
