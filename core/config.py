@@ -64,6 +64,28 @@ AxisPx = Annotated[float, Field(ge=-10_000, le=10_000)]
 OffsetM = Annotated[float, Field(ge=-1.0, le=1.0)]
 HeightM = Annotated[float, Field(ge=-3.0, le=3.0)]
 #: An OpenCV HSV colour: hue 0..179, saturation and value 0..255.
+#: Where the reference markers stand by default: above and behind the far end of the table
+#: (in front of the spectators), where both stay in view from every lens position of the
+#: default workspace (>= 25 px from the image border), ~1 m apart for the triangulation.
+DEFAULT_MARKERS_XYZ_M = ((-0.55, 4.1, 0.35), (0.15, 4.1, 1.05))
+
+MarkerXyz = tuple[Annotated[float, Field(ge=-20, le=20)], Annotated[float, Field(ge=-20, le=20)],
+                  Annotated[float, Field(ge=-20, le=20)]]
+
+
+def _check_markers(markers: tuple, min_y_m: float, what: str) -> None:
+    """Markers ahead of the robot (y >= ``min_y_m``) and at least 0.1 m apart."""
+    for i, p in enumerate(markers):
+        if p[1] < min_y_m:
+            raise ValueError(f"{what}[{i}] is at y = {p[1]} m: a marker must stand at least "
+                             f"{min_y_m} m ahead of the robot (the camera looks along +Y)")
+    for i in range(len(markers)):
+        for j in range(i + 1, len(markers)):
+            if math.dist(markers[i], markers[j]) < 0.1:
+                raise ValueError(f"{what}[{i}] and [{j}] are less than 0.1 m apart: the "
+                                 f"triangulation needs distinct markers")
+
+
 HsvTriple = tuple[Annotated[int, Field(ge=0, le=179)], Annotated[int, Field(ge=0, le=255)],
                   Annotated[int, Field(ge=0, le=255)]]
 
@@ -537,6 +559,45 @@ class PredictorConfig(_Model):
     ekf: EkfConfig = Field(default_factory=EkfConfig)
 
 
+HsvTriple = tuple[Annotated[int, Field(ge=0, le=255)], Annotated[int, Field(ge=0, le=255)],
+                  Annotated[int, Field(ge=0, le=255)]]
+
+
+class ReferenceConfig(_Model):
+    """Fixed reference markers (SPEC 8: a fixed reference object in the scene removes the need
+    for robot position feedback in the pose): spheres of radius_m at surveyed robot-frame
+    positions markers_xyz_m, told apart from the scene by their colour (OpenCV HSV, H 0-179,
+    between hsv_lo and hsv_hi). ``enabled``: each image's lens position is measured from
+    the markers in it (``core.pose.reference``: the rays toward two or more of them
+    triangulated) instead of worked out from the robot's position reports and the
+    calibrated camera-robot delay; an image without two usable markers falls back to the
+    reports. search_half_px: the window (+ the marker's radius) searched about a marker's
+    last place; max_residual_m: two markers' rays must pass this close to one lens position
+    (else the image's markers are not trusted: a ball in front of one, a look-alike).
+    max_jump_m: a lens position this far from the previous image's (within 0.1 s) is not
+    trusted either."""
+
+    enabled: bool = False
+    markers_xyz_m: Annotated[tuple[MarkerXyz, ...], Field(min_length=1, max_length=4)] = \
+        DEFAULT_MARKERS_XYZ_M
+    radius_m: Annotated[float, Field(gt=0.005, le=0.5)] = 0.07
+    hsv_lo: HsvTriple = (145, 200, 90)
+    hsv_hi: HsvTriple = (162, 255, 255)
+    search_half_px: Annotated[float, Field(ge=10, le=1000)] = 60.0
+    max_residual_m: Annotated[float, Field(gt=0, le=1)] = 0.02
+    max_jump_m: Annotated[float, Field(gt=0, le=2)] = 0.15
+
+    @model_validator(mode="after")
+    def _valid(self) -> ReferenceConfig:
+        _check_markers(self.markers_xyz_m, 0.5, "reference.markers_xyz_m")
+        if self.hsv_lo[0] > 179 or self.hsv_hi[0] > 179:
+            raise ValueError("reference.hsv_lo/hsv_hi: hue is 0-179 (OpenCV HSV)")
+        if any(a > b for a, b in zip(self.hsv_lo, self.hsv_hi, strict=True)):
+            raise ValueError(f"reference.hsv_lo {self.hsv_lo} must not exceed hsv_hi "
+                             f"{self.hsv_hi} in any channel")
+        return self
+
+
 class ControlConfig(_Model):
     """Tracking PD (camera error; P, D corner in Hz) and robot-position PID (P, I and D
     corners in Hz), seed section 5 / appendix C."""
@@ -665,11 +726,28 @@ class LauncherConfig(_Model):
     sample_rate_hz: Annotated[float, Field(ge=100)] = 200.0
 
 
+class SimReferenceConfig(_Model):
+    """Fixed reference markers in the simulated hall (the physical truth; the product's
+    belief is ``[reference]``): matt spheres of radius_m and colour bgr at markers_xyz_m
+    (robot frame). Empty (the default): the hall has none."""
+
+    markers_xyz_m: Annotated[tuple[MarkerXyz, ...], Field(max_length=4)] = ()
+    radius_m: Annotated[float, Field(gt=0.005, le=0.5)] = 0.07
+    bgr: tuple[Annotated[int, Field(ge=0, le=255)], Annotated[int, Field(ge=0, le=255)],
+               Annotated[int, Field(ge=0, le=255)]] = (200, 0, 220)
+
+    @model_validator(mode="after")
+    def _markers_apart(self) -> SimReferenceConfig:
+        _check_markers(self.markers_xyz_m, 0.5, "sim.reference.markers_xyz_m")
+        return self
+
+
 class SimConfig(_Model):
     seed: int = 0
     ball: BallPhysicsConfig = Field(default_factory=BallPhysicsConfig)
     camera: CameraEffectsConfig = Field(default_factory=CameraEffectsConfig)
     launcher: LauncherConfig = Field(default_factory=LauncherConfig)
+    reference: SimReferenceConfig = Field(default_factory=SimReferenceConfig)
 
 
 class RigConfig(_Model):
@@ -686,6 +764,7 @@ class RigConfig(_Model):
     vision: VisionConfig = Field(default_factory=VisionConfig)
     predictor: PredictorConfig = Field(default_factory=PredictorConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
+    reference: ReferenceConfig = Field(default_factory=ReferenceConfig)
     can: CanConfig = Field(default_factory=CanConfig)
     sim: SimConfig = Field(default_factory=SimConfig)
 

@@ -211,6 +211,9 @@ class RenderTruth:
     distractors_px: list[tuple[float, float, float]] = field(default_factory=list)
     flicker_gain: float = 1.0
     blur_px: float = 0.0
+    #: per reference marker (``sim.reference``): what was drawn of it (its own truth), None
+    #: for one not in view
+    markers: list[RenderTruth | None] = field(default_factory=list)
 
 
 # --------------------------------------------------------------------------- the world
@@ -340,6 +343,7 @@ class _BallLayer:
     alpha: np.ndarray
     shade: np.ndarray
     occluder: tuple[tuple[int, int], int] | None = None
+    bgr: np.ndarray = field(default_factory=lambda: BALL_BGR)  # the sphere's colour
 
     def region(self, w: int, h: int) -> tuple[int, int, int, int]:
         """The pixels this layer can change: the box and the occluder's bounding box (with a
@@ -360,7 +364,7 @@ class _BallLayer:
         sub = work[r0 - oy:r1 - oy, c0 - ox:c1 - ox]
         alpha = self.alpha[..., None]
         roi = sub.astype(np.float32)
-        ball_rgb = self.shade[..., None] * BALL_BGR[None, None, :]
+        ball_rgb = self.shade[..., None] * self.bgr[None, None, :]
         roi = roi * (1 - alpha) + ball_rgb * alpha
         # quantised to the nearest level (a truncation would darken every blended or shaded
         # pixel by half a level on average: a bias no sensor has)
@@ -420,6 +424,9 @@ class CameraRenderer:
         self._pad = 32
         self._flicker_phase = rng.uniform(0, 2 * math.pi)
         self._make_noise(self.fx.noise_sigma)
+        ref = cfg.sim.reference
+        self._markers = [np.asarray(p, dtype=np.float64) for p in ref.markers_xyz_m]
+        self._marker_bgr = np.asarray(ref.bgr, dtype=np.float32)
         #: False: draw every background afresh (the reference the cache is tested against)
         self.cache_background = True
         self.background_draws = 0
@@ -665,15 +672,21 @@ class CameraRenderer:
     # ------------------------------------------------------------------ ball
     def _ball(self, c_cam: np.ndarray, v_rel: np.ndarray | None, k: int,
               truth: RenderTruth) -> _BallLayer | None:
-        """Ray-cast the ball into its pixel box: coverage alpha and shading (the layer the
-        caller composites, alpha = coverage).
+        """The ball's layer (``_sphere`` with the ball's radius, colour and occlusions)."""
+        return self._sphere(c_cam, v_rel, k, truth, self.cfg.ball.radius_m, BALL_BGR, True)
+
+    def _sphere(self, c_cam: np.ndarray, v_rel: np.ndarray | None, k: int,
+                truth: RenderTruth, r: float, bgr: np.ndarray, occlusion: bool
+                ) -> _BallLayer | None:
+        """Ray-cast a matt sphere of radius ``r`` (the ball, a reference marker) at ``c_cam``
+        (lens-relative) into its pixel box: coverage alpha and shading (the layer the caller
+        composites, alpha = coverage); ``occlusion``: foreground objects may cover it.
 
         Motion blur: the coverage and shading are averaged over n sub-positions
         c + v_rel * exposure * (i / (n - 1) - 1/2), all n at once (arrays (n, rows, cols)).
         Cost control: at most PIXEL_SAMPLE_BUDGET pixel-samples per frame — a big (close)
         ball is ray-cast on a 2x / 4x coarser grid (then resized) and with fewer blur
         samples."""
-        r = self.cfg.ball.radius_m
         dist = float(np.linalg.norm(c_cam))
         if dist <= r * 1.0001:
             return None  # the lens is inside the ball: nothing sensible to draw
@@ -765,9 +778,9 @@ class CameraRenderer:
         truth.visible = area > 0.5 or bool((alpha > 0.5).any())
         # fully in view: the ball's coverage does not touch the image border
         truth.fully_in_view = truth.visible and not _touches_border(box, alpha, self.w, self.h)
-        layer = _BallLayer(box, alpha, shade)
+        layer = _BallLayer(box, alpha, shade, bgr=bgr)
         # occlusion: a foreground object (a hand, a bat, a spectator's arm) over the ball
-        occ = self._occlusion(k)
+        occ = self._occlusion(k) if occlusion else None
         if occ is not None and truth.centre_px is not None and area > 1:
             ang, depth, size_f = occ
             rad = math.sqrt(area / math.pi)
@@ -808,6 +821,21 @@ class CameraRenderer:
             return None
         return c0, c1, r0, r1
 
+    def _draw_markers(self, bg: np.ndarray, lens: np.ndarray, lens_vel_robot, truth
+                      ) -> np.ndarray:
+        """The background with the reference markers (``sim.reference``: world-fixed matt
+        spheres, blurred by the lens's own motion) composited over it (a copy)."""
+        out = bg.copy()
+        v_rel = None if lens_vel_robot is None else -np.asarray(lens_vel_robot, np.float64)
+        r = self.cfg.sim.reference.radius_m
+        for p in self._markers:
+            mt = RenderTruth()
+            layer = self._sphere(p - lens, v_rel, 0, mt, r, self._marker_bgr, False)
+            if layer is not None:
+                layer.composite(out, (0, 0))
+            truth.markers.append(mt if layer is not None else None)
+        return out
+
     # ------------------------------------------------------------------ flicker
     def _flicker(self, src: np.ndarray, dst: np.ndarray, g: float) -> None:
         """dst = flicker(src): out = min(255, floor(x g + 1/2)) per channel value (float32).
@@ -838,6 +866,8 @@ class CameraRenderer:
         k = self._frame_index(t_s)
         truth = RenderTruth()
         bg = self._background(lens, k, truth)
+        if self._markers:
+            bg = self._draw_markers(bg, lens, lens_vel_robot, truth)
         layer = None
         if ball_xyz_robot is not None:
             c_cam = np.asarray(ball_xyz_robot, dtype=np.float64) - lens

@@ -206,3 +206,20 @@ def test_spec_constants_and_the_seed_pixel_scale():
     assert cfg.camera.frame_period_s == pytest.approx(0.020)
     assert cfg.camera.seed_scale == pytest.approx(879.3 / 366.0)
     assert cfg.calibration.seed_scale == pytest.approx(879.3 / 366.0)
+
+
+@pytest.mark.parametrize("toml, match", [
+    ("[reference]\nhsv_lo = [150, 200, 90]\nhsv_hi = [140, 255, 255]\n",
+     r"reference: .*hsv_lo .* must not exceed hsv_hi"),
+    ("[reference]\nhsv_hi = [190, 255, 255]\n", r"reference: .*hue is 0-179"),
+    ("[reference]\nmarkers_xyz_m = [[0.0, 4.0, 0.5], [0.05, 4.0, 0.5]]\n",
+     r"reference: .*less than 0.1 m apart"),
+    ("[reference]\nmarkers_xyz_m = [[0.0, 0.2, 0.5], [0.5, 4.0, 0.5]]\n",
+     r"reference: .*markers_xyz_m\[0\] is at y = 0.2 m"),
+    ("[reference]\nmarkers_xyz_m = []\n", r"reference.markers_xyz_m: .*at least 1"),
+    ("[sim.reference]\nmarkers_xyz_m = [[0.0, 4.0, 0.5], [0.0, 4.0, 0.55]]\n",
+     r"sim.reference: .*less than 0.1 m apart"),
+    ("[sim.reference]\nradius_m = 0\n", r"sim.reference.radius_m: .*greater than 0.005"),
+])
+def test_bad_reference_markers_are_refused_naming_the_key(tmp_path, toml, match):
+    _refused(tmp_path, "ref.toml", toml, match)

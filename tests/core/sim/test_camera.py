@@ -411,3 +411,22 @@ def test_the_ball_is_composited_without_a_quantisation_bias(ball, vel):
     blob = lab == 1 + int(np.argmax(st[1:, cv2.CC_STAT_AREA]))
     a = coverage_area(img, blob, blob, BALL_BGR / np.linalg.norm(BALL_BGR))
     assert a == pytest.approx(truth.area_px, rel=0.004)
+
+
+def test_reference_markers_are_drawn_where_they_project(rig: RigConfig, marker_rig) -> None:
+    """The hall's reference markers (sim.reference): spheres at their projection; none by
+    default (the default hall renders as it always did)."""
+    _, plain = CameraRenderer(rig, seed=0).render(None, LENS, 0.0)
+    assert plain.markers == []
+    ren = CameraRenderer(quiet(marker_rig), seed=0)
+    img, truth = ren.render(None, LENS, 0.0)
+    assert len(truth.markers) == 2
+    for p, m in zip(marker_rig.sim.reference.markers_xyz_m, truth.markers, strict=True):
+        col, row = project_point(np.asarray(p) - LENS, rig.camera)
+        assert m.centre_px == pytest.approx((col, row))
+        assert m.fully_in_view
+        d = np.linalg.norm(np.asarray(p) - LENS)
+        r_px = rig.camera.image_distance_px * marker_rig.sim.reference.radius_m / d
+        assert m.area_px == pytest.approx(np.pi * r_px**2, rel=0.15)
+        b, g, r = (int(v) for v in img[round(row), round(col)])
+        assert g < 20 and b > 100 and r > 100  # magenta
