@@ -7,6 +7,7 @@ node reaches the browser):
 
     /table, /table/lines, /net        the table with its lines and the net
     /workspace                         where the paddle centre may go (wireframe)
+    /reference/i                       the fixed reference markers (with reference.enabled)
     /paddle                            the paddle, at the measured robot position
     /setpoint                          the commanded paddle position (small marker)
     /camera                            the camera frustum at the lens (eye-in-hand)
@@ -98,6 +99,11 @@ class Scene:
                                   w.z_max_m - w.z_min_m),
                       position=((w.x_max_m + w.x_min_m) / 2, (w.y_max_m + w.y_min_m) / 2,
                                 (w.z_max_m + w.z_min_m) / 2))
+            ref = cfg.reference  # the fixed reference markers the lens is placed by
+            self.reference_markers = [
+                s.add_icosphere(f"/reference/{i}", radius=ref.radius_m, color=(200, 0, 220),
+                                position=tuple(p))
+                for i, p in enumerate(ref.markers_xyz_m if ref.enabled else ())]
             park = w.park_xyz_m
             ps = cfg.paddle.size_m
             self.paddle = s.add_box("/paddle", color=(200, 30, 30), opacity=0.85,

@@ -4,7 +4,9 @@ One ``ControlLoop.step(frame, robot, now_s)`` per delivered camera frame (or wit
 ``frame=None`` when only the robot state moved on):
 
     frame --vision--> focus features --pose--> ball rel. lens (camera frame)
-          --robot frame--> ball in the robot frame (lens position at capture time)
+          --robot frame--> ball in the robot frame (lens position at capture time:
+                           from the robot's reports, or, with ``[reference]``, from the
+                           fixed markers in the same image, ``core.pose.reference``)
           --predict--> impact (x, z, t) --control--> setpoint (+ hit command)
 
 The same code runs in real time for the booth and on simulated time for tests and the
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -118,12 +121,18 @@ class ControlLoop:
 
     def _build(self, cfg: RigConfig, limiter, vision=None) -> None:
         from core.pose.monocular import PoseEstimator
+        from core.pose.reference import ReferenceLocator
         from core.predict.measurements import RobotHistory
         from core.vision.pipeline import VisionPipeline
 
         self.vision = vision if vision is not None else VisionPipeline(cfg)
         self.pose = PoseEstimator(cfg)
         self.history = RobotHistory()
+        # the fixed reference markers (SPEC 8), when the rig has them: the lens at each
+        # capture from the image itself; (capture time, lens) of the newest such images, for
+        # the backlog images of a new focus trace
+        self.reference = ReferenceLocator(cfg) if cfg.reference.enabled else None
+        self._reference_lens: deque[tuple[float, np.ndarray]] = deque(maxlen=64)
         # no limiter by default: the robot link applies ``core.control.limits`` to every
         # setpoint it sends (safety lives in one place); the controller clamps its target
         self.controller = Controller(cfg, limiter=limiter, return_after_s=self.return_after_s)
@@ -350,6 +359,9 @@ class ControlLoop:
             # the tracer takes the camera's own motion out of the ball's image motion with
             # it, and the pose below is placed in the robot frame from it
             lens = self._lens_for(t_deliv)
+            tel["lens_source"] = "feedback" if lens is not None else None
+            if self.reference is not None:
+                lens = self._reference_fix(frame, lens, tel, faults)
             focus = self.vision.process(frame, debug=debug, lens_xyz_robot=lens)
         except Exception as err:  # garbage frame: report, keep the previous state
             faults.append(f"vision: {type(err).__name__}: {err}")
@@ -378,7 +390,9 @@ class ControlLoop:
         for b in getattr(focus, "backlog", ()) if obs is not None else ():
             try:
                 t_b = t_deliv - (float(frame.t_capture_s) - b.t_capture_s)
-                lens_b = self._lens_for(t_b)
+                lens_b = self._reference_lens_at(b.t_capture_s)
+                if lens_b is None:
+                    lens_b = self._lens_for(t_b)
                 ob = self._observe(b, t_b, lens_b)[1] if lens_b is not None else None
             except Exception as err:
                 faults.append(f"pose: backlog image: {type(err).__name__}: {err}")
@@ -389,6 +403,32 @@ class ControlLoop:
         if backlog:
             tel["backlog_xyz_robot"] = [_vec(o.xyz_robot) for o in backlog]
         return obs, cam_err, backlog
+
+    def _reference_fix(self, frame: Frame, lens_fb: np.ndarray | None, tel: dict,
+                       faults: list[str]) -> np.ndarray | None:
+        """The lens at this capture from the reference markers in the image, else
+        ``lens_fb`` (the robot's reports'; also the markers' search guess)."""
+        t = float(frame.t_capture_s)
+        try:
+            fix = self.reference.locate(frame.image, t, lens_fb)
+        except Exception as err:  # never worse than without the markers
+            faults.append(f"reference: {type(err).__name__}: {err}")
+            return lens_fb
+        if fix is None:
+            tel["reference_reject"] = self.reference.last_reject
+            return lens_fb
+        self._reference_lens.append((t, fix.lens_xyz_robot))
+        tel["lens_source"] = "reference"
+        return fix.lens_xyz_robot
+
+    def _reference_lens_at(self, t_capture_s: float) -> np.ndarray | None:
+        """The markers' lens position of an earlier image (by its capture time), if any."""
+        for t, lens in reversed(self._reference_lens):
+            if abs(t - t_capture_s) < 1e-6:
+                return lens
+            if t < t_capture_s:
+                break
+        return None
 
     def _lens_for(self, t_deliv: float) -> np.ndarray | None:
         """Where the lens was at the capture of an image delivered at ``t_deliv`` (capture

@@ -66,6 +66,11 @@ class Telemetry(_Rec):
     robot_xyz: Vec3 | None = None
     setpoint_xyz: Vec3 | None = None
     lens_xyz: Vec3 | None = None
+    #: what placed this image's lens at its capture: the reference markers in it
+    #: (``[reference]``), the robot's reports, or nothing yet (None)
+    lens_source: Literal["reference", "feedback"] | None = None
+    #: with ``reference.enabled``: why this image's markers gave no lens position
+    reference_reject: str | None = None
     timings_ms: dict[str, float] = Field(default_factory=dict)  # per stage, this frame
     faults: list[str] = Field(default_factory=list)
 

@@ -117,8 +117,11 @@ function onTelemetry(t) {
   $("fps").classList.remove("bad");
   $("fps").dataset.seq = t.seq;
   followMode(t.mode);
-  $("ball").textContent = t.ball_xyz_robot
-    ? `ball (${t.ball_xyz_robot.map((v) => fmt(v)).join(", ")}) m` : "no ball";
+  // with [reference] enabled: whether the fixed markers placed this image's lens
+  const lens = t.lens_source === "reference" ? " · lens by the markers"
+    : (t.reference_reject ? ` · lens by the robot's reports (markers: ${t.reference_reject})` : "");
+  $("ball").textContent = (t.ball_xyz_robot
+    ? `ball (${t.ball_xyz_robot.map((v) => fmt(v)).join(", ")}) m` : "no ball") + lens;
   if (t.impact) {
     const dtMs = (t.impact.t_s - t.t_s) * 1000;
     $("impact").textContent = dtMs >= 0

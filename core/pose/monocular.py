@@ -42,7 +42,7 @@ import numpy as np
 
 from core.config import CalibrationConfig, RigConfig, VisionConfig
 from core.frames import BallFeatures, BallMeasurement
-from core.pose.distortion import area_gain, undistort
+from core.pose.distortion import area_gain, distort, undistort
 from core.pose.optical_axis import ccd_matrix, ccd_rotations_rad
 from core.vision.features import check_features
 
@@ -85,6 +85,22 @@ class PoseEstimator:
         self._lam, self._kappa = lam, kappa
         self._axis_u = (float(xn) * lam, float(yn) * lam)  # undistorted origin shift (px)
         self._m = ccd_matrix(rz, rx)
+
+    @property
+    def image_distance_px(self) -> float:
+        """lambda_p of the calibration in use."""
+        return self._lam
+
+    def pixel_of(self, xyz_camera: np.ndarray) -> tuple[float, float] | None:
+        """Where the centre of a lens-relative robot-parallel point images by the
+        calibration (the inverse of the ray above: s = M d, x_u = s_x / s_y, y_u = -s_z /
+        s_y, distorted); None behind the lens."""
+        s = self._m @ np.asarray(xyz_camera, dtype=np.float64)
+        if s[1] <= 1e-6:
+            return None
+        xd, yd = distort(s[0] / s[1], -s[2] / s[1], self._kappa)
+        return (self.width / 2.0 + self._lam * float(xd),
+                self.height / 2.0 + self._lam * float(yd))
 
     def set_options(self, vcfg: VisionConfig) -> None:
         self.vcfg = VisionConfig.model_validate(vcfg.model_dump())

@@ -77,3 +77,19 @@ def test_scene_is_read_only():
     import app.scene as mod
 
     assert "add_gui_" not in inspect.getsource(mod)
+
+
+def test_the_reference_markers_are_shown_when_the_product_uses_them():
+    cfg = load_config()
+    s = Scene(cfg, port=free_port(), rate_hz=1000.0)
+    s._stop.set()
+    assert s.reference_markers == []
+    s.close()
+    cfg.reference.enabled = True
+    s = Scene(cfg, port=free_port(), rate_hz=1000.0)
+    s._stop.set()
+    try:
+        assert [tuple(m.position) for m in s.reference_markers] == \
+            [pytest.approx(p) for p in cfg.reference.markers_xyz_m]
+    finally:
+        s.close()

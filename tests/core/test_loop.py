@@ -318,3 +318,48 @@ def test_an_unmeasurable_backlog_image_is_dropped_alone(rig):
     assert tel.ball_xyz_robot is not None and out.observation is not None
     assert len(tel.backlog_xyz_robot) == 2
     assert any("backlog image" in f for f in tel.faults), tel.faults
+
+
+def _ball_errors(cfg, offset_m, seed=3):
+    """(ball position errors of every observation, lens sources, reference rejects) of one
+    shot with the robot reporting its position ``offset_m`` off (a misplaced encoder zero)."""
+    track = Launcher(cfg, seed).tracks(1)[0]
+    world = World(cfg)
+    ball = world.add_track(track, t_start_s=0.2)
+    ren = CameraRenderer(cfg, seed=5)
+    loop = ControlLoop(cfg, mode=Mode.EKF)
+    park = np.asarray(cfg.workspace.park_xyz_m)
+    errs, sources, rejects = [], set(), set()
+    for frame, td in _rendered_frames(cfg, world, ball, ren):
+        out = loop.step(frame, RobotState(t_s=td, xyz_robot=park + offset_m), td)
+        sources.add(out.telemetry.lens_source)
+        rejects.add(out.telemetry.reference_reject)
+        if out.observation is not None:
+            truth = world.ball_at(frame.t_capture_s)[0]
+            errs.append(np.asarray(out.observation.xyz_robot) - truth)
+    return np.array(errs), sources, rejects
+
+
+def test_the_reference_markers_place_the_ball_whatever_the_robot_reports(marker_rig):
+    """The robot reports its position 5 cm off in X and Z: placed by the reports, every ball
+    observation is off by that much; placed by the markers in the same images (SPEC 8), the
+    ball lands where it is (sideways within the vision's own ~1 cm)."""
+    off = np.array([0.05, 0.0, -0.05])
+    errs, sources, rejects = _ball_errors(marker_rig, off)
+    assert len(errs) >= 8 and sources == {"reference"} and rejects == {None}
+    med = np.median(errs, axis=0)
+    assert abs(med[0]) < 0.01 and abs(med[2]) < 0.01
+    cfg = marker_rig.model_copy(deep=True)
+    cfg.reference.enabled = False
+    errs_fb, sources_fb, _ = _ball_errors(cfg, off)
+    assert sources_fb == {"feedback", None}  # None: before the reports cover a capture
+    med_fb = np.median(errs_fb, axis=0)
+    assert abs(med_fb[0] - 0.05) < 0.01 and abs(med_fb[2] + 0.05) < 0.01
+
+
+def test_without_markers_in_view_the_robots_reports_place_the_lens(rig):
+    cfg = rig.model_copy(deep=True)
+    cfg.reference.enabled = True  # the product looks for markers the hall does not have
+    errs, sources, rejects = _ball_errors(cfg, np.zeros(3))
+    assert sources == {"feedback", None} and rejects == {"no marker in view"}
+    assert len(errs) >= 8 and (np.abs(np.median(errs, axis=0)) < 0.02).all()

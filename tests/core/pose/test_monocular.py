@@ -161,3 +161,18 @@ def test_project_then_estimate_round_trip(rays):
         assert np.linalg.norm(est.xyz_camera - rel) / np.linalg.norm(rel) < tol
 
     check()
+
+
+@pytest.mark.parametrize("rel", [(0.0, 2.0, 0.0), (0.6, 3.0, -0.4), (-0.55, 4.1, 0.9),
+                                 (0.2, 1.0, 0.3)])
+def test_pixel_of_is_the_inverse_of_the_ray(rel):
+    """The ray through ``pixel_of(p)`` points at p (the calibration's model both ways)."""
+    pe = PoseEstimator(load_config())
+    p = np.asarray(rel)
+    col, row = pe.pixel_of(p)
+    xyz = np.asarray(pe.estimate(BallFeatures(m00=1.0, col_c=col, row_c=row, w_bb_px=1.0,
+                                              h_bb_px=1.0), 0.0).xyz_camera)
+    d = xyz / np.linalg.norm(xyz)
+    # a 1 px disc's sphere correction is nil: the direction is the centre's
+    assert np.degrees(np.arccos(min(1.0, d @ p / np.linalg.norm(p)))) < 0.01
+    assert pe.pixel_of(np.array([0.0, -1.0, 0.0])) is None

@@ -1,0 +1,219 @@
+"""The lens position at a capture from the fixed reference markers in its image (SPEC 8).
+
+A marker i (surveyed centre P_i, robot frame; ``[reference]``) seen in the image gives the
+ray from the lens toward it: the unit direction d_i (robot-parallel axes) of the monocular
+pose (``core.pose.monocular`` with the marker's radius: the centroid undistorted, the CCD
+rotation and the sphere's off-axis image taken out) and the distance D_i from its apparent
+size. The lens L is where the rays meet, in least squares over (L, s_1 .. s_n):
+
+    L + s_i d_i = P_i,   i = 1 .. n  (n >= 2)
+
+This uses only the markers' bearings: the size's depth error grows with the distance D as
+D sigma_m00 / (2 m00), the rays' with D^2 sigma_theta / b for a baseline b between the
+markers (~3 mm at 4 m and 1 m apart, against ~4 cm from a 30 px marker's size). A fix is
+trusted when the rays pass close to one point (rms residual <= ``max_residual_m``), each s_i
+agrees with its size distance D_i within SIZE_TOLERANCE (a wrong assignment, a look-alike),
+and L lies within ``max_jump_m`` of the previous fix (when that is at most JUMP_WINDOW_S
+old). One marker alone gives no fix: L = P - D d from its size alone is off by several cm
+(the colour band leaves out the anti-aliased rim: a 14 px marker's area ~10 % low, its
+distance ~5 % long), so the caller falls back to the robot's reports then.
+
+Which set is which marker: each marker's expected pixel is its projection from a lens guess
+(the previous fix, else the caller's, else the park pose); among the sets inside each
+marker's search window (``search_half_px`` + the marker's radius; + the whole workspace's
+reach about the park pose when there is no better guess) the assignment taken is the one
+with the most markers and, among those, the pixel offsets between the markers closest to
+the expected ones (those change only with the markers' depth, not with the lens's sideways
+moves).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.config import RigConfig
+from core.frames import BallFeatures
+from core.pose.monocular import PoseEstimator
+from core.vision.blobs import Blob
+from core.vision.reference import MarkerSets
+
+#: A marker's triangulated range s_i and its size distance D_i agree within this share.
+SIZE_TOLERANCE = 0.25
+#: The previous fix bounds the next one (``max_jump_m``) when it is at most this old.
+JUMP_WINDOW_S = 0.1
+#: A marker's m00 may lie within these multiples of its expected on-axis disc area (the
+#: off-axis stretch, motion blur, the anti-aliased rim the colour band leaves out).
+AREA_BOUNDS = (0.3, 3.0)
+
+
+@dataclass(frozen=True)
+class LensFix:
+    """The lens position (robot frame) at a capture, measured from ``n_markers`` (>= 2)
+    markers; ``residual_m``: rms miss of their rays; ``markers_px``: each marker's set
+    centroid (None: not seen)."""
+
+    t_capture_s: float
+    lens_xyz_robot: np.ndarray
+    n_markers: int
+    residual_m: float
+    markers_px: tuple[tuple[float, float] | None, ...]
+
+
+def triangulate(points: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(L, s, rms residual) of L + s_i d_i = P_i in least squares; ``points`` (n, 3) the P_i,
+    ``dirs`` (n, 3) unit directions, n >= 2 and not all parallel."""
+    n = len(points)
+    a = np.zeros((3 * n, 3 + n))
+    for i in range(n):
+        a[3 * i:3 * i + 3, :3] = np.eye(3)
+        a[3 * i:3 * i + 3, 3 + i] = dirs[i]
+    b = np.asarray(points, dtype=np.float64).reshape(-1)
+    x, *_ = np.linalg.lstsq(a, b, rcond=None)
+    res = a @ x - b
+    return x[:3], x[3:], float(np.sqrt(np.mean(res**2)))
+
+
+class ReferenceLocator:
+    """Marker sets -> which marker -> the lens position (see the module docstring)."""
+
+    def __init__(self, cfg: RigConfig) -> None:
+        self.rcfg = cfg.reference
+        self.markers = np.asarray(self.rcfg.markers_xyz_m, dtype=np.float64)
+        self.width, self.height = cfg.camera.width_px, cfg.camera.height_px
+        self.sets = MarkerSets(self.rcfg)
+        self.pose = PoseEstimator(cfg)
+        self.pose.radius_m = self.rcfg.radius_m
+        self.park_lens = (np.asarray(cfg.workspace.park_xyz_m, dtype=np.float64)
+                          + np.asarray(cfg.calibration.lens_offset_m, dtype=np.float64))
+        ws = cfg.workspace
+        self.reach_m = math.hypot(ws.x_max_m - ws.x_min_m, ws.z_max_m - ws.z_min_m)
+        self.last: LensFix | None = None
+        #: why the newest image gave no trusted fix ("" when it did)
+        self.last_reject = ""
+
+    def set_calibration(self, cal) -> None:
+        """The camera calibration changed (the pose's intrinsics; the marker radius stays)."""
+        self.pose.set_calibration(cal)
+
+    def reset(self) -> None:
+        self.last = None
+        self.last_reject = ""
+
+    # ------------------------------------------------------------------ geometry
+    def _ray(self, blob: Blob, t_s: float) -> tuple[np.ndarray, float]:
+        """(unit direction, size distance) of a marker set."""
+        f = BallFeatures(m00=blob.m00, col_c=blob.col_c, row_c=blob.row_c,
+                         w_bb_px=blob.w_bb_px, h_bb_px=blob.h_bb_px)
+        xyz = np.asarray(self.pose.estimate(f, t_s).xyz_camera, dtype=np.float64)
+        dist = float(np.linalg.norm(xyz))
+        return xyz / dist, dist
+
+    # ------------------------------------------------------------------ per image
+    def locate(self, img: np.ndarray, t_capture_s: float,
+               lens_guess: np.ndarray | None = None) -> LensFix | None:
+        """The lens position at this capture from the markers in ``img``; None (and
+        ``last_reject`` says why) when no marker is usable."""
+        t = float(t_capture_s)
+        prev = self.last if (self.last is not None
+                             and 0 < t - self.last.t_capture_s <= JUMP_WINDOW_S) else None
+        if prev is not None:
+            guess, slack = prev.lens_xyz_robot, 0.0
+        elif lens_guess is not None:
+            guess, slack = np.asarray(lens_guess, dtype=np.float64), 0.0
+        else:
+            guess, slack = self.park_lens, self.reach_m
+        lam, r = self.pose.image_distance_px, self.rcfg.radius_m
+        dists = np.linalg.norm(self.markers - guess, axis=1)
+        near = max(float(dists.min()) - slack, 2 * r)
+        area = [math.pi * (lam * r / d) ** 2 for d in (near, float(dists.max()) + slack)]
+        windows = None if slack > 0 else self._windows(guess)
+        sets = self.sets.find(img, AREA_BOUNDS[0] * area[1], AREA_BOUNDS[1] * area[0], windows)
+        choice = self._assign(sets, guess, slack)
+        if choice is None:
+            self.last_reject = ("no marker in view" if not sets else
+                                f"{len(sets)} marker-coloured set(s), none where a marker "
+                                f"should be")
+            return None
+        idx = [i for i, s in enumerate(choice) if s is not None]
+        if len(idx) < 2:
+            return self._reject(f"only marker {idx[0]} in view (two are needed)")
+        rays = [self._ray(choice[i], t) for i in idx]
+        lens, s, res = triangulate(self.markers[idx], np.array([d for d, _ in rays]))
+        if res > self.rcfg.max_residual_m:
+            return self._reject(f"the markers' rays miss each other by {res * 1e3:.0f} mm "
+                                f"(> reference.max_residual_m)")
+        for i, si, (_, dist) in zip(idx, s, rays, strict=True):
+            if not abs(si - dist) <= SIZE_TOLERANCE * dist:
+                return self._reject(f"marker {i} is {si:.2f} m away by the rays but "
+                                    f"{dist:.2f} m by its size")
+        if prev is not None:
+            jump = float(np.linalg.norm(lens - prev.lens_xyz_robot))
+            if jump > self.rcfg.max_jump_m:
+                return self._reject(f"the lens moved {jump * 100:.0f} cm since the previous "
+                                    f"image (> reference.max_jump_m)")
+        px = tuple((s.col_c, s.row_c) if s is not None else None for s in choice)
+        fix = LensFix(t, lens, len(idx), res, px)
+        self.last = fix
+        self.last_reject = ""
+        return fix
+
+    def _reject(self, why: str) -> None:
+        self.last_reject = why
+        return None
+
+    def _windows(self, guess: np.ndarray) -> list[tuple[int, int, int, int]]:
+        """Each marker's search window (c0, c1, r0, r1) about its pixel from ``guess``."""
+        out = []
+        for p in self.markers:
+            rel = p - guess
+            e = self.pose.pixel_of(rel)
+            if e is None:
+                continue
+            half = self.rcfg.search_half_px + self.pose.image_distance_px \
+                * self.rcfg.radius_m / float(np.linalg.norm(rel))
+            out.append((int(e[0] - half), int(e[0] + half) + 1, int(e[1] - half),
+                        int(e[1] + half) + 1))
+        return out
+
+    def _assign(self, sets: list[Blob], guess: np.ndarray, slack: float
+                ) -> tuple[Blob | None, ...] | None:
+        """Each marker's set (None: not seen), or None when no marker is seen."""
+        lam = self.pose.image_distance_px
+        expected = []
+        cands: list[list[int | None]] = []
+        for p in self.markers:
+            rel = p - guess
+            e = self.pose.pixel_of(rel)
+            expected.append(e)
+            d = float(np.linalg.norm(rel))
+            gate = self.rcfg.search_half_px + lam * (self.rcfg.radius_m + slack) / d
+            opts: list[int | None] = [None]
+            if e is not None:
+                opts += [j for j, s in enumerate(sets)
+                         if abs(s.col_c - e[0]) <= gate and abs(s.row_c - e[1]) <= gate]
+            cands.append(opts)
+        best, best_key = None, None
+        for combo in itertools.product(*cands):
+            used = [j for j in combo if j is not None]
+            if not used or len(set(used)) < len(used):
+                continue
+            mismatch = 0.0
+            seen = [(i, j) for i, j in enumerate(combo) if j is not None]
+            for (i, a), (k, b) in itertools.combinations(seen, 2):
+                de = np.subtract(expected[k], expected[i])
+                dm = (sets[b].col_c - sets[a].col_c, sets[b].row_c - sets[a].row_c)
+                mismatch += float(np.hypot(*(dm - de)))
+            if len(seen) == 1:
+                (i, a), = seen
+                mismatch = float(np.hypot(sets[a].col_c - expected[i][0],
+                                          sets[a].row_c - expected[i][1]))
+            key = (-len(seen), mismatch)
+            if best_key is None or key < best_key:
+                best, best_key = combo, key
+        if best is None:
+            return None
+        return tuple(sets[j] if j is not None else None for j in best)
