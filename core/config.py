@@ -729,7 +729,8 @@ class LauncherConfig(_Model):
 class SimReferenceConfig(_Model):
     """Fixed reference markers in the simulated hall (the physical truth; the product's
     belief is ``[reference]``): matt spheres of radius_m and colour bgr at markers_xyz_m
-    (robot frame). Empty (the default): the hall has none."""
+    (robot frame), drawn over the rest of the hall (place them in clear view: the room's
+    people and furniture are not drawn in front of them). Empty (the default): none."""
 
     markers_xyz_m: Annotated[tuple[MarkerXyz, ...], Field(max_length=4)] = ()
     radius_m: Annotated[float, Field(gt=0.005, le=0.5)] = 0.07

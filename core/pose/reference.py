@@ -19,12 +19,14 @@ old). One marker alone gives no fix: L = P - D d from its size alone is off by s
 distance ~5 % long), so the caller falls back to the robot's reports then.
 
 Which set is which marker: each marker's expected pixel is its projection from a lens guess
-(the previous fix, else the caller's, else the park pose); among the sets inside each
-marker's search window (``search_half_px`` + the marker's radius; + the whole workspace's
-reach about the park pose when there is no better guess) the assignment taken is the one
+(the previous fix, else the caller's); among the sets inside each marker's search window
+(``search_half_px`` + the marker's radius about it; only those windows are searched) the
+assignment taken is the one
 with the most markers and, among those, the pixel offsets between the markers closest to
 the expected ones (those change only with the markers' depth, not with the lens's sideways
-moves).
+moves). Without a previous fix, when the caller's guess finds fewer than two markers (or
+there is none), the whole image is searched about the park pose, each window widened by
+the whole workspace's reach.
 """
 
 from __future__ import annotations
@@ -121,18 +123,16 @@ class ReferenceLocator:
         prev = self.last if (self.last is not None
                              and 0 < t - self.last.t_capture_s <= JUMP_WINDOW_S) else None
         if prev is not None:
-            guess, slack = prev.lens_xyz_robot, 0.0
+            guess = prev.lens_xyz_robot
         elif lens_guess is not None:
-            guess, slack = np.asarray(lens_guess, dtype=np.float64), 0.0
+            guess = np.asarray(lens_guess, dtype=np.float64)
         else:
-            guess, slack = self.park_lens, self.reach_m
-        lam, r = self.pose.image_distance_px, self.rcfg.radius_m
-        dists = np.linalg.norm(self.markers - guess, axis=1)
-        near = max(float(dists.min()) - slack, 2 * r)
-        area = [math.pi * (lam * r / d) ** 2 for d in (near, float(dists.max()) + slack)]
-        windows = None if slack > 0 else self._windows(guess)
-        sets = self.sets.find(img, AREA_BOUNDS[0] * area[1], AREA_BOUNDS[1] * area[0], windows)
-        choice = self._assign(sets, guess, slack)
+            guess = None
+        choice, sets = (None, []) if guess is None else self._search(img, guess, 0.0)
+        if (choice is None or sum(c is not None for c in choice) < 2) and prev is None:
+            # no recent fix to go by (and the guess, if any, did not find them): the whole
+            # image, about the park pose with the workspace's reach
+            choice, sets = self._search(img, self.park_lens, self.reach_m)
         if choice is None:
             self.last_reject = ("no marker in view" if not sets else
                                 f"{len(sets)} marker-coloured set(s), none where a marker "
@@ -160,6 +160,19 @@ class ReferenceLocator:
         self.last = fix
         self.last_reject = ""
         return fix
+
+    def _search(self, img: np.ndarray, guess: np.ndarray, slack: float
+                ) -> tuple[tuple[Blob | None, ...] | None, list[Blob]]:
+        """(each marker's set or None, all sets found) about the lens position ``guess``
+        (``slack`` > 0: anywhere within that of it, the whole image searched; else only
+        each marker's window)."""
+        lam, r = self.pose.image_distance_px, self.rcfg.radius_m
+        dists = np.linalg.norm(self.markers - guess, axis=1)
+        near = max(float(dists.min()) - slack, 2 * r)
+        area = [math.pi * (lam * r / d) ** 2 for d in (near, float(dists.max()) + slack)]
+        windows = None if slack > 0 else self._windows(guess)
+        sets = self.sets.find(img, AREA_BOUNDS[0] * area[1], AREA_BOUNDS[1] * area[0], windows)
+        return self._assign(sets, guess, slack), sets
 
     def _reject(self, why: str) -> None:
         self.last_reject = why

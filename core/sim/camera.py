@@ -824,7 +824,9 @@ class CameraRenderer:
     def _draw_markers(self, bg: np.ndarray, lens: np.ndarray, lens_vel_robot, truth
                       ) -> np.ndarray:
         """The background with the reference markers (``sim.reference``: world-fixed matt
-        spheres, blurred by the lens's own motion) composited over it (a copy)."""
+        spheres, blurred by the lens's own motion) composited over it (a copy): over all
+        of the hall, so a marker must stand where nothing of it is in front (the default
+        places, above and behind the far end of the table, are); the ball passes in front."""
         out = bg.copy()
         v_rel = None if lens_vel_robot is None else -np.asarray(lens_vel_robot, np.float64)
         r = self.cfg.sim.reference.radius_m

@@ -135,3 +135,15 @@ def test_a_jump_from_the_previous_fix_is_not_trusted(marker_rig):
 def test_garbage_images_raise_a_clear_error(marker_rig, garbage):
     with pytest.raises(ValueError):
         ReferenceLocator(marker_rig).locate(garbage, 0.0)
+
+
+def test_a_wrong_guess_without_a_previous_fix_still_finds_the_markers(marker_rig):
+    """The robot's reports 40 cm off (the markers' windows about them miss): with no fix to
+    go by, the whole image is searched and the lens found where it is."""
+    ren = CameraRenderer(marker_rig, seed=3)
+    loc = ReferenceLocator(marker_rig)
+    lens = loc.park_lens + np.array([0.5, 0.0, 0.2])
+    img, _ = ren.render(None, lens, 0.0)
+    fix = loc.locate(img, 0.0, lens_guess=lens + np.array([-0.4, 0.0, 0.0]))
+    assert fix is not None, loc.last_reject
+    np.testing.assert_array_less(np.abs(fix.lens_xyz_robot - lens), [0.006, 0.025, 0.006])
