@@ -85,7 +85,6 @@ class ReferenceLocator:
     def __init__(self, cfg: RigConfig) -> None:
         self.rcfg = cfg.reference
         self.markers = np.asarray(self.rcfg.markers_xyz_m, dtype=np.float64)
-        self.width, self.height = cfg.camera.width_px, cfg.camera.height_px
         self.sets = MarkerSets(self.rcfg)
         self.pose = PoseEstimator(cfg)
         self.pose.radius_m = self.rcfg.radius_m
@@ -95,14 +94,6 @@ class ReferenceLocator:
         self.reach_m = math.hypot(ws.x_max_m - ws.x_min_m, ws.z_max_m - ws.z_min_m)
         self.last: LensFix | None = None
         #: why the newest image gave no trusted fix ("" when it did)
-        self.last_reject = ""
-
-    def set_calibration(self, cal) -> None:
-        """The camera calibration changed (the pose's intrinsics; the marker radius stays)."""
-        self.pose.set_calibration(cal)
-
-    def reset(self) -> None:
-        self.last = None
         self.last_reject = ""
 
     # ------------------------------------------------------------------ geometry

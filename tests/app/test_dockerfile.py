@@ -138,7 +138,9 @@ def test_the_build_context_holds_every_file_the_default_rig_loads():
 
     files = set(_context_files())
     assert "pyproject.toml" in files and ".ci/install" in files
-    for rig in ("rig.toml", "rig_modern.toml"):
+    rigs = sorted(p.name for p in CONFIG_DIR.glob("rig*.toml"))
+    assert {"rig.toml", "rig_modern.toml", "rig_reference.toml"} <= set(rigs)
+    for rig in rigs:
         cfg = load_config(CONFIG_DIR / rig)
         lut = (ROOT / cfg.vision.data_dir / cfg.vision.classifier_path).relative_to(ROOT)
         dbc = cfg.can.dbc_file().resolve().relative_to(ROOT)

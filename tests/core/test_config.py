@@ -223,3 +223,16 @@ def test_spec_constants_and_the_seed_pixel_scale():
 ])
 def test_bad_reference_markers_are_refused_naming_the_key(tmp_path, toml, match):
     _refused(tmp_path, "ref.toml", toml, match)
+
+
+def test_the_reference_rig_differs_from_the_default_only_by_its_markers():
+    ref = load_config(CONFIG_DIR / "rig_reference.toml").model_dump()
+    base = load_config().model_dump()
+    assert ref["reference"]["enabled"] and not base["reference"]["enabled"]
+    assert ref["sim"]["reference"]["markers_xyz_m"] == ref["reference"]["markers_xyz_m"]
+    assert base["sim"]["reference"]["markers_xyz_m"] == ()
+    for d in (ref, base):
+        d.pop("name")
+        d["reference"].pop("enabled")
+        d["sim"]["reference"].pop("markers_xyz_m")
+    assert ref == base
