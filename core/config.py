@@ -64,6 +64,9 @@ AxisPx = Annotated[float, Field(ge=-10_000, le=10_000)]
 OffsetM = Annotated[float, Field(ge=-1.0, le=1.0)]
 HeightM = Annotated[float, Field(ge=-3.0, le=3.0)]
 #: An OpenCV HSV colour: hue 0..179, saturation and value 0..255.
+HsvTriple = tuple[Annotated[int, Field(ge=0, le=179)], Annotated[int, Field(ge=0, le=255)],
+                  Annotated[int, Field(ge=0, le=255)]]
+
 #: Where the reference markers stand by default: above and behind the far end of the table
 #: (in front of the spectators), where both stay in view from every lens position of the
 #: default workspace (>= 25 px from the image border), ~1 m apart for the triangulation.
@@ -84,10 +87,6 @@ def _check_markers(markers: tuple, min_y_m: float, what: str) -> None:
             if math.dist(markers[i], markers[j]) < 0.1:
                 raise ValueError(f"{what}[{i}] and [{j}] are less than 0.1 m apart: the "
                                  f"triangulation needs distinct markers")
-
-
-HsvTriple = tuple[Annotated[int, Field(ge=0, le=179)], Annotated[int, Field(ge=0, le=255)],
-                  Annotated[int, Field(ge=0, le=255)]]
 
 
 # --------------------------------------------------------------------------- camera sources
@@ -559,15 +558,11 @@ class PredictorConfig(_Model):
     ekf: EkfConfig = Field(default_factory=EkfConfig)
 
 
-HsvTriple = tuple[Annotated[int, Field(ge=0, le=255)], Annotated[int, Field(ge=0, le=255)],
-                  Annotated[int, Field(ge=0, le=255)]]
-
-
 class ReferenceConfig(_Model):
     """Fixed reference markers (SPEC 8: a fixed reference object in the scene removes the need
     for robot position feedback in the pose): spheres of radius_m at surveyed robot-frame
-    positions markers_xyz_m, told apart from the scene by their colour (OpenCV HSV, H 0-179,
-    between hsv_lo and hsv_hi). ``enabled``: each image's lens position is measured from
+    positions markers_xyz_m, told apart from the scene by their colour (OpenCV HSV between
+    hsv_lo and hsv_hi). ``enabled``: each image's lens position is measured from
     the markers in it (``core.pose.reference``: the rays toward two or more of them
     triangulated) instead of worked out from the robot's position reports and the
     calibrated camera-robot delay; an image without two usable markers falls back to the
@@ -590,8 +585,6 @@ class ReferenceConfig(_Model):
     @model_validator(mode="after")
     def _valid(self) -> ReferenceConfig:
         _check_markers(self.markers_xyz_m, 0.5, "reference.markers_xyz_m")
-        if self.hsv_lo[0] > 179 or self.hsv_hi[0] > 179:
-            raise ValueError("reference.hsv_lo/hsv_hi: hue is 0-179 (OpenCV HSV)")
         if any(a > b for a, b in zip(self.hsv_lo, self.hsv_hi, strict=True)):
             raise ValueError(f"reference.hsv_lo {self.hsv_lo} must not exceed hsv_hi "
                              f"{self.hsv_hi} in any channel")

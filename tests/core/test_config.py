@@ -211,7 +211,7 @@ def test_spec_constants_and_the_seed_pixel_scale():
 @pytest.mark.parametrize("toml, match", [
     ("[reference]\nhsv_lo = [150, 200, 90]\nhsv_hi = [140, 255, 255]\n",
      r"reference: .*hsv_lo .* must not exceed hsv_hi"),
-    ("[reference]\nhsv_hi = [190, 255, 255]\n", r"reference: .*hue is 0-179"),
+    ("[reference]\nhsv_hi = [190, 255, 255]\n", r"reference.hsv_hi.0: .*less than or equal to 179"),
     ("[reference]\nmarkers_xyz_m = [[0.0, 4.0, 0.5], [0.05, 4.0, 0.5]]\n",
      r"reference: .*less than 0.1 m apart"),
     ("[reference]\nmarkers_xyz_m = [[0.0, 0.2, 0.5], [0.5, 4.0, 0.5]]\n",
