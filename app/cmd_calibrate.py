@@ -3,8 +3,8 @@ given files or, by default, on data the simulator renders for it, print the resu
 whether it was accepted (exit 0) or refused with the reason (exit 3). ``--save DIR`` stores
 an accepted result as a new calibration version (``app.calib_store``) under DIR.
 
-Procedures: image-distance, distortion, optical-axis, table-height, delay, colour, offset,
-table-bounce.
+Procedures: image-distance, distortion, optical-axis, table-height, delay, delay-markers,
+colour, offset, table-bounce.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-PROCS = ("image-distance", "distortion", "optical-axis", "table-height", "delay", "colour",
-         "offset", "table-bounce")
+PROCS = ("image-distance", "distortion", "optical-axis", "table-height", "delay",
+         "delay-markers", "colour", "offset", "table-bounce")
 #: CalibrationConfig fields a procedure's result may be saved into.
 STORABLE = {"image_distance_px", "kappa", "optical_axis_px", "lens_offset_m", "table_z_m",
             "table_bounce"}
@@ -40,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="background clicks col,row (colour)")
     p.add_argument("--shots", type=int, default=150,
                    help="simulated launcher shots played in ekf mode (table-bounce)")
+    p.add_argument("--duration", type=float, default=20.0,
+                   help="the simulated robot's sweep (s, 5-120) with the reference markers "
+                        "in view (delay-markers; the rig's [sim.reference] must have them)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", help="calibration data dir: store an accepted result")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -223,9 +226,38 @@ def _table_bounce(cfg, a):
     return table_bounce_from_rebounds(learning.summary(), table_priors(cfg))
 
 
+def _delay_markers(cfg, a):
+    """The simulated rig's marker sweep (``core.calib.marker_sweep``) on a simulated-time
+    runtime, then the delay from the markers (``core.calib.delay.delay_from_markers``)."""
+    from core.calib.delay import delay_from_markers
+    from core.calib.marker_sweep import sweep_from_result
+    from core.calib.result import CalibrationError
+    from core.runtime import RigRuntime
+    from core.sim.world import World
+    from core.telemetry import ExperimentRecord, StartMarkerSweep
+
+    if not 5 <= a.duration <= 120:
+        raise CalibrationError(f"--duration must be 5..120 s, got {a.duration:g}")
+    rt = RigRuntime(cfg, realtime=False, seed=a.seed, world=World(cfg, gap_s=0.0))
+    rt.start()
+    try:
+        rt.advance(1.0)
+        rt.handle(StartMarkerSweep(run_id=1, duration_s=a.duration))
+        recs = rt.advance(rt.clock.now() + a.duration + 1.0)
+    finally:
+        rt.stop()
+    ends = [r for r in recs if isinstance(r, ExperimentRecord) and r.state != "running"]
+    if not ends or ends[-1].recording is None:
+        why = (f"{ends[-1].state}: {ends[-1].error}" if ends else "did not end")
+        raise CalibrationError(f"the marker sweep {why}")
+    fixes, reports = sweep_from_result(ends[-1].recording)
+    return delay_from_markers(fixes, reports, cfg)
+
+
 RUNNERS = {"image-distance": _image_distance, "distortion": _distortion,
            "optical-axis": _optical_axis, "table-height": _table_height, "delay": _delay,
-           "colour": _colour, "offset": _offset, "table-bounce": _table_bounce}
+           "delay-markers": _delay_markers, "colour": _colour, "offset": _offset,
+           "table-bounce": _table_bounce}
 
 
 def default_args(procedure: str, **overrides) -> argparse.Namespace:
@@ -248,6 +280,9 @@ SIM_ONLY = {
     "offset": ("it renders the ball and the robot poses",
                "on real hardware measure the value and give it in [calibration] or POST it "
                "to /api/calibration"),
+    "delay-markers": ("it sweeps the simulated robot",
+                      "on real hardware the serving appliance sweeps the robot with the "
+                      "markers in view: POST /api/procedures/delay-markers"),
     "table-bounce": ("it plays simulated shots",
                      "on real hardware the serving appliance learns the table from the balls "
                      "it plays in ekf mode: store it from the page (POST "

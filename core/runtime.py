@@ -60,6 +60,7 @@ from core.telemetry import (
     Shutdown,
     StageStats,
     StartIdentification,
+    StartMarkerSweep,
     StartPoseSurvey,
     StartTableWatch,
     StopExperiment,
@@ -383,11 +384,14 @@ class RigRuntime:
             self._start_identification(cmd)
         elif isinstance(cmd, StartPoseSurvey):
             self._start_pose_survey(cmd)
+        elif isinstance(cmd, StartMarkerSweep):
+            self._start_marker_sweep(cmd)
         elif isinstance(cmd, StartTableWatch):
             self._start_table_watch(cmd)
         elif isinstance(cmd, StopExperiment):
             if self._exp is None or not self._exp.running:
-                raise ValueError("no identification, pose survey or table watch is running")
+                raise ValueError("no identification, pose survey, table watch or marker sweep is "
+                                 "running")
             self._exp.stop()  # the next tick reports its end
         else:
             raise ValueError(f"unknown command {cmd!r}")
@@ -433,6 +437,15 @@ class RigRuntime:
         self._start_experiment(LivePoseSurvey(
             self.cfg, [list(p) for p in cmd.poses], cmd.settle_s, cmd.frames,
             self.loop.vision.classifier, self._state, self.clock.now()), cmd.run_id)
+
+    def _start_marker_sweep(self, cmd: StartMarkerSweep) -> None:
+        """Sweep the robot with the reference markers in view (``core.calib.marker_sweep``)
+        instead of the loop's step until it ends; then idle (park)."""
+        from core.calib.marker_sweep import LiveMarkerSweep
+
+        self._may_start_experiment("marker sweep")
+        self._start_experiment(LiveMarkerSweep(self.cfg, cmd.duration_s, self._state,
+                                               self.clock.now()), cmd.run_id)
 
     def _start_table_watch(self, cmd: StartTableWatch) -> None:
         """Idle, parked low at the table watch pose, for ``cmd.duration_s``: the loop runs

@@ -196,6 +196,16 @@ class StartTableWatch(_Rec):
     duration_s: float = Field(default=60.0, ge=5, le=600)
 
 
+class StartMarkerSweep(_Rec):
+    """Sweep the robot across the workspace for ``duration_s`` with the reference markers in
+    view, keeping the markers' lens fixes and the robot's reports (``core.calib.marker_sweep``:
+    the delay-markers procedure)."""
+
+    cmd: Literal["start_marker_sweep"] = "start_marker_sweep"
+    run_id: int = Field(ge=0)
+    duration_s: float = Field(default=20.0, ge=5, le=120)
+
+
 class StopExperiment(_Rec):
     """End the running experiment early: an identification's recording so far and a table
     watch's tracks so far are its result; a pose survey's poses so far are reported, but
@@ -206,14 +216,16 @@ class StopExperiment(_Rec):
 
 class ExperimentRecord(_Rec):
     """A live experiment's progress (about once a second) and its end: ``experiment``
-    identification | pose_survey | table_watch; ``state`` running | done | stopped |
+    identification | pose_survey | table_watch | marker_sweep; ``state`` running | done | stopped |
     failed (``error`` why); ``recording`` (the end only, not failed): an identification's
     ``core.ident.experiment.Recording.to_dict()``, a survey's
     ``core.calib.pose_survey.SurveyResult.to_dict()``, a watch's
-    ``core.calib.table_watch.LiveTableWatch.result_dict()``."""
+    ``core.calib.table_watch.LiveTableWatch.result_dict()``, a sweep's
+    ``core.calib.marker_sweep.LiveMarkerSweep.result_dict()``."""
 
     kind: Literal["experiment"] = "experiment"
-    experiment: Literal["identification", "pose_survey", "table_watch"] = "identification"
+    experiment: Literal["identification", "pose_survey", "table_watch",
+                        "marker_sweep"] = "identification"
     run_id: int
     state: Literal["running", "done", "stopped", "failed"]
     progress: float = 0.0
@@ -224,7 +236,7 @@ class ExperimentRecord(_Rec):
 
 Command = Annotated[
     SetMode | SetTracer | ApplyConfig | EStop | ResetFault | Shutdown | StartIdentification
-    | StartPoseSurvey | StartTableWatch | StopExperiment,
+    | StartPoseSurvey | StartTableWatch | StartMarkerSweep | StopExperiment,
     Field(discriminator="cmd"),
 ]
 

@@ -423,7 +423,8 @@ async function initWizard() {
       "optical-axis (a ball hanging still about 1 m in front of the camera; the robot moves " +
       "forward from four poses around park), table-height (the robot parks low and the " +
       "camera watches the bounces of balls served meanwhile, for the time below), " +
-      "delay (from the live identification), table-bounce (from the rebounds the EKF " +
+      "delay (from the live identification), delay-markers (the robot sweeps for 20 s " +
+      "with the fixed reference markers in view), table-bounce (from the rebounds the EKF " +
       "watched in ekf mode this session) and the colour table from clicks on the live " +
       "image (below).";
     box.appendChild(note);
@@ -442,7 +443,8 @@ async function initWizard() {
 function showRunning(run, name) {
   // one look at the live procedure under way (GET /api/procedures' running)
   $("progress").value = run.progress;
-  const what = run.experiment === "table_watch" ? "balls seen" : "poses measured";
+  const what = { table_watch: "balls seen", marker_sweep: "images placed by the markers" }[
+    run.experiment] || "poses measured";
   $("calib-msg").textContent = `${name}: running… ${(100 * run.progress).toFixed(0)} % · ` +
     `${run.samples} ${what}`;
 }
@@ -500,6 +502,7 @@ const ROBOT_MOVES = {
   "offset": "visits a few poses around park",
   "optical-axis": "moves forward from four poses around park",
   "table-height": "parks low for the watch",
+  "delay-markers": "sweeps across the middle of the workspace",
   "identification": "moves with white noise about park",
 };
 

@@ -70,6 +70,8 @@ PROCEDURES = {
     "colour": "the colour classifier from clicked ball/background pixels",
     "offset": "lens_offset_m from a ball at a known position and several robot poses",
     "delay": "predictor.camera_robot_delay_s from the last identification (run it first)",
+    "delay-markers": "predictor.camera_robot_delay_s from the fixed reference markers while "
+                     "the robot sweeps (no still ball, no identification)",
     "table-bounce": "table_bounce (restitution, friction) from the rebounds the EKF watched "
                     "this session (the EKF's priors from then on)",
 }
@@ -80,6 +82,9 @@ ON_ANY_RIG = {
     "image-distance": "the camera's newest image with a bar of known length (length_m) "
                       "square to the camera at a known distance (distance_m) in view",
     "delay": "the last identification's report (live on this rig)",
+    "delay-markers": "the reference markers ([reference] markers_xyz_m) in view while the "
+                     "robot sweeps across the middle of the workspace for duration_s "
+                     "(default 20 s, at most 120; it moves!)",
     "distortion": "checkerboard views captured from the camera's image (POST "
                   "/api/procedures/distortion/views, one per pose of the board)",
     "offset": "a ball hanging still at a surveyed place (ball_xyz_m, robot frame) that the "
@@ -144,7 +149,7 @@ class BoardViewIn(BaseModel):
 BODY_FIELDS = {"length_m": ("image-distance",), "distance_m": ("image-distance",),
                "pattern": ("distortion",), "square_m": ("distortion",),
                "ball_xyz_m": ("offset",), "poses": ("offset", "optical-axis"),
-               "duration_s": ("table-height",),
+               "duration_s": ("table-height", "delay-markers"),
                "live": ("image-distance", "distortion", "offset", "optical-axis",
                         "table-height")}
 #: checkerboard views kept for the live distortion procedure
@@ -229,7 +234,9 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
                                         "with the colour procedure")
     if body.ball is not None:
         return _colour_from_clicks(body, store, sup)
-    live = body.live if body.live is not None else not cfg.simulated
+    # the delay from the markers has no rendered variant: it runs on the rig as it is
+    live = True if name == "delay-markers" else (
+        body.live if body.live is not None else not cfg.simulated)
     live_only = [k for k in ("ball_xyz_m", "poses", "duration_s")
                  if getattr(body, k) is not None]
     if live_only and not live:
@@ -242,12 +249,14 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
                                         "length_m / distance_m go with image-distance, "
                                         "pattern / square_m with distortion, ball_xyz_m "
                                         "with offset, poses with offset and optical-axis, "
-                                        "duration_s with table-height, live with those "
-                                        "five")
+                                        "duration_s with table-height and "
+                                        "delay-markers, live with the first five")
     if name == "delay":  # the last identification's, simulated or live: any rig
         res = _delay_from_last_identification(request)
     elif name == "table-bounce":  # the running loop's session, simulated or live: any rig
         res = _table_bounce_from_session(sup)
+    elif name == "delay-markers":  # the loop process's sweep, simulated or live: any rig
+        res = _delay_from_markers_live(body, cfg, request, sup)
     elif name == "image-distance" and live:
         res = _image_distance_live(body, cfg, sup)
     elif name == "distortion" and live:
@@ -274,8 +283,9 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
         out["not_saved"] = (
             "the result was refused" if not res.accepted else
             f"{res.parameter} is not a calibration field: "
-            + ("apply it with POST /api/identify/apply"
-               if name == "delay" else "it is reported only"))
+            + ("apply it with POST /api/identify/apply" if name == "delay" else
+               "set predictor.camera_robot_delay_s with PUT /api/config"
+               if name == "delay-markers" else "it is reported only"))
     return out
 
 
@@ -538,6 +548,32 @@ def _table_height_live(body: ProcedureIn, cfg, request: Request, sup):
         return refused("table_z_m", str(err))
     res.details["n_tracks"] = len(tracks)
     return res
+
+
+def _delay_from_markers_live(body: ProcedureIn, cfg, request: Request, sup):
+    """predictor.camera_robot_delay_s from the reference markers' lens fixes against the
+    robot's reports while the robot sweeps for ``duration_s`` (``core.calib.marker_sweep``
+    in the loop process; ``core.calib.delay.delay_from_markers`` here)."""
+    from core.calib.delay import delay_from_markers
+    from core.calib.marker_sweep import sweep_from_result
+    from core.calib.result import CalibrationError, CalibrationResult, refused
+    from core.telemetry import StartMarkerSweep
+
+    duration_s = body.duration_s if body.duration_s is not None else 20.0
+    if duration_s > 120:
+        raise HTTPException(422, detail=f"duration_s {duration_s:g}: the marker sweep runs "
+                                        "5-120 s")
+    rec = _experiment_result(
+        request, sup, "marker_sweep",
+        StartMarkerSweep(run_id=next(_survey_ids), duration_s=duration_s), duration_s + 30.0,
+        "camera_robot_delay_s", stopped_ok=True)
+    if isinstance(rec, CalibrationResult):
+        return rec
+    try:
+        fixes, reports = sweep_from_result(rec)
+        return delay_from_markers(fixes, reports, cfg)
+    except (CalibrationError, ValueError) as err:
+        return refused("camera_robot_delay_s", str(err))
 
 
 def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:

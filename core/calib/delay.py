@@ -11,6 +11,17 @@ Two ways:
   time). ``delay_from_tracks`` scans dt, scores the summed squared residual of those
   per-track least-squares fits and refines the minimum by a parabola through its
   neighbours.
+* from the fixed reference markers while the robot moves (``[reference]``; the procedure's
+  sweep is ``core.calib.marker_sweep``): each image's lens position L_i measured from the
+  markers in it (``core.pose.reference``, no robot report involved) against the lens the
+  reports give for a candidate dt,
+
+      cost(dt) = mean_i |L_i - lens_at(t_deliv,i - dt)|^2
+
+  (``core.predict.measurements.lens_at``: the reports through the camera rod, plus the lens
+  offset: the product's own lens model); ``delay_from_markers`` scans dt the same way. The
+  minimum's rms is the lens model's error left (the rod model's, the offset's and the
+  markers' own).
 """
 
 from __future__ import annotations
@@ -55,6 +66,36 @@ def _ballistic_residual(t: np.ndarray, p: np.ndarray) -> float:
     return ss
 
 
+def _scan_minimum(cand: np.ndarray, cost: np.ndarray) -> tuple[float, int, float]:
+    """(estimate, index, contrast) of a scanned cost: the smallest candidate refined by a
+    parabola through its neighbours; contrast = (median - min) / min, how sharply the cost
+    rises around it (small: the delay is not observable)."""
+    k = int(np.argmin(cost))
+    est = float(cand[k])
+    if 0 < k < cand.size - 1:
+        y0, y1, y2 = cost[k - 1], cost[k], cost[k + 1]
+        den = y0 - 2 * y1 + y2
+        if den > 0:
+            est = float(cand[k] + 0.5 * (y0 - y2) / den * (cand[k + 1] - cand[k]))
+    contrast = float((np.median(cost) - cost[k]) / max(cost[k], 1e-12))
+    return est, k, contrast
+
+
+def _unobservable_or_edge(cand: np.ndarray, k: int, contrast: float, est: float,
+                          quality: float, unit: str, details: dict,
+                          what_moves: str) -> CalibrationResult | None:
+    """The refusal of a scan whose minimum is flat or at the edge of the range, else None."""
+    if contrast < 0.5:
+        return CalibrationResult("camera_robot_delay_s", est, quality, False,
+                                 "delay not observable: the fit barely depends on it "
+                                 f"({what_moves})", unit, details)
+    if k in (0, cand.size - 1):
+        return CalibrationResult("camera_robot_delay_s", est, quality, False,
+                                 "best delay at the edge of the scanned range "
+                                 f"({cand[0]:g}-{cand[-1]:g} s)", unit, details)
+    return None
+
+
 def delay_from_tracks(tracks: Sequence[TrackRecord],
                       robot_at: Callable[[float], np.ndarray], *,
                       lens_offset_m: Sequence[float] = (0.0, 0.0, 0.12),
@@ -72,27 +113,78 @@ def delay_from_tracks(tracks: Sequence[TrackRecord],
             r = np.array([robot_at(float(t) - dt) for t in tr.t_s])
             p = np.asarray(tr.xyz_camera) + r + off
             cost[j] += _ballistic_residual(np.asarray(tr.t_s), p)
-    k = int(np.argmin(cost))
-    est = float(cand[k])
-    if 0 < k < cand.size - 1:
-        y0, y1, y2 = cost[k - 1], cost[k], cost[k + 1]
-        den = y0 - 2 * y1 + y2
-        if den > 0:
-            est = float(cand[k] + 0.5 * (y0 - y2) / den * (cand[k + 1] - cand[k]))
+    est, k, contrast = _scan_minimum(cand, cost)
     rms = float(np.sqrt(cost[k] / n_pts))
-    # how sharply the cost rises around the minimum: a flat cost (robot not moving) means
-    # the delay is unobservable
-    contrast = float((np.median(cost) - cost[k]) / max(cost[k], 1e-12))
     details = {"rms_m": rms, "contrast": contrast, "n_tracks": len(usable),
                "cost_min": float(cost[k]), "at_edge": k in (0, cand.size - 1)}
-    if contrast < 0.5:
-        return CalibrationResult("camera_robot_delay_s", est, rms, False,
-                                 "delay not observable: the fit barely depends on it (move "
-                                 "the robot during the recorded tracks)", "m rms", details)
-    if k in (0, cand.size - 1):
-        return CalibrationResult("camera_robot_delay_s", est, rms, False,
-                                 "best delay at the edge of the scanned range "
-                                 f"({cand[0]:g}-{cand[-1]:g} s)", "m rms", details)
+    bad = _unobservable_or_edge(cand, k, contrast, est, rms, "m rms", details,
+                                "move the robot during the recorded tracks")
+    if bad is not None:
+        return bad
     return judge("camera_robot_delay_s", est, rms, quality_unit="m rms", max_quality=0.05,
                  bounds=DELAY_BOUNDS_S, details=details,
                  summary=f"camera-robot delay {est * 1000:.1f} ms from {len(usable)} tracks")
+
+
+#: Lens fixes used at most (evenly thinned): the scan's cost is this times the candidates.
+MAX_FIXES = 400
+#: A marker-delay estimate is refused when the lens model misses the markers' fixes by
+#: more than this (rms): a wrong lens offset, a mis-surveyed marker.
+MAX_MARKER_RMS_M = 0.01
+
+
+def delay_from_markers(fixes: np.ndarray, reports: np.ndarray, cfg, *,
+                       candidates_s: np.ndarray | None = None) -> CalibrationResult:
+    """camera_robot_delay_s from the markers' lens fixes (n, 4: delivery time, lens xyz) and
+    the robot's reports (m, 4: report time, paddle xyz) of one sweep (module docstring).
+    Candidates default 0..400 ms in 10 ms steps, then 2 ms steps within 12 ms of the best
+    (the observability and edge checks on the first scan, the estimate from the second).
+    ``cfg``: the rig (its lens model)."""
+    from core.predict.measurements import RobotHistory, lens_at
+
+    fixes = np.asarray(fixes, dtype=np.float64).reshape(-1, 4)
+    reports = np.asarray(reports, dtype=np.float64).reshape(-1, 4)
+    if not (np.isfinite(fixes).all() and np.isfinite(reports).all()):
+        raise CalibrationError("the sweep's fixes or reports are not finite")
+    cand = np.arange(0.0, 0.4001, 0.01) if candidates_s is None else np.asarray(candidates_s)
+    if len(reports) < 10:
+        raise CalibrationError(f"only {len(reports)} robot report(s) in the sweep")
+    t0, t1 = reports[0, 0], reports[-1, 0]
+    hist = RobotHistory(maxlen_s=max(t1 - t0, 0.0) + 1.0)
+    for r in reports:
+        hist.add(float(r[0]), r[1:])
+    # the fixes every candidate can place (the reports cover t - dt for all dt)
+    ok = (fixes[:, 0] - cand.max() >= t0) & (fixes[:, 0] - cand.min() <= t1)
+    use = fixes[ok]
+    if len(use) < 20:
+        raise CalibrationError(f"only {len(use)} image(s) with both markers in view inside "
+                               "the robot's reports (need 20: are the markers in view?)")
+    if len(use) > MAX_FIXES:
+        use = use[np.linspace(0, len(use) - 1, MAX_FIXES).round().astype(int)]
+
+    def cost_of(cands: np.ndarray) -> np.ndarray:
+        out = np.zeros(cands.size)
+        for j, dt in enumerate(cands):
+            lens = np.array([lens_at(float(t) - dt, hist, cfg) for t in use[:, 0]])
+            out[j] = float(np.mean(np.sum((use[:, 1:] - lens) ** 2, axis=1)))
+        return out
+
+    cost = cost_of(cand)
+    est, k, contrast = _scan_minimum(cand, cost)
+    rms = float(np.sqrt(cost[k]))
+    if candidates_s is None and 0 < k < cand.size - 1:
+        fine = cand[k] + np.arange(-0.012, 0.0121, 0.002)
+        fine = fine[(fine >= cand.min()) & (fine <= cand.max())]
+        fcost = cost_of(fine)
+        est, kf, _ = _scan_minimum(fine, fcost)
+        rms = float(np.sqrt(fcost[kf]))
+    details = {"rms_m": rms, "contrast": contrast, "n_fixes": len(use),
+               "n_reports": len(reports), "at_edge": k in (0, cand.size - 1)}
+    bad = _unobservable_or_edge(cand, k, contrast, est, rms, "m rms", details,
+                                "the robot must move while the markers are in view")
+    if bad is not None:
+        return bad
+    return judge("camera_robot_delay_s", est, rms, quality_unit="m rms",
+                 max_quality=MAX_MARKER_RMS_M, bounds=DELAY_BOUNDS_S, details=details,
+                 summary=f"camera-robot delay {est * 1000:.1f} ms from {len(use)} marker "
+                         f"fixes (lens model rms {rms * 1000:.1f} mm)")

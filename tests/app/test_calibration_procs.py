@@ -534,8 +534,8 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
     listing = client.get("/api/procedures").json()
     assert listing["simulated_rig"] is False and "pongbot calibrate" in listing["unavailable"]
     any_rig = {p["name"] for p in listing["procedures"] if p["on_any_rig"]}
-    live = ("image-distance", "delay", "distortion", "offset", "optical-axis", "table-height",
-            "table-bounce")
+    live = ("image-distance", "delay", "delay-markers", "distortion", "offset",
+            "optical-axis", "table-height", "table-bounce")
     assert any_rig == {"colour", *live}
     for name in [p["name"] for p in listing["procedures"]]:
         if name in live:
@@ -989,6 +989,47 @@ def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp
             assert out["details"]["n_bounces"] >= 4 and out["details"]["n_tracks"] > 15
             assert out["saved_version"] == 1
             assert store.active().table_z_m == pytest.approx(out["value"])
+    finally:
+        sup.runtime.stop()
+
+
+def test_the_delay_from_the_markers_sweeps_the_robot_and_reports_it(tmp_path, marker_rig):
+    """``delay-markers`` on a running rig with the reference markers (simulated time, the
+    request waiting in its own thread): the loop sweeps the robot, the markers place the
+    lens, the delay is the camera path's whatever the product believed; it is reported,
+    not stored (a predictor setting, not the calibration)."""
+    from app_helpers import wait_for
+
+    cfg = marker_rig
+    cfg.predictor.camera_robot_delay_s = 0.2
+    sup = LiveRigSupervisor(cfg, still_ball=False)
+    store = CalibrationStore(tmp_path, cfg.calibration)
+    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model), store)
+    try:
+        with TestClient(app) as c:
+            r = c.post("/api/procedures/delay-markers", json={"duration_s": 200}, headers=H)
+            assert r.status_code == 422 and "5-120 s" in r.json()["detail"]
+            r = c.post("/api/procedures/delay-markers", json={"live": True}, headers=H)
+            assert r.status_code == 422 and "live" in r.json()["detail"]
+            box = {}
+            req = threading.Thread(target=lambda: box.update(r=c.post(
+                "/api/procedures/delay-markers", headers=H,
+                json={"duration_s": 10, "save": True})))
+            req.start()
+            wait_for(lambda: "StartMarkerSweep" in sup.handled, 30)
+            sup.run_until(1.0 + 5.0)
+            run = c.get("/api/procedures").json()["running"]
+            assert run["experiment"] == "marker_sweep" and run["samples"] > 200
+            sup.run_until(1.0 + 11.0)
+            req.join(60)
+            r = box["r"]
+            assert r.status_code == 200, r.text
+            out = r.json()
+            assert out["accepted"], out
+            truth = cfg.camera.latency_s + cfg.robot.motor_lag_s  # the simulator's
+            assert out["value"] == pytest.approx(truth, abs=0.003)
+            assert out["saved_version"] is None and "PUT /api/config" in out["not_saved"]
+            assert store.active().version == 0
     finally:
         sup.runtime.stop()
 

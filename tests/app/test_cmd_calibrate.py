@@ -109,6 +109,7 @@ def _real_rig_config(tmp_path):
     ("image-distance", "--image"), ("distortion", "--images"),
     ("optical-axis", "--before and --after"), ("table-height", "--tracks"),
     ("colour", "--image"), ("offset", "simulated rig only"),
+    ("delay-markers", "POST /api/procedures/delay-markers"),
     ("table-bounce", "store it from the page")])
 def test_on_real_hardware_the_simulator_is_never_the_data(tmp_path, capsys, proc, flags):
     """Without captured data a procedure renders the simulator's; on a rig with a real
@@ -131,3 +132,21 @@ def test_on_real_hardware_a_captured_image_is_calibrated(tmp_path, capsys):
     assert main(["--config", str(cfg), "calibrate", "image-distance", "--image", str(img),
                  "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["accepted"]
+
+
+def test_delay_from_the_markers_on_the_simulated_rig(capsys):
+    """The reference rig's simulated robot sweeps: the delay of its camera path (delivery
+    latency + motor lag); the default rig has no markers in its hall: refused, saying so."""
+    from core.config import CONFIG_DIR, load_config
+
+    cfg = load_config(CONFIG_DIR / "rig_reference.toml")
+    assert main(["--config", str(CONFIG_DIR / "rig_reference.toml"), "calibrate",
+                 "delay-markers", "--duration", "8", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["parameter"] == "camera_robot_delay_s" and out["accepted"]
+    assert out["value"] == pytest.approx(cfg.camera.latency_s + cfg.robot.motor_lag_s,
+                                         abs=0.003)
+    assert main(["calibrate", "delay-markers", "--duration", "6"]) == 3
+    assert "both markers in view" in capsys.readouterr().out
+    assert main(["calibrate", "delay-markers", "--duration", "2"]) == 3
+    assert "--duration must be 5..120" in capsys.readouterr().out

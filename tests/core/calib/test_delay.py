@@ -62,3 +62,63 @@ def test_from_identification():
     assert r.accepted and r.value == pytest.approx(0.135)
     bad = delay_from_identification(0.030, 0.035)
     assert not bad.accepted and "implausible" in bad.reason
+
+
+def _sweep_reports(t0=0.0, t1=12.0, period=0.014, moving=True):
+    t = np.arange(t0, t1, period)
+    a = 1.0 if moving else 0.0
+    xyz = np.stack([a * 0.3 * np.sin(2 * np.pi * 0.6 * t), np.zeros_like(t),
+                    0.2 + a * 0.15 * np.sin(2 * np.pi * 0.83 * t)], axis=1)
+    return np.column_stack([t, xyz])
+
+
+def _fixes_for(cfg, reports, delay_s, noise_m=0.0, seed=0):
+    """The lens where the product's own model puts it for ``delay_s``: the markers' fixes
+    of a camera whose true delay is ``delay_s``, 50 Hz."""
+    from core.predict.measurements import RobotHistory, lens_at
+
+    hist = RobotHistory(maxlen_s=100.0)
+    for r in reports:
+        hist.add(float(r[0]), r[1:])
+    rng = np.random.default_rng(seed)
+    out = []
+    for t in np.arange(reports[0, 0] + 0.5, reports[-1, 0], 0.02):
+        lens = lens_at(t - delay_s, hist, cfg)
+        out.append([t, *(lens + rng.normal(0.0, noise_m, 3))])
+    return np.array(out)
+
+
+def test_the_markers_delay_is_recovered_whatever_the_product_believes(rig):
+    from core.calib.delay import delay_from_markers
+
+    rep = _sweep_reports()
+    fixes = _fixes_for(rig, rep, 0.153, noise_m=0.001)
+    rig.predictor.camera_robot_delay_s = 0.05  # not used: the scan finds it
+    res = delay_from_markers(fixes, rep, rig)
+    assert res.accepted, res.reason
+    assert res.value == pytest.approx(0.153, abs=0.002)
+    assert res.quality < 0.003 and res.details["n_fixes"] == 400
+
+
+def test_the_markers_delay_of_a_still_robot_is_not_observable(rig):
+    from core.calib.delay import delay_from_markers
+
+    rep = _sweep_reports(moving=False)
+    res = delay_from_markers(_fixes_for(rig, rep, 0.14, noise_m=0.001), rep, rig)
+    assert not res.accepted and "not observable" in res.reason
+
+
+def test_bad_sweep_data_is_refused_with_the_reason(rig):
+    from core.calib.delay import delay_from_markers
+    from core.calib.result import CalibrationError
+
+    rep = _sweep_reports()
+    fixes = _fixes_for(rig, rep, 0.14)
+    with pytest.raises(CalibrationError, match="only 5 image"):
+        delay_from_markers(fixes[:5], rep, rig)
+    with pytest.raises(CalibrationError, match="only 3 robot report"):
+        delay_from_markers(fixes, rep[:3], rig)
+    bad = fixes.copy()
+    bad[7, 2] = np.nan
+    with pytest.raises(CalibrationError, match="not finite"):
+        delay_from_markers(bad, rep, rig)

@@ -125,7 +125,8 @@ def test_the_sends_pass_the_links_limiter_unchanged_and_stop_keeps_the_recording
     rec = Recording.from_dict(end[-1].recording)
     assert len(rec) == end[-1].samples > 100
     assert rec.link_changed == 0 and rec.limited > 0  # the experiment limited, not the link
-    with pytest.raises(ValueError, match="no identification, pose survey or table watch"):
+    with pytest.raises(ValueError, match="no identification, pose survey, table watch or "
+                                         "marker sweep"):
         rt.handle(StopExperiment())
     assert rt.status().mode == Mode.IDLE
     rt.stop()
