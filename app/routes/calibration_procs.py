@@ -458,6 +458,15 @@ def _experiment_result(request: Request, sup, experiment: str, start, timeout_s:
     return end.recording
 
 
+def _timed_experiment(request: Request, sup, experiment: str, start_cls, duration_s: float,
+                      parameter: str):
+    """A live experiment that runs ``duration_s`` (a table watch, a marker sweep): its
+    recording (a stopped one's so far), or the refusal of ``parameter``."""
+    return _experiment_result(
+        request, sup, experiment, start_cls(run_id=next(_survey_ids), duration_s=duration_s),
+        duration_s + 30.0, parameter, stopped_ok=True)
+
+
 def _survey(request: Request, sup, poses: list, parameter: str):
     """Visit ``poses`` with the robot and measure the still ball at each
     (``core.calib.pose_survey`` in the loop process): its ``SurveyResult``, or the refused
@@ -533,10 +542,8 @@ def _table_height_live(body: ProcedureIn, cfg, request: Request, sup):
     from core.telemetry import StartTableWatch
 
     duration_s = body.duration_s if body.duration_s is not None else 60.0
-    rec = _experiment_result(
-        request, sup, "table_watch",
-        StartTableWatch(run_id=next(_survey_ids), duration_s=duration_s), duration_s + 30.0,
-        "table_z_m", stopped_ok=True)
+    rec = _timed_experiment(request, sup, "table_watch", StartTableWatch, duration_s,
+                            "table_z_m")
     if isinstance(rec, CalibrationResult):
         return rec
     try:
@@ -563,10 +570,8 @@ def _delay_from_markers_live(body: ProcedureIn, cfg, request: Request, sup):
     if duration_s > 120:
         raise HTTPException(422, detail=f"duration_s {duration_s:g}: the marker sweep runs "
                                         "5-120 s")
-    rec = _experiment_result(
-        request, sup, "marker_sweep",
-        StartMarkerSweep(run_id=next(_survey_ids), duration_s=duration_s), duration_s + 30.0,
-        "camera_robot_delay_s", stopped_ok=True)
+    rec = _timed_experiment(request, sup, "marker_sweep", StartMarkerSweep, duration_s,
+                            "camera_robot_delay_s")
     if isinstance(rec, CalibrationResult):
         return rec
     try:

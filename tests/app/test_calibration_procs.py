@@ -899,6 +899,20 @@ def _still_ball_rig(cfg, tmp_path):
         sup.close()
 
 
+@contextlib.contextmanager
+def _simulated_time_rig(cfg, tmp_path):
+    """The procedures router on a ``LiveRigSupervisor`` (the launcher's shots, simulated
+    time driven by the test): (client, supervisor, calibration store)."""
+    sup = LiveRigSupervisor(cfg, still_ball=False)
+    store = CalibrationStore(tmp_path, cfg.calibration)
+    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model), store)
+    try:
+        with TestClient(app) as c:
+            yield c, sup, store
+    finally:
+        sup.runtime.stop()
+
+
 def test_the_offset_on_a_running_rig_moves_the_robot_and_finds_the_camera(tmp_path):
     """``offset`` live (the default on real hardware): the loop process visits the poses
     with the robot over CAN in real time, measures the ball hanging still where the
@@ -954,43 +968,37 @@ def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp
 
     cfg = load_config()
     cfg.table.z_surface_m = -0.12
-    sup = LiveRigSupervisor(cfg, still_ball=False)
-    store = CalibrationStore(tmp_path, cfg.calibration)
-    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model), store)
-    try:
-        with TestClient(app) as c:
-            r = c.post("/api/procedures/offset", json={"duration_s": 60}, headers=H)
-            assert r.status_code == 422 and "duration_s" in r.json()["detail"]
-            r = c.post("/api/procedures/stop", headers=H)
-            assert r.status_code == 409 and "no procedure is running" in r.json()["detail"]
-            box = {}
-            req = threading.Thread(target=lambda: box.update(r=c.post(
-                "/api/procedures/table-height", headers=H,
-                json={"live": True, "duration_s": 100, "save": True})))
-            req.start()
-            # simulated time moves only once the watch has started (one thread at a time
-            # on the runtime)
-            wait_for(lambda: "StartTableWatch" in sup.handled, 30)
-            sup.run_until(1.0 + 30.0)
-            run = c.get("/api/procedures").json()["running"]
-            assert run["experiment"] == "table_watch"
-            assert run["progress"] == pytest.approx(0.3, abs=0.02) and run["samples"] > 5
-            sup.run_until(1.0 + 60.0)
-            # the operator has seen enough: stopped, the minute's tracks give the table
-            assert c.post("/api/procedures/stop", headers=H).json() == {"stopped": True}
-            sup.run_until(1.0 + 60.0 + 0.5)
-            req.join(60)
-            assert c.get("/api/procedures").json()["running"] is None
-            r = box["r"]
-            assert r.status_code == 200, r.text
-            out = r.json()
-            assert out["accepted"], out
-            assert out["value"] == pytest.approx(-0.12, abs=0.01)
-            assert out["details"]["n_bounces"] >= 4 and out["details"]["n_tracks"] > 15
-            assert out["saved_version"] == 1
-            assert store.active().table_z_m == pytest.approx(out["value"])
-    finally:
-        sup.runtime.stop()
+    with _simulated_time_rig(cfg, tmp_path) as (c, sup, store):
+        r = c.post("/api/procedures/offset", json={"duration_s": 60}, headers=H)
+        assert r.status_code == 422 and "duration_s" in r.json()["detail"]
+        r = c.post("/api/procedures/stop", headers=H)
+        assert r.status_code == 409 and "no procedure is running" in r.json()["detail"]
+        box = {}
+        req = threading.Thread(target=lambda: box.update(r=c.post(
+            "/api/procedures/table-height", headers=H,
+            json={"live": True, "duration_s": 100, "save": True})))
+        req.start()
+        # simulated time moves only once the watch has started (one thread at a time
+        # on the runtime)
+        wait_for(lambda: "StartTableWatch" in sup.handled, 30)
+        sup.run_until(1.0 + 30.0)
+        run = c.get("/api/procedures").json()["running"]
+        assert run["experiment"] == "table_watch"
+        assert run["progress"] == pytest.approx(0.3, abs=0.02) and run["samples"] > 5
+        sup.run_until(1.0 + 60.0)
+        # the operator has seen enough: stopped, the minute's tracks give the table
+        assert c.post("/api/procedures/stop", headers=H).json() == {"stopped": True}
+        sup.run_until(1.0 + 60.0 + 0.5)
+        req.join(60)
+        assert c.get("/api/procedures").json()["running"] is None
+        r = box["r"]
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert out["accepted"], out
+        assert out["value"] == pytest.approx(-0.12, abs=0.01)
+        assert out["details"]["n_bounces"] >= 4 and out["details"]["n_tracks"] > 15
+        assert out["saved_version"] == 1
+        assert store.active().table_z_m == pytest.approx(out["value"])
 
 
 def test_the_delay_from_the_markers_sweeps_the_robot_and_reports_it(tmp_path, marker_rig):
@@ -1002,36 +1010,30 @@ def test_the_delay_from_the_markers_sweeps_the_robot_and_reports_it(tmp_path, ma
 
     cfg = marker_rig
     cfg.predictor.camera_robot_delay_s = 0.2
-    sup = LiveRigSupervisor(cfg, still_ball=False)
-    store = CalibrationStore(tmp_path, cfg.calibration)
-    app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model), store)
-    try:
-        with TestClient(app) as c:
-            r = c.post("/api/procedures/delay-markers", json={"duration_s": 200}, headers=H)
-            assert r.status_code == 422 and "5-120 s" in r.json()["detail"]
-            r = c.post("/api/procedures/delay-markers", json={"live": True}, headers=H)
-            assert r.status_code == 422 and "live" in r.json()["detail"]
-            box = {}
-            req = threading.Thread(target=lambda: box.update(r=c.post(
-                "/api/procedures/delay-markers", headers=H,
-                json={"duration_s": 10, "save": True})))
-            req.start()
-            wait_for(lambda: "StartMarkerSweep" in sup.handled, 30)
-            sup.run_until(1.0 + 5.0)
-            run = c.get("/api/procedures").json()["running"]
-            assert run["experiment"] == "marker_sweep" and run["samples"] > 200
-            sup.run_until(1.0 + 11.0)
-            req.join(60)
-            r = box["r"]
-            assert r.status_code == 200, r.text
-            out = r.json()
-            assert out["accepted"], out
-            truth = cfg.camera.latency_s + cfg.robot.motor_lag_s  # the simulator's
-            assert out["value"] == pytest.approx(truth, abs=0.003)
-            assert out["saved_version"] is None and "PUT /api/config" in out["not_saved"]
-            assert store.active().version == 0
-    finally:
-        sup.runtime.stop()
+    with _simulated_time_rig(cfg, tmp_path) as (c, sup, store):
+        r = c.post("/api/procedures/delay-markers", json={"duration_s": 200}, headers=H)
+        assert r.status_code == 422 and "5-120 s" in r.json()["detail"]
+        r = c.post("/api/procedures/delay-markers", json={"live": True}, headers=H)
+        assert r.status_code == 422 and "live" in r.json()["detail"]
+        box = {}
+        req = threading.Thread(target=lambda: box.update(r=c.post(
+            "/api/procedures/delay-markers", headers=H,
+            json={"duration_s": 10, "save": True})))
+        req.start()
+        wait_for(lambda: "StartMarkerSweep" in sup.handled, 30)
+        sup.run_until(1.0 + 5.0)
+        run = c.get("/api/procedures").json()["running"]
+        assert run["experiment"] == "marker_sweep" and run["samples"] > 200
+        sup.run_until(1.0 + 11.0)
+        req.join(60)
+        r = box["r"]
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert out["accepted"], out
+        truth = cfg.camera.latency_s + cfg.robot.motor_lag_s  # the simulator's
+        assert out["value"] == pytest.approx(truth, abs=0.003)
+        assert out["saved_version"] is None and "PUT /api/config" in out["not_saved"]
+        assert store.active().version == 0
 
 
 def test_live_procedure_fields_are_checked_before_the_robot_moves(client):
