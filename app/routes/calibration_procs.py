@@ -71,7 +71,8 @@ PROCEDURES = {
     "offset": "lens_offset_m from a ball at a known position and several robot poses",
     "delay": "predictor.camera_robot_delay_s from the last identification (run it first)",
     "delay-markers": "predictor.camera_robot_delay_s from the fixed reference markers while "
-                     "the robot sweeps (no still ball, no identification)",
+                     "the robot sweeps (no still ball, no identification; with save: "
+                     "applied to the running loop)",
     "table-bounce": "table_bounce (restitution, friction) from the rebounds the EKF watched "
                     "this session (the EKF's priors from then on)",
 }
@@ -279,13 +280,21 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
         cal = store.active().model_copy(update={res.parameter: res.value})
         rec = store.stamped(store.validate(cal.model_dump()), f"procedure {name}")
         out["saved_version"] = _apply_and_store(sup, store, rec).version
+    elif body.save and res.accepted and name == "delay-markers":
+        # a predictor setting, taken hot as the identification's proposals are
+        with sup.config_lock:
+            loop_call(sup.apply_config, sup.config.model_copy(update={
+                "predictor": sup.config.predictor.model_copy(
+                    update={"camera_robot_delay_s": float(res.value)})}))
+        out["not_saved"] = ("not a calibration field: applied to the running loop as "
+                            "predictor.camera_robot_delay_s (put it in the rig file to keep "
+                            "it across restarts of the appliance)")
     elif body.save:  # asked to save, and why it was not
         out["not_saved"] = (
             "the result was refused" if not res.accepted else
             f"{res.parameter} is not a calibration field: "
             + ("apply it with POST /api/identify/apply" if name == "delay" else
-               "set predictor.camera_robot_delay_s with PUT /api/config"
-               if name == "delay-markers" else "it is reported only"))
+               "it is reported only"))
     return out
 
 

@@ -1004,8 +1004,8 @@ def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp
 def test_the_delay_from_the_markers_sweeps_the_robot_and_reports_it(tmp_path, marker_rig):
     """``delay-markers`` on a running rig with the reference markers (simulated time, the
     request waiting in its own thread): the loop sweeps the robot, the markers place the
-    lens, the delay is the camera path's whatever the product believed; it is reported,
-    not stored (a predictor setting, not the calibration)."""
+    lens, the delay is the camera path's whatever the product believed; saved, it goes to
+    the running loop (a predictor setting, not the calibration)."""
     from app_helpers import wait_for
 
     cfg = marker_rig
@@ -1032,7 +1032,12 @@ def test_the_delay_from_the_markers_sweeps_the_robot_and_reports_it(tmp_path, ma
         assert out["accepted"], out
         truth = cfg.camera.latency_s + cfg.robot.motor_lag_s  # the simulator's
         assert out["value"] == pytest.approx(truth, abs=0.003)
-        assert out["saved_version"] is None and "PUT /api/config" in out["not_saved"]
+        # save: a predictor setting, applied hot (the calibration store is not touched)
+        assert out["saved_version"] is None and "applied to the running loop" in \
+            out["not_saved"]
+        assert "ApplyConfig" in sup.handled
+        assert sup.config.predictor.camera_robot_delay_s == pytest.approx(out["value"])
+        assert sup.runtime.cfg.predictor.camera_robot_delay_s == pytest.approx(out["value"])
         assert store.active().version == 0
 
 
