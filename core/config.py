@@ -560,10 +560,10 @@ class PredictorConfig(_Model):
 
 class ReferenceConfig(_Model):
     """Fixed reference markers (SPEC 8: a fixed reference object in the scene removes the need
-    for robot position feedback in the pose): spheres of radius_m at surveyed robot-frame
-    positions markers_xyz_m, told apart from the scene by their colour (OpenCV HSV between
-    hsv_lo and hsv_hi). ``enabled``: each image's lens position is measured from
-    the markers in it (``core.pose.reference``: the rays toward two or more of them
+    for robot position feedback in the pose): two to four spheres of radius_m at surveyed
+    robot-frame positions markers_xyz_m, told apart from the scene by their colour (OpenCV
+    HSV between hsv_lo and hsv_hi). ``enabled``: each image's lens position is measured
+    from the markers in it (``core.pose.reference``: the rays toward two or more of them
     triangulated) instead of worked out from the robot's position reports and the
     calibrated camera-robot delay; an image without two usable markers falls back to the
     reports. search_half_px: the window (+ the marker's radius) searched about a marker's
@@ -573,7 +573,7 @@ class ReferenceConfig(_Model):
     trusted either."""
 
     enabled: bool = False
-    markers_xyz_m: Annotated[tuple[MarkerXyz, ...], Field(min_length=1, max_length=4)] = \
+    markers_xyz_m: Annotated[tuple[MarkerXyz, ...], Field(min_length=2, max_length=4)] = \
         DEFAULT_MARKERS_XYZ_M
     radius_m: Annotated[float, Field(gt=0.005, le=0.5)] = 0.07
     hsv_lo: HsvTriple = (145, 200, 90)

@@ -216,7 +216,7 @@ def test_spec_constants_and_the_seed_pixel_scale():
      r"reference: .*less than 0.1 m apart"),
     ("[reference]\nmarkers_xyz_m = [[0.0, 0.2, 0.5], [0.5, 4.0, 0.5]]\n",
      r"reference: .*markers_xyz_m\[0\] is at y = 0.2 m"),
-    ("[reference]\nmarkers_xyz_m = []\n", r"reference.markers_xyz_m: .*at least 1"),
+    ("[reference]\nmarkers_xyz_m = [[0.0, 4.0, 0.5]]\n", r"reference.markers_xyz_m: .*at least 2"),
     ("[sim.reference]\nmarkers_xyz_m = [[0.0, 4.0, 0.5], [0.0, 4.0, 0.55]]\n",
      r"sim.reference: .*less than 0.1 m apart"),
     ("[sim.reference]\nradius_m = 0\n", r"sim.reference.radius_m: .*greater than 0.005"),
