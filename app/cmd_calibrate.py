@@ -4,7 +4,7 @@ whether it was accepted (exit 0) or refused with the reason (exit 3). ``--save D
 an accepted result as a new calibration version (``app.calib_store``) under DIR.
 
 Procedures: image-distance, distortion, optical-axis, table-height, delay, delay-markers,
-colour, offset, table-bounce.
+reference-survey, colour, offset, table-bounce.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 PROCS = ("image-distance", "distortion", "optical-axis", "table-height", "delay",
-         "delay-markers", "colour", "offset", "table-bounce")
+         "delay-markers", "reference-survey", "colour", "offset", "table-bounce")
 #: CalibrationConfig fields a procedure's result may be saved into.
 STORABLE = {"image_distance_px", "kappa", "optical_axis_px", "lens_offset_m", "table_z_m",
             "table_bounce"}
@@ -42,7 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="simulated launcher shots played in ekf mode (table-bounce)")
     p.add_argument("--duration", type=float, default=20.0,
                    help="the simulated robot's sweep (s, 5-120) with the reference markers "
-                        "in view (delay-markers; the rig's [sim.reference] must have them)")
+                        "in view (delay-markers, reference-survey; the rig's [sim.reference] "
+                        "must have them)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", help="calibration data dir: store an accepted result")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -226,10 +227,9 @@ def _table_bounce(cfg, a):
     return table_bounce_from_rebounds(learning.summary(), table_priors(cfg))
 
 
-def _delay_markers(cfg, a):
+def _sim_sweep(cfg, a) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The simulated rig's marker sweep (``core.calib.marker_sweep``) on a simulated-time
-    runtime, then the delay from the markers (``core.calib.delay.delay_from_markers``)."""
-    from core.calib.delay import delay_from_markers
+    runtime: (fixes, reports, sightings)."""
     from core.calib.marker_sweep import sweep_from_result
     from core.calib.result import CalibrationError
     from core.runtime import RigRuntime
@@ -250,13 +250,31 @@ def _delay_markers(cfg, a):
     if not ends or ends[-1].recording is None:
         why = (f"{ends[-1].state}: {ends[-1].error}" if ends else "did not end")
         raise CalibrationError(f"the marker sweep {why}")
-    fixes, reports = sweep_from_result(ends[-1].recording)
+    return sweep_from_result(ends[-1].recording, with_sightings=True)
+
+
+def _delay_markers(cfg, a):
+    """The delay from the markers' lens fixes in the simulated sweep
+    (``core.calib.delay.delay_from_markers``)."""
+    from core.calib.delay import delay_from_markers
+
+    fixes, reports, _ = _sim_sweep(cfg, a)
     return delay_from_markers(fixes, reports, cfg)
+
+
+def _reference_survey(cfg, a):
+    """The markers' places (and the delay) from their sightings in the simulated sweep
+    (``core.calib.reference_survey``)."""
+    from core.calib.reference_survey import survey_markers
+
+    _, reports, sights = _sim_sweep(cfg, a)
+    return survey_markers(sights, reports, cfg)
 
 
 RUNNERS = {"image-distance": _image_distance, "distortion": _distortion,
            "optical-axis": _optical_axis, "table-height": _table_height, "delay": _delay,
-           "delay-markers": _delay_markers, "colour": _colour, "offset": _offset,
+           "delay-markers": _delay_markers, "reference-survey": _reference_survey,
+           "colour": _colour, "offset": _offset,
            "table-bounce": _table_bounce}
 
 
@@ -283,6 +301,9 @@ SIM_ONLY = {
     "delay-markers": ("it sweeps the simulated robot",
                       "on real hardware the serving appliance sweeps the robot with the "
                       "markers in view: POST /api/procedures/delay-markers"),
+    "reference-survey": ("it sweeps the simulated robot",
+                         "on real hardware the serving appliance sweeps the robot with the "
+                         "markers in view: POST /api/procedures/reference-survey"),
     "table-bounce": ("it plays simulated shots",
                      "on real hardware the serving appliance learns the table from the balls "
                      "it plays in ekf mode: store it from the page (POST "

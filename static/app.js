@@ -424,7 +424,9 @@ async function initWizard() {
       "forward from four poses around park), table-height (the robot parks low and the " +
       "camera watches the bounces of balls served meanwhile, for the time below), " +
       "delay (from the live identification), delay-markers (the robot sweeps for 20 s " +
-      "with the fixed reference markers in view), table-bounce (from the rebounds the EKF " +
+      "with the fixed reference markers in view), reference-survey (the same sweep finds " +
+      "the markers' places from rough ones, and the delay), table-bounce (from the " +
+      "rebounds the EKF " +
       "watched in ekf mode this session) and the colour table from clicks on the live " +
       "image (below).";
     box.appendChild(note);
@@ -503,6 +505,7 @@ const ROBOT_MOVES = {
   "optical-axis": "moves forward from four poses around park",
   "table-height": "parks low for the watch",
   "delay-markers": "sweeps across the middle of the workspace",
+  "reference-survey": "sweeps across the middle of the workspace",
   "identification": "moves with white noise about park",
 };
 

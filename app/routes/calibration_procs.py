@@ -73,6 +73,9 @@ PROCEDURES = {
     "delay-markers": "predictor.camera_robot_delay_s from the fixed reference markers while "
                      "the robot sweeps (no still ball, no identification; with save: "
                      "applied to the running loop)",
+    "reference-survey": "reference.markers_xyz_m (and the camera-robot delay) from the "
+                        "markers seen while the robot sweeps: their places need only be "
+                        "known within ~0.3 m (with save: both applied to the running loop)",
     "table-bounce": "table_bounce (restitution, friction) from the rebounds the EKF watched "
                     "this session (the EKF's priors from then on)",
 }
@@ -86,6 +89,9 @@ ON_ANY_RIG = {
     "delay-markers": "the reference markers ([reference] markers_xyz_m) in view while the "
                      "robot sweeps across the middle of the workspace for duration_s "
                      "(default 20 s, at most 120; it moves!)",
+    "reference-survey": "the reference markers, their places in [reference] markers_xyz_m "
+                        "within ~0.3 m, in view while the robot sweeps as for delay-markers "
+                        "(it moves!)",
     "distortion": "checkerboard views captured from the camera's image (POST "
                   "/api/procedures/distortion/views, one per pose of the board)",
     "offset": "a ball hanging still at a surveyed place (ball_xyz_m, robot frame) that the "
@@ -150,7 +156,7 @@ class BoardViewIn(BaseModel):
 BODY_FIELDS = {"length_m": ("image-distance",), "distance_m": ("image-distance",),
                "pattern": ("distortion",), "square_m": ("distortion",),
                "ball_xyz_m": ("offset",), "poses": ("offset", "optical-axis"),
-               "duration_s": ("table-height", "delay-markers"),
+               "duration_s": ("table-height", "delay-markers", "reference-survey"),
                "live": ("image-distance", "distortion", "offset", "optical-axis",
                         "table-height")}
 #: checkerboard views kept for the live distortion procedure
@@ -236,7 +242,7 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     if body.ball is not None:
         return _colour_from_clicks(body, store, sup)
     # the delay from the markers has no rendered variant: it runs on the rig as it is
-    live = True if name == "delay-markers" else (
+    live = True if name in SWEEPS else (
         body.live if body.live is not None else not cfg.simulated)
     live_only = [k for k in ("ball_xyz_m", "poses", "duration_s")
                  if getattr(body, k) is not None]
@@ -250,14 +256,14 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
                                         "length_m / distance_m go with image-distance, "
                                         "pattern / square_m with distortion, ball_xyz_m "
                                         "with offset, poses with offset and optical-axis, "
-                                        "duration_s with table-height and "
-                                        "delay-markers, live with the first five")
+                                        "duration_s with table-height, delay-markers "
+                                        "and reference-survey, live with the first five")
     if name == "delay":  # the last identification's, simulated or live: any rig
         res = _delay_from_last_identification(request)
     elif name == "table-bounce":  # the running loop's session, simulated or live: any rig
         res = _table_bounce_from_session(sup)
-    elif name == "delay-markers":  # the loop process's sweep, simulated or live: any rig
-        res = _delay_from_markers_live(body, cfg, request, sup)
+    elif name in SWEEPS:  # the loop process's marker sweep, simulated or live: any rig
+        res = _from_marker_sweep(name, body, cfg, request, sup)
     elif name == "image-distance" and live:
         res = _image_distance_live(body, cfg, sup)
     elif name == "distortion" and live:
@@ -280,15 +286,13 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
         cal = store.active().model_copy(update={res.parameter: res.value})
         rec = store.stamped(store.validate(cal.model_dump()), f"procedure {name}")
         out["saved_version"] = _apply_and_store(sup, store, rec).version
-    elif body.save and res.accepted and name == "delay-markers":
-        # a predictor setting, taken hot as the identification's proposals are
-        with sup.config_lock:
-            loop_call(sup.apply_config, sup.config.model_copy(update={
-                "predictor": sup.config.predictor.model_copy(
-                    update={"camera_robot_delay_s": float(res.value)})}))
-        out["not_saved"] = ("not a calibration field: applied to the running loop as "
-                            "predictor.camera_robot_delay_s (put it in the rig file to keep "
-                            "it across restarts of the appliance)")
+    elif body.save and res.accepted and name in SWEEPS:
+        # configuration settings, not calibration fields: taken hot as the
+        # identification's proposals are
+        keys = _apply_sweep_result(sup, name, res)
+        out["not_saved"] = (f"not a calibration field: applied to the running loop as "
+                            f"{' and '.join(keys)} (put them in the rig file to keep them "
+                            "across restarts of the appliance)")
     elif body.save:  # asked to save, and why it was not
         out["not_saved"] = (
             "the result was refused" if not res.accepted else
@@ -566,28 +570,55 @@ def _table_height_live(body: ProcedureIn, cfg, request: Request, sup):
     return res
 
 
-def _delay_from_markers_live(body: ProcedureIn, cfg, request: Request, sup):
-    """predictor.camera_robot_delay_s from the reference markers' lens fixes against the
-    robot's reports while the robot sweeps for ``duration_s`` (``core.calib.marker_sweep``
-    in the loop process; ``core.calib.delay.delay_from_markers`` here)."""
+#: the procedures on the loop process's marker sweep (``core.calib.marker_sweep``)
+SWEEPS = ("delay-markers", "reference-survey")
+
+
+def _from_marker_sweep(name: str, body: ProcedureIn, cfg, request: Request, sup):
+    """The result of a procedure on the marker sweep: the robot sweeps for ``duration_s``
+    in the loop process; here ``delay-markers`` compares the markers' lens fixes with the
+    robot's reports (``core.calib.delay.delay_from_markers``), ``reference-survey``
+    triangulates the markers from their sightings (``core.calib.reference_survey``)."""
     from core.calib.delay import delay_from_markers
     from core.calib.marker_sweep import sweep_from_result
+    from core.calib.reference_survey import PARAMETER, survey_markers
     from core.calib.result import CalibrationError, CalibrationResult, refused
     from core.telemetry import StartMarkerSweep
 
+    parameter = "camera_robot_delay_s" if name == "delay-markers" else PARAMETER
     duration_s = body.duration_s if body.duration_s is not None else 20.0
     if duration_s > 120:
         raise HTTPException(422, detail=f"duration_s {duration_s:g}: the marker sweep runs "
                                         "5-120 s")
     rec = _timed_experiment(request, sup, "marker_sweep", StartMarkerSweep, duration_s,
-                            "camera_robot_delay_s")
+                            parameter)
     if isinstance(rec, CalibrationResult):
         return rec
     try:
-        fixes, reports = sweep_from_result(rec)
-        return delay_from_markers(fixes, reports, cfg)
+        fixes, reports, sights = sweep_from_result(rec, with_sightings=True)
+        if name == "delay-markers":
+            return delay_from_markers(fixes, reports, cfg)
+        return survey_markers(sights, reports, cfg)
     except (CalibrationError, ValueError) as err:
-        return refused("camera_robot_delay_s", str(err))
+        return refused(parameter, str(err))
+
+
+def _apply_sweep_result(sup, name: str, res) -> list[str]:
+    """Apply an accepted sweep result to the running loop (hot; 409 when it refuses, the
+    previous configuration staying); the keys it set."""
+    from core.config import RigConfig
+
+    with sup.config_lock:
+        data = sup.config.model_dump()
+        if name == "delay-markers":
+            data["predictor"]["camera_robot_delay_s"] = float(res.value)
+            keys = ["predictor.camera_robot_delay_s"]
+        else:
+            data["reference"]["markers_xyz_m"] = res.value
+            data["predictor"]["camera_robot_delay_s"] = float(res.details["delay_s"])
+            keys = ["reference.markers_xyz_m", "predictor.camera_robot_delay_s"]
+        loop_call(sup.apply_config, RigConfig.model_validate(data))
+    return keys
 
 
 def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:

@@ -66,7 +66,7 @@ def _ballistic_residual(t: np.ndarray, p: np.ndarray) -> float:
     return ss
 
 
-def _scan_minimum(cand: np.ndarray, cost: np.ndarray) -> tuple[float, int, float]:
+def scan_minimum(cand: np.ndarray, cost: np.ndarray) -> tuple[float, int, float]:
     """(estimate, index, contrast) of a scanned cost: the smallest candidate refined by a
     parabola through its neighbours; contrast = (median - min) / min, how sharply the cost
     rises around it (small: the delay is not observable)."""
@@ -81,7 +81,7 @@ def _scan_minimum(cand: np.ndarray, cost: np.ndarray) -> tuple[float, int, float
     return est, k, contrast
 
 
-def _unobservable_or_edge(cand: np.ndarray, k: int, contrast: float, est: float,
+def unobservable_or_edge(cand: np.ndarray, k: int, contrast: float, est: float,
                           quality: float, unit: str, details: dict,
                           what_moves: str) -> CalibrationResult | None:
     """The refusal of a scan whose minimum is flat or at the edge of the range, else None."""
@@ -113,11 +113,11 @@ def delay_from_tracks(tracks: Sequence[TrackRecord],
             r = np.array([robot_at(float(t) - dt) for t in tr.t_s])
             p = np.asarray(tr.xyz_camera) + r + off
             cost[j] += _ballistic_residual(np.asarray(tr.t_s), p)
-    est, k, contrast = _scan_minimum(cand, cost)
+    est, k, contrast = scan_minimum(cand, cost)
     rms = float(np.sqrt(cost[k] / n_pts))
     details = {"rms_m": rms, "contrast": contrast, "n_tracks": len(usable),
                "cost_min": float(cost[k]), "at_edge": k in (0, cand.size - 1)}
-    bad = _unobservable_or_edge(cand, k, contrast, est, rms, "m rms", details,
+    bad = unobservable_or_edge(cand, k, contrast, est, rms, "m rms", details,
                                 "move the robot during the recorded tracks")
     if bad is not None:
         return bad
@@ -170,17 +170,17 @@ def delay_from_markers(fixes: np.ndarray, reports: np.ndarray, cfg, *,
         return out
 
     cost = cost_of(cand)
-    est, k, contrast = _scan_minimum(cand, cost)
+    est, k, contrast = scan_minimum(cand, cost)
     rms = float(np.sqrt(cost[k]))
     if candidates_s is None and 0 < k < cand.size - 1:
         fine = cand[k] + np.arange(-0.012, 0.0121, 0.002)
         fine = fine[(fine >= cand.min()) & (fine <= cand.max())]
         fcost = cost_of(fine)
-        est, kf, _ = _scan_minimum(fine, fcost)
+        est, kf, _ = scan_minimum(fine, fcost)
         rms = float(np.sqrt(fcost[kf]))
     details = {"rms_m": rms, "contrast": contrast, "n_fixes": len(use),
                "n_reports": len(reports), "at_edge": k in (0, cand.size - 1)}
-    bad = _unobservable_or_edge(cand, k, contrast, est, rms, "m rms", details,
+    bad = unobservable_or_edge(cand, k, contrast, est, rms, "m rms", details,
                                 "the robot must move while the markers are in view")
     if bad is not None:
         return bad

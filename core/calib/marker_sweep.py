@@ -11,10 +11,14 @@ The paddle follows, about the park pose, with the amplitudes ramped in over RAMP
 2 pi F A ~ 1.3 m/s, well inside ``workspace.v_max_mps`` / ``a_max_mps2``), one setpoint per
 robot cycle. Each image's lens position is measured from the markers in it
 (``core.pose.reference``; the robot's reports play no part in it) and kept with the image's
-delivery time as the loop forms it (capture + ``camera.latency_s``); every robot report
-is kept too. The result, for the web process's estimate,
+delivery time as the loop forms it (capture + ``camera.latency_s``); so is each marker's
+pixel set found in it, by which marker it is (assigned about the newest report's lens with
+SIGHTING_SLACK_M of slack: the markers' places need only be known roughly for these, for
+the reference survey, ``core.calib.reference_survey``); every robot report is kept too. The
+result, for the web process's estimates,
 
-    {"duration_s": T, "fixes": [[t_deliv, x, y, z], ...], "reports": [[t, x, y, z], ...]}
+    {"duration_s": T, "fixes": [[t_deliv, x, y, z], ...], "reports": [[t, x, y, z], ...],
+     "sightings": [[t_deliv, marker, col, row, m00, w_bb, h_bb], ...]}
 
 (a stopped sweep's result is what it has so far). The runtime ends it on an e-stop, a camera
 dropout or lost robot feedback, as the other live experiments.
@@ -36,6 +40,9 @@ from core.pose.reference import ReferenceLocator
 A_X, F_X = 0.35, 0.6
 A_Z, F_Z = 0.2, 0.83
 RAMP_S = 1.0
+#: The sightings' slack (m): the markers' configured places within ~0.3 m of the truth, plus
+#: the lens's travel over the camera path's delay.
+SIGHTING_SLACK_M = 0.5
 
 
 def sweep_xyz(park: np.ndarray, tau_s: float) -> np.ndarray:
@@ -83,6 +90,8 @@ class LiveMarkerSweep(LiveExperiment):
         self._last_send_s = -math.inf
         self.fixes: list[list[float]] = []
         self.reports: list[list[float]] = []
+        self.sightings: list[list[float]] = []
+        self._lens_offset = np.asarray(cfg.calibration.lens_offset_m, dtype=np.float64)
         self.frames = 0
         super().__init__()
         self._report(robot_state)
@@ -101,7 +110,7 @@ class LiveMarkerSweep(LiveExperiment):
 
     def result_dict(self) -> dict:
         return {"duration_s": self._now_s - self.t_start_s, "fixes": self.fixes,
-                "reports": self.reports}
+                "reports": self.reports, "sightings": self.sightings}
 
     def _report(self, state: RobotState | None) -> None:
         if state is None:
@@ -117,10 +126,16 @@ class LiveMarkerSweep(LiveExperiment):
         self._report(robot_state)
         for f in frames:
             self.frames += 1
+            t_deliv = float(f.t_capture_s) + self.cfg.camera.latency_s
             fix = self.locator.locate(f.image, float(f.t_capture_s))
             if fix is not None:
-                t_deliv = float(f.t_capture_s) + self.cfg.camera.latency_s
                 self.fixes.append([t_deliv, *(float(v) for v in fix.lens_xyz_robot)])
+            guess = np.asarray(self.reports[-1][1:]) + self._lens_offset
+            choice, _ = self.locator.sightings(f.image, guess, SIGHTING_SLACK_M)
+            for m, b in enumerate(choice or ()):
+                if b is not None:
+                    self.sightings.append([t_deliv, m, b.col_c, b.row_c, b.m00, b.w_bb_px,
+                                           b.h_bb_px])
         if not self.running:
             return []
         if now_s - self.t_start_s >= self.duration_s:
@@ -132,16 +147,21 @@ class LiveMarkerSweep(LiveExperiment):
         return [(now_s, sweep_xyz(self.park, now_s - self.t_start_s))]
 
 
-def sweep_from_result(d: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(fixes (n, 4), reports (m, 4)) from a sweep's ``result_dict`` (ValueError naming
-    the problem)."""
+def sweep_from_result(d: dict, with_sightings: bool = False):
+    """(fixes (n, 4), reports (m, 4)[, sightings (k, 7)]) from a sweep's ``result_dict``
+    (ValueError naming the problem)."""
     try:
         fixes = np.asarray(d["fixes"], dtype=np.float64).reshape(-1, 4)
         reports = np.asarray(d["reports"], dtype=np.float64).reshape(-1, 4)
+        sights = (np.asarray(d["sightings"], dtype=np.float64).reshape(-1, 7)
+                  if with_sightings else np.zeros((0, 7)))
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"marker sweep result refused: {err}") from None
-    if not (np.isfinite(fixes).all() and np.isfinite(reports).all()):
+    if not (np.isfinite(fixes).all() and np.isfinite(reports).all()
+            and np.isfinite(sights).all()):
         raise ValueError("marker sweep result refused: values are not finite")
     if len(reports) > 1 and (np.diff(reports[:, 0]) <= 0).any():
         raise ValueError("marker sweep result refused: the reports are not in time order")
+    if with_sightings:
+        return fixes, reports, sights
     return fixes, reports

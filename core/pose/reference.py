@@ -119,11 +119,11 @@ class ReferenceLocator:
             guess = np.asarray(lens_guess, dtype=np.float64)
         else:
             guess = None
-        choice, sets = (None, []) if guess is None else self._search(img, guess, 0.0)
+        choice, sets = (None, []) if guess is None else self.sightings(img, guess, 0.0)
         if (choice is None or sum(c is not None for c in choice) < 2) and prev is None:
             # no recent fix to go by (and the guess, if any, did not find them): the whole
             # image, about the park pose with the workspace's reach
-            choice, sets = self._search(img, self.park_lens, self.reach_m)
+            choice, sets = self.sightings(img, self.park_lens, self.reach_m)
         if choice is None:
             self.last_reject = ("no marker in view" if not sets else
                                 f"{len(sets)} marker-coloured set(s), none where a marker "
@@ -152,7 +152,7 @@ class ReferenceLocator:
         self.last_reject = ""
         return fix
 
-    def _search(self, img: np.ndarray, guess: np.ndarray, slack: float
+    def sightings(self, img: np.ndarray, guess: np.ndarray, slack: float
                 ) -> tuple[tuple[Blob | None, ...] | None, list[Blob]]:
         """(each marker's set or None, all sets found) about the lens position ``guess``
         (``slack`` > 0: anywhere within that of it, the whole image searched; else only

@@ -534,8 +534,8 @@ def test_on_real_hardware_the_simulator_is_never_calibrated(client, source, inte
     listing = client.get("/api/procedures").json()
     assert listing["simulated_rig"] is False and "pongbot calibrate" in listing["unavailable"]
     any_rig = {p["name"] for p in listing["procedures"] if p["on_any_rig"]}
-    live = ("image-distance", "delay", "delay-markers", "distortion", "offset",
-            "optical-axis", "table-height", "table-bounce")
+    live = ("image-distance", "delay", "delay-markers", "reference-survey", "distortion",
+            "offset", "optical-axis", "table-height", "table-bounce")
     assert any_rig == {"colour", *live}
     for name in [p["name"] for p in listing["procedures"]]:
         if name in live:
@@ -1039,6 +1039,39 @@ def test_the_delay_from_the_markers_sweeps_the_robot_and_reports_it(tmp_path, ma
         assert sup.config.predictor.camera_robot_delay_s == pytest.approx(out["value"])
         assert sup.runtime.cfg.predictor.camera_robot_delay_s == pytest.approx(out["value"])
         assert store.active().version == 0
+
+
+def test_the_reference_survey_finds_the_markers_and_the_loop_takes_them(tmp_path,
+                                                                         marker_rig):
+    """``reference-survey`` on a running rig whose markers are configured 15-25 cm off (no
+    lens fix is trusted then): the sweep's sightings give the places and the delay, and
+    with save the running loop takes both, after which its images are placed by them."""
+    from app_helpers import wait_for
+
+    cfg = marker_rig
+    cfg.reference.markers_xyz_m = ((-0.4, 4.3, 0.5), (0.3, 3.9, 0.9))
+    with _simulated_time_rig(cfg, tmp_path) as (c, sup, store):
+        box = {}
+        req = threading.Thread(target=lambda: box.update(r=c.post(
+            "/api/procedures/reference-survey", headers=H,
+            json={"duration_s": 12, "save": True})))
+        req.start()
+        wait_for(lambda: "StartMarkerSweep" in sup.handled, 30)
+        sup.run_until(1.0 + 13.0)
+        req.join(60)
+        out = box["r"].json()
+        assert box["r"].status_code == 200 and out["accepted"], out
+        truth = np.asarray(cfg.sim.reference.markers_xyz_m)
+        np.testing.assert_allclose(out["value"], truth, atol=0.003)
+        assert "reference.markers_xyz_m and predictor.camera_robot_delay_s" in \
+            out["not_saved"]
+        np.testing.assert_allclose(sup.config.reference.markers_xyz_m, truth, atol=0.003)
+        assert sup.config.predictor.camera_robot_delay_s == \
+            pytest.approx(out["details"]["delay_s"])
+        assert store.active().version == 0
+        recs = sup.runtime.advance(1.0 + 14.0)
+        sources = {r.lens_source for r in recs if type(r).__name__ == "Telemetry"}
+        assert sources == {"reference"}
 
 
 def test_live_procedure_fields_are_checked_before_the_robot_moves(client):

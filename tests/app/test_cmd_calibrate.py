@@ -110,6 +110,7 @@ def _real_rig_config(tmp_path):
     ("optical-axis", "--before and --after"), ("table-height", "--tracks"),
     ("colour", "--image"), ("offset", "simulated rig only"),
     ("delay-markers", "POST /api/procedures/delay-markers"),
+    ("reference-survey", "POST /api/procedures/reference-survey"),
     ("table-bounce", "store it from the page")])
 def test_on_real_hardware_the_simulator_is_never_the_data(tmp_path, capsys, proc, flags):
     """Without captured data a procedure renders the simulator's; on a rig with a real
@@ -150,3 +151,23 @@ def test_delay_from_the_markers_on_the_simulated_rig(capsys):
     assert "both markers in view" in capsys.readouterr().out
     assert main(["calibrate", "delay-markers", "--duration", "2"]) == 3
     assert "--duration must be 5..120" in capsys.readouterr().out
+
+
+def test_the_reference_survey_on_the_simulated_rig(tmp_path, capsys):
+    """The reference rig with its markers configured 15-25 cm off: the simulated sweep
+    surveys them to where the hall has them."""
+    from core.config import CONFIG_DIR, load_config
+
+    text = (CONFIG_DIR / "rig_reference.toml").read_text()
+    i = text.index("[reference]")
+    text = text[:i] + text[i:].replace("markers_xyz_m = [[-0.55, 4.1, 0.35], [0.15, 4.1, 1.05]]",
+                                       "markers_xyz_m = [[-0.4, 4.3, 0.5], [0.3, 3.9, 0.9]]", 1)
+    p = tmp_path / "rough.toml"
+    p.write_text(text)
+    assert load_config(p).reference.markers_xyz_m[0] == (-0.4, 4.3, 0.5)
+    assert main(["--config", str(p), "calibrate", "reference-survey", "--duration", "10",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["parameter"] == "reference.markers_xyz_m" and out["accepted"]
+    np.testing.assert_allclose(out["value"], load_config(p).sim.reference.markers_xyz_m,
+                               atol=0.003)

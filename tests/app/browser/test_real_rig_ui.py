@@ -33,14 +33,14 @@ def test_the_simulator_procedures_are_disabled_and_the_identification_runs_live(
     # only what takes its data from this rig: the bar in the live image, the delay from
     # the live identification (the colour table: by the clicks, not its button)
     usable = {name for name, b in buttons.items() if not b.is_disabled()}
-    assert usable == {"image-distance", "delay", "delay-markers", "distortion", "offset",
-                      "optical-axis", "table-height", "table-bounce"}
+    assert usable == {"image-distance", "delay", "delay-markers", "reference-survey",
+                      "distortion", "offset", "optical-axis", "table-height", "table-bounce"}
     assert "bar of known length" in buttons["image-distance"].get_attribute("title")
     assert "image-distance" in note and "live identification" in note
     assert "optical-axis (a ball hanging still" in note
     assert "table-height (the robot parks low" in note
     assert "table-bounce (from the rebounds the EKF" in note
-    assert "delay-markers (the robot sweeps" in note
+    assert "delay-markers (the robot sweeps" in note and "reference-survey (" in note
     # the identification runs live on this rig instead: enabled, and the page says how
     assert not page.is_disabled("#identify")
     assert page.is_visible("#ident-live-hint")
