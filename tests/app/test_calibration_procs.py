@@ -1001,12 +1001,29 @@ def test_the_table_height_on_a_running_rig_parks_low_and_watches_the_bounces(tmp
         assert store.active().table_z_m == pytest.approx(out["value"])
 
 
+def _sweep_request(c, sup, name: str, duration_s: float, halfway=None):
+    """POST a marker-sweep procedure (with save) in its own thread, drive simulated time
+    through the sweep (``halfway()`` at its middle), return the response."""
+    from app_helpers import wait_for
+
+    box = {}
+    req = threading.Thread(target=lambda: box.update(r=c.post(
+        f"/api/procedures/{name}", headers=H, json={"duration_s": duration_s, "save": True})))
+    req.start()
+    wait_for(lambda: "StartMarkerSweep" in sup.handled, 30)
+    if halfway is not None:
+        sup.run_until(1.0 + duration_s / 2)
+        halfway()
+    sup.run_until(1.0 + duration_s + 1.0)
+    req.join(60)
+    return box["r"]
+
+
 def test_the_delay_from_the_markers_sweeps_the_robot_and_reports_it(tmp_path, marker_rig):
     """``delay-markers`` on a running rig with the reference markers (simulated time, the
     request waiting in its own thread): the loop sweeps the robot, the markers place the
     lens, the delay is the camera path's whatever the product believed; saved, it goes to
     the running loop (a predictor setting, not the calibration)."""
-    from app_helpers import wait_for
 
     cfg = marker_rig
     cfg.predictor.camera_robot_delay_s = 0.2
@@ -1015,18 +1032,13 @@ def test_the_delay_from_the_markers_sweeps_the_robot_and_reports_it(tmp_path, ma
         assert r.status_code == 422 and "5-120 s" in r.json()["detail"]
         r = c.post("/api/procedures/delay-markers", json={"live": True}, headers=H)
         assert r.status_code == 422 and "live" in r.json()["detail"]
-        box = {}
-        req = threading.Thread(target=lambda: box.update(r=c.post(
-            "/api/procedures/delay-markers", headers=H,
-            json={"duration_s": 10, "save": True})))
-        req.start()
-        wait_for(lambda: "StartMarkerSweep" in sup.handled, 30)
-        sup.run_until(1.0 + 5.0)
-        run = c.get("/api/procedures").json()["running"]
-        assert run["experiment"] == "marker_sweep" and run["samples"] > 200
-        sup.run_until(1.0 + 11.0)
-        req.join(60)
-        r = box["r"]
+        runs = []
+
+        def halfway():
+            runs.append(c.get("/api/procedures").json()["running"])
+
+        r = _sweep_request(c, sup, "delay-markers", 10.0, halfway)
+        assert runs[0]["experiment"] == "marker_sweep" and runs[0]["samples"] > 200
         assert r.status_code == 200, r.text
         out = r.json()
         assert out["accepted"], out
@@ -1046,21 +1058,13 @@ def test_the_reference_survey_finds_the_markers_and_the_loop_takes_them(tmp_path
     """``reference-survey`` on a running rig whose markers are configured 15-25 cm off (no
     lens fix is trusted then): the sweep's sightings give the places and the delay, and
     with save the running loop takes both, after which its images are placed by them."""
-    from app_helpers import wait_for
 
     cfg = marker_rig
     cfg.reference.markers_xyz_m = ((-0.4, 4.3, 0.5), (0.3, 3.9, 0.9))
     with _simulated_time_rig(cfg, tmp_path) as (c, sup, store):
-        box = {}
-        req = threading.Thread(target=lambda: box.update(r=c.post(
-            "/api/procedures/reference-survey", headers=H,
-            json={"duration_s": 12, "save": True})))
-        req.start()
-        wait_for(lambda: "StartMarkerSweep" in sup.handled, 30)
-        sup.run_until(1.0 + 13.0)
-        req.join(60)
-        out = box["r"].json()
-        assert box["r"].status_code == 200 and out["accepted"], out
+        r = _sweep_request(c, sup, "reference-survey", 12.0)
+        out = r.json()
+        assert r.status_code == 200 and out["accepted"], out
         truth = np.asarray(cfg.sim.reference.markers_xyz_m)
         np.testing.assert_allclose(out["value"], truth, atol=0.003)
         assert "reference.markers_xyz_m and predictor.camera_robot_delay_s" in \

@@ -20,3 +20,16 @@ def experiment_end(recs) -> ExperimentRecord:
     ends = [r for r in recs if isinstance(r, ExperimentRecord) and r.state != "running"]
     assert ends, "the experiment did not end"
     return ends[-1]
+
+
+def swept(cfg, duration_s: float, run_id: int = 1) -> ExperimentRecord:
+    """The end record of a marker sweep of ``duration_s`` on a started rig (no balls)."""
+    from core.sim.world import World
+    from core.telemetry import StartMarkerSweep
+
+    rt = started_rig(cfg, World(cfg, gap_s=0.0))
+    rt.handle(StartMarkerSweep(run_id=run_id, duration_s=duration_s))
+    try:
+        return experiment_end(rt.advance(1.0 + duration_s + 1.0))
+    finally:
+        rt.stop()

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from live_rig import experiment_end, started_rig
+from live_rig import experiment_end, started_rig, swept
 
 from core.calib.delay import delay_from_markers
 from core.calib.marker_sweep import A_X, A_Z, sweep_from_result
@@ -43,12 +43,7 @@ def test_the_sweep_gives_the_delay_of_the_camera_path(marker_rig):
 
 
 def test_a_sweep_without_markers_in_the_hall_gives_no_fixes(rig):
-    rt = started_rig(rig, World(rig, gap_s=0.0))
-    rt.handle(StartMarkerSweep(run_id=1, duration_s=5.0))
-    try:
-        end = experiment_end(rt.advance(1.0 + 6.0))
-    finally:
-        rt.stop()
+    end = swept(rig, 5.0)
     fixes, reports = sweep_from_result(end.recording)
     assert end.state == "done" and len(fixes) == 0 and len(reports) > 300
 

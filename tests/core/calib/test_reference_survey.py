@@ -6,13 +6,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from live_rig import experiment_end, started_rig
+from live_rig import swept
 
 from core.calib.marker_sweep import sweep_from_result
 from core.calib.reference_survey import MIN_SIGHTINGS, nearest_point, survey_markers
 from core.calib.result import CalibrationError
-from core.sim.world import World
-from core.telemetry import StartMarkerSweep
 
 
 def test_the_nearest_point_of_exact_rays_is_their_meeting_point():
@@ -82,12 +80,7 @@ def test_the_simulated_sweep_surveys_markers_configured_far_off(marker_rig):
     cfg = marker_rig
     cfg.reference.markers_xyz_m = ((-0.4, 4.3, 0.5), (0.3, 3.9, 0.9))
     cfg.predictor.camera_robot_delay_s = 0.18
-    rt = started_rig(cfg, World(cfg, gap_s=0.0))
-    rt.handle(StartMarkerSweep(run_id=2, duration_s=15.0))
-    try:
-        end = experiment_end(rt.advance(1.0 + 16.0))
-    finally:
-        rt.stop()
+    end = swept(cfg, 15.0)
     fixes, reports, sights = sweep_from_result(end.recording, with_sightings=True)
     assert len(fixes) == 0  # the configured places do not give a trusted lens fix
     res = survey_markers(sights, reports, cfg)
