@@ -241,7 +241,7 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
                                         "with the colour procedure")
     if body.ball is not None:
         return _colour_from_clicks(body, store, sup)
-    # the delay from the markers has no rendered variant: it runs on the rig as it is
+    # the marker-sweep procedures have no rendered variant: they run on the rig as it is
     live = True if name in SWEEPS else (
         body.live if body.live is not None else not cfg.simulated)
     live_only = [k for k in ("ball_xyz_m", "poses", "duration_s")
