@@ -48,6 +48,8 @@ from core.telemetry import PREDICTION_MODES, ImpactRec, Mode, Telemetry
 from core.track_log import TrackLog
 
 STAGES = ("vision", "pose", "predict", "control")
+#: images the status's share of reference-placed lenses is taken over (5 s at 50 Hz)
+REFERENCE_WINDOW = 250
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,6 +135,8 @@ class ControlLoop:
         # the backlog images of a new focus trace
         self.reference = ReferenceLocator(cfg) if cfg.reference.enabled else None
         self._reference_lens: deque[tuple[float, np.ndarray]] = deque(maxlen=64)
+        self._reference_placed: deque[bool] = deque(maxlen=REFERENCE_WINDOW)
+        self._reference_reject: str | None = None
         # no limiter by default: the robot link applies ``core.control.limits`` to every
         # setpoint it sends (safety lives in one place); the controller clamps its target
         self.controller = Controller(cfg, limiter=limiter, return_after_s=self.return_after_s)
@@ -413,13 +417,23 @@ class ControlLoop:
             fix = self.reference.locate(frame.image, t, lens_fb)
         except Exception as err:  # never worse than without the markers
             faults.append(f"reference: {type(err).__name__}: {err}")
-            return lens_fb
+            fix = None
+            self.reference.last_reject = f"{type(err).__name__}: {err}"
+        self._reference_placed.append(fix is not None)
         if fix is None:
-            tel["reference_reject"] = self.reference.last_reject
+            tel["reference_reject"] = self._reference_reject = self.reference.last_reject
             return lens_fb
         self._reference_lens.append((t, fix.lens_xyz_robot))
         tel["lens_source"] = "reference"
         return fix.lens_xyz_robot
+
+    def reference_state(self) -> tuple[float, int, str | None] | None:
+        """(share of the newest images whose lens the markers placed, their number, the
+        newest refusal's reason) with ``reference.enabled``, else None."""
+        if self.reference is None:
+            return None
+        n = len(self._reference_placed)
+        return (sum(self._reference_placed) / n if n else 0.0), n, self._reference_reject
 
     def _reference_lens_at(self, t_capture_s: float) -> np.ndarray | None:
         """The markers' lens position of an earlier image (by its capture time), if any."""

@@ -54,6 +54,7 @@ from core.telemetry import (
     HitEvent,
     LoopStatus,
     Mode,
+    ReferenceState,
     ResetFault,
     SetMode,
     SetTracer,
@@ -964,7 +965,15 @@ class RigRuntime:
                           robot_status=robot_status,
                           robot_fault=robot_fault,
                           faults=list(self._faults)[-5:], balls=self._balls, hits=self._hits,
-                          rss_mb=rss_mb(), table_bounce=self._table_bounce())
+                          rss_mb=rss_mb(), table_bounce=self._table_bounce(),
+                          reference=self._reference_state())
+
+    def _reference_state(self) -> ReferenceState | None:
+        st = self.loop.reference_state()
+        if st is None:
+            return None
+        share, n, why = st
+        return ReferenceState(share=share, images=n, last_reject=why)
 
     def _table_bounce(self) -> TableBounce:
         learned = self.loop.bounce_learning

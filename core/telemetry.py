@@ -108,6 +108,16 @@ class TableBounce(_Rec):
     observed: ReboundSummary | None = None
 
 
+class ReferenceState(_Rec):
+    """With ``reference.enabled``: the share of the newest images (at most
+    ``core.loop.REFERENCE_WINDOW``) whose lens the markers placed, and why the newest one
+    that they did not place was refused."""
+
+    share: float = Field(ge=0, le=1)
+    images: int = Field(ge=0)
+    last_reject: str | None = None
+
+
 class LoopStatus(_Rec):
     """The loop's health, reported about once a second."""
 
@@ -130,6 +140,7 @@ class LoopStatus(_Rec):
     hits: int = 0
     rss_mb: float | None = None
     table_bounce: TableBounce | None = None
+    reference: ReferenceState | None = None
 
 
 # ------------------------------------------------------------------------------- commands

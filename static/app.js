@@ -204,6 +204,11 @@ function onStatus(s) {
     ["table bounce e / μ (rebounds learned)", loop.table_bounce
       ? `${fmt(loop.table_bounce.restitution, 3)} / ${fmt(loop.table_bounce.friction, 3)} ` +
         `(${loop.table_bounce.rebounds})` : "–"]];
+  if (loop.reference) {  // [reference] enabled: how many images the markers placed
+    const r = loop.reference;
+    rows.push(["lens by the markers (newest images)", `${fmt(100 * r.share, 0)} % of ${r.images}` +
+      (r.last_reject ? ` · last refusal: ${r.last_reject}` : "")]);
+  }
   for (const [name, st] of Object.entries(loop.stages || {})) {
     rows.push([`${name} ms (mean/p95/worst)`, `${fmt(st.mean_ms)} / ${fmt(st.p95_ms)} / ${fmt(st.worst_ms)}`]);
   }

@@ -63,6 +63,25 @@ def test_sim_time_run_produces_telemetry_hit_and_status(rig, shot):
     assert rt.sent_hits  # the hit command went out
 
 
+def test_the_status_says_how_many_images_the_markers_placed(rig, marker_rig, shot):
+    """With reference.enabled the status carries the share of the newest images whose lens
+    the markers placed (and why the last one they did not was refused); without, none."""
+    rt, recs = _run(marker_rig, shot, Mode.EKF)
+    st = rt.status().reference
+    assert st is not None and st.images > 30 and st.share > 0.95
+    tel = [r for r in recs if isinstance(r, Telemetry)]
+    placed = [t.lens_source == "reference" for t in tel[-st.images:]]
+    assert st.share == pytest.approx(sum(placed) / len(placed), abs=0.05)
+    rt, _ = _run(rig, shot, Mode.EKF)
+    assert rt.status().reference is None
+    # the product looking for markers the hall does not have: 0 %, and why
+    cfg = rig.model_copy(deep=True)
+    cfg.reference.enabled = True
+    rt, _ = _run(cfg, shot, Mode.EKF)
+    st = rt.status().reference
+    assert st.share == 0.0 and st.last_reject == "no marker in view"
+
+
 def test_the_controller_learns_what_the_link_sent(rig, shot):
     """The arrival planner's robot-state estimate is driven by the setpoints the robot link
     actually sent (after its limiter), not by what the controller asked for."""

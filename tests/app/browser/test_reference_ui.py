@@ -25,6 +25,11 @@ def test_the_page_says_the_markers_place_the_lens(appliance, page):
         timeout=30000)
     tel = api(served.url, "/api/telemetry")["data"]
     assert tel["lens_source"] == "reference" and tel["reference_reject"] is None
+    # the health table: the share of the newest images the markers placed
+    page.wait_for_function(
+        "document.getElementById('stages').textContent.includes('lens by the markers')",
+        timeout=15000)
+    assert "100 % of" in page.text_content("#stages")
     assert not page.js_errors, page.js_errors
 
 
