@@ -450,7 +450,7 @@ async function initWizard() {
 function showRunning(run, name) {
   // one look at the live procedure under way (GET /api/procedures' running)
   $("progress").value = run.progress;
-  const what = { table_watch: "balls seen", marker_sweep: "images placed by the markers" }[
+  const what = { table_watch: "balls seen", marker_sweep: "images with the markers seen" }[
     run.experiment] || "poses measured";
   $("calib-msg").textContent = `${name}: running… ${(100 * run.progress).toFixed(0)} % · ` +
     `${run.samples} ${what}`;

@@ -1,6 +1,7 @@
 """Sweep the robot across the workspace while the fixed reference markers are in view, and
-keep what the delay from the markers needs (the delay-markers procedure on any rig:
-``core.calib.delay.delay_from_markers``).
+keep what the delay from the markers and their survey need (the delay-markers and
+reference-survey procedures on any rig: ``core.calib.delay.delay_from_markers``,
+``core.calib.reference_survey``).
 
 The paddle follows, about the park pose, with the amplitudes ramped in over RAMP_S,
 
@@ -93,6 +94,7 @@ class LiveMarkerSweep(LiveExperiment):
         self.sightings: list[list[float]] = []
         self._lens_offset = np.asarray(cfg.calibration.lens_offset_m, dtype=np.float64)
         self.frames = 0
+        self.both_seen = 0  # images with every marker sighted
         super().__init__()
         self._report(robot_state)
 
@@ -102,8 +104,8 @@ class LiveMarkerSweep(LiveExperiment):
 
     @property
     def samples(self) -> int:
-        """Images whose markers placed the lens."""
-        return len(self.fixes)
+        """Images with every marker sighted."""
+        return self.both_seen
 
     def next_due_s(self) -> float:
         return self._last_send_s + self.cycle_s if self.running else math.inf
@@ -132,6 +134,8 @@ class LiveMarkerSweep(LiveExperiment):
                 self.fixes.append([t_deliv, *(float(v) for v in fix.lens_xyz_robot)])
             guess = np.asarray(self.reports[-1][1:]) + self._lens_offset
             choice, _ = self.locator.sightings(f.image, guess, SIGHTING_SLACK_M)
+            if choice is not None and all(b is not None for b in choice):
+                self.both_seen += 1
             for m, b in enumerate(choice or ()):
                 if b is not None:
                     self.sightings.append([t_deliv, m, b.col_c, b.row_c, b.m00, b.w_bb_px,

@@ -31,6 +31,7 @@ def test_the_sweep_gives_the_delay_of_the_camera_path(marker_rig):
     assert end.experiment == "marker_sweep" and end.state == "done", end.error
     fixes, reports = sweep_from_result(end.recording)
     assert len(fixes) >= 0.98 * 12.0 * cfg.camera.rate_hz  # the markers in every image
+    assert end.samples >= len(fixes)  # images with both markers sighted
     lim = SetpointLimiter(cfg.workspace)
     sent = np.array(sent)
     assert all(lim.inside(p) for p in sent)
