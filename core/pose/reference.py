@@ -38,9 +38,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.config import RigConfig
-from core.frames import BallFeatures
 from core.pose.monocular import PoseEstimator
 from core.vision.blobs import Blob
+from core.vision.features import blob_features
 from core.vision.reference import MarkerSets
 
 #: A marker's triangulated range s_i and its size distance D_i agree within this share.
@@ -99,9 +99,8 @@ class ReferenceLocator:
     # ------------------------------------------------------------------ geometry
     def _ray(self, blob: Blob, t_s: float) -> tuple[np.ndarray, float]:
         """(unit direction, size distance) of a marker set."""
-        f = BallFeatures(m00=blob.m00, col_c=blob.col_c, row_c=blob.row_c,
-                         w_bb_px=blob.w_bb_px, h_bb_px=blob.h_bb_px)
-        xyz = np.asarray(self.pose.estimate(f, t_s).xyz_camera, dtype=np.float64)
+        xyz = np.asarray(self.pose.estimate(blob_features(blob), t_s).xyz_camera,
+                         dtype=np.float64)
         dist = float(np.linalg.norm(xyz))
         return xyz / dist, dist
 
