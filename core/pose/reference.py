@@ -152,7 +152,7 @@ class ReferenceLocator:
         return fix
 
     def sightings(self, img: np.ndarray, guess: np.ndarray, slack: float
-                ) -> tuple[tuple[Blob | None, ...] | None, list[Blob]]:
+                  ) -> tuple[tuple[Blob | None, ...] | None, list[Blob]]:
         """(each marker's set or None, all sets found) about the lens position ``guess``
         (``slack`` > 0: anywhere within that of it, the whole image searched; else only
         each marker's window)."""
@@ -160,40 +160,34 @@ class ReferenceLocator:
         dists = np.linalg.norm(self.markers - guess, axis=1)
         near = max(float(dists.min()) - slack, 2 * r)
         area = [math.pi * (lam * r / d) ** 2 for d in (near, float(dists.max()) + slack)]
-        windows = None if slack > 0 else self._windows(guess)
+        expected = self._expected(guess, dists, slack)
+        windows = None if slack > 0 else [
+            (int(e[0] - g), int(e[0] + g) + 1, int(e[1] - g), int(e[1] + g) + 1)
+            for e, g in expected if e is not None]
         sets = self.sets.find(img, AREA_BOUNDS[0] * area[1], AREA_BOUNDS[1] * area[0], windows)
-        return self._assign(sets, guess, slack), sets
+        return self._assign(sets, expected), sets
 
     def _reject(self, why: str) -> None:
         self.last_reject = why
         return None
 
-    def _windows(self, guess: np.ndarray) -> list[tuple[int, int, int, int]]:
-        """Each marker's search window (c0, c1, r0, r1) about its pixel from ``guess``."""
-        out = []
-        for p in self.markers:
-            rel = p - guess
-            e = self.pose.pixel_of(rel)
-            if e is None:
-                continue
-            half = self.rcfg.search_half_px + self.pose.image_distance_px \
-                * self.rcfg.radius_m / float(np.linalg.norm(rel))
-            out.append((int(e[0] - half), int(e[0] + half) + 1, int(e[1] - half),
-                        int(e[1] + half) + 1))
-        return out
-
-    def _assign(self, sets: list[Blob], guess: np.ndarray, slack: float
-                ) -> tuple[Blob | None, ...] | None:
-        """Each marker's set (None: not seen), or None when no marker is seen."""
+    def _expected(self, guess: np.ndarray, dists: np.ndarray, slack: float
+                  ) -> list[tuple[tuple[float, float] | None, float]]:
+        """Per marker: its pixel seen from ``guess`` (None behind the lens) and the
+        half-size of its search window there (``search_half_px`` + its radius, widened by
+        ``slack`` at its distance)."""
         lam = self.pose.image_distance_px
-        expected = []
+        return [(self.pose.pixel_of(p - guess),
+                 self.rcfg.search_half_px + lam * (self.rcfg.radius_m + slack) / float(d))
+                for p, d in zip(self.markers, dists, strict=True)]
+
+    def _assign(self, sets: list[Blob],
+                expected: list[tuple[tuple[float, float] | None, float]]
+                ) -> tuple[Blob | None, ...] | None:
+        """Each marker's set (None: not seen) among the sets inside its window
+        (``_expected``), or None when no marker is seen."""
         cands: list[list[int | None]] = []
-        for p in self.markers:
-            rel = p - guess
-            e = self.pose.pixel_of(rel)
-            expected.append(e)
-            d = float(np.linalg.norm(rel))
-            gate = self.rcfg.search_half_px + lam * (self.rcfg.radius_m + slack) / d
+        for e, gate in expected:
             opts: list[int | None] = [None]
             if e is not None:
                 opts += [j for j, s in enumerate(sets)
@@ -207,13 +201,13 @@ class ReferenceLocator:
             mismatch = 0.0
             seen = [(i, j) for i, j in enumerate(combo) if j is not None]
             for (i, a), (k, b) in itertools.combinations(seen, 2):
-                de = np.subtract(expected[k], expected[i])
+                de = np.subtract(expected[k][0], expected[i][0])
                 dm = (sets[b].col_c - sets[a].col_c, sets[b].row_c - sets[a].row_c)
                 mismatch += float(np.hypot(*(dm - de)))
             if len(seen) == 1:
                 (i, a), = seen
-                mismatch = float(np.hypot(sets[a].col_c - expected[i][0],
-                                          sets[a].row_c - expected[i][1]))
+                e = expected[i][0]
+                mismatch = float(np.hypot(sets[a].col_c - e[0], sets[a].row_c - e[1]))
             key = (-len(seen), mismatch)
             if best_key is None or key < best_key:
                 best, best_key = combo, key
