@@ -133,6 +133,43 @@ MAX_FIXES = 400
 MAX_MARKER_RMS_M = 0.01
 
 
+#: A sweep's delay candidates: 0..400 ms in 10 ms steps, then 2 ms within 12 ms of the best.
+SWEEP_CANDIDATES_S = np.arange(0.0, 0.4001, 0.01)
+FINE_STEPS_S = np.arange(-0.012, 0.0121, 0.002)
+
+
+def sweep_history(reports: np.ndarray):
+    """A ``RobotHistory`` holding every report (m, 4: time, paddle xyz) of a sweep
+    (CalibrationError when there are fewer than 10)."""
+    from core.predict.measurements import RobotHistory
+
+    if len(reports) < 10:
+        raise CalibrationError(f"only {len(reports)} robot report(s) in the sweep")
+    hist = RobotHistory(maxlen_s=max(reports[-1, 0] - reports[0, 0], 0.0) + 1.0)
+    for r in reports:
+        hist.add(float(r[0]), r[1:])
+    return hist
+
+
+def scan_sweep_delay(cost_of: Callable[[float], float], candidates_s: np.ndarray | None
+                     ) -> tuple[float, int, float, np.ndarray, float]:
+    """(estimate, index, contrast, the candidates, the least cost of the grid the estimate
+    came from) of ``cost_of(dt)`` scanned over ``candidates_s`` (default
+    SWEEP_CANDIDATES_S, then refined on FINE_STEPS_S about the best inside the range; the
+    contrast and the index are the first scan's, for the observability and edge checks)."""
+    cand = SWEEP_CANDIDATES_S if candidates_s is None else np.asarray(candidates_s)
+    cost = np.array([cost_of(float(dt)) for dt in cand])
+    est, k, contrast = scan_minimum(cand, cost)
+    best = float(cost[k])
+    if candidates_s is None and 0 < k < cand.size - 1:
+        fine = cand[k] + FINE_STEPS_S
+        fine = fine[(fine >= cand.min()) & (fine <= cand.max())]
+        fcost = np.array([cost_of(float(dt)) for dt in fine])
+        est, kf, _ = scan_minimum(fine, fcost)
+        best = float(fcost[kf])
+    return est, k, contrast, cand, best
+
+
 def delay_from_markers(fixes: np.ndarray, reports: np.ndarray, cfg, *,
                        candidates_s: np.ndarray | None = None) -> CalibrationResult:
     """camera_robot_delay_s from the markers' lens fixes (n, 4: delivery time, lens xyz) and
@@ -140,19 +177,15 @@ def delay_from_markers(fixes: np.ndarray, reports: np.ndarray, cfg, *,
     Candidates default 0..400 ms in 10 ms steps, then 2 ms steps within 12 ms of the best
     (the observability and edge checks on the first scan, the estimate from the second).
     ``cfg``: the rig (its lens model)."""
-    from core.predict.measurements import RobotHistory, lens_at
+    from core.predict.measurements import lens_at
 
     fixes = np.asarray(fixes, dtype=np.float64).reshape(-1, 4)
     reports = np.asarray(reports, dtype=np.float64).reshape(-1, 4)
     if not (np.isfinite(fixes).all() and np.isfinite(reports).all()):
         raise CalibrationError("the sweep's fixes or reports are not finite")
-    cand = np.arange(0.0, 0.4001, 0.01) if candidates_s is None else np.asarray(candidates_s)
-    if len(reports) < 10:
-        raise CalibrationError(f"only {len(reports)} robot report(s) in the sweep")
+    cand = SWEEP_CANDIDATES_S if candidates_s is None else np.asarray(candidates_s)
+    hist = sweep_history(reports)
     t0, t1 = reports[0, 0], reports[-1, 0]
-    hist = RobotHistory(maxlen_s=max(t1 - t0, 0.0) + 1.0)
-    for r in reports:
-        hist.add(float(r[0]), r[1:])
     # the fixes every candidate can place (the reports cover t - dt for all dt)
     ok = (fixes[:, 0] - cand.max() >= t0) & (fixes[:, 0] - cand.min() <= t1)
     use = fixes[ok]
@@ -162,22 +195,12 @@ def delay_from_markers(fixes: np.ndarray, reports: np.ndarray, cfg, *,
     if len(use) > MAX_FIXES:
         use = use[np.linspace(0, len(use) - 1, MAX_FIXES).round().astype(int)]
 
-    def cost_of(cands: np.ndarray) -> np.ndarray:
-        out = np.zeros(cands.size)
-        for j, dt in enumerate(cands):
-            lens = np.array([lens_at(float(t) - dt, hist, cfg) for t in use[:, 0]])
-            out[j] = float(np.mean(np.sum((use[:, 1:] - lens) ** 2, axis=1)))
-        return out
+    def cost_of(dt: float) -> float:
+        lens = np.array([lens_at(float(t) - dt, hist, cfg) for t in use[:, 0]])
+        return float(np.mean(np.sum((use[:, 1:] - lens) ** 2, axis=1)))
 
-    cost = cost_of(cand)
-    est, k, contrast = scan_minimum(cand, cost)
-    rms = float(np.sqrt(cost[k]))
-    if candidates_s is None and 0 < k < cand.size - 1:
-        fine = cand[k] + np.arange(-0.012, 0.0121, 0.002)
-        fine = fine[(fine >= cand.min()) & (fine <= cand.max())]
-        fcost = cost_of(fine)
-        est, kf, _ = scan_minimum(fine, fcost)
-        rms = float(np.sqrt(fcost[kf]))
+    est, k, contrast, cand, best = scan_sweep_delay(cost_of, candidates_s)
+    rms = float(np.sqrt(best))
     details = {"rms_m": rms, "contrast": contrast, "n_fixes": len(use),
                "n_reports": len(reports), "at_edge": k in (0, cand.size - 1)}
     bad = unobservable_or_edge(cand, k, contrast, est, rms, "m rms", details,

@@ -23,7 +23,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.calib.delay import DELAY_BOUNDS_S, scan_minimum, unobservable_or_edge
+from core.calib.delay import (
+    DELAY_BOUNDS_S,
+    SWEEP_CANDIDATES_S,
+    scan_sweep_delay,
+    sweep_history,
+    unobservable_or_edge,
+)
 from core.calib.result import CalibrationError, CalibrationResult
 from core.config import RigConfig
 from core.frames import BallFeatures
@@ -53,20 +59,16 @@ def survey_markers(sightings: np.ndarray, reports: np.ndarray, cfg: RigConfig, *
     row, m00, w_bb, h_bb) and ``reports`` (m, 4) (module docstring). Candidates default
     0..400 ms in 10 ms steps, then 2 ms steps within 12 ms of the best."""
     from core.pose.monocular import PoseEstimator
-    from core.predict.measurements import RobotHistory, lens_at
+    from core.predict.measurements import lens_at
 
     sightings = np.asarray(sightings, dtype=np.float64).reshape(-1, 7)
     reports = np.asarray(reports, dtype=np.float64).reshape(-1, 4)
     if not (np.isfinite(sightings).all() and np.isfinite(reports).all()):
         raise CalibrationError("the sweep's sightings or reports are not finite")
-    if len(reports) < 10:
-        raise CalibrationError(f"only {len(reports)} robot report(s) in the sweep")
+    hist = sweep_history(reports)
     n_markers = len(cfg.reference.markers_xyz_m)
-    cand = np.arange(0.0, 0.4001, 0.01) if candidates_s is None else np.asarray(candidates_s)
+    cand = SWEEP_CANDIDATES_S if candidates_s is None else np.asarray(candidates_s)
     t0, t1 = reports[0, 0], reports[-1, 0]
-    hist = RobotHistory(maxlen_s=max(t1 - t0, 0.0) + 1.0)
-    for r in reports:
-        hist.add(float(r[0]), r[1:])
     pose = PoseEstimator(cfg)
     pose.radius_m = cfg.reference.radius_m
     per_marker: list[tuple[np.ndarray, np.ndarray]] = []   # (delivery times, unit rays)
@@ -97,12 +99,7 @@ def survey_markers(sightings: np.ndarray, reports: np.ndarray, cfg: RigConfig, *
             n += len(t)
         return places, ss / n
 
-    cost = np.array([fit(float(dt))[1] for dt in cand])
-    est, k, contrast = scan_minimum(cand, cost)
-    if candidates_s is None and 0 < k < cand.size - 1:
-        fine = cand[k] + np.arange(-0.012, 0.0121, 0.002)
-        fcost = np.array([fit(float(dt))[1] for dt in fine])
-        est, _, _ = scan_minimum(fine, fcost)
+    est, k, contrast, cand, _ = scan_sweep_delay(lambda dt: fit(dt)[1], candidates_s)
     places, ms = fit(est)
     rms = float(np.sqrt(ms))
     value = tuple(tuple(round(float(v), 4) for v in p) for p in places)
