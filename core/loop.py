@@ -44,7 +44,7 @@ from core.frames import (
 )
 from core.predict.bounce_learning import BounceLearning
 from core.predict.measurements import lens_at, to_robot_frame, visible_share
-from core.telemetry import PREDICTION_MODES, ImpactRec, Mode, Telemetry
+from core.telemetry import PREDICTION_MODES, ImpactRec, Mode, ReferenceState, Telemetry
 from core.track_log import TrackLog
 
 STAGES = ("vision", "pose", "predict", "control")
@@ -427,13 +427,14 @@ class ControlLoop:
         tel["lens_source"] = "reference"
         return fix.lens_xyz_robot
 
-    def reference_state(self) -> tuple[float, int, str | None] | None:
-        """(share of the newest images whose lens the markers placed, their number, the
-        newest refusal's reason) with ``reference.enabled``, else None."""
+    def reference_state(self) -> ReferenceState | None:
+        """The share of the newest images whose lens the markers placed, their number and
+        the newest refusal's reason, with ``reference.enabled``; else None."""
         if self.reference is None:
             return None
         n = len(self._reference_placed)
-        return (sum(self._reference_placed) / n if n else 0.0), n, self._reference_reject
+        return ReferenceState(share=sum(self._reference_placed) / n if n else 0.0, images=n,
+                              last_reject=self._reference_reject)
 
     def _reference_lens_at(self, t_capture_s: float) -> np.ndarray | None:
         """The markers' lens position of an earlier image (by its capture time), if any."""

@@ -54,7 +54,6 @@ from core.telemetry import (
     HitEvent,
     LoopStatus,
     Mode,
-    ReferenceState,
     ResetFault,
     SetMode,
     SetTracer,
@@ -966,14 +965,7 @@ class RigRuntime:
                           robot_fault=robot_fault,
                           faults=list(self._faults)[-5:], balls=self._balls, hits=self._hits,
                           rss_mb=rss_mb(), table_bounce=self._table_bounce(),
-                          reference=self._reference_state())
-
-    def _reference_state(self) -> ReferenceState | None:
-        st = self.loop.reference_state()
-        if st is None:
-            return None
-        share, n, why = st
-        return ReferenceState(share=share, images=n, last_reject=why)
+                          reference=self.loop.reference_state())
 
     def _table_bounce(self) -> TableBounce:
         learned = self.loop.bounce_learning
