@@ -259,11 +259,17 @@ class ControlLoop:
 
         # ----------------------------------------------------------- control
         t0 = pc()
-        out = self.controller.step(ControlInput(
-            now_s=float(now_s), robot_xyz=robot_xyz, impact=impact if obs is not None else None,
-            camera_err_xz_m=cam_err, t_capture_s=t_capture, new_ball=new_ball,
-            ball_seen=ball_seen))
-        sp = out.setpoint_xyz
+        try:
+            out = self.controller.step(ControlInput(
+                now_s=float(now_s), robot_xyz=robot_xyz,
+                impact=impact if obs is not None else None, camera_err_xz_m=cam_err,
+                t_capture_s=t_capture, new_ball=new_ball, ball_seen=ball_seen))
+            sp, hit = out.setpoint_xyz, out.hit
+        except Exception as err:  # a controller must never take the loop down: hold still
+            faults.append(f"control: {type(err).__name__}: {err}; holding the last setpoint")
+            last = self._last_setpoint
+            sp = last.as_array() if last is not None else self.controller.park.copy()
+            hit = None
         setpoint = Setpoint(float(sp[0]), float(sp[1]), float(sp[2]), t_s=float(now_s))
         self._last_setpoint = setpoint
         timings["control"] = (pc() - t0) * 1e3
@@ -289,7 +295,7 @@ class ControlLoop:
         tel["timings_ms"] = timings
         tel["faults"] = faults
         telemetry = Telemetry(**tel)
-        return StepOutput(setpoint=setpoint, hit=out.hit, telemetry=telemetry,
+        return StepOutput(setpoint=setpoint, hit=hit, telemetry=telemetry,
                           observation=obs, impact=impact)
 
     # ----------------------------------------------------------------- helpers

@@ -55,6 +55,20 @@ def test_garbage_frames_give_a_fault_not_an_exception(rig, bad, why):
     assert not out.telemetry.focus
 
 
+def test_a_failing_controller_gives_a_fault_and_the_last_setpoint(rig, monkeypatch):
+    loop = ControlLoop(rig, mode=Mode.TRACKING)
+    first = loop.step(_blank(rig, 0.98), _park_state(rig, 1.0), 1.0).setpoint
+    monkeypatch.setattr(loop.controller, "_tracking",
+                        lambda inp: np.array([np.inf, 1.0, 0.0]))  # gains that overflowed
+    for k in range(3):
+        t = 1.02 + 0.02 * k
+        out = loop.step(_blank(rig, t - 0.02, seq=k + 1), _park_state(rig, t), t)
+        assert any(f.startswith("control: ValueError: setpoint x is infinite")
+                   and "holding the last setpoint" in f for f in out.telemetry.faults)
+        assert out.setpoint.as_array() == pytest.approx(first.as_array())
+        assert out.hit is None
+
+
 def test_nan_robot_feedback_is_ignored(rig):
     loop = ControlLoop(rig)
     out = loop.step(None, RobotState(t_s=0.1, xyz_robot=np.array([np.nan, 0, 0])), 0.1)
