@@ -55,8 +55,12 @@ class _Model(BaseModel):
                               allow_inf_nan=False)
 
 
-Pos = Annotated[float, Field(gt=0)]
-NonNeg = Annotated[float, Field(ge=0)]
+#: A magnitude no setting of this rig comes near (the largest default is 80): a key without
+#: a physical range of its own is still refused above it, so that products of settings (a
+#: gain times a scale) stay finite instead of overflowing into an infinite setpoint.
+SANE_MAX = 1e4
+Pos = Annotated[float, Field(gt=0, le=SANE_MAX)]
+NonNeg = Annotated[float, Field(ge=0, le=SANE_MAX)]
 Prob = Annotated[float, Field(ge=0, le=1)]
 #: Plausibility bounds of calibrated values: an optical-axis offset (px), a lens offset
 #: from the paddle (m), a height in the robot frame (m).
@@ -74,6 +78,14 @@ DEFAULT_MARKERS_XYZ_M = ((-0.55, 4.1, 0.35), (0.15, 4.1, 1.05))
 
 MarkerXyz = tuple[Annotated[float, Field(ge=-20, le=20)], Annotated[float, Field(ge=-20, le=20)],
                   Annotated[float, Field(ge=-20, le=20)]]
+
+
+def _check_ordered(model: BaseModel, section: str, *pairs: tuple[str, str]) -> None:
+    """Each (low, high) pair of ``model``'s fields in order (ValueError naming them)."""
+    for lo, hi in pairs:
+        a, b = getattr(model, lo), getattr(model, hi)
+        if a > b:
+            raise ValueError(f"{section}.{lo} ({a}) is above {section}.{hi} ({b})")
 
 
 def _check_markers(markers: tuple, min_y_m: float, what: str) -> None:
@@ -508,6 +520,12 @@ class EkfConfig(_Model):
     integrate_step_s: Annotated[float, Field(ge=1e-3, le=0.05)] = 0.02
     horizon_s: Annotated[float, Field(gt=0, le=10)] = 2.0
 
+    @model_validator(mode="after")
+    def _ranges(self) -> EkfConfig:
+        _check_ordered(self, "predictor.ekf", ("drag_coefficient_min", "drag_coefficient_max"),
+                       ("restitution_min", "restitution_max"), ("friction_min", "friction_max"))
+        return self
+
 
 class PredictorConfig(_Model):
     """Predictor tuning. camera_robot_delay_s: the camera-vs-robot feedback delay difference
@@ -538,8 +556,9 @@ class PredictorConfig(_Model):
     bounce_accel_mps2 while the ball is within bounce_band_m above the table (ball centre).
     """
 
-    camera_robot_delay_s: NonNeg = 0.140
-    robot_extrapolation_s: NonNeg = 0.030
+    # (within the loop's 3 s of robot reports, core.predict.measurements.RobotHistory)
+    camera_robot_delay_s: Annotated[float, Field(ge=0, le=1.0)] = 0.140
+    robot_extrapolation_s: Annotated[float, Field(ge=0, le=0.5)] = 0.030
     rod_compensation: bool = True
     gate_sigma: Pos = 4.0
     gate_enabled: bool = True
@@ -716,7 +735,12 @@ class LauncherConfig(_Model):
     speed_min_mps: Pos = 3.0
     speed_max_mps: Pos = 13.0
     spin_max_rps: NonNeg = 60.0
-    sample_rate_hz: Annotated[float, Field(ge=100)] = 200.0
+    sample_rate_hz: Annotated[float, Field(ge=100, le=SANE_MAX)] = 200.0
+
+    @model_validator(mode="after")
+    def _speeds(self) -> LauncherConfig:
+        _check_ordered(self, "sim.launcher", ("speed_min_mps", "speed_max_mps"))
+        return self
 
 
 class SimReferenceConfig(_Model):

@@ -74,6 +74,16 @@ def test_a_file_is_as_strict_about_types_as_the_api(tmp_path, toml, key):
     _refused(tmp_path, "types.toml", toml, rf"types.toml: {key}: Input should be a valid")
 
 
+def _one(section: str, key: str, value) -> dict:
+    """The config data with ``section.key = value`` alone."""
+    data: dict = {}
+    d = data
+    for part in section.split("."):
+        d = d.setdefault(part, {})
+    d[key] = value
+    return data
+
+
 @pytest.mark.parametrize("section, key, value", [
     ("predictor.ekf", "horizon_s", 1e300), ("predictor.ekf", "integrate_step_s", 1e-12),
     ("predictor.kalman", "predict_step_s", 1e-12), ("robot", "cycle_s", 1e-9),
@@ -82,13 +92,41 @@ def test_a_file_is_as_strict_about_types_as_the_api(tmp_path, toml, key):
 def test_values_that_would_stall_a_frame_are_refused(section, key, value):
     """Steps per prediction or per cycle grow without bound as a step shrinks or a horizon
     grows: the loop would never finish a frame."""
-    data: dict = {}
+    with pytest.raises(ConfigError, match=rf"{section}\.{key}: Input should be"):
+        parse_config(_one(section, key, value))
+
+
+@pytest.mark.parametrize("section, key, value", [
+    ("control", "tracking_p_x", 1e200), ("control", "tracking_scale", 1e5),
+    ("predictor", "gate_sigma", 1e308), ("predictor.kalman", "q_vel_m2ps2", 1e308),
+    ("predictor", "camera_robot_delay_s", 1e9), ("predictor", "robot_extrapolation_s", 2.0),
+    ("sim.launcher", "sample_rate_hz", 1e9),
+])
+def test_absurd_magnitudes_are_refused_naming_the_key(section, key, value):
+    """A gain of 1e200 times a scale of 1e200 overflowed into an infinite setpoint; a key
+    with no physical range of its own is refused above SANE_MAX, a delay beyond the loop's
+    robot history too."""
+    with pytest.raises(ConfigError, match=rf"{section}\.{key}: Input should be less than"):
+        parse_config(_one(section, key, value))
+
+
+@pytest.mark.parametrize("section, lo, hi, a, b", [
+    ("predictor.ekf", "restitution_min", "restitution_max", 0.95, 0.8),
+    ("predictor.ekf", "drag_coefficient_min", "drag_coefficient_max", 0.6, 0.3),
+    ("predictor.ekf", "friction_min", "friction_max", 0.3, 0.1),
+    ("sim.launcher", "speed_min_mps", "speed_max_mps", 10.0, 5.0),
+])
+def test_an_inverted_range_is_refused_naming_both_ends(section, lo, hi, a, b):
+    data = _one(section, lo, a)
     d = data
     for part in section.split("."):
-        d = d.setdefault(part, {})
-    d[key] = value
-    with pytest.raises(ConfigError, match=rf"{section}\.{key}: Input should be"):
+        d = d[part]
+    d[hi] = b
+    with pytest.raises(ConfigError, match=rf"{section}\.{lo} \({a}\) is above "
+                                          rf"{section}\.{hi} \({b}\)"):
         parse_config(data)
+    d[lo], d[hi] = b, a
+    assert parse_config(data) is not None
 
 
 def test_empty_bom_and_directory_files(tmp_path):
