@@ -7,8 +7,11 @@ A bar of length L_c parallel to the CCD at distance Y_c from the lens projects t
                in general the horizontal angle of view is 2 atan(W / (2 lambda_p)).
 
 ``measure_bar_px`` finds the bar in an image: the largest connected region contrasting with
-the background (Otsu threshold on grey levels, either polarity), its two extreme points
-along the principal axis; with a known ``kappa`` the end points are undistorted first
+the background (Otsu threshold on grey levels, either polarity) that is shaped like a bar
+(at least BAR_MIN_ELONGATION times as long as wide, filling at least BAR_MIN_FILL of its
+smallest enclosing rectangle), refused when it touches the image border (a bar cut off, or
+scenery such as the table running out of view); its two extreme points along the principal
+axis; with a known ``kappa`` the end points are undistorted first
 (x_u = x_d (1 + kappa r_d^2) about the image centre, normalised by ``lambda_guess_px``).
 """
 
@@ -23,6 +26,10 @@ from core.calib.result import CalibrationError, CalibrationResult, judge
 
 #: Plausible range of lambda_p (px) for any camera we expect (about 150 deg .. 2 deg wide).
 LAMBDA_BOUNDS_PX = (50.0, 20000.0)
+#: A bar's shape: its length over its width, and its area over its smallest enclosing
+#: rectangle's (a rendered bar fills ~1; the table's trapezoid at the image bottom 0.89).
+BAR_MIN_ELONGATION = 4.0
+BAR_MIN_FILL = 0.8
 
 
 def measure_bar_px(image: np.ndarray, *, kappa: float = 0.0, lambda_guess_px: float = 0.0
@@ -34,19 +41,32 @@ def measure_bar_px(image: np.ndarray, *, kappa: float = 0.0, lambda_guess_px: fl
     if float(grey.std()) < 5.0:
         raise CalibrationError("bar image has no contrast (blank or uniform image)")
     best = None
+    hh, ww = grey.shape
     for flag in (cv2.THRESH_BINARY, cv2.THRESH_BINARY_INV):
         _, mask = cv2.threshold(grey, 0, 255, flag | cv2.THRESH_OTSU)
         n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         for i in range(1, n):
-            x, y, w, h, area = stats[i]
-            touches = x == 0 or y == 0
-            elong = max(w, h) / max(1, min(w, h))
-            if area < 50 or elong < 4:
+            x, y, w, h, area = (int(v) for v in stats[i])
+            if area < 50 or max(w, h) < BAR_MIN_ELONGATION * min(w, h):
+                continue
+            region = lab == i
+            (_, _), (rw, rl), _ = cv2.minAreaRect(cv2.findNonZero(region.astype(np.uint8)))
+            if max(rw, rl) < BAR_MIN_ELONGATION * min(rw, rl) \
+                    or area < BAR_MIN_FILL * rw * rl:
                 continue
             if best is None or area > best[0]:
-                best = (area, lab == i, touches)
+                touches = x == 0 or y == 0 or x + w == ww or y + h == hh
+                best = (area, region, touches, (x, y, w, h))
     if best is None:
-        raise CalibrationError("no elongated bar found in the image")
+        raise CalibrationError("no bar found in the image (no region contrasting with the "
+                               f"background is {BAR_MIN_ELONGATION:g} times as long as wide "
+                               "and solid)")
+    if best[2]:
+        x, y, w, h = best[3]
+        raise CalibrationError(
+            f"the bar (the largest bar-shaped region, {w}x{h} px at ({x}, {y})) touches the "
+            "image border: its full length is not visible (or it is not the bar: hold the "
+            "bar whole in view, in front of a plain background)")
     ys, xs = np.nonzero(best[1])
     pts = np.stack([xs, ys], axis=1).astype(np.float64)
     mean = pts.mean(axis=0)

@@ -1,10 +1,12 @@
 """lambda_p from a rendered bar of known length (truth: camera.image_distance_px)."""
 
+import cv2
 import numpy as np
 import pytest
 
 from core.calib.image_distance import image_distance, image_distance_from_image
 from core.calib.result import CalibrationError
+from core.sim.camera import CameraRenderer
 from core.sim.scene_objects import render_bar
 
 
@@ -38,6 +40,30 @@ def test_bar_cut_by_the_border_refused(rig):
     view = render_bar(rig, 1.5, 0.9, width_m=0.02)  # longer than the field of view
     with pytest.raises(CalibrationError, match="border"):
         image_distance_from_image(view.image, 1.5, 0.9)
+
+
+def test_the_hall_without_a_bar_is_refused(rig):
+    """The simulated hall as the parked camera sees it: the table's dark trapezoid at the
+    image bottom is the largest bar-shaped region, and it runs out of view (an audit had it
+    accepted as a 262 px bar: lambda_p 262.5 px, a 101 deg angle of view)."""
+    lens = np.asarray(rig.workspace.park_xyz_m) + np.asarray(rig.calibration.lens_offset_m)
+    img, _ = CameraRenderer(rig, seed=0).render(None, lens, 1.0, None, np.zeros(3))
+    cal = rig.calibration
+    with pytest.raises(CalibrationError, match=r"touches the image border.*plain background"):
+        image_distance_from_image(img, 0.60, 0.90, kappa=cal.kappa,
+                                  lambda_guess_px=cal.image_distance_px)
+
+
+def test_a_long_thin_region_that_is_not_solid_is_no_bar():
+    """A zig-zag line 300 px long: elongated by its bounding box, but filling ~10 % of its
+    enclosing rectangle."""
+    img = np.full((480, 640), 40, np.uint8)
+    cols = np.arange(170, 470)
+    rows = (220 + 20 * np.abs(((cols - 170) / 15.0) % 2 - 1)).astype(int)
+    pts = np.stack([cols, rows], axis=1).reshape(-1, 1, 2).astype(np.int32)
+    cv2.polylines(img, [pts], False, 230, 3)
+    with pytest.raises(CalibrationError, match="no bar found"):
+        image_distance_from_image(img, 0.60, 0.90)
 
 
 def test_implausible_and_bad_numbers_refused():
