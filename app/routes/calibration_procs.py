@@ -276,6 +276,8 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
         res = _table_height_live(body, cfg, request, sup)
     else:
         _require_simulated_rig(cfg, f"the {name} procedure")
+        if body.pattern is not None:
+            _pattern_of(body.pattern)  # the rendered board needs 2x2 inner corners too
         given = {k: v for k, v in (("length", body.length_m), ("distance", body.distance_m),
                                    ("pattern", body.pattern), ("square", body.square_m))
                  if v is not None}
@@ -386,13 +388,13 @@ def _distortion_live(body: ProcedureIn, cfg, request: Request):
     if body.pattern is None or body.square_m is None:
         raise HTTPException(422, detail="distortion on the camera's views needs the board's "
                                         "pattern (inner corners, e.g. 9x6) and square_m")
+    pattern = _pattern_of(body.pattern)
     imgs = [img for pat, img in _board_views(request) if pat == body.pattern]
     if len(imgs) < 3:
         raise HTTPException(422, detail=f"{len(imgs)} view(s) of a {body.pattern} board "
                                         "captured: capture at least 3 (POST "
                                         "/api/procedures/distortion/views), the board in "
                                         "different places and tilts")
-    pattern = _pattern_of(body.pattern)
     return refuse_on_error("kappa", lambda: distortion_from_images(
         imgs, pattern, body.square_m, cfg.calibration.image_distance_px))
 

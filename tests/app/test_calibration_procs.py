@@ -1100,3 +1100,14 @@ def test_live_procedure_fields_are_checked_before_the_robot_moves(client):
         assert r.status_code == 422 and "live procedure only" in r.json()["detail"], name
     r = client.post("/api/procedures/stop", headers=H)
     assert r.status_code == 409 and "POST /api/identify/stop" in r.json()["detail"]
+
+
+@pytest.mark.parametrize("live", [True, False])
+@pytest.mark.parametrize("pattern", ["1x1", "1x5", "0x5"])
+def test_a_board_of_fewer_than_2x2_corners_is_refused_rendered_or_live(client, live,
+                                                                       pattern):
+    """The rendered board raised out of the simulator (500) where the live path said 422."""
+    r = client.post("/api/procedures/distortion", headers=H,
+                    json={"pattern": pattern, "square_m": 0.02, "live": live})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"] == f"pattern {pattern!r}: at least 2x2 inner corners"
