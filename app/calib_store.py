@@ -206,7 +206,10 @@ class VersionStore:
     def _activate_locked(self, version: int, ptr: dict | None = None) -> None:
         """Make ``version`` active (``ptr``: the pointer as just read under the lock)."""
         ptr = ptr if ptr is not None else self._pointer()
-        hist = [*ptr["history"], version][-100:]
+        hist = ptr["history"]
+        if hist and hist[-1] == version:
+            return  # already active: a roll-back must still go to the one before
+        hist = [*hist, version][-100:]
         atomic_write_text(self.dir / "active.json",
                           json.dumps({"active": version, "history": hist}))
 
@@ -216,22 +219,25 @@ class VersionStore:
             self._activate_locked(version)
             return calib
 
-    def previous(self) -> int:
-        """The version a roll-back would activate."""
-        hist = self._pointer()["history"]
-        if len(hist) < 2:
+    def _rolled_back(self, hist: list[int]) -> list[int]:
+        """The history without its active version (repeats of it too: a pointer written
+        before activating the active version was a no-op); CalibrationError if nothing
+        earlier was active."""
+        out = list(hist)
+        while out and out[-1] == hist[-1]:
+            out.pop()
+        if not out:
             raise CalibrationError(f"nothing to roll back to: no earlier {self.label} was "
                                    "active")
-        return hist[-2]
+        return out
+
+    def previous(self) -> int:
+        """The version a roll-back would activate."""
+        return self._rolled_back(self._pointer()["history"])[-1]
 
     def rollback(self):
         with self._locked():
-            ptr = self._pointer()
-            hist = ptr["history"]
-            if len(hist) < 2:
-                raise CalibrationError(f"nothing to roll back to: no earlier {self.label} "
-                                       "was active")
-            hist = hist[:-1]
+            hist = self._rolled_back(self._pointer()["history"])
             calib = self.get(hist[-1])
             atomic_write_text(self.dir / "active.json",
                               json.dumps({"active": hist[-1], "history": hist}))

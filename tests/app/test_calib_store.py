@@ -36,6 +36,25 @@ def test_save_versions_and_rollback(store):
     assert again.active_version == 2 and again.versions() == [0, 1, 2]
 
 
+def test_activating_the_active_version_leaves_the_roll_back_where_it_was(store):
+    """Activating version 2 twice more made the history [0, 1, 2, 2, 2]: a roll-back then
+    "succeeded" into 2 again. A pointer file written that way still rolls back to 1."""
+    store.save(store.validate({"image_distance_px": 900.0}))
+    store.save(store.validate({"image_distance_px": 910.0}))
+    store.activate(2)
+    store.activate(2)
+    assert json.loads((store.dir / "active.json").read_text())["history"] == [0, 1, 2]
+    assert store.previous() == 1 and store.rollback().version == 1
+    atomic_write_text(store.dir / "active.json",
+                      json.dumps({"active": 2, "history": [0, 1, 2, 2, 2]}))
+    assert store.previous() == 1 and store.rollback().version == 1
+    assert store.active_version == 1
+    atomic_write_text(store.dir / "active.json", json.dumps({"active": 2, "history": [2, 2]}))
+    with pytest.raises(CalibrationError, match="nothing to roll back"):
+        store.rollback()
+    assert store.active_version == 2
+
+
 def test_invalid_calibration_is_refused_and_nothing_written(store):
     with pytest.raises(CalibrationError, match="kappa"):
         store.validate({"kappa": 3.0})
