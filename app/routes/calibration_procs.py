@@ -681,8 +681,8 @@ def _delay_from_last_identification(request: Request):
     from core.calib.delay import delay_from_identification
     from core.calib.result import refused
 
-    job = _job(request)
-    if job is None or job.report is None:
+    job = _reported_job(request)
+    if job is None:
         return refused("camera_robot_delay_s",
                        "no identification report yet: run the identification first")
     axes = list(job.report["axes"].values())
@@ -829,7 +829,18 @@ class _LiveIdentJob(_IdentJob):
 
 
 def _job(request: Request) -> _IdentJob | None:
+    """The newest identification run (running, or however it ended)."""
     return getattr(request.app.state, "identify_job", None)
+
+
+def _reported_job(request: Request) -> _IdentJob | None:
+    """The newest run with a report: the newest run, or while it runs (or when it failed or
+    was stopped before its analysis) the one before it that had one, so that a failed
+    run does not throw away the last good report."""
+    job = _job(request)
+    if job is not None and job.report is not None:
+        return job
+    return getattr(request.app.state, "identify_reported_job", None)
 
 
 def _current_report(job: _IdentJob, sup) -> dict:
@@ -862,6 +873,7 @@ def start_identify(body: IdentifyIn, request: Request, sup: SupervisorDep,
         job = _SimIdentJob(cfg, body)
     else:
         job = _LiveIdentJob(cfg, body, sup)
+    request.app.state.identify_reported_job = _reported_job(request)
     request.app.state.identify_job = job
     return job.status()
 
@@ -892,8 +904,8 @@ def stop_identify(request: Request, _op: Operator) -> dict:
 @router.get("/api/identify/report", responses={404: {"description": "no report yet"}})
 def identify_report(request: Request, sup: SupervisorDep) -> dict:
     """The last identification's report; its ``model`` part is the active robot model."""
-    job = _job(request)
-    if job is None or job.report is None:
+    job = _reported_job(request)
+    if job is None:
         raise HTTPException(404, detail="no identification report yet")
     return _current_report(job, sup)
 
@@ -913,7 +925,7 @@ def identify_bode(axis: Literal["x", "z"], system: Literal["S", "H_tot", "H_robo
     from core.ident.fits import second_order_response
     from core.ident.report import model_responses
 
-    job = _job(request)
+    job = _reported_job(request)
     res = None if job is None else next((r for r in job.results if r.axis == axis), None)
     if res is None:
         raise HTTPException(404, detail=f"no identified {axis.upper()} axis yet")
@@ -1028,8 +1040,8 @@ def apply_proposals(request: Request, sup: SupervisorDep, _op: Operator,
     from core.config import RigConfig, format_validation_error
     from core.ident.report import INFO_ONLY
 
-    job = _job(request)
-    if job is None or job.report is None:
+    job = _reported_job(request)
+    if job is None:
         raise HTTPException(404, detail="no identification report yet: run the identification")
     if body is not None and body.report is not None and body.report != job.id:
         raise HTTPException(409, detail=f"the proposals shown come from identification run "

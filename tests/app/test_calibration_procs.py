@@ -140,6 +140,20 @@ def test_identification_runs_in_the_background_and_serves_bode_data(client):
     assert d["accepted"] and 0.12 < d["value"] < 0.17
     # the simulated rig is let go once the run is over (~85 MB each run kept for good)
     assert client.app_state.identify_job.exp.rig is None
+    # a later run that fails (stopped before it had enough data) keeps this report on
+    first = rep["id"]
+    assert client.post("/api/identify", json={"duration_s": 600, "axes": "x"},
+                       headers=H).status_code == 202
+    assert client.get("/api/identify/report").json()["id"] == first  # while it runs
+    time.sleep(0.5)
+    assert client.post("/api/identify/stop", headers=H).json()["state"] == "failed"
+    assert client.get("/api/identify").json()["state"] == "failed"
+    assert client.get("/api/identify/report").json()["id"] == first
+    assert client.get("/api/identify/bode/x/H_robot").status_code == 200
+    assert client.post("/api/procedures/delay", json={}, headers=H).json()["value"] == d[
+        "value"]
+    r = client.post("/api/identify/apply", json={"report": first + 1}, headers=H)
+    assert r.status_code == 409 and f"not the last one ({first})" in r.json()["detail"]
 
 
 def test_delay_without_identification_refused(client):
