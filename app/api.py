@@ -63,10 +63,24 @@ ROUTERS = [status.router, mode.router, tracer.router, calibration.router,
 
 log = logging.getLogger(__name__)
 
-def _format_errors(errors) -> str:
+def _format_errors(errors, content_type: str = "application/json") -> str:
+    """One ``field: reason`` per problem; a body that is not JSON says where it breaks (its
+    error's loc is the character offset, not a field), one sent as another content type
+    says which it was sent as."""
     parts = []
     for e in errors:
-        loc = ".".join(str(p) for p in e.get("loc", ())) or "body"
+        loc_t = tuple(e.get("loc", ()))
+        if e.get("type") == "json_invalid":
+            at = loc_t[1] if len(loc_t) > 1 else "?"
+            why = (e.get("ctx") or {}).get("error", "JSON decode error")
+            parts.append(f"body: not valid JSON ({why} at character {at})")
+            continue
+        if loc_t == ("body",) and isinstance(e.get("input"), str | bytes) \
+                and "json" not in content_type.lower():
+            parts.append(f"body: sent as {content_type or 'no content type'}: send the JSON "
+                         "object with Content-Type: application/json")
+            continue
+        loc = ".".join(str(p) for p in loc_t) or "body"
         parts.append(f"{loc}: {e.get('msg', 'invalid')}")
     return "; ".join(parts)
 
@@ -165,10 +179,10 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
     )
 
     @app.exception_handler(RequestValidationError)
-    async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         errs = exc.errors()
         return JSONResponse(status_code=422, content={
-            "detail": _format_errors(errs),
+            "detail": _format_errors(errs, request.headers.get("content-type", "")),
             "errors": [{"loc": list(e.get("loc", ())), "msg": e.get("msg")} for e in errs]})
 
     @app.exception_handler(CalibrationError)

@@ -11,7 +11,9 @@ from core.telemetry import Mode
 
 
 class _Body(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # NaN and infinities are refused as such ("Input should be a finite number"), not by
+    # whichever bound they happen to fail
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class ModeRequest(_Body):

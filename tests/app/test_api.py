@@ -88,6 +88,24 @@ def test_malformed_json_is_a_4xx_naming_the_body(client, auth, raw):
     assert client.get("/api/mode").json()["mode"] == before
 
 
+@pytest.mark.parametrize("raw, detail", [
+    ('{"mode": ', "body: not valid JSON (Expecting value at character 9)"),
+    ("not json", "body: not valid JSON (Expecting value at character 0)"),
+])
+def test_a_body_that_is_not_json_says_where_it_breaks(client, auth, raw, detail):
+    r = client.put("/api/mode", content=raw,
+                   headers={**auth, "Content-Type": "application/json"})
+    assert r.status_code == 422 and r.json()["detail"] == detail
+
+
+def test_json_sent_as_another_content_type_says_so(client, auth):
+    r = client.put("/api/mode", content='{"mode": "idle"}',
+                   headers={**auth, "Content-Type": "text/plain"})
+    assert r.status_code == 422
+    assert r.json()["detail"] == ("body: sent as text/plain: send the JSON object with "
+                                  "Content-Type: application/json")
+
+
 def test_extra_fields_are_refused(client, auth):
     r = client.put("/api/mode", json={"mode": "idle", "turbo": True}, headers=auth)
     assert r.status_code == 422 and "body.turbo" in r.json()["detail"]
@@ -310,6 +328,12 @@ def test_bad_calibration_is_refused_and_nothing_changes(client, auth):
     assert r.status_code == 422 and "body.kappa" in r.json()["detail"]
     r = client.post("/api/calibration", json={**CAL, "lens_offset_m": [0, 0]}, headers=auth)
     assert r.status_code == 422 and "lens_offset_m" in r.json()["detail"]
+    for key in ("kappa", "image_distance_px"):  # NaN said as NaN, not as a failed bound
+        raw = json.dumps({**CAL, key: "@"}).replace('"@"', "NaN")
+        r = client.post("/api/calibration", content=raw,
+                        headers={**auth, "Content-Type": "application/json"})
+        assert r.status_code == 422
+        assert r.json()["detail"] == f"body.{key}: Input should be a finite number"
     assert client.get("/api/calibration").json() == before
 
 
