@@ -9,6 +9,7 @@ import json
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response
+from pydantic import TypeAdapter, ValidationError
 
 from app.hub import Client
 from app.routes.deps import SupervisorDep
@@ -26,18 +27,29 @@ def latest(sup: SupervisorDep) -> Response:
     return Response(raw, media_type="application/json")
 
 
+#: the query's ack as FastAPI reads a bool (1/0, true/false, yes/no, on/off, ...)
+_FLAG = TypeAdapter(bool)
+
+
 @router.websocket("/ws/telemetry")
-async def ws_telemetry(ws: WebSocket, ack: bool = False) -> None:
+async def ws_telemetry(ws: WebSocket, ack: str = "0") -> None:
     """Messages are JSON ``{"type": telemetry|hit|status|appliance, "t_post": s, "data"}``;
     ``t_post`` is the loop's ``time.monotonic()`` when it posted the record.
 
     ``?ack=1``: the client acknowledges what it has read by sending ``{"ack": n}`` (n =
     messages received on this connection) and gets at most ``app.hub.WINDOW`` messages
     ahead of its acknowledgements, so a slow reader reads fresh telemetry, not a backlog.
-    Anything else it sends is answered with ``{"type": "error", "data": {"error": ...}}``."""
+    Anything else it sends is answered with ``{"type": "error", "data": {"error": ...}}``.
+    A bad ``ack`` closes the connection with code 1008 and the reason (a refused handshake
+    would be a bare HTTP 403, which reads as a missing permission)."""
     hub = ws.app.state.hub
     await ws.accept()
-    client = hub.add(windowed=ack)
+    try:
+        windowed = _FLAG.validate_python(ack)
+    except ValidationError:
+        await ws.close(code=1008, reason=f"ack={ack[:40]!r}: expected 1 or 0 (true / false)")
+        return
+    client = hub.add(windowed=windowed)
     sup = ws.app.state.supervisor
     if sup.latest_telemetry_json:
         client.put("telemetry", sup.latest_telemetry_json)

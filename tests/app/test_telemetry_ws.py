@@ -94,3 +94,14 @@ def test_an_acknowledging_reader_that_stops_acknowledging_gets_no_more(served):
                 ws.recv(timeout=1.5)
                 got += 1
         assert got == WINDOW
+
+
+def test_a_bad_ack_query_closes_with_the_reason(served):
+    from websockets.exceptions import ConnectionClosed
+
+    with _connect(served, "?ack=maybe") as ws, pytest.raises(ConnectionClosed) as closed:
+        ws.recv(timeout=5)
+    assert closed.value.rcvd.code == 1008
+    assert closed.value.rcvd.reason == "ack='maybe': expected 1 or 0 (true / false)"
+    with _connect(served, "?ack=true") as ws:  # what FastAPI's bool took still works
+        assert json.loads(ws.recv(timeout=5))["type"] in ("telemetry", "status", "appliance")
