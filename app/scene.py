@@ -61,10 +61,14 @@ class Scene:
         self.rate_hz = rate_hz
         self.fade_s = fade_s
         self.server = viser.ViserServer(host=host, port=port, label="pongbot", verbose=False)
-        # the page embeds the scene in a card: viser's own panel folds away to a tab there
-        # instead of floating over the table, in the page's dark colours
-        self.server.gui.configure_theme(control_layout="collapsible", control_width="small",
-                                        dark_mode=True, show_share_button=False)
+        # the page embeds the scene in a card: viser's own panel (scene tree, view
+        # settings) starts folded to a rail at the right edge instead of floating over the
+        # table, in the page's dark colours
+        self.server.gui.configure_theme(control_width="small", dark_mode=True,
+                                        show_share_button=False)
+        panel = self.server.gui.main_panel
+        panel.dock_right()
+        panel.minimize()
         self.port = self.server.get_port()
         self._latest: Telemetry | None = None
         self._hits: collections.deque = collections.deque(maxlen=64)
