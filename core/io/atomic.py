@@ -3,8 +3,12 @@ torn one.
 
 The content goes to a temporary file in the target's directory, is flushed and fsync'ed,
 then renamed over the target (``os.replace`` is atomic on POSIX) and the directory entry
-is fsync'ed too. ``check_writable`` tells a long run up front that its output cannot be
-written, instead of after the work is done.
+is fsync'ed too. The new file gets the old one's permissions (a new one the umask's),
+not the temporary file's 0600. A symbolic link is written through (its target is replaced,
+the link stays); a target that is not a regular file (a device, a FIFO: ``--json
+/dev/stdout``) is written to directly, as a stream, never renamed over. ``check_writable``
+tells a long run up front that its output cannot be written, instead of after the work is
+done.
 """
 
 from __future__ import annotations
@@ -17,16 +21,51 @@ from pathlib import Path
 from typing import IO, Any
 
 
+def _umask() -> int:
+    """The process's umask, read without setting it (``os.umask`` can only swap it, which
+    would open a window for other threads' files)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    return 0o022
+
+
+def _mode_for(p: Path) -> int:
+    """The permissions the written file gets: the existing file's, else 0666 less the
+    umask (what ``open`` would have given it)."""
+    try:
+        return p.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        return 0o666 & ~_umask()
+
+
 def atomic_write(path: str | Path, write: Callable[[IO[Any]], None], *,
                  binary: bool = False) -> Path:
     """Write ``path`` atomically with ``write(fh)`` (text UTF-8 with \\n, or binary);
-    the directory is created if needed. Returns the path."""
+    the directory is created if needed (module docstring: links, devices, permissions).
+    Returns the path written."""
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    if p.is_symlink():
+        p = p.resolve()
+    mode = "wb" if binary else "w"
+    kw = {} if binary else {"encoding": "utf-8", "newline": "\n"}
+    if p.is_dir():
+        raise IsADirectoryError(f"{p}: is a directory")
+    if p.exists() and not p.is_file():  # a device or a FIFO: a stream, nothing to rename
+        with open(p, mode, **kw) as fh:
+            write(fh)
+        return p
     try:
-        mode = "wb" if binary else "w"
-        kw = {} if binary else {"encoding": "utf-8", "newline": "\n"}
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    except OSError as err:
+        raise OSError(err.errno, f"{p}: cannot be written ({err.strerror or err})") from None
+    try:
+        os.fchmod(fd, _mode_for(p))
         with os.fdopen(fd, mode, **kw) as fh:
             write(fh)
             fh.flush()
