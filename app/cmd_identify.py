@@ -96,6 +96,18 @@ def run(args: argparse.Namespace) -> int:
     axes = tuple(a for a in args.axes.lower() if a in "xz")
     if not axes or len(axes) != len(args.axes):
         raise ValueError(f"--axes must be x, z or xz, got {args.axes!r}")
+    # what would refuse the recording after the experiment, refused before it
+    from core.ident.spectra import DEFAULT_NPERSEG
+    from core.io.atomic import check_writable
+
+    need_s = DEFAULT_NPERSEG / cfg.camera.rate_hz
+    if not args.duration >= need_s:
+        raise ValueError(f"--duration {args.duration:g} s is shorter than one "
+                         f"{DEFAULT_NPERSEG}-sample window ({need_s:.1f} s at "
+                         f"{cfg.camera.rate_hz:g} Hz)")
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise FileExistsError(f"--out {args.out}: exists and is not a directory")
+    check_writable(Path(args.out) / "report.json", "--out")
     st = ExperimentSettings(duration_s=args.duration, rate_hz=cfg.camera.rate_hz,
                             noise_sigma_m=args.noise, axes=axes, seed=args.seed,
                             robot_clock=not args.seed_timing)

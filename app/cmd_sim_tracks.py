@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from core.config import RigConfig, load_config
+from core.io.atomic import check_writable
 from core.io.tracks import Track, write_tracks
 from core.sim.launcher import KIND_NAMES, Launcher, Shot, shot_track
 
@@ -61,8 +62,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     seed = cfg.sim.seed if args.seed is None else args.seed
     out = Path(args.out)
-    if not out.parent.is_dir():
-        raise FileNotFoundError(f"{out.parent}: no such directory")
+    check_writable(out, "--out")
     t0 = time.perf_counter()
     launcher = Launcher(cfg, seed)
     shots = launcher.shots(args.n)

@@ -243,7 +243,10 @@ def _read(path: str, flags: int) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
+    from core.io.atomic import check_writable
+
     cfg = load_config(args.config)
+    check_writable(args.out, "--out")
     if args.images and len(args.images) != len(args.masks):
         raise ValueError(f"{len(args.images)} images but {len(args.masks)} --ball-mask files")
     if not args.images and args.from_sim <= 0:

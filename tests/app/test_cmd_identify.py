@@ -31,6 +31,20 @@ def test_bad_axes_refused(tmp_path, capsys):
     assert "--axes" in capsys.readouterr().err
 
 
+def test_what_would_lose_the_recording_is_refused_before_the_experiment(tmp_path, capsys):
+    """A too short run or an unwritable --out used to be found after the simulation."""
+    assert main(["identify", "--duration", "5", "--axes", "x", "--out", str(tmp_path)]) == 1
+    assert "--duration 5 s is shorter than one 1024-sample window (20.5 s at 50 Hz)" in \
+        capsys.readouterr().err
+    assert main(["identify", "--duration", "25", "--axes", "x", "--out", "/proc/x"]) == 1
+    assert "--out /proc/x/report.json: cannot be written" in capsys.readouterr().err
+    (tmp_path / "file").write_text("keep")
+    assert main(["identify", "--duration", "25", "--axes", "x",
+                 "--out", str(tmp_path / "file")]) == 1
+    assert "exists and is not a directory" in capsys.readouterr().err
+    assert (tmp_path / "file").read_text() == "keep"
+
+
 def test_identify_on_real_hardware_is_refused(tmp_path, capsys):
     from pathlib import Path
 

@@ -26,6 +26,12 @@ def test_sim_tracks_writes_a_readable_file_and_a_summary(tmp_path, capsys):
 def test_sim_tracks_refuses_bad_arguments(tmp_path, capsys):
     assert main(["sim-tracks", "--n", "0", "--out", str(tmp_path / "x.csv")]) == 1
     assert "--n must be >= 1" in capsys.readouterr().err
-    assert main(["sim-tracks", "--n", "3", "--out", str(tmp_path / "no" / "x.csv")]) == 1
-    assert "no such directory" in capsys.readouterr().err
+    # refused before the tracks are made, naming the flag (as eval's --json)
+    assert main(["sim-tracks", "--n", "3", "--out", "/proc/x.csv"]) == 1
+    assert "--out /proc/x.csv: cannot be written" in capsys.readouterr().err
+    assert main(["sim-tracks", "--n", "3", "--out", str(tmp_path)]) == 1
+    assert f"--out {tmp_path}: is a directory" in capsys.readouterr().err
     assert not (tmp_path / "x.csv").exists()
+    # a missing directory is made, as for eval's --json and --plots
+    assert main(["sim-tracks", "--n", "1", "--out", str(tmp_path / "new" / "x.csv")]) == 0
+    assert (tmp_path / "new" / "x.csv").is_file()

@@ -49,6 +49,8 @@ def test_bad_arguments_are_clear_errors(tmp_path, capsys):
                  "--out", str(tmp_path / "x.npz")]) == 1
     assert "cannot read" in capsys.readouterr().err
     assert not (tmp_path / "x.npz").exists()
+    assert main(["train-colour", "--from-sim", "5", "--out", "/proc/x.npz"]) == 1
+    assert "--out /proc/x.npz: cannot be written" in capsys.readouterr().err
 
 
 def test_truth_mask_is_the_ball_disc():
