@@ -47,6 +47,11 @@ TRACK_END_Y_M = -0.3
 NEWTON_DT_S = 0.002
 #: Candidates solved together at least (more per batch is nearly free: it is vectorised).
 MIN_BATCH = 4
+#: A stream whose settings give (almost) no valid shot is refused instead of searched for
+#: ever: after this many candidates per shot asked for, plus MIN_CANDIDATES (the default
+#: launcher keeps ~4 of 5).
+MAX_CANDIDATES_PER_SHOT = 50
+MIN_CANDIDATES = 200
 #: Flight-time limit for one shot (s).
 MAX_FLIGHT_S = 4.0
 
@@ -140,7 +145,17 @@ class Launcher:
         """The next ``n`` valid shots of the stream."""
         if n < 0:
             raise ValueError(f"n must be >= 0, got {n}")
+        budget = self.candidates_tried + MAX_CANDIDATES_PER_SHOT * n + MIN_CANDIDATES
         while len(self._buffer) < n:
+            if self.candidates_tried > budget:
+                why = ", ".join(f"{k} {v}" for k, v in sorted(
+                    self.rejected.items(), key=lambda kv: -kv[1]))
+                raise ValueError(
+                    f"the launcher found {len(self._buffer)} of {n} shots in "
+                    f"{self.candidates_tried} candidates: its settings leave almost no shot "
+                    "that clears the net, lands once on this side and reaches the paddle "
+                    "(sim.launcher.speed_min_mps / speed_max_mps / spin_max_rps, the table's "
+                    f"size and place); rejected: {why}")
             need = n - len(self._buffer)
             size = max(MIN_BATCH, int(need * 1.3))
             batch = [self._draw(self._next_index + i) for i in range(size)]

@@ -99,6 +99,22 @@ def test_narrower_config_ranges_are_respected(rig_m):
         assert np.linalg.norm(s.spin_rps) <= 20.0 + 1e-9
 
 
+@pytest.mark.parametrize("section, key, value, reason", [
+    ("launcher", "speed_max_mps", 3.1, "too slow to reach"),
+    ("table", "near_edge_y_m", 50.0, "no aim found"),
+])
+def test_settings_that_leave_no_shot_are_refused_not_searched_for_ever(rig_m, section, key,
+                                                                       value, reason):
+    """A launcher that can hardly reach the table (or a table out of its reach) looped for
+    ever in `sim-tracks`."""
+    rig = rig_m.model_copy(deep=True)
+    setattr(rig.sim.launcher if section == "launcher" else rig.table, key, value)
+    launcher = Launcher(rig, seed=1)
+    with pytest.raises(ValueError, match=rf"found 0 of 3 shots in \d+ candidates.*{reason}"):
+        launcher.shots(3)
+    assert launcher.candidates_tried <= 50 * 3 + 200 + 4 * 50
+
+
 def test_spin_axes_match_the_shot_kind(rig_m, shots60):
     """Topspin kinds spin along Z x d (d: horizontal launch direction), backspin against."""
     _launcher, shots = shots60
