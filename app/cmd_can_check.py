@@ -53,13 +53,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     cfg = load_config(args.config)
-    if args.interface:
-        cfg.can.interface = args.interface
-    if args.channel:
-        cfg.can.channel = args.channel
-    if args.bitrate:
-        cfg.can.bitrate = args.bitrate
+    for flag, key in (("--interface", "interface"), ("--channel", "channel"),
+                      ("--bitrate", "bitrate")):
+        value = getattr(args, key)
+        if value is None:
+            continue
+        try:
+            setattr(cfg.can, key, value)  # validated as the config file's can.<key>
+        except ValidationError as err:
+            raise ValueError(f"{flag} {value}: {err.errors()[0]['msg']}") from None
     if not args.duration > 0:
         raise ValueError(f"--duration must be positive, got {args.duration}")
     tolerance = getattr(args, "rate_tolerance", 0.2)

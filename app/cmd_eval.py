@@ -71,6 +71,11 @@ def run(args: argparse.Namespace) -> int:
     if args.plots:
         for p in write_plots(rep, args.plots):
             print(f"plot: {p}")
+    failed = sum(d["timed_out"] for d in summary["modes"].values())
+    if failed:  # the figures count them as misses: say so in the exit code too
+        print(f"eval: {failed} run(s) failed (see above); they are counted as misses",
+              file=sys.stderr)
+        return 1
     return 0
 
 

@@ -505,12 +505,23 @@ class EvalReport:
     session_shots: int = SESSION_SHOTS
 
 
+def check_rig(cfg: RigConfig) -> None:
+    """Build the chain every track runs on once, up front (and let it go): a configuration
+    it cannot run on (a missing classifier file, a bad DBC file, an unknown CAN interface,
+    a camera source other than the simulator's) raises its own error here, before the run,
+    instead of every track being reported as failed."""
+    rt = _Worker(cfg).runtime(World(cfg, gap_s=0.0), Mode.EKF, 0)
+    rt.start()
+    rt.stop()
+
+
 def evaluate(cfg: RigConfig, tracks: Sequence, modes: Sequence[Mode | str], seed: int = 0,
              jobs: int = 1, progress: Callable[[int, int, str], None] | None = None,
              session_shots: int = SESSION_SHOTS) -> EvalReport:
     """Every track through every mode, plus the oracle; deterministic for a seed (each
     track's randomness comes from (seed, track_id) alone, what it starts from from the
     shots before it in its session; whatever ``jobs`` is)."""
+    check_rig(cfg)
     mode_names = [Mode(m).value for m in modes]
     blocks = sessions(tracks, session_shots)
     # the oracle learns nothing: one track per task balances the processes best

@@ -255,9 +255,15 @@ class RigRuntime:
         node_bus = open_bus(cfg.can, channel=channel)
         link_bus = open_bus(cfg.can, channel=channel)
         self._buses = [node_bus, link_bus]
-        node = SimRobotNode(cfg, bus=node_bus, clock=self.clock)
-        # simulated time: the link drains the bus in this thread (deterministic)
-        link = RobotLink(cfg, bus=link_bus, clock=self.clock, threaded=self.realtime)
+        try:
+            node = SimRobotNode(cfg, bus=node_bus, clock=self.clock)
+            # simulated time: the link drains the bus in this thread (deterministic)
+            link = RobotLink(cfg, bus=link_bus, clock=self.clock, threaded=self.realtime)
+        except BaseException:  # a bad DBC file, say: the buses are not left open
+            for bus in self._buses:
+                bus.shutdown()
+            self._buses = []
+            raise
         return link, node
 
     def _open_camera(self):

@@ -243,3 +243,9 @@ def test_socketcan_details_from_ip():
 
     assert socketcan_details("can0", runner=no_ip) is None
     assert "no details" in socketcan_report(CanConfig(channel="can0"), None)[0]
+
+
+def test_a_bad_override_names_the_flag(capsys):
+    assert main(["can-check", "--bitrate", "-5", "--channel", channel()]) == 1
+    err = capsys.readouterr().err
+    assert err.strip() == "pongbot can-check: error: --bitrate -5: Input should be greater than 0"

@@ -83,3 +83,25 @@ def test_an_unwritable_json_output_is_refused_before_the_run(tmp_path, capsys):
     out = tmp_path / "new" / "dir" / "res.json"               # a missing directory is made
     assert main(["eval", str(p), "--mode", "ekf", "--quiet", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["summary"]["tracks"] == 1
+
+
+def test_a_rig_the_chain_cannot_run_on_is_refused_before_the_run(tmp_path, capsys):
+    """A missing classifier, a bad DBC file, an unknown CAN interface: every track used to
+    be 'reported as failed' and eval said 0 with the figures of nothing; an existing
+    --json was overwritten with them."""
+    p = tmp_path / "one.csv"
+    write_tracks(p, Launcher(load_config(), 5).tracks(1))
+    (tmp_path / "bad.dbc").write_text("garbage\n")
+    res = tmp_path / "res.json"
+    res.write_text("kept")
+    for toml, words in [('[vision]\nclassifier_path = "nosuch.npz"\n', "no such classifier"),
+                        (f'[can]\ndbc_path = "{tmp_path / "bad.dbc"}"\n', "not a valid DBC"),
+                        ('[can]\ninterface = "bogus"\n', "Unknown interface type")]:
+        cfg = tmp_path / "rig.toml"
+        cfg.write_text(toml)
+        assert main(["--config", str(cfg), "eval", str(p), "--mode", "ekf", "--quiet",
+                     "--json", str(res)]) == 1
+        err = capsys.readouterr().err
+        assert words in err and "Traceback" not in err and "reported as failed" not in err
+        assert "not properly shut down" not in err
+        assert res.read_text() == "kept"
