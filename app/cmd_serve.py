@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import signal
+import socket
 import sys
 
 from pydantic import ValidationError
@@ -77,6 +78,13 @@ def run(args: argparse.Namespace) -> int:
         settings = build_settings(args)
     except SettingsError as err:
         print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
+        return 2
+    try:  # before viser and uvicorn, which hang on (or hide) an address they cannot bind
+        socket.getaddrinfo(settings.host, settings.port, type=socket.SOCK_STREAM,
+                           flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError) as err:
+        print(f"pongbot serve: refusing to start: --host (PONGBOT_HOST) {settings.host!r} is "
+              f"not an address to listen on ({err})", file=sys.stderr)
         return 2
     cfg_path = args.config or (str(settings.config_path) if settings.config_path else None)
     cfg = load_config(cfg_path)

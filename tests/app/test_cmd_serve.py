@@ -129,6 +129,19 @@ def test_bad_settings_are_one_line_naming_the_flag_or_variable(tmp_path):
     assert "PONGBOT_TELEMETRY_HZ: Input should be greater than or equal to 25" in lines[0]
 
 
+def test_an_address_it_cannot_listen_on_is_refused_naming_the_flag(tmp_path):
+    """viser's start hung on it (and ignored SIGTERM); without the scene uvicorn said only
+    'Name or service not known'."""
+    env = {**os.environ, "PONGBOT_DATA_DIR": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--host", "999.1.1.1"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        "pongbot serve: refusing to start: --host (PONGBOT_HOST) '999.1.1.1' is not an "
+        "address to listen on")
+
+
 def test_serve_refuses_to_start_when_the_active_calibrations_colour_table_is_gone(tmp_path):
     """A stored calibration naming a colour table (from the colour clicks) whose file is
     gone: the loop would restart forever; serve refuses with the file and the way out."""
