@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from app.arg_types import positive_m, seed
+
 PROCS = ("image-distance", "distortion", "optical-axis", "table-height", "delay",
          "delay-markers", "reference-survey", "colour", "offset", "table-bounce")
 #: CalibrationConfig fields a procedure's result may be saved into.
@@ -29,10 +31,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--images", nargs="+", help="checkerboard image files (distortion)")
     p.add_argument("--before", help="image before the forward move (optical-axis)")
     p.add_argument("--after", help="image after the forward move (optical-axis)")
-    p.add_argument("--length", type=float, default=0.60, help="bar length Lc (m)")
-    p.add_argument("--distance", type=float, default=0.90, help="bar distance Yc (m)")
+    p.add_argument("--length", type=positive_m, default=0.60, help="bar length Lc (m)")
+    p.add_argument("--distance", type=positive_m, default=0.90, help="bar distance Yc (m)")
     p.add_argument("--pattern", default="9x6", help="checkerboard inner corners CxR")
-    p.add_argument("--square", type=float, default=0.025, help="checkerboard square (m)")
+    p.add_argument("--square", type=positive_m, default=0.025, help="checkerboard square (m)")
     p.add_argument("--tracks", help="track CSV (table-height)")
     p.add_argument("--report", help="identification report.json (delay)")
     p.add_argument("--ball", nargs="+", default=[], help="ball clicks col,row (colour)")
@@ -44,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the simulated robot's sweep (s, 5-120) with the reference markers "
                         "in view (delay-markers, reference-survey; the rig's [sim.reference] "
                         "must have them)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--save", help="calibration data dir: store an accepted result")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
@@ -311,6 +313,31 @@ SIM_ONLY = {
 }
 
 
+#: the data flags, and the procedures that read them (any other ignores them)
+DATA_FLAGS = {"image": ("image-distance", "colour"), "images": ("distortion",),
+              "before": ("optical-axis",), "after": ("optical-axis",),
+              "tracks": ("table-height",), "report": ("delay",), "ball": ("colour",),
+              "background": ("colour",)}
+
+
+def check_given_inputs(args: argparse.Namespace) -> None:
+    """ValueError for data given that the procedure would not read (it would calibrate from
+    its rendered data and say nothing of them): a flag of another procedure, one of
+    --before / --after alone, clicks without the --image they are on."""
+    given = [k for k in DATA_FLAGS if getattr(args, k, None)]
+    stray = [f"--{k}" for k in given if args.procedure not in DATA_FLAGS[k]]
+    if stray:
+        raise ValueError(f"{args.procedure}: {' and '.join(stray)} do(es) not go with this "
+                         "procedure")
+    if args.procedure == "optical-axis" and bool(args.before) != bool(args.after):
+        raise ValueError("optical-axis: give --before and --after together (the images "
+                         "before and after the forward move)")
+    if args.procedure == "colour" and (args.ball or args.background) and not args.image:
+        raise ValueError("colour: --ball / --background are clicks on --image: give it")
+    if args.procedure == "colour" and args.image and not (args.ball and args.background):
+        raise ValueError("colour: --image needs --ball and --background clicks on it")
+
+
 def check_real_inputs(cfg, args: argparse.Namespace) -> None:
     """ValueError when ``cfg`` drives real hardware and the procedure would fall back to
     the simulator's rendered data."""
@@ -334,6 +361,7 @@ def run_procedure(cfg, args: argparse.Namespace):
     """Run one procedure; a CalibrationError becomes a refused result with the reason."""
     from core.calib.result import refuse_on_error
 
+    check_given_inputs(args)
     check_real_inputs(cfg, args)
     return refuse_on_error(args.procedure, lambda: RUNNERS[args.procedure](cfg, args))
 

@@ -9,6 +9,7 @@ import json
 import sys
 from pathlib import Path
 
+from app.arg_types import seed
 from core.config import load_config
 from core.eval import (
     EVAL_MODES,
@@ -28,7 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("tracks", help="track file (SPEC section 9 CSV: track_id,t,x,y,z)")
     p.add_argument("--mode", action="append", choices=[m.value for m in EVAL_MODES],
                    help="mode to evaluate (repeatable; default: all four)")
-    p.add_argument("--seed", type=int, default=0, help="render/noise seed (deterministic)")
+    p.add_argument("--seed", type=seed, default=0, help="render/noise seed (deterministic)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes")
     p.add_argument("--limit", type=int, default=None, help="only the first N tracks")
     p.add_argument("--session", type=int, default=SESSION_SHOTS, metavar="N",

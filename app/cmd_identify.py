@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from app.arg_types import seed
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=240.0,
@@ -18,7 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="ident_out", help="output directory")
     p.add_argument("--noise", type=float, default=0.02, help="white-noise sigma (m)")
     p.add_argument("--axes", default="xz", help="axes to identify: x, z or xz")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--plain-background", action="store_true",
                    help="render without the room (faster)")
     p.add_argument("--seed-timing", action="store_true",

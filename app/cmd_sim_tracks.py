@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.arg_types import seed
 from core.config import RigConfig, load_config
 from core.io.atomic import check_writable
 from core.io.tracks import Track, write_tracks
@@ -19,7 +20,7 @@ from core.sim.launcher import KIND_NAMES, Launcher, Shot, shot_track
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n", type=int, default=100, help="number of tracks (default 100)")
-    parser.add_argument("--seed", type=int, default=None,
+    parser.add_argument("--seed", type=seed, default=None,
                         help="random seed (default: sim.seed from the config)")
     parser.add_argument("--out", required=True, help="output CSV file")
 

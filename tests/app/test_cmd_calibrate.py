@@ -19,6 +19,23 @@ def test_each_procedure_runs_on_the_simulator(proc, param, capsys):
     assert out["parameter"] == param and out["accepted"]
 
 
+@pytest.mark.parametrize("argv, words", [
+    (["optical-axis", "--before", "nosuch.png"], "give --before and --after together"),
+    (["colour", "--ball", "x,y", "--background", "3,4"],
+     "--ball / --background are clicks on --image"),
+    (["image-distance", "--images", "a.png", "b.png"],
+     "image-distance: --images do(es) not go with this procedure"),
+    (["table-height", "--report", "r.json"], "--report do(es) not go with"),
+])
+def test_data_the_procedure_would_not_read_is_refused(tmp_path, capsys, argv, words):
+    """Each used to run on the simulator's rendered data, say ACCEPTED and (with --save)
+    store the result, the data given never read."""
+    store = tmp_path / "store"
+    assert main(["calibrate", *argv, "--save", str(store)]) == 1
+    assert words in capsys.readouterr().err
+    assert not store.exists() or not list(store.rglob("v*.json"))
+
+
 def test_blank_image_refused_with_reason(tmp_path, capsys):
     p = tmp_path / "blank.png"
     cv2.imwrite(str(p), np.full((480, 640, 3), 80, np.uint8))
