@@ -861,7 +861,7 @@ def test_the_live_identification_through_the_loop_process(tmp_path):
     app.include_router(mode_routes.router)
     sup.start()
     try:
-        wait_for(lambda: sup.latest_status is not None, 60)
+        wait_for(lambda: _rig_ready(sup), 60)
         with TestClient(app) as c:
             # a mode switch to identification parked the robot silently: the loop refuses
             # it, naming what starts the experiment
@@ -891,6 +891,12 @@ def test_the_live_identification_through_the_loop_process(tmp_path):
         sup.close()
 
 
+def _rig_ready(sup) -> bool:
+    """The loop process reports, and its camera's first image has come (it can come after
+    the first status; the live experiments refuse to start without it, rightly)."""
+    return sup.latest_status is not None and sup.latest_telemetry is not None
+
+
 @contextlib.contextmanager
 def _still_ball_rig(cfg, tmp_path):
     """A spawned loop process in real time with the still ball 1 m in front of the lens at
@@ -905,7 +911,7 @@ def _still_ball_rig(cfg, tmp_path):
     app = _procs_app(sup, RobotModelStore(tmp_path, cfg.robot_model), store)
     sup.start()
     try:
-        wait_for(lambda: sup.latest_status is not None, 60)
+        wait_for(lambda: _rig_ready(sup), 60)
         with TestClient(app) as c:
             yield c, store
         wait_for(lambda: sup.mode == Mode.IDLE, 10)
