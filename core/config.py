@@ -834,8 +834,10 @@ def load_config(path: str | Path | None = None) -> RigConfig:
     p = Path(path) if path is not None else DEFAULT_CONFIG
     if p.is_dir():
         raise ConfigError(f"{p}: is a directory, not a config file")
-    if not p.is_file():
+    if not p.exists():
         raise ConfigError(f"{p}: no such config file")
+    if not p.is_file():
+        raise ConfigError(f"{p}: not a regular file (a device or a pipe), not a config file")
     try:
         text = p.read_text(encoding="utf-8")
     except UnicodeDecodeError as err:

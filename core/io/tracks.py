@@ -49,7 +49,8 @@ class TrackFileError(ValueError):
         self.path = str(path)
         self.line = int(line)
         self.reason = reason
-        super().__init__(f"{self.path}:{self.line}: {reason}")
+        where = f"{self.path}:{self.line}" if self.line > 0 else self.path
+        super().__init__(f"{where}: {reason}")
 
 
 @dataclass(frozen=True)
@@ -158,13 +159,17 @@ def read_tracks(path: str | Path) -> list[Track]:
     p = Path(path)
     name = str(path)
     try:
-        text = p.read_text(encoding="utf-8-sig")
+        raw = p.read_bytes()
     except FileNotFoundError:
         raise TrackFileError(name, 0, "no such file") from None
-    except UnicodeDecodeError as err:
-        raise TrackFileError(name, 0, f"not UTF-8 text: {err}") from None
     except OSError as err:
         raise TrackFileError(name, 0, f"cannot read: {err.strerror or err}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:  # the line of the first byte that is not UTF-8
+        line = raw.count(b"\n", 0, err.start) + 1
+        raise TrackFileError(name, line, f"not UTF-8 text (byte 0x{raw[err.start]:02x}: "
+                                         f"{err.reason})") from None
     # lines end at \n, \r\n or \r only (str.splitlines also breaks at form feeds and
     # U+2028, which would shift every later line number)
     lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")

@@ -139,6 +139,8 @@ def test_empty_bom_and_directory_files(tmp_path):
     assert load_config(bom).camera.rate_hz == 60
     with pytest.raises(ConfigError, match="is a directory"):
         load_config(tmp_path)
+    with pytest.raises(ConfigError, match=r"^/dev/null: not a regular file"):
+        load_config("/dev/null")  # it exists: not "no such config file"
 
 
 def test_workspace_order_and_park_checked():

@@ -95,8 +95,19 @@ def test_malformed_files_are_refused_with_the_line(tmp_path, text, line, reason)
 
 
 def test_missing_file_is_a_track_file_error(tmp_path):
-    with pytest.raises(TrackFileError, match="no such file"):
-        read_tracks(tmp_path / "nope.csv")
+    p = tmp_path / "nope.csv"
+    with pytest.raises(TrackFileError) as e:
+        read_tracks(p)
+    assert str(e.value) == f"{p}: no such file"  # the file as a whole: no line 0
+
+
+def test_a_byte_that_is_not_utf8_is_named_on_its_line(tmp_path):
+    p = tmp_path / "latin1.csv"
+    p.write_bytes(b"track_id,t_s,x_m,y_m,z_m\n0,0.0,0.1,2.9,0.2 # caf\xe9\n")
+    with pytest.raises(TrackFileError) as e:
+        read_tracks(p)
+    assert e.value.line == 2
+    assert str(e.value) == f"{p}:2: not UTF-8 text (byte 0xe9: invalid continuation byte)"
 
 
 track_strategy = st.builds(
