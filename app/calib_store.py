@@ -57,7 +57,17 @@ class VersionStore:
 
     def __init__(self, root: Path, base: BaseModel):
         self.dir = Path(root) / self.subdir
-        self.dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+        except (FileExistsError, NotADirectoryError):
+            blocker = next(p for p in (Path(root), self.dir) if p.exists() and not p.is_dir())
+            raise CalibrationError(
+                f"{self.dir}: the {self.label} store must be a directory, and {blocker} is "
+                "a file: give the data directory (--data-dir, PONGBOT_DATA_DIR) another "
+                "place") from None
+        except OSError as err:
+            raise CalibrationError(f"{self.dir}: the {self.label} store cannot be made "
+                                   f"({err.strerror or err})") from None
         self.base = base.model_copy(update={"version": 0})
         self._lock = threading.Lock()
 

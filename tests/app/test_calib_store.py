@@ -55,6 +55,18 @@ def test_activating_the_active_version_leaves_the_roll_back_where_it_was(store):
     assert store.active_version == 2
 
 
+def test_a_data_directory_that_is_a_file_is_refused_naming_it(tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("keep")
+    with pytest.raises(CalibrationError, match=rf"the calibration store must be a directory, "
+                                               rf"and {f} is a file"):
+        CalibrationStore(f, CalibrationConfig())
+    (tmp_path / "calibration").write_text("keep")
+    with pytest.raises(CalibrationError, match=rf"and {tmp_path / 'calibration'} is a file"):
+        CalibrationStore(tmp_path, CalibrationConfig())
+    assert f.read_text() == (tmp_path / "calibration").read_text() == "keep"
+
+
 def test_invalid_calibration_is_refused_and_nothing_written(store):
     with pytest.raises(CalibrationError, match="kappa"):
         store.validate({"kappa": 3.0})
