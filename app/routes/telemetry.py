@@ -47,7 +47,9 @@ async def ws_telemetry(ws: WebSocket, ack: str = "0") -> None:
     try:
         windowed = _FLAG.validate_python(ack)
     except ValidationError:
-        await ws.close(code=1008, reason=f"ack={ack[:40]!r}: expected 1 or 0 (true / false)")
+        # (a close reason is at most 123 bytes: the value in ASCII, cut to 60 characters)
+        await ws.close(code=1008, reason=f"ack={ascii(ack)[:60]}: expected 1 or 0 (true / "
+                                         "false)")
         return
     client = hub.add(windowed=windowed)
     sup = ws.app.state.supervisor

@@ -103,5 +103,9 @@ def test_a_bad_ack_query_closes_with_the_reason(served):
         ws.recv(timeout=5)
     assert closed.value.rcvd.code == 1008
     assert closed.value.rcvd.reason == "ack='maybe': expected 1 or 0 (true / false)"
+    with _connect(served, "?ack=" + "%F0%9F%98%80" * 100) as ws, \
+            pytest.raises(ConnectionClosed) as closed:  # 400 bytes of emoji: still a reason
+        ws.recv(timeout=5)
+    assert closed.value.rcvd.code == 1008 and len(closed.value.rcvd.reason.encode()) <= 123
     with _connect(served, "?ack=true") as ws:  # what FastAPI's bool took still works
         assert json.loads(ws.recv(timeout=5))["type"] in ("telemetry", "status", "appliance")
