@@ -56,8 +56,12 @@ def atomic_write(path: str | Path, write: Callable[[IO[Any]], None], *,
     if p.is_dir():
         raise IsADirectoryError(f"{p}: is a directory")
     if p.exists() and not p.is_file():  # a device or a FIFO: a stream, nothing to rename
-        with open(p, mode, **kw) as fh:
-            write(fh)
+        try:
+            with open(p, mode, **kw) as fh:
+                write(fh)
+        except OSError as err:  # /dev/full: ENOSPC at the flush
+            raise OSError(err.errno, f"{p}: cannot be written ({err.strerror or err})") \
+                from None
         return p
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
@@ -65,8 +69,8 @@ def atomic_write(path: str | Path, write: Callable[[IO[Any]], None], *,
     except OSError as err:
         raise OSError(err.errno, f"{p}: cannot be written ({err.strerror or err})") from None
     try:
-        os.fchmod(fd, _mode_for(p))
         with os.fdopen(fd, mode, **kw) as fh:
+            os.fchmod(fh.fileno(), _mode_for(p))
             write(fh)
             fh.flush()
             os.fsync(fh.fileno())
