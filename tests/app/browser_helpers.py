@@ -27,12 +27,14 @@ def api(url: str, path: str) -> dict:
 
 
 @contextlib.contextmanager
-def served_appliance(data_dir: Path, cfg=None, **settings_kw
-                     ) -> Iterator[tuple[ServedApp, object]]:
-    """The appliance (real core.runtime.RigRuntime) served on a free port with the rig
-    ``cfg`` (default: configs/rig.toml), once telemetry flows; yields (served, settings)."""
+def served_appliance(data_dir: Path, cfg=None, runtime_path: str | None = None,
+                     **settings_kw) -> Iterator[tuple[ServedApp, object]]:
+    """The appliance (real core.runtime.RigRuntime, or the loop process ``runtime_path``
+    names: the test double) served on a free port with the rig ``cfg`` (default:
+    configs/rig.toml), once telemetry flows; yields (served, settings)."""
     settings = make_settings(data_dir, **settings_kw)
-    app = create_app(settings, cfg if cfg is not None else load_config())
+    kw = {} if runtime_path is None else {"runtime_path": runtime_path}
+    app = create_app(settings, cfg if cfg is not None else load_config(), **kw)
     with ServedApp(app) as served:
         wait_for(lambda: app.state.supervisor.latest_telemetry is not None, 60)
         yield served, settings

@@ -5,10 +5,8 @@ on a wide window (viser's panel needs the room). The loop is the runtime test do
 from __future__ import annotations
 
 import pytest
-from app_helpers import FAKE_RUNTIME, ServedApp, make_settings, wait_for
-
-from app.api import create_app
-from core.config import load_config
+from app_helpers import FAKE_RUNTIME
+from browser_helpers import served_appliance
 
 pytestmark = pytest.mark.browser
 
@@ -28,11 +26,9 @@ OVERFLOWING = """() => {
 
 @pytest.fixture(scope="module")
 def appliance(tmp_path_factory):
-    settings = make_settings(tmp_path_factory.mktemp("layout"))
-    app = create_app(settings, load_config(), runtime_path=FAKE_RUNTIME)
-    with ServedApp(app) as served:
-        wait_for(lambda: app.state.supervisor.latest_telemetry is not None, 60)
-        yield served, settings
+    with served_appliance(tmp_path_factory.mktemp("layout"),
+                          runtime_path=FAKE_RUNTIME) as served_and_settings:
+        yield served_and_settings
 
 
 @pytest.mark.parametrize("width_px", [1400, 1000, 700, 400])

@@ -8,22 +8,17 @@ import json
 import urllib.request
 
 import pytest
-from app_helpers import FAKE_RUNTIME, TOKEN, ServedApp, make_settings, wait_for
-from browser_helpers import api
-
-from app.api import create_app
-from core.config import load_config
+from app_helpers import FAKE_RUNTIME, TOKEN
+from browser_helpers import api, served_appliance
 
 pytestmark = pytest.mark.browser
 
 
 @pytest.fixture(scope="module")
 def appliance(tmp_path_factory):
-    settings = make_settings(tmp_path_factory.mktemp("fresh"))
-    app = create_app(settings, load_config(), runtime_path=FAKE_RUNTIME)
-    with ServedApp(app) as served:
-        wait_for(lambda: app.state.supervisor.latest_telemetry is not None, 60)
-        yield served, settings
+    with served_appliance(tmp_path_factory.mktemp("fresh"),
+                          runtime_path=FAKE_RUNTIME) as served_and_settings:
+        yield served_and_settings
 
 
 def test_a_stalled_status_feed_is_replaced_by_polling(appliance, page):

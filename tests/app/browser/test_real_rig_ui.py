@@ -5,9 +5,9 @@ which render their data on the simulator, are disabled and the page says why."""
 from __future__ import annotations
 
 import pytest
-from app_helpers import FAKE_RUNTIME, ServedApp, make_settings, wait_for
+from app_helpers import FAKE_RUNTIME
+from browser_helpers import served_appliance
 
-from app.api import create_app
 from core.config import OpenCVSource, load_config
 
 pytestmark = pytest.mark.browser
@@ -17,11 +17,9 @@ pytestmark = pytest.mark.browser
 def appliance(tmp_path_factory):
     cfg = load_config()
     cfg.camera.source = OpenCVSource(type="opencv", device=0)
-    settings = make_settings(tmp_path_factory.mktemp("realui"))
-    app = create_app(settings, cfg, runtime_path=FAKE_RUNTIME)
-    with ServedApp(app) as served:
-        wait_for(lambda: app.state.supervisor.latest_telemetry is not None, 60)
-        yield served, settings
+    with served_appliance(tmp_path_factory.mktemp("realui"), cfg,
+                          runtime_path=FAKE_RUNTIME) as served_and_settings:
+        yield served_and_settings
 
 
 def test_the_simulator_procedures_are_disabled_and_the_identification_runs_live(appliance, page):
