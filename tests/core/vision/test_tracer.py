@@ -92,7 +92,7 @@ def test_chi2_threshold_and_live_change():
     assert all(r.focus is None for r in res)
     assert tr.traces[0].chi2 > 2.5
     tr2 = tracer()
-    tr2.set_config(TracerConfig(max_chi2=1e6, approach_compensation=False))
+    tr2.set_config(TracerConfig(max_chi2=1e4, approach_compensation=False))  # (the most)
     assert feed(tr2, frames)[-1].focus is not None
 
 
