@@ -260,9 +260,7 @@ class RigRuntime:
             # simulated time: the link drains the bus in this thread (deterministic)
             link = RobotLink(cfg, bus=link_bus, clock=self.clock, threaded=self.realtime)
         except BaseException:  # a bad DBC file, say: the buses are not left open
-            for bus in self._buses:
-                bus.shutdown()
-            self._buses = []
+            self._shutdown_buses()
             raise
         return link, node
 
@@ -322,6 +320,10 @@ class RigRuntime:
                         if report:
                             self._fault(f"stop: {type(obj).__name__}.{n}: {err}")
                     break
+        self._shutdown_buses()
+
+    def _shutdown_buses(self) -> None:
+        """Shut the simulated robot's virtual buses down (failures ignored)."""
         for b in self._buses:
             with contextlib.suppress(Exception):
                 b.shutdown()
