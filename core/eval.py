@@ -509,8 +509,12 @@ def check_rig(cfg: RigConfig) -> None:
     """Build the chain every track runs on once, up front (and let it go): a configuration
     it cannot run on (a missing classifier file, a bad DBC file, an unknown CAN interface,
     a camera source other than the simulator's) raises its own error here, before the run,
-    instead of every track being reported as failed."""
-    rt = _Worker(cfg).runtime(World(cfg, gap_s=0.0), Mode.EKF, 0)
+    instead of every track being reported as failed. The worker it builds is this
+    process's (``_job`` runs on it with ``jobs`` 1: the renderer is not built twice)."""
+    global _W
+    if _W is None or _W.cfg is not cfg:
+        _W = _Worker(cfg)
+    rt = _W.runtime(World(cfg, gap_s=0.0), Mode.EKF, 0)
     rt.start()
     rt.stop()
 
