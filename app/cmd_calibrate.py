@@ -313,11 +313,11 @@ SIM_ONLY = {
 }
 
 
-#: the data flags, and the procedures that read them (any other ignores them)
-DATA_FLAGS = {"image": ("image-distance", "colour"), "images": ("distortion",),
-              "before": ("optical-axis",), "after": ("optical-axis",),
-              "tracks": ("table-height",), "report": ("delay",), "ball": ("colour",),
-              "background": ("colour",)}
+#: the data flags, and the procedures that read them (any other ignores them): the real
+#: inputs above, and the colour procedure's clicks on its image
+DATA_FLAGS = {flag: tuple(p for p, flags in REAL_INPUTS.items() if flag in flags)
+              for flags in REAL_INPUTS.values() for flag in flags} | {
+              "ball": ("colour",), "background": ("colour",)}
 
 
 def check_given_inputs(args: argparse.Namespace) -> None:
