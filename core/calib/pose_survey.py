@@ -12,6 +12,12 @@ by centimetres),
 
     r_i = median_k r(t_capture,k),   m_i = median_k m_k,   px_i = median_k px_k.
 
+The ball hangs still, so r + m (the ball less the unknown lens offset) is the same at every
+pose: from the second pose on, the meter is told where the ball must be in each image,
+``m_expected = (r_0 + m_0) - r(t_capture)``, and takes nothing farther from it than
+``core.ident.still_ball.expect_gate_m`` (an orange object in the hall, picked up when the
+ball's image left the search window in a long move, measured one pose 24 cm deep).
+
 Then ``core.calib.paddle_offset.paddle_offset(ball, r, m)`` gives the lens offset
 (ball = r_i + offset + m_i), and ``core.calib.optical_axis.optical_axis_from_forward_moves`` the
 optical-axis pixel from pairs of poses a forward move apart (the still ball is the seed's
@@ -115,6 +121,8 @@ class LivePoseSurvey(LiveExperiment):
         self.result = SurveyResult()
         super().__init__()
         self._i = 0
+        #: r_0 + m_0 (robot frame, m): where the ball is, less the lens offset
+        self._anchor: np.ndarray | None = None
         self._begin_pose(now_s)
         self._last_send_s = -math.inf
 
@@ -161,7 +169,9 @@ class LivePoseSurvey(LiveExperiment):
                           f"{tuple(round(float(v), 3) for v in rep)})")
                 return []
         for f in frames:
-            m = self.rig.on_frame(f, now_s)
+            expect = (None if self._anchor is None
+                      else self._anchor - self.rig.feedback(f.t_capture_s))
+            m = self.rig.on_frame(f, now_s, expect)
             if (m is not None and self._reached_s is not None
                     and f.t_capture_s >= self._reached_s + self.settle_s):
                 self._m.append(m)
@@ -171,8 +181,10 @@ class LivePoseSurvey(LiveExperiment):
             self._finish_pose(now_s)
         elif (self._reached_s is not None
               and now_s - self._reached_s > self.settle_s + NO_BALL_S):
-            self.fail(f"no ball seen at pose {self._i}: hang it still in view of the camera "
-                      "at every pose")
+            where = ("" if self._anchor is None else
+                     " where the first pose saw it (is it still hanging there?)")
+            self.fail(f"no ball seen at pose {self._i}{where}: hang it still in view of the "
+                      "camera at every pose")
             return []
         if not self.running or now_s - self._last_send_s < self.cycle_s - 1e-9:
             return []
@@ -187,6 +199,8 @@ class LivePoseSurvey(LiveExperiment):
             target_xyz=[float(v) for v in pose], robot_xyz=[float(v) for v in r],
             measured_xyz_camera=[float(v) for v in m], n_frames=len(self._m),
             measured_px=[float(v) for v in px]))
+        if self._anchor is None:
+            self._anchor = r + m
         self._i += 1
         if self._i == len(self.poses):
             self.state = "done"

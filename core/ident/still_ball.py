@@ -6,9 +6,17 @@ ball at about the same size as last time (|m00 / m00_prev - 1| < 0.5: a distract
 partly hidden ball is not the ball held still) -> the nearest to the previous position ->
 ``core.pose.monocular.PoseEstimator``: its position relative to the lens (camera frame, m).
 The search runs in a 160 px window around the previous position, the whole image once the
-ball has been lost for half a second. The tracer is not used: it looks for ballistic
-traces, and this ball hangs still. Used by the simulated and the live identification rig
-alike (``core.ident.experiment.SimIdentRig``, ``core.ident.live.LiveIdentRig``).
+ball has been lost for half a second.
+
+Where the caller knows where the ball must be (``expect_xyz_camera``: the pose survey, from
+the robot's move since it last saw it, the ball being still in the world) the window is
+centred on that point's pixel and the ball is the set whose position is nearest to it, and
+none farther than ``expect_gate_m(expect)``: an orange object elsewhere in the hall (seen
+when the window is searched afresh after a long move) is not taken for the ball.
+
+The tracer is not used: it looks for ballistic traces, and this ball hangs still. Used by
+the simulated and the live identification rig alike (``core.ident.experiment.SimIdentRig``,
+``core.ident.live.LiveIdentRig``) and the pose survey (``core.calib.pose_survey``).
 """
 
 from __future__ import annotations
@@ -19,6 +27,15 @@ from core.config import RigConfig
 
 ROI_HALF_PX = 80
 LOST_FRAMES = 25  # half a second at 50 Hz: search the whole image again
+#: the gate about an expected position: EXPECT_GATE_M + EXPECT_GATE_REL |expect| (m); the
+#: relative part covers a calibration's scale error (depth is proportional to lambda_p)
+EXPECT_GATE_M = 0.06
+EXPECT_GATE_REL = 0.05
+
+
+def expect_gate_m(expect_xyz_camera: np.ndarray) -> float:
+    """How far (m) a measurement may lie from an expected lens-relative position."""
+    return EXPECT_GATE_M + EXPECT_GATE_REL * float(np.linalg.norm(expect_xyz_camera))
 
 
 class StillBallMeter:
@@ -39,33 +56,55 @@ class StillBallMeter:
         self._min_m00 = cfg.tracer.min_m00_seed_px2 * s * s
         self._min_fill = cfg.tracer.min_fill
 
-    def measure(self, image: np.ndarray, t_capture_s: float) -> np.ndarray | None:
+    def measure(self, image: np.ndarray, t_capture_s: float,
+                expect_xyz_camera: np.ndarray | None = None) -> np.ndarray | None:
+        """The ball's lens-relative position (camera frame, m) in this image, or None; with
+        ``expect_xyz_camera``, only a ball within ``expect_gate_m`` of it (module
+        docstring)."""
         from core.vision.blobs import find_blobs
         from core.vision.features import blob_features, single_set_ok
 
         h, w = image.shape[:2]
         off = (0, 0)
         sub = image
-        if self._roi_centre is not None:
-            c0 = max(0, int(self._roi_centre[0]) - ROI_HALF_PX)
-            r0 = max(0, int(self._roi_centre[1]) - ROI_HALF_PX)
+        centre = self._roi_centre
+        if expect_xyz_camera is not None:
+            expect_xyz_camera = np.asarray(expect_xyz_camera, dtype=np.float64)
+            px = self.pose.pixel_of(expect_xyz_camera)
+            centre = px if px is not None and 0 <= px[0] < w and 0 <= px[1] < h else None
+        if centre is not None:
+            c0 = max(0, int(centre[0]) - ROI_HALF_PX)
+            r0 = max(0, int(centre[1]) - ROI_HALF_PX)
             sub = image[r0:min(h, r0 + 2 * ROI_HALF_PX), c0:min(w, c0 + 2 * ROI_HALF_PX)]
             off = (c0, r0)
         blobs = find_blobs(self.classifier.classify(np.ascontiguousarray(sub)), offset=off)
         good = [b for b in blobs
                 if single_set_ok(b, self._min_m00, self._min_fill) and not b.touches_border(w, h)]
-        if self._last_m00 is not None:
-            good = [b for b in good if abs(b.m00 / self._last_m00 - 1.0) < 0.5]
-        if good:
-            if self._roi_centre is not None:
-                rc = self._roi_centre
-                good.sort(key=lambda b: (b.col_c - rc[0]) ** 2 + (b.row_c - rc[1]) ** 2)
-            b = good[0]
+        found = None
+        if expect_xyz_camera is not None:
+            # the size may change with the move; the position decides
+            gate = expect_gate_m(expect_xyz_camera)
+            for b in good:
+                xyz = self.pose.estimate(blob_features(b), t_capture_s).xyz_camera
+                d = float(np.linalg.norm(xyz - expect_xyz_camera))
+                if d <= gate and (found is None or d < found[0]):
+                    found = (d, b, xyz)
+        else:
+            if self._last_m00 is not None:
+                good = [b for b in good if abs(b.m00 / self._last_m00 - 1.0) < 0.5]
+            if good:
+                if self._roi_centre is not None:
+                    rc = self._roi_centre
+                    good.sort(key=lambda b: (b.col_c - rc[0]) ** 2 + (b.row_c - rc[1]) ** 2)
+                b = good[0]
+                found = (0.0, b, self.pose.estimate(blob_features(b), t_capture_s).xyz_camera)
+        if found is not None:
+            _, b, xyz = found
             self._roi_centre = (b.col_c, b.row_c)
             self._last_m00 = b.m00
             self._lost = 0
             self.last_px = (float(b.col_c), float(b.row_c))
-            return self.pose.estimate(blob_features(b), t_capture_s).xyz_camera
+            return xyz
         self.last_px = None
         self._lost += 1
         if self._lost > LOST_FRAMES:

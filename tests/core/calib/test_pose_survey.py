@@ -64,6 +64,43 @@ def test_no_ball_a_pose_out_of_reach_or_an_estop_end_it_with_why(cfg):
     rt.stop()
 
 
+def test_an_orange_object_in_the_hall_is_not_taken_for_the_ball_after_a_long_move():
+    """Started 2.3 s into seed 1's hall (the default rig, the ball 1 m in front of the lens
+    at park), the long move to the fourth pose takes the ball's image out of the meter's
+    window while an orange object is in view; searched afresh, that object was taken for
+    the ball (one pose 24 cm deep, the offset refused at 95 mm rms). The ball's position
+    expected from the robot's move keeps the ball."""
+    from core.calib.paddle_offset import SURVEY_POSES_M
+
+    cfg = load_config()
+    ball = (np.asarray(cfg.workspace.park_xyz_m) + np.asarray(cfg.calibration.lens_offset_m)
+            + [0.0, 1.0, 0.0])
+    world = World(cfg, gap_s=0.0)
+    world.hang_ball(ball, 0.0, 120.0)
+    rt = started_rig(cfg, world, seed=1)
+    rt.advance(2.3)
+    rt.handle(StartPoseSurvey(run_id=1, poses=[list(p) for p in SURVEY_POSES_M],
+                              settle_s=1.0, frames=15))
+    end = experiment_end(rt.advance(40.0))
+    rt.stop()
+    assert end.state == "done", end.error
+    res = SurveyResult.from_dict(end.recording)
+    off = paddle_offset(ball, res.robot(), res.measured())
+    assert off.accepted, off.reason
+    assert np.abs(np.asarray(off.value) - np.asarray(cfg.camera.lens_offset_m)).max() < 0.01
+
+
+def test_a_ball_gone_after_the_first_pose_fails_the_survey_saying_so(cfg):
+    world = World(cfg, gap_s=0.0)
+    world.hang_ball(BALL, 0.0, 3.0)
+    rt = started_rig(cfg, world, seed=2)
+    rt.handle(StartPoseSurvey(run_id=1, poses=POSES, settle_s=0.5, frames=8))
+    end = experiment_end(rt.advance(20.0))
+    rt.stop()
+    assert end.state == "failed"
+    assert "where the first pose saw it" in end.error and "pose 0" not in end.error
+
+
 def test_a_stop_ends_it_without_a_result_to_use(cfg):
     rt = _rig(cfg)
     rt.handle(StartPoseSurvey(run_id=5, poses=POSES, settle_s=0.5, frames=8))

@@ -1,0 +1,62 @@
+"""The still-ball meter (``core.ident.still_ball``): a ball where the caller expects it is
+taken over another orange object, and nothing far from the expectation is taken."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from core.config import load_config
+from core.ident.still_ball import StillBallMeter, expect_gate_m
+from core.pose.monocular import PoseEstimator
+from core.sim.camera import BALL_BGR
+from core.vision.classify import HsvThreshold
+
+BALL_CAM = np.array([0.03, 1.0, -0.02])   # lens-relative, camera frame (m)
+OTHER_CAM = np.array([-0.10, 0.80, 0.15])  # an orange object elsewhere, nearer
+
+
+def _disc(img, pose: PoseEstimator, xyz: np.ndarray, radius_m: float) -> None:
+    col, row = pose.pixel_of(xyz)
+    r_px = pose.image_distance_px * radius_m / float(np.linalg.norm(xyz))
+    cv2.circle(img, (round(col * 16), round(row * 16)), round(r_px * 16),
+               tuple(int(v) for v in BALL_BGR), -1, cv2.LINE_AA, 4)
+
+
+@pytest.fixture
+def scene():
+    cfg = load_config()
+    pose = PoseEstimator(cfg)
+    img = np.full((cfg.camera.height_px, cfg.camera.width_px, 3), 70, np.uint8)
+    _disc(img, pose, BALL_CAM, cfg.ball.radius_m)
+    _disc(img, pose, OTHER_CAM, cfg.ball.radius_m)  # higher in the image: found first
+    meter = StillBallMeter(cfg, HsvThreshold(tuple(cfg.vision.hsv_lo), tuple(cfg.vision.hsv_hi)))
+    return cfg, img, meter
+
+
+def test_without_an_expectation_a_fresh_search_takes_the_first_orange_set(scene):
+    """(Discs drawn to about 4 cm in depth: the pose estimator models a sphere.) The
+    pitfall the expectation is for: searching afresh, the object above the ball is
+    taken (this is what made one pose of a survey 24 cm deep)."""
+    _, img, meter = scene
+    m = meter.measure(img, 0.0)
+    assert m is not None and np.linalg.norm(m - OTHER_CAM) < 0.05
+
+
+def test_the_expected_ball_is_taken_over_another_orange_object(scene):
+    _, img, meter = scene
+    m = meter.measure(img, 0.0, expect_xyz_camera=BALL_CAM + np.array([0.02, 0.03, -0.01]))
+    assert m is not None and np.linalg.norm(m - BALL_CAM) < 0.05
+    px = meter.last_px
+    # the next image without an expectation stays on it (its window and size)
+    assert np.linalg.norm(meter.measure(img, 0.02) - BALL_CAM) < 0.05
+    assert meter.last_px == pytest.approx(px)
+
+
+def test_nothing_beyond_the_gate_is_taken(scene):
+    _, img, meter = scene
+    far = BALL_CAM + np.array([0.0, 0.3, 0.0])  # 30 cm deeper than the ball: gate ~11 cm
+    assert expect_gate_m(far) < 0.15
+    assert meter.measure(img, 0.0, expect_xyz_camera=far) is None
+    assert meter.last_px is None
