@@ -7,11 +7,27 @@ the rig: the white-noise identification (``core.ident.live``), the pose survey
 An experiment with ``uses_loop`` false is handed the frames and the robot state and returns
 its setpoints (the loop's step is off meanwhile); one with ``uses_loop`` true lets the loop
 run as ever and only ``tick(now_s)``.
+
+The runtime ends a running experiment on an e-stop, a camera dropout and lost robot
+feedback, and one that drives the robot (``uses_loop`` false) on a robot fault too
+(``robot_fault_reason``): the robot brakes and holds, so it no longer goes where the
+experiment sends it.
 """
 
 from __future__ import annotations
 
 import math
+
+from core.io.can_protocol import FaultCode, fault_name
+
+
+def robot_fault_reason(code: int, label: str) -> str:
+    """Why the experiment ``label`` stops when the robot faults: it braked and holds, so
+    what it does no longer follows the experiment's setpoints."""
+    why = (" (our setpoints came later than robot.watchdog_s: a host stall)"
+           if code == FaultCode.STALE_SETPOINT else "")
+    return (f"the robot stopped on a fault, {fault_name(code)}{why}: from then on it did not "
+            f"follow the {label}'s setpoints; run the {label} again")
 
 
 class LiveExperiment:

@@ -41,8 +41,9 @@ from pydantic import BaseModel, ValidationError
 
 from core.clock import MonotonicClock, SimClock
 from core.config import RigConfig, TracerConfig, format_validation_error
-from core.frames import Frame, RobotState, Setpoint
+from core.frames import Frame, RobotState, RobotStatus, Setpoint
 from core.io.cameras import CameraDropoutError
+from core.live_experiment import robot_fault_reason
 from core.loop import STAGES, ControlLoop
 from core.predict.bounce_learning import table_priors
 from core.sim.world import World
@@ -800,11 +801,16 @@ class RigRuntime:
 
     def _experiment_health(self, exp, fresh: bool) -> None:
         """End a running experiment on a camera dropout or lost robot feedback (every one
-        needs the images and the robot's position)."""
+        needs the images and the robot's position), and one driving the robot on a robot
+        fault (``core.live_experiment.robot_fault_reason``)."""
+        st = self._state
         if exp.running and self._camera_state not in ("ok", "unknown"):
             exp.fail(f"camera {self._camera_state}: the {exp.label} needs every image")
         elif exp.running and not fresh:
             exp.fail("robot position feedback lost")
+        elif (exp.running and not exp.uses_loop and st is not None
+              and st.status in (RobotStatus.FAULT, RobotStatus.ESTOP)):
+            exp.fail(robot_fault_reason(st.fault_code, exp.label))
 
     def _experiment_report(self, now: float) -> list[BaseModel]:
         """The running experiment's end (with its result unless it failed) once, or its

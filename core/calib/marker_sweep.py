@@ -22,7 +22,8 @@ result, for the web process's estimates,
      "sightings": [[t_deliv, marker, col, row, m00, w_bb, h_bb], ...]}
 
 (a stopped sweep's result is what it has so far). The runtime ends it on an e-stop, a camera
-dropout or lost robot feedback, as the other live experiments.
+dropout, lost robot feedback or a robot fault, as the other live experiments that drive the
+robot (``core.live_experiment``).
 """
 
 from __future__ import annotations

@@ -24,9 +24,9 @@ optical-axis pixel from pairs of poses a forward move apart (the still ball is t
 fixed marker: its image slides along a line through the focus of expansion).
 
 It fails, saying why, when a pose is not reached within ``POSE_TIMEOUT_S`` (the robot is
-held, in fault or the pose is out of its reach) or the ball is not seen at a pose; the
-runtime stops it on an e-stop, a camera dropout or lost robot feedback, as it does the
-identification (``core.ident.live``; the same interface).
+held or the pose is out of its reach) or the ball is not seen at a pose; the runtime stops
+it on an e-stop, a camera dropout, lost robot feedback or a robot fault, as it does the
+identification (``core.live_experiment``; the same interface).
 """
 
 from __future__ import annotations

@@ -29,10 +29,10 @@ difference, the camera-robot delay, not).
 
 ``LiveIdentification.tick(now, frames, state)`` runs every experiment step due by ``now``
 and returns the setpoints due; the runtime calls it instead of the loop's step while an
-identification runs. It fails (and says why) when the ball is not in view or the robot
-faults (it brakes and holds: the rest of the recording would not be what it did; a host
-stall longer than the robot's setpoint watchdog is one way), and is stopped by an e-stop, a
-camera dropout or lost robot feedback (the runtime's reasons).
+identification runs. It fails (and says why) when the ball is not in view; the runtime ends
+it on a robot fault (it brakes and holds: the rest of the recording would not be what it
+did; a host stall longer than the robot's setpoint watchdog is one way), an e-stop, a
+camera dropout or lost robot feedback (``core.live_experiment``).
 """
 
 from __future__ import annotations
@@ -44,24 +44,14 @@ import numpy as np
 
 from core.config import RigConfig
 from core.control.limits import SetpointLimiter
-from core.frames import Frame, RobotState, RobotStatus
+from core.frames import Frame, RobotState
 from core.ident.experiment import ExperimentSettings, Recording, WhiteNoiseExperiment
 from core.ident.still_ball import StillBallMeter
-from core.io.can_protocol import FaultCode, fault_name
 from core.live_experiment import LiveExperiment
 
 #: robot reports kept for ``feedback_delayed`` (a second and a half at 14 ms)
 REPORTS_KEPT = 128
 
-
-def robot_fault_reason(code: int) -> str:
-    """Why an identification stops when the robot faults: it braked and holds, so what it
-    does no longer follows the recorded setpoints."""
-    name = fault_name(code)
-    why = (" (our setpoints came later than robot.watchdog_s: a host stall)"
-           if code == FaultCode.STALE_SETPOINT else "")
-    return (f"the robot stopped on a fault, {name}{why}: from then on it did not follow "
-            "the recorded setpoints; run the identification again")
 
 
 class LiveIdentRig:
@@ -223,9 +213,6 @@ class LiveIdentification(LiveExperiment):
         for f in frames:
             self.rig.on_frame(f, now_s)
         self.rig.on_state(robot_state)
-        if self.running and robot_state is not None \
-                and robot_state.status in (RobotStatus.FAULT, RobotStatus.ESTOP):
-            self.fail(robot_fault_reason(robot_state.fault_code))
         if not self.running:
             return []
         try:

@@ -49,6 +49,23 @@ def test_a_sweep_without_markers_in_the_hall_gives_no_fixes(rig):
     assert end.state == "done" and len(fixes) == 0 and len(reports) > 300
 
 
+def test_a_robot_fault_ends_the_sweep_naming_the_fault(rig):
+    """A robot that brakes and holds no longer sweeps: the sweep ends then (not after its
+    duration_s), with the fault named and no result to estimate from."""
+    from core.io.can_protocol import FaultCode
+
+    rt = started_rig(rig, World(rig, gap_s=0.0))
+    rt.handle(StartMarkerSweep(run_id=2, duration_s=30.0))
+    rt.advance(3.0)
+    rt.node._set_fault(FaultCode.HEARTBEAT_LOSS, 3.0)
+    try:
+        end = experiment_end(rt.advance(3.5))
+    finally:
+        rt.stop()
+    assert end.state == "failed" and end.recording is None
+    assert "HEARTBEAT_LOSS" in end.error and "run the marker sweep again" in end.error
+
+
 @pytest.mark.parametrize("bad, why", [
     ({"fixes": [[0.0, 1.0]], "reports": []}, "refused"),
     ({"reports": []}, "refused"),

@@ -81,8 +81,10 @@ def test_an_orange_object_in_the_hall_is_not_taken_for_the_ball_after_a_long_mov
     rt.advance(2.3)
     rt.handle(StartPoseSurvey(run_id=1, poses=[list(p) for p in SURVEY_POSES_M],
                               settle_s=1.0, frames=15))
-    end = experiment_end(rt.advance(40.0))
-    rt.stop()
+    try:
+        end = experiment_end(rt.advance(40.0))
+    finally:
+        rt.stop()
     assert end.state == "done", end.error
     res = SurveyResult.from_dict(end.recording)
     off = paddle_offset(ball, res.robot(), res.measured())
@@ -95,10 +97,29 @@ def test_a_ball_gone_after_the_first_pose_fails_the_survey_saying_so(cfg):
     world.hang_ball(BALL, 0.0, 3.0)
     rt = started_rig(cfg, world, seed=2)
     rt.handle(StartPoseSurvey(run_id=1, poses=POSES, settle_s=0.5, frames=8))
-    end = experiment_end(rt.advance(20.0))
-    rt.stop()
+    try:
+        end = experiment_end(rt.advance(20.0))
+    finally:
+        rt.stop()
     assert end.state == "failed"
     assert "where the first pose saw it" in end.error and "pose 0" not in end.error
+
+
+def test_a_robot_fault_ends_it_at_once_naming_the_fault(cfg):
+    """The robot brakes and holds on a fault: the survey ends then, naming it, instead of
+    waiting out the pose's timeout and blaming the pose."""
+    from core.io.can_protocol import FaultCode
+
+    rt = _rig(cfg)
+    rt.handle(StartPoseSurvey(run_id=6, poses=POSES, settle_s=0.5, frames=8))
+    rt.advance(2.0)
+    rt.node._set_fault(FaultCode.LIMIT_VIOLATION, 2.0)
+    try:
+        end = experiment_end(rt.advance(2.5))
+    finally:
+        rt.stop()
+    assert end.state == "failed" and end.recording is None
+    assert "LIMIT_VIOLATION" in end.error and "run the pose survey again" in end.error
 
 
 def test_a_stop_ends_it_without_a_result_to_use(cfg):
