@@ -8,6 +8,8 @@ keeps them on ``app.state``:
                   file's calibration at start)
     robot_store   app.calib_store.RobotModelStore (likewise the rig file's robot_model,
                   the product's belief; the physical ``robot`` section is never overridden)
+    kept_settings app.settings_store.SettingsStore (the operator's changes to the running
+                  configuration, kept across restarts; written on every change the loop took)
     supervisor    app.supervisor.Supervisor (the loop process)
     hub           app.hub.TelemetryHub (WebSocket fan-out)
     mjpeg         app.preview.MjpegEncoder (shared JPEG of the newest preview frame)
@@ -24,6 +26,7 @@ import contextlib
 import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import NamedTuple
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -50,6 +53,7 @@ from app.routes import (
 )
 from app.schemas import ErrorResponse
 from app.settings import Settings
+from app.settings_store import SettingsStore
 from app.supervisor import Supervisor
 from core.config import RigConfig
 
@@ -85,21 +89,31 @@ def _format_errors(errors, content_type: str = "application/json") -> str:
     return "; ".join(parts)
 
 
-def open_stores(settings: Settings, cfg: RigConfig
-                ) -> tuple[CalibrationStore, RobotModelStore, RigConfig]:
-    """The calibration and robot-model stores under ``settings.data_dir`` and the
-    configuration to run: ``cfg`` with their active versions (an identified robot model
-    the operator applied, a stored calibration). CalibrationError (naming the file and the
-    way out) when an active version cannot be read."""
+class Stores(NamedTuple):
+    """What ``open_stores`` opens, and the configuration to run."""
+
+    calibration: CalibrationStore
+    robot_model: RobotModelStore
+    settings: SettingsStore
+    run_cfg: RigConfig
+
+
+def open_stores(settings: Settings, cfg: RigConfig) -> Stores:
+    """The calibration, robot-model and settings stores under ``settings.data_dir`` and the
+    configuration to run: ``cfg`` with the operator's kept settings (``app.settings_store``:
+    when made over this rig file) and the stores' active versions (an identified robot
+    model the operator applied, a stored calibration). CalibrationError (naming the file
+    and the way out) when an active version or the settings file cannot be used."""
     store = CalibrationStore(settings.data_dir, cfg.calibration)
     robot_store = RobotModelStore(settings.data_dir, cfg.robot_model)
     calib, model = store.check_active(), robot_store.check_active()
-    run_cfg = cfg
+    kept = SettingsStore(settings.data_dir, cfg)
+    run_cfg = kept.load()
     if store.active_version != 0:
-        run_cfg = cfg.model_copy(update={"calibration": calib})
+        run_cfg = run_cfg.model_copy(update={"calibration": calib})
     if robot_store.active_version != 0:
         run_cfg = run_cfg.model_copy(update={"robot_model": model})
-    return store, robot_store, run_cfg
+    return Stores(store, robot_store, kept, run_cfg)
 
 
 def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAULT_RUNTIME,
@@ -110,10 +124,10 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        store, robot_store, run_cfg = open_stores(settings, cfg)
+        store, robot_store, kept, run_cfg = open_stores(settings, cfg)
         sup = Supervisor(run_cfg, runtime_path=runtime_path, preview_hz=settings.preview_hz,
                          command_timeout_s=settings.command_timeout_s, seed=seed,
-                         raise_priority=settings.loop_priority)
+                         raise_priority=settings.loop_priority, keep_config=kept.save)
         hub = TelemetryHub(max_hz=settings.telemetry_hz)
         hub.bind(asyncio.get_running_loop())
         def to_pages(kind: str, raw: str, _rec) -> None:
@@ -132,6 +146,7 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
         app.state.settings = settings
         app.state.calib_store = store
         app.state.robot_store = robot_store
+        app.state.kept_settings = kept
         app.state.supervisor = sup
         app.state.hub = hub
         app.state.mjpeg = MjpegEncoder(sup.ring)

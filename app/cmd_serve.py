@@ -94,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
         return 2
     try:  # a stored calibration it cannot read: refuse here, before serving anything
-        _stores, _models, run_cfg = open_stores(settings, cfg)
+        stores = open_stores(settings, cfg)
+        run_cfg = stores.run_cfg
     except CalibrationError as err:
         print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
         return 2
@@ -108,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
     base = f"http://{shown_host}:{settings.port}"
     mode = "development" if settings.dev_mode else "production"
     print(f"pongbot appliance ({mode} mode) on rig '{cfg.name}'")
+    if stores.settings.note:
+        print(f"  settings      : {stores.settings.note}")
     print(f"  operator page : {base}/")
     print(f"  API docs      : {base}/docs")
     if settings.scene:

@@ -131,13 +131,21 @@ class ChannelStats:
     loop_rss_mb: float | None = None
 
 
+#: the start of the fault line when the running configuration could not be kept
+KEEP_FAULT = "settings not kept"
+
+
 class Supervisor:
     """Owns the loop process. Thread-safe; ``start()``/``stop()`` from the app lifespan."""
 
     def __init__(self, cfg: RigConfig, *, runtime_path: str = DEFAULT_RUNTIME,
                  preview_hz: float = 15.0, command_timeout_s: float = 2.0, seed: int = 0,
-                 restart: bool = True, raise_priority: int = 10):
+                 restart: bool = True, raise_priority: int = 10,
+                 keep_config: Callable[[RigConfig], None] | None = None):
         self._cfg = cfg
+        #: called with each configuration the loop took (``app.settings_store``: kept
+        #: across restarts of the appliance); OSError from it is a fault line, not a refusal
+        self.keep_config = keep_config
         self.runtime_path = runtime_path
         self.preview_hz = preview_hz
         self.command_timeout_s = command_timeout_s
@@ -388,6 +396,7 @@ class Supervisor:
             self.command(SetTracer(tracer=tracer))
             self._cfg = self._cfg.model_copy(
                 update={"tracer": type(self._cfg.tracer)(**tracer)})
+            self._keep()
 
     def patch_tracer(self, merge: Callable[[dict], dict]) -> None:
         """Read-modify-write of the thresholds under the config lock: ``merge(current)``
@@ -400,6 +409,21 @@ class Supervisor:
         with self.config_lock:
             self.command(ApplyConfig(config=cfg.model_dump(mode="json")))
             self._cfg = cfg
+            self._keep()
+
+    def _keep(self) -> None:
+        """Hand the running configuration to ``keep_config``; a failure to keep it is the
+        appliance's fault line (the loop runs it all the same)."""
+        if self.keep_config is None:
+            return
+        try:
+            self.keep_config(self._cfg)
+        except OSError as err:
+            self.last_fault = (f"{KEEP_FAULT}: the change runs but will not last a restart "
+                               f"of the appliance: {err.strerror or err}")
+            return
+        if self.last_fault is not None and self.last_fault.startswith(KEEP_FAULT):
+            self.last_fault = None
 
     def restart_with_config(self, cfg: RigConfig, reason: str = "configuration",
                             timeout_s: float = 20.0) -> None:
@@ -420,6 +444,7 @@ class Supervisor:
                 err = self._spawn_and_wait(timeout_s)
                 if err is None:
                     self.config_restart["state"] = "done"
+                    self._keep()
                     return
                 self._cfg = old
                 self._end_process()

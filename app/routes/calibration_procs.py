@@ -293,8 +293,9 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
         # identification's proposals are
         keys = _apply_sweep_result(sup, name, res)
         out["not_saved"] = (f"not a calibration field: applied to the running loop as "
-                            f"{' and '.join(keys)} (put them in the rig file to keep them "
-                            "across restarts of the appliance)")
+                            f"{' and '.join(keys)} (kept across restarts with the operator's "
+                            "other settings, settings.json in the data directory; the rig "
+                            "file is not rewritten)")
     elif body.save:  # asked to save, and why it was not
         out["not_saved"] = (
             "the result was refused" if not res.accepted else
