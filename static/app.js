@@ -350,6 +350,16 @@ async function estop() {
   }
 }
 
+async function resetConfig() {
+  if (!window.confirm("Back to the rig file's settings? The thresholds and other settings " +
+      "changed on this page are dropped (calibration and robot model versions stay).")) return;
+  try {
+    await api("POST", "/api/config/reset");
+    await refreshSliders();
+    flash("running the rig file's settings", false);
+  } catch (e) { flash(`rig file's settings: ${e.message}`); }
+}
+
 async function resetFault() {
   try {
     await api("POST", "/api/fault/reset");
@@ -1008,6 +1018,7 @@ window.addEventListener("load", async () => {
   initToken();
   $("estop").onclick = estop;
   $("reset").onclick = resetFault;
+  $("config-reset").onclick = resetConfig;
   $("rollback").onclick = async () => {
     try { await api("POST", "/api/calibration/rollback"); flash("calibration rolled back", false); }
     catch (e) { flash(`roll back: ${e.message}`); }

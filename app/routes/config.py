@@ -96,3 +96,25 @@ async def put_config(request: Request, sup: SupervisorDep, _op: Operator) -> Rig
 
     await asyncio.to_thread(check_and_apply)
     return sup.config
+
+
+@router.post("/reset", response_model=RigConfig,
+             responses={**AUTH_RESPONSES,
+                        409: {"description": "refused by the loop (a change that needs a "
+                                             "restart)", "model": ErrorResponse},
+                        503: {"description": "loop not running", "model": ErrorResponse}})
+async def reset_config(request: Request, sup: SupervisorDep, _op: Operator) -> RigConfig:
+    """Back to the rig file's settings: the running configuration becomes the rig file's,
+    with the active calibration and robot model (their versions are untouched), and the
+    operator's kept changes (``app.settings_store``, ``settings.json``) are dropped."""
+    base = request.app.state.kept_settings.base
+
+    def apply() -> None:
+        with sup.config_lock:
+            cur = sup.config
+            loop_call(sup.apply_config, base.model_copy(update={
+                "calibration": cur.calibration, "robot_model": cur.robot_model}))
+
+    await asyncio.to_thread(apply)
+    return sup.config
+

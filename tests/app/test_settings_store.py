@@ -117,3 +117,26 @@ def test_a_change_that_cannot_be_kept_runs_and_says_so(tmp_path):
         sup.keep_config = app.state.kept_settings.save
         assert c.patch("/api/tracer", json={"min_fill": 0.65}, headers=AUTH).status_code == 200
         assert c.get("/api/status").json()["fault"] is None
+
+
+def test_the_rig_files_settings_come_back_on_request(tmp_path):
+    """POST /api/config/reset: the running configuration is the rig file's again (the
+    active calibration version stays), and nothing is kept any more."""
+    cfg = load_config()
+    app = create_app(make_settings(tmp_path), cfg, runtime_path=FAKE_RUNTIME)
+    with TestClient(app) as c:
+        wait_for(lambda: app.state.supervisor.latest_telemetry is not None)
+        cal = {k: v for k, v in c.get("/api/calibration").json()["active"].items()
+               if k not in ("version", "created", "colour_table")}
+        assert c.post("/api/calibration", json={**cal, "kappa": 0.081},
+                      headers=AUTH).status_code == 201
+        assert c.patch("/api/tracer", json={"min_fill": 0.66}, headers=AUTH).status_code == 200
+        assert (tmp_path / FILE_NAME).exists()
+        assert c.post("/api/config/reset").status_code == 401
+        r = c.post("/api/config/reset", headers=AUTH)
+        assert r.status_code == 200, r.text
+        assert r.json()["tracer"] == cfg.tracer.model_dump(mode="json")
+        assert r.json()["calibration"]["kappa"] == 0.081
+        assert c.get("/api/tracer").json()["tracer"]["min_fill"] == cfg.tracer.min_fill
+        assert not (tmp_path / FILE_NAME).exists()
+
