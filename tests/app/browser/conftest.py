@@ -4,10 +4,21 @@
 from __future__ import annotations
 
 import pytest
-from browser_helpers import operator_page
+from app_helpers import FAKE_RUNTIME
+from browser_helpers import operator_page, served_appliance
 
 
 @pytest.fixture(scope="module")
 def page(appliance):
     with operator_page(*appliance) as pg:
         yield pg
+
+
+@pytest.fixture(scope="module")
+def double_appliance(tmp_path_factory):
+    """An ``appliance`` for the modules that need no more: the rig file on the runtime test
+    double (``FAKE_RUNTIME``), a fresh data directory per module."""
+    with served_appliance(tmp_path_factory.mktemp("double"),
+                          runtime_path=FAKE_RUNTIME) as served_and_settings:
+        yield served_and_settings
+

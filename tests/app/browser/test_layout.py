@@ -5,8 +5,6 @@ on a wide window (viser's panel needs the room). The loop is the runtime test do
 from __future__ import annotations
 
 import pytest
-from app_helpers import FAKE_RUNTIME
-from browser_helpers import served_appliance
 
 pytestmark = pytest.mark.browser
 
@@ -25,10 +23,8 @@ OVERFLOWING = """() => {
 
 
 @pytest.fixture(scope="module")
-def appliance(tmp_path_factory):
-    with served_appliance(tmp_path_factory.mktemp("layout"),
-                          runtime_path=FAKE_RUNTIME) as served_and_settings:
-        yield served_and_settings
+def appliance(double_appliance):
+    return double_appliance
 
 
 @pytest.mark.parametrize("width_px", [1400, 1000, 700, 400])

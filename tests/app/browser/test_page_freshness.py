@@ -8,17 +8,15 @@ import json
 import urllib.request
 
 import pytest
-from app_helpers import FAKE_RUNTIME, TOKEN
-from browser_helpers import api, served_appliance
+from app_helpers import TOKEN
+from browser_helpers import api
 
 pytestmark = pytest.mark.browser
 
 
 @pytest.fixture(scope="module")
-def appliance(tmp_path_factory):
-    with served_appliance(tmp_path_factory.mktemp("fresh"),
-                          runtime_path=FAKE_RUNTIME) as served_and_settings:
-        yield served_and_settings
+def appliance(double_appliance):
+    return double_appliance
 
 
 def test_a_stalled_status_feed_is_replaced_by_polling(appliance, page):

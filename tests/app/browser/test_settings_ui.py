@@ -5,8 +5,8 @@ value after the operator confirms, and the kept file is gone."""
 from __future__ import annotations
 
 import pytest
-from app_helpers import FAKE_RUNTIME, wait_for
-from browser_helpers import api, served_appliance
+from app_helpers import wait_for
+from browser_helpers import api
 
 from app.settings_store import FILE_NAME
 from core.config import load_config
@@ -15,10 +15,8 @@ pytestmark = pytest.mark.browser
 
 
 @pytest.fixture(scope="module")
-def appliance(tmp_path_factory):
-    with served_appliance(tmp_path_factory.mktemp("settings"),
-                          runtime_path=FAKE_RUNTIME) as served_and_settings:
-        yield served_and_settings
+def appliance(double_appliance):
+    return double_appliance
 
 
 def test_a_moved_slider_goes_back_to_the_rig_files_value(appliance, page):
@@ -28,7 +26,8 @@ def test_a_moved_slider_goes_back_to_the_rig_files_value(appliance, page):
     moved = round(rig_value - 0.1, 2)
     slider.evaluate(f"(el) => {{ el.value = {moved}; el.dispatchEvent(new Event('change')); }}")
     wait_for(lambda: api(served.url, "/api/tracer")["tracer"]["min_fill"] == moved, 10)
-    assert (settings.data_dir / FILE_NAME).exists()
+    # the running value is served as the loop takes it; the file follows (an fsync later)
+    wait_for(lambda: (settings.data_dir / FILE_NAME).exists(), 10)
     dialogs = []
     page.once("dialog", lambda d: (dialogs.append(d.message), d.accept()))
     page.click("#config-reset")
@@ -36,5 +35,5 @@ def test_a_moved_slider_goes_back_to_the_rig_files_value(appliance, page):
     page.wait_for_function(
         f"Number(document.getElementById('sl-min_fill').value) === {rig_value}", timeout=10000)
     assert "rig file's settings" in dialogs[0]
-    assert not (settings.data_dir / FILE_NAME).exists()
+    wait_for(lambda: not (settings.data_dir / FILE_NAME).exists(), 10)
     assert not page.js_errors
