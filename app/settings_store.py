@@ -14,7 +14,8 @@ not in it: they have their own versioned stores (``app.calib_store``), which win
 At start (``app.api.open_stores``) the stored settings are the ones to run when they were
 made over the same rig file, i.e. when ``base`` is the digest of the rig file's settings
 now. An edited rig file (or another one, ``--config``) wins: the old changes are moved
-aside to ``settings.set-aside-<time>.json`` and the start says so. A file that cannot be
+aside to ``settings.set-aside-<time>.json`` (left in place if the directory is read-only)
+and the start says so. A file that cannot be
 read or does not validate is refused, naming it and the way out, as a stored calibration
 version is.
 """
@@ -61,13 +62,12 @@ class SettingsStore:
         self.path = Path(root) / FILE_NAME
         self.base = base
         self._base_digest = digest(base)
-        #: what the start did with the file: None (nothing stored), "applied" or the
-        #: set-aside path's message
+        #: what ``load`` did with the file, one line for the start (None: nothing kept)
         self.note: str | None = None
 
     def _refuse(self, why: str) -> KeptSettingsError:
-        return KeptSettingsError(f"{self.path}: {why}; move it away (or delete it) to start from "
-                             "the rig file's settings")
+        return KeptSettingsError(f"{self.path}: {why}; move it away (or delete it) to start "
+                                 "from the rig file's settings")
 
     def load(self) -> RigConfig:
         """The configuration to run: the stored settings over ``base`` (its versioned
@@ -89,14 +89,15 @@ class SettingsStore:
         if doc["base"] != self._base_digest:
             aside = self.path.with_name(
                 f"settings.set-aside-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}.json")
+            where = f"those changes are in {aside}"
             try:
                 os.replace(self.path, aside)
-            except OSError as err:
-                raise self._refuse(f"was made over another rig file and cannot be moved "
-                                   f"aside ({err.strerror or err})") from None
+            except OSError as err:  # a read-only data directory: start all the same
+                where = (f"those changes could not be moved aside ({err.strerror or err}) "
+                         f"and the next change replaces {self.path}")
             self.note = (f"the rig file's settings changed since the operator's changes of "
                          f"{doc.get('saved', '?')} were kept: starting from the rig file; "
-                         f"those changes are in {aside}")
+                         f"{where}")
             return self.base
         data = dict(doc["config"])
         for name in VERSIONED_SECTIONS:

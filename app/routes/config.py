@@ -117,4 +117,3 @@ async def reset_config(request: Request, sup: SupervisorDep, _op: Operator) -> R
 
     await asyncio.to_thread(apply)
     return sup.config
-

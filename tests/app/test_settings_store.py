@@ -55,6 +55,24 @@ def test_an_edited_rig_file_wins_and_the_old_changes_are_set_aside(tmp_path):
     assert json.loads(aside[0].read_text())["config"]["tracer"]["min_fill"] == 0.71
 
 
+def test_changes_over_another_rig_file_that_cannot_be_moved_do_not_stop_the_start(
+        tmp_path, monkeypatch):
+    import app.settings_store as kept
+
+    base = load_config()
+    SettingsStore(tmp_path, base).save(_changed(base))
+    edited = base.model_copy(update={"name": "another rig"})
+
+    def read_only(*_a):
+        raise OSError(30, "Read-only file system")
+
+    monkeypatch.setattr(kept.os, "replace", read_only)
+    store = SettingsStore(tmp_path, edited)
+    assert store.load() == edited
+    assert "could not be moved aside (Read-only file system)" in store.note
+    assert (tmp_path / FILE_NAME).exists()
+
+
 @pytest.mark.parametrize("text, why", [
     ("{not json", "not valid JSON"),
     ('["a list"]', "not a settings file"),
