@@ -101,6 +101,8 @@ class StatusResponse(_Body):
     viser_port: int | None
     calibration_version: int | None  # None: the store's pointer file cannot be read
     calibration_error: str | None = None
+    #: the running settings are not the rig file's (the operator's, kept in settings.json)
+    settings_changed: bool | None = None
 
 
 class ErrorResponse(BaseModel):

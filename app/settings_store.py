@@ -111,10 +111,14 @@ class SettingsStore:
         self.note = f"starting from the operator's changes of {doc.get('saved', '?')} ({self.path})"
         return cfg
 
+    def differs(self, cfg: RigConfig) -> bool:
+        """Whether ``cfg``'s settings are not the rig file's (what ``save`` keeps)."""
+        return digest(cfg) != self._base_digest
+
     def save(self, cfg: RigConfig) -> None:
         """Keep ``cfg``'s settings (OSError when the file cannot be written); the rig file's
         own settings remove the file instead."""
-        if digest(cfg) == self._base_digest:
+        if not self.differs(cfg):
             with contextlib.suppress(FileNotFoundError):
                 self.path.unlink()
             return

@@ -181,6 +181,10 @@ function onStatus(s) {
     faults.push(`robot ${loop.robot_status}${loop.robot_fault ? ` (${loop.robot_fault})` : ""}`);
   }
   if (faults.length) showFault(faults.join(" · ")); else hideFault();
+  if (s.settings_changed !== undefined && s.settings_changed !== null) {
+    $("settings-state").textContent = s.settings_changed
+      ? " (running: changed from the rig file's)" : " (running: the rig file's)";
+  }
   $("recent-faults").textContent = (loop.faults || []).length
     ? `recent loop messages: ${loop.faults.slice(-3).join(" · ")}` : "";
   // the mode from the status only while no telemetry comes (the loop down): a status is

@@ -17,6 +17,7 @@ def status_dict(state) -> dict:
     s["telemetry_clients"] = len(state.hub.clients)
     s["dev_mode"] = bool(state.settings.dev_mode)
     s["viser_port"] = state.scene.port if state.scene is not None else None
+    s["settings_changed"] = state.kept_settings.differs(state.supervisor.config)
     try:
         s["calibration_version"] = state.calib_store.active_version
     except CalibrationError as err:  # the page still shows everything else, and why

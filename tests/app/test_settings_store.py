@@ -148,8 +148,10 @@ def test_the_rig_files_settings_come_back_on_request(tmp_path):
                if k not in ("version", "created", "colour_table")}
         assert c.post("/api/calibration", json={**cal, "kappa": 0.081},
                       headers=AUTH).status_code == 201
+        assert c.get("/api/status").json()["settings_changed"] is False
         assert c.patch("/api/tracer", json={"min_fill": 0.66}, headers=AUTH).status_code == 200
         assert (tmp_path / FILE_NAME).exists()
+        assert c.get("/api/status").json()["settings_changed"] is True
         assert c.post("/api/config/reset").status_code == 401
         r = c.post("/api/config/reset", headers=AUTH)
         assert r.status_code == 200, r.text
@@ -157,4 +159,5 @@ def test_the_rig_files_settings_come_back_on_request(tmp_path):
         assert r.json()["calibration"]["kappa"] == 0.081
         assert c.get("/api/tracer").json()["tracer"]["min_fill"] == cfg.tracer.min_fill
         assert not (tmp_path / FILE_NAME).exists()
+        assert c.get("/api/status").json()["settings_changed"] is False
 

@@ -28,6 +28,8 @@ def test_a_moved_slider_goes_back_to_the_rig_files_value(appliance, page):
     wait_for(lambda: api(served.url, "/api/tracer")["tracer"]["min_fill"] == moved, 10)
     # the running value is served as the loop takes it; the file follows (an fsync later)
     wait_for(lambda: (settings.data_dir / FILE_NAME).exists(), 10)
+    page.wait_for_function("document.getElementById('settings-state').textContent"
+                           ".includes('changed')", timeout=10000)
     dialogs = []
     page.once("dialog", lambda d: (dialogs.append(d.message), d.accept()))
     page.click("#config-reset")
@@ -36,4 +38,6 @@ def test_a_moved_slider_goes_back_to_the_rig_files_value(appliance, page):
         f"Number(document.getElementById('sl-min_fill').value) === {rig_value}", timeout=10000)
     assert "rig file's settings" in dialogs[0]
     wait_for(lambda: not (settings.data_dir / FILE_NAME).exists(), 10)
+    page.wait_for_function("document.getElementById('settings-state').textContent"
+                           ".includes('the rig file')", timeout=10000)
     assert not page.js_errors
