@@ -1,5 +1,6 @@
-"""The operator page fixture shared by the browser tests: each test module defines its own
-``appliance`` (the served appliance and its settings, started as that module needs it)."""
+"""The operator page fixture shared by the browser tests, on the module's ``appliance`` (the
+served appliance and its settings): by default the rig file on the runtime test double; a
+module that needs another defines its own ``appliance``."""
 
 from __future__ import annotations
 
@@ -15,9 +16,9 @@ def page(appliance):
 
 
 @pytest.fixture(scope="module")
-def double_appliance(tmp_path_factory):
-    """An ``appliance`` for the modules that need no more: the rig file on the runtime test
-    double (``FAKE_RUNTIME``), a fresh data directory per module."""
+def appliance(tmp_path_factory):
+    """The rig file on the runtime test double (``FAKE_RUNTIME``), a fresh data directory
+    per module."""
     with served_appliance(tmp_path_factory.mktemp("double"),
                           runtime_path=FAKE_RUNTIME) as served_and_settings:
         yield served_and_settings

@@ -22,11 +22,6 @@ OVERFLOWING = """() => {
 }"""
 
 
-@pytest.fixture(scope="module")
-def appliance(double_appliance):
-    return double_appliance
-
-
 @pytest.mark.parametrize("width_px", [1400, 1000, 700, 400])
 def test_nothing_sticks_out_at_any_width(page, width_px):
     page.set_viewport_size({"width": width_px, "height": 900})

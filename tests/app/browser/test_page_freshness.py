@@ -14,11 +14,6 @@ from browser_helpers import api
 pytestmark = pytest.mark.browser
 
 
-@pytest.fixture(scope="module")
-def appliance(double_appliance):
-    return double_appliance
-
-
 def test_a_stalled_status_feed_is_replaced_by_polling(appliance, page):
     served, _ = appliance
     page.wait_for_function("document.getElementById('fps').dataset.seq > 0", timeout=20000)

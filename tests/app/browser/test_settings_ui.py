@@ -14,11 +14,6 @@ from core.config import load_config
 pytestmark = pytest.mark.browser
 
 
-@pytest.fixture(scope="module")
-def appliance(double_appliance):
-    return double_appliance
-
-
 def test_a_moved_slider_goes_back_to_the_rig_files_value(appliance, page):
     served, settings = appliance
     rig_value = load_config().tracer.min_fill
