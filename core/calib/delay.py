@@ -151,13 +151,18 @@ def sweep_history(reports: np.ndarray):
     return hist
 
 
+def sweep_candidates(candidates_s: np.ndarray | None) -> np.ndarray:
+    """The delays a sweep's scan tries: ``candidates_s``, or SWEEP_CANDIDATES_S."""
+    return SWEEP_CANDIDATES_S if candidates_s is None else np.asarray(candidates_s)
+
+
 def scan_sweep_delay(cost_of: Callable[[float], float], candidates_s: np.ndarray | None
-                     ) -> tuple[float, int, float, np.ndarray, float]:
-    """(estimate, index, contrast, the candidates, the least cost of the grid the estimate
-    came from) of ``cost_of(dt)`` scanned over ``candidates_s`` (default
-    SWEEP_CANDIDATES_S, then refined on FINE_STEPS_S about the best inside the range; the
-    contrast and the index are the first scan's, for the observability and edge checks)."""
-    cand = SWEEP_CANDIDATES_S if candidates_s is None else np.asarray(candidates_s)
+                     ) -> tuple[float, int, float, float]:
+    """(estimate, index into ``sweep_candidates(candidates_s)``, contrast, the least cost of
+    the grid the estimate came from) of ``cost_of(dt)`` scanned over the candidates (the
+    default ones then refined on FINE_STEPS_S about the best inside the range; the contrast
+    and the index are the first scan's, for the observability and edge checks)."""
+    cand = sweep_candidates(candidates_s)
     cost = np.array([cost_of(float(dt)) for dt in cand])
     est, k, contrast = scan_minimum(cand, cost)
     best = float(cost[k])
@@ -167,7 +172,7 @@ def scan_sweep_delay(cost_of: Callable[[float], float], candidates_s: np.ndarray
         fcost = np.array([cost_of(float(dt)) for dt in fine])
         est, kf, _ = scan_minimum(fine, fcost)
         best = float(fcost[kf])
-    return est, k, contrast, cand, best
+    return est, k, contrast, best
 
 
 def delay_from_markers(fixes: np.ndarray, reports: np.ndarray, cfg, *,
@@ -183,7 +188,7 @@ def delay_from_markers(fixes: np.ndarray, reports: np.ndarray, cfg, *,
     reports = np.asarray(reports, dtype=np.float64).reshape(-1, 4)
     if not (np.isfinite(fixes).all() and np.isfinite(reports).all()):
         raise CalibrationError("the sweep's fixes or reports are not finite")
-    cand = SWEEP_CANDIDATES_S if candidates_s is None else np.asarray(candidates_s)
+    cand = sweep_candidates(candidates_s)
     hist = sweep_history(reports)
     t0, t1 = reports[0, 0], reports[-1, 0]
     # the fixes every candidate can place (the reports cover t - dt for all dt)
@@ -199,7 +204,7 @@ def delay_from_markers(fixes: np.ndarray, reports: np.ndarray, cfg, *,
         lens = np.array([lens_at(float(t) - dt, hist, cfg) for t in use[:, 0]])
         return float(np.mean(np.sum((use[:, 1:] - lens) ** 2, axis=1)))
 
-    est, k, contrast, cand, best = scan_sweep_delay(cost_of, candidates_s)
+    est, k, contrast, best = scan_sweep_delay(cost_of, candidates_s)
     rms = float(np.sqrt(best))
     details = {"rms_m": rms, "contrast": contrast, "n_fixes": len(use),
                "n_reports": len(reports), "at_edge": k in (0, cand.size - 1)}

@@ -25,8 +25,8 @@ import numpy as np
 
 from core.calib.delay import (
     DELAY_BOUNDS_S,
-    SWEEP_CANDIDATES_S,
     scan_sweep_delay,
+    sweep_candidates,
     sweep_history,
     unobservable_or_edge,
 )
@@ -67,7 +67,7 @@ def survey_markers(sightings: np.ndarray, reports: np.ndarray, cfg: RigConfig, *
         raise CalibrationError("the sweep's sightings or reports are not finite")
     hist = sweep_history(reports)
     n_markers = len(cfg.reference.markers_xyz_m)
-    cand = SWEEP_CANDIDATES_S if candidates_s is None else np.asarray(candidates_s)
+    cand = sweep_candidates(candidates_s)
     t0, t1 = reports[0, 0], reports[-1, 0]
     pose = PoseEstimator(cfg)
     pose.radius_m = cfg.reference.radius_m
@@ -99,7 +99,7 @@ def survey_markers(sightings: np.ndarray, reports: np.ndarray, cfg: RigConfig, *
             n += len(t)
         return places, ss / n
 
-    est, k, contrast, cand, _ = scan_sweep_delay(lambda dt: fit(dt)[1], candidates_s)
+    est, k, contrast, _ = scan_sweep_delay(lambda dt: fit(dt)[1], candidates_s)
     places, ms = fit(est)
     rms = float(np.sqrt(ms))
     value = tuple(tuple(round(float(v), 4) for v in p) for p in places)
