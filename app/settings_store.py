@@ -100,10 +100,11 @@ class SettingsStore:
                          f"{where}")
             return self.base
         data = dict(doc["config"])
+        base = self.base.model_dump(mode="json", include=set(VERSIONED_SECTIONS))
         for name in VERSIONED_SECTIONS:
             if name in data:
                 raise self._refuse(f"holds {name!r}, which has its own versioned store")
-            data[name] = self.base.model_dump(mode="json")[name]
+            data[name] = base[name]
         try:
             cfg = parse_config(data, self.path.name)
         except ConfigError as err:
