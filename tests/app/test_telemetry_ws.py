@@ -46,6 +46,9 @@ def test_a_stalled_acknowledging_reader_resumes_on_fresh_telemetry(served):
             read()
         time.sleep(3.0)  # the reader stalls for 150 frames of telemetry
         newest = sup.latest_telemetry.seq
+        # the hub's outbox holds a record newer than that a moment later (the fan-out runs
+        # on the event loop, thinned to telemetry_hz): read the outbox after it, not before
+        time.sleep(0.2)
         stale, fresh = 0, None
         for _ in range(WINDOW + MAX_EVENTS + 2):  # the events queued meanwhile come first
             msg = read()
