@@ -137,7 +137,10 @@ class Track:
 
 
 # --------------------------------------------------------------------------------- reading
-def _check_track(path, first_line: int, tid: int, t: list[float]) -> None:
+def _check_track(path, first_line: int, tid: int, t: list[float],
+                 lines: list[int] | None = None) -> None:
+    """Refuse a track with too few samples or too low a rate (named at its first line) or
+    a gap (named at the line of the sample after it; ``lines``: each sample's line)."""
     n = len(t)
     if n < MIN_SAMPLES:
         raise TrackFileError(path, first_line,
@@ -149,7 +152,8 @@ def _check_track(path, first_line: int, tid: int, t: list[float]) -> None:
     gaps = np.diff(t)
     k = int(np.argmax(gaps))
     if gaps[k] > MAX_GAP_S:
-        raise TrackFileError(path, first_line, f"track {tid} has a {gaps[k]:.3f} s gap "
+        raise TrackFileError(path, first_line if lines is None else lines[k + 1],
+                             f"track {tid} has a {gaps[k]:.3f} s gap "
                              f"between samples at t = {t[k]!r} and {t[k + 1]!r} s (at most "
                              f"{MAX_GAP_S} s)")
 
@@ -186,10 +190,11 @@ def read_tracks(path: str | Path) -> list[Track]:
     cur_first = 0
     cur_t: list[float] = []
     cur_xyz: list[tuple[float, float, float]] = []
+    cur_lines: list[int] = []
 
     def close() -> None:
         if cur_id is not None:
-            _check_track(name, cur_first, cur_id, cur_t)
+            _check_track(name, cur_first, cur_id, cur_t, cur_lines)
             tracks.append(Track(cur_id, np.array(cur_t), np.array(cur_xyz)))
 
     for k in range(first + 1, len(lines)):
@@ -225,13 +230,14 @@ def read_tracks(path: str | Path) -> list[Track]:
                                      "(rows of one track must be contiguous)")
             close()
             seen.add(tid)
-            cur_id, cur_first, cur_t, cur_xyz = tid, ln, [], []
+            cur_id, cur_first, cur_t, cur_xyz, cur_lines = tid, ln, [], [], []
         elif vals[0] <= cur_t[-1]:
             how = "repeats" if vals[0] == cur_t[-1] else "goes backwards"
             raise TrackFileError(name, ln, f"time {how} in track {tid} "
                                  f"({vals[0]!r} after {cur_t[-1]!r})")
         cur_t.append(vals[0])
         cur_xyz.append((vals[1], vals[2], vals[3]))
+        cur_lines.append(ln)
     close()
     if not tracks:
         raise TrackFileError(name, first + 2, "no tracks (header only)")

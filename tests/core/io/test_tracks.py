@@ -72,7 +72,8 @@ BAD = [
     (HEADER + rows(0) + rows(1) + rows(0, t0=1.0), 26, "reappears"),
     (HEADER + rows(0) + rows(1, 9), 14, "has 9 samples"),
     (HEADER + rows(0, 12, dt=0.02), 2, "50.0 Hz"),
-    (HEADER + rows(0, 200, dt=0.001) + rows(0, 10, t0=1.7), 2, "1.501 s gap"),
+    (HEADER + rows(0, 200, dt=0.001) + rows(0, 10, t0=1.7), 202, "1.501 s gap"),  # after it
+    (HEADER + rows(0, 200, dt=0.001) + "\n" + rows(0, 10, t0=1.7), 203, "1.501 s gap"),
     (HEADER + rows(0, 4) + "0,0.0200,0.1,1.0,1e300\n", 6, "not a ball position"),
     (HEADER + rows(0, 4) + "0,0.0200,\u0661,1.0,0.2\n", 6, "is not a number"),   # Arabic 1
     (HEADER + rows(0, 4) + "\uff10,0.0200,0.1,1.0,0.2\n", 6, "track_id"),  # full-width 0
