@@ -445,7 +445,8 @@ class RigRuntime:
         self._may_start_experiment("pose survey")
         self._start_experiment(LivePoseSurvey(
             self.cfg, [list(p) for p in cmd.poses], cmd.settle_s, cmd.frames,
-            self.loop.vision.classifier, self._state, self.clock.now()), cmd.run_id)
+            self.loop.vision.classifier, self._state, self.clock.now(),
+            ball_xyz_m=cmd.ball_xyz_m), cmd.run_id)
 
     def _start_marker_sweep(self, cmd: StartMarkerSweep) -> None:
         """Sweep the robot with the reference markers in view (``core.calib.marker_sweep``)

@@ -196,6 +196,9 @@ class StartPoseSurvey(_Rec):
     poses: list[Vec3] = Field(min_length=1, max_length=20)
     settle_s: float = Field(default=1.0, ge=0, le=10)
     frames: int = Field(default=10, ge=1, le=200)
+    #: where the still ball hangs (robot frame, m; the offset procedure's): the first pose
+    #: takes only a ball near it; None: the first orange set it sees
+    ball_xyz_m: Vec3 | None = None
 
 
 class StartTableWatch(_Rec):

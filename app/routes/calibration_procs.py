@@ -483,10 +483,11 @@ def _timed_experiment(request: Request, sup, experiment: str, start_cls, duratio
         duration_s + 30.0, parameter, stopped_ok=True)
 
 
-def _survey(request: Request, sup, poses: list, parameter: str):
+def _survey(request: Request, sup, poses: list, parameter: str, ball_xyz_m=None):
     """Visit ``poses`` with the robot and measure the still ball at each
-    (``core.calib.pose_survey`` in the loop process): its ``SurveyResult``, or the refused
-    ``CalibrationResult`` of ``parameter`` saying why."""
+    (``core.calib.pose_survey`` in the loop process; ``ball_xyz_m``: where it hangs, if
+    known): its ``SurveyResult``, or the refused ``CalibrationResult`` of ``parameter``
+    saying why."""
     from core.calib.pose_survey import NO_BALL_S, POSE_TIMEOUT_S, SurveyResult
     from core.calib.result import CalibrationResult, refused
     from core.telemetry import StartPoseSurvey
@@ -494,7 +495,8 @@ def _survey(request: Request, sup, poses: list, parameter: str):
     settle_s, frames = 1.0, 15
     rec = _experiment_result(
         request, sup, "pose_survey", StartPoseSurvey(run_id=next(_survey_ids), poses=poses,
-                                            settle_s=settle_s, frames=frames),
+                                            settle_s=settle_s, frames=frames,
+                                            ball_xyz_m=ball_xyz_m),
         len(poses) * (POSE_TIMEOUT_S + settle_s + NO_BALL_S + 1.0) + 5.0, parameter)
     if isinstance(rec, CalibrationResult):
         return rec
@@ -514,7 +516,7 @@ def _offset_live(body: ProcedureIn, request: Request, sup):
         raise HTTPException(422, detail="offset on this rig needs ball_xyz_m: where the still "
                                         "ball hangs (robot frame, m, surveyed)")
     res = _survey(request, sup, [list(p) for p in (body.poses or SURVEY_POSES_M)],
-                  "lens_offset_m")
+                  "lens_offset_m", list(body.ball_xyz_m))
     if isinstance(res, CalibrationResult):
         return res
     return refuse_on_error("lens_offset_m", lambda: paddle_offset(

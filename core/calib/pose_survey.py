@@ -17,6 +17,13 @@ pose: from the second pose on, the meter is told where the ball must be in each 
 ``m_expected = (r_0 + m_0) - r(t_capture)``, and takes nothing farther from it than
 ``core.ident.still_ball.expect_gate_m`` (an orange object in the hall, picked up when the
 ball's image left the search window in a long move, measured one pose 24 cm deep).
+The first pose has no measurement to go by. Where the operator says where the ball hangs
+(``ball_xyz_m``: the offset procedure) it is told ``m_expected = (ball - offset_cal) -
+r(t_capture)`` with the calibrated lens offset, gated wider (``HINT_GATE_M`` +
+``HINT_GATE_REL`` |m_expected|: the offset being measured may be centimetres off, and so
+may the operator's survey of the ball): with another orange object in view at the start
+(a cup on a table, a sign), whichever the meter found first was taken for the ball, and
+that object, still too, gave a consistent and wrong offset.
 
 Then ``core.calib.paddle_offset.paddle_offset(ball, r, m)`` gives the lens offset
 (ball = r_i + offset + m_i), and ``core.calib.optical_axis.optical_axis_from_forward_moves`` the
@@ -51,6 +58,9 @@ STILL_S = 0.2
 POSE_TIMEOUT_S = 5.0
 #: after settling, this long without a ball measurement at a pose fails the survey
 NO_BALL_S = 2.0
+#: the first pose's gate about the operator's ball position (module docstring), m
+HINT_GATE_M = 0.15
+HINT_GATE_REL = 0.10
 
 
 @dataclass
@@ -101,7 +111,8 @@ class LivePoseSurvey(LiveExperiment):
     label = "pose survey"
 
     def __init__(self, cfg: RigConfig, poses: list, settle_s: float, frames: int,
-                 classifier, robot_state: RobotState | None, now_s: float) -> None:
+                 classifier, robot_state: RobotState | None, now_s: float,
+                 ball_xyz_m=None) -> None:
         lim = SetpointLimiter(cfg.workspace)
         self.poses = []
         for i, p in enumerate(poses):
@@ -123,6 +134,13 @@ class LivePoseSurvey(LiveExperiment):
         self._i = 0
         #: r_0 + m_0 (robot frame, m): where the ball is, less the lens offset
         self._anchor: np.ndarray | None = None
+        #: before it: the operator's ball position less the calibrated lens offset, or None
+        self._hint: np.ndarray | None = None
+        if ball_xyz_m is not None:
+            ball = np.asarray(ball_xyz_m, dtype=np.float64)
+            if ball.shape != (3,) or not np.isfinite(ball).all():
+                raise ValueError(f"pose survey: ball_xyz_m {ball_xyz_m!r} is not a position")
+            self._hint = ball - np.asarray(cfg.calibration.lens_offset_m, dtype=np.float64)
         self._begin_pose(now_s)
         self._last_send_s = -math.inf
 
@@ -168,10 +186,14 @@ class LivePoseSurvey(LiveExperiment):
                           f"reached within {POSE_TIMEOUT_S} s (the robot reports "
                           f"{tuple(round(float(v), 3) for v in rep)})")
                 return []
+        anchor, gate = self._anchor, None
+        if anchor is None and self._hint is not None:
+            anchor = self._hint
         for f in frames:
-            expect = (None if self._anchor is None
-                      else self._anchor - self.rig.feedback(f.t_capture_s))
-            m = self.rig.on_frame(f, now_s, expect)
+            expect = None if anchor is None else anchor - self.rig.feedback(f.t_capture_s)
+            if anchor is self._hint and expect is not None:
+                gate = HINT_GATE_M + HINT_GATE_REL * float(np.linalg.norm(expect))
+            m = self.rig.on_frame(f, now_s, expect, gate)
             if (m is not None and self._reached_s is not None
                     and f.t_capture_s >= self._reached_s + self.settle_s):
                 self._m.append(m)
@@ -181,8 +203,14 @@ class LivePoseSurvey(LiveExperiment):
             self._finish_pose(now_s)
         elif (self._reached_s is not None
               and now_s - self._reached_s > self.settle_s + NO_BALL_S):
-            where = ("" if self._anchor is None else
-                     " where the first pose saw it (is it still hanging there?)")
+            if self._anchor is not None:
+                where = " where the first pose saw it (is it still hanging there?)"
+            elif self._hint is not None:
+                where = (f" within {HINT_GATE_M * 100:.0f} cm (+{HINT_GATE_REL:.0%} of its "
+                         "distance) of where ball_xyz_m and the calibrated lens offset put "
+                         "it (is ball_xyz_m right?)")
+            else:
+                where = ""
             self.fail(f"no ball seen at pose {self._i}{where}: hang it still in view of the "
                       "camera at every pose")
             return []

@@ -68,9 +68,9 @@ class LiveIdentRig:
         self.last_measurement: np.ndarray | None = None  # lens-relative, camera frame
 
     # ---------------------------------------------------------------- fed by the runtime
-    def on_frame(self, frame: Frame, now_s: float,
-                 expect_xyz_camera: np.ndarray | None = None) -> np.ndarray | None:
-        m = self.meter.measure(frame.image, frame.t_capture_s, expect_xyz_camera)
+    def on_frame(self, frame: Frame, now_s: float, expect_xyz_camera: np.ndarray | None = None,
+                 gate_m: float | None = None) -> np.ndarray | None:
+        m = self.meter.measure(frame.image, frame.t_capture_s, expect_xyz_camera, gate_m)
         t_d = frame.t_delivered_s if frame.t_delivered_s is not None else now_s
         self._delivered.append((float(t_d), m))
         self.frames += 1

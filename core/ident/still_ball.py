@@ -57,10 +57,11 @@ class StillBallMeter:
         self._min_fill = cfg.tracer.min_fill
 
     def measure(self, image: np.ndarray, t_capture_s: float,
-                expect_xyz_camera: np.ndarray | None = None) -> np.ndarray | None:
+                expect_xyz_camera: np.ndarray | None = None,
+                gate_m: float | None = None) -> np.ndarray | None:
         """The ball's lens-relative position (camera frame, m) in this image, or None; with
-        ``expect_xyz_camera``, only a ball within ``expect_gate_m`` of it (module
-        docstring)."""
+        ``expect_xyz_camera``, only a ball within ``gate_m`` of it (default
+        ``expect_gate_m``; module docstring)."""
         from core.vision.blobs import find_blobs
         from core.vision.features import blob_features, single_set_ok
 
@@ -83,7 +84,7 @@ class StillBallMeter:
         found = None
         if expect_xyz_camera is not None:
             # the size may change with the move; the position decides
-            gate = expect_gate_m(expect_xyz_camera)
+            gate = expect_gate_m(expect_xyz_camera) if gate_m is None else float(gate_m)
             for b in good:
                 xyz = self.pose.estimate(blob_features(b), t_capture_s).xyz_camera
                 d = float(np.linalg.norm(xyz - expect_xyz_camera))

@@ -2,8 +2,24 @@
 
 from __future__ import annotations
 
+import cv2
+import numpy as np
+
 from core.runtime import RigRuntime
 from core.telemetry import ExperimentRecord
+
+
+def draw_orange_disc(img: np.ndarray, pose, xyz_camera, radius_m: float) -> None:
+    """Draw a ball-coloured disc where a sphere of ``radius_m`` at ``xyz_camera`` (lens-
+    relative, camera frame, m) images, by ``pose`` (a ``PoseEstimator``: its pixel and
+    image distance; anti-aliased, 4 fractional bits)."""
+    from core.sim.camera import BALL_BGR
+
+    xyz = np.asarray(xyz_camera, dtype=np.float64)
+    col, row = pose.pixel_of(xyz)
+    r_px = pose.image_distance_px * radius_m / float(np.linalg.norm(xyz))
+    cv2.circle(img, (round(col * 16), round(row * 16)), round(r_px * 16),
+               tuple(int(v) for v in BALL_BGR), -1, cv2.LINE_AA, 4)
 
 
 def started_rig(cfg, world=None, seed: int = 1) -> RigRuntime:

@@ -15,6 +15,7 @@ from core.telemetry import EStop, StartPoseSurvey, StopExperiment
 
 BALL = np.array([0.05, 1.1, 0.30])  # a fixture at a surveyed place (robot frame)
 POSES = [[0.0, 0.0, 0.2], [0.1, 0.0, 0.15], [-0.1, 0.0, 0.25], [0.05, 0.0, 0.1]]
+DECOY = BALL + np.array([-0.13, -0.20, 0.17])  # another still orange object, nearer, higher
 
 
 @pytest.fixture
@@ -168,3 +169,59 @@ def test_forward_moves_of_the_still_ball_find_the_physical_optical_axis():
                                           cam.height_px, cal.image_distance_px, cal.kappa)
     assert out.accepted, out.reason
     assert np.linalg.norm(np.array(out.value) - truth) < 1.5
+
+
+def _survey_beside_a_still_decoy(cfg, ball_xyz_m):
+    """Run a survey on drawn images: the still ball at BALL and, nearer and higher in the
+    image (the meter's first find), another still orange object; the robot is where it was
+    sent at once. The survey's (robot, measured) and its end."""
+    from live_rig import draw_orange_disc
+
+    from core.calib.pose_survey import LivePoseSurvey
+    from core.frames import Frame, RobotState
+    from core.pose.monocular import PoseEstimator
+    from core.vision.classify import HsvThreshold
+
+    lens = np.asarray(cfg.camera.lens_offset_m)  # the physical camera's
+    pose = PoseEstimator(cfg)
+    classifier = HsvThreshold(tuple(cfg.vision.hsv_lo), tuple(cfg.vision.hsv_hi))
+    r = np.asarray(cfg.workspace.park_xyz_m, dtype=np.float64)
+    sv = LivePoseSurvey(cfg, POSES, 0.2, 5, classifier, RobotState(0.0, r.copy()), 0.0,
+                        ball_xyz_m=ball_xyz_m)
+    t, dt = 0.0, 0.02
+    while sv.running and t < 30.0:
+        t += dt
+        img = np.full((cfg.camera.height_px, cfg.camera.width_px, 3), 70, np.uint8)
+        for xyz in (BALL, DECOY):
+            draw_orange_disc(img, pose, xyz - lens - r, cfg.ball.radius_m)
+        out = sv.tick(t, [Frame(img, t, round(t / dt))], RobotState(t, r.copy()))
+        if out:
+            r = np.asarray(out[-1][1], dtype=np.float64)
+    return sv
+
+
+def test_the_operators_ball_position_tells_the_first_pose_which_orange_object_is_the_ball(
+        cfg):
+    """Without it, the first pose takes whichever orange set the meter finds first; the
+    other object hangs still too, so every pose follows it (the offset comes out wrong by
+    the two objects' distance, with no scatter to refuse it). With ``ball_xyz_m`` (and the
+    nominal offset, 2 cm off the physical one) every pose measures the ball. (Compared
+    across the image, r + m = the object less the lens offset: the drawn discs image a
+    sphere's size only roughly, so depth is left out.)"""
+    lens = np.asarray(cfg.camera.lens_offset_m)
+    lateral = [0, 2]
+    blind = _survey_beside_a_still_decoy(cfg, None)
+    assert blind.state == "done", blind.error
+    rm = blind.result.robot() + blind.result.measured()
+    assert np.abs(rm - (DECOY - lens))[:, lateral].max() < 0.01  # the other object
+
+    told = _survey_beside_a_still_decoy(cfg, BALL)
+    assert told.state == "done", told.error
+    rm = told.result.robot() + told.result.measured()
+    assert np.abs(rm - (BALL - lens))[:, lateral].max() < 0.01  # the ball, at every pose
+
+
+def test_a_ball_position_far_from_the_ball_fails_the_first_pose_naming_it(cfg):
+    sv = _survey_beside_a_still_decoy(cfg, BALL + np.array([0.4, 0.0, 0.0]))
+    assert sv.state == "failed"
+    assert "no ball seen at pose 0 within 15 cm" in sv.error and "ball_xyz_m" in sv.error

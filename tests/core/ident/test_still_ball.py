@@ -3,25 +3,17 @@ taken over another orange object, and nothing far from the expectation is taken.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
+from live_rig import draw_orange_disc
 
 from core.config import load_config
 from core.ident.still_ball import StillBallMeter, expect_gate_m
 from core.pose.monocular import PoseEstimator
-from core.sim.camera import BALL_BGR
 from core.vision.classify import HsvThreshold
 
 BALL_CAM = np.array([0.03, 1.0, -0.02])   # lens-relative, camera frame (m)
 OTHER_CAM = np.array([-0.10, 0.80, 0.15])  # an orange object elsewhere, nearer
-
-
-def _disc(img, pose: PoseEstimator, xyz: np.ndarray, radius_m: float) -> None:
-    col, row = pose.pixel_of(xyz)
-    r_px = pose.image_distance_px * radius_m / float(np.linalg.norm(xyz))
-    cv2.circle(img, (round(col * 16), round(row * 16)), round(r_px * 16),
-               tuple(int(v) for v in BALL_BGR), -1, cv2.LINE_AA, 4)
 
 
 @pytest.fixture
@@ -29,8 +21,8 @@ def scene():
     cfg = load_config()
     pose = PoseEstimator(cfg)
     img = np.full((cfg.camera.height_px, cfg.camera.width_px, 3), 70, np.uint8)
-    _disc(img, pose, BALL_CAM, cfg.ball.radius_m)
-    _disc(img, pose, OTHER_CAM, cfg.ball.radius_m)  # higher in the image: found first
+    draw_orange_disc(img, pose, BALL_CAM, cfg.ball.radius_m)
+    draw_orange_disc(img, pose, OTHER_CAM, cfg.ball.radius_m)  # higher in the image: found first
     meter = StillBallMeter(cfg, HsvThreshold(tuple(cfg.vision.hsv_lo), tuple(cfg.vision.hsv_hi)))
     return cfg, img, meter
 
