@@ -186,13 +186,12 @@ class LivePoseSurvey(LiveExperiment):
                           f"reached within {POSE_TIMEOUT_S} s (the robot reports "
                           f"{tuple(round(float(v), 3) for v in rep)})")
                 return []
-        anchor, gate = self._anchor, None
-        if anchor is None and self._hint is not None:
-            anchor = self._hint
+        hinted = self._anchor is None and self._hint is not None
+        anchor = self._hint if hinted else self._anchor
         for f in frames:
             expect = None if anchor is None else anchor - self.rig.feedback(f.t_capture_s)
-            if anchor is self._hint and expect is not None:
-                gate = HINT_GATE_M + HINT_GATE_REL * float(np.linalg.norm(expect))
+            gate = (HINT_GATE_M + HINT_GATE_REL * float(np.linalg.norm(expect))
+                    if hinted else None)
             m = self.rig.on_frame(f, now_s, expect, gate)
             if (m is not None and self._reached_s is not None
                     and f.t_capture_s >= self._reached_s + self.settle_s):
