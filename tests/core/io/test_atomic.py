@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import os
 import stat
+import subprocess
+import sys
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -56,3 +59,39 @@ def test_failures_name_the_target(tmp_path):
     with pytest.raises(OSError, match=r"^\[Errno \d+\] /proc/x\.csv: cannot be written") as e:
         atomic_write_text("/proc/x.csv", "x")
     assert ".tmp" not in str(e.value)
+
+
+_WRITE_STDOUT = ("import sys; from core.io.atomic import atomic_write_text, check_writable; "
+                 "check_writable(sys.argv[1], '--json'); "
+                 "atomic_write_text(sys.argv[1], '{\"ok\": 1}\\n')")
+_REPO = Path(__file__).resolve().parents[3]
+
+
+def _run_writer(target: str, stdout, **kw) -> subprocess.CompletedProcess:
+    """A process writing one line to ``target`` with its stdout on ``stdout``."""
+    return subprocess.run([sys.executable, "-c", _WRITE_STDOUT, target], stdout=stdout,
+                          stderr=subprocess.PIPE, text=True, cwd=_REPO, **kw)
+
+
+@pytest.mark.parametrize("target", ["/dev/stdout", "/dev/fd/1", "/proc/self/fd/1"])
+def test_the_processs_stdout_is_written_as_it_is_open_into_a_pipe(target):
+    """Resolved, the name was a pipe that does not exist: the run failed at its end."""
+    r = _run_writer(target, subprocess.PIPE)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == '{"ok": 1}\n'
+
+
+def test_stdout_appended_to_a_file_keeps_what_the_file_held(tmp_path):
+    """``--json /dev/stdout >> results.log``: resolved, the file was renamed over."""
+    log = tmp_path / "results.log"
+    log.write_text("run 1\nrun 2\n")
+    with open(log, "a") as fh:
+        r = _run_writer("/dev/stdout", fh)
+    assert r.returncode == 0, r.stderr
+    assert log.read_text() == 'run 1\nrun 2\n{"ok": 1}\n'
+
+
+def test_a_closed_stdout_is_named_before_the_work():
+    r = _run_writer("/dev/stdout", subprocess.DEVNULL, preexec_fn=lambda: os.close(1))
+    assert r.returncode != 0
+    assert "--json /dev/stdout: cannot be written (not open" in r.stderr
