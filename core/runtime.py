@@ -382,9 +382,20 @@ class RigRuntime:
                             "; setpoints are held back, the e-stop is retried every tick")
         elif isinstance(cmd, ResetFault):
             if self.link is not None:
-                if self._estopped and hasattr(self.link, "release_estop"):
-                    self.link.release_estop()
-                self.link.reset_fault()
+                # an e-stop that never reached the robot needs no release; a release or
+                # reset that does not go out is refused: the robot stays stopped, and so
+                # does the loop (before, it cleared its e-stop and sent setpoints the
+                # latched robot refused, with only a log line)
+                sent = True
+                if (self._estopped and not self._estop_pending
+                        and hasattr(self.link, "release_estop")):
+                    sent = self.link.release_estop() is not False
+                if sent:
+                    sent = self.link.reset_fault() is not False
+                if not sent:
+                    why = getattr(self.link, "fault_reason", None) or "the bus refused it"
+                    raise ValueError(f"the reset did NOT reach the robot ({why}): it stays "
+                                     "stopped; reset again once the CAN bus is back")
             self._estopped = False
             self._estop_pending = False
         elif isinstance(cmd, Shutdown):

@@ -402,6 +402,27 @@ def test_an_estop_the_bus_refused_is_said_and_retried(rig, shot):
         assert rt.link.state().status == "estop"
 
 
+def test_a_reset_the_bus_refused_is_refused_and_the_robot_stays_stopped(rig, shot):
+    """Before, the loop cleared its e-stop and went on with setpoints the still latched
+    robot refused, with only a log line; the operator's reset said "faults cleared"."""
+    rt = RigRuntime(rig, realtime=False, seed=3, world=_world(rig, shot), mode=Mode.EKF)
+    with rt:
+        rt.advance(0.3)
+        rt.handle(EStop())
+        rt.advance(0.4)
+        assert rt.link.state().status == "estop"
+        end = _jam_the_bus(rt)
+        with pytest.raises(ValueError, match="the reset did NOT reach the robot"):
+            rt.handle(ResetFault())
+        assert rt._estopped
+        end()
+        rt.advance(0.6)
+        rt.handle(ResetFault())  # the bus is back: it goes out
+        assert not rt._estopped
+        rt.advance(0.8)
+        assert rt.link.state().status != "estop"
+
+
 def test_a_start_that_fails_at_the_camera_closes_the_bus(rig, monkeypatch):
     """A camera that cannot open must not leave the robot link (a real adapter) open: the
     supervisor retries start, and each try would keep another bus."""
