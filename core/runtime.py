@@ -651,7 +651,9 @@ class RigRuntime:
             n = sum(bad.values()) if isinstance(bad, dict) else int(bad)
             new = n - self._bad_seen[src]
             if new > 0:
-                self._fault(f"{src}: {new} bad frame(s) refused (last: {stats.last_error})")
+                # the link's last_error also holds send / receive failures since
+                last = getattr(stats, "last_bad", None) or stats.last_error
+                self._fault(f"{src}: {new} bad frame(s) refused (last: {last})")
             self._bad_seen[src] = n
         # the robot's count of frames it refused (its STATUS; saturates at 255)
         status_fn = getattr(self.link, "status", None)

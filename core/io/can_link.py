@@ -9,7 +9,7 @@ manager; calls on a link that is not connected raise :class:`LinkOperationError`
 * Receiving: a python-can ``Notifier`` thread feeds ``_Receiver`` (threaded=True, real time),
   or ``poll()`` drains the bus in the caller's thread (threaded=False: deterministic
   simulated time; ``state()`` polls first). Bad frames are counted by kind
-  (``stats.bad_frames``; the newest reason in ``stats.last_error``, each kind's in
+  (``stats.bad_frames``; the newest reason in ``stats.last_bad``, each kind's in
   ``stats.last_by_kind``) and ignored. CAN error frames are counted by their class
   (``error_ack``, ``error_busoff``, ... in words: ``can_protocol.describe_error_frame``); a
   bus-off one puts the link in fault until frames flow again. Host -> robot frames from the
@@ -246,7 +246,8 @@ class LinkStats:
     receive_errors: int = 0
     reconnects: int = 0
     setpoints_clamped: int = 0
-    last_error: str = ""
+    last_error: str = ""   # the newest problem of any sort (a refused frame, a send failure)
+    last_bad: str = ""     # the newest refused frame's reason (the runtime's bad-frame line)
     last_by_kind: dict = field(default_factory=dict)        # bad-frame kind -> newest reason
     fault_episodes: int = 0                                  # times the link went to fault
 
@@ -256,13 +257,13 @@ class LinkStats:
                 "send_errors": self.send_errors,
                 "receive_errors": self.receive_errors, "reconnects": self.reconnects,
                 "setpoints_clamped": self.setpoints_clamped, "last_error": self.last_error,
-                "last_by_kind": dict(self.last_by_kind),
+                "last_bad": self.last_bad, "last_by_kind": dict(self.last_by_kind),
                 "fault_episodes": self.fault_episodes}
 
     def bad(self, kind: str, text: str) -> None:
         """Count a refused frame (caller holds the link's lock)."""
         self.bad_frames[kind] += 1
-        self.last_error = text
+        self.last_error = self.last_bad = text
         self.last_by_kind[kind] = text
 
 

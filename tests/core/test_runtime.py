@@ -529,3 +529,44 @@ def test_a_calibrated_table_bounce_is_where_the_ekf_starts_and_the_status_shows_
     # it crosses to the web process as JSON and back (the supervisor's status)
     again = type(rt.status()).model_validate_json(rt.status().model_dump_json())
     assert again.table_bounce.observed == tb.observed
+
+
+def test_the_bad_frame_line_quotes_the_refused_frame_not_a_later_send_failure():
+    """The link's ``last_error`` also takes send failures: quoted, a foreign device's
+    wrong-DLC frames were reported as 'Transmit buffer full ... wrong bitrate'."""
+    import uuid
+
+    import can
+
+    from core.clock import SimClock
+    from core.config import RigConfig
+    from core.io.can_link import LinkSendError, RobotLink, open_bus
+
+    cfg = RigConfig()
+    cfg.can.channel = f"bf-{uuid.uuid4().hex[:8]}"
+    clock = SimClock()
+    link_bus, other = open_bus(cfg.can), open_bus(cfg.can)
+    link = RobotLink(cfg, bus=link_bus, clock=clock, threaded=False).connect()
+    try:
+        for _ in range(3):  # FEEDBACK with 5 bytes instead of 8
+            other.send(can.Message(arbitration_id=0x180, data=bytes(5), is_extended_id=False))
+        link.poll()
+        send = link_bus.send
+
+        def full(msg, timeout=None):
+            raise can.CanOperationError("Transmit buffer full [Error Code 105]", 105)
+
+        link_bus.send = full
+        with pytest.raises(LinkSendError):
+            link.heartbeat()
+        link_bus.send = send
+        assert "Transmit buffer full" in link.stats.last_error
+        rt = RigRuntime(cfg, realtime=False, clock=clock)
+        rt.link = link
+        rt._report_bad_frames()
+        line = next(f for f in rt._faults if "bad frame(s) refused" in f)
+        assert "3 bad frame(s)" in line and "DLC 5" in line and "Transmit" not in line
+    finally:
+        link.disconnect()
+        link_bus.shutdown()
+        other.shutdown()
