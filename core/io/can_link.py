@@ -607,17 +607,22 @@ class RobotLink:
         if reason is not None or self._bus is None:
             raise LinkSendError(f"not sent: {reason or 'no bus'}")
         msg = self.protocol.encode(payload, timestamp=self.clock.now())
+        key = (msg.arbitration_id, bytes(msg.data))
+        if self._own is not None:
+            # before the send: its echo can reach the receiver thread before send returns
+            with self._lock:   # the receiver thread looks through it
+                self._own.append(key)
         try:
             self._bus.send(msg, timeout=0.01)
         except (can.CanError, OSError, ValueError) as err:
+            if self._own is not None:
+                with self._lock, contextlib.suppress(ValueError):
+                    self._own.remove(key)   # no echo will come
             self.stats.send_errors += 1
             reason = f"send failed: {err}{_send_hint(err)}"
             self._set_fault(reason)
             raise LinkSendError(f"not sent: {reason}") from err
         self.stats.frames_sent += 1
-        if self._own is not None:
-            with self._lock:   # the receiver thread looks through it
-                self._own.append((msg.arbitration_id, bytes(msg.data)))
 
     @_requires_connection
     def send_setpoint(self, sp: Setpoint) -> Setpoint:

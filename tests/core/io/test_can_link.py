@@ -614,6 +614,26 @@ def test_our_own_frames_echoed_are_not_another_host():
         node.close()
 
 
+def test_an_echo_handled_before_the_send_returns_is_still_ours():
+    """The threaded link's receiver can take the echo while ``bus.send`` is still
+    returning (a busy process): the frame must be known as ours before it goes out. Here
+    the bus hands the echo to the link inside ``send``, the race decided the bad way."""
+    cfg = make_cfg()
+    cfg.can.receive_own_messages = True
+    with RobotLink(cfg, clock=SimClock(), threaded=False) as link:
+        bus, send = link._bus, link._bus.send
+
+        def send_echo_first(msg, timeout=None):
+            link._on_frame(msg)  # the receiver thread, before send returns
+            return send(msg, timeout=timeout)
+
+        bus.send = send_echo_first
+        for _ in range(5):
+            link.heartbeat()
+        assert link.stats.bad_frames == {}
+        assert len(link._own) == 0  # each key taken by its echo
+
+
 # ------------------------------------------------------------------ adapter receive stamps
 def test_the_adapters_receive_stamp_is_used_when_plausible():
     """A real adapter (socketcan) stamps frames on receipt (time.time() epoch); the link
