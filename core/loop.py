@@ -19,7 +19,8 @@ Mode switches and tracer updates are queued and take effect at the start of the 
 (that is, on the next frame). A new ball is declared (predictor reset, hit re-armed) when
 the ball was not observed for ``new_ball_gap_s``, when the previous predicted impact is
 more than ``return_after_s`` in the past, or when the ball jumps back up the table by more
-than ``new_ball_jump_m`` (the next launcher shot).
+than ``new_ball_jump_m`` (the next launcher shot) in ``JUMP_CONFIRM`` observations in a row
+(one such observation is an outlier as often: an occluded ball measured too far).
 """
 
 from __future__ import annotations
@@ -50,6 +51,10 @@ from core.track_log import TrackLog
 STAGES = ("vision", "pose", "predict", "control")
 #: images the status's share of reference-placed lenses is taken over (5 s at 50 Hz)
 REFERENCE_WINDOW = 250
+#: observations in a row that must lie more than new_ball_jump_m up the table from the
+#: ball's last before they are a new ball (``ControlLoop._feed_for``): the predictors'
+#: own gate re-initialises after predictor.max_consecutive_rejections (3 in the rig files)
+JUMP_CONFIRM = 3
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,8 +76,10 @@ class _BallState:
     last_obs_s: float | None = None
     impact: Impact | None = None
     n_obs: int = 0
-    new_pending: bool = False
-    extra: dict = field(default_factory=dict)
+    #: observations since the last one taken that lie more than new_ball_jump_m further up
+    #: the table than it (the next shot, or an occluded ball measured too far): held back
+    #: until JUMP_CONFIRM of them in a row make a new ball; dropped when the ball goes on
+    jumped: list[BallObservation] = field(default_factory=list)
 
 
 def _default_limiter(cfg: RigConfig):
@@ -231,8 +238,7 @@ class ControlLoop:
         new_ball = False
         impact = self._ball.impact
         if obs is not None:
-            feed = [*backlog, obs]  # oldest first
-            new_ball = self._is_new_ball(feed[0], now_s)
+            feed, new_ball = self._feed_for(backlog, obs, now_s)
             if new_ball:
                 self._ball = _BallState()
                 self.track_log.new_ball()
@@ -240,9 +246,6 @@ class ControlLoop:
                     self.predictor.reset()
             b = self._ball
             for o in feed:
-                # never behind what the predictor already took (a focus switched back)
-                if b.last_obs is not None and o.t_capture_s <= b.last_obs.t_capture_s:
-                    continue
                 b.last_obs, b.last_obs_s = o, now_s
                 b.n_obs += 1
                 self.track_log.add(o.t_capture_s, o.xyz_robot)
@@ -477,16 +480,38 @@ class ControlLoop:
         return xyz_cam, to_robot_frame(meas, self.history, self.cfg, t_deliv,
                                        lens_xyz_robot=lens)
 
-    def _is_new_ball(self, obs: BallObservation, now_s: float) -> bool:
+    def _feed_for(self, backlog: list[BallObservation], obs: BallObservation, now_s: float
+                  ) -> tuple[list[BallObservation], bool]:
+        """The observations to feed this step (oldest first) and whether they start a new
+        ball (module docstring). Never behind what the predictor already took (a focus
+        switched back hands over older images, which are not compared either). A jump up
+        the table is a new ball only once JUMP_CONFIRM observations in a row made it; the
+        held-back ones are then fed first. Before, one jumped observation made it: an
+        occluded ball, measured too small hence too far, reset the predictor mid-flight,
+        steered the robot towards park and re-armed the stroke."""
         b = self._ball
-        if b.last_obs is None or b.last_obs_s is None:
-            return True
-        if now_s - b.last_obs_s > self.new_ball_gap_s:
-            return True
-        if b.impact is not None and now_s > b.impact.t_s + self.return_after_s:
-            return True
-        dy = float(obs.xyz_robot[1] - b.last_obs.xyz_robot[1])
-        return dy > self.new_ball_jump_m
+        last = b.last_obs
+        fresh = [o for o in (*backlog, obs)
+                 if last is None or o.t_capture_s > last.t_capture_s]
+        if not fresh:
+            return [], False
+        if (last is None or b.last_obs_s is None or now_s - b.last_obs_s > self.new_ball_gap_s
+                or (b.impact is not None and now_s > b.impact.t_s + self.return_after_s)):
+            # the held-back ones of a gap ago are not the new ball's first images
+            held = [o for o in b.jumped
+                    if fresh[0].t_capture_s - o.t_capture_s <= self.new_ball_gap_s]
+            return [*held, *fresh], True
+        feed = []
+        for i, o in enumerate(fresh):
+            if float(o.xyz_robot[1] - last.xyz_robot[1]) > self.new_ball_jump_m:
+                b.jumped.append(o)
+                if len(b.jumped) >= JUMP_CONFIRM:
+                    return [*b.jumped, *fresh[i + 1:]], True
+            else:
+                b.jumped.clear()  # the ball went on: those were outliers
+                feed.append(o)
+                last = o
+        return feed, False
 
     def _path(self) -> list[tuple[float, float, float]]:
         try:

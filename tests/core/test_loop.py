@@ -377,3 +377,77 @@ def test_without_markers_in_view_the_robots_reports_place_the_lens(rig):
     errs, sources, rejects = _ball_errors(cfg, np.zeros(3))
     assert sources == {"feedback", None} and rejects == {"no marker in view"}
     assert len(errs) >= 8 and (np.abs(np.median(errs, axis=0)) < 0.02).all()
+
+
+# ------------------------------------------------------------------ new ball or outlier
+_G = np.array([0.0, 0.0, -9.81])
+
+
+def _flight(t, p0=(0.1, 2.8, 0.3), v0=(0.0, -6.0, 1.0)):
+    """A drag-free ball at time t after its launch (robot frame)."""
+    return np.asarray(p0) + np.asarray(v0) * t + 0.5 * _G * t * t
+
+
+def _fly(rig, balls, mode=Mode.KALMAN, backlog_at=None):
+    """Step a loop whose perception is the ball(s) as given: ``balls`` maps a frame index
+    to the observed position (robot frame; none: no ball). ``backlog_at``: at that frame,
+    the last six observations already fed come again as a backlog (a focus switched
+    back). Returns the loop and the hit commands."""
+    from core.frames import BallObservation
+
+    loop = ControlLoop(rig, mode=mode, path_samples=0)
+    fed: list = []
+    hits = []
+    for k in range(max(balls) + 1):
+        t = 1.0 + 0.02 * k
+        xyz = balls.get(k)
+        obs = None if xyz is None else BallObservation(t, np.asarray(xyz, float), 0.01)
+        back = fed[-6:] if k == backlog_at else []
+        loop._perceive = (lambda o, b: lambda frame, now_s, tel, timings, faults:
+                          (o, None if o is None else np.zeros(2), b))(obs, back)
+        out = loop.step(_blank(rig, t, k), _park_state(rig, t), t + 0.001)
+        if obs is not None:
+            fed.append(obs)
+        if out.hit is not None:
+            hits.append(out.hit)
+    return loop, hits
+
+
+def _occluded(rig, xyz, factor):
+    """An occluded ball's measurement: too small, hence ``factor`` times too far along
+    its ray from the lens (parked)."""
+    lens = np.asarray(rig.workspace.park_xyz_m) + np.asarray(rig.calibration.lens_offset_m)
+    return lens + factor * (np.asarray(xyz) - lens)
+
+
+def test_one_jumped_observation_is_an_outlier_not_a_new_ball(rig):
+    """An occluded ball at y = 2.2 m measured 1.3 x too far jumps 0.6 m up the table.
+    Taken for a new ball, it reset the predictor mid-flight (and re-armed the stroke)."""
+    balls = {k: _flight(0.02 * k) for k in range(25)}
+    balls[5] = _occluded(rig, balls[5], 1.3)
+    assert balls[5][1] - balls[4][1] > 0.5
+    loop, hits = _fly(rig, balls)
+    assert len(loop.track_log) == 1
+    assert len(hits) == 1
+    clean, _ = _fly(rig, {k: _flight(0.02 * k) for k in range(25)})
+    imp, ref = loop._ball.impact, clean._ball.impact
+    assert abs(imp.t_s - ref.t_s) < 0.005 and abs(imp.x_m - ref.x_m) < 0.02
+    assert abs(imp.z_m - ref.z_m) < 0.02
+
+
+def test_the_next_shot_up_the_table_is_a_new_ball_with_all_its_images(rig):
+    balls = {k: _flight(0.02 * k) for k in range(16)}          # down to y ~ 1.1 m
+    balls.update({16 + k: _flight(0.02 * k, p0=(-0.1, 2.9, 0.25)) for k in range(6)})
+    loop, _ = _fly(rig, balls)
+    tracks = loop.track_log.tracks()
+    assert len(tracks) == 2
+    assert len(tracks[1].t_s) == 6  # the held-back first images were fed too
+    assert tracks[1].xyz_robot[0][1] == pytest.approx(2.9)
+
+
+def test_images_fed_before_come_again_without_a_new_ball(rig):
+    """A focus switched back hands over the trace's earlier images: the jump test ran on
+    the oldest of them (0.7 m up the table from the newest fed) and made a new ball."""
+    balls = {k: _flight(0.02 * k) for k in range(25)}
+    loop, hits = _fly(rig, balls, backlog_at=12)
+    assert len(loop.track_log) == 1 and len(hits) == 1
