@@ -12,7 +12,12 @@ never waits for the web side:
   thread drains *between* ticks (``CommandGate``: the ``stop`` event given to
   ``runtime.run``), so a command takes effect on the next frame and the runtime is only
   ever touched by one thread. Each command is answered (ok / the
-  runtime's ``ValueError`` reason) through the outbox.
+  runtime's ``ValueError`` reason) through the outbox. A command carries the moment the
+  supervisor stops waiting for it (``deadline``, ``time.monotonic()``: CLOCK_MONOTONIC,
+  one clock for both processes); one taken later is refused, not run (the supervisor told
+  the operator it did not answer: a loop still starting up, its camera or CAN adapter slow
+  to open, would otherwise run a mode change or a calibration the operator was told had
+  failed). The e-stop and shutdown are always run.
 * **preview frames** (the runtime's newest BGR frame with overlays, handed out by
   ``runtime.run`` every ``1/preview_hz``) are copied into the shared-memory ``FrameRing``
   only while somebody watches
@@ -152,9 +157,21 @@ def _command_reader(conn: Connection, inbox: queue.Queue, stop: threading.Event)
         try:
             msg = json.loads(raw)
             cmd = COMMAND_ADAPTER.validate_python(msg["cmd"])
+            deadline = msg.get("deadline")
+            if deadline is not None and not isinstance(cmd, (EStop, Shutdown)):
+                cmd = _Expiring(cmd, float(deadline))
             inbox.put((msg.get("id"), cmd))
         except Exception as err:  # a malformed command is refused, never fatal
             inbox.put((None, ValueError(f"malformed command: {err}")))
+
+
+class _Expiring:
+    """A command and the ``time.monotonic()`` after which nobody waits for its answer."""
+
+    __slots__ = ("cmd", "deadline")
+
+    def __init__(self, cmd: BaseModel, deadline: float) -> None:
+        self.cmd, self.deadline = cmd, deadline
 
 
 def load_runtime_class(path: str):
@@ -180,6 +197,14 @@ class CommandGate(threading.Event):
         if isinstance(cmd, Exception):
             self.outbox.post("reply", {"id": cid, "ok": False, "error": str(cmd)})
             return
+        if isinstance(cmd, _Expiring):
+            late = time.monotonic() - cmd.deadline
+            if late > 0:
+                self.outbox.post("reply", {"id": cid, "ok": False, "error": (
+                    f"{cmd.cmd.cmd!r} taken {late:.1f} s after the web process stopped "
+                    "waiting for it: not run")})
+                return
+            cmd = cmd.cmd
         if isinstance(cmd, Shutdown):
             self.set()
             self.outbox.post("reply", {"id": cid, "ok": True, "error": None})

@@ -59,6 +59,8 @@ from core.telemetry import (
 BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 10.0
 HEALTHY_AFTER_S = 30.0
+#: the share of a command's timeout kept back for the loop's answer (``command``)
+COMMAND_REPLY_MARGIN = 0.25
 
 _STATUS = TypeAdapter(LoopStatus)
 _TELEMETRY = TypeAdapter(Telemetry)
@@ -362,12 +364,17 @@ class Supervisor:
             raise LoopUnavailable(f"loop process is {self.state}")
         ev: threading.Event = threading.Event()
         box: list = []
+        # the loop runs it only before this (``app.loop_process``): a command taken after
+        # we stopped waiting is refused there, not run behind the operator's back; the
+        # margin leaves the loop time to answer one it took just in time
+        deadline = time.monotonic() + timeout_s * (1.0 - COMMAND_REPLY_MARGIN)
         with self._cmd_lock:
             cid = next(self._ids)
             self._pending[cid] = (ev, box)
             try:
-                self._cmd_conn.send_bytes(
-                    json.dumps({"id": cid, "cmd": cmd.model_dump(mode="json")}).encode())
+                self._cmd_conn.send_bytes(json.dumps({
+                    "id": cid, "cmd": cmd.model_dump(mode="json"),
+                    "deadline": deadline}).encode())
             except (OSError, AttributeError) as err:
                 self._pending.pop(cid, None)
                 raise LoopUnavailable(f"loop process is {self.state}: {err}") from None
