@@ -793,6 +793,27 @@ class RigConfig(_Model):
         return self.camera.source.type == "sim" and self.can.interface == "virtual"
 
     @model_validator(mode="after")
+    def _workspace_in_setpoint_range(self) -> RigConfig:
+        # every setpoint inside the workspace must be one the CAN protocol can carry (its
+        # SETPOINT signals' range): else each one beyond it, park included, failed to encode
+        # at run time, on every tick
+        from core.io.can_protocol import load_protocol
+
+        try:
+            proto = load_protocol(self.can.dbc_file())
+        except (OSError, ValueError):
+            return self  # the link's start names a missing or broken DBC file
+        for ax, (lo, hi) in proto.setpoint_range_m().items():
+            for key in (f"{ax}_min_m", f"{ax}_max_m"):
+                v = getattr(self.workspace, key)
+                if not lo <= v <= hi:
+                    raise ValueError(
+                        f"workspace.{key} ({v} m) lies outside the CAN protocol's SETPOINT "
+                        f"{ax} range [{lo:g}, {hi:g}] m ({proto.path.name}): the robot "
+                        "could not be sent there")
+        return self
+
+    @model_validator(mode="after")
     def _stroke_inside_workspace(self) -> RigConfig:
         # the hit stroke is the robot's own pre-programmed +Y move from the impact plane
         # (the park depth): no setpoint limiter sees it, so it must fit the workspace here

@@ -436,6 +436,12 @@ class Protocol:
             raise FrameError("out_of_range", f"{m.name}: {err}") from None
 
 
+    def setpoint_range_m(self) -> dict[str, tuple[float, float]]:
+        """The SETPOINT message's (minimum, maximum) per axis (m): what it can carry."""
+        sig = {s.name: s for s in self._by_name["SETPOINT"].signals}
+        return {ax: (float(sig[ax].minimum), float(sig[ax].maximum)) for ax in "xyz"}
+
+
 @lru_cache(maxsize=8)
 def load_protocol(dbc_path: str | Path = DEFAULT_DBC) -> Protocol:
     """The protocol for a DBC file (cached per path)."""

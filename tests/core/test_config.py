@@ -150,6 +150,16 @@ def test_workspace_order_and_park_checked():
         parse_config({"workspace": {"park_xyz_m": [5.0, 0.0, 0.0]}})
 
 
+def test_the_workspace_must_be_within_what_the_can_protocol_can_carry():
+    """configs/robot.dbc's SETPOINT signals span +-2 m: beyond, every setpoint there (park
+    included) failed to encode at run time, on every tick."""
+    with pytest.raises(ConfigError, match=r"workspace.x_max_m \(2.5 m\).*SETPOINT x range "
+                                          r"\[-2, 2\] m \(robot.dbc\)"):
+        parse_config({"workspace": {"x_max_m": 2.5, "park_xyz_m": [2.2, 0.0, 0.2]}})
+    ok = parse_config({"workspace": {"x_max_m": 2.0}})
+    assert ok.workspace.x_max_m == 2.0
+
+
 def test_hit_stroke_must_fit_the_workspace():
     """The stroke is the robot's own move (no setpoint limiter sees it): a stroke from the
     park depth beyond y_max is refused, naming both keys."""
