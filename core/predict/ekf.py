@@ -248,6 +248,11 @@ class BallModel:
         return pn, vn, s, h, None
 
 
+def _phi(a: np.ndarray, h: float) -> np.ndarray:
+    """The state transition over h to second order: I + A h + A^2 h^2 / 2."""
+    return np.eye(len(a)) + a * h + (a @ a) * (0.5 * h * h)
+
+
 class EkfPredictor(Predictor):
     """EKF over position, velocity, drag factor and lift vector; impact by RK4 integration."""
 
@@ -334,19 +339,29 @@ class EkfPredictor(Predictor):
             bounced = v_pre
             t_done = t_force
             info = (t_force, v_pre, s_pre)
-        guard = 0
-        while dt - t_done > 1e-9 and guard < 8:
+        # a frame's dt is one step (and one transition Phi from the Jacobian at x); a
+        # longer one (a ball resumed after a gap, up to resume_gap_s) is integrated in steps
+        # of at most integrate_step_s, Phi the product of theirs: one RK4 step and one
+        # second-order Phi over 1 s missed the state by 4-20 cm
+        stepped = dt > self._ecfg.integrate_step_s
+        h_max = self._ecfg.integrate_step_s if stepped else dt
+        phi = _phi(self._jacobian(x), t_done) if stepped and t_done > 0 else np.eye(10)
+        guard, guard_max = 0, 8 + math.ceil(dt / h_max) if h_max > 0 else 8
+        while dt - t_done > 1e-9 and guard < guard_max:
             guard += 1
             s_before = s
-            pos, vel, s, h, ev = m.step(pos, vel, dt - t_done, kd, s,
+            x_k = np.array([*pos, *vel, kd, *s]) if stepped else None
+            pos, vel, s, h, ev = m.step(pos, vel, min(h_max, dt - t_done), kd, s,
                                         bounce=(mode == "auto" and bounced is None))
+            if stepped:
+                phi = _phi(self._jacobian(x_k), h) @ phi
             if ev is not None and ev[0] == "bounce":
                 bounced = ev[3]
                 info = (t_done + ev[1], ev[3], s_before)
             t_done += h
         xn = np.array([*pos, *vel, kd, *s])
-        a = self._jacobian(x)
-        phi = np.eye(10) + a * dt + (a @ a) * (0.5 * dt * dt)
+        if not stepped:
+            phi = _phi(self._jacobian(x), dt)
         pn = phi @ p_cov @ phi.T + self._q(dt)
         if bounced is not None:
             e = self._ecfg

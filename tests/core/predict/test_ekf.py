@@ -440,3 +440,24 @@ def test_a_ball_bouncing_out_on_the_table_ends_the_integration(rig, shot):
     ek._ekf.x = x.reshape(10, 1)
     res = ek._integrate()
     assert res is None or len(res[3]) <= MAX_BOUNCES
+
+
+@pytest.mark.parametrize("gap_s", [0.3, 0.6, 1.0])
+def test_a_resume_after_a_long_gap_is_propagated_in_steps(gap_s):
+    """A ball out of sight for up to resume_gap_s (a lob above the camera's view) was
+    integrated in one RK4 step with one second-order transition: 4-20 cm off at 1 s. Now
+    in integrate_step_s steps: the prior is where a fine integration of the same model
+    puts it, and its covariance stays symmetric positive definite."""
+    from core.predict.ekf import _rk4
+
+    pred = EkfPredictor(RigConfig())
+    kd = pred._kd0
+    x = np.array([0.0, 2.8, 0.3, 0.5, -6.0, 3.0, kd, 0.0, 0.0, 0.0])
+    p_cov = np.diag([1e-4] * 3 + [1e-2] * 3 + [1e-2 * kd ** 2] + [1.0] * 3)
+    xn, pn, _ = pred._propagate(x, p_cov, gap_s, "off")
+    pos, vel = tuple(x[0:3]), tuple(x[3:6])
+    for _ in range(2000):
+        pos, vel = _rk4(pos, vel, gap_s / 2000, kd, (0.0, 0.0, 0.0))
+    assert np.abs(xn[0:3] - np.asarray(pos)).max() < 0.002
+    assert np.abs(xn[3:6] - np.asarray(vel)).max() < 0.01
+    assert np.allclose(pn, pn.T) and np.linalg.eigvalsh(pn).min() > 0
