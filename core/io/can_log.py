@@ -86,7 +86,8 @@ class CanRecorder:
 
 
 def read_log(path: str | Path) -> Iterator[can.Message]:
-    """The frames of a log file, in order (ValueError for a missing/unsupported file)."""
+    """The frames of a log file, in order (FileNotFoundError for a missing file,
+    ValueError for an unsupported kind)."""
     p = Path(path)
     _check_suffix(p)
     if not p.is_file():
@@ -114,13 +115,20 @@ def replay(path: str | Path, bus: can.BusABC, realtime: bool = True,
 
 def decode_log(path: str | Path, protocol: Protocol | None = None
                ) -> tuple[list[tuple[float, Payload]], Counter]:
-    """Decode a log strictly: ([(timestamp, payload)], bad-frame counts by kind)."""
+    """Decode a log strictly: ([(timestamp, payload)], bad-frame counts by kind);
+    ValueError for a log without a single frame (empty, or not of the kind its name says:
+    python-can's readers skip the lines they cannot parse)."""
     proto = protocol or load_protocol()
     out: list[tuple[float, Payload]] = []
     bad: Counter = Counter()
+    n = 0
     for msg in read_log(path):
+        n += 1
         try:
             out.append((msg.timestamp, proto.decode(msg)))
         except FrameError as err:
             bad[err.kind] += 1
+    if n == 0:
+        raise ValueError(f"CAN log {path}: no frames in it (empty, or not a "
+                         f"{Path(path).suffix} log)")
     return out, bad

@@ -112,6 +112,15 @@ def test_bad_log_path_and_format(tmp_path):
         list(read_log(tmp_path / "missing.asc"))
 
 
+def test_a_log_without_a_frame_is_refused_naming_it(tmp_path):
+    """python-can's ASC reader skips what it cannot parse: a garbage file decoded to no
+    frames and no bad-frame count, as if the bus had been silent."""
+    p = tmp_path / "garbage.asc"
+    p.write_text("this is not\na CAN log\n")
+    with pytest.raises(ValueError, match=r"garbage.asc: no frames in it"):
+        decode_log(p)
+
+
 def test_threaded_recorder_in_real_time(cfg, tmp_path):
     path = tmp_path / "rt.asc"
     from core.clock import MonotonicClock
