@@ -12,7 +12,10 @@ const state = {
   sliders: {},
   sliderShow: {},          // name -> show(value) unless the operator is dragging it
   lastTelemetryMs: null,   // performance.now() of the newest telemetry message
-  wsWasClosed: false, estopUnsent: false, followingIdent: false,
+  wsOpenMs: null,          // performance.now() when the socket last opened (null: not open)
+  wsWasClosed: false, followingIdent: false,
+  estopUnsent: null,       // why an e-stop pressed here did not go through (banner text)
+  estopPending: false,     // an e-stop request on its way
 };
 
 //: after our own mode switch, telemetry with another mode is taken as in flight for this long
@@ -21,47 +24,100 @@ const MODE_HOLD_MS = 1000;
 const STATUS_STALE_MS = 3000;
 //: no telemetry for this long while connected: the loop is stalled, not "live"
 const STALL_MS = 2000;
+//: a slider moved this recently is the operator's: a refresh does not set it
+const SLIDER_HOLD_MS = 1500;
+//: an e-stop request without an answer by then is given up: "use the robot's own e-stop"
+const ESTOP_TIMEOUT_MS = 2000;
+
+// the E-STOP button works before anything else is set up (a bad link, a failed start-up
+// request): this script runs at the end of the body, so the button exists already
+$("estop").onclick = estop;
 
 // ------------------------------------------------------------------ token
-function initToken() {
-  const m = location.hash.match(/token=([^&]+)/);
-  if (m) {
-    localStorage.setItem("pongbot-token", decodeURIComponent(m[1]));
-    history.replaceState(null, "", location.pathname);
+// the token is kept in localStorage; a browser that refuses it (privacy mode, storage
+// off) keeps it for this page only, and says so
+function keptToken() {
+  try { return localStorage.getItem("pongbot-token") || ""; }
+  catch (e) { tokenProblem(`the browser keeps no operator token (${e.message})`); return ""; }
+}
+function keepToken(token) {
+  try { localStorage.setItem("pongbot-token", token); }
+  catch (e) {
+    tokenProblem(`the operator token cannot be kept in this browser (${e.message}): it ` +
+      "lasts until this page is reloaded");
   }
-  state.token = localStorage.getItem("pongbot-token") || "";
+}
+function tokenProblem(text) {
+  $("readonly").title = text;
+  flash(text, true, 20000);
+}
+
+function initToken() {
+  const m = location.hash.match(/token=([^&]*)/);
+  if (m) {
+    let token = "";
+    try { token = decodeURIComponent(m[1]).trim(); }
+    catch (_) {
+      tokenProblem("the link's operator token is malformed (not URL-encoded text): type " +
+        "the token in the operator token field");
+    }
+    if (token) { state.token = token; keepToken(token); }
+    try { history.replaceState(null, "", location.pathname + location.search); }
+    catch (_) { /* the token stays in the address bar */ }
+  }
+  if (!state.token) state.token = keptToken();
   $("token").value = state.token;
   $("readonly").classList.toggle("hidden", !!state.token);
   $("token").addEventListener("change", (e) => {
     state.token = e.target.value.trim();
-    localStorage.setItem("pongbot-token", state.token);
+    keepToken(state.token);
     $("readonly").classList.toggle("hidden", !!state.token);
   });
 }
 
 // ------------------------------------------------------------------ http
-async function api(method, path, body, needToken = true) {
+// An error thrown here has `status` when the server answered (HTTP 4xx/5xx), none when
+// no answer came (the network, or `timeoutMs` passed: then `timedOut`).
+async function api(method, path, body, needToken = true, timeoutMs = 0) {
   const headers = { "Content-Type": "application/json" };
   if (needToken && state.token) headers["X-Operator-Token"] = state.token;
-  const res = await fetch(path, {
-    method, headers, body: body === undefined ? undefined : JSON.stringify(body),
-  });
-  let data = null;
-  try { data = await res.json(); } catch (_) { /* empty body */ }
-  if (!res.ok) {
-    const detail = data && data.detail ? data.detail : res.statusText;
-    throw new Error(`${res.status}: ${typeof detail === "string" ? detail : JSON.stringify(detail)}`);
+  const ctl = timeoutMs ? new AbortController() : null;
+  const timer = ctl ? setTimeout(() => ctl.abort(), timeoutMs) : null;
+  try {
+    let res;
+    let data = null;
+    try {
+      res = await fetch(path, {
+        method, headers, body: body === undefined ? undefined : JSON.stringify(body),
+        signal: ctl ? ctl.signal : undefined,
+      });
+      try { data = await res.json(); } catch (_) { /* empty body */ }
+    } catch (e) {
+      if (!ctl || !ctl.signal.aborted) throw e;
+      const err = new Error(`no answer within ${(timeoutMs / 1000).toFixed(0)} s`);
+      err.timedOut = true;
+      throw err;
+    }
+    if (!res.ok) {
+      const detail = data && data.detail ? data.detail : res.statusText;
+      const err = new Error(
+        `${res.status}: ${typeof detail === "string" ? detail : JSON.stringify(detail)}`);
+      err.status = res.status;
+      throw err;
+    }
+    return data;
+  } finally {
+    clearTimeout(timer);
   }
-  return data;
 }
 
-function flash(text, isError = true) {
+function flash(text, isError = true, showMs = 6000) {
   const el = $("msg");
   el.textContent = text;
   el.classList.toggle("hidden", !text);
   el.style.background = isError ? "#5a2a17" : "#1f4d2c";
   clearTimeout(flash.t);
-  flash.t = setTimeout(() => el.classList.add("hidden"), 6000);
+  flash.t = setTimeout(() => el.classList.add("hidden"), showMs);
 }
 
 // ------------------------------------------------------------------ websocket
@@ -74,18 +130,21 @@ function connect() {
   let received = 0;
   ws.onopen = () => {
     state.wsBackoff = 500;
+    state.wsOpenMs = performance.now();
     setPill("conn", "live", true);
     if (state.wsWasClosed) {  // the server (or its loop) may have restarted meanwhile
       state.wsWasClosed = false;
       reloadPreview();
       refreshSliders();
-      refreshCalibration();
+      refreshCalibration();  // (the robot model versions with it)
     }
   };
   ws.onclose = () => {
     state.wsWasClosed = true;
+    state.wsOpenMs = null;
     setPill("conn", "disconnected", false);
     setPill("proc", "loop: unknown (server unreachable)", false);
+    showTelemetryGap();
     setTimeout(connect, state.wsBackoff);
     state.wsBackoff = Math.min(state.wsBackoff * 2, 8000);
   };
@@ -97,6 +156,20 @@ function connect() {
     else if (msg.type === "hit") onHit(msg.data);
     else if (msg.type === "appliance") onStatus(msg.data);
   };
+}
+
+// the telemetry pill when none comes: the socket closed (server unreachable), or open but
+// the loop sends nothing (stalled, paused, down); telemetry flowing is shown by onTelemetry
+function showTelemetryGap() {
+  const now = performance.now();
+  const last = state.lastTelemetryMs;
+  const ago = last === null ? "" : ` for ${((now - last) / 1000).toFixed(0)} s`;
+  if (!state.ws || state.ws.readyState !== WebSocket.OPEN) {
+    setPill("fps", `no telemetry${ago} (disconnected)`, false);
+  } else if (last !== null ? now - last > STALL_MS
+    : state.wsOpenMs !== null && now - state.wsOpenMs > STALL_MS) {
+    setPill("fps", `no telemetry${ago || " yet"}`, false);
+  }
 }
 
 function setPill(id, text, ok) {
@@ -167,10 +240,11 @@ function onStatus(s) {
   const loop = s.loop || {};
   // the banner: what is wrong *now*; recent loop messages go to the small line below it
   const faults = [];
+  if (s.estop_latched) state.estopUnsent = null;  // the robot is e-stopped, whoever sent it
+  showEstopLatched(!!s.estop_latched);
+  if (state.estopPending && !s.estop_latched) faults.push("sending e-stop…");
   if (s.estop_latched) faults.push("EMERGENCY STOP active");
-  else if (state.estopUnsent) {
-    faults.push("an EMERGENCY STOP pressed while the server was unreachable was NOT sent");
-  }
+  else if (state.estopUnsent) faults.push(state.estopUnsent);
   if (p.state !== "running" && p.state !== "starting") faults.push(`loop ${p.state}`);
   if (s.fault) faults.push(s.fault);
   if (loop.camera_state && loop.camera_state !== "ok") faults.push(`camera ${loop.camera_state}`);
@@ -216,7 +290,7 @@ function onStatus(s) {
   for (const [name, st] of Object.entries(loop.stages || {})) {
     rows.push([`${name} ms (mean/p95/worst)`, `${fmt(st.mean_ms)} / ${fmt(st.p95_ms)} / ${fmt(st.worst_ms)}`]);
   }
-  $("stages").innerHTML = rows.map(([a, b]) => `<tr><td>${a}</td><td>${b}</td></tr>`).join("");
+  fillTable($("stages"), rows);
   const frame = $("scene");
   if (s.viser_port && !frame.src) {
     frame.src = `${location.protocol}//${location.hostname}:${s.viser_port}/`;
@@ -227,6 +301,39 @@ function onStatus(s) {
     $("scene-note").textContent =
       "3-D scene off (started with --no-scene or PONGBOT_SCENE=false)";
   }
+}
+
+// a latched e-stop (the status' estop_latched) shows on the header's E-STOP button too,
+// next to the "live" and "loop" pills that still say the loop runs
+function showEstopLatched(latched) {
+  const b = $("estop");
+  if (state.estopPending) return;  // "sending…" until the request ends
+  b.classList.remove("sending");
+  b.classList.toggle("latched", latched);
+  b.dataset.state = latched ? "latched" : "";
+  b.textContent = latched ? "E-STOP ACTIVE" : "E-STOP";
+  b.title = latched ? "Emergency stop active: the robot is stopped; the banner's " +
+    "\"Reset fault\" releases it (pressing again is allowed)" : "Emergency stop (always allowed)";
+}
+
+// a table's rows from [[cell, ...], ...]: a cell is text (shown as it is: server text such
+// as a refusal reason may hold "<...>") or a DOM node
+function fillTable(table, rows) {
+  table.replaceChildren(...rows.map((cells) => {
+    const tr = document.createElement("tr");
+    for (const c of cells) {
+      const td = document.createElement("td");
+      if (c instanceof Node) td.appendChild(c); else td.textContent = String(c);
+      tr.appendChild(td);
+    }
+    return tr;
+  }));
+}
+
+function textEl(tag, text) {
+  const e = document.createElement(tag);
+  e.textContent = text;
+  return e;
 }
 
 function showFault(text) {
@@ -312,8 +419,21 @@ async function initSliders() {
       out.textContent = String(v);
     };
     show(t.tracer[name]);
-    state.sliderShow[name] = (v) => { if (document.activeElement !== input) show(v); };
-    input.addEventListener("input", () => { out.textContent = isBool ? input.checked : input.value; });
+    // "being dragged": a pointer held on it, or moved (keys, wheel) within SLIDER_HOLD_MS;
+    // not focus, which a range input keeps after the operator lets go
+    let held = false;
+    let lastInputMs = -Infinity;
+    input.addEventListener("pointerdown", () => { held = true; });
+    for (const ev of ["pointerup", "pointercancel"]) {
+      window.addEventListener(ev, () => { held = false; }, true);
+    }
+    state.sliderShow[name] = (v) => {
+      if (!held && performance.now() - lastInputMs > SLIDER_HOLD_MS) show(v);
+    };
+    input.addEventListener("input", () => {
+      lastInputMs = performance.now();
+      out.textContent = isBool ? input.checked : input.value;
+    });
     input.addEventListener("change", async () => {
       const v = isBool ? input.checked : Number(input.value);
       try {
@@ -343,15 +463,37 @@ function reloadPreview() {
 }
 
 async function estop() {
-  try {
-    const r = await api("POST", "/api/estop", undefined, false);
-    state.estopUnsent = false;
+  // shown at once; no answer within ESTOP_TIMEOUT_MS counts as not sent (the request is
+  // aborted): the operator is told to use the robot's own e-stop instead of waiting
+  state.estopPending = true;
+  const b = $("estop");
+  b.classList.add("sending");
+  b.dataset.state = "sending";
+  b.textContent = "SENDING…";
+  showFault("sending e-stop…");
+  let r = null;
+  let err = null;
+  try { r = await api("POST", "/api/estop", undefined, false, ESTOP_TIMEOUT_MS); }
+  catch (e) { err = e; }
+  state.estopPending = false;
+  if (!err) {
+    state.estopUnsent = null;
+    showEstopLatched(true);
     showFault(`EMERGENCY STOP active — ${r.detail}`);
-  } catch (e) {
-    state.estopUnsent = true;  // stays on the banner until an e-stop or a reset goes through
-    showFault(`EMERGENCY STOP NOT SENT: the server cannot be reached (${e.message}) — ` +
-      "use the robot's own e-stop button");
+    return;
   }
+  // stays on the banner until an e-stop or a reset goes through (or a status shows the
+  // e-stop latched: a request that timed out may still have arrived)
+  state.estopUnsent = (err.timedOut
+    ? "an EMERGENCY STOP pressed here got no answer from the server: it may NOT have been sent"
+    : "an EMERGENCY STOP pressed while the server was unreachable was NOT sent") +
+    " — use the robot's own e-stop button";
+  showEstopLatched(b.classList.contains("latched"));
+  showFault(err.timedOut
+    ? `EMERGENCY STOP NOT CONFIRMED: ${err.message} (it may not have been sent) — ` +
+      "use the robot's own e-stop button"
+    : `EMERGENCY STOP NOT SENT: the server cannot be reached (${err.message}) — ` +
+      "use the robot's own e-stop button");
 }
 
 async function resetConfig() {
@@ -367,7 +509,8 @@ async function resetConfig() {
 async function resetFault() {
   try {
     await api("POST", "/api/fault/reset");
-    state.estopUnsent = false;
+    state.estopUnsent = null;
+    showEstopLatched(false);
     hideFault();
     flash("fault reset; robot idle", false);
   } catch (e) { flash(`reset: ${e.message}`); }
@@ -386,6 +529,7 @@ async function refreshCalibration() {
       refreshCalibration();
     });
   } catch (e) { $("calib-msg").textContent = e.message; }
+  refreshRobotModel();  // stored elsewhere too (another tab, the API, the command line)
 }
 
 // a list of stored versions (calibration, robot model): "vN — created (active)" + detail(v),
@@ -470,6 +614,23 @@ function showRunning(run, name) {
     `${run.samples} ${what}`;
 }
 
+// until a successful GET /api/procedures says no procedure runs, its progress (`run`: the
+// last look, if any); a failed look (a Wi-Fi blip, a restarting server) proves nothing,
+// so it says so and asks again
+async function untilNoProcedureRuns(name, run) {
+  for (;;) {
+    if (run) showRunning(run, name);
+    await new Promise((r) => setTimeout(r, 1000));
+    try { run = (await api("GET", "/api/procedures", undefined, false)).running; }
+    catch (e) {
+      run = null;
+      $("calib-msg").textContent = `${name}: status unknown, retrying… (${e.message})`;
+      continue;
+    }
+    if (!run) return;
+  }
+}
+
 async function followRunningProcedure(run) {
   // a survey or table watch that started before this page loaded: its progress and the
   // stop button until it ends (its answer goes to the page that asked; a stored result
@@ -479,12 +640,7 @@ async function followRunningProcedure(run) {
   bar.classList.remove("hidden");
   $("calib-stop").classList.remove("hidden");
   for (const b of $("wizard").querySelectorAll("button")) b.disabled = true;
-  while (run) {
-    showRunning(run, name);
-    await new Promise((r) => setTimeout(r, 1000));
-    try { run = (await api("GET", "/api/procedures", undefined, false)).running; }
-    catch (e) { run = null; }
-  }
+  await untilNoProcedureRuns(name, run);
   for (const b of $("wizard").querySelectorAll("button")) b.disabled = !b.dataset.usable;
   $("calib-stop").classList.add("hidden");
   bar.classList.add("hidden");
@@ -504,7 +660,7 @@ function showCalibResult(name, r) {
   el.dataset.savedVersion = r.saved_version ?? "";
   el.innerHTML = "";
   const head = document.createElement("div");
-  head.innerHTML = `<b>${name}</b>: ${r.accepted ? "ACCEPTED" : "REFUSED"}`;
+  head.append(textEl("b", name), `: ${r.accepted ? "ACCEPTED" : "REFUSED"}`);
   const body = document.createElement("div");
   body.textContent = `${r.parameter ?? "?"} = ${val}` +
     (Number.isFinite(r.quality) ? ` · quality ${fmt(r.quality, 3)} ${r.quality_unit || ""}` : "");
@@ -553,8 +709,11 @@ async function runProcedure(name) {
     try {
       const run = (await api("GET", "/api/procedures", undefined, false)).running;
       if (run && !finished) showRunning(run, name);  // (not an answer after the procedure's)
-    } catch (e) { /* the procedure's own answer says what went wrong */ }
+    } catch (e) {
+      if (!finished) msg.textContent = `${name}: status unknown, retrying… (${e.message})`;
+    }
   }, 1000) : null;
+  let lost = null;  // why no answer came (the network): the procedure may still run
   try {
     const body = { save: $("calib-save").checked };
     if (name === "image-distance") {
@@ -575,9 +734,16 @@ async function runProcedure(name) {
     showCalibResult(name, r);
   } catch (e) {
     msg.textContent = `${name}: ${e.message}`;
+    if (e.status === undefined) lost = e.message;
   }
   finished = true;
   if (follow !== null) clearInterval(follow);
+  if (lost !== null) {  // followed until a successful look says nothing runs any more
+    msg.textContent = `${name}: no answer (${lost}); status unknown, retrying…`;
+    await untilNoProcedureRuns(name, null);
+    msg.textContent = `${name}: ended, its answer lost on the way (a stored result is in ` +
+      "the versions list)";
+  }
   for (const b of $("wizard").querySelectorAll("button")) b.disabled = !b.dataset.usable;
   $("calib-stop").classList.add("hidden");
   bar.classList.add("hidden");
@@ -673,7 +839,11 @@ async function followRun() {
   for (;;) {
     await new Promise((r) => setTimeout(r, 500));
     try { job = await api("GET", "/api/identify", undefined, false); }
-    catch (e) { msg.textContent = e.message; break; }
+    catch (e) {  // proves nothing: the run may go on; asked again
+      msg.textContent = `identification: status unknown, retrying… (${e.message})`;
+      await new Promise((r) => setTimeout(r, 500));
+      continue;
+    }
     bar.value = job.progress ?? 0;
     const done = job.state === "running" && (job.progress ?? 0) >= 0.999;
     msg.textContent = done ? "identification: recorded; analysing the spectra…"
@@ -752,7 +922,7 @@ function showIdentNumbers(rep) {
         `modulus ${fmt(m.modulus_margin, 2)}, crossover ${fmt(m.crossover_hz, 2)} Hz`);
     const fit = (f) => (!f ? "–" : f.degenerate ? "not second order"
       : `ωn ${fmt(f.wn_hz, 2)} Hz, ζ ${fmt(f.zeta, 2)}, delay ${ms(f.delay_s)}`);
-    rows.push([`<b>${ax.toUpperCase()}</b>`, ""]);
+    rows.push([textEl("b", ax.toUpperCase()), ""]);
     rows.push(["H_robot", `ωn ${fmt(hr.wn_hz, 2)} Hz, ζ ${fmt(hr.zeta, 2)}, delay ${ms(hr.delay_s)}` +
       ` (model ${fmt(mr.wn_hz, 2)} Hz, ${fmt(mr.zeta, 2)}, ${ms(mr.delay_s)})`]);
     rows.push(["H_camera", `ωn ${fmt(hc.wn_hz, 2)} Hz, ζ ${fmt(hc.zeta, 2)}, delay ${ms(hc.delay_s)}`]);
@@ -769,7 +939,7 @@ function showIdentNumbers(rep) {
       `${k === "u" ? "γ²wu (seed Fig. 27)" : k} ${fmt(v.band_hz[0], 2)}–${fmt(v.band_hz[1], 0)} Hz: ` +
       `${fmt(v.min, 2)} / ${fmt(v.mean, 2)}`).join("; ")]);
   }
-  $("ident-numbers").innerHTML = rows.map(([a, b]) => `<tr><td>${a}</td><td>${b}</td></tr>`).join("");
+  fillTable($("ident-numbers"), rows);
 }
 
 // proposal keys without a config field of their own (shown, not applied)
@@ -777,15 +947,20 @@ const INFO_ONLY = new Set(["predictor.camera_robot_delay_intervals"]);
 
 function showProposals(prop) {
   const box = $("ident-proposals");
-  box.innerHTML = "";
+  const rows = [];
   for (const [k, v] of Object.entries(prop)) {
-    const tr = document.createElement("tr");
     const val = typeof v === "number" && !Number.isInteger(v) ? v.toPrecision(4) : String(v);
-    tr.innerHTML = INFO_ONLY.has(k) ? `<td></td><td>${k}</td><td>${val} (information)</td>`
-      : `<td><input type="checkbox" checked data-key="${k}" aria-label="apply ${k}"></td>` +
-        `<td>${k}</td><td>${val}</td>`;
-    box.appendChild(tr);
+    let pick = "";
+    if (!INFO_ONLY.has(k)) {
+      pick = document.createElement("input");
+      pick.type = "checkbox";
+      pick.checked = true;
+      pick.dataset.key = k;
+      pick.setAttribute("aria-label", `apply ${k}`);
+    }
+    rows.push([pick, k, INFO_ONLY.has(k) ? `${val} (information)` : val]);
   }
+  fillTable(box, rows);
   $("apply-proposals").disabled = !box.querySelector("input[data-key]");
   $("apply-msg").textContent = "";
 }
@@ -1019,8 +1194,7 @@ async function pollStatus() {
 }
 
 window.addEventListener("load", async () => {
-  initToken();
-  $("estop").onclick = estop;
+  initToken();  // (the E-STOP button is wired already: see the top of this file)
   $("reset").onclick = resetFault;
   $("config-reset").onclick = resetConfig;
   $("rollback").onclick = async () => {
@@ -1048,7 +1222,6 @@ window.addEventListener("load", async () => {
   for (const id of ["bode-mag", "bode-phase", "bode-coh"]) $(id).addEventListener("mousemove", onBodeHover);
   $("apply-proposals").onclick = applyProposals;
   $("robot-rollback").onclick = () => switchRobotModel("/api/robot-model/rollback", "roll back");
-  refreshRobotModel();
   $("identify-stop").onclick = async () => {
     try { await api("POST", "/api/identify/stop"); } catch (e) { flash(`stop: ${e.message}`); }
   };
@@ -1056,7 +1229,7 @@ window.addEventListener("load", async () => {
   drawHits(); drawErr();
   await pollStatus();
   try { await initModes(); await initSliders(); } catch (e) { flash(e.message); }
-  refreshCalibration();
+  refreshCalibration();  // (the robot model versions with it)
   initWizard();
   try {  // a finished identification (e.g. before a reload) is shown again
     const job = await api("GET", "/api/identify", undefined, false);
@@ -1067,14 +1240,8 @@ window.addEventListener("load", async () => {
       followIdentification();
     }
   } catch (_) { /* none */ }
-  setInterval(() => {  // a loop that stopped sending (stalled, paused) must not look live
-    const last = state.lastTelemetryMs;
-    if (last !== null && state.ws && state.ws.readyState === WebSocket.OPEN
-        && performance.now() - last > STALL_MS) {
-      setPill("fps", `no telemetry for ${((performance.now() - last) / 1000).toFixed(0)} s`,
-        false);
-    }
-  }, 1000);
+  // a loop that stopped sending (stalled, paused) or a server gone must not look live
+  setInterval(showTelemetryGap, 1000);
   setInterval(async () => {  // the status feed stalled on a live socket: ask for it
     const last = state.lastStatusMs;
     if (last === undefined || !state.ws || state.ws.readyState !== WebSocket.OPEN

@@ -23,3 +23,27 @@ def appliance(tmp_path_factory):
                           runtime_path=FAKE_RUNTIME) as served_and_settings:
         yield served_and_settings
 
+
+
+@pytest.fixture
+def fresh_page(page):
+    """Another operator page, for a test that prepares it before it loads: a factory of
+    (url, setup(page) called before ``goto``, e.g. routes); each page in a browser context
+    of its own (its own localStorage), JS errors in ``.js_errors``, closed after the
+    test."""
+    opened = []
+
+    def open_page(url: str, setup=None):
+        pg = page.context.browser.new_page(viewport={"width": 1280, "height": 900})
+        errors: list[str] = []
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        pg.js_errors = errors
+        opened.append(pg)
+        if setup is not None:
+            setup(pg)
+        pg.goto(url)
+        return pg
+
+    yield open_page
+    for pg in opened:
+        pg.close()
