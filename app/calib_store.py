@@ -245,9 +245,19 @@ class VersionStore:
         """The version a roll-back would activate."""
         return self._rolled_back(self._pointer()["history"])[-1]
 
-    def rollback(self):
+    def rollback(self, expect: int | None = None):
+        """Re-activate the version before the active one and return it. ``expect``: the
+        version the caller worked out (``previous()``) and applied already: refused
+        (CalibrationError, nothing written) if the history has changed since and a
+        roll-back would now activate another one, so the store never ends up on a
+        version other than the one the loop took."""
         with self._locked():
             hist = self._rolled_back(self._pointer()["history"])
+            if expect is not None and hist[-1] != expect:
+                raise CalibrationError(
+                    f"the {self.label} history changed meanwhile (another roll-back or "
+                    f"activation): a roll-back now goes to version {hist[-1]}, not "
+                    f"{expect}; reload and try again")
             calib = self.get(hist[-1])
             atomic_write_text(self.dir / "active.json",
                               json.dumps({"active": hist[-1], "history": hist}))

@@ -79,8 +79,14 @@ def activate(version: int, store: StoreDep, sup: SupervisorDep,
 @router.post("/rollback", response_model=CalibrationResponse, responses=_ERR)
 def rollback(store: StoreDep, sup: SupervisorDep, _op: Operator) -> CalibrationResponse:
     """Re-activate the version that was active before the current one."""
-    try:
-        prev = store.get(store.previous())
-    except CalibrationError as err:
-        raise HTTPException(409, detail=str(err)) from None
-    return _switch(sup, store, prev, store.rollback)
+    # the target is worked out under the config lock (two tabs rolling back at once go
+    # one after the other: 3 -> 2 -> 1), and the store commits exactly the version the
+    # loop took (a change from outside this process meanwhile, e.g. ``pongbot calibrate
+    # --save``: 409, the loop back on the previous one)
+    with sup.config_lock:
+        try:
+            version = store.previous()
+            prev = store.get(version)
+        except CalibrationError as err:
+            raise HTTPException(409, detail=str(err)) from None
+        return _switch(sup, store, prev, lambda: store.rollback(expect=version))

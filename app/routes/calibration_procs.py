@@ -39,6 +39,7 @@ Mounted by adding ``calibration_procs.router`` to ``app.api.ROUTERS``.
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 import secrets
 import threading
@@ -61,6 +62,7 @@ from app.routes.deps import (
 )
 
 router = APIRouter(tags=["calibration procedures"])
+log = logging.getLogger(__name__)
 
 PROCEDURES = {
     "image-distance": "image_distance_px (and the angle of view) from a bar of known length",
@@ -708,6 +710,8 @@ def _table_bounce_from_session(sup):
 
 
 _job_ids = itertools.count(1)
+#: held while POST /api/identify checks for a running job and starts the new one
+_identify_lock = threading.Lock()
 
 
 class _IdentJob(ABC):
@@ -744,8 +748,17 @@ class _IdentJob(ABC):
             self.report = build_report(rec, self.results, self.cfg)
             self.summary = summary_text(self.report)
             self.state = "stopped" if stopped else "done"
-        except (ValueError, RuntimeError) as err:
-            self.state, self.error = "failed", str(err)
+        except (ValueError, RuntimeError) as err:  # a refusal that says why
+            self.error, self.state = str(err), "failed"
+        except Exception as err:  # a defect: named here, the traceback in the log
+            log.exception("identification run %d failed", self.id)
+            self.error = (f"the identification failed unexpectedly: "
+                          f"{type(err).__name__}: {err} (the traceback is in the log)")
+            self.state = "failed"
+        finally:
+            if self.state == "running":  # never left running (a new run would be refused)
+                self.error = self.error or "the identification thread ended without a result"
+                self.state = "failed"
 
     @abstractmethod
     def _record(self):
@@ -865,19 +878,23 @@ def _current_report(job: _IdentJob, sup) -> dict:
     **AUTH_RESPONSES, 409: {"description": "an identification is already running"}})
 def start_identify(body: IdentifyIn, request: Request, sup: SupervisorDep,
                    _op: Operator) -> dict:
-    job = _job(request)
-    if job is not None and job.state == "running":
-        raise HTTPException(409, detail="an identification is already running; stop it first")
-    cfg = sup.config.model_copy(deep=True)
-    live = body.rig == "live" or (body.rig is None and not cfg.simulated)
-    if not live:
-        _require_simulated_rig(cfg, "the simulated identification",
-                               live="leave out \"rig\": \"simulated\"")
-        job = _SimIdentJob(cfg, body)
-    else:
-        job = _LiveIdentJob(cfg, body, sup)
-    request.app.state.identify_reported_job = _reported_job(request)
-    request.app.state.identify_job = job
+    # the check and the new job are one step (building a job takes ~1 s): a second start
+    # meanwhile is the 409, never a second run that no stop reaches
+    with _identify_lock:
+        job = _job(request)
+        if job is not None and job.state == "running":
+            raise HTTPException(409, detail="an identification is already running; stop it "
+                                            "first")
+        cfg = sup.config.model_copy(deep=True)
+        live = body.rig == "live" or (body.rig is None and not cfg.simulated)
+        if not live:
+            _require_simulated_rig(cfg, "the simulated identification",
+                                   live="leave out \"rig\": \"simulated\"")
+            job = _SimIdentJob(cfg, body)
+        else:
+            job = _LiveIdentJob(cfg, body, sup)
+        request.app.state.identify_reported_job = _reported_job(request)
+        request.app.state.identify_job = job
     return job.status()
 
 
@@ -1016,14 +1033,16 @@ def rollback_robot_model(request: Request, sup: SupervisorDep, _op: Operator) ->
     from app.calib_store import CalibrationError
 
     store = _robot_store(request)
-    try:
-        prev = store.previous()
-        rec = store.get(prev)
-    except CalibrationError as err:
-        raise HTTPException(409, detail=str(err)) from None
+    # the target is worked out under the config lock and exactly it is committed (as in
+    # POST /api/calibration/rollback): concurrent roll-backs go one after the other
     with sup.config_lock:
+        try:
+            prev = store.previous()
+            rec = store.get(prev)
+        except CalibrationError as err:
+            raise HTTPException(409, detail=str(err)) from None
         return _switch_robot_model(sup, store, sup.config.model_copy(
-            update={"robot_model": rec}), store.rollback)
+            update={"robot_model": rec}), lambda: store.rollback(expect=prev))
 
 
 @router.post("/api/identify/apply", responses={

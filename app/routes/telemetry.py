@@ -59,7 +59,13 @@ async def ws_telemetry(ws: WebSocket, ack: str = "0") -> None:
     async def drain_incoming() -> None:  # acknowledgements; notices disconnects
         with contextlib.suppress(WebSocketDisconnect, RuntimeError):
             while True:
-                problem = read_ack(await ws.receive_text(), client)
+                # receive(), not receive_text(): that raises KeyError on a binary frame,
+                # which would end this reader and drop the client
+                msg = await ws.receive()
+                if msg["type"] == "websocket.disconnect":
+                    return
+                text = msg.get("text")
+                problem = BINARY_FRAME if text is None else read_ack(text, client)
                 if problem:  # answered in order with the rest (one sender per socket)
                     client.put("error", json.dumps(
                         {"type": "error", "t_post": None, "data": {"error": problem}}))
@@ -79,6 +85,10 @@ async def ws_telemetry(ws: WebSocket, ack: str = "0") -> None:
     finally:
         hub.remove(client)
         reader.cancel()
+
+
+#: the answer to a binary frame (acknowledgements are text frames)
+BINARY_FRAME = "expected a text frame with JSON {\"ack\": n}, not a binary frame"
 
 
 def read_ack(text: str, client: Client) -> str | None:

@@ -55,6 +55,20 @@ def test_activating_the_active_version_leaves_the_roll_back_where_it_was(store):
     assert store.active_version == 2
 
 
+def test_a_rollback_expecting_a_version_refuses_if_the_history_changed(store):
+    """``rollback(expect=v)``: the route applied ``v`` to the loop already; if the history
+    changed meanwhile (another roll-back, an activation) the store would go elsewhere: it
+    refuses and writes nothing instead."""
+    for idp in (900.0, 910.0, 920.0):
+        store.save(store.validate({"image_distance_px": idp}))
+    before = (store.dir / "active.json").read_text()
+    with pytest.raises(CalibrationError, match=r"changed meanwhile.*version 2, not 1"):
+        store.rollback(expect=1)
+    assert (store.dir / "active.json").read_text() == before
+    assert store.rollback(expect=2).version == 2 and store.active_version == 2
+    assert store.rollback(expect=1).version == 1 and store.previous() == 0
+
+
 def test_a_data_directory_that_is_a_file_is_refused_naming_it(tmp_path):
     f = tmp_path / "afile"
     f.write_text("keep")

@@ -156,6 +156,175 @@ def test_identification_runs_in_the_background_and_serves_bode_data(client):
     assert r.status_code == 409 and f"not the last one ({first})" in r.json()["detail"]
 
 
+class _SpyLock:
+    """A lock (re-entrant like ``config_lock``, or not) that sets ``step`` when a thread
+    finds it held by another and has to wait: a test forcing an interleaving waits for
+    "the competitor finished, or is blocked on this lock", whichever the code does."""
+
+    def __init__(self, step: threading.Event, reentrant: bool = True):
+        self._lock = threading.RLock() if reentrant else threading.Lock()
+        self.step = step
+
+    def __enter__(self):
+        if not self._lock.acquire(blocking=False):
+            self.step.set()
+            self._lock.acquire()
+        return self
+
+    def __exit__(self, *exc):
+        self._lock.release()
+
+
+def _competing(client, path: str, step: threading.Event, out: dict) -> threading.Thread:
+    """POST ``path`` in a thread (its response in ``out["r"]``; ``step`` set when done)."""
+
+    def go():
+        try:
+            out["r"] = client.post(path, json={"duration_s": 25, "axes": "x"}
+                                   if path == "/api/identify" else None, headers=H)
+        finally:
+            step.set()
+
+    t = threading.Thread(target=go)
+    t.start()
+    return t
+
+
+def _history_app(tmp_path, section: str):
+    """The calibration and procedures routers over a fake loop, ``section``'s store with
+    the history [0, 1, 2, 3] (3 active, the loop running 3)."""
+    from app.routes import calibration
+
+    cfg = load_config()
+    calib = CalibrationStore(tmp_path, cfg.calibration)
+    robot = RobotModelStore(tmp_path, cfg.robot_model)
+    store, field, values = ((calib, "image_distance_px", (900.0, 910.0, 920.0))
+                            if section == "calibration"
+                            else (robot, "plant_wn_hz", (9.0, 9.5, 9.8)))
+    for v in values:
+        store.save(store.validate({**store.base.model_dump(), field: v}))
+    sup = FakeSupervisor(cfg.model_copy(update={section: store.active()}))
+    app = _procs_app(sup, robot, calib)
+    app.include_router(calibration.router)
+    return app, sup, store
+
+
+_ROLLBACKS = [("calibration", "/api/calibration/rollback"),
+              ("robot_model", "/api/robot-model/rollback")]
+
+
+@pytest.mark.parametrize("section, path", _ROLLBACKS)
+def test_two_rollbacks_at_once_leave_the_store_and_the_loop_on_one_version(
+        tmp_path, monkeypatch, section, path):
+    """Two tabs roll back at once on the history [0, 1, 2, 3]: the target is worked out
+    under the config lock, so they go one after the other (3 -> 2 -> 1) and the store and
+    the loop end on the same version. (The target used to be read before the lock, both
+    read 2, and the second commit worked the history out again: store 1, loop 2.) The
+    competing roll-back is forced in between the first's reading of the target and its
+    commit."""
+    app, sup, store = _history_app(tmp_path, section)
+    step, out = threading.Event(), {}
+    sup.config_lock = _SpyLock(step)
+    real_previous, threads = store.previous, []
+
+    def previous():
+        v = real_previous()
+        if not threads:  # the first roll-back: the second one runs now
+            threads.append(_competing(client, path, step, out))
+            assert step.wait(30)  # it finished, or waits for the config lock we hold
+        return v
+
+    monkeypatch.setattr(store, "previous", previous)
+    with TestClient(app) as client:
+        first = client.post(path, headers=H)
+        threads[0].join(30)
+    second = out["r"]
+    assert (first.status_code, second.status_code) == (200, 200), (first.text, second.text)
+    assert {first.json()["active"]["version"], second.json()["active"]["version"]} == {1, 2}
+    assert store.active_version == 1
+    assert getattr(sup.config, section).version == 1  # the loop runs what the store says
+    assert [getattr(c, section).version for c in sup.applied] == [2, 1]
+
+
+@pytest.mark.parametrize("section, path", _ROLLBACKS)
+def test_a_rollback_commits_exactly_the_version_the_loop_took(
+        tmp_path, monkeypatch, section, path):
+    """The history changes from outside while the loop takes the roll-back's target (e.g.
+    ``pongbot calibrate --save`` activating a version): the store does not go to another
+    version than the loop took (it used to work the history out again): 409, the loop is
+    back on the previous one."""
+    app, sup, store = _history_app(tmp_path, section)
+    real_apply = sup.apply_config
+
+    def apply_config(cfg):
+        real_apply(cfg)
+        if len(sup.applied) == 1:  # the roll-back's target, 2: then version 1 elsewhere
+            store.activate(1)
+
+    monkeypatch.setattr(sup, "apply_config", apply_config)
+    with TestClient(app) as client:
+        r = client.post(path, headers=H)
+    assert r.status_code == 409 and "changed meanwhile" in r.json()["detail"], r.text
+    assert [getattr(c, section).version for c in sup.applied] == [2, 3]  # put back
+    assert getattr(sup.config, section).version == 3
+    assert store.active_version == 1  # the outside activation stands, nothing else
+
+
+def test_two_identifications_started_at_once_start_one(client, monkeypatch):
+    """The running check and the new job are one step: a start while another is being
+    built (~1 s) is the 409, not a second run no stop reaches. The competing start is
+    forced into the first one's building of its job."""
+    step, out, threads = threading.Event(), {}, []
+    monkeypatch.setattr(calibration_procs, "_identify_lock",
+                        _SpyLock(step, reentrant=False), raising=False)
+
+    class Job:
+        rig, report = "simulated", None
+
+        def __init__(self, cfg, body):
+            self.state = "running"
+            if not threads:  # the first start: the second one runs now
+                threads.append(_competing(client, "/api/identify", step, out))
+                assert step.wait(30)  # it finished, or waits for the lock we hold
+
+        def status(self):
+            return {"state": self.state}
+
+        def stop(self):
+            self.state = "stopped"
+
+    monkeypatch.setattr(calibration_procs, "_SimIdentJob", Job)
+    first = client.post("/api/identify", json={"duration_s": 25, "axes": "x"}, headers=H)
+    threads[0].join(30)
+    assert sorted([first.status_code, out["r"].status_code]) == [202, 409]
+    assert "already running" in out["r"].json()["detail"]
+    job = client.app_state.identify_job
+    assert client.post("/api/identify/stop", headers=H).json()["state"] == "stopped"
+    assert job.state == "stopped"  # the one run there is was the one stopped
+
+
+def test_an_unexpected_error_in_the_identification_fails_it_naming_the_error(
+        client, monkeypatch, caplog):
+    """Any exception in the run (not only ValueError / RuntimeError) ends it as "failed"
+    with the error named and the traceback logged; it used to stay "running" for good,
+    every new identification a 409 and the stop no help."""
+    def broken(self):
+        raise KeyError("no such axis")
+
+    monkeypatch.setattr(calibration_procs._SimIdentJob, "_record", broken)
+    r = client.post("/api/identify", json={"duration_s": 25, "axes": "x"}, headers=H)
+    assert r.status_code == 202
+    client.app_state.identify_job.thread.join(30)
+    st = client.get("/api/identify").json()
+    assert st["state"] == "failed" and "KeyError" in st["error"] and "no such axis" in st[
+        "error"], st
+    assert any(rec.exc_info and rec.exc_info[0] is KeyError for rec in caplog.records)
+    monkeypatch.undo()
+    r = client.post("/api/identify", json={"duration_s": 600, "axes": "x"}, headers=H)
+    assert r.status_code == 202  # a new run starts
+    assert client.post("/api/identify/stop", headers=H).json()["state"] == "failed"
+
+
 def test_delay_without_identification_refused(client):
     d = client.post("/api/procedures/delay", json={}, headers=H).json()
     assert not d["accepted"] and "identification first" in d["reason"]

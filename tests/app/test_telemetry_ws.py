@@ -89,6 +89,43 @@ def test_bad_acknowledgements_are_answered_with_the_problem(served):
             raise AssertionError("no error answer to an ack without ?ack=1")
 
 
+@pytest.mark.parametrize("query", ["?ack=1", ""])
+def test_a_binary_frame_is_answered_and_keeps_the_connection(served, query):
+    """A binary frame (the ack as bytes) is answered with an error message like any other
+    bad input; the reader, and so the client, lives on (it used to die on the KeyError
+    Starlette's receive_text() raises, dropping the client)."""
+    with _connect(served, query) as ws:
+        n = 0
+
+        def read() -> dict:
+            nonlocal n
+            msg = json.loads(ws.recv(timeout=5))
+            n += 1
+            if query:
+                ws.send(json.dumps({"ack": n}))
+            return msg
+
+        read()
+        ws.send(b'{"ack": 1}')
+        for _ in range(200):
+            msg = read()
+            if msg["type"] == "error":
+                assert "binary frame" in msg["data"]["error"], msg
+                break
+        else:
+            raise AssertionError(f"no error answer to a binary frame ({query!r})")
+        ws.send("hello")  # the reader still reads: the next bad input is answered too
+        for _ in range(200):
+            msg = read()
+            if msg["type"] == "error":
+                assert "expected" in msg["data"]["error"], msg
+                break
+        else:
+            raise AssertionError(f"no answer after a binary frame ({query!r})")
+        # and telemetry still comes
+        assert any(read()["type"] == "telemetry" for _ in range(200))
+
+
 def test_an_acknowledging_reader_that_stops_acknowledging_gets_no_more(served):
     with _connect(served, "?ack=1") as ws:
         got = 0
