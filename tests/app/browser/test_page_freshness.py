@@ -66,10 +66,9 @@ def test_a_robot_model_stored_elsewhere_reaches_the_list(appliance, page):
         f"document.querySelectorAll('#robot-versions li').length > {n}", timeout=20000)
 
 
-def test_a_robot_model_stored_while_disconnected_shows_on_reconnect(appliance, fresh_page):
-    """Stored while the page's socket is down: the list has it as soon as the socket is
-    back (not only at the next 15 s refresh)."""
-    served, _ = appliance
+def _page_with_a_telemetry_switch(fresh_page, url: str):
+    """A page whose telemetry socket goes through a switch: ``link["up"] = False`` and
+    closing ``link["routes"][-1]`` cut it (and refuse reconnects) until set True again."""
     link = {"up": True, "routes": []}
 
     def telemetry(ws):
@@ -79,8 +78,15 @@ def test_a_robot_model_stored_while_disconnected_shows_on_reconnect(appliance, f
         link["routes"].append(ws)
         ws.connect_to_server()
 
-    pg = fresh_page(f"{served.url}/",
-                    lambda p: p.route_web_socket("**/ws/telemetry*", telemetry))
+    pg = fresh_page(f"{url}/", lambda p: p.route_web_socket("**/ws/telemetry*", telemetry))
+    return pg, link
+
+
+def test_a_robot_model_stored_while_disconnected_shows_on_reconnect(appliance, fresh_page):
+    """Stored while the page's socket is down: the list has it as soon as the socket is
+    back (not only at the next 15 s refresh)."""
+    served, _ = appliance
+    pg, link = _page_with_a_telemetry_switch(fresh_page, served.url)
     pg.wait_for_selector("#robot-versions li", timeout=20000)
     pg.wait_for_function("document.getElementById('conn').textContent === 'live'",
                          timeout=20000)
@@ -126,17 +132,7 @@ def test_a_slider_the_operator_clicked_follows_changes_made_elsewhere(appliance,
 
 def test_a_server_gone_shows_on_the_telemetry_pill(appliance, fresh_page):
     served, _ = appliance
-    link = {"up": True, "routes": []}
-
-    def telemetry(ws):
-        if not link["up"]:
-            ws.close()
-            return
-        link["routes"].append(ws)
-        ws.connect_to_server()
-
-    pg = fresh_page(f"{served.url}/",
-                    lambda p: p.route_web_socket("**/ws/telemetry*", telemetry))
+    pg, link = _page_with_a_telemetry_switch(fresh_page, served.url)
     pg.wait_for_function("Number(document.getElementById('fps').dataset.seq) > 0",
                          timeout=20000)
     assert "bad" not in pg.get_attribute("#fps", "class")
