@@ -52,7 +52,7 @@ class StillBallMeter:
         #: (col, row) px of the ball's centroid in the last image it was measured in (the
         #: distorted image, as the camera gives it); None after an image without it
         self.last_px: tuple[float, float] | None = None
-        s = cfg.camera.seed_scale
+        s = cfg.calibration.seed_scale  # what the product knows, not the physical camera
         self._min_m00 = cfg.tracer.min_m00_seed_px2 * s * s
         self._min_fill = cfg.tracer.min_fill
 

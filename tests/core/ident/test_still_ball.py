@@ -52,3 +52,13 @@ def test_nothing_beyond_the_gate_is_taken(scene):
     assert expect_gate_m(far) < 0.15
     assert meter.measure(img, 0.0, expect_xyz_camera=far) is None
     assert meter.last_px is None
+
+
+def test_the_size_threshold_follows_the_calibration_not_the_physical_camera():
+    """The product knows the camera through its calibration; ``cfg.camera`` is the
+    simulator's truth (the physical lens), which the meter read for its area threshold."""
+    cfg = load_config()
+    cfg.camera.image_distance_px = 2 * cfg.calibration.image_distance_px  # truth elsewhere
+    meter = StillBallMeter(cfg, HsvThreshold(tuple(cfg.vision.hsv_lo), tuple(cfg.vision.hsv_hi)))
+    s = cfg.calibration.seed_scale
+    assert meter._min_m00 == pytest.approx(cfg.tracer.min_m00_seed_px2 * s * s)
