@@ -7,8 +7,24 @@ paddle centre) and the camera measures the ball relative to the lens, m_i. Then
     ball = r_i + offset + m_i   ->   offset_i = ball - r_i - m_i
 
 The estimate is the mean over the poses; the quality is the rms scatter of offset_i (m).
-Visiting several poses averages the measurement noise and reveals a wrong lambda_p or
-optical axis (the scatter grows with the ball's image position).
+Visiting several poses averages the measurement noise and reveals a wrong optical axis
+(the scatter grows with the ball's image position).
+
+A wrong lambda_p is another matter: the depth m_y is proportional to lambda_p (X and Z are
+not: the ball's pixel offset times its depth over lambda_p), so it scales every pose's
+m_y by the same factor s and moves offset_y by (1 - s) m_y -- the same at every pose at
+one depth, where the scatter cannot see it (3 % too high a lambda_p: 33 mm at 1.1 m,
+accepted with 4 mm scatter). Poses spread in depth (Y) see it: the depth scale
+
+    b_y - r_i,y = offset_y + s m_i,y      (least squares over the poses: s, its sigma)
+
+is refused when it differs from 1 both significantly (> ``SCALE_SIGMAS`` sigma) and by
+more than ``MAX_SCALE_ERROR`` ("run image-distance again"); without ``MIN_DEPTH_SPREAD_M``
+of depth between the poses it is not checked, and the details say so. The limit is wide
+because the depth from the apparent size is not exactly proportional to the distance (s
+was 1.00-1.03 with the right lambda_p in 10 simulated surveys): it catches a lambda_p off
+by more than ~4 %; a smaller error still moves offset_y by up to ~4 cm at 1 m, which only
+the image-distance procedure's own accuracy bounds.
 """
 
 from __future__ import annotations
@@ -21,9 +37,31 @@ from core.calib.result import CalibrationError, CalibrationResult, judge
 
 OFFSET_BOUNDS_M = (-0.5, 0.5)
 #: robot poses (paddle centre, robot frame, m) the procedure visits by default: around the
-#: park position, spread sideways and in height so a wrong lambda_p or axis shows
-SURVEY_POSES_M = ((0.0, 0.0, 0.2), (0.1, 0.0, 0.15), (-0.1, 0.0, 0.25), (0.05, 0.0, 0.1),
-                  (-0.05, 0.0, 0.2))
+#: park position, spread sideways and in height so a wrong axis shows, and in depth (the
+#: default workspace's y -0.05 .. 0.25) so a wrong lambda_p does
+SURVEY_POSES_M = ((0.0, 0.0, 0.2), (0.1, 0.25, 0.15), (-0.1, 0.1, 0.25), (0.05, 0.25, 0.1),
+                  (-0.05, -0.05, 0.2))
+#: the depth scale check (module docstring)
+MIN_DEPTH_SPREAD_M = 0.1
+MAX_SCALE_ERROR = 0.03
+SCALE_SIGMAS = 3.0
+
+
+def depth_scale(ball_y_m: float, robot_y: np.ndarray, measured_y: np.ndarray
+                ) -> tuple[float, float] | None:
+    """(s, sigma_s) of ``b_y - r_y = offset_y + s m_y`` by least squares, or None without
+    ``MIN_DEPTH_SPREAD_M`` of depth spread (or with fewer than 3 poses)."""
+    m = np.asarray(measured_y, dtype=np.float64)
+    y = ball_y_m - np.asarray(robot_y, dtype=np.float64)
+    if len(m) < 3 or float(np.ptp(m)) < MIN_DEPTH_SPREAD_M:
+        return None
+    a = np.stack([np.ones_like(m), m], axis=1)
+    coef, *_ = np.linalg.lstsq(a, y, rcond=None)
+    res = y - a @ coef
+    dof = len(m) - 2
+    sigma2 = float(res @ res) / dof if dof > 0 else 0.0
+    cov = sigma2 * np.linalg.inv(a.T @ a)
+    return float(coef[1]), float(np.sqrt(max(cov[1, 1], 0.0)))
 
 
 def paddle_offset(ball_xyz_robot: Sequence[float], robot_xyz: np.ndarray,
@@ -43,7 +81,22 @@ def paddle_offset(ball_xyz_robot: Sequence[float], robot_xyz: np.ndarray,
     est = offs.mean(axis=0)
     scatter = float(np.sqrt(np.mean(np.sum((offs - est) ** 2, axis=1))))
     val = tuple(float(v) for v in est)
+    details = {"n_poses": int(ok.sum())}
+    scale = depth_scale(float(b[1]), r[ok, 1], m[ok, 1])
+    if scale is None:
+        details["depth_scale"] = (f"not checked: the poses' depths spread less than "
+                                  f"{MIN_DEPTH_SPREAD_M} m")
+    else:
+        s, sig = scale
+        details["depth_scale"], details["depth_scale_sigma"] = s, sig
+        if abs(s - 1) > MAX_SCALE_ERROR and abs(s - 1) > SCALE_SIGMAS * sig:
+            raise CalibrationError(
+                f"the ball's measured depth scales by {s:.3f} (+-{sig:.3f}) with the poses' "
+                f"depth, not 1: image_distance_px looks {abs(1 / s - 1):.1%} "
+                f"{'low' if s > 1 else 'high'} (the offset's Y would be "
+                f"{abs(s - 1) * float(np.mean(m[ok, 1])) * 1000:.0f} mm off); run "
+                "image-distance again")
     return judge("lens_offset_m", val, scatter, quality_unit="m rms", max_quality=max_scatter_m,
-                 bounds=OFFSET_BOUNDS_M, details={"n_poses": int(ok.sum())},
+                 bounds=OFFSET_BOUNDS_M, details=details,
                  summary=f"lens offset ({val[0]:.3f}, {val[1]:.3f}, {val[2]:.3f}) m from "
                          f"{int(ok.sum())} poses")

@@ -46,3 +46,32 @@ def test_too_few_poses_and_scatter_refused():
     m = np.array([0, 1.0, 0.1]) + rng.normal(0, 0.1, (5, 3))  # unrelated to the poses
     res = paddle_offset([0, 1, 0.3], r, m)
     assert not res.accepted and "poor quality" in res.reason
+
+
+def _survey(scale: float, poses, noise_m: float = 0.002, seed: int = 1):
+    """Measurements of a ball at BALL from ``poses`` with the depth (m_y) scaled by
+    ``scale`` (a lambda_p that much too high) and a little noise."""
+    rng = np.random.default_rng(seed)
+    off = np.array([0.0, 0.0, 0.12])
+    m = BALL - np.asarray(poses) - off
+    m[:, 1] *= scale
+    return m + rng.normal(0.0, noise_m, m.shape)
+
+
+BALL = np.array([0.05, 1.1, 0.30])
+
+
+def test_a_wrong_image_distance_is_refused_from_poses_spread_in_depth():
+    """A lambda_p 6 % high scales every depth by 1.06: with the poses all at one depth the
+    offset's Y is 66 mm off with no scatter to show it; spread in depth, it is refused."""
+    from core.calib.paddle_offset import SURVEY_POSES_M
+
+    flat = np.array(SURVEY_POSES_M) * [1, 0, 1]
+    res = paddle_offset(BALL, flat, _survey(1.06, flat))
+    assert res.accepted and abs(res.value[1] - 0.0) > 0.05  # the pitfall
+    assert "not checked" in res.details["depth_scale"]
+    with pytest.raises(CalibrationError, match=r"image_distance_px looks 5.8% high"):
+        paddle_offset(BALL, np.array(SURVEY_POSES_M), _survey(1.06, SURVEY_POSES_M))
+    ok = paddle_offset(BALL, np.array(SURVEY_POSES_M), _survey(1.0, SURVEY_POSES_M))
+    assert ok.accepted and abs(ok.details["depth_scale"] - 1.0) < 0.03
+    assert np.abs(np.array(ok.value) - [0.0, 0.0, 0.12]).max() < 0.005
