@@ -108,7 +108,7 @@ def shading_split(bgr: np.ndarray, set_mask: np.ndarray, contrast: float,
     hist = cv2.calcHist([bgr], [ch], inner, [256], [0, 256]).ravel()
     c = np.cumsum(hist)
     total = float(c[-1])
-    if total < 2 * min_pixels:
+    if total <= 0 or total < 2 * min_pixels:  # (min_pixels 0, a set with no interior)
         return None
     # densest MODE_BAND-level band: band[i] = sum hist[i + 1 : i + 1 + MODE_BAND]
     level = int(np.argmax(c[MODE_BAND:] - c[:-MODE_BAND])) + 1 + MODE_BAND // 2

@@ -252,7 +252,11 @@ class Tracer:
         # --- association: greedy on the distance to each trace's prediction
         pairs = []
         for ti, tr in enumerate(self.traces) if candidates else ():
-            gap = tr.missed + 1
+            course = len(tr.segment()) >= 2
+            # a lone point has no course to widen its gates with the images it went unseen:
+            # after 2-5 of them a one-image speck's gates spanned the whole image and took
+            # in a ball appearing anywhere (its backlog then began with the speck, ~1 m off)
+            gap = tr.missed + 1 if course else 1
             g1u, g1v = tc.max_step_u_seed_px * s, tc.max_step_v_seed_px * s
             gu, gv = g1u * gap, g1v * gap
             lo, hi = tc.area_ratio_min**gap, tc.area_ratio_max**gap
@@ -262,7 +266,6 @@ class Tracer:
             # ball's fall outgrows the gates about its last point. A coasting one is continued only
             # there (the gap-wide gates about its last point let a dead look-alike's trace
             # swallow a ball entering the image far from it)
-            course = len(tr.segment()) >= 2
             coasting = tr.missed > 0 and course
             by_pred = course and tc.step_from_prediction
             pred = None  # the prediction only for a trace with a candidate in its gates

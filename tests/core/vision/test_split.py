@@ -105,3 +105,12 @@ def test_thresholds_switch_it_off_and_bad_input_is_refused():
     tiny = np.zeros_like(merged)
     tiny[10:14, 10:14] = 1
     assert shading_split(img, tiny, CONTRAST, FLAT, MIN_PX) is None  # no interior to judge
+
+
+def test_a_set_without_interior_pixels_is_not_split_even_with_no_minimum():
+    """min_m00 at 0 (the slider's end) made min_pixels 0: a set of 2 x 2 pixels or less,
+    with nothing left after the erosion, divided by zero."""
+    img = np.full((8, 8, 3), 90, np.uint8)
+    mask = np.zeros((8, 8), np.uint8)
+    mask[3:5, 3:5] = 255
+    assert shading_split(img, mask, 0.06, 0.75, 0) is None

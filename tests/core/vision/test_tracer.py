@@ -331,3 +331,28 @@ def test_step_gates_are_50_seed_px_scaled_from_both_sides(axis):
         tr = _step_after_three(step if axis == "u" else 0.0, step if axis == "v" else 0.0)
         assert len(tr.traces) == traces, (axis, seed_px)
         assert len(tr.traces[0].points) == (4 if traces == 1 else 3)
+
+
+@pytest.mark.parametrize("speck_at", [0, 2, 4])
+def test_a_one_image_speck_does_not_swallow_a_ball_appearing_far_from_it(speck_at):
+    """A lone orange set, unseen for 1-5 images, had gates widened by its misses to the
+    whole image (a lone point has no course): the ball appearing ~370 px away joined its
+    trace, focused later and brought the speck into its backlog, ~1 m off."""
+    lam, r = 879.3, 0.02
+
+    def ball(k):  # a 3-D flight projected (the approach compensation on, as configured)
+        t = k * DT
+        y, z = 3.0 - 5.0 * t, 0.3 + 1.0 * t - 0.5 * 9.81 * t * t
+        return Candidate(320 + lam * 0.1 / y, 240 - lam * z / y, math.pi * (lam * r / y) ** 2)
+
+    tr = Tracer(TracerConfig(), VisionConfig(), SCALE, DT, r, axis_row_px=240.0)
+    focus_at = None
+    for k in range(20):
+        cands = [Candidate(60.0, 420.0, 150.0)] if k == speck_at else []
+        if k >= 5:
+            cands.append(ball(k - 5))
+        res = tr.update(k * DT, cands)
+        if res.focus is not None and focus_at is None:
+            focus_at = k - 5
+            assert all(p.col > 300 for p in res.focus.points)  # the ball's, not the speck
+    assert focus_at == 3  # as without the speck
