@@ -352,24 +352,25 @@ class Tracer:
         elif tr.seg_start == 0 and len(tr.points) > 4 * keep:
             del tr.points[: len(tr.points) - keep]
 
-    def _window(self, tr: Trace, t_s: float) -> list[TracePoint]:
-        seg = tr.segment()[-self.vcfg.fit_window:]
-        return [p for p in seg if t_s - p.t_s < self.tcfg.max_trace_age_s]
-
     def _evaluate(self, tr: Trace, t_s: float) -> None:
-        """chi2 of the quadratic fit of the (approach-compensated) rows + the criteria."""
+        """chi2 of the quadratic fit of the (approach-compensated) rows + the criteria.
+        The length criterion counts the segment's points younger than max_trace_age_s; the
+        fit takes the newest fit_window of them (counted after the cut to fit_window, a
+        min_trace_length above it could never be met: no focus at all)."""
         tc = self.tcfg
-        pts = self._window(tr, t_s)
+        aged = [p for p in tr.segment() if t_s - p.t_s < tc.max_trace_age_s]
         tr.eligible = False
         tr.chi2 = math.inf
-        if len(pts) < max(tc.min_trace_length, 4):
+        if len(aged) < max(tc.min_trace_length, 4):
             return
+        pts = aged[-self.vcfg.fit_window:]
         n_window = len(pts)
         # points from sets that pass only the track floor (partly hidden, blurred, at the
         # m00 minimum) are the least accurate: once the window holds enough full ones, the
         # fit uses those alone (one displaced early point bends a short parabola)
         full_pts = [p for p in pts if p.full]
-        if len(full_pts) < n_window and len(full_pts) >= max(tc.min_trace_length, 4):
+        if len(full_pts) < n_window and len(full_pts) >= max(
+                min(tc.min_trace_length, self.vcfg.fit_window), 4):
             pts = full_pts
         n = len(pts)
         t_last = pts[-1].t_s

@@ -356,3 +356,12 @@ def test_a_one_image_speck_does_not_swallow_a_ball_appearing_far_from_it(speck_a
             focus_at = k - 5
             assert all(p.col > 300 for p in res.focus.points)  # the ball's, not the speck
     assert focus_at == 3  # as without the speck
+
+
+@pytest.mark.parametrize("length", [8, 9, 12])
+def test_a_minimum_trace_length_above_the_fit_window_still_focuses(length):
+    """The length was counted after the cut to fit_window (8): 9 and more never focused."""
+    tr = tracer(min_trace_length=length)
+    out = feed(tr, [[falling(k)] for k in range(16)])
+    first = next(k for k, r in enumerate(out) if r.focus is not None)
+    assert first == length - 1
