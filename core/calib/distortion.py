@@ -10,7 +10,14 @@ over the field of view (least squares over r_d up to the image corner):
 
     kappa = sum (r_u - r_d) r_d^3 / sum r_d^6,   r_d = r_u (1 + k1 r_u^2 + k2 r_u^4)
 
-(to first order kappa = -k1). The focal length fx it finds is a cross-check of lambda_p.
+(to first order kappa = -k1). That kappa is for coordinates normalised by OpenCV's fx;
+the product normalises by lambda_p, so it is rescaled, kappa_lambda = kappa (lambda_p /
+fx)^2 (r_px = r lambda: the same pixel radii), and fx / lambda_p - 1 is reported.
+
+When OpenCV refuses its own result (its reprojection error too large) that refusal
+stands: the fallback below is taken only when OpenCV cannot calibrate at all (too few
+views, or it fails). Taken after a refusal it accepted a wrong kappa (0.017 against a
+true 0.08) from noisy corners that OpenCV had rightly refused.
 
 Fallback (the seed's single-coefficient model without OpenCV's camera model): for a
 candidate kappa, undistort the detected corners (normalised by ``lambda_px``), fit one
@@ -80,10 +87,11 @@ def distortion_opencv(images: Sequence[np.ndarray], pattern: tuple[int, int],
     fx = float(k[0, 0])
     k1, k2 = (float(v) for v in np.ravel(dist)[:2])
     r_max = math.hypot(w / 2, h / 2) / fx
-    kappa = kappa_from_k1(k1, r_max, k2)
+    kappa = kappa_from_k1(k1, r_max, k2) * (lambda_guess_px / fx) ** 2
     return judge("kappa", kappa, float(rms), quality_unit="px rms reprojection",
                  max_quality=max_rms_px, bounds=KAPPA_BOUNDS,
                  details={"method": "opencv", "k1": k1, "k2": k2, "fx_px": fx,
+                          "fx_vs_lambda": fx / lambda_guess_px - 1.0,
                           "views": len(corners), "skipped_views": skipped},
                  summary=f"kappa {kappa:.4f} (OpenCV k1 {k1:.4f}, fx {fx:.1f} px) from "
                          f"{len(corners)} views")
@@ -127,11 +135,10 @@ def distortion_single_coefficient(corner_sets: Sequence[np.ndarray], pattern: tu
 
 def distortion_from_images(images: Sequence[np.ndarray], pattern: tuple[int, int],
                            square_m: float, lambda_guess_px: float) -> CalibrationResult:
-    """OpenCV first; when it is refused or fails, the single-coefficient fallback."""
+    """OpenCV first; when it cannot calibrate (too few views, an OpenCV error), the
+    single-coefficient fallback. OpenCV's refusal on quality stands (module docstring)."""
     try:
-        res = distortion_opencv(images, pattern, square_m, lambda_guess_px)
-        if res.accepted:
-            return res
+        return distortion_opencv(images, pattern, square_m, lambda_guess_px)
     except (CalibrationError, cv2.error):
         pass
     corners, _ = _detect(images, pattern)

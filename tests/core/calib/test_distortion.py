@@ -68,3 +68,27 @@ def test_too_few_views_refused(boards):
     _cfg, imgs = boards
     with pytest.raises(CalibrationError, match="need at least 3"):
         distortion_opencv(imgs[:2], (9, 6), 0.025, 879.3)
+
+
+def test_kappa_is_for_the_products_lambda_not_opencvs_fx(boards):
+    """OpenCV's kappa is for coordinates normalised by its fx; the product normalises by
+    lambda_p: with lambda_p 5 % off fx, the same pixel distortion is a kappa 10 % off."""
+    cfg, imgs = boards
+    lam = 1.05 * cfg.camera.image_distance_px
+    res = distortion_opencv(imgs, (9, 6), 0.025, lam)
+    assert res.accepted, res.reason
+    assert res.details["fx_vs_lambda"] == pytest.approx(1 / 1.05 - 1, abs=0.01)
+    assert res.value == pytest.approx(cfg.camera.kappa * 1.05 ** 2, abs=0.005)
+
+
+def test_opencvs_refusal_on_quality_stands(boards, monkeypatch):
+    """The fallback took over after OpenCV refused noisy corners and accepted a kappa far
+    from the truth; it is for an OpenCV that cannot calibrate at all."""
+    import core.calib.distortion as dist
+    from core.calib.result import judge
+
+    cfg, imgs = boards
+    refused = judge("kappa", 0.05, 0.7, quality_unit="px rms reprojection", max_quality=0.5)
+    monkeypatch.setattr(dist, "distortion_opencv", lambda *a, **k: refused)
+    res = dist.distortion_from_images(imgs, (9, 6), 0.025, cfg.calibration.image_distance_px)
+    assert res is refused and not res.accepted
