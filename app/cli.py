@@ -76,9 +76,11 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as err:  # a clear one-line error for the operator, not a traceback
         from core.config import ConfigError
+        from core.io.cameras import CameraError
         from core.io.can_link import RobotLinkError
 
-        known = (ConfigError, ValueError, FileNotFoundError, OSError, RobotLinkError)
+        known = (ConfigError, ValueError, FileNotFoundError, OSError, RobotLinkError,
+                 CameraError)
         if isinstance(err, known):
             print(f"pongbot {name}: error: {err}", file=sys.stderr)
             return 1

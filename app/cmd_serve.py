@@ -16,6 +16,7 @@ import sys
 
 from pydantic import ValidationError
 
+from app.arg_types import seed
 from app.settings import Settings, SettingsError
 from core.config import load_config
 
@@ -27,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="3-D scene port (PONGBOT_VISER_PORT, 8080)")
     p.add_argument("--data-dir", default=None, help="calibration store etc. (PONGBOT_DATA_DIR)")
     p.add_argument("--no-scene", action="store_true", help="do not start the Viser scene")
-    p.add_argument("--seed", type=int, default=0, help="simulator seed")
+    p.add_argument("--seed", type=seed, default=0, help="simulator seed")
 
 
 def build_settings(args: argparse.Namespace) -> Settings:

@@ -30,6 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from app.arg_types import seed
 from core.config import RigConfig, load_config
 from core.vision.classify import ColourLUT, colour_direction_meta, load_classifier
 
@@ -48,7 +49,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="likelihood-ratio factor (default: calibrated so the ball's pixel "
                         "count is unbiased on the training images)")
     p.add_argument("--keep-edges", action="store_true", help="train on mask edge pixels too")
-    p.add_argument("--seed", type=int, default=0, help="simulator seed")
+    p.add_argument("--seed", type=seed, default=0, help="simulator seed")
     p.add_argument("--table", default=None, metavar="LUT.npz",
                    help="keep this trained table; measure only the ball's colour direction")
 

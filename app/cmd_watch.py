@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 
+from app.arg_types import seed
 from core.config import load_config
 from core.runtime import RigRuntime
 from core.telemetry import HitEvent, LoopStatus, Mode, Telemetry
@@ -22,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    choices=[m.value for m in Mode if m != Mode.IDENTIFICATION],
                    help="operating mode (default ekf)")
     p.add_argument("--seconds", type=float, default=None, help="stop after N seconds")
-    p.add_argument("--seed", type=int, default=0, help="launcher / camera seed")
+    p.add_argument("--seed", type=seed, default=0, help="launcher / camera seed")
 
 
 def _v(v, nd=2) -> str:
@@ -79,6 +80,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     if args.seconds is not None and not args.seconds > 0:
         raise ValueError("--seconds must be positive")
+    if not cfg.simulated:  # it drives the robot in a prediction mode, with no operator
+        raise ValueError(f"watch runs the simulated rig only; {args.config or 'the rig file'} "
+                         "names a real camera or CAN bus (drive real hardware from "
+                         "`pongbot serve`'s page)")
     rt = RigRuntime(cfg, realtime=True, seed=args.seed, mode=Mode(args.mode))
     latest = _Latest()
     stop = threading.Event()

@@ -33,3 +33,25 @@ def test_watch_runs_for_the_given_seconds_and_parks(capsys):
 def test_watch_refuses_bad_seconds(capsys):
     assert main(["watch", "--seconds", "0"]) == 1
     assert "--seconds" in capsys.readouterr().err
+
+
+def test_watch_refuses_a_rig_file_that_names_real_hardware(tmp_path, capsys):
+    """It drives the robot in a prediction mode with no operator: the simulated rig only."""
+    from core.config import DEFAULT_CONFIG
+
+    rig = tmp_path / "rig.toml"
+    rig.write_text(DEFAULT_CONFIG.read_text().replace('interface = "virtual"',
+                                                      'interface = "socketcan"', 1))
+    assert main(["--config", str(rig), "watch", "--seconds", "1"]) == 1
+    assert "watch runs the simulated rig only" in capsys.readouterr().err
+
+
+def test_a_negative_seed_is_refused_naming_it(capsys):
+    """(numpy refuses one deep in the loop: serve's loop process crashed and restarted.)"""
+    import pytest
+
+    for cmd in ("serve", "watch", "train-colour"):
+        with pytest.raises(SystemExit) as e:
+            main([cmd, "--seed", "-1"])
+        assert e.value.code == 2
+        assert "--seed" in capsys.readouterr().err
