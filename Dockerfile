@@ -23,8 +23,10 @@
 # --device /dev/video0 hands the V4L2 camera to the container. SocketCAN interfaces are
 # network interfaces of the host, so --network host makes can0 visible (bring it up on the
 # host first: ip link set can0 up type can bitrate 1000000). With --network host the ports
-# are the host's 8000 (operator page, API) and 8080 (3-D scene) directly. Add
-# --cap-add SYS_NICE to let the loop process raise its priority (PONGBOT_LOOP_PRIORITY).
+# are the host's 8000 (operator page, API) and 8080 (3-D scene) directly. The loop
+# process raises its priority (PONGBOT_LOOP_PRIORITY) only as root or with CAP_SYS_NICE in
+# its effective set; --cap-add SYS_NICE does not reach this image's non-root user, so in
+# the container it runs at normal priority (its log says so) unless started --user root.
 FROM python:3.11-slim
 
 # OpenCV's headless wheel needs glib at run time.
@@ -54,7 +56,7 @@ EXPOSE 8000 8080
 VOLUME ["/var/lib/pongbot"]
 
 HEALTHCHECK --interval=15s --timeout=5s --start-period=40s --retries=3 \
-    CMD [".venv/bin/python", "-c", "import sys, urllib.request; r = urllib.request.urlopen('http://127.0.0.1:8000/api/status/health', timeout=4); sys.exit(0 if r.status == 200 else 1)"]
+    CMD [".venv/bin/python", "-c", "import os, sys, urllib.request; h = os.environ.get('PONGBOT_HOST', '0.0.0.0'); h = '127.0.0.1' if h in ('', '0.0.0.0', '::') else h; h = f'[{h}]' if ':' in h else h; r = urllib.request.urlopen(f\"http://{h}:{os.environ.get('PONGBOT_PORT', '8000')}/api/status/health\", timeout=4); sys.exit(0 if r.status == 200 else 1)"]
 
 # SIGTERM (docker stop) parks the robot and shuts down cleanly.
 STOPSIGNAL SIGTERM

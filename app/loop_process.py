@@ -32,7 +32,6 @@ progress and result) | reply | channel | fault.
 from __future__ import annotations
 
 import collections
-import contextlib
 import importlib
 import json
 import os
@@ -256,10 +255,15 @@ def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: s
     # Ctrl-C in a terminal reaches the whole process group: the supervisor decides.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # The control loop goes before the web side and anything else on the box when allowed
-    # (root or CAP_SYS_NICE, e.g. docker run --cap-add SYS_NICE); otherwise it runs as is.
+    # (root, or CAP_SYS_NICE in the process's effective set); otherwise it runs as is, and
+    # says so once (the status's process.nice shows what it got)
     if raise_priority > 0:
-        with contextlib.suppress(OSError):
+        try:
             os.nice(-raise_priority)
+        except OSError as err:
+            print(f"pongbot loop: priority not raised (nice -{raise_priority}: "
+                  f"{err.strerror}; needs root or CAP_SYS_NICE): the loop runs at normal "
+                  "priority", file=sys.stderr, flush=True)
     outbox = Outbox(out_conn)
     inbox: queue.Queue = queue.Queue()
     ring = None

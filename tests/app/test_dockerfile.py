@@ -11,8 +11,6 @@ from pathlib import Path
 
 import pytest
 
-from app.settings import Settings
-
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -65,21 +63,36 @@ def test_install_steps_and_cmd_match_the_readme():
     assert exec_form(cmd) == shlex.split(serve)
 
 
-def test_healthcheck_hits_an_existing_get_route():
+def test_healthcheck_runs_against_the_port_and_host_serve_is_given(tmp_path):
+    """The check's own command, run: healthy against an appliance on PONGBOT_PORT (it had
+    127.0.0.1:8000 written in, wrong for any other port or a specific listen address), not
+    healthy where nothing listens. Its route is a GET route of the app."""
+    import sys
+
+    from app_helpers import FAKE_RUNTIME, ServedApp, free_port, make_settings, wait_for
+
     from app.api import create_app
     from core.config import load_config
 
     hc = [a for w, a in instructions() if w == "HEALTHCHECK"]
     assert hc, "no HEALTHCHECK"
-    m = re.search(r"http://127\.0\.0\.1:(\d+)(/[\w/.-]*)", hc[0])
-    assert m, hc[0]
-    port, path = int(m.group(1)), m.group(2)
+    cmd = exec_form(hc[0].split("CMD", 1)[1].strip())
+    assert cmd[0] == ".venv/bin/python" and cmd[1] == "-c"
+    path = re.search(r"(/api/[\w/.-]+)", cmd[2]).group(1)
     env = " ".join(a for w, a in instructions() if w == "ENV")
-    assert f"PONGBOT_PORT={port}" in env
-    settings = Settings(operator_token="docker-test-token-123").resolved(load_config())
-    app = create_app(settings, load_config())
+    assert "PONGBOT_PORT=" in env
+    app = create_app(make_settings(tmp_path), load_config(), runtime_path=FAKE_RUNTIME)
     spec = app.openapi()
     assert path in spec["paths"] and "get" in spec["paths"][path]
+
+    def check(port: int, host: str) -> int:
+        return subprocess.run([sys.executable, "-c", cmd[2]], timeout=30, env={
+            "PONGBOT_PORT": str(port), "PONGBOT_HOST": host}).returncode
+
+    with ServedApp(app) as served:
+        assert wait_for(lambda: check(served.port, "0.0.0.0") == 0, 20)
+        assert check(served.port, "127.0.0.1") == 0
+    assert check(free_port(), "0.0.0.0") != 0
 
 
 def test_ports_and_device_passthrough_are_documented():
