@@ -25,7 +25,6 @@ import asyncio
 import contextlib
 import logging
 from contextlib import asynccontextmanager
-from pathlib import Path
 from typing import NamedTuple
 
 from fastapi import FastAPI, Request
@@ -55,11 +54,11 @@ from app.schemas import ErrorResponse
 from app.settings import Settings
 from app.settings_store import SettingsStore
 from app.supervisor import Supervisor
-from core.config import RigConfig
+from core.config import REPO_ROOT, RigConfig
 
 #: record kinds from the loop not forwarded to the pages' telemetry socket
 PRIVATE_KINDS = frozenset({"experiment"})
-STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
+STATIC_DIR = REPO_ROOT / "static"  # the checkout's, or a wheel's installed copy
 ROUTERS = [status.router, mode.router, tracer.router, calibration.router,
            calibration_procs.router, config.router, safety.router, stats.router,
            telemetry.router, preview.router]

@@ -36,7 +36,21 @@ from pydantic import (
     model_validator,
 )
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+
+def _resource_root() -> Path:
+    """Where ``configs/``, ``static/`` and ``data/`` (the shipped colour table) are: the
+    checkout this package runs from (an editable install, the Docker image), else, for
+    a wheel installed without it, ``<prefix>/share/pongbot`` (pyproject's data-files)."""
+    here = Path(__file__).resolve().parents[1]
+    if (here / "configs").is_dir():
+        return here
+    import sysconfig
+
+    return Path(sysconfig.get_path("data")) / "share" / "pongbot"
+
+
+#: the checkout's root, or the installed data files' (``_resource_root``)
+REPO_ROOT = _resource_root()
 CONFIG_DIR = REPO_ROOT / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "rig.toml"
 
