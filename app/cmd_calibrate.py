@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -152,7 +151,10 @@ def _table_height(cfg, a):
 
 
 def _delay(cfg, a):
-    from core.calib.delay import delay_from_identification
+    """The same figure as the page's delay procedure (``core.calib.delay.delay_from_report``:
+    the phase slope of H_camera / H_robot over the axes); before, the first axis's
+    second-order fits, which the rod resonance pulls (148 ms against 142 on one report)."""
+    from core.calib.delay import delay_from_report
 
     if not a.report:
         raise ValueError("delay: give --report DIR/report.json from `pongbot identify` "
@@ -162,15 +164,9 @@ def _delay(cfg, a):
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{a.report}: not valid JSON ({err})") from None
     try:
-        ax = next(iter(rep["axes"].values()))
-        cam, rob = ax["H_camera"]["delay_s"], ax["H_robot"]["delay_s"]
-    except (KeyError, StopIteration, TypeError, AttributeError):
-        raise ValueError(f"{a.report}: not an identification report") from None
-    for name, v in (("H_camera.delay_s", cam), ("H_robot.delay_s", rob)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f"{a.report}: {name} must be a finite number of seconds, "
-                             f"got {v!r}")
-    return delay_from_identification(float(cam), float(rob))
+        return delay_from_report(rep)
+    except ValueError as err:
+        raise ValueError(f"{a.report}: {err}") from None
 
 
 def _colour(cfg, a):

@@ -683,17 +683,14 @@ def _require_simulated_rig(cfg, what: str,
 
 
 def _delay_from_last_identification(request: Request):
-    from core.calib.delay import delay_from_identification
-    from core.calib.result import refused
+    from core.calib.delay import delay_from_report
+    from core.calib.result import refuse_on_error, refused
 
     job = _reported_job(request)
     if job is None:
         return refused("camera_robot_delay_s",
                        "no identification report yet: run the identification first")
-    axes = list(job.report["axes"].values())
-    cam = float(np.mean([a["camera_path_delay_s"] for a in axes]))
-    rob = float(np.mean([a["H_robot"]["delay_s"] for a in axes]))
-    return delay_from_identification(cam, rob)
+    return refuse_on_error("camera_robot_delay_s", lambda: delay_from_report(job.report))
 
 
 def _table_bounce_from_session(sup):

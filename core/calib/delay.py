@@ -26,6 +26,7 @@ Two ways:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -53,6 +54,32 @@ def delay_from_identification(camera_delay_s: float, robot_delay_s: float, *,
                  details={"camera_delay_s": camera_delay_s, "robot_delay_s": robot_delay_s},
                  summary=f"camera-robot delay {dt * 1000:.1f} ms "
                          f"({camera_delay_s * 1000:.1f} - {robot_delay_s * 1000:.1f} ms)")
+
+
+def delay_from_report(report: dict) -> CalibrationResult:
+    """camera_robot_delay_s from an identification report (``core.ident.report``): per
+    axis the phase slope of H_camera / H_robot (the robot dynamics cancel; the H_camera
+    second-order fit is pulled by the rod resonance), averaged over the axes. Its quality
+    (s) is the larger of the axes' spread and the slope fit's phase residual as a delay at
+    the band's top (rms_deg / (360 f_hi)): before, no quality was given, so any delay in
+    the bounds was accepted. ValueError for what is not such a report."""
+    try:
+        axes = list(report["axes"].values())
+        d = [float(a["camera_robot_delay_s"]) for a in axes]
+        rob = [float(a["H_robot"]["delay_s"]) for a in axes]
+        fits = [a["camera_robot_delay_fit"] for a in axes]
+        resid = [float(f["rms_deg"]) / (360.0 * float(f["band_hz"][1])) for f in fits]
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError):
+        raise ValueError("not an identification report (axes with camera_robot_delay_s, "
+                         "H_robot.delay_s and camera_robot_delay_fit)") from None
+    vals = [*d, *rob, *resid]
+    if not axes or not all(math.isfinite(v) for v in vals):
+        raise ValueError("the identification report has no axis with finite delays")
+    dt, r = float(np.mean(d)), float(np.mean(rob))
+    quality = max(float(np.ptp(d)), max(resid))
+    res = delay_from_identification(r + dt, r, quality_s=quality)
+    res.details["axes"] = len(axes)
+    return res
 
 
 def _ballistic_residual(t: np.ndarray, p: np.ndarray) -> float:

@@ -55,6 +55,7 @@ from core.ident.spectra import (
     SpectralSettings,
     coherence,
     frequency_response,
+    n_averages,
 )
 from core.io.atomic import atomic_write_text
 
@@ -318,10 +319,16 @@ def model_section(cfg: RigConfig, results: list[AxisResult]) -> dict:
     return _clean({r.axis: model_numbers(cfg, r.axis, f) for r in results})
 
 
+#: Welch averages below which the report warns: the coherence of k averages is biased
+#: towards 1 (identically 1 for one; mean 0.73 for unrelated signals at 25 s, 3 averages)
+MIN_TRUSTED_AVERAGES = 10
+
+
 def build_report(rec: Recording, results: list[AxisResult], cfg: RigConfig) -> dict:
     return _clean({
         "proposals": proposals(results, cfg),
         "experiment": {"rate_hz": rec.rate_hz, "p_gain": rec.p_gain, "samples": len(rec),
+                       "averages": n_averages(len(rec), SpectralSettings(fs_hz=rec.rate_hz)),
                        "duration_s": len(rec) / rec.rate_hz, "dropouts": rec.dropouts,
                        "outliers": rec.outliers, "clamped": rec.clamped,
                        "limited": rec.limited, "link_changed": rec.link_changed,
@@ -342,6 +349,14 @@ def summary_text(report: dict) -> str:
                 if e.get("robot_clock") else "once per tick, r = the newest report"),
              f"fits over {e['fit_band_hz'][0]:g}-{e['fit_band_hz'][1]:g} Hz (H_robot "
              f"{ROBOT_FIT_BAND_HZ[0]:g}-{ROBOT_FIT_BAND_HZ[1]:g} Hz)"]
+    k = e.get("averages")
+    if k is not None and k < MIN_TRUSTED_AVERAGES:
+        st = SpectralSettings(fs_hz=e["rate_hz"])
+        need_s = (st.nperseg + (MIN_TRUSTED_AVERAGES - 1) * (st.nperseg - st.noverlap)) \
+            / e["rate_hz"]
+        lines.append(f"WARNING: {k} Welch average(s) only: the coherence is biased towards 1 "
+                     f"(with one it is 1 whatever the signals) and the fits rest on few "
+                     f"averages; record at least {need_s:.0f} s for {MIN_TRUSTED_AVERAGES}")
     if e.get("limited"):
         lines.append(f"setpoints rate / acceleration limited before sending: {e['limited']} "
                      "samples (u recorded as sent)")

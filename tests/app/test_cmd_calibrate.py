@@ -43,17 +43,34 @@ def test_blank_image_refused_with_reason(tmp_path, capsys):
     assert "REFUSED" in capsys.readouterr().out
 
 
+def _report_axis(d_s=0.105, rob_s=0.035, rms_deg=2.0):
+    """One axis of an identification report as the delay procedure reads it."""
+    return {"camera_robot_delay_s": d_s, "H_robot": {"delay_s": rob_s},
+            "H_camera": {"delay_s": 0.17},  # the rod-pulled fit: not what is used
+            "camera_robot_delay_fit": {"delay_s": d_s, "rms_deg": rms_deg,
+                                       "band_hz": [0.3, 3.0]}}
+
+
 def test_delay_from_an_identification_report(tmp_path, capsys):
+    """The page's figure: the phase slope of H_camera / H_robot over the axes (the first
+    axis's second-order fits before); its fit residual and the axes' spread the quality."""
     rep = tmp_path / "report.json"
-    rep.write_text(json.dumps({"axes": {"x": {"H_camera": {"delay_s": 0.17},
-                                              "H_robot": {"delay_s": 0.035}}}}))
+    rep.write_text(json.dumps({"axes": {"x": _report_axis(0.104), "z": _report_axis(0.106)}}))
     assert main(["calibrate", "delay", "--report", str(rep), "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["value"] == pytest.approx(0.135)
+    out = json.loads(capsys.readouterr().out)
+    assert out["value"] == pytest.approx(0.105) and out["accepted"]
+    assert out["quality"] == pytest.approx(max(0.002, 2.0 / (360 * 3.0)))
+    rep.write_text(json.dumps({"axes": {"x": _report_axis(0.10, rms_deg=40.0)}}))
+    assert main(["calibrate", "delay", "--report", str(rep), "--json"]) == 3  # refused
+    assert "poor quality" in json.loads(capsys.readouterr().out)["reason"]
     bad = tmp_path / "bad.json"
     for text, why in (("{}", "not an identification report"),
                       ('{"axes": {"x": 1', "not valid JSON"),
-                      ('{"axes": {"x": {"H_camera": {"delay_s": "abc"}, '
-                       '"H_robot": {"delay_s": 0.03}}}}', "H_camera.delay_s must be a finite")):
+                      (json.dumps({"axes": {"x": {**_report_axis(),
+                                                  "camera_robot_delay_s": "abc"}}}),
+                       "not an identification report"),
+                      (json.dumps({"axes": {"x": _report_axis(float("nan"))}}),
+                       "no axis with finite delays")):
         bad.write_text(text)
         capsys.readouterr()
         assert main(["calibrate", "delay", "--report", str(bad)]) == 1

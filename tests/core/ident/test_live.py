@@ -207,3 +207,21 @@ def test_the_summary_warns_when_the_link_changed_sends():
     assert "limited before sending: 40 samples" in text and "WARNING" not in text
     text = summary_text({**base, "experiment": {**e, "link_changed": 7}})
     assert "WARNING: the robot link's safety limiter changed 7 sends" in text
+
+
+def test_the_summary_warns_when_few_averages_make_the_coherence_optimistic():
+    """25 s at 50 Hz is 3 Welch averages: coherence 0.73 on average for unrelated signals,
+    1 with a single one; the report said nothing and showed 'perfect' coherence."""
+    from core.ident.report import summary_text
+    from core.ident.spectra import SpectralSettings, n_averages
+
+    k = n_averages(1250, SpectralSettings(fs_hz=50.0))
+    assert k == 3
+    e = {"samples": 1250, "averages": k, "rate_hz": 50.0, "duration_s": 25.0, "p_gain": 0.25,
+         "dropouts": 0, "outliers": 0, "clamped": 0, "held": 0, "robot_clock": True,
+         "fit_band_hz": [0.1, 3.0]}
+    base = {"experiment": e, "axes": {}, "model": {}, "proposals": {}}
+    assert "WARNING: 3 Welch average(s) only" in summary_text(base)
+    assert "record at least 39 s" in summary_text(base)
+    long = {**e, "samples": 3000, "averages": n_averages(3000, SpectralSettings(fs_hz=50.0))}
+    assert "Welch average" not in summary_text({**base, "experiment": long})
