@@ -22,6 +22,16 @@ PROCS = ("image-distance", "distortion", "optical-axis", "table-height", "delay"
 #: CalibrationConfig fields a procedure's result may be saved into.
 STORABLE = {"image_distance_px", "kappa", "optical_axis_px", "lens_offset_m", "table_z_m",
             "table_bounce"}
+#: procedures whose result is not one (--save is refused before they run), and where it goes
+NOT_STORABLE = {
+    "delay": "predictor.camera_robot_delay_s, a configuration setting: apply it on the page "
+             "(the identification's proposals) or in the rig file",
+    "delay-markers": "a configuration setting: the page applies it to the running loop",
+    "reference-survey": "the reference markers' places, configuration settings: the page "
+                        "applies them to the running loop",
+    "colour": "a colour table: train and write one with `pongbot train-colour`, or run the "
+              "colour procedure on the page, which stores it with the calibration",
+}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -359,6 +369,9 @@ def run_procedure(cfg, args: argparse.Namespace):
 
     check_given_inputs(args)
     check_real_inputs(cfg, args)
+    if getattr(args, "save", None) and args.procedure in NOT_STORABLE:
+        raise ValueError(f"--save: {args.procedure}'s result is not a calibration field "
+                         f"({NOT_STORABLE[args.procedure]}); leave out --save")
     return refuse_on_error(args.procedure, lambda: RUNNERS[args.procedure](cfg, args))
 
 

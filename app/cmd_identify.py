@@ -14,12 +14,26 @@ import numpy as np
 from app.arg_types import seed
 
 
+def noise_sigma_m(text: str) -> float:
+    """The excitation's sigma: the page's and the experiment's bounds (0, 0.1] m."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 < v <= 0.1:
+        raise argparse.ArgumentTypeError(f"{text!r}: the white-noise sigma is 0 < sigma <= "
+                                         "0.1 m (more drives the robot into its limits)")
+    return v
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=240.0,
                    help="recorded (simulated) seconds, default 240")
     p.add_argument("--out", default="ident_out", help="output directory")
-    p.add_argument("--noise", type=float, default=0.02, help="white-noise sigma (m)")
-    p.add_argument("--axes", default="xz", help="axes to identify: x, z or xz")
+    p.add_argument("--noise", type=noise_sigma_m, default=0.02,
+                   help="white-noise sigma (m), 0 < sigma <= 0.1 (as the page's)")
+    p.add_argument("--axes", default="xz", choices=("x", "z", "xz"),
+                   help="axes to identify: x, z or xz")
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--plain-background", action="store_true",
                    help="render without the room (faster)")

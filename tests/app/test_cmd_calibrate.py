@@ -205,3 +205,12 @@ def test_the_reference_survey_on_the_simulated_rig(tmp_path, capsys):
     assert out["parameter"] == "reference.markers_xyz_m" and out["accepted"]
     np.testing.assert_allclose(out["value"], load_config(p).sim.reference.markers_xyz_m,
                                atol=0.003)
+
+
+@pytest.mark.parametrize("proc", ["delay", "colour", "delay-markers", "reference-survey"])
+def test_save_is_refused_before_a_procedure_whose_result_is_not_stored(proc, tmp_path, capsys):
+    """It ran, said '(not saved ...)' and exited 0 (colour threw its table away)."""
+    assert main(["calibrate", proc, "--save", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert f"--save: {proc}'s result is not a calibration field" in err
+    assert not any(tmp_path.iterdir())

@@ -27,7 +27,11 @@ def test_identify_writes_report_summary_and_plots(tmp_path, capsys):
 
 
 def test_bad_axes_refused(tmp_path, capsys):
-    assert main(["identify", "--duration", "25", "--axes", "y", "--out", str(tmp_path)]) == 1
+    import pytest
+
+    with pytest.raises(SystemExit) as e:  # argparse's choices: exit 2, naming the option
+        main(["identify", "--duration", "25", "--axes", "y", "--out", str(tmp_path)])
+    assert e.value.code == 2
     assert "--axes" in capsys.readouterr().err
 
 
@@ -57,3 +61,15 @@ def test_identify_on_real_hardware_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "simulated rig only" in err and "socketcan" in err
     assert not (tmp_path / "ident").exists()
+
+
+def test_the_noise_and_the_axes_are_checked_before_the_experiment(capsys):
+    """(--noise 5, a 5 m sigma, ran and proposed a 225 ms delay; --axes zz ran too.)"""
+    import pytest
+
+    for args, why in ((["--noise", "5"], "0 < sigma <= 0.1 m"), (["--noise", "nan"], "sigma"),
+                      (["--axes", "zz"], "invalid choice: 'zz'")):
+        with pytest.raises(SystemExit) as e:
+            main(["identify", "--duration", "25", *args])
+        assert e.value.code == 2
+        assert why in capsys.readouterr().err
