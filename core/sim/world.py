@@ -10,7 +10,13 @@ Balls are ground-truth tracks (SPEC section 9 files, ``core.io.tracks.Track``, o
 shots) placed on the world clock: ball i flies from ``t_start_s`` for the track's duration.
 Positions are interpolated linearly between the track's samples (>= 100 Hz: the chord error
 of a parabola is g dt^2 / 8 <= 0.12 mm), velocities by the central difference of the
-enclosing samples.
+enclosing samples. Except across a bounce: in a sample interval where the vertical
+velocity turns from falling to rising by more than ``BOUNCE_DVZ_MPS`` (gravity alone changes
+it by 0.1 m/s in 10 ms), the ball moves on the incoming interval's velocity until the
+contact and on the outgoing one's after it, the contact time where the two meet in height
+(``Ball._bounce_at``); the chord instead floated the ball up to 11 mm above the table and
+gave the blur a vertical velocity off by up to 9 m/s, in one frame of about a quarter of
+the shots.
 
 Truth for scoring (SPEC section 2): the crossing of Y = 0 moving toward -Y at t*, (x*, z*);
 a ball is a **hit** when the *actual* paddle centre at t* satisfies
@@ -37,6 +43,11 @@ class TrueCrossing:
     t_s: float
     x_m: float
     z_m: float
+
+
+#: a sample interval whose neighbours' vertical velocities turn from falling to rising by
+#: more than this holds a bounce (module docstring), m/s
+BOUNCE_DVZ_MPS = 1.0
 
 
 def first_crossing(t_s: np.ndarray, xyz_m: np.ndarray) -> TrueCrossing | None:
@@ -68,6 +79,7 @@ class Ball:
         self.xyz = p
         c = first_crossing(self.t, self.xyz)
         self.crossing: TrueCrossing | None = c
+        self._bounce_at = self._bounces()
 
     @classmethod
     def from_track(cls, track, t_start_s: float, ball_id: int | None = None) -> Ball:
@@ -93,11 +105,34 @@ class Ball:
     def in_flight(self, t_s: float) -> bool:
         return self.t[0] <= t_s <= self.t[-1]
 
+    def _bounces(self) -> dict[int, tuple[float, np.ndarray, np.ndarray]]:
+        """Sample interval i -> (contact time, incoming velocity, outgoing velocity) for
+        the intervals a bounce lies in (module docstring)."""
+        t, p = self.t, self.xyz
+        if t.size < 4:
+            return {}
+        v = np.diff(p, axis=0) / np.diff(t)[:, None]   # secant velocity of each interval
+        out = {}
+        for i in np.nonzero((v[:-2, 2] < 0) & (v[2:, 2] > 0)
+                            & (v[2:, 2] - v[:-2, 2] > BOUNCE_DVZ_MPS))[0] + 1:
+            v_in, v_out = v[i - 1], v[i + 1]
+            # z_i + v_in (tc - t_i) = z_{i+1} + v_out (tc - t_{i+1})
+            tc = (p[i + 1, 2] - p[i, 2] + v_in[2] * t[i] - v_out[2] * t[i + 1]) \
+                / (v_in[2] - v_out[2])
+            out[int(i)] = (float(min(max(tc, t[i]), t[i + 1])), v_in, v_out)
+        return out
+
     def state_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """(position, velocity) at world time t (inside the flight)."""
         t = self.t
         i = int(np.searchsorted(t, t_s, side="right")) - 1
         i = min(max(i, 0), t.size - 2)
+        b = self._bounce_at.get(i)
+        if b is not None:
+            tc, v_in, v_out = b
+            if t_s < tc:
+                return self.xyz[i] + v_in * (t_s - t[i]), v_in.copy()
+            return self.xyz[i + 1] + v_out * (t_s - t[i + 1]), v_out.copy()
         w = (t_s - t[i]) / (t[i + 1] - t[i])
         pos = self.xyz[i] + w * (self.xyz[i + 1] - self.xyz[i])
         vel = (self.xyz[i + 1] - self.xyz[i]) / (t[i + 1] - t[i])

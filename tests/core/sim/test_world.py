@@ -193,3 +193,27 @@ def test_hit_reads_the_actual_paddle_at_the_true_crossing_time(rig):
     w.attach_robot(_MovingRobot(b.crossing.t_s, 0.1 + 0.2, 0.2))
     (s,) = w.due_scores(100.0)
     assert not s.hit and s.dx_m == pytest.approx(0.2, abs=1e-9)
+
+
+def test_a_bounce_inside_a_sample_interval_is_not_a_chord():
+    """The chord across the sample interval holding a bounce floated the ball up to 11 mm
+    above the table (one frame of about a quarter of the shots) and gave the blur a
+    vertical velocity off by up to 9 m/s; now it meets the table at the contact."""
+    from core.config import RigConfig
+    from core.sim.launcher import Launcher, shot_track
+
+    launcher = Launcher(RigConfig(), 3)
+    z_err, vz_err = [], []
+    for i, shot in enumerate(launcher.shots(40)):
+        traj = launcher.trajectory(shot)
+        track = shot_track(i, traj)
+        ball = Ball(i, track.t_s, track.xyz_m, 0.0)
+        tb = traj.bounces[0].t_s
+        for t in np.linspace(tb - 0.01, tb + 0.01, 201):
+            if track.t_s[0] <= t <= track.t_s[-1]:
+                p, v = ball.state_at(t)
+                st = traj.state_at(t)
+                z_err.append(abs(p[2] - st.pos_m[2]))
+                vz_err.append(abs(v[2] - st.vel_mps[2]))
+    assert max(z_err) < 0.0015
+    assert np.percentile(vz_err, 95) < 0.2  # all but the instants about the contact
