@@ -142,6 +142,9 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
 
             scene = Scene(run_cfg, host=settings.host, port=settings.viser_port)
             sup.subscribe(scene.on_message)
+            if scene.port != settings.viser_port:  # viser moves on to the next free port
+                print(f"  3-D scene     : port {settings.viser_port} was taken; the scene "
+                      f"is on port {scene.port} instead", flush=True)
         app.state.settings = settings
         app.state.calib_store = store
         app.state.robot_store = robot_store

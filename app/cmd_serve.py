@@ -105,6 +105,11 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as err:
         print(f"pongbot serve: refusing to start: {err}", file=sys.stderr)
         return 2
+    if settings.scene and settings.viser_port == settings.port:
+        print(f"pongbot serve: refusing to start: the 3-D scene's port (--viser-port, "
+              f"PONGBOT_VISER_PORT) is the operator page's ({settings.port}); give it "
+              "another", file=sys.stderr)
+        return 2
     app = create_app(settings, cfg, seed=args.seed)
     shown_host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
     base = f"http://{shown_host}:{settings.port}"

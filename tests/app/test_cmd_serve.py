@@ -151,3 +151,40 @@ def test_serve_refuses_to_start_when_the_active_calibrations_colour_table_is_gon
     assert r.returncode == 2, r.stdout + r.stderr
     assert str(gone) in r.stderr and "active calibration, version 1" in r.stderr
     assert "Traceback" not in r.stderr and "operator page" not in r.stdout
+
+
+def test_the_page_and_the_scene_on_one_port_is_refused(tmp_path):
+    """viser took the port and uvicorn then failed with 'address already in use'."""
+    env = {**os.environ, "PONGBOT_DATA_DIR": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port", "18008",
+                        "--viser-port", "18008"], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2
+    assert "the 3-D scene's port (--viser-port, PONGBOT_VISER_PORT) is the operator page's" \
+        in r.stderr
+
+
+def test_a_taken_scene_port_is_said_with_the_one_in_use(tmp_path, capsys):
+    """viser moves on to the next free port; serve printed the one asked for."""
+    import socket
+
+    from app_helpers import FAKE_RUNTIME, free_port, make_settings
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+    from core.config import load_config
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", free_port()))
+    taken.listen()
+    port = taken.getsockname()[1]
+    try:
+        settings = make_settings(tmp_path, scene=True, viser_port=port)
+        app = create_app(settings, load_config(), runtime_path=FAKE_RUNTIME)
+        with TestClient(app) as c:
+            in_use = c.get("/api/status").json()["viser_port"]
+        assert in_use != port
+        assert f"port {port} was taken; the scene is on port {in_use} instead" in \
+            capsys.readouterr().out
+    finally:
+        taken.close()
