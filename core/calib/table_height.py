@@ -8,9 +8,14 @@ gap), and the contact height minus the ball radius is the table surface:
 
     Z_table = z_contact - r_ball
 
-When one side has fewer than 3 points the lowest measured centre is used instead (biased
-upward by up to a sample's fall). The estimate is the median over bounces; the quality is
-the median absolute deviation (m) of the per-bounce values.
+A side of 2 points gets a parabola with gravity's curvature (a = -g/2: the vertical drag
+and lift change the extrapolation over the few ms to the contact by under a millimetre); a
+bounce with a side of fewer, or whose parabolas do not meet inside the gap, is left out and
+counted (``details["dropped_bounces"]``). Before, the lowest measured centre stood in for
+it: biased upward by up to a sample's fall, always upward, so the spread check could not
+see it (tracks entering view 1-3 samples before the contact: every bounce 0.4-15 mm high,
+the table 6 mm high, accepted). The estimate is the median over bounces; the quality is the
+median absolute deviation (m) of the per-bounce values.
 """
 
 from __future__ import annotations
@@ -35,12 +40,25 @@ def _bounce_indices(t: np.ndarray, z: np.ndarray, min_speed: float = 0.5) -> lis
     return out
 
 
-def _parabola(t: np.ndarray, z: np.ndarray) -> np.ndarray:
-    return np.polyfit(t, z, 2)
+#: gravity (m/s^2) for a side of two points (module docstring)
+G_MPS2 = 9.81
 
 
-def bounce_heights(t_s: np.ndarray, z_m: np.ndarray, *, window: int = 8) -> list[float]:
-    """Ball-centre heights at contact for every bounce in one track."""
+def _parabola(t: np.ndarray, z: np.ndarray) -> np.ndarray | None:
+    """z(t) coefficients (highest first): fitted from 3 or more points, with gravity's
+    curvature from 2, None from fewer."""
+    if len(t) >= 3:
+        return np.polyfit(t, z, 2)
+    if len(t) == 2:
+        b, c = np.polyfit(t, z + 0.5 * G_MPS2 * t * t, 1)
+        return np.array([-0.5 * G_MPS2, b, c])
+    return None
+
+
+def bounce_heights(t_s: np.ndarray, z_m: np.ndarray, *, window: int = 8,
+                   dropped: list | None = None) -> list[float]:
+    """Ball-centre heights at contact for every bounce in one track; a bounce that gives
+    none (module docstring) is appended to ``dropped`` (its index) when given."""
     t = np.asarray(t_s, dtype=np.float64)
     z = np.asarray(z_m, dtype=np.float64)
     if t.shape != z.shape or t.ndim != 1:
@@ -53,9 +71,9 @@ def bounce_heights(t_s: np.ndarray, z_m: np.ndarray, *, window: int = 8) -> list
         # of the kink it belongs to by leaving it out of both fits
         tb, zb = t[max(0, i - window):i], z[max(0, i - window):i]
         ta, za = t[i + 1:min(len(t), i + 1 + window)], z[i + 1:min(len(t), i + 1 + window)]
-        zc = float(z[i])
-        if len(tb) >= 3 and len(ta) >= 3:
-            pb, pa = _parabola(tb, zb), _parabola(ta, za)
+        pb, pa = _parabola(tb, zb), _parabola(ta, za)
+        zc = None
+        if pb is not None and pa is not None:
             roots = np.roots(pb - pa)
             roots = roots[np.isreal(roots)].real
             lo, hi = t[i - 1], t[i + 1]
@@ -63,6 +81,10 @@ def bounce_heights(t_s: np.ndarray, z_m: np.ndarray, *, window: int = 8) -> list
             if inside.size:
                 tc = float(inside[np.argmin(np.polyval(pb, inside))])
                 zc = float(np.polyval(pb, tc))
+        if zc is None:
+            if dropped is not None:
+                dropped.append(i)
+            continue
         heights.append(zc)
     return heights
 
@@ -70,21 +92,25 @@ def bounce_heights(t_s: np.ndarray, z_m: np.ndarray, *, window: int = 8) -> list
 def table_height(tracks: Sequence[tuple[np.ndarray, np.ndarray]], ball_radius_m: float, *,
                  max_spread_m: float = 0.01, min_bounces: int = 2) -> CalibrationResult:
     """Z_table from tracks [(t_s, z_m), ...] of ball-centre heights (robot frame)."""
-    per = []
+    per: list[float] = []
+    dropped: list[int] = []
     for t, z in tracks:
         if len(t) < 5:
             continue
-        per.extend(bounce_heights(t, z))
+        per.extend(bounce_heights(t, z, dropped=dropped))
     if len(per) < min_bounces:
+        why = (f" ({len(dropped)} more seen too briefly about the contact to place it)"
+               if dropped else "")
         raise CalibrationError(
-            f"found {len(per)} bounce(s) in {len(tracks)} track(s); need at least "
+            f"found {len(per)} bounce(s) in {len(tracks)} track(s){why}; need at least "
             f"{min_bounces} (record tracks that bounce on the table)")
     vals = np.asarray(per) - ball_radius_m
     est = float(np.median(vals))
     mad = float(np.median(np.abs(vals - est)))
     return judge("table_z_m", est, mad, quality_unit="m (MAD)", max_quality=max_spread_m,
                  bounds=TABLE_Z_BOUNDS_M,
-                 details={"n_bounces": len(per), "per_bounce_m": vals.tolist()},
+                 details={"n_bounces": len(per), "dropped_bounces": len(dropped),
+                          "per_bounce_m": vals.tolist()},
                  summary=f"Z_table {est:.4f} m from {len(per)} bounces")
 
 

@@ -82,3 +82,25 @@ def test_a_track_file_is_read_by_the_products_reader(tmp_path, body, why):
     p.write_text("track_id,t,x,y,z\n" + body)
     with pytest.raises(CalibrationError, match=why):
         tracks_from_csv(str(p))
+
+
+def test_bounces_seen_briefly_before_the_contact_do_not_bias_the_table_up():
+    """Tracks entering view 1-3 samples before the contact: the lowest sample stood in for
+    the contact, always above it (every bounce 0.4-15 mm high, the table 6 mm high,
+    accepted: the spread check cannot see a one-way bias). Now a side of 2 points gets
+    gravity's parabola and a side of 1 drops the bounce, counted."""
+    g, r, zt = 9.81, 0.02, -0.15
+    zc = zt + r
+    rng = np.random.default_rng(2)
+    tracks = []
+    for _ in range(40):
+        t = np.arange(0, 0.7, 0.02) + rng.random() / 50
+        d = t - 0.3
+        z = np.where(d < 0, zc - 2.5 * d - 0.5 * g * d * d, zc + 0.9 * 2.5 * d - 0.5 * g * d * d)
+        z = z + rng.normal(0, 0.002, t.shape)
+        start = np.searchsorted(t, 0.3) - rng.integers(1, 4)
+        tracks.append((t[start:], z[start:]))
+    res = table_height(tracks, r)
+    assert res.accepted, res.reason
+    assert abs(res.value - zt) < 0.002
+    assert res.details["dropped_bounces"] > 0
