@@ -152,6 +152,11 @@ def visible_outline_circle(
                                                     len(vis) < len(pts) else 0.5), c.n_points)
 
 
+#: hull vertices farther from their circle than this share of its radius (rms) are not a
+#: ball's outline cut by a chord (``hull_circle``)
+HULL_MAX_RMS = 0.05
+
+
 def hull_circle(blob_mask: np.ndarray, offset: tuple[int, int]) -> Circle | None:
     """Circle through the convex hull of a blob's outline.
 
@@ -169,6 +174,11 @@ def hull_circle(blob_mask: np.ndarray, offset: tuple[int, int]) -> Circle | None
     hull[:, 1] += offset[1]
     c = fit_circle(hull)
     if c is None:
+        return None
+    # a blur streak's hull is a stadium, not a circle's arc: its vertices miss the circle
+    # (rms 0.075 R against 0.026 R for a ball cut by a chord, on rendered frames)
+    res = np.hypot(hull[:, 0] - c.col_c, hull[:, 1] - c.row_c) - c.radius_px
+    if float(np.sqrt(np.mean(res * res))) > HULL_MAX_RMS * c.radius_px:
         return None
     return Circle(c.col_c, c.row_c, c.radius_px + 0.5, c.n_points)
 

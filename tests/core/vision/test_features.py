@@ -112,3 +112,21 @@ def test_deblurred_area_leaves_a_round_set_alone():
 
     assert deblurred_area(_stadium(8, 0, 0)) is None  # round: nothing to correct
     assert deblurred_area(np.zeros((5, 5), np.uint8)) is None
+
+
+def test_a_blur_streak_is_not_taken_for_a_ball_cut_by_a_chord():
+    """A streak fills less than 0.85 of the circle through its hull, like a ball half
+    hidden: it was measured by that circle, 10-25 % too near. Its hull vertices miss the
+    circle (a stadium, not an arc); a chord-cut disc's lie on it."""
+    from core.vision.features import hull_circle
+
+    streak = np.zeros((60, 90), np.uint8)
+    cv2.circle(streak, (25, 30), 10, 1, -1)
+    cv2.circle(streak, (60, 30), 10, 1, -1)
+    cv2.rectangle(streak, (25, 20), (60, 40), 1, -1)
+    assert hull_circle(streak, (0, 0)) is None
+    cut = np.zeros((60, 60), np.uint8)
+    cv2.circle(cut, (30, 30), 15, 1, -1)
+    cut[:, 38:] = 0  # a foreground edge hides the right third
+    c = hull_circle(cut, (0, 0))
+    assert c is not None and abs(c.radius_px - 15.5) < 1.5 and abs(c.col_c - 30) < 1.5
