@@ -25,6 +25,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from core.calib.result import CalibrationError, CalibrationResult, judge
+from core.frames import GRAVITY_MPS2
 
 #: Plausible table-surface heights in the robot frame (m).
 TABLE_Z_BOUNDS_M = (-1.0, 0.3)
@@ -40,18 +41,14 @@ def _bounce_indices(t: np.ndarray, z: np.ndarray, min_speed: float = 0.5) -> lis
     return out
 
 
-#: gravity (m/s^2) for a side of two points (module docstring)
-G_MPS2 = 9.81
-
-
 def _parabola(t: np.ndarray, z: np.ndarray) -> np.ndarray | None:
     """z(t) coefficients (highest first): fitted from 3 or more points, with gravity's
     curvature from 2, None from fewer."""
     if len(t) >= 3:
         return np.polyfit(t, z, 2)
     if len(t) == 2:
-        b, c = np.polyfit(t, z + 0.5 * G_MPS2 * t * t, 1)
-        return np.array([-0.5 * G_MPS2, b, c])
+        b, c = np.polyfit(t, z + 0.5 * GRAVITY_MPS2 * t * t, 1)
+        return np.array([-0.5 * GRAVITY_MPS2, b, c])
     return None
 
 
