@@ -74,6 +74,18 @@ def _check_fd(fd: int, p: Path, what: str = "") -> None:
         raise OSError(f"{what}{p}: cannot be written (open for reading only)")
 
 
+def _write_stream(p: Path, open_fh: Callable[[], IO[Any]],
+                  write: Callable[[IO[Any]], None]) -> Path:
+    """``write`` to a stream (nothing to rename); OSError naming ``p`` when it fails (a
+    closed pipe; /dev/full: ENOSPC at the flush)."""
+    try:
+        with open_fh() as fh:
+            write(fh)
+    except OSError as err:
+        raise OSError(err.errno, f"{p}: cannot be written ({err.strerror or err})") from None
+    return p
+
+
 def atomic_write(path: str | Path, write: Callable[[IO[Any]], None], *,
                  binary: bool = False) -> Path:
     """Write ``path`` atomically with ``write(fh)`` (text UTF-8 with \\n, or binary);
@@ -85,25 +97,13 @@ def atomic_write(path: str | Path, write: Callable[[IO[Any]], None], *,
     fd = _open_fd(p)
     if fd is not None:  # the open file itself: its position and append mode hold
         _check_fd(fd, p)
-        try:
-            with os.fdopen(os.dup(fd), mode, **kw) as fh:
-                write(fh)
-        except OSError as err:  # a closed pipe, /dev/full
-            raise OSError(err.errno, f"{p}: cannot be written ({err.strerror or err})") \
-                from None
-        return p
+        return _write_stream(p, lambda: os.fdopen(os.dup(fd), mode, **kw), write)
     if p.is_symlink():
         p = p.resolve()
     if p.is_dir():
         raise IsADirectoryError(f"{p}: is a directory")
     if p.exists() and not p.is_file():  # a device or a FIFO: a stream, nothing to rename
-        try:
-            with open(p, mode, **kw) as fh:
-                write(fh)
-        except OSError as err:  # /dev/full: ENOSPC at the flush
-            raise OSError(err.errno, f"{p}: cannot be written ({err.strerror or err})") \
-                from None
-        return p
+        return _write_stream(p, lambda: open(p, mode, **kw), write)
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
