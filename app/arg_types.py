@@ -28,3 +28,16 @@ def positive_m(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r}: a length is a positive finite number "
                                          "of metres")
     return v
+
+
+def noise_sigma_m(text: str) -> float:
+    """The identification's white-noise sigma: the page's and the experiment's bounds
+    (0, 0.1] m."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 < v <= 0.1:
+        raise argparse.ArgumentTypeError(f"{text!r}: the white-noise sigma is 0 < sigma <= "
+                                         "0.1 m (more drives the robot into its limits)")
+    return v

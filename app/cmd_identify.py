@@ -11,19 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.arg_types import seed
-
-
-def noise_sigma_m(text: str) -> float:
-    """The excitation's sigma: the page's and the experiment's bounds (0, 0.1] m."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0 < v <= 0.1:
-        raise argparse.ArgumentTypeError(f"{text!r}: the white-noise sigma is 0 < sigma <= "
-                                         "0.1 m (more drives the robot into its limits)")
-    return v
+from app.arg_types import noise_sigma_m, seed
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -109,9 +97,7 @@ def run(args: argparse.Namespace) -> int:
             "and a real-time experiment on the robot is not built")
     if args.plain_background:
         cfg.sim.camera.render_background = False
-    axes = tuple(a for a in args.axes.lower() if a in "xz")
-    if not axes or len(axes) != len(args.axes):
-        raise ValueError(f"--axes must be x, z or xz, got {args.axes!r}")
+    axes = tuple(args.axes)  # "x", "z" or "xz" (argparse's choices)
     # what would refuse the recording after the experiment, refused before it
     from core.ident.spectra import DEFAULT_NPERSEG
     from core.io.atomic import check_writable
