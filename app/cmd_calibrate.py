@@ -386,14 +386,11 @@ def run(args: argparse.Namespace) -> int:
         print(res.summary())
         for k, v in res.details.items():
             print(f"  {k}: {v}")
-    if res.accepted and args.save:
-        if res.parameter not in STORABLE:
-            print(f"(not saved: {res.parameter} is not part of the calibration section)")
-        else:
-            from app.calib_store import CalibrationStore
+    if res.accepted and args.save:  # (a procedure without a storable result refused --save)
+        from app.calib_store import CalibrationStore
 
-            store = CalibrationStore(Path(args.save), cfg.calibration)
-            cal = store.active().model_copy(update={res.parameter: res.value})
-            saved = store.save(cal, note=f"pongbot calibrate {args.procedure}")
-            print(f"saved as calibration version {saved.version}")
+        store = CalibrationStore(Path(args.save), cfg.calibration)
+        cal = store.active().model_copy(update={res.parameter: res.value})
+        saved = store.save(cal, note=f"pongbot calibrate {args.procedure}")
+        print(f"saved as calibration version {saved.version}")
     return 0 if res.accepted else 3
