@@ -82,11 +82,9 @@ def rollback(store: StoreDep, sup: SupervisorDep, _op: Operator) -> CalibrationR
     # the target is worked out under the config lock (two tabs rolling back at once go
     # one after the other: 3 -> 2 -> 1), and the store commits exactly the version the
     # loop took (a change from outside this process meanwhile, e.g. ``pongbot calibrate
-    # --save``: 409, the loop back on the previous one)
+    # --save``: 409, the loop back on the previous one). Nothing to roll back to, or a
+    # version that cannot be read: CalibrationError, the app's 409 naming why
     with sup.config_lock:
-        try:
-            version = store.previous()
-            prev = store.get(version)
-        except CalibrationError as err:
-            raise HTTPException(409, detail=str(err)) from None
+        version = store.previous()
+        prev = store.get(version)
         return _switch(sup, store, prev, lambda: store.rollback(expect=version))

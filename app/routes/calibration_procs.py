@@ -1027,17 +1027,13 @@ def activate_robot_model(version: int, request: Request, sup: SupervisorDep,
     503: {"description": "loop down"}})
 def rollback_robot_model(request: Request, sup: SupervisorDep, _op: Operator) -> dict:
     """Re-activate the robot model that was active before the current one (hot)."""
-    from app.calib_store import CalibrationError
-
     store = _robot_store(request)
     # the target is worked out under the config lock and exactly it is committed (as in
-    # POST /api/calibration/rollback): concurrent roll-backs go one after the other
+    # POST /api/calibration/rollback): concurrent roll-backs go one after the other; none
+    # to roll back to is the app's CalibrationError 409
     with sup.config_lock:
-        try:
-            prev = store.previous()
-            rec = store.get(prev)
-        except CalibrationError as err:
-            raise HTTPException(409, detail=str(err)) from None
+        prev = store.previous()
+        rec = store.get(prev)
         return _switch_robot_model(sup, store, sup.config.model_copy(
             update={"robot_model": rec}), lambda: store.rollback(expect=prev))
 
