@@ -47,6 +47,7 @@ from core.config import RigConfig
 from core.control.limits import SetpointLimiter
 from core.frames import Frame, RobotState
 from core.ident.live import LiveIdentRig
+from core.ident.still_ball import expect_gate_m
 from core.live_experiment import LiveExperiment
 
 REACHED_M = 0.002
@@ -190,8 +191,7 @@ class LivePoseSurvey(LiveExperiment):
         anchor = self._hint if hinted else self._anchor
         for f in frames:
             expect = None if anchor is None else anchor - self.rig.feedback(f.t_capture_s)
-            gate = (HINT_GATE_M + HINT_GATE_REL * float(np.linalg.norm(expect))
-                    if hinted else None)
+            gate = expect_gate_m(expect, HINT_GATE_M, HINT_GATE_REL) if hinted else None
             m = self.rig.on_frame(f, now_s, expect, gate)
             if (m is not None and self._reached_s is not None
                     and f.t_capture_s >= self._reached_s + self.settle_s):

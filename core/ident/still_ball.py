@@ -33,9 +33,11 @@ EXPECT_GATE_M = 0.06
 EXPECT_GATE_REL = 0.05
 
 
-def expect_gate_m(expect_xyz_camera: np.ndarray) -> float:
-    """How far (m) a measurement may lie from an expected lens-relative position."""
-    return EXPECT_GATE_M + EXPECT_GATE_REL * float(np.linalg.norm(expect_xyz_camera))
+def expect_gate_m(expect_xyz_camera: np.ndarray, base_m: float = EXPECT_GATE_M,
+                  rel: float = EXPECT_GATE_REL) -> float:
+    """How far (m) a measurement may lie from an expected lens-relative position:
+    base_m + rel |expect| (the pose survey's first pose passes its wider pair)."""
+    return base_m + rel * float(np.linalg.norm(expect_xyz_camera))
 
 
 class StillBallMeter:
