@@ -3,17 +3,19 @@ procedure): stored as ``calibration.table_bounce``, they are the EKF's priors fr
 (``core.predict.bounce_learning.table_priors``), so a restarted appliance starts from the
 table it learned instead of the literature's.
 
-The value is the observations' medians, without the prior (``ReboundSummary``: each
-rebound's e_i = -v_z' / v_z and, where the contact slipped throughout, mu_i = |dv_t| /
-((1 + e_i) |v_z|), from ``core.predict.ekf``'s in-flight learner):
+The value is the observations' alone, without the prior (``ReboundSummary``, from
+``core.predict.ekf``'s in-flight learner: each rebound's e_i = -v_z' / v_z and friction
+reading |dv_t| / ((1 + e_i) |v_z|)):
 
     e = median(e_i),  se_e = 1.2533 * 1.4826 MAD(e_i) / sqrt(n)
 
 accepted with at least ``MIN_REBOUNDS`` rebounds, se_e <= ``MAX_SE_RESTITUTION`` (the
 quality) and e inside the EKF's bounds (``predictor.ekf.restitution_min .. _max``). The
-friction is taken the same way from ``MIN_SLIPPING`` slipping contacts with a standard
-error up to ``MAX_SE_FRICTION`` inside ``friction_min .. _max``; with fewer (or a wider
-scatter) it stays at the prior the EKF uses now, and the result says so.
+friction is the readings' slip/roll mixture's mu (``core.predict.bounce_learning.
+fit_friction``: the contacts that slipped throughout read mu, those that ended rolling
+less), taken from ``MIN_SLIPPING`` slipping contacts with a standard error
+(sigma / sqrt(n_slipping)) up to ``MAX_SE_FRICTION`` inside ``friction_min .. _max``; with
+fewer (or a wider scatter) it stays at the prior the EKF uses now, and the result says so.
 """
 
 from __future__ import annotations
@@ -52,9 +54,9 @@ def table_bounce_from_rebounds(obs: ReboundSummary, priors: EkfConfig) -> Calibr
 
 
 def _friction(obs: ReboundSummary, priors: EkfConfig) -> tuple[float, str, bool]:
-    """(mu, what it is, measured): the slipping contacts' median friction, or the prior in
-    force and why."""
-    mu, se = obs.friction_median, obs.friction_se
+    """(mu, what it is, measured): the slipping contacts' friction, or the prior in force
+    and why."""
+    mu, se = obs.friction, obs.friction_se
     if obs.slipping < MIN_SLIPPING or mu is None or se is None:
         why = f"{obs.slipping} slipping contact(s), {MIN_SLIPPING} needed"
     elif se > MAX_SE_FRICTION:

@@ -501,9 +501,11 @@ class EkfPredictor(Predictor):
         fitted to those observations (``_rebound_fit``: least squares with the model's
         acceleration along the rebound) and compared with the filter's pre-bounce velocity
         v, both at the contact time the rebound's height shows (``_contact_time_error``):
-        e_obs = -v_z' / v_z; in the slip regime mu_obs = |dv_t| / ((1 + e) |v_z|). The
-        estimate (``core.predict.bounce_learning``: running means with the literature prior
-        counted bounce_prior_weight times, kept inside the literature bounds) survives
+        e_obs = -v_z' / v_z and the friction reading mu_obs = |dv_t| / ((1 + e) |v_z|) (mu
+        where the contact slipped throughout, less where it ended rolling). The estimate
+        (``core.predict.bounce_learning``: the restitutions' running mean and the readings'
+        slip/roll mixture, with the literature prior counted bounce_prior_weight times, kept
+        inside the literature bounds) survives
         reset() and, through the loop's shared ``BounceLearning``, a new predictor (same
         ball, same table)."""
         t_b, v_pre, s_pre, n = self._pending
@@ -546,10 +548,9 @@ class EkfPredictor(Predictor):
             v_pre -= acc * delta  # v(t_b - delta) = v(t_b) - a delta
         e_obs = -vel[2] / v_pre[2]
         dvt = math.hypot(vel[0] - v_pre[0], vel[1] - v_pre[1])
-        w = np.asarray(s_pre) / m.k_lift
-        vc = math.hypot(v_pre[0] - m.radius_m * w[1], v_pre[1] + m.radius_m * w[0])
-        # slipping throughout: the impulse is mu (1 + e) |v_z|
-        mu_obs = dvt / ((1 + e_obs) * abs(v_pre[2])) if dvt < 0.9 * 0.4 * vc else None
+        # mu if the contact slipped throughout, less if it ended rolling: which one is left
+        # to the learner's mixture (the spin before the bounce is hardly known here)
+        mu_obs = dvt / ((1 + e_obs) * abs(v_pre[2]))
         self._learning.add(min(max(e_obs, 0.5), 1.0), mu_obs)
         m.restitution, m.friction = self._learning.estimate(e)
 

@@ -525,7 +525,7 @@ def test_a_calibrated_table_bounce_is_where_the_ekf_starts_and_the_status_shows_
     assert (tb.restitution, tb.friction) == pytest.approx((e_hat, mu_hat))
     assert tb.observed.rebounds == 2 and tb.observed.slipping == 1
     assert tb.observed.restitution_median == pytest.approx(0.85)
-    assert tb.observed.friction_median == pytest.approx(0.27)
+    assert tb.observed.friction == pytest.approx(0.27)
     # it crosses to the web process as JSON and back (the supervisor's status)
     again = type(rt.status()).model_validate_json(rt.status().model_dump_json())
     assert again.table_bounce.observed == tb.observed

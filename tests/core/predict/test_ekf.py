@@ -215,7 +215,42 @@ def test_the_rebounds_restitution_is_read_without_bias_on_exact_observations(rig
     obs = learning.summary()
     assert obs.rebounds >= 8
     assert obs.restitution_median == pytest.approx(0.84, abs=0.006)
-    assert obs.friction_median == pytest.approx(0.25, abs=0.01)
+    assert obs.friction == pytest.approx(0.25, abs=0.01)
+
+
+def test_contacts_that_ended_rolling_leave_the_learned_friction_at_the_tables(rig):
+    """Noiseless shots on a table of mu = 0.25, most with topspin enough to end their contact
+    rolling (they read 2/5 |v_c| / J_n < mu), the rest slipping throughout. The EKF cannot
+    tell which from its spin estimate; the learner's mixture still finds the table's mu
+    (the readings' mean is ~0.13, their median ~0.08: what a mean or median of all would
+    give). Before, a spin test let some rolling contacts in and kept some slipping ones
+    out, and the in-flight estimate was the mean of what it let in."""
+    import statistics
+
+    from core.config import BallPhysicsConfig
+    from core.predict.bounce_learning import BounceLearning
+
+    phys = BallPhysics(BallPhysicsConfig(restitution=0.84, friction=0.25), rig.ball, rig.table)
+    learning = BounceLearning()
+    ek = EkfPredictor(rig, learning=learning)
+    spins = [200.0, -60.0, 150.0, 0.0, 250.0, -30.0, 180.0, 30.0, 220.0, -90.0, 160.0, 60.0]
+    for i, (wx, vz) in enumerate(zip(spins, np.linspace(-1.0, 0.5, len(spins)), strict=True)):
+        tr = phys.simulate(BallState(0.0, np.array([0.04 * (i % 5) - 0.08, 3.0, 0.2]),
+                                     np.array([0.0, -4.5, vz]), np.array([wx, 0.0, 0.0])),
+                           2.0, 0.005)
+        evaluate_on_track(shot_track(i, tr), ek, rig, noise=NOISELESS, seed=i)
+    readings = list(learning.mu_obs)
+    assert len(readings) >= 12
+    assert sum(x < 0.2 for x in readings) >= len(readings) // 2  # most ended rolling
+    assert statistics.mean(readings) < 0.2
+    obs = learning.summary()
+    assert obs.friction == pytest.approx(0.25, abs=0.01)
+    assert 3 <= obs.slipping <= 6
+    e = table_priors(rig)
+    w0 = e.bounce_prior_weight  # the prior counted w0 times against ~4 contacts
+    fit = learning.friction_fit()
+    assert ek.bounce_parameters()[1] == pytest.approx(
+        (w0 * e.friction_prior + fit.slipping * fit.mu) / (w0 + fit.slipping))
 
 
 @pytest.mark.parametrize("v_up, delta", [(2.5, 0.005), (1.2, -0.008), (3.5, 0.0)])
