@@ -222,9 +222,9 @@ def test_contacts_that_ended_rolling_leave_the_learned_friction_at_the_tables(ri
     """Noiseless shots on a table of mu = 0.25, most with topspin enough to end their contact
     rolling (they read 2/5 |v_c| / J_n < mu), the rest slipping throughout. The EKF cannot
     tell which from its spin estimate; the learner's mixture still finds the table's mu
-    (the readings' mean is ~0.13, their median ~0.08: what a mean or median of all would
-    give). Before, a spin test let some rolling contacts in and kept some slipping ones
-    out, and the in-flight estimate was the mean of what it let in."""
+    (the readings' mean is ~0.12, their median ~0.08). Before, a spin test passed 11 of the
+    15 rebounds, 7 of them rolled: their median read 0.080 and the in-flight estimate (their
+    mean with the prior) 0.149."""
     import statistics
 
     from core.config import BallPhysicsConfig
