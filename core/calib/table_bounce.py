@@ -3,7 +3,7 @@ procedure): stored as ``calibration.table_bounce``, they are the EKF's priors fr
 (``core.predict.bounce_learning.table_priors``), so a restarted appliance starts from the
 table it learned instead of the literature's.
 
-The value is the observations' alone, without the prior (``ReboundSummary``, from
+The value comes from the observations alone, without the prior (``ReboundSummary``, from
 ``core.predict.ekf``'s in-flight learner: each rebound's e_i = -v_z' / v_z and friction
 reading |dv_t| / ((1 + e_i) |v_z|)):
 

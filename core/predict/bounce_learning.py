@@ -186,9 +186,13 @@ class BounceLearning:
 
     def add(self, e_observed: float, mu_observed: float | None) -> None:
         """One observed rebound: its restitution and friction reading |dv_t| / J_n (None:
-        none, the rebound says nothing about the friction)."""
+        none, the rebound says nothing about the friction). A non-finite restitution drops
+        the rebound, a non-finite reading the reading: one bad fit must not make every
+        later estimate NaN."""
+        if not math.isfinite(e_observed):
+            return
         self.e_obs.append(float(e_observed))
-        if mu_observed is not None:
+        if mu_observed is not None and math.isfinite(mu_observed):
             self.mu_obs.append(float(mu_observed))
 
     def friction_fit(self) -> FrictionFit | None:

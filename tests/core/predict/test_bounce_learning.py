@@ -125,3 +125,16 @@ def test_a_calibrated_table_bounce_is_the_prior_inside_the_bounds():
     cfg.calibration.table_bounce = (0.99, 0.01)  # a hand-edited file beyond the bounds
     e = table_priors(cfg)
     assert (e.restitution_prior, e.friction_prior) == (e.restitution_max, e.friction_min)
+
+
+def test_a_non_finite_rebound_or_reading_is_dropped_not_averaged_in():
+    e = EkfConfig()
+    b = BounceLearning()
+    b.add(0.86, 0.26)
+    before = b.estimate(e)
+    b.add(float("nan"), 0.25)  # the rebound's fit failed: nothing of it counts
+    b.add(0.86, float("inf"))  # its restitution counts, the reading does not
+    assert b.n_rebounds == 2 and list(b.mu_obs) == [0.26]
+    e_hat, mu_hat = b.estimate(e)
+    assert mu_hat == pytest.approx(before[1])
+    assert e_hat == pytest.approx((3 * e.restitution_prior + 2 * 0.86) / 5)
