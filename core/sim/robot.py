@@ -32,21 +32,20 @@ captured 135 ms before it is delivered is ~170 ms (SPEC section 1).
 
 Hit stroke (pre-programmed Y move, robot planner; not subject to the setpoint limits).
 With L = stroke_latency_s, D = stroke_duration_s, depth = stroke_depth_m,
-T = (D - L) / 2 and w = depth L / (2 T), the Y offset at tau = t - t_start is::
+T = (D - L) / 2 and v_c = depth pi / (2 T) (the forward speed through the contact, 2.2 m/s
+by default), the Y offset at tau = t - t_start is::
 
-    0 <= tau < L       : -w sin(pi tau / L)                 backswing, back to 0
+    0 <= tau < L       : v_c tau^2 (tau - L) / L^2          backswing from rest, back to 0
     L <= tau < L + T   : depth sin(pi/2 (tau - L) / T)      forward through contact
     L+T <= tau < D     : depth (1 + cos(pi (tau - L - T) / T)) / 2    return
     otherwise          : 0
 
 so the paddle passes its setpoint Y (contact-ready) exactly at t_start + L, moving forward
-at its peak speed depth pi / (2 T) (2.2 m/s by default), with continuous velocity from
-the backswing on; the backswing itself starts with a velocity step from rest to
--w pi / L (-2.2 m/s by default), which no actuator makes (left so: a C1 backswing from
-rest, v_c tau^2 (tau - L) / L^2, moved the table-bounce procedure's friction on seed 2
-from 0.221 to 0.214, across its test's 0.25 +- 0.035; the friction estimate is biased low
-by ~0.02-0.03 either way, 0.221-0.237 on seeds 1-4, to be found first). A hit controller
-therefore starts the stroke at t_impact - stroke_latency_s.
+at v_c, with continuous velocity throughout: the backswing starts from rest (velocity 0,
+acceleration -2 v_c / L), reaches -4 v_c L / 27 (2 cm) at 2 L / 3 and arrives at the
+contact position at v_c. (Until 2026-12-14 it was -w sin(pi tau / L), w = depth L / (2 T),
+which starts with a velocity step from rest to -2.2 m/s that no actuator makes.) A hit
+controller therefore starts the stroke at t_impact - stroke_latency_s.
 """
 
 from __future__ import annotations
@@ -214,10 +213,10 @@ class RobotModel:
         half = max((dur - lat) / 2, 1e-6)
         if tau_s < 0 or tau_s >= dur:
             return 0.0, 0.0
-        if tau_s < lat:
-            w = depth * lat / (2 * half)
-            return (-w * math.sin(math.pi * tau_s / lat),
-                    -w * math.pi / lat * math.cos(math.pi * tau_s / lat))
+        if tau_s < lat:  # C1 from rest to the forward phase's v_c at tau = lat
+            v_c = depth * math.pi / (2 * half)
+            return (v_c * tau_s * tau_s * (tau_s - lat) / (lat * lat),
+                    v_c * (3 * tau_s * tau_s - 2 * lat * tau_s) / (lat * lat))
         if tau_s < lat + half:
             s = (tau_s - lat) / half
             return (depth * math.sin(math.pi / 2 * s),

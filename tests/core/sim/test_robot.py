@@ -108,6 +108,18 @@ def test_stroke_profile_velocity_continuous(rig):
     np.testing.assert_allclose(np.gradient(pos, taus)[5:-5], vel[5:-5], atol=0.05)
 
 
+def test_the_stroke_starts_and_ends_at_rest(rig):
+    """No velocity step when the stroke begins (it used to jump from 0 to -2.2 m/s) or ends;
+    the backswing stays a short one (the paddle's Y range is the workspace's business)."""
+    m = RobotModel(rig)
+    lat, dur = rig.robot.stroke_latency_s, rig.robot.stroke_duration_s
+    assert m.stroke_offset(-1e-4) == (0.0, 0.0) and m.stroke_offset(dur) == (0.0, 0.0)
+    assert m.stroke_offset(0.0) == (0.0, 0.0)
+    assert abs(m.stroke_offset(1e-4)[1]) < 0.02 and abs(m.stroke_offset(dur - 1e-4)[1]) < 0.02
+    back = min(m.stroke_offset(t)[0] for t in np.arange(0.0, lat, 1e-4))
+    assert -0.03 < back < -0.01
+
+
 def test_rod_resonance_rings_at_7_5_hz(rig):
     m = RobotModel(rig, xyz0=np.zeros(3))
     m.command(np.array([0.3, 0.0, 0.0]), 0.0)
