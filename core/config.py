@@ -546,6 +546,12 @@ class PredictorConfig(_Model):
     (seed: 135 ms, used as 7 camera intervals = 140 ms); the robot position at capture time is
     looked up this far back; a capture time after the newest robot report (a short camera
     delay) is served by extrapolating the last reports for up to robot_extrapolation_s.
+    report_lead_s: how far the robot's reports lead its actual paddle (it reports the
+    intermediate setpoint, which the actuator reaches about half a 14 ms cycle later; seed
+    section 5). A calibrated camera_robot_delay_s includes it (the report that places the
+    lens at a capture is the one published that much before it), so the image itself was
+    captured report_lead_s after t_delivered - camera_robot_delay_s: that later time is the
+    observation's time stamp (core.predict.measurements).
     rod_compensation: the lens is the reported position filtered through the camera rod's
     resonance (robot_model.rod_*), not the reported position itself.
     gate_sigma: innovation gate (outlier rejection), Mahalanobis distance of the 3-D
@@ -573,6 +579,7 @@ class PredictorConfig(_Model):
     # (within the loop's 3 s of robot reports, core.predict.measurements.RobotHistory)
     camera_robot_delay_s: Annotated[float, Field(ge=0, le=1.0)] = 0.140
     robot_extrapolation_s: Annotated[float, Field(ge=0, le=0.5)] = 0.030
+    report_lead_s: Annotated[float, Field(ge=0, le=0.1)] = 0.007
     rod_compensation: bool = True
     gate_sigma: Pos = 4.0
     gate_enabled: bool = True

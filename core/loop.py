@@ -44,7 +44,7 @@ from core.frames import (
     Setpoint,
 )
 from core.predict.bounce_learning import BounceLearning
-from core.predict.measurements import lens_at, to_robot_frame, visible_share
+from core.predict.measurements import lens_at, lens_report_time, to_robot_frame, visible_share
 from core.telemetry import PREDICTION_MODES, ImpactRec, Mode, ReferenceState, Telemetry
 from core.track_log import TrackLog
 
@@ -455,11 +455,10 @@ class ControlLoop:
         return None
 
     def _lens_for(self, t_deliv: float) -> np.ndarray | None:
-        """Where the lens was at the capture of an image delivered at ``t_deliv`` (capture
-        = delivery - camera_robot_delay_s on the robot's clock), None before the robot's
-        reports cover it."""
-        return lens_at(t_deliv - self.cfg.predictor.camera_robot_delay_s, self.history,
-                       self.cfg)
+        """Where the lens was at the capture of an image delivered at ``t_deliv`` (the
+        report published camera_robot_delay_s before the delivery, ``lens_report_time``),
+        None before the robot's reports cover it."""
+        return lens_at(lens_report_time(t_deliv, self.cfg), self.history, self.cfg)
 
     def _observe(self, focus, t_deliv: float, lens: np.ndarray | None
                  ) -> tuple[np.ndarray, BallObservation | None]:

@@ -10,11 +10,19 @@ time on the robot clock: it knows when the image was *delivered*, and the calibr
 camera-vs-robot feedback delay difference d (seed: 135 ms, used as 7 camera intervals =
 140 ms, ``predictor.camera_robot_delay_s``). The capture time is estimated as
 
-    t_capture ~= t_delivered - d
+    t_report = t_delivered - d
 
 and the robot position is looked up there in a short history (linear interpolation; up to
-``predictor.robot_extrapolation_s`` past the newest report, extrapolated). That same
-estimate is the observation's time stamp for the filters.
+``predictor.robot_extrapolation_s`` past the newest report, extrapolated). The robot reports
+the intermediate setpoint, which its actuator reaches about half a cycle later
+(``predictor.report_lead_s``, 7 ms): a calibrated d includes that lead (the simulated rig's
+markers find 141.5 ms: 135 ms of camera latency and ~7 ms), so the image was captured
+
+    t_capture = t_report + report_lead_s
+
+and that is the observation's time stamp for the filters. (Until 2026-12-14 t_report was the
+stamp too: every observation 5 ms early on the default rig, 8 ms on the modern one, so every
+predicted impact time and the hit command were early by as much.)
 
 The camera sits on a rod (SPEC 1: H_camera = H_robot plus a 7.5 Hz resonance), so while the
 robot accelerates the lens lags and rings about the reported position (a / wr^2, ~2 cm at
@@ -238,12 +246,20 @@ def measurement_cov(obs: BallObservation, cfg: RigConfig) -> np.ndarray:
     return r
 
 
+def lens_report_time(t_delivered_s: float, cfg: RigConfig) -> float:
+    """The report time (robot clock) whose report places the lens at the capture of an
+    image delivered at ``t_delivered_s``: t_delivered - camera_robot_delay_s."""
+    return float(t_delivered_s) - cfg.predictor.camera_robot_delay_s
+
+
 def capture_time_estimate(meas: BallMeasurement, cfg: RigConfig,
                           t_delivered_s: float | None) -> float:
-    """t_capture ~= t_delivered - camera_robot_delay_s, or meas.t_capture_s if not given."""
+    """The observation's time stamp: t_delivered - camera_robot_delay_s + report_lead_s (the
+    capture itself, the reports leading the paddle by report_lead_s), or meas.t_capture_s
+    if no delivery time is given."""
     if t_delivered_s is None:
         return float(meas.t_capture_s)
-    return float(t_delivered_s) - cfg.predictor.camera_robot_delay_s
+    return lens_report_time(t_delivered_s, cfg) + cfg.predictor.report_lead_s
 
 
 def lens_at(t_capture_s: float, history: RobotHistory, cfg: RigConfig) -> np.ndarray | None:
@@ -267,15 +283,20 @@ def lens_at(t_capture_s: float, history: RobotHistory, cfg: RigConfig) -> np.nda
 def to_robot_frame(meas: BallMeasurement, history: RobotHistory, cfg: RigConfig,
                    t_delivered_s: float | None = None, *,
                    lens_xyz_robot: np.ndarray | None = None) -> BallObservation | None:
-    """xyz_robot = xyz_camera + r(t_capture_est) + lens_offset; None when the robot position
-    at that time is not in the history (up to ``predictor.robot_extrapolation_s`` past the
+    """xyz_robot = xyz_camera + r(t_delivered - camera_robot_delay_s) + lens_offset, time
+    stamped ``capture_time_estimate``; None when the robot position at that time is not in
+    the history (up to ``predictor.robot_extrapolation_s`` past the
     newest report it is extrapolated) or the measurement is not finite. ``lens_xyz_robot``:
     ``lens_at`` for this capture when the caller has already looked it up."""
     xyz_cam = np.asarray(meas.xyz_camera, dtype=np.float64).reshape(3)
     if not np.all(np.isfinite(xyz_cam)):
         return None
     t_cap = capture_time_estimate(meas, cfg, t_delivered_s)
-    lens = lens_xyz_robot if lens_xyz_robot is not None else lens_at(t_cap, history, cfg)
+    if lens_xyz_robot is not None:
+        lens = lens_xyz_robot
+    else:
+        t_lens = t_cap if t_delivered_s is None else lens_report_time(t_delivered_s, cfg)
+        lens = lens_at(t_lens, history, cfg)
     if lens is None:
         return None
     # a measurement of quality q (a border-cut ball: its visible share) has sigma_Y / q, and

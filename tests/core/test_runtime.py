@@ -570,3 +570,20 @@ def test_the_bad_frame_line_quotes_the_refused_frame_not_a_later_send_failure():
         link.disconnect()
         link_bus.shutdown()
         other.shutdown()
+
+
+def test_observations_are_stamped_at_their_capture_not_at_the_lens_report(rig, shot):
+    """The simulated camera captures on the k / rate grid; the calibrated delay (140 ms)
+    places the lens from the report published that long before the delivery, 135 ms of
+    camera latency plus the reports' lead over the paddle. The observations (the track log's
+    times) are stamped report time + report_lead_s: within 2.5 ms of the capture (2 ms late
+    with these numbers). They were stamped at the report time, 5 ms early."""
+    rt, _recs = _run(rig, shot, Mode.EKF)
+    period = rig.camera.frame_period_s
+    stamps = [t for tr in rt.loop.track_log.tracks() for t in tr.t_s]
+    assert len(stamps) >= 10
+    off = [t - round(t / period) * period for t in stamps]
+    assert max(abs(o) for o in off) <= 0.0025
+    expected = rig.camera.latency_s - rig.predictor.camera_robot_delay_s + \
+        rig.predictor.report_lead_s
+    assert np.median(off) == pytest.approx(expected, abs=1e-6)

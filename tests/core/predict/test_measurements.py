@@ -49,10 +49,12 @@ def test_conversion_uses_the_delayed_robot_position(rig):
     meas = BallMeasurement(t_capture_s=1.8, xyz_camera=cam)  # camera-clock stamp, unused
     t_delivered = 1.7
     obs = to_robot_frame(meas, h, rig, t_delivered_s=t_delivered)
-    t_cap = t_delivered - rig.predictor.camera_robot_delay_s  # 1.56 s
+    t_report = t_delivered - rig.predictor.camera_robot_delay_s  # 1.56 s
     lens = np.asarray(rig.calibration.lens_offset_m)
-    expected = cam + np.array([0.5, 0.0, -0.2]) * t_cap + lens
-    assert obs.t_capture_s == pytest.approx(t_cap)
+    expected = cam + np.array([0.5, 0.0, -0.2]) * t_report + lens
+    # stamped at the capture: the reports lead the paddle by report_lead_s (7 ms)
+    assert obs.t_capture_s == pytest.approx(t_report + rig.predictor.report_lead_s)
+    assert rig.predictor.report_lead_s == pytest.approx(0.007)
     assert np.allclose(obs.xyz_robot, expected)
     # the robot moved 7 cm in X during the delay: using "now" would be that wrong
     now = cam + np.array([0.5, 0.0, -0.2]) * t_delivered + lens
@@ -112,7 +114,9 @@ def test_a_border_cut_ball_is_trusted_by_the_share_of_its_disc_in_view(rig):
 def test_moving_camera_with_delayed_delivery_gives_the_parked_answer(rig):
     """The camera rides on a moving paddle and images arrive 140 ms late: with the delayed
     robot position the predictor sees the true flight; with the position at delivery it
-    does not."""
+    does not. The reports lead the paddle by report_lead_s (the report of time t says where
+    the paddle is at t + lead), which the calibrated delay includes: capture at t, delivery
+    at t - lead + delay; the observation is stamped t again."""
     rig.predictor.rod_compensation = False  # a rigid camera mount
     from predict_helpers import analytic_crossing, parabola
 
@@ -126,11 +130,13 @@ def test_moving_camera_with_delayed_delivery_gives_the_parked_answer(rig):
     for t in np.arange(-0.5, 1.0, 0.014):
         hist.add(t, robot_v * (t + 0.5))
     good, naive = PolyPredictor(rig), PolyPredictor(rig)
+    lead = rig.predictor.report_lead_s
     for t in np.arange(15) / 50.0:
         ball = parabola(p0, v0, [t])[0]
-        lens = robot_v * (t + 0.5) + lens_off
+        lens = robot_v * (t - lead + 0.5) + lens_off
         meas = BallMeasurement(t_capture_s=t, xyz_camera=ball - lens)
-        obs = to_robot_frame(meas, hist, rig, t_delivered_s=t + delay)
+        obs = to_robot_frame(meas, hist, rig, t_delivered_s=t - lead + delay)
+        assert obs.t_capture_s == pytest.approx(t)
         good.update(obs)
         wrong = hist.at(min(t + delay, 0.98)) + lens_off + meas.xyz_camera
         naive.update(RayObservation(t, wrong, obs.sigma_m))
