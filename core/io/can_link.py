@@ -109,6 +109,9 @@ FEEDBACK_RESYNC = 3
 #: another time base, e.g. seconds since boot, is not) and not in the future by more than
 #: STAMP_FUTURE_TOL_S (the two clocks are read a few microseconds apart).
 STAMP_MAX_AGE_S = 1.0
+#: With ``can.receive_own_messages``, a frame we sent is known as ours for this long: an
+#: echo the receiver takes later (the process stalled that long) is taken as another host's.
+OWN_ECHO_WINDOW_S = 2.0
 STAMP_FUTURE_TOL_S = 0.002
 
 _STATUS_MAP = {
@@ -234,6 +237,55 @@ def bus_stamps_on_host_clock(bus: can.BusABC) -> bool:
         "can.interfaces.socketcan")
 
 
+class _OwnFrames:
+    """The frames we sent in the last ``window_s``, to recognise their echoes however far
+    behind the receiver is (within the window; it used to be the newest 64 frames, 0.3 s
+    of traffic): per frame (id, data) its send times, oldest first, and one queue in send
+    order that ages them out. Not thread-safe: the link's lock guards it."""
+
+    def __init__(self, window_s: float = OWN_ECHO_WINDOW_S) -> None:
+        self.window_s = float(window_s)
+        self._by_key: dict[tuple[int, bytes], deque[float]] = {}
+        self._order: deque[tuple[float, tuple[int, bytes]]] = deque()
+
+    def __len__(self) -> int:
+        return sum(len(q) for q in self._by_key.values())
+
+    def add(self, key: tuple[int, bytes], t_s: float) -> None:
+        """``key`` is about to go out at ``t_s``."""
+        self._age(t_s)
+        self._by_key.setdefault(key, deque()).append(t_s)
+        self._order.append((t_s, key))
+
+    def discard(self, key: tuple[int, bytes]) -> None:
+        """The newest ``key`` did not go out: no echo will come."""
+        q = self._by_key.get(key)
+        if q:
+            q.pop()
+            if not q:
+                del self._by_key[key]
+
+    def take(self, key: tuple[int, bytes], now_s: float) -> bool:
+        """An echo of ``key`` arrived: True (and one send of it consumed) if it is ours."""
+        self._age(now_s)
+        q = self._by_key.get(key)
+        if not q:
+            return False
+        q.popleft()
+        if not q:
+            del self._by_key[key]
+        return True
+
+    def _age(self, now_s: float) -> None:
+        while self._order and self._order[0][0] < now_s - self.window_s:
+            t, key = self._order.popleft()
+            q = self._by_key.get(key)
+            if q and q[0] <= t:  # not consumed by its echo already
+                q.popleft()
+                if not q:
+                    del self._by_key[key]
+
+
 @dataclass
 class LinkStats:
     """Counters since construction."""
@@ -310,7 +362,7 @@ class RobotLink:
         self.fault: str | None = None       # a fault that reopening the bus may clear
         self._bus_off: str | None = None    # a bus-off error frame; cleared by traffic
         # what we sent, to recognise our own frames when the bus echoes them
-        self._own = deque(maxlen=64) if cfg.can.receive_own_messages else None
+        self._own = _OwnFrames() if cfg.can.receive_own_messages else None
         self._backoff_s = BACKOFF_START_S
         self._next_attempt_s = 0.0
         self._last_reconnect_s = -math.inf
@@ -478,11 +530,9 @@ class RobotLink:
     def _other_host(self, msg: can.Message, payload) -> None:
         """A host -> robot frame on the bus: ours echoed (``can.receive_own_messages``) or
         another host's -- two masters driving one robot. (Caller holds the lock.)"""
-        if self._own is not None:
-            key = (msg.arbitration_id, bytes(msg.data))
-            if key in self._own:
-                self._own.remove(key)
-                return
+        if self._own is not None and self._own.take((msg.arbitration_id, bytes(msg.data)),
+                                                    self.clock.now()):
+            return
         self.stats.bad("other_host", f"another host on the bus sends {payload_name(payload)}: "
                        f"two masters (a second pongbot, or a can-check still running?)")
 
@@ -611,13 +661,13 @@ class RobotLink:
         if self._own is not None:
             # before the send: its echo can reach the receiver thread before send returns
             with self._lock:   # the receiver thread looks through it
-                self._own.append(key)
+                self._own.add(key, self.clock.now())
         try:
             self._bus.send(msg, timeout=0.01)
         except (can.CanError, OSError, ValueError) as err:
             if self._own is not None:
-                with self._lock, contextlib.suppress(ValueError):
-                    self._own.remove(key)   # no echo will come
+                with self._lock:
+                    self._own.discard(key)   # no echo will come
             self.stats.send_errors += 1
             reason = f"send failed: {err}{_send_hint(err)}"
             self._set_fault(reason)

@@ -614,6 +614,46 @@ def test_our_own_frames_echoed_are_not_another_host():
         node.close()
 
 
+def test_echoes_taken_far_behind_are_still_ours_within_the_window():
+    """A receiver 300 frames behind (0.6 s of heartbeats: the process stalled) still knows
+    every echo as ours; it knew only the newest 64. An echo taken after OWN_ECHO_WINDOW_S is
+    another host's."""
+    from core.io.can_link import OWN_ECHO_WINDOW_S
+
+    cfg = make_cfg()
+    cfg.can.receive_own_messages = True
+    clock = SimClock()
+    with RobotLink(cfg, clock=clock, threaded=False) as link:
+        for _ in range(300):  # the counter wraps: the same frame twice in the window
+            link.heartbeat()
+            clock.advance(0.002)
+        link.poll()
+        assert link.stats.frames_sent == 300 and link.stats.bad_frames == {}
+        assert len(link._own) == 0
+        link.heartbeat()
+        clock.advance(OWN_ECHO_WINDOW_S + 0.1)
+        link.poll()
+        assert link.stats.bad_frames == {"other_host": 1}
+        assert len(link._own) == 0
+
+
+def test_the_own_frames_registry_ages_out_and_forgets_a_frame_not_sent():
+    from core.io.can_link import _OwnFrames
+
+    own = _OwnFrames(window_s=1.0)
+    a, b = (0x100, b"\x01"), (0x100, b"\x02")
+    own.add(a, 0.0)
+    own.add(a, 0.5)
+    own.add(b, 0.6)
+    own.discard(b)                      # the send failed
+    assert len(own) == 2 and not own.take(b, 0.7)
+    assert own.take(a, 0.7)             # the first a's echo
+    assert own.take(a, 1.4)             # the second a's, within 1 s of its send
+    assert not own.take(a, 1.4) and len(own) == 0
+    own.add(a, 2.0)
+    assert not own.take(a, 3.1) and len(own) == 0  # aged out
+
+
 def test_an_echo_handled_before_the_send_returns_is_still_ours():
     """The threaded link's receiver can take the echo while ``bus.send`` is still
     returning (a busy process): the frame must be known as ours before it goes out. Here
