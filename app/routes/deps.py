@@ -76,14 +76,21 @@ def apply_then_commit(sup: Supervisor, cfg, commit, label: str):
     """Apply ``cfg`` to the running loop hot, then ``commit()`` the store change and
     return its result. If the store refuses (disk trouble, an unreadable pointer file, a
     version taken meanwhile) the previous configuration is applied again and 409 names
-    why, so the loop and the store stay as they were. The caller holds
-    ``sup.config_lock``."""
+    why, so the loop and the store stay as they were. If the loop then refuses the previous
+    one too, the error (the loop's status) names both failures and that the loop runs the
+    unstored one. The caller holds ``sup.config_lock``."""
     old = sup.config
     loop_call(sup.apply_config, cfg)
     try:
         return commit()
     except (OSError, CalibrationError) as err:
-        loop_call(sup.apply_config, old)
+        try:
+            loop_call(sup.apply_config, old)
+        except HTTPException as again:  # the loop took the new one and refuses the old
+            raise HTTPException(again.status_code, detail=(
+                f"{label} not stored ({err}), and the previous one could not be applied "
+                f"again ({again.detail}): the loop runs the new one, which the store does "
+                "not have")) from None
         raise HTTPException(status.HTTP_409_CONFLICT,
                             detail=f"{label} not stored ({err}): the previous one is active "
                                    "again") from None

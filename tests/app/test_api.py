@@ -488,3 +488,35 @@ def test_a_calibration_posted_by_hand_keeps_the_table_bounce(client, auth):
     assert store.active_version == n
     r = client.post("/api/calibration", json={**CAL, "table_bounce": None}, headers=auth)
     assert r.status_code == 201 and store.active().table_bounce is None
+
+
+def test_a_store_failure_whose_rollback_the_loop_refuses_names_both_failures():
+    """apply_then_commit: the loop took the new configuration, the store refused it, and the
+    loop refuses the old one again. The error names both and says what runs; it used to be
+    the rollback's bare refusal, with nothing about the store."""
+    from fastapi import HTTPException
+
+    from app.routes.deps import apply_then_commit
+    from app.supervisor import LoopUnavailable
+
+    class Sup:
+        config = "old"
+
+        def __init__(self):
+            self.applied = []
+
+        def apply_config(self, cfg):
+            if cfg == "old":
+                raise LoopUnavailable("loop process is stopped")
+            self.applied.append(cfg)
+
+    def commit():
+        raise OSError("disk full")
+
+    sup = Sup()
+    with pytest.raises(HTTPException) as exc:
+        apply_then_commit(sup, "new", commit, "calibration")
+    assert sup.applied == ["new"] and exc.value.status_code == 503
+    d = exc.value.detail
+    assert "calibration not stored (disk full)" in d and "loop process is stopped" in d
+    assert "the loop runs the new one" in d
