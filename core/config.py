@@ -732,7 +732,8 @@ class BallPhysicsConfig(_Model):
 
 class CameraEffectsConfig(_Model):
     """Simulated camera effects (core.sim.camera). noise_sigma: sensor noise std (grey
-    levels). flicker: global gain 1 + A sin(2 pi flicker_hz t + phi). motion_blur: integrate
+    levels). flicker: global gain 1 + A sin(2 pi flicker_hz t + phi), averaged over the
+    exposure (A sin(pi f e) / (pi f e) at the mid-exposure time). motion_blur: integrate
     the ball over exposure_s using its velocity relative to the lens. occlusion_rate:
     probability per frame that a foreground object starts covering part of the ball (2-5
     frames). distractor_rate: share of 1-s windows in which an orange distractor (cap,

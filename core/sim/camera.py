@@ -839,6 +839,14 @@ class CameraRenderer:
         return out
 
     # ------------------------------------------------------------------ flicker
+    def _flicker_exposure_gain(self) -> float:
+        """The flicker's amplitude as one exposure integrates it: the mean of
+        sin(w tau + phi) over tau in [t - e/2, t + e/2] is sin(w t + phi) sin(w e/2) / (w e/2)
+        (w = 2 pi flicker_hz, e = exposure_s): 0.76 at 100 Hz and 4 ms, 1 for an
+        instantaneous exposure."""
+        x = math.pi * self.fx.flicker_hz * self.fx.exposure_s
+        return 1.0 if x < 1e-9 else math.sin(x) / x
+
     def _flicker(self, src: np.ndarray, dst: np.ndarray, g: float) -> None:
         """dst = flicker(src): out = min(255, floor(x g + 1/2)) per channel value (float32).
 
@@ -879,14 +887,16 @@ class CameraRenderer:
                 if lens_vel_robot is not None:
                     v_rel = v_rel - np.asarray(lens_vel_robot, dtype=np.float64)
             layer = self._ball(c_cam, v_rel, k, truth)
-        # illumination flicker: gain g = 1 + A sin(2 pi f t + phi) (mains not locked to the
-        # camera clock, so the phase drifts from frame to frame); a per-pixel map, so the
+        # illumination flicker: gain g = 1 + A s sin(2 pi f t + phi) (mains not locked to the
+        # camera clock, so the phase drifts from frame to frame; s: averaged over the
+        # exposure, ``_flicker_exposure_gain``); a per-pixel map, so the
         # background is copied through it and the ball's region (composited over the
         # unflickered background first) is mapped on its own
         amp = self.fx.flicker_amplitude
         g = None
         if amp > 0:
-            g = 1.0 + amp * math.sin(2 * math.pi * self.fx.flicker_hz * t_s + self._flicker_phase)
+            g = 1.0 + amp * self._flicker_exposure_gain() * math.sin(
+                2 * math.pi * self.fx.flicker_hz * t_s + self._flicker_phase)
             truth.flicker_gain = g
         img = np.empty_like(bg)
         if g is None:

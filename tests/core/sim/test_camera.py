@@ -264,7 +264,30 @@ def test_flicker_changes_global_gain(rig: RigConfig) -> None:
         gains.append(truth.flicker_gain)
     assert max(gains) - min(gains) > 0.05
     assert max(gains) <= 1.1 + 1e-9 and min(gains) >= 0.9 - 1e-9
-    assert np.corrcoef(levels, gains)[0, 1] > 0.99
+    # (0.989: the 4 ms exposure leaves 0.76 of the amplitude, and the plain grey's levels
+    # are whole numbers)
+    assert np.corrcoef(levels, gains)[0, 1] > 0.98
+
+
+def test_the_flicker_is_averaged_over_the_exposure(rig: RigConfig) -> None:
+    """A 4 ms exposure integrates 100 Hz flicker: its amplitude is A sin(pi f e) / (pi f e),
+    0.76 A (it was sampled at the mid-exposure instant: the full A); an instantaneous
+    exposure keeps the full A."""
+    import math
+
+    quiet(rig)
+    fx = rig.sim.camera
+    fx.flicker_amplitude, fx.flicker_hz = 0.1, 100.3
+
+    def amplitude(exposure_s: float) -> float:
+        fx.exposure_s = exposure_s
+        ren = CameraRenderer(rig)
+        gains = [ren.render(None, LENS, k / 997.0)[1].flicker_gain for k in range(400)]
+        return (max(gains) - min(gains)) / 2
+
+    x = math.pi * 100.3 * 0.004
+    assert amplitude(0.004) == pytest.approx(0.1 * math.sin(x) / x, rel=0.01)
+    assert amplitude(0.0) == pytest.approx(0.1, rel=0.01)
 
 
 def test_motion_blur_smears_along_the_motion(rig: RigConfig) -> None:

@@ -16,34 +16,36 @@ from core.sim.camera import CameraRenderer
 #: sha256 of the frames of ``_scenario`` rendered by the renderer before the speed work
 #: (commit 582e72e, every drawing call executed per frame), with these OpenCV / numpy
 #: versions (their rasteriser and float paths make the bytes). A deliberate change of the
-#: picture updates these digests; a speed change must not. Updated once since: the ball is
-#: composited rounded to the nearest level, not truncated (every frame with a ball).
+#: picture updates these digests; a speed change must not. Updated twice since: the ball is
+#: composited rounded to the nearest level, not truncated (every frame with a ball); the
+#: flicker is averaged over the exposure (every frame; with the flicker sampled at the
+#: instant again, the frames equal the previous digests, checked when they were updated).
 PINNED_WITH = ("5.1.0", "2.4.6")
 PINNED = [
-    "8dfb1bb4e748416909563fe54c7a4813c3f64a87fb3e8a6effaed17b91fee609",
-    "37a9983b4e77d47a9e3a8531c52c5616e7ab7727cdb518f0e72a083c690ecab9",
-    "ca9365a53d7379c2817c1ad58f19847f52d14a5cd48c92de75e4e85716c52b03",
-    "aa41ab1390f43c9729d13f93d44e80936d60ab5c50f3b1386c95113a5336062b",
-    "9e020a7f092c11a85709660c95b112e6e4f485b99dad27d956040cadb4b9a0f8",
-    "529a71f546792f388a28cf09d3d8517eeb1cb1a3ec337c97a421b46d0408c486",
-    "b0e9d32420477531dfd2ebe98ff4e92700534ada6901ef10573493265bed190b",
-    "6a032fbaa58b4efee1e19dc3dbdcfa9752451540817af7ce98777482832149fb",
-    "06f3b1534065e0ccfa0f200b7be21be7819ce43199e952d3e40817e47f02a830",
-    "2fc1be7f7bb6a36e3af1f14132917da3bada4252179599018e52ea8866d75fa5",
-    "1fe58c4cd3b2e08440d96fe4a9f375191608717dc410b0975a71f802c7dda224",
-    "e4f5aafe83ee5d2b9f76992297bce31ab7633179537efc6c693177faf88e5263",
-    "87b4c303779586cdb2d70cad6e72b2be60ce2f40f8b77ea0790af62e3d8a8858",
-    "8141256d4b9bee3a6f2f1845a92a4818552238ec8a1873ce7bf5312176b9edd6",
-    "a1f94231b9dc3cb70b0ac50f5d2ae16953867fbd0e4686eff48be832e85391f3",
-    "9c1bf740a664af72823bbadfe7bb93527b47f38bb817499ecd35aeef655038da",
-    "848cddae7da93557e7cac3f6752a56e0e7e48748898e898a0c55d2714fb97815",
-    "d7a7e9908e4ef53d2f24044dbfbb9fa51d6af48882622d0e78e3ee38197cc86b",
-    "c2401982947eabe10ccb9619a89dadc0577c834d159362b9a5d9e190d4345a10",
-    "203915898d9a7de4b6c6ece53de82d6522b56d91799e5a7a55e05e7608659ea5",
-    "d07d1c6fab1652b7d0e9b01186ffc89ce1973574104f1be25419af86652556f5",
-    "d0b728608651fb46757e041962c7f16b7c1d4df67c41a56b22626e8303dcca8f",
-    "08d54e40c46243c4342a665542ad98b9c3ea15269fef9538aa760a0246873bec",
-    "879ed79a14f382e1066da3c2780293a49d2a3e676932229fb627023ee19806ca",
+    "9bf95f4601e0d60d5e593d795538ea43c11587f64f264df7c929526884dc69f9",
+    "b01b3ed8f57de5b201acdb9737cc1fb92c46500f3c16be66fcd1ce15088c6302",
+    "4eeb12ef7f72b726baea7cb454e7d210acef273733c9a75616cea22107600dcc",
+    "adb419e001f351841d434c575bb0109e2c1d53dcce7289eaff92f305f31d03bc",
+    "fc9dad1a9d3aa248a758bdb3d4f7d6904277cfd5ad9594840153b0435ab3c497",
+    "4c2f878ecf2d1b7d482041aa8b9e28831f2a5f9d311ef5e0b2b93798bd1b006e",
+    "ba2f979585874287c98fe0a85370947e68b2c89d7d44e7ba74e2e18399ccf642",
+    "3706dfdc29fd66d9d41870ac3e69d0d5e1ad1ebd4579abc0fa03d073507b64ad",
+    "daea37d40acb7cc26b02cb8ec9ba3577b78727ba132d261c7a8d9c879c02c75e",
+    "a4d6f2edf84fff0ea7ad50779e5b6bfcad6edee92b696326385215f2f03b89b0",
+    "cade68b687ccab18a77e50cc73286a728b02e31bb41775cacfcfd3606c8d67dd",
+    "c98da73764873ccd03c3ff331bb549a0e41714e30fd8346d29714c5d590a5064",
+    "bd62027695fd90f072b3967751a18965c2f0c9963bc4cdf85a4598a476682318",
+    "64c1c17d194d3092e6ee55aa32ed1ed0419ea029c21587fd815f6010342b3385",
+    "fba5a72ad85bdf80785c4a4f889b52ef38d5d56826b2e257eb2c70bfb325015d",
+    "965a69489363857cdcfef23d24d813a39c4779be434430389b166f6351869dfe",
+    "1b3100319d2b483aef8534e9e691c523c164407466692a0728a14c31ef83fb57",
+    "f504c43d7188ac37fca3f5fbb1247a5cb9041e9ec74d7fd879f3890dcac06416",
+    "13bef48433d6c9d952b25437a3417013cc312e5fbdc531cb168502ea43a1c63c",
+    "5e0cf551e87d44ddc890a5ab27668407436c92a7082fb3df36de41e82480fb24",
+    "ff40df96b1ef84069733a975c41a005d872d79420b4f8c99fdbaafb59b2148d0",
+    "e4f705f09c0b3997f4786fc9e73234c0d3a2f9b2ca3471716f9eace8dd09db5b",
+    "0431710c47d419db6f496862c81ff44dc0454fa2ccc86fa18da2a3394d59d10a",
+    "62d3860582413493ec3f0271c25b1e36ddf9a0bf6ac109bf2a4a48ec96f8c6d4",
 ]
 
 
