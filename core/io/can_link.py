@@ -109,10 +109,10 @@ FEEDBACK_RESYNC = 3
 #: another time base, e.g. seconds since boot, is not) and not in the future by more than
 #: STAMP_FUTURE_TOL_S (the two clocks are read a few microseconds apart).
 STAMP_MAX_AGE_S = 1.0
+STAMP_FUTURE_TOL_S = 0.002
 #: With ``can.receive_own_messages``, a frame we sent is known as ours for this long: an
 #: echo the receiver takes later (the process stalled that long) is taken as another host's.
 OWN_ECHO_WINDOW_S = 2.0
-STAMP_FUTURE_TOL_S = 0.002
 
 _STATUS_MAP = {
     NodeState.IDLE: RobotStatus.PARKED,

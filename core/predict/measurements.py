@@ -8,7 +8,8 @@ The camera measures the ball relative to the lens. The lens rides on the paddle,
 with r(t) the paddle position reported by the robot. The product does not know the capture
 time on the robot clock: it knows when the image was *delivered*, and the calibrated
 camera-vs-robot feedback delay difference d (seed: 135 ms, used as 7 camera intervals =
-140 ms, ``predictor.camera_robot_delay_s``). The capture time is estimated as
+140 ms, ``predictor.camera_robot_delay_s``). The report that places the lens at the
+capture is the one of
 
     t_report = t_delivered - d
 
