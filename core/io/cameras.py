@@ -752,6 +752,10 @@ class OpenCVCamera(Camera):
             self._period_s, self._clock = period, self._new_clock(period)
         self._cap = cap
         self._stop = stop = threading.Event()  # per connection: a stale thread keeps its own
+        # the last connection's unread frame is not news, and the age counts from this one
+        with self._lock:
+            self._slot = None
+        self._last_fresh_s = None
         self.ended = False
         self._loss = None
         self._failures = 0

@@ -644,3 +644,28 @@ def test_a_device_path_and_a_pixel_format(rig, tmp_path, fake_cv2) -> None:
     for bad in ({"device": "video0"}, {"device": -1}, {"fourcc": "MJPEG"}):
         with pytest.raises(ValidationError):
             OpenCVSource(type="opencv", **bad)
+
+
+def test_a_reconnected_camera_does_not_hand_out_the_old_connections_frame(
+        rig, tmp_path, fake_cv2) -> None:
+    """A camera object disconnected with a frame still unread and connected again (the
+    settle period holds the new connection's first frames back) returns nothing until the
+    new connection delivers, not the frame from before the disconnect as the newest one; and
+    the age of the frames counts from the new connection."""
+    cam = OpenCVCamera(live_rig(rig, "device", tmp_path))
+    rig.camera.max_frame_age_s = 1.0
+    with cam:
+        run_for(cam, cam.SETTLE_S + 0.2)
+        time.sleep(0.05)                          # frames arrive; none is read
+    t_reconnect = time.monotonic()
+    time.sleep(0.05)
+    cam.connect()
+    try:
+        f = cam.read()
+        assert f is None or f.t_delivered_s >= t_reconnect
+        assert cam._last_fresh_s is None
+        frames, errors = run_for(cam, cam.SETTLE_S + 0.3, until=lambda: False)
+        assert errors == [] and frames
+        assert all(f.t_delivered_s >= t_reconnect + cam.SETTLE_S for f in frames)
+    finally:
+        cam.disconnect()
