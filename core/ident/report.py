@@ -296,20 +296,44 @@ def proposals(results: list[AxisResult], cfg: RigConfig) -> dict:
     operator to confirm: the predictor's camera-vs-robot delay and the product's robot
     model (``robot_model``; applying it never changes the physical ``robot``). The
     camera-robot delay is also given rounded to whole camera intervals (the seed: 135 ms ->
-    7 intervals = 140 ms)."""
+    7 intervals = 140 ms); it is proposed only when the delay procedure would accept it
+    (``withheld`` says why not)."""
     if not results:
         return {}
     t = cfg.camera.frame_period_s
-    d = float(np.mean([r.numbers["camera_robot_delay_s"] for r in results]))
     hr = [r.numbers["H_robot"] for r in results]
+    out = {}
+    judged = _judge_delay(results)
+    if judged.accepted:
+        d = float(judged.value)
+        out = {"predictor.camera_robot_delay_s": d,
+               "predictor.camera_robot_delay_intervals": round(d / t)}
     return {
-        "predictor.camera_robot_delay_s": d,
-        "predictor.camera_robot_delay_intervals": round(d / t),
+        **out,
         "robot_model.plant_wn_hz": float(np.mean([h["wn_hz"] for h in hr])),
         "robot_model.plant_zeta": float(np.mean([h["zeta"] for h in hr])),
         # the identified delay includes the experiment's own half-period setpoint hold
         "robot_model.plant_delay_s": float(np.mean([h["delay_s"] for h in hr])) - t / 2,
     }
+
+
+def _judge_delay(results: list[AxisResult]):
+    """The camera-robot delay as the delay procedure judges it (``core.calib.delay.
+    delay_from_report``: the phase slopes' mean within its bounds, the axes' spread and the
+    fit residual as its quality)."""
+    from core.calib.delay import delay_from_report
+
+    return delay_from_report({"axes": {r.axis: r.numbers for r in results}})
+
+
+def withheld(results: list[AxisResult]) -> dict:
+    """Proposals not made, and why: the camera-robot delay when its judgement refuses it
+    (a phase slope through noise, e.g. an unwrapping turn, reads anything, negative too)."""
+    if not results:
+        return {}
+    judged = _judge_delay(results)
+    return {} if judged.accepted else {
+        "predictor.camera_robot_delay_s": f"the delay procedure refuses it: {judged.reason}"}
 
 
 def model_section(cfg: RigConfig, results: list[AxisResult]) -> dict:
@@ -327,6 +351,7 @@ MIN_TRUSTED_AVERAGES = 10
 def build_report(rec: Recording, results: list[AxisResult], cfg: RigConfig) -> dict:
     return _clean({
         "proposals": proposals(results, cfg),
+        "withheld": withheld(results),
         "experiment": {"rate_hz": rec.rate_hz, "p_gain": rec.p_gain, "samples": len(rec),
                        "averages": n_averages(len(rec), SpectralSettings(fs_hz=rec.rate_hz)),
                        "duration_s": len(rec) / rec.rate_hz, "dropouts": rec.dropouts,
@@ -357,6 +382,8 @@ def summary_text(report: dict) -> str:
         lines.append(f"WARNING: {k} Welch average(s) only: the coherence is biased towards 1 "
                      f"(with one it is 1 whatever the signals) and the fits rest on few "
                      f"averages; record at least {need_s:.0f} s for {MIN_TRUSTED_AVERAGES}")
+    for key, why in (report.get("withheld") or {}).items():
+        lines.append(f"WARNING: {key} not proposed: {why}")
     if e.get("limited"):
         lines.append(f"setpoints rate / acceleration limited before sending: {e['limited']} "
                      "samples (u recorded as sent)")

@@ -1051,7 +1051,13 @@ def test_the_live_identification_through_the_loop_process(tmp_path):
             assert st["samples"] == 1250
             rep = c.get("/api/identify/report").json()
             assert rep["axes"]["x"]["H_robot"]["wn_hz"] == pytest.approx(1.5, abs=0.3)
-            assert 0.10 < rep["proposals"]["predictor.camera_robot_delay_s"] < 0.20
+            # 25 s in real time is 3 Welch averages: a delay fit the delay procedure would
+            # refuse is withheld with its reason, never proposed (it once read -76 ms)
+            delay = rep["proposals"].get("predictor.camera_robot_delay_s")
+            if delay is None:
+                assert "refuses it" in rep["withheld"]["predictor.camera_robot_delay_s"]
+            else:
+                assert 0.10 < delay < 0.20 and rep["withheld"] == {}
             # the sends stamped with their robot-cycle times: the link's limiter sees the
             # ramp's own steps, not the real-time tick's jitter, and changes none
             assert rep["experiment"]["link_changed"] == 0
