@@ -329,7 +329,7 @@ class EkfPredictor(Predictor):
         t_done = 0.0
         bounced = None
         s_pre = s
-        info = None  # (time into dt, v before, s before) of a bounce
+        info = None  # (time into dt, v before) of a bounce
         if mode == "force":
             if t_force > 0:
                 pos, vel = _rk4(pos, vel, t_force, kd, s)
@@ -338,7 +338,7 @@ class EkfPredictor(Predictor):
             pos = (pos[0], pos[1], m.z_table_m)
             bounced = v_pre
             t_done = t_force
-            info = (t_force, v_pre, s_pre)
+            info = (t_force, v_pre)
         # a frame's dt is one step (and one transition Phi from the Jacobian at x); a
         # longer one (a ball resumed after a gap, up to resume_gap_s) is integrated in steps
         # of at most integrate_step_s, Phi the product of theirs: one RK4 step and one
@@ -349,7 +349,6 @@ class EkfPredictor(Predictor):
         guard, guard_max = 0, 8 + math.ceil(dt / h_max) if h_max > 0 else 8
         while dt - t_done > 1e-9 and guard < guard_max:
             guard += 1
-            s_before = s
             x_k = np.array([*pos, *vel, kd, *s]) if stepped else None
             pos, vel, s, h, ev = m.step(pos, vel, min(h_max, dt - t_done), kd, s,
                                         bounce=(mode == "auto" and bounced is None))
@@ -357,7 +356,7 @@ class EkfPredictor(Predictor):
                 phi = _phi(self._jacobian(x_k), h) @ phi
             if ev is not None and ev[0] == "bounce":
                 bounced = ev[3]
-                info = (t_done + ev[1], ev[3], s_before)
+                info = (t_done + ev[1], ev[3])
             t_done += h
         xn = np.array([*pos, *vel, kd, *s])
         if not stepped:
@@ -473,7 +472,7 @@ class EkfPredictor(Predictor):
         t_prev = self._t_state
         if bounced:
             self.bounces_seen += 1
-            self._pending = (t_prev + bounced[0], bounced[1], bounced[2], 0)
+            self._pending = (t_prev + bounced[0], bounced[1], 0)
             self._post = []
         ekf = self._ekf
         ekf.x = xn.reshape(10, 1)
@@ -508,10 +507,10 @@ class EkfPredictor(Predictor):
         inside the literature bounds) survives
         reset() and, through the loop's shared ``BounceLearning``, a new predictor (same
         ball, same table)."""
-        t_b, v_pre, s_pre, n = self._pending
+        t_b, v_pre, n = self._pending
         n += 1
         e = self._ecfg
-        self._pending = (t_b, v_pre, s_pre, n)
+        self._pending = (t_b, v_pre, n)
         if self._t_state - t_b < e.learn_after_s or n < 4:
             return
         self._pending = None
