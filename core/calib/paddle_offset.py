@@ -49,11 +49,13 @@ SCALE_SIGMAS = 3.0
 
 def depth_scale(ball_y_m: float, robot_y: np.ndarray, measured_y: np.ndarray
                 ) -> tuple[float, float] | None:
-    """(s, sigma_s) of ``b_y - r_y = offset_y + s m_y`` by least squares, or None without
-    ``MIN_DEPTH_SPREAD_M`` of depth spread (or with fewer than 3 poses)."""
+    """(s, sigma_s) of ``b_y - r_y = offset_y + s m_y`` by least squares, or None when the
+    poses' own depths (r_y) spread less than ``MIN_DEPTH_SPREAD_M`` (or with fewer than 3
+    poses). The measured depths do not decide it: poses at one depth with one ball misread
+    (part-hidden) spread them too, and then s is 0, not a scale."""
     m = np.asarray(measured_y, dtype=np.float64)
     y = ball_y_m - np.asarray(robot_y, dtype=np.float64)
-    if len(m) < 3 or float(np.ptp(m)) < MIN_DEPTH_SPREAD_M:
+    if len(m) < 3 or float(np.ptp(y)) < MIN_DEPTH_SPREAD_M:
         return None
     a = np.stack([np.ones_like(m), m], axis=1)
     coef, *_ = np.linalg.lstsq(a, y, rcond=None)

@@ -4,13 +4,29 @@ optical-axis procedures on real hardware).
 For each pose p_i in turn the robot is sent to p_i (once per robot cycle, through the link
 and its limiter like every setpoint) until its report is within ``REACHED_M`` of it (or at
 rest within ``NEAR_M``: its reports move less than ``STILL_M`` over ``STILL_S``); after
-``settle_s`` (the camera rod rings at 7.5 Hz) the next ``frames`` images are taken: the
-still ball's position relative to the lens in each (``core.ident.still_ball``) with the
-robot's report at its capture time and the ball's centroid pixel, per axis the median (a
-person walking past the ball cuts its image in a few frames, and a cut ball's depth is wrong
-by centimetres),
+``settle_s`` (the camera rod rings at 7.5 Hz) images are taken until ``frames`` of them
+show the whole ball: in each, the still ball's position relative to the lens
+(``core.ident.still_ball``), its image area a_k, the robot's report at its capture time
+and the ball's centroid pixel. Something in front of the ball (a hand, a sleeve, a person
+walking past; the simulated camera's occlusions, 2-5 images each) only ever hides part of
+it, and a part-hidden ball reads centimetres too deep (6-22 cm at 1 m in the simulated
+rig's occlusions); so an image counts as whole when
+
+    a_k >= (1 - HIDDEN_AREA_FRAC) a_(3)
+
+(a_(3) the pose's third-largest area so far, ``WHOLE_REF_RANK``: the whole ball's area once
+three images showed it whole, however many were hidden, and not one image's upward noise;
+the whole ball's areas spread by about 1 % on the simulated camera), and per axis the
+median over the whole images is taken,
 
     r_i = median_k r(t_capture,k),   m_i = median_k m_k,   px_i = median_k px_k.
+
+The median of the first ``frames`` images alone was not enough: two occlusions close
+together hide the ball in more than half of 15 images. That is the most likely cause of a
+CI run's refused offset (33 mm of scatter; by its figures one pose read the ball ~8 cm
+deep). With 30 % of the images starting an occlusion the old median gave 3 good surveys
+of 8 seeds, this gives 8 of 8 (``tests/core/calib/test_pose_survey.py``). A ball hidden
+in most images fails the pose, saying so.
 
 The ball hangs still, so r + m (the ball less the unknown lens offset) is the same at every
 pose: from the second pose on, the meter is told where the ball must be in each image,
@@ -57,8 +73,12 @@ NEAR_M = 0.02
 STILL_M = 0.0005
 STILL_S = 0.2
 POSE_TIMEOUT_S = 5.0
-#: after settling, this long without a ball measurement at a pose fails the survey
+#: after settling, this long without ``frames`` whole-ball images at a pose fails the survey
 NO_BALL_S = 2.0
+#: an image whose ball area is this much below the pose's WHOLE_REF_RANK-th largest is
+#: part-hidden (module docstring)
+HIDDEN_AREA_FRAC = 0.02
+WHOLE_REF_RANK = 3
 #: the first pose's gate about the operator's ball position (module docstring), m
 HINT_GATE_M = 0.15
 HINT_GATE_REL = 0.10
@@ -74,6 +94,8 @@ class SurveyPose:
     n_frames: int
     #: the ball's centroid (col, row) in the camera's (distorted) image, px
     measured_px: list[float]
+    #: images at the pose in which the ball was part-hidden (left out; module docstring)
+    n_hidden: int = 0
 
 
 @dataclass
@@ -151,6 +173,7 @@ class LivePoseSurvey(LiveExperiment):
         self._m: list[np.ndarray] = []
         self._r: list[np.ndarray] = []
         self._px: list[tuple[float, float]] = []
+        self._area: list[float] = []
 
     # the runtime's experiment interface (core.live_experiment) ----------------------------
     @property
@@ -198,7 +221,8 @@ class LivePoseSurvey(LiveExperiment):
                 self._m.append(m)
                 self._r.append(self.rig.feedback(f.t_capture_s))
                 self._px.append(self.rig.meter.last_px)
-        if len(self._m) >= self.frames:
+                self._area.append(self.rig.meter.last_m00)
+        if int(self._whole().sum()) >= self.frames:
             self._finish_pose(now_s)
         elif (self._reached_s is not None
               and now_s - self._reached_s > self.settle_s + NO_BALL_S):
@@ -210,22 +234,40 @@ class LivePoseSurvey(LiveExperiment):
                          "it (is ball_xyz_m right?)")
             else:
                 where = ""
-            self.fail(f"no ball seen at pose {self._i}{where}: hang it still in view of the "
-                      "camera at every pose")
+            n_whole = int(self._whole().sum())
+            if n_whole < len(self._m):
+                self.fail(f"the ball at pose {self._i} was whole in only {n_whole} of "
+                          f"{len(self._m)} images (something in front of it?); {self.frames} "
+                          "are needed: keep the view of it clear")
+            else:
+                seen = (f"the ball was seen in only {n_whole} of the {self.frames} images "
+                        "needed" if n_whole else "no ball seen")
+                self.fail(f"{seen} at pose {self._i}{where}: hang it still in view of the "
+                          "camera at every pose")
             return []
         if not self.running or now_s - self._last_send_s < self.cycle_s - 1e-9:
             return []
         self._last_send_s = now_s
         return [(now_s, self.poses[min(self._i, len(self.poses) - 1)].copy())]
 
+    def _whole(self) -> np.ndarray:
+        """Which of the pose's images show the whole ball (module docstring)."""
+        if not self._area:
+            return np.zeros(0, dtype=bool)
+        area = np.asarray(self._area)
+        ref = float(np.sort(area)[-min(WHOLE_REF_RANK, len(area))])
+        return area >= (1.0 - HIDDEN_AREA_FRAC) * ref
+
     def _finish_pose(self, now_s: float) -> None:
         pose = self.poses[self._i]
-        r, m = np.median(self._r, axis=0), np.median(self._m, axis=0)
-        px = np.median(self._px, axis=0)
+        whole = self._whole()
+        r = np.median(np.asarray(self._r)[whole], axis=0)
+        m = np.median(np.asarray(self._m)[whole], axis=0)
+        px = np.median(np.asarray(self._px)[whole], axis=0)
         self.result.poses.append(SurveyPose(
             target_xyz=[float(v) for v in pose], robot_xyz=[float(v) for v in r],
-            measured_xyz_camera=[float(v) for v in m], n_frames=len(self._m),
-            measured_px=[float(v) for v in px]))
+            measured_xyz_camera=[float(v) for v in m], n_frames=int(whole.sum()),
+            measured_px=[float(v) for v in px], n_hidden=int((~whole).sum())))
         if self._anchor is None:
             self._anchor = r + m
         self._i += 1

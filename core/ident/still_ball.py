@@ -54,6 +54,8 @@ class StillBallMeter:
         #: (col, row) px of the ball's centroid in the last image it was measured in (the
         #: distorted image, as the camera gives it); None after an image without it
         self.last_px: tuple[float, float] | None = None
+        #: the ball's image area (m00, px^2) there; None likewise
+        self.last_m00: float | None = None
         s = cfg.calibration.seed_scale  # what the product knows, not the physical camera
         self._min_m00 = cfg.tracer.min_m00_seed_px2 * s * s
         self._min_fill = cfg.tracer.min_fill
@@ -107,8 +109,10 @@ class StillBallMeter:
             self._last_m00 = b.m00
             self._lost = 0
             self.last_px = (float(b.col_c), float(b.row_c))
+            self.last_m00 = float(b.m00)
             return xyz
         self.last_px = None
+        self.last_m00 = None
         self._lost += 1
         if self._lost > LOST_FRAMES:
             self._roi_centre = None

@@ -75,3 +75,17 @@ def test_a_wrong_image_distance_is_refused_from_poses_spread_in_depth():
     ok = paddle_offset(BALL, np.array(SURVEY_POSES_M), _survey(1.0, SURVEY_POSES_M))
     assert ok.accepted and abs(ok.details["depth_scale"] - 1.0) < 0.03
     assert np.abs(np.array(ok.value) - [0.0, 0.0, 0.12]).max() < 0.005
+
+
+def test_one_misread_depth_at_one_depth_is_scatter_not_a_wrong_image_distance():
+    """Poses at one depth, one of them reading the ball 15 cm deep (hidden in part): the
+    measured depths spread, the poses' do not; refused for its scatter (the depth scale
+    was fitted to it before and came out 0: "image_distance_px looks 1e17 % high")."""
+    from core.calib.paddle_offset import SURVEY_POSES_M
+
+    flat = np.array(SURVEY_POSES_M) * [1, 0, 1]
+    m = _survey(1.0, flat)
+    m[2, 1] += 0.15
+    res = paddle_offset(BALL, flat, m)
+    assert not res.accepted and "poor quality" in res.reason
+    assert "not checked" in res.details["depth_scale"]

@@ -106,6 +106,42 @@ def test_a_ball_gone_after_the_first_pose_fails_the_survey_saying_so(cfg):
     assert "where the first pose saw it" in end.error and "pose 0" not in end.error
 
 
+def _occluded_survey(cfg, occlusion_rate: float, seed: int):
+    """The survey's end record with foreground objects starting to hide part of the ball
+    in ``occlusion_rate`` of the images (2-5 images each), 15 whole images per pose."""
+    cfg.sim.camera.occlusion_rate = occlusion_rate
+    world = World(cfg, gap_s=0.0)
+    world.hang_ball(BALL, 0.0, 120.0)
+    rt = started_rig(cfg, world, seed=seed)
+    rt.handle(StartPoseSurvey(run_id=7, poses=POSES, settle_s=0.5, frames=15))
+    try:
+        return experiment_end(rt.advance(30.0))
+    finally:
+        rt.stop()
+
+
+def test_images_with_the_ball_part_hidden_are_left_out_of_the_poses(cfg):
+    """Occlusions in 30 % of the images (15x the rig's): a part-hidden ball reads 6-22 cm
+    deep, and at seed 4 they hid the ball in more than half of some pose's first 15 images,
+    so the median of those (the survey before) was refused (35 mm of scatter, Y 13 mm
+    off). Its images are told by their smaller ball area and left out."""
+    end = _occluded_survey(cfg, 0.3, seed=4)
+    assert end.state == "done", end.error
+    res = SurveyResult.from_dict(end.recording)
+    assert all(p.n_frames == 15 for p in res.poses)
+    assert sum(p.n_hidden for p in res.poses) >= 15
+    off = paddle_offset(BALL, res.robot(), res.measured())
+    assert off.accepted and off.quality < 0.006
+    assert np.abs(np.asarray(off.value) - np.asarray(cfg.camera.lens_offset_m)).max() < 0.01
+
+
+def test_a_ball_hidden_in_most_images_fails_the_pose_saying_so(cfg):
+    end = _occluded_survey(cfg, 1.0, seed=1)
+    assert end.state == "failed"
+    assert "the ball at pose 0 was whole in only" in end.error
+    assert "something in front of it" in end.error
+
+
 def test_a_robot_fault_ends_it_at_once_naming_the_fault(cfg):
     """The robot brakes and holds on a fault: the survey ends then, naming it, instead of
     waiting out the pose's timeout and blaming the pose."""

@@ -41,6 +41,10 @@ def test_the_expected_ball_is_taken_over_another_orange_object(scene):
     m = meter.measure(img, 0.0, expect_xyz_camera=BALL_CAM + np.array([0.02, 0.03, -0.01]))
     assert m is not None and np.linalg.norm(m - BALL_CAM) < 0.05
     px = meter.last_px
+    # its image area: the disc of the ball's radius at its distance (r = lambda R / d) to
+    # within a pixel of radius (the anti-aliased rim)
+    r_px = meter.pose.image_distance_px * 0.02 / float(np.linalg.norm(BALL_CAM))
+    assert np.pi * (r_px - 1) ** 2 < meter.last_m00 < np.pi * (r_px + 1) ** 2
     # the next image without an expectation stays on it (its window and size)
     assert np.linalg.norm(meter.measure(img, 0.02) - BALL_CAM) < 0.05
     assert meter.last_px == pytest.approx(px)
@@ -51,7 +55,7 @@ def test_nothing_beyond_the_gate_is_taken(scene):
     far = BALL_CAM + np.array([0.0, 0.3, 0.0])  # 30 cm deeper than the ball: gate ~11 cm
     assert expect_gate_m(far) < 0.15
     assert meter.measure(img, 0.0, expect_xyz_camera=far) is None
-    assert meter.last_px is None
+    assert meter.last_px is None and meter.last_m00 is None
 
 
 def test_the_size_threshold_follows_the_calibration_not_the_physical_camera():
