@@ -24,7 +24,7 @@ median over the whole images is taken,
 The median of the first ``frames`` images alone was not enough: two occlusions close
 together hide the ball in more than half of 15 images. That is the most likely cause of a
 CI run's refused offset (33 mm of scatter; by its figures one pose read the ball ~8 cm
-deep). With 30 % of the images starting an occlusion the old median gave 3 good surveys
+deep). With 30 % of the images starting an occlusion the old median gave 2 good surveys
 of 8 seeds, this gives 8 of 8 (``tests/core/calib/test_pose_survey.py``). A ball hidden
 in most images fails the pose, saying so.
 
