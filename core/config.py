@@ -313,6 +313,20 @@ class RobotConfig(_Model):
                              f"stroke_duration_s ({self.stroke_duration_s})")
         return self
 
+    @model_validator(mode="after")
+    def _feedback_on_the_cycle(self) -> RobotConfig:
+        # the robot reports at the end of a cycle: every n-th one (core.sim.robot_node)
+        n = self.feedback_period_s / self.cycle_s
+        if round(n) < 1 or abs(n - round(n)) > 1e-6 * max(1.0, n):
+            raise ValueError(f"feedback_period_s ({self.feedback_period_s}) must be a whole "
+                             f"number of cycles (cycle_s = {self.cycle_s}): the robot "
+                             "reports at the end of a cycle")
+        return self
+
+    def feedback_every_cycles(self) -> int:
+        """How many cycles apart the robot reports its position (feedback_period_s)."""
+        return round(self.feedback_period_s / self.cycle_s)
+
 
 class RobotModelConfig(_Model):
     """What the *product* believes about the robot's dynamics (the ``robot`` section is the
@@ -833,6 +847,16 @@ class RigConfig(_Model):
                         f"workspace.{key} ({v} m) lies outside the CAN protocol's SETPOINT "
                         f"{ax} range [{lo:g}, {hi:g}] m ({proto.path.name}): the robot "
                         "could not be sent there")
+        return self
+
+    @model_validator(mode="after")
+    def _feedback_faster_than_its_timeout(self) -> RigConfig:
+        # a report period at the timeout would park the rig between two reports
+        if not self.can.feedback_timeout_s > 2 * self.robot.feedback_period_s:
+            raise ValueError(
+                f"can.feedback_timeout_s ({self.can.feedback_timeout_s}) must exceed two "
+                f"robot.feedback_period_s ({self.robot.feedback_period_s}): the rig would "
+                "count the robot's feedback lost between its reports")
         return self
 
     @model_validator(mode="after")

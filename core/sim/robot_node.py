@@ -11,7 +11,8 @@ Two ways to run it (same frame handling, same cycle):
   and cycles in time order up to t_s, as fast as the CPU allows and deterministically.
 
 Every cycle (t_c = t0 + k cycle_s) it: checks the watchdog, advances the model to t_c,
-publishes FEEDBACK (the planner's intermediate setpoint, counter, stroke flag; timestamp
+publishes FEEDBACK every ``robot.feedback_period_s`` (a whole number of cycles, every cycle
+on the seed's robot: the planner's intermediate setpoint, counter, stroke flag; timestamp
 t_c) and, every ``STATUS_EVERY`` cycles or on a change, STATUS and ROBOT_HEARTBEAT.
 
 State machine (``NodeState``):
@@ -85,6 +86,7 @@ class SimRobotNode:
         t0 = self.clock.now()
         self.model = model if model is not None else RobotModel(cfg, t0_s=t0)
         self.cycle_s = cfg.robot.cycle_s
+        self._feedback_every = cfg.robot.feedback_every_cycles()
         self.watchdog_s = cfg.robot.watchdog_s
         self._ws = SetpointLimiter(cfg.workspace)
         self._k = math.ceil((t0 - self.model.t0_s) / self.cycle_s - 1e-9)  # next cycle
@@ -314,10 +316,11 @@ class SimRobotNode:
             elif self.state == NodeState.ACTIVE and tc - self._last_sp_t > self.watchdog_s:
                 self._set_fault(FaultCode.STALE_SETPOINT, tc)
         self.model.advance(tc)
-        fb = self.model.feedback_at(tc)
-        self._fb_counter = (self._fb_counter + 1) & 0xFF
-        self._publish(FeedbackFrame(float(fb[0]), float(fb[1]), float(fb[2]),
-                                    self._fb_counter, self.model.stroke_active), tc)
+        if self._k % self._feedback_every == 0:
+            fb = self.model.feedback_at(tc)
+            self._fb_counter = (self._fb_counter + 1) & 0xFF
+            self._publish(FeedbackFrame(float(fb[0]), float(fb[1]), float(fb[2]),
+                                        self._fb_counter, self.model.stroke_active), tc)
         status = StatusFrame(self.state, self.estop_engaged, bool(self._causes(tc)),
                              self.fault_code, self.reset_result,
                              min(sum(self.bad_frames.values()), 255))

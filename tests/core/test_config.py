@@ -160,6 +160,18 @@ def test_the_workspace_must_be_within_what_the_can_protocol_can_carry():
     assert ok.workspace.x_max_m == 2.0
 
 
+def test_the_feedback_period_is_whole_cycles_and_inside_its_timeout():
+    """The robot reports at the end of a cycle (core.sim.robot_node: every n-th)."""
+    with pytest.raises(ConfigError, match=r"feedback_period_s \(0.02\) must be a whole "
+                                          r"number of cycles \(cycle_s = 0.014\)"):
+        parse_config({"robot": {"feedback_period_s": 0.02}})
+    ok = parse_config({"robot": {"feedback_period_s": 0.042}})
+    assert ok.robot.feedback_every_cycles() == 3
+    with pytest.raises(ConfigError, match=r"can.feedback_timeout_s \(0.5\) must exceed two "
+                                          r"robot.feedback_period_s \(0.28\)"):
+        parse_config({"robot": {"feedback_period_s": 0.28}})
+
+
 def test_hit_stroke_must_fit_the_workspace():
     """The stroke is the robot's own move (no setpoint limiter sees it): a stroke from the
     park depth beyond y_max is refused, naming both keys."""

@@ -90,6 +90,27 @@ def test_feedback_every_cycle_with_counter(sim):
     assert node.state == NodeState.IDLE
 
 
+def test_feedback_every_feedback_period():
+    """A robot that reports every second cycle (feedback_period_s 28 ms): FEEDBACK 28 ms
+    apart, its counter still consecutive, and it still follows a setpoint."""
+    cfg = RigConfig()
+    cfg.robot.feedback_period_s = 2 * cfg.robot.cycle_s
+    cfg.can.channel = f"node-{uuid.uuid4().hex[:8]}"
+    clock = SimClock()
+    node = SimRobotNode(cfg, clock=clock)
+    host = Host(cfg, clock)
+    try:
+        drive(clock, node, host, 1.5, sp=(0.1, 0.0, 0.2))
+        fbs = [(t, f) for t, f in host.frames() if isinstance(f, FeedbackFrame)]
+    finally:
+        node.close()
+        host.bus.shutdown()
+    ts = np.array([t for t, _ in fbs])
+    np.testing.assert_allclose(np.diff(ts), 2 * cfg.robot.cycle_s, atol=1e-9)
+    assert all((b.counter - a.counter) % 256 == 1 for (_, a), (_, b) in itertools.pairwise(fbs))
+    assert fbs[-1][1].x_m == pytest.approx(0.1, abs=0.005)
+
+
 def test_setpoint_moves_robot_and_goes_active(sim):
     _cfg, clock, node, host = sim
     drive(clock, node, host, 1.5, sp=(0.3, 0.0, 0.3))
