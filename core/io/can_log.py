@@ -13,6 +13,7 @@ the recorded timestamps kept (``realtime=False``, for simulated-time analysis).
 from __future__ import annotations
 
 import copy
+import struct
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -85,14 +86,45 @@ class CanRecorder:
         self.stop()
 
 
-def read_log(path: str | Path) -> Iterator[can.Message]:
+def _blf_frames(p: Path, truncated_ok: bool) -> Iterator[can.Message]:
+    """A BLF file's frames. Its header records the file's size when the writer closed it
+    (a recorder that died leaves the header's placeholder, ``FILE_HEADER_SIZE``, and all
+    its frames readable). python-can reads a copy cut short without a word, as far as it
+    goes; here that is a ValueError naming both sizes, unless ``truncated_ok`` (the frames
+    up to the cut). A died recorder's file cut short cannot be told: it recorded no size. A
+    file ending inside an object's header is refused likewise (python-can: struct.error)."""
+    from can.io.blf import FILE_HEADER_SIZE, BLFParseError
+
+    size = p.stat().st_size
+    try:
+        reader = can.io.BLFReader(str(p))
+    except (BLFParseError, struct.error) as err:
+        raise ValueError(f"CAN log {p}: not a BLF file ({err or 'no BLF header'})") from None
+    with reader:
+        if reader.file_size > FILE_HEADER_SIZE and size < reader.file_size and not truncated_ok:
+            raise ValueError(f"CAN log {p}: truncated: {size} of the {reader.file_size} bytes "
+                             f"its header records ({reader.object_count} objects); read it "
+                             "with truncated_ok=True for the frames up to the cut")
+        try:
+            yield from reader
+        except (BLFParseError, struct.error) as err:
+            if not truncated_ok:
+                raise ValueError(f"CAN log {p}: cut or corrupt after its last whole object "
+                                 f"({err or 'a short object header'})") from None
+
+
+def read_log(path: str | Path, truncated_ok: bool = False) -> Iterator[can.Message]:
     """The frames of a log file, in order (FileNotFoundError for a missing file,
-    ValueError for an unsupported kind)."""
+    ValueError for an unsupported kind, a file not of it, or a BLF file cut short:
+    ``_blf_frames``)."""
     p = Path(path)
     _check_suffix(p)
     if not p.is_file():
         raise FileNotFoundError(f"CAN log {p} not found")
-    yield from can.LogReader(str(p))
+    if p.suffix.lower() == ".blf":
+        yield from _blf_frames(p, truncated_ok)
+    else:
+        yield from can.LogReader(str(p))
 
 
 def replay(path: str | Path, bus: can.BusABC, realtime: bool = True,
@@ -113,16 +145,16 @@ def replay(path: str | Path, bus: can.BusABC, realtime: bool = True,
     return n
 
 
-def decode_log(path: str | Path, protocol: Protocol | None = None
+def decode_log(path: str | Path, protocol: Protocol | None = None, truncated_ok: bool = False
                ) -> tuple[list[tuple[float, Payload]], Counter]:
     """Decode a log strictly: ([(timestamp, payload)], bad-frame counts by kind);
     ValueError for a log without a single frame (empty, or not of the kind its name says:
-    python-can's readers skip the lines they cannot parse)."""
+    python-can's readers skip the lines they cannot parse) or cut short (``read_log``)."""
     proto = protocol or load_protocol()
     out: list[tuple[float, Payload]] = []
     bad: Counter = Counter()
     n = 0
-    for msg in read_log(path):
+    for msg in read_log(path, truncated_ok):
         n += 1
         try:
             out.append((msg.timestamp, proto.decode(msg)))

@@ -121,6 +121,44 @@ def test_a_log_without_a_frame_is_refused_naming_it(tmp_path):
         decode_log(p)
 
 
+def test_a_blf_log_cut_short_is_refused_naming_its_sizes(cfg, tmp_path):
+    """python-can reads a BLF copy cut short without a word, as far as it goes; its header
+    records the closed file's size, so the cut is told (and the frames up to it are read
+    only when asked for)."""
+    path = tmp_path / "session.blf"
+    rec = session(cfg, path, seconds=1.0)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.blf"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match=rf"cut.blf: truncated: {len(data) // 2} of the "
+                                         rf"{len(data)} bytes its header records"):
+        decode_log(cut)
+    with pytest.raises(ValueError, match="truncated"):
+        replay(cut, open_bus(cfg.can), realtime=False)
+    frames, bad = decode_log(cut, truncated_ok=True)
+    assert 0 < len(frames) < rec.count and not bad
+    # a recorder that died never wrote its header's sizes (python-can's placeholder): all
+    # its frames are read
+    from can.io.blf import FILE_HEADER_SIZE, FILE_HEADER_STRUCT
+
+    head = list(FILE_HEADER_STRUCT.unpack_from(data))
+    head[10], head[11], head[12] = FILE_HEADER_SIZE, FILE_HEADER_SIZE, 0
+    died = tmp_path / "died.blf"
+    died.write_bytes(FILE_HEADER_STRUCT.pack(*head) + data[FILE_HEADER_STRUCT.size:])
+    assert len(decode_log(died)[0]) == rec.count
+    # (cut short too, nothing tells: it never recorded a size.) A file ending inside an
+    # object's header: refused, or read to its last whole object
+    torn = tmp_path / "torn.blf"
+    torn.write_bytes(data + b"LOBJ")
+    with pytest.raises(ValueError, match=r"torn.blf: cut or corrupt after its last whole"):
+        decode_log(torn)
+    assert len(decode_log(torn, truncated_ok=True)[0]) == rec.count
+    junk = tmp_path / "junk.blf"
+    junk.write_bytes(b"LOG")
+    with pytest.raises(ValueError, match=r"junk.blf: not a BLF file"):
+        decode_log(junk)
+
+
 def test_threaded_recorder_in_real_time(cfg, tmp_path):
     path = tmp_path / "rt.asc"
     from core.clock import MonotonicClock
