@@ -884,7 +884,7 @@ async function loadIdentification() {
   $("ident-results").classList.remove("hidden");
   $("ident-hint").classList.add("hidden");
   showIdentNumbers(ident.report);
-  showProposals(ident.report.proposals || {});
+  showProposals(ident.report.proposals || {}, ident.report.withheld || {});
   if (sel.options.length) { sel.value = sel.options[0].value; selectBode(sel.value); }
 }
 
@@ -945,7 +945,8 @@ function showIdentNumbers(rep) {
 // proposal keys without a config field of their own (shown, not applied)
 const INFO_ONLY = new Set(["predictor.camera_robot_delay_intervals"]);
 
-function showProposals(prop) {
+// prop: key -> proposed value; withheld: key -> why it is not proposed (shown, no checkbox)
+function showProposals(prop, withheld = {}) {
   const box = $("ident-proposals");
   const rows = [];
   for (const [k, v] of Object.entries(prop)) {
@@ -960,6 +961,7 @@ function showProposals(prop) {
     }
     rows.push([pick, k, INFO_ONLY.has(k) ? `${val} (information)` : val]);
   }
+  for (const [k, why] of Object.entries(withheld)) rows.push(["", k, `not proposed: ${why}`]);
   fillTable(box, rows);
   $("apply-proposals").disabled = !box.querySelector("input[data-key]");
   $("apply-msg").textContent = "";

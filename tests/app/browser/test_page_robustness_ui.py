@@ -106,6 +106,7 @@ def test_server_text_shows_as_text_not_markup(appliance, fresh_page):
                        "tracking_loop": {"margins": {"error": f"unstable {MARKUP}"}}}},
         "proposals": {f"predictor.{MARKUP}": f"value {MARKUP}",
                       "predictor.camera_robot_delay_intervals": 3},
+        "withheld": {"predictor.camera_robot_delay_s": f"refused {MARKUP}"},
     }
 
     def with_reference(ws):
@@ -147,5 +148,8 @@ def test_server_text_shows_as_text_not_markup(appliance, fresh_page):
     assert boxes == [[f"predictor.{MARKUP}", True]]
     assert f"value {MARKUP}" in pg.text_content("#ident-proposals")
     assert "3 (information)" in pg.text_content("#ident-proposals")
+    # a withheld proposal is shown with its reason, nothing to tick
+    assert (f"predictor.camera_robot_delay_snot proposed: refused {MARKUP}"
+            in pg.text_content("#ident-proposals"))
     assert not pg.is_disabled("#apply-proposals")
     assert pg.js_errors == []
