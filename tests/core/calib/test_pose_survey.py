@@ -261,3 +261,26 @@ def test_a_ball_position_far_from_the_ball_fails_the_first_pose_naming_it(cfg):
     sv = _survey_beside_a_still_decoy(cfg, BALL + np.array([0.4, 0.0, 0.0]))
     assert sv.state == "failed"
     assert "no ball seen at pose 0 within 15 cm" in sv.error and "ball_xyz_m" in sv.error
+
+
+def test_a_ball_position_off_within_its_gate_finds_the_ball(cfg):
+    """The first pose's gate about the operator's ball position is 15 cm + 10 %: the
+    meter's window holds every ball it lets in. It was a fixed 160 px, 10 cm at 1.1 m,
+    and a ball position 10 cm off sideways failed the first pose ("no ball seen")."""
+    offsets = []
+    for d in ([0.0, 0.0, 0.0], [0.10, 0.0, 0.0], [0.0, 0.0, 0.18]):
+        world = World(cfg, gap_s=0.0)
+        world.hang_ball(BALL, 0.0, 120.0)
+        rt = started_rig(cfg, world, seed=2)
+        rt.handle(StartPoseSurvey(run_id=8, poses=POSES, settle_s=0.5, frames=8,
+                                  ball_xyz_m=list(BALL + d)))
+        try:
+            end = experiment_end(rt.advance(20.0))
+        finally:
+            rt.stop()
+        assert end.state == "done", (d, end.error)
+        res = SurveyResult.from_dict(end.recording)
+        offsets.append(paddle_offset(BALL, res.robot(), res.measured()).value)
+    # the same measurement whatever the hint (it only picks the ball)
+    np.testing.assert_allclose(offsets[1:], [offsets[0]] * 2, atol=0.001)
+

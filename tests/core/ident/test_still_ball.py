@@ -66,3 +66,17 @@ def test_the_size_threshold_follows_the_calibration_not_the_physical_camera():
     meter = StillBallMeter(cfg, HsvThreshold(tuple(cfg.vision.hsv_lo), tuple(cfg.vision.hsv_hi)))
     s = cfg.calibration.seed_scale
     assert meter._min_m00 == pytest.approx(cfg.tracer.min_m00_seed_px2 * s * s)
+
+
+def test_a_ball_cut_by_the_search_window_is_measured_whole(scene):
+    """The window about the previous position cuts the ball (it moved): the part inside
+    read small, so deep (20 cm here, before). The whole image is searched instead."""
+    _, img, meter = scene
+    whole = meter.measure(img, 0.0, expect_xyz_camera=BALL_CAM)
+    col, row = meter.last_px
+    meter._roi_centre = (col + 75.0, row)  # the window's left edge 5 px right of the centre
+    m = meter.measure(img, 0.02)
+    assert m is not None
+    np.testing.assert_allclose(m, whole, atol=0.002)
+    assert meter.last_px == pytest.approx((col, row), abs=0.05)
+
