@@ -12,12 +12,16 @@ walking past; the simulated camera's occlusions, 2-5 images each) only ever hide
 it, and a part-hidden ball reads centimetres too deep (6-22 cm at 1 m in the simulated
 rig's occlusions); so an image counts as whole when
 
-    a_k >= (1 - HIDDEN_AREA_FRAC) a_(3)
+    a_k >= (1 - tol) a_(3),   tol = max(HIDDEN_AREA_FRAC, HIDDEN_AREA_SIGMAS sigma_a / a_(3))
+                             (at most HIDDEN_AREA_MAX_FRAC)
 
 (a_(3) the pose's third-largest area so far, ``WHOLE_REF_RANK``: the whole ball's area once
 three images showed it whole, however many were hidden, and not one image's upward noise;
-the whole ball's areas spread by about 1 % on the simulated camera), and per axis the
-median over the whole images is taken,
+sigma_a = median |a_k - a_(k-1)| / (0.6745 sqrt 2), the area's jitter from image to image,
+which an occlusion's few steps do not move: the whole ball's areas spread by about 1 % at
+1 m on the simulated camera, 1-1.6 % at 2.8 m, where a fixed 2 % failed the pose with most
+of its images taken for part-hidden; with an occlusion in every image sigma_a is 7-15 %,
+which is not noise), and per axis the median over the whole images is taken,
 
     r_i = median_k r(t_capture,k),   m_i = median_k m_k,   px_i = median_k px_k.
 
@@ -79,6 +83,10 @@ NO_BALL_S = 2.0
 #: part-hidden (module docstring)
 HIDDEN_AREA_FRAC = 0.02
 WHOLE_REF_RANK = 3
+#: ... or this many times the whole ball's area jitter, where that is more (a far ball), up
+#: to HIDDEN_AREA_MAX_FRAC (an image-to-image jitter beyond it is occlusions, not noise)
+HIDDEN_AREA_SIGMAS = 4.0
+HIDDEN_AREA_MAX_FRAC = 0.08
 #: the first pose's gate about the operator's ball position (module docstring), m
 HINT_GATE_M = 0.15
 HINT_GATE_REL = 0.10
@@ -256,7 +264,13 @@ class LivePoseSurvey(LiveExperiment):
             return np.zeros(0, dtype=bool)
         area = np.asarray(self._area)
         ref = float(np.sort(area)[-min(WHOLE_REF_RANK, len(area))])
-        return area >= (1.0 - HIDDEN_AREA_FRAC) * ref
+        tol = HIDDEN_AREA_FRAC
+        if len(area) >= 3:
+            # the whole ball's area jitter from image to image (an occlusion's start and end
+            # are a few of the differences; the median is not moved by them)
+            sigma = float(np.median(np.abs(np.diff(area)))) / (0.6745 * math.sqrt(2.0))
+            tol = min(max(tol, HIDDEN_AREA_SIGMAS * sigma / ref), HIDDEN_AREA_MAX_FRAC)
+        return area >= (1.0 - tol) * ref
 
     def _finish_pose(self, now_s: float) -> None:
         pose = self.poses[self._i]

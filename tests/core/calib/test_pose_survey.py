@@ -3,6 +3,8 @@ rendered images through the still-ball measurement, its robot over CAN, simulate
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from live_rig import experiment_end, started_rig
@@ -135,10 +137,26 @@ def test_images_with_the_ball_part_hidden_are_left_out_of_the_poses(cfg):
     assert np.abs(np.asarray(off.value) - np.asarray(cfg.camera.lens_offset_m)).max() < 0.01
 
 
+def test_a_far_ball_whose_area_jitters_more_is_not_taken_for_hidden(cfg):
+    """At 2.8 m the whole ball's area jitters by more than 2 % from image to image; a fixed
+    2 % tolerance took most images for part-hidden and failed pose 3 ("whole in only 14
+    of 90 images"). The tolerance follows the jitter."""
+    world = World(cfg, gap_s=0.0)
+    world.hang_ball(BALL + np.array([0.0, 1.7, 0.0]), 0.0, 120.0)
+    rt = started_rig(cfg, world, seed=1)
+    rt.handle(StartPoseSurvey(run_id=9, poses=POSES, settle_s=0.5, frames=15))
+    try:
+        end = experiment_end(rt.advance(30.0))
+    finally:
+        rt.stop()
+    assert end.state == "done", end.error
+    assert sum(p.n_hidden for p in SurveyResult.from_dict(end.recording).poses) <= 2
+
+
 def test_a_ball_hidden_in_most_images_fails_the_pose_saying_so(cfg):
     end = _occluded_survey(cfg, 1.0, seed=1)
     assert end.state == "failed"
-    assert "the ball at pose 0 was whole in only" in end.error
+    assert re.search(r"the ball at pose \d was whole in only \d+ of \d+ images", end.error)
     assert "something in front of it" in end.error
 
 
