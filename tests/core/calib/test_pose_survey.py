@@ -95,15 +95,22 @@ def test_an_orange_object_in_the_hall_is_not_taken_for_the_ball_after_a_long_mov
     assert np.abs(np.asarray(off.value) - np.asarray(cfg.camera.lens_offset_m)).max() < 0.01
 
 
-def test_a_ball_gone_after_the_first_pose_fails_the_survey_saying_so(cfg):
+def _survey_end(cfg, seed: int, ball=BALL, hang_s: float = 120.0, frames: int = 15,
+                until_s: float = 30.0, **start):
+    """The end record of a survey of POSES on a started rig (``seed``) with the ball hung
+    at ``ball`` for ``hang_s`` (``start``: more StartPoseSurvey fields)."""
     world = World(cfg, gap_s=0.0)
-    world.hang_ball(BALL, 0.0, 3.0)
-    rt = started_rig(cfg, world, seed=2)
-    rt.handle(StartPoseSurvey(run_id=1, poses=POSES, settle_s=0.5, frames=8))
+    world.hang_ball(np.asarray(ball, dtype=np.float64), 0.0, hang_s)
+    rt = started_rig(cfg, world, seed=seed)
+    rt.handle(StartPoseSurvey(run_id=1, poses=POSES, settle_s=0.5, frames=frames, **start))
     try:
-        end = experiment_end(rt.advance(20.0))
+        return experiment_end(rt.advance(until_s))
     finally:
         rt.stop()
+
+
+def test_a_ball_gone_after_the_first_pose_fails_the_survey_saying_so(cfg):
+    end = _survey_end(cfg, 2, hang_s=3.0, frames=8, until_s=20.0)
     assert end.state == "failed"
     assert "where the first pose saw it" in end.error and "pose 0" not in end.error
 
@@ -112,14 +119,7 @@ def _occluded_survey(cfg, occlusion_rate: float, seed: int):
     """The survey's end record with foreground objects starting to hide part of the ball
     in ``occlusion_rate`` of the images (2-5 images each), 15 whole images per pose."""
     cfg.sim.camera.occlusion_rate = occlusion_rate
-    world = World(cfg, gap_s=0.0)
-    world.hang_ball(BALL, 0.0, 120.0)
-    rt = started_rig(cfg, world, seed=seed)
-    rt.handle(StartPoseSurvey(run_id=7, poses=POSES, settle_s=0.5, frames=15))
-    try:
-        return experiment_end(rt.advance(30.0))
-    finally:
-        rt.stop()
+    return _survey_end(cfg, seed)
 
 
 def test_images_with_the_ball_part_hidden_are_left_out_of_the_poses(cfg):
@@ -138,17 +138,10 @@ def test_images_with_the_ball_part_hidden_are_left_out_of_the_poses(cfg):
 
 
 def test_a_far_ball_whose_area_jitters_more_is_not_taken_for_hidden(cfg):
-    """At 2.8 m the whole ball's area jitters by more than 2 % from image to image; a fixed
-    2 % tolerance took most images for part-hidden and failed pose 3 ("whole in only 14
-    of 90 images"). The tolerance follows the jitter."""
-    world = World(cfg, gap_s=0.0)
-    world.hang_ball(BALL + np.array([0.0, 1.7, 0.0]), 0.0, 120.0)
-    rt = started_rig(cfg, world, seed=1)
-    rt.handle(StartPoseSurvey(run_id=9, poses=POSES, settle_s=0.5, frames=15))
-    try:
-        end = experiment_end(rt.advance(30.0))
-    finally:
-        rt.stop()
+    """At 2.8 m the whole ball's area jitters by 1-1.6 % from image to image; a fixed 2 %
+    tolerance (under 2 sigma from the third-largest) took most images for part-hidden and
+    failed pose 3 ("whole in only 14 of 90 images"). The tolerance follows the jitter."""
+    end = _survey_end(cfg, 1, ball=BALL + np.array([0.0, 1.7, 0.0]))
     assert end.state == "done", end.error
     assert sum(p.n_hidden for p in SurveyResult.from_dict(end.recording).poses) <= 2
 
@@ -287,15 +280,7 @@ def test_a_ball_position_off_within_its_gate_finds_the_ball(cfg):
     and a ball position 10 cm off sideways failed the first pose ("no ball seen")."""
     offsets = []
     for d in ([0.0, 0.0, 0.0], [0.10, 0.0, 0.0], [0.0, 0.0, 0.18]):
-        world = World(cfg, gap_s=0.0)
-        world.hang_ball(BALL, 0.0, 120.0)
-        rt = started_rig(cfg, world, seed=2)
-        rt.handle(StartPoseSurvey(run_id=8, poses=POSES, settle_s=0.5, frames=8,
-                                  ball_xyz_m=list(BALL + d)))
-        try:
-            end = experiment_end(rt.advance(20.0))
-        finally:
-            rt.stop()
+        end = _survey_end(cfg, 2, frames=8, until_s=20.0, ball_xyz_m=list(BALL + d))
         assert end.state == "done", (d, end.error)
         res = SurveyResult.from_dict(end.recording)
         offsets.append(paddle_offset(BALL, res.robot(), res.measured()).value)
