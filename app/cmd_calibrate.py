@@ -217,7 +217,9 @@ def _offset(cfg, a):
         blobs = find_blobs(cls.classify(img))
         meas.append(pose.estimate(blob_features(blobs[0]), 0.0).xyz_camera if blobs
                     else np.full(3, np.nan))
-    return paddle_offset(ball, poses, np.array(meas))
+    return paddle_offset(ball, poses, np.array(meas),
+                         image_distance_px=cfg.calibration.image_distance_px,
+                         ball_radius_m=cfg.ball.radius_m)
 
 
 def _table_bounce(cfg, a):

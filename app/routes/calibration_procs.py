@@ -271,7 +271,7 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     elif name == "distortion" and live:
         res = _distortion_live(body, cfg, request)
     elif name == "offset" and live:
-        res = _offset_live(body, request, sup)
+        res = _offset_live(body, cfg, request, sup)
     elif name == "optical-axis" and live:
         res = _optical_axis_live(body, cfg, request, sup)
     elif name == "table-height" and live:
@@ -508,7 +508,7 @@ def _survey(request: Request, sup, poses: list, parameter: str, ball_xyz_m=None)
         return refused(parameter, str(err))
 
 
-def _offset_live(body: ProcedureIn, request: Request, sup):
+def _offset_live(body: ProcedureIn, cfg, request: Request, sup):
     """lens_offset_m from the still ball at ``ball_xyz_m`` measured at robot poses the loop
     visits."""
     from core.calib.paddle_offset import SURVEY_POSES_M, paddle_offset
@@ -522,7 +522,8 @@ def _offset_live(body: ProcedureIn, request: Request, sup):
     if isinstance(res, CalibrationResult):
         return res
     return refuse_on_error("lens_offset_m", lambda: paddle_offset(
-        body.ball_xyz_m, res.robot(), res.measured()))
+        body.ball_xyz_m, res.robot(), res.measured(),
+        image_distance_px=cfg.calibration.image_distance_px, ball_radius_m=cfg.ball.radius_m))
 
 
 def _optical_axis_live(body: ProcedureIn, cfg, request: Request, sup):

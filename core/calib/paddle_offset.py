@@ -25,6 +25,12 @@ because the depth from the apparent size is not exactly proportional to the dist
 was 1.00-1.03 with the right lambda_p in 10 simulated surveys): it catches a lambda_p off
 by more than ~4 %; a smaller error still moves offset_y by up to ~4 cm at 1 m, which only
 the image-distance procedure's own accuracy bounds.
+
+The depth from the apparent size loses accuracy with the square of the distance (the
+relative area error goes as 1 / the image radius): on the simulated rig the offset's Y was
+within 9 mm with the ball at 1.1 m, 20-26 mm off at 2 m and up to 60 mm at 2.8 m, with a
+scatter of 3-6 mm that accepted it. A ball imaged smaller than ``MIN_BALL_RADIUS_PX`` (13 px:
+1.35 m on the default camera) is refused, naming the distance to hang it within.
 """
 
 from __future__ import annotations
@@ -41,6 +47,8 @@ OFFSET_BOUNDS_M = (-0.5, 0.5)
 #: default workspace's y -0.05 .. 0.25) so a wrong lambda_p does
 SURVEY_POSES_M = ((0.0, 0.0, 0.2), (0.1, 0.25, 0.15), (-0.1, 0.1, 0.25), (0.05, 0.25, 0.1),
                   (-0.05, -0.05, 0.2))
+#: the smallest image radius of the ball (px) the offset takes (module docstring)
+MIN_BALL_RADIUS_PX = 13.0
 #: the depth scale check (module docstring)
 MIN_DEPTH_SPREAD_M = 0.1
 MAX_SCALE_ERROR = 0.03
@@ -66,9 +74,26 @@ def depth_scale(ball_y_m: float, robot_y: np.ndarray, measured_y: np.ndarray
     return float(coef[1]), float(np.sqrt(max(cov[1, 1], 0.0)))
 
 
+def ball_too_far(measured_xyz_camera: np.ndarray, image_distance_px: float,
+                 ball_radius_m: float) -> str | None:
+    """Why the ball is too far from the lens for the offset (``MIN_BALL_RADIUS_PX``, module
+    docstring), or None: its image radius lambda R / |m| at the poses' median distance."""
+    d = float(np.median(np.linalg.norm(measured_xyz_camera, axis=1)))
+    r_px = image_distance_px * ball_radius_m / d
+    if r_px >= MIN_BALL_RADIUS_PX:
+        return None
+    d_max = image_distance_px * ball_radius_m / MIN_BALL_RADIUS_PX
+    return (f"the ball is {d:.2f} m from the lens ({r_px:.1f} px in radius): its depth from "
+            f"the apparent size is centimetres off there; hang it within {d_max:.2f} m "
+            f"(at least {MIN_BALL_RADIUS_PX:g} px), about 1 m")
+
+
 def paddle_offset(ball_xyz_robot: Sequence[float], robot_xyz: np.ndarray,
-                  measured_xyz_camera: np.ndarray, *, max_scatter_m: float = 0.01
+                  measured_xyz_camera: np.ndarray, *, max_scatter_m: float = 0.01,
+                  image_distance_px: float | None = None, ball_radius_m: float = 0.02
                   ) -> CalibrationResult:
+    """The lens offset (module docstring); with ``image_distance_px`` (the calibration's)
+    a ball imaged smaller than ``MIN_BALL_RADIUS_PX`` is refused (``ball_too_far``)."""
     r = np.atleast_2d(np.asarray(robot_xyz, dtype=np.float64))
     m = np.atleast_2d(np.asarray(measured_xyz_camera, dtype=np.float64))
     b = np.asarray(ball_xyz_robot, dtype=np.float64).reshape(3)
@@ -79,6 +104,9 @@ def paddle_offset(ball_xyz_robot: Sequence[float], robot_xyz: np.ndarray,
     if ok.sum() < 3:
         raise CalibrationError(f"need at least 3 poses with a ball measurement, got "
                                f"{int(ok.sum())}")
+    if image_distance_px is not None and (why := ball_too_far(m[ok], image_distance_px,
+                                                              ball_radius_m)):
+        raise CalibrationError(why)
     offs = b - r[ok] - m[ok]
     est = offs.mean(axis=0)
     scatter = float(np.sqrt(np.mean(np.sum((offs - est) ** 2, axis=1))))

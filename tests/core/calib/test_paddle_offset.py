@@ -89,3 +89,21 @@ def test_one_misread_depth_at_one_depth_is_scatter_not_a_wrong_image_distance():
     res = paddle_offset(BALL, flat, m)
     assert not res.accepted and "poor quality" in res.reason
     assert "not checked" in res.details["depth_scale"]
+
+
+def test_a_ball_too_far_for_its_depth_is_refused_naming_the_distance():
+    """The depth from the apparent size loses accuracy with the square of the distance:
+    at 2.8 m a survey's offset Y was 60 mm off, accepted on 6 mm of scatter. With the
+    calibration's lambda a ball imaged under 13 px in radius (1.35 m here) is refused."""
+    from core.calib.paddle_offset import SURVEY_POSES_M
+
+    lam = 879.3
+    far = BALL + np.array([0.0, 1.7, 0.0])
+    m = far - np.asarray(SURVEY_POSES_M) - [0.0, 0.0, 0.12]
+    with pytest.raises(CalibrationError, match=r"the ball is 2.7\d m from the lens \(6.\d px "
+                                               r"in radius\).*hang it within 1.35 m"):
+        paddle_offset(far, np.array(SURVEY_POSES_M), m, image_distance_px=lam)
+    assert paddle_offset(far, np.array(SURVEY_POSES_M), m).accepted  # without lambda: unseen
+    near = paddle_offset(BALL, np.array(SURVEY_POSES_M), _survey(1.0, SURVEY_POSES_M),
+                         image_distance_px=lam)
+    assert near.accepted
