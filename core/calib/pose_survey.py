@@ -230,8 +230,10 @@ class LivePoseSurvey(LiveExperiment):
                 self._r.append(self.rig.feedback(f.t_capture_s))
                 self._px.append(self.rig.meter.last_px)
                 self._area.append(self.rig.meter.last_m00)
-        if int(self._whole().sum()) >= self.frames:
-            self._finish_pose(now_s)
+        whole = self._whole()
+        n_whole = int(whole.sum())
+        if n_whole >= self.frames:
+            self._finish_pose(now_s, whole)
         elif (self._reached_s is not None
               and now_s - self._reached_s > self.settle_s + NO_BALL_S):
             if self._anchor is not None:
@@ -242,7 +244,6 @@ class LivePoseSurvey(LiveExperiment):
                          "it (is ball_xyz_m right?)")
             else:
                 where = ""
-            n_whole = int(self._whole().sum())
             if n_whole < len(self._m):
                 self.fail(f"the ball at pose {self._i} was whole in only {n_whole} of "
                           f"{len(self._m)} images (something in front of it?); {self.frames} "
@@ -272,9 +273,9 @@ class LivePoseSurvey(LiveExperiment):
             tol = min(max(tol, HIDDEN_AREA_SIGMAS * sigma / ref), HIDDEN_AREA_MAX_FRAC)
         return area >= (1.0 - tol) * ref
 
-    def _finish_pose(self, now_s: float) -> None:
+    def _finish_pose(self, now_s: float, whole: np.ndarray) -> None:
+        """The pose's medians over its ``whole`` images (``_whole``); on to the next."""
         pose = self.poses[self._i]
-        whole = self._whole()
         r = np.median(np.asarray(self._r)[whole], axis=0)
         m = np.median(np.asarray(self._m)[whole], axis=0)
         px = np.median(np.asarray(self._px)[whole], axis=0)
