@@ -109,6 +109,10 @@ class _Stats:
         return out
 
 
+#: The real-time launcher's feeder keeps this much of shots ahead of the clock (s).
+FEED_AHEAD_S = 8.0
+
+
 def launcher_feed(cfg: RigConfig, seed: int) -> Callable[[int], list]:
     """feed(n) -> n new launcher tracks (an endless, seeded stream of shots)."""
     from core.sim.launcher import Launcher
@@ -182,6 +186,10 @@ class RigRuntime:
         self._exp = None
         self._exp_run_id = 0
         self._exp_reported_s = -math.inf
+        # the real-time launcher's feeder (``_launcher_world``)
+        self._feeder_stop: threading.Event | None = None
+        self._feeder_lock = threading.Lock()
+        self._shot_feed = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -208,38 +216,73 @@ class RigRuntime:
                                                                True):
                 self.camera.connect()
         except BaseException:  # no half-started runtime: the bus (a real adapter) is closed
-            if getattr(self, "_feeder_stop", None) is not None:
-                self._feeder_stop.set()
+            self._stop_feeder()
             self._disconnect_all(report=False)
             raise
         self._started = True
 
     def _launcher_world(self) -> World:
         """The booth's world: a launcher shot every few seconds, forever. On simulated time
-        the world asks the launcher itself (deterministic); in real time a feeder thread
-        keeps a few shots ahead so solving shots never stalls the loop."""
-        feed = launcher_feed(self.cfg, self.seed)
+        the world asks the launcher itself (deterministic). In real time the first shots are
+        solved here, before the robot's watchdogs are armed, and a feeder thread keeps a few
+        shots ahead through ``core.sim.shot_feed.ShotFeed``: the solving runs in a helper
+        process, because in this one it held the interpreter lock against the tick for
+        40-130 ms per batch (past the robot's setpoint watchdog). Should the helper fail,
+        that is a fault line and the feeder solves the shots in this process from then on
+        (from where the helper took over: those shots come again)."""
         if not self.realtime:
-            return World(self.cfg, feed=feed)
+            return World(self.cfg, feed=launcher_feed(self.cfg, self.seed))
+        from core.sim.launcher import Launcher
+        from core.sim.shot_feed import ShotFeed, ShotFeedError
+
+        launcher = Launcher(self.cfg, self.seed)
         world = World(self.cfg)
-        for tr in feed(4):
+        for tr in launcher.tracks(4):
             world.add_track(tr, not_before_s=self.clock.now() + 1.0)
         self._feeder_stop = threading.Event()
+        in_process = ("; the shots are solved in the loop process from now on (the loop "
+                      "may stall for ~50 ms per batch)")
 
         def keep_serving() -> None:
+            feed = launcher.tracks
+            with self._feeder_lock:  # not after _stop_feeder: the helper would be left over
+                if self._feeder_stop.is_set():
+                    return
+                try:
+                    self._shot_feed = ShotFeed(launcher)
+                    feed = self._shot_feed.feed
+                except ShotFeedError as err:
+                    self._fault(f"launcher: {err}{in_process}")
             while not self._feeder_stop.wait(0.5):
-                if world.balls and world.balls[-1].t_end_s > self.clock.now() + 8.0:
+                if world.balls and world.balls[-1].t_end_s > self.clock.now() + FEED_AHEAD_S:
                     continue
                 try:
-                    for tr in feed(3):
-                        world.add_track(tr, not_before_s=self.clock.now() + 0.5)
+                    tracks = feed(3)
+                except ShotFeedError as err:
+                    if self._feeder_stop.is_set():  # closed on the way out
+                        return
+                    self._fault(f"launcher: {err}{in_process}")
+                    feed = launcher.tracks
+                    continue
                 except Exception as err:  # the launcher must never take the loop down
                     self._fault(f"launcher: {err}")
+                    continue
+                for tr in tracks:
+                    world.add_track(tr, not_before_s=self.clock.now() + 0.5)
 
         self._feeder = threading.Thread(target=keep_serving, name="launcher-feed",
                                         daemon=True)
         self._feeder.start()
         return world
+
+    def _stop_feeder(self) -> None:
+        """Stop the launcher's feeder thread and end its helper process (if any)."""
+        with self._feeder_lock:
+            if self._feeder_stop is not None:
+                self._feeder_stop.set()
+            shots, self._shot_feed = self._shot_feed, None
+        if shots is not None:
+            shots.close()
 
     def _sim_robot(self):
         """The simulated robot: the CAN node (``SimRobotNode``) on a private virtual bus and
@@ -291,8 +334,7 @@ class RigRuntime:
         if not self._started:
             return
         self._started = False
-        if getattr(self, "_feeder_stop", None) is not None:
-            self._feeder_stop.set()
+        self._stop_feeder()
         try:
             if self.link is not None and not self._estopped:
                 p = self.cfg.workspace.park_xyz_m

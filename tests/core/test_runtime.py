@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import gc
+import os
+import signal
 import threading
 
 import numpy as np
 import pytest
+from app_helpers import wait_for  # tests/app: a polling helper, nothing of the app
 
 from core.runtime import RigRuntime
 from core.sim.launcher import Launcher
@@ -587,3 +590,47 @@ def test_observations_are_stamped_at_their_capture_not_at_the_lens_report(rig, s
     expected = rig.camera.latency_s - rig.predictor.camera_robot_delay_s + \
         rig.predictor.report_lead_s
     assert np.median(off) == pytest.approx(expected, abs=1e-6)
+
+
+@pytest.fixture
+def feeding_fast(monkeypatch):
+    """The real-time feeder asks for shots on every wake-up (0.5 s), not 8 s ahead."""
+    import core.runtime
+
+    monkeypatch.setattr(core.runtime, "FEED_AHEAD_S", 1e6)
+
+
+def test_real_time_shots_come_from_a_helper_process_that_ends_with_the_runtime(
+        rig, feeding_fast):
+    """Solving shots held the loop process's interpreter lock against the tick for
+    40-130 ms a batch (past the robot's setpoint watchdog): in real time they are solved in
+    a helper process at the lowest CPU priority, which ends when the runtime stops."""
+    rt = RigRuntime(rig, realtime=True, seed=1)
+    rt.start()
+    try:
+        feed = wait_for(lambda: rt._shot_feed)
+        n0 = len(rt.world.balls)
+        wait_for(lambda: len(rt.world.balls) >= n0 + 6)
+        assert feed.pid != os.getpid()
+        assert os.getpriority(os.PRIO_PROCESS, feed.pid) == 19
+    finally:
+        rt.stop()
+    assert feed._proc.poll() is not None  # ended with the runtime
+    assert rt._shot_feed is None
+    assert not [f for f in rt.status().faults if "launcher" in f]
+
+
+def test_a_dead_shot_helper_is_a_fault_line_and_the_shots_go_on(rig, feeding_fast):
+    rt = RigRuntime(rig, realtime=True, seed=1)
+    rt.start()
+    try:
+        feed = wait_for(lambda: rt._shot_feed)
+        wait_for(lambda: len(rt.world.balls) >= 7)  # it served
+        os.kill(feed.pid, signal.SIGKILL)
+        line = wait_for(lambda: [f for f in rt.status().faults if "shot helper" in f])[0]
+        assert (f"(pid {feed.pid}) failed: it was killed by signal 9; the shots are solved "
+                "in the loop process from now on") in line
+        n1 = len(rt.world.balls)
+        wait_for(lambda: len(rt.world.balls) >= n1 + 3)  # from this process now
+    finally:
+        rt.stop()
