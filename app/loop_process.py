@@ -46,6 +46,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from app.priority import raise_priority as raise_loop_priority
 from core.config import RigConfig
 from core.runtime import rss_mb
 from core.telemetry import COMMAND_ADAPTER, EStop, Shutdown
@@ -254,16 +255,12 @@ def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: s
     """Process entry. Returns when told to shut down (the runtime's ``stop()`` parks)."""
     # Ctrl-C in a terminal reaches the whole process group: the supervisor decides.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # The control loop goes before the web side and anything else on the box when allowed
-    # (root, or CAP_SYS_NICE in the process's effective set); otherwise it runs as is, and
-    # says so once (the status's process.nice shows what it got)
-    if raise_priority > 0:
-        try:
-            os.nice(-raise_priority)
-        except OSError as err:
-            print(f"pongbot loop: priority not raised (nice -{raise_priority}: "
-                  f"{err.strerror}; needs root or CAP_SYS_NICE): the loop runs at normal "
-                  "priority", file=sys.stderr, flush=True)
+    # The control loop goes before the web side, the browser and anything else on the box
+    # when allowed (root, or CAP_SYS_NICE in the process's effective set; app.priority);
+    # otherwise it runs as is, and says so once (the status's process.nice and
+    # process.group_nice show what it got)
+    for note in raise_loop_priority(raise_priority):
+        print(f"pongbot loop: priority not raised: {note}", file=sys.stderr, flush=True)
     outbox = Outbox(out_conn)
     inbox: queue.Queue = queue.Queue()
     ring = None

@@ -29,7 +29,6 @@ import contextlib
 import itertools
 import json
 import multiprocessing as mp
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -42,6 +41,7 @@ from pydantic import BaseModel, TypeAdapter
 from app.loop_process import DEFAULT_RUNTIME
 from app.loop_process import main as loop_main
 from app.preview import FrameRing
+from app.priority import Priority, priority_of
 from core.config import RigConfig
 from core.telemetry import (
     ApplyConfig,
@@ -65,13 +65,6 @@ COMMAND_REPLY_MARGIN = 0.25
 _STATUS = TypeAdapter(LoopStatus)
 _TELEMETRY = TypeAdapter(Telemetry)
 _HIT = TypeAdapter(HitEvent)
-
-
-def _nice_of(pid: int) -> int | None:
-    try:
-        return os.getpriority(os.PRIO_PROCESS, pid)
-    except OSError:
-        return None
 
 
 class LoopUnavailable(RuntimeError):
@@ -549,6 +542,13 @@ class Supervisor:
             time.sleep(0.01)
         return None
 
+    @staticmethod
+    def _priority(proc) -> dict[str, int | None]:
+        """The loop process's nice value and its session group's (``app.priority``)."""
+        alive = proc is not None and proc.is_alive()
+        got = priority_of(proc.pid) if alive else Priority(None, None)
+        return {"nice": got.nice, "group_nice": got.group_nice}
+
     def status(self) -> dict[str, Any]:
         proc = self._proc
         st = self.latest_status
@@ -560,7 +560,7 @@ class Supervisor:
                 "restarts": self.restarts,
                 "last_exit": self.last_exit,
                 "uptime_s": (time.monotonic() - self.started_at) if self.started_at else None,
-                "nice": _nice_of(proc.pid) if proc is not None and proc.is_alive() else None,
+                **self._priority(proc),
                 "config_restart": self.config_restart,
             },
             "mode": self.mode.value,

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from app_helpers import FAKE_RUNTIME, wait_for
@@ -12,6 +15,8 @@ from app_helpers import FAKE_RUNTIME, wait_for
 from app.supervisor import CommandRefused, LoopUnavailable, Supervisor
 from core.config import load_config
 from core.telemetry import Mode
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture
@@ -32,6 +37,21 @@ def test_commands_reach_the_loop_and_refusals_come_back(sup):
     assert sup.mode == Mode.IDLE
     sup.reset_fault()
     sup.set_mode(Mode.KALMAN)
+
+
+def test_the_status_says_what_priority_the_loop_got(sup):
+    """nice -10 and (kernel session groups) its own session's group at -10 when allowed;
+    the process.nice / process.group_nice the operator sees are read from the kernel."""
+    from app.priority import autogroup_active, priority_of
+
+    proc = sup.status()["process"]
+    got = priority_of(proc["pid"])
+    assert (proc["nice"], proc["group_nice"]) == (got.nice, got.group_nice)
+    if os.geteuid() == 0:
+        assert proc["nice"] == os.getpriority(os.PRIO_PROCESS, 0) - 10
+        assert proc["group_nice"] == (-10 if autogroup_active() else None)
+        if autogroup_active():  # a session of its own, away from the web side's
+            assert os.getsid(proc["pid"]) == proc["pid"] != os.getsid(0)
 
 
 def test_crash_restarts_with_the_estop_reapplied(sup):
@@ -116,3 +136,42 @@ def test_hit_stats_summarise_while_the_reader_adds():
         stop.set()
         t.join()
     assert stats.summary()["balls"] == stats.balls > 0
+
+
+_ORPHANING_PARENT = """
+import sys, time
+from app.supervisor import Supervisor
+from core.config import load_config
+s = Supervisor(load_config(), runtime_path=sys.argv[1])
+s.start()
+while s.latest_telemetry is None:
+    time.sleep(0.05)
+print(s.status()["process"]["pid"], flush=True)
+time.sleep(600)
+"""
+
+
+def _gone(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return True
+    return state in ("Z", "X")  # exited, not reaped yet (its parent died)
+
+
+def test_a_loop_whose_supervisor_was_killed_stops_by_itself():
+    """The loop has a session of its own (``app.priority``), so a kill of the web side's
+    process group does not reach it: it stops when its supervisor's pipe closes."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests/app")])}
+    parent = subprocess.Popen([sys.executable, "-c", _ORPHANING_PARENT, FAKE_RUNTIME],
+                              stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env,
+                              start_new_session=True)
+    try:
+        loop_pid = int(parent.stdout.readline())
+        assert not _gone(loop_pid)
+        os.killpg(parent.pid, signal.SIGKILL)  # the web side's whole process group
+        parent.wait()
+        wait_for(lambda: _gone(loop_pid), 20)
+    finally:
+        parent.kill()
+        parent.wait()

@@ -1,0 +1,88 @@
+"""The loop process's CPU priority: raise it, and read what a process got.
+
+``raise_priority(n)`` gives the calling process nice -n (its threads inherit it) and, where
+the kernel schedules by session groups (autogroup, ``/proc/sys/kernel/sched_autogroup_enabled``
+= 1, the default of Debian's kernels), a session of its own whose group is at nice -n too.
+
+Why the group: with autogroup a task's nice value weighs only against the tasks of its own
+session; the sessions' groups share the CPUs by their group nice, 0 unless set. The browser
+runs in a session of its own, so a loop at nice -10 still got no more CPU than the browser
+did. On the 2-core box with the operator page open the tick thread waited up to 151 ms in
+the run queue (``/proc/<tid>/schedstat``), past the robot's 100 ms setpoint watchdog
+(``robot.watchdog_s``), which stopped the robot with STALE_SETPOINT.
+
+Lowering a nice value needs root or CAP_SYS_NICE; without it nothing changes and the
+returned notes say why. Leaving the session also leaves the terminal's process group: the
+loop ignores Ctrl-C anyway (the supervisor stops it), and SIGTERM from a service manager is
+sent to the process itself.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+AUTOGROUP_ENABLED = Path("/proc/sys/kernel/sched_autogroup_enabled")
+
+
+@dataclass(frozen=True)
+class Priority:
+    """What a process runs at: its nice value and its session group's (None: the kernel
+    does not group by session, or the process is gone)."""
+
+    nice: int | None
+    group_nice: int | None
+
+
+def _autogroup(pid: int | str) -> Path:
+    return Path(f"/proc/{pid}/autogroup")
+
+
+def autogroup_active() -> bool:
+    try:
+        return AUTOGROUP_ENABLED.read_text().strip() == "1"
+    except OSError:
+        return False
+
+
+def priority_of(pid: int) -> Priority:
+    """The nice value of ``pid`` and of its session group (``/proc/<pid>/autogroup`` reads
+    "/autogroup-<id> nice <n>")."""
+    try:
+        nice = os.getpriority(os.PRIO_PROCESS, pid)
+    except OSError:
+        return Priority(None, None)
+    group = None
+    if autogroup_active():
+        try:
+            group = int(_autogroup(pid).read_text().split()[-1])
+        except (OSError, ValueError, IndexError):
+            group = None
+    return Priority(nice, group)
+
+
+def raise_priority(n: int) -> list[str]:
+    """nice -n for this process and, under autogroup, a session of its own at group nice
+    -n (see the module docstring). Returns what could not be done, one note each ([] when
+    all of it was)."""
+    notes: list[str] = []
+    if n <= 0:
+        return notes
+    try:
+        os.nice(-n)
+    except OSError as err:
+        notes.append(f"nice -{n}: {err.strerror} (needs root or CAP_SYS_NICE)")
+        return notes  # without the capability the group's nice cannot be lowered either
+    if not autogroup_active():
+        return notes
+    try:
+        os.setsid()
+    except OSError as err:  # already a session or process-group leader: keep that group
+        notes.append(f"a session of its own: {err.strerror}")
+    try:
+        _autogroup("self").write_text(f"{-n}\n")
+    except OSError as err:
+        notes.append(f"session group nice -{n}: {err.strerror} (its CPU share is the "
+                     "session's, as much as the browser's)")
+    return notes

@@ -1,0 +1,67 @@
+"""app/priority.py: the loop's nice value and, under the kernel's session groups
+(autogroup), a session of its own whose group is raised too; refusals named."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from app.priority import autogroup_active, priority_of
+
+ROOT = Path(__file__).resolve().parents[2]
+
+#: Run in a child (raise_priority changes the calling process for good): optionally give up
+#: root first, raise by 5, report what changed.
+_CHILD = """
+import json, os, sys
+from app.priority import priority_of, raise_priority
+if sys.argv[1] == "drop" and os.geteuid() == 0:
+    os.setuid(65534)
+before = priority_of(os.getpid())
+sid0 = os.getsid(0)
+notes = raise_priority(5)
+after = priority_of(os.getpid())
+print(json.dumps({"notes": notes, "before": [before.nice, before.group_nice],
+                  "after": [after.nice, after.group_nice],
+                  "own_session": os.getsid(0) == os.getpid() != sid0}))
+"""
+
+
+def _raise_in_child(mode: str) -> dict:
+    out = subprocess.run([sys.executable, "-c", _CHILD, mode], cwd=ROOT, check=True,
+                         capture_output=True, text=True, timeout=60)
+    return json.loads(out.stdout)
+
+
+def _refused(got: dict) -> None:
+    assert got["notes"] == ["nice -5: Operation not permitted (needs root or CAP_SYS_NICE)"]
+    assert got["after"] == got["before"] and not got["own_session"]
+
+
+def test_a_raise_lowers_the_nice_value_and_gives_the_loop_its_own_raised_session_group():
+    got = _raise_in_child("keep")
+    if os.geteuid() != 0:  # CI without root: the refusal, named, and nothing changed
+        _refused(got)
+        return
+    assert got["notes"] == []
+    assert got["after"][0] == got["before"][0] - 5
+    if autogroup_active():
+        # nice alone weighs only within the session: the group is what the browser sees
+        assert got["own_session"] and got["after"][1] == -5
+    else:
+        assert got["after"][1] is None
+    _refused(_raise_in_child("drop"))  # root given up first: refused the same way
+
+
+def test_priority_of_reads_this_process_and_its_group():
+    got = priority_of(os.getpid())
+    assert got.nice == os.getpriority(os.PRIO_PROCESS, 0)
+    if autogroup_active():
+        text = Path("/proc/self/autogroup").read_text()  # "/autogroup-<id> nice <n>"
+        assert got.group_nice == int(text.split()[-1])
+    else:
+        assert got.group_nice is None
+    assert priority_of(2 ** 22 + 12345) == type(got)(None, None)  # no such process
