@@ -245,14 +245,16 @@ class RigRuntime:
 
         def keep_serving() -> None:
             feed = launcher.tracks
-            with self._feeder_lock:  # not after _stop_feeder: the helper would be left over
-                if self._feeder_stop.is_set():
-                    return
-                try:
-                    self._shot_feed = ShotFeed(launcher)
-                    feed = self._shot_feed.feed
-                except ShotFeedError as err:
-                    self._fault(f"launcher: {err}{in_process}")
+            try:
+                shots = ShotFeed(launcher)
+            except ShotFeedError as err:
+                self._fault(f"launcher: {err}{in_process}")
+            else:
+                with self._feeder_lock:  # a _stop_feeder meanwhile would leave it over
+                    if self._feeder_stop.is_set():
+                        shots.close()
+                        return
+                    self._shot_feed, feed = shots, shots.feed
             while not self._feeder_stop.wait(0.5):
                 if world.balls and world.balls[-1].t_end_s > self.clock.now() + FEED_AHEAD_S:
                     continue
