@@ -36,8 +36,10 @@ from typing import BinaryIO
 
 #: The helper's CPU priority (the highest nice value: the control loop goes first).
 HELPER_NICE = 19
-#: How long ``close()`` waits for the helper to end before it is killed (s).
-CLOSE_TIMEOUT_S = 2.0
+#: How long ``close()`` waits for the helper to end before it is killed (s): an idle one
+#: ends at once; one still starting (its imports take ~1 s at nice 19) holds nothing
+#: worth waiting for, and the runtime's stop should not wait for it.
+CLOSE_TIMEOUT_S = 0.2
 #: Exception types the helper's errors come back as (others as ShotFeedError).
 _ERRORS = {"ValueError": ValueError, "RuntimeError": RuntimeError}
 
@@ -119,7 +121,7 @@ class ShotFeed:
         return f"the shot helper process (pid {self._proc.pid}) failed: {how}"
 
     def close(self) -> None:
-        """End the helper: close its input (it ends after the request in hand), wait up to
+        """End the helper: close its input (an idle helper ends by itself), wait up to
         CLOSE_TIMEOUT_S, then kill it. A ``feed`` blocked meanwhile raises ShotFeedError.
         Its output is closed last: a reader blocked on it holds the pipe's lock until the
         helper has gone."""

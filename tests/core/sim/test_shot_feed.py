@@ -62,11 +62,15 @@ def test_a_killed_helper_is_named_and_a_closed_one_refuses():
             shots.feed(1)
     finally:
         shots.close()
-    fresh = ShotFeed(Launcher(load_config(), 2))
-    fresh.close()
-    assert fresh._proc.returncode == 0  # its input closed: it ended by itself
+    idle = ShotFeed(Launcher(load_config(), 2))
+    idle.feed(1)
+    idle.close()
+    assert idle._proc.returncode == 0  # its input closed: it ended by itself
     with pytest.raises(ShotFeedError, match="shot helper process"):
-        fresh.feed(1)
+        idle.feed(1)
+    starting = ShotFeed(Launcher(load_config(), 2))
+    starting.close()  # still importing: not waited for
+    assert starting._proc.returncode is not None
 
 
 def test_the_wire_serves_requests_until_its_input_ends():
