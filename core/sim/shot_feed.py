@@ -4,8 +4,8 @@ Solving a batch of shots (``core.sim.launcher``: Newton iterations on integrated
 is pure-Python and numpy-on-small-arrays work that holds the interpreter lock for 35-70 ms
 of CPU per batch. In the loop process that lock is shared with the control tick, and every
 time the tick lets go of it (each OpenCV call in the render and the tracer) the feeder kept
-it for a whole switch interval: measured on the booth's 2-core box with the page open, the
-tick then stalled for 40-130 ms per batch, past the robot's 100 ms setpoint watchdog
+it for a whole switch interval: measured on a 2-core machine with the operator page open,
+the tick then stalled for 40-130 ms per batch, past the robot's 100 ms setpoint watchdog
 (``robot.watchdog_s``), which stopped the robot with STALE_SETPOINT. In a process of its own
 the work runs on the other core (or waits for it) without the lock, at the lowest CPU
 priority (nice 19: it keeps 8 s ahead and is never urgent).
