@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import subprocess
 import sys
 from pathlib import Path
@@ -41,9 +42,16 @@ def _refused(got: dict) -> None:
     assert got["after"] == got["before"] and not got["own_session"]
 
 
+def _may_lower_by(n: int) -> bool:
+    """Root, or an RLIMIT_NICE that allows nice (current - n) (ceiling 20 - rlim_cur)."""
+    soft = resource.getrlimit(resource.RLIMIT_NICE)[0]
+    allowed = soft == resource.RLIM_INFINITY or 20 - soft <= os.nice(0) - n
+    return os.geteuid() == 0 or allowed
+
+
 def test_a_raise_lowers_the_nice_value_and_gives_the_loop_its_own_raised_session_group():
     got = _raise_in_child("keep")
-    if os.geteuid() != 0:  # CI without root: the refusal, named, and nothing changed
+    if not _may_lower_by(5):  # CI without root: the refusal, named, and nothing changed
         _refused(got)
         return
     assert got["notes"] == []
