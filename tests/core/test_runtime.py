@@ -6,6 +6,7 @@ import gc
 import os
 import signal
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -634,3 +635,42 @@ def test_a_dead_shot_helper_is_a_fault_line_and_the_shots_go_on(rig, feeding_fas
         wait_for(lambda: len(rt.world.balls) >= n1 + 3)  # from this process now
     finally:
         rt.stop()
+
+
+def _shot_helpers() -> list[int]:
+    """This process's live children running ``core.sim.shot_feed``."""
+    from pathlib import Path
+
+    out = []
+    for d in Path("/proc").glob("[0-9]*"):
+        try:
+            stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            cmd = (d / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(stat[1]) == os.getpid() and stat[0] not in "ZX" and b"core.sim.shot_feed" in cmd:
+            out.append(int(d.name))
+    return out
+
+
+def test_a_runtime_stopped_at_once_leaves_no_shot_helper(rig, monkeypatch):
+    """The feeder starts its helper in the background: a stop before it is up must still
+    end it (it is closed as soon as the feeder sees the stop)."""
+    from core.sim import shot_feed
+
+    started = threading.Event()
+    real_init = shot_feed.ShotFeed.__init__
+
+    def slow_init(self, launcher):  # the stop comes while the helper is being started
+        real_init(self, launcher)
+        started.set()
+        time.sleep(0.3)
+
+    monkeypatch.setattr(shot_feed.ShotFeed, "__init__", slow_init)
+    assert not _shot_helpers()
+    rt = RigRuntime(rig, realtime=True, seed=1)
+    rt.start()
+    assert started.wait(10) and _shot_helpers()
+    rt.stop()
+    wait_for(lambda: not _shot_helpers(), 10)
+    assert rt._shot_feed is None
