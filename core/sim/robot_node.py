@@ -3,9 +3,14 @@
 
 Two ways to run it (same frame handling, same cycle):
 
-* real time — ``start()`` runs a thread at the 14 ms robot cycle on absolute deadlines
-  (``due += period``; an overrun of more than a few cycles resynchronises and is counted);
-  frames are stamped with ``clock.now()`` on receipt.
+* real time — ``start()`` runs a thread at the 14 ms robot cycle on absolute deadlines.
+  Frames are stamped on arrival, as a firmware's receive interrupt does: the sender's stamp
+  on a bus that keeps it (the virtual buses ``open_bus`` makes), else ``clock.now()`` when
+  received. Before each cycle the frames that arrived are handled in arrival order; a
+  thread that fell behind (its host stalled it) plays the frames and the missed cycles in
+  time order, so the watchdog judges when the host's frames came, not when this thread got
+  to them. More than ``LATE_CYCLES`` late counts an overrun; more than ``MAX_CATCH_UP_S``
+  behind, the missed cycles are skipped.
 * simulated time — ``run_until(t_s)`` drains the frames on the bus, orders them by the
   sender's timestamp (the virtual buses ``open_bus`` makes preserve it) and plays frames
   and cycles in time order up to t_s, as fast as the CPU allows and deterministically.
@@ -69,6 +74,11 @@ from core.sim.robot import RobotModel
 STATUS_EVERY = 5
 #: Quantisation tolerance of the workspace check (the protocol has 0.1 mm resolution).
 LIMIT_TOL_M = 1e-3
+#: Real time: a node thread this many cycles late counts an overrun (it still catches up).
+LATE_CYCLES = 3
+#: Real time: a node thread this far behind (s; a debugger, a suspended machine) skips the
+#: cycles it missed instead of replaying them.
+MAX_CATCH_UP_S = 1.0
 
 
 class SimRobotNode:
@@ -130,22 +140,28 @@ class SimRobotNode:
         """Process the frames received so far and every robot cycle up to ``t_s``."""
         with self._lock:
             self._drain()
-            while True:
-                tc = self._cycle_time(self._k)
-                t_frame = self._inbox[0][0] if self._inbox else math.inf
-                if t_frame <= min(tc, t_s) + 1e-12:
-                    t_arr, _, msg = heapq.heappop(self._inbox)
-                    self._handle(msg, max(t_arr, self._t_proc))
-                    continue
-                if tc <= t_s + 1e-12:
-                    self._cycle(tc)
-                    self._k += 1
-                    continue
-                break
-            self._t_proc = max(self._t_proc, t_s)
+            self._play(t_s)
             self.model.advance(t_s)
 
-    def _drain(self) -> None:
+    def _play(self, t_s: float) -> None:
+        """Handle the queued frames and run the robot cycles up to ``t_s``, in time order
+        (a frame that arrived at a cycle's instant goes first)."""
+        while True:
+            tc = self._cycle_time(self._k)
+            t_frame = self._inbox[0][0] if self._inbox else math.inf
+            if t_frame <= min(tc, t_s) + 1e-12:
+                t_arr, _, msg = heapq.heappop(self._inbox)
+                self._handle(msg, max(t_arr, self._t_proc))
+                continue
+            if tc <= t_s + 1e-12:
+                self._cycle(tc)
+                self._k += 1
+                continue
+            break
+        self._t_proc = max(self._t_proc, t_s)
+
+    def _drain(self, now: float | None = None) -> None:
+        """Queue every frame waiting on the bus (``now``: real time, see ``_push``)."""
         while True:
             try:
                 msg = self.bus.recv(timeout=0.0)
@@ -154,10 +170,18 @@ class SimRobotNode:
                 return
             if msg is None:
                 return
-            t = msg.timestamp if self._sender_stamps else self.clock.now()
-            if not math.isfinite(t):  # a sender's broken stamp: received now
-                t = self.clock.now()
-            heapq.heappush(self._inbox, (max(t, self._t_proc), next(self._seq), msg))
+            self._push(msg, now)
+
+    def _push(self, msg: can.Message, now: float | None = None) -> None:
+        """Queue a received frame at its arrival: the sender's stamp on a bus that keeps
+        it, else ``clock.now()``. In real time (``now`` given) a stamp later than ``now``
+        (a sender on another time base) counts as arriving now."""
+        t = msg.timestamp if self._sender_stamps else self.clock.now()
+        if not math.isfinite(t):  # a sender's broken stamp: received now
+            t = self.clock.now()
+        if now is not None:
+            t = min(t, now)
+        heapq.heappush(self._inbox, (max(t, self._t_proc), next(self._seq), msg))
 
     # ------------------------------------------------------------------ real time
     def start(self) -> SimRobotNode:
@@ -194,8 +218,8 @@ class SimRobotNode:
         with self._lock:   # start on the next cycle boundary from now (no catch-up burst)
             self._k = max(self._k, math.ceil((self.clock.now() - self.model.t0_s)
                                              / self.cycle_s - 1e-9))
-        due = self._cycle_time(self._k)
         while not self._stop.is_set():
+            due = self._cycle_time(self._k)          # absolute deadlines
             now = self.clock.now()
             if now < due:
                 try:
@@ -207,17 +231,16 @@ class SimRobotNode:
                     continue
                 if msg is not None:
                     with self._lock:
-                        self._handle(msg, self.clock.now())
+                        self._push(msg, self.clock.now())
                 continue
             with self._lock:
-                self._cycle(due)
-                self._k += 1
-                self._t_proc = due
-            due += self.cycle_s                      # absolute deadlines
-            if self.clock.now() - due > 3 * self.cycle_s:   # fell far behind: resync
-                self.overruns += 1
-                self._k = math.ceil((self.clock.now() - self.model.t0_s) / self.cycle_s)
-                due = self._cycle_time(self._k)
+                now = self.clock.now()
+                if now - due > LATE_CYCLES * self.cycle_s:
+                    self.overruns += 1
+                if now - due > MAX_CATCH_UP_S:     # far behind: skip the missed cycles
+                    self._k = math.floor((now - self.model.t0_s) / self.cycle_s + 1e-9)
+                self._drain(now)    # the frames that waited while this thread was late
+                self._play(now)
 
     # ------------------------------------------------------------------ frames
     def _handle(self, msg: can.Message, t: float) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 import uuid
 
 import can
@@ -292,3 +293,46 @@ def test_real_time_thread_publishes_at_cycle():
     host_bus.shutdown()
     # 0.5 s / 14 ms = 35.7 cycles; generous bounds for a busy machine
     assert 20 <= n <= 40
+
+
+def test_a_late_real_time_node_plays_the_frames_at_their_arrival():
+    """Real time, the node's own thread held up for 0.3 s (its host stalled it) while the
+    host went on sending: the frames are played at their arrival (the sender's stamps, as a
+    firmware's receive interrupt has them), before the cycles they preceded. The watchdog
+    judges the setpoints' real spacing, and a hit's delay counts from when it came, not from
+    when the thread got to it (it used to be both: stamped 0.31 s, stroke 60 ms late)."""
+    from app_helpers import wait_for
+
+    cfg = RigConfig()
+    cfg.can.channel = f"late-{uuid.uuid4().hex[:8]}"
+    clock = SimClock()   # moved by hand; the node's thread runs on it in real time
+    host = Host(cfg, clock)
+    sp = (0.0, 0.0, 0.2)
+    try:
+        with SimRobotNode(cfg, clock=clock) as node:
+            host.heartbeat()
+            host.send(SetpointFrame(*sp, sequence=0))
+            node.start()
+            wait_for(lambda: node.state == NodeState.ACTIVE, 5)
+            with node._lock:   # the node's thread cannot run meanwhile
+                for i in range(1, 31):
+                    clock.set(i * 0.01)
+                    host.heartbeat()
+                    host.send(SetpointFrame(*sp, sequence=0))
+                    if i == 20:
+                        host.send(HitFrame(0.05, False, 1))
+                clock.set(0.31)
+            wait_for(lambda: node.frames_received >= 63 and node.model.t_s >= 0.308, 5)
+            assert node.overruns >= 1 and node.state == NodeState.ACTIVE, node.fault_log
+            assert node._last_sp_t == pytest.approx(0.30)
+            clock.set(0.6)     # the host goes quiet: the stroke plays out, the robot faults
+            wait_for(lambda: node.model.t_s >= 0.58, 5)
+            # the first cycle more than watchdog_s after the last frames' arrival (0.30 s)
+            (t_fault, code), = node.fault_log
+            first = math.floor((0.30 + cfg.robot.watchdog_s) / cfg.robot.cycle_s + 1) \
+                * cfg.robot.cycle_s
+            assert code == FaultCode.HEARTBEAT_LOSS and t_fault == pytest.approx(first)
+            t_contact = 0.20 + 0.05 + cfg.robot.stroke_latency_s
+            assert node.model.paddle_at(t_contact)[1] == pytest.approx(0.0, abs=3e-3)
+    finally:
+        host.bus.shutdown()
