@@ -109,21 +109,33 @@ def test_server_text_shows_as_text_not_markup(appliance, fresh_page):
         "withheld": {"predictor.camera_robot_delay_s": f"refused {MARKUP}"},
     }
 
+    def add_reference(status: dict) -> dict:
+        loop = status.get("loop") or {}
+        status["loop"] = {**loop, "reference": {
+            "share": 0.5, "images": 10, "last_reject": f"too few markers {MARKUP}"}}
+        return status
+
     def with_reference(ws):
         server = ws.connect_to_server()
 
         def to_page(message):
             msg = json.loads(message)
             if msg.get("type") == "appliance":
-                loop = msg["data"].setdefault("loop", {}) or {}
-                msg["data"]["loop"] = {**loop, "reference": {
-                    "share": 0.5, "images": 10, "last_reject": f"too few markers {MARKUP}"}}
+                add_reference(msg["data"])
             ws.send(json.dumps(msg))
 
         server.on_message(to_page)
 
+    def status_with_reference(route):
+        # the page also asks /api/status (at its start, and when the socket's status feed
+        # pauses for 3 s): that status must carry it too, or it redraws the table without
+        # it between the wait and the checks below (seen once in CI)
+        resp = route.fetch()
+        route.fulfill(response=resp, json=add_reference(resp.json()))
+
     def setup(p):
         p.route_web_socket("**/ws/telemetry*", with_reference)
+        p.route("**/api/status", status_with_reference)
         p.route("**/api/identify", lambda route: route.fulfill(
             json={"state": "done", "summary": f"summary {MARKUP}", "progress": 1.0}))
         p.route("**/api/identify/report", lambda route: route.fulfill(json=report))
