@@ -25,6 +25,16 @@ def wait_for(pred, timeout_s: float = 20.0, period_s: float = 0.02):
     raise AssertionError(f"condition not met within {timeout_s} s")
 
 
+def proc_stat(pid: int | str) -> list[str] | None:
+    """The fields of ``/proc/<pid>/stat`` after the command name (state, ppid, ...), or None
+    when there is no such process."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
 def make_settings(tmp_path, **kw) -> Settings:
     cfg = load_config()
     base = {"operator_token": TOKEN, "data_dir": tmp_path, "scene": False, "dev_mode": True}

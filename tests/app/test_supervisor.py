@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from app_helpers import FAKE_RUNTIME, wait_for
+from app_helpers import FAKE_RUNTIME, proc_stat, wait_for
 
 from app.supervisor import CommandRefused, LoopUnavailable, Supervisor
 from core.config import load_config
@@ -152,11 +152,8 @@ time.sleep(600)
 
 
 def _gone(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return True
-    return state in ("Z", "X")  # exited, not reaped yet (its parent died)
+    stat = proc_stat(pid)
+    return stat is None or stat[0] in ("Z", "X")  # exited, not reaped yet (parent died)
 
 
 def test_a_loop_whose_supervisor_was_killed_stops_by_itself():

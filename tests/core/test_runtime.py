@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from app_helpers import wait_for  # tests/app: a polling helper, nothing of the app
+from app_helpers import proc_stat, wait_for  # tests/app: helpers, nothing of the app
 
 from core.runtime import RigRuntime
 from core.sim.launcher import Launcher
@@ -643,13 +643,14 @@ def _shot_helpers() -> list[int]:
 
     out = []
     for d in Path("/proc").glob("[0-9]*"):
-        try:
-            stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            cmd = (d / "cmdline").read_bytes()
-        except OSError:
+        stat = proc_stat(d.name)
+        if stat is None or int(stat[1]) != os.getpid() or stat[0] in "ZX":
             continue
-        if int(stat[1]) == os.getpid() and stat[0] not in "ZX" and b"core.sim.shot_feed" in cmd:
-            out.append(int(d.name))
+        try:
+            if b"core.sim.shot_feed" in (d / "cmdline").read_bytes():
+                out.append(int(d.name))
+        except OSError:  # ended meanwhile
+            continue
     return out
 
 
