@@ -46,9 +46,23 @@ def autogroup_active() -> bool:
         return False
 
 
+def group_nice_of(text: str) -> int | None:
+    """The group nice in a ``/proc/<pid>/autogroup`` text ("/autogroup-<id> nice <n>");
+    None for anything else. The file reads empty for a process still in the kernel's
+    default group, one whose session has not been started since boot (setsid): it then
+    weighs by its own nice value among the sessions' groups, and has no group nice."""
+    words = text.split()
+    if len(words) != 3 or not words[0].startswith("/autogroup-") or words[1] != "nice":
+        return None
+    try:
+        return int(words[2])
+    except ValueError:
+        return None
+
+
 def priority_of(pid: int) -> Priority:
-    """The nice value of ``pid`` and of its session group (``/proc/<pid>/autogroup`` reads
-    "/autogroup-<id> nice <n>")."""
+    """The nice value of ``pid`` and of its session group (None: no group, see
+    ``group_nice_of``)."""
     try:
         nice = os.getpriority(os.PRIO_PROCESS, pid)
     except OSError:
@@ -56,8 +70,8 @@ def priority_of(pid: int) -> Priority:
     group = None
     if autogroup_active():
         try:
-            group = int(_autogroup(pid).read_text().split()[-1])
-        except (OSError, ValueError, IndexError):
+            group = group_nice_of(_autogroup(pid).read_text())
+        except OSError:
             group = None
     return Priority(nice, group)
 

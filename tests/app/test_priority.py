@@ -10,7 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from app.priority import autogroup_active, priority_of
+from app.priority import autogroup_active, group_nice_of, priority_of
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -69,7 +69,28 @@ def test_priority_of_reads_this_process_and_its_group():
     assert got.nice == os.getpriority(os.PRIO_PROCESS, 0)
     if autogroup_active():
         text = Path("/proc/self/autogroup").read_text()  # "/autogroup-<id> nice <n>"
-        assert got.group_nice == int(text.split()[-1])
+        # empty in the kernel's default group (a CI runner whose session was never set up)
+        assert got.group_nice == (int(text.split()[-1]) if text.strip() else None)
     else:
         assert got.group_nice is None
     assert priority_of(2 ** 22 + 12345) == type(got)(None, None)  # no such process
+
+
+def test_an_autogroup_text_reads_as_its_group_nice_and_anything_else_as_none():
+    assert group_nice_of("/autogroup-2186 nice 0\n") == 0
+    assert group_nice_of("/autogroup-7 nice -10\n") == -10
+    for text in ("", "\n", "/autogroup-7 nice\n", "/autogroup-7 nice x\n", "nice -10\n",
+                 "/autogroup-7 nice -10 extra\n"):
+        assert group_nice_of(text) is None, text
+
+
+def test_a_process_in_the_kernels_default_group_has_no_group_nice(tmp_path, monkeypatch):
+    """What the CI runner showed: autogroup on, and /proc/self/autogroup empty."""
+    import app.priority as priority
+
+    empty = tmp_path / "autogroup"
+    empty.write_text("")
+    monkeypatch.setattr(priority, "_autogroup", lambda pid: empty)
+    monkeypatch.setattr(priority, "autogroup_active", lambda: True)
+    got = priority.priority_of(os.getpid())
+    assert got == priority.Priority(os.getpriority(os.PRIO_PROCESS, 0), None)
