@@ -3,6 +3,8 @@
 ``raise_priority(n)`` gives the calling process nice -n (its threads inherit it) and, where
 the kernel schedules by session groups (autogroup, ``/proc/sys/kernel/sched_autogroup_enabled``
 = 1, the default of Debian's kernels), a session of its own whose group is at nice -n too.
+The kernel applies session groups only to tasks outside CPU-controlled cgroups; in a
+container the container's CPU weight decides against the browser instead.
 
 Why the group: with autogroup a task's nice value weighs only against the tasks of its own
 session; the sessions' groups share the CPUs by their group nice, 0 unless set. The browser
