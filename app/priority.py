@@ -51,8 +51,8 @@ def autogroup_active() -> bool:
 def group_nice_of(text: str) -> int | None:
     """The group nice in a ``/proc/<pid>/autogroup`` text ("/autogroup-<id> nice <n>");
     None for anything else. The file reads empty for a process still in the kernel's
-    default group, one whose session has not been started since boot (setsid): it then
-    weighs by its own nice value among the sessions' groups, and has no group nice."""
+    default group, one none of whose ancestors since init started a session (setsid): it
+    then weighs by its own nice value among the sessions' groups, and has no group nice."""
     words = text.split()
     if len(words) != 3 or not words[0].startswith("/autogroup-") or words[1] != "nice":
         return None

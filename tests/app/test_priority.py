@@ -69,7 +69,7 @@ def test_priority_of_reads_this_process_and_its_group():
     assert got.nice == os.getpriority(os.PRIO_PROCESS, 0)
     if autogroup_active():
         text = Path("/proc/self/autogroup").read_text()  # "/autogroup-<id> nice <n>"
-        # empty in the kernel's default group (a CI runner whose session was never set up)
+        # empty in the kernel's default group (the CI runner: no session started since init)
         assert got.group_nice == (int(text.split()[-1]) if text.strip() else None)
     else:
         assert got.group_nice is None
