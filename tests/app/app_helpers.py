@@ -26,13 +26,15 @@ def wait_for(pred, timeout_s: float = 20.0, period_s: float = 0.02):
 
 
 def proc_stat(pid: int | str) -> list[str] | None:
-    """The fields of ``/proc/<pid>/stat`` after the command name (state, ppid, ...), or None
-    when there is no such process."""
+    """The fields of ``/proc/<pid>/stat`` after the command name (state, ppid, ...) of a
+    live process; None when there is no such process or it has exited (a zombie not reaped
+    yet, as when its parent died)."""
     try:
         with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()
+            fields = f.read().rsplit(")", 1)[1].split()
     except OSError:
         return None
+    return None if fields[0] in ("Z", "X") else fields
 
 
 def make_settings(tmp_path, **kw) -> Settings:

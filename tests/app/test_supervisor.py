@@ -152,8 +152,7 @@ time.sleep(600)
 
 
 def _gone(pid: int) -> bool:
-    stat = proc_stat(pid)
-    return stat is None or stat[0] in ("Z", "X")  # exited, not reaped yet (parent died)
+    return proc_stat(pid) is None
 
 
 def test_a_loop_whose_supervisor_was_killed_stops_by_itself():

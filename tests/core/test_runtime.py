@@ -644,7 +644,7 @@ def _shot_helpers() -> list[int]:
     out = []
     for d in Path("/proc").glob("[0-9]*"):
         stat = proc_stat(d.name)
-        if stat is None or int(stat[1]) != os.getpid() or stat[0] in "ZX":
+        if stat is None or int(stat[1]) != os.getpid():
             continue
         try:
             if b"core.sim.shot_feed" in (d / "cmdline").read_bytes():
