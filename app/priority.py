@@ -21,6 +21,7 @@ sent to the process itself.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,10 +72,8 @@ def priority_of(pid: int) -> Priority:
         return Priority(None, None)
     group = None
     if autogroup_active():
-        try:
+        with contextlib.suppress(OSError):  # gone meanwhile
             group = group_nice_of(_autogroup(pid).read_text())
-        except OSError:
-            group = None
     return Priority(nice, group)
 
 
