@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import importlib
 import itertools
 import math
 import os
@@ -112,6 +113,19 @@ class _Stats:
 #: The real-time launcher's feeder keeps this much of shots ahead of the clock (s).
 FEED_AHEAD_S = 8.0
 
+#: The modules the tick imports at first use: the predictors at the first switch to a
+#: predicting mode, a procedure's at its start. ``RigRuntime.start`` imports them, before
+#: the robot's watchdogs are armed. Imported in the tick, the predictors' (filterpy and
+#: scipy.stats with them) stopped the real-time loop for 300-400 ms of CPU: the first
+#: switch to kalman after start faulted the robot with HEARTBEAT_LOSS (its watchdogs are
+#: at ``robot.watchdog_s``, 0.1 s), a controlled stop until the automatic reset.
+TICK_IMPORTS = (
+    "core.predict.base", "core.predict.kalman", "core.predict.polyfit", "core.predict.ekf",
+    "core.calib.marker_sweep", "core.calib.pose_survey", "core.calib.table_watch",
+    "core.ident.experiment", "core.ident.live", "core.ident.still_ball",
+    "core.vision.overlay",
+)
+
 
 def launcher_feed(cfg: RigConfig, seed: int) -> Callable[[int], list]:
     """feed(n) -> n new launcher tracks (an endless, seeded stream of shots)."""
@@ -193,9 +207,12 @@ class RigRuntime:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
-        """Connect the camera and the robot link (+ the simulated robot node)."""
+        """Import what the tick would import at first use (``TICK_IMPORTS``), then connect
+        the camera and the robot link (+ the simulated robot node)."""
         if self._started:
             return
+        for name in TICK_IMPORTS:
+            importlib.import_module(name)
         cfg = self.cfg
         if self.sim_robot:
             self.link, self.node = self._sim_robot()

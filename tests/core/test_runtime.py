@@ -675,3 +675,55 @@ def test_a_runtime_stopped_at_once_leaves_no_shot_helper(rig, monkeypatch):
     rt.stop()
     wait_for(lambda: not _shot_helpers(), 10)
     assert rt._shot_feed is None
+
+
+#: Run in a fresh interpreter: start a runtime, then switch through every mode, apply the
+#: config, start and stop each procedure and draw the overlay; print the modules imported
+#: after start().
+_FIRST_USE = """
+import json, sys
+from core.config import CONFIG_DIR, load_config
+from core.runtime import RigRuntime
+from core.telemetry import (ApplyConfig, Mode, SetMode, StartIdentification,
+                            StartMarkerSweep, StartPoseSurvey, StartTableWatch,
+                            StopExperiment)
+
+cfg = load_config(CONFIG_DIR / "rig_reference.toml")  # with markers: the sweep runs
+rt = RigRuntime(cfg, realtime=False, seed=1)
+rt.start()
+rt.advance(rt.clock.now() + 0.3)
+before = set(sys.modules)
+exp = [StartMarkerSweep(run_id=1), StartTableWatch(run_id=2),
+       StartPoseSurvey(run_id=3, poses=[list(cfg.workspace.park_xyz_m)]),
+       StartIdentification(run_id=4, duration_s=25, noise_sigma_m=0.01)]
+cmds = [SetMode(mode=m) for m in Mode if m != Mode.IDENTIFICATION]
+cmds += [SetMode(mode=Mode.IDLE), ApplyConfig(config=cfg.model_dump(mode="json"))]
+for cmd in cmds + [c for e in exp for c in (e, StopExperiment())]:
+    rt.handle(cmd)
+    rt.loop.request_overlay()
+    rt.advance(rt.clock.now() + 0.3)
+    assert rt.preview() is not None
+    if isinstance(cmd, SetMode):
+        assert rt.loop.mode == cmd.mode
+    if hasattr(cmd, "run_id"):
+        assert rt._exp is not None and rt._exp.running, cmd
+rt.stop()
+print(json.dumps(sorted(set(sys.modules) - before)))
+"""
+
+
+def test_the_tick_imports_nothing_after_start():
+    """A module imported in the tick at first use stalls the real-time loop while the robot
+    runs: the predictors' (filterpy, scipy.stats) took 300-400 ms at the first switch to a
+    predicting mode, past the robot's 100 ms setpoint watchdog. ``start`` imports them
+    (``TICK_IMPORTS``); modes, a config apply, every procedure's start and the overlay then
+    import nothing."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", _FIRST_USE], cwd=root, check=True,
+                         capture_output=True, text=True, timeout=120)
+    assert json.loads(out.stdout.splitlines()[-1]) == []
