@@ -314,7 +314,9 @@ def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: s
         if runtime is not None:
             try:
                 runtime.stop()  # parks the robot
-                print(f"pongbot loop (pid {os.getpid()}): stopped, robot parked",
+                why = getattr(runtime, "park_failure", None)
+                print(f"pongbot loop (pid {os.getpid()}): stopped, robot "
+                      f"{'parked' if why is None else f'NOT parked: {why}'}",
                       file=sys.stderr, flush=True)
             except Exception:
                 traceback.print_exc()

@@ -36,6 +36,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 from pydantic import BaseModel, ValidationError
@@ -112,6 +113,15 @@ class _Stats:
 
 #: The real-time launcher's feeder keeps this much of shots ahead of the clock (s).
 FEED_AHEAD_S = 8.0
+
+#: Real time: ``stop`` keeps the robot's watchdogs fed until it reports itself this near
+#: the park position (m), for at most PARK_WAIT_S (s; a move across the workspace settles
+#: in ~0.5 s) ...
+PARK_TOL_M = 0.005
+PARK_WAIT_S = 2.0
+#: ... and has stayed there this long (s): a robot overshooting at speed passes through
+#: the tolerance in ~10 ms, and braked then by its watchdog it stops centimetres past.
+PARK_SETTLE_S = 0.1
 
 #: The modules the tick imports at first use: the predictors at the first switch to a
 #: predicting mode, a procedure's at its start. ``RigRuntime.start`` imports them, before
@@ -200,6 +210,8 @@ class RigRuntime:
         self._exp = None
         self._exp_run_id = 0
         self._exp_reported_s = -math.inf
+        #: after ``stop``: why the robot was not parked (None: it was, or not stopped yet)
+        self.park_failure: str | None = None
         # the real-time launcher's feeder (``_launcher_world``)
         self._feeder_stop: threading.Event | None = None
         self._feeder_lock = threading.Lock()
@@ -353,16 +365,54 @@ class RigRuntime:
         if not self._started:
             return
         self._started = False
+        if self._estopped:
+            self.park_failure = "the emergency stop is active"
+        elif self.link is None:
+            self.park_failure = "no robot link"
+        else:
+            try:
+                self.park_failure = self._park_on_stop()
+            except Exception as err:  # best effort: the robot's watchdogs stop it where it is
+                self.park_failure = f"could not park: {err}"
+            if self.park_failure is not None:
+                self._fault(f"stop: robot not parked: {self.park_failure}")
+        # after the park: ending the shot helper may wait CLOSE_TIMEOUT_S
         self._stop_feeder()
-        try:
-            if self.link is not None and not self._estopped:
-                p = self.cfg.workspace.park_xyz_m
-                self.link.send_setpoint(Setpoint(p[0], p[1], p[2], t_s=self.clock.now()))
-                if not self.realtime and self.node is not None:
-                    self.node.run_until(self.clock.now())
-        except Exception as err:  # parking is best effort; the robot's watchdog parks too
-            self._fault(f"stop: could not park: {err}")
         self._disconnect_all(report=True)
+
+    def _park_on_stop(self) -> str | None:
+        """Send the robot to park; None once it is there (simulated time: once the node
+        has played the setpoint), else why not. In real time the robot's watchdogs stop it
+        where it is (a controlled stop) ``robot.watchdog_s`` after the last heartbeat or
+        setpoint, so both go on until it has reported itself within PARK_TOL_M of the park
+        position for PARK_SETTLE_S, for at most PARK_WAIT_S."""
+        p = np.asarray(self.cfg.workspace.park_xyz_m, dtype=float)
+        park = Setpoint(p[0], p[1], p[2], t_s=self.clock.now())
+        self.link.send_setpoint(park)
+        if not self.realtime:
+            if self.node is not None:
+                self.node.run_until(self.clock.now())
+            return None
+        period = self.cfg.robot.watchdog_s / 4
+        deadline = time.monotonic() + PARK_WAIT_S
+        there_since = None
+        while True:
+            st = self.link.state()
+            if st is not None and st.status in (RobotStatus.FAULT, RobotStatus.ESTOP):
+                return f"the robot is in {st.status.value}"
+            now = time.monotonic()
+            if st is None or float(np.linalg.norm(st.xyz_robot - p)) > PARK_TOL_M:
+                there_since = None
+            elif there_since is None:
+                there_since = now
+            elif now - there_since >= PARK_SETTLE_S:
+                return None
+            if now >= deadline:
+                where = "no feedback" if st is None else f"at {np.round(st.xyz_robot, 3)}"
+                return f"not there within {PARK_WAIT_S} s ({where})"
+            time.sleep(period)
+            self.link.heartbeat()
+            self.link.send_setpoint(replace(park, t_s=self.clock.now()))
 
     def _disconnect_all(self, report: bool) -> None:
         """Disconnect the camera, the link and the robot node, shut the buses down; each

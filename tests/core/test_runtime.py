@@ -727,3 +727,56 @@ def test_the_tick_imports_nothing_after_start():
     out = subprocess.run([sys.executable, "-c", _FIRST_USE], cwd=root, check=True,
                          capture_output=True, text=True, timeout=120)
     assert json.loads(out.stdout.splitlines()[-1]) == []
+
+
+def test_a_real_time_stop_takes_the_robot_to_park_before_the_host_goes_quiet(rig,
+                                                                            monkeypatch):
+    """In real time the robot's watchdogs stop it where it is (a controlled stop)
+    ``robot.watchdog_s`` after the host's last heartbeat or setpoint: ``stop`` keeps both
+    going until the robot reports itself at park. Before, it sent the park setpoint once and
+    the robot braked ~0.1 s into the move; and the shot helper's end (a slow one here),
+    waited for first, had the watchdog fault it before the park setpoint went out."""
+    from core.runtime import PARK_TOL_M
+    from core.sim import shot_feed
+
+    real_close = shot_feed.ShotFeed.close
+
+    def slow_close(self):  # as slow as a helper that does not end by itself
+        time.sleep(2 * rig.robot.watchdog_s)
+        real_close(self)
+
+    monkeypatch.setattr(shot_feed.ShotFeed, "close", slow_close)
+    park = np.asarray(rig.workspace.park_xyz_m)
+    away = park + np.array([0.4, 0.0, 0.2])
+    rt = RigRuntime(rig, realtime=True, seed=1)
+    rt.start()
+    wait_for(lambda: rt._shot_feed)
+    stop = threading.Event()
+    loop = threading.Thread(target=rt.run, args=(stop, lambda rec: None))
+    loop.start()
+    rt.loop.controller.set_park(away)  # idle holds the robot there
+    wait_for(lambda: np.linalg.norm(rt.node.model.feedback_xyz - away) < 0.01, 10)
+    stop.set()
+    loop.join()
+    rt.stop()
+    assert rt.park_failure is None
+    assert np.linalg.norm(rt.node.model.feedback_xyz - park) <= PARK_TOL_M + 1e-3
+
+
+def test_a_real_time_stop_that_cannot_park_in_time_says_so(rig, monkeypatch):
+    import core.runtime
+
+    monkeypatch.setattr(core.runtime, "PARK_WAIT_S", 0.05)  # shorter than the move
+    park = np.asarray(rig.workspace.park_xyz_m)
+    rt = RigRuntime(rig, realtime=True, seed=1)
+    stop = threading.Event()
+    loop = threading.Thread(target=rt.run, args=(stop, lambda rec: None))
+    loop.start()
+    wait_for(lambda: rt._started)
+    rt.loop.controller.set_park(park + np.array([0.4, 0.0, 0.2]))
+    wait_for(lambda: np.linalg.norm(rt.node.model.feedback_xyz - park) > 0.3, 10)
+    stop.set()
+    loop.join()
+    rt.stop()
+    assert rt.park_failure.startswith("not there within 0.05 s (at [")
+    assert f"stop: robot not parked: {rt.park_failure}" in rt.status().faults
