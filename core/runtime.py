@@ -36,7 +36,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import replace
 
 import numpy as np
 from pydantic import BaseModel, ValidationError
@@ -386,13 +385,12 @@ class RigRuntime:
         where it is (a controlled stop) ``robot.watchdog_s`` after the last heartbeat or
         setpoint, so both go on until it has reported itself within PARK_TOL_M of the park
         position for PARK_SETTLE_S, for at most PARK_WAIT_S."""
-        p = np.asarray(self.cfg.workspace.park_xyz_m, dtype=float)
-        park = Setpoint(p[0], p[1], p[2], t_s=self.clock.now())
-        self.link.send_setpoint(park)
+        self.link.send_setpoint(self._park_setpoint(self.clock.now()))
         if not self.realtime:
             if self.node is not None:
                 self.node.run_until(self.clock.now())
             return None
+        p = np.asarray(self.cfg.workspace.park_xyz_m, dtype=float)
         period = self.cfg.robot.watchdog_s / 4
         deadline = time.monotonic() + PARK_WAIT_S
         there_since = None
@@ -412,7 +410,7 @@ class RigRuntime:
                 return f"not there within {PARK_WAIT_S} s ({where})"
             time.sleep(period)
             self.link.heartbeat()
-            self.link.send_setpoint(replace(park, t_s=self.clock.now()))
+            self.link.send_setpoint(self._park_setpoint(self.clock.now()))
 
     def _disconnect_all(self, report: bool) -> None:
         """Disconnect the camera, the link and the robot node, shut the buses down; each
@@ -799,12 +797,15 @@ class RigRuntime:
             self._park_now(now)
         return []
 
+    def _park_setpoint(self, t_s: float) -> Setpoint:
+        p = self.cfg.workspace.park_xyz_m
+        return Setpoint(p[0], p[1], p[2], t_s=t_s)
+
     def _park_now(self, now: float) -> None:
         if self._estopped or self.link is None:
             return
-        p = self.cfg.workspace.park_xyz_m
         try:
-            sent = self._send_setpoint(Setpoint(p[0], p[1], p[2], t_s=now), now)
+            sent = self._send_setpoint(self._park_setpoint(now), now)
         except Exception as err:
             self._fault(f"can: park: {err}")
             return
