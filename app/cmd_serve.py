@@ -132,5 +132,6 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: None)
     uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="warning",
                 ws_ping_interval=10, timeout_graceful_shutdown=3)
-    print("pongbot serve: stopped (robot parked).")
+    # whether the robot parked is the loop's to say: its own last line (stderr) does
+    print("pongbot serve: stopped.")
     return 0

@@ -120,5 +120,6 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(signal.SIGTERM, prev)
     st = rt.status()
     print(f"stopped: {st.frames} frames, {st.overruns} overruns, balls {st.balls}, "
-          f"hits {st.hits}; robot parked")
+          f"hits {st.hits}; robot "
+          f"{'parked' if rt.park_failure is None else f'NOT parked: {rt.park_failure}'}")
     return 0

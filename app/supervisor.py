@@ -249,7 +249,7 @@ class Supervisor:
             cause = f" ({self.loop_error})" if self.loop_error else ""
             self.loop_error = None
             self.last_fault = (f"{self.last_exit}{cause}; restarting in {backoff:.1f} s "
-                               "(robot parked)")
+                               "(the robot's watchdog has stopped it)")
             if self._stopping.wait(backoff):
                 return
             backoff = min(backoff * 2, BACKOFF_MAX_S)
@@ -509,7 +509,7 @@ class Supervisor:
 
     def estop(self) -> bool:
         """Latch the e-stop. Returns True if the loop confirmed it; False if the loop is down
-        (then the robot's own watchdog has it parked and the restart re-applies the e-stop).
+        (then the robot's own watchdog has stopped it and the restart re-applies the e-stop).
         """
         self.estop_latched = True
         try:

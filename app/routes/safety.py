@@ -15,10 +15,10 @@ router = APIRouter(prefix="/api", tags=["safety"])
 def estop(sup: SupervisorDep) -> EStopResponse:
     """Emergency stop: robot to the safe state, setpoints refused until a fault reset. If
     the loop is down the stop is latched and re-applied when it comes back (the robot's
-    watchdog has it parked meanwhile)."""
+    watchdog has stopped it meanwhile: a controlled stop where it was)."""
     confirmed = sup.estop()
     detail = "e-stop active" if confirmed else \
-        "e-stop latched; loop not running (robot parked by its watchdog)"
+        "e-stop latched; loop not running (the robot's watchdog has stopped it)"
     return EStopResponse(estop=True, confirmed_by_loop=confirmed, detail=detail)
 
 

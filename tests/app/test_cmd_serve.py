@@ -64,7 +64,7 @@ def test_serve_prints_urls_serves_and_stops_cleanly_on_sigterm(tmp_path):
             proc.wait(10)
     assert proc.returncode == 0, rest
     assert f"pongbot loop (pid {loop_pid}): stopped, robot parked" in rest
-    assert "pongbot serve: stopped (robot parked)." in rest
+    assert "pongbot serve: stopped." in rest
     assert not Path(f"/proc/{loop_pid}").exists()
 
 

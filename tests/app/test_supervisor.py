@@ -79,7 +79,7 @@ def test_a_loop_that_keeps_crashing_backs_off(monkeypatch):
         wait_for(lambda: s.restarts >= 2, 30)
         assert s.state in ("restarting", "starting")
         assert "code 1" in s.last_exit
-        assert "robot parked" in s.last_fault
+        assert "the robot's watchdog has stopped it" in s.last_fault
         # the operator sees why: the loop's own error travels with the restart message
         wait_for(lambda: "configured to crash" in (s.last_fault or ""), 30)
         assert s.next_backoff_s >= 2.0  # 0.5 s, 1 s, 2 s, ...
