@@ -43,13 +43,11 @@ Hit rates carry a 95 % Wilson score interval:
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import math
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 
@@ -58,6 +56,7 @@ import numpy as np
 from core.config import RigConfig
 from core.control.controller import ControlInput, Controller, in_workspace_xz
 from core.frames import Impact
+from core.numeric_threads import one_core
 from core.sim.world import TrueCrossing, World, paddle_offset
 from core.telemetry import HitEvent, Mode, Telemetry
 
@@ -337,63 +336,6 @@ def _limiter(cfg: RigConfig):
 # --------------------------------------------------------------------- one core
 #: (get, set) thread-count entry points of OpenBLAS builds (numpy's and scipy's wheels
 #: each bring their own, with prefixed names).
-_OPENBLAS_API = (
-    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
-    ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
-    ("openblas_get_num_threads", "openblas_set_num_threads"),
-)
-
-
-def _openblas_libs() -> list[tuple[Callable[[], int], Callable[[int], None]]]:
-    """(get, set) thread-count functions of every OpenBLAS loaded in this process, found
-    in /proc/self/maps (Linux; elsewhere none: the environment's OPENBLAS_NUM_THREADS)."""
-    try:
-        with open("/proc/self/maps") as f:
-            fields = [ln.split(maxsplit=5) for ln in f]
-        paths = sorted({fl[5].strip() for fl in fields
-                        if len(fl) == 6 and "openblas" in fl[5].lower()})
-    except OSError:
-        return []
-    out = []
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for get_name, set_name in _OPENBLAS_API:
-            get, put = getattr(lib, get_name, None), getattr(lib, set_name, None)
-            if get is not None and put is not None:
-                get.restype, get.argtypes = ctypes.c_int, []
-                put.restype, put.argtypes = None, [ctypes.c_int]
-                out.append((get, put))
-                break
-    return out
-
-
-@contextlib.contextmanager
-def one_core() -> Iterator[None]:
-    """Run the numerics on the calling thread only: OpenCV and every loaded OpenBLAS
-    (numpy's and scipy's) set to one thread, restored afterwards. The evaluation's speed is
-    a figure per core; and BLAS workers that spin after each of the chain's small matrix
-    products would take a second core's worth of time from whatever else runs."""
-    import cv2
-    import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS, so that it is limited too)
-
-    libs = _openblas_libs()
-    prev_blas = [get() for get, _ in libs]
-    prev_cv = cv2.getNumThreads()
-    for _, put in libs:
-        put(1)
-    cv2.setNumThreads(1)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(prev_cv)
-        for (_, put), n in zip(libs, prev_blas, strict=True):
-            put(n)
-
-
 # ------------------------------------------------------------------ many tracks
 _W: _Worker | None = None
 _ONE_CORE = None

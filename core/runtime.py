@@ -46,6 +46,7 @@ from core.frames import Frame, RobotState, RobotStatus, Setpoint
 from core.io.cameras import CameraDropoutError
 from core.live_experiment import robot_fault_reason
 from core.loop import STAGES, ControlLoop
+from core.numeric_threads import one_thread
 from core.predict.bounce_learning import table_priors
 from core.sim.world import World
 from core.telemetry import (
@@ -219,11 +220,16 @@ class RigRuntime:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         """Import what the tick would import at first use (``TICK_IMPORTS``), then connect
-        the camera and the robot link (+ the simulated robot node)."""
+        the camera and the robot link (+ the simulated robot node). In real time, every
+        OpenBLAS loaded by then is set to one thread for the rest of the process
+        (``core.numeric_threads``: a worker the kernel had not scheduled stalled a tick
+        70-130 ms in the rod filter's ``expm``)."""
         if self._started:
             return
         for name in TICK_IMPORTS:
             importlib.import_module(name)
+        if self.realtime:
+            one_thread()
         cfg = self.cfg
         if self.sim_robot:
             self.link, self.node = self._sim_robot()

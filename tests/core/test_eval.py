@@ -186,21 +186,6 @@ def test_a_reused_worker_gives_a_fresh_workers_results(cfg, tracks):
         oracle_track(cfg, tracks[0], seed=4, worker=_Worker(cfg))
 
 
-def test_one_core_sets_one_thread_and_restores(cfg):
-    import cv2
-
-    from core.eval import _openblas_libs, one_core
-
-    before = cv2.getNumThreads()
-    libs = _openblas_libs()
-    counts = [get() for get, _ in libs]
-    with one_core():
-        assert cv2.getNumThreads() == 1
-        assert all(get() == 1 for get, _ in _openblas_libs())
-    assert cv2.getNumThreads() == before
-    assert [get() for get, _ in libs] == counts
-
-
 def test_summary_prints_the_speed_per_core(report):
     s = summarize(report)
     assert s["speed_x"] > 0 and s["speed_cpu_x"] > 0

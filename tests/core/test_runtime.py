@@ -729,6 +729,47 @@ def test_the_tick_imports_nothing_after_start():
     assert json.loads(out.stdout.splitlines()[-1]) == []
 
 
+_BLAS_THREADS = """
+import json
+import numpy, cv2, scipy.linalg  # every OpenBLAS the runtime's start will have loaded
+from core.config import load_config
+from core.numeric_threads import openblas_libs
+from core.runtime import RigRuntime
+
+before = [get() for get, _ in openblas_libs()]
+sim = RigRuntime(load_config(), realtime=False, seed=1)
+sim.start()
+on_sim = [get() for get, _ in openblas_libs()]
+sim.stop()
+rt = RigRuntime(load_config(), realtime=True, seed=1)
+rt.start()
+after = [get() for get, _ in openblas_libs()]
+rt.stop()
+print(json.dumps([before, on_sim, after]))
+"""
+
+
+def test_a_real_time_start_keeps_the_numerics_on_the_calling_thread():
+    """OpenBLAS workers stalled real-time ticks 70-130 ms in the rod filter's ``expm``
+    (``core.numeric_threads``): a real-time start sets every loaded OpenBLAS to one thread;
+    simulated time leaves them (the evaluation sets its own, ``one_core``). In a fresh
+    interpreter, where the libraries start with one thread per core."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", _BLAS_THREADS], cwd=root, check=True,
+                         capture_output=True, text=True, timeout=120)
+    before, on_sim, after = json.loads(out.stdout.splitlines()[-1])
+    assert len(before) >= 2  # numpy's and scipy's own copies at least
+    if (os.cpu_count() or 1) > 1 and "OPENBLAS_NUM_THREADS" not in os.environ:
+        assert max(before) > 1
+    assert on_sim == before
+    assert after == [1] * len(before)
+
+
 def test_a_real_time_stop_takes_the_robot_to_park_before_the_host_goes_quiet(rig,
                                                                             monkeypatch):
     """In real time the robot's watchdogs stop it where it is (a controlled stop)
