@@ -24,9 +24,10 @@
 # network interfaces of the host, so --network host makes can0 visible (bring it up on the
 # host first: ip link set can0 up type can bitrate 1000000). With --network host the ports
 # are the host's 8000 (operator page, API) and 8080 (3-D scene) directly. The loop
-# process raises its priority (PONGBOT_LOOP_PRIORITY) only as root or with CAP_SYS_NICE in
-# its effective set; --cap-add SYS_NICE does not reach this image's non-root user, so in
-# the container it runs at normal priority (its log says so) unless started --user root.
+# process raises its priority (PONGBOT_LOOP_PRIORITY, and SCHED_FIFO for its tick thread:
+# PONGBOT_LOOP_RT_PRIORITY) only as root or with CAP_SYS_NICE in its effective set;
+# --cap-add SYS_NICE does not reach this image's non-root user, so in the container it runs
+# at normal priority (its log says so) unless started --user root.
 FROM python:3.11-slim
 
 # OpenCV's headless wheel needs glib at run time.

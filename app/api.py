@@ -126,7 +126,8 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
         store, robot_store, kept, run_cfg = open_stores(settings, cfg)
         sup = Supervisor(run_cfg, runtime_path=runtime_path, preview_hz=settings.preview_hz,
                          command_timeout_s=settings.command_timeout_s, seed=seed,
-                         raise_priority=settings.loop_priority, keep_config=kept.save)
+                         raise_priority=settings.loop_priority,
+                         rt_priority=settings.loop_rt_priority, keep_config=kept.save)
         hub = TelemetryHub(max_hz=settings.telemetry_hz)
         hub.bind(asyncio.get_running_loop())
         def to_pages(kind: str, raw: str, _rec) -> None:

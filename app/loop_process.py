@@ -47,6 +47,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from app.priority import raise_priority as raise_loop_priority
+from app.priority import realtime_thread
 from core.config import RigConfig
 from core.runtime import rss_mb
 from core.telemetry import COMMAND_ADAPTER, EStop, Shutdown
@@ -251,14 +252,14 @@ class CommandGate(threading.Event):
 def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: str | None,
          preview_wanted, runtime_path: str = DEFAULT_RUNTIME, preview_hz: float = 15.0,
          seed: int = 0, start_estopped: bool = False, raise_priority: int = 10,
-         raw_wanted=None) -> int:
+         raw_wanted=None, rt_priority: int = 10) -> int:
     """Process entry. Returns when told to shut down (the runtime's ``stop()`` parks)."""
     # Ctrl-C in a terminal reaches the whole process group: the supervisor decides.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # The control loop goes before the web side, the browser and anything else on the box
     # when allowed (root, or CAP_SYS_NICE in the process's effective set; app.priority);
     # otherwise it runs as is, and says so once (the status's process.nice and
-    # process.group_nice show what it got)
+    # process.group_nice show what it got; process.rt_priority the tick thread's policy)
     for note in raise_loop_priority(raise_priority):
         print(f"pongbot loop: priority not raised: {note}", file=sys.stderr, flush=True)
     outbox = Outbox(out_conn)
@@ -301,6 +302,11 @@ def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: s
             if now - preview_wanted.value < 3.0:
                 ring.write(img, now)
 
+        # the tick (this thread) alone under SCHED_FIFO when allowed: the threads start()
+        # began keep the normal policy at the raised nice value
+        for note in realtime_thread(rt_priority):
+            print(f"pongbot loop: tick thread not real-time: {note}", file=sys.stderr,
+                  flush=True)
         runtime.run(gate, on_record, on_preview, preview_period_s=1.0 / preview_hz)
         return 0
     except Exception as err:

@@ -13,6 +13,10 @@ did. On the 2-core box with the operator page open the tick thread waited up to 
 the run queue (``/proc/<tid>/schedstat``), past the robot's 100 ms setpoint watchdog
 (``robot.watchdog_s``), which stopped the robot with STALE_SETPOINT.
 
+``realtime_thread(p)`` then puts the tick thread alone under SCHED_FIFO at priority p: the
+loop process's other threads (the CAN receiver, the simulated robot node, the outbox) keep
+nice -n under the normal policy.
+
 Lowering a nice value needs root or CAP_SYS_NICE; without it nothing changes and the
 returned notes say why. Leaving the session also leaves the terminal's process group: the
 loop ignores Ctrl-C anyway (the supervisor stops it), and SIGTERM from a service manager is
@@ -32,10 +36,12 @@ AUTOGROUP_ENABLED = Path("/proc/sys/kernel/sched_autogroup_enabled")
 @dataclass(frozen=True)
 class Priority:
     """What a process runs at: its nice value and its session group's (None: the kernel
-    does not group by session, or the process is gone)."""
+    does not group by session, or the process is gone); ``rt_priority``: its main thread's
+    SCHED_FIFO / SCHED_RR priority (None: the normal policy, or gone)."""
 
     nice: int | None
     group_nice: int | None
+    rt_priority: int | None = None
 
 
 def _autogroup(pid: int | str) -> Path:
@@ -70,11 +76,15 @@ def priority_of(pid: int) -> Priority:
         nice = os.getpriority(os.PRIO_PROCESS, pid)
     except OSError:
         return Priority(None, None)
-    group = None
+    group = rt = None
     if autogroup_active():
         with contextlib.suppress(OSError):  # gone meanwhile
             group = group_nice_of(_autogroup(pid).read_text())
-    return Priority(nice, group)
+    with contextlib.suppress(OSError):
+        policy = os.sched_getscheduler(pid) & ~os.SCHED_RESET_ON_FORK
+        if policy in (os.SCHED_FIFO, os.SCHED_RR):
+            rt = os.sched_getparam(pid).sched_priority
+    return Priority(nice, group, rt)
 
 
 def raise_priority(n: int) -> list[str]:
@@ -101,3 +111,27 @@ def raise_priority(n: int) -> list[str]:
         notes.append(f"session group nice -{n}: {err.strerror} (its CPU share is the "
                      "session's, as much as the browser's)")
     return notes
+
+
+def realtime_thread(priority: int) -> list[str]:
+    """The calling thread to SCHED_FIFO at ``priority`` (1-99; 0: nothing), with
+    SCHED_RESET_ON_FORK: threads and processes it starts later run under the normal policy
+    (at nice 0). Returns what could not be done, one note each ([] when done).
+
+    Why: at nice -10 in a session group of its own the tick thread still waited up to
+    58-86 ms in the run queue with the browser busy (``/proc/<tid>/schedstat``), most of
+    the robot's 100 ms setpoint watchdog; under SCHED_FIFO it waits for no normal task.
+    The kernel's real-time throttling (``/proc/sys/kernel/sched_rt_runtime_us``, 95 % of
+    each second by default) keeps a runaway tick from freezing the box; on two or more
+    cores the other core stays free for the web side anyway."""
+    if priority <= 0:
+        return []
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                              os.sched_param(priority))
+    except OSError as err:
+        return [f"SCHED_FIFO {priority}: {err.strerror} (needs root or CAP_SYS_NICE, and "
+                "a real-time budget in the process's cgroup where the kernel groups "
+                "real-time tasks)"]
+    return []
+

@@ -52,6 +52,9 @@ class Settings(BaseSettings):
     scene: bool = True
     #: raise the loop process's priority by this (nice -N) when allowed; 0 = leave it
     loop_priority: int = Field(10, ge=0, le=19)
+    #: the loop's tick thread under SCHED_FIFO at this priority when allowed (1-99);
+    #: 0 = the normal policy (nice only)
+    loop_rt_priority: int = Field(10, ge=0, le=99)
     #: how long the supervisor waits for the loop to answer a command
     command_timeout_s: float = Field(2.0, gt=0, le=30)
 

@@ -135,7 +135,7 @@ class Supervisor:
 
     def __init__(self, cfg: RigConfig, *, runtime_path: str = DEFAULT_RUNTIME,
                  preview_hz: float = 15.0, command_timeout_s: float = 2.0, seed: int = 0,
-                 restart: bool = True, raise_priority: int = 10,
+                 restart: bool = True, raise_priority: int = 10, rt_priority: int = 10,
                  keep_config: Callable[[RigConfig], None] | None = None):
         self._cfg = cfg
         #: called with each configuration the loop took (``app.settings_store``: kept
@@ -147,6 +147,7 @@ class Supervisor:
         self.seed = seed
         self.restart_enabled = restart
         self.raise_priority = raise_priority
+        self.rt_priority = rt_priority
         self._ctx = mp.get_context("spawn")
         self._lock = threading.RLock()
         self._cmd_lock = threading.Lock()
@@ -215,7 +216,8 @@ class Supervisor:
                   self.preview_wanted),
             kwargs={"runtime_path": self.runtime_path, "preview_hz": self.preview_hz,
                     "seed": self.seed, "start_estopped": self.estop_latched,
-                    "raise_priority": self.raise_priority, "raw_wanted": self.raw_wanted})
+                    "raise_priority": self.raise_priority, "rt_priority": self.rt_priority,
+                    "raw_wanted": self.raw_wanted})
         proc.start()
         cmd_parent.close()
         out_child.close()
@@ -544,10 +546,12 @@ class Supervisor:
 
     @staticmethod
     def _priority(proc) -> dict[str, int | None]:
-        """The loop process's nice value and its session group's (``app.priority``)."""
+        """The loop process's nice value, its session group's and its tick thread's
+        real-time priority (``app.priority``)."""
         alive = proc is not None and proc.is_alive()
         got = priority_of(proc.pid) if alive else Priority(None, None)
-        return {"nice": got.nice, "group_nice": got.group_nice}
+        return {"nice": got.nice, "group_nice": got.group_nice,
+                "rt_priority": got.rt_priority}
 
     def status(self) -> dict[str, Any]:
         proc = self._proc

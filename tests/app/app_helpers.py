@@ -74,3 +74,15 @@ class ServedApp:
     def __exit__(self, *exc):
         self.server.should_exit = True
         self.thread.join(15)
+
+
+def fifo_allowed() -> bool:
+    """Whether a process of ours may run SCHED_FIFO here (root or CAP_SYS_NICE, and a
+    real-time budget where the kernel groups real-time tasks by cgroup): a child tries."""
+    import subprocess
+    import sys
+
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True,
+                          timeout=30).returncode == 0
+

@@ -94,3 +94,57 @@ def test_a_process_in_the_kernels_default_group_has_no_group_nice(tmp_path, monk
     monkeypatch.setattr(priority, "autogroup_active", lambda: True)
     got = priority.priority_of(os.getpid())
     assert got == priority.Priority(os.getpriority(os.PRIO_PROCESS, 0), None)
+
+
+#: Run in a child: optionally give up root first, put the main thread under SCHED_FIFO 7,
+#: then report its policy and a thread started afterwards.
+_RT_CHILD = """
+import json, os, sys, threading
+from app.priority import priority_of, realtime_thread
+if sys.argv[1] == "drop" and os.geteuid() == 0:
+    os.setuid(65534)
+notes = realtime_thread(int(sys.argv[2]))
+seen = {}
+def later():
+    seen["policy"] = os.sched_getscheduler(0)  # (no SCHED_RESET_ON_FORK flag either)
+    seen["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
+t = threading.Thread(target=later)
+t.start()
+t.join()
+got = priority_of(os.getpid())
+print(json.dumps({"notes": notes, "policy": os.sched_getscheduler(0),
+                  "reset_on_fork": os.SCHED_RESET_ON_FORK,
+                  "rt": got.rt_priority, "later": seen,
+                  "fifo": os.SCHED_FIFO, "other": os.SCHED_OTHER}))
+"""
+
+
+def _rt_in_child(mode: str, priority: int) -> dict:
+    out = subprocess.run([sys.executable, "-c", _RT_CHILD, mode, str(priority)], cwd=ROOT,
+                         check=True, capture_output=True, text=True, timeout=60)
+    return json.loads(out.stdout)
+
+
+def test_the_tick_thread_goes_real_time_and_what_it_starts_later_does_not():
+    got = _rt_in_child("keep", 7)
+    if got["notes"]:  # no capability or no real-time budget here: named, nothing changed
+        assert got["notes"][0].startswith("SCHED_FIFO 7: ")
+        assert got["policy"] == got["other"] and got["rt"] is None
+        return
+    assert got["policy"] == got["fifo"] | got["reset_on_fork"] and got["rt"] == 7
+    # SCHED_RESET_ON_FORK: a thread started afterwards runs under the normal policy
+    assert got["later"]["policy"] == got["other"]
+    assert got["later"]["nice"] >= 0
+
+
+def test_a_real_time_thread_is_refused_without_the_capability_and_nothing_changes():
+    got = _rt_in_child("drop", 7)
+    assert got["notes"] == ["SCHED_FIFO 7: Operation not permitted (needs root or "
+                            "CAP_SYS_NICE, and a real-time budget in the process's cgroup "
+                            "where the kernel groups real-time tasks)"]
+    assert got["policy"] == got["other"] and got["rt"] is None
+
+
+def test_priority_zero_leaves_the_normal_policy():
+    got = _rt_in_child("keep", 0)
+    assert got["notes"] == [] and got["policy"] == got["other"] and got["rt"] is None

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from app_helpers import FAKE_RUNTIME, proc_stat, wait_for
+from app_helpers import FAKE_RUNTIME, fifo_allowed, proc_stat, wait_for
 
 from app.supervisor import CommandRefused, LoopUnavailable, Supervisor
 from core.config import load_config
@@ -46,7 +46,10 @@ def test_the_status_says_what_priority_the_loop_got(sup):
 
     proc = sup.status()["process"]
     got = priority_of(proc["pid"])
-    assert (proc["nice"], proc["group_nice"]) == (got.nice, got.group_nice)
+    assert (proc["nice"], proc["group_nice"], proc["rt_priority"]) == \
+        (got.nice, got.group_nice, got.rt_priority)
+    # the tick thread (the process's main thread) under SCHED_FIFO 10 where allowed
+    assert proc["rt_priority"] == (10 if fifo_allowed() else None)
     if os.geteuid() == 0:
         assert proc["nice"] == os.getpriority(os.PRIO_PROCESS, 0) - 10
         assert proc["group_nice"] == (-10 if autogroup_active() else None)
