@@ -94,6 +94,9 @@ class VersionStore:
             data = json.loads(p.read_text(encoding="utf-8"))
         except (ValueError, OSError) as err:
             raise CalibrationError(f"{p}: unreadable pointer file: {err}") from None
+        except RecursionError:
+            raise CalibrationError(f"{p}: unreadable pointer file: nested too deeply"
+                                   ) from None
 
         def version(v) -> bool:
             return isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_VERSION

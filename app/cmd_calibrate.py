@@ -171,8 +171,10 @@ def _delay(cfg, a):
                          "(the simulated identification measures it)")
     try:
         rep = json.loads(Path(a.report).read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+    except ValueError as err:  # bad JSON, not UTF-8, an integer beyond int()'s 4300 digits
         raise ValueError(f"{a.report}: not valid JSON ({err})") from None
+    except RecursionError:
+        raise ValueError(f"{a.report}: not valid JSON (nested too deeply)") from None
     try:
         return delay_from_report(rep)
     except ValueError as err:

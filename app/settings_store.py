@@ -81,8 +81,10 @@ class SettingsStore:
                                ) from None
         try:
             doc = json.loads(text)
-        except json.JSONDecodeError as err:
+        except ValueError as err:  # (also an integer of more than 4300 digits)
             raise self._refuse(f"not valid JSON ({err})") from None
+        except RecursionError:
+            raise self._refuse("not valid JSON (nested too deeply)") from None
         if not (isinstance(doc, dict) and isinstance(doc.get("base"), str)
                 and isinstance(doc.get("config"), dict)):
             raise self._refuse('not a settings file ({"base": ..., "config": {...}} expected)')

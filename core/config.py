@@ -168,7 +168,7 @@ class CameraConfig(_Model):
     ccd_rot_x_deg: Annotated[float, Field(ge=-20, le=20)] = 4.9
     lens_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.12)
     latency_s: Annotated[float, Field(ge=0, le=2.0)] = 0.135
-    max_frame_age_s: Annotated[float, Field(gt=0)] = 0.5
+    max_frame_age_s: Pos = 0.5
 
     @property
     def frame_period_s(self) -> float:
@@ -797,7 +797,7 @@ class SimReferenceConfig(_Model):
 
 
 class SimConfig(_Model):
-    seed: int = 0
+    seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0
     ball: BallPhysicsConfig = Field(default_factory=BallPhysicsConfig)
     camera: CameraEffectsConfig = Field(default_factory=CameraEffectsConfig)
     launcher: LauncherConfig = Field(default_factory=LauncherConfig)
@@ -917,6 +917,10 @@ def load_config(path: str | Path | None = None) -> RigConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{p.name}: not valid TOML: {err}") from None
+    except ValueError as err:  # an integer of more than 4300 digits (int()'s own limit)
+        raise ConfigError(f"{p.name}: not valid TOML: {err}") from None
+    except RecursionError:
+        raise ConfigError(f"{p.name}: not valid TOML: nested too deeply") from None
     if not data:
         raise ConfigError(f"{p.name}: no settings in the file (an empty or truncated "
                           f"config; start from configs/rig.toml)")

@@ -95,7 +95,7 @@ def read_ack(text: str, client: Client) -> str | None:
     """Apply one ``{"ack": n}`` message to ``client``; the problem with it, if any."""
     try:
         msg = json.loads(text)
-    except ValueError:
+    except (ValueError, RecursionError):  # (nested deeper than the parser goes)
         return "expected JSON {\"ack\": n}"
     n = msg.get("ack") if isinstance(msg, dict) and set(msg) == {"ack"} else None
     if not isinstance(n, int) or isinstance(n, bool) or n < 0:

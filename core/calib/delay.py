@@ -68,10 +68,21 @@ def delay_from_report(report: dict) -> CalibrationResult:
         d = [float(a["camera_robot_delay_s"]) for a in axes]
         rob = [float(a["H_robot"]["delay_s"]) for a in axes]
         fits = [a["camera_robot_delay_fit"] for a in axes]
-        resid = [float(f["rms_deg"]) / (360.0 * float(f["band_hz"][1])) for f in fits]
+        rms = [float(f["rms_deg"]) for f in fits]
+        bands = [(float(f["band_hz"][0]), float(f["band_hz"][1])) for f in fits]
     except (KeyError, TypeError, AttributeError, ValueError, IndexError):
         raise ValueError("not an identification report (axes with camera_robot_delay_s, "
                          "H_robot.delay_s and camera_robot_delay_fit)") from None
+    for rms_deg, (f_lo, f_hi) in zip(rms, bands, strict=True):
+        # (a band top of 0 divided by zero below; a negative one or residual made the
+        # quality negative, and any delay was accepted)
+        if not (0 <= f_lo < f_hi and f_hi > 0):
+            raise ValueError(f"not an identification report: camera_robot_delay_fit.band_hz "
+                             f"[{f_lo:g}, {f_hi:g}] must be 0 <= low < high")
+        if not rms_deg >= 0:
+            raise ValueError(f"not an identification report: camera_robot_delay_fit.rms_deg "
+                             f"{rms_deg:g} must be >= 0")
+    resid = [r / (360.0 * hi) for r, (_, hi) in zip(rms, bands, strict=True)]
     vals = [*d, *rob, *resid]
     if not axes or not all(math.isfinite(v) for v in vals):
         raise ValueError("the identification report has no axis with finite delays")

@@ -30,6 +30,7 @@ dedicated to the robot and this host.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import lru_cache
@@ -319,6 +320,28 @@ def _from_signals(name: str, s: dict) -> Payload:
     raise FrameError("unknown_id", f"no payload type for message {name}")
 
 
+def _signal_problem(sg) -> str | None:
+    """Why a DBC signal cannot carry its own declared range (None: it can). The physical
+    value v travels as the integer raw = (v - offset) / scale in ``length`` bits; a signal
+    whose [minimum, maximum] needs raw values its bits do not hold (or a scale of 0) was
+    accepted by cantools and failed only at the first send of such a value."""
+    scale = float(sg.scale)
+    if not math.isfinite(scale) or scale == 0:
+        return f"scale {sg.scale}: no value can be encoded"
+    if sg.is_float or sg.minimum is None or sg.maximum is None:
+        return None
+    n = int(sg.length)
+    lo_raw, hi_raw = ((-(2 ** (n - 1)), 2 ** (n - 1) - 1) if sg.is_signed else (0, 2 ** n - 1))
+    raws = sorted(((float(sg.minimum) - float(sg.offset)) / scale,
+                   (float(sg.maximum) - float(sg.offset)) / scale))
+    need = (round(raws[0]), round(raws[1]))
+    if need[0] < lo_raw or need[1] > hi_raw:
+        return (f"its range [{sg.minimum}, {sg.maximum}] needs raw values {need[0]}..{need[1]}"
+                f" (scale {sg.scale}, offset {sg.offset}), its {n} "
+                f"{'signed' if sg.is_signed else 'unsigned'} bits hold {lo_raw}..{hi_raw}")
+    return None
+
+
 class Protocol:
     """The DBC database plus typed encode/decode."""
 
@@ -351,6 +374,11 @@ class Protocol:
                 raise ValueError(
                     f"{self.path.name}: message {name} has signals {sorted(have)}, the "
                     f"protocol's are {sorted(signals)}")
+        for m in self.db.messages:
+            for sg in m.signals:
+                problem = _signal_problem(sg)
+                if problem:
+                    raise ValueError(f"{self.path.name}: signal {m.name}.{sg.name}: {problem}")
         # (signal name, min, max, half LSB) per message, for the strict decode range check.
         self._ranges = {
             m.frame_id: [(s.name, s.minimum, s.maximum, abs(s.scale) / 2) for s in m.signals]

@@ -35,6 +35,15 @@ MIN_RATE_HZ = 100.0
 MAX_GAP_S = 0.1
 #: The largest |coordinate| (m) a ball in a table-tennis hall can have.
 MAX_ABS_M = 100.0
+#: The closest two samples of a track may be (s): 1 MHz, beyond any camera (the file
+#: keeps t to 1 ns). Closer, the interpolation's slopes overflow: 1e-300 s gave NaN
+#: positions.
+MIN_STEP_S = 1e-6
+#: The fastest a track may move from one sample to the next (m/s): a smash is ~30 m/s, a
+#: tracker's outlier sample at 1 kHz a few hundred; beyond this the samples are not a ball.
+MAX_SPEED_MPS = 1000.0
+#: The most digits a track_id may have (int()'s own limit is 4300).
+MAX_ID_DIGITS = 18
 # ASCII digits only (\d would take Arabic-Indic or full-width digits as numbers)
 _NUMBER = re.compile(r"^[+-]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][+-]?[0-9]+)?$")
 _INT = re.compile(r"^[+]?[0-9]+$")
@@ -138,9 +147,10 @@ class Track:
 
 # --------------------------------------------------------------------------------- reading
 def _check_track(path, first_line: int, tid: int, t: list[float],
-                 lines: list[int] | None = None) -> None:
-    """Refuse a track with too few samples or too low a rate (named at its first line) or
-    a gap (named at the line of the sample after it; ``lines``: each sample's line)."""
+                 lines: list[int] | None = None, xyz=None) -> None:
+    """Refuse a track with too few samples or too low a rate (named at its first line), or
+    a gap, samples closer than MIN_STEP_S or (``xyz`` given) a move faster than
+    MAX_SPEED_MPS (named at the line of the later sample; ``lines``: each sample's line)."""
     n = len(t)
     if n < MIN_SAMPLES:
         raise TrackFileError(path, first_line,
@@ -156,6 +166,20 @@ def _check_track(path, first_line: int, tid: int, t: list[float],
                              f"track {tid} has a {gaps[k]:.3f} s gap "
                              f"between samples at t = {t[k]!r} and {t[k + 1]!r} s (at most "
                              f"{MAX_GAP_S} s)")
+    k = int(np.argmin(gaps))
+    if gaps[k] < MIN_STEP_S:
+        raise TrackFileError(path, first_line if lines is None else lines[k + 1],
+                             f"track {tid} has samples {gaps[k]:.3g} s apart, at t = "
+                             f"{t[k]!r} and {t[k + 1]!r} s (at least {MIN_STEP_S:g} s)")
+    if xyz is not None:
+        speed = np.linalg.norm(np.diff(np.asarray(xyz, dtype=np.float64), axis=0),
+                               axis=1) / gaps
+        k = int(np.argmax(speed))
+        if speed[k] > MAX_SPEED_MPS:
+            raise TrackFileError(path, first_line if lines is None else lines[k + 1],
+                                 f"track {tid} moves {speed[k]:.3g} m/s between the samples "
+                                 f"at t = {t[k]!r} and {t[k + 1]!r} s (a ball: at most "
+                                 f"{MAX_SPEED_MPS:.0f} m/s)")
 
 
 def read_tracks(path: str | Path) -> list[Track]:
@@ -194,7 +218,7 @@ def read_tracks(path: str | Path) -> list[Track]:
 
     def close() -> None:
         if cur_id is not None:
-            _check_track(name, cur_first, cur_id, cur_t, cur_lines)
+            _check_track(name, cur_first, cur_id, cur_t, cur_lines, cur_xyz)
             tracks.append(Track(cur_id, np.array(cur_t), np.array(cur_xyz)))
 
     for k in range(first + 1, len(lines)):
@@ -210,6 +234,10 @@ def read_tracks(path: str | Path) -> list[Track]:
         if not _INT.match(cells[0]):
             raise TrackFileError(name, ln, f"track_id '{cells[0]}' is not a non-negative "
                                  "integer")
+        if len(cells[0].lstrip("+")) > MAX_ID_DIGITS:
+            raise TrackFileError(name, ln, f"track_id '{cells[0][:24]}...' has "
+                                 f"{len(cells[0].lstrip('+'))} digits (at most "
+                                 f"{MAX_ID_DIGITS})")
         vals = []
         for col, cell in zip(HEADER[1:], cells[1:], strict=True):
             if cell.lower() in _NONFINITE:
@@ -261,7 +289,7 @@ def _validate_for_writing(tracks: list[Track]) -> None:
         if len(tr) >= 2 and not (np.diff(tr.t_s) > 0).all():
             raise ValueError(f"track {tr.track_id}: time is not strictly increasing")
         try:
-            _check_track("<write>", 0, tr.track_id, list(tr.t_s))
+            _check_track("<write>", 0, tr.track_id, list(tr.t_s), xyz=tr.xyz_m)
         except TrackFileError as err:
             raise ValueError(err.reason) from None
 

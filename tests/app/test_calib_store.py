@@ -107,6 +107,9 @@ def test_corrupt_pointer_is_reported(store):
     ('{"active": 1, "history": "101"}', "'history' must be a list"),
     ('{"active": 1, "history": [0, 2]}', "ending with the active one"),
     ('[1]', "'active' must be a version number"),
+    # (a RecursionError and a bare ValueError escaped before)
+    ("[" * 100_000, "nested too deeply"),
+    ('{"active": ' + "1" * 4301 + "}", "Exceeds the limit"),
 ])
 def test_a_pointer_file_is_read_strictly(store, text, why):
     store.save(store.validate({"image_distance_px": 900.0}))

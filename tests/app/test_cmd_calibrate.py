@@ -51,6 +51,12 @@ def _report_axis(d_s=0.105, rob_s=0.035, rms_deg=2.0):
                                        "band_hz": [0.3, 3.0]}}
 
 
+def _with_fit(**fit) -> str:
+    axis = _report_axis()
+    axis["camera_robot_delay_fit"] = {**axis["camera_robot_delay_fit"], **fit}
+    return json.dumps({"axes": {"x": axis}})
+
+
 def test_delay_from_an_identification_report(tmp_path, capsys):
     """The page's figure: the phase slope of H_camera / H_robot over the axes (the first
     axis's second-order fits before); its fit residual and the axes' spread the quality."""
@@ -66,11 +72,19 @@ def test_delay_from_an_identification_report(tmp_path, capsys):
     bad = tmp_path / "bad.json"
     for text, why in (("{}", "not an identification report"),
                       ('{"axes": {"x": 1', "not valid JSON"),
+                      ("[" * 100_000, "not valid JSON (nested too deeply)"),
+                      ('{"axes": ' + "1" * 4301 + "}", "not valid JSON (Exceeds the limit"),
                       (json.dumps({"axes": {"x": {**_report_axis(),
                                                   "camera_robot_delay_s": "abc"}}}),
                        "not an identification report"),
                       (json.dumps({"axes": {"x": _report_axis(float("nan"))}}),
-                       "no axis with finite delays")):
+                       "no axis with finite delays"),
+                      # a band top of 0 divided by zero; a negative one, or a negative
+                      # residual, made the quality negative and a bad fit was accepted
+                      (_with_fit(band_hz=[0.5, 0]), "band_hz [0.5, 0] must be 0 <= low < high"),
+                      (_with_fit(band_hz=[0.5, -3], rms_deg=500.0),
+                       "band_hz [0.5, -3] must be 0 <= low < high"),
+                      (_with_fit(rms_deg=-40.0), "rms_deg -40 must be >= 0")):
         bad.write_text(text)
         capsys.readouterr()
         assert main(["calibrate", "delay", "--report", str(bad)]) == 1

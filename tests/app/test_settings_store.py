@@ -76,6 +76,9 @@ def test_changes_over_another_rig_file_that_cannot_be_moved_do_not_stop_the_star
 @pytest.mark.parametrize("text, why", [
     ("{not json", "not valid JSON"),
     ('["a list"]', "not a settings file"),
+    # (a RecursionError and a bare ValueError escaped before: serve gave a traceback)
+    ("[" * 100_000, r"not valid JSON \(nested too deeply\)"),
+    ('{"base": ' + "1" * 4301 + "}", r"not valid JSON \(Exceeds the limit"),
     (None, "tracer.min_fill"),
     ("calibration", "own versioned store"),
 ])

@@ -67,7 +67,8 @@ def test_bad_acknowledgements_are_answered_with_the_problem(served):
         n = 0
         for bad, words in [("hello", "expected JSON"), ('{"ack": -1}', "non-negative"),
                            ('{"ack": 1.5}', "integer"), ('{"ack": 1, "x": 2}', "expected"),
-                           ("[1]", "expected")]:
+                           ("[1]", "expected"),
+                           ("[" * 100_000, "expected JSON")]:  # (nested beyond the parser)
             ws.send(bad)
             for _ in range(200):
                 msg = json.loads(ws.recv(timeout=5))

@@ -37,6 +37,21 @@ def test_bad_value_names_key(tmp_path):
              r"bad.toml: camera.rate_hz: .*greater than 0")
 
 
+def test_a_negative_seed_is_refused_naming_the_key(tmp_path):
+    """It passed the file and failed later in numpy ("expected non-negative integer")."""
+    _refused(tmp_path, "neg.toml", "[sim]\nseed = -1\n",
+             r"neg.toml: sim.seed: Input should be greater than or equal to 0")
+
+
+def test_an_endless_integer_or_endless_nesting_is_not_valid_toml(tmp_path):
+    """int()'s 4300-digit limit and the parser's recursion escaped as a bare ValueError
+    and a RecursionError."""
+    _refused(tmp_path, "long.toml", "[sim]\nseed = " + "9" * 4301 + "\n",
+             r"long.toml: not valid TOML: Exceeds the limit \(4300 digits\)")
+    _refused(tmp_path, "deep.toml", "x = " + "[" * 5000 + "\n",
+             r"deep.toml: not valid TOML")
+
+
 def test_unknown_key_refused(tmp_path):
     _refused(tmp_path, "typo.toml", "[tracer]\nmax_chi = 3\n",
              r"tracer.max_chi: Extra inputs are not permitted")
@@ -101,6 +116,8 @@ def test_values_that_would_stall_a_frame_are_refused(section, key, value):
     ("predictor", "gate_sigma", 1e308), ("predictor.kalman", "q_vel_m2ps2", 1e308),
     ("predictor", "camera_robot_delay_s", 1e9), ("predictor", "robot_extrapolation_s", 2.0),
     ("sim.launcher", "sample_rate_hz", 1e9),
+    # 1e307: the camera's poll overflowed computing the oldest frame to keep, every frame
+    ("camera", "max_frame_age_s", 1e307), ("sim", "seed", 2**32),
 ])
 def test_absurd_magnitudes_are_refused_naming_the_key(section, key, value):
     """A gain of 1e200 times a scale of 1e200 overflowed into an infinite setpoint; a key

@@ -224,3 +224,29 @@ def test_a_foreign_frame_with_our_id_says_the_bus_must_be_dedicated():
     """A CANopen node 1 heartbeat (0x701, DLC 1) on the robot's bus."""
     with pytest.raises(FrameError, match=r"ROBOT_HEARTBEAT: DLC 1, expected 2 .*dedicated"):
         P.decode(msg(0x701, b"\x05"))
+
+
+def test_a_dbc_signal_that_cannot_carry_its_own_range_is_refused_when_loaded(tmp_path):
+    """cantools accepts these; before, the first send of such a value failed with a bare
+    OverflowError / ZeroDivisionError (a 4-bit heartbeat counter: 16..255 never went out
+    and the robot faulted HEARTBEAT_LOSS)."""
+    src = Path(P.path).read_text()
+    cases = {
+        "narrow.dbc": (' SG_ counter : 0|8@1+ (1,0) [0|255] "" ROBOT',
+                       ' SG_ counter : 0|4@1+ (1,0) [0|255] "" ROBOT',
+                       r"narrow.dbc: signal HOST_HEARTBEAT.counter: its range \[0, 255\] "
+                       r"needs raw values 0..255 .* its 4 unsigned bits hold 0..15"),
+        "signed.dbc": (' SG_ x : 0|16@1- (0.0001,0) [-2|2] "m" ROBOT',
+                       ' SG_ x : 0|8@1- (0.0001,0) [-2|2] "m" ROBOT',
+                       r"signal SETPOINT.x: its range \[-2, 2\] needs raw values "
+                       r"-20000..20000 .* its 8 signed bits hold -128..127"),
+        "zero.dbc": (' SG_ x : 0|16@1- (0.0001,0) [-2|2] "m" ROBOT',
+                     ' SG_ x : 0|16@1- (0,0) [-2|2] "m" ROBOT',
+                     r"signal SETPOINT.x: scale 0: no value can be encoded"),
+    }
+    for name, (old, new, match) in cases.items():
+        assert src.count(old) == 1, old
+        bad = tmp_path / name
+        bad.write_text(src.replace(old, new))
+        with pytest.raises(ValueError, match=match):
+            Protocol(bad)

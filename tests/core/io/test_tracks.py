@@ -79,6 +79,11 @@ BAD = [
     (HEADER + rows(0, 4) + "\uff10,0.0200,0.1,1.0,0.2\n", 6, "track_id"),  # full-width 0
     (HEADER + "0,0.0,0.01,2.0,0.1\x0c\n" + rows(0, 4, t0=0.005) + "0,0.0250,x,1.0,0.2\n",
      7, "x 'x' is not a number"),                        # a form feed is not a line break
+    # (1e-300 s apart gave NaN positions; int() of a 4301-digit id a bare ValueError)
+    (HEADER + rows(0, 4) + "0,0.01500000001,0.01,1.8,0.1\n" + rows(0, 8, t0=0.02), 6,
+     "samples 1e-11 s apart"),
+    (HEADER + rows(0, 11) + "0,0.0600,20.0,1.45,0.1\n", 13, "moves 2e+03 m/s"),
+    (HEADER + rows(0, 4) + "9" * 4301 + ",0.0200,0.1,1.0,0.2\n", 6, "has 4301 digits"),
 ]
 
 
@@ -126,7 +131,10 @@ def test_write_read_round_trip(tmp_path, specs, ids):
     for (n, dt, t0, seed), tid in zip(specs, ids, strict=False):
         rng = np.random.default_rng(seed)
         t = t0 + dt * np.arange(n) + rng.uniform(0, 0.2 * dt, n)
-        tracks.append(Track(tid, t, rng.uniform(-5, 5, (n, 3))))
+        # a random walk from a random start: steps of at most 5 cm (a ball's speeds;
+        # the reader refuses moves beyond MAX_SPEED_MPS)
+        xyz = rng.uniform(-5, 5, 3) + np.cumsum(rng.uniform(-0.05, 0.05, (n, 3)), axis=0)
+        tracks.append(Track(tid, t, xyz))
     p = tmp_path / "rt.csv"
     write_tracks(p, tracks)
     back = read_tracks(p)
@@ -144,8 +152,13 @@ def test_writer_refuses_what_the_reader_would_refuse(tmp_path):
     bad_xyz[3, 1] = np.nan
     t_back = t.copy()
     t_back[5] = t_back[4]
+    t_close = t.copy()
+    t_close[6:] += 1e-9 - 0.005  # sample 6 a nanosecond after sample 5
+    fast_xyz = xyz.copy()
+    fast_xyz[6:, 0] = 10.0  # 10 m in 5 ms
     for tracks in ([Track(0, t, bad_xyz)], [Track(0, t_back, xyz)], [Track(0, t[:5], xyz[:5])],
-                   [Track(0, t, xyz), Track(0, t, xyz)], []):
+                   [Track(0, t, xyz), Track(0, t, xyz)], [], [Track(0, t_close, xyz)],
+                   [Track(0, t, fast_xyz)]):
         with pytest.raises(ValueError):
             write_tracks(tmp_path / "w.csv", tracks)
     assert not (tmp_path / "w.csv").exists()
