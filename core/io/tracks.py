@@ -159,27 +159,26 @@ def _check_track(path, first_line: int, tid: int, t: list[float],
     if rate < MIN_RATE_HZ * (1 - 1e-9):
         raise TrackFileError(path, first_line, f"track {tid} is sampled at {rate:.1f} Hz "
                              f"(need >= {MIN_RATE_HZ:.0f} Hz)")
+    def step_error(k: int, what: str, limit: str) -> TrackFileError:
+        """The step from sample k to k + 1, named at the later sample's line."""
+        return TrackFileError(path, first_line if lines is None else lines[k + 1],
+                              f"track {tid} {what} between the samples at t = {t[k]!r} and "
+                              f"{t[k + 1]!r} s ({limit})")
+
     gaps = np.diff(t)
     k = int(np.argmax(gaps))
     if gaps[k] > MAX_GAP_S:
-        raise TrackFileError(path, first_line if lines is None else lines[k + 1],
-                             f"track {tid} has a {gaps[k]:.3f} s gap "
-                             f"between samples at t = {t[k]!r} and {t[k + 1]!r} s (at most "
-                             f"{MAX_GAP_S} s)")
+        raise step_error(k, f"has a {gaps[k]:.3f} s gap", f"at most {MAX_GAP_S} s")
     k = int(np.argmin(gaps))
     if gaps[k] < MIN_STEP_S:
-        raise TrackFileError(path, first_line if lines is None else lines[k + 1],
-                             f"track {tid} has samples {gaps[k]:.3g} s apart, at t = "
-                             f"{t[k]!r} and {t[k + 1]!r} s (at least {MIN_STEP_S:g} s)")
+        raise step_error(k, f"has a step of {gaps[k]:.3g} s", f"at least {MIN_STEP_S:g} s")
     if xyz is not None:
         speed = np.linalg.norm(np.diff(np.asarray(xyz, dtype=np.float64), axis=0),
                                axis=1) / gaps
         k = int(np.argmax(speed))
         if speed[k] > MAX_SPEED_MPS:
-            raise TrackFileError(path, first_line if lines is None else lines[k + 1],
-                                 f"track {tid} moves {speed[k]:.3g} m/s between the samples "
-                                 f"at t = {t[k]!r} and {t[k + 1]!r} s (a ball: at most "
-                                 f"{MAX_SPEED_MPS:.0f} m/s)")
+            raise step_error(k, f"moves {speed[k]:.3g} m/s",
+                             f"a ball: at most {MAX_SPEED_MPS:.0f} m/s")
 
 
 def read_tracks(path: str | Path) -> list[Track]:

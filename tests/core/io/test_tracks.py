@@ -81,7 +81,7 @@ BAD = [
      7, "x 'x' is not a number"),                        # a form feed is not a line break
     # (1e-300 s apart gave NaN positions; int() of a 4301-digit id a bare ValueError)
     (HEADER + rows(0, 4) + "0,0.01500000001,0.01,1.8,0.1\n" + rows(0, 8, t0=0.02), 6,
-     "samples 1e-11 s apart"),
+     "a step of 1e-11 s"),
     (HEADER + rows(0, 11) + "0,0.0600,20.0,1.45,0.1\n", 13, "moves 2e+03 m/s"),
     (HEADER + rows(0, 4) + "9" * 4301 + ",0.0200,0.1,1.0,0.2\n", 6, "has 4301 digits"),
 ]
