@@ -88,6 +88,20 @@ def _format_errors(errors, content_type: str = "application/json") -> str:
     return "; ".join(parts)
 
 
+#: FastAPI's answer to a body its JSON reading raised on other than a syntax error; the
+#: error itself is the exception's cause
+BODY_PARSE_ERROR = "There was an error parsing the body"
+
+
+def _parse_failure(err: BaseException) -> str:
+    """What was wrong with a body FastAPI could not read as JSON (the 400's cause)."""
+    if isinstance(err, UnicodeDecodeError):
+        return f"not UTF-8 text: byte 0x{err.object[err.start]:02x} at {err.start}"
+    if isinstance(err, RecursionError):
+        return "nested too deeply"
+    return f"{type(err).__name__}: {err}" if not isinstance(err, ValueError) else str(err)
+
+
 class Stores(NamedTuple):
     """What ``open_stores`` opens, and the configuration to run."""
 
@@ -95,6 +109,8 @@ class Stores(NamedTuple):
     robot_model: RobotModelStore
     settings: SettingsStore
     run_cfg: RigConfig
+    #: what to run without the kept settings: the rig file's with the stores' versions
+    fallback_cfg: RigConfig
 
 
 def open_stores(settings: Settings, cfg: RigConfig) -> Stores:
@@ -107,12 +123,13 @@ def open_stores(settings: Settings, cfg: RigConfig) -> Stores:
     robot_store = RobotModelStore(settings.data_dir, cfg.robot_model)
     calib, model = store.check_active(), robot_store.check_active()
     kept = SettingsStore(settings.data_dir, cfg)
-    run_cfg = kept.load()
+    versions = {}
     if store.active_version != 0:
-        run_cfg = run_cfg.model_copy(update={"calibration": calib})
+        versions["calibration"] = calib
     if robot_store.active_version != 0:
-        run_cfg = run_cfg.model_copy(update={"robot_model": model})
-    return Stores(store, robot_store, kept, run_cfg)
+        versions["robot_model"] = model
+    return Stores(store, robot_store, kept, kept.load().model_copy(update=versions),
+                  cfg.model_copy(update=versions))
 
 
 def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAULT_RUNTIME,
@@ -123,11 +140,12 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        store, robot_store, kept, run_cfg = open_stores(settings, cfg)
+        store, robot_store, kept, run_cfg, fallback_cfg = open_stores(settings, cfg)
         sup = Supervisor(run_cfg, runtime_path=runtime_path, preview_hz=settings.preview_hz,
                          command_timeout_s=settings.command_timeout_s, seed=seed,
                          raise_priority=settings.loop_priority,
-                         rt_priority=settings.loop_rt_priority, keep_config=kept.save)
+                         rt_priority=settings.loop_rt_priority, keep_config=kept.save,
+                         fallback_cfg=fallback_cfg, set_aside_kept=kept.set_aside)
         hub = TelemetryHub(max_hz=settings.telemetry_hz)
         hub.bind(asyncio.get_running_loop())
         def to_pages(kind: str, raw: str, _rec) -> None:
@@ -221,7 +239,10 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
                         methods |= set(getattr(route, "methods", ()) or ())
             if methods:
                 headers["Allow"] = ", ".join(sorted(methods))
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code,
+        detail = exc.detail
+        if exc.status_code == 400 and detail == BODY_PARSE_ERROR and exc.__cause__ is not None:
+            detail = f"body: not valid JSON ({_parse_failure(exc.__cause__)})"
+        return JSONResponse({"detail": detail}, status_code=exc.status_code,
                             headers=headers)
 
     for r in ROUTERS:

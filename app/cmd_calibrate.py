@@ -88,17 +88,35 @@ def _image_distance(cfg, a):
                                      lambda_guess_px=cal.image_distance_px)
 
 
+#: The fewest inner corners per side OpenCV's checkerboard finder takes ("Both width and
+#: height of the pattern should have bigger than 2": a cv2.error, a 500 before).
+MIN_PATTERN_SIDE = 3
+
+
 def parse_pattern(text: str) -> tuple[int, int]:
     """A checkerboard's inner corners "CxR" -> (C, R); ValueError when it is not that."""
     c, r = (int(v) for v in text.lower().split("x"))
     return c, r
 
 
+def check_pattern(text: str) -> tuple[int, int]:
+    """``parse_pattern``, and at least MIN_PATTERN_SIDE inner corners a side; ValueError
+    naming what is wrong."""
+    try:
+        c, r = parse_pattern(text)
+    except ValueError:
+        raise ValueError(f"pattern must look like 9x6, got {text!r}") from None
+    if c < MIN_PATTERN_SIDE or r < MIN_PATTERN_SIDE:
+        raise ValueError(f"pattern {text!r}: at least {MIN_PATTERN_SIDE}x{MIN_PATTERN_SIDE} "
+                         "inner corners")
+    return c, r
+
+
 def _pattern(a) -> tuple[int, int]:
     try:
-        return parse_pattern(a.pattern)
-    except ValueError:
-        raise ValueError(f"--pattern must look like 9x6, got {a.pattern!r}") from None
+        return check_pattern(a.pattern)
+    except ValueError as err:
+        raise ValueError(f"--{err}") from None
 
 
 def rendered_board_views(cfg, pattern: tuple[int, int], square_m: float,

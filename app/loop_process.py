@@ -215,6 +215,13 @@ class CommandGate(threading.Event):
             self.outbox.post("reply", {"id": cid, "ok": True, "error": None})
         except ValueError as err:
             self.outbox.post("reply", {"id": cid, "ok": False, "error": str(err)})
+        except Exception as err:
+            # refused, not the loop's end (the robot would stop and the mode be lost): the
+            # runtime builds what a command changes before it swaps it in, so the running
+            # state stays. E.g. an OSError "File name too long" from a config's path
+            traceback.print_exc()
+            self.outbox.post("reply", {"id": cid, "ok": False,
+                                       "error": f"{type(err).__name__}: {err}"})
 
     def _drain(self) -> None:
         while True:

@@ -89,17 +89,9 @@ class SettingsStore:
                 and isinstance(doc.get("config"), dict)):
             raise self._refuse('not a settings file ({"base": ..., "config": {...}} expected)')
         if doc["base"] != self._base_digest:
-            aside = self.path.with_name(
-                f"settings.set-aside-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}.json")
-            where = f"those changes are in {aside}"
-            try:
-                os.replace(self.path, aside)
-            except OSError as err:  # a read-only data directory: start all the same
-                where = (f"those changes could not be moved aside ({err.strerror or err}) "
-                         f"and the next change replaces {self.path}")
             self.note = (f"the rig file's settings changed since the operator's changes of "
                          f"{doc.get('saved', '?')} were kept: starting from the rig file; "
-                         f"{where}")
+                         f"{self.set_aside()}")
             return self.base
         data = dict(doc["config"])
         base = self.base.model_dump(mode="json", include=set(VERSIONED_SECTIONS))
@@ -113,6 +105,20 @@ class SettingsStore:
             raise self._refuse(f"refused: {err}") from None
         self.note = f"starting from the operator's changes of {doc.get('saved', '?')} ({self.path})"
         return cfg
+
+    def set_aside(self) -> str:
+        """Move the kept settings to ``settings.set-aside-<time>.json``; where they are now,
+        in words (a read-only data directory leaves them in place, and says so)."""
+        aside = self.path.with_name(
+            f"settings.set-aside-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}.json")
+        try:
+            os.replace(self.path, aside)
+        except FileNotFoundError:
+            return "no settings were kept"
+        except OSError as err:  # a read-only data directory: start all the same
+            return (f"those changes could not be moved aside ({err.strerror or err}) and "
+                    f"the next change replaces {self.path}")
+        return f"those changes are in {aside}"
 
     def differs(self, cfg: RigConfig) -> bool:
         """Whether ``cfg``'s settings are not the rig file's (what ``save`` keeps)."""

@@ -20,6 +20,11 @@
   e-stop is re-applied), and if it does not come up the previous configuration is restored
   and restarted, with the reason (``RestartFailed``;
   ``status()["process"]["config_restart"]``).
+* **A configuration that does not start** (``_revert_unstartable``): a loop process that
+  ends before it ever reported, started with another configuration than the last loop
+  that came up, is restarted with that one (kept in its place), or, at the appliance's
+  start, with the rig file's (the kept settings moved aside); the status's
+  ``process.config_reverted`` says so.
 """
 
 from __future__ import annotations
@@ -136,8 +141,21 @@ class Supervisor:
     def __init__(self, cfg: RigConfig, *, runtime_path: str = DEFAULT_RUNTIME,
                  preview_hz: float = 15.0, command_timeout_s: float = 2.0, seed: int = 0,
                  restart: bool = True, raise_priority: int = 10, rt_priority: int = 10,
-                 keep_config: Callable[[RigConfig], None] | None = None):
+                 keep_config: Callable[[RigConfig], None] | None = None,
+                 fallback_cfg: RigConfig | None = None,
+                 set_aside_kept: Callable[[], str] | None = None):
         self._cfg = cfg
+        #: what a loop that never came up with the kept settings restarts with (the rig
+        #: file's configuration), and what moves the kept settings aside then
+        self.fallback_cfg = fallback_cfg
+        self.set_aside_kept = set_aside_kept
+        #: the configuration the last loop process that came up was started with
+        self._good_cfg: RigConfig | None = None
+        self._spawned_cfg: RigConfig | None = None
+        self._came_up = False
+        #: what ``_revert_unstartable`` did last, in words (the status's
+        #: process.config_reverted), until the next configuration change
+        self.config_reverted: str | None = None
         #: called with each configuration the loop took (``app.settings_store``: kept
         #: across restarts of the appliance); OSError from it is a fault line, not a refusal
         self.keep_config = keep_config
@@ -208,6 +226,7 @@ class Supervisor:
 
     def _spawn(self) -> None:
         self.state = "starting" if self.restarts == 0 else "restarting"
+        self._spawned_cfg, self._came_up = self._cfg, False
         cmd_parent, cmd_child = self._ctx.Pipe(duplex=False)  # (recv, send)
         out_parent, out_child = self._ctx.Pipe(duplex=False)
         proc = self._ctx.Process(
@@ -250,6 +269,7 @@ class Supervisor:
             self.state = "restarting"
             cause = f" ({self.loop_error})" if self.loop_error else ""
             self.loop_error = None
+            cause += self._revert_unstartable()
             self.last_fault = (f"{self.last_exit}{cause}; restarting in {backoff:.1f} s "
                                "(the robot's watchdog has stopped it)")
             if self._stopping.wait(backoff):
@@ -263,6 +283,32 @@ class Supervisor:
                     continue
                 self.restarts += 1
                 self._spawn()
+
+    def _revert_unstartable(self) -> str:
+        """A loop process that ended before it ever reported, started with a configuration
+        other than the last one a loop came up with: restart with that one (kept in place
+        of the other), or, when none came up yet, with the rig file's (``fallback_cfg``;
+        the kept settings moved aside). A setting the running loop took can still stop a
+        fresh one at start: the simulated world and launcher are built only there (a ball
+        radius of 5 cm: "the launcher found 0 of 4 shots"), and every restart failed the
+        same way, with the API's changes refused while it did. What it did, in words."""
+        with self.config_lock:
+            if self._came_up:
+                return ""
+            alt = self._good_cfg if self._good_cfg is not None else self.fallback_cfg
+            if alt is None or alt == self._spawned_cfg:
+                return ""
+            self._cfg = alt
+            if self._good_cfg is not None:
+                self._keep()
+                what = ("it did not start with the configuration applied last: restarted "
+                        "with the one it ran before, kept instead")
+            else:
+                where = self.set_aside_kept() if self.set_aside_kept is not None else ""
+                what = ("it did not start with the kept settings: restarted from the rig "
+                        f"file's{f' ({where})' if where else ''}")
+            self.config_reverted = f"{self.last_exit}: {what}"
+            return f"; {what}"
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Ask the loop to shut down (its runtime parks the robot), then end the process."""
@@ -298,6 +344,7 @@ class Supervisor:
         """The loop answers again: a restart's "restarting in ..." banner is over (the exit
         that caused it stays in ``last_exit``, shown with the restart count)."""
         self.state = "running"
+        self._came_up, self._good_cfg = True, self._spawned_cfg
         if self.last_fault is not None and self.last_exit is not None \
                 and self.last_fault.startswith(self.last_exit):
             self.last_fault = None
@@ -411,6 +458,7 @@ class Supervisor:
         with self.config_lock:
             self.command(ApplyConfig(config=cfg.model_dump(mode="json")))
             self._cfg = cfg
+            self.config_reverted = None
             self._keep()
 
     def _keep(self) -> None:
@@ -566,6 +614,7 @@ class Supervisor:
                 "uptime_s": (time.monotonic() - self.started_at) if self.started_at else None,
                 **self._priority(proc),
                 "config_restart": self.config_restart,
+                "config_reverted": self.config_reverted,
             },
             "mode": self.mode.value,
             "estop_latched": self.estop_latched,

@@ -688,7 +688,8 @@ class ControlConfig(_Model):
     arrival_window_s: Annotated[float, Field(ge=0, lt=1)] = 0.04
     pid_p: Pos = 1.0
     pid_i_hz: Pos = 0.45
-    pid_d_hz: Pos = 0.75
+    # (5e-324 passed as > 0 and divided by zero building the PID: 2 / (dt wd) underflowed)
+    pid_d_hz: Annotated[float, Field(ge=0.01, le=SANE_MAX)] = 0.75
     # the seed's explicit integral at pid_i_hz on top of the fed-back position (which
     # already integrates): a type-2 loop, ~37 % step overshoot on this robot, so off
     pid_integral: bool = False

@@ -347,12 +347,12 @@ def _board_views(request: Request) -> list:
 
 
 def _pattern_of(text: str) -> tuple[int, int]:
-    from app.cmd_calibrate import parse_pattern
+    from app.cmd_calibrate import check_pattern
 
-    c, r = parse_pattern(text)  # (the body's pattern is digits x digits)
-    if c < 2 or r < 2:
-        raise HTTPException(422, detail=f"pattern {text!r}: at least 2x2 inner corners")
-    return c, r
+    try:  # (the body's pattern is digits x digits)
+        return check_pattern(text)
+    except ValueError as err:
+        raise HTTPException(422, detail=str(err)) from None
 
 
 @router.post("/api/procedures/distortion/views", responses=AUTH_RESPONSES)

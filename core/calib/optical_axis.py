@@ -29,8 +29,12 @@ from core.pose.optical_axis import (
 def find_corners(image: np.ndarray, pattern: tuple[int, int]) -> np.ndarray:
     """(N, 2) sub-pixel checkerboard inner corners (cols, rows), OpenCV's order."""
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    ok, corners = cv2.findChessboardCorners(
-        grey, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    try:
+        ok, corners = cv2.findChessboardCorners(
+            grey, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    except cv2.error as err:  # e.g. a side of fewer than 3 inner corners
+        raise CalibrationError(f"{pattern[0]}x{pattern[1]} checkerboard: OpenCV refused it "
+                               f"({str(err).strip().splitlines()[-1]})") from None
     if not ok:
         raise CalibrationError(f"no {pattern[0]}x{pattern[1]} checkerboard found in the image")
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)

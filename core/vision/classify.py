@@ -331,7 +331,12 @@ Classifier = ColourLUT | HsvThreshold
 def load_classifier(path: str | Path) -> ColourLUT:
     """Load a ``ColourLUT`` written by ``save``; ValueError naming the file on any problem."""
     p = Path(path)
-    if not p.is_file():
+    try:
+        found = p.is_file()
+    except OSError as err:  # a name longer than the file system takes (ENAMETOOLONG)
+        raise ValueError(f"{str(p)[:80]}...: cannot be a classifier file "
+                         f"({err.strerror or err})") from None
+    if not found:
         raise ValueError(f"{p}: no such classifier file")
     try:
         z = np.load(p, allow_pickle=False)

@@ -98,6 +98,21 @@ def test_a_body_that_is_not_json_says_where_it_breaks(client, auth, raw, detail)
     assert r.status_code == 422 and r.json()["detail"] == detail
 
 
+@pytest.mark.parametrize("path, method, raw, detail", [
+    ("/api/mode", "PUT", b'{"mode": "\xff"}',
+     "body: not valid JSON (not UTF-8 text: byte 0xff at 10)"),
+    ("/api/mode", "PUT", b"[" * 100_000, "body: not valid JSON (nested too deeply)"),
+    ("/api/tracer", "PATCH", b'{"min_fill": ' + b"1" * 5000 + b"}",
+     "body: not valid JSON (Exceeds the limit (4300 digits) for integer string conversion: "
+     "value has 5000 digits; use sys.set_int_max_str_digits() to increase the limit)"),
+])
+def test_a_body_json_cannot_read_says_why(client, auth, path, method, raw, detail):
+    """FastAPI answers these 400 "There was an error parsing the body", naming nothing."""
+    r = client.request(method, path, content=raw,
+                       headers={**auth, "Content-Type": "application/json"})
+    assert r.status_code == 400 and r.json()["detail"] == detail
+
+
 def test_json_sent_as_another_content_type_says_so(client, auth):
     r = client.put("/api/mode", content='{"mode": "idle"}',
                    headers={**auth, "Content-Type": "text/plain"})

@@ -1298,11 +1298,29 @@ def test_live_procedure_fields_are_checked_before_the_robot_moves(client):
 
 
 @pytest.mark.parametrize("live", [True, False])
-@pytest.mark.parametrize("pattern", ["1x1", "1x5", "0x5"])
-def test_a_board_of_fewer_than_2x2_corners_is_refused_rendered_or_live(client, live,
+@pytest.mark.parametrize("pattern", ["1x1", "1x5", "0x5", "2x6", "9x2", "2x2"])
+def test_a_board_of_fewer_than_3x3_corners_is_refused_rendered_or_live(client, live,
                                                                        pattern):
-    """The rendered board raised out of the simulator (500) where the live path said 422."""
+    """The rendered board raised out of the simulator (500) where the live path said 422;
+    a side of 2 passed that and OpenCV's finder raised (500)."""
     r = client.post("/api/procedures/distortion", headers=H,
                     json={"pattern": pattern, "square_m": 0.02, "live": live})
     assert r.status_code == 422, r.text
-    assert r.json()["detail"] == f"pattern {pattern!r}: at least 2x2 inner corners"
+    assert r.json()["detail"] == f"pattern {pattern!r}: at least 3x3 inner corners"
+
+
+def test_a_board_view_of_fewer_than_3x3_corners_is_refused(client):
+    """OpenCV's finder raised on a side of 2 (a 500)."""
+    r = client.post("/api/procedures/distortion/views", json={"pattern": "2x6"}, headers=H)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"] == "pattern '2x6': at least 3x3 inner corners"
+
+
+def test_find_corners_names_a_board_opencv_refuses():
+    import numpy as np
+
+    from core.calib.optical_axis import find_corners
+    from core.calib.result import CalibrationError
+
+    with pytest.raises(CalibrationError, match=r"2x6 checkerboard: OpenCV refused it"):
+        find_corners(np.zeros((48, 64), np.uint8), (2, 6))

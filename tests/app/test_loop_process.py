@@ -49,6 +49,8 @@ class Recorder:
         self.calls.append((threading.current_thread().name, cmd))
         if isinstance(cmd, SetMode) and cmd.mode == Mode.EKF:
             raise ValueError("ekf refused for the test")
+        if isinstance(cmd, SetMode) and cmd.mode == Mode.POLY:
+            raise OSError(36, "File name too long")
 
 
 def test_command_gate_applies_commands_on_the_waiting_thread_and_keeps_pace():
@@ -74,6 +76,25 @@ def test_command_gate_applies_commands_on_the_waiting_thread_and_keeps_pace():
     assert "ekf refused" in replies[1]["error"]
     inbox.put((4, Shutdown()))
     assert gate.is_set() is True
+
+
+def test_a_command_that_fails_otherwise_is_refused_and_the_gate_goes_on():
+    """An OSError from a config's over-long path ended the loop process before (503, the
+    robot stopped by its watchdog, the mode lost): any exception is a refusal, named."""
+    recv, send = mp.Pipe(duplex=False)
+    inbox: queue.Queue = queue.Queue()
+    rt = Recorder()
+    gate = CommandGate(rt, inbox, Outbox(send))
+    inbox.put((1, SetMode(mode=Mode.POLY)))
+    inbox.put((2, SetMode(mode=Mode.KALMAN)))
+    assert gate.wait(0.05) is False
+    replies = []
+    while recv.poll(1.0) and len(replies) < 2:
+        msg = json.loads(recv.recv_bytes())
+        if msg["type"] == "reply":
+            replies.append(msg["data"])
+    assert [r["ok"] for r in replies] == [False, True]
+    assert replies[0]["error"] == "OSError: [Errno 36] File name too long"
 
 
 def test_outbox_keeps_post_order_across_kinds():

@@ -164,3 +164,17 @@ def test_the_rig_files_settings_come_back_on_request(tmp_path):
         assert not (tmp_path / FILE_NAME).exists()
         assert c.get("/api/status").json()["settings_changed"] is False
 
+
+
+def test_set_aside_moves_the_kept_settings_and_says_where(tmp_path):
+    """What the supervisor does with kept settings a loop cannot start with."""
+    base = load_config()
+    store = SettingsStore(tmp_path, base)
+    assert store.set_aside() == "no settings were kept"
+    store.save(_changed(base))
+    text = (tmp_path / FILE_NAME).read_text()
+    where = store.set_aside()
+    (aside,) = tmp_path.glob("settings.set-aside-*.json")
+    assert where == f"those changes are in {aside}"
+    assert aside.read_text() == text and not (tmp_path / FILE_NAME).exists()
+    assert store.load() == base

@@ -174,3 +174,51 @@ def test_a_loop_whose_supervisor_was_killed_stops_by_itself():
     finally:
         parent.kill()
         parent.wait()
+
+
+def test_a_change_the_loop_took_but_cannot_start_with_is_reverted_at_the_restart(
+        monkeypatch):
+    """A setting the running loop takes can stop a fresh one at start (the real one builds
+    the simulated world and launcher there: a ball radius of 5 cm, "the launcher found 0
+    of 4 shots"): every restart failed the same way, and the API's changes were refused
+    while it did. The double crashes at start on robot.plant_wn_hz = 7.25."""
+    monkeypatch.setenv("FAKE_RUNTIME_CRASH_IF_WN_HZ", "7.25")
+    good = load_config()
+    kept = []
+    s = Supervisor(good, runtime_path=FAKE_RUNTIME, keep_config=kept.append)
+    s.start()
+    try:
+        wait_for(lambda: s.state == "running", 20)
+        bad = good.model_copy(deep=True)
+        bad.robot.plant_wn_hz = 7.25
+        s.apply_config(bad)  # the running double takes it
+        assert kept[-1] == bad
+        os.kill(s.status()["process"]["pid"], signal.SIGKILL)
+        # the restart with the bad one fails at start; the one after runs the good one
+        wait_for(lambda: s.restarts >= 2 and s.state == "running", 30)
+        assert s.status()["process"]["config_reverted"].endswith(
+            "it did not start with the configuration applied last: restarted with the one "
+            "it ran before, kept instead")
+        assert kept[-1] == good and s._cfg == good
+        s.set_mode(Mode.KALMAN)  # the API works again
+    finally:
+        s.close()
+
+
+def test_kept_settings_that_do_not_start_are_set_aside_for_the_rig_files(monkeypatch):
+    monkeypatch.setenv("FAKE_RUNTIME_CRASH_IF_WN_HZ", "7.25")
+    rig = load_config()
+    bad = rig.model_copy(deep=True)
+    bad.robot.plant_wn_hz = 7.25
+    asides = []
+    s = Supervisor(bad, runtime_path=FAKE_RUNTIME, fallback_cfg=rig,
+                   set_aside_kept=lambda: asides.append(1) or "those changes are in X")
+    s.start()
+    try:
+        wait_for(lambda: s.restarts >= 1 and s.state == "running", 30)
+        assert asides == [1] and s._cfg == rig
+        assert s.status()["process"]["config_reverted"].endswith(
+            "it did not start with the kept settings: restarted from the rig file's (those "
+            "changes are in X)")
+    finally:
+        s.close()

@@ -37,6 +37,12 @@ def test_bad_value_names_key(tmp_path):
              r"bad.toml: camera.rate_hz: .*greater than 0")
 
 
+def test_a_derivative_corner_too_low_to_build_the_pid_is_refused(tmp_path):
+    """5e-324 passed as > 0 and divided by zero building the robot PID."""
+    _refused(tmp_path, "d.toml", "[control]\npid_d_hz = 5e-324\n",
+             r"d.toml: control.pid_d_hz: Input should be greater than or equal to 0.01")
+
+
 def test_a_negative_seed_is_refused_naming_the_key(tmp_path):
     """It passed the file and failed later in numpy ("expected non-negative integer")."""
     _refused(tmp_path, "neg.toml", "[sim]\nseed = -1\n",

@@ -87,6 +87,9 @@ def test_load_refuses_garbage(tmp_path):
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(ValueError, match="not a colour classifier"):
         load_classifier(tmp_path / "other.npz")
+    # a name longer than the file system takes: an OSError from is_file() before
+    with pytest.raises(ValueError, match=r"cannot be a classifier file \(File name too long"):
+        load_classifier(tmp_path / ("a" * 300))
 
 
 def test_load_names_every_kind_of_broken_table(tmp_path, lut):
