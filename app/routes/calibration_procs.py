@@ -279,11 +279,17 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
     else:
         _require_simulated_rig(cfg, f"the {name} procedure")
         if body.pattern is not None:
-            _pattern_of(body.pattern)  # the rendered board needs 2x2 inner corners too
+            _pattern_of(body.pattern)  # the rendered board needs 3x3 inner corners too
         given = {k: v for k, v in (("length", body.length_m), ("distance", body.distance_m),
                                    ("pattern", body.pattern), ("square", body.square_m))
                  if v is not None}
-        res = run_proc(cfg, default_args(name, seed=body.seed, **given))
+        try:
+            res = run_proc(cfg, default_args(name, seed=body.seed, **given))
+        except ValueError as err:  # the simulation cannot run on this configuration
+            # (e.g. a ball radius the running loop took: "the launcher found 0 of 4
+            # shots", a 500 before)
+            raise HTTPException(409, detail=f"the rendered {name} procedure cannot run on "
+                                            f"the running configuration: {err}") from None
     out = _finite(res.as_dict())
     out["saved_version"] = None
     if body.save and res.accepted and res.parameter in STORABLE:

@@ -1324,3 +1324,19 @@ def test_find_corners_names_a_board_opencv_refuses():
 
     with pytest.raises(CalibrationError, match=r"2x6 checkerboard: OpenCV refused it"):
         find_corners(np.zeros((48, 64), np.uint8), (2, 6))
+
+
+def test_a_rendered_procedure_the_configuration_cannot_run_is_a_409(client, monkeypatch):
+    """A ball radius the running loop took left the simulated launcher without shots: the
+    rendered table-height raised out of the route (a 500 after 32 s)."""
+    import app.cmd_calibrate as cmd
+
+    def no_shots(cfg, args):
+        raise ValueError("the launcher found 0 of 4 shots in 405 candidates")
+
+    monkeypatch.setattr(cmd, "run_procedure", no_shots)
+    r = client.post("/api/procedures/table-height", headers=H, json={"live": False})
+    assert r.status_code == 409, r.text
+    assert r.json()["detail"] == ("the rendered table-height procedure cannot run on the "
+                                  "running configuration: the launcher found 0 of 4 shots "
+                                  "in 405 candidates")
