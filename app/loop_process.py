@@ -259,7 +259,7 @@ class CommandGate(threading.Event):
 def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: str | None,
          preview_wanted, runtime_path: str = DEFAULT_RUNTIME, preview_hz: float = 15.0,
          seed: int = 0, start_estopped: bool = False, raise_priority: int = 10,
-         raw_wanted=None, rt_priority: int = 10) -> int:
+         raw_wanted=None, rt_priority: int = 0) -> int:
     """Process entry. Returns when told to shut down (the runtime's ``stop()`` parks)."""
     # Ctrl-C in a terminal reaches the whole process group: the supervisor decides.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -309,8 +309,8 @@ def main(cfg_json: str, cmd_conn: Connection, out_conn: Connection, ring_name: s
             if now - preview_wanted.value < 3.0:
                 ring.write(img, now)
 
-        # the tick (this thread) alone under SCHED_FIFO when allowed: the threads start()
-        # began keep the normal policy at the raised nice value
+        # the tick (this thread) alone under SCHED_FIFO when asked and allowed: the
+        # threads start() began keep the normal policy at the raised nice value
         for note in realtime_thread(rt_priority):
             print(f"pongbot loop: tick thread not real-time: {note}", file=sys.stderr,
                   flush=True)

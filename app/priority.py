@@ -13,8 +13,10 @@ did. On the 2-core box with the operator page open the tick thread waited up to 
 the run queue (``/proc/<tid>/schedstat``), past the robot's 100 ms setpoint watchdog
 (``robot.watchdog_s``), which stopped the robot with STALE_SETPOINT.
 
-``realtime_thread(p)`` then puts the tick thread alone under SCHED_FIFO at priority p: the
-loop process's other threads (the CAN receiver, the simulated robot node, the outbox) keep
+``realtime_thread(p)`` then puts the tick thread alone under SCHED_FIFO at priority p when
+asked (``PONGBOT_LOOP_RT_PRIORITY``; off by default: on the simulated rig the robot node,
+a thread of the loop process, faulted HEARTBEAT_LOSS more often under it): the loop
+process's other threads (the CAN receiver, the simulated robot node, the outbox) keep
 nice -n under the normal policy.
 
 Lowering a nice value needs root or CAP_SYS_NICE; without it nothing changes and the
@@ -119,7 +121,7 @@ def realtime_thread(priority: int) -> list[str]:
     (at nice 0). Returns what could not be done, one note each ([] when done).
 
     Why: at nice -10 in a session group of its own the tick thread still waited up to
-    58-86 ms in the run queue with the browser busy (``/proc/<tid>/schedstat``), most of
+    43-86 ms in the run queue with the browser busy (``/proc/<tid>/schedstat``), most of
     the robot's 100 ms setpoint watchdog; under SCHED_FIFO it waits for no normal task.
     The kernel's real-time throttling (``/proc/sys/kernel/sched_rt_runtime_us``, 95 % of
     each second by default) keeps a runaway tick from freezing the box; on two or more

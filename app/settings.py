@@ -53,8 +53,9 @@ class Settings(BaseSettings):
     #: raise the loop process's priority by this (nice -N) when allowed; 0 = leave it
     loop_priority: int = Field(10, ge=0, le=19)
     #: the loop's tick thread under SCHED_FIFO at this priority when allowed (1-99);
-    #: 0 = the normal policy (nice only)
-    loop_rt_priority: int = Field(10, ge=0, le=99)
+    #: 0 = the normal policy (nice only), the default: on the simulated rig the robot node
+    #: shares the loop process and it faulted HEARTBEAT_LOSS more often under it (README)
+    loop_rt_priority: int = Field(0, ge=0, le=99)
     #: how long the supervisor waits for the loop to answer a command
     command_timeout_s: float = Field(2.0, gt=0, le=30)
 

@@ -140,7 +140,7 @@ class Supervisor:
 
     def __init__(self, cfg: RigConfig, *, runtime_path: str = DEFAULT_RUNTIME,
                  preview_hz: float = 15.0, command_timeout_s: float = 2.0, seed: int = 0,
-                 restart: bool = True, raise_priority: int = 10, rt_priority: int = 10,
+                 restart: bool = True, raise_priority: int = 10, rt_priority: int = 0,
                  keep_config: Callable[[RigConfig], None] | None = None,
                  fallback_cfg: RigConfig | None = None,
                  set_aside_kept: Callable[[], str] | None = None):

@@ -48,13 +48,28 @@ def test_the_status_says_what_priority_the_loop_got(sup):
     got = priority_of(proc["pid"])
     assert (proc["nice"], proc["group_nice"], proc["rt_priority"]) == \
         (got.nice, got.group_nice, got.rt_priority)
-    # the tick thread (the process's main thread) under SCHED_FIFO 10 where allowed
-    assert proc["rt_priority"] == (10 if fifo_allowed() else None)
+    assert proc["rt_priority"] is None  # SCHED_FIFO only when asked (rt_priority)
     if os.geteuid() == 0:
         assert proc["nice"] == os.getpriority(os.PRIO_PROCESS, 0) - 10
         assert proc["group_nice"] == (-10 if autogroup_active() else None)
         if autogroup_active():  # a session of its own, away from the web side's
             assert os.getsid(proc["pid"]) == proc["pid"] != os.getsid(0)
+
+
+def test_the_tick_thread_runs_real_time_when_asked():
+    """``rt_priority``: the loop process's main thread (the tick) under SCHED_FIFO where
+    allowed; the status says what it got."""
+    from app.priority import priority_of
+
+    s = Supervisor(load_config(), runtime_path=FAKE_RUNTIME, rt_priority=10)
+    s.start()
+    try:
+        wait_for(lambda: s.latest_telemetry is not None)
+        proc = s.status()["process"]
+        assert proc["rt_priority"] == priority_of(proc["pid"]).rt_priority
+        assert proc["rt_priority"] == (10 if fifo_allowed() else None)
+    finally:
+        s.close()
 
 
 def test_crash_restarts_with_the_estop_reapplied(sup):
