@@ -53,11 +53,26 @@ class Recorder:
             raise OSError(36, "File name too long")
 
 
-def test_command_gate_applies_commands_on_the_waiting_thread_and_keeps_pace():
+def _gate():
+    """A command gate over a Recorder: (the reply pipe's end, inbox, recorder, gate)."""
     recv, send = mp.Pipe(duplex=False)
     inbox: queue.Queue = queue.Queue()
     rt = Recorder()
-    gate = CommandGate(rt, inbox, Outbox(send))
+    return recv, inbox, rt, CommandGate(rt, inbox, Outbox(send))
+
+
+def _replies(recv, n: int) -> list[dict]:
+    """The first ``n`` replies the gate posted (waiting up to 1 s for each)."""
+    replies = []
+    while len(replies) < n and recv.poll(1.0):
+        msg = json.loads(recv.recv_bytes())
+        if msg["type"] == "reply":
+            replies.append(msg["data"])
+    return replies
+
+
+def test_command_gate_applies_commands_on_the_waiting_thread_and_keeps_pace():
+    recv, inbox, rt, gate = _gate()
     inbox.put((1, SetMode(mode=Mode.KALMAN)))
     inbox.put((2, SetMode(mode=Mode.EKF)))
     threading.Timer(0.05, lambda: inbox.put((3, EStop()))).start()
@@ -67,11 +82,7 @@ def test_command_gate_applies_commands_on_the_waiting_thread_and_keeps_pace():
     assert [c for _, c in rt.calls] == [SetMode(mode=Mode.KALMAN), SetMode(mode=Mode.EKF),
                                         EStop()]
     assert {name for name, _ in rt.calls} == {threading.current_thread().name}
-    replies = []
-    while recv.poll(1.0) and len(replies) < 3:
-        msg = json.loads(recv.recv_bytes())
-        if msg["type"] == "reply":
-            replies.append(msg["data"])
+    replies = _replies(recv, 3)
     assert [r["ok"] for r in replies] == [True, False, True]
     assert "ekf refused" in replies[1]["error"]
     inbox.put((4, Shutdown()))
@@ -81,18 +92,11 @@ def test_command_gate_applies_commands_on_the_waiting_thread_and_keeps_pace():
 def test_a_command_that_fails_otherwise_is_refused_and_the_gate_goes_on():
     """An OSError from a config's over-long path ended the loop process before (503, the
     robot stopped by its watchdog, the mode lost): any exception is a refusal, named."""
-    recv, send = mp.Pipe(duplex=False)
-    inbox: queue.Queue = queue.Queue()
-    rt = Recorder()
-    gate = CommandGate(rt, inbox, Outbox(send))
+    recv, inbox, _rt, gate = _gate()
     inbox.put((1, SetMode(mode=Mode.POLY)))
     inbox.put((2, SetMode(mode=Mode.KALMAN)))
     assert gate.wait(0.05) is False
-    replies = []
-    while recv.poll(1.0) and len(replies) < 2:
-        msg = json.loads(recv.recv_bytes())
-        if msg["type"] == "reply":
-            replies.append(msg["data"])
+    replies = _replies(recv, 2)
     assert [r["ok"] for r in replies] == [False, True]
     assert replies[0]["error"] == "OSError: [Errno 36] File name too long"
 
