@@ -14,15 +14,17 @@ STILL_BALL_RUNTIME = "still_ball_runtime:StillBallRuntime"
 TOKEN = "test-operator-token-1234"
 
 
-def wait_for(pred, timeout_s: float = 20.0, period_s: float = 0.02):
-    """Poll ``pred`` until it is truthy; AssertionError after ``timeout_s``."""
+def wait_for(pred, timeout_s: float = 20.0, period_s: float = 0.02, why=None):
+    """Poll ``pred`` until it is truthy; AssertionError after ``timeout_s`` (with ``why()``,
+    the state that explains it, when given)."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         v = pred()
         if v:
             return v
         time.sleep(period_s)
-    raise AssertionError(f"condition not met within {timeout_s} s")
+    raise AssertionError(f"condition not met within {timeout_s} s"
+                         + (f": {why()}" if why is not None else ""))
 
 
 def proc_stat(pid: int | str) -> list[str] | None:

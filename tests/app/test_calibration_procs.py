@@ -1043,7 +1043,11 @@ def test_the_live_identification_through_the_loop_process(tmp_path):
             r = c.post("/api/identify", json={"duration_s": 25, "axes": "x", "rig": "live"},
                        headers=H)
             assert r.status_code == 202, r.text
-            wait_for(lambda: c.get("/api/identify").json()["progress"] > 0.1, 30)
+            # (it once stayed at or below 0.1 for 30 s in a full CI run, cause unknown: the
+            # failure now shows the experiment's state and the appliance's fault line)
+            wait_for(lambda: c.get("/api/identify").json()["progress"] > 0.1, 30,
+                     why=lambda: (c.get("/api/identify").json(), sup.status()["fault"],
+                                  (sup.latest_status.faults if sup.latest_status else None)))
             assert sup.mode == Mode.IDENTIFICATION
             wait_for(lambda: c.get("/api/identify").json()["state"] != "running", 120, 0.5)
             st = c.get("/api/identify").json()
