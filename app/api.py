@@ -99,7 +99,9 @@ def _parse_failure(err: BaseException) -> str:
         return f"not UTF-8 text: byte 0x{err.object[err.start]:02x} at {err.start}"
     if isinstance(err, RecursionError):
         return "nested too deeply"
-    return f"{type(err).__name__}: {err}" if not isinstance(err, ValueError) else str(err)
+    if isinstance(err, ValueError):  # e.g. an integer of more than 4300 digits
+        return str(err)
+    return f"{type(err).__name__}: {err}"
 
 
 class Stores(NamedTuple):

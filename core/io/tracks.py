@@ -233,10 +233,10 @@ def read_tracks(path: str | Path) -> list[Track]:
         if not _INT.match(cells[0]):
             raise TrackFileError(name, ln, f"track_id '{cells[0]}' is not a non-negative "
                                  "integer")
-        if len(cells[0].lstrip("+")) > MAX_ID_DIGITS:
-            raise TrackFileError(name, ln, f"track_id '{cells[0][:24]}...' has "
-                                 f"{len(cells[0].lstrip('+'))} digits (at most "
-                                 f"{MAX_ID_DIGITS})")
+        digits = len(cells[0].lstrip("+"))
+        if digits > MAX_ID_DIGITS:
+            raise TrackFileError(name, ln, f"track_id '{cells[0][:24]}...' has {digits} "
+                                 f"digits (at most {MAX_ID_DIGITS})")
         vals = []
         for col, cell in zip(HEADER[1:], cells[1:], strict=True):
             if cell.lower() in _NONFINITE:
