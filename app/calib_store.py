@@ -27,6 +27,7 @@ from pathlib import Path
 from pydantic import BaseModel, ValidationError
 
 from core.config import CalibrationConfig, RobotModelConfig, format_validation_error
+from core.io import json_text
 from core.io.atomic import atomic_write_text
 
 
@@ -91,12 +92,9 @@ class VersionStore:
         if not p.is_file():
             return {"active": 0, "history": [0]}
         try:
-            data = json.loads(p.read_text(encoding="utf-8"))
+            data = json_text.loads(p.read_text(encoding="utf-8"))
         except (ValueError, OSError) as err:
             raise CalibrationError(f"{p}: unreadable pointer file: {err}") from None
-        except RecursionError:
-            raise CalibrationError(f"{p}: unreadable pointer file: nested too deeply"
-                                   ) from None
 
         def version(v) -> bool:
             return isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= MAX_VERSION

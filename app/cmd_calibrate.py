@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from app.arg_types import positive_m, seed
+from core.io import json_text
 
 PROCS = ("image-distance", "distortion", "optical-axis", "table-height", "delay",
          "delay-markers", "reference-survey", "colour", "offset", "table-bounce")
@@ -188,11 +189,9 @@ def _delay(cfg, a):
         raise ValueError("delay: give --report DIR/report.json from `pongbot identify` "
                          "(the simulated identification measures it)")
     try:
-        rep = json.loads(Path(a.report).read_text(encoding="utf-8"))
-    except ValueError as err:  # bad JSON, not UTF-8, an integer beyond int()'s 4300 digits
+        rep = json_text.loads(Path(a.report).read_text(encoding="utf-8"))
+    except ValueError as err:  # bad JSON, not UTF-8, too deep, an endless integer
         raise ValueError(f"{a.report}: not valid JSON ({err})") from None
-    except RecursionError:
-        raise ValueError(f"{a.report}: not valid JSON (nested too deeply)") from None
     try:
         return delay_from_report(rep)
     except ValueError as err:

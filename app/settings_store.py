@@ -31,6 +31,7 @@ from pathlib import Path
 
 from app.calib_store import CalibrationError
 from core.config import ConfigError, RigConfig, parse_config
+from core.io import json_text
 from core.io.atomic import atomic_write_text
 
 #: The sections that have their own versioned stores (never in the settings file).
@@ -80,11 +81,9 @@ class SettingsStore:
             raise self._refuse(f"cannot be read ({getattr(err, 'strerror', None) or err})"
                                ) from None
         try:
-            doc = json.loads(text)
-        except ValueError as err:  # (also an integer of more than 4300 digits)
+            doc = json_text.loads(text)
+        except ValueError as err:
             raise self._refuse(f"not valid JSON ({err})") from None
-        except RecursionError:
-            raise self._refuse("not valid JSON (nested too deeply)") from None
         if not (isinstance(doc, dict) and isinstance(doc.get("base"), str)
                 and isinstance(doc.get("config"), dict)):
             raise self._refuse('not a settings file ({"base": ..., "config": {...}} expected)')

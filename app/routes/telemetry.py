@@ -13,6 +13,7 @@ from pydantic import TypeAdapter, ValidationError
 
 from app.hub import Client
 from app.routes.deps import SupervisorDep
+from core.io import json_text
 
 router = APIRouter(tags=["telemetry"])
 
@@ -94,8 +95,8 @@ BINARY_FRAME = "expected a text frame with JSON {\"ack\": n}, not a binary frame
 def read_ack(text: str, client: Client) -> str | None:
     """Apply one ``{"ack": n}`` message to ``client``; the problem with it, if any."""
     try:
-        msg = json.loads(text)
-    except (ValueError, RecursionError):  # (nested deeper than the parser goes)
+        msg = json_text.loads(text)
+    except ValueError:
         return "expected JSON {\"ack\": n}"
     n = msg.get("ack") if isinstance(msg, dict) and set(msg) == {"ack"} else None
     if not isinstance(n, int) or isinstance(n, bool) or n < 0:
