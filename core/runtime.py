@@ -44,6 +44,7 @@ from core.clock import MonotonicClock, SimClock
 from core.config import RigConfig, TracerConfig, format_validation_error
 from core.frames import Frame, RobotState, RobotStatus, Setpoint
 from core.io.cameras import CameraDropoutError
+from core.io.can_protocol import FaultCode, fault_name
 from core.live_experiment import robot_fault_reason
 from core.loop import STAGES, ControlLoop
 from core.numeric_threads import one_thread
@@ -390,7 +391,9 @@ class RigRuntime:
         has played the setpoint), else why not. In real time the robot's watchdogs stop it
         where it is (a controlled stop) ``robot.watchdog_s`` after the last heartbeat or
         setpoint, so both go on until it has reported itself within PARK_TOL_M of the park
-        position for PARK_SETTLE_S, for at most PARK_WAIT_S."""
+        position for PARK_SETTLE_S, for at most PARK_WAIT_S. A watchdog fault the loop would
+        reset itself (a host stall just before the stop, ``_resettable_watchdog_fault``) is
+        reset here too, so that the robot parks; any other fault or an e-stop ends it."""
         self.link.send_setpoint(self._park_setpoint(self.clock.now()))
         if not self.realtime:
             if self.node is not None:
@@ -400,12 +403,23 @@ class RigRuntime:
         period = self.cfg.robot.watchdog_s / 4
         deadline = time.monotonic() + PARK_WAIT_S
         there_since = None
+        last_reset = -math.inf
         while True:
             st = self.link.state()
-            if st is not None and st.status in (RobotStatus.FAULT, RobotStatus.ESTOP):
-                return f"the robot is in {st.status.value}"
             now = time.monotonic()
-            if st is None or float(np.linalg.norm(st.xyz_robot - p)) > PARK_TOL_M:
+            faulted = st is not None and st.status in (RobotStatus.FAULT, RobotStatus.ESTOP)
+            if faulted:
+                if not self._resettable_watchdog_fault(st):
+                    return f"the robot is in {st.status.value} ({fault_name(st.fault_code)})"
+                # a host stall's watchdog fault: its cause ends with the heartbeats below,
+                # and the robot refuses the reset until it has (retried each watchdog_s)
+                if now - last_reset >= self.cfg.robot.watchdog_s:
+                    if last_reset == -math.inf:
+                        self._fault(f"stop: robot in {fault_name(st.fault_code)}: reset "
+                                    "to park it")
+                    last_reset = now
+                    self.link.reset_fault()
+            if faulted or st is None or float(np.linalg.norm(st.xyz_robot - p)) > PARK_TOL_M:
                 there_since = None
             elif there_since is None:
                 there_since = now
@@ -710,17 +724,13 @@ class RigRuntime:
         if st is None or st.status != "fault":  # every tick: the cheap test first
             self._watchdog_fault_since = None
             return
-        from core.io.can_protocol import FaultCode
-
-        codes = (FaultCode.HEARTBEAT_LOSS, FaultCode.STALE_SETPOINT)
-        if (not self.cfg.can.auto_reset_watchdog_faults or self._estopped
-                or st.fault_code not in codes or not hasattr(self.link, "reset_fault")):
+        if not self._resettable_watchdog_fault(st):
             self._watchdog_fault_since = None
             return
         if self._watchdog_fault_since is None:
             self._watchdog_fault_since = now
             self._fault(
-                f"robot: {FaultCode(st.fault_code).name} (our frames came later than "
+                f"robot: {fault_name(st.fault_code)} (our frames came later than "
                 f"robot.watchdog_s = {self.cfg.robot.watchdog_s} s: a host stall); it "
                 f"stopped; reset automatically after {AUTO_RESET_AFTER_S} s")
             return
@@ -732,6 +742,14 @@ class RigRuntime:
                 self.link.reset_fault()
             except Exception as err:
                 self._fault(f"can: automatic fault reset: {err}")
+
+    def _resettable_watchdog_fault(self, st: RobotState) -> bool:
+        """True when the robot is in a watchdog fault (HEARTBEAT_LOSS / STALE_SETPOINT: a
+        host stall, over once our frames flow again) that ``can.auto_reset_watchdog_faults``
+        lets the appliance reset itself: never under an e-stop, ours or the robot's."""
+        return (st.status == RobotStatus.FAULT and self.cfg.can.auto_reset_watchdog_faults
+                and not self._estopped and hasattr(self.link, "reset_fault")
+                and st.fault_code in (FaultCode.HEARTBEAT_LOSS, FaultCode.STALE_SETPOINT))
 
     def _feedback_fresh(self, now: float) -> bool:
         """False while the robot's position feedback is older than
@@ -1091,8 +1109,6 @@ class RigRuntime:
         robot_fault = None
         if st is not None and st.status in ("fault", "estop") and st.fault_code:
             # the robot's own fault (its watchdog, a limit): the robot's, not the bus's
-            from core.io.can_protocol import fault_name
-
             robot_fault = fault_name(st.fault_code)
         can_error = None if self.link is None else getattr(self.link, "fault_reason", None)
         if self._feedback_state == "lost":

@@ -804,6 +804,37 @@ def test_a_real_time_stop_takes_the_robot_to_park_before_the_host_goes_quiet(rig
     assert np.linalg.norm(rt.node.model.feedback_xyz - park) <= PARK_TOL_M + 1e-3
 
 
+@pytest.mark.parametrize("auto", [True, False])
+def test_a_real_time_stop_after_a_host_stall_resets_the_watchdog_fault_and_parks(rig, auto):
+    """The loop stalls past robot.watchdog_s just before the stop (here: it has ended and
+    nothing heartbeats): the robot is in a watchdog fault when the stop begins. The stop
+    resets it as the loop would and parks, unless can.auto_reset_watchdog_faults is off."""
+    from core.runtime import PARK_TOL_M
+
+    rig.can.auto_reset_watchdog_faults = auto
+    park = np.asarray(rig.workspace.park_xyz_m)
+    rt = RigRuntime(rig, realtime=True, seed=1)
+    stop = threading.Event()
+    loop = threading.Thread(target=rt.run, args=(stop, lambda rec: None))
+    loop.start()
+    wait_for(lambda: rt._started)
+    rt.loop.controller.set_park(park + np.array([0.3, 0.0, 0.1]))
+    wait_for(lambda: np.linalg.norm(rt.node.model.feedback_xyz - park) > 0.25, 10)
+    stop.set()
+    loop.join()
+    # (whichever of its two watchdogs trips first: the setpoints stopped with the heartbeats)
+    fault = wait_for(lambda: rt.link.robot_fault().name in ("HEARTBEAT_LOSS", "STALE_SETPOINT")
+                     and rt.link.robot_fault().name, 5, why=lambda: rt.link.status())
+    rt.stop()
+    if auto:
+        assert rt.park_failure is None
+        assert np.linalg.norm(rt.node.model.feedback_xyz - park) <= PARK_TOL_M + 1e-3
+        assert f"stop: robot in {fault}: reset to park it" in rt.status().faults
+    else:
+        assert rt.park_failure == f"the robot is in fault ({fault})"
+        assert np.linalg.norm(rt.node.model.feedback_xyz - park) > 0.25
+
+
 def test_a_real_time_stop_that_cannot_park_in_time_says_so(rig, monkeypatch):
     import core.runtime
 
