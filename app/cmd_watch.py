@@ -71,6 +71,8 @@ def format_line(t_s: float, tel: Telemetry | None, focus: Telemetry | None,
     if hits:
         h = hits[-1]
         parts.append(f"last={'HIT' if h.hit else 'miss'}(dx {h.dx_m:+.2f}, dz {h.dz_m:+.2f})")
+    if st is not None and st.robot_fault:  # its watchdog, a limit: the robot stopped
+        parts.append(f"ROBOT-FAULT={st.robot_fault}")
     if tel.faults:
         parts.append(f"faults={tel.faults[-1]}")
     return " ".join(parts)

@@ -18,6 +18,10 @@ def test_format_line_shows_what_the_loop_sees():
     assert "ball=(+0.10, +1.20, +0.30)" in line
     assert "impact=(x +0.20, z +0.05, in +0.25s)" in line
     assert "hits=1/1" in line  # the unreachable ball is not counted
+    assert "ROBOT-FAULT" not in line
+    faulted = LoopStatus(t_s=10.0, mode=Mode.EKF, fps=49.5, robot_status="fault",
+                         robot_fault="HEARTBEAT_LOSS")
+    assert "ROBOT-FAULT=HEARTBEAT_LOSS" in format_line(2.0, tel, tel, faulted, hits)
     assert "waiting" in format_line(0.5, None, None, None, [])
 
 
