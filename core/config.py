@@ -686,6 +686,10 @@ class ControlConfig(_Model):
     # ... on the target on average over t* - w, t*, t* + w: the impact time is uncertain by
     # tens of ms, and the robot should not still be on its way at an early impact
     arrival_window_s: Annotated[float, Field(ge=0, lt=1)] = 0.04
+    # every mode: hold a setpoint back where the robot's predicted response to it (as
+    # ``robot_model`` believes it moves: ~16 % step overshoot) would leave the workspace;
+    # off, a move to an edge carries the paddle up to ~0.1 m past it (core.control.envelope)
+    keep_response_inside: bool = True
     pid_p: Pos = 1.0
     pid_i_hz: Pos = 0.45
     # (5e-324 passed as > 0 and divided by zero building the PID: 2 / (dt wd) underflowed)

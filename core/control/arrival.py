@@ -54,6 +54,9 @@ _SENT_KEPT = 64
 #: mean position (m).
 SOLVE_ITERATIONS = 4
 SOLVE_TOL_M = 0.002
+#: How far ahead ``held_extremes`` follows a held setpoint at most (s): the limiter's ramp
+#: across the workspace (~0.5 s) and the under-damped robot's overshoot after it.
+HOLD_HORIZON_S = 1.5
 
 
 def transition(wn_rad_s: float, zeta: float, tau_s: float) -> np.ndarray:
@@ -108,6 +111,12 @@ class ArrivalPlanner:
             raise ValueError(f"arrival window_s must be in [0, 1) s, got {window_s}")
         self.window_s = float(window_s)
         self._phi_frame = _phi(self.wn, self.zeta, self.frame_period_s)
+        # B = max_t |Phi_01(t)|: the free response's |r - u| <= |e| + B |r'| (Phi_00 <= 1)
+        t_settle = 10.0 / (self.zeta * self.wn)
+        phi01 = [abs(_phi(self.wn, self.zeta, t_settle * k / 2000)[1]) for k in range(2001)]
+        self._b_free = max(phi01)
+        # L = integral of |g|, g = wn^2 Phi_01 the impulse response (integral of g: 1)
+        self._l1_gain = self.wn ** 2 * sum(phi01) * t_settle / 2000
         self.reset()
 
     def reset(self) -> None:
@@ -172,6 +181,59 @@ class ArrivalPlanner:
         # only the input acting at now - d and the pipe after it are ever looked up
         while len(self._sent) > 1 and self._sent[1][0] <= t_s - self.delay_s - 0.1:
             self._sent.popleft()
+
+    def state_ahead(self, now_s: float) -> np.ndarray | None:
+        """The estimated state (rows r, r'; columns x, y, z) at now + d, when the setpoint
+        sent now starts to act (the pipe's inputs applied); None without a state or with
+        fewer than two setpoints sent (the limiter's velocity is not known yet)."""
+        if self._t is None or self.limiter is None or len(self._sent) < 2:
+            return None
+        return self._propagate(self._s, now_s, now_s + self.delay_s)
+
+    def held_stays_inside(self, ax: int, u: float, s1: np.ndarray, lo: float,
+                          hi: float) -> bool:
+        """A cheap sufficient test that the response to u held stays inside [lo, hi]
+        (``held_extremes`` need not run): the limiter's output stays in [m, M] = [min(sp, u),
+        max(sp, u)] widened by its stopping distance v_sp^2 / (2 a_max); with c, h the
+        middle and half width of [m, M], |r - c| <= |r1 - c| + B |r1'| + L h, L the
+        impulse response's integral of |g|."""
+        (t_a, x_a), (t_b, x_b) = self._sent[-2], self._sent[-1]
+        sp = float(x_b[ax])
+        v_sp = (sp - float(x_a[ax])) / max(t_b - t_a, 1e-6)
+        stop = v_sp * v_sp / (2 * self.limiter.a_max)
+        m, big_m = min(sp, u) - stop, max(sp, u) + stop
+        c, h = (m + big_m) / 2, (big_m - m) / 2
+        bound = abs(float(s1[0]) - c) + self._b_free * abs(float(s1[1])) + self._l1_gain * h
+        return c + bound <= hi and c - bound >= lo
+
+    def held_extremes(self, ax: int, u: float, s1: np.ndarray, lo: float,
+                      hi: float) -> tuple[float, float]:
+        """(min r, max r) on axis ``ax`` at the frame steps after now + d (state ``s1``,
+        from ``state_ahead``) when u is requested every frame from now on: the limiter steps
+        it from the last sent setpoint, as in ``_arrival``. Followed until the limiter has
+        arrived on u and the free response about it, |r - u| <= |e| + B |r'| with
+        B = max_t |Phi_01(t)|, can no longer leave [lo, hi], for at most
+        HOLD_HORIZON_S; so a value outside [lo, hi] is the response's true extreme (on the
+        frame grid) and one inside only says it stays inside."""
+        (t_a, x_a), (t_b, x_b) = self._sent[-2], self._sent[-1]
+        dt = self.frame_period_s
+        sp, v_sp = float(x_b[ax]), (float(x_b[ax]) - float(x_a[ax])) / max(t_b - t_a, 1e-6)
+        llo, lhi = float(self.limiter.lo[ax]), float(self.limiter.hi[ax])
+        u = min(max(u, llo), lhi)
+        p00, p01, p10, p11 = self._phi_frame
+        r, v = float(s1[0]), float(s1[1])
+        r_min = r_max = r
+        for _ in range(max(1, math.ceil(HOLD_HORIZON_S / dt))):
+            sp_new = self.limiter.step_axis(sp, v_sp, u, llo, lhi, dt)
+            v_sp, sp = (sp_new - sp) / dt, sp_new
+            e = r - sp
+            r, v = p00 * e + p01 * v + sp, p10 * e + p11 * v
+            r_min, r_max = min(r_min, r), max(r_max, r)
+            if abs(sp - u) < 1e-9 and abs(v_sp) < 1e-9:
+                amp = abs(r - u) + self._b_free * abs(v)
+                if u + amp <= hi and u - amp >= lo:
+                    break
+        return r_min, r_max
 
     def setpoint(self, target_xyz: np.ndarray, t_impact_s: float, now_s: float) -> np.ndarray:
         """Target + lead on x and z (y as given) so that the model arrives at t_impact_s;

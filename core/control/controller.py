@@ -36,7 +36,10 @@ Modes (SPEC section 5):
 
 Every setpoint passes the ``SetpointLimiter`` of ``core.control.limits`` when one is given
 (workspace clamp, velocity and acceleration limits: the one place for safety); the target
-itself is clamped to the workspace here so the telemetry shows what is commanded.
+itself is clamped to the workspace here so the telemetry shows what is commanded. Before the
+limiter, with ``control.keep_response_inside``, the ``ResponseGovernor`` of
+``core.control.envelope`` holds a setpoint back where the under-damped robot's predicted
+overshoot would carry the paddle out of the workspace.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ import numpy as np
 
 from core.config import RigConfig, WorkspaceConfig
 from core.control.arrival import ArrivalPlanner
+from core.control.envelope import ResponseGovernor
 from core.control.hit import HitTimer
 from core.control.limits import SetpointLimiter, clamp_to_workspace
 from core.control.robot_pid import RobotPID
@@ -113,6 +117,8 @@ class Controller:
                                       limiter=SetpointLimiter(cfg.workspace),
                                       frame_period_s=cfg.camera.frame_period_s,
                                       window_s=c.arrival_window_s)
+        self.governor = (ResponseGovernor(self.arrival, cfg.workspace)
+                         if c.keep_response_inside else None)
 
     # ------------------------------------------------------------------ mode handling
     @property
@@ -167,6 +173,8 @@ class Controller:
                 and self._last_impact is not None:
             setpoint = self.arrival.setpoint(target, self._last_impact.t_s, inp.now_s)
         setpoint = clamp_to_workspace(setpoint, self.ws)
+        if self.governor is not None:  # the robot's overshoot must not leave the box either
+            setpoint = self.governor.apply(setpoint, inp.now_s)
         if self.limiter is not None:
             if self.limiter.position is None and inp.robot_xyz is not None:
                 self.limiter.reset(inp.robot_xyz, inp.now_s)  # bumpless first setpoint
