@@ -21,10 +21,12 @@
   and restarted, with the reason (``RestartFailed``;
   ``status()["process"]["config_restart"]``).
 * **A configuration that does not start** (``_revert_unstartable``): a loop process that
-  ends before it ever reported, started with another configuration than the last loop
-  that came up, is restarted with that one (kept in its place), or, at the appliance's
-  start, with the rig file's (the kept settings moved aside); the status's
-  ``process.config_reverted`` says so.
+  ends before it ever reported is restarted with the same configuration once; after a
+  second such end, with the settings of the last loop that came up (or, at the
+  appliance's start, the rig file's), keeping the active calibration and robot model. If
+  that one comes up it is kept in place of the other (at the start: the kept settings moved
+  aside) and the status's ``process.config_reverted`` says so; if it does not either, the
+  configuration was not the cause and the other one is put back.
 """
 
 from __future__ import annotations
@@ -64,6 +66,9 @@ from core.telemetry import (
 BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 10.0
 HEALTHY_AFTER_S = 30.0
+#: Starts in a row that end before the loop reports before its configuration is suspected
+#: (``Supervisor._revert_unstartable``): one failure may be the hardware's.
+REVERT_AFTER_FAILS = 2
 #: the share of a command's timeout kept back for the loop's answer (``command``)
 COMMAND_REPLY_MARGIN = 0.25
 
@@ -153,6 +158,18 @@ class Supervisor:
         self._good_cfg: RigConfig | None = None
         self._spawned_cfg: RigConfig | None = None
         self._came_up = False
+        #: starts in a row that ended before the loop reported, with this configuration
+        self._failed_starts = 0
+        #: while a reverted configuration is tried: the one it replaced (put back if the
+        #: reverted one does not start either: then the configuration was not the cause)
+        self._reverted_from: RigConfig | None = None
+        #: a configuration whose revert was tried and did not start either: not reverted
+        #: again (until another change or a loop that comes up)
+        self._revert_disproved: RigConfig | None = None
+        self._revert_to_rig = False  # ... whether it is the rig file's ...
+        self._revert_proc = None     # ... and the process started with it
+        self._estops = 0  # e-stops asked for (a fault reset in flight must not clear a new one)
+        self._reader: threading.Thread | None = None  # the current process's record reader
         #: what ``_revert_unstartable`` did last, in words (the status's
         #: process.config_reverted), until the next configuration change
         self.config_reverted: str | None = None
@@ -227,6 +244,7 @@ class Supervisor:
     def _spawn(self) -> None:
         self.state = "starting" if self.restarts == 0 else "restarting"
         self._spawned_cfg, self._came_up = self._cfg, False
+        estopped = self.estop_latched
         cmd_parent, cmd_child = self._ctx.Pipe(duplex=False)  # (recv, send)
         out_parent, out_child = self._ctx.Pipe(duplex=False)
         proc = self._ctx.Process(
@@ -234,19 +252,27 @@ class Supervisor:
             args=(self._cfg.model_dump_json(), cmd_parent, out_child, self.ring.name,
                   self.preview_wanted),
             kwargs={"runtime_path": self.runtime_path, "preview_hz": self.preview_hz,
-                    "seed": self.seed, "start_estopped": self.estop_latched,
+                    "seed": self.seed, "start_estopped": estopped,
                     "raise_priority": self.raise_priority, "rt_priority": self.rt_priority,
                     "raw_wanted": self.raw_wanted})
         proc.start()
         cmd_parent.close()
         out_child.close()
         self._proc, self._cmd_conn, self._out_conn = proc, cmd_child, out_parent
+        if self._reverted_from is not None and self._revert_proc is None:
+            self._revert_proc = proc
+        if self.estop_latched and not estopped:
+            # pressed while this process was being made: ``estop`` found the old one gone
+            # (a later press finds this one); the loop takes it as its first command
+            with contextlib.suppress(LoopUnavailable, OSError):
+                self._send_nowait(EStop())
         self.started_at = time.monotonic()
         self.mode = Mode.IDLE
         t = threading.Thread(target=self._read, args=(out_parent, proc), name="supervisor-read",
                              daemon=True)
         t.start()
         self._threads.append(t)
+        self._reader = t
 
     def _watch(self) -> None:
         backoff = BACKOFF_START_S
@@ -259,10 +285,19 @@ class Supervisor:
                     or proc is not self._proc):
                 if (self.started_at and time.monotonic() - self.started_at > HEALTHY_AFTER_S):
                     backoff = self.next_backoff_s = BACKOFF_START_S
+                if self._revert_proc is proc and self._came_up:
+                    # here, not on the reader thread: that one must stay free to deliver
+                    # the replies of commands sent under the config lock
+                    self._confirm_revert()
                 continue
             code = proc.exitcode
             self.last_exit = f"loop process exited with code {code}"
             self._fail_pending(LoopUnavailable(self.last_exit))
+            # its reports described a loop that is gone: not shown as the current state
+            # (once its reader has delivered the last of them)
+            self._reader.join(1.0)
+            self.latest_status = None
+            self.latest_telemetry = self.latest_telemetry_json = None
             if not self.restart_enabled:
                 self.state = "failed"
                 return
@@ -285,30 +320,69 @@ class Supervisor:
                 self._spawn()
 
     def _revert_unstartable(self) -> str:
-        """A loop process that ended before it ever reported, started with a configuration
-        other than the last one a loop came up with: restart with that one (kept in place
-        of the other), or, when none came up yet, with the rig file's (``fallback_cfg``;
-        the kept settings moved aside). A setting the running loop took can still stop a
-        fresh one at start: the simulated world and launcher are built only there (a ball
-        radius of 5 cm: "the launcher found 0 of 4 shots"), and every restart failed the
-        same way, with the API's changes refused while it did. What it did, in words."""
+        """A loop process that ended before it ever reported. A setting the running loop
+        took can stop a fresh one at start: the simulated world and launcher are built only
+        there (a ball radius of 5 cm: "the launcher found 0 of 4 shots"), and every restart
+        failed the same way, with the API's changes refused while it did. But a start also
+        fails for reasons of its own (a CAN adapter not up yet), so:
+
+        * the first failure retries the same configuration;
+        * after REVERT_AFTER_FAILS in a row, the settings of the last loop that came up are
+          tried (or, before any came up, the rig file's: ``fallback_cfg``), with the
+          calibration and robot model that are active now (the stores say so; a revert
+          never changes them);
+        * if that one comes up, the revert is kept (``_confirm_revert``: kept settings
+          replaced, or at the appliance's start moved aside), and
+          ``process.config_reverted`` says so;
+        * if it does not start either, the configuration was not the cause: the one it
+          replaced is put back and not reverted again.
+
+        What it did, in words (for the restart's fault line)."""
         with self.config_lock:
             if self._came_up:
+                self._failed_starts = 0
                 return ""
-            alt = self._good_cfg if self._good_cfg is not None else self.fallback_cfg
-            if alt is None or alt == self._spawned_cfg:
+            self._failed_starts += 1
+            if self._reverted_from is not None and self._revert_proc is self._proc:
+                self._cfg, self._revert_disproved = self._reverted_from, self._reverted_from
+                self._reverted_from = self._revert_proc = None
+                self._failed_starts = 0
+                return ("; the earlier settings did not start either (not the settings' "
+                        "doing): back to the ones applied last")
+            if self._failed_starts < REVERT_AFTER_FAILS or self._spawned_cfg == \
+                    self._revert_disproved:
                 return ""
-            self._cfg = alt
-            if self._good_cfg is not None:
-                self._keep()
+            base = self._good_cfg if self._good_cfg is not None else self.fallback_cfg
+            if base is None:
+                return ""
+            alt = base.model_copy(update={"calibration": self._cfg.calibration,
+                                          "robot_model": self._cfg.robot_model})
+            if alt == self._spawned_cfg:
+                return ""
+            self._reverted_from, self._cfg = self._spawned_cfg, alt
+            self._revert_to_rig = self._good_cfg is None
+            self._failed_starts = 0
+            earlier = "the rig file's" if self._revert_to_rig else "the ones it ran before"
+            return (f"; it did not start {REVERT_AFTER_FAILS} times with the settings "
+                    f"applied last: trying {earlier}")
+
+    def _confirm_revert(self) -> None:
+        """The loop came up on a reverted configuration: keep it (``_revert_unstartable``)."""
+        with self.config_lock:
+            if self._reverted_from is None:
+                return
+            self._reverted_from = self._revert_proc = None
+            if not self._revert_to_rig:
+                self._keep()  # (with what the operator changed since it came up, if anything)
                 what = ("it did not start with the configuration applied last: restarted "
                         "with the one it ran before, kept instead")
             else:
                 where = self.set_aside_kept() if self.set_aside_kept is not None else ""
+                if self._cfg is not self._spawned_cfg:
+                    self._keep()  # a change made since it came up
                 what = ("it did not start with the kept settings: restarted from the rig "
                         f"file's{f' ({where})' if where else ''}")
             self.config_reverted = f"{self.last_exit}: {what}"
-            return f"; {what}"
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Ask the loop to shut down (its runtime parks the robot), then end the process."""
@@ -345,6 +419,7 @@ class Supervisor:
         that caused it stays in ``last_exit``, shown with the restart count)."""
         self.state = "running"
         self._came_up, self._good_cfg = True, self._spawned_cfg
+        self._revert_disproved = None
         if self.last_fault is not None and self.last_exit is not None \
                 and self.last_fault.startswith(self.last_exit):
             self.last_fault = None
@@ -459,6 +534,7 @@ class Supervisor:
             self.command(ApplyConfig(config=cfg.model_dump(mode="json")))
             self._cfg = cfg
             self.config_reverted = None
+            self._failed_starts, self._revert_disproved = 0, None
             self._keep()
 
     def _keep(self) -> None:
@@ -486,6 +562,8 @@ class Supervisor:
             if self._stopping.is_set() or self._proc is None:
                 raise LoopUnavailable(f"loop process is {self.state}")
             old = self._cfg
+            self._reverted_from = self._revert_proc = None  # the operator's choice now
+            self._failed_starts, self._revert_disproved = 0, None
             self.config_restart = {"reason": reason, "state": "restarting", "error": None}
             self._planned_restart.set()
             try:
@@ -561,6 +639,7 @@ class Supervisor:
         """Latch the e-stop. Returns True if the loop confirmed it; False if the loop is down
         (then the robot's own watchdog has stopped it and the restart re-applies the e-stop).
         """
+        self._estops += 1
         self.estop_latched = True
         try:
             self.command(EStop(), timeout_s=1.0)
@@ -570,9 +649,19 @@ class Supervisor:
             return False
 
     def reset_fault(self) -> None:
+        """Clear the robot's fault and the e-stop latch -- unless an e-stop was pressed
+        while the reset was on its way (another page, another operator): the loop may have
+        taken the reset after it, so the e-stop is sent again and stays latched. The
+        warning that settings are not kept stays: a reset does not keep them."""
+        estops = self._estops
         self.command(ResetFault())
+        if self._estops != estops:
+            with contextlib.suppress(LoopUnavailable, CommandRefused):
+                self.command(EStop(), timeout_s=1.0)
+            return
         self.estop_latched = False
-        self.last_fault = None
+        if self.last_fault is None or not self.last_fault.startswith(KEEP_FAULT):
+            self.last_fault = None
 
     # ----------------------------------------------------------------- status
     def want_preview(self) -> None:

@@ -42,6 +42,9 @@ class FakeRuntime:
         self.running = True
         if os.environ.get("FAKE_RUNTIME_CRASH_ON_START"):
             raise RuntimeError("configured to crash")
+        down = os.environ.get("FAKE_RUNTIME_CRASH_WHILE_FILE")
+        if down and os.path.exists(down):  # hardware that is not up, whatever the config
+            raise OSError(19, "No such device", "can0")
         crash_wn = os.environ.get("FAKE_RUNTIME_CRASH_IF_WN_HZ")
         if crash_wn and self.cfg.robot.plant_wn_hz == float(crash_wn):
             raise RuntimeError(f"robot.plant_wn_hz = {crash_wn} refused by the test double")
@@ -55,6 +58,7 @@ class FakeRuntime:
             self.estopped = True
             self.mode = Mode.IDLE
         elif isinstance(cmd, ResetFault):
+            time.sleep(float(os.environ.get("FAKE_RUNTIME_RESET_S", "0")))  # a slow robot
             self.estopped = False
         elif isinstance(cmd, SetMode):
             if self.estopped:

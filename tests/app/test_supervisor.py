@@ -209,13 +209,66 @@ def test_a_change_the_loop_took_but_cannot_start_with_is_reverted_at_the_restart
         s.apply_config(bad)  # the running double takes it
         assert kept[-1] == bad
         os.kill(s.status()["process"]["pid"], signal.SIGKILL)
-        # the restart with the bad one fails at start; the one after runs the good one
-        wait_for(lambda: s.restarts >= 2 and s.state == "running", 30)
-        assert s.status()["process"]["config_reverted"].endswith(
+        # the restart with the bad one fails at start, and the retry; the one after runs
+        # the good one
+        reverted = wait_for(lambda: s.status()["process"]["config_reverted"], 30)
+        assert s.restarts == 3 and s.state == "running"
+        assert reverted.endswith(
             "it did not start with the configuration applied last: restarted with the one "
             "it ran before, kept instead")
         assert kept[-1] == good and s._cfg == good
         s.set_mode(Mode.KALMAN)  # the API works again
+    finally:
+        s.close()
+
+
+def test_a_revert_keeps_the_calibration_that_is_active(monkeypatch):
+    """The settings go back, the calibration the stores call active stays: the loop is not
+    put back on an older camera calibration behind the operator's back."""
+    monkeypatch.setenv("FAKE_RUNTIME_CRASH_IF_WN_HZ", "7.25")
+    good = load_config()
+    s = Supervisor(good, runtime_path=FAKE_RUNTIME, keep_config=lambda c: None)
+    s.start()
+    try:
+        wait_for(lambda: s.state == "running", 20)
+        new = good.model_copy(deep=True)
+        new.calibration.version, new.calibration.image_distance_px = 1, 900.0
+        new.robot.plant_wn_hz = 7.25
+        s.apply_config(new)
+        os.kill(s.status()["process"]["pid"], signal.SIGKILL)
+        wait_for(lambda: s.status()["process"]["config_reverted"], 30)
+        assert s._cfg.calibration == new.calibration
+        assert s._cfg.robot == good.robot
+        assert s._cfg.model_copy(update={"calibration": good.calibration}) == good
+    finally:
+        s.close()
+
+
+def test_a_start_that_fails_for_the_hardware_does_not_revert_anything(monkeypatch, tmp_path):
+    """The CAN adapter is not up for a while (every start fails, whatever the
+    configuration): after the retry the earlier settings are tried once, fail too, and the
+    ones applied last are put back; once the adapter is up they run, nothing set aside."""
+    down = tmp_path / "can0-down"
+    monkeypatch.setenv("FAKE_RUNTIME_CRASH_WHILE_FILE", str(down))
+    rig = load_config()
+    kept, asides = [], []
+    s = Supervisor(rig, runtime_path=FAKE_RUNTIME, keep_config=kept.append, fallback_cfg=rig,
+                   set_aside_kept=lambda: asides.append(1) or "aside")
+    s.start()
+    try:
+        wait_for(lambda: s.state == "running", 20)
+        mine = rig.model_copy(deep=True)
+        mine.tracer.min_fill = 0.5
+        s.apply_config(mine)
+        down.write_text("")
+        os.kill(s.status()["process"]["pid"], signal.SIGKILL)
+        wait_for(lambda: "did not start either" in (s.last_fault or ""), 30,
+                 why=lambda: s.last_fault)
+        assert s._cfg == mine
+        down.unlink()
+        wait_for(lambda: s.state == "running", 30)
+        assert s._cfg == mine and kept[-1] == mine
+        assert s.status()["process"]["config_reverted"] is None and asides == []
     finally:
         s.close()
 
@@ -230,10 +283,101 @@ def test_kept_settings_that_do_not_start_are_set_aside_for_the_rig_files(monkeyp
                    set_aside_kept=lambda: asides.append(1) or "those changes are in X")
     s.start()
     try:
-        wait_for(lambda: s.restarts >= 1 and s.state == "running", 30)
+        wait_for(lambda: s.status()["process"]["config_reverted"], 30)
+        assert s.restarts == 2 and s.state == "running"
         assert asides == [1] and s._cfg == rig
         assert s.status()["process"]["config_reverted"].endswith(
             "it did not start with the kept settings: restarted from the rig file's (those "
             "changes are in X)")
+    finally:
+        s.close()
+
+
+def _loop_estopped(s: Supervisor) -> bool:
+    st = s.latest_status
+    return st is not None and st.robot_status == "estop"
+
+
+def test_an_estop_pressed_while_a_fault_reset_is_on_its_way_stays(monkeypatch):
+    """Reset from one page, e-stop from another 50 ms later; the loop takes the reset
+    first (it is slow to answer) and then the e-stop. The e-stop stays latched, and the
+    loop stays e-stopped (it was cleared by the reset's late reply)."""
+    import threading
+    import time
+
+    monkeypatch.setenv("FAKE_RUNTIME_RESET_S", "0.3")
+    s = Supervisor(load_config(), runtime_path=FAKE_RUNTIME)
+    s.start()
+    try:
+        wait_for(lambda: s.state == "running", 20)
+        reset = threading.Thread(target=s.reset_fault)
+        reset.start()
+        time.sleep(0.05)
+        assert s.estop() is True
+        reset.join()
+        assert s.estop_latched
+        wait_for(lambda: _loop_estopped(s), 10, why=lambda: s.latest_status)
+        with pytest.raises(CommandRefused):
+            s.set_mode(Mode.TRACKING)
+    finally:
+        s.close()
+
+
+def test_an_estop_pressed_while_the_loop_is_being_spawned_reaches_it(monkeypatch):
+    """The operator presses the e-stop just after a loop process has been started and
+    before the supervisor has taken it as its own (``estop`` finds no loop to tell)."""
+    from multiprocessing.process import BaseProcess
+
+    s = Supervisor(load_config(), runtime_path=FAKE_RUNTIME)
+    pressed = []
+    start = BaseProcess.start
+
+    def start_and_press(proc):
+        start(proc)
+        if not pressed:
+            pressed.append(s.estop())
+
+    monkeypatch.setattr(BaseProcess, "start", start_and_press)
+    s.start()
+    try:
+        assert pressed == [False]  # no loop to confirm it yet
+        wait_for(lambda: _loop_estopped(s), 20, why=lambda: s.latest_status)
+        with pytest.raises(CommandRefused):
+            s.set_mode(Mode.TRACKING)
+    finally:
+        s.close()
+
+
+def test_a_fault_reset_leaves_the_warning_that_settings_are_not_kept():
+    from app.supervisor import KEEP_FAULT
+
+    def full_disk(_cfg):
+        raise OSError(28, "No space left on device")
+
+    cfg = load_config()
+    s = Supervisor(cfg, runtime_path=FAKE_RUNTIME, keep_config=full_disk)
+    s.start()
+    try:
+        wait_for(lambda: s.state == "running", 20)
+        s.set_tracer({**cfg.tracer.model_dump(), "min_fill": 0.5})
+        assert s.last_fault.startswith(KEEP_FAULT)
+        s.estop()
+        s.reset_fault()
+        assert not s.estop_latched
+        assert s.last_fault.startswith(KEEP_FAULT)  # still not kept
+    finally:
+        s.close()
+
+
+def test_a_dead_loops_last_reports_are_not_shown_as_current(monkeypatch):
+    s = Supervisor(load_config(), runtime_path=FAKE_RUNTIME)
+    s.start()
+    try:
+        wait_for(lambda: s.latest_status is not None and s.latest_telemetry_json, 20)
+        monkeypatch.setenv("FAKE_RUNTIME_CRASH_ON_START", "1")  # the restarts fail
+        os.kill(s.status()["process"]["pid"], signal.SIGKILL)
+        wait_for(lambda: s.state == "restarting", 10)
+        assert s.status()["loop"] is None
+        assert s.latest_telemetry is None and s.latest_telemetry_json is None
     finally:
         s.close()
