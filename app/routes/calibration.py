@@ -53,15 +53,17 @@ def post_calibration(body: CalibrationIn, store: StoreDep, sup: SupervisorDep,
                      _op: Operator) -> CalibrationResponse:
     """Store a new calibration version and make it active."""
     data = body.model_dump(exclude={"note"})
-    for kept in ("colour_table", "table_bounce"):  # left out: the active one's
-        if kept not in body.model_fields_set:
-            data[kept] = getattr(store.active(), kept)
-    try:
-        calib = store.validate(data)
-    except CalibrationError as err:
-        raise HTTPException(422, detail=str(err)) from None
-    rec = store.stamped(calib, body.note)  # the loop takes exactly what is then stored
-    return _switch(sup, store, rec, lambda: store.save(rec, as_is=True))
+    # under the lock: an activation or roll-back meanwhile is the active one read here
+    with sup.config_lock:
+        for kept in ("colour_table", "table_bounce"):  # left out: the active one's
+            if kept not in body.model_fields_set:
+                data[kept] = getattr(store.active(), kept)
+        try:
+            calib = store.validate(data)
+        except CalibrationError as err:
+            raise HTTPException(422, detail=str(err)) from None
+        rec = store.stamped(calib, body.note)  # the loop takes exactly what is then stored
+        return _switch(sup, store, rec, lambda: store.save(rec, as_is=True))
 
 
 @router.post("/activate/{version}", response_model=CalibrationResponse, responses=_ERR)

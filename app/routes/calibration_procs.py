@@ -41,6 +41,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import os
 import secrets
 import threading
 import time
@@ -652,19 +653,28 @@ def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
     out = _finite(res.as_dict())
     out["saved_version"] = None
     if body.save and lut is not None:
-        rec = store.stamped(store.active(), "procedure colour (clicks)")
-        # unique: a concurrent save that loses the race for version N removes only its own
-        path = Path(store.dir) / f"colour_v{rec.version}_{secrets.token_hex(4)}.npz"
+        # written (the slow part) before the lock; named for its version under it, where the
+        # version it is built on is the one active then (an activation or roll-back
+        # meanwhile is not undone)
+        token = secrets.token_hex(4)  # unique: a save that loses a race removes its own
+        tmp = Path(store.dir) / f"colour_new_{token}.npz"
         try:
-            lut.save(path)
+            lut.save(tmp)
         except OSError as err:
+            tmp.unlink(missing_ok=True)
             raise HTTPException(409, detail=f"the colour table could not be written to "
-                                            f"{path}: {err}") from None
-        rec = rec.model_copy(update={"colour_table": str(path.resolve())})
+                                            f"{tmp}: {err}") from None
+        path = tmp
         try:
-            out["saved_version"] = _apply_and_store(sup, store, rec).version
+            with sup.config_lock:
+                rec = store.stamped(store.active(), "procedure colour (clicks)")
+                path = Path(store.dir) / f"colour_v{rec.version}_{token}.npz"
+                os.replace(tmp, path)
+                rec = rec.model_copy(update={"colour_table": str(path.resolve())})
+                out["saved_version"] = _apply_and_store(sup, store, rec).version
         except BaseException:
-            path.unlink(missing_ok=True)  # no version names it
+            for f in (tmp, path):  # no version names it
+                f.unlink(missing_ok=True)
             raise
         out["colour_table"] = rec.colour_table
     elif body.save:

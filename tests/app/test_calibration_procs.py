@@ -14,7 +14,7 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from app.calib_store import CalibrationStore, RobotModelStore
-from app.routes import calibration_procs
+from app.routes import calibration, calibration_procs
 from app.routes import mode as mode_routes
 from core.config import load_config
 from core.telemetry import Mode
@@ -66,11 +66,13 @@ class FakeSupervisor:
 
 
 def _procs_app(sup, robot_store, calib_store=None) -> FastAPI:
-    """The procedures router alone, with ``sup`` as the supervisor."""
+    """The procedures router, with ``sup`` as the supervisor (and the calibration store's
+    own routes when it is given: the two race)."""
     app = FastAPI()
     app.include_router(calibration_procs.router)
     app.state.settings = SimpleNamespace(operator_token=TOKEN)
     if calib_store is not None:
+        app.include_router(calibration.router)
         app.state.calib_store = calib_store
     app.state.robot_store = robot_store
     app.state.supervisor = sup
@@ -843,12 +845,53 @@ def test_colour_clicks_refused_or_not_applied_leave_nothing(client, tmp_path):
     r = client.post("/api/procedures/colour", json={"ball": ball, "background": bg,
                                                     "save": True}, headers=H)
     assert r.status_code == 409
-    assert store.active_version == 0 and not list(Path(store.dir).glob("colour_v*.npz"))
+    assert store.active_version == 0 and not list(Path(store.dir).glob("colour_*.npz"))
     sup.refuse = False
     sup.snapshot = lambda: None  # no camera frames
     r = client.post("/api/procedures/colour", json={"ball": ball, "background": bg},
                     headers=H)
     assert r.status_code == 503 and "camera" in r.json()["detail"]
+
+
+def test_a_roll_back_while_a_colour_table_is_written_is_not_undone(client, monkeypatch):
+    """The table file is slow to write (an SD card's fsync); a roll-back from another page
+    lands meanwhile. The colour version is built on the calibration active after it, not
+    on the one rolled back from."""
+    import threading
+    import time
+
+    from core.vision import classify
+
+    sup = client.app_state.supervisor
+    store = client.app_state.calib_store
+    img, ball, bg = _scene()
+    sup.snapshot = lambda: img
+    cal = client.get("/api/calibration").json()["active"]
+    bad = {k: v for k, v in cal.items() if k not in ("version", "created")}
+    bad["table_z_m"] = cal["table_z_m"] + 0.05
+    assert client.post("/api/calibration", json=bad, headers=H).status_code == 201
+    real_save = classify.ColourLUT.save
+
+    def slow_save(self, path):
+        time.sleep(0.4)
+        return real_save(self, path)
+
+    monkeypatch.setattr(classify.ColourLUT, "save", slow_save)
+    got = {}
+    saving = threading.Thread(target=lambda: got.setdefault("r", client.post(
+        "/api/procedures/colour", json={"ball": ball, "background": bg, "save": True},
+        headers=H)))
+    saving.start()
+    time.sleep(0.15)
+    r = client.post("/api/calibration/rollback", headers=H)
+    assert r.status_code == 200 and r.json()["active"]["version"] == 0
+    saving.join()
+    assert got["r"].status_code == 200 and got["r"].json()["saved_version"] == 2
+    active = store.active()
+    assert active.version == 2 and active.table_z_m == cal["table_z_m"]
+    assert sup.applied[-1].calibration.table_z_m == cal["table_z_m"]
+    assert Path(active.colour_table).name.startswith("colour_v2_")
+    assert not list(Path(store.dir).glob("colour_new_*.npz"))
 
 
 def test_image_distance_from_a_bar_in_the_cameras_image(client):
