@@ -988,9 +988,16 @@ class RigRuntime:
         self._hits += int(s.hit and s.reachable)
         t_err = None
         lat = self.cfg.robot.stroke_latency_s
-        sent = [h for h in self.sent_hits if abs(h.t_start_s + lat - s.crossing.t_s) < 0.5]
-        if sent:
-            t_err = float(sent[-1].t_start_s + lat - s.crossing.t_s)
+        # t_hit from when the simulated robot actually began the stroke (a late command
+        # starts at its next cycle, up to robot.cycle_s after the host's plan); the plan
+        # for one not begun yet (due after t*) or without a simulated robot
+        model = getattr(self.node, "model", None)
+        for starts in (getattr(model, "strokes_begun", ()),
+                       [h.t_start_s for h in self.sent_hits]):
+            near = [t for t in starts if abs(t + lat - s.crossing.t_s) < 0.5]
+            if near:
+                t_err = float(near[-1] + lat - s.crossing.t_s)
+                break
         return HitEvent(ball_id=s.ball_id, t_cross_s=s.crossing.t_s, hit=bool(s.hit),
                         dx_m=s.dx_m, dz_m=s.dz_m, hit_timing_error_s=t_err,
                         reachable=bool(s.reachable), mode=self.loop.mode)

@@ -150,6 +150,9 @@ class RobotModel:
         self._latch_u: list[np.ndarray] = [p0.copy()]
         self._stroke_t0: float | None = None
         self._stroke_starts: list[float] = []
+        #: when the strokes actually began (the clock's time, newest last): the truth the
+        #: hit-command timing error is scored from
+        self.strokes_begun: deque[float] = deque(maxlen=64)
         # History ring (for lookups at arbitrary times).
         n_hist = round(HISTORY_S / self.h_s) + 2
         self._hist_n = n_hist
@@ -232,6 +235,7 @@ class RobotModel:
             t0 = self._stroke_starts.pop(0)
             if self._stroke_t0 is None or t0 >= self._stroke_t0 + dur:
                 self._stroke_t0 = t0
+                self.strokes_begun.append(t0 + self.t0_s)
         if self._stroke_t0 is None:
             return 0.0, 0.0
         tau = t - self._stroke_t0

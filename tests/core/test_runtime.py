@@ -485,6 +485,25 @@ def test_a_booth_day_keeps_the_histories_bounded(rig, shot):
     assert len(rt.hit_events) <= 200 and rt.hit_events[-1] is ev
 
 
+def test_the_hit_timing_error_is_scored_from_when_the_robot_began_the_stroke(rig, shot):
+    """A late hit command goes out "immediate" and the robot starts at its next cycle, up
+    to robot.cycle_s after the host's plan: t_hit - t* is the robot's, not the plan's."""
+    from types import SimpleNamespace
+
+    from core.frames import HitCommand
+
+    rt = RigRuntime(rig, realtime=False, seed=3, world=_world(rig, shot), mode=Mode.EKF)
+    lat = rig.robot.stroke_latency_s
+    t_star = 5.0
+    score = SimpleNamespace(ball_id=1, reachable=True, hit=True, dx_m=0.0, dz_m=0.0,
+                            crossing=SimpleNamespace(t_s=t_star))
+    with rt:
+        rt.sent_hits.append(HitCommand(t_start_s=t_star - lat))  # the plan: on time
+        assert rt._hit_event(score).hit_timing_error_s == pytest.approx(0.0, abs=1e-9)
+        rt.node.model.strokes_begun.append(t_star - lat + 0.011)  # the robot: 11 ms late
+        assert rt._hit_event(score).hit_timing_error_s == pytest.approx(0.011, abs=1e-9)
+
+
 def test_a_config_apply_keeps_the_table_bounce_learned(rig):
     """ApplyConfig rebuilds the loop: the rebounds seen so far stay (the table did not
     change), re-weighed with the new config's priors."""

@@ -238,6 +238,18 @@ def test_scheduled_hit_starts_at_requested_time(sim):
     assert node.model.paddle_at(t_contact - 0.02)[1] < -0.01
 
 
+def test_an_immediate_hit_starts_at_the_next_cycle_and_is_recorded(sim):
+    """(The evaluation scores t_hit - t* from ``strokes_begun``, not from the host's plan.)"""
+    _cfg, clock, node, host = sim
+    drive(clock, node, host, 0.1, sp=(0.0, 0.0, 0.2))
+    clock.advance(node.next_cycle_s - clock.now() - 0.005)  # 5 ms before a cycle
+    t_send = clock.now()
+    node.run_until(t_send)
+    host.send(HitFrame(0.0, True, 1))
+    drive(clock, node, host, 0.5, sp=(0.0, 0.0, 0.2))
+    assert list(node.model.strokes_begun) == [pytest.approx(t_send + 0.005, abs=1e-9)]
+
+
 def test_bus_error_latches_and_clears(sim):
     _cfg, clock, node, host = sim
     drive(clock, node, host, 0.1)
