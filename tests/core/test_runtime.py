@@ -823,6 +823,22 @@ def test_a_real_time_stop_takes_the_robot_to_park_before_the_host_goes_quiet(rig
     assert np.linalg.norm(rt.node.model.feedback_xyz - park) <= PARK_TOL_M + 1e-3
 
 
+def _away_from_park_then_ended(rig, offset_m, beyond_m):
+    """A real-time runtime whose loop held the robot at park + ``offset_m`` until it was
+    ``beyond_m`` from park, then ended (not stopped: the robot still out there)."""
+    park = np.asarray(rig.workspace.park_xyz_m)
+    rt = RigRuntime(rig, realtime=True, seed=1)
+    stop = threading.Event()
+    loop = threading.Thread(target=rt.run, args=(stop, lambda rec: None))
+    loop.start()
+    wait_for(lambda: rt._started)
+    rt.loop.controller.set_park(park + np.array(offset_m))
+    wait_for(lambda: np.linalg.norm(rt.node.model.feedback_xyz - park) > beyond_m, 10)
+    stop.set()
+    loop.join()
+    return rt, park
+
+
 @pytest.mark.parametrize("auto", [True, False])
 def test_a_real_time_stop_after_a_host_stall_resets_the_watchdog_fault_and_parks(rig, auto):
     """The loop stalls past robot.watchdog_s just before the stop (here: it has ended and
@@ -831,16 +847,7 @@ def test_a_real_time_stop_after_a_host_stall_resets_the_watchdog_fault_and_parks
     from core.runtime import PARK_TOL_M
 
     rig.can.auto_reset_watchdog_faults = auto
-    park = np.asarray(rig.workspace.park_xyz_m)
-    rt = RigRuntime(rig, realtime=True, seed=1)
-    stop = threading.Event()
-    loop = threading.Thread(target=rt.run, args=(stop, lambda rec: None))
-    loop.start()
-    wait_for(lambda: rt._started)
-    rt.loop.controller.set_park(park + np.array([0.3, 0.0, 0.1]))
-    wait_for(lambda: np.linalg.norm(rt.node.model.feedback_xyz - park) > 0.25, 10)
-    stop.set()
-    loop.join()
+    rt, park = _away_from_park_then_ended(rig, [0.3, 0.0, 0.1], 0.25)
     # (whichever of its two watchdogs trips first: the setpoints stopped with the heartbeats)
     fault = wait_for(lambda: rt.link.robot_fault().name in ("HEARTBEAT_LOSS", "STALE_SETPOINT")
                      and rt.link.robot_fault().name, 5, why=lambda: rt.link.status())
@@ -858,16 +865,7 @@ def test_a_real_time_stop_that_cannot_park_in_time_says_so(rig, monkeypatch):
     import core.runtime
 
     monkeypatch.setattr(core.runtime, "PARK_WAIT_S", 0.05)  # shorter than the move
-    park = np.asarray(rig.workspace.park_xyz_m)
-    rt = RigRuntime(rig, realtime=True, seed=1)
-    stop = threading.Event()
-    loop = threading.Thread(target=rt.run, args=(stop, lambda rec: None))
-    loop.start()
-    wait_for(lambda: rt._started)
-    rt.loop.controller.set_park(park + np.array([0.4, 0.0, 0.2]))
-    wait_for(lambda: np.linalg.norm(rt.node.model.feedback_xyz - park) > 0.3, 10)
-    stop.set()
-    loop.join()
+    rt, _ = _away_from_park_then_ended(rig, [0.4, 0.0, 0.2], 0.3)
     rt.stop()
     assert rt.park_failure.startswith("not there within 0.05 s (at [")
     assert f"stop: robot not parked: {rt.park_failure}" in rt.status().faults
