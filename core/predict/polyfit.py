@@ -6,7 +6,10 @@ Least squares from the first image of the trace (t measured from it, seed eqs. 1
 
 every accepted measurement weighted equally. A bounce found by the seed's detector (eq. 18,
 ``core.predict.bounce``) starts a new Z fit with the post-bounce points; until three of them
-exist the pre-bounce parabola, continued through its analytic bounce, stands in.
+exist the pre-bounce parabola, fitted on the pre-bounce points only and continued through its
+analytic bounce, stands in. The detector sees three points around the bounce; the segment
+starts after the lowest, or at it when it is the middle one and lies after the bounce time
+of the parabola through the points before it (the first point after the bounce).
 
 Continuous predictor: t_impact solves Y = 0 (t = -b_y / a_y, a_y < 0), X_impact = X(t_impact).
 SPEC 4 has t_impact after 2 measurements and Z after 3; the robot's setpoint needs X and Z
@@ -48,6 +51,7 @@ class PolyPredictor(Predictor):
         self._cx: np.ndarray | None = None  # (a, b) of X
         self._cy: np.ndarray | None = None
         self._cz: np.ndarray | None = None  # (a, b, c) of Z, the current segment
+        self._ata2: np.ndarray | None = None  # its (A^T A)^-1
         self._cz_t_from = 0.0  # segment start (trace time) for the bounce search
         self._refractory = 0
         self.bounces_seen = 0
@@ -61,12 +65,19 @@ class PolyPredictor(Predictor):
             coef, *_ = np.linalg.lstsq(a1, p[:, :2], rcond=None)
             self._cx, self._cy = coef[:, 0], coef[:, 1]
             self._ata1 = np.linalg.pinv(a1.T @ a1)
-        ts = t[self._seg:]
-        if len(ts) >= 3:
-            a2 = np.column_stack([ts * ts, ts, np.ones_like(ts)])
-            self._cz, *_ = np.linalg.lstsq(a2, p[self._seg:, 2], rcond=None)
-            self._ata2 = np.linalg.pinv(a2.T @ a2)
-            self._cz_t_from = float(ts[0])
+        self._fit_z(self._seg, len(t))
+
+    def _fit_z(self, i0: int, i1: int) -> bool:
+        """The Z parabola of points i0..i1-1 as the current one (when there are 3 or more;
+        else the current one stays); whether it was fitted."""
+        ts = np.asarray(self._t[i0:i1]) - self._t0
+        if len(ts) < 3:
+            return False
+        a2 = np.column_stack([ts * ts, ts, np.ones_like(ts)])
+        self._cz, *_ = np.linalg.lstsq(a2, np.asarray(self._p[i0:i1])[:, 2], rcond=None)
+        self._ata2 = np.linalg.pinv(a2.T @ a2)
+        self._cz_t_from = float(ts[0])
+        return True
 
     def _z_pieces(self, t_until: float) -> tuple[list[tuple[float, np.ndarray]], list[float]]:
         """Piecewise Z parabolas [(t_start, (a, b, c)), ...] with elastic analytic bounces
@@ -123,11 +134,30 @@ class PolyPredictor(Predictor):
             zs = [q[2] for q in self._p[-3:]]
             if detect_bounce(self._t[-3:], zs, self.z_table_m, p.bounce_accel_mps2,
                              p.bounce_band_m):
-                # new Z segment after the lowest of the three (the bounce-adjacent) point
-                self._seg = n - 3 + int(np.argmin(zs)) + 1
+                old = self._seg
+                self._seg = self._first_post_bounce(n, int(np.argmin(zs)))
+                # the stand-in until the new segment has 3 points: the pre-bounce points'
+                self._fit_z(old, self._seg)
                 self._refractory = 2
                 self.bounces_seen += 1
         self._fit()
+
+    def _first_post_bounce(self, n: int, lowest: int) -> int:
+        """Where the new Z segment starts, the detector having fired on the last three of
+        n points with the ``lowest``-th (0..2) of them lowest: after the lowest -- unless
+        it is the middle one and comes after the bounce time of the parabola through the
+        points up to the first of the three (all before the bounce), then at it (it was
+        the first point after the bounce; kept out of the pre-bounce fit)."""
+        k = n - 3 + lowest
+        if lowest != 1:
+            return k + 1
+        keep = (self._cz, self._ata2, self._cz_t_from)
+        if not self._fit_z(self._seg, n - 2):
+            return k + 1
+        a, b, c = (float(q) for q in self._cz)
+        tb = parabola_bounce_time(a, b, c, self.z_table_m, self._cz_t_from)
+        self._cz, self._ata2, self._cz_t_from = keep
+        return k if tb is not None and self._t[k] - self._t0 > tb else k + 1
 
     def _predict_impact(self) -> Impact | None:
         if self._cy is None or self._cz is None:

@@ -56,6 +56,27 @@ def test_observed_bounce_starts_a_new_z_fit(rig, bounce_shot):
     assert abs(pp.impact.z_m - z_elastic) < 1e-9
 
 
+def test_the_first_point_after_the_bounce_stays_out_of_the_pre_bounce_fit(rig):
+    """The detector fires on three points around the bounce; here the lowest of them, the
+    middle one, is already after it (bounce at 0.2906 s, samples at 0.28, 0.30, 0.32 s). It
+    starts the new segment: the pre-bounce parabola that stands in until the new one has
+    three points is the exact one, and the predicted impact is the analytic one from the
+    frame of the detection on (it was 12.6 mm low for three frames)."""
+    p0, v0 = np.array([0.0, 3.0, 0.3]), np.array([-0.3, -8.0, 0.0])
+    ts = _times(19)
+    pts = bounced_path(p0, v0, ts)
+    t_star, x_star, _, tb = elastic_bounce_crossing(p0, v0)
+    assert ts[14] < tb < ts[15]
+    pp = PolyPredictor(rig)
+    imps = feed(pp, ts, pts)
+    assert pp.bounces_seen == 1 and pp._seg == 15
+    # (the crossing's z from the observed rebound: the same elastic one here)
+    z_star = bounced_path(p0, v0, [t_star])[0, 2]
+    for imp in imps[16:]:  # detected at the 17th point (0.32 s)
+        assert abs(imp.z_m - z_star) < 1e-6 and abs(imp.x_m - x_star) < 1e-9
+        assert abs(imp.t_s - t_star) < 1e-9
+
+
 def test_new_z_fit_matches_inelastic_rebound(rig):
     p0, v0 = np.array([0.0, 3.0, 0.2]), np.array([0.0, -5.0, 0.5])
     ts = _times(29)
