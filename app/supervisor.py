@@ -658,6 +658,7 @@ class Supervisor:
         if self._estops != estops:
             with contextlib.suppress(LoopUnavailable, CommandRefused):
                 self.command(EStop(), timeout_s=1.0)
+            self.mode = Mode.IDLE
             return
         self.estop_latched = False
         if self.last_fault is None or not self.last_fault.startswith(KEEP_FAULT):
