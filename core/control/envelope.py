@@ -19,7 +19,9 @@ u' = lo keeps it inside (its momentum alone carries it out: a state the governor
 lead into while the model holds), it holds where the robot is, u' = min(u, r1).
 Elsewhere, in the middle of the box, it leaves the setpoint alone. Re-run every frame
 (receding horizon), so a setpoint held back is let go as the robot comes to rest. The y axis
-(the stroke's, held at the impact plane) is left as it is.
+(the stroke's, held at the impact plane) is left as it is. The controller applies it to
+every mode's setpoint, and the runtime to those a live experiment sends itself (a pose
+survey's poses; an identification's excitation, mid-box, is left alone by it).
 """
 
 from __future__ import annotations

@@ -67,6 +67,22 @@ def test_no_ball_a_pose_out_of_reach_or_an_estop_end_it_with_why(cfg):
     rt.stop()
 
 
+def test_a_pose_on_the_edge_of_the_workspace_keeps_the_paddle_inside(cfg):
+    """The survey sends its poses itself (the loop's step is off), through the response
+    governor too: the under-damped robot's overshoot would take the paddle ~0.1 m past a
+    pose on the edge of the box."""
+    rt = _rig(cfg, ball=False)
+    x_max = cfg.workspace.x_max_m
+    t0 = rt.clock.now()
+    rt.handle(StartPoseSurvey(run_id=5, poses=[[x_max, 0.0, 0.2]], settle_s=1.5, frames=3))
+    rt.advance(t0 + 2.0)
+    ts = np.arange(t0, rt.node.model.t_s, 0.002)
+    xs = np.array([rt.node.model.paddle_at(t)[0] for t in ts])
+    assert xs.max() > x_max - 0.01        # it went there ...
+    assert xs.max() <= x_max + 0.004      # ... and not past the edge
+    rt.stop()
+
+
 def test_an_orange_object_in_the_hall_is_not_taken_for_the_ball_after_a_long_move():
     """Started 2.3 s into seed 1's hall (the default rig, the ball 1 m in front of the lens
     at park), the long move to the fourth pose takes the ball's image out of the meter's
