@@ -65,19 +65,22 @@ class PolyPredictor(Predictor):
             coef, *_ = np.linalg.lstsq(a1, p[:, :2], rcond=None)
             self._cx, self._cy = coef[:, 0], coef[:, 1]
             self._ata1 = np.linalg.pinv(a1.T @ a1)
-        self._fit_z(self._seg, len(t))
+        self._use_z(self._z_fit(self._seg, len(t)))
 
-    def _fit_z(self, i0: int, i1: int) -> bool:
-        """The Z parabola of points i0..i1-1 as the current one (when there are 3 or more;
-        else the current one stays); whether it was fitted."""
+    def _z_fit(self, i0: int, i1: int) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """The Z parabola of points i0..i1-1: ((a, b, c), (A^T A)^-1, the first point's
+        trace time), or None with fewer than 3 points."""
         ts = np.asarray(self._t[i0:i1]) - self._t0
         if len(ts) < 3:
-            return False
+            return None
         a2 = np.column_stack([ts * ts, ts, np.ones_like(ts)])
-        self._cz, *_ = np.linalg.lstsq(a2, np.asarray(self._p[i0:i1])[:, 2], rcond=None)
-        self._ata2 = np.linalg.pinv(a2.T @ a2)
-        self._cz_t_from = float(ts[0])
-        return True
+        cz, *_ = np.linalg.lstsq(a2, np.asarray(self._p[i0:i1])[:, 2], rcond=None)
+        return cz, np.linalg.pinv(a2.T @ a2), float(ts[0])
+
+    def _use_z(self, fit: tuple[np.ndarray, np.ndarray, float] | None) -> None:
+        """Make ``fit`` the current Z parabola (None: the current one stays)."""
+        if fit is not None:
+            self._cz, self._ata2, self._cz_t_from = fit
 
     def _z_pieces(self, t_until: float) -> tuple[list[tuple[float, np.ndarray]], list[float]]:
         """Piecewise Z parabolas [(t_start, (a, b, c)), ...] with elastic analytic bounces
@@ -137,7 +140,7 @@ class PolyPredictor(Predictor):
                 old = self._seg
                 self._seg = self._first_post_bounce(n, int(np.argmin(zs)))
                 # the stand-in until the new segment has 3 points: the pre-bounce points'
-                self._fit_z(old, self._seg)
+                self._use_z(self._z_fit(old, self._seg))
                 self._refractory = 2
                 self.bounces_seen += 1
         self._fit()
@@ -151,12 +154,11 @@ class PolyPredictor(Predictor):
         k = n - 3 + lowest
         if lowest != 1:
             return k + 1
-        keep = (self._cz, self._ata2, self._cz_t_from)
-        if not self._fit_z(self._seg, n - 2):
+        pre = self._z_fit(self._seg, n - 2)
+        if pre is None:
             return k + 1
-        a, b, c = (float(q) for q in self._cz)
-        tb = parabola_bounce_time(a, b, c, self.z_table_m, self._cz_t_from)
-        self._cz, self._ata2, self._cz_t_from = keep
+        a, b, c = (float(q) for q in pre[0])
+        tb = parabola_bounce_time(a, b, c, self.z_table_m, pre[2])
         return k if tb is not None and self._t[k] - self._t0 > tb else k + 1
 
     def _predict_impact(self) -> Impact | None:
