@@ -182,6 +182,13 @@ class ArrivalPlanner:
         while len(self._sent) > 1 and self._sent[1][0] <= t_s - self.delay_s - 0.1:
             self._sent.popleft()
 
+    def _limiter_state(self, ax: int) -> tuple[float, float]:
+        """The limiter's state on axis ``ax`` as the last two sent setpoints give it: the
+        position and its velocity (needs two sent)."""
+        (t_a, x_a), (t_b, x_b) = self._sent[-2], self._sent[-1]
+        sp = float(x_b[ax])
+        return sp, (sp - float(x_a[ax])) / max(t_b - t_a, 1e-6)
+
     def state_ahead(self, now_s: float) -> np.ndarray | None:
         """The estimated state (rows r, r'; columns x, y, z) at now + d, when the setpoint
         sent now starts to act (the pipe's inputs applied); None without a state or with
@@ -197,9 +204,7 @@ class ArrivalPlanner:
         max(sp, u)] widened by its stopping distance v_sp^2 / (2 a_max); with c, h the
         middle and half width of [m, M], |r - c| <= |r1 - c| + B |r1'| + L h, L the
         impulse response's integral of |g|."""
-        (t_a, x_a), (t_b, x_b) = self._sent[-2], self._sent[-1]
-        sp = float(x_b[ax])
-        v_sp = (sp - float(x_a[ax])) / max(t_b - t_a, 1e-6)
+        sp, v_sp = self._limiter_state(ax)
         stop = v_sp * v_sp / (2 * self.limiter.a_max)
         m, big_m = min(sp, u) - stop, max(sp, u) + stop
         c, h = (m + big_m) / 2, (big_m - m) / 2
@@ -215,9 +220,8 @@ class ArrivalPlanner:
         B = max_t |Phi_01(t)|, can no longer leave [lo, hi], for at most
         HOLD_HORIZON_S; so a value outside [lo, hi] is the response's true extreme (on the
         frame grid) and one inside only says it stays inside."""
-        (t_a, x_a), (t_b, x_b) = self._sent[-2], self._sent[-1]
         dt = self.frame_period_s
-        sp, v_sp = float(x_b[ax]), (float(x_b[ax]) - float(x_a[ax])) / max(t_b - t_a, 1e-6)
+        sp, v_sp = self._limiter_state(ax)
         llo, lhi = float(self.limiter.lo[ax]), float(self.limiter.hi[ax])
         u = min(max(u, llo), lhi)
         p00, p01, p10, p11 = self._phi_frame
@@ -285,9 +289,8 @@ class ArrivalPlanner:
         """Mean r over the arrival window {t* - w, t*, t* + w} (the samples after now + d) on
         one axis when u is requested every frame from now on: the limiter steps from the
         last sent setpoint (and its velocity), each step acting a delay later."""
-        (t_a, x_a), (t_b, x_b) = self._sent[-2], self._sent[-1]
         dt = self.frame_period_s
-        sp, v_sp = float(x_b[ax]), (float(x_b[ax]) - float(x_a[ax])) / max(t_b - t_a, 1e-6)
+        sp, v_sp = self._limiter_state(ax)
         lo, hi = float(self.limiter.lo[ax]), float(self.limiter.hi[ax])
         p00, p01, p10, p11 = self._phi_frame
         w = self.window_s
