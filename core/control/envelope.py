@@ -74,9 +74,9 @@ class ResponseGovernor:
             return u
         r_min, r_max = self.planner.held_extremes(ax, u, s1, lo, hi)
         if r_max > hi:
-            return self._search(ax, s1, u, self.lo[ax], min(u, float(s1[0])), +1)
+            return self._search(ax, s1, u, r_max - hi, lo, min(u, float(s1[0])), +1)
         if r_min < lo:
-            return self._search(ax, s1, u, self.hi[ax], max(u, float(s1[0])), -1)
+            return self._search(ax, s1, u, lo - r_min, hi, max(u, float(s1[0])), -1)
         return u
 
     def _excess(self, ax: int, u: float, s1: np.ndarray, side: int) -> float:
@@ -85,15 +85,14 @@ class ResponseGovernor:
         r_min, r_max = self.planner.held_extremes(ax, u, s1, lo, hi)
         return r_max - hi if side > 0 else lo - r_min
 
-    def _search(self, ax: int, s1: np.ndarray, u_bad: float, u_good: float, u_hold: float,
-                side: int) -> float:
+    def _search(self, ax: int, s1: np.ndarray, u_bad: float, f_bad: float, u_good: float,
+                u_hold: float, side: int) -> float:
         """The u between u_good (the far edge: the hardest brake) and u_bad (the asked one,
-        whose response leaves the box) nearest u_bad that keeps it inside; u_hold (where
-        the robot is) when not even the hardest brake does."""
+        whose response leaves the box by f_bad > 0) nearest u_bad that keeps it inside;
+        u_hold (where the robot is) when not even the hardest brake does."""
         f_good = self._excess(ax, u_good, s1, side)
         if f_good > 0:
             return u_hold
-        f_bad = self._excess(ax, u_bad, s1, side)
         last = 0
         for _ in range(SEARCH_STEPS):
             if abs(u_bad - u_good) < SEARCH_TOL_M:
