@@ -907,14 +907,12 @@ class RigRuntime:
         n_meas = exp.rig.measured
         due = exp.tick(now, frames, self._state)
         ctl = self.loop.controller
-        if due and ctl.governor is not None:  # (its state follows the robot meanwhile)
-            ctl.arrival.update(now, None if self._state is None else self._state.xyz_robot)
+        if due:  # the robot-state estimate the governor needs follows the robot meanwhile
+            ctl.follow_robot(now, None if self._state is None else self._state.xyz_robot)
         if not self._estopped:
             for t_for, xyz in due:
                 try:
-                    out_xyz = xyz
-                    if ctl.governor is not None:  # the overshoot must not leave the box
-                        out_xyz = ctl.governor.apply(np.asarray(xyz, dtype=np.float64), now)
+                    out_xyz = ctl.govern(xyz, now)  # the overshoot must not leave the box
                     sent = self._send_setpoint(Setpoint(*map(float, out_xyz), t_s=t_for),
                                                now)
                     self.loop.note_sent(sent)

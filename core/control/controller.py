@@ -172,15 +172,27 @@ class Controller:
         elif mode in PREDICTION_MODES and c.arrival_shaping and mode.value in c.arrival_modes \
                 and self._last_impact is not None:
             setpoint = self.arrival.setpoint(target, self._last_impact.t_s, inp.now_s)
-        setpoint = clamp_to_workspace(setpoint, self.ws)
-        if self.governor is not None:  # the robot's overshoot must not leave the box either
-            setpoint = self.governor.apply(setpoint, inp.now_s)
+        setpoint = self.govern(clamp_to_workspace(setpoint, self.ws), inp.now_s)
         if self.limiter is not None:
             if self.limiter.position is None and inp.robot_xyz is not None:
                 self.limiter.reset(inp.robot_xyz, inp.now_s)  # bumpless first setpoint
             setpoint = self._limit(setpoint, inp.now_s)
         self.arrival.note_sent(inp.now_s, setpoint)
         return ControlOutput(target_xyz=target, setpoint_xyz=setpoint, hit=hit)
+
+    def govern(self, setpoint_xyz: np.ndarray, now_s: float) -> np.ndarray:
+        """The setpoint held back where the robot's overshoot would leave the workspace
+        (``core.control.envelope``; as it is with ``control.keep_response_inside`` off)."""
+        if self.governor is None:
+            return np.asarray(setpoint_xyz, dtype=np.float64)
+        return self.governor.apply(setpoint_xyz, now_s)
+
+    def follow_robot(self, now_s: float, robot_xyz: np.ndarray | None) -> None:
+        """Advance the robot-state estimate ``govern`` needs to now, for a live experiment
+        that sends its own setpoints (``step`` does this itself; without the governor
+        nothing needs it)."""
+        if self.governor is not None:
+            self.arrival.update(now_s, robot_xyz)
 
     def note_sent(self, t_s: float, setpoint_xyz: np.ndarray) -> None:
         """The setpoint that actually went to the robot at t_s (after the link's limiter),
