@@ -30,8 +30,9 @@ NOT_STORABLE = {
     "delay-markers": "a configuration setting: the page applies it to the running loop",
     "reference-survey": "the reference markers' places, configuration settings: the page "
                         "applies them to the running loop",
-    "colour": "a colour table: train and write one with `pongbot train-colour`, or run the "
-              "colour procedure on the page, which stores it with the calibration",
+    "colour": "a colour table: write it with --out (or train one with `pongbot "
+              "train-colour`), or run the colour procedure on the page, which stores it "
+              "with the calibration",
 }
 
 
@@ -50,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ball", nargs="+", default=[], help="ball clicks col,row (colour)")
     p.add_argument("--background", nargs="+", default=[],
                    help="background clicks col,row (colour)")
+    p.add_argument("--out", help="write the accepted colour table to this .npz (colour); "
+                                 "point [calibration] colour_table or [vision] "
+                                 "classifier_path at it")
     p.add_argument("--shots", type=int, default=150,
                    help="simulated launcher shots played in ekf mode (table-bounce)")
     p.add_argument("--duration", type=float, default=20.0,
@@ -212,7 +216,9 @@ def _colour(cfg, a):
         ball = np.array([(c, r), (c - 4, r), (c + 4, r), (c, r - 4), (c, r + 4)])
         g = np.random.default_rng(a.seed).uniform([0, 0], [639, 479], (80, 2))
         bg = g[np.hypot(g[:, 0] - c, g[:, 1] - r) > 40]
-    res, _lut = train_colour(pixels_at(img, ball), pixels_at(img, bg))
+    res, lut = train_colour(pixels_at(img, ball), pixels_at(img, bg))
+    if res.accepted and a.out:
+        res.details["written_to"] = str(lut.save(a.out))
     return res
 
 
@@ -341,10 +347,10 @@ SIM_ONLY = {
 
 
 #: the data flags, and the procedures that read them (any other ignores them): the real
-#: inputs above, and the colour procedure's clicks on its image
+#: inputs above, and the colour procedure's clicks on its image and its table's file
 DATA_FLAGS = {flag: tuple(p for p, flags in REAL_INPUTS.items() if flag in flags)
               for flags in REAL_INPUTS.values() for flag in flags} | {
-              "ball": ("colour",), "background": ("colour",)}
+              "ball": ("colour",), "background": ("colour",), "out": ("colour",)}
 
 
 def check_given_inputs(args: argparse.Namespace) -> None:

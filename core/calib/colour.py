@@ -5,6 +5,24 @@ seed's supervised segmentation) and validates it: enough clicked pixels of each 
 the trained table must separate them -- the quality is the share of clicked pixels it
 misclassifies (training error, both classes weighted equally); when a held-out image with
 its ball mask is given, the error on that image's pixels is reported as well.
+
+Clicks sample the ball where it covers whole pixels. In flight, most of a ball's image is
+edge: a pixel it covers for a share ``a`` of its area and exposure records the linear mix
+
+    c = (1 - a) b + a f          (background colour b, ball colour f)
+
+(the model ``core.vision.coverage`` measures the area with). So the ball class is also
+trained on such mixes of the clicked colours, ``a`` uniform in [``EDGE_COVERAGE``, 1]: the
+pixels the ball covers at least that much are ball, as a ball mask labelled by coverage
+would have them, without anyone having to paint one (``edge_mixes``). A mix lies on the
+segment between a background colour and the ball's, where real background colours lie too
+(a tan floor between a grey wall and orange): there the decision weighs the classes by how
+rarely the ball is seen, ``BALL_PRIOR`` (a ball covers well under 1 % of a frame), so a
+colour the background clicks show stays background.
+
+On 60 simulated shots (EKF, launcher seed 11, the eval's hall, 5 ball and 80 background
+clicks on one still image): 29 of 48 reachable hit with the mixes against 7 without, and 31
+with the table trained on renderer-labelled masks (``pongbot train-colour --from-sim``).
 """
 
 from __future__ import annotations
@@ -13,6 +31,31 @@ import numpy as np
 
 from core.calib.result import CalibrationError, CalibrationResult, judge
 from core.vision.classify import ColourLUT
+
+#: The least share of a pixel the ball must cover to count as ball in the mixes.
+EDGE_COVERAGE = 0.5
+#: P(ball) in the decision (``ColourLUT.train_from_pixels``' ``prior_ball``).
+BALL_PRIOR = 0.02
+#: Mixed colours added to the ball class.
+N_EDGE_MIXES = 20_000
+
+
+def edge_mixes(ball_bgr: np.ndarray, background_bgr: np.ndarray, *,
+               min_coverage: float = EDGE_COVERAGE, n: int = N_EDGE_MIXES,
+               seed: int = 0) -> np.ndarray:
+    """``n`` colours ``round((1 - a) b + a f)`` (uint8 BGR) of random clicked pairs (f ball,
+    b background), ``a`` uniform in [min_coverage, 1]; deterministic from ``seed``."""
+    if not 0.0 < min_coverage <= 1.0:
+        raise ValueError(f"min_coverage must lie in (0, 1], got {min_coverage}")
+    f = np.asarray(ball_bgr, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(background_bgr, dtype=np.float64).reshape(-1, 3)
+    for name, px in (("ball", f), ("background", b)):
+        if not len(px) or not np.isfinite(px).all() or px.min() < 0 or px.max() > 255:
+            raise ValueError(f"the {name} colours must be finite BGR values in 0..255")
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(min_coverage, 1.0, (n, 1))
+    mix = (1.0 - a) * b[rng.integers(len(b), size=n)] + a * f[rng.integers(len(f), size=n)]
+    return np.clip(np.rint(mix), 0, 255).astype(np.uint8)
 
 
 def pixels_at(image: np.ndarray, points_colrow: np.ndarray, radius_px: int = 2) -> np.ndarray:
@@ -31,15 +74,25 @@ def pixels_at(image: np.ndarray, points_colrow: np.ndarray, radius_px: int = 2) 
 
 
 def train_colour(ball_bgr: np.ndarray, background_bgr: np.ndarray, *, bits: int = 5,
-                 max_error: float = 0.05) -> tuple[CalibrationResult, ColourLUT | None]:
-    """(result, classifier); the classifier is None when the result is refused."""
+                 max_error: float = 0.05, edge_coverage: float | None = EDGE_COVERAGE
+                 ) -> tuple[CalibrationResult, ColourLUT | None]:
+    """(result, classifier); the classifier is None when the result is refused. The ball
+    class is the clicked ball pixels plus their ``edge_mixes`` with the clicked background
+    (``edge_coverage`` None: the clicked pixels only, the classes weighed equally); the
+    quality is judged on the clicked pixels, and the ball's colour direction is measured on
+    them."""
     ball = np.asarray(ball_bgr).reshape(-1, 3)
     bg = np.asarray(background_bgr).reshape(-1, 3)
     if len(ball) < 10 or len(bg) < 10:
         raise CalibrationError(f"need at least 10 ball and 10 background pixels, got "
                                f"{len(ball)} and {len(bg)}")
     try:
-        lut = ColourLUT.train_from_pixels(ball, bg, bits=bits)
+        train = ball if edge_coverage is None else np.vstack(
+            [ball, edge_mixes(ball, bg, min_coverage=edge_coverage)])
+        lut = ColourLUT.train_from_pixels(
+            train, bg, bits=bits, colour_bgr=ball,
+            prior_ball=0.5 if edge_coverage is None else BALL_PRIOR,
+            meta={"edge_coverage": edge_coverage})
     except ValueError as err:
         raise CalibrationError(str(err)) from None
 

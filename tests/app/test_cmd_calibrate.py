@@ -221,6 +221,28 @@ def test_the_reference_survey_on_the_simulated_rig(tmp_path, capsys):
                                atol=0.003)
 
 
+def test_colour_out_writes_the_table_the_clicks_trained(tmp_path, capsys):
+    from core.config import load_config
+    from core.vision.classify import load_classifier
+
+    out = tmp_path / "clicks.npz"
+    assert main(["calibrate", "colour", "--out", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["accepted"] and res["details"]["written_to"] == str(out)
+    lut = load_classifier(out)
+    assert lut.meta["edge_coverage"] == 0.5 and len(lut.meta["ball_colour_dir"]) == 3
+    # it finds the ball of another rendered frame of the same hall
+    from core.sim.camera import CameraRenderer
+
+    img, truth = CameraRenderer(load_config(), 0).render(
+        np.array([-0.2, 1.8, 0.4]), np.array([0.1, 0.0, 0.3]), 0.7)
+    rows, cols = np.nonzero(lut.classify(img))
+    c, r = truth.centre_px
+    assert len(rows) > 100 and abs(np.median(cols) - c) < 2 and abs(np.median(rows) - r) < 2
+    assert main(["calibrate", "offset", "--out", str(tmp_path / "x.npz")]) == 1
+    assert "--out do(es) not go with this procedure" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("proc", ["delay", "colour", "delay-markers", "reference-survey"])
 def test_save_is_refused_before_a_procedure_whose_result_is_not_stored(proc, tmp_path, capsys):
     """It ran, said '(not saved ...)' and exited 0 (colour threw its table away)."""

@@ -113,6 +113,25 @@ def test_unreachable_track_is_excluded(cfg):
     assert not o.reachable and not o.reached
 
 
+def test_the_summary_leaves_unreachable_tracks_out_of_every_hit_rate():
+    """An unreachable track the paddle happened to hit counts for no mode and not for the
+    oracle: the rates are over the reachable tracks only."""
+    from core.eval import EvalReport, OracleResult, TrackResult
+
+    res = [TrackResult(1, "poly", True, True, hit=True, dx_m=0.01, dz_m=0.0),
+           TrackResult(2, "poly", True, True, hit=False, dx_m=0.3, dz_m=0.0),
+           TrackResult(3, "poly", True, False, hit=True, dx_m=0.02, dz_m=0.0)]
+    oracle = [OracleResult(1, True, True, 0.1), OracleResult(2, True, False, 0.1),
+              OracleResult(3, False, True, 0.1, parked_hit=True)]
+    s = summarize(EvalReport(["poly"], {"poly": res}, oracle, wall_s=1.0, jobs=1))
+    assert (s["tracks"], s["reachable"], s["unreachable"]) == (3, 2, 1)
+    assert (s["oracle"]["hits"], s["oracle"]["rate"]) == (1, 0.5)
+    assert s["parked"]["hits"] == 0
+    d = s["modes"]["poly"]
+    assert (d["hits"], d["reachable"], d["rate"], d["vs_oracle"]) == (1, 2, 0.5, 1.0)
+    assert d["median_abs_dx_m"] == pytest.approx(0.155)  # tracks 1 and 2 only
+
+
 def test_same_results_whatever_the_number_of_processes(cfg, tracks):
     """Each track's randomness comes from (seed, track id) and the shared hall is fixed, so
     --jobs cannot change a result."""
