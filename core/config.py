@@ -187,8 +187,11 @@ class CameraConfig(_Model):
 class CalibrationConfig(_Model):
     """What the *product* believes about its camera (the calibrated values). The ``camera``
     section describes the physical camera (on the sim rig: the renderer's ground truth);
-    vision and pose use only these. Defaults are what calibration finds on the default
-    simulated camera.
+    vision and pose use only these. Defaults are what the calibration procedures find on the
+    default simulated camera (the factory calibration; `pongbot calibrate PROCEDURE` with
+    seed 0: image-distance 879.11 px, distortion 0.0825, optical-axis (41.56, 75.65) px,
+    table-height -0.1503 m, offset (0.6, 6.0, 119.8) mm), not its truth (879.3, 0.08,
+    (41.5, 75.4), -0.15, (0, 0, 120) mm).
 
     image_distance_px: lambda_p. kappa: radial distortion about the image centre, normalised
     coordinates (see CameraConfig). optical_axis_px: offset (col, row) of the optical-axis
@@ -204,12 +207,12 @@ class CalibrationConfig(_Model):
 
     version: Annotated[int, Field(ge=0)] = 0
     created: str = "factory default"
-    image_distance_px: Annotated[float, Field(gt=10, le=100_000)] = 879.3
-    kappa: Annotated[float, Field(ge=-1.0, le=1.0)] = 0.08
+    image_distance_px: Annotated[float, Field(gt=10, le=100_000)] = 879.11
+    kappa: Annotated[float, Field(ge=-1.0, le=1.0)] = 0.0825
     # bounds are of plausibility only (the calibration procedures judge tighter ones)
-    optical_axis_px: tuple[AxisPx, AxisPx] = (41.5, 75.4)
-    lens_offset_m: tuple[OffsetM, OffsetM, OffsetM] = (0.0, 0.0, 0.12)
-    table_z_m: HeightM = -0.15
+    optical_axis_px: tuple[AxisPx, AxisPx] = (41.56, 75.65)
+    lens_offset_m: tuple[OffsetM, OffsetM, OffsetM] = (0.0006, 0.0060, 0.1198)
+    table_z_m: HeightM = -0.1503
     # the colour table trained from the operator's clicks on this camera's image (.npz,
     # absolute or relative to vision.data_dir); None = vision.classifier_path
     colour_table: Annotated[str, Field(min_length=1, max_length=1000)] | None = None

@@ -858,7 +858,6 @@ def test_a_roll_back_while_a_colour_table_is_written_is_not_undone(client, monke
     lands meanwhile. The colour version is built on the calibration active after it, not
     on the one rolled back from."""
     import threading
-    import time
 
     from core.vision import classify
 
@@ -872,20 +871,24 @@ def test_a_roll_back_while_a_colour_table_is_written_is_not_undone(client, monke
     assert client.post("/api/calibration", json=bad, headers=H).status_code == 201
     real_save = classify.ColourLUT.save
 
-    def slow_save(self, path):
-        time.sleep(0.4)
+    in_save, rolled_back = threading.Event(), threading.Event()
+
+    def slow_save(self, path):  # the roll-back lands while the table is being written
+        in_save.set()
+        assert rolled_back.wait(20), "the roll-back never came"
         return real_save(self, path)
 
     monkeypatch.setattr(classify.ColourLUT, "save", slow_save)
     got = {}
     saving = threading.Thread(target=lambda: got.setdefault("r", client.post(
         "/api/procedures/colour", json={"ball": ball, "background": bg, "save": True},
-        headers=H)))
+        headers=H)), daemon=True)
     saving.start()
-    time.sleep(0.15)
+    assert in_save.wait(20), "the colour procedure never reached its save"
     r = client.post("/api/calibration/rollback", headers=H)
+    rolled_back.set()
     assert r.status_code == 200 and r.json()["active"]["version"] == 0
-    saving.join()
+    saving.join(20)
     assert got["r"].status_code == 200 and got["r"].json()["saved_version"] == 2
     active = store.active()
     assert active.version == 2 and active.table_z_m == cal["table_z_m"]
@@ -1307,7 +1310,9 @@ def test_the_reference_survey_finds_the_markers_and_the_loop_takes_them(tmp_path
         r = _sweep_request(c, sup, "reference-survey", 12.0)
         out = r.json()
         assert r.status_code == 200 and out["accepted"], out
-        truth = np.asarray(cfg.sim.reference.markers_xyz_m)
+        # where the hall has them, in the product's frame (its lens-offset calibration)
+        truth = np.asarray(cfg.sim.reference.markers_xyz_m) + np.subtract(
+            cfg.calibration.lens_offset_m, cfg.camera.lens_offset_m)
         np.testing.assert_allclose(out["value"], truth, atol=0.003)
         assert "reference.markers_xyz_m and predictor.camera_robot_delay_s" in \
             out["not_saved"]

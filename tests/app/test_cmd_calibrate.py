@@ -208,8 +208,9 @@ def test_the_reference_survey_on_the_simulated_rig(tmp_path, capsys):
 
     text = (CONFIG_DIR / "rig_reference.toml").read_text()
     i = text.index("[reference]")
-    text = text[:i] + text[i:].replace("markers_xyz_m = [[-0.55, 4.1, 0.35], [0.15, 4.1, 1.05]]",
-                                       "markers_xyz_m = [[-0.4, 4.3, 0.5], [0.3, 3.9, 0.9]]", 1)
+    text = text[:i] + text[i:].replace(
+        "markers_xyz_m = [[-0.55, 4.1042, 0.3511], [0.1499, 4.104, 1.051]]",
+        "markers_xyz_m = [[-0.4, 4.3, 0.5], [0.3, 3.9, 0.9]]", 1)
     p = tmp_path / "rough.toml"
     p.write_text(text)
     assert load_config(p).reference.markers_xyz_m[0] == (-0.4, 4.3, 0.5)
@@ -217,7 +218,10 @@ def test_the_reference_survey_on_the_simulated_rig(tmp_path, capsys):
                  "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["parameter"] == "reference.markers_xyz_m" and out["accepted"]
-    np.testing.assert_allclose(out["value"], load_config(p).sim.reference.markers_xyz_m,
+    # where the hall has them, in the product's frame: through its lens-offset calibration
+    cfg = load_config(p)
+    believed = np.subtract(cfg.calibration.lens_offset_m, cfg.camera.lens_offset_m)
+    np.testing.assert_allclose(out["value"], np.add(cfg.sim.reference.markers_xyz_m, believed),
                                atol=0.003)
 
 

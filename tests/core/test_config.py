@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -237,10 +238,10 @@ SPEC_DEFAULTS = [
     # section 2: frames, table, workspace, ball, paddle
     ("workspace.x_min_m", -0.75), ("workspace.x_max_m", 0.75),
     ("workspace.z_min_m", -0.10), ("workspace.z_max_m", 0.60),
-    ("table.z_surface_m", -0.15), ("calibration.table_z_m", -0.15),
+    ("table.z_surface_m", -0.15),
     ("table.near_edge_y_m", 0.25), ("table.length_m", 2.74), ("table.width_m", 1.525),
     ("table.net_height_m", 0.1525),
-    ("camera.lens_offset_m", (0.0, 0.0, 0.12)), ("calibration.lens_offset_m", (0.0, 0.0, 0.12)),
+    ("camera.lens_offset_m", (0.0, 0.0, 0.12)),
     ("paddle.size_m", 0.20), ("ball.radius_m", 0.020), ("ball.mass_kg", 0.0027),
     # section 1: robot cycle (ZOH) and position feedback 14 ms, camera 50 Hz
     ("robot.cycle_s", 0.014), ("robot.feedback_period_s", 0.014), ("camera.rate_hz", 50.0),
@@ -262,6 +263,22 @@ SPEC_DEFAULTS = [
     # section 8: the simulator's bounce restitution
     ("sim.ball.restitution", 0.88),
 ]
+
+
+@pytest.mark.parametrize("cfg", [load_config(), RigConfig()], ids=["file", "models"])
+def test_the_factory_calibration_is_measured_not_the_simulators_truth(cfg):
+    """The shipped [calibration] is what the procedures find on the simulated camera: near
+    its truth, within each procedure's accuracy, but not copied from it."""
+    cal, cam = cfg.calibration, cfg.camera
+    from core.sim.camera import optical_axis_pixel
+
+    axis = np.subtract(optical_axis_pixel(cam), (cam.width_px / 2, cam.height_px / 2))
+    found = [cal.image_distance_px, cal.kappa, *cal.optical_axis_px, *cal.lens_offset_m,
+             cal.table_z_m]
+    truth = [cam.image_distance_px, cam.kappa, *axis, *cam.lens_offset_m, cfg.table.z_surface_m]
+    assert not any(f == t for f, t in zip(found, truth, strict=True)), (found, truth)
+    tol = [0.5, 0.005, 0.5, 0.5, 0.002, 0.01, 0.002, 0.001]
+    assert np.all(np.abs(np.subtract(found, truth)) <= tol), (found, truth)
 
 
 def _get(cfg, dotted: str):
@@ -290,7 +307,7 @@ def test_spec_constants_and_the_seed_pixel_scale():
     assert cfg.paddle.half_size_m == pytest.approx(0.10)
     assert cfg.camera.frame_period_s == pytest.approx(0.020)
     assert cfg.camera.seed_scale == pytest.approx(879.3 / 366.0)
-    assert cfg.calibration.seed_scale == pytest.approx(879.3 / 366.0)
+    assert cfg.calibration.seed_scale == pytest.approx(cfg.calibration.image_distance_px / 366.0)
 
 
 @pytest.mark.parametrize("toml, match", [
@@ -314,10 +331,14 @@ def test_the_reference_rig_differs_from_the_default_only_by_its_markers():
     ref = load_config(CONFIG_DIR / "rig_reference.toml").model_dump()
     base = load_config().model_dump()
     assert ref["reference"]["enabled"] and not base["reference"]["enabled"]
-    assert ref["sim"]["reference"]["markers_xyz_m"] == ref["reference"]["markers_xyz_m"]
+    # the product's places are the survey's: where they stand, seen through the factory
+    # calibration (its lens offset 6 mm off in Y)
+    np.testing.assert_allclose(ref["reference"]["markers_xyz_m"],
+                               ref["sim"]["reference"]["markers_xyz_m"], atol=6e-3)
     assert base["sim"]["reference"]["markers_xyz_m"] == ()
     for d in (ref, base):
         d.pop("name")
         d["reference"].pop("enabled")
+        d["reference"].pop("markers_xyz_m")
         d["sim"]["reference"].pop("markers_xyz_m")
     assert ref == base

@@ -46,7 +46,7 @@ def test_the_hall_without_a_bar_is_refused(rig):
     """The simulated hall as the parked camera sees it: the table's dark trapezoid at the
     image bottom is the largest bar-shaped region, and it runs out of view (an audit had it
     accepted as a 262 px bar: lambda_p 262.5 px, a 101 deg angle of view)."""
-    lens = np.asarray(rig.workspace.park_xyz_m) + np.asarray(rig.calibration.lens_offset_m)
+    lens = np.asarray(rig.workspace.park_xyz_m) + np.asarray(rig.camera.lens_offset_m)
     img, _ = CameraRenderer(rig, seed=0).render(None, lens, 1.0, None, np.zeros(3))
     cal = rig.calibration
     with pytest.raises(CalibrationError, match=r"touches the image border.*plain background"):

@@ -85,6 +85,9 @@ def test_the_simulated_sweep_surveys_markers_configured_far_off(marker_rig):
     assert len(fixes) == 0  # the configured places do not give a trusted lens fix
     res = survey_markers(sights, reports, cfg)
     assert res.accepted, res.reason
-    np.testing.assert_allclose(res.value, cfg.sim.reference.markers_xyz_m, atol=0.003)
+    # in the product's frame: its lens is where its offset calibration says (6 mm off in Y)
+    believed = np.subtract(cfg.calibration.lens_offset_m, cfg.camera.lens_offset_m)
+    np.testing.assert_allclose(res.value, np.add(cfg.sim.reference.markers_xyz_m, believed),
+                               atol=0.003)
     truth = cfg.camera.latency_s + cfg.robot.motor_lag_s  # the simulator's (judge only)
     assert res.details["delay_s"] == pytest.approx(truth, abs=0.003)

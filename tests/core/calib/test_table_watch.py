@@ -26,14 +26,14 @@ from core.telemetry import (
 @pytest.fixture
 def cfg():
     c = load_config()
-    c.table.z_surface_m = -0.12  # the physical table; the calibration believes -0.15
+    c.table.z_surface_m = -0.12  # the physical table; the calibration believes -0.1503
     return c
 
 
 
 
 def test_a_minute_watched_from_low_gives_the_physical_table(cfg):
-    assert cfg.calibration.table_z_m == pytest.approx(-0.15)
+    assert cfg.calibration.table_z_m == pytest.approx(-0.15, abs=1e-3)
     rt = started_rig(cfg)
     rt.handle(StartTableWatch(run_id=3, duration_s=60))
     with pytest.raises(ValueError, match="the table watch is running"):

@@ -21,6 +21,7 @@ R = 0.02
 
 def _seed_cfg():
     cfg = load_config()
+    cfg.calibration.image_distance_px = LAM
     cfg.calibration.kappa = 0.0
     cfg.calibration.optical_axis_px = (10.0, -20.0)
     for k in ("off_axis", "sphere", "ccd_rotation"):

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from core.config import load_config
 from core.frames import GRAVITY_MPS2, BallObservation
 from core.io.tracks import Track
 
 G = GRAVITY_MPS2
-Z_TABLE = -0.13  # default rig: table -0.15 + ball radius 0.02
+_CAL = load_config()
+#: the ball centre on the table the default rig's calibration believes in (-0.1503 + 0.02)
+Z_TABLE = _CAL.calibration.table_z_m + _CAL.ball.radius_m
 
 
 def parabola(p0, v0, t):

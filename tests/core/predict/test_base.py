@@ -22,7 +22,9 @@ def test_factory_by_mode_and_name(rig):
 
 
 def test_table_height_is_for_the_ball_centre(rig):
-    assert z_table_centre_m(rig) == pytest.approx(-0.13)
+    # the believed table (the calibration's, not the simulated hall's) + the ball's radius
+    rig.calibration.table_z_m, rig.table.z_surface_m = -0.17, -0.10
+    assert z_table_centre_m(rig) == pytest.approx(-0.15)
 
 
 @pytest.mark.parametrize("mode", MODES)

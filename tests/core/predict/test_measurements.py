@@ -68,7 +68,8 @@ def test_conversion_falls_back_to_capture_stamp_and_refuses_gaps(rig):
     h = _moving_history()
     meas = BallMeasurement(t_capture_s=1.0, xyz_camera=np.array([0.0, 2.0, 0.0]))
     obs = to_robot_frame(meas, h, rig)
-    assert obs.t_capture_s == 1.0 and np.isclose(obs.xyz_robot[0], 0.5)
+    assert obs.t_capture_s == 1.0
+    assert np.isclose(obs.xyz_robot[0], 0.5 + rig.calibration.lens_offset_m[0])
     late = BallMeasurement(t_capture_s=9.0, xyz_camera=np.array([0.0, 2.0, 0.0]))
     assert to_robot_frame(late, h, rig) is None
     bad = BallMeasurement(t_capture_s=1.0, xyz_camera=np.array([np.nan, 2.0, 0.0]))
