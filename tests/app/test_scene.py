@@ -52,7 +52,14 @@ def test_telemetry_moves_the_paddle_and_draws_the_prediction(scene):
     assert not scene.ball.visible and not scene.impact.visible and not scene.path.visible
 
 
-def test_hit_and_miss_markers_fade_out(scene):
+def test_hit_and_miss_markers_fade_out(scene, monkeypatch):
+    from types import SimpleNamespace
+
+    import app.scene
+
+    clock = [100.0]  # the scene's monotonic clock, stepped by hand (fade_s = 0.3)
+    monkeypatch.setattr(app.scene, "time",
+                        SimpleNamespace(monotonic=lambda: clock[0], sleep=time.sleep))
     scene.on_message("hit", "", HitEvent(ball_id=1, t_cross_s=1.0, hit=True, dx_m=0.01,
                                          dz_m=0.02, mode=Mode.KALMAN))
     scene.on_message("hit", "", HitEvent(ball_id=2, t_cross_s=2.0, hit=False, dx_m=0.3,
@@ -61,10 +68,10 @@ def test_hit_and_miss_markers_fade_out(scene):
     (h0, l0, _), (h1, l1, _) = scene._marks[0], scene._marks[1]
     assert h0.visible and l0.text == "hit" and tuple(h0.color) == (0, 200, 0)
     assert h1.visible and l1.text == "miss 30 cm" and tuple(h1.color) == (220, 0, 0)
-    time.sleep(0.15)
+    clock[0] += 0.15
     scene.update()
-    assert 0.05 <= h0.opacity < 1.0
-    time.sleep(0.25)
+    assert h0.opacity == pytest.approx(0.5) and h0.visible
+    clock[0] += 0.25
     scene.update()
     assert not h0.visible and not h1.visible
     assert len(scene._marks) == N_MARKS  # a fixed pool, reused

@@ -14,7 +14,7 @@ from app_helpers import FAKE_RUNTIME, fifo_allowed, proc_stat, wait_for
 
 from app.supervisor import CommandRefused, LoopUnavailable, Supervisor
 from core.config import load_config
-from core.telemetry import Mode
+from core.telemetry import Mode, ResetFault
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -310,9 +310,18 @@ def test_an_estop_pressed_while_a_fault_reset_is_on_its_way_stays(monkeypatch):
     s.start()
     try:
         wait_for(lambda: s.state == "running", 20)
-        reset = threading.Thread(target=s.reset_fault)
+        sending, command = threading.Event(), s.command
+
+        def command_told(cmd, *args, **kwargs):  # the reset is on its way from here on
+            if isinstance(cmd, ResetFault):
+                sending.set()
+            return command(cmd, *args, **kwargs)
+
+        s.command = command_told
+        reset = threading.Thread(target=s.reset_fault, daemon=True)
         reset.start()
-        time.sleep(0.05)
+        assert sending.wait(10)
+        time.sleep(0.05)  # (in the pipe: the loop answers it 0.3 s later)
         assert s.estop() is True
         reset.join()
         assert s.estop_latched

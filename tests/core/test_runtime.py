@@ -812,12 +812,15 @@ def test_a_real_time_stop_takes_the_robot_to_park_before_the_host_goes_quiet(rig
     rt.start()
     wait_for(lambda: rt._shot_feed)
     stop = threading.Event()
-    loop = threading.Thread(target=rt.run, args=(stop, lambda rec: None))
+    loop = threading.Thread(target=rt.run, args=(stop, lambda rec: None), daemon=True)
     loop.start()
-    rt.loop.controller.set_park(away)  # idle holds the robot there
-    wait_for(lambda: np.linalg.norm(rt.node.model.feedback_xyz - away) < 0.01, 10)
-    stop.set()
-    loop.join()
+    try:
+        rt.loop.controller.set_park(away)  # idle holds the robot there
+        wait_for(lambda: np.linalg.norm(rt.node.model.feedback_xyz - away) < 0.01, 10,
+                 why=lambda: rt.link.status())
+    finally:
+        stop.set()
+        loop.join(10)
     rt.stop()
     assert rt.park_failure is None
     assert np.linalg.norm(rt.node.model.feedback_xyz - park) <= PARK_TOL_M + 1e-3
@@ -825,17 +828,25 @@ def test_a_real_time_stop_takes_the_robot_to_park_before_the_host_goes_quiet(rig
 
 def _away_from_park_then_ended(rig, offset_m, beyond_m):
     """A real-time runtime whose loop held the robot at park + ``offset_m`` until it was
-    ``beyond_m`` from park, then ended (not stopped: the robot still out there)."""
+    ``beyond_m`` from park, then ended (not stopped: the robot still out there). The move
+    out runs with the robot's watchdog relaxed to 1 s: a host stall during it (a busy
+    machine) would latch the fault this set-up is for before the robot got there; the
+    rig's own watchdog is back before the loop ends."""
     park = np.asarray(rig.workspace.park_xyz_m)
     rt = RigRuntime(rig, realtime=True, seed=1)
     stop = threading.Event()
-    loop = threading.Thread(target=rt.run, args=(stop, lambda rec: None))
+    loop = threading.Thread(target=rt.run, args=(stop, lambda rec: None), daemon=True)
     loop.start()
-    wait_for(lambda: rt._started)
-    rt.loop.controller.set_park(park + np.array(offset_m))
-    wait_for(lambda: np.linalg.norm(rt.node.model.feedback_xyz - park) > beyond_m, 10)
-    stop.set()
-    loop.join()
+    try:
+        wait_for(lambda: rt._started)
+        rt.node.watchdog_s = 1.0
+        rt.loop.controller.set_park(park + np.array(offset_m))
+        wait_for(lambda: np.linalg.norm(rt.node.model.feedback_xyz - park) > beyond_m, 20,
+                 why=lambda: f"{rt.link.status()}; at {rt.node.model.feedback_xyz}")
+        rt.node.watchdog_s = rig.robot.watchdog_s
+    finally:
+        stop.set()
+        loop.join(10)
     return rt, park
 
 

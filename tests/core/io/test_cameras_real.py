@@ -205,17 +205,21 @@ def test_dropout_keeps_the_backend_error_as_reason(rig, tmp_path, fake_cv2) -> N
 def test_disconnect_never_releases_under_a_blocked_read(rig, tmp_path, fake_cv2) -> None:
     """A read blocked in the backend longer than disconnect waits: disconnect returns, and
     the capture is released by the thread once the read is back, never under it."""
-    fake_cv2.delay = staticmethod(lambda k: 0.6 if k == 5 else 0.0)
+    fake_cv2.delay = staticmethod(lambda k: 3.0 if k == 5 else 0.0)
     cam = OpenCVCamera(live_rig(rig, "stream", tmp_path))
     cam.DISCONNECT_JOIN_S = 0.1
     cam.connect()
     time.sleep(0.1)                                # frame 5 is due at 25 ms: now blocked
     t0 = time.monotonic()
     cam.disconnect()
-    assert time.monotonic() - t0 < 0.45 and not cam.is_connected
-    time.sleep(0.7)
+    # well before the 3 s read is back (slack for a busy machine)
+    assert time.monotonic() - t0 < 2.0 and not cam.is_connected
+    end = t0 + 15.0
+    while fake_cv2.caps[0].opened and time.monotonic() < end:  # the read comes back at 3 s
+        time.sleep(0.05)
     assert fake_cv2.released_in_read == []
     assert not fake_cv2.caps[0].opened            # released all the same, by the thread
+    assert time.monotonic() - t0 > 2.5            # ... once its read was back
     assert not any(t.name.startswith("camera-") and t.is_alive() for t in threading.enumerate())
 
 
@@ -309,10 +313,10 @@ def test_silent_stream_is_given_up_within_the_read_timeout(rig: RigConfig) -> No
         cam.SETTLE_S = 0.0
         with cam:
             t_silent = time.monotonic() + 0.5  # 25 frames at 50/s, roughly
-            _, errors = run_for(cam, 6.0, until=lambda: cam.stats.reconnects >= 1)
+            _, errors = run_for(cam, 20.0, until=lambda: cam.stats.reconnects >= 1)
             t_reconnect = time.monotonic()
     assert cam.stats.reconnects >= 1
-    assert t_reconnect - t_silent < 3.5
+    assert t_reconnect - t_silent < 15.0  # FFmpeg's own read timeout would be 30 s
     assert any("read failed; reconnecting" in e for e in errors), errors
 
 
