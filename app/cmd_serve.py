@@ -69,6 +69,21 @@ def check_rig_files(cfg) -> None:
     load_protocol(cfg.can.dbc_file())
 
 
+def _stopping_server(base: type) -> type:
+    """uvicorn's server (``base``), which also tells the app when the stop signal came
+    (``app.state.stopping``): the endless responses (the MJPEG preview every page holds)
+    end at their next frame, so the graceful shutdown reaches the lifespan's end -- the
+    loop parking the robot -- at once instead of after its 3 s grace, the robot playing
+    on meanwhile."""
+
+    class StoppingServer(base):
+        def handle_exit(self, sig, frame) -> None:
+            self.config.app.state.stopping = True
+            super().handle_exit(sig, frame)
+
+    return StoppingServer
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -130,8 +145,10 @@ def run(args: argparse.Namespace) -> int:
     # the process ends with status 0 after the clean shutdown.
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: None)
-    uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="warning",
-                ws_ping_interval=10, timeout_graceful_shutdown=3)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, workers=1,
+                            log_level="warning", ws_ping_interval=10,
+                            timeout_graceful_shutdown=3)
+    _stopping_server(uvicorn.Server)(config).run()
     # whether the robot parked is the loop's to say: its own last line (stderr) does
     print("pongbot serve: stopped.")
     return 0

@@ -43,7 +43,8 @@ async def stream(request: Request, _sup: SupervisorDep,
     async def frames():
         last, n = None, 0
         while max_frames is None or n < max_frames:
-            if await request.is_disconnected():
+            # (the server is stopping: an endless response would hold the shutdown up)
+            if getattr(request.app.state, "stopping", False) or await request.is_disconnected():
                 break
             seq, jpeg = await asyncio.to_thread(_frame, request)
             if seq != last or seq < 0:

@@ -56,8 +56,14 @@ def test_serve_prints_urls_serves_and_stops_cleanly_on_sigterm(tmp_path):
                                               "X-Operator-Token": token})
         assert json.loads(urllib.request.urlopen(req, timeout=10).read())["mode"] == "tracking"
         loop_pid = status()["process"]["pid"]
+        # a page holds the endless preview stream: the stop must not wait for it
+        preview = urllib.request.urlopen(f"http://127.0.0.1:{port}/api/preview.mjpg",
+                                         timeout=30)
+        assert preview.read(64)
         proc.send_signal(signal.SIGTERM)
         rest, _ = proc.communicate(timeout=30)
+        tail = preview.read()  # the stream ended (EOF), it was not cut by a timeout
+        assert tail is not None
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -65,6 +71,8 @@ def test_serve_prints_urls_serves_and_stops_cleanly_on_sigterm(tmp_path):
     assert proc.returncode == 0, rest
     assert f"pongbot loop (pid {loop_pid}): stopped, robot parked" in rest
     assert "pongbot serve: stopped." in rest
+    # (uvicorn's words when its 3 s grace runs out with a response still going)
+    assert "graceful shutdown exceeded" not in rest and "Traceback" not in rest, rest
     assert not Path(f"/proc/{loop_pid}").exists()
 
 
