@@ -13,6 +13,7 @@ keeps them on ``app.state``:
     supervisor    app.supervisor.Supervisor (the loop process)
     hub           app.hub.TelemetryHub (WebSocket fan-out)
     mjpeg         app.preview.MjpegEncoder (shared JPEG of the newest preview frame)
+    stills        app.preview.StillFrames (the camera images handed out to click on)
     scene         app.scene.Scene or None (viser, its own port)
 
 Exactly one worker: the process owns the loop process, a camera and a bus.
@@ -37,7 +38,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from app.calib_store import CalibrationError, CalibrationStore, RobotModelStore
 from app.hub import TelemetryHub
 from app.loop_process import DEFAULT_RUNTIME
-from app.preview import MjpegEncoder
+from app.preview import MjpegEncoder, StillFrames
 from app.routes import (
     calibration,
     calibration_procs,
@@ -173,6 +174,7 @@ def create_app(settings: Settings, cfg: RigConfig, *, runtime_path: str = DEFAUL
         app.state.supervisor = sup
         app.state.hub = hub
         app.state.mjpeg = MjpegEncoder(sup.ring)
+        app.state.stills = StillFrames()
         app.state.scene = scene
         sup.start()
 

@@ -190,3 +190,32 @@ def placeholder_jpeg(text: str, w: int = 640, h: int = 480) -> bytes:
     cv2.putText(img, time.strftime("%H:%M:%S"), (20, h // 2 + 40), cv2.FONT_HERSHEY_SIMPLEX,
                 0.7, (160, 160, 160), 1)
     return cv2.imencode(".jpg", img)[1].tobytes()
+
+
+class StillFrames:
+    """The camera images handed out for the operator to click on (``GET /api/frame.png``,
+    its ``X-Frame-Id``), kept so that a procedure trains on the very image clicked, not on
+    whatever the camera shows when "train" is pressed (a ball in flight is gone by then).
+    The ``KEEP`` newest are kept; thread-safe."""
+
+    KEEP = 4
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._frames: dict[str, np.ndarray] = {}
+
+    def keep(self, image: np.ndarray) -> str:
+        """Keep ``image``; its id (8 hex digits)."""
+        import secrets
+
+        frame_id = secrets.token_hex(4)
+        with self._lock:
+            self._frames[frame_id] = image
+            while len(self._frames) > self.KEEP:
+                self._frames.pop(next(iter(self._frames)))
+        return frame_id
+
+    def get(self, frame_id: str) -> np.ndarray | None:
+        """The image kept as ``frame_id``; None when it is not (any more)."""
+        with self._lock:
+            return self._frames.get(frame_id)

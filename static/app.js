@@ -459,6 +459,7 @@ async function refreshSliders() {
 }
 
 function reloadPreview() {
+  if (clicks.frameId) return;  // a still is up for the colour clicks: it stays
   $("preview").src = `/api/preview.mjpg?r=${Date.now()}`;
 }
 
@@ -764,9 +765,45 @@ async function captureBoardView() {
 }
 
 // ------------------------------------------------------------------ colour from clicks
-// The operator clicks ball and background pixels on the live preview; the server trains
-// the colour table on the camera's newest image (any rig, a real camera too).
-const clicks = { mode: null, ball: [], background: [] };
+// The first "click ball" / "click background" freezes a still of the camera's image in the
+// preview (GET /api/frame.png); the operator clicks ball and background pixels on it and the
+// server trains the colour table on that very image (its X-Frame-Id; any rig, a real camera
+// too). "clear" and training return to the live preview.
+const clicks = { mode: null, ball: [], background: [], frameId: null, stillUrl: null };
+
+async function freezeStill() {
+  const msg = $("calib-msg");
+  msg.textContent = "colour: taking a still of the camera's image…";
+  let r;
+  try { r = await fetch("/api/frame.png", { cache: "no-store" }); }
+  catch (e) { msg.textContent = `colour: no still (${e.message})`; return false; }
+  if (!r.ok) {
+    let why = `HTTP ${r.status}`;
+    try { why = (await r.json()).detail || why; } catch (_) { /* not JSON */ }
+    msg.textContent = `colour: no still: ${why}`;
+    return false;
+  }
+  clicks.frameId = r.headers.get("X-Frame-Id");
+  clicks.stillUrl = URL.createObjectURL(await r.blob());
+  $("preview").src = clicks.stillUrl;
+  msg.textContent = "colour: the preview is a still now: click on it (clear: back to live)";
+  return true;
+}
+
+function unfreezeStill() {
+  if (clicks.stillUrl) URL.revokeObjectURL(clicks.stillUrl);
+  clicks.frameId = null;
+  clicks.stillUrl = null;
+  clicks.mode = null;
+  reloadPreview();
+}
+
+async function pickClickMode(kind) {
+  if (clicks.mode === kind) { clicks.mode = null; showClicks(); return; }
+  if (!clicks.frameId && !(await freezeStill())) return;
+  clicks.mode = kind;
+  showClicks();
+}
 
 function showClicks() {
   $("click-count").textContent = `ball ${clicks.ball.length} · background ${clicks.background.length}`;
@@ -795,12 +832,18 @@ async function trainColour() {
     msg.textContent = "colour: click the ball and the background in the preview first";
     return;
   }
-  msg.textContent = "colour: training on the camera's newest image…";
+  msg.textContent = "colour: training on the still clicked on…";
+  const body = { ball: clicks.ball, background: clicks.background, save: $("calib-save").checked };
+  if (clicks.frameId) body.frame_id = clicks.frameId;
   try {
-    const r = await api("POST", "/api/procedures/colour", {
-      ball: clicks.ball, background: clicks.background, save: $("calib-save").checked });
+    const r = await api("POST", "/api/procedures/colour", body);
     msg.textContent = `colour: ${r.accepted ? "accepted" : "refused"}`;
     showCalibResult("colour", r);
+    if (r.accepted) {  // refused: the still and its clicks stay, to add to or clear
+      clicks.ball = []; clicks.background = [];
+      unfreezeStill();
+      showClicks();
+    }
   } catch (e) {
     msg.textContent = `colour: ${e.message}`;
   }
@@ -1210,9 +1253,11 @@ window.addEventListener("load", async () => {
     catch (e) { $("calib-msg").textContent = `stop: ${e.message}`; }
   };
   for (const k of ["ball", "background"]) {
-    $(`click-${k}`).onclick = () => { clicks.mode = clicks.mode === k ? null : k; showClicks(); };
+    $(`click-${k}`).onclick = () => pickClickMode(k);
   }
-  $("click-clear").onclick = () => { clicks.ball = []; clicks.background = []; showClicks(); };
+  $("click-clear").onclick = () => {
+    clicks.ball = []; clicks.background = []; unfreezeStill(); showClicks();
+  };
   $("click-train").onclick = trainColour;
   $("board-capture").onclick = captureBoardView;
   $("board-clear").onclick = async () => {
@@ -1261,7 +1306,5 @@ window.addEventListener("load", async () => {
     } catch (_) { /* the next check */ }
   }, 5000);
   // the MJPEG stream reconnects if the loop restarted
-  $("preview").onerror = () => setTimeout(() => {
-    $("preview").src = `/api/preview.mjpg?r=${Date.now()}`;
-  }, 1000);
+  $("preview").onerror = () => setTimeout(reloadPreview, 1000);
 });

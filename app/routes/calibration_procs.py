@@ -131,6 +131,8 @@ class ProcedureIn(BaseModel):
     # trained on the camera's newest image (GET /api/frame.png) on any rig
     ball: Annotated[list[Click], Field(min_length=1, max_length=500)] | None = None
     background: Annotated[list[Click], Field(min_length=1, max_length=500)] | None = None
+    # ... on the still GET /api/frame.png handed out with this X-Frame-Id (else the newest)
+    frame_id: Annotated[str, Field(pattern=r"^[0-9a-f]{8}$")] | None = None
     # image-distance: the bar's length and distance; with ``live`` (the default on real
     # hardware) it is measured in the camera's newest image, else in a rendered one
     length_m: Annotated[float, Field(gt=0, le=5)] | None = None
@@ -242,8 +244,11 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
             body.ball is not None and name != "colour"):
         raise HTTPException(422, detail="ball and background clicks go together, and only "
                                         "with the colour procedure")
+    if body.frame_id is not None and body.ball is None:
+        raise HTTPException(422, detail="frame_id names the still the colour procedure's "
+                                        "clicks are on: give it with ball and background")
     if body.ball is not None:
-        return _colour_from_clicks(body, store, sup)
+        return _colour_from_clicks(body, store, sup, request.app.state.stills)
     # the marker-sweep procedures have no rendered variant: they run on the rig as it is
     live = True if name in SWEEPS else (
         body.live if body.live is not None else not cfg.simulated)
@@ -636,15 +641,25 @@ def _apply_sweep_result(sup, name: str, res) -> list[str]:
     return keys
 
 
-def _colour_from_clicks(body: ProcedureIn, store, sup) -> dict:
-    """The colour table from the operator's clicks on the camera's newest image (any rig).
+def _colour_from_clicks(body: ProcedureIn, store, sup, stills) -> dict:
+    """The colour table from the operator's clicks on the still image ``frame_id`` names
+    (``stills``: the ones GET /api/frame.png handed out), else on the camera's newest image
+    (any rig).
     Saved: the table goes to the store's ``colour_v<N>_<random>.npz`` and calibration
     version N names it (``colour_table``); the loop takes it first (a table it cannot load
     is refused and nothing is stored)."""
     from core.calib.colour import pixels_at, train_colour
     from core.calib.result import CalibrationError, refused
 
-    img = _newest_frame(sup, "the colour table")
+    if body.frame_id is not None:
+        img = stills.get(body.frame_id)
+        if img is None:
+            raise HTTPException(409, detail=f"the image clicked on (frame_id "
+                                            f"{body.frame_id}) is no longer kept (the "
+                                            f"{stills.KEEP} newest stills are): take a "
+                                            "new still and click on it")
+    else:
+        img = _newest_frame(sup, "the colour table")
     try:
         res, lut = train_colour(pixels_at(img, np.array(body.ball)),
                                 pixels_at(img, np.array(body.background)))

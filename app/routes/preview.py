@@ -63,7 +63,9 @@ async def stream(request: Request, _sup: SupervisorDep,
 async def camera_frame(request: Request, sup: SupervisorDep) -> Response:
     """The camera's newest image as it came (PNG, full size, no vision overlays), captured
     after the request: what the calibration procedures take on a rig with real hardware.
-    (For about a second the preview shows it too, without its overlays.)"""
+    (For about a second the preview shows it too, without its overlays.) Its
+    ``X-Frame-Id`` names it to the colour procedure (``frame_id``), which then trains on
+    this very image (the 4 newest handed out are kept)."""
     import cv2
 
     img = await asyncio.to_thread(sup.snapshot)
@@ -75,5 +77,6 @@ async def camera_frame(request: Request, sup: SupervisorDep) -> Response:
     ok, png = cv2.imencode(".png", img)
     if not ok:
         raise HTTPException(500, detail="the frame could not be encoded as PNG")
+    frame_id = request.app.state.stills.keep(img)
     return Response(png.tobytes(), media_type="image/png",
-                    headers={"Cache-Control": "no-store"})
+                    headers={"Cache-Control": "no-store", "X-Frame-Id": frame_id})

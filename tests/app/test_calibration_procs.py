@@ -68,8 +68,13 @@ class FakeSupervisor:
 def _procs_app(sup, robot_store, calib_store=None) -> FastAPI:
     """The procedures router, with ``sup`` as the supervisor (and the calibration store's
     own routes when it is given: the two race)."""
+    from app.preview import StillFrames
+    from app.routes import preview
+
     app = FastAPI()
     app.include_router(calibration_procs.router)
+    app.include_router(preview.router)  # GET /api/frame.png: the stills clicked on
+    app.state.stills = StillFrames()
     app.state.settings = SimpleNamespace(operator_token=TOKEN)
     if calib_store is not None:
         app.include_router(calibration.router)
@@ -824,6 +829,38 @@ def test_colour_from_clicks_on_the_live_image_is_stored_and_applied(client, real
     from core.vision.classify import load_classifier
 
     assert load_classifier(path).bits >= 4
+
+
+def test_colour_clicks_train_on_the_still_they_were_made_on(client):
+    """The page freezes a still (GET /api/frame.png, its X-Frame-Id) and the clicks are on
+    it; by the time "train" is pressed the ball has flown on. With frame_id the table is
+    trained on that still; without, on the newest image, where the ball clicks are wall."""
+    from app.preview import StillFrames
+    from core.sim.camera import CameraRenderer
+
+    sup = client.app_state.supervisor
+    img, ball, bg = _scene()
+    bare, _ = CameraRenderer(load_config(), 0).render(None, np.array([0.0, 0.0, 0.32]), 0.0)
+    sup.snapshot = lambda: img
+    r = client.get("/api/frame.png")
+    assert r.status_code == 200
+    fid = r.headers["x-frame-id"]
+    sup.snapshot = lambda: bare  # the camera's newest image: the ball is gone
+    body = {"ball": ball, "background": bg}
+    r = client.post("/api/procedures/colour", json={**body, "frame_id": fid}, headers=H)
+    assert r.status_code == 200 and r.json()["accepted"], r.text
+    r = client.post("/api/procedures/colour", json=body, headers=H)
+    assert r.status_code == 200 and not r.json()["accepted"]
+    # a still no longer kept, a malformed id, an id without clicks
+    for _ in range(StillFrames.KEEP):
+        client.get("/api/frame.png")
+    r = client.post("/api/procedures/colour", json={**body, "frame_id": fid}, headers=H)
+    assert r.status_code == 409 and f"frame_id {fid}" in r.json()["detail"]
+    assert "take a new still" in r.json()["detail"]
+    r = client.post("/api/procedures/colour", json={**body, "frame_id": "../x"}, headers=H)
+    assert r.status_code == 422
+    r = client.post("/api/procedures/colour", json={"frame_id": fid}, headers=H)
+    assert r.status_code == 422 and "frame_id" in r.json()["detail"]
 
 
 def test_colour_clicks_refused_or_not_applied_leave_nothing(client, tmp_path):

@@ -48,14 +48,19 @@ def test_the_simulator_procedures_are_disabled_and_the_identification_runs_live(
 
 
 def test_the_colour_table_from_clicks_works_on_a_real_camera(appliance, page):
-    """Clicks on the live preview are mapped to image pixels and sent with the colour
-    procedure; the server trains on the camera's newest image (here the test double's
-    black frame: ball and background alike, so the result is refused, with its reason)."""
+    """"click ball" freezes a still of the camera's image in the preview; clicks on it are
+    mapped to image pixels and sent with the colour procedure and the still's id, so the
+    server trains on that very image (here the test double's black frame: ball and
+    background alike, so the result is refused, with its reason)."""
     page.wait_for_function("document.getElementById('preview').naturalWidth >= 320",
                            timeout=30000)
     preview = page.locator("#preview")
     box = preview.bounding_box()
     page.click("#click-ball")
+    page.wait_for_function("document.getElementById('preview').src.startsWith('blob:') && "
+                           "document.getElementById('preview').naturalWidth >= 320",
+                           timeout=15000)
+    assert "still" in page.text_content("#calib-msg")
     preview.click(position={"x": box["width"] / 2, "y": box["height"] / 2})
     page.click("#click-background")
     preview.click(position={"x": box["width"] * 0.1, "y": box["height"] * 0.1})
@@ -63,6 +68,7 @@ def test_the_colour_table_from_clicks_works_on_a_real_camera(appliance, page):
     with page.expect_request(lambda r: r.url.endswith("/api/procedures/colour")) as req:
         page.click("#click-train")
     body = req.value.post_data_json
+    assert len(body["frame_id"]) == 8 and int(body["frame_id"], 16) >= 0
     (bc, br), = body["ball"]
     (gc, gr), = body["background"]
     assert abs(bc - 320) < 4 and abs(br - 240) < 4, body
@@ -70,6 +76,13 @@ def test_the_colour_table_from_clicks_works_on_a_real_camera(appliance, page):
     page.wait_for_function("document.getElementById('calib-result').dataset.procedure "
                            "=== 'colour'", timeout=15000)
     assert page.get_attribute("#calib-result", "data-accepted") == "false"
+    # refused: the still and the clicks stay (to add to); "clear" goes back to live
+    assert page.text_content("#click-count") == "ball 1 · background 1"
+    assert page.get_attribute("#preview", "src").startswith("blob:")
+    page.click("#click-clear")
+    page.wait_for_function("document.getElementById('preview').src.includes('preview.mjpg')",
+                           timeout=15000)
+    assert page.text_content("#click-count") == "ball 0 · background 0"
     assert page.js_errors == []
 
 
