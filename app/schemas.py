@@ -80,11 +80,14 @@ class OkResponse(_Body):
 
 class HitStatsResponse(_Body):
     balls: int
+    # the headline figures are this mode's (the newest ball played other than idle)
+    mode: str | None = None
     hits: int
     reachable: int
     hit_rate: float | None
     window: int
     hit_rate_window: float | None
+    by_mode: dict[str, dict[str, Any]] = {}
     recent: list[dict[str, Any]]
 
 

@@ -93,13 +93,16 @@ class CommandRefused(ValueError):
 class HitStats:
     """Hit statistics as SPEC section 2 scores them: the hit rate is over the reachable
     balls (a crossing outside the workspace is kept out, a lucky paddle-edge touch of one
-    included), overall and over the last ``window`` reachable balls; ``balls`` counts all."""
+    included), per mode (a Kalman rate and an EKF rate are not one figure; idle is the
+    parked robot's), overall and over the last ``window`` reachable balls of the mode. The
+    headline figures are the mode of the newest ball played in a mode other than idle
+    (``mode``); ``balls`` counts all; ``by_mode`` has every mode seen."""
 
     window: int = 20
     balls: int = 0
-    hits: int = 0
-    reachable: int = 0
     recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
+    # mode -> [balls, reachable, hits]
+    per_mode: dict[str, list[int]] = field(default_factory=dict)
     # the reader thread adds while request handlers and the status task summarise: iterating
     # the deque during an append raised "deque mutated during iteration" (it killed the
     # page's status feed after 42 minutes of a soak)
@@ -108,22 +111,40 @@ class HitStats:
     def add(self, ev: HitEvent) -> None:
         with self._lock:
             self.balls += 1
-            self.hits += int(ev.hit and ev.reachable)
-            self.reachable += int(ev.reachable)
+            c = self.per_mode.setdefault(Mode(ev.mode).value, [0, 0, 0])
+            c[0] += 1
+            c[1] += int(ev.reachable)
+            c[2] += int(ev.hit and ev.reachable)
             self.recent.append(ev)
 
     def summary(self) -> dict[str, Any]:
         with self._lock:
-            balls, hits, reachable = self.balls, self.hits, self.reachable
+            balls = self.balls
+            per_mode = {m: list(c) for m, c in self.per_mode.items()}
             recent = list(self.recent)
-        last = [e for e in recent if e.reachable][-self.window:]
+
+        def window_rate(mode: str) -> float | None:
+            last = [e for e in recent if e.reachable and Mode(e.mode).value == mode]
+            last = last[-self.window:]
+            return sum(e.hit for e in last) / len(last) if last else None
+
+        by_mode = {m: {"balls": b, "reachable": r, "hits": h,
+                       "hit_rate": h / r if r else None, "hit_rate_window": window_rate(m)}
+                   for m, (b, r, h) in per_mode.items()}
+        played = [Mode(e.mode).value for e in recent if Mode(e.mode) is not Mode.IDLE]
+        mode = played[-1] if played else (Mode.IDLE.value if Mode.IDLE.value in by_mode
+                                          else None)
+        head = by_mode.get(mode, {"reachable": 0, "hits": 0, "hit_rate": None,
+                                  "hit_rate_window": None})
         return {
             "balls": balls,
-            "hits": hits,
-            "reachable": reachable,
-            "hit_rate": hits / reachable if reachable else None,
+            "mode": mode,
+            "hits": head["hits"],
+            "reachable": head["reachable"],
+            "hit_rate": head["hit_rate"],
             "window": self.window,
-            "hit_rate_window": (sum(e.hit for e in last) / len(last)) if last else None,
+            "hit_rate_window": head["hit_rate_window"],
+            "by_mode": by_mode,
             "recent": [e.model_dump(mode="json") for e in recent[-50:]],
         }
 

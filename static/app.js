@@ -274,6 +274,11 @@ function onStatus(s) {
     ? "–" : `${(100 * h.hit_rate).toFixed(0)} %`;
   $("hitrate-win").textContent = h.hit_rate_window === null || h.hit_rate_window === undefined
     ? "–" : `${(100 * h.hit_rate_window).toFixed(0)} %`;
+  $("hit-mode").textContent = h.mode ? `(${h.mode})` : "";
+  $("hit-mode").title = "the rate is per mode: the mode of the newest ball played" +
+    Object.entries(h.by_mode || {}).map(([m, d]) =>
+      `\n${m}: ${d.hits} / ${d.reachable}` +
+      (d.hit_rate === null ? "" : ` (${(100 * d.hit_rate).toFixed(0)} %)`)).join("");
   $("calib-version").textContent = s.calibration_version ?? `unreadable: ${s.calibration_error}`;
   const rows = [["fps", fmt(loop.fps, 1)], ["overruns (late loop ticks)", loop.overruns ?? "–"],
     ["e2e latency ms (camera.latency_s + ours)", fmt(loop.e2e_latency_ms, 1)], ["camera", loop.camera_state ?? "–"],
@@ -1201,8 +1206,10 @@ function axes(ctx, w, h, label) {
 function drawHits() {
   const c = $("plot-hits"); const ctx = c.getContext("2d"); const w = c.width; const h = c.height;
   const N = (state.status && state.status.hits && state.status.hits.window) || 20;
-  axes(ctx, w, h, `rolling hit rate over ${N} balls`);
-  const hist = state.hitHistory;
+  const mode = state.status && state.status.hits && state.status.hits.mode;
+  axes(ctx, w, h, `rolling hit rate over ${N} reachable balls${mode ? ` (${mode})` : ""}`);
+  // as the rate above: the reachable balls of the mode it is for
+  const hist = state.hitHistory.filter((e) => e.reachable !== false && (!mode || e.mode === mode));
   if (!hist.length) return;
   const pts = hist.map((_, i) => {
     const win = hist.slice(Math.max(0, i - N + 1), i + 1);

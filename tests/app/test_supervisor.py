@@ -156,6 +156,34 @@ def test_hit_stats_summarise_while_the_reader_adds():
     assert stats.summary()["balls"] == stats.balls > 0
 
 
+def test_hit_rates_are_per_mode_and_the_headline_is_the_mode_played_last():
+    """A booth review: the page's rate mixed every mode (idle's parked robot included) into
+    one figure and never reset (ekf 14 of 32 and idle 0 of 5 showed as 14 of 37)."""
+    from app.supervisor import HitStats
+    from core.telemetry import HitEvent, Mode
+
+    def ev(mode, hit, reachable=True):
+        return HitEvent(ball_id=1, t_cross_s=1.0, hit=hit, dx_m=0.0, dz_m=0.0,
+                        hit_timing_error_s=None, reachable=reachable, mode=mode)
+
+    stats = HitStats(window=2)
+    assert stats.summary()["mode"] is None and stats.summary()["hit_rate"] is None
+    for e in (ev(Mode.KALMAN, False), ev(Mode.EKF, True), ev(Mode.EKF, False),
+              ev(Mode.EKF, True), ev(Mode.EKF, True, reachable=False),
+              ev(Mode.IDLE, False), ev(Mode.IDLE, False)):
+        stats.add(e)
+    s = stats.summary()
+    assert s["balls"] == 7 and s["mode"] == "ekf"  # idle is not "played"
+    assert (s["hits"], s["reachable"]) == (2, 3) and s["hit_rate"] == pytest.approx(2 / 3)
+    assert s["hit_rate_window"] == pytest.approx(0.5)  # its last 2 reachable: miss, hit
+    assert s["by_mode"]["kalman"] == {"balls": 1, "reachable": 1, "hits": 0, "hit_rate": 0.0,
+                                      "hit_rate_window": 0.0}
+    assert s["by_mode"]["idle"]["reachable"] == 2 and s["by_mode"]["idle"]["hits"] == 0
+    stats.add(ev(Mode.KALMAN, True))
+    s = stats.summary()
+    assert s["mode"] == "kalman" and (s["hits"], s["reachable"]) == (1, 2)
+
+
 _ORPHANING_PARENT = """
 import sys, time
 from app.supervisor import Supervisor
