@@ -52,6 +52,17 @@ function tokenProblem(text) {
   flash(text, true, 20000);
 }
 
+// The server refused this page's token (403): after a restart in development mode the
+// appliance has a new one. The page is view-only until the right token is given.
+function tokenRefused() {
+  const hint = "the operator token was refused: if the appliance restarted, it has a new " +
+    "one (development mode makes one per run): open the link it printed (…/#token=…) or " +
+    "type the token in the operator token field";
+  $("readonly").classList.remove("hidden");
+  $("readonly").title = hint;
+  return hint;
+}
+
 function initToken() {
   const m = location.hash.match(/token=([^&]*)/);
   if (m) {
@@ -100,8 +111,9 @@ async function api(method, path, body, needToken = true, timeoutMs = 0) {
     }
     if (!res.ok) {
       const detail = data && data.detail ? data.detail : res.statusText;
-      const err = new Error(
-        `${res.status}: ${typeof detail === "string" ? detail : JSON.stringify(detail)}`);
+      let text = `${res.status}: ${typeof detail === "string" ? detail : JSON.stringify(detail)}`;
+      if (res.status === 403 && needToken) text += ` — ${tokenRefused()}`;
+      const err = new Error(text);
       err.status = res.status;
       throw err;
     }

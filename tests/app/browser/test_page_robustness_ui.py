@@ -165,3 +165,20 @@ def test_server_text_shows_as_text_not_markup(appliance, fresh_page):
             in pg.text_content("#ident-proposals"))
     assert not pg.is_disabled("#apply-proposals")
     assert pg.js_errors == []
+
+
+def test_a_refused_token_says_the_appliance_may_have_restarted(appliance, fresh_page):
+    """A page left open across a restart in development mode holds the old token: the first
+    change is refused (403). The page says why and how to go on, and shows itself view-only
+    (it used to look fully live, with a bare "403 wrong operator token")."""
+    served, _ = appliance
+    pg = fresh_page(f"{served.url}/#token=an-old-token-from-the-last-run")
+    pg.wait_for_selector("button[data-mode=kalman]", timeout=15000)
+    assert pg.is_hidden("#readonly")
+    pg.click("button[data-mode=kalman]")
+    pg.wait_for_function("document.getElementById('msg').textContent.includes('403')",
+                         timeout=10000)
+    text = pg.text_content("#msg")
+    assert "if the appliance restarted, it has a new one" in text and "#token=" in text
+    assert pg.is_visible("#readonly") and "refused" in pg.get_attribute("#readonly", "title")
+    assert pg.js_errors == []
