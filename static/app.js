@@ -662,7 +662,8 @@ async function followRunningProcedure(run) {
   for (const b of $("wizard").querySelectorAll("button")) b.disabled = !b.dataset.usable;
   $("calib-stop").classList.add("hidden");
   bar.classList.add("hidden");
-  $("calib-msg").textContent = `${name}: ended (a stored result is in the versions list)`;
+  $("calib-msg").textContent = `${name}: ended (its result went to the page that started ` +
+    "it; if it was stored, it is in the versions list)";
   refreshCalibration();
 }
 
@@ -702,6 +703,9 @@ const ROBOT_MOVES = {
   "identification": "moves with white noise about park",
 };
 
+//: the procedures that move the robot live on the simulated rig too (the marker sweeps)
+const LIVE_EVERYWHERE = new Set(["delay-markers", "reference-survey"]);
+
 function confirmRobotMoves(what) {
   // declined: the Calibration card's message says so
   if (state.simulatedRig === true) return true;  // null: not known yet, so ask
@@ -719,8 +723,9 @@ async function runProcedure(name) {
   bar.classList.remove("hidden");
   msg.textContent = `${name}: running…`;
   for (const b of $("wizard").querySelectorAll("button")) b.disabled = true;
-  // the robot moves for these on real hardware (a survey, a table watch): they can be ended
-  const moves = !state.simulatedRig && name in ROBOT_MOVES;
+  // the robot moves for these on real hardware (a survey, a table watch), and for the marker
+  // sweeps on any rig (they run on the rig as it is): they can be ended, and are followed
+  const moves = name in ROBOT_MOVES && (!state.simulatedRig || LIVE_EVERYWHERE.has(name));
   $("calib-stop").classList.toggle("hidden", !moves);
   let finished = false;
   const follow = moves ? setInterval(async () => {  // the loop's survey or watch under way
@@ -748,7 +753,9 @@ async function runProcedure(name) {
       body.duration_s = Number($("watch-duration").value);
     }
     const r = await api("POST", `/api/procedures/${name}`, body);
-    msg.textContent = `${name}: ${r.accepted ? "accepted" : "refused"}`;
+    // (a procedure that moved the robot leaves it idle: say so, or the mode seems lost)
+    msg.textContent = `${name}: ${r.accepted ? "accepted" : "refused"}` +
+      (moves ? " — the robot is idle now: pick a mode to play again" : "");
     showCalibResult(name, r);
   } catch (e) {
     msg.textContent = `${name}: ${e.message}`;

@@ -182,3 +182,32 @@ def test_a_refused_token_says_the_appliance_may_have_restarted(appliance, fresh_
     assert "if the appliance restarted, it has a new one" in text and "#token=" in text
     assert pg.is_visible("#readonly") and "refused" in pg.get_attribute("#readonly", "title")
     assert pg.js_errors == []
+
+
+def test_a_marker_sweep_on_the_simulated_rig_can_be_stopped_and_says_the_robot_is_idle(
+        appliance, fresh_page):
+    """The marker sweeps move the robot live on the simulated rig too: the page that starts
+    one shows the stop button while it runs (it hid it there, E-STOP the only way out), and
+    its result says the robot is idle afterwards."""
+    served, _ = appliance
+    held = []
+
+    def setup(pg):
+        pg.route("**/api/procedures/reference-survey", lambda route: held.append(route))
+
+    pg = fresh_page(f"{served.url}/#token={appliance[1].operator_token}", setup)
+    sel = '#wizard button[data-proc="reference-survey"]'
+    pg.wait_for_selector(f"{sel}:not([disabled])", timeout=15000)
+    pg.click(sel)
+    pg.wait_for_function("!document.getElementById('calib-stop').classList.contains('hidden')",
+                         timeout=10000)
+    for _ in range(100):
+        if held:
+            break
+        pg.wait_for_timeout(50)
+    held[0].fulfill(json={"parameter": "reference.markers_xyz_m", "value": None,
+                          "accepted": False, "reason": "no markers in view",
+                          "quality": None, "saved_version": None})
+    msg_has(pg, "the robot is idle now: pick a mode to play again")
+    assert pg.is_hidden("#calib-stop")
+    assert pg.js_errors == []
