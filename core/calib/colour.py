@@ -21,8 +21,9 @@ rarely the ball is seen, ``BALL_PRIOR`` (a ball covers well under 1 % of a frame
 colour the background clicks show stays background.
 
 On 60 simulated shots (EKF, launcher seed 11, the eval's hall, 5 ball and 80 background
-clicks on one still image): 29 of 48 reachable hit with the mixes against 7 without, and 31
-with the table trained on renderer-labelled masks (``pongbot train-colour --from-sim``).
+clicks on one still image, 5 x 5 pixels each): 29 of 48 reachable hit with the mixes
+(err@200 4.3 cm) against 24 without (8.3 cm), and 31 (2.4 cm) with the table trained on
+renderer-labelled masks (``pongbot train-colour --from-sim``).
 """
 
 from __future__ import annotations
