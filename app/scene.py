@@ -222,7 +222,9 @@ class Scene:
         if tel.impact is not None:
             self.impact.position = (tel.impact.x_m, 0.0, tel.impact.z_m)
             dt = tel.impact.t_s - tel.t_s
-            self.impact_label.text = f"impact in {dt * 1000:.0f} ms"
+            # a prediction the loop still holds after its time ("in -4935 ms" before)
+            self.impact_label.text = (f"impact in {dt * 1000:.0f} ms" if dt >= 0 else
+                                      f"last impact, {-dt:.1f} s ago")
             self.impact.visible = True
         else:
             self.impact.visible = False

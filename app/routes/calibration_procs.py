@@ -314,7 +314,8 @@ def run_procedure(name: str, body: ProcedureIn, request: Request, store: StoreDe
         out["not_saved"] = (
             "the result was refused" if not res.accepted else
             f"{res.parameter} is not a calibration field: "
-            + ("apply it with POST /api/identify/apply" if name == "delay" else
+            + ("apply it with the identification's \"Apply proposals\" on the page "
+               "(POST /api/identify/apply)" if name == "delay" else
                "it is reported only"))
     return out
 

@@ -691,7 +691,7 @@ def test_a_save_that_cannot_be_done_says_why(client):
     _run_identification(client)
     d = client.post("/api/procedures/delay", json={"save": True}, headers=H).json()
     assert d["accepted"] and d["saved_version"] is None
-    assert "/api/identify/apply" in d["not_saved"]
+    assert "Apply proposals" in d["not_saved"] and "/api/identify/apply" in d["not_saved"]
 
 
 def test_robot_model_versions_out_of_range_or_unreadable(client):

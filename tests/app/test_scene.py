@@ -40,6 +40,10 @@ def test_telemetry_moves_the_paddle_and_draws_the_prediction(scene):
     assert scene.impact.visible and np.allclose(scene.impact.position, (0.3, 0.0, 0.25))
     assert scene.impact_label.text == "impact in 200 ms"
     assert scene.bounces.visible
+    # the loop still holding that prediction 5 s on: said as past, not "in -4800 ms"
+    scene.on_message("telemetry", "", tel.model_copy(update={"seq": 5, "t_s": 15.0}))
+    scene.update()
+    assert scene.impact_label.text == "last impact, 4.8 s ago"
     # a new trace starts a new set of measurements, with the images that built it first
     scene.on_message("telemetry", "", tel.model_copy(update={
         "seq": 3, "trace_id": 4, "backlog_xyz_robot": [(0.0, 2.0, 0.1), (0.05, 1.8, 0.15)]}))
