@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from core.calib.result import CalibrationError, CalibrationResult, judge
-from core.vision.classify import ColourLUT
+from core.vision.classify import ColourLUT, check_pixels
 
 #: The least share of a pixel the ball must cover to count as ball in the mixes.
 EDGE_COVERAGE = 0.5
@@ -48,11 +48,11 @@ def edge_mixes(ball_bgr: np.ndarray, background_bgr: np.ndarray, *,
     b background), ``a`` uniform in [min_coverage, 1]; deterministic from ``seed``."""
     if not 0.0 < min_coverage <= 1.0:
         raise ValueError(f"min_coverage must lie in (0, 1], got {min_coverage}")
-    f = np.asarray(ball_bgr, dtype=np.float64).reshape(-1, 3)
-    b = np.asarray(background_bgr, dtype=np.float64).reshape(-1, 3)
-    for name, px in (("ball", f), ("background", b)):
-        if not len(px) or not np.isfinite(px).all() or px.min() < 0 or px.max() > 255:
-            raise ValueError(f"the {name} colours must be finite BGR values in 0..255")
+    f, b = (check_pixels(np.reshape(px, (-1, 3)), name).astype(np.float64)
+            for px, name in ((ball_bgr, "ball_bgr"), (background_bgr, "background_bgr")))
+    if not len(f) or not len(b):
+        raise ValueError("edge mixes need ball and background colours, got "
+                         f"{len(f)} and {len(b)}")
     rng = np.random.default_rng(seed)
     a = rng.uniform(min_coverage, 1.0, (n, 1))
     mix = (1.0 - a) * b[rng.integers(len(b), size=n)] + a * f[rng.integers(len(f), size=n)]

@@ -45,7 +45,9 @@ def check_image(image: np.ndarray) -> None:
         raise ValueError(f"image must be HxWx3 BGR, got shape {image.shape}")
 
 
-def _check_pixels(px: np.ndarray, name: str) -> np.ndarray:
+def check_pixels(px: np.ndarray, name: str) -> np.ndarray:
+    """``px`` as an (N, 3) uint8 array of BGR values; ValueError naming ``name`` when it is
+    not that shape, not finite or outside 0..255."""
     px = np.asarray(px)
     if px.ndim != 2 or px.shape[1] != 3:
         raise ValueError(f"{name} must be an (N, 3) array of BGR values, got shape {px.shape}")
@@ -191,8 +193,8 @@ class ColourLUT:
             raise ValueError(f"smoothing must be >= 0 bins, got {smooth_bins}")
         if not (np.isfinite(threshold) and threshold > 0):
             raise ValueError(f"the decision threshold must be > 0, got {threshold}")
-        ball = _check_pixels(ball_bgr, "ball_bgr")
-        bg = _check_pixels(background_bgr, "background_bgr")
+        ball = check_pixels(ball_bgr, "ball_bgr")
+        bg = check_pixels(background_bgr, "background_bgr")
         if len(ball) < 10:
             raise ValueError(f"need at least 10 ball pixels to train, got {len(ball)}")
         if len(bg) < 10:
@@ -233,7 +235,7 @@ class ColourLUT:
             "prior_ball": prior_ball,
             "ball_bins": int(lut.sum()),
         }
-        colour_px = ball if colour_bgr is None else _check_pixels(colour_bgr, "colour_bgr")
+        colour_px = ball if colour_bgr is None else check_pixels(colour_bgr, "colour_bgr")
         # too few bright ball pixels: a table without it (the coverage area is then off)
         with contextlib.suppress(ValueError):
             info["ball_colour_dir"] = colour_direction_meta(colour_px)
